@@ -1,0 +1,53 @@
+"""The `sguide` command: one entry point, sub-commands dispatched to their modules.
+
+Every sub-command module exposes `main(argv: list[str]) -> int` with its own argparse,
+so `sguide CMD --help` explains that command's options.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "up": ("services.up", "start router, replay, learner and N actors under supervisord"),
+    "status": ("services.status", "show live actors, replay size, learner step, weight lag"),
+    "router": ("services.router", "run a Zenoh router"),
+    "replay": ("services.replay.service", "run the prioritized replay service"),
+    "learner": ("services.learner.service", "run the learner service"),
+    "actor": ("services.actor.service", "run one actor (sim or robot)"),
+    "train": ("services.train", "train with all roles in one process"),
+    "eval": ("common.evaluate", "evaluate a controller or a trained DDPG policy"),
+    "experiment": ("common.experiment", "run a named experiment (several seeds/variants)"),
+    "bench": ("common.bench.cli", "run a benchmark: env, learner, replay, transport, system, viz"),
+}
+
+
+def usage() -> str:
+    width = max(len(c) for c in COMMANDS)
+    lines = [
+        "usage: sguide COMMAND [options]   (sguide COMMAND --help for its options)",
+        "",
+        "Train robot navigation policies with stochastic guidance (Xie et al.).",
+        "",
+        "commands:",
+    ]
+    lines += [f"  {name:<{width}}  {desc}" for name, (_, desc) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(usage())
+        return 0
+    cmd, rest = argv[0], argv[1:]
+    if cmd not in COMMANDS:
+        print(f"sguide: unknown command {cmd!r}\n\n{usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[cmd][0])
+    return int(module.main(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,386 @@
+"""Configuration: one dataclass per service plus shared run settings.
+
+Every constant of the method (DESIGN.md §3) is a field here, never a literal in code.
+A run is configured by an optional TOML file (``--config run.toml``) whose tables are
+named after the dataclasses' section names below, then by CLI overrides
+(``--set section.field=value``, or the sub-command's own flags).
+
+Each field's docstring is the string in its ``metadata["help"]``; ``sguide <cmd> --help``
+and ``describe_config()`` print them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+
+class ConfigError(ValueError):
+    """A bad configuration value: the message names the source, the key and the problem."""
+
+
+def _f(default: Any, help: str, **kw: Any) -> Any:
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda d=default: type(d)(d), metadata={"help": help, **kw})
+    return field(default=default, metadata={"help": help, **kw})
+
+
+# ----------------------------------------------------------------------------- simulation
+
+
+@dataclass
+class SimConfig:
+    """The simulated Turtlebot 2, its sensors, the episode rules and the reward (Eq. 1)."""
+
+    world: str = _f("stage", "Shipped world name (stage, gazebo) or path to a world TOML file.")
+    motion: str = _f("auto", "kinematic | wheels | auto (kinematic for laser worlds, wheels for depth).")
+    control_dt: float = _f(0.2, "Seconds of sim time per env step (5 Hz control).")
+    physics_hz: float = _f(50.0, "pybullet physics rate in wheels mode (substeps = control_dt*physics_hz).")
+    max_steps: int = _f(200, "Episode time-out in env steps (not terminal for bootstrapping).")
+    v_min: float = _f(0.05, "Minimum linear velocity command, m/s.")
+    v_max: float = _f(0.5, "Maximum linear velocity command, m/s.")
+    w_max: float = _f(math.pi / 3, "Maximum |angular velocity| command, rad/s.")
+    reach_distance: float = _f(0.3, "Goal counts as reached when the distance falls below this, m.")
+    reach_reward: float = _f(5.0, "R_reach of Eq. 1.")
+    crash_reward: float = _f(-5.0, "R_crash of Eq. 1.")
+    time_penalty: float = _f(0.01, "C of Eq. 1: constant per-step penalty.")
+    laser_beams: int = _f(40, "Laser beams per scan.")
+    laser_fov_deg: float = _f(240.0, "Laser field of view, degrees, centred on the heading.")
+    laser_range: float = _f(5.6, "Laser maximum range, m; beams are scaled d/range - 0.5.")
+    stack: int = _f(3, "Number of most recent scans or depth frames stacked in the observation.")
+    depth_width: int = _f(80, "Depth image width, pixels.")
+    depth_height: int = _f(60, "Depth image height, pixels.")
+    depth_fov_deg: float = _f(58.0, "Depth camera horizontal field of view, degrees (Kinect-like).")
+    depth_range: float = _f(5.0, "Depth camera far clip, m; depth is scaled d/range.")
+    max_wheel_accel: float = _f(1.0, "Wheels mode: linear acceleration limit of the base, m/s^2.")
+    max_wheel_angular_accel: float = _f(3.0, "Wheels mode: angular acceleration limit, rad/s^2.")
+
+
+# ----------------------------------------------------------------------------- method
+
+
+@dataclass
+class ControllerConfig:
+    """The heuristic controllers: PID (Eq. 2) and OA (Eq. 3)."""
+
+    kp: list = _f([1.0, 1.0], "K_p of the P-controller: gains on [x_local, y_local].")
+    oa_beta: float = _f(1.2, "OA safety distance beta, m.")
+    oa_beam_fraction: float = _f(0.5, "OA looks at this central fraction of the beams.")
+
+
+@dataclass
+class DDPGConfig:
+    """DDPG networks and optimisation (Lillicrap et al.; paper §3.1)."""
+
+    hidden: int = _f(100, "Units in each hidden layer of actor and critic.")
+    lr_actor: float = _f(1e-4, "Actor learning rate.")
+    lr_critic: float = _f(1e-3, "Critic learning rate.")
+    gamma: float = _f(0.99, "Discount factor.")
+    tau: float = _f(0.001, "Soft target update rate.")
+    batch_size: int = _f(32, "Transitions per update.")
+    ou_theta: float = _f(0.2, "Ornstein-Uhlenbeck exploration noise theta.")
+    ou_sigma: float = _f(0.1, "Ornstein-Uhlenbeck exploration noise sigma.")
+    critic_weight_decay: float = _f(0.0, "L2 weight decay of the critic.")
+
+
+@dataclass
+class SwitchConfig:
+    """The stochastic switch (Eq. 5-6), REINFORCE (Eq. 7-9) and the guidance turn-off."""
+
+    kind: str = _f("stick-breaking", "stick-breaking | softmax | uniform | argmax.")
+    order: list = _f(["ddpg", "pid", "oa"], "Stick-breaking order of the controllers (first gets eta_1).")
+    controllers: list = _f(["ddpg", "pid", "oa"], "Controllers the switch chooses among; must include ddpg.")
+    decision_every: int = _f(5, "Env steps between switch decisions (5 = 1 Hz at 5 Hz control).")
+    hidden: int = _f(100, "Hidden units of the switch and baseline networks.")
+    lr: float = _f(1e-3, "Switch learning rate.")
+    lr_baseline: float = _f(1e-3, "Learning rate of b(x) and the centring constant b^c.")
+    control_variates: bool = _f(True, "Use b^c and b(x) (Eq. 9); False is the no-CV variant.")
+    episodes_per_update: int = _f(1, "Switch episodes per REINFORCE update.")
+    turn_off: str = _f("usage", "usage | fixed | never: when guidance is turned off.")
+    turn_off_threshold: float = _f(0.15, "Heuristic usage share below which turn-off starts.")
+    turn_off_window: int = _f(2000, "Env steps in the sliding usage window.")
+    turn_off_span: int = _f(10000, "Env steps over which heuristic execution probability falls to 0.")
+    turn_off_step: int = _f(60000, "Env step at which the fixed schedule starts turning off.")
+
+
+@dataclass
+class ReplayConfig:
+    """The prioritized replay table (Schaul et al.)."""
+
+    kind: str = _f("rank", "rank | proportional | uniform.")
+    capacity: int = _f(100_000, "Transitions kept; FIFO eviction beyond.")
+    alpha: float = _f(0.7, "Priority exponent (rank: 0.7; proportional default 0.6).")
+    beta0: float = _f(0.5, "Initial importance-sampling exponent, annealed to 1.")
+    beta_steps: int = _f(100_000, "Updates over which beta anneals to 1.")
+    resort_every: int = _f(1000, "Rank table: full re-sort every this many priority updates.")
+    eps: float = _f(1e-6, "Proportional table: added to |TD| so nothing has zero priority.")
+    min_size: int = _f(1000, "Transitions stored before learning starts.")
+
+
+# ----------------------------------------------------------------------------- run / services
+
+
+@dataclass
+class TrainConfig:
+    """`sguide train`: all roles in one process."""
+
+    steps: int = _f(100_000, "Env steps of training.")
+    seed: int = _f(0, "Seed of everything (env, networks, replay, switch).")
+    out: str = _f("runs/train", "Run directory: metrics.csv, checkpoints, policy.safetensors.")
+    updates_per_step: float = _f(1.0, "Learner updates per env step once replay is warm.")
+    eval_every: int = _f(10_000, "Env steps between DDPG-alone evaluations (0: never).")
+    eval_episodes: int = _f(100, "Episodes per evaluation, on fixed seeded goals.")
+    eval_seed: int = _f(12345, "Seed of the fixed evaluation goal set.")
+    checkpoint_every: int = _f(10_000, "Env steps between checkpoints (0: only at the end).")
+    log_every: int = _f(1000, "Env steps between progress lines.")
+    threads: int = _f(1, "torch intra-op threads.")
+
+
+@dataclass
+class BusConfig:
+    """How a service opens its Zenoh session."""
+
+    run_id: str = _f("default", "Run id: every key lives under sg/<run-id>/.")
+    mode: str = _f("client", "Zenoh mode of services: client | peer | router.")
+    connect: list = _f(["tcp/127.0.0.1:7447"], "Endpoints to connect to.")
+    listen: list = _f([], "Endpoints to listen on.")
+    multicast_scouting: bool = _f(False, "Zenoh multicast scouting (off: explicit endpoints only).")
+    connect_timeout_ms: int = _f(-1, "Zenoh connect/timeout_ms (-1 waits for the router).")
+    shared_memory: bool = _f(True, "Use Zenoh shared memory on one machine.")
+
+
+@dataclass
+class RouterConfig:
+    """`sguide router`."""
+
+    listen: list = _f(["tcp/127.0.0.1:7447"], "Endpoints the router listens on.")
+    connect: list = _f([], "Other routers to mesh with.")
+
+
+@dataclass
+class ReplayServiceConfig:
+    """`sguide replay`."""
+
+    samples_per_insert: float = _f(1.0, "Target sampled transitions per inserted transition / batch.")
+    error_buffer: float = _f(2000.0, "Allowed deviation of the rate limiter, in transitions.")
+    checkpoint_every_s: float = _f(60.0, "Seconds between replay checkpoints.")
+    dir: str = _f("", "Checkpoint directory (default runs/<run-id>/replay).")
+
+
+@dataclass
+class LearnerServiceConfig:
+    """`sguide learner`."""
+
+    broadcast_every: int = _f(100, "Updates between weight broadcasts.")
+    prefetch: int = _f(4, "Sampled batches requested ahead.")
+    checkpoint_every: int = _f(5000, "Updates between learner checkpoints.")
+    dir: str = _f("", "Checkpoint directory (default runs/<run-id>/learner).")
+
+
+@dataclass
+class ActorServiceConfig:
+    """`sguide actor`."""
+
+    id: int = _f(0, "Actor id, unique in a run.")
+    chunk: int = _f(50, "Transitions per published chunk.")
+    stats_every_s: float = _f(1.0, "Seconds between stats messages.")
+    source: str = _f("sim", "sim | ros2: where observations come from.")
+    ros_namespace: str = _f("", "ROS 2 bridge namespace prefix (e.g. bot1).")
+
+
+@dataclass
+class VizConfig:
+    """Rerun logging shared by all services."""
+
+    sink: str = _f("save", "save | spawn | connect | off.")
+    url: str = _f("", "Viewer URL for sink=connect.")
+    dir: str = _f("", "Directory for .rrd files (default the run directory).")
+    max_hz: float = _f(10.0, "Maximum rate of per-actor pose/scan logging.")
+
+
+@dataclass
+class Config:
+    """Everything, by section. The TOML file's tables use these names."""
+
+    sim: SimConfig = field(default_factory=SimConfig)
+    controllers: ControllerConfig = field(default_factory=ControllerConfig)
+    ddpg: DDPGConfig = field(default_factory=DDPGConfig)
+    switch: SwitchConfig = field(default_factory=SwitchConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    bus: BusConfig = field(default_factory=BusConfig)
+    router: RouterConfig = field(default_factory=RouterConfig)
+    replay_service: ReplayServiceConfig = field(default_factory=ReplayServiceConfig)
+    learner: LearnerServiceConfig = field(default_factory=LearnerServiceConfig)
+    actor: ActorServiceConfig = field(default_factory=ActorServiceConfig)
+    viz: VizConfig = field(default_factory=VizConfig)
+
+
+# ----------------------------------------------------------------------------- loading
+
+_CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
+    ("sim", "motion"): ("auto", "kinematic", "wheels"),
+    ("switch", "kind"): ("stick-breaking", "softmax", "uniform", "argmax"),
+    ("switch", "turn_off"): ("usage", "fixed", "never"),
+    ("replay", "kind"): ("rank", "proportional", "uniform"),
+    ("bus", "mode"): ("client", "peer", "router"),
+    ("actor", "source"): ("sim", "ros2"),
+    ("viz", "sink"): ("save", "spawn", "connect", "off"),
+}
+CONTROLLER_NAMES = ("ddpg", "pid", "oa")
+
+
+def _field_type(cls: type, name: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    return hints[name]
+
+
+def _coerce(value: Any, typ: Any, where: str) -> Any:
+    origin = typing.get_origin(typ)
+    if origin in (typing.Union, types.UnionType):
+        return value
+    if typ is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return value.lower() in ("true", "1", "yes")
+        raise ConfigError(f"{where}: expected true/false, got {value!r}")
+    if typ is int:
+        if isinstance(value, bool):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        if isinstance(value, int):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if isinstance(value, str):
+            try:
+                return int(float(value)) if float(value).is_integer() else int(value)
+            except ValueError:
+                pass
+        raise ConfigError(f"{where}: expected an integer, got {value!r}")
+    if typ is float:
+        if isinstance(value, bool):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        try:
+            out = float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected a number, got {value!r}") from None
+        if not math.isfinite(out):
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
+        return out
+    if typ is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    if typ is list:
+        if isinstance(value, str):
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        return list(value)
+    return value
+
+
+def _set(cfg: Config, section: str, key: str, value: Any, source: str) -> None:
+    sections = {f.name: f for f in dataclasses.fields(Config)}
+    if section not in sections:
+        raise ConfigError(f"{source}: unknown section [{section}] (known: {', '.join(sections)})")
+    sub = getattr(cfg, section)
+    names = {f.name for f in dataclasses.fields(sub)}
+    if key not in names:
+        raise ConfigError(f"{source}: unknown key {section}.{key} (known: {', '.join(sorted(names))})")
+    where = f"{source}: {section}.{key}"
+    setattr(sub, key, _coerce(value, _field_type(type(sub), key), where))
+
+
+def validate(cfg: Config, source: str = "config") -> Config:
+    """Check values that a type alone does not; raise ConfigError naming the key."""
+    for (section, key), choices in _CHOICES.items():
+        v = getattr(getattr(cfg, section), key)
+        if v not in choices:
+            raise ConfigError(f"{source}: {section}.{key} = {v!r} is not one of {', '.join(choices)}")
+    sw = cfg.switch
+    for key in ("controllers", "order"):
+        names = getattr(sw, key)
+        bad = [n for n in names if n not in CONTROLLER_NAMES]
+        if bad or len(set(names)) != len(names):
+            raise ConfigError(f"{source}: switch.{key} = {names!r}: names must be distinct, from {CONTROLLER_NAMES}")
+    if "ddpg" not in sw.controllers:
+        raise ConfigError(f"{source}: switch.controllers = {sw.controllers!r} must include ddpg")
+    positive = [
+        ("sim", "control_dt"), ("sim", "max_steps"), ("sim", "laser_beams"), ("sim", "laser_range"),
+        ("sim", "stack"), ("sim", "depth_width"), ("sim", "depth_height"), ("sim", "v_max"),
+        ("sim", "w_max"), ("sim", "reach_distance"), ("ddpg", "batch_size"), ("ddpg", "hidden"),
+        ("switch", "decision_every"), ("replay", "capacity"), ("sim", "laser_fov_deg"),
+        ("controllers", "oa_beta"), ("train", "eval_episodes"), ("sim", "physics_hz"),
+    ]
+    for section, key in positive:
+        if not getattr(getattr(cfg, section), key) > 0:
+            raise ConfigError(f"{source}: {section}.{key} must be > 0, got {getattr(getattr(cfg, section), key)!r}")
+    if not 0 <= cfg.sim.v_min <= cfg.sim.v_max:
+        raise ConfigError(f"{source}: sim.v_min must be in [0, sim.v_max], got {cfg.sim.v_min!r}")
+    if not 0.0 < cfg.ddpg.gamma <= 1.0:
+        raise ConfigError(f"{source}: ddpg.gamma must be in (0, 1], got {cfg.ddpg.gamma!r}")
+    if not 0.0 < cfg.ddpg.tau <= 1.0:
+        raise ConfigError(f"{source}: ddpg.tau must be in (0, 1], got {cfg.ddpg.tau!r}")
+    if not 0.0 < cfg.controllers.oa_beam_fraction <= 1.0:
+        raise ConfigError(f"{source}: controllers.oa_beam_fraction must be in (0, 1]")
+    if len(cfg.controllers.kp) != 2:
+        raise ConfigError(f"{source}: controllers.kp must have 2 values, got {cfg.controllers.kp!r}")
+    cfg.controllers.kp = [_coerce(v, float, f"{source}: controllers.kp") for v in cfg.controllers.kp]
+    if cfg.replay.capacity < cfg.ddpg.batch_size:
+        raise ConfigError(f"{source}: replay.capacity must be at least ddpg.batch_size")
+    return cfg
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Defaults, then the TOML file at `path`, then `section.key=value` overrides."""
+    cfg = Config()
+    source = "defaults"
+    if path is not None:
+        p = Path(path)
+        source = str(p)
+        if not p.is_file():
+            raise ConfigError(f"{p}: config file not found")
+        try:
+            data = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{p}: not valid TOML: {e}") from None
+        for section, table in data.items():
+            if not isinstance(table, dict):
+                raise ConfigError(f"{p}: top-level key {section!r} must be a table [{section}]")
+            for key, value in table.items():
+                _set(cfg, section, key, value, str(p))
+    for item in overrides or []:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise ConfigError(f"override {item!r}: expected section.key=value")
+        lhs, value = item.split("=", 1)
+        section, key = lhs.strip().split(".", 1)
+        _set(cfg, section, key, value, "override")
+    return validate(cfg, source)
+
+
+def to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
+    return dataclasses.asdict(cfg)
+
+
+def describe_config() -> str:
+    """Every field with its default and help, for --help epilogs and the README."""
+    lines = []
+    for sec in dataclasses.fields(Config):
+        sub = sec.default_factory()  # type: ignore[misc]
+        lines.append(f"[{sec.name}]  {type(sub).__doc__.splitlines()[0]}")
+        for f in dataclasses.fields(sub):
+            lines.append(f"  {f.name} = {getattr(sub, f.name)!r}  # {f.metadata.get('help', '')}")
+    return "\n".join(lines)

@@ -1,0 +1,42 @@
+"""Role interfaces (cf. Acme acme/core.py). Zenoh is one implementation behind them;
+in-process implementations make `sguide train` and the tests run in one process."""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from common.types import SampledBatch, SwitchEpisode, TransitionBatch
+
+Weights = dict[str, np.ndarray]
+
+
+@runtime_checkable
+class TransitionSink(Protocol):
+    """Where an actor puts its experience. Must never block the actor for long."""
+
+    def add_transitions(self, batch: TransitionBatch, version: int) -> None: ...
+
+    def add_switch_episode(self, episode: SwitchEpisode, version: int) -> None: ...
+
+
+@runtime_checkable
+class WeightSource(Protocol):
+    """Where an actor gets policy weights. `poll` never blocks: the newest weights if a
+    version newer than `have` exists, else None."""
+
+    def poll(self, have: int) -> tuple[int, Weights] | None: ...
+
+
+@runtime_checkable
+class Table(Protocol):
+    """A replay table: the in-process object behind the replay service."""
+
+    def __len__(self) -> int: ...
+
+    def insert(self, batch: TransitionBatch, priorities: np.ndarray | None = None) -> None: ...
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> SampledBatch: ...
+
+    def update_priorities(self, indices: np.ndarray, keys: np.ndarray, priorities: np.ndarray) -> int: ...

@@ -1,0 +1,65 @@
+"""Layout of the flat observation vector, shared by the env, the controllers and the nets.
+
+Laser worlds:  [scan_{t-k+1} .. scan_t (each `beams`, scaled d/range - 0.5), v, w, gx, gy]
+Depth worlds:  [frame_{t-k+1} .. frame_t (each H*W, row-major, scaled d/range in [0, 1]), v, w, gx, gy]
+Oldest first. (gx, gy) is the goal in the robot frame (x forward, y left), metres.
+Beam i points at angle -fov/2 + i*fov/(beams-1) (right to left, as a ROS LaserScan).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+N_STATE = 4  # v, w, gx, gy
+
+
+@dataclass(frozen=True)
+class ObsLayout:
+    kind: str  # "laser" | "depth"
+    stack: int
+    beams: int = 40
+    fov_deg: float = 240.0
+    max_range: float = 5.6
+    height: int = 60
+    width: int = 80
+
+    @property
+    def frame_size(self) -> int:
+        return self.beams if self.kind == "laser" else self.height * self.width
+
+    @property
+    def sensor_size(self) -> int:
+        return self.stack * self.frame_size
+
+    @property
+    def dim(self) -> int:
+        return self.sensor_size + N_STATE
+
+    def beam_angles(self) -> np.ndarray:
+        """Bearing of each range in `latest_ranges`, radians, left positive."""
+        half = math.radians(self.fov_deg) / 2
+        if self.kind == "laser":
+            return np.linspace(-half, half, self.beams, dtype=np.float64)
+        # Depth: image columns run left to right, i.e. from +half to -half.
+        f = (self.width / 2) / math.tan(half)
+        u = np.arange(self.width) + 0.5 - self.width / 2
+        return -np.arctan(u / f)
+
+    def latest_ranges(self, obs: np.ndarray) -> np.ndarray:
+        """The newest scan in metres (for depth: the centre image row, as ranges)."""
+        last = obs[..., self.sensor_size - self.frame_size : self.sensor_size]
+        if self.kind == "laser":
+            return (np.asarray(last, dtype=np.float64) + 0.5) * self.max_range
+        row = np.asarray(last, dtype=np.float64).reshape(*obs.shape[:-1], self.height, self.width)[
+            ..., self.height // 2, :
+        ]
+        return row * self.max_range / np.cos(self.beam_angles())
+
+    def velocity(self, obs: np.ndarray) -> np.ndarray:
+        return obs[..., self.sensor_size : self.sensor_size + 2]
+
+    def goal_local(self, obs: np.ndarray) -> np.ndarray:
+        return obs[..., self.sensor_size + 2 : self.sensor_size + 4]

@@ -1,0 +1,52 @@
+"""Typed containers passed between roles (cf. SB3 common/type_aliases.py).
+
+Arrays are numpy on the actor/replay side; the learner turns them into tensors.
+Controller indices are fixed: 0 = DDPG, 1 = PID, 2 = OA (`CONTROLLERS`).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+CONTROLLERS = ("ddpg", "pid", "oa")
+CONTROLLER_INDEX = {name: i for i, name in enumerate(CONTROLLERS)}
+DDPG, PID, OA = 0, 1, 2
+
+
+class TransitionBatch(NamedTuple):
+    """N transitions (x_t, a_t, r_t, x_{t+1}); `action` is what the switch executed."""
+
+    obs: np.ndarray  # [N, D] float32
+    action: np.ndarray  # [N, 2] float32, (v, w) in m/s, rad/s
+    reward: np.ndarray  # [N] float32
+    next_obs: np.ndarray  # [N, D] float32
+    done: np.ndarray  # [N] float32: 1 on reach/crash (terminal); 0 on time-out and mid-episode
+    controller: np.ndarray  # [N] int8: which controller the switch chose (CONTROLLERS index)
+
+    def __len__(self) -> int:  # type: ignore[override]
+        return int(self.reward.shape[0])
+
+    @staticmethod
+    def concat(batches: list[TransitionBatch]) -> TransitionBatch:
+        return TransitionBatch(*(np.concatenate(parts) for parts in zip(*batches)))
+
+
+class SampledBatch(NamedTuple):
+    """What a replay table returns: transitions plus what priority updates need."""
+
+    transitions: TransitionBatch
+    indices: np.ndarray  # [B] int64 slot indices in the table
+    keys: np.ndarray  # [B] int64 insertion ids: guard against updating a slot since overwritten
+    weights: np.ndarray  # [B] float32 importance-sampling weights, max-normalised to 1
+
+
+class SwitchEpisode(NamedTuple):
+    """One episode's switch decisions, for REINFORCE (on-policy; not replayed)."""
+
+    obs: np.ndarray  # [T, D] float32: observation at each decision
+    decision: np.ndarray  # [T] int8: CONTROLLERS index chosen
+    ret: np.ndarray  # [T] float32: the return R credited to each decision
+    episode_return: float  # undiscounted sum of rewards, for logging
+    event: str  # "reach" | "crash" | "timeout"
