@@ -92,6 +92,7 @@ class DDPGConfig:
     ou_theta: float = _f(0.2, "Ornstein-Uhlenbeck exploration noise theta.")
     ou_sigma: float = _f(0.1, "Ornstein-Uhlenbeck exploration noise sigma.")
     critic_weight_decay: float = _f(0.0, "L2 weight decay of the critic.")
+    impl: str = _f("auto", "Learner update: fused (hand-written backward, laser only) | plain (autograd) | auto.")
 
 
 @dataclass
@@ -106,7 +107,11 @@ class SwitchConfig:
     lr: float = _f(1e-3, "Switch learning rate.")
     lr_baseline: float = _f(1e-3, "Learning rate of b(x) and the centring constant b^c.")
     control_variates: bool = _f(True, "Use b^c and b(x) (Eq. 9); False is the no-CV variant.")
+    centring: str = _f("learned", "How b^c is fitted: learned (a scalar trained on Eq. 9's square) | moving-average.")
+    centring_decay: float = _f(0.99, "Moving-average b^c: b^c <- decay*b^c + (1-decay)*mean(R - b(x)).")
+    return_kind: str = _f("episode", "R credited to a decision: episode (Eq. 8, whole discounted return) | to_go.")
     episodes_per_update: int = _f(1, "Switch episodes per REINFORCE update.")
+    return_kind: str = _f("episode", "episode (Eq. 8: each decision gets the episode's discounted return) | to_go.")
     turn_off: str = _f("usage", "usage | fixed | never: when guidance is turned off.")
     turn_off_threshold: float = _f(0.15, "Heuristic usage share below which turn-off starts.")
     turn_off_window: int = _f(2000, "Env steps in the sliding usage window.")
@@ -233,6 +238,7 @@ _CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
     ("sim", "motion"): ("auto", "kinematic", "wheels"),
     ("switch", "kind"): ("stick-breaking", "softmax", "uniform", "argmax"),
     ("switch", "turn_off"): ("usage", "fixed", "never"),
+    ("switch", "return_kind"): ("episode", "to_go"),
     ("replay", "kind"): ("rank", "proportional", "uniform"),
     ("bus", "mode"): ("client", "peer", "router"),
     ("actor", "source"): ("sim", "ros2"),
@@ -292,7 +298,7 @@ def _coerce(value: Any, typ: Any, where: str) -> Any:
     return value
 
 
-def _set(cfg: Config, section: str, key: str, value: Any, source: str) -> None:
+def set_value(cfg: Config, section: str, key: str, value: Any, source: str) -> None:
     sections = {f.name: f for f in dataclasses.fields(Config)}
     if section not in sections:
         raise ConfigError(f"{source}: unknown section [{section}] (known: {', '.join(sections)})")
@@ -361,13 +367,13 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
             if not isinstance(table, dict):
                 raise ConfigError(f"{p}: top-level key {section!r} must be a table [{section}]")
             for key, value in table.items():
-                _set(cfg, section, key, value, str(p))
+                set_value(cfg, section, key, value, str(p))
     for item in overrides or []:
         if "=" not in item or "." not in item.split("=", 1)[0]:
             raise ConfigError(f"override {item!r}: expected section.key=value")
         lhs, value = item.split("=", 1)
         section, key = lhs.strip().split(".", 1)
-        _set(cfg, section, key, value, "override")
+        set_value(cfg, section, key, value, "override")
     return validate(cfg, source)
 
 

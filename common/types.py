@@ -30,7 +30,7 @@ class TransitionBatch(NamedTuple):
 
     @staticmethod
     def concat(batches: list[TransitionBatch]) -> TransitionBatch:
-        return TransitionBatch(*(np.concatenate(parts) for parts in zip(*batches)))
+        return TransitionBatch(*(np.concatenate(parts) for parts in zip(*batches, strict=True)))
 
 
 class SampledBatch(NamedTuple):

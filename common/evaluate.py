@@ -1,0 +1,161 @@
+"""`sguide eval`: a controller (PID, OA, random) or a trained DDPG policy alone.
+
+The DDPG policy is evaluated alone: no noise, switch off. Episodes use a fixed goal set
+drawn from `--seed`, so two evaluations with the same seed see the same goals and
+headings. The last line printed is one JSON object:
+{"success_rate", "crash_rate", "timeout_rate", "mean_return", "episodes"}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from common.config import Config, ConfigError, load_config
+from common.controllers import Controllers, clip_action
+from common.progress import Progress
+
+ActFn = Callable[[np.ndarray, dict], np.ndarray]
+
+
+@dataclass
+class EvalResult:
+    success_rate: float
+    crash_rate: float
+    timeout_rate: float
+    mean_return: float
+    episodes: int
+    mean_steps: float = 0.0
+
+    def summary(self) -> dict[str, float | int]:
+        return {
+            "success_rate": self.success_rate,
+            "crash_rate": self.crash_rate,
+            "timeout_rate": self.timeout_rate,
+            "mean_return": self.mean_return,
+            "episodes": self.episodes,
+        }
+
+
+def run_episodes(env, act: ActFn, goals: list, progress: Progress | None = None) -> EvalResult:
+    """Run one episode per (goal, yaw) in `goals` with `act(obs, info)` choosing actions."""
+    events: list[str] = []
+    returns: list[float] = []
+    steps: list[int] = []
+    for i, (goal, yaw) in enumerate(goals):
+        obs, info = env.reset(seed=i, options={"goal": tuple(goal), "yaw": float(yaw)})
+        total, n, done = 0.0, 0, False
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(act(obs, info))
+            total += float(reward)
+            n += 1
+            done = terminated or truncated
+        events.append(info.get("event") or "timeout")
+        returns.append(total)
+        steps.append(n)
+        if progress:
+            progress.update(i + 1, f"success {events.count('reach') / len(events):.2f}")
+    n_ep = len(goals)
+    return EvalResult(
+        success_rate=events.count("reach") / n_ep,
+        crash_rate=events.count("crash") / n_ep,
+        timeout_rate=events.count("timeout") / n_ep,
+        mean_return=float(np.mean(returns)),
+        episodes=n_ep,
+        mean_steps=float(np.mean(steps)),
+    )
+
+
+def controller_act(name: str, layout, cfg: Config, seed: int) -> ActFn:
+    """An act function for a heuristic controller alone.
+
+    OA alone has no DDPG policy to take v from: it drives at the middle of the v range."""
+    ctl = Controllers(layout, cfg.controllers, cfg.sim)
+    rng = np.random.default_rng(seed)
+    cruise = 0.5 * (cfg.sim.v_min + cfg.sim.v_max)
+    if name == "pid":
+        return lambda obs, info: ctl.pid(obs)
+    if name == "oa":
+        return lambda obs, info: ctl.oa(obs, cruise)
+    if name == "random":
+        low = np.array([cfg.sim.v_min, -cfg.sim.w_max])
+        high = np.array([cfg.sim.v_max, cfg.sim.w_max])
+        return lambda obs, info: clip_action(rng.uniform(low, high), cfg.sim)
+    raise ValueError(f"unknown controller {name!r}: choose pid, oa or random")
+
+
+def policy_act(policy) -> ActFn:
+    """DDPG alone: the deterministic action, no noise, no switch."""
+    return lambda obs, info: policy.act(obs)
+
+
+def format_table(result: EvalResult, title: str) -> str:
+    rows = [
+        ("episodes", f"{result.episodes}"),
+        ("success rate", f"{result.success_rate:.3f}"),
+        ("crash rate", f"{result.crash_rate:.3f}"),
+        ("time-out rate", f"{result.timeout_rate:.3f}"),
+        ("mean return", f"{result.mean_return:.3f}"),
+        ("mean steps", f"{result.mean_steps:.1f}"),
+    ]
+    width = max(len(r[0]) for r in rows)
+    lines = [title, "-" * (width + 12)]
+    lines += [f"{k:<{width}}  {v:>9}" for k, v in rows]
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="sguide eval",
+        description="Evaluate a heuristic controller or a trained DDPG policy (alone, no noise, "
+        "switch off) on a fixed seeded goal set. Last line: JSON summary.",
+    )
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--controller", choices=("pid", "oa", "random"), help="a heuristic controller alone")
+    who.add_argument("--policy", type=Path, help="a DDPG policy file (policy.safetensors from sguide train)")
+    p.add_argument("--world", default=None, help="shipped world name (stage, gazebo) or a world TOML file")
+    p.add_argument("--episodes", type=int, default=100, help="episodes, one per goal of the set (default 100)")
+    p.add_argument("--seed", type=int, default=12345, help="seed of the goal set (default 12345)")
+    p.add_argument("--config", type=Path, help="run config TOML")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="config override")
+    return p
+
+
+def main(argv: list[str]) -> int:
+    from common.sim import make_env, sample_goal_set
+
+    args = build_parser().parse_args(argv)
+    if args.episodes <= 0:
+        print("sguide eval: --episodes must be positive", file=sys.stderr)
+        return 2
+    try:
+        overrides = list(args.set) + ([f"sim.world={args.world}"] if args.world else [])
+        if args.policy is not None:
+            from common.policy_file import load_policy_file
+
+            policy, cfg = load_policy_file(args.policy, overrides)
+        else:
+            cfg = load_config(args.config, overrides)
+        env = make_env(cfg.sim)
+    except (ConfigError, ValueError, FileNotFoundError) as e:
+        print(f"sguide eval: {e}", file=sys.stderr)
+        return 2
+    layout = env.unwrapped.layout
+    if args.policy is not None:
+        act, title = policy_act(policy), f"DDPG policy {args.policy} alone"
+    else:
+        act, title = controller_act(args.controller, layout, cfg, args.seed), f"{args.controller.upper()} alone"
+    goals = sample_goal_set(env.unwrapped.world, args.episodes, args.seed)
+    try:
+        result = run_episodes(env, act, goals, Progress(args.episodes, "eval"))
+    finally:
+        env.close()
+    print(format_table(result, f"{title} in world {env.unwrapped.world.name}"))
+    print(json.dumps(result.summary()))
+    return 0

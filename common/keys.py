@@ -1,0 +1,149 @@
+"""Every Zenoh key expression of a run, who publishes on it and who subscribes.
+
+All service traffic lives under ``sg/<run-id>/``; the robot side's ROS 2 topics are
+bridged by zenoh-bridge-ros2dds under their ROS names (DESIGN.md §4, §7).
+
+| key expression                         | kind        | publisher / replier          | subscribers / queriers            | message (common/messages.py) |
+|----------------------------------------|-------------|------------------------------|-----------------------------------|------------------------------|
+| ``sg/<run>/transitions/<actor>``       | put (BLOCK) | actor ``<actor>``            | replay                            | TransitionChunk              |
+| ``sg/<run>/episodes/<actor>``          | put (BLOCK) | actor ``<actor>``            | learner (REINFORCE, on-policy)    | EpisodeMessage               |
+| ``sg/<run>/replay/sample``             | queryable   | replay (replies)             | learner (``get`` with a timeout)  | SampleRequest → SampleReply  |
+| ``sg/<run>/replay/priorities``         | put (BLOCK) | learner                      | replay                            | PriorityUpdate               |
+| ``sg/<run>/weights``                   | put, cached | learner (latest value kept)  | actors, late joiners get it at once | WeightsMessage             |
+| ``sg/<run>/stats/<service>/<id>``      | put (DROP)  | every service                | ``sguide status``, viz, tests     | StatsMessage                 |
+| ``sg/<run>/alive/<service>/<id>``      | liveliness  | every service (token)        | ``sguide status``, learner, tests | (token, no payload)          |
+| ``sg/<run>/heartbeat/<service>/<id>``  | put (DROP)  | every service                | ``sguide status``                 | Heartbeat                    |
+| ``sg/<run>/status/<service>``          | queryable   | that service (replies)       | ``sguide status``                 | StatsMessage (reply)         |
+| ``[<ns>/]scan``                        | ROS 2 topic | robot (bridge)               | robot-side actor                  | sensor_msgs/LaserScan, CDR   |
+| ``[<ns>/]odom``                        | ROS 2 topic | robot (bridge)               | robot-side actor                  | nav_msgs/Odometry, CDR       |
+| ``[<ns>/]goal_pose``                   | ROS 2 topic | operator / RViz (bridge)     | robot-side actor                  | geometry_msgs/PoseStamped    |
+| ``[<ns>/]cmd_vel``                     | ROS 2 topic | robot-side actor             | robot (bridge)                    | geometry_msgs/Twist, CDR     |
+
+``<run>``, ``<actor>``, ``<service>`` and ``<id>`` are single key chunks: letters, digits,
+``_``, ``-`` and ``.`` only (no ``*``, ``$``, ``#``, ``?``, ``/``, spaces...). Passing
+``None`` for a trailing id gives the wildcard that subscribes to all of them.
+"""
+
+from __future__ import annotations
+
+import re
+
+PREFIX = "sg"
+_CHUNK = re.compile(r"[A-Za-z0-9_.\-]+")
+MAX_CHUNK_LEN = 64
+
+ROS_SCAN = "scan"
+ROS_ODOM = "odom"
+ROS_GOAL_POSE = "goal_pose"
+ROS_CMD_VEL = "cmd_vel"
+ROS_TOPICS = (ROS_SCAN, ROS_ODOM, ROS_GOAL_POSE, ROS_CMD_VEL)
+
+
+class KeyExprError(ValueError):
+    """A run id, service name or id that cannot be a Zenoh key chunk."""
+
+
+def check_chunk(value: str | int, what: str) -> str:
+    """`value` as one key chunk, or KeyExprError naming `what` and the bad characters."""
+    if isinstance(value, bool) or not isinstance(value, (str, int)):
+        raise KeyExprError(f"{what} must be a string or an integer, got {type(value).__name__}")
+    text = str(value)
+    if not text:
+        raise KeyExprError(f"{what} must not be empty")
+    if len(text) > MAX_CHUNK_LEN:
+        raise KeyExprError(f"{what} {text[:20]!r}... is longer than {MAX_CHUNK_LEN} characters")
+    if not _CHUNK.fullmatch(text) or text in (".", ".."):
+        bad = sorted({c for c in text if not _CHUNK.fullmatch(c)})
+        raise KeyExprError(
+            f"{what} {text!r} is not a valid key chunk: use letters, digits, '_', '-', '.' "
+            f"(offending characters: {''.join(bad) or text!r})"
+        )
+    return text
+
+
+def _opt(value: str | int | None, what: str, wildcard: str = "*") -> str:
+    return wildcard if value is None else check_chunk(value, what)
+
+
+def prefix(run_id: str) -> str:
+    """``sg/<run>``: everything of one run."""
+    return f"{PREFIX}/{check_chunk(run_id, 'run id')}"
+
+
+def everything(run_id: str) -> str:
+    """``sg/<run>/**``."""
+    return f"{prefix(run_id)}/**"
+
+
+def transitions(run_id: str, actor: str | int | None = None) -> str:
+    """Transition chunks of one actor (``None``: of all actors)."""
+    return f"{prefix(run_id)}/transitions/{_opt(actor, 'actor id')}"
+
+
+def episodes(run_id: str, actor: str | int | None = None) -> str:
+    """Switch episodes of one actor (``None``: of all actors)."""
+    return f"{prefix(run_id)}/episodes/{_opt(actor, 'actor id')}"
+
+
+def replay_sample(run_id: str) -> str:
+    """The replay's queryable: a SampleRequest in, a SampleReply out."""
+    return f"{prefix(run_id)}/replay/sample"
+
+
+def replay_priorities(run_id: str) -> str:
+    """Priority updates from the learner to the replay."""
+    return f"{prefix(run_id)}/replay/priorities"
+
+
+def weights(run_id: str) -> str:
+    """The learner's latest weights (cached for late joiners)."""
+    return f"{prefix(run_id)}/weights"
+
+
+def stats(run_id: str, service: str | None = None, id: str | int | None = None) -> str:
+    """Stats of one service instance; ``None`` parts become wildcards."""
+    if service is None:
+        return f"{prefix(run_id)}/stats/**"
+    return f"{prefix(run_id)}/stats/{check_chunk(service, 'service')}/{_opt(id, 'id')}"
+
+
+def heartbeat(run_id: str, service: str | None = None, id: str | int | None = None) -> str:
+    """Heartbeats of one service instance; ``None`` parts become wildcards."""
+    if service is None:
+        return f"{prefix(run_id)}/heartbeat/**"
+    return f"{prefix(run_id)}/heartbeat/{check_chunk(service, 'service')}/{_opt(id, 'id')}"
+
+
+def alive(run_id: str, service: str | None = None, id: str | int | None = None) -> str:
+    """Liveliness token of one service instance; ``None`` parts become wildcards."""
+    if service is None:
+        return f"{prefix(run_id)}/alive/**"
+    return f"{prefix(run_id)}/alive/{check_chunk(service, 'service')}/{_opt(id, 'id')}"
+
+
+def status(run_id: str, service: str | None = None) -> str:
+    """A service's status queryable (``None``: all services)."""
+    return f"{prefix(run_id)}/status/{_opt(service, 'service')}"
+
+
+def last_chunk(key: str) -> str:
+    """The final chunk of a concrete key, e.g. the actor id of a transitions key."""
+    return str(key).rsplit("/", 1)[-1]
+
+
+def service_and_id(key: str) -> tuple[str, str]:
+    """``(service, id)`` of a concrete stats / heartbeat / alive key."""
+    parts = str(key).split("/")
+    if len(parts) < 5 or parts[0] != PREFIX:
+        raise KeyExprError(f"key {key!r} is not sg/<run>/<topic>/<service>/<id>")
+    return parts[-2], parts[-1]
+
+
+def ros_topic(name: str, namespace: str = "") -> str:
+    """The bridge's key for a ROS 2 topic: ``/scan`` → ``scan``, namespace ``bot1`` → ``bot1/scan``."""
+    topic = name.strip("/")
+    ns = namespace.strip("/")
+    parts = [p for p in ns.split("/") if p] + topic.split("/")
+    for part in parts:
+        check_chunk(part, f"ROS name part of {namespace!r}/{name!r}")
+    return "/".join(parts)

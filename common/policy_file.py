@@ -1,0 +1,106 @@
+"""The DDPG policy file: safetensors weights plus the config needed to rebuild the policy.
+
+`DIR/policy.safetensors` holds the actor (and switch) weights as float32 tensors and, in
+the safetensors metadata, the run's config as JSON (read with json, never eval'd), so
+`sguide eval --policy FILE` rebuilds the same observation layout and network.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from safetensors import SafetensorsError
+from safetensors.numpy import load as st_load
+from safetensors.numpy import save as st_save
+
+from common.config import Config, ConfigError, set_value, to_dict, validate
+
+CONFIG_KEY = "sguide_config"
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write `data` to `path` via a temp file in the same folder, fsync, then rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_policy_file(path: Path, weights: dict[str, np.ndarray], cfg: Config, extra: dict | None = None) -> None:
+    meta = {CONFIG_KEY: json.dumps(to_dict(cfg))}
+    for k, v in (extra or {}).items():
+        meta[k] = str(v)
+    tensors = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in weights.items()}
+    atomic_write_bytes(Path(path), st_save(tensors, metadata=meta))
+
+
+def read_policy_file(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: policy file not found")
+    data = path.read_bytes()
+    try:
+        weights = st_load(data)
+        header_len = int.from_bytes(data[:8], "little")
+        header = json.loads(data[8 : 8 + header_len])
+    except (SafetensorsError, ValueError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: not a valid safetensors policy file ({e})") from None
+    return weights, header.get("__metadata__", {}) or {}
+
+
+def config_from_metadata(meta: dict[str, str], overrides: list[str], source: str) -> Config:
+    if CONFIG_KEY not in meta:
+        raise ValueError(f"{source}: policy file has no {CONFIG_KEY} metadata (not written by sguide train?)")
+    try:
+        sections = json.loads(meta[CONFIG_KEY])
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{source}: bad {CONFIG_KEY} metadata: {e}") from None
+    # The network shape and observation layout come from the file; the user may still
+    # override the rest (e.g. evaluate in another world with the same sensor).
+    items = []
+    for section in ("sim", "controllers", "ddpg", "switch"):
+        for key, value in (sections.get(section) or {}).items():
+            items.append((section, key, value))
+    cfg = Config()
+    for section, key, value in items:
+        try:
+            set_value(cfg, section, key, value, source)
+        except ConfigError:
+            continue  # a field this version no longer has
+    if overrides:
+        for item in overrides:
+            lhs, sep, value = item.partition("=")
+            section, dot, key = lhs.strip().partition(".")
+            if not sep or not dot:
+                raise ConfigError(f"override {item!r}: expected section.key=value")
+            set_value(cfg, section, key, value, "override")
+    return validate(cfg, source)
+
+
+def load_policy_file(path: Path, overrides: list[str] | None = None):
+    """(Policy with the file's weights, the Config it was trained with + overrides)."""
+    from common.policy import Policy
+    from common.sim import layout_for, resolve_world
+
+    weights, meta = read_policy_file(path)
+    cfg = config_from_metadata(meta, overrides or [], str(path))
+    layout = layout_for(cfg.sim, resolve_world(cfg.sim.world))
+    policy = Policy(layout, cfg)
+    try:
+        policy.load(weights)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+    return policy, cfg

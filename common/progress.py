@@ -1,0 +1,24 @@
+"""Progress lines for long work: to stderr, at most every `every_s` seconds."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+
+class Progress:
+    def __init__(self, total: int, label: str, every_s: float = 2.0, stream=None) -> None:
+        self.total, self.label, self.every_s = total, label, every_s
+        self.stream = stream or sys.stderr
+        self.start = self._last = time.monotonic()
+
+    def update(self, done: int, extra: str = "") -> None:
+        now = time.monotonic()
+        if now - self._last < self.every_s and done < self.total:
+            return
+        self._last = now
+        rate = done / max(1e-9, now - self.start)
+        eta = (self.total - done) / rate if rate > 0 else float("inf")
+        pct = 100.0 * done / max(1, self.total)
+        print(f"{self.label}: {done}/{self.total} ({pct:.0f}%) {rate:.1f}/s eta {eta:.0f}s {extra}".rstrip(),
+              file=self.stream, flush=True)

@@ -1,0 +1,228 @@
+"""The actor loop: observation source → controllers → stochastic switch → sink.
+
+One loop serves every deployment: `sguide train` runs it in-process with a local sink and
+weight source; `sguide actor` runs it with Zenoh ones; the observation source is the
+pybullet env or a real robot behind the same Gymnasium-style `reset`/`step`.
+
+Every `decision_every` env steps (1 Hz) the switch samples a controller from π^s(·|x_t);
+the choice is held in between. DDPG's action carries Ornstein–Uhlenbeck noise; OA takes
+DDPG's v. The executed action, and which controller produced it, go into the transition
+(the critic and actor learn from what was executed). Each episode's decisions and the
+returns credited to them go out as a SwitchEpisode for REINFORCE.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from common.config import Config
+from common.controllers import Controllers
+from common.interfaces import TransitionSink, WeightSource
+from common.obs import ObsLayout
+from common.switch import choose
+from common.types import DDPG, SwitchEpisode, TransitionBatch
+from services.actor.guidance import GuidanceSchedule, OrnsteinUhlenbeck
+
+
+class ObservationSource(Protocol):
+    """The sim or a real robot: Gymnasium's reset/step with the env's info keys."""
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]: ...
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]: ...
+
+
+class ActorPolicy(Protocol):
+    """What the loop needs of the policy copy (common.policy.Policy)."""
+
+    def load(self, weights: dict[str, np.ndarray]) -> None: ...
+
+    def act(self, obs: np.ndarray) -> np.ndarray: ...
+
+    def switch_probs(self, obs: np.ndarray) -> np.ndarray: ...
+
+
+class StepObserver(Protocol):
+    """Optional per-step hook (the Rerun view): never blocks."""
+
+    def __call__(self, event: str, **data: Any) -> None: ...
+
+
+@dataclass
+class EpisodeSummary:
+    """What the loop reports when an episode ends."""
+
+    episode: int
+    steps: int
+    episode_return: float
+    event: str
+    usage: np.ndarray  # share of the episode's env steps per controller executed
+    env_step: int
+
+
+@dataclass
+class _Episode:
+    decision_obs: list = field(default_factory=list)
+    decisions: list = field(default_factory=list)
+    decision_steps: list = field(default_factory=list)  # env step index within the episode
+    rewards: list = field(default_factory=list)
+    executed_counts: np.ndarray = field(default_factory=lambda: np.zeros(3, dtype=np.int64))
+
+
+def credited_returns(rewards: np.ndarray, decision_steps: np.ndarray, gamma: float, kind: str) -> np.ndarray:
+    """The return R each switch decision is credited with.
+
+    `episode` (the paper's Eq. 8): every decision gets the episode's discounted return
+    Σ_t γ^t r_t. `to_go`: decision k gets Σ_{t ≥ t_k} γ^{t−t_k} r_t (same expectation of the
+    gradient, less variance).
+    """
+    discounted = np.zeros(len(rewards) + 1)
+    for t in range(len(rewards) - 1, -1, -1):
+        discounted[t] = rewards[t] + gamma * discounted[t + 1]
+    if kind == "episode":
+        return np.full(len(decision_steps), discounted[0], dtype=np.float32)
+    return discounted[np.asarray(decision_steps, dtype=np.int64)].astype(np.float32)
+
+
+class ActorLoop:
+    """Steps one observation source; never waits on the learner."""
+
+    def __init__(
+        self,
+        env: ObservationSource,
+        layout: ObsLayout,
+        cfg: Config,
+        policy: ActorPolicy,
+        sink: TransitionSink,
+        weights: WeightSource,
+        seed: int,
+        actor_id: int = 0,
+        observer: StepObserver | None = None,
+    ) -> None:
+        self.env, self.layout, self.cfg = env, layout, cfg
+        self.policy, self.sink, self.weights = policy, sink, weights
+        self.actor_id = actor_id
+        self.observer = observer
+        self.rng = np.random.default_rng(seed)
+        self.seed = seed
+        sim = cfg.sim
+        self.controllers = Controllers(layout, cfg.controllers, sim)
+        self.noise = OrnsteinUhlenbeck(
+            cfg.ddpg.ou_theta, cfg.ddpg.ou_sigma, np.array([sim.v_max - sim.v_min, 2 * sim.w_max]) / 2, self.rng
+        )
+        self.guidance = GuidanceSchedule(cfg.switch)
+        self.active = np.array([name in cfg.switch.controllers for name in ("ddpg", "pid", "oa")])
+        self.version = -1
+        self.env_step = 0
+        self.episodes = 0
+        self.poll_every = max(1, cfg.switch.decision_every)
+        self._chunk: list[tuple] = []
+        self._obs: np.ndarray | None = None
+        self._info: dict = {}
+        self._ep = _Episode()
+        self._decision = DDPG
+        self._executed = DDPG
+        self._held = 0
+        self.poll_weights()
+
+    # -- weights ---------------------------------------------------------------------
+    def poll_weights(self) -> bool:
+        got = self.weights.poll(self.version)
+        if got is None:
+            return False
+        version, weights = got
+        self.policy.load(weights)
+        self.version = version
+        return True
+
+    # -- episodes --------------------------------------------------------------------
+    def _reset(self) -> None:
+        episode_seed = int(self.rng.integers(2**31 - 1))
+        self._obs, self._info = self.env.reset(seed=episode_seed)
+        self._ep = _Episode()
+        self._held = 0
+        self.noise.reset()
+        if self.observer:
+            self.observer("episode_start", actor=self.actor_id, episode=self.episodes, info=self._info)
+
+    def _decide(self, obs: np.ndarray) -> None:
+        probs = self.policy.switch_probs(obs) * self.active
+        probs = probs / probs.sum()
+        self._decision = choose(probs, self.cfg.switch.kind, self.rng)
+        executed = self._decision
+        if executed != DDPG and self.rng.random() >= self.guidance.exec_probability(self.env_step):
+            executed = DDPG  # guidance being turned off: heuristic choice not executed
+        self._executed = executed
+        self._ep.decision_obs.append(obs)
+        self._ep.decisions.append(self._decision)
+        self._ep.decision_steps.append(len(self._ep.rewards))
+
+    def step(self) -> EpisodeSummary | None:
+        """One env step; returns a summary when an episode ended on this step."""
+        if self._obs is None:
+            self._reset()
+        obs = self._obs
+        if self._held % self.cfg.switch.decision_every == 0:
+            if self._held:
+                self.guidance.record(self._ep.decisions[-1], self.cfg.switch.decision_every, self.env_step)
+            if self.env_step % self.poll_every == 0:
+                self.poll_weights()
+            self._decide(obs)
+        ddpg = self.policy.act(obs) + self.noise()
+        candidates = self.controllers.candidates(obs, ddpg)
+        action = candidates[self._executed]
+        next_obs, reward, terminated, truncated, info = self.env.step(action)
+        self._chunk.append((obs, action, reward, next_obs, float(terminated), self._executed))
+        self._ep.rewards.append(float(reward))
+        self._ep.executed_counts[self._executed] += 1
+        self._held += 1
+        self.env_step += 1
+        if self.observer:
+            self.observer("step", actor=self.actor_id, controller=self._executed, info=info, action=action)
+        if len(self._chunk) >= self.cfg.actor.chunk:
+            self.flush()
+        self._obs, self._info = next_obs, info
+        if terminated or truncated:
+            return self._end_episode(info)
+        return None
+
+    def _end_episode(self, info: dict) -> EpisodeSummary:
+        ep = self._ep
+        self.guidance.record(ep.decisions[-1], (self._held - 1) % self.cfg.switch.decision_every + 1, self.env_step)
+        self.flush()
+        event = info.get("event") or "timeout"
+        rewards = np.asarray(ep.rewards, dtype=np.float64)
+        returns = credited_returns(rewards, np.asarray(ep.decision_steps), self.cfg.ddpg.gamma, self.cfg.switch.return_kind)
+        episode = SwitchEpisode(
+            obs=np.stack(ep.decision_obs).astype(np.float32),
+            decision=np.asarray(ep.decisions, dtype=np.int8),
+            ret=returns,
+            episode_return=float(rewards.sum()),
+            event=event,
+        )
+        self.sink.add_switch_episode(episode, self.version)
+        usage = ep.executed_counts / max(1, ep.executed_counts.sum())
+        summary = EpisodeSummary(self.episodes, len(rewards), float(rewards.sum()), event, usage, self.env_step)
+        if self.observer:
+            self.observer("episode_end", actor=self.actor_id, summary=summary, info=info)
+        self.episodes += 1
+        self._obs = None
+        return summary
+
+    def flush(self) -> None:
+        if not self._chunk:
+            return
+        obs, action, reward, next_obs, done, ctl = zip(*self._chunk, strict=True)
+        batch = TransitionBatch(
+            obs=np.asarray(obs, dtype=np.float32),
+            action=np.asarray(action, dtype=np.float32),
+            reward=np.asarray(reward, dtype=np.float32),
+            next_obs=np.asarray(next_obs, dtype=np.float32),
+            done=np.asarray(done, dtype=np.float32),
+            controller=np.asarray(ctl, dtype=np.int8),
+        )
+        self._chunk = []
+        self.sink.add_transitions(batch, self.version)
