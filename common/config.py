@@ -65,6 +65,9 @@ class SimConfig:
     depth_range: float = _f(5.0, "Depth camera far clip, m; depth is scaled d/range.")
     max_wheel_accel: float = _f(1.0, "Wheels mode: linear acceleration limit of the base, m/s^2.")
     max_wheel_angular_accel: float = _f(3.0, "Wheels mode: angular acceleration limit, rad/s^2.")
+    laser_height: float = _f(0.2, "Laser scan plane above the floor, m (above the 0.125 m base top).")
+    camera_height: float = _f(0.3, "Depth camera height above the floor, m (looks straight ahead).")
+    camera_near: float = _f(0.05, "Depth camera near clip, m.")
 
 
 # ----------------------------------------------------------------------------- method
@@ -109,7 +112,6 @@ class SwitchConfig:
     control_variates: bool = _f(True, "Use b^c and b(x) (Eq. 9); False is the no-CV variant.")
     centring: str = _f("learned", "How b^c is fitted: learned (a scalar trained on Eq. 9's square) | moving-average.")
     centring_decay: float = _f(0.99, "Moving-average b^c: b^c <- decay*b^c + (1-decay)*mean(R - b(x)).")
-    return_kind: str = _f("episode", "R credited to a decision: episode (Eq. 8, whole discounted return) | to_go.")
     episodes_per_update: int = _f(1, "Switch episodes per REINFORCE update.")
     return_kind: str = _f("episode", "episode (Eq. 8: each decision gets the episode's discounted return) | to_go.")
     turn_off: str = _f("usage", "usage | fixed | never: when guidance is turned off.")
@@ -125,10 +127,12 @@ class ReplayConfig:
 
     kind: str = _f("rank", "rank | proportional | uniform.")
     capacity: int = _f(100_000, "Transitions kept; FIFO eviction beyond.")
-    alpha: float = _f(0.7, "Priority exponent (rank: 0.7; proportional default 0.6).")
-    beta0: float = _f(0.5, "Initial importance-sampling exponent, annealed to 1.")
-    beta_steps: int = _f(100_000, "Updates over which beta anneals to 1.")
-    resort_every: int = _f(1000, "Rank table: full re-sort every this many priority updates.")
+    alpha: float = _f(0.7, "Rank table: exponent on 1/rank (P(i) = rank^-alpha / sum).")
+    beta0: float = _f(0.5, "Rank table: initial importance-sampling exponent, annealed to 1.")
+    alpha_proportional: float = _f(0.6, "Proportional table: exponent on (priority + eps).")
+    beta0_proportional: float = _f(0.4, "Proportional table: initial importance-sampling exponent.")
+    beta_steps: int = _f(100_000, "Table sample() calls (learner updates) over which beta anneals linearly to 1.")
+    resort_every: int = _f(1000, "Rank table: full exact re-sort after this many insert/update_priorities calls.")
     eps: float = _f(1e-6, "Proportional table: added to |TD| so nothing has zero priority.")
     min_size: int = _f(1000, "Transitions stored before learning starts.")
 
@@ -170,7 +174,12 @@ class RouterConfig:
     """`sguide router`."""
 
     listen: list = _f(["tcp/127.0.0.1:7447"], "Endpoints the router listens on.")
-    connect: list = _f([], "Other routers to mesh with.")
+    connect: list = _f([], "Other routers to mesh with (each retried in the background until up).")
+    multicast_scouting: bool = _f(False, "Zenoh multicast scouting (off: explicit endpoints only).")
+    connect_timeout_ms: int = _f(
+        1000, "How long start-up waits for the `connect` routers before going on; must be > 0 "
+        "(zenoh 1.10 retries in the background only then)."
+    )
 
 
 @dataclass
@@ -208,10 +217,13 @@ class ActorServiceConfig:
 class VizConfig:
     """Rerun logging shared by all services."""
 
-    sink: str = _f("save", "save | spawn | connect | off.")
-    url: str = _f("", "Viewer URL for sink=connect.")
-    dir: str = _f("", "Directory for .rrd files (default the run directory).")
-    max_hz: float = _f(10.0, "Maximum rate of per-actor pose/scan logging.")
+    sink: str = _f("save", "save (an .rrd file per process) | spawn (a local viewer) | connect (viewer at url) | off.")
+    url: str = _f("", "Viewer gRPC URL for sink=connect (default rerun+http://127.0.0.1:9876/proxy).")
+    dir: str = _f("", "Directory for .rrd files (default <run dir>/viz).")
+    max_hz: float = _f(10.0, "Maximum rate (per second, per actor) of robot/laser/depth logging; trajectories stay complete.")
+    spawn_port: int = _f(9876, "Port of the local viewer that sink=spawn starts (bound to 127.0.0.1).")
+    keep_episodes: int = _f(20, "Trajectories shown per actor on the map; older ones are cleared from view (0: keep all).")
+    success_window: int = _f(100, "Episodes in each actor's rolling success rate.")
 
 
 @dataclass

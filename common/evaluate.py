@@ -128,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str]) -> int:
-    from common.sim import make_env, sample_goal_set
+    from common.sim import TurtlebotEnv, sample_goal_set
 
     args = build_parser().parse_args(argv)
     if args.episodes <= 0:
@@ -142,7 +142,7 @@ def main(argv: list[str]) -> int:
             policy, cfg = load_policy_file(args.policy, overrides)
         else:
             cfg = load_config(args.config, overrides)
-        env = make_env(cfg.sim)
+        env = TurtlebotEnv(config=cfg.sim)
     except (ConfigError, ValueError, FileNotFoundError) as e:
         print(f"sguide eval: {e}", file=sys.stderr)
         return 2

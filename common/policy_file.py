@@ -13,7 +13,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from safetensors import SafetensorsError
+from safetensors import SafetensorError
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
@@ -56,7 +56,7 @@ def read_policy_file(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]
         weights = st_load(data)
         header_len = int.from_bytes(data[:8], "little")
         header = json.loads(data[8 : 8 + header_len])
-    except (SafetensorsError, ValueError, json.JSONDecodeError) as e:
+    except (SafetensorError, ValueError, json.JSONDecodeError) as e:
         raise ValueError(f"{path}: not a valid safetensors policy file ({e})") from None
     return weights, header.get("__metadata__", {}) or {}
 

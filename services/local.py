@@ -51,11 +51,6 @@ class TableSink:
         return out
 
 
-def beta_at(update: int, beta0: float, steps: int) -> float:
-    """Importance-sampling exponent annealed linearly from beta0 to 1 over `steps` updates."""
-    return float(min(1.0, beta0 + (1.0 - beta0) * update / max(1, steps)))
-
-
 def rng_state(rng: np.random.Generator) -> dict:
     return rng.bit_generator.state
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -29,7 +30,7 @@ from common.progress import Progress
 from services.actor.loop import ActorLoop, EpisodeSummary
 from services.learner.checkpoint import load_checkpoint, save_checkpoint
 from services.learner.learner import Learner
-from services.local import LatestWeights, TableSink, beta_at, rng_state, set_rng_state
+from services.local import LatestWeights, TableSink, rng_state, set_rng_state
 from services.replay.table import make_table
 
 METRICS_FIELDS = [
@@ -54,7 +55,7 @@ class Trainer:
     """Holds the wired roles of one in-process run; `run()` trains to cfg.train.steps."""
 
     def __init__(self, cfg: Config, quiet: bool = False) -> None:
-        from common.sim import make_env, sample_goal_set
+        from common.sim import TurtlebotEnv, sample_goal_set
 
         self.cfg, self.quiet = cfg, quiet
         t = cfg.train
@@ -62,7 +63,7 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         torch.set_num_threads(t.threads)
         torch.manual_seed(t.seed)
-        self.env = make_env(cfg.sim)
+        self.env = TurtlebotEnv(config=cfg.sim)
         self.layout = self.env.unwrapped.layout
         self.learner = Learner(self.layout, cfg, t.seed)
         self.table = make_table(cfg.replay, self.layout.dim)
@@ -71,7 +72,7 @@ class Trainer:
         self.weights.publish(0, self.learner.policy_weights())
         self.actor = ActorLoop(self.env, self.layout, cfg, Policy(self.layout, cfg), self.sink, self.weights, seed=t.seed)
         self.sample_rng = np.random.default_rng(t.seed + 1)
-        self.eval_env = make_env(cfg.sim)
+        self.eval_env = TurtlebotEnv(config=cfg.sim)
         self.eval_goals = sample_goal_set(self.eval_env.unwrapped.world, t.eval_episodes, t.eval_seed)
         self.eval_policy = Policy(self.layout, cfg)
         self.update_debt = 0.0
@@ -90,8 +91,7 @@ class Trainer:
         self.update_debt += cfg.train.updates_per_step
         while self.update_debt >= 1.0:
             self.update_debt -= 1.0
-            beta = beta_at(self.learner.step, cfg.replay.beta0, cfg.replay.beta_steps)
-            batch = self.table.sample(cfg.ddpg.batch_size, self.sample_rng, beta)
+            batch = self.table.sample(cfg.ddpg.batch_size, self.sample_rng)  # β annealed by the table
             priorities, self.last_metrics = self.learner.update(batch)
             self.table.update_priorities(batch.indices, batch.keys, priorities)
             if self.learner.step % cfg.learner.broadcast_every == 0:
@@ -140,6 +140,10 @@ class Trainer:
                          {"env_step": self.actor.env_step, "learner_step": self.learner.step})
 
     def checkpoint(self) -> None:
+        # The actor takes the newest weights at every checkpoint, so a resumed run (which
+        # can only restore the newest) acts exactly as the uninterrupted one.
+        self.weights.publish(self.learner.step, self.learner.policy_weights())
+        self.actor.poll_weights()
         tensors: dict = {f"learner/{k}": v for k, v in self.learner.state_dict().items()}
         tensors.update({f"replay/{k}": torch.from_numpy(np.ascontiguousarray(v)) for k, v in self.table.state_dict().items()})
         meta = {
@@ -175,7 +179,27 @@ class Trainer:
         self.wall_offset = float(meta["wall_s"])
         self.weights.publish(self.learner.step, self.learner.policy_weights())
         a.poll_weights()
+        # Rows written after the checkpoint (by a run that was then killed) come again.
+        for name in ("metrics.csv", "eval.csv"):
+            self._truncate_after(self.out / name, a.env_step)
         return True
+
+    @staticmethod
+    def _truncate_after(path: Path, env_step: int) -> None:
+        if not path.exists():
+            return
+        with path.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+            fields = rows[0].keys() if rows else None
+        keep = [r for r in rows if int(r["env_step"]) <= env_step]
+        if fields is None or len(keep) == len(rows):
+            return
+        tmp = path.with_suffix(".tmp")
+        with tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(fields))
+            w.writeheader()
+            w.writerows(keep)
+        os.replace(tmp, path)
 
     # -- the run --------------------------------------------------------------------
     def run(self) -> TrainResult:
@@ -292,7 +316,7 @@ def main(argv: list[str]) -> int:
     finally:
         trainer.close()
     summary = {
-        "env_steps": result.env_steps, "episodes": result.episodes, "learner_steps": result.learner_steps,
+        "env_steps": result.env_steps, "train_episodes": result.episodes, "learner_steps": result.learner_steps,
         "best_success_rate": result.best_success, "out": str(result.out),
         **(result.last_eval.summary() if result.last_eval else {}),
     }

@@ -13,9 +13,15 @@ import numpy as np
 from numba import njit
 
 # ----------------------------------------------------------------------------- max-heap
-# heap_pri[pos], heap_slot[pos]: priority and slot of the item at heap position pos;
-# slot_pos[slot]: where a slot sits in the heap (-1: empty). The heap array is the rank
-# table's approximate ordering: position k is read as rank k + 1.
+# heap_pri[pos] (float32 >= 0), heap_slot[pos] (int32): priority and slot of the item at
+# heap position pos; slot_pos[slot] (int32): where a slot sits in the heap (-1: empty).
+# The heap array is the rank table's approximate ordering: position k is read as rank k+1.
+#
+# The full re-sort is a merge, not a sort: snap_pri/snap_slot hold the array as sorted
+# last time, and every slot whose priority has changed since is flagged in `dirty` and
+# listed in dirty_list. Clean items are still in sorted order relative to each other, so
+# the new order is the snapshot without the dirty items merged with the dirty items
+# sorted: one sequential pass plus a sort of the few changed items.
 
 
 @njit(cache=True)
@@ -53,8 +59,9 @@ def _sift(heap_pri, heap_slot, slot_pos, pos, size):
 
 
 @njit(cache=True)
-def heap_set(heap_pri, heap_slot, slot_pos, size, slots, priorities):
-    """Set slots[i] to priorities[i], adding slots not yet in the heap. Returns the new size."""
+def heap_set(heap_pri, heap_slot, slot_pos, size, slots, priorities, dirty, dirty_list, n_dirty):
+    """Set slots[i] to priorities[i], adding slots not yet in the heap, and flag them
+    dirty. Returns (new size, new n_dirty)."""
     for i in range(slots.shape[0]):
         slot = slots[i]
         pos = slot_pos[slot]
@@ -65,51 +72,79 @@ def heap_set(heap_pri, heap_slot, slot_pos, size, slots, priorities):
             slot_pos[slot] = pos
         heap_pri[pos] = priorities[i]
         _sift(heap_pri, heap_slot, slot_pos, pos, size)
-    return size
+        if not dirty[slot]:
+            dirty[slot] = 1
+            dirty_list[n_dirty] = slot
+            n_dirty += 1
+    return size, n_dirty
 
 
 @njit(cache=True)
-def heap_resort(heap_pri, heap_slot, slot_pos, size, scratch_key, scratch_slot):
-    """Sort the heap array by descending priority (a sorted array is a valid heap).
+def _radix_sort_desc(pri, slots):
+    """Stable sort of (pri, slots) by descending pri, in place.
 
-    A stable LSD radix sort on the float32 bit pattern of the priority (for non-negative
-    floats the bits order like the values): two 16-bit passes, linear in `size`, several
-    times faster than a comparison sort at 10^6 items. Ties, and priorities equal after
-    rounding to float32, keep their current heap order. `scratch_*` hold `size` items.
+    For non-negative float32 the bit patterns order like the values, so an LSD radix
+    sort on them (two 16-bit passes) is exact and linear.
     """
-    keys = scratch_key[:size]
-    slots = scratch_slot[:size]
-    pri32 = heap_pri[:size].astype(np.float32)
-    bits = pri32.view(np.uint32)
-    for i in range(size):
+    n = pri.shape[0]
+    bits = pri.view(np.uint32)
+    keys = np.empty(n, dtype=np.uint32)
+    for i in range(n):
         keys[i] = np.uint32(0xFFFFFFFF) - bits[i]  # ascending key = descending priority
-        slots[i] = heap_slot[i]
-    tmp_keys = np.empty_like(keys)
-    tmp_slots = np.empty_like(slots)
+    src_keys, src_slots = keys, slots.copy()
+    dst_keys, dst_slots = np.empty_like(keys), np.empty_like(slots)
     counts = np.zeros(65537, dtype=np.int64)
     for shift in (0, 16):
         counts[:] = 0
-        for i in range(size):
-            counts[((keys[i] >> shift) & 0xFFFF) + 1] += 1
+        for i in range(n):
+            counts[((src_keys[i] >> shift) & 0xFFFF) + 1] += 1
         for b in range(65536):
             counts[b + 1] += counts[b]
-        for i in range(size):
-            b = (keys[i] >> shift) & 0xFFFF
+        for i in range(n):
+            b = (src_keys[i] >> shift) & 0xFFFF
             j = counts[b]
             counts[b] = j + 1
-            tmp_keys[j] = keys[i]
-            tmp_slots[j] = slots[i]
-        keys, tmp_keys = tmp_keys, keys
-        slots, tmp_slots = tmp_slots, slots
-    # Priorities are re-read per slot so the float64 values are kept exactly.
-    old_pri = heap_pri[:size].copy()
-    old_pos = np.empty(size, dtype=np.int64)
-    for i in range(size):
-        old_pos[i] = slot_pos[slots[i]]
-    for i in range(size):
-        heap_pri[i] = old_pri[old_pos[i]]
-        heap_slot[i] = slots[i]
-        slot_pos[slots[i]] = i
+            dst_keys[j] = src_keys[i]
+            dst_slots[j] = src_slots[i]
+        src_keys, dst_keys = dst_keys, src_keys
+        src_slots, dst_slots = dst_slots, src_slots
+    for i in range(n):
+        bits[i] = np.uint32(0xFFFFFFFF) - src_keys[i]
+        slots[i] = src_slots[i]
+
+
+@njit(cache=True)
+def heap_resort(heap_pri, heap_slot, slot_pos, size, snap_pri, snap_slot, snap_size, dirty, dirty_list, n_dirty):
+    """Sort the heap array exactly by descending priority (a sorted array is a valid
+    heap) and make it the new snapshot; clears the dirty set. Returns the snapshot size.
+
+    Ties: a changed item goes before an unchanged one of equal priority; unchanged items
+    keep their previous order; changed ones keep the order in which they first changed.
+    """
+    d_slot = dirty_list[:n_dirty].copy()
+    d_pri = np.empty(n_dirty, dtype=heap_pri.dtype)
+    for k in range(n_dirty):
+        d_pri[k] = heap_pri[slot_pos[d_slot[k]]]
+    _radix_sort_desc(d_pri, d_slot)
+    i = 0  # into the snapshot
+    j = 0  # into the sorted dirty items
+    for out in range(size):
+        while i < snap_size and dirty[snap_slot[i]]:
+            i += 1
+        if j < n_dirty and (i >= snap_size or d_pri[j] >= snap_pri[i]):
+            pri, slot = d_pri[j], d_slot[j]
+            j += 1
+        else:
+            pri, slot = snap_pri[i], snap_slot[i]
+            i += 1
+        heap_pri[out] = pri
+        heap_slot[out] = slot
+        slot_pos[slot] = out
+    snap_pri[:size] = heap_pri[:size]
+    snap_slot[:size] = heap_slot[:size]
+    for k in range(n_dirty):
+        dirty[d_slot[k]] = 0
+    return size
 
 
 # ----------------------------------------------------------------------------- sum/max tree
@@ -137,16 +172,64 @@ def tree_set(tree_sum, tree_max, leaf0, slots, sum_values, max_values):
 def tree_find(tree_sum, leaf0, targets, size, out):
     """For each prefix-sum target, the leaf (slot) whose cumulative range holds it.
 
-    A target rounding past the last filled leaf is clamped to slot size - 1.
+    All targets descend in lockstep, one tree level at a time, so their cache misses
+    overlap. A target rounding past the last filled leaf is clamped to slot size - 1.
     """
-    for i in range(targets.shape[0]):
-        u = targets[i]
-        j = 1
-        while j < leaf0:
-            left = 2 * j
-            if u < tree_sum[left]:
-                j = left
+    batch = targets.shape[0]
+    u = targets.copy()
+    node = np.ones(batch, dtype=np.int64)
+    width = leaf0
+    while width > 1:
+        for i in range(batch):
+            left = 2 * node[i]
+            if u[i] < tree_sum[left]:
+                node[i] = left
             else:
-                u -= tree_sum[left]
-                j = left + 1
-        out[i] = min(j - leaf0, size - 1)
+                u[i] -= tree_sum[left]
+                node[i] = left + 1
+        width >>= 1
+    for i in range(batch):
+        out[i] = min(node[i] - leaf0, size - 1)
+
+
+# ----------------------------------------------------------------------------- sampling
+
+
+@njit(cache=True)
+def rank_draw(cum_mass, size, u01, heap_slot, slots_out, probs_out):
+    """Stratified draw of heap positions from P(rank) = rank^-α / cum_mass[size].
+
+    cum_mass[k] = Σ_{r<=k} r^-α. Draw i takes the point (i + u01[i]) / B of the mass and
+    inverts the CDF by binary search, so every draw has marginal probability P(rank).
+    The searches run in lockstep, one level for all draws at a time, so their cache
+    misses overlap instead of queueing (several times faster at 10^6 items).
+    """
+    batch = u01.shape[0]
+    total = cum_mass[size]
+    targets = np.empty(batch)
+    base = np.zeros(batch, dtype=np.int64)  # last index with cum_mass[index] <= target
+    for i in range(batch):
+        targets[i] = (i + u01[i]) * (total / batch)
+    length = size + 1
+    while length > 1:
+        half = length >> 1
+        for i in range(batch):
+            if cum_mass[base[i] + half] <= targets[i]:
+                base[i] += half
+        length -= half
+    for i in range(batch):
+        rank = min(base[i] + 1, size)  # a target rounding onto the total itself
+        slots_out[i] = heap_slot[rank - 1]
+        probs_out[i] = (cum_mass[rank] - cum_mass[rank - 1]) / total
+
+
+@njit(cache=True)
+def importance_weights(probs, size, beta, out):
+    """out = (size·P)^-β divided by its largest element (float32)."""
+    largest = 0.0
+    for i in range(probs.shape[0]):
+        w = (size * probs[i]) ** -beta
+        largest = max(largest, w)
+        out[i] = w
+    for i in range(probs.shape[0]):
+        out[i] = out[i] / largest

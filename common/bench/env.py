@@ -1,0 +1,181 @@
+"""`sguide bench env`: simulator env steps per second beside its pybullet floor.
+
+Two cases, one core each (pybullet DIRECT is single-threaded; rays use numThreads=1):
+- stage: laser world, kinematic motion;
+- gazebo: depth world, wheels motion.
+The env runs random (uniform, pre-drawn) actions, resets included as they happen. The floor
+replays the very same pybullet calls, in a separate client of the same world, with no env
+logic around them: per step the base reset + closest-points query + ray batch (stage), or the
+substeps of motor command + physics step + contact query, the pose read and the camera render
+(gazebo); the reset calls wherever the env reset. Poses and wheel targets are precomputed from
+an untimed identical run, so only the calls are timed. ratio_to_floor = floor ÷ env steps/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import time
+
+import numpy as np
+import pybullet as p
+
+from common.config import SimConfig
+from common.sim import TurtlebotEnv
+from common.sim.motion import WHEEL_MAX_TORQUE
+from common.sim.scene import (
+    BASE_Z,
+    LEFT_WHEEL,
+    RIGHT_WHEEL,
+    WHEEL_RADIUS,
+    WHEEL_SEPARATION,
+    build_scene,
+)
+from common.sim.sensors import DepthCamera, Laser
+
+WHEELS = [LEFT_WHEEL, RIGHT_WHEEL]
+
+
+def _actions(env: TurtlebotEnv, n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    low, high = env.action_space.low, env.action_space.high
+    return rng.uniform(low, high, size=(n, 2)).astype(np.float32)
+
+
+def _run_env(env: TurtlebotEnv, actions: np.ndarray, seed: int, trace: list | None = None) -> float:
+    """Seconds for len(actions) env steps (resets included); optionally record the poses."""
+    env.reset(seed=seed)
+    if trace is not None:
+        trace.append(("reset", env.pose, None))
+    start = time.perf_counter()
+    for a in actions:
+        _, _, terminated, truncated, info = env.step(a)
+        if trace is not None:
+            trace.append(("step", info["pose"], info["velocity"]))
+        if terminated or truncated:
+            env.reset()
+            if trace is not None:
+                trace.append(("reset", env.pose, None))
+    return time.perf_counter() - start
+
+
+def _quat(yaw: float) -> list[float]:
+    return [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
+
+
+def _floor_stage(env: TurtlebotEnv, trace: list) -> float:
+    """The kinematic laser step's pybullet calls alone, replayed over the recorded poses."""
+    client = p.connect(p.DIRECT)
+    try:
+        scene = build_scene(client, env.world)
+        laser = Laser(client, scene.robot, env.layout, env.config.laser_height)
+        robot, obstacles = scene.robot, scene.obstacles
+        ray_from, ray_to = laser.ray_from, laser.ray_to
+        poses = [([x, y, BASE_Z], _quat(yaw)) for _, (x, y, yaw), _ in trace[1:]]
+        start = time.perf_counter()
+        for position, orientation in poses:
+            p.resetBasePositionAndOrientation(robot, position, orientation, physicsClientId=client)
+            p.getClosestPoints(robot, obstacles, 0.0, linkIndexA=-1, physicsClientId=client)
+            p.rayTestBatch(ray_from, ray_to, parentObjectUniqueId=robot, parentLinkIndex=-1,
+                           numThreads=1, physicsClientId=client)
+        return time.perf_counter() - start
+    finally:
+        p.disconnect(physicsClientId=client)
+
+
+def _floor_gazebo(env: TurtlebotEnv, trace: list) -> float:
+    """The wheels/depth step's pybullet calls alone: substeps, contact queries, render."""
+    cfg = env.config
+    client = p.connect(p.DIRECT)
+    try:
+        scene = build_scene(client, env.world)
+        camera = DepthCamera(client, env.layout, cfg.camera_height, cfg.camera_near)
+        robot, obstacles = scene.robot, scene.obstacles
+        p.setGravity(0, 0, -9.81, physicsClientId=client)
+        p.setPhysicsEngineParameter(fixedTimeStep=1 / cfg.physics_hz, numSubSteps=0,
+                                    deterministicOverlappingPairs=1, physicsClientId=client)
+        substeps = range(int(round(cfg.control_dt * cfg.physics_hz)))
+        forces = [WHEEL_MAX_TORQUE, WHEEL_MAX_TORQUE]
+        h = cfg.camera_height
+        plan = []
+        for kind, (x, y, yaw), vel in trace[1:]:
+            eye, target = [x, y, h], [x + math.cos(yaw), y + math.sin(yaw), h]
+            if kind == "step":
+                turn = vel[1] * WHEEL_SEPARATION / 2
+                targets = [(vel[0] - turn) / WHEEL_RADIUS, (vel[0] + turn) / WHEEL_RADIUS]
+            else:
+                targets = [[x, y, BASE_Z], _quat(yaw)]
+            plan.append((kind == "step", targets, eye, target))
+        w, hp, proj = camera.width, camera.height_px, camera.projection
+        start = time.perf_counter()
+        for is_step, targets, eye, target in plan:
+            if is_step:
+                for _ in substeps:
+                    p.setJointMotorControlArray(robot, WHEELS, p.VELOCITY_CONTROL, targetVelocities=targets,
+                                                forces=forces, physicsClientId=client)
+                    p.stepSimulation(physicsClientId=client)
+                    p.getContactPoints(robot, obstacles, physicsClientId=client)
+                p.getBasePositionAndOrientation(robot, physicsClientId=client)
+            else:
+                p.resetBasePositionAndOrientation(robot, [0, 0, 1e3], [0, 0, 0, 1], physicsClientId=client)
+                p.performCollisionDetection(physicsClientId=client)
+                p.resetBasePositionAndOrientation(robot, targets[0], targets[1], physicsClientId=client)
+                p.resetBaseVelocity(robot, [0, 0, 0], [0, 0, 0], physicsClientId=client)
+                for wheel in WHEELS:
+                    p.resetJointState(robot, wheel, 0.0, 0.0, physicsClientId=client)
+                p.setJointMotorControlArray(robot, WHEELS, p.VELOCITY_CONTROL, targetVelocities=[0, 0],
+                                            forces=forces, physicsClientId=client)
+                p.getClosestPoints(robot, obstacles, 0.0, physicsClientId=client)
+            view = p.computeViewMatrix(eye, target, [0, 0, 1], physicsClientId=client)
+            p.getCameraImage(w, hp, view, proj, shadow=0, renderer=p.ER_TINY_RENDERER,
+                             flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=client)
+        return time.perf_counter() - start
+    finally:
+        p.disconnect(physicsClientId=client)
+
+
+def bench_case(name: str, world: str, floor, steps: int, repeats: int, seed: int) -> dict:
+    env = TurtlebotEnv(world=world, config=SimConfig())
+    try:
+        actions = _actions(env, steps, seed)
+        trace: list = []
+        _run_env(env, actions, seed, trace)  # untimed: warms up and records the floor's inputs
+        resets = sum(kind == "reset" for kind, _, _ in trace) - 1
+        env_rates, floor_rates = [], []
+        for _ in range(repeats):
+            env_rates.append(steps / _run_env(env, actions, seed))
+            floor_rates.append(steps / floor(env, trace))
+    finally:
+        env.close()
+    env_sps, floor_sps = statistics.median(env_rates), statistics.median(floor_rates)
+    print(f"{name}: {env.motion} motion, {env.layout.kind} sensor, obs dim {env.layout.dim}, "
+          f"{steps} steps with {resets} resets, {repeats} repeats")
+    print(f"  env   {env_sps:9.0f} steps/s  (runs: {', '.join(f'{r:.0f}' for r in env_rates)})")
+    print(f"  floor {floor_sps:9.0f} steps/s  (runs: {', '.join(f'{r:.0f}' for r in floor_rates)})")
+    print(f"  env costs {floor_sps / env_sps:.2f}x its pybullet floor")
+    return {"steps_per_s": round(env_sps, 1), "floor_steps_per_s": round(floor_sps, 1),
+            "ratio_to_floor": round(floor_sps / env_sps, 3)}
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(
+        prog="sguide bench env", description=__doc__.split("\n\n")[0],
+        epilog="Last line: {\"stage\": {steps_per_s, floor_steps_per_s, ratio_to_floor}, \"gazebo\": {...}}",
+    )
+    parser.add_argument("--steps", type=int, default=5000, help="env steps per repeat, stage world (default 5000)")
+    parser.add_argument("--gazebo-steps", type=int, default=None,
+                        help="env steps per repeat, gazebo world (default steps/5)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed repeats; medians reported (default 3)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the actions and episodes")
+    args = parser.parse_args(argv)
+    gazebo_steps = args.gazebo_steps if args.gazebo_steps is not None else max(1, args.steps // 5)
+    if args.steps < 1 or gazebo_steps < 1 or args.repeats < 1:
+        parser.error("--steps, --gazebo-steps and --repeats must be >= 1")
+    result = {
+        "stage": bench_case("stage", "stage", _floor_stage, args.steps, args.repeats, args.seed),
+        "gazebo": bench_case("gazebo", "gazebo", _floor_gazebo, gazebo_steps, args.repeats, args.seed),
+    }
+    print(json.dumps(result))
+    return 0

@@ -1,0 +1,146 @@
+"""`sguide bench learner`: learner updates per second on one core, fused vs plain eager.
+
+A "full update" here is what the learner does per DDPG step, with the switch's share
+amortised: a critic step (TD loss at the executed action, importance-weighted), an
+actor step, the soft target updates, and, once every `--switch-every` DDPG updates,
+one REINFORCE switch step plus the b(x)/b^c regression on `--decisions` switch decisions
+(one 200-step episode has 40). Laser observations (dim 124), default config, one torch
+thread. The reference is the plain eager engine (autograd, torch.optim.Adam) on the
+same data in the same run; each figure is the median over `--repeats` alternating runs.
+The last line is one JSON object: updates_per_s, plain_updates_per_s, speedup, batch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from common.config import Config
+from common.obs import ObsLayout
+from common.types import SampledBatch, SwitchEpisode, TransitionBatch
+from services.learner.learner import Learner
+
+
+def _batches(rng: np.random.Generator, n: int, b: int, dim: int) -> list[SampledBatch]:
+    out = []
+    for _ in range(n):
+        t = TransitionBatch(
+            obs=rng.uniform(-0.5, 0.5, (b, dim)).astype(np.float32),
+            action=np.stack([rng.uniform(0.05, 0.5, b), rng.uniform(-1.0, 1.0, b)], 1).astype(
+                np.float32
+            ),
+            reward=rng.normal(0.0, 0.1, b).astype(np.float32),
+            next_obs=rng.uniform(-0.5, 0.5, (b, dim)).astype(np.float32),
+            done=(rng.random(b) < 0.05).astype(np.float32),
+            controller=rng.integers(0, 3, b).astype(np.int8),
+        )
+        out.append(
+            SampledBatch(t, np.arange(b), np.arange(b), rng.uniform(0.3, 1.0, b).astype(np.float32))
+        )
+    return out
+
+
+def _episodes(rng: np.random.Generator, n: int, decisions: int, dim: int) -> list[SwitchEpisode]:
+    return [
+        SwitchEpisode(
+            obs=rng.uniform(-0.5, 0.5, (decisions, dim)).astype(np.float32),
+            decision=rng.integers(0, 3, decisions).astype(np.int8),
+            ret=np.full(decisions, rng.normal(0.0, 3.0), dtype=np.float32),
+            episode_return=0.0,
+            event="timeout",
+        )
+        for _ in range(n)
+    ]
+
+
+def _run(
+    learner: Learner, batches, episodes, switch_every: int, updates: int | None, seconds: float
+) -> float:
+    """Full updates per second over `updates` updates (or for about `seconds`)."""
+    done, k = 0, 0
+    start = time.perf_counter()
+    while True:
+        learner.update(batches[done % len(batches)])
+        done += 1
+        if done % switch_every == 0:
+            learner.update_switch([episodes[k % len(episodes)]])
+            k += 1
+        if updates is not None:
+            if done >= updates:
+                break
+        elif done % switch_every == 0 and time.perf_counter() - start >= seconds:
+            break
+    return done / (time.perf_counter() - start)
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(
+        prog="sguide bench learner",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--seconds", type=float, default=2.0, help="Seconds per timed run (default 2).")
+    p.add_argument(
+        "--updates", type=int, default=None, help="Updates per timed run instead of --seconds."
+    )
+    p.add_argument(
+        "--repeats", type=int, default=3, help="Timed runs per engine; the median is reported."
+    )
+    p.add_argument(
+        "--batch", type=int, default=32, help="Transitions per DDPG update (default 32)."
+    )
+    p.add_argument(
+        "--switch-every", type=int, default=5, help="DDPG updates per switch update (default 5)."
+    )
+    p.add_argument(
+        "--decisions", type=int, default=40, help="Switch decisions per switch update (default 40)."
+    )
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    if (
+        args.seconds <= 0
+        or args.repeats < 1
+        or args.batch < 1
+        or args.switch_every < 1
+        or args.decisions < 1
+    ):
+        p.error("--seconds, --repeats, --batch, --switch-every and --decisions must be positive")
+    if args.updates is not None and args.updates < 1:
+        p.error("--updates must be positive")
+
+    torch.set_num_threads(1)
+    cfg = Config()
+    cfg.ddpg.batch_size = args.batch
+    layout = ObsLayout(kind="laser", stack=cfg.sim.stack, beams=cfg.sim.laser_beams)
+    rng = np.random.default_rng(args.seed)
+    batches = _batches(rng, 64, args.batch, layout.dim)
+    episodes = _episodes(rng, 16, args.decisions, layout.dim)
+    print(f"learner bench: laser obs dim {layout.dim}, batch {args.batch}, 1 torch thread, "
+          f"switch update ({args.decisions} decisions) every {args.switch_every} DDPG updates")  # fmt: skip
+    learners = {impl: Learner(layout, cfg, args.seed, impl=impl) for impl in ("fused", "plain")}
+    for learner in learners.values():  # warm-up: allocation, first-call dispatch
+        _run(learner, batches, episodes, args.switch_every, 50, 0.0)
+    rates: dict[str, list[float]] = {impl: [] for impl in learners}
+    for r in range(args.repeats):
+        for impl, learner in learners.items():
+            rate = _run(learner, batches, episodes, args.switch_every, args.updates, args.seconds)
+            rates[impl].append(rate)
+            print(f"  run {r + 1}/{args.repeats} {impl:5s}: {rate:8.1f} full updates/s")
+    fused, plain = statistics.median(rates["fused"]), statistics.median(rates["plain"])
+    print(f"median: fused {fused:.1f}/s, plain eager {plain:.1f}/s, speedup {fused / plain:.2f}x")
+    print(
+        json.dumps(
+            {
+                "updates_per_s": round(fused, 1),
+                "plain_updates_per_s": round(plain, 1),
+                "speedup": round(fused / plain, 3),
+                "batch": args.batch,
+            }
+        )
+    )
+    return 0

@@ -1,0 +1,312 @@
+"""`sguide bench transport`: the Zenoh transport on this machine, through a router.
+
+(a) Ingest: 4 spawned publisher processes each send transition chunks (our codec: 50
+    transitions of 124-dim observations, re-encoded every time with a new sequence number,
+    BLOCK congestion control) to one subscriber process that does what the replay service
+    does before inserting: decode + validate every chunk, then copy it into a preallocated
+    numpy ring that stands for the table. Reference, in the same run: the same publishers
+    put the same bytes raw (encoded once) and the subscriber only counts them (no codec,
+    no validation, no copy). Figures: transitions/s received, and the ratio.
+(b) Weights: the full weight set the actors need (actor + switch of the laser nets,
+    ~180 KB of safetensors) is broadcast through the latest-value publisher to 8 spawned
+    subscriber processes, which decode and validate it; latency = receive time minus the
+    send timestamp in the message (taken before encoding; one machine, one clock); p99
+    over the broadcasts.
+
+All processes are started with `spawn`; the router is a process of its own on a free
+127.0.0.1 port, multicast scouting off. The last line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import time
+import uuid
+from typing import Any
+
+import numpy as np
+
+from common import bus, keys
+from common import messages as m
+from common.config import BusConfig
+from common.types import TransitionBatch
+
+OBS_DIM = 124
+CHUNK = 50
+PUBLISHERS = 4
+WEIGHT_SUBSCRIBERS = 8
+RING_CAPACITY = 100_000
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _bus(endpoint: str, run: str) -> BusConfig:
+    import os
+    return BusConfig(run_id=run, mode="client", connect=[endpoint], connect_timeout_ms=30_000, shared_memory=os.environ.get("SHM", "1") == "1")
+
+
+def _router(endpoint: str, stop: Any) -> None:
+    import zenoh
+
+    session = zenoh.open(bus.zenoh_config("router", listen=[endpoint]))
+    try:
+        stop.wait(600)
+    finally:
+        session.close()
+
+
+def _chunk_batch(seed: int) -> TransitionBatch:
+    rng = np.random.default_rng(seed)
+    n = CHUNK
+    return TransitionBatch(
+        obs=rng.uniform(-0.5, 0.5, (n, OBS_DIM)).astype(np.float32),
+        action=rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+        reward=rng.normal(0, 0.1, n).astype(np.float32),
+        next_obs=rng.uniform(-0.5, 0.5, (n, OBS_DIM)).astype(np.float32),
+        done=np.zeros(n, np.float32),
+        controller=rng.integers(0, 3, n).astype(np.int8),
+    )
+
+
+# ----------------------------------------------------------------------------- (a) ingest
+
+
+RAW, CODEC = 1, 2  # ingest modes; 0 = paused
+
+
+def _raw_key(run: str, actor: int | None = None) -> str:
+    """The reference's key: same route and size as transitions, not a project key."""
+    return f"{keys.prefix(run)}/bench/raw/{'*' if actor is None else actor}"
+
+
+def _ingest_publisher(endpoint: str, run: str, actor: int, mode: Any, stop: Any) -> None:
+    batch = _chunk_batch(actor)
+    with bus.open_session(_bus(endpoint, run)) as s:
+        codec_pub = bus.declare_publisher(s, keys.transitions(run, actor))
+        raw_pub = bus.declare_publisher(s, _raw_key(run, actor))
+        fixed = m.encode(m.TransitionChunk(actor, 0, 0, 1, batch))  # the same bytes, encoded once
+        seq = 0
+        while not stop.is_set():
+            current = mode.value
+            if current == RAW:
+                raw_pub.put(fixed)
+            elif current == CODEC:
+                codec_pub.put(m.encode(m.TransitionChunk(actor, seq, seq * CHUNK, 1, batch)))
+                seq += 1
+            else:
+                time.sleep(0.01)
+
+
+class _Ring:
+    """A preallocated FIFO table stand-in: the copy a replay insert costs."""
+
+    def __init__(self, capacity: int, dim: int) -> None:
+        self.obs = np.zeros((capacity, dim), np.float32)
+        self.next_obs = np.zeros((capacity, dim), np.float32)
+        self.action = np.zeros((capacity, 2), np.float32)
+        self.reward = np.zeros(capacity, np.float32)
+        self.done = np.zeros(capacity, np.float32)
+        self.controller = np.zeros(capacity, np.int8)
+        self.capacity, self.head = capacity, 0
+
+    def insert(self, b: TransitionBatch) -> None:
+        n, start = len(b), self.head
+        first = min(n, self.capacity - start)  # slices, not fancy indexing: wrap in two parts
+        for name in ("obs", "next_obs", "action", "reward", "done", "controller"):
+            dst, src = getattr(self, name), getattr(b, name)
+            dst[start:start + first] = src[:first]
+            dst[: n - first] = src[first:]
+        self.head = (start + n) % self.capacity
+
+
+def _ingest_subscriber(endpoint: str, run: str, window: Any, ready: Any, stop: Any, results: Any) -> None:
+    """Receives both modes; while `window` is non-zero (RAW or CODEC), counts that mode's
+    transitions; when it returns to 0, reports (mode, transitions, seconds, rejected)."""
+    ring = _Ring(RING_CAPACITY, OBS_DIM)
+    rejects = m.Rejects("bench-ingest")
+    with bus.open_session(_bus(endpoint, run)) as s:
+        codec_in = bus.Inbox.subscribe(s, keys.transitions(run), capacity=256)
+        raw_in = bus.Inbox.subscribe(s, _raw_key(run), capacity=256)
+        token = bus.declare_token(s, keys.alive(run, "bench-ingest", 0))  # noqa: F841 (kept)
+        ready.set()
+        measuring, t0, counts = 0, 0.0, {RAW: 0, CODEC: 0}
+        while not stop.is_set():
+            w = window.value
+            if w != measuring:
+                now = time.perf_counter()
+                if measuring:
+                    results.put((measuring, counts[measuring], now - t0, rejects.total))
+                measuring, t0, counts = w, now, {RAW: 0, CODEC: 0}
+            raw_items = raw_in.drain(64)
+            counts[RAW] += CHUNK * len(raw_items)  # the reference: count only
+            codec_items = codec_in.drain(64)
+            for key, payload in codec_items:
+                chunk = rejects.decode(m.decode_transition_chunk, payload, sender=key, obs_dim=OBS_DIM)
+                if chunk is not None:
+                    ring.insert(chunk.batch)
+                    counts[CODEC] += len(chunk.batch)
+            if not raw_items and not codec_items:
+                time.sleep(0.0002)
+        codec_in.close()
+        raw_in.close()
+
+
+def run_ingest(endpoint: str, publishers: int, seconds: float, rounds: int = 2) -> dict[int, float]:
+    """Alternate raw and codec phases on the same processes (`rounds` of each, `seconds`
+    in total per mode), so a change of machine load hits both alike; transitions/s by mode."""
+    ctx = bus.spawn_context()
+    run = f"bench-{uuid.uuid4().hex[:6]}"
+    mode, window = ctx.Value("i", 0), ctx.Value("i", 0)
+    ready, stop, results = ctx.Event(), ctx.Event(), ctx.Queue()
+    sub = ctx.Process(target=_ingest_subscriber, args=(endpoint, run, window, ready, stop, results))
+    pubs = [ctx.Process(target=_ingest_publisher, args=(endpoint, run, i, mode, stop)) for i in range(publishers)]
+    totals = {RAW: [0, 0.0], CODEC: [0, 0.0]}
+    sub.start()
+    try:
+        if not ready.wait(60):
+            raise RuntimeError("ingest subscriber did not start")
+        for p in pubs:
+            p.start()
+        for phase in [RAW, CODEC] * rounds:
+            mode.value = phase
+            time.sleep(1.0)  # settle: sessions up, queues full, the previous mode flushed
+            window.value = phase
+            time.sleep(seconds / rounds)
+            window.value = 0
+            got, transitions, elapsed, rejected = results.get(timeout=60)
+            if rejected:
+                raise RuntimeError(f"{rejected} chunks were rejected in the ingest benchmark")
+            totals[got][0] += transitions
+            totals[got][1] += elapsed
+    finally:
+        mode.value = 0
+        stop.set()
+        for p in [*pubs, sub]:
+            p.join(15)
+            if p.is_alive():
+                p.terminate()
+                p.join(5)
+    return {k: n / t if t > 0 else 0.0 for k, (n, t) in totals.items()}
+
+
+# ----------------------------------------------------------------------------- (b) weights
+
+
+def laser_weights(seed: int = 0) -> dict[str, np.ndarray]:
+    """The tensors an actor needs: DDPG actor 124-100-100-2 and the switch 124-100-100-3."""
+    rng = np.random.default_rng(seed)
+    shapes = {"actor.l1.weight": (100, OBS_DIM), "actor.l1.bias": (100,), "actor.l2.weight": (100, 100),
+              "actor.l2.bias": (100,), "actor.out.weight": (2, 100), "actor.out.bias": (2,),
+              "switch.l1.weight": (100, OBS_DIM), "switch.l1.bias": (100,), "switch.l2.weight": (100, 100),
+              "switch.l2.bias": (100,), "switch.out.weight": (3, 100), "switch.out.bias": (3,)}
+    return {k: rng.normal(0, 0.1, v).astype(np.float32) for k, v in shapes.items()}
+
+
+def _weights_subscriber(endpoint: str, run: str, index: int, broadcasts: int, results: Any) -> None:
+    expected = {k: v.shape for k, v in laser_weights().items()}
+    latencies: dict[int, float] = {}
+    with bus.open_session(_bus(endpoint, run)) as s:
+        inbox = bus.Inbox.latest(s, keys.weights(run), capacity=16)
+        token = bus.declare_token(s, keys.alive(run, "bench-weights", index))  # noqa: F841 (kept)
+        deadline = time.monotonic() + 60 + broadcasts
+        while len(latencies) < broadcasts and time.monotonic() < deadline:
+            item = inbox.recv(0.5)
+            if item is None:
+                continue
+            msg = m.decode_weights(item.payload)
+            m.check_weights(msg.weights, expected)
+            received = time.time()
+            if msg.version > 0:
+                latencies[msg.version] = received - msg.time
+    results.put(("weights", index, list(latencies.values())))
+
+
+def run_weights(endpoint: str, subscribers: int, broadcasts: int, interval: float) -> tuple[list[float], int]:
+    ctx = bus.spawn_context()
+    run = f"bench-{uuid.uuid4().hex[:6]}"
+    results = ctx.Queue()
+    procs = [ctx.Process(target=_weights_subscriber, args=(endpoint, run, i, broadcasts, results))
+             for i in range(subscribers)]
+    weights = laser_weights()
+    size = len(m.weights_to_bytes(weights))
+    with bus.open_session(_bus(endpoint, run)) as s:
+        watch = bus.AliveWatch(s, keys.alive(run, "bench-weights"))
+        for p in procs:
+            p.start()
+        try:
+            if not watch.wait_for(lambda alive: len(alive) >= subscribers, timeout=120):
+                raise RuntimeError("weight subscribers did not come up")
+            pub = bus.LatestPublisher(s, keys.weights(run))
+            pub.put(m.encode(m.WeightsMessage(0, 0, time.time(), weights)))  # warm-up, not timed
+            time.sleep(1.0)
+            for version in range(1, broadcasts + 1):
+                pub.put(m.encode(m.WeightsMessage(version, version * 100, time.time(), weights)))
+                time.sleep(interval)
+            lat: list[float] = []
+            for _ in procs:
+                lat += results.get(timeout=60)[2]
+            pub.close()
+        finally:
+            for p in procs:
+                p.join(10)
+                if p.is_alive():
+                    p.terminate()
+                    p.join(5)
+    return lat, size
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="sguide bench transport", description=__doc__.split("\n\n")[0])
+    p.add_argument("--seconds", type=float, default=3.0, help="measured ingest seconds per mode, split over 2 alternating rounds (default 3)")
+    p.add_argument("--publishers", type=int, default=PUBLISHERS, help="ingest publisher processes")
+    p.add_argument("--subscribers", type=int, default=WEIGHT_SUBSCRIBERS, help="weight subscriber processes")
+    p.add_argument("--broadcasts", type=int, default=100, help="weight broadcasts timed")
+    p.add_argument("--interval", type=float, default=0.02, help="seconds between weight broadcasts")
+    args = p.parse_args(argv)
+    if args.seconds <= 0 or args.publishers < 1 or args.subscribers < 1 or args.broadcasts < 1:
+        p.error("--seconds, --publishers, --subscribers and --broadcasts must be positive")
+    ctx = bus.spawn_context()
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    stop_router = ctx.Event()
+    router = ctx.Process(target=_router, args=(endpoint, stop_router))
+    router.start()
+    try:
+        print(f"router on {endpoint}; chunk = {CHUNK} transitions x {OBS_DIM}-dim obs, "
+              f"{args.publishers} publishers, {args.seconds:g} s each", flush=True)
+        rates = run_ingest(endpoint, args.publishers, args.seconds)
+        raw, ours = rates[RAW], rates[CODEC]
+        print(f"raw zenoh puts (no codec):       {raw:12,.0f} transitions/s", flush=True)
+        print(f"codec + validation + ring copy:  {ours:12,.0f} transitions/s  ({ours / raw:.2f} of raw)", flush=True)
+        lat, size = run_weights(endpoint, args.subscribers, args.broadcasts, args.interval)
+        expected = args.subscribers * args.broadcasts
+        ms = np.array(lat) * 1000
+        p99 = float(np.percentile(ms, 99)) if len(ms) else float("nan")
+        p50 = float(np.percentile(ms, 50)) if len(ms) else float("nan")
+        print(f"weights: {size / 1024:.0f} KB to {args.subscribers} subscribers, {len(lat)}/{expected} "
+              f"received; latency p50 {p50:.1f} ms, p99 {p99:.1f} ms", flush=True)
+    finally:
+        stop_router.set()
+        router.join(10)
+        if router.is_alive():
+            router.terminate()
+    print(json.dumps({
+        "transitions_per_s": round(ours), "raw_zenoh_transitions_per_s": round(raw),
+        "ratio_to_raw": round(ours / raw, 3) if raw else 0.0, "publishers": args.publishers,
+        "weights_p99_ms": round(p99, 2), "weight_subscribers": args.subscribers,
+    }))
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

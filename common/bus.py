@@ -1,0 +1,361 @@
+"""Opening a Zenoh session from config, and the publish / subscribe / query helpers.
+
+Rules these helpers encode (DESIGN.md §7, eclipse-zenoh 1.10.2):
+- Always close sessions: ``with open_session(cfg) as s:`` (a callback subscriber or
+  queryable left open at interpreter exit hangs the process).
+- No Python callbacks on hot paths: subscribers and queryables use a zenoh FifoChannel /
+  RingChannel; the consumer drains it in its own thread (``Inbox.recv`` / ``drain``).
+- BLOCK congestion control for transitions, priorities and weights (DROP is the default).
+- The latest weights reach late joiners through a zenoh.ext advanced publisher with a
+  one-sample cache and an advanced subscriber with history; that needs timestamping,
+  which every session opened here enables.
+- ``connect/timeout_ms`` (-1: wait) makes a client start before its router; peer mode
+  connects later by itself.
+- Processes must be started with the ``spawn`` method (forking a process that opened a
+  session hangs the child): use ``spawn_process``.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import multiprocessing.context
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from typing import Any, NamedTuple
+
+import zenoh
+from zenoh import ext
+
+from common.config import BusConfig
+
+BLOCK = zenoh.CongestionControl.BLOCK
+DROP = zenoh.CongestionControl.DROP
+_POLL_MIN_S = 0.0002
+_POLL_MAX_S = 0.005
+
+
+def zenoh_config(
+    mode: str,
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    multicast_scouting: bool = False,
+    connect_timeout_ms: int = -1,
+    shared_memory: bool = True,
+) -> zenoh.Config:
+    """A zenoh.Config with explicit endpoints (listen is set even when empty, so a peer
+    never binds all interfaces by default) and timestamping on."""
+    if mode not in ("client", "peer", "router"):
+        raise ValueError(f"zenoh mode {mode!r} is not one of client, peer, router")
+    if mode == "client" and not connect:
+        raise ValueError("zenoh client mode needs at least one connect endpoint")
+    for endpoint in [*connect, *listen]:
+        if not isinstance(endpoint, str) or "/" not in endpoint:
+            raise ValueError(f"zenoh endpoint {endpoint!r} must look like tcp/127.0.0.1:7447")
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    c.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    c.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_ms)))
+    if mode != "client":
+        # Keep retrying unreachable endpoints in the background (a router or peer started
+        # before the one it meshes with). With timeout_ms 0 zenoh 1.10 never retries.
+        c.insert_json5("connect/exit_on_failure", "false")
+    c.insert_json5("timestamping/enabled", "true")
+    c.insert_json5("transport/shared_memory/enabled", json.dumps(bool(shared_memory)))
+    return c
+
+
+def bus_zenoh_config(cfg: BusConfig) -> zenoh.Config:
+    """The zenoh.Config of a service's session."""
+    return zenoh_config(cfg.mode, cfg.connect, cfg.listen, cfg.multicast_scouting,
+                        cfg.connect_timeout_ms, cfg.shared_memory)
+
+
+@contextmanager
+def open_session(cfg: BusConfig | zenoh.Config) -> Iterator[zenoh.Session]:
+    """Open a session (blocks up to connect_timeout_ms for a router) and always close it."""
+    session = zenoh.open(cfg if isinstance(cfg, zenoh.Config) else bus_zenoh_config(cfg))
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+# ----------------------------------------------------------------------------- publish
+
+
+def declare_publisher(session: zenoh.Session, key: str, *, block: bool = True,
+                      express: bool = False) -> zenoh.Publisher:
+    """A publisher; BLOCK congestion control unless `block` is False (stats, heartbeats)."""
+    return session.declare_publisher(key, congestion_control=BLOCK if block else DROP, express=express)
+
+
+class LatestPublisher:
+    """Publishes a value that late joiners get at once (the weights): an advanced
+    publisher with a one-sample cache, BLOCK congestion control, publisher detection."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self._pub = ext.declare_advanced_publisher(
+            session, key, congestion_control=BLOCK, cache=ext.CacheConfig(1),
+            publisher_detection=True,
+        )
+
+    def put(self, payload: bytes) -> None:
+        self._pub.put(payload)
+
+    def close(self) -> None:
+        self._pub.undeclare()
+
+
+# ----------------------------------------------------------------------------- receive
+
+
+class Received(NamedTuple):
+    key: str  # the concrete key expression (tells the sender, e.g. the actor id)
+    payload: bytes
+
+
+def _to_received(sample: zenoh.Sample) -> Received:
+    return Received(str(sample.key_expr), sample.payload.to_bytes())
+
+
+class Inbox:
+    """Samples of a subscriber, queued by zenoh (no Python callback); drain them in your
+    own thread. ``latest_only`` keeps only the newest `capacity` samples (RingChannel);
+    otherwise a full queue blocks the sender (FifoChannel: back-pressure, no loss) -- and
+    with it this session's receive thread, so drain promptly. Close it (``with`` or
+    ``close()``) before closing the session."""
+
+    def __init__(self, source: Any) -> None:
+        self._source = source  # a zenoh Subscriber / AdvancedSubscriber with a channel handler
+
+    @classmethod
+    def subscribe(cls, session: zenoh.Session, key: str, *, capacity: int = 1024,
+                  latest_only: bool = False) -> Inbox:
+        return cls(session.declare_subscriber(key, _channel(capacity, latest_only)))
+
+    @classmethod
+    def latest(cls, session: zenoh.Session, key: str, *, capacity: int = 4) -> Inbox:
+        """Subscribe to a LatestPublisher's key: the cached value arrives at once, also from
+        a publisher that starts later; only the newest `capacity` samples are kept."""
+        sub = ext.declare_advanced_subscriber(
+            session, key, _channel(capacity, True),
+            history=ext.HistoryConfig(detect_late_publishers=True, max_samples=1),
+        )
+        return cls(sub)
+
+    def try_recv(self) -> Received | None:
+        sample = self._source.try_recv()
+        return None if sample is None else _to_received(sample)
+
+    def recv(self, timeout: float) -> Received | None:
+        """The next sample, or None after `timeout` seconds."""
+        return _poll(self.try_recv, timeout)
+
+    def drain(self, max_items: int = 1 << 30) -> list[Received]:
+        """Everything queued now (up to `max_items`), without waiting."""
+        out: list[Received] = []
+        while len(out) < max_items:
+            item = self.try_recv()
+            if item is None:
+                break
+            out.append(item)
+        return out
+
+    def drain_decoded(self, decoder: Callable[..., Any], rejects: Any, max_items: int = 1 << 30,
+                      **kwargs: Any) -> list[tuple[str, Any]]:
+        """Drain and decode: ``[(key, message)]`` of the valid ones; each bad one is counted
+        and logged by `rejects` (a messages.Rejects) with its key as the sender, then dropped."""
+        out = []
+        for key, payload in self.drain(max_items):
+            msg = rejects.decode(decoder, payload, sender=key, **kwargs)
+            if msg is not None:
+                out.append((key, msg))
+        return out
+
+    def newest(self) -> Received | None:
+        """Drain the queue and return only its newest sample (None if empty)."""
+        items = self.drain()
+        return items[-1] if items else None
+
+    def close(self) -> None:
+        """Undeclare the subscriber while discarding what still arrives: with a full FIFO
+        and BLOCK publishers, zenoh's receive thread waits on the channel, and a plain
+        undeclare (or session close) would wait with it."""
+        done = threading.Event()
+
+        def undeclare() -> None:
+            try:
+                self._source.undeclare()
+            finally:
+                done.set()
+
+        threading.Thread(target=undeclare, name="inbox-undeclare", daemon=True).start()
+        while not done.wait(0.001):
+            try:
+                self.drain()
+            except zenoh.ZError:  # undeclared meanwhile
+                break
+        done.wait(10)
+
+    def __enter__(self) -> Inbox:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+
+def _channel(capacity: int, latest_only: bool) -> Any:
+    if capacity < 1:
+        raise ValueError(f"channel capacity must be >= 1, got {capacity}")
+    return zenoh.handlers.RingChannel(capacity) if latest_only else zenoh.handlers.FifoChannel(capacity)
+
+
+def _poll(try_recv: Callable[[], Any], timeout: float) -> Any:
+    """Poll a non-blocking receive with a short backoff until `timeout` (the zenoh channels'
+    blocking recv has no timeout and cannot be interrupted by a shutdown event)."""
+    deadline = time.monotonic() + timeout
+    pause = _POLL_MIN_S
+    while True:
+        item = try_recv()
+        if item is not None:
+            return item
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return None
+        time.sleep(min(pause, left))
+        pause = min(pause * 2, _POLL_MAX_S)
+
+
+# ----------------------------------------------------------------------------- queries
+
+
+class Reply(NamedTuple):
+    key: str
+    payload: bytes
+    ok: bool  # False: the replier answered with reply_err
+
+
+class PendingQuery:
+    """A get in flight: replies are gathered by zenoh in the background."""
+
+    def __init__(self, handler: Any) -> None:
+        self._handler = handler
+
+    def result(self) -> list[Reply]:
+        """All replies (blocks until every replier answered or the query's timeout)."""
+        out = []
+        for reply in self._handler:
+            if reply.ok is not None:
+                out.append(Reply(str(reply.ok.key_expr), reply.ok.payload.to_bytes(), True))
+            else:
+                out.append(Reply("", reply.err.payload.to_bytes(), False))
+        return out
+
+
+def start_query(session: zenoh.Session, key: str, payload: bytes | None = None, *,
+                timeout: float = 2.0) -> PendingQuery:
+    """Send a query now; collect the replies later with ``.result()`` (prefetching)."""
+    return PendingQuery(session.get(key, zenoh.handlers.FifoChannel(64), payload=payload,
+                                    timeout=timeout, congestion_control=BLOCK))
+
+
+def query(session: zenoh.Session, key: str, payload: bytes | None = None, *,
+          timeout: float = 2.0) -> list[Reply]:
+    """Query `key` and wait for the replies (at most `timeout` seconds)."""
+    return start_query(session, key, payload, timeout=timeout).result()
+
+
+class QueryInbox:
+    """A queryable whose queries are queued (no Python callback). Answer each with
+    ``query.reply(query.key_expr, payload)`` or ``reply_err``, then ``query.drop()`` (the
+    querier waits until every query is dropped or its timeout)."""
+
+    def __init__(self, session: zenoh.Session, key: str, capacity: int = 64) -> None:
+        self._queryable = session.declare_queryable(key, zenoh.handlers.FifoChannel(capacity))
+
+    def recv(self, timeout: float) -> zenoh.Query | None:
+        return _poll(self._queryable.try_recv, timeout)
+
+    def close(self) -> None:
+        self._queryable.undeclare()
+
+
+def query_payload(q: zenoh.Query) -> bytes:
+    """A query's payload as bytes (empty when it has none)."""
+    return b"" if q.payload is None else q.payload.to_bytes()
+
+
+# ----------------------------------------------------------------------------- liveliness
+
+
+def declare_token(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
+    """A liveliness token, visible to others while this session is open and the returned
+    token is referenced: keep it (a dropped token is undeclared)."""
+    return session.liveliness().declare_token(key)
+
+
+def alive_keys(session: zenoh.Session, pattern: str, timeout: float = 2.0) -> list[str]:
+    """Keys of the liveliness tokens matching `pattern` alive now, sorted."""
+    replies = session.liveliness().get(pattern, timeout=timeout)
+    return sorted(str(r.ok.key_expr) for r in replies if r.ok is not None)
+
+
+class AliveWatch:
+    """Tracks the liveliness tokens matching `pattern` (existing ones included)."""
+
+    def __init__(self, session: zenoh.Session, pattern: str) -> None:
+        self._sub = session.liveliness().declare_subscriber(pattern, zenoh.handlers.FifoChannel(1024),
+                                                            history=True)
+        self._alive: set[str] = set()
+
+    def update(self) -> set[str]:
+        """Apply the changes queued so far; the keys alive now."""
+        while (sample := self._sub.try_recv()) is not None:
+            key = str(sample.key_expr)
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(key)
+            else:
+                self._alive.discard(key)
+        return set(self._alive)
+
+    def wait_for(self, condition: Callable[[set[str]], bool], timeout: float) -> bool:
+        """Poll until condition(alive keys) is true; False after `timeout` seconds."""
+        return _poll(lambda: True if condition(self.update()) else None, timeout) is not None
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+# ----------------------------------------------------------------------------- processes
+
+
+def install_shutdown(signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT)) -> threading.Event:
+    """An Event set on SIGTERM / SIGINT; service loops check it, exit and close their
+    sessions. Call from the main thread."""
+    stop = threading.Event()
+
+    def _handler(signum: int, _frame: Any) -> None:
+        stop.set()
+
+    for s in signals:
+        signal.signal(s, _handler)
+    return stop
+
+
+def spawn_context() -> multiprocessing.context.SpawnContext:
+    """The `spawn` multiprocessing context (never fork a process that opened a session)."""
+    return multiprocessing.get_context("spawn")
+
+
+def spawn_process(target: Callable[..., Any], *args: Any, name: str | None = None,
+                  daemon: bool = True) -> multiprocessing.process.BaseProcess:
+    """Start `target(*args)` in a fresh spawned interpreter; `target` must be importable."""
+    proc = spawn_context().Process(target=target, args=args, name=name, daemon=daemon)
+    proc.start()
+    return proc

@@ -1,0 +1,202 @@
+"""Actor, critic, switch, baseline and perception networks (torch), DESIGN.md §3.
+
+All heads read *features* of the flat observation (common/obs.py), produced by a
+perception front:
+
+- laser worlds: the identity (features = the 124-vector);
+- depth worlds: a 3-layer CNN (4x4 kernels, stack -> 8 -> 16 -> 32 channels, stride 2,
+  ReLU) over the stacked frames, flattened and concatenated with (v, w, gx, gy).
+
+The perception front is shared by the heads, as in the paper ("the policy network and the
+critic network share the same input representation"): the critic's TD loss trains it;
+the actor, switch and baseline read its features without back-propagating into it.
+
+Parameter names (`state_dict` keys) are the weight names actors receive, e.g.
+`actor.fc0.weight`. Initialisation follows DDPG (Lillicrap et al.): hidden layers
+uniform(+-1/sqrt(fan_in)), final layers uniform(+-3e-3) (3e-4 behind the CNN).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from common.config import Config
+from common.obs import N_STATE, ObsLayout
+from common.switch import SwitchSpec, switch_spec
+
+CONV_CHANNELS = (8, 16, 32)
+CONV_KERNEL = 4
+CONV_STRIDE = 2
+FINAL_INIT = 3e-3
+FINAL_INIT_PIXELS = 3e-4
+
+
+def conv_out_hw(height: int, width: int) -> tuple[int, int]:
+    """Spatial size after the three unpadded stride-2 4x4 convolutions."""
+    for _ in CONV_CHANNELS:
+        height = (height - CONV_KERNEL) // CONV_STRIDE + 1
+        width = (width - CONV_KERNEL) // CONV_STRIDE + 1
+    if height < 1 or width < 1:
+        raise ValueError(f"depth image too small for the CNN: ends at {height}x{width}")
+    return height, width
+
+
+class LaserPerception(nn.Module):
+    """Identity: the heads read the flat laser observation directly."""
+
+    def __init__(self, layout: ObsLayout):
+        super().__init__()
+        self.out_dim = layout.dim
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return obs
+
+
+class DepthPerception(nn.Module):
+    """3-layer CNN over the stacked depth frames, flattened, then (v, w, gx, gy) appended."""
+
+    def __init__(self, layout: ObsLayout):
+        super().__init__()
+        self.layout = layout
+        c0, c1, c2 = CONV_CHANNELS
+        self.conv0 = nn.Conv2d(layout.stack, c0, CONV_KERNEL, stride=CONV_STRIDE)
+        self.conv1 = nn.Conv2d(c0, c1, CONV_KERNEL, stride=CONV_STRIDE)
+        self.conv2 = nn.Conv2d(c1, c2, CONV_KERNEL, stride=CONV_STRIDE)
+        h, w = conv_out_hw(layout.height, layout.width)
+        self.out_dim = c2 * h * w + N_STATE
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        lay = self.layout
+        img = obs[:, : lay.sensor_size].reshape(-1, lay.stack, lay.height, lay.width)
+        x = torch.relu(self.conv0(img))
+        x = torch.relu(self.conv1(x))
+        x = torch.relu(self.conv2(x))
+        return torch.cat([x.flatten(1), obs[:, lay.sensor_size :]], dim=1)
+
+
+class Actor(nn.Module):
+    """mu(x): 100-100 ReLU; v = v_min + (v_max - v_min) sigmoid(z0), w = w_max tanh(z1).
+    Output columns are (v, w), the action layout of TransitionBatch."""
+
+    def __init__(self, in_dim: int, hidden: int, v_min: float, v_max: float, w_max: float):
+        super().__init__()
+        self.fc0 = nn.Linear(in_dim, hidden)
+        self.fc1 = nn.Linear(hidden, hidden)
+        self.out = nn.Linear(hidden, 2)
+        self.v_min, self.v_range, self.w_max = float(v_min), float(v_max - v_min), float(w_max)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        h = torch.relu(self.fc1(torch.relu(self.fc0(features))))
+        z = self.out(h)
+        v = self.v_min + self.v_range * torch.sigmoid(z[:, 0])
+        w = self.w_max * torch.tanh(z[:, 1])
+        return torch.stack([v, w], dim=1)
+
+
+class Critic(nn.Module):
+    """Q(x, a): 100 on the features, the action (v, w) concatenated, then 100, then 1."""
+
+    def __init__(self, in_dim: int, hidden: int):
+        super().__init__()
+        self.fc0 = nn.Linear(in_dim, hidden)
+        self.fc1 = nn.Linear(hidden + 2, hidden)
+        self.out = nn.Linear(hidden, 1)
+
+    def forward(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        h = torch.relu(self.fc0(features))
+        h = torch.relu(self.fc1(torch.cat([h, action], dim=1)))
+        return self.out(h).squeeze(1)
+
+
+class MLPHead(nn.Module):
+    """Two ReLU hidden layers then a linear output: the switch logits or the baseline b(x)."""
+
+    def __init__(self, in_dim: int, hidden: int, out_dim: int):
+        super().__init__()
+        self.fc0 = nn.Linear(in_dim, hidden)
+        self.fc1 = nn.Linear(hidden, hidden)
+        self.out = nn.Linear(hidden, out_dim)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.out(torch.relu(self.fc1(torch.relu(self.fc0(features)))))
+
+
+class Baseline(MLPHead):
+    """Input-dependent control variate b(x) -> [B]."""
+
+    def __init__(self, in_dim: int, hidden: int):
+        super().__init__(in_dim, hidden, 1)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return super().forward(features).squeeze(1)
+
+
+@dataclass
+class Nets:
+    """Everything the learner trains. `switch`/`baseline` are None when nothing is learned
+    (uniform switch, or DDPG the only controller); `baseline` also when control variates are off."""
+
+    perception: nn.Module
+    actor: Actor
+    critic: Critic
+    switch: MLPHead | None
+    baseline: Baseline | None
+    spec: SwitchSpec
+
+    def named_modules_flat(self) -> dict[str, nn.Module]:
+        out = {"perception": self.perception, "actor": self.actor, "critic": self.critic}
+        if self.switch is not None:
+            out["switch"] = self.switch
+        if self.baseline is not None:
+            out["baseline"] = self.baseline
+        return out
+
+
+def make_perception(layout: ObsLayout) -> nn.Module:
+    if layout.kind == "laser":
+        return LaserPerception(layout)
+    if layout.kind == "depth":
+        return DepthPerception(layout)
+    raise ValueError(f"ObsLayout.kind must be laser or depth, got {layout.kind!r}")
+
+
+def ddpg_init_(
+    module: nn.Module, final: nn.Module, final_scale: float, generator: torch.Generator
+) -> None:
+    """DDPG init in place: fan-in uniform for every layer except `final` (+-final_scale)."""
+    with torch.no_grad():
+        for sub in module.modules():
+            if not isinstance(sub, (nn.Linear, nn.Conv2d)):
+                continue
+            if sub is final:
+                bound = final_scale
+            else:
+                bound = 1.0 / math.sqrt(sub.weight[0].numel())
+            sub.weight.uniform_(-bound, bound, generator=generator)
+            sub.bias.uniform_(-bound, bound, generator=generator)
+
+
+def build_nets(layout: ObsLayout, cfg: Config, generator: torch.Generator) -> Nets:
+    """All networks for `layout` and `cfg`, initialised from `generator`."""
+    spec = switch_spec(cfg.switch)
+    perception = make_perception(layout)
+    final_scale = FINAL_INIT if layout.kind == "laser" else FINAL_INIT_PIXELS
+    ddpg_init_(perception, final=None, final_scale=final_scale, generator=generator)
+    feat = perception.out_dim
+    s = cfg.sim
+    actor = Actor(feat, cfg.ddpg.hidden, s.v_min, s.v_max, s.w_max)
+    critic = Critic(feat, cfg.ddpg.hidden)
+    ddpg_init_(actor, actor.out, final_scale, generator)
+    ddpg_init_(critic, critic.out, final_scale, generator)
+    switch = baseline = None
+    if spec.trainable:
+        switch = MLPHead(feat, cfg.switch.hidden, spec.n_logits)
+        ddpg_init_(switch, switch.out, final_scale, generator)
+        if cfg.switch.control_variates:
+            baseline = Baseline(feat, cfg.switch.hidden)
+            ddpg_init_(baseline, baseline.out, final_scale, generator)
+    return Nets(perception, actor, critic, switch, baseline, spec)

@@ -1,0 +1,200 @@
+"""Actor-side inference in numpy: the DDPG action and the switch probabilities.
+
+No torch here: an actor process stays light and one observation is answered in tens of
+microseconds. The maths mirrors common/nets.py exactly (same weight names, same
+layouts); tests check the two agree.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.config import Config
+from common.obs import N_STATE, ObsLayout
+from common.switch import probs_numpy, switch_spec
+
+# Mirrors common.nets (kept literal here so that this module need not import torch).
+CONV_CHANNELS = (8, 16, 32)
+CONV_KERNEL = 4
+CONV_STRIDE = 2
+
+
+def _conv_out(n: int) -> int:
+    return (n - CONV_KERNEL) // CONV_STRIDE + 1
+
+
+def feature_dim(layout: ObsLayout) -> int:
+    """Size of the perception output for `layout` (the heads' input)."""
+    if layout.kind == "laser":
+        return layout.dim
+    h, w = layout.height, layout.width
+    for _ in CONV_CHANNELS:
+        h, w = _conv_out(h), _conv_out(w)
+    if h < 1 or w < 1:
+        raise ValueError(f"depth image {layout.height}x{layout.width} too small for the CNN")
+    return CONV_CHANNELS[-1] * h * w + N_STATE
+
+
+def policy_weight_shapes(layout: ObsLayout, cfg: Config) -> dict[str, tuple[int, ...]]:
+    """Every weight an actor needs, by name, with its shape."""
+    shapes: dict[str, tuple[int, ...]] = {}
+    if layout.kind == "depth":
+        c_in = layout.stack
+        for i, c_out in enumerate(CONV_CHANNELS):
+            shapes[f"perception.conv{i}.weight"] = (c_out, c_in, CONV_KERNEL, CONV_KERNEL)
+            shapes[f"perception.conv{i}.bias"] = (c_out,)
+            c_in = c_out
+    elif layout.kind != "laser":
+        raise ValueError(f"ObsLayout.kind must be laser or depth, got {layout.kind!r}")
+    feat = feature_dim(layout)
+
+    def mlp(prefix: str, hidden: int, out: int) -> None:
+        shapes[f"{prefix}.fc0.weight"] = (hidden, feat)
+        shapes[f"{prefix}.fc0.bias"] = (hidden,)
+        shapes[f"{prefix}.fc1.weight"] = (hidden, hidden)
+        shapes[f"{prefix}.fc1.bias"] = (hidden,)
+        shapes[f"{prefix}.out.weight"] = (out, hidden)
+        shapes[f"{prefix}.out.bias"] = (out,)
+
+    mlp("actor", cfg.ddpg.hidden, 2)
+    spec = switch_spec(cfg.switch)
+    if spec.trainable:
+        mlp("switch", cfg.switch.hidden, spec.n_logits)
+    return shapes
+
+
+def _relu(x: np.ndarray) -> np.ndarray:
+    return np.maximum(x, 0.0, out=x)
+
+
+class Policy:
+    """The actor's copy of the policy: `load` weights, then `act` and `switch_probs`."""
+
+    def __init__(self, layout: ObsLayout, cfg: Config):
+        self.layout = layout
+        self.spec = switch_spec(cfg.switch)
+        self.shapes = policy_weight_shapes(layout, cfg)
+        self.v_min = np.float32(cfg.sim.v_min)
+        self.v_range = np.float32(cfg.sim.v_max - cfg.sim.v_min)
+        self.w_max = np.float32(cfg.sim.w_max)
+        self._w: dict[str, np.ndarray] | None = None
+        self._last_obs: np.ndarray | None = None
+        self._last_features: np.ndarray | None = None
+        # Uniform switch or DDPG alone: the probabilities do not depend on the observation.
+        self._fixed_probs = None if self.spec.trainable else probs_numpy(np.zeros(0), self.spec)
+
+    # ------------------------------------------------------------------ weights
+
+    def load(self, weights: dict[str, np.ndarray]) -> None:
+        """Replace the weights; raise ValueError naming any missing, unexpected,
+        misshapen or non-finite entry. Extra learner-only names are not accepted."""
+        if not isinstance(weights, dict):
+            raise ValueError(
+                f"Policy.load: expected a dict of arrays, got {type(weights).__name__}"
+            )
+        missing = sorted(set(self.shapes) - set(weights))
+        unexpected = sorted(set(weights) - set(self.shapes))
+        if missing or unexpected:
+            raise ValueError(
+                f"Policy.load: missing weights {missing}, unexpected weights {unexpected}"
+            )
+        loaded: dict[str, np.ndarray] = {}
+        for name, shape in self.shapes.items():
+            arr = np.asarray(weights[name])
+            if arr.shape != shape:
+                raise ValueError(f"Policy.load: {name} has shape {arr.shape}, expected {shape}")
+            if not np.issubdtype(arr.dtype, np.floating):
+                raise ValueError(
+                    f"Policy.load: {name} has dtype {arr.dtype}, expected a float type"
+                )
+            arr = np.ascontiguousarray(arr, dtype=np.float32)
+            if not np.isfinite(arr).all():
+                raise ValueError(f"Policy.load: {name} has non-finite values")
+            loaded[name] = arr
+        # Pre-transpose so each layer is one `x @ W^T`-free matmul at act time.
+        for name in list(loaded):
+            if name.endswith(".weight") and loaded[name].ndim == 2:
+                loaded[name + ".T"] = np.ascontiguousarray(loaded[name].T)
+            if name.startswith("perception.conv") and name.endswith(".weight"):
+                w = loaded[name]
+                loaded[name + ".T"] = np.ascontiguousarray(w.reshape(w.shape[0], -1).T)
+        self._w = loaded
+        self._last_obs = self._last_features = None
+
+    @property
+    def loaded(self) -> bool:
+        return self._w is not None
+
+    def _weights(self) -> dict[str, np.ndarray]:
+        if self._w is None:
+            raise RuntimeError("Policy: no weights loaded yet (call load first)")
+        return self._w
+
+    # ------------------------------------------------------------------ forward
+
+    def _check_obs(self, obs: np.ndarray) -> np.ndarray:
+        x = np.asarray(obs, dtype=np.float32)
+        if x.shape[-1:] != (self.layout.dim,) or x.ndim not in (1, 2):
+            raise ValueError(
+                f"Policy: observation must be ({self.layout.dim},) or (N, {self.layout.dim}), got {x.shape}"
+            )
+        return x
+
+    def _conv(self, x: np.ndarray, i: int) -> np.ndarray:
+        """One 4x4 stride-2 unpadded conv + ReLU by im2col: x [N, C, H, W] -> [N, C', H', W']."""
+        w = self._weights()
+        n, c, h, wd = x.shape
+        ho, wo = _conv_out(h), _conv_out(wd)
+        win = np.lib.stride_tricks.sliding_window_view(x, (CONV_KERNEL, CONV_KERNEL), axis=(2, 3))
+        win = win[
+            :, :, : CONV_STRIDE * ho : CONV_STRIDE, : CONV_STRIDE * wo : CONV_STRIDE
+        ]  # N,C,Ho,Wo,k,k
+        cols = win.transpose(0, 2, 3, 1, 4, 5).reshape(n * ho * wo, c * CONV_KERNEL * CONV_KERNEL)
+        y = cols @ w[f"perception.conv{i}.weight.T"] + w[f"perception.conv{i}.bias"]
+        return _relu(y).reshape(n, ho, wo, -1).transpose(0, 3, 1, 2)
+
+    def features(self, obs: np.ndarray) -> np.ndarray:
+        """Perception output [N, F] for observations [N, D]."""
+        lay = self.layout
+        if lay.kind == "laser":
+            return obs
+        if (
+            self._last_obs is not None
+            and self._last_obs.shape == obs.shape
+            and np.array_equal(self._last_obs, obs)
+        ):
+            return self._last_features  # act() and switch_probs() on the same observation
+        x = obs[:, : lay.sensor_size].reshape(-1, lay.stack, lay.height, lay.width)
+        for i in range(len(CONV_CHANNELS)):
+            x = self._conv(x, i)
+        out = np.concatenate([x.reshape(x.shape[0], -1), obs[:, lay.sensor_size :]], axis=1)
+        self._last_obs, self._last_features = obs.copy(), out
+        return out
+
+    def _mlp(self, prefix: str, f: np.ndarray) -> np.ndarray:
+        w = self._weights()
+        h = _relu(f @ w[f"{prefix}.fc0.weight.T"] + w[f"{prefix}.fc0.bias"])
+        h = _relu(h @ w[f"{prefix}.fc1.weight.T"] + w[f"{prefix}.fc1.bias"])
+        return h @ w[f"{prefix}.out.weight.T"] + w[f"{prefix}.out.bias"]
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic DDPG action (v, w): shape (2,) for one observation, (N, 2) for N."""
+        x = self._check_obs(obs)
+        single = x.ndim == 1
+        z = self._mlp("actor", self.features(x.reshape(1, -1) if single else x))
+        # sigmoid(z) = (1 + tanh(z/2)) / 2 avoids exp overflow for very negative z.
+        v = self.v_min + self.v_range * (0.5 + 0.5 * np.tanh(0.5 * z[:, 0]))
+        a = np.stack([v, self.w_max * np.tanh(z[:, 1])], axis=1).astype(np.float32)
+        return a[0] if single else a
+
+    def switch_probs(self, obs: np.ndarray) -> np.ndarray:
+        """Switch probabilities over CONTROLLERS (ddpg, pid, oa): (3,) or (N, 3), float64."""
+        x = self._check_obs(obs)
+        single = x.ndim == 1
+        if self._fixed_probs is not None:
+            p = np.broadcast_to(self._fixed_probs, (1 if single else x.shape[0], 3)).copy()
+        else:
+            p = probs_numpy(
+                self._mlp("switch", self.features(x.reshape(1, -1) if single else x)), self.spec
+            )
+        return p[0] if single else p

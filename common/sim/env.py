@@ -1,0 +1,247 @@
+"""The Gymnasium navigation env: a Turtlebot 2 in a world file, reward of Eq. 1 (DESIGN.md §3)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pybullet as p
+
+from common.config import SimConfig
+from common.obs import ObsLayout
+from common.sim.goals import sample_goal, start_yaw
+from common.sim.motion import KinematicDrive, WheelDrive
+from common.sim.scene import build_scene
+from common.sim.sensors import DepthCamera, Laser
+from common.sim.world import World, resolve_world
+
+MOTIONS = ("auto", "kinematic", "wheels")
+RESET_OPTIONS = ("goal", "yaw", "start")
+
+
+def layout_for(cfg: SimConfig, world: World | str) -> ObsLayout:
+    """The observation layout of `world`'s sensor under `cfg`."""
+    w = resolve_world(world)
+    if w.sensor == "laser":
+        return ObsLayout(kind="laser", stack=cfg.stack, beams=cfg.laser_beams,
+                         fov_deg=cfg.laser_fov_deg, max_range=cfg.laser_range)
+    return ObsLayout(kind="depth", stack=cfg.stack, fov_deg=cfg.depth_fov_deg,
+                     max_range=cfg.depth_range, height=cfg.depth_height, width=cfg.depth_width)
+
+
+def motion_for(cfg: SimConfig, world: World) -> str:
+    """`cfg.motion`, with "auto" resolved: kinematic for laser worlds, wheels for depth."""
+    if cfg.motion not in MOTIONS:
+        raise ValueError(f"sim.motion = {cfg.motion!r} is not one of {', '.join(MOTIONS)}")
+    if cfg.motion != "auto":
+        return cfg.motion
+    return "kinematic" if world.sensor == "laser" else "wheels"
+
+
+def _check_config(cfg: SimConfig) -> None:
+    if cfg.laser_beams < 2:
+        raise ValueError(f"sim.laser_beams must be >= 2, got {cfg.laser_beams}")
+    if cfg.stack < 1:
+        raise ValueError(f"sim.stack must be >= 1, got {cfg.stack}")
+    if not 0 <= cfg.v_min <= cfg.v_max or cfg.w_max <= 0:
+        raise ValueError(f"sim velocity limits need 0 <= v_min <= v_max and w_max > 0, got "
+                         f"v_min={cfg.v_min}, v_max={cfg.v_max}, w_max={cfg.w_max}")
+    if not 0 < cfg.camera_near < cfg.depth_range:
+        raise ValueError(f"sim.camera_near must be in (0, depth_range), got {cfg.camera_near}")
+    if cfg.max_steps < 1 or cfg.control_dt <= 0:
+        raise ValueError("sim.max_steps must be >= 1 and sim.control_dt > 0")
+
+
+def _pair(value: Any, name: str) -> tuple[float, float]:
+    try:
+        x, y = (float(c) for c in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"reset option {name!r}: expected (x, y), got {value!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise ValueError(f"reset option {name!r}: expected finite numbers, got {value!r}")
+    return x, y
+
+
+class TurtlebotEnv(gym.Env):
+    """Navigate a Turtlebot 2 to a goal in a world file (laser or depth observations).
+
+    Action: (v, ω) in m/s and rad/s, clipped to [v_min, v_max] × [−ω_max, ω_max].
+    Observation: the flat float32 vector of `self.layout` (common/obs.py).
+    """
+
+    metadata = {"render_modes": [], "render_fps": 5}
+
+    def __init__(self, world: str | Path | World | None = None, config: SimConfig | None = None,
+                 render_mode: str | None = None) -> None:
+        if render_mode is not None:
+            raise ValueError(f"render_mode {render_mode!r} not supported (use common.viz)")
+        cfg = dataclasses.replace(config) if config is not None else SimConfig()
+        _check_config(cfg)
+        self.config = cfg
+        self.world: World = resolve_world(world if world is not None else cfg.world)
+        if world is not None:  # keep config.world saying which world this env runs
+            cfg.world = world.source if isinstance(world, World) else str(world)
+        self.layout: ObsLayout = layout_for(cfg, self.world)
+        self.motion = motion_for(cfg, self.world)
+        self.client = p.connect(p.DIRECT)
+        self._closed = False
+        self.scene = build_scene(self.client, self.world)
+        drive_cls = KinematicDrive if self.motion == "kinematic" else WheelDrive
+        self._drive = drive_cls(self.scene, cfg)
+        lay = self.layout
+        self._laser: Laser | None = None
+        if lay.kind == "laser":
+            self._laser = Laser(self.client, self.scene.robot, lay, cfg.laser_height)
+            sensor_low, sensor_high = -0.5, 0.5
+        else:
+            self._camera = DepthCamera(self.client, lay, cfg.camera_height, cfg.camera_near)
+            centre = lay.height // 2 * lay.width
+            self._centre_row = slice(centre, centre + lay.width)
+            self._row_to_range = lay.max_range / np.cos(lay.beam_angles())
+            sensor_low, sensor_high = 0.0, 1.0
+
+        self.action_space = gym.spaces.Box(
+            low=np.array([cfg.v_min, -cfg.w_max], dtype=np.float32),
+            high=np.array([cfg.v_max, cfg.w_max], dtype=np.float32), dtype=np.float32,
+        )
+        low = np.full(lay.dim, sensor_low, dtype=np.float32)
+        high = np.full(lay.dim, sensor_high, dtype=np.float32)
+        s = lay.sensor_size
+        low[s:] = [min(0.0, cfg.v_min), -cfg.w_max, -np.inf, -np.inf]
+        high[s:] = [cfg.v_max, cfg.w_max, np.inf, np.inf]
+        self.observation_space = gym.spaces.Box(low=low, high=high, dtype=np.float32)
+
+        self._obs = np.zeros(lay.dim, dtype=np.float32)
+        s, f = lay.sensor_size, lay.frame_size
+        # Views into the observation, so a step writes in place: frames shift by one slot.
+        self._older, self._newer = self._obs[: s - f], self._obs[f:s]
+        self._newest, self._state = self._obs[s - f : s], self._obs[s:]
+        self._max_range = lay.max_range
+        self._ranges = np.full(lay.frame_size if lay.kind == "laser" else lay.width, lay.max_range)
+        self.goal: tuple[float, float] = (0.0, 0.0)
+        self.distance = 0.0
+        self.steps = 0
+        self.velocity: tuple[float, float] = (0.0, 0.0)
+        self.event: str | None = None
+        self._needs_reset = True
+
+    # ------------------------------------------------------------------ gym API
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = sorted(set(options) - set(RESET_OPTIONS))
+        if unknown:
+            raise ValueError(f"reset: unknown option(s) {unknown}; known: {', '.join(RESET_OPTIONS)}")
+        w = self.world
+        start = _pair(options["start"], "start") if "start" in options else w.start
+        # Same draw order as goals.sample_goal_set: goal, then heading.
+        goal = _pair(options["goal"], "goal") if "goal" in options else sample_goal(w, self.np_random)
+        if "yaw" in options:
+            try:
+                yaw = float(options["yaw"])
+            except (TypeError, ValueError):
+                yaw = math.nan
+            if not math.isfinite(yaw):
+                raise ValueError(f"reset option 'yaw': expected a finite number, got {options['yaw']!r}")
+        else:
+            yaw = start_yaw(w, self.np_random)
+        if self._drive.reset(start[0], start[1], yaw):
+            raise ValueError(f"reset: the robot at start {start} collides with an obstacle")
+        self.goal = goal
+        self.steps = 0
+        self.velocity = (0.0, 0.0)
+        self.event = None
+        self._needs_reset = False
+        self._sense()
+        sensor = self._obs[: self.layout.sensor_size].reshape(self.layout.stack, -1)
+        sensor[:] = self._newest  # every stacked slot starts as the first frame
+        self.distance = self._write_state(0.0, 0.0)
+        return self._obs.copy(), self._info()
+
+    def step(self, action):
+        if self._needs_reset:
+            raise RuntimeError("step() called before reset() or after the episode ended")
+        v, w = float(action[0]), float(action[1])
+        if not (math.isfinite(v) and math.isfinite(w)):
+            raise ValueError(f"action must be finite, got {action!r}")
+        cfg = self.config
+        v = min(max(v, cfg.v_min), cfg.v_max)
+        w = min(max(w, -cfg.w_max), cfg.w_max)
+        collided = self._drive.step(v, w)
+        self.steps += 1
+        self.velocity = (v, w)
+
+        self._older[:] = self._newer  # drop the oldest frame (numpy handles the overlap)
+        self._sense()
+        d_prev = self.distance
+        d = self.distance = self._write_state(v, w)
+
+        terminated = True
+        # A collision ends the episode even when it happens within reach of the goal.
+        if collided:
+            reward, self.event = cfg.crash_reward, "crash"
+        elif d < cfg.reach_distance:
+            reward, self.event = cfg.reach_reward, "reach"
+        else:
+            reward = (d_prev - d) * math.cos(w) - cfg.time_penalty
+            terminated = False
+        truncated = not terminated and self.steps >= cfg.max_steps
+        if truncated:
+            self.event = "timeout"
+        self._needs_reset = terminated or truncated
+        return self._obs.copy(), float(reward), terminated, truncated, self._info()
+
+    def close(self) -> None:
+        if not getattr(self, "_closed", True):
+            self._closed = True
+            p.disconnect(physicsClientId=self.client)
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: pybullet may already be gone
+            pass
+
+    # ------------------------------------------------------------------ helpers
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        """(x, y, yaw) of the base, metres and radians."""
+        d = self._drive
+        return d.x, d.y, d.yaw
+
+    def _sense(self) -> None:
+        """Write the newest frame into the observation's last slot; update the metric ranges."""
+        if self._laser is not None:
+            fractions = self._laser.fractions()
+            self._ranges = fractions * self._max_range
+            np.subtract(fractions, 0.5, out=self._newest)  # d/range - 0.5 = fraction - 0.5
+        else:
+            d = self._drive
+            frame = self._camera.frame(d.x, d.y, d.yaw)
+            self._ranges = frame[self._centre_row] * self._row_to_range
+            self._newest[:] = frame
+
+    def _write_state(self, v: float, w: float) -> float:
+        """Write (v, w, goal in robot frame) into the observation; return the goal distance."""
+        d = self._drive
+        dx, dy = self.goal[0] - d.x, self.goal[1] - d.y
+        c, s = math.cos(d.yaw), math.sin(d.yaw)
+        self._state[:] = (v, w, c * dx + s * dy, -s * dx + c * dy)
+        return math.hypot(dx, dy)
+
+    def _info(self) -> dict[str, Any]:
+        return {
+            "distance": self.distance,
+            "pose": self.pose,
+            "goal": self.goal,
+            "event": self.event,
+            "ranges": self._ranges,
+            "velocity": self.velocity,
+            "steps": self.steps,
+        }

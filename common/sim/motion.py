@@ -1,0 +1,153 @@
+"""The two ways the base follows a (v, ω) command for one control step.
+
+`KinematicDrive` (like ROS Stage): the command is followed exactly; the unicycle is
+integrated in closed form (an arc) over the step and the base pose is reset there. No
+physics step; a collision is any overlap of the robot with the obstacle body at the end pose.
+
+`WheelDrive` (like Gazebo): velocity-controlled wheel joints with friction, the command
+ramped within the base's acceleration limits, `control_dt·physics_hz` physics substeps; a
+collision is any contact between the robot and the obstacle body during the step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pybullet as p
+
+from common.config import SimConfig
+from common.sim.scene import (
+    BASE_Z,
+    LEFT_WHEEL,
+    RIGHT_WHEEL,
+    WHEEL_RADIUS,
+    WHEEL_SEPARATION,
+    Scene,
+)
+
+WHEEL_MAX_TORQUE = 1.5  # N·m per wheel motor: ample for the acceleration limits
+
+
+class KinematicDrive:
+    """Exact unicycle motion; pose kept in Python, pushed to pybullet once per step."""
+
+    def __init__(self, scene: Scene, cfg: SimConfig) -> None:
+        self.scene = scene
+        self.dt = cfg.control_dt
+        self.x = self.y = self.yaw = 0.0
+
+    def reset(self, x: float, y: float, yaw: float) -> bool:
+        """Place the robot; True when it overlaps an obstacle there."""
+        self.x, self.y, self.yaw = float(x), float(y), float(yaw)
+        self._place()
+        return self.in_collision()
+
+    def step(self, v: float, w: float) -> bool:
+        """Follow (v, w) for dt; True on collision at the new pose."""
+        dt, yaw = self.dt, self.yaw
+        if abs(w) > 1e-9:
+            new_yaw = yaw + w * dt
+            r = v / w
+            self.x += r * (math.sin(new_yaw) - math.sin(yaw))
+            self.y -= r * (math.cos(new_yaw) - math.cos(yaw))
+        else:
+            new_yaw = yaw
+            self.x += v * dt * math.cos(yaw)
+            self.y += v * dt * math.sin(yaw)
+        # Keep yaw in (−π, π] so long episodes do not lose float precision.
+        self.yaw = math.atan2(math.sin(new_yaw), math.cos(new_yaw))
+        self._place()
+        return self.in_collision()
+
+    def _place(self) -> None:
+        half = self.yaw / 2
+        p.resetBasePositionAndOrientation(
+            self.scene.robot, [self.x, self.y, BASE_Z], [0.0, 0.0, math.sin(half), math.cos(half)],
+            physicsClientId=self.scene.client,
+        )
+
+    def in_collision(self) -> bool:
+        # The base cylinder alone: wheels and casters lie within its footprint, below it, so
+        # any box rising above the 15 mm ground clearance touches the base first.
+        points = p.getClosestPoints(
+            self.scene.robot, self.scene.obstacles, 0.0, linkIndexA=-1,
+            physicsClientId=self.scene.client,
+        )
+        return any(pt[8] <= 0.0 for pt in points)
+
+
+class WheelDrive:
+    """Differential drive through wheel motors and contact friction (pybullet physics)."""
+
+    def __init__(self, scene: Scene, cfg: SimConfig) -> None:
+        self.scene = scene
+        client = scene.client
+        substeps = cfg.control_dt * cfg.physics_hz
+        if abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
+            raise ValueError(
+                f"sim.physics_hz: control_dt*physics_hz must be a whole number of substeps, "
+                f"got {cfg.control_dt}*{cfg.physics_hz} = {substeps:g}"
+            )
+        self.substeps = int(round(substeps))
+        self.sub_dt = 1.0 / cfg.physics_hz
+        self.dv_max = cfg.max_wheel_accel * self.sub_dt
+        self.dw_max = cfg.max_wheel_angular_accel * self.sub_dt
+        p.setGravity(0, 0, -9.81, physicsClientId=client)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=self.sub_dt, numSubSteps=0, deterministicOverlappingPairs=1,
+            physicsClientId=client,
+        )
+        self._wheels = [LEFT_WHEEL, RIGHT_WHEEL]
+        self._forces = [WHEEL_MAX_TORQUE, WHEEL_MAX_TORQUE]
+        self.v_now = self.w_now = 0.0  # the ramped command the motors track
+        self.x = self.y = self.yaw = 0.0
+
+    def reset(self, x: float, y: float, yaw: float) -> bool:
+        """Place the robot at rest; True when it overlaps an obstacle there."""
+        s = self.scene
+        # Lift the robot clear of everything and let the broadphase drop its contact
+        # manifolds: their warm-start impulses would otherwise carry over from the last
+        # episode and break same-seed determinism.
+        p.resetBasePositionAndOrientation(s.robot, [0, 0, 1e3], [0, 0, 0, 1], physicsClientId=s.client)
+        p.performCollisionDetection(physicsClientId=s.client)
+        half = yaw / 2
+        p.resetBasePositionAndOrientation(
+            s.robot, [x, y, BASE_Z], [0.0, 0.0, math.sin(half), math.cos(half)],
+            physicsClientId=s.client,
+        )
+        p.resetBaseVelocity(s.robot, [0, 0, 0], [0, 0, 0], physicsClientId=s.client)
+        for wheel in self._wheels:
+            p.resetJointState(s.robot, wheel, 0.0, 0.0, physicsClientId=s.client)
+        self.v_now = self.w_now = 0.0
+        self._set_wheels()
+        self.x, self.y, self.yaw = float(x), float(y), float(yaw)
+        points = p.getClosestPoints(s.robot, s.obstacles, 0.0, physicsClientId=s.client)
+        return any(pt[8] <= 0.0 for pt in points)
+
+    def _set_wheels(self) -> None:
+        half_turn = self.w_now * WHEEL_SEPARATION / 2
+        p.setJointMotorControlArray(
+            self.scene.robot, self._wheels, p.VELOCITY_CONTROL,
+            targetVelocities=[(self.v_now - half_turn) / WHEEL_RADIUS,
+                              (self.v_now + half_turn) / WHEEL_RADIUS],
+            forces=self._forces, physicsClientId=self.scene.client,
+        )
+
+    def step(self, v: float, w: float) -> bool:
+        """Drive toward (v, w) for control_dt; True on any contact with an obstacle."""
+        s = self.scene
+        collided = False
+        for _ in range(self.substeps):
+            # Velocity smoother: move the tracked command toward the target within the limits.
+            self.v_now += min(max(v - self.v_now, -self.dv_max), self.dv_max)
+            self.w_now += min(max(w - self.w_now, -self.dw_max), self.dw_max)
+            self._set_wheels()
+            p.stepSimulation(physicsClientId=s.client)
+            contacts = p.getContactPoints(s.robot, s.obstacles, physicsClientId=s.client)
+            # The manifold also keeps near-misses (positive distance): only touching counts.
+            if contacts and any(pt[8] <= 0.0 for pt in contacts):
+                collided = True
+                break
+        (self.x, self.y, _), q = p.getBasePositionAndOrientation(s.robot, physicsClientId=s.client)
+        self.yaw = math.atan2(2 * (q[3] * q[2] + q[0] * q[1]), 1 - 2 * (q[1] * q[1] + q[2] * q[2]))
+        return collided

@@ -1,0 +1,154 @@
+"""pybullet bodies: the floor, the walls and boxes of a World, and the Turtlebot 2 (Kobuki base).
+
+The robot is built from primitives with `createMultiBody` (no URDF file): a cylinder base
+(r 0.176 m, h 0.11 m, 2.4 kg), two driven wheels (r 0.035 m, 0.23 m apart) on revolute joints
+about the base's y axis, and two frictionless caster spheres, front and back.
+All walls and boxes are one static body, so one query checks every obstacle.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import pybullet as p
+
+from common.sim.world import World
+
+# Kobuki base (Turtlebot 2), metres and kilograms.
+BASE_RADIUS = 0.176
+BASE_HEIGHT = 0.11
+BASE_MASS = 2.4
+BASE_CLEARANCE = 0.015  # floor to the underside of the base
+WHEEL_RADIUS = 0.035
+WHEEL_SEPARATION = 0.23
+WHEEL_WIDTH = 0.02
+WHEEL_MASS = 0.1
+CASTER_RADIUS = BASE_CLEARANCE
+CASTER_OFFSET = 0.115  # caster distance ahead of / behind the wheel axle
+CASTER_MASS = 0.01
+# Height of the base's centre of mass above the floor when resting on its wheels.
+BASE_Z = BASE_CLEARANCE + BASE_HEIGHT / 2
+
+LEFT_WHEEL, RIGHT_WHEEL = 0, 1  # joint indices
+FLOOR_FRICTION = 1.0
+WHEEL_FRICTION = 1.0
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Body ids in one physics client."""
+
+    client: int
+    floor: int
+    obstacles: int  # walls and boxes, one static multibody (link i: walls 0-3, then boxes)
+    robot: int
+
+
+def _quat_z(yaw: float) -> list[float]:
+    return [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
+
+
+def build_obstacles(client: int, world: World) -> int:
+    """One static body: the four walls (outside the arena border) and every box, each a link.
+
+    Links, not a compound shape: pybullet's shape arrays silently keep only 16 children.
+    """
+    hx, hy = world.half_extents
+    t, wh = world.wall_thickness, world.wall_height
+    half_extents = [
+        [hx + t, t / 2, wh / 2], [hx + t, t / 2, wh / 2],
+        [t / 2, hy + t, wh / 2], [t / 2, hy + t, wh / 2],
+    ]
+    positions = [[0, hy + t / 2, wh / 2], [0, -hy - t / 2, wh / 2],
+                 [hx + t / 2, 0, wh / 2], [-hx - t / 2, 0, wh / 2]]
+    orientations = [[0.0, 0.0, 0.0, 1.0]] * 4
+    colours = [[0.55, 0.55, 0.6, 1.0]] * 4
+    for box in world.boxes:
+        half_extents.append([box.size[0] / 2, box.size[1] / 2, box.height / 2])
+        positions.append([box.center[0], box.center[1], box.height / 2])
+        orientations.append(_quat_z(box.yaw))
+        colours.append([0.8, 0.5, 0.3, 1.0])
+    collisions = [p.createCollisionShape(p.GEOM_BOX, halfExtents=h, physicsClientId=client)
+                  for h in half_extents]
+    visuals = [p.createVisualShape(p.GEOM_BOX, halfExtents=h, rgbaColor=c, physicsClientId=client)
+               for h, c in zip(half_extents, colours, strict=True)]
+    n = len(collisions)
+    return p.createMultiBody(
+        baseMass=0, baseCollisionShapeIndex=-1, baseVisualShapeIndex=-1, basePosition=[0, 0, 0],
+        linkMasses=[0] * n, linkCollisionShapeIndices=collisions, linkVisualShapeIndices=visuals,
+        linkPositions=positions, linkOrientations=orientations,
+        linkInertialFramePositions=[[0, 0, 0]] * n, linkInertialFrameOrientations=[[0, 0, 0, 1]] * n,
+        linkParentIndices=[0] * n, linkJointTypes=[p.JOINT_FIXED] * n, linkJointAxis=[[0, 0, 1]] * n,
+        physicsClientId=client,
+    )
+
+
+def build_floor(client: int, world: World) -> int:
+    collision = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=client)
+    hx, hy = world.half_extents
+    # A thin box as the floor's visual: the tiny renderer draws it reliably.
+    visual = p.createVisualShape(
+        p.GEOM_BOX, halfExtents=[hx + 1, hy + 1, 0.005], visualFramePosition=[0, 0, -0.005],
+        rgbaColor=[0.9, 0.9, 0.9, 1.0], physicsClientId=client,
+    )
+    floor = p.createMultiBody(0, collision, visual, physicsClientId=client)
+    p.changeDynamics(floor, -1, lateralFriction=FLOOR_FRICTION, physicsClientId=client)
+    return floor
+
+
+def build_robot(client: int) -> int:
+    """The Turtlebot 2 as a multibody: base, left/right wheel (joints 0, 1), casters (2, 3)."""
+    base_col = p.createCollisionShape(
+        p.GEOM_CYLINDER, radius=BASE_RADIUS, height=BASE_HEIGHT, physicsClientId=client
+    )
+    base_vis = p.createVisualShape(
+        p.GEOM_CYLINDER, radius=BASE_RADIUS, length=BASE_HEIGHT,
+        rgbaColor=[0.2, 0.2, 0.25, 1.0], physicsClientId=client,
+    )
+    # Wheel cylinders lie along the y axis (pybullet cylinders are along z).
+    axle = p.getQuaternionFromEuler([math.pi / 2, 0, 0])
+    wheel_col = p.createCollisionShape(
+        p.GEOM_CYLINDER, radius=WHEEL_RADIUS, height=WHEEL_WIDTH,
+        collisionFrameOrientation=axle, physicsClientId=client,
+    )
+    caster_col = p.createCollisionShape(
+        p.GEOM_SPHERE, radius=CASTER_RADIUS, physicsClientId=client
+    )
+    wheel_z = WHEEL_RADIUS - BASE_Z
+    caster_z = CASTER_RADIUS - BASE_Z
+    half_sep = WHEEL_SEPARATION / 2
+    robot = p.createMultiBody(
+        baseMass=BASE_MASS,
+        baseCollisionShapeIndex=base_col,
+        baseVisualShapeIndex=base_vis,
+        basePosition=[0, 0, BASE_Z],
+        linkMasses=[WHEEL_MASS, WHEEL_MASS, CASTER_MASS, CASTER_MASS],
+        linkCollisionShapeIndices=[wheel_col, wheel_col, caster_col, caster_col],
+        linkVisualShapeIndices=[-1, -1, -1, -1],
+        linkPositions=[[0, half_sep, wheel_z], [0, -half_sep, wheel_z],
+                       [CASTER_OFFSET, 0, caster_z], [-CASTER_OFFSET, 0, caster_z]],
+        linkOrientations=[[0, 0, 0, 1]] * 4,
+        linkInertialFramePositions=[[0, 0, 0]] * 4,
+        linkInertialFrameOrientations=[[0, 0, 0, 1]] * 4,
+        linkParentIndices=[0, 0, 0, 0],
+        linkJointTypes=[p.JOINT_REVOLUTE, p.JOINT_REVOLUTE, p.JOINT_FIXED, p.JOINT_FIXED],
+        linkJointAxis=[[0, 1, 0], [0, 1, 0], [0, 0, 1], [0, 0, 1]],
+        physicsClientId=client,
+    )
+    for wheel in (LEFT_WHEEL, RIGHT_WHEEL):
+        p.changeDynamics(robot, wheel, lateralFriction=WHEEL_FRICTION, physicsClientId=client)
+        # Free the wheels from pybullet's default velocity motors; the drive sets its own.
+        p.setJointMotorControl2(robot, wheel, p.VELOCITY_CONTROL, force=0, physicsClientId=client)
+    for caster in (2, 3):
+        p.changeDynamics(robot, caster, lateralFriction=0.0, rollingFriction=0.0,
+                         spinningFriction=0.0, physicsClientId=client)
+    return robot
+
+
+def build_scene(client: int, world: World) -> Scene:
+    """Floor, obstacles and robot in `client` (a fresh p.DIRECT connection)."""
+    floor = build_floor(client, world)
+    obstacles = build_obstacles(client, world)
+    robot = build_robot(client)
+    return Scene(client=client, floor=floor, obstacles=obstacles, robot=robot)

@@ -1,0 +1,86 @@
+"""The laser scanner (one rayTestBatch per scan) and the depth camera (tiny renderer).
+
+Both follow common/obs.py: laser beam i at −fov/2 + i·fov/(n−1), right to left; depth
+images row-major, top row first, left column first, linear z-depth scaled d/range in [0, 1].
+"""
+
+from __future__ import annotations
+
+import math
+from operator import itemgetter
+
+import numpy as np
+import pybullet as p
+
+from common.obs import ObsLayout
+from common.sim.scene import BASE_Z
+
+_HIT_FRACTION = itemgetter(2)
+
+
+class Laser:
+    """A planar scanner at `height` above the floor, centred on the robot base.
+
+    The rays are given in the base's own frame (pybullet's `parentObjectUniqueId`), so a
+    scan needs no per-step geometry in Python. The scanner sits above the base's top, so
+    no ray starts inside the robot and none can hit it.
+    """
+
+    def __init__(self, client: int, robot: int, layout: ObsLayout, height: float) -> None:
+        self.client, self.robot = client, robot
+        self.beams = layout.beams
+        self.max_range = layout.max_range
+        angles = layout.beam_angles()
+        z = height - BASE_Z  # the base frame's origin is its centre of mass
+        self.ray_from = np.zeros((self.beams, 3))
+        self.ray_from[:, 2] = z
+        self.ray_to = np.stack(
+            [self.max_range * np.cos(angles), self.max_range * np.sin(angles),
+             np.full(self.beams, z)], axis=1,
+        )
+
+    def fractions(self) -> np.ndarray:
+        """Hit fraction of each beam in [0, 1] (1 = nothing within range); range = f·max_range."""
+        hits = p.rayTestBatch(
+            self.ray_from, self.ray_to, parentObjectUniqueId=self.robot, parentLinkIndex=-1,
+            numThreads=1, physicsClientId=self.client,
+        )
+        return np.fromiter(map(_HIT_FRACTION, hits), np.float64, self.beams)
+
+
+class DepthCamera:
+    """A forward-looking pinhole depth camera at the base centre, `height` above the floor.
+
+    Linear z-depth (along the optical axis), scaled d/far in [0, 1]; 1 = nothing nearer
+    than the far clip. The camera sits above the base, outside its own view.
+    """
+
+    def __init__(self, client: int, layout: ObsLayout, height: float, near: float) -> None:
+        self.client = client
+        self.width, self.height_px = layout.width, layout.height
+        self.far, self.near = layout.max_range, near
+        self.mount_height = height
+        hfov = math.radians(layout.fov_deg)
+        vfov = 2 * math.atan(math.tan(hfov / 2) * self.height_px / self.width)
+        self.projection = p.computeProjectionMatrixFOV(
+            math.degrees(vfov), self.width / self.height_px, near, self.far, physicsClientId=client
+        )
+        # z = far·near / (far − (far − near)·buffer), divided by far for the observation.
+        self._a = self.near
+        self._b = self.far - self.near
+
+    def frame(self, x: float, y: float, yaw: float) -> np.ndarray:
+        """One image as a flat float32 array of H·W scaled depths, row-major."""
+        h = self.mount_height
+        view = p.computeViewMatrix(
+            [x, y, h], [x + math.cos(yaw), y + math.sin(yaw), h], [0, 0, 1],
+            physicsClientId=self.client,
+        )
+        image = p.getCameraImage(
+            self.width, self.height_px, view, self.projection, shadow=0,
+            renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
+            physicsClientId=self.client,
+        )
+        buffer = np.asarray(image[3], dtype=np.float32).reshape(-1)
+        scaled = self._a / (self.far - self._b * buffer)
+        return np.clip(scaled, 0.0, 1.0, out=scaled)

@@ -1,0 +1,206 @@
+"""World geometry for the Rerun map: plain data, and the outlines drawn from it.
+
+`world_geometry(obj)` accepts this module's `WorldGeometry`, any object with `.arena_size`
+and `.boxes` (items with `.center`, `.size`, `.yaw`), or a world TOML table as parsed by
+tomllib (`{"arena": {"size": [w, h]}, "boxes": [{"center": .., "size": .., "yaw": ..}]}`,
+DESIGN.md §4). Anything else is a ValueError naming what is missing.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import rerun as rr
+
+from common.types import DDPG, OA, PID
+
+# Three fixed, distinct colours, indexed by controller (common.types: DDPG, PID, OA = 0, 1, 2):
+# DDPG blue, PID orange, OA purple. Event colours below are kept distinct from these.
+CONTROLLER_COLORS: tuple[tuple[int, int, int], ...] = ((31, 119, 180), (255, 127, 14), (148, 103, 189))
+assert (DDPG, PID, OA) == (0, 1, 2)
+EVENT_COLORS: dict[str, tuple[int, int, int]] = {
+    "reach": (44, 160, 44),
+    "crash": (214, 39, 40),
+    "timeout": (127, 127, 127),
+}
+EVENTS = tuple(EVENT_COLORS)
+WALL_COLOR = (60, 60, 60)
+OBSTACLE_COLOR = (90, 90, 90)
+GOAL_COLOR = (230, 180, 0)
+LASER_COLOR = (255, 60, 60, 110)
+ROBOT_RADIUS = 0.176  # Turtlebot 2 (DESIGN.md §3)
+GOAL_RADIUS = 0.3  # the default reach distance
+LASER_FOV_DEG = 240.0  # the default laser; used only when a caller gives ranges without angles
+
+
+@dataclass(frozen=True)
+class Box:
+    """One obstacle: centre (x, y), extent (x, y) in metres, yaw in radians."""
+
+    center: tuple[float, float]
+    size: tuple[float, float]
+    yaw: float = 0.0
+
+
+@dataclass(frozen=True)
+class WorldGeometry:
+    """An arena (w, h) centred at the origin, walled on its border, and its obstacles."""
+
+    arena_size: tuple[float, float]
+    boxes: tuple[Box, ...] = ()
+
+
+def _pair(value: Any, what: str) -> tuple[float, float]:
+    try:
+        a, b = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"viz world: {what} must be two numbers, got {value!r}") from None
+    if not (math.isfinite(a) and math.isfinite(b)):
+        raise ValueError(f"viz world: {what} must be finite, got {value!r}")
+    return a, b
+
+
+def _get(obj: Any, name: str, default: Any = ...) -> Any:
+    if isinstance(obj, Mapping):
+        if name in obj:
+            return obj[name]
+    elif hasattr(obj, name):
+        return getattr(obj, name)
+    if default is ...:
+        raise ValueError(f"viz world: {type(obj).__name__} has no {name!r}")
+    return default
+
+
+def world_geometry(world: Any) -> WorldGeometry:
+    """Normalise a world description (see the module docstring) to a WorldGeometry."""
+    if isinstance(world, WorldGeometry):
+        return world
+    if isinstance(world, Mapping) and "arena" in world:
+        size = _get(world["arena"], "size")
+    else:
+        size = _get(world, "arena_size")
+    boxes = []
+    for i, b in enumerate(_get(world, "boxes", ())):
+        boxes.append(
+            Box(
+                center=_pair(_get(b, "center"), f"boxes[{i}].center"),
+                size=_pair(_get(b, "size"), f"boxes[{i}].size"),
+                yaw=float(_get(b, "yaw", 0.0) or 0.0),
+            )
+        )
+    w, h = _pair(size, "arena size")
+    if w <= 0 or h <= 0:
+        raise ValueError(f"viz world: arena size must be positive, got {size!r}")
+    return WorldGeometry(arena_size=(w, h), boxes=tuple(boxes))
+
+
+def box_outline(box: Box) -> np.ndarray:
+    """Closed outline [5, 2] of a (possibly rotated) box."""
+    hx, hy = box.size[0] / 2, box.size[1] / 2
+    corners = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy], [-hx, -hy]])
+    c, s = math.cos(box.yaw), math.sin(box.yaw)
+    return corners @ np.array([[c, s], [-s, c]]) + np.asarray(box.center)
+
+
+def arena_outline(size: tuple[float, float]) -> np.ndarray:
+    return box_outline(Box(center=(0.0, 0.0), size=size))
+
+
+def laser_rays(x: float, y: float, yaw: float, ranges: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Segments [n, 2, 2] from the robot to each beam's end; angles relative to the heading."""
+    a = yaw + angles
+    ends = np.stack([x + ranges * np.cos(a), y + ranges * np.sin(a)], axis=-1)
+    starts = np.broadcast_to(np.array([x, y]), ends.shape)
+    return np.stack([starts, ends], axis=1).astype(np.float32)
+
+
+def default_angles(n: int, fov_deg: float = LASER_FOV_DEG) -> np.ndarray:
+    half = math.radians(fov_deg) / 2
+    return np.linspace(-half, half, n)
+
+
+def pack_colors(rgb: np.ndarray) -> np.ndarray:
+    """Rerun's packed 0xRRGGBBAA uint32 colours from [n, 3] (opaque) or [n, 4] uint8."""
+    rgb = np.asarray(rgb, dtype=np.uint32)
+    alpha = rgb[:, 3] if rgb.shape[1] == 4 else np.full(len(rgb), 255, dtype=np.uint32)
+    return (rgb[:, 0] << 24) | (rgb[:, 1] << 16) | (rgb[:, 2] << 8) | alpha
+
+
+PACKED_CONTROLLER_COLORS = pack_colors(np.array(CONTROLLER_COLORS))
+
+# Rerun's LineStrip2D arrow type; building the array directly is several times faster than
+# letting the SDK convert numpy, and this module checks at import that the type still matches.
+_STRIPS_TYPE = pa.list_(pa.field("item", pa.list_(pa.field("item", pa.float32(), nullable=False), 2), nullable=False))
+_FAST_STRIPS = getattr(rr.components.LineStrip2DBatch, "_ARROW_DATATYPE", None) == _STRIPS_TYPE
+
+
+def segments(points: np.ndarray) -> np.ndarray:
+    """Consecutive points [n+1, 2] as n two-point segments [n, 2, 2]."""
+    points = np.asarray(points, dtype=np.float32)
+    return np.stack([points[:-1], points[1:]], axis=1)
+
+
+def strips_array(segs: np.ndarray) -> pa.Array | np.ndarray:
+    """Two-point strips [n, 2, 2] in the form `rr.LineStrips2D` takes fastest."""
+    segs = np.ascontiguousarray(segs, dtype=np.float32)
+    if not _FAST_STRIPS:
+        return segs
+    inner = pa.FixedSizeListArray.from_arrays(pa.array(segs.reshape(-1)), type=_STRIPS_TYPE.value_type)
+    offsets = pa.array(np.arange(0, 2 * len(segs) + 1, 2, dtype=np.int32))
+    return pa.ListArray.from_arrays(offsets, inner, type=_STRIPS_TYPE)
+
+
+def _packed(color: tuple[int, ...]) -> np.ndarray:
+    return pack_colors(np.array([color]))
+
+
+class Styles:
+    """The constant parts of each logged archetype (radii, colours, labels), converted once.
+
+    Building a Rerun archetype costs tens of microseconds per keyword; logging a row as
+    `rr.X.from_fields(<what changes>)` plus one of these cached partial archetypes keeps a
+    logging call at the price of the data that actually changes.
+    """
+
+    def __init__(self) -> None:
+        self.laser = rr.LineStrips2D.from_fields(colors=_packed(LASER_COLOR), radii=0.008)
+        self.trajectory = rr.LineStrips2D.from_fields(radii=0.03)
+        self._robot: dict[tuple[str, int], tuple] = {}
+        self._goal: dict[str, rr.Points2D] = {}
+        self._marks: dict[tuple[bool, str | None], rr.Points2D] = {}
+
+    def robot(self, name: str, controller: int) -> tuple[rr.Points2D, rr.Arrows2D]:
+        key = (name, controller)
+        if key not in self._robot:
+            color = PACKED_CONTROLLER_COLORS[controller : controller + 1]
+            self._robot[key] = (
+                rr.Points2D.from_fields(radii=ROBOT_RADIUS, colors=color, labels=[name]),
+                rr.Arrows2D.from_fields(colors=color, radii=0.025),
+            )
+        return self._robot[key]
+
+    def goal(self, name: str) -> rr.Points2D:
+        if name not in self._goal:
+            self._goal[name] = rr.Points2D.from_fields(radii=GOAL_RADIUS, colors=_packed(GOAL_COLOR), labels=[f"goal {name}"])
+        return self._goal[name]
+
+    def marks(self, goal: bool, event: str | None) -> rr.Points2D:
+        """Style of an episode's labelled points: its goal first (if known), then its end."""
+        key = (goal, event)
+        if key not in self._marks:
+            radii, colors, labels = [], [], []
+            if goal:
+                radii.append(GOAL_RADIUS)
+                colors.append(GOAL_COLOR)
+                labels.append("goal")
+            if event is not None:
+                radii.append(0.12)
+                colors.append(EVENT_COLORS[event])
+                labels.append(event)
+            self._marks[key] = rr.Points2D.from_fields(radii=radii, colors=pack_colors(np.array(colors)), labels=labels)
+        return self._marks[key]

@@ -1,0 +1,359 @@
+"""Fused learner engine: the same maths as learner.PlainEngine, without autograd.
+
+For these tiny MLPs (batch 32, 124 -> 100 -> 100) eager autograd and torch.optim cost
+more than the arithmetic. Here every parameter of a group lives in one flat buffer (the
+nn.Module parameters are re-pointed at views of it, so modules, policy weights and
+checkpoints see the same numbers), the forward passes write into preallocated
+buffers, the backward passes are written out by hand, Adam is one fused call per group,
+and the soft target update is one lerp_ over the flat buffer.
+
+Laser worlds only (perception = identity); tests check it against PlainEngine.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import torch
+
+from common.switch import log_probs as switch_log_probs
+from services.learner.learner import ADAM_BETAS, ADAM_EPS, Engine, switch_metrics
+
+if TYPE_CHECKING:
+    from services.learner.learner import Learner
+
+_threshold_backward = torch.ops.aten.threshold_backward.grad_input  # grad * (input > 0)
+_HAS_FUSED_ADAM = hasattr(torch, "_fused_adam_")
+
+
+class FlatGroup:
+    """One optimiser group: flat parameters, gradients and Adam moments."""
+
+    def __init__(
+        self, named: list[tuple[str, torch.nn.Parameter]], lr: float, weight_decay: float = 0.0
+    ):
+        self.names = [n for n, _ in named]
+        total = sum(p.numel() for _, p in named)
+        self.theta = torch.zeros(total)
+        self.grad = torch.zeros(total)
+        self.exp_avg = torch.zeros(total)
+        self.exp_avg_sq = torch.zeros(total)
+        self.step = torch.zeros(())  # float, as torch.optim keeps it
+        self.lr, self.weight_decay = lr, weight_decay
+        self.slices: dict[str, tuple[int, int, torch.Size]] = {}
+        offset = 0
+        for name, p in named:
+            n = p.numel()
+            view = self.theta[offset : offset + n].view(p.shape)
+            view.copy_(p.detach())
+            p.data = view  # the module now reads and writes the flat buffer
+            self.slices[name] = (offset, n, p.shape)
+            offset += n
+
+    def view(self, flat: torch.Tensor, name: str) -> torch.Tensor:
+        offset, n, shape = self.slices[name]
+        return flat[offset : offset + n].view(shape)
+
+    def adam_step(self) -> None:
+        """torch.optim.Adam's update (L2 weight decay, no amsgrad) on the flat buffer."""
+        b1, b2 = ADAM_BETAS
+        if _HAS_FUSED_ADAM:
+            self.step += 1
+            torch._fused_adam_(
+                [self.theta], [self.grad], [self.exp_avg], [self.exp_avg_sq], [], [self.step],
+                lr=self.lr, beta1=b1, beta2=b2, weight_decay=self.weight_decay, eps=ADAM_EPS,
+                amsgrad=False, maximize=False,
+            )  # fmt: skip
+            return
+        self.step += 1  # pragma: no cover - torch without the fused CPU kernel
+        g = (
+            self.grad
+            if not self.weight_decay
+            else self.grad.add(self.theta, alpha=self.weight_decay)
+        )
+        t = float(self.step)
+        self.exp_avg.lerp_(g, 1 - b1)
+        self.exp_avg_sq.mul_(b2).addcmul_(g, g, value=1 - b2)
+        denom = (self.exp_avg_sq.sqrt() / (1 - b2**t) ** 0.5).add_(ADAM_EPS)
+        self.theta.addcdiv_(self.exp_avg, denom, value=-self.lr / (1 - b1**t))
+
+
+class _Head:
+    """Views of a 2-hidden-layer MLP (fc0, fc1, out) inside a FlatGroup."""
+
+    def __init__(self, group: FlatGroup, prefix: str, flat: torch.Tensor | None = None):
+        src = group.theta if flat is None else flat
+        p = {k: group.view(src, f"{prefix}.{k}") for k in _LAYERS}
+        g = {k: group.view(group.grad, f"{prefix}.{k}") for k in _LAYERS}
+        self.W0, self.b0, self.W1, self.b1, self.Wo, self.bo = (p[k] for k in _LAYERS)
+        self.gW0, self.gb0, self.gW1, self.gb1, self.gWo, self.gbo = (g[k] for k in _LAYERS)
+
+    def forward(
+        self, x: torch.Tensor, h0: torch.Tensor, h1: torch.Tensor, out: torch.Tensor
+    ) -> None:
+        torch.addmm(self.b0, x, self.W0.T, out=h0).relu_()
+        torch.addmm(self.b1, h0, self.W1.T, out=h1).relu_()
+        torch.addmm(self.bo, h1, self.Wo.T, out=out)
+
+    def backward(
+        self,
+        g_out: torch.Tensor,
+        x: torch.Tensor,
+        h0: torch.Tensor,
+        h1: torch.Tensor,
+        g0: torch.Tensor,
+        g1: torch.Tensor,
+    ) -> None:
+        """Parameter gradients (written, not accumulated) for d loss / d out = g_out."""
+        torch.mm(g_out.T, h1, out=self.gWo)
+        torch.sum(g_out, 0, out=self.gbo)
+        _threshold_backward(torch.mm(g_out, self.Wo, out=g1), h1, 0, grad_input=g1)
+        torch.mm(g1.T, h0, out=self.gW1)
+        torch.sum(g1, 0, out=self.gb1)
+        _threshold_backward(torch.mm(g1, self.W1, out=g0), h0, 0, grad_input=g0)
+        torch.mm(g0.T, x, out=self.gW0)
+        torch.sum(g0, 0, out=self.gb0)
+
+
+_LAYERS = ("fc0.weight", "fc0.bias", "fc1.weight", "fc1.bias", "out.weight", "out.bias")
+
+
+class FusedEngine(Engine):
+    def __init__(self, learner: Learner):
+        if learner.layout.kind != "laser":
+            raise ValueError(
+                "FusedEngine supports laser worlds only (perception must be the identity)"
+            )
+        self.learner = learner
+        cfg = learner.cfg
+        lrs = learner.learning_rates()
+        groups = learner.param_groups()
+        self.ddpg = FlatGroup(groups["critic"] + groups["actor"], lr=0.0)
+        self.n_critic = sum(p.numel() for _, p in groups["critic"])
+        # Critic and actor share one flat buffer (one lerp_ for the targets) but have their
+        # own Adam state and step counts: sub-groups over the two contiguous slices.
+        self.critic = _SubGroup(
+            self.ddpg, 0, self.n_critic, lrs["critic"], cfg.ddpg.critic_weight_decay
+        )
+        self.actor = _SubGroup(self.ddpg, self.n_critic, self.ddpg.theta.numel(), lrs["actor"], 0.0)
+        self.target = torch.zeros_like(self.ddpg.theta)
+        for name, tp, _ in learner.target_pairs():
+            view = self.ddpg.view(self.target, name.removeprefix("target_"))
+            view.copy_(tp.detach())
+            tp.data = view
+        self.H = cfg.ddpg.hidden
+        self.gamma, self.tau = float(cfg.ddpg.gamma), float(cfg.ddpg.tau)
+        s = cfg.sim
+        v_range = s.v_max - s.v_min
+        # v = v_min + v_range sigmoid(z0) = off0 + so0 tanh(z0 / 2); w = w_max tanh(z1).
+        self.act_in = torch.tensor([0.5, 1.0])
+        self.act_out = torch.tensor([0.5 * v_range, s.w_max])
+        self.act_off = torch.tensor([s.v_min + 0.5 * v_range, 0.0])
+        self.act_dz = -(self.act_in * self.act_out)  # d act / d z = -act_dz * (t^2 - 1)
+        self.actor_head = _Head(self.ddpg, "actor")
+        self.target_actor_head = _Head(self.ddpg, "actor", self.target)
+        self._crit = _critic_views(self.ddpg, self.ddpg.theta, self.H)
+        self._tcrit = _critic_views(self.ddpg, self.target, self.H)
+        self._gcrit = _critic_views(self.ddpg, self.ddpg.grad, self.H)
+        self._buffers: dict[int, dict[str, torch.Tensor]] = {}
+        self.switch = self.baseline = None
+        if "switch" in groups:
+            self.switch = FlatGroup(groups["switch"], lrs["switch"])
+            self.switch_head = _Head(self.switch, "switch")
+        if "baseline" in groups:
+            self.baseline = FlatGroup(groups["baseline"], lrs["baseline"])
+            self.baseline_head = (
+                _Head(self.baseline, "baseline") if learner.nets.baseline is not None else None
+            )
+
+    # ------------------------------------------------------------------ DDPG
+
+    def _bufs(self, b: int) -> dict[str, torch.Tensor]:
+        bufs = self._buffers.get(b)
+        if bufs is None:
+            H = self.H
+            shapes = {
+                "h0": (b, H), "h1": (b, H), "z": (b, 2), "t": (b, 2), "cin": (b, H + 2), "c0": (b, H),
+                "c1": (b, H), "q": (b, 1), "y": (b, 1), "disc": (b, 1), "td": (b, 1), "wtd": (b, 1),
+                "gq": (b, 1), "g0": (b, H), "g1": (b, H), "ga": (b, 2), "gz": (b, 2), "t2": (b, 2),
+            }  # fmt: skip
+            bufs = {k: torch.empty(s) for k, s in shapes.items()}
+            self._buffers[b] = bufs
+        return bufs
+
+    def _actor_forward(
+        self, head: _Head, x: torch.Tensor, bufs: dict, action_out: torch.Tensor
+    ) -> None:
+        head.forward(x, bufs["h0"], bufs["h1"], bufs["z"])
+        torch.mul(bufs["z"], self.act_in, out=bufs["t"]).tanh_()
+        torch.addcmul(self.act_off, bufs["t"], self.act_out, out=action_out)
+
+    def _critic_forward(self, c: dict, x: torch.Tensor, bufs: dict) -> torch.Tensor:
+        """Q into bufs['q']; expects the action already in bufs['cin'][:, H:]."""
+        H, cin = self.H, bufs["cin"]
+        torch.clamp(torch.addmm(c["b0"], x, c["W0"].T, out=bufs["c0"]), min=0.0, out=cin[:, :H])
+        torch.addmm(c["b1"], cin, c["W1"].T, out=bufs["c1"]).relu_()
+        return torch.addmm(c["bo"], bufs["c1"], c["Wo"].T, out=bufs["q"])
+
+    def ddpg_update(self, obs, action, reward, next_obs, done, weights):
+        b, H = obs.shape[0], self.H
+        bufs = self._bufs(b)
+        c, gc = self._crit, self._gcrit
+        with torch.no_grad():
+            # y = r + gamma (1 - done) Q'(x', mu'(x'))
+            self._actor_forward(self.target_actor_head, next_obs, bufs, bufs["cin"][:, H:])
+            q_next = self._critic_forward(self._tcrit, next_obs, bufs)
+            torch.mul(done.view(b, 1), -self.gamma, out=bufs["disc"]).add_(self.gamma)
+            y = torch.addcmul(reward.view(b, 1), bufs["disc"], q_next, out=bufs["y"])
+            # Critic step at the executed action: loss = mean w (y - Q)^2.
+            bufs["cin"][:, H:].copy_(action)
+            q = self._critic_forward(c, obs, bufs)
+            td = torch.sub(y, q, out=bufs["td"])
+            wtd = torch.mul(td, weights.view(b, 1), out=bufs["wtd"])
+            critic_loss = torch.dot(wtd.view(-1), td.view(-1)) / b
+            q_mean = q.mean()
+            gq = torch.mul(wtd, -2.0 / b, out=bufs["gq"])
+            torch.mm(gq.T, bufs["c1"], out=gc["Wo"])
+            torch.sum(gq, 0, out=gc["bo"])
+            g1 = _threshold_backward(
+                torch.mul(gq, c["Wo"], out=bufs["g1"]), bufs["c1"], 0, grad_input=bufs["g1"]
+            )
+            torch.mm(g1.T, bufs["cin"], out=gc["W1"])
+            torch.sum(g1, 0, out=gc["b1"])
+            g0 = _threshold_backward(
+                torch.mm(g1, c["W1"][:, :H], out=bufs["g0"]), bufs["c0"], 0, grad_input=bufs["g0"]
+            )
+            torch.mm(g0.T, obs, out=gc["W0"])
+            torch.sum(g0, 0, out=gc["b0"])
+            self.critic.adam_step()
+            td_out = td.view(-1).clone()
+            # Actor step with the updated critic: loss = -mean Q(x, mu(x)).
+            self._actor_forward(self.actor_head, obs, bufs, bufs["cin"][:, H:])
+            q_pi = self._critic_forward(c, obs, bufs)
+            actor_loss = -q_pi.mean()
+            g1 = _threshold_backward(
+                torch.mul(c["Wo"], -1.0 / b).expand(b, H), bufs["c1"], 0, grad_input=bufs["g1"]
+            )
+            ga = torch.mm(g1, c["W1"][:, H:], out=bufs["ga"])
+            t2 = torch.mul(bufs["t"], bufs["t"], out=bufs["t2"]).sub_(1.0)
+            gz = torch.mul(t2, ga, out=bufs["gz"]).mul_(self.act_dz)
+            self.actor_head.backward(gz, obs, bufs["h0"], bufs["h1"], bufs["g0"], bufs["g1"])
+            self.actor.adam_step()
+            self.target.lerp_(self.ddpg.theta, self.tau)
+        metrics = {
+            "critic_loss": critic_loss.item(),
+            "actor_loss": actor_loss.item(),
+            "q_mean": q_mean.item(),
+            "td_abs_mean": td_out.abs().mean().item(),
+        }
+        return td_out, metrics
+
+    # ------------------------------------------------------------------ switch
+
+    def switch_update(self, obs, decision, ret, n_episodes):
+        learner, sw, spec = self.learner, self.learner.cfg.switch, self.learner.spec
+        m, Hs = obs.shape[0], learner.cfg.switch.hidden
+        sh = self.switch_head
+        with torch.no_grad():
+            h0, h1, g0, g1 = (torch.empty(m, Hs) for _ in range(4))
+            logits = torch.empty(m, spec.n_logits)
+            sh.forward(obs, h0, h1, logits)
+            lp = switch_log_probs(logits, spec)
+            pos = torch.from_numpy(spec.position(decision))
+            # d log pi(s|x) / d logits, by construction.
+            cols = torch.arange(spec.n_logits).unsqueeze(0)
+            at = (cols == pos.unsqueeze(1)).float()
+            if spec.kind == "softmax":
+                dlogp = at - torch.softmax(logits, dim=1)
+            else:  # stick-breaking / argmax: at_k - sigmoid(a_k) [k <= pos]
+                dlogp = at - torch.sigmoid(logits) * (cols <= pos.unsqueeze(1)).float()
+            taken = lp.gather(1, torch.from_numpy(decision).long().unsqueeze(1)).squeeze(1)
+            cv = sw.control_variates
+            baseline = None
+            if cv and self.baseline_head is not None:
+                bh0, bh1, bg0, bg1 = (torch.empty(m, Hs) for _ in range(4))
+                baseline = torch.empty(m, 1)
+                self.baseline_head.forward(obs, bh0, bh1, baseline)
+                baseline = baseline.view(m)
+            residual = ret.clone()
+            if cv:
+                residual -= learner.centring.detach()
+                if baseline is not None:
+                    residual -= baseline
+            advantage = residual if cv else ret
+            policy_loss = -(taken * advantage).sum() / n_episodes
+            sh.backward(
+                (dlogp * advantage.unsqueeze(1)).mul_(-1.0 / n_episodes), obs, h0, h1, g0, g1
+            )
+            self.switch.adam_step()
+            baseline_loss = residual.square().mean() if cv else torch.zeros(())
+            if cv:
+                g_b = residual.mul(-2.0 / m)  # d mean(e^2) / d b(x)
+                if self.baseline_head is not None:
+                    self.baseline_head.backward(g_b.unsqueeze(1), obs, bh0, bh1, bg0, bg1)
+                if sw.centring == "learned":
+                    self.baseline.view(self.baseline.grad, "centring").copy_(g_b.sum())
+                    self.baseline.adam_step()
+                else:
+                    if self.baseline is not None and self.baseline_head is not None:
+                        self.baseline.adam_step()
+                    fitted = ret - baseline if baseline is not None else ret
+                    learner.centring.mul_(sw.centring_decay).add_(
+                        fitted.mean(), alpha=1.0 - sw.centring_decay
+                    )
+        return switch_metrics(lp, policy_loss, baseline_loss, advantage, ret, learner.centring)
+
+    # ------------------------------------------------------------------ state
+
+    def _groups(self) -> dict[str, FlatGroup | _SubGroup]:
+        out: dict[str, FlatGroup | _SubGroup] = {"critic": self.critic, "actor": self.actor}
+        if self.switch is not None:
+            out["switch"] = self.switch
+        if self.baseline is not None:
+            out["baseline"] = self.baseline
+        return out
+
+    def optim_state(self):
+        out: dict[str, torch.Tensor] = {}
+        for g, group in self._groups().items():
+            for name in group.names:
+                out[f"optim.{name}.exp_avg"] = group.view(group.exp_avg, name).clone()
+                out[f"optim.{name}.exp_avg_sq"] = group.view(group.exp_avg_sq, name).clone()
+            out[f"optim.{g}.step"] = torch.tensor(int(group.step), dtype=torch.int64)
+        return out
+
+    def load_optim_state(self, state):
+        for g, group in self._groups().items():
+            for name in group.names:
+                group.view(group.exp_avg, name).copy_(state[f"optim.{name}.exp_avg"])
+                group.view(group.exp_avg_sq, name).copy_(state[f"optim.{name}.exp_avg_sq"])
+            group.step.fill_(float(int(state[f"optim.{g}.step"])))
+
+
+class _SubGroup(FlatGroup):
+    """A contiguous slice [start, stop) of a FlatGroup with its own Adam state."""
+
+    def __init__(self, parent: FlatGroup, start: int, stop: int, lr: float, weight_decay: float):  # noqa: D107
+        self.parent, self.start = parent, start
+        self.names = [n for n, (o, _, _) in parent.slices.items() if start <= o < stop]
+        self.slices = {
+            n: (o - start, k, s) for n, (o, k, s) in parent.slices.items() if start <= o < stop
+        }
+        self.theta = parent.theta[start:stop]
+        self.grad = parent.grad[start:stop]
+        self.exp_avg = parent.exp_avg[start:stop]
+        self.exp_avg_sq = parent.exp_avg_sq[start:stop]
+        self.step = torch.zeros(())
+        self.lr, self.weight_decay = lr, weight_decay
+
+
+def _critic_views(group: FlatGroup, flat: torch.Tensor, hidden: int) -> dict[str, torch.Tensor]:
+    keys = {
+        "W0": "fc0.weight",
+        "b0": "fc0.bias",
+        "W1": "fc1.weight",
+        "b1": "fc1.bias",
+        "Wo": "out.weight",
+        "bo": "out.bias",
+    }
+    return {k: group.view(flat, f"critic.{v}") for k, v in keys.items()}

@@ -1,0 +1,403 @@
+"""The Learner: DDPG on the switch-executed actions, REINFORCE for the switch, baselines.
+
+One `update` = a critic step on the TD loss (importance-weighted), then an actor step on
+-Q(x, mu(x)) with the just-updated critic, then soft target updates (tau) of perception,
+actor and critic. `update_switch` = one REINFORCE step of the switch with the two
+control variates of Eq. 9 and one regression step of b(x) and b^c.
+
+Two engines compute the same maths:
+- `plain`: straightforward eager PyTorch (autograd, torch.optim.Adam, losses.py);
+- `fused`: hand-written forward/backward and Adam over flat parameter buffers
+  (services/learner/fused.py), laser worlds only; several times faster on one core.
+`impl="auto"` picks fused for laser worlds. Both read and write the same modules and
+expose the same `state_dict`, so a checkpoint of one resumes in the other.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+from torch import nn
+
+from common.config import Config, ConfigError
+from common.nets import Nets, build_nets
+from common.obs import ObsLayout
+from common.switch import log_probs as switch_log_probs
+from common.switch import switch_spec
+from common.types import SampledBatch, SwitchEpisode
+from services.learner import losses
+
+IMPLS = ("auto", "fused", "plain")
+CENTRINGS = ("learned", "moving-average")
+ADAM_BETAS = (0.9, 0.999)
+ADAM_EPS = 1e-8
+
+
+class Learner:
+    """Owns every network, target, optimiser state and counter of the learning core."""
+
+    def __init__(self, layout: ObsLayout, cfg: Config, seed: int, impl: str | None = None):
+        impl = impl or cfg.ddpg.impl
+        if impl not in IMPLS:
+            raise ConfigError(f"ddpg.impl = {impl!r} is not one of {', '.join(IMPLS)}")
+        if cfg.switch.centring not in CENTRINGS:
+            raise ConfigError(
+                f"switch.centring = {cfg.switch.centring!r} is not one of {', '.join(CENTRINGS)}"
+            )
+        if not 0.0 <= cfg.switch.centring_decay < 1.0:
+            raise ConfigError(
+                f"switch.centring_decay must be in [0, 1), got {cfg.switch.centring_decay!r}"
+            )
+        if impl == "auto":
+            impl = "fused" if layout.kind == "laser" else "plain"
+        if impl == "fused" and layout.kind != "laser":
+            raise ConfigError("ddpg.impl = fused supports laser worlds only; use plain or auto")
+        self.layout, self.cfg, self.impl = layout, cfg, impl
+        self.spec = switch_spec(cfg.switch)
+        self.nets: Nets = build_nets(layout, cfg, torch.Generator().manual_seed(int(seed)))
+        self.target_perception = _frozen_copy(self.nets.perception)
+        self.target_actor = _frozen_copy(self.nets.actor)
+        self.target_critic = _frozen_copy(self.nets.critic)
+        # b^c, the centring control variate (a learned scalar or a moving average).
+        self.centring = nn.Parameter(torch.zeros(()), requires_grad=self._learned_centring)
+        self.step = 0  # DDPG updates done
+        self.switch_step = 0  # switch updates done
+        if impl == "fused":
+            from services.learner.fused import FusedEngine
+
+            self._engine: Engine = FusedEngine(self)
+        else:
+            self._engine = PlainEngine(self)
+
+    # ------------------------------------------------------------------ groups
+
+    @property
+    def _learned_centring(self) -> bool:
+        return (
+            self.cfg.switch.control_variates
+            and self.cfg.switch.centring == "learned"
+            and self.spec.trainable
+        )
+
+    def param_groups(self) -> dict[str, list[tuple[str, nn.Parameter]]]:
+        """Trained parameters by optimiser group, with their state-dict names."""
+        n = self.nets
+
+        def named(prefix: str, module: nn.Module | None) -> list[tuple[str, nn.Parameter]]:
+            return (
+                []
+                if module is None
+                else [(f"{prefix}.{k}", p) for k, p in module.named_parameters()]
+            )
+
+        groups = {
+            "critic": named("perception", n.perception) + named("critic", n.critic),
+            "actor": named("actor", n.actor),
+        }
+        if n.switch is not None:
+            groups["switch"] = named("switch", n.switch)
+        if n.baseline is not None or self._learned_centring:
+            groups["baseline"] = named("baseline", n.baseline) + (
+                [("centring", self.centring)] if self._learned_centring else []
+            )
+        return groups
+
+    def learning_rates(self) -> dict[str, float]:
+        c = self.cfg
+        return {
+            "critic": c.ddpg.lr_critic,
+            "actor": c.ddpg.lr_actor,
+            "switch": c.switch.lr,
+            "baseline": c.switch.lr_baseline,
+        }
+
+    def target_pairs(self) -> list[tuple[str, torch.Tensor, torch.Tensor]]:
+        """(name, target, online) for every soft-updated tensor."""
+        out = []
+        for name, target, online in (
+            ("perception", self.target_perception, self.nets.perception),
+            ("actor", self.target_actor, self.nets.actor),
+            ("critic", self.target_critic, self.nets.critic),
+        ):
+            for (k, tp), (_, p) in zip(
+                target.named_parameters(), online.named_parameters(), strict=True
+            ):
+                out.append((f"target_{name}.{k}", tp, p))
+        return out
+
+    # ------------------------------------------------------------------ updates
+
+    def update(
+        self, batch: SampledBatch, beta: float | None = None
+    ) -> tuple[np.ndarray, dict[str, float]]:
+        """One DDPG update on a sampled batch; returns (new priorities |td| + eps, metrics).
+        `beta` is unused: the batch's importance weights already include it."""
+        t = batch.transitions
+        b = len(t)
+        d = self.layout.dim
+        _check_shape("obs", t.obs, (b, d))
+        _check_shape("next_obs", t.next_obs, (b, d))
+        _check_shape("action", t.action, (b, 2))
+        for name in ("reward", "done"):
+            _check_shape(name, getattr(t, name), (b,))
+        _check_shape("weights", batch.weights, (b,))
+        td, metrics = self._engine.ddpg_update(
+            _tensor(t.obs),
+            _tensor(t.action),
+            _tensor(t.reward),
+            _tensor(t.next_obs),
+            _tensor(t.done),
+            _tensor(batch.weights),
+        )
+        self.step += 1
+        priorities = np.abs(td.numpy()) + np.float32(self.cfg.replay.eps)
+        return priorities.astype(np.float32, copy=False), metrics
+
+    def update_switch(self, episodes: list[SwitchEpisode]) -> dict[str, float]:
+        """One REINFORCE + baseline update on whole episodes; {} when nothing is learned
+        (uniform switch, DDPG alone) or the episodes hold no decisions."""
+        if not self.spec.trainable:
+            return {}
+        obs, decision, ret = [], [], []
+        for i, ep in enumerate(episodes):
+            t = int(np.asarray(ep.decision).shape[0])
+            _check_shape(f"episode {i} obs", ep.obs, (t, self.layout.dim))
+            _check_shape(f"episode {i} ret", ep.ret, (t,))
+            if t:
+                self.spec.position(ep.decision)  # raises on a controller not in play
+                obs.append(np.asarray(ep.obs, dtype=np.float32))
+                decision.append(np.asarray(ep.decision, dtype=np.int64))
+                ret.append(np.asarray(ep.ret, dtype=np.float32))
+        if not obs:
+            return {}
+        r = np.concatenate(ret)
+        if not np.isfinite(r).all():
+            raise ValueError("update_switch: episode returns must be finite")
+        n_episodes = len(obs)
+        metrics = self._engine.switch_update(
+            torch.from_numpy(np.concatenate(obs)),
+            np.concatenate(decision),
+            torch.from_numpy(r),
+            n_episodes,
+        )
+        self.switch_step += 1
+        return metrics
+
+    # ------------------------------------------------------------------ weights and state
+
+    def policy_weights(self) -> dict[str, np.ndarray]:
+        """What actors need (perception, actor, switch), float32 numpy copies."""
+        out = {}
+        for prefix in ("perception", "actor", "switch"):
+            module = getattr(self.nets, prefix)
+            if module is not None:
+                for k, p in module.named_parameters():
+                    out[f"{prefix}.{k}"] = p.detach().numpy().astype(np.float32, copy=True)
+        return out
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """All state: nets, targets, b^c, optimiser moments and steps, counters (copies)."""
+        out: dict[str, torch.Tensor] = {}
+        for group in self.param_groups().values():
+            for name, p in group:
+                out[name] = p.detach().clone()
+        for name, target, _ in self.target_pairs():
+            out[name] = target.detach().clone()
+        out["centring"] = self.centring.detach().clone()
+        out.update(self._engine.optim_state())
+        out["learner.step"] = torch.tensor(self.step, dtype=torch.int64)
+        out["learner.switch_step"] = torch.tensor(self.switch_step, dtype=torch.int64)
+        return out
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore everything `state_dict` returned; ValueError names any mismatch."""
+        mine = self.state_dict()
+        missing, unexpected = sorted(set(mine) - set(state)), sorted(set(state) - set(mine))
+        if missing or unexpected:
+            raise ValueError(f"Learner.load_state_dict: missing {missing}, unexpected {unexpected}")
+        for k, v in mine.items():
+            if tuple(state[k].shape) != tuple(v.shape):
+                raise ValueError(
+                    f"Learner.load_state_dict: {k} has shape {tuple(state[k].shape)}, expected {tuple(v.shape)}"
+                )
+        with torch.no_grad():
+            for group in self.param_groups().values():
+                for name, p in group:
+                    p.copy_(state[name])
+            for name, target, _ in self.target_pairs():
+                target.copy_(state[name])
+            self.centring.copy_(state["centring"])
+        self._engine.load_optim_state(state)
+        self.step = int(state["learner.step"])
+        self.switch_step = int(state["learner.switch_step"])
+
+
+class Engine:
+    """What an update engine provides (PlainEngine, fused.FusedEngine)."""
+
+    def ddpg_update(
+        self, obs, action, reward, next_obs, done, weights
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        raise NotImplementedError
+
+    def switch_update(
+        self, obs: torch.Tensor, decision: np.ndarray, ret: torch.Tensor, n_episodes: int
+    ) -> dict[str, float]:
+        raise NotImplementedError
+
+    def optim_state(self) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    def load_optim_state(self, state: dict[str, torch.Tensor]) -> None:
+        raise NotImplementedError
+
+
+class PlainEngine(Engine):
+    """Eager PyTorch with autograd and torch.optim.Adam: the reference implementation."""
+
+    def __init__(self, learner: Learner):
+        self.learner = learner
+        wd = {"critic": learner.cfg.ddpg.critic_weight_decay}
+        lrs = learner.learning_rates()
+        self.groups = learner.param_groups()
+        self.opts = {
+            g: torch.optim.Adam(
+                [p for _, p in params],
+                lr=lrs[g],
+                betas=ADAM_BETAS,
+                eps=ADAM_EPS,
+                weight_decay=wd.get(g, 0.0),
+            )
+            for g, params in self.groups.items()
+        }
+        self.pairs = learner.target_pairs()
+
+    def ddpg_update(self, obs, action, reward, next_obs, done, weights):
+        n, cfg = self.learner.nets, self.learner.cfg.ddpg
+        features = n.perception(obs)
+        with torch.no_grad():
+            next_features = self.learner.target_perception(next_obs)
+        c = losses.ddpg_critic_loss(
+            n.critic,
+            self.learner.target_critic,
+            self.learner.target_actor,
+            features,
+            action,
+            reward,
+            next_features,
+            done,
+            cfg.gamma,
+            weights,
+        )
+        self.opts["critic"].zero_grad(set_to_none=True)
+        c.loss.backward()
+        self.opts["critic"].step()
+        with torch.no_grad():
+            features = n.perception(
+                obs
+            )  # after the critic step; the actor does not train perception
+        a = losses.actor_loss(n.actor, n.critic, features)
+        self.opts["actor"].zero_grad(set_to_none=True)
+        a.loss.backward()
+        self.opts["actor"].step()
+        with torch.no_grad():
+            for _, target, online in self.pairs:
+                target.lerp_(online, cfg.tau)
+        metrics = {
+            "critic_loss": c.loss.item(),
+            "actor_loss": a.loss.item(),
+            "q_mean": float(c.q.mean()),
+            "td_abs_mean": float(c.td_error.abs().mean()),
+        }
+        return c.td_error, metrics
+
+    def switch_update(self, obs, decision, ret, n_episodes):
+        learner, n, sw = self.learner, self.learner.nets, self.learner.cfg.switch
+        with torch.no_grad():
+            features = n.perception(obs)
+        lp = switch_log_probs(n.switch(features), learner.spec)
+        taken = losses.taken_log_prob(lp, torch.from_numpy(decision))
+        baseline = n.baseline(features) if n.baseline is not None else None
+        centring = None
+        if sw.control_variates:
+            centring = learner.centring if sw.centring == "learned" else learner.centring.detach()
+        s = losses.reinforce_loss(taken, ret, n_episodes, baseline, centring)
+        for g in ("switch", "baseline"):
+            if g in self.opts:
+                self.opts[g].zero_grad(set_to_none=True)
+        (s.policy_loss + s.baseline_loss).backward()
+        for g in ("switch", "baseline"):
+            if g in self.opts:
+                self.opts[g].step()
+        if sw.control_variates and sw.centring == "moving-average":
+            with torch.no_grad():
+                fitted = ret - (baseline.detach() if baseline is not None else 0.0)
+                learner.centring.mul_(sw.centring_decay).add_(
+                    fitted.mean(), alpha=1.0 - sw.centring_decay
+                )
+        return switch_metrics(
+            lp.detach(), s.policy_loss, s.baseline_loss, s.advantage, ret, learner.centring
+        )
+
+    def optim_state(self):
+        out: dict[str, torch.Tensor] = {}
+        for g, params in self.groups.items():
+            opt, step = self.opts[g], 0
+            for name, p in params:
+                st = opt.state.get(p, {})
+                out[f"optim.{name}.exp_avg"] = st["exp_avg"].clone() if st else torch.zeros_like(p)
+                out[f"optim.{name}.exp_avg_sq"] = (
+                    st["exp_avg_sq"].clone() if st else torch.zeros_like(p)
+                )
+                step = int(st["step"]) if st else step
+            out[f"optim.{g}.step"] = torch.tensor(step, dtype=torch.int64)
+        return out
+
+    def load_optim_state(self, state):
+        for g, params in self.groups.items():
+            opt = self.opts[g]
+            step = int(state[f"optim.{g}.step"])
+            for name, p in params:
+                if step == 0:
+                    opt.state.pop(p, None)
+                    continue
+                opt.state[p] = {
+                    "step": torch.tensor(float(step)),
+                    "exp_avg": state[f"optim.{name}.exp_avg"].clone().to(p.dtype),
+                    "exp_avg_sq": state[f"optim.{name}.exp_avg_sq"].clone().to(p.dtype),
+                }
+
+
+def switch_metrics(lp, policy_loss, baseline_loss, advantage, ret, centring) -> dict[str, float]:
+    """Logged figures of a switch update (lp: [M, 3] log-probabilities, detached)."""
+    p = lp.exp()
+    entropy = -(torch.where(p > 0, p * lp, torch.zeros_like(p))).sum(1).mean()
+    mean_p = p.mean(0)
+    return {
+        "switch_loss": policy_loss.item(),
+        "baseline_loss": baseline_loss.item(),
+        "advantage_mean": float(advantage.mean()),
+        "advantage_std": float(advantage.std(unbiased=False)),
+        "return_mean": float(ret.mean()),
+        "centring": centring.item(),
+        "switch_entropy": float(entropy),
+        "p_ddpg": float(mean_p[0]),
+        "p_pid": float(mean_p[1]),
+        "p_oa": float(mean_p[2]),
+    }
+
+
+def _frozen_copy(module: nn.Module) -> nn.Module:
+    return copy.deepcopy(module).requires_grad_(False)
+
+
+def _check_shape(name: str, array: np.ndarray, shape: tuple[int, ...]) -> None:
+    got = np.shape(array)
+    if tuple(got) != shape:
+        raise ValueError(f"Learner: batch {name} has shape {tuple(got)}, expected {shape}")
+
+
+def _tensor(array: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32))

@@ -1,0 +1,75 @@
+"""Proportional prioritized replay (Schaul et al. 2015, §3.3): P(i) ∝ (p_i + ε)^α,
+sampled from a sum tree; a max tree beside it gives the current maximum priority."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.replay import kernels
+from services.replay.base import ReplayTable, strata
+
+
+class ProportionalTable(ReplayTable):
+    """Sum-tree prioritized replay; see `services.replay.table` for the shared behaviour."""
+
+    kind = "proportional"
+
+    def __init__(
+        self,
+        capacity: int,
+        obs_dim: int | None = None,
+        *,
+        alpha: float = 0.6,
+        beta0: float = 0.4,
+        beta_steps: int = 100_000,
+        eps: float = 1e-6,
+    ) -> None:
+        super().__init__(capacity, obs_dim, beta0, beta_steps)
+        if not alpha >= 0.0:
+            raise ValueError(f"replay alpha must be >= 0, got {alpha!r}")
+        if not eps >= 0.0:
+            raise ValueError(f"replay eps must be >= 0, got {eps!r}")
+        self.alpha = float(alpha)
+        self.eps = float(eps)
+        self.leaf0 = 1 << max(0, (self.capacity - 1).bit_length())  # leaves: [leaf0, leaf0 + capacity)
+        self.tree_sum = np.zeros(2 * self.leaf0)  # of (p + eps)^alpha
+        self.tree_max = np.zeros(2 * self.leaf0)  # of the raw p
+
+    def _set(self, slots: np.ndarray, priorities: np.ndarray) -> None:
+        mass = (priorities + self.eps) ** self.alpha
+        kernels.tree_set(self.tree_sum, self.tree_max, self.leaf0, slots, mass, priorities)
+
+    def _get(self, slots: np.ndarray) -> np.ndarray:
+        return self.tree_max[self.leaf0 + slots]
+
+    def _max_priority(self) -> float:
+        return float(self.tree_max[1])
+
+    def _draw(self, batch_size: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        total = self.tree_sum[1]
+        slots = np.empty(batch_size, dtype=np.int64)
+        kernels.tree_find(self.tree_sum, self.leaf0, strata(batch_size, total, rng), self.store.size, slots)
+        return slots, self.tree_sum[self.leaf0 + slots] / total
+
+    def _priority_state(self) -> dict[str, np.ndarray]:
+        n = self.store.size
+        return {"proportional.priorities": self.tree_max[self.leaf0 : self.leaf0 + n].copy()}
+
+    def _load_priority_state(self, state: dict[str, np.ndarray]) -> None:
+        n = self.store.size
+        p = np.asarray(state["proportional.priorities"], dtype=np.float64)
+        if p.shape != (n,):
+            raise ValueError(f"replay state: proportional.priorities has shape {p.shape}, expected ({n},)")
+        self.tree_sum[:] = 0
+        self.tree_max[:] = 0
+        self.tree_sum[self.leaf0 : self.leaf0 + n] = (p + self.eps) ** self.alpha
+        self.tree_max[self.leaf0 : self.leaf0 + n] = p
+        # Rebuild level by level; each node is the sum of its children as after updates,
+        # so the restored tree is bit-identical to the saved one.
+        lo = self.leaf0 // 2
+        while lo >= 1:
+            left = slice(2 * lo, 4 * lo, 2)
+            right = slice(2 * lo + 1, 4 * lo, 2)
+            self.tree_sum[lo : 2 * lo] = self.tree_sum[left] + self.tree_sum[right]
+            self.tree_max[lo : 2 * lo] = np.maximum(self.tree_max[left], self.tree_max[right])
+            lo //= 2

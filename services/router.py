@@ -1,0 +1,74 @@
+"""`sguide router`: a Zenoh router opened from Python (no external binary).
+
+Services on one machine connect to it as clients; across machines, routers mesh by
+listing each other in ``connect`` (see deploy/zenoh/). Multicast scouting is off unless
+configured: every link is an explicit endpoint. Runs until SIGINT / SIGTERM, then closes
+the session and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import zenoh
+
+from common.bus import install_shutdown, zenoh_config
+from common.config import ConfigError, load_config
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="sguide router",
+        description="Run a Zenoh router (mode router, explicit endpoints, multicast scouting off).",
+    )
+    p.add_argument("--config", help="run config TOML; its [router] table sets listen/connect")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; replaces router.listen)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="another router to mesh with (repeatable; replaces router.connect)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="config override, e.g. router.multicast_scouting=true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = load_config(args.config, args.set).router
+    except ConfigError as e:
+        print(f"sguide router: {e}", file=sys.stderr)
+        return 2
+    listen = args.listen if args.listen else list(cfg.listen)
+    connect = args.connect if args.connect else list(cfg.connect)
+    if not listen:
+        print("sguide router: no listen endpoint (router.listen or --listen)", file=sys.stderr)
+        return 2
+    if cfg.connect_timeout_ms <= 0:
+        print("sguide router: router.connect_timeout_ms must be > 0", file=sys.stderr)
+        return 2
+    stop = install_shutdown()
+    try:
+        zcfg = zenoh_config("router", connect=connect, listen=listen,
+                            multicast_scouting=cfg.multicast_scouting,
+                            connect_timeout_ms=cfg.connect_timeout_ms)
+        session = zenoh.open(zcfg)
+    except (ValueError, zenoh.ZError) as e:
+        print(f"sguide router: cannot open the router: {e}", file=sys.stderr)
+        return 1
+    try:
+        print(f"sguide router: zid {session.zid()}", flush=True)
+        print(f"sguide router: listening on {', '.join(listen)}", flush=True)
+        if connect:
+            print(f"sguide router: meshing with {', '.join(connect)}", flush=True)
+        print("sguide router: ready", flush=True)
+        while not stop.wait(0.5):
+            pass
+    finally:
+        session.close()
+    print("sguide router: stopped", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

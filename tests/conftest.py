@@ -1,0 +1,86 @@
+"""Shared fixtures: free loopback ports and a real Zenoh router on 127.0.0.1.
+
+- ``free_port``: an int, a TCP port on 127.0.0.1 free a moment ago.
+- ``free_port_factory``: a callable returning another free port each call.
+- ``zenoh_router``: a Zenoh router opened in this process, listening on
+  ``tcp/127.0.0.1:<free port>``, multicast scouting off; ``.endpoint``, ``.port``,
+  ``.bus_config(**overrides)`` (a client BusConfig connected to it, a unique run id,
+  a 5 s connect timeout so nothing waits forever). Closed after the test.
+- ``bus_config``: ``zenoh_router.bus_config()``.
+- ``zenoh_session``: an open client session on that router, closed after the test.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import socket
+import uuid
+from collections.abc import Callable, Iterator
+
+import pytest
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def free_port() -> int:
+    return _free_port()
+
+
+@pytest.fixture
+def free_port_factory() -> Callable[[], int]:
+    return _free_port
+
+
+@dataclasses.dataclass
+class ZenohRouter:
+    port: int
+    session: object  # zenoh.Session of the router
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.port}"
+
+    def bus_config(self, **overrides: object):
+        from common.config import BusConfig
+
+        fields: dict[str, object] = {
+            "run_id": f"test-{uuid.uuid4().hex[:8]}",
+            "mode": "client",
+            "connect": [self.endpoint],
+            "listen": [],
+            "multicast_scouting": False,
+            "connect_timeout_ms": 5000,
+        }
+        fields.update(overrides)
+        return BusConfig(**fields)
+
+
+@pytest.fixture
+def zenoh_router(free_port: int) -> Iterator[ZenohRouter]:
+    import zenoh
+
+    from common.bus import zenoh_config
+
+    session = zenoh.open(zenoh_config("router", listen=[f"tcp/127.0.0.1:{free_port}"]))
+    try:
+        yield ZenohRouter(port=free_port, session=session)
+    finally:
+        session.close()
+
+
+@pytest.fixture
+def bus_config(zenoh_router: ZenohRouter):
+    return zenoh_router.bus_config()
+
+
+@pytest.fixture
+def zenoh_session(bus_config) -> Iterator[object]:
+    from common.bus import open_session
+
+    with open_session(bus_config) as session:
+        yield session

@@ -1,0 +1,288 @@
+"""Real Zenoh on 127.0.0.1: explicit endpoints, multicast off, a free port per test.
+
+Every wait is bounded (timeouts, not sleeps that assume a speed)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from common import bus, keys
+from common import messages as m
+from common.config import BusConfig
+from common.types import TransitionBatch
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def make_chunk_message(actor: int, n: int, seq: int = 3, d: int = 124) -> m.TransitionChunk:
+    rng = np.random.default_rng(seq)
+    batch = TransitionBatch(
+        obs=rng.standard_normal((n, d), dtype=np.float32), action=rng.standard_normal((n, 2), dtype=np.float32),
+        reward=rng.standard_normal(n, dtype=np.float32), next_obs=rng.standard_normal((n, d), dtype=np.float32),
+        done=np.zeros(n, np.float32), controller=rng.integers(0, 3, n).astype(np.int8),
+    )
+    return m.TransitionChunk(actor=actor, seq=seq, first=seq * n, version=2, batch=batch)
+
+
+def recv_decoded(inbox: bus.Inbox, decoder, rejects: m.Rejects, timeout: float = 5.0, **kw):
+    """The first valid message within `timeout` (bad ones are dropped and counted)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        item = inbox.recv(0.1)
+        if item is not None:
+            msg = rejects.decode(decoder, item.payload, sender=item.key, **kw)
+            if msg is not None:
+                return item.key, msg
+    return None
+
+
+def test_chunk_through_router_arrives_intact(bus_config: BusConfig) -> None:
+    run = bus_config.run_id
+    chunk = make_chunk_message(actor=4, n=50)
+    with bus.open_session(bus_config) as pub_s, bus.open_session(bus_config) as sub_s:
+        inbox = bus.Inbox.subscribe(sub_s, keys.transitions(run))
+        pub = bus.declare_publisher(pub_s, keys.transitions(run, 4))
+        assert pub.congestion_control == zenoh.CongestionControl.BLOCK
+        got = None
+        deadline = time.monotonic() + 10
+        while got is None and time.monotonic() < deadline:  # until the subscription has propagated
+            pub.put(m.encode(chunk))
+            got = recv_decoded(inbox, m.decode_transition_chunk, m.Rejects(), timeout=0.5, obs_dim=124)
+        assert got is not None, "no chunk delivered through the router"
+        key, msg = got
+        assert key == keys.transitions(run, 4) and keys.last_chunk(key) == "4"
+        np.testing.assert_array_equal(msg.batch.obs, chunk.batch.obs)
+        np.testing.assert_array_equal(msg.batch.controller, chunk.batch.controller)
+        assert (msg.actor, msg.seq, msg.first, msg.version) == (4, chunk.seq, chunk.first, chunk.version)
+
+
+def test_malformed_payload_dropped_and_counted_good_one_delivered(bus_config: BusConfig) -> None:
+    run = bus_config.run_id
+    with bus.open_session(bus_config) as pub_s, bus.open_session(bus_config) as sub_s:
+        inbox = bus.Inbox.subscribe(sub_s, keys.transitions(run))
+        pub = bus.declare_publisher(pub_s, keys.transitions(run, 1))
+        # Wait for the route: a probe that is itself garbage, then exactly one bad + one good.
+        deadline = time.monotonic() + 10
+        while inbox.recv(0.2) is None and time.monotonic() < deadline:
+            pub.put(b"probe")
+        inbox.drain()
+        rejects = m.Rejects("replay")
+        good = make_chunk_message(actor=1, n=10)
+        pub.put(b"\x93\x01\x02 definitely not a chunk")
+        pub.put(m.encode(good))
+        got = recv_decoded(inbox, m.decode_transition_chunk, rejects, timeout=5)
+        assert got is not None
+        assert got[1].seq == good.seq
+        assert rejects["garbage"] == 1 and rejects.total == 1
+
+
+def test_drain_decoded_counts_rejects(bus_config: BusConfig) -> None:
+    run = bus_config.run_id
+    with bus.open_session(bus_config) as s:
+        inbox = bus.Inbox.subscribe(s, keys.episodes(run))
+        deadline = time.monotonic() + 10
+        while inbox.recv(0.2) is None and time.monotonic() < deadline:
+            s.put(keys.episodes(run, 0), b"probe")
+        inbox.drain()
+        chunk = m.encode(make_chunk_message(actor=0, n=3))
+        for payload in (chunk, b"bad", chunk):
+            s.put(keys.episodes(run, 0), payload, congestion_control=bus.BLOCK)
+        rejects = m.Rejects()
+        got: list = []
+        deadline = time.monotonic() + 5
+        while len(got) + rejects.total < 3 and time.monotonic() < deadline:
+            got += inbox.drain_decoded(m.decode_transition_chunk, rejects)
+            time.sleep(0.01)
+        assert len(got) == 2 and rejects["garbage"] == 1
+
+
+def test_late_joiner_gets_latest_weights(bus_config: BusConfig) -> None:
+    run = bus_config.run_id
+    with bus.open_session(bus_config) as learner, bus.open_session(bus_config) as actor:
+        pub = bus.LatestPublisher(learner, keys.weights(run))
+        for version in (1, 2, 3):
+            w = {"actor.w": np.full((4, 3), version, np.float32)}
+            pub.put(m.encode(m.WeightsMessage(version=version, step=version * 10, time=time.time(), weights=w)))
+        # The actor subscribes only now, after every put.
+        inbox = bus.Inbox.latest(actor, keys.weights(run))
+        item = inbox.recv(5.0)
+        assert item is not None, "late joiner got no weights"
+        msg = m.decode_weights(item.payload)
+        assert msg.version == 3 and float(msg.weights["actor.w"][0, 0]) == 3.0
+        pub.put(m.encode(m.WeightsMessage(version=4, step=40, time=time.time(), weights=w)))
+        item = inbox.recv(5.0)
+        assert item is not None and m.decode_weights(item.payload).version == 4
+        pub.close()
+
+
+def test_liveliness_token_appears_and_disappears(bus_config: BusConfig) -> None:
+    run = bus_config.run_id
+    with bus.open_session(bus_config) as watcher:
+        watch = bus.AliveWatch(watcher, keys.alive(run, "actor"))
+        actor_session = zenoh.open(bus.bus_zenoh_config(bus_config))
+        try:
+            token = bus.declare_token(actor_session, keys.alive(run, "actor", 7))  # noqa: F841 (kept alive)
+            assert watch.wait_for(lambda alive: keys.alive(run, "actor", 7) in alive, timeout=5)
+            assert bus.alive_keys(watcher, keys.alive(run)) == [keys.alive(run, "actor", 7)]
+        finally:
+            actor_session.close()
+        assert watch.wait_for(lambda alive: not alive, timeout=5)
+        assert bus.alive_keys(watcher, keys.alive(run), timeout=1) == []
+
+
+def test_query_round_trip(bus_config: BusConfig) -> None:
+    run = bus_config.run_id
+    with bus.open_session(bus_config) as replay, bus.open_session(bus_config) as learner:
+        queries = bus.QueryInbox(replay, keys.replay_sample(run))
+        stop = threading.Event()
+
+        def serve() -> None:
+            while not stop.is_set():
+                q = queries.recv(0.1)
+                if q is None:
+                    continue
+                req = m.decode_sample_request(bus.query_payload(q))
+                reply = m.SampleReply(status="not_ready", table_size=req.batch_size * 10)
+                q.reply(q.key_expr, m.encode(reply))
+                q.drop()
+
+        server = threading.Thread(target=serve)
+        server.start()
+        try:
+            replies: list = []
+            deadline = time.monotonic() + 10
+            while not replies and time.monotonic() < deadline:  # until the queryable is known
+                replies = bus.query(learner, keys.replay_sample(run),
+                                    m.encode(m.SampleRequest(batch_size=32)), timeout=1.0)
+            assert len(replies) == 1 and replies[0].ok
+            assert m.decode_sample_reply(replies[0].payload).table_size == 320
+        finally:
+            stop.set()
+            server.join(5)
+
+
+def test_client_started_before_router_connects(free_port: int) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port}"
+    cfg = BusConfig(run_id="early", connect=[endpoint], connect_timeout_ms=20000)
+    opened: dict = {}
+
+    def open_client() -> None:
+        try:
+            opened["session"] = zenoh.open(bus.bus_zenoh_config(cfg))
+        except Exception as e:  # reported below
+            opened["error"] = e
+
+    t = threading.Thread(target=open_client, daemon=True)
+    t.start()
+    t.join(1.0)
+    assert t.is_alive(), f"client open returned before any router existed: {opened}"
+    router = zenoh.open(bus.zenoh_config("router", listen=[endpoint]))
+    try:
+        t.join(20)
+        assert "session" in opened, f"client did not connect: {opened}"
+        session = opened["session"]
+        try:
+            assert len(session.info.routers_zid()) == 1
+        finally:
+            session.close()
+    finally:
+        router.close()
+
+
+def test_client_without_router_times_out(free_port: int) -> None:
+    cfg = BusConfig(connect=[f"tcp/127.0.0.1:{free_port}"], connect_timeout_ms=300)
+    with pytest.raises(zenoh.ZError, match="Timeout"):
+        with bus.open_session(cfg):
+            pass
+
+
+def test_zenoh_config_refuses_bad_settings() -> None:
+    with pytest.raises(ValueError, match="mode"):
+        bus.zenoh_config("broker", connect=["tcp/127.0.0.1:1"])
+    with pytest.raises(ValueError, match="endpoint"):
+        bus.zenoh_config("client", connect=["127.0.0.1:7447"])
+    with pytest.raises(ValueError, match="connect endpoint"):
+        bus.zenoh_config("client", connect=[])
+    cfg = bus.zenoh_config("peer")
+    assert cfg.get_json("listen/endpoints") == "[]"  # never the default tcp/[::]:0
+    assert cfg.get_json("scouting/multicast/enabled") == "false"
+
+
+def publish_one_chunk(endpoint: str, run: str, actor: int) -> None:
+    """Runs in a spawned child: its own session, one chunk, then exit."""
+    cfg = BusConfig(run_id=run, connect=[endpoint], connect_timeout_ms=10000)
+    with bus.open_session(cfg) as s:
+        pub = bus.declare_publisher(s, keys.transitions(run, actor))
+        for seq in range(200):  # until the parent has received one: it then stops the child
+            pub.put(m.encode(make_chunk_message(actor=actor, n=20, seq=seq)))
+            time.sleep(0.05)
+
+
+def test_spawned_process_publishes(zenoh_router) -> None:
+    cfg = zenoh_router.bus_config()
+    with bus.open_session(cfg) as s:
+        inbox = bus.Inbox.subscribe(s, keys.transitions(cfg.run_id))
+        child = bus.spawn_process(publish_one_chunk, zenoh_router.endpoint, cfg.run_id, 5)
+        try:
+            got = recv_decoded(inbox, m.decode_transition_chunk, m.Rejects(), timeout=30)
+        finally:
+            child.terminate()
+            child.join(10)
+        assert got is not None and got[1].actor == 5 and len(got[1].batch) == 20
+
+
+def test_shutdown_event_set_by_sigterm() -> None:
+    previous = signal.getsignal(signal.SIGTERM)
+    try:
+        stop = bus.install_shutdown((signal.SIGTERM,))
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stop.wait(5)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def test_router_command_starts_and_stops_on_sigterm(free_port: int) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port}"
+    proc = subprocess.Popen([sys.executable, "-m", "common.cli", "router", "--listen", endpoint],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = []
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if "ready" in line:
+                break
+        assert any("ready" in x for x in lines), "".join(lines)
+        assert any(endpoint in x for x in lines)
+        # A client can use it.
+        with bus.open_session(BusConfig(connect=[endpoint], connect_timeout_ms=5000)) as s:
+            assert len(s.info.routers_zid()) == 1
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=20)
+        assert proc.returncode == 0, out
+        assert "stopped" in out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+
+
+def test_router_command_rejects_bad_config(tmp_path: Path) -> None:
+    bad = tmp_path / "run.toml"
+    bad.write_text("[router]\nlisten = 5\n")
+    proc = subprocess.run([sys.executable, "-m", "common.cli", "router", "--config", str(bad)],
+                          cwd=REPO, capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 2 and "router.listen" in proc.stderr

@@ -1,0 +1,367 @@
+"""The Learner: fused == plain, checkpoint -> resume, parameter isolation, validation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import Config, ConfigError
+from common.obs import ObsLayout
+from common.policy import policy_weight_shapes
+from common.types import SampledBatch, SwitchEpisode, TransitionBatch
+from services.learner import losses
+from services.learner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from services.learner.learner import Learner
+
+torch.set_num_threads(1)  # tiny ops: one thread avoids OpenMP contention on a busy machine
+
+LASER = ObsLayout("laser", 3)
+
+
+def make_batch(rng: np.random.Generator, b: int = 32, dim: int = LASER.dim) -> SampledBatch:
+    t = TransitionBatch(
+        obs=rng.uniform(-0.5, 0.5, (b, dim)).astype(np.float32),
+        action=np.stack([rng.uniform(0.05, 0.5, b), rng.uniform(-1, 1, b)], 1).astype(np.float32),
+        reward=rng.normal(0, 1, b).astype(np.float32),
+        next_obs=rng.uniform(-0.5, 0.5, (b, dim)).astype(np.float32),
+        done=(rng.random(b) < 0.2).astype(np.float32),
+        controller=rng.integers(0, 3, b).astype(np.int8),
+    )
+    return SampledBatch(t, np.arange(b), np.arange(b), rng.uniform(0.2, 1.0, b).astype(np.float32))
+
+
+def with_fields(t: TransitionBatch, **fields) -> TransitionBatch:
+    # Not t._replace: TransitionBatch overrides __len__, which namedtuple's _replace relies on.
+    return TransitionBatch(**{**t._asdict(), **fields})
+
+
+def make_episode(rng: np.random.Generator, learner: Learner, t: int = 30) -> SwitchEpisode:
+    decision = rng.choice(learner.spec.order, t).astype(np.int8)
+    ret = np.full(t, rng.normal(0, 3), dtype=np.float32)
+    return SwitchEpisode(
+        rng.uniform(-0.5, 0.5, (t, learner.layout.dim)).astype(np.float32),
+        decision,
+        ret,
+        0.0,
+        "crash",
+    )
+
+
+def max_state_diff(a: dict, b: dict) -> float:
+    assert set(a) == set(b)
+    return max(
+        (a[k].double() - b[k].double()).abs().max().item() if a[k].numel() else 0.0 for k in a
+    )
+
+
+CONFIGS = {
+    "default": {},
+    "softmax": {"switch.kind": "softmax"},
+    "sb2-moving-average": {
+        "switch.order": ["ddpg", "oa", "pid"],
+        "switch.centring": "moving-average",
+    },
+    "no-cv": {"switch.control_variates": False},
+    "ddpg+oa-argmax": {"switch.controllers": ["ddpg", "oa"], "switch.kind": "argmax"},
+    "uniform-weight-decay": {"switch.kind": "uniform", "ddpg.critic_weight_decay": 0.01},
+}
+
+
+def config(overrides: dict) -> Config:
+    cfg = Config()
+    for key, value in overrides.items():
+        section, name = key.split(".")
+        setattr(getattr(cfg, section), name, value)
+    return cfg
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_fused_update_matches_plain(name):
+    cfg = config(CONFIGS[name])
+    plain, fused = Learner(LASER, cfg, 7, impl="plain"), Learner(LASER, cfg, 7, impl="fused")
+    assert max_state_diff(plain.state_dict(), fused.state_dict()) == 0.0  # same init
+    rng = np.random.default_rng(0)
+    for i in range(12):
+        batch = make_batch(rng)
+        p_plain, m_plain = plain.update(batch)
+        p_fused, m_fused = fused.update(batch)
+        np.testing.assert_allclose(p_fused, p_plain, atol=1e-5)
+        assert m_fused.keys() == m_plain.keys()
+        if i % 3 == 2:
+            episodes = [make_episode(rng, plain), make_episode(rng, plain, 11)]
+            s_plain, s_fused = plain.update_switch(episodes), fused.update_switch(episodes)
+            assert s_plain.keys() == s_fused.keys()
+            for k in s_plain:
+                assert s_fused[k] == pytest.approx(s_plain[k], rel=1e-4, abs=1e-5), k
+    assert max_state_diff(plain.state_dict(), fused.state_dict()) < 1e-5
+    assert plain.step == fused.step == 12
+
+
+@pytest.mark.parametrize("impl", ["fused", "plain"])
+def test_checkpoint_resume_gives_the_same_next_update(tmp_path, impl):
+    cfg = Config()
+    rng = np.random.default_rng(1)
+    a = Learner(LASER, cfg, 0, impl=impl)
+    for _ in range(4):
+        a.update(make_batch(rng))
+        a.update_switch([make_episode(rng, a)])
+    path = save_checkpoint(
+        tmp_path / "learner.safetensors", a.state_dict(), {"impl": impl, "step": str(a.step)}
+    )
+    tensors, meta = load_checkpoint(path)
+    assert meta == {"impl": impl, "step": "4"}
+    b = Learner(LASER, cfg, 123, impl=impl)  # different init, overwritten by the checkpoint
+    b.load_state_dict(tensors)
+    assert b.step == 4 and b.switch_step == 4
+    batch, episode = make_batch(rng), make_episode(rng, a)
+    pa, ma = a.update(batch)
+    pb, mb = b.update(batch)
+    assert np.array_equal(pa, pb) and ma == mb
+    assert a.update_switch([episode]) == b.update_switch([episode])
+    assert max_state_diff(a.state_dict(), b.state_dict()) == 0.0
+
+
+def test_checkpoint_moves_between_engines():
+    cfg = Config()
+    rng = np.random.default_rng(2)
+    plain = Learner(LASER, cfg, 0, impl="plain")
+    for _ in range(3):
+        plain.update(make_batch(rng))
+        plain.update_switch([make_episode(rng, plain)])
+    fused = Learner(LASER, cfg, 5, impl="fused")
+    fused.load_state_dict(plain.state_dict())
+    batch = make_batch(rng)
+    np.testing.assert_allclose(fused.update(batch)[0], plain.update(batch)[0], atol=1e-5)
+    assert max_state_diff(plain.state_dict(), fused.state_dict()) < 1e-5
+
+
+def test_priorities_are_abs_td_at_the_executed_action_plus_eps():
+    cfg = Config()
+    learner = Learner(LASER, cfg, 0, impl="plain")
+    batch = make_batch(np.random.default_rng(3))
+    t = batch.transitions
+    n = learner.nets
+    expected = losses.ddpg_critic_loss(
+        n.critic, learner.target_critic, learner.target_actor, torch.from_numpy(t.obs), torch.from_numpy(t.action),
+        torch.from_numpy(t.reward), torch.from_numpy(t.next_obs), torch.from_numpy(t.done), cfg.ddpg.gamma,
+    )  # fmt: skip
+    priorities, metrics = learner.update(batch)
+    assert priorities.shape == (32,) and priorities.dtype == np.float32
+    np.testing.assert_allclose(
+        priorities, expected.td_error.abs().numpy() + cfg.replay.eps, rtol=1e-6
+    )
+    assert {"critic_loss", "actor_loss", "q_mean", "td_abs_mean"} <= metrics.keys()
+
+
+@pytest.mark.parametrize("impl", ["fused", "plain"])
+def test_critic_step_uses_the_batch_action_not_the_policy(impl):
+    cfg = Config()
+    rng = np.random.default_rng(4)
+    batch = make_batch(rng)
+    a, b = Learner(LASER, cfg, 0, impl=impl), Learner(LASER, cfg, 0, impl=impl)
+    with torch.no_grad():
+        b.nets.actor.out.bias.add_(1.0)  # a different online policy ...
+    assert np.array_equal(
+        a.update(batch)[0], b.update(batch)[0]
+    )  # ... does not change the TD errors
+    moved = batch._replace(
+        transitions=with_fields(batch.transitions, action=batch.transitions.action[::-1].copy())
+    )
+    c = Learner(LASER, cfg, 0, impl=impl)
+    assert not np.allclose(c.update(moved)[0], Learner(LASER, cfg, 0, impl=impl).update(batch)[0])
+
+
+def ddpg_state(learner: Learner) -> dict:
+    return {
+        k: v
+        for k, v in learner.state_dict().items()
+        if k.split(".")[0] in ("actor", "critic", "target_actor", "target_critic")
+    }
+
+
+def switch_state(learner: Learner) -> dict:
+    return {
+        k: v
+        for k, v in learner.state_dict().items()
+        if k.split(".")[0] in ("switch", "baseline", "centring")
+    }
+
+
+@pytest.mark.parametrize("impl", ["fused", "plain"])
+def test_each_update_touches_only_its_own_parameters(impl):
+    learner = Learner(LASER, Config(), 0, impl=impl)
+    rng = np.random.default_rng(5)
+    before_ddpg, before_switch = ddpg_state(learner), switch_state(learner)
+    learner.update_switch([make_episode(rng, learner)])
+    assert max_state_diff(before_ddpg, ddpg_state(learner)) == 0.0
+    assert max_state_diff(before_switch, switch_state(learner)) > 0.0
+    before_switch = switch_state(learner)
+    learner.update(make_batch(rng))
+    assert max_state_diff(before_switch, switch_state(learner)) == 0.0
+    after = ddpg_state(learner)
+    for k in (
+        "actor.fc0.weight",
+        "critic.fc0.weight",
+        "target_actor.out.bias",
+        "target_critic.out.bias",
+    ):
+        assert not torch.equal(before_ddpg[k], after[k]), k
+
+
+def test_soft_target_update_is_tau_lerp():
+    cfg = Config()
+    learner = Learner(LASER, cfg, 0)
+    target0 = learner.target_critic.fc0.weight.detach().clone()
+    learner.update(make_batch(np.random.default_rng(6)))
+    online = learner.nets.critic.fc0.weight.detach()
+    torch.testing.assert_close(
+        learner.target_critic.fc0.weight, target0 + cfg.ddpg.tau * (online - target0)
+    )
+
+
+@pytest.mark.parametrize("impl", ["fused", "plain"])
+def test_moving_average_centring(impl):
+    cfg = Config()
+    cfg.switch.centring = "moving-average"
+    learner = Learner(LASER, cfg, 0, impl=impl)
+    ep = make_episode(np.random.default_rng(7), learner)
+    with torch.no_grad():
+        b = learner.nets.baseline(torch.from_numpy(ep.obs))
+    learner.update_switch([ep])
+    expected = (1 - cfg.switch.centring_decay) * (torch.from_numpy(ep.ret) - b).mean()
+    assert learner.centring.item() == pytest.approx(expected.item(), rel=1e-5)
+
+
+@pytest.mark.parametrize(
+    "overrides", [{"switch.kind": "uniform"}, {"switch.controllers": ["ddpg"]}]
+)
+def test_update_switch_is_a_no_op_without_a_switch_network(overrides):
+    learner = Learner(LASER, config(overrides), 0)
+    before = learner.state_dict()
+    assert learner.update_switch([make_episode(np.random.default_rng(8), learner)]) == {}
+    assert max_state_diff(before, learner.state_dict()) == 0.0 and learner.switch_step == 0
+
+
+def test_update_switch_ignores_empty_and_rejects_bad_episodes():
+    learner = Learner(LASER, config({"switch.controllers": ["ddpg", "pid"]}), 0)
+    empty = SwitchEpisode(
+        np.zeros((0, LASER.dim), np.float32),
+        np.zeros(0, np.int8),
+        np.zeros(0, np.float32),
+        0.0,
+        "crash",
+    )
+    assert learner.update_switch([empty]) == {} and learner.update_switch([]) == {}
+    rng = np.random.default_rng(9)
+    ep = make_episode(rng, learner)
+    with pytest.raises(ValueError, match="not in play.*oa"):
+        learner.update_switch([ep._replace(decision=np.full(len(ep.decision), 2, np.int8))])
+    with pytest.raises(ValueError, match="episode 0 obs"):
+        learner.update_switch([ep._replace(obs=ep.obs[:, :10])])
+    with pytest.raises(ValueError, match="finite"):
+        learner.update_switch([ep._replace(ret=np.full(len(ep.ret), np.inf, np.float32))])
+
+
+def test_update_rejects_a_malformed_batch():
+    learner = Learner(LASER, Config(), 0)
+    batch = make_batch(np.random.default_rng(10))
+    with pytest.raises(ValueError, match=r"obs has shape \(32, 10\)"):
+        learner.update(
+            batch._replace(
+                transitions=with_fields(batch.transitions, obs=batch.transitions.obs[:, :10])
+            )
+        )
+    with pytest.raises(ValueError, match="weights"):
+        learner.update(batch._replace(weights=batch.weights[:5]))
+
+
+def test_policy_weights_are_float32_copies_with_the_policy_names():
+    cfg = Config()
+    learner = Learner(LASER, cfg, 0)
+    w = learner.policy_weights()
+    assert {k: v.shape for k, v in w.items()} == policy_weight_shapes(LASER, cfg)
+    assert all(v.dtype == np.float32 for v in w.values())
+    w["actor.fc0.weight"][:] = 0.0
+    assert learner.nets.actor.fc0.weight.abs().sum() > 0
+
+
+def test_load_state_dict_names_mismatches():
+    learner = Learner(LASER, Config(), 0)
+    state = learner.state_dict()
+    del state["optim.critic.step"]
+    with pytest.raises(ValueError, match="missing.*optim.critic.step"):
+        learner.load_state_dict(state)
+    state = learner.state_dict()
+    state["critic.out.bias"] = torch.zeros(3)
+    with pytest.raises(ValueError, match="critic.out.bias has shape"):
+        learner.load_state_dict(state)
+    other = Learner(LASER, config({"switch.kind": "uniform"}), 0)
+    with pytest.raises(ValueError, match="unexpected.*switch.fc0.weight"):
+        other.load_state_dict(learner.state_dict())
+
+
+def test_impl_choice():
+    assert Learner(LASER, Config(), 0).impl == "fused"
+    assert Learner(ObsLayout("depth", 3), Config(), 0).impl == "plain"
+    with pytest.raises(ConfigError, match="laser worlds only"):
+        Learner(ObsLayout("depth", 3), Config(), 0, impl="fused")
+    with pytest.raises(ConfigError, match="ddpg.impl"):
+        Learner(LASER, Config(), 0, impl="jit")
+
+
+def test_depth_learner_trains_the_shared_perception_with_the_critic():
+    layout = ObsLayout("depth", 3)
+    learner = Learner(layout, Config(), 0)
+    rng = np.random.default_rng(11)
+    conv0 = learner.nets.perception.conv0.weight.detach().clone()
+    target0 = learner.target_perception.conv0.weight.detach().clone()
+    batch = make_batch(rng, b=4, dim=layout.dim)
+    priorities, _ = learner.update(batch)
+    assert priorities.shape == (4,)
+    assert not torch.equal(conv0, learner.nets.perception.conv0.weight)
+    assert not torch.equal(target0, learner.target_perception.conv0.weight)
+    assert learner.update_switch([make_episode(rng, learner, 3)])
+    assert "perception.conv0.weight" in learner.policy_weights()
+
+
+def test_critic_learns_terminal_rewards():
+    """Terminal transitions with r = obs[0]: Q(x, a) should regress to it."""
+    learner = Learner(LASER, Config(), 0)
+    rng = np.random.default_rng(12)
+    first = []
+    for i in range(300):
+        batch = make_batch(rng)
+        t = batch.transitions
+        t = with_fields(t, reward=2 * t.obs[:, 0], done=np.ones(32, np.float32))
+        _, m = learner.update(batch._replace(transitions=t, weights=np.ones(32, np.float32)))
+        if i < 10:
+            first.append(m["critic_loss"])
+        last = m["critic_loss"]
+    assert last < 0.2 * np.mean(first)
+
+
+def test_checkpoint_file_errors_and_atomicity(tmp_path):
+    with pytest.raises(CheckpointError, match="missing.safetensors: file not found"):
+        load_checkpoint(tmp_path / "missing.safetensors")
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json")
+    with pytest.raises(CheckpointError, match="bad.safetensors: not a readable safetensors"):
+        load_checkpoint(bad)
+    path = tmp_path / "ck.safetensors"
+    save_checkpoint(path, {"a": np.arange(3, dtype=np.float32), "b": torch.ones(2, 2)}, {"k": "v"})
+    tensors, meta = load_checkpoint(path)
+    assert (
+        tensors["a"].tolist() == [0.0, 1.0, 2.0]
+        and tensors["b"].shape == (2, 2)
+        and meta == {"k": "v"}
+    )
+    with pytest.raises(TypeError, match="'c' is a list"):
+        save_checkpoint(path, {"c": [1, 2]}, {})
+    with pytest.raises(TypeError, match="metadata"):
+        save_checkpoint(path, {"a": torch.zeros(1)}, {"n": 3})
+    assert load_checkpoint(path)[1] == {"k": "v"}  # the previous checkpoint is intact
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "bad.safetensors",
+        "ck.safetensors",
+    ]  # no temp files

@@ -1,0 +1,278 @@
+"""Codec round trips of every message, and rejection of every kind of malformed one."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from common import keys
+from common import messages as m
+from common.types import SampledBatch, SwitchEpisode, TransitionBatch
+
+D = 124
+
+
+def make_batch(n: int = 5, d: int = D, seed: int = 0) -> TransitionBatch:
+    rng = np.random.default_rng(seed)
+    return TransitionBatch(
+        obs=rng.standard_normal((n, d), dtype=np.float32),
+        action=rng.standard_normal((n, 2), dtype=np.float32),
+        reward=rng.standard_normal(n, dtype=np.float32),
+        next_obs=rng.standard_normal((n, d), dtype=np.float32),
+        done=(rng.random(n) < 0.3).astype(np.float32),
+        controller=rng.integers(0, 3, n).astype(np.int8),
+    )
+
+
+def make_chunk(n: int = 5, d: int = D, priorities: bool = True) -> m.TransitionChunk:
+    prio = np.linspace(0.1, 1.0, n, dtype=np.float32) if priorities else None
+    return m.TransitionChunk(actor=3, seq=7, first=350, version=12, batch=make_batch(n, d), priorities=prio)
+
+
+def make_episode(t: int = 4) -> m.EpisodeMessage:
+    rng = np.random.default_rng(1)
+    ep = SwitchEpisode(obs=rng.standard_normal((t, D), dtype=np.float32),
+                       decision=np.array([0, 1, 2, 0][:t], dtype=np.int8),
+                       ret=rng.standard_normal(t, dtype=np.float32), episode_return=3.5, event="reach")
+    return m.EpisodeMessage(actor=1, seq=2, version=3, episode=ep)
+
+
+def make_sample_reply(b: int = 6) -> m.SampleReply:
+    sampled = SampledBatch(transitions=make_batch(b), indices=np.arange(b, dtype=np.int64) * 3,
+                           keys=np.arange(b, dtype=np.int64) + 100, weights=np.linspace(0.2, 1, b, dtype=np.float32))
+    return m.SampleReply(status="ok", table_size=5000, batch=sampled)
+
+
+def make_weights() -> m.WeightsMessage:
+    rng = np.random.default_rng(2)
+    w = {"actor.0.weight": rng.standard_normal((100, D), dtype=np.float32),
+         "actor.0.bias": np.zeros(100, np.float32), "switch.out.weight": np.ones((2, 100), np.float32)}
+    return m.WeightsMessage(version=4, step=400, time=1.7e9, weights=w)
+
+
+def all_messages() -> list[m.Message]:
+    return [
+        make_chunk(), make_chunk(priorities=False), make_episode(),
+        m.PriorityUpdate(indices=np.array([1, 5, 9]), keys=np.array([10, 50, 90]),
+                         priorities=np.array([0.5, 1.5, 0.0], np.float32), step=17),
+        m.SampleRequest(batch_size=32, step=9), make_sample_reply(),
+        m.SampleReply(status="not_ready", table_size=10), make_weights(),
+        m.StatsMessage(service="actor", id="3", time=1.5, values={"fps": 120.0, "episodes": 4}),
+        m.Heartbeat(service="replay", id="0", seq=11, time=2.5),
+    ]
+
+
+def assert_same(a: object, b: object) -> None:
+    if isinstance(a, np.ndarray):
+        assert isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape
+        np.testing.assert_array_equal(a, b)
+    elif isinstance(a, tuple) and hasattr(a, "_fields"):
+        assert type(a) is type(b)
+        for x, y in zip(a, b, strict=True):
+            assert_same(x, y)
+    elif isinstance(a, dict):
+        assert isinstance(b, dict) and set(a) == set(b)
+        for k in a:
+            assert_same(a[k], b[k])
+    elif hasattr(a, "__dataclass_fields__"):
+        assert type(a) is type(b)
+        for name in a.__dataclass_fields__:
+            assert_same(getattr(a, name), getattr(b, name))
+    else:
+        assert a == b, (a, b)
+
+
+@pytest.mark.parametrize("msg", all_messages(), ids=lambda x: type(x).__name__)
+def test_round_trip_every_message(msg: m.Message) -> None:
+    payload = m.encode(msg)
+    assert isinstance(payload, bytes)
+    assert_same(msg, m.decode_any(payload))
+
+
+def test_per_message_decoders_and_kind_mismatch() -> None:
+    chunk = m.decode_transition_chunk(m.encode_transition_chunk(make_chunk()), obs_dim=D)
+    assert chunk.batch.obs.flags.writeable and len(chunk.batch) == 5
+    assert m.decode_sample_reply(m.encode(make_sample_reply())).batch.indices.dtype == np.int64
+    with pytest.raises(m.MessageError) as e:
+        m.decode_weights(m.encode(make_chunk()))
+    assert e.value.reason == "kind"
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    n=st.integers(1, 20), d=st.integers(1, 40),
+    data=st.data(),
+)
+def test_transition_chunk_round_trip_property(n: int, d: int, data: st.DataObject) -> None:
+    floats = st.floats(-1e6, 1e6, width=32, allow_nan=False)
+    obs = data.draw(hnp.arrays(np.float32, (n, d), elements=floats))
+    nxt = data.draw(hnp.arrays(np.float32, (n, d), elements=floats))
+    act = data.draw(hnp.arrays(np.float32, (n, 2), elements=floats))
+    rew = data.draw(hnp.arrays(np.float32, n, elements=floats))
+    done = data.draw(hnp.arrays(np.float32, n, elements=st.sampled_from([0.0, 1.0])))
+    ctrl = data.draw(hnp.arrays(np.int8, n, elements=st.integers(0, 2)))
+    msg = m.TransitionChunk(0, 1, 2, 3, TransitionBatch(obs, act, rew, nxt, done, ctrl))
+    assert_same(msg, m.decode_transition_chunk(m.encode(msg), obs_dim=d))
+
+
+@settings(max_examples=20, deadline=None)
+@given(weights=st.dictionaries(
+    st.text("abcdefgh._0123456789", min_size=1, max_size=12),
+    hnp.arrays(np.float32, hnp.array_shapes(max_dims=3, max_side=8),
+               elements=st.floats(-10, 10, width=32)),
+    min_size=1, max_size=5))
+def test_weights_round_trip_property(weights: dict[str, np.ndarray]) -> None:
+    msg = m.WeightsMessage(version=1, step=2, time=3.0, weights=weights)
+    assert_same(msg, m.decode_weights(m.encode(msg)))
+
+
+# ----------------------------------------------------------------------------- rejection
+
+
+def raw_chunk(**changes: object) -> dict:
+    """The msgpack map of a valid chunk, with fields replaced (None deletes)."""
+    obj = msgpack.unpackb(m.encode(make_chunk()), raw=False)
+    for k, v in changes.items():
+        if v is None:
+            obj.pop(k)
+        else:
+            obj[k] = v
+    return obj
+
+
+def arr(a: np.ndarray, dtype: str | None = None, shape: list | None = None) -> dict:
+    return {"dtype": dtype or a.dtype.str, "shape": list(a.shape) if shape is None else shape, "data": a.tobytes()}
+
+
+nan_obs = np.full((5, D), np.nan, np.float32)
+bad_payloads = {
+    "garbage": (b"\x00\x01\xffnot msgpack at all", "garbage"),
+    "not a map": (msgpack.packb([1, 2, 3]), "garbage"),
+    "truncated": (m.encode(make_chunk())[:-10], "garbage"),
+    "no schema version": (msgpack.packb(raw_chunk(v=None)), "schema_version"),
+    "future schema version": (msgpack.packb(raw_chunk(v=99)), "schema_version"),
+    "unknown kind": (msgpack.packb(raw_chunk(kind="teleport")), "kind"),
+    "missing field": (msgpack.packb(raw_chunk(reward=None)), "missing_field"),
+    "wrong type (actor a string)": (msgpack.packb(raw_chunk(actor="three")), "type"),
+    "wrong type (obs a list)": (msgpack.packb(raw_chunk(obs=[[1.0] * D] * 5)), "type"),
+    "negative seq": (msgpack.packb(raw_chunk(seq=-1)), "range"),
+    "wrong dtype (float64 obs)": (msgpack.packb(raw_chunk(obs=arr(np.zeros((5, D)), "<f8"))), "dtype"),
+    "non-whitelisted dtype": (msgpack.packb(raw_chunk(obs=arr(np.zeros((5, D), np.float32), "O"))), "dtype"),
+    "shape vs bytes": (msgpack.packb(raw_chunk(obs=arr(np.zeros((5, D), np.float32), shape=[5, D + 1]))), "shape"),
+    "wrong N in reward": (msgpack.packb(raw_chunk(reward=arr(np.zeros(4, np.float32)))), "shape"),
+    "action dim 3": (msgpack.packb(raw_chunk(action=arr(np.zeros((5, 3), np.float32)))), "shape"),
+    "next_obs dim differs": (msgpack.packb(raw_chunk(next_obs=arr(np.zeros((5, D - 1), np.float32)))), "shape"),
+    "NaN obs": (msgpack.packb(raw_chunk(obs=arr(nan_obs))), "not_finite"),
+    "inf reward": (msgpack.packb(raw_chunk(reward=arr(np.array([0, 0, np.inf, 0, 0], np.float32)))), "not_finite"),
+    "controller 7": (msgpack.packb(raw_chunk(controller=arr(np.array([0, 1, 7, 0, 0], np.int8)))), "range"),
+    "done 0.5": (msgpack.packb(raw_chunk(done=arr(np.full(5, 0.5, np.float32)))), "range"),
+    "negative priority": (msgpack.packb(raw_chunk(priorities=arr(-np.ones(5, np.float32)))), "range"),
+    "too many rows": (msgpack.packb(raw_chunk(obs=arr(np.zeros((9000, 1), np.float32)))), "limit"),
+    "oversized": (b"\x00" * (m.DEFAULT_LIMITS.max_bytes + 1), "too_large"),
+}
+
+
+@pytest.mark.parametrize("case", list(bad_payloads), ids=str)
+def test_malformed_chunk_is_rejected_and_counted(case: str, caplog: pytest.LogCaptureFixture) -> None:
+    payload, reason = bad_payloads[case]
+    with pytest.raises(m.MessageError) as e:
+        m.decode_transition_chunk(payload)
+    assert e.value.reason == reason, str(e.value)
+    rejects = m.Rejects("replay")
+    with caplog.at_level(logging.WARNING, logger="sguide.messages"):
+        assert rejects.decode(m.decode_any, payload, sender="sg/r/transitions/9") is None
+    assert rejects[reason] == 1 and rejects.total == 1
+    assert "sg/r/transitions/9" in caplog.text and reason in caplog.text
+
+
+def test_obs_dim_checked_against_expected() -> None:
+    with pytest.raises(m.MessageError, match="obs dim 124, expected 40"):
+        m.decode_transition_chunk(m.encode(make_chunk()), obs_dim=40)
+
+
+def test_small_limits_reject_large_messages() -> None:
+    tight = m.Limits(max_bytes=1000)
+    with pytest.raises(m.MessageError) as e:
+        m.decode_any(m.encode(make_chunk()), limits=tight)
+    assert e.value.reason == "too_large"
+    with pytest.raises(m.MessageError) as e:
+        m.decode_any(m.encode(make_chunk(n=5, d=50)), limits=m.Limits(max_dim=40))
+    assert e.value.reason == "limit"
+
+
+def test_other_messages_rejected() -> None:
+    good_w = msgpack.unpackb(m.encode(make_weights()), raw=False)
+    cases = [
+        ({**good_w, "tensors": b"\x10\x00\x00\x00\x00\x00\x00\x00{not json}"}, "weights"),
+        ({**good_w, "time": float("nan")}, "not_finite"),
+        ({"v": 1, "kind": "stats", "service": "a/b", "id": "0", "time": 1.0, "values": {}}, "range"),
+        ({"v": 1, "kind": "stats", "service": "actor", "id": "0", "time": 1.0, "values": {"x": "1"}}, "type"),
+        ({"v": 1, "kind": "stats", "service": "actor", "id": "0", "time": 1.0, "values": {"x": math.inf}}, "not_finite"),
+        ({"v": 1, "kind": "heartbeat", "service": "actor", "id": "0", "seq": True, "time": 1.0}, "type"),
+        ({"v": 1, "kind": "sample_request", "batch_size": 0, "step": 0}, "range"),
+        ({"v": 1, "kind": "sample_reply", "status": "maybe", "table_size": 0}, "range"),
+    ]
+    ep = msgpack.unpackb(m.encode(make_episode()), raw=False)
+    cases.append(({**ep, "event": "exploded"}, "range"))
+    cases.append(({**ep, "ret": arr(np.zeros(3, np.float32))}, "shape"))
+    pu = msgpack.unpackb(m.encode(m.PriorityUpdate(np.arange(3), np.arange(3), np.ones(3, np.float32))), raw=False)
+    cases.append(({**pu, "keys": arr(np.arange(4, dtype=np.int64))}, "shape"))
+    cases.append(({**pu, "priorities": arr(np.array([1, np.nan, 1], np.float32))}, "not_finite"))
+    rejects = m.Rejects("test", log_every_s=60)
+    for obj, reason in cases:
+        with pytest.raises(m.MessageError) as e:
+            m.decode_any(msgpack.packb(obj))
+        assert e.value.reason == reason, (obj.get("kind"), str(e.value))
+        rejects.decode(m.decode_any, msgpack.packb(obj))
+    assert rejects.total == len(cases)
+
+
+def test_check_weights_names_and_shapes() -> None:
+    w = make_weights().weights
+    m.check_weights(w, {k: v.shape for k, v in w.items()})
+    with pytest.raises(m.MessageError, match="missing"):
+        m.check_weights(w, {**{k: v.shape for k, v in w.items()}, "critic.w": (1,)})
+    with pytest.raises(m.MessageError, match="shape"):
+        m.check_weights(w, {k: (1, 2) for k in w})
+
+
+def test_rejects_logging_is_rate_limited(caplog: pytest.LogCaptureFixture) -> None:
+    rejects = m.Rejects("replay", log_every_s=3600)
+    with caplog.at_level(logging.WARNING, logger="sguide.messages"):
+        for _ in range(50):
+            rejects.decode(m.decode_any, b"junk", sender="x")
+    assert rejects["garbage"] == 50
+    assert len(caplog.records) == 1
+
+
+# ----------------------------------------------------------------------------- keys
+
+
+def test_keys_built_under_run_prefix() -> None:
+    assert keys.transitions("run1", 3) == "sg/run1/transitions/3"
+    assert keys.transitions("run1") == "sg/run1/transitions/*"
+    assert keys.episodes("r", 0) == "sg/r/episodes/0"
+    assert keys.replay_sample("r") == "sg/r/replay/sample"
+    assert keys.replay_priorities("r") == "sg/r/replay/priorities"
+    assert keys.weights("r") == "sg/r/weights"
+    assert keys.stats("r", "actor", 2) == "sg/r/stats/actor/2"
+    assert keys.stats("r") == "sg/r/stats/**"
+    assert keys.alive("r", "actor") == "sg/r/alive/actor/*"
+    assert keys.status("r", "replay") == "sg/r/status/replay"
+    assert keys.service_and_id("sg/r/alive/actor/2") == ("actor", "2")
+    assert keys.last_chunk(keys.transitions("r", 12)) == "12"
+    assert keys.ros_topic("/scan") == "scan"
+    assert keys.ros_topic("cmd_vel", "/bot1") == "bot1/cmd_vel"
+
+
+@pytest.mark.parametrize("bad", ["a*b", "run$", "x#", "what?", "a/b", "", "has space", "..", "**"])
+def test_bad_run_ids_are_refused(bad: str) -> None:
+    with pytest.raises(keys.KeyExprError, match="run id"):
+        keys.transitions(bad, 0)

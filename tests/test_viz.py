@@ -1,0 +1,396 @@
+"""The Rerun live view: log through the real API into real .rrd files, read them back.
+
+Nothing here is timed: the subprocess tests carry a generous timeout only so that a hang
+fails instead of blocking the suite.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.config import VizConfig
+from common.types import DDPG, OA, PID
+from common.viz import CONTROLLER_COLORS, EVENT_COLORS, Box, Viz, VizSinkWarning, WorldGeometry
+from common.viz_read import (
+    decode_trajectory,
+    episode_marks,
+    last_with,
+    read_rrd,
+    recording_ids,
+    scalar_series,
+    trajectories,
+    unpack_color,
+)
+from common.viz_world import world_geometry
+
+REPO = Path(__file__).resolve().parents[1]
+WORLD = WorldGeometry(arena_size=(8.0, 8.0), boxes=(Box((0.0, 1.25), (1.0, 0.5)), Box((1.75, 0.0), (0.5, 2.0), 0.3)))
+
+
+def scripted_episode(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Poses [n+1, 3] of a wandering robot and the controller of each of its n steps,
+    switching every 5 steps as the switch does (with repeats, so runs merge)."""
+    rng = np.random.default_rng(seed)
+    poses = np.zeros((n + 1, 3))
+    for t in range(n):
+        x, y, yaw = poses[t]
+        poses[t + 1] = (x + 0.04 * math.cos(yaw), y + 0.04 * math.sin(yaw), yaw + rng.normal(0, 0.2))
+    decisions = rng.integers(0, 3, size=(n + 4) // 5)
+    return poses, np.repeat(decisions, 5)[:n]
+
+
+def open_save(tmp_path: Path, run_id: str = "t1", service: str = "actor", instance: int | str = 0, **cfg) -> Viz:
+    viz = Viz.open(VizConfig(sink="save", **cfg), run_id, service, instance, run_dir=tmp_path)
+    assert viz.sink == "save" and viz.path is not None
+    return viz
+
+
+def test_saved_recording_holds_world_episode_and_curves(tmp_path: Path) -> None:
+    poses, ctl = scripted_episode(120)
+    ranges = np.random.default_rng(1).uniform(0.3, 5.6, size=(120, 40))
+    viz = open_save(tmp_path, max_hz=2.0)
+    viz.log_world(WORLD)
+    started = time.monotonic()
+    viz.episode_start(0, 0, goal=(3.0, -2.5), pose=poses[0])
+    for t in range(120):
+        viz.step(0, poses[t + 1], int(ctl[t]), ranges=ranges[t], sim_step=t + 1)
+    elapsed = time.monotonic() - started
+    viz.episode_end(0, "reach", 4.25)
+    viz.close()
+
+    assert viz.path == tmp_path / "viz" / "actor-0.rrd"
+    assert recording_ids(viz.path) == ["sguide-t1"]
+    import rerun as rr
+
+    assert rr.chunk.RrdReader(viz.path).blueprints(), "the default blueprint is saved with the recording"
+    rows = read_rrd(viz.path)
+    for entity in (
+        "world/static/arena", "world/static/obstacles", "world/actors/0/robot", "world/actors/0/laser",
+        "world/actors/0/goal", "world/actors/0/trajectory/0",
+        "curves/usage/0/ddpg", "curves/usage/0/pid", "curves/usage/0/oa",
+        "curves/episode_return/0", "curves/success_rate/0",
+    ):
+        assert entity in rows, entity
+
+    # Static world: arena outline corners and one outline per box.
+    arena = rows["world/static/arena"][0]
+    assert arena["static"]
+    assert np.allclose(np.abs(np.asarray(arena["LineStrips2D:strips"][0])), 4.0)
+    assert len(rows["world/static/obstacles"][0]["LineStrips2D:strips"]) == 2
+
+    # Rate-limited entities: at most one per 1/max_hz slot (plus the first), and the last
+    # logged robot position is one of the poses fed in.
+    robot_rows = [r for r in rows["world/actors/0/robot"] if r.get("Points2D:positions")]
+    assert 1 <= len(robot_rows) <= math.floor(elapsed * 2.0) + 1 < 120
+    logged_xy = np.asarray(robot_rows[-1]["Points2D:positions"][0])
+    step_of_row = robot_rows[-1]["env_step"]
+    assert np.allclose(logged_xy, poses[step_of_row, :2], atol=1e-5)
+    laser = last_with(rows["world/actors/0/laser"], "LineStrips2D:strips")
+    rays = np.asarray(laser["LineStrips2D:strips"])
+    assert rays.shape == (40, 2, 2)
+    assert np.allclose(np.linalg.norm(rays[:, 1] - rays[:, 0], axis=1), ranges[laser["env_step"] - 1], atol=1e-4)
+    assert np.allclose(rays[:, 0], poses[laser["env_step"], :2], atol=1e-5)
+
+    # The trajectory is complete despite the rate limit, and coloured by controller.
+    points, controllers = trajectories(rows, 0)[0]
+    assert np.allclose(points, poses[:, :2], atol=1e-5)
+    assert controllers.tolist() == ctl.tolist()
+    strip_colors = [unpack_color(c)[:3] for c in last_with(rows["world/actors/0/trajectory/0"], "LineStrips2D:colors")["LineStrips2D:colors"]]
+    assert set(strip_colors) <= set(CONTROLLER_COLORS)
+
+    final = rows["world/actors/0/trajectory/0"][-1]
+    assert final["Points2D:labels"] == ["goal", "reach"]
+    marks = episode_marks(final)
+    assert np.allclose(marks["reach"], poses[-1, :2], atol=1e-5), "end marker at the last pose"
+    assert np.allclose(marks["goal"], (3.0, -2.5))
+    assert unpack_color(final["Points2D:colors"][1])[:3] == EVENT_COLORS["reach"]
+    goal = last_with(rows["world/actors/0/goal"], "Points2D:positions")
+    assert np.allclose(goal["Points2D:positions"][0], (3.0, -2.5))
+
+    # Curves: usage shares per controller sum to 1 and match the controllers fed in.
+    shares = [scalar_series(rows[f"curves/usage/0/{c}"], "episode")[1] for c in ("ddpg", "pid", "oa")]
+    assert all(len(s) == 1 for s in shares)
+    got = np.array([s[0] for s in shares])
+    assert got.sum() == pytest.approx(1.0)
+    assert np.allclose(got, np.bincount(ctl, minlength=3) / len(ctl))
+    assert scalar_series(rows["curves/episode_return/0"], "episode")[1].tolist() == [4.25]
+    assert scalar_series(rows["curves/success_rate/0"], "env_step") == (pytest.approx([120]), pytest.approx([1.0]))
+
+
+def test_every_scalar_arrives_in_order_despite_batching(tmp_path: Path) -> None:
+    viz = open_save(tmp_path, service="learner")
+    losses = np.random.default_rng(2).normal(size=500)
+    for u in range(500):
+        viz.learner_stats({"critic_loss": losses[u], "updates_per_s": 100.0 + u}, update=u)
+    viz.eval_result({"success_rate": 0.68, "crash_rate": 0.2, "episodes": 100}, env_step=20000)
+    viz.usage_overall(np.array([6, 3, 1]), step=20000)
+    viz.replay_stats({"size": 1234, "insert_rate": 50.5}, step=7)
+    viz.close()
+
+    rows = read_rrd(viz.path)
+    steps, values = scalar_series(rows["learner/critic_loss"], "update")
+    assert steps.tolist() == list(range(500))
+    assert np.allclose(values, losses)
+    assert scalar_series(rows["learner/updates_per_s"], "update")[1][-1] == pytest.approx(599.0)
+    assert scalar_series(rows["curves/eval/success_rate"], "env_step")[1].tolist() == [0.68]
+    assert scalar_series(rows["curves/eval/episodes"], "env_step")[1].tolist() == [100.0]
+    overall = [scalar_series(rows[f"curves/usage/all/{c}"], "env_step")[1][0] for c in ("ddpg", "pid", "oa")]
+    assert np.allclose(overall, [0.6, 0.3, 0.1])
+    assert scalar_series(rows["replay/size"], "replay_step")[1].tolist() == [1234.0]
+
+
+def test_services_share_one_recording_and_never_overwrite(tmp_path: Path) -> None:
+    actor = open_save(tmp_path, run_id="shared", service="actor", instance=3)
+    learner = open_save(tmp_path, run_id="shared", service="learner")
+    respawned = open_save(tmp_path, run_id="shared", service="actor", instance=3)
+    actor.step(3, (0.0, 0.0, 0.0), DDPG)
+    actor.step(3, (0.1, 0.0, 0.0), PID)
+    learner.learner_stats({"critic_loss": 1.0}, 1)
+    respawned.step(3, (0.5, 0.5, 0.0), OA)
+    for v in (actor, learner, respawned):
+        v.close()
+    assert respawned.path == tmp_path / "viz" / "actor-3.1.rrd"
+    files = sorted((tmp_path / "viz").glob("*.rrd"))
+    assert len(files) == 3
+    assert all(recording_ids(f) == ["sguide-shared"] for f in files)
+    merged = read_rrd(files)
+    assert "learner/critic_loss" in merged and "world/actors/3/trajectory/0" in merged
+
+
+def test_old_trajectories_are_cleared_from_view(tmp_path: Path) -> None:
+    viz = open_save(tmp_path, keep_episodes=2)
+    for ep in range(4):
+        poses, ctl = scripted_episode(10, seed=ep)
+        viz.episode_start(0, ep, goal=(3, 3), pose=poses[0])
+        for t in range(10):
+            viz.step(0, poses[t + 1], int(ctl[t]))
+        viz.episode_end(0, "crash", -5.0)
+    viz.close()
+    rows = read_rrd(viz.path)
+    cleared = {ep: any(r.get("Clear:is_recursive") for r in rows[f"world/actors/0/trajectory/{ep}"]) for ep in range(4)}
+    assert cleared == {0: True, 1: True, 2: False, 3: False}
+    assert sorted(trajectories(rows, 0)) == [0, 1, 2, 3], "cleared episodes stay in the recording"
+    assert scalar_series(rows["curves/success_rate/0"], "episode")[1].tolist() == [0.0] * 4
+
+
+def run_script(code: str, timeout: float = 90.0) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)], cwd=REPO, capture_output=True, text=True, timeout=timeout
+    )
+
+
+def test_file_of_a_killed_writer_is_readable(tmp_path: Path) -> None:
+    code = f"""
+        import sys, time
+        from common.config import VizConfig
+        from common.viz import Viz, WorldGeometry
+        viz = Viz.open(VizConfig(sink="save"), "killed", "actor", 0, run_dir={str(tmp_path)!r})
+        viz.log_world(WorldGeometry((8.0, 8.0)))
+        viz.episode_start(0, 0, goal=(2.0, 2.0), pose=(0.0, 0.0, 0.0))
+        for t in range(50):
+            viz.step(0, (0.01 * (t + 1), 0.0, 0.0), t % 3)
+        viz.flush()
+        print("ready", flush=True)
+        time.sleep(120)
+    """
+    proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], cwd=REPO, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        proc.send_signal(signal.SIGKILL)
+        assert proc.wait(timeout=30) == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    with pytest.warns(Warning, match="no footer"):  # the writer never finished the file
+        rows = read_rrd(tmp_path / "viz" / "actor-0.rrd")
+    assert "world/static/arena" in rows
+    points, controllers = trajectories(rows, 0)[0]
+    assert np.allclose(points[:, 0], 0.01 * np.arange(51), atol=1e-6)
+    assert controllers.tolist() == [t % 3 for t in range(50)]
+
+
+def test_connect_without_a_viewer_warns_falls_back_and_exits(tmp_path: Path, free_port: int) -> None:
+    code = f"""
+        import json, warnings
+        from common.config import VizConfig
+        from common.viz import Viz
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            viz = Viz.open(VizConfig(sink="connect", url="rerun+http://127.0.0.1:{free_port}/proxy"),
+                           "noviewer", "actor", 0, run_dir={str(tmp_path)!r})
+        for t in range(1000):
+            viz.step(0, (0.001 * t, 0.0, 0.0), t % 3, ranges=[1.0] * 40)
+        viz.episode_end(0, "timeout", -2.0)
+        viz.close()
+        print(json.dumps({{"sink": viz.sink, "warnings": [str(w.message) for w in caught]}}))
+    """
+    done = run_script(code)
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["sink"] == "save"
+    assert any(str(free_port) in w for w in result["warnings"])
+    points, _ = trajectories(read_rrd(tmp_path / "viz" / "actor-0.rrd"), 0)[0]
+    assert len(points) == 1000
+
+
+def test_a_viewer_that_goes_away_does_not_stop_the_service(tmp_path: Path, free_port: int) -> None:
+    # A real Rerun gRPC server (what `rerun --serve-grpc` hosts), bound to 127.0.0.1.
+    server = subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(f"""
+            import time, rerun as rr
+            rec = rr.RecordingStream("viewer", recording_id="viewer")
+            rec.set_sinks(rr.GrpcServerSink(bind_ip="127.0.0.1", port={free_port}))
+            print("up", flush=True)
+            time.sleep(120)
+        """)],
+        stdout=subprocess.PIPE, text=True,
+    )
+    try:
+        assert server.stdout.readline().strip() == "up"
+        code = f"""
+            import json, os, signal, sys
+            from common.config import VizConfig
+            from common.viz import Viz
+            viz = Viz.open(VizConfig(sink="connect", url="rerun+http://127.0.0.1:{free_port}/proxy"),
+                           "goesaway", "actor", 0, run_dir={str(tmp_path)!r})
+            sink = viz.sink
+            for t in range(500):
+                viz.step(0, (0.001 * t, 0.0, 0.0), t % 3)
+            viz.flush()
+            os.kill({server.pid}, signal.SIGKILL)
+            for t in range(500, 1000):
+                viz.step(0, (0.001 * t, 0.0, 0.0), t % 3)
+            viz.episode_end(0, "timeout", -2.0)
+            viz.close()
+            print(json.dumps({{"sink": sink}}))
+        """
+        done = run_script(code)
+        assert done.returncode == 0, done.stderr
+        assert json.loads(done.stdout.strip().splitlines()[-1]) == {"sink": "connect"}
+        assert not list(tmp_path.rglob("*.rrd")), "a reachable viewer gets the data, no file"
+    finally:
+        server.kill()
+        server.wait(timeout=30)
+
+
+def test_off_is_a_no_op(tmp_path: Path) -> None:
+    viz = Viz.open(VizConfig(sink="off"), "off", "actor", 0, run_dir=tmp_path)
+    assert not viz.enabled and viz.sink == "off" and viz.path is None
+    viz.log_world(WORLD)
+    viz.episode_start(0, 0, goal=(1, 1), pose=(0, 0, 0))
+    viz.step(0, (0.1, 0, 0), PID, ranges=np.ones(40))
+    viz.episode_end(0, "reach", 5.0)
+    viz.scalars({"learner/critic_loss": 1.0}, 1)
+    viz.close()
+    assert not any(tmp_path.iterdir())
+    assert not Viz.disabled().enabled
+
+
+def test_bad_input_gets_a_clear_error(tmp_path: Path) -> None:
+    viz = open_save(tmp_path)
+    with pytest.raises(ValueError, match="controller"):
+        viz.step(0, (0, 0, 0), 3)
+    viz.step(0, (0, 0, 0), DDPG)
+    with pytest.raises(ValueError, match="event"):
+        viz.episode_end(0, "explode", 0.0)
+    with pytest.raises(ValueError, match="usage"):
+        viz.episode_end(0, "reach", 0.0, usage=np.array([0.5, 0.5]))
+    with pytest.raises(ValueError, match="key"):
+        viz.scalars({"learner/critic loss": 1.0}, 1)
+    with pytest.raises(ValueError, match="number"):
+        viz.scalars({"learner/critic_loss": "high"}, 1)
+    with pytest.raises(ValueError, match="actor id"):
+        viz.episode_start("a/b", 0)
+    viz.close()
+    with pytest.raises(ValueError, match="max_hz"):
+        Viz.open(VizConfig(max_hz=0.0), "r", "actor", 0, run_dir=tmp_path)
+    with pytest.raises(ValueError, match="sink"):
+        Viz.open(VizConfig(sink="screen"), "r", "actor", 0, run_dir=tmp_path)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        fallback = Viz.open(VizConfig(sink="connect", url="http://x/proxy"), "r", "actor", 1, run_dir=tmp_path)
+    assert fallback.sink == "save"
+    assert any(issubclass(w.category, VizSinkWarning) and "scheme" in str(w.message) for w in caught)
+    fallback.close()
+
+
+def test_world_geometry_accepts_the_sim_world_and_toml_tables() -> None:
+    from common.sim import resolve_world
+
+    stage = world_geometry(resolve_world("stage"))
+    assert stage.arena_size == (8.0, 8.0) and len(stage.boxes) == 4
+    table = {"arena": {"size": [6, 4]}, "boxes": [{"center": [1, 1], "size": [0.5, 0.5], "yaw": 0.5}]}
+    geo = world_geometry(table)
+    assert geo.arena_size == (6.0, 4.0) and geo.boxes[0].yaw == 0.5
+    with pytest.raises(ValueError, match="arena_size"):
+        world_geometry(object())
+    with pytest.raises(ValueError, match=r"boxes\[0\].size"):
+        world_geometry({"arena": {"size": [6, 4]}, "boxes": [{"center": [1, 1], "size": [1]}]})
+
+
+def test_actor_loop_events_are_understood(tmp_path: Path) -> None:
+    from types import SimpleNamespace
+
+    viz = open_save(tmp_path)
+    poses, ctl = scripted_episode(12)
+    viz.observe("episode_start", actor=1, episode=7, info={"pose": tuple(poses[0]), "goal": (2.0, 1.0)})
+    for t in range(12):
+        viz.observe("step", actor=1, controller=int(ctl[t]), info={"pose": tuple(poses[t + 1]), "ranges": np.ones(40)})
+    summary = SimpleNamespace(event="crash", episode_return=-5.0, usage=np.bincount(ctl, minlength=3) / 12)
+    viz.observe("episode_end", actor=1, summary=summary, info={})
+    viz.close()
+    rows = read_rrd(viz.path)
+    points, controllers = trajectories(rows, 1)[7]
+    assert np.allclose(points, poses[:, :2], atol=1e-5) and controllers.tolist() == ctl.tolist()
+    assert episode_marks(rows["world/actors/1/trajectory/7"][-1]) == {"goal": (2.0, 1.0), "crash": tuple(np.float32(poses[-1, :2]))}
+
+
+def test_a_real_stage_episode_is_logged_pose_for_pose(tmp_path: Path) -> None:
+    import gymnasium as gym
+
+    import common.sim  # noqa: F401  (registers sguide/Stage-v0)
+
+    env = gym.make("sguide/Stage-v0")
+    try:
+        base = env.unwrapped
+        viz = open_save(tmp_path, max_hz=5.0)
+        viz.log_world(base.world)
+        _, info = env.reset(seed=3)
+        sim_poses, controllers = [info["pose"]], []
+        viz.episode_start(0, 0, goal=info["goal"], pose=info["pose"], sim_step=0)
+        rng = np.random.default_rng(3)
+        done, t = False, 0
+        while not done:
+            controller = (t // 5) % 3
+            action = rng.uniform(env.action_space.low, env.action_space.high)
+            _, reward, terminated, truncated, info = env.step(action)
+            t += 1
+            viz.step(0, info["pose"], controller, ranges=info["ranges"], angles=base.layout.beam_angles(), sim_step=t)
+            sim_poses.append(info["pose"])
+            controllers.append(controller)
+            done = terminated or truncated
+        viz.episode_end(0, info["event"] or "timeout", 0.0)
+        viz.close()
+    finally:
+        env.close()
+    rows = read_rrd(viz.path)
+    points, logged_controllers = trajectories(rows, 0)[0]
+    assert np.allclose(points, np.asarray(sim_poses)[:, :2], atol=1e-5)
+    assert logged_controllers.tolist() == controllers
+    marks = episode_marks(rows["world/actors/0/trajectory/0"][-1])
+    assert np.allclose(marks[info["event"] or "timeout"], sim_poses[-1][:2], atol=1e-5)
+    assert np.allclose(marks["goal"], info["goal"], atol=1e-5)
+    assert len(rows["world/static/obstacles"][0]["LineStrips2D:strips"]) == 4
+    row = last_with(rows["world/actors/0/trajectory/0"], "LineStrips2D:strips")
+    assert decode_trajectory(row)[0].shape == (t + 1, 2)
