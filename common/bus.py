@@ -261,8 +261,10 @@ class PendingQuery:
 def start_query(session: zenoh.Session, key: str, payload: bytes | None = None, *,
                 timeout: float = 2.0) -> PendingQuery:
     """Send a query now; collect the replies later with ``.result()`` (prefetching)."""
+    # No consolidation: several repliers on one key (replay shards) must all be heard.
     return PendingQuery(session.get(key, zenoh.handlers.FifoChannel(64), payload=payload,
-                                    timeout=timeout, congestion_control=BLOCK))
+                                    timeout=timeout, congestion_control=BLOCK,
+                                    consolidation=zenoh.ConsolidationMode.NONE))
 
 
 def query(session: zenoh.Session, key: str, payload: bytes | None = None, *,
@@ -301,9 +303,11 @@ def declare_token(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
 
 
 def alive_keys(session: zenoh.Session, pattern: str, timeout: float = 2.0) -> list[str]:
-    """Keys of the liveliness tokens matching `pattern` alive now, sorted."""
+    """Keys of the liveliness tokens matching `pattern` alive now, sorted, deduplicated (a
+    session sees its own tokens twice). A snapshot: a token declared a moment ago may not
+    be listed yet -- wait for one with AliveWatch."""
     replies = session.liveliness().get(pattern, timeout=timeout)
-    return sorted(str(r.ok.key_expr) for r in replies if r.ok is not None)
+    return sorted({str(r.ok.key_expr) for r in replies if r.ok is not None})
 
 
 class AliveWatch:

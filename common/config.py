@@ -186,31 +186,51 @@ class RouterConfig:
 class ReplayServiceConfig:
     """`sguide replay`."""
 
-    samples_per_insert: float = _f(1.0, "Target sampled transitions per inserted transition / batch.")
-    error_buffer: float = _f(2000.0, "Allowed deviation of the rate limiter, in transitions.")
-    checkpoint_every_s: float = _f(60.0, "Seconds between replay checkpoints.")
-    dir: str = _f("", "Checkpoint directory (default runs/<run-id>/replay).")
+    samples_per_insert: float = _f(
+        1.0, "Rate limit R, in learner updates (sampled batches of ddpg.batch_size transitions) per "
+        "inserted transition; 1.0 = the paper's one update per env step. Sampling is allowed while "
+        "updates sampled + request <= R*(inserted - replay.min_size) + error_buffer (Reverb's "
+        "SampleToInsertRatio); inserts are never refused."
+    )
+    error_buffer: float = _f(100.0, "Slack of the rate limiter, in updates (>= 1).")
+    checkpoint_every_s: float = _f(60.0, "Seconds between replay checkpoints (0: only on shutdown).")
+    dir: str = _f("", "Checkpoint directory (default <run dir>/replay).")
+    stats_every_s: float = _f(1.0, "Seconds between stats messages.")
+    log_every_s: float = _f(5.0, "Seconds between status lines on stdout.")
+    inbox: int = _f(1024, "Transition chunks zenoh queues for the replay before back-pressure reaches actors.")
 
 
 @dataclass
 class LearnerServiceConfig:
     """`sguide learner`."""
 
-    broadcast_every: int = _f(100, "Updates between weight broadcasts.")
-    prefetch: int = _f(4, "Sampled batches requested ahead.")
-    checkpoint_every: int = _f(5000, "Updates between learner checkpoints.")
-    dir: str = _f("", "Checkpoint directory (default runs/<run-id>/learner).")
+    broadcast_every: int = _f(100, "Updates between weight broadcasts (version = learner step).")
+    prefetch: int = _f(4, "Sample requests kept in flight to the replay (and batches queued).")
+    checkpoint_every: int = _f(5000, "Updates between learner checkpoints (also written on shutdown).")
+    policy_every: int = _f(1000, "Updates between writes of <run dir>/policy.safetensors.")
+    dir: str = _f("", "Checkpoint directory (default <run dir>/learner).")
+    sample_timeout_s: float = _f(2.0, "Timeout of one sample request to the replay, seconds.")
+    backoff_s: float = _f(0.02, "Pause before asking again after a not-ready or rate-limited reply.")
+    recent_episodes: int = _f(100, "Actor episodes in mean_return / success_rate / weight_lag_mean.")
+    stats_every_s: float = _f(1.0, "Seconds between stats messages.")
+    log_every_s: float = _f(5.0, "Seconds between status lines on stdout.")
 
 
 @dataclass
 class ActorServiceConfig:
     """`sguide actor`."""
 
-    id: int = _f(0, "Actor id, unique in a run.")
+    id: int = _f(0, "Actor id, unique in a run (--id overrides).")
     chunk: int = _f(50, "Transitions per published chunk.")
     stats_every_s: float = _f(1.0, "Seconds between stats messages.")
+    log_every_s: float = _f(5.0, "Seconds between status lines on stdout.")
     source: str = _f("sim", "sim | ros2: where observations come from.")
     ros_namespace: str = _f("", "ROS 2 bridge namespace prefix (e.g. bot1).")
+    weights_wait_s: float = _f(
+        2.0, "At start, seconds to wait for the learner's weights before acting with locally "
+        "initialised ones (version 0, seeded like the learner's); never waited for afterwards."
+    )
+    recent_episodes: int = _f(100, "Episodes in the actor's success_rate.")
 
 
 @dataclass
@@ -222,7 +242,7 @@ class VizConfig:
     dir: str = _f("", "Directory for .rrd files (default <run dir>/viz).")
     max_hz: float = _f(10.0, "Maximum rate (per second, per actor) of robot/laser/depth logging; trajectories stay complete.")
     spawn_port: int = _f(9876, "Port of the local viewer that sink=spawn starts (bound to 127.0.0.1).")
-    keep_episodes: int = _f(20, "Trajectories shown per actor on the map; older ones are cleared from view (0: keep all).")
+    keep_episodes: int = _f(20, "Trajectories shown per actor on the map (entity slots reused; older ones stay in the recording). 0: all.")
     success_window: int = _f(100, "Episodes in each actor's rolling success rate.")
 
 
@@ -251,6 +271,8 @@ _CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
     ("switch", "kind"): ("stick-breaking", "softmax", "uniform", "argmax"),
     ("switch", "turn_off"): ("usage", "fixed", "never"),
     ("switch", "return_kind"): ("episode", "to_go"),
+    ("switch", "centring"): ("learned", "moving-average"),
+    ("ddpg", "impl"): ("auto", "fused", "plain"),
     ("replay", "kind"): ("rank", "proportional", "uniform"),
     ("bus", "mode"): ("client", "peer", "router"),
     ("actor", "source"): ("sim", "ros2"),
@@ -386,7 +408,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         lhs, value = item.split("=", 1)
         section, key = lhs.strip().split(".", 1)
         set_value(cfg, section, key, value, "override")
-    return validate(cfg, source)
+    return validate(cfg, source if not overrides else f"{source} + overrides")
 
 
 def to_dict(cfg: Config) -> dict[str, dict[str, Any]]:

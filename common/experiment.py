@@ -121,11 +121,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variants", help="comma-separated subset of the experiment's variants")
     p.add_argument("--target", type=float, default=0.8, help="success rate counted as solved (default 0.8)")
     p.add_argument("--summarise-only", action="store_true", help="only summarise runs already on disk")
-    p.add_argument("train_args", nargs=argparse.REMAINDER, help="after --: extra `sguide train` options for every run")
+    p.epilog = "Options after a lone -- go to every `sguide train` run, e.g. -- --set train.eval_every=5000"
     return p
 
 
 def main(argv: list[str]) -> int:
+    extra: list[str] = []
+    if "--" in argv:
+        cut = argv.index("--")
+        argv, extra = argv[:cut], argv[cut + 1 :]
     args = build_parser().parse_args(argv)
     variants = EXPERIMENTS[args.name]
     if args.variants:
@@ -136,7 +140,6 @@ def main(argv: list[str]) -> int:
             return 2
         variants = {v: variants[v] for v in chosen}
     out = args.out or Path("runs/experiments") / args.name
-    extra = [a for a in args.train_args if a != "--"]
     jobs = []
     runs: dict[str, list[Path]] = {v: [] for v in variants}
     for seed in range(args.seeds):

@@ -138,8 +138,10 @@ Message = (
 
 
 def _array(a: Any, dtype: str) -> dict[str, Any]:
-    arr = np.ascontiguousarray(a, dtype=np.dtype(dtype))
-    return {"dtype": dtype, "shape": list(arr.shape), "data": arr.tobytes()}
+    arr = np.ascontiguousarray(a, dtype=_NP_DTYPES[dtype])
+    if arr.ndim not in (1, 2):
+        raise MessageError("shape", f"arrays on the bus are 1-D or 2-D, got shape {arr.shape}")
+    return {"dtype": dtype, "shape": list(arr.shape), "data": memoryview(arr).cast("B")}
 
 
 def _get(obj: dict, name: str) -> Any:
@@ -186,43 +188,44 @@ def _chunk(obj: dict, name: str, limits: Limits) -> str:
 
 
 def _arr(obj: dict, name: str, dtype: str, ndim: int, limits: Limits) -> np.ndarray:
-    """A validated array field: whitelisted dtype equal to `dtype`, `ndim` dims, finite floats."""
-    v = _get(obj, name)
-    if not isinstance(v, dict):
+    """A validated 1-D or 2-D array field: dtype equal to `dtype` (whitelisted), [N] or
+    [N, D] with N <= max_n and D <= max_dim, bytes matching the shape, floats finite."""
+    v = obj.get(name)
+    if type(v) is not dict:
+        if v is None and name not in obj:
+            raise MessageError("missing_field", f"field {name!r} is missing")
         raise MessageError("type", f"array {name!r} must be a map with dtype/shape/data")
     dt, shape, data = v.get("dtype"), v.get("shape"), v.get("data")
     if dt != dtype:
-        allowed = "" if dt in DTYPES else f" (not an allowed dtype; allowed: {sorted(DTYPES)})"
+        allowed = "" if isinstance(dt, str) and dt in DTYPES else f" (not an allowed dtype; allowed: {sorted(DTYPES)})"
         raise MessageError("dtype", f"array {name!r} has dtype {dt!r}, expected {dtype}{allowed}")
     if type(shape) is not list or len(shape) != ndim:
         raise MessageError("shape" if type(shape) is list else "type",
                            f"array {name!r} shape {shape!r} must be a list of {ndim} integers")
-    count = 1
-    for s in shape:
-        if type(s) is not int or s < 0:
-            raise MessageError("type", f"array {name!r} shape {shape!r} must hold non-negative integers")
-        count *= s
-    if ndim and shape[0] > limits.max_n:
-        raise MessageError("limit", f"array {name!r} has {shape[0]} rows, more than {limits.max_n}")
-    if ndim > 1 and max(shape[1:]) > limits.max_dim:
+    n = shape[0]
+    d = shape[1] if ndim == 2 else 1
+    if type(n) is not int or type(d) is not int or n < 0 or d < 0:
+        raise MessageError("type", f"array {name!r} shape {shape!r} must hold non-negative integers")
+    if n > limits.max_n:
+        raise MessageError("limit", f"array {name!r} has {n} rows, more than {limits.max_n}")
+    if d > limits.max_dim:
         raise MessageError("limit", f"array {name!r} shape {shape} exceeds dim limit {limits.max_dim}")
     np_dtype = _NP_DTYPES[dt]
-    if type(data) is not bytes or len(data) != count * np_dtype.itemsize:
-        got = f"{len(data)} bytes" if type(data) is bytes else type(data).__name__
-        raise MessageError("shape", f"array {name!r}: data ({got}) does not match shape {shape} of {dt}")
-    arr = np.frombuffer(data, dtype=np_dtype).reshape(shape).copy()
+    if type(data) is not bytes:
+        raise MessageError("type", f"array {name!r} data must be bytes, got {type(data).__name__}")
+    if len(data) != n * d * np_dtype.itemsize:
+        raise MessageError("shape", f"array {name!r}: {len(data)} bytes do not match shape {shape} of {dt}")
+    arr = np.frombuffer(bytearray(data), dtype=np_dtype)  # bytearray: a writable copy
+    if ndim == 2:
+        arr = arr.reshape(n, d)
     if np_dtype.kind == "f" and not np.isfinite(arr).all():
         raise MessageError("not_finite", f"array {name!r} holds NaN or infinity")
     return arr
 
 
-def _expect(cond: bool, reason: str, detail: str) -> None:
-    if not cond:
-        raise MessageError(reason, detail)
-
-
 def _rows(name: str, arr: np.ndarray, n: int) -> None:
-    _expect(arr.shape[0] == n, "shape", f"array {name!r} has {arr.shape[0]} rows, expected {n}")
+    if arr.shape[0] != n:
+        raise MessageError("shape", f"array {name!r} has {arr.shape[0]} rows, expected {n}")
 
 
 def _flags(name: str, arr: np.ndarray) -> None:
@@ -245,7 +248,8 @@ def _non_negative(name: str, arr: np.ndarray) -> None:
 
 def _pack(kind: str, fields: dict[str, Any], limits: Limits) -> bytes:
     out = msgpack.packb({"v": SCHEMA_VERSION, "kind": kind, **fields}, use_bin_type=True)
-    _expect(len(out) <= limits.max_bytes, "too_large", f"{kind} message of {len(out)} bytes exceeds {limits.max_bytes}")
+    if len(out) > limits.max_bytes:
+        raise MessageError("too_large", f"{kind} message of {len(out)} bytes exceeds {limits.max_bytes}")
     return out
 
 
@@ -255,7 +259,8 @@ def _unpack(payload: Any, limits: Limits) -> dict:
             payload = bytes(payload)  # e.g. a zenoh.ZBytes
         except Exception:
             raise MessageError("type", f"payload must be bytes, got {type(payload).__name__}") from None
-    _expect(len(payload) <= limits.max_bytes, "too_large", f"payload of {len(payload)} bytes exceeds {limits.max_bytes}")
+    if len(payload) > limits.max_bytes:
+        raise MessageError("too_large", f"payload of {len(payload)} bytes exceeds {limits.max_bytes}")
     try:
         obj = msgpack.unpackb(
             payload, raw=False, strict_map_key=True, use_list=True,
@@ -264,17 +269,22 @@ def _unpack(payload: Any, limits: Limits) -> dict:
         )
     except Exception as e:
         raise MessageError("garbage", f"not a msgpack message ({type(e).__name__}: {e})") from None
-    _expect(isinstance(obj, dict), "garbage", f"message must be a msgpack map, got {type(obj).__name__}")
+    if not isinstance(obj, dict):
+        raise MessageError("garbage", f"message must be a msgpack map, got {type(obj).__name__}")
     v = obj.get("v")
-    _expect(v is not None, "schema_version", "message has no schema version field 'v'")
-    _expect(v == SCHEMA_VERSION and type(v) is int, "schema_version", f"schema version {v!r} is not {SCHEMA_VERSION}")
+    if v is None:
+        raise MessageError("schema_version", "message has no schema version field 'v'")
+    if type(v) is not int or v != SCHEMA_VERSION:
+        raise MessageError("schema_version", f"schema version {v!r} is not {SCHEMA_VERSION}")
     kind = obj.get("kind")
-    _expect(isinstance(kind, str) and kind in _DECODERS, "kind", f"unknown message kind {kind!r}")
+    if not isinstance(kind, str) or kind not in _DECODERS:
+        raise MessageError("kind", f"unknown message kind {kind!r}")
     return obj
 
 
 def _expect_kind(obj: dict, kind: str) -> None:
-    _expect(obj["kind"] == kind, "kind", f"expected a {kind!r} message, got {obj['kind']!r}")
+    if obj["kind"] != kind:
+        raise MessageError("kind", f"expected a {kind!r} message, got {obj['kind']!r}")
 
 
 # ----------------------------------------------------------------------------- transitions
@@ -290,13 +300,17 @@ def _pack_transitions(b: TransitionBatch) -> dict[str, Any]:
 def _unpack_transitions(obj: dict, limits: Limits, obs_dim: int | None) -> TransitionBatch:
     a = {name: _arr(obj, name, dt, nd, limits) for name, dt, nd in _TRANSITION_FIELDS}
     n = a["obs"].shape[0]
-    _expect(n >= 1, "shape", "a batch of transitions must not be empty")
+    if n < 1:
+        raise MessageError("shape", "a batch of transitions must not be empty")
     for name in a:
         _rows(name, a[name], n)
     d = a["obs"].shape[1]
-    _expect(a["next_obs"].shape[1] == d, "shape", f"next_obs dim {a['next_obs'].shape[1]} != obs dim {d}")
-    _expect(obs_dim is None or d == obs_dim, "shape", f"obs dim {d}, expected {obs_dim}")
-    _expect(a["action"].shape[1] == 2, "shape", f"action dim {a['action'].shape[1]}, expected 2")
+    if a["next_obs"].shape[1] != d:
+        raise MessageError("shape", f"next_obs dim {a['next_obs'].shape[1]} != obs dim {d}")
+    if obs_dim is not None and d != obs_dim:
+        raise MessageError("shape", f"obs dim {d}, expected {obs_dim}")
+    if a["action"].shape[1] != 2:
+        raise MessageError("shape", f"action dim {a['action'].shape[1]}, expected 2")
     _flags("done", a["done"])
     _indices_below("controller", a["controller"], N_CONTROLLERS)
     return TransitionBatch(**a)
@@ -345,10 +359,12 @@ def _episode(obj: dict, limits: Limits, obs_dim: int | None = None) -> EpisodeMe
     decision = _arr(obj, "decision", "|i1", 1, limits)
     ret = _arr(obj, "ret", "<f4", 1, limits)
     t = obs.shape[0]
-    _expect(t >= 1, "shape", "an episode must hold at least one decision")
+    if t < 1:
+        raise MessageError("shape", "an episode must hold at least one decision")
     _rows("decision", decision, t)
     _rows("ret", ret, t)
-    _expect(obs_dim is None or obs.shape[1] == obs_dim, "shape", f"obs dim {obs.shape[1]}, expected {obs_dim}")
+    if obs_dim is not None and obs.shape[1] != obs_dim:
+        raise MessageError("shape", f"obs dim {obs.shape[1]}, expected {obs_dim}")
     _indices_below("decision", decision, N_CONTROLLERS)
     episode = SwitchEpisode(obs=obs, decision=decision, ret=ret, episode_return=_float(obj, "episode_return"),
                             event=_text(obj, "event", limits, EVENTS))
@@ -390,7 +406,8 @@ def decode_priority_update(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> P
 
 
 def encode_sample_request(m: SampleRequest, limits: Limits = DEFAULT_LIMITS) -> bytes:
-    _expect(1 <= m.batch_size <= limits.max_n, "range", f"batch_size {m.batch_size} outside [1, {limits.max_n}]")
+    if not 1 <= m.batch_size <= limits.max_n:
+        raise MessageError("range", f"batch_size {m.batch_size} outside [1, {limits.max_n}]")
     return _pack("sample_request", {"batch_size": int(m.batch_size), "step": int(m.step)}, limits)
 
 
@@ -405,8 +422,10 @@ def decode_sample_request(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> Sa
 
 
 def encode_sample_reply(m: SampleReply, limits: Limits = DEFAULT_LIMITS) -> bytes:
-    _expect(m.status in SAMPLE_STATUSES, "range", f"status {m.status!r} not one of {SAMPLE_STATUSES}")
-    _expect((m.batch is not None) == (m.status == "ok"), "range", "a batch goes with status 'ok' only")
+    if m.status not in SAMPLE_STATUSES:
+        raise MessageError("range", f"status {m.status!r} not one of {SAMPLE_STATUSES}")
+    if (m.batch is not None) != (m.status == "ok"):
+        raise MessageError("range", "a batch goes with status 'ok' only")
     fields: dict[str, Any] = {"status": m.status, "table_size": int(m.table_size)}
     if m.batch is not None:
         b = m.batch
@@ -450,9 +469,11 @@ def weights_from_bytes(data: bytes, limits: Limits = DEFAULT_LIMITS) -> dict[str
         out = safetensors.numpy.load(bytes(data))
     except Exception as e:
         raise MessageError("weights", f"not valid safetensors data ({type(e).__name__}: {e})") from None
-    _expect(len(out) <= limits.max_entries, "limit", f"{len(out)} tensors, more than {limits.max_entries}")
+    if len(out) > limits.max_entries:
+        raise MessageError("limit", f"{len(out)} tensors, more than {limits.max_entries}")
     for name, arr in out.items():
-        _expect(arr.dtype.str in DTYPES, "dtype", f"tensor {name!r} has dtype {arr.dtype.str}")
+        if arr.dtype.str not in DTYPES:
+            raise MessageError("dtype", f"tensor {name!r} has dtype {arr.dtype.str}")
         if arr.dtype.kind == "f" and not np.isfinite(arr).all():
             raise MessageError("not_finite", f"tensor {name!r} holds NaN or infinity")
     return out
@@ -462,10 +483,12 @@ def check_weights(weights: Mapping[str, np.ndarray], expected: Mapping[str, tupl
     """Raise MessageError('weights') unless `weights` has exactly the expected names and shapes."""
     missing = sorted(set(expected) - set(weights))
     extra = sorted(set(weights) - set(expected))
-    _expect(not missing and not extra, "weights", f"tensor names differ: missing {missing}, unexpected {extra}")
+    if missing or extra:
+        raise MessageError("weights", f"tensor names differ: missing {missing}, unexpected {extra}")
     for name, shape in expected.items():
         got = tuple(weights[name].shape)
-        _expect(got == tuple(shape), "weights", f"tensor {name!r} has shape {got}, expected {tuple(shape)}")
+        if got != tuple(shape):
+            raise MessageError("weights", f"tensor {name!r} has shape {got}, expected {tuple(shape)}")
 
 
 def encode_weights(m: WeightsMessage, limits: Limits = DEFAULT_LIMITS) -> bytes:
@@ -475,7 +498,8 @@ def encode_weights(m: WeightsMessage, limits: Limits = DEFAULT_LIMITS) -> bytes:
 
 def _weights(obj: dict, limits: Limits) -> WeightsMessage:
     data = _get(obj, "tensors")
-    _expect(isinstance(data, bytes), "type", "field 'tensors' must be bytes")
+    if not isinstance(data, bytes):
+        raise MessageError("type", "field 'tensors' must be bytes")
     return WeightsMessage(version=_int(obj, "version"), step=_int(obj, "step"), time=_float(obj, "time"),
                           weights=weights_from_bytes(data, limits))
 
@@ -492,17 +516,21 @@ def decode_weights(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> WeightsMe
 def encode_stats(m: StatsMessage, limits: Limits = DEFAULT_LIMITS) -> bytes:
     values = {str(k): float(v) for k, v in m.values.items()}
     bad = [k for k, v in values.items() if not math.isfinite(v)]
-    _expect(not bad, "not_finite", f"stats values {bad} are not finite")
+    if bad:
+        raise MessageError("not_finite", f"stats values {bad} are not finite")
     return _pack("stats", {"service": m.service, "id": str(m.id), "time": float(m.time), "values": values}, limits)
 
 
 def _stats(obj: dict, limits: Limits) -> StatsMessage:
     values = _get(obj, "values")
-    _expect(isinstance(values, dict), "type", "field 'values' must be a map")
-    _expect(len(values) <= limits.max_entries, "limit", f"{len(values)} stats values, more than {limits.max_entries}")
+    if not isinstance(values, dict):
+        raise MessageError("type", "field 'values' must be a map")
+    if len(values) > limits.max_entries:
+        raise MessageError("limit", f"{len(values)} stats values, more than {limits.max_entries}")
     clean = {}
     for k in values:
-        _expect(isinstance(k, str) and len(k) <= limits.max_text, "type", f"stats key {k!r} must be a short string")
+        if not isinstance(k, str) or len(k) > limits.max_text:
+            raise MessageError("type", f"stats key {k!r} must be a short string")
         clean[k] = _float(values, k)
     return StatsMessage(service=_chunk(obj, "service", limits), id=_chunk(obj, "id", limits),
                         time=_float(obj, "time"), values=clean)

@@ -147,14 +147,6 @@ class Nets:
     baseline: Baseline | None
     spec: SwitchSpec
 
-    def named_modules_flat(self) -> dict[str, nn.Module]:
-        out = {"perception": self.perception, "actor": self.actor, "critic": self.critic}
-        if self.switch is not None:
-            out["switch"] = self.switch
-        if self.baseline is not None:
-            out["baseline"] = self.baseline
-        return out
-
 
 def make_perception(layout: ObsLayout) -> nn.Module:
     if layout.kind == "laser":

@@ -27,10 +27,10 @@ API (call from one thread per `Viz`)::
 
 `step` gives the pose *after* the step; the segment that led to it is coloured by
 `controller` (0 DDPG, 1 PID, 2 OA; `CONTROLLER_COLORS`). Every pose is kept: the trajectory
-is re-logged whole (one strip per run of one controller) at most `max_hz` times a second per
-actor and at episode end, while robot, laser, depth and goal are logged at that rate only.
-Scalars are buffered and sent in columns (`rr.send_columns`) at most `max_hz` times a second;
-every value is kept.
+is re-logged whole at most `max_hz` times a second per actor and at episode end, while
+robot, laser, depth and goal are logged at that rate only.
+Scalars are buffered and sent in columns (`rr.send_columns`) at most twice a second (or
+`max_hz` if lower); every value is kept.
 
 Entity paths::
 
@@ -39,10 +39,16 @@ Entity paths::
     world/actors/<a>/robot                    Points2D (radius 0.176, coloured by controller) + Arrows2D heading
     world/actors/<a>/laser                    LineStrips2D, one segment per beam from the robot
     world/actors/<a>/goal                     Points2D, the current goal
-    world/actors/<a>/trajectory/<episode>     LineStrips2D: one two-point strip per step, coloured
+    world/actors/<a>/trajectory/<slot>        LineStrips2D: one two-point strip per step, coloured
                                               by its controller; + Points2D: the episode's goal
                                               (label "goal") and, once ended, a marker at the
-                                              last pose labelled and coloured by the event
+                                              last pose labelled and coloured by the event.
+                                              slot = episode mod keep_episodes (the episode
+                                              itself when 0): the map shows the last
+                                              keep_episodes episodes with no clearing and a
+                                              bounded entity tree; each row's `episode`
+                                              timeline says whose it is, scrubbing back shows
+                                              older ones
     actors/<a>/depth                          DepthImage (metres)
     curves/usage/<a>/<ddpg|pid|oa>            share of the episode's steps per controller
     curves/usage/all/<ddpg|pid|oa>            overall shares (`usage_overall`, e.g. from the learner)
@@ -96,6 +102,7 @@ from common.viz_world import (
     Styles,
     WorldGeometry,
     arena_outline,
+    batches,
     box_outline,
     default_angles,
     laser_rays,
@@ -103,6 +110,8 @@ from common.viz_world import (
     strips_array,
     world_geometry,
 )
+
+SCALAR_PERIOD_S = 0.5
 
 __all__ = [
     "CONTROLLER_COLORS", "EVENT_COLORS", "Box", "Viz", "VizSinkWarning", "WorldGeometry", "recording_id",
@@ -146,9 +155,11 @@ class Viz:
         self._angles: dict[str, np.ndarray] = {}
         self._next_due: dict[str, float] = {}  # per actor, across episodes: the max_hz slot
         self._goal_shown: dict[str, tuple[float, float]] = {}
-        self._shown: dict[str, deque] = {}
+        self._last_episode: dict[str, int] = {}
         self._reached: dict[str, deque] = {}
-        self._scalars = ScalarBuffer(rec, self._period) if rec is not None else None
+        # Curves need no 10 Hz: at most two sends a second (one send_columns per path each).
+        scalar_period = max(self._period, SCALAR_PERIOD_S)
+        self._scalars = ScalarBuffer(rec, scalar_period) if rec is not None else None
         self._styles = Styles() if rec is not None else None
 
     # ------------------------------------------------------------------ opening / closing
@@ -263,8 +274,8 @@ class Viz:
             tr.xy.append((float(pose[0]), float(pose[1])))
         if goal is not None:
             tr.goal = (float(goal[0]), float(goal[1]))
+        self._last_episode[name] = tr.episode
         self._set_actor_time(name, tr)
-        self._forget_old_trajectories(name, tr.episode)
 
     def set_laser_angles(self, actor: int | str, angles: np.ndarray) -> None:
         """Beam bearings (radians, relative to the heading) of `actor`'s ranges, e.g.
@@ -401,8 +412,7 @@ class Viz:
 
     # ------------------------------------------------------------------ internals
     def _next_episode(self, name: str) -> int:
-        shown = self._shown.get(name)
-        return shown[-1] + 1 if shown else 0
+        return self._last_episode.get(name, -1) + 1
 
     def _set_actor_time(self, name: str, tr: _Track) -> None:
         self._rec.set_time("env_step", sequence=self._sim_step.get(name, 0))
@@ -411,19 +421,19 @@ class Viz:
     def _log_goal(self, name: str, goal: tuple[float, float]) -> None:
         self._goal_shown[name] = goal
         xy = np.array([goal], dtype=np.float32)
-        self._rec.log(f"world/actors/{name}/goal", rr.Points2D.from_fields(positions=xy), self._styles.goal(name))
+        self._rec.log(f"world/actors/{name}/goal", batches(rr.Points2D.from_fields(positions=xy), self._styles.goal(name)))
 
     def _log_robot(self, name: str, pose: Any, controller: int, ranges: Any, depth: Any) -> None:
         x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
         xy = np.array([[x, y]], dtype=np.float32)
         heading = np.array([[0.4 * math.cos(yaw), 0.4 * math.sin(yaw)]], dtype=np.float32)
-        point_style, arrow_style = self._styles.robot(name, controller)
         self._rec.log(
             f"world/actors/{name}/robot",
-            rr.Points2D.from_fields(positions=xy),
-            point_style,
-            rr.Arrows2D.from_fields(origins=xy, vectors=heading),
-            arrow_style,
+            batches(
+                rr.Points2D.from_fields(positions=xy),
+                rr.Arrows2D.from_fields(origins=xy, vectors=heading),
+                self._styles.robot(name, controller),
+            ),
         )
         if ranges is not None:
             r = np.asarray(ranges, dtype=np.float64).reshape(-1)
@@ -431,7 +441,7 @@ class Viz:
             if angles is None or len(angles) != len(r):
                 angles = self._angles[name] = default_angles(len(r))
             rays = strips_array(laser_rays(x, y, yaw, r, angles))
-            self._rec.log(f"world/actors/{name}/laser", rr.LineStrips2D.from_fields(strips=rays), self._styles.laser)
+            self._rec.log(f"world/actors/{name}/laser", batches(rr.LineStrips2D.from_fields(strips=rays), self._styles.laser))
         if depth is not None:
             self._rec.log(f"actors/{name}/depth", rr.DepthImage(np.asarray(depth, dtype=np.float32), meter=1.0))
 
@@ -451,15 +461,9 @@ class Viz:
                 self._styles.marks(tr.goal is not None, event),
             ]
         if parts:
-            self._rec.log(f"world/actors/{name}/trajectory/{tr.episode}", *parts)
-
-    def _forget_old_trajectories(self, name: str, episode: int) -> None:
-        shown = self._shown.setdefault(name, deque())
-        shown.append(episode)
-        keep = self.cfg.keep_episodes
-        while keep and len(shown) > keep:
-            # Cleared from the current view; scrubbing back in time still shows it.
-            self._rec.log(f"world/actors/{name}/trajectory/{shown.popleft()}", rr.Clear(recursive=True))
+            keep = self.cfg.keep_episodes
+            slot = tr.episode % keep if keep else tr.episode
+            self._rec.log(f"world/actors/{name}/trajectory/{slot}", batches(*parts))
 
     @staticmethod
     def _usage_shares(usage: Any, controllers: list) -> np.ndarray:

@@ -90,17 +90,26 @@ def episode_marks(row: dict[str, Any]) -> dict[str, tuple[float, float]]:
     return {label: tuple(xy) for label, xy in zip(labels, row["Points2D:positions"], strict=True)}
 
 
+def episode_rows(rows_by_entity: dict[str, list[dict[str, Any]]], actor: int | str) -> dict[int, dict[str, Any]]:
+    """The last logged trajectory row of each episode of `actor`, by episode (from the
+    rows' `episode` timeline: trajectory entities are slots that later episodes reuse)."""
+    prefix = f"world/actors/{actor}/trajectory/"
+    out: dict[int, dict[str, Any]] = {}
+    for entity, rows in rows_by_entity.items():
+        if entity.startswith(prefix) and entity[len(prefix) :].isdigit():
+            for row in rows:
+                if row.get("episode") is not None and (row.get("LineStrips2D:strips") or row.get("Points2D:positions")):
+                    out[row["episode"]] = row  # rows are in logging order: the last one wins
+    return dict(sorted(out.items()))
+
+
 def trajectories(rows_by_entity: dict[str, list[dict[str, Any]]], actor: int | str) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """Each episode's final logged trajectory of `actor`: {episode: (points, controllers)}."""
-    prefix = f"world/actors/{actor}/trajectory/"
-    out = {}
-    for entity, rows in rows_by_entity.items():
-        rest = entity[len(prefix) :] if entity.startswith(prefix) else ""
-        if rest.isdigit():
-            row = last_with(rows, "LineStrips2D:strips")
-            if row is not None:
-                out[int(rest)] = decode_trajectory(row)
-    return dict(sorted(out.items()))
+    return {
+        episode: decode_trajectory(row)
+        for episode, row in episode_rows(rows_by_entity, actor).items()
+        if row.get("LineStrips2D:strips")
+    }
 
 
 def scalar_series(rows: list[dict[str, Any]], timeline: str) -> tuple[np.ndarray, np.ndarray]:

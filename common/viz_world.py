@@ -159,37 +159,47 @@ def _packed(color: tuple[int, ...]) -> np.ndarray:
     return pack_colors(np.array([color]))
 
 
+def batches(*parts: Any) -> list:
+    """One flat list of component batches from archetypes and cached batch lists:
+    `rec.log(path, batches(...))` costs one log call however many parts a row has."""
+    out: list = []
+    for part in parts:
+        out.extend(part if isinstance(part, list) else part.as_component_batches())
+    return out
+
+
 class Styles:
     """The constant parts of each logged archetype (radii, colours, labels), converted once.
 
-    Building a Rerun archetype costs tens of microseconds per keyword; logging a row as
-    `rr.X.from_fields(<what changes>)` plus one of these cached partial archetypes keeps a
-    logging call at the price of the data that actually changes.
+    Building a Rerun archetype costs tens of microseconds per keyword, and each archetype
+    passed to `rec.log` costs as much again; logging a row as one list of component batches
+    (`batches`) of `rr.X.from_fields(<what changes>)` and these cached lists keeps a call
+    near the price of the data that actually changes.
     """
 
     def __init__(self) -> None:
-        self.laser = rr.LineStrips2D.from_fields(colors=_packed(LASER_COLOR), radii=0.008)
-        self.trajectory = rr.LineStrips2D.from_fields(radii=0.03)
-        self._robot: dict[tuple[str, int], tuple] = {}
-        self._goal: dict[str, rr.Points2D] = {}
-        self._marks: dict[tuple[bool, str | None], rr.Points2D] = {}
+        self.laser = batches(rr.LineStrips2D.from_fields(colors=_packed(LASER_COLOR), radii=0.008))
+        self.trajectory = batches(rr.LineStrips2D.from_fields(radii=0.03))
+        self._robot: dict[tuple[str, int], list] = {}
+        self._goal: dict[str, list] = {}
+        self._marks: dict[tuple[bool, str | None], list] = {}
 
-    def robot(self, name: str, controller: int) -> tuple[rr.Points2D, rr.Arrows2D]:
+    def robot(self, name: str, controller: int) -> list:
         key = (name, controller)
         if key not in self._robot:
             color = PACKED_CONTROLLER_COLORS[controller : controller + 1]
-            self._robot[key] = (
+            self._robot[key] = batches(
                 rr.Points2D.from_fields(radii=ROBOT_RADIUS, colors=color, labels=[name]),
                 rr.Arrows2D.from_fields(colors=color, radii=0.025),
             )
         return self._robot[key]
 
-    def goal(self, name: str) -> rr.Points2D:
+    def goal(self, name: str) -> list:
         if name not in self._goal:
-            self._goal[name] = rr.Points2D.from_fields(radii=GOAL_RADIUS, colors=_packed(GOAL_COLOR), labels=[f"goal {name}"])
+            self._goal[name] = batches(rr.Points2D.from_fields(radii=GOAL_RADIUS, colors=_packed(GOAL_COLOR), labels=[f"goal {name}"]))
         return self._goal[name]
 
-    def marks(self, goal: bool, event: str | None) -> rr.Points2D:
+    def marks(self, goal: bool, event: str | None) -> list:
         """Style of an episode's labelled points: its goal first (if known), then its end."""
         key = (goal, event)
         if key not in self._marks:
@@ -202,5 +212,5 @@ class Styles:
                 radii.append(0.12)
                 colors.append(EVENT_COLORS[event])
                 labels.append(event)
-            self._marks[key] = rr.Points2D.from_fields(radii=radii, colors=pack_colors(np.array(colors)), labels=labels)
+            self._marks[key] = batches(rr.Points2D.from_fields(radii=radii, colors=pack_colors(np.array(colors)), labels=labels))
         return self._marks[key]

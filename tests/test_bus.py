@@ -108,17 +108,31 @@ def test_drain_decoded_counts_rejects(bus_config: BusConfig) -> None:
 
 def test_late_joiner_gets_latest_weights(bus_config: BusConfig) -> None:
     run = bus_config.run_id
-    with bus.open_session(bus_config) as learner, bus.open_session(bus_config) as actor:
+    with bus.open_session(bus_config) as learner, bus.open_session(bus_config) as early, \
+            bus.open_session(bus_config) as actor:
         pub = bus.LatestPublisher(learner, keys.weights(run))
-        for version in (1, 2, 3):
-            w = {"actor.w": np.full((4, 3), version, np.float32)}
-            pub.put(m.encode(m.WeightsMessage(version=version, step=version * 10, time=time.time(), weights=w)))
-        # The actor subscribes only now, after every put.
+        w = {"actor.w": np.zeros((4, 3), np.float32)}
+        # An early subscriber proves the puts have gone through the router (and waits out
+        # the subscription's propagation); the late one subscribes only after that.
+        early_inbox = bus.Inbox.subscribe(early, keys.weights(run))
+        seen = 0
+        deadline = time.monotonic() + 10
+        while seen < 3 and time.monotonic() < deadline:
+            seen += 1
+            w["actor.w"][:] = seen
+            pub.put(m.encode(m.WeightsMessage(version=seen, step=seen * 10, time=time.time(), weights=w)))
+            item = early_inbox.recv(0.5)
+            if item is None:
+                seen = 0  # not routed yet: start the sequence again
+            else:
+                assert m.decode_weights(item.payload).version == seen
+        assert seen == 3
         inbox = bus.Inbox.latest(actor, keys.weights(run))
         item = inbox.recv(5.0)
         assert item is not None, "late joiner got no weights"
         msg = m.decode_weights(item.payload)
         assert msg.version == 3 and float(msg.weights["actor.w"][0, 0]) == 3.0
+        assert inbox.try_recv() is None  # only the latest, not the history
         pub.put(m.encode(m.WeightsMessage(version=4, step=40, time=time.time(), weights=w)))
         item = inbox.recv(5.0)
         assert item is not None and m.decode_weights(item.payload).version == 4
@@ -133,7 +147,13 @@ def test_liveliness_token_appears_and_disappears(bus_config: BusConfig) -> None:
         try:
             token = bus.declare_token(actor_session, keys.alive(run, "actor", 7))  # noqa: F841 (kept alive)
             assert watch.wait_for(lambda alive: keys.alive(run, "actor", 7) in alive, timeout=5)
-            assert bus.alive_keys(watcher, keys.alive(run)) == [keys.alive(run, "actor", 7)]
+            # The snapshot query may lag the subscription by a moment: poll it, bounded.
+            expected = [keys.alive(run, "actor", 7)]
+            deadline = time.monotonic() + 5
+            while bus.alive_keys(watcher, keys.alive(run)) != expected and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert bus.alive_keys(watcher, keys.alive(run)) == expected
+            assert bus.alive_keys(actor_session, keys.alive(run)) == expected  # own token once
         finally:
             actor_session.close()
         assert watch.wait_for(lambda alive: not alive, timeout=5)
@@ -199,6 +219,27 @@ def test_client_started_before_router_connects(free_port: int) -> None:
         router.close()
 
 
+def test_routers_mesh_even_when_started_in_the_wrong_order(free_port_factory) -> None:
+    """Router B lists router A in `connect` but starts first; clients on A and B talk once A is up."""
+    a_end, b_end = (f"tcp/127.0.0.1:{free_port_factory()}" for _ in range(2))
+    router_b = zenoh.open(bus.zenoh_config("router", connect=[a_end], listen=[b_end], connect_timeout_ms=300))
+    router_a = zenoh.open(bus.zenoh_config("router", listen=[a_end]))
+    try:
+        with bus.open_session(BusConfig(connect=[a_end], connect_timeout_ms=5000)) as on_a, \
+                bus.open_session(BusConfig(connect=[b_end], connect_timeout_ms=5000)) as on_b:
+            inbox = bus.Inbox.subscribe(on_b, "sg/mesh/ping")
+            got = None
+            deadline = time.monotonic() + 15
+            while got is None and time.monotonic() < deadline:
+                on_a.put("sg/mesh/ping", b"across")
+                got = inbox.recv(0.2)
+            assert got is not None and got.payload == b"across"
+            inbox.close()
+    finally:
+        router_a.close()
+        router_b.close()
+
+
 def test_client_without_router_times_out(free_port: int) -> None:
     cfg = BusConfig(connect=[f"tcp/127.0.0.1:{free_port}"], connect_timeout_ms=300)
     with pytest.raises(zenoh.ZError, match="Timeout"):
@@ -255,25 +296,22 @@ def test_router_command_starts_and_stops_on_sigterm(free_port: int) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port}"
     proc = subprocess.Popen([sys.executable, "-m", "common.cli", "router", "--listen", endpoint],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True)
+    reader.start()  # a thread, so that a router that never prints cannot block the test
     try:
-        lines = []
         deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if "ready" in line:
-                break
+        while not any("ready" in x for x in lines) and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
         assert any("ready" in x for x in lines), "".join(lines)
         assert any(endpoint in x for x in lines)
         # A client can use it.
         with bus.open_session(BusConfig(connect=[endpoint], connect_timeout_ms=5000)) as s:
             assert len(s.info.routers_zid()) == 1
         proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=20)
-        assert proc.returncode == 0, out
-        assert "stopped" in out
+        assert proc.wait(timeout=20) == 0, "".join(lines)
+        reader.join(5)
+        assert any("stopped" in x for x in lines), "".join(lines)
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -98,6 +98,21 @@ def test_fused_update_matches_plain(name):
     assert plain.step == fused.step == 12
 
 
+def test_fused_engine_fallback_adam_matches_plain(monkeypatch):
+    """Without torch's fused CPU Adam kernel the engine runs Adam op by op: same result."""
+    import services.learner.fused as fused_module
+
+    monkeypatch.setattr(fused_module, "_HAS_FUSED_ADAM", False)
+    cfg = config({"ddpg.critic_weight_decay": 0.01})
+    plain, fused = Learner(LASER, cfg, 3, impl="plain"), Learner(LASER, cfg, 3, impl="fused")
+    rng = np.random.default_rng(13)
+    for _ in range(5):
+        batch, episode = make_batch(rng), make_episode(rng, plain)
+        plain.update(batch), fused.update(batch)
+        plain.update_switch([episode]), fused.update_switch([episode])
+    assert max_state_diff(plain.state_dict(), fused.state_dict()) < 1e-5
+
+
 @pytest.mark.parametrize("impl", ["fused", "plain"])
 def test_checkpoint_resume_gives_the_same_next_update(tmp_path, impl):
     cfg = Config()
@@ -161,10 +176,11 @@ def test_critic_step_uses_the_batch_action_not_the_policy(impl):
     batch = make_batch(rng)
     a, b = Learner(LASER, cfg, 0, impl=impl), Learner(LASER, cfg, 0, impl=impl)
     with torch.no_grad():
-        b.nets.actor.out.bias.add_(1.0)  # a different online policy ...
-    assert np.array_equal(
-        a.update(batch)[0], b.update(batch)[0]
-    )  # ... does not change the TD errors
+        b.nets.actor.out.bias.add_(1.0)
+    # A different online policy does not change the TD errors (the target nets and the
+    # batch's executed action make them) ...
+    assert np.array_equal(a.update(batch)[0], b.update(batch)[0])
+    # ... a different executed action does.
     moved = batch._replace(
         transitions=with_fields(batch.transitions, action=batch.transitions.action[::-1].copy())
     )

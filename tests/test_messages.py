@@ -192,6 +192,37 @@ def test_malformed_chunk_is_rejected_and_counted(case: str, caplog: pytest.LogCa
     assert "sg/r/transitions/9" in caplog.text and reason in caplog.text
 
 
+@settings(max_examples=200, deadline=None)
+@given(data=st.data())
+def test_corrupted_payloads_raise_only_message_error(data: st.DataObject) -> None:
+    """Flip, cut or splice bytes of valid messages: decoding either succeeds (the change
+    hit a value) or raises MessageError -- never another exception."""
+    payload = bytearray(data.draw(st.sampled_from([m.encode(x) for x in all_messages()[:7]])))
+    for _ in range(data.draw(st.integers(1, 8))):
+        i = data.draw(st.integers(0, len(payload) - 1))
+        payload[i] = data.draw(st.integers(0, 255))
+    cut = data.draw(st.integers(1, len(payload)))
+    try:
+        m.decode_any(bytes(payload[:cut]))
+    except m.MessageError:
+        pass
+
+
+@given(obj=st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=8)
+    | st.binary(max_size=16),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4),
+    max_leaves=20))
+@settings(max_examples=200, deadline=None)
+def test_arbitrary_msgpack_values_raise_only_message_error(obj: object) -> None:
+    for framed in (obj, {"v": 1, "kind": "transitions", "obs": obj, "actor": obj},
+                   {"v": 1, "kind": "stats", "service": "a", "id": "0", "time": 1.0, "values": obj}):
+        try:
+            m.decode_any(msgpack.packb(framed))
+        except m.MessageError:
+            pass
+
+
 def test_obs_dim_checked_against_expected() -> None:
     with pytest.raises(m.MessageError, match="obs dim 124, expected 40"):
         m.decode_transition_chunk(m.encode(make_chunk()), obs_dim=40)

@@ -35,9 +35,8 @@ def test_actor_bounds_even_for_extreme_outputs():
     assert a.shape == (256, 2)
     assert (a[:, 0] >= cfg.sim.v_min).all() and (a[:, 0] <= cfg.sim.v_max).all()
     assert (a[:, 1].abs() <= cfg.sim.w_max + 1e-6).all()
-    assert (
-        a[:, 0].min() < cfg.sim.v_min + 0.01 and a[:, 0].max() > cfg.sim.v_max - 0.01
-    )  # both ends reachable
+    # Both ends of the v range are reachable.
+    assert a[:, 0].min() < cfg.sim.v_min + 0.01 and a[:, 0].max() > cfg.sim.v_max - 0.01
 
 
 def test_critic_takes_the_action_at_the_second_layer():

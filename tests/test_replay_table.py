@@ -225,7 +225,7 @@ def test_fifo_eviction_at_capacity(cls):
     table.insert(batch(7))
     table.insert(batch(12, first_id=7))  # ids 0..18 inserted; the last 10 are kept
     assert len(table) == 10
-    kept = np.sort(table.store.arrays["reward"])
+    kept = np.sort(table.store.field("reward"))
     np.testing.assert_array_equal(kept, np.arange(9, 19))
     s = table.sample(64, np.random.default_rng(17))
     assert set(s.transitions.reward.tolist()) <= set(range(9, 19))
@@ -293,6 +293,33 @@ def test_load_state_dict_rejects_another_kind_or_capacity():
         ProportionalTable(20, OBS_DIM).load_state_dict(rank.state_dict())
     with pytest.raises(ValueError, match="capacity"):
         RankTable(30, OBS_DIM).load_state_dict(rank.state_dict())
+
+
+@pytest.mark.parametrize(
+    ("key", "corrupt", "message"),
+    [
+        ("rank.heap_slot", lambda a: np.zeros_like(a), "permutation"),
+        ("rank.heap_pri", lambda a: a[::-1].copy(), "heap order"),
+        ("store.reward", lambda a: a[:-1], "store.reward"),
+        ("table.kind", None, "lacks"),
+    ],
+)
+def test_load_of_a_corrupt_state_raises_and_leaves_the_table_as_it_was(key, corrupt, message):
+    source = RankTable(20, OBS_DIM)
+    source.insert(batch(12), np.arange(12, dtype=np.float64))
+    state = source.state_dict()
+    if corrupt is None:
+        del state[key]
+    else:
+        state[key] = corrupt(state[key])
+    target = RankTable(20, OBS_DIM)
+    target.insert(batch(5, first_id=50), np.ones(5))
+    before = target.state_dict()
+    with pytest.raises(ValueError, match=message):
+        target.load_state_dict(state)
+    after = target.state_dict()
+    for k in before:
+        np.testing.assert_array_equal(before[k], after[k], err_msg=k)
 
 
 def test_obs_dim_taken_from_first_insert_and_restored():

@@ -25,6 +25,7 @@ from common.viz import CONTROLLER_COLORS, EVENT_COLORS, Box, Viz, VizSinkWarning
 from common.viz_read import (
     decode_trajectory,
     episode_marks,
+    episode_rows,
     last_with,
     read_rrd,
     recording_ids,
@@ -74,6 +75,9 @@ def test_saved_recording_holds_world_episode_and_curves(tmp_path: Path) -> None:
     import rerun as rr
 
     assert rr.chunk.RrdReader(viz.path).blueprints(), "the default blueprint is saved with the recording"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # close() finalised the file: it has its footer
+        rr.chunk.RrdReader(viz.path).store()
     rows = read_rrd(viz.path)
     for entity in (
         "world/static/arena", "world/static/obstacles", "world/actors/0/robot", "world/actors/0/laser",
@@ -106,10 +110,10 @@ def test_saved_recording_holds_world_episode_and_curves(tmp_path: Path) -> None:
     points, controllers = trajectories(rows, 0)[0]
     assert np.allclose(points, poses[:, :2], atol=1e-5)
     assert controllers.tolist() == ctl.tolist()
-    strip_colors = [unpack_color(c)[:3] for c in last_with(rows["world/actors/0/trajectory/0"], "LineStrips2D:colors")["LineStrips2D:colors"]]
+    final = episode_rows(rows, 0)[0]
+    strip_colors = [unpack_color(c)[:3] for c in final["LineStrips2D:colors"]]
     assert set(strip_colors) <= set(CONTROLLER_COLORS)
 
-    final = rows["world/actors/0/trajectory/0"][-1]
     assert final["Points2D:labels"] == ["goal", "reach"]
     marks = episode_marks(final)
     assert np.allclose(marks["reach"], poses[-1, :2], atol=1e-5), "end marker at the last pose"
@@ -168,20 +172,28 @@ def test_services_share_one_recording_and_never_overwrite(tmp_path: Path) -> Non
     assert "learner/critic_loss" in merged and "world/actors/3/trajectory/0" in merged
 
 
-def test_old_trajectories_are_cleared_from_view(tmp_path: Path) -> None:
+def test_the_map_keeps_the_last_episodes_and_the_recording_keeps_all(tmp_path: Path) -> None:
     viz = open_save(tmp_path, keep_episodes=2)
-    for ep in range(4):
+    fed = {}
+    for ep in range(5):
         poses, ctl = scripted_episode(10, seed=ep)
+        fed[ep] = (poses, ctl)
         viz.episode_start(0, ep, goal=(3, 3), pose=poses[0])
         for t in range(10):
             viz.step(0, poses[t + 1], int(ctl[t]))
-        viz.episode_end(0, "crash", -5.0)
+        viz.episode_end(0, "reach" if ep == 2 else "crash", -5.0)
     viz.close()
     rows = read_rrd(viz.path)
-    cleared = {ep: any(r.get("Clear:is_recursive") for r in rows[f"world/actors/0/trajectory/{ep}"]) for ep in range(4)}
-    assert cleared == {0: True, 1: True, 2: False, 3: False}
-    assert sorted(trajectories(rows, 0)) == [0, 1, 2, 3], "cleared episodes stay in the recording"
-    assert scalar_series(rows["curves/success_rate/0"], "episode")[1].tolist() == [0.0] * 4
+    slots = sorted(e for e in rows if e.startswith("world/actors/0/trajectory/"))
+    assert slots == ["world/actors/0/trajectory/0", "world/actors/0/trajectory/1"], "a bounded entity tree"
+    # What the map shows now (latest row of each slot): the two most recent episodes.
+    assert sorted(rows[s][-1]["episode"] for s in slots) == [3, 4]
+    # Every episode is still in the recording, pose for pose.
+    got = trajectories(rows, 0)
+    assert sorted(got) == [0, 1, 2, 3, 4]
+    for ep, (poses, ctl) in fed.items():
+        assert np.allclose(got[ep][0], poses[:, :2], atol=1e-5) and got[ep][1].tolist() == ctl.tolist()
+    assert scalar_series(rows["curves/success_rate/0"], "episode")[1].tolist() == [0.0, 0.0, 1 / 3, 0.25, 0.2]
 
 
 def run_script(code: str, timeout: float = 90.0) -> subprocess.CompletedProcess:
@@ -353,7 +365,7 @@ def test_actor_loop_events_are_understood(tmp_path: Path) -> None:
     rows = read_rrd(viz.path)
     points, controllers = trajectories(rows, 1)[7]
     assert np.allclose(points, poses[:, :2], atol=1e-5) and controllers.tolist() == ctl.tolist()
-    assert episode_marks(rows["world/actors/1/trajectory/7"][-1]) == {"goal": (2.0, 1.0), "crash": tuple(np.float32(poses[-1, :2]))}
+    assert episode_marks(episode_rows(rows, 1)[7]) == {"goal": (2.0, 1.0), "crash": tuple(np.float32(poses[-1, :2]))}
 
 
 def test_a_real_stage_episode_is_logged_pose_for_pose(tmp_path: Path) -> None:
@@ -388,9 +400,8 @@ def test_a_real_stage_episode_is_logged_pose_for_pose(tmp_path: Path) -> None:
     points, logged_controllers = trajectories(rows, 0)[0]
     assert np.allclose(points, np.asarray(sim_poses)[:, :2], atol=1e-5)
     assert logged_controllers.tolist() == controllers
-    marks = episode_marks(rows["world/actors/0/trajectory/0"][-1])
+    marks = episode_marks(episode_rows(rows, 0)[0])
     assert np.allclose(marks[info["event"] or "timeout"], sim_poses[-1][:2], atol=1e-5)
     assert np.allclose(marks["goal"], info["goal"], atol=1e-5)
     assert len(rows["world/static/obstacles"][0]["LineStrips2D:strips"]) == 4
-    row = last_with(rows["world/actors/0/trajectory/0"], "LineStrips2D:strips")
-    assert decode_trajectory(row)[0].shape == (t + 1, 2)
+    assert decode_trajectory(episode_rows(rows, 0)[0])[0].shape == (t + 1, 2)

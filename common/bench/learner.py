@@ -60,10 +60,11 @@ def _episodes(rng: np.random.Generator, n: int, decisions: int, dim: int) -> lis
 
 def _run(
     learner: Learner, batches, episodes, switch_every: int, updates: int | None, seconds: float
-) -> float:
-    """Full updates per second over `updates` updates (or for about `seconds`)."""
+) -> tuple[float, float]:
+    """(full updates per wall second, per CPU second of this process) over `updates`
+    updates, or for about `seconds`. CPU time shows what other load on the machine hides."""
     done, k = 0, 0
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     while True:
         learner.update(batches[done % len(batches)])
         done += 1
@@ -75,7 +76,8 @@ def _run(
                 break
         elif done % switch_every == 0 and time.perf_counter() - start >= seconds:
             break
-    return done / (time.perf_counter() - start)
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
+    return done / wall, done / max(cpu, 1e-9)
 
 
 def main(argv: list[str]) -> int:
@@ -84,12 +86,12 @@ def main(argv: list[str]) -> int:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--seconds", type=float, default=2.0, help="Seconds per timed run (default 2).")
+    p.add_argument("--seconds", type=float, default=1.0, help="Seconds per timed run (default 1).")
     p.add_argument(
         "--updates", type=int, default=None, help="Updates per timed run instead of --seconds."
     )
     p.add_argument(
-        "--repeats", type=int, default=3, help="Timed runs per engine; the median is reported."
+        "--repeats", type=int, default=5, help="Timed runs per engine; the median is reported."
     )
     p.add_argument(
         "--batch", type=int, default=32, help="Transitions per DDPG update (default 32)."
@@ -124,14 +126,25 @@ def main(argv: list[str]) -> int:
           f"switch update ({args.decisions} decisions) every {args.switch_every} DDPG updates")  # fmt: skip
     learners = {impl: Learner(layout, cfg, args.seed, impl=impl) for impl in ("fused", "plain")}
     for learner in learners.values():  # warm-up: allocation, first-call dispatch
-        _run(learner, batches, episodes, args.switch_every, 50, 0.0)
+        _ = _run(learner, batches, episodes, args.switch_every, 50, 0.0)
     rates: dict[str, list[float]] = {impl: [] for impl in learners}
-    for r in range(args.repeats):
+    cpu_rates: dict[str, list[float]] = {impl: [] for impl in learners}
+    for r in range(args.repeats):  # alternate engines so that load changes hit both alike
         for impl, learner in learners.items():
-            rate = _run(learner, batches, episodes, args.switch_every, args.updates, args.seconds)
+            rate, cpu_rate = _run(
+                learner, batches, episodes, args.switch_every, args.updates, args.seconds
+            )
             rates[impl].append(rate)
-            print(f"  run {r + 1}/{args.repeats} {impl:5s}: {rate:8.1f} full updates/s")
+            cpu_rates[impl].append(cpu_rate)
+            print(
+                f"  run {r + 1}/{args.repeats} {impl:5s}: {rate:8.1f} full updates/s"
+                f" ({cpu_rate:.1f} per CPU-second)"
+            )
     fused, plain = statistics.median(rates["fused"]), statistics.median(rates["plain"])
+    cpu_f, cpu_p = statistics.median(cpu_rates["fused"]), statistics.median(cpu_rates["plain"])
+    print(
+        f"median per CPU-second: fused {cpu_f:.1f}, plain {cpu_p:.1f}, ratio {cpu_f / cpu_p:.2f}x"
+    )
     print(f"median: fused {fused:.1f}/s, plain eager {plain:.1f}/s, speedup {fused / plain:.2f}x")
     print(
         json.dumps(

@@ -136,8 +136,8 @@ def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="sguide bench replay", description=__doc__.split("\n\n")[0])
     parser.add_argument("--capacity", type=int, default=1_000_000, help="transitions in each buffer")
     parser.add_argument("--batch", type=int, default=32, help="transitions per sample")
-    parser.add_argument("--seconds", type=float, default=2.0, help="timed seconds per buffer per round")
-    parser.add_argument("--repeats", type=int, default=3, help="rounds; figures are medians")
+    parser.add_argument("--seconds", type=float, default=0.5, help="timed seconds per buffer per round")
+    parser.add_argument("--repeats", type=int, default=9, help="rounds; figures are medians")
     parser.add_argument("--obs-dim", type=int, default=124, help="observation size")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--only", default=",".join(IMPLEMENTATIONS),

@@ -47,8 +47,7 @@ def _free_port() -> int:
 
 
 def _bus(endpoint: str, run: str) -> BusConfig:
-    import os
-    return BusConfig(run_id=run, mode="client", connect=[endpoint], connect_timeout_ms=30_000, shared_memory=os.environ.get("SHM", "1") == "1")
+    return BusConfig(run_id=run, mode="client", connect=[endpoint], connect_timeout_ms=30_000)
 
 
 def _router(endpoint: str, stop: Any) -> None:
@@ -121,7 +120,8 @@ class _Ring:
         for name in ("obs", "next_obs", "action", "reward", "done", "controller"):
             dst, src = getattr(self, name), getattr(b, name)
             dst[start:start + first] = src[:first]
-            dst[: n - first] = src[first:]
+            if first < n:
+                dst[: n - first] = src[first:]
         self.head = (start + n) % self.capacity
 
 
@@ -135,14 +135,14 @@ def _ingest_subscriber(endpoint: str, run: str, window: Any, ready: Any, stop: A
         raw_in = bus.Inbox.subscribe(s, _raw_key(run), capacity=256)
         token = bus.declare_token(s, keys.alive(run, "bench-ingest", 0))  # noqa: F841 (kept)
         ready.set()
-        measuring, t0, counts = 0, 0.0, {RAW: 0, CODEC: 0}
+        measuring, t0, cpu0, counts = 0, 0.0, 0.0, {RAW: 0, CODEC: 0}
         while not stop.is_set():
             w = window.value
             if w != measuring:
-                now = time.perf_counter()
+                now, cpu = time.perf_counter(), time.process_time()
                 if measuring:
-                    results.put((measuring, counts[measuring], now - t0, rejects.total))
-                measuring, t0, counts = w, now, {RAW: 0, CODEC: 0}
+                    results.put((measuring, counts[measuring], now - t0, cpu - cpu0, rejects.total))
+                measuring, t0, cpu0, counts = w, now, cpu, {RAW: 0, CODEC: 0}
             raw_items = raw_in.drain(64)
             counts[RAW] += CHUNK * len(raw_items)  # the reference: count only
             codec_items = codec_in.drain(64)
@@ -157,7 +157,7 @@ def _ingest_subscriber(endpoint: str, run: str, window: Any, ready: Any, stop: A
         raw_in.close()
 
 
-def run_ingest(endpoint: str, publishers: int, seconds: float, rounds: int = 2) -> dict[int, float]:
+def run_ingest(endpoint: str, publishers: int, seconds: float, rounds: int = 4) -> dict[int, float]:
     """Alternate raw and codec phases on the same processes (`rounds` of each, `seconds`
     in total per mode), so a change of machine load hits both alike; transitions/s by mode."""
     ctx = bus.spawn_context()
@@ -175,11 +175,13 @@ def run_ingest(endpoint: str, publishers: int, seconds: float, rounds: int = 2) 
             p.start()
         for phase in [RAW, CODEC] * rounds:
             mode.value = phase
-            time.sleep(1.0)  # settle: sessions up, queues full, the previous mode flushed
+            time.sleep(1.0 if phase == RAW and not any(totals[RAW]) else 0.5)  # settle: sessions up, old mode flushed
             window.value = phase
             time.sleep(seconds / rounds)
             window.value = 0
-            got, transitions, elapsed, rejected = results.get(timeout=60)
+            got, transitions, elapsed, cpu, rejected = results.get(timeout=60)
+            print(f"  {'raw  ' if got == RAW else 'codec'} round: {transitions / elapsed:12,.0f} transitions/s, "
+                  f"subscriber CPU {cpu / elapsed:.0%}", flush=True)
             if rejected:
                 raise RuntimeError(f"{rejected} chunks were rejected in the ingest benchmark")
             totals[got][0] += transitions
@@ -266,7 +268,7 @@ def run_weights(endpoint: str, subscribers: int, broadcasts: int, interval: floa
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="sguide bench transport", description=__doc__.split("\n\n")[0])
-    p.add_argument("--seconds", type=float, default=3.0, help="measured ingest seconds per mode, split over 2 alternating rounds (default 3)")
+    p.add_argument("--seconds", type=float, default=3.0, help="measured ingest seconds per mode, split over 4 alternating rounds (default 3)")
     p.add_argument("--publishers", type=int, default=PUBLISHERS, help="ingest publisher processes")
     p.add_argument("--subscribers", type=int, default=WEIGHT_SUBSCRIBERS, help="weight subscriber processes")
     p.add_argument("--broadcasts", type=int, default=100, help="weight broadcasts timed")

@@ -94,6 +94,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--repeats", type=int, default=5, help="timed runs of each variant, alternating (default 5)")
     ap.add_argument("--max-hz", type=float, default=VizConfig().max_hz, help="VizConfig.max_hz (default %(default)s)")
     ap.add_argument("--world", default="stage", help="world name or file (default stage)")
+    ap.add_argument("--keep", type=Path, default=None, help="keep the recordings under this directory (default: a temporary one)")
     args = ap.parse_args(argv)
     if args.steps < 1 or args.repeats < 1:
         ap.error("--steps and --repeats must be >= 1")
@@ -103,7 +104,7 @@ def main(argv: list[str]) -> int:
     cfg.sim.world = args.world
 
     with tempfile.TemporaryDirectory(prefix="sguide-bench-viz-") as tmp:
-        root = Path(tmp)
+        root = args.keep if args.keep is not None else Path(tmp)
         run_once(cfg, min(200, args.steps), 0, root / "warmup", args.max_hz)  # imports, caches
         without, with_viz, wall_without, wall_with = [], [], [], []
         for r in range(args.repeats):  # same seed for both: the same episodes, with and without

@@ -65,7 +65,7 @@ class FlatGroup:
                 amsgrad=False, maximize=False,
             )  # fmt: skip
             return
-        self.step += 1  # pragma: no cover - torch without the fused CPU kernel
+        self.step += 1  # torch without the fused CPU kernel: the same maths, op by op
         g = (
             self.grad
             if not self.weight_decay
@@ -128,10 +128,10 @@ class FusedEngine(Engine):
         cfg = learner.cfg
         lrs = learner.learning_rates()
         groups = learner.param_groups()
+        # One flat buffer for critic + actor (one lerp_ for all targets); it is only a
+        # container: the two _SubGroup slices below carry the Adam state and step counts.
         self.ddpg = FlatGroup(groups["critic"] + groups["actor"], lr=0.0)
         self.n_critic = sum(p.numel() for _, p in groups["critic"])
-        # Critic and actor share one flat buffer (one lerp_ for the targets) but have their
-        # own Adam state and step counts: sub-groups over the two contiguous slices.
         self.critic = _SubGroup(
             self.ddpg, 0, self.n_critic, lrs["critic"], cfg.ddpg.critic_weight_decay
         )
@@ -152,9 +152,9 @@ class FusedEngine(Engine):
         self.act_dz = -(self.act_in * self.act_out)  # d act / d z = -act_dz * (t^2 - 1)
         self.actor_head = _Head(self.ddpg, "actor")
         self.target_actor_head = _Head(self.ddpg, "actor", self.target)
-        self._crit = _critic_views(self.ddpg, self.ddpg.theta, self.H)
-        self._tcrit = _critic_views(self.ddpg, self.target, self.H)
-        self._gcrit = _critic_views(self.ddpg, self.ddpg.grad, self.H)
+        self._crit = _critic_views(self.ddpg, self.ddpg.theta)
+        self._tcrit = _critic_views(self.ddpg, self.target)
+        self._gcrit = _critic_views(self.ddpg, self.ddpg.grad)
         self._buffers: dict[int, dict[str, torch.Tensor]] = {}
         self.switch = self.baseline = None
         if "switch" in groups:
@@ -162,9 +162,7 @@ class FusedEngine(Engine):
             self.switch_head = _Head(self.switch, "switch")
         if "baseline" in groups:
             self.baseline = FlatGroup(groups["baseline"], lrs["baseline"])
-            self.baseline_head = (
-                _Head(self.baseline, "baseline") if learner.nets.baseline is not None else None
-            )
+            self.baseline_head = _Head(self.baseline, "baseline")
 
     # ------------------------------------------------------------------ DDPG
 
@@ -268,38 +266,31 @@ class FusedEngine(Engine):
             else:  # stick-breaking / argmax: at_k - sigmoid(a_k) [k <= pos]
                 dlogp = at - torch.sigmoid(logits) * (cols <= pos.unsqueeze(1)).float()
             taken = lp.gather(1, torch.from_numpy(decision).long().unsqueeze(1)).squeeze(1)
-            cv = sw.control_variates
-            baseline = None
-            if cv and self.baseline_head is not None:
+            cv = sw.control_variates  # then the baseline net exists (Learner builds it)
+            if cv:
                 bh0, bh1, bg0, bg1 = (torch.empty(m, Hs) for _ in range(4))
                 baseline = torch.empty(m, 1)
                 self.baseline_head.forward(obs, bh0, bh1, baseline)
                 baseline = baseline.view(m)
-            residual = ret.clone()
-            if cv:
-                residual -= learner.centring.detach()
-                if baseline is not None:
-                    residual -= baseline
-            advantage = residual if cv else ret
+                residual = ret - learner.centring.detach() - baseline  # R - b^c - b(x)
+                advantage = residual
+            else:
+                advantage = ret
             policy_loss = -(taken * advantage).sum() / n_episodes
-            sh.backward(
-                (dlogp * advantage.unsqueeze(1)).mul_(-1.0 / n_episodes), obs, h0, h1, g0, g1
-            )
+            g_logits = (dlogp * advantage.unsqueeze(1)).mul_(-1.0 / n_episodes)
+            sh.backward(g_logits, obs, h0, h1, g0, g1)
             self.switch.adam_step()
-            baseline_loss = residual.square().mean() if cv else torch.zeros(())
+            baseline_loss = torch.zeros(())
             if cv:
+                baseline_loss = residual.square().mean()
                 g_b = residual.mul(-2.0 / m)  # d mean(e^2) / d b(x)
-                if self.baseline_head is not None:
-                    self.baseline_head.backward(g_b.unsqueeze(1), obs, bh0, bh1, bg0, bg1)
-                if sw.centring == "learned":
+                self.baseline_head.backward(g_b.unsqueeze(1), obs, bh0, bh1, bg0, bg1)
+                if sw.centring == "learned":  # d mean(e^2) / d b^c = sum of g_b
                     self.baseline.view(self.baseline.grad, "centring").copy_(g_b.sum())
-                    self.baseline.adam_step()
-                else:
-                    if self.baseline is not None and self.baseline_head is not None:
-                        self.baseline.adam_step()
-                    fitted = ret - baseline if baseline is not None else ret
+                self.baseline.adam_step()
+                if sw.centring == "moving-average":
                     learner.centring.mul_(sw.centring_decay).add_(
-                        fitted.mean(), alpha=1.0 - sw.centring_decay
+                        (ret - baseline).mean(), alpha=1.0 - sw.centring_decay
                     )
         return switch_metrics(lp, policy_loss, baseline_loss, advantage, ret, learner.centring)
 
@@ -333,7 +324,7 @@ class FusedEngine(Engine):
 class _SubGroup(FlatGroup):
     """A contiguous slice [start, stop) of a FlatGroup with its own Adam state."""
 
-    def __init__(self, parent: FlatGroup, start: int, stop: int, lr: float, weight_decay: float):  # noqa: D107
+    def __init__(self, parent: FlatGroup, start: int, stop: int, lr: float, weight_decay: float):
         self.parent, self.start = parent, start
         self.names = [n for n, (o, _, _) in parent.slices.items() if start <= o < stop]
         self.slices = {
@@ -347,7 +338,7 @@ class _SubGroup(FlatGroup):
         self.lr, self.weight_decay = lr, weight_decay
 
 
-def _critic_views(group: FlatGroup, flat: torch.Tensor, hidden: int) -> dict[str, torch.Tensor]:
+def _critic_views(group: FlatGroup, flat: torch.Tensor) -> dict[str, torch.Tensor]:
     keys = {
         "W0": "fc0.weight",
         "b0": "fc0.bias",

@@ -294,10 +294,8 @@ class PlainEngine(Engine):
         self.opts["critic"].zero_grad(set_to_none=True)
         c.loss.backward()
         self.opts["critic"].step()
-        with torch.no_grad():
-            features = n.perception(
-                obs
-            )  # after the critic step; the actor does not train perception
+        with torch.no_grad():  # features after the critic step; the actor does not train them
+            features = n.perception(obs)
         a = losses.actor_loss(n.actor, n.critic, features)
         self.opts["actor"].zero_grad(set_to_none=True)
         a.loss.backward()

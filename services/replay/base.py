@@ -98,11 +98,21 @@ class ReplayTable:
     def update_priorities(self, indices: np.ndarray, keys: np.ndarray, priorities: np.ndarray) -> int:
         indices = np.asarray(indices, dtype=np.int64)
         keys = np.asarray(keys, dtype=np.int64)
-        live = self.store.live(indices, keys)
-        p = check_priorities(priorities, indices.shape[0], "update_priorities", self._priority_limit)
-        applied = int(np.count_nonzero(live))
-        self.stale_updates += indices.shape[0] - applied
-        if applied == indices.shape[0]:
+        p = np.asarray(priorities, dtype=np.float64)
+        n = indices.shape[0] if indices.ndim == 1 else -1
+        if n < 0 or keys.shape != indices.shape or p.shape != indices.shape:
+            raise ValueError(
+                f"update_priorities: indices {indices.shape}, keys {keys.shape} and priorities {p.shape} "
+                "must be equal 1-D shapes"
+            )
+        live = np.empty(n, dtype=np.bool_)
+        applied = kernels.check_update(indices, keys, self.store.keys, p, self._priority_limit, live)
+        if applied < 0:  # say exactly what was wrong
+            self.store.live(indices, keys)
+            check_priorities(p, n, "update_priorities", self._priority_limit)
+            raise AssertionError("check_update and the validators disagree")  # pragma: no cover
+        self.stale_updates += n - applied
+        if applied == n:
             self._set(indices, p)
         elif applied:
             self._set(indices[live], p[live])
@@ -123,12 +133,22 @@ class ReplayTable:
         return state
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
-        kind = bytes(np.asarray(state["table.kind"], dtype=np.uint8)).decode(errors="replace")
-        if kind != self.kind:
-            raise ValueError(f"replay state is of a {kind!r} table, this table is {self.kind!r}")
-        self.store.load_state_dict(state)
-        self.samples_drawn, self.stale_updates = (int(v) for v in state["table.counters"])
-        self._load_priority_state(state)
+        """Restore `state_dict()` output. Everything is checked before anything changes,
+        so a bad state raises ValueError and leaves the table as it was."""
+        try:
+            kind = bytes(np.asarray(state["table.kind"], dtype=np.uint8)).decode(errors="replace")
+            if kind != self.kind:
+                raise ValueError(f"replay state is of a {kind!r} table, this table is {self.kind!r}")
+            samples_drawn, stale_updates = (int(v) for v in np.asarray(state["table.counters"]).reshape(2))
+            store = self.store.parse_state(state)
+            priority = self._parse_priority_state(state, store["size"])
+        except KeyError as e:
+            raise ValueError(f"replay state lacks {e}") from None
+        if samples_drawn < 0 or stale_updates < 0:
+            raise ValueError("replay state: negative table counters")
+        self.store.apply_state(store)
+        self.samples_drawn, self.stale_updates = samples_drawn, stale_updates
+        self._apply_priority_state(priority)
 
     # ------------------------------------------------------------------ per kind
     def _set(self, slots: np.ndarray, priorities: np.ndarray) -> None:
@@ -147,7 +167,11 @@ class ReplayTable:
     def _priority_state(self) -> dict[str, np.ndarray]:
         raise NotImplementedError
 
-    def _load_priority_state(self, state: dict[str, np.ndarray]) -> None:
+    def _parse_priority_state(self, state: dict[str, np.ndarray], size: int) -> dict:
+        """The priority part of `state`, checked against `size` stored slots; no side effects."""
+        raise NotImplementedError
+
+    def _apply_priority_state(self, parsed: dict) -> None:
         raise NotImplementedError
 
 

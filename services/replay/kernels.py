@@ -196,29 +196,53 @@ def tree_find(tree_sum, leaf0, targets, size, out):
 
 
 @njit(cache=True)
-def rank_draw(cum_mass, size, u01, heap_slot, slots_out, probs_out):
+def _rank_of(cum_mass, size, u):
+    """Binary search: the rank r in [1, size] with cum_mass[r-1] <= u < cum_mass[r]."""
+    lo, hi = 1, size
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if cum_mass[mid] > u:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+@njit(cache=True)
+def rank_draw(cum_mass, size, alpha, u01, heap_slot, slots_out, probs_out):
     """Stratified draw of heap positions from P(rank) = rank^-α / cum_mass[size].
 
     cum_mass[k] = Σ_{r<=k} r^-α. Draw i takes the point (i + u01[i]) / B of the mass and
-    inverts the CDF by binary search, so every draw has marginal probability P(rank).
-    The searches run in lockstep, one level for all draws at a time, so their cache
-    misses overlap instead of queueing (several times faster at 10^6 items).
+    inverts the CDF, so every draw has marginal probability P(rank). The inversion starts
+    from the Euler-Maclaurin estimate Σ_{r<=k} r^-α ≈ c + k^(1-α)/(1-α), which lands
+    within a rank or two of the answer, and walks to the exact rank; a binary search
+    takes over where the estimate is poor (α near 1, or the walk runs long). One cache
+    miss per draw instead of one per search level: this matters at 10^6 items.
     """
     batch = u01.shape[0]
     total = cum_mass[size]
-    targets = np.empty(batch)
-    base = np.zeros(batch, dtype=np.int64)  # last index with cum_mass[index] <= target
+    power = 1.0 - alpha
+    use_estimate = abs(power) > 1e-3
+    offset = total - size**power / power if use_estimate else 0.0
     for i in range(batch):
-        targets[i] = (i + u01[i]) * (total / batch)
-    length = size + 1
-    while length > 1:
-        half = length >> 1
-        for i in range(batch):
-            if cum_mass[base[i] + half] <= targets[i]:
-                base[i] += half
-        length -= half
-    for i in range(batch):
-        rank = min(base[i] + 1, size)  # a target rounding onto the total itself
+        u = (i + u01[i]) * (total / batch)
+        rank = size
+        found = False
+        if use_estimate:
+            x = (u - offset) * power
+            estimate = x ** (1.0 / power) if x > 0.0 else 0.0
+            if estimate < size:  # also False for nan
+                rank = max(1, int(estimate) + 1)
+            steps = 0
+            while rank > 1 and cum_mass[rank - 1] > u and steps < 8:
+                rank -= 1
+                steps += 1
+            while rank < size and cum_mass[rank] <= u and steps < 8:
+                rank += 1
+                steps += 1
+            found = cum_mass[rank - 1] <= u and (rank == size or u < cum_mass[rank])
+        if not found:
+            rank = _rank_of(cum_mass, size, u)
         slots_out[i] = heap_slot[rank - 1]
         probs_out[i] = (cum_mass[rank] - cum_mass[rank - 1]) / total
 
@@ -233,3 +257,24 @@ def importance_weights(probs, size, beta, out):
         out[i] = w
     for i in range(probs.shape[0]):
         out[i] = out[i] / largest
+
+
+# ----------------------------------------------------------------------------- updates
+
+
+@njit(cache=True)
+def check_update(indices, keys, slot_keys, priorities, limit, live_out):
+    """One pass over a priority update: -1 if an index is outside the table, -2 if a
+    priority is NaN, negative or above `limit` (inf included); else the number of live
+    entries (slot key still equal to the given key), flagged in live_out."""
+    capacity = slot_keys.shape[0]
+    applied = 0
+    for i in range(indices.shape[0]):
+        if indices[i] < 0 or indices[i] >= capacity:
+            return -1
+        if not (priorities[i] >= 0.0 and priorities[i] <= limit):
+            return -2
+        live = slot_keys[indices[i]] == keys[i]
+        live_out[i] = live
+        applied += live
+    return applied

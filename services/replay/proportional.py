@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from services.replay import kernels
-from services.replay.base import ReplayTable, strata
+from services.replay.base import ReplayTable, check_priorities, strata
 
 
 class ProportionalTable(ReplayTable):
@@ -55,11 +55,16 @@ class ProportionalTable(ReplayTable):
         n = self.store.size
         return {"proportional.priorities": self.tree_max[self.leaf0 : self.leaf0 + n].copy()}
 
-    def _load_priority_state(self, state: dict[str, np.ndarray]) -> None:
-        n = self.store.size
+    def _parse_priority_state(self, state: dict[str, np.ndarray], size: int) -> dict:
         p = np.asarray(state["proportional.priorities"], dtype=np.float64)
-        if p.shape != (n,):
-            raise ValueError(f"replay state: proportional.priorities has shape {p.shape}, expected ({n},)")
+        if p.shape != (size,):
+            raise ValueError(f"replay state: proportional.priorities has shape {p.shape}, expected ({size},)")
+        check_priorities(p, size, "replay state")
+        return {"priorities": p}
+
+    def _apply_priority_state(self, parsed: dict) -> None:
+        p = parsed["priorities"]
+        n = p.shape[0]
         self.tree_sum[:] = 0
         self.tree_max[:] = 0
         self.tree_sum[self.leaf0 : self.leaf0 + n] = (p + self.eps) ** self.alpha

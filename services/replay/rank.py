@@ -76,7 +76,7 @@ class RankTable(ReplayTable):
     def _set(self, slots: np.ndarray, priorities: np.ndarray) -> None:
         self.heap_size, self.n_dirty = kernels.heap_set(
             self.heap_pri, self.heap_slot, self.slot_pos, self.heap_size,
-            slots.astype(np.int32), priorities.astype(np.float32),
+            slots, priorities,  # cast to the heap's int32/float32 inside
             self.dirty, self.dirty_list, self.n_dirty,
         )
         self.changes_since_sort += 1
@@ -92,7 +92,9 @@ class RankTable(ReplayTable):
     def _draw(self, batch_size: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         slots = np.empty(batch_size, dtype=np.int64)
         probs = np.empty(batch_size)
-        kernels.rank_draw(self.cum_mass, self.heap_size, rng.random(batch_size), self.heap_slot, slots, probs)
+        kernels.rank_draw(
+            self.cum_mass, self.heap_size, self.alpha, rng.random(batch_size), self.heap_slot, slots, probs
+        )
         return slots, probs
 
     def _priority_state(self) -> dict[str, np.ndarray]:
@@ -106,28 +108,34 @@ class RankTable(ReplayTable):
             "rank.changes_since_sort": np.array([self.changes_since_sort], dtype=np.int64),
         }
 
-    def _load_priority_state(self, state: dict[str, np.ndarray]) -> None:
-        n = self.store.size
-        heap_pri = np.asarray(state["rank.heap_pri"], dtype=np.float32)
-        heap_slot = np.asarray(state["rank.heap_slot"], dtype=np.int64)
-        snap_pri = np.asarray(state["rank.snap_pri"], dtype=np.float32)
-        snap_slot = np.asarray(state["rank.snap_slot"], dtype=np.int64)
-        dirty_list = np.asarray(state["rank.dirty_list"], dtype=np.int64)
-        _check_rank_state(n, heap_pri, heap_slot, snap_pri, snap_slot, dirty_list)
+    def _parse_priority_state(self, state: dict[str, np.ndarray], size: int) -> dict:
+        parsed = {
+            "heap_pri": np.asarray(state["rank.heap_pri"], dtype=np.float32),
+            "heap_slot": np.asarray(state["rank.heap_slot"], dtype=np.int64),
+            "snap_pri": np.asarray(state["rank.snap_pri"], dtype=np.float32),
+            "snap_slot": np.asarray(state["rank.snap_slot"], dtype=np.int64),
+            "dirty_list": np.asarray(state["rank.dirty_list"], dtype=np.int64),
+            "changes_since_sort": int(np.asarray(state["rank.changes_since_sort"]).reshape(1)[0]),
+        }
+        _check_rank_state(size, **{k: v for k, v in parsed.items() if k != "changes_since_sort"})
+        return parsed
+
+    def _apply_priority_state(self, parsed: dict) -> None:
+        n = parsed["heap_slot"].shape[0]
         for arr in (self.heap_pri, self.heap_slot, self.snap_pri, self.snap_slot, self.dirty):
             arr[:] = 0
         self.slot_pos[:] = -1
-        self.heap_pri[:n] = heap_pri
-        self.heap_slot[:n] = heap_slot
-        self.slot_pos[heap_slot] = np.arange(n, dtype=np.int32)
+        self.heap_pri[:n] = parsed["heap_pri"]
+        self.heap_slot[:n] = parsed["heap_slot"]
+        self.slot_pos[parsed["heap_slot"]] = np.arange(n, dtype=np.int32)
         self.heap_size = n
-        self.snap_size = snap_slot.shape[0]
-        self.snap_pri[: self.snap_size] = snap_pri
-        self.snap_slot[: self.snap_size] = snap_slot
-        self.n_dirty = dirty_list.shape[0]
-        self.dirty_list[: self.n_dirty] = dirty_list
-        self.dirty[dirty_list] = 1
-        self.changes_since_sort = int(state["rank.changes_since_sort"][0])
+        self.snap_size = parsed["snap_slot"].shape[0]
+        self.snap_pri[: self.snap_size] = parsed["snap_pri"]
+        self.snap_slot[: self.snap_size] = parsed["snap_slot"]
+        self.n_dirty = parsed["dirty_list"].shape[0]
+        self.dirty_list[: self.n_dirty] = parsed["dirty_list"]
+        self.dirty[parsed["dirty_list"]] = 1
+        self.changes_since_sort = parsed["changes_since_sort"]
 
 
 def _check_rank_state(n, heap_pri, heap_slot, snap_pri, snap_slot, dirty_list) -> None:

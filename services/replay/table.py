@@ -30,7 +30,11 @@ Common behaviour:
   changes.
 - `state_dict()` holds plain numpy arrays only (safetensors can save it);
   `load_state_dict` restores a table of the same kind and capacity so that the same rng
-  gives the same future samples.
+  gives the same future samples (a bad state raises ValueError and changes nothing).
+- `priorities(indices)` reads stored raw priorities; `max_priority`, `beta`, `capacity`,
+  `stale_updates` and `samples_drawn` are there for metrics.
+- Not thread-safe: the owner (the replay service, or `sguide train`) serialises calls.
+- Inner loops are numba-compiled (`services.replay.kernels`, cached in __pycache__).
 """
 
 from __future__ import annotations
@@ -82,14 +86,18 @@ class UniformTable(ReplayTable):
             "uniform.max_seen": np.array([self.max_seen]),
         }
 
-    def _load_priority_state(self, state: dict[str, np.ndarray]) -> None:
-        n = self.store.size
+    def _parse_priority_state(self, state: dict[str, np.ndarray], size: int) -> dict:
         p = np.asarray(state["uniform.priorities"], dtype=np.float64)
-        if p.shape != (n,):
-            raise ValueError(f"replay state: uniform.priorities has shape {p.shape}, expected ({n},)")
+        if p.shape != (size,):
+            raise ValueError(f"replay state: uniform.priorities has shape {p.shape}, expected ({size},)")
+        check_priorities(p, size, "replay state")
+        return {"priorities": p, "max_seen": float(np.asarray(state["uniform.max_seen"]).reshape(1)[0])}
+
+    def _apply_priority_state(self, parsed: dict) -> None:
+        n = parsed["priorities"].shape[0]
         self.raw[:] = 0
-        self.raw[:n] = p
-        self.max_seen = float(state["uniform.max_seen"][0])
+        self.raw[:n] = parsed["priorities"]
+        self.max_seen = parsed["max_seen"]
 
 
 def make_table(cfg: ReplayConfig, obs_dim: int) -> Table:

@@ -1,0 +1,122 @@
+"""The actor's Zenoh side of the role interfaces (common/interfaces.py).
+
+- `ZenohSink` (a TransitionSink): each batch of transitions the loop flushes becomes one
+  TransitionChunk on ``sg/<run>/transitions/<actor>``, stamped with the actor id, the
+  chunk's sequence number (0, 1, 2, ... per actor process), the sequence number of its
+  first transition and the weights version the actor acted with; each finished episode's
+  switch decisions become an EpisodeMessage on ``sg/<run>/episodes/<actor>``. Both use
+  BLOCK congestion control (nothing is dropped under load).
+- `ZenohWeightSource` (a WeightSource): an advanced subscriber with history on
+  ``sg/<run>/weights`` (a late joiner gets the learner's latest weights at once). A
+  background thread decodes and checks each message against the policy's weight names
+  and shapes and keeps the newest in a locked slot; `poll` only reads that slot, so it
+  never blocks and the loop swaps new weights in between steps.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import zenoh
+
+from common import bus, keys
+from common import messages as m
+from common.interfaces import Weights
+from common.types import SwitchEpisode, TransitionBatch
+
+
+class ZenohSink:
+    """Publishes an actor's transition chunks and switch episodes."""
+
+    def __init__(self, session: zenoh.Session, run_id: str, actor_id: int) -> None:
+        self.actor_id = int(actor_id)
+        self._chunks = bus.declare_publisher(session, keys.transitions(run_id, self.actor_id))
+        self._episodes = bus.declare_publisher(session, keys.episodes(run_id, self.actor_id))
+        self.chunks_sent = 0  # also the next chunk's sequence number
+        self.transitions_sent = 0  # also the next transition's sequence number
+        self.episodes_sent = 0
+
+    def add_transitions(self, batch: TransitionBatch, version: int) -> None:
+        chunk = m.TransitionChunk(actor=self.actor_id, seq=self.chunks_sent, first=self.transitions_sent,
+                                  version=max(0, int(version)), batch=batch)
+        self._chunks.put(m.encode(chunk))
+        self.chunks_sent += 1
+        self.transitions_sent += len(batch)
+
+    def add_switch_episode(self, episode: SwitchEpisode, version: int) -> None:
+        msg = m.EpisodeMessage(actor=self.actor_id, seq=self.episodes_sent, version=max(0, int(version)),
+                               episode=episode)
+        self._episodes.put(m.encode(msg))
+        self.episodes_sent += 1
+
+    def close(self) -> None:
+        self._chunks.undeclare()
+        self._episodes.undeclare()
+
+
+class ZenohWeightSource:
+    """The newest valid weights from the learner, for `poll` (never blocks)."""
+
+    def __init__(self, session: zenoh.Session, run_id: str, shapes: dict[str, tuple[int, ...]],
+                 logger: logging.Logger | None = None) -> None:
+        self.shapes = shapes
+        self.rejects = m.Rejects("weights", logger=logger)
+        self.received = 0  # messages that brought a newer version
+        self._lock = threading.Lock()
+        self._version = -1
+        self._weights: Weights = {}
+        self._inbox = bus.Inbox.latest(session, keys.weights(run_id))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._receive, name="weights", daemon=True)
+        self._thread.start()
+
+    def _receive(self) -> None:
+        while not self._stop.is_set():
+            item = self._inbox.recv(0.05)
+            if item is None:
+                continue
+            msg = self.rejects.decode(m.decode_weights, item.payload, sender=item.key)
+            if msg is None:
+                continue
+            try:
+                m.check_weights(msg.weights, self.shapes)
+            except m.MessageError as e:  # another run's or another network's weights
+                self.rejects.reject(e, item.key)
+                continue
+            with self._lock:
+                if msg.version > self._version:
+                    self._version, self._weights = msg.version, msg.weights
+                    self.received += 1
+
+    @property
+    def version(self) -> int:
+        with self._lock:
+            return self._version
+
+    def offer(self, version: int, weights: Weights) -> None:
+        """Use `weights` unless something newer has arrived (the actor's local start weights)."""
+        with self._lock:
+            if version > self._version:
+                self._version, self._weights = version, weights
+
+    def wait(self, timeout: float, stop: threading.Event | None = None) -> bool:
+        """Wait up to `timeout` s for the first weights; True once there are some."""
+        deadline = time.monotonic() + timeout
+        while self.version < 0:
+            if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
+                return False
+            time.sleep(0.02)
+        return True
+
+    def poll(self, have: int) -> tuple[int, Weights] | None:
+        with self._lock:
+            if self._version > have:
+                return self._version, self._weights
+        return None
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self._inbox.close()

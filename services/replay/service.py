@@ -1,0 +1,383 @@
+"""`sguide replay`: the prioritized replay table (services/replay/table.py) as a Zenoh service.
+
+- Transition chunks from any number of actors arrive on ``sg/<run>/transitions/*``. Each is
+  decoded and validated (common.messages); a bad one, or one whose ``actor`` field is not
+  the actor id in its key, is dropped, counted in `Rejects` and logged with its sender,
+  never fatal. Per actor, chunk sequence numbers are tracked (`SeqTracker`): gaps (chunks
+  never seen) and duplicates (not inserted twice) are counted and published. A chunk with
+  seq 0 from an actor already seen means that actor restarted: its tracking starts over.
+- Sample requests arrive on the queryable ``sg/<run>/replay/sample`` (one SampleRequest →
+  one SampleReply, one batch per request; a learner keeps several in flight).
+- Priority updates arrive on ``sg/<run>/replay/priorities``; the table's key check skips
+  entries for slots overwritten since they were sampled (counted as stale_priorities).
+- The rate limiter (`RateLimiter`, after Reverb's SampleToInsertRatio) counts in *updates*:
+  a request of b transitions is b / ddpg.batch_size updates. With R =
+  replay_service.samples_per_insert (default 1.0: one update of batch 32 per inserted
+  transition = per env step, as in the paper), a request is served only if
+  ``inserted >= replay.min_size`` and ``sampled + request <= R*(inserted - min_size) +
+  error_buffer``; otherwise it gets an explicit reply (status ``not_ready`` before
+  min_size, else the rate-limited status) and the learner retries after a short pause.
+  Inserts are never refused: actors never wait. When data outruns the learner, the data
+  is simply more than the ratio needs; that excess is published as ``data_outrun``
+  (updates the learner is behind beyond the error buffer) and ``learner_behind``.
+- The table, counters, limiter and per-actor sequence state are checkpointed atomically
+  (safetensors, temp file + rename) every checkpoint_every_s and on shutdown into
+  ``<run dir>/replay/checkpoint.safetensors``, and restored on restart (unless --no-resume).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+from safetensors import safe_open
+from safetensors.numpy import load_file
+from safetensors.numpy import save as st_save
+
+from common import bus, keys
+from common import messages as m
+from common.config import Config, ConfigError
+from common.policy_file import atomic_write_bytes
+from services import service_common as sc
+from services.replay.table import make_table
+
+PROG = "sguide replay"
+CHECKPOINT = "checkpoint.safetensors"
+# The reply a rate-limited request gets: its own status once messages.SAMPLE_STATUSES has
+# one, else "not_ready" (the learner treats both as "retry shortly").
+RATE_LIMITED = "rate_limited" if "rate_limited" in m.SAMPLE_STATUSES else "not_ready"
+MAX_MISSING = 10_000  # per actor: gaps remembered (a late chunk may still fill them)
+MAX_ACTOR_STATS = 100  # actors with their own per-actor stats entries
+LOG_FIELDS = ("size", "inserted", "insert_per_s", "sample_per_s", "samples_per_insert", "rate_limited",
+              "rejected", "gaps", "duplicates", "actors")
+
+
+class RateLimiter:
+    """Sample-to-insert ratio with an error buffer, counted in updates (see module doc)."""
+
+    def __init__(self, ratio: float, min_size: int, error_buffer: float) -> None:
+        self.ratio, self.min_size, self.error_buffer = float(ratio), int(min_size), float(error_buffer)
+        self.inserted = 0  # transitions ever inserted
+        self.sampled = 0.0  # updates ever served
+
+    def ready(self) -> bool:
+        return self.inserted >= max(1, self.min_size)
+
+    def budget(self) -> float:
+        """The most updates that may have been served by now."""
+        return self.ratio * (self.inserted - self.min_size) + self.error_buffer
+
+    def can_sample(self, updates: float) -> bool:
+        return self.ready() and self.sampled + updates <= self.budget()
+
+    def behind(self) -> float:
+        """Updates the learner is behind the exact ratio (negative: ahead, within the buffer)."""
+        return self.ratio * max(0, self.inserted - self.min_size) - self.sampled
+
+
+@dataclass
+class ActorSeqs:
+    """What the replay knows of one actor's chunk sequence."""
+
+    next_seq: int = 0  # one past the highest chunk seq seen
+    missing: list[int] = field(default_factory=list)  # seqs below next_seq never seen (sorted)
+    chunks: int = 0  # chunks inserted
+    transitions: int = 0  # transitions inserted
+    duplicates: int = 0  # chunks seen again (not inserted)
+    lost: int = 0  # gaps forgotten (MAX_MISSING or a restart of the actor)
+    restarts: int = 0
+
+    @property
+    def gaps(self) -> int:
+        return len(self.missing) + self.lost
+
+
+class SeqTracker:
+    """Per-actor chunk sequence numbers: decides whether a chunk is new, counts gaps and
+    duplicates."""
+
+    def __init__(self) -> None:
+        self.actors: dict[int, ActorSeqs] = {}
+
+    def accept(self, actor: int, seq: int) -> bool:
+        """True if chunk `seq` of `actor` is new (insert it), False for a duplicate."""
+        s = self.actors.setdefault(actor, ActorSeqs())
+        if seq == 0 and s.next_seq > 0 and (not s.missing or s.missing[0] != 0):
+            s.lost += len(s.missing)  # the actor restarted: its old gaps will never fill
+            s.missing, s.next_seq = [], 0
+            s.restarts += 1
+        if seq >= s.next_seq:
+            s.missing.extend(range(s.next_seq, seq))
+            if len(s.missing) > MAX_MISSING:
+                s.lost += len(s.missing) - MAX_MISSING
+                del s.missing[: len(s.missing) - MAX_MISSING]
+            s.next_seq = seq + 1
+            return True
+        i = int(np.searchsorted(s.missing, seq))
+        if i < len(s.missing) and s.missing[i] == seq:  # a late chunk fills its gap
+            del s.missing[i]
+            return True
+        s.duplicates += 1
+        return False
+
+    def inserted(self, actor: int, n: int) -> None:
+        s = self.actors[actor]
+        s.chunks += 1
+        s.transitions += n
+
+    def state(self) -> dict:
+        return {str(a): asdict(s) for a, s in self.actors.items()}
+
+    def load_state(self, state: dict) -> None:
+        self.actors = {int(a): ActorSeqs(**s) for a, s in state.items()}
+
+
+@dataclass
+class Counters:
+    sampled_transitions: int = 0
+    sample_requests: int = 0
+    rate_limited: int = 0
+    not_ready: int = 0
+    priority_updates: int = 0
+    checkpoints: int = 0
+
+
+class ReplayService:
+    """The table, the limiter and the bus endpoints; `run` until the stop event is set."""
+
+    def __init__(self, cfg: Config, run_dir: Path, resume: bool, logger: logging.Logger) -> None:
+        """Build the table and restore its checkpoint (before connecting: a bad config or
+        checkpoint is reported at once)."""
+        from common.sim import layout_for  # the observation size of the configured world
+
+        self.cfg, self.logger = cfg, logger
+        self.obs_dim = layout_for(cfg.sim, cfg.sim.world).dim
+        self.batch_size = cfg.ddpg.batch_size
+        self.table = make_table(cfg.replay, self.obs_dim)
+        rs = cfg.replay_service
+        self.limiter = RateLimiter(rs.samples_per_insert, cfg.replay.min_size, rs.error_buffer)
+        self.seqs = SeqTracker()
+        self.counters = Counters()
+        self.rng = np.random.default_rng(cfg.train.seed + 1)
+        self.rejects = m.Rejects("rejects", logger=logger)
+        self.path = sc.service_dir(rs.dir, run_dir, "replay") / CHECKPOINT
+        if resume and self.path.exists():
+            self.restore()
+        self.insert_rate, self.sample_rate = sc.RateMeter(), sc.RateMeter()
+
+    def connect(self, session: zenoh.Session) -> None:
+        """Declare the subscribers and the queryable on `session`."""
+        run, rs = self.cfg.bus.run_id, self.cfg.replay_service
+        self.chunks = bus.Inbox.subscribe(session, keys.transitions(run), capacity=rs.inbox)
+        self.priorities = bus.Inbox.subscribe(session, keys.replay_priorities(run), capacity=1024)
+        self.queries = bus.QueryInbox(session, keys.replay_sample(run), capacity=256)
+        self.presence = sc.Presence(session, run, sc.PresenceConfig(
+            "replay", "0", rs.stats_every_s, rs.log_every_s, LOG_FIELDS), self.logger)
+
+    # ------------------------------------------------------------------ handling
+    def take_chunk(self, item: bus.Received) -> None:
+        chunk = self.rejects.decode(m.decode_transition_chunk, item.payload, sender=item.key,
+                                    obs_dim=self.obs_dim)
+        if chunk is None:
+            return
+        if str(chunk.actor) != keys.last_chunk(item.key):
+            self.rejects.add("actor", item.key, f"chunk of actor {chunk.actor} on the key of another actor")
+            return
+        if not self.seqs.accept(chunk.actor, chunk.seq):
+            return
+        try:
+            self.table.insert(chunk.batch, chunk.priorities)
+        except ValueError as e:  # validated already; a table-side refusal is still not fatal
+            self.rejects.add("insert", item.key, str(e))
+            return
+        n = len(chunk.batch)
+        self.seqs.inserted(chunk.actor, n)
+        self.limiter.inserted += n
+
+    def take_priorities(self, item: bus.Received) -> None:
+        upd = self.rejects.decode(m.decode_priority_update, item.payload, sender=item.key)
+        if upd is None:
+            return
+        try:
+            self.table.update_priorities(upd.indices, upd.keys, upd.priorities)
+        except ValueError as e:  # e.g. indices beyond the capacity: not fatal
+            self.rejects.add("priorities", item.key, str(e))
+            return
+        self.counters.priority_updates += 1
+
+    def answer(self, q: zenoh.Query) -> None:
+        try:
+            req = self.rejects.decode(m.decode_sample_request, bus.query_payload(q), sender="sample query")
+            if req is None:
+                q.reply_err(b"bad sample request")
+                return
+            c, lim = self.counters, self.limiter
+            c.sample_requests += 1
+            updates = req.batch_size / self.batch_size
+            if not lim.ready() or len(self.table) == 0:
+                c.not_ready += 1
+                reply = m.SampleReply(status="not_ready", table_size=len(self.table))
+            elif not lim.can_sample(updates):
+                c.rate_limited += 1
+                reply = m.SampleReply(status=RATE_LIMITED, table_size=len(self.table))
+            else:
+                batch = self.table.sample(req.batch_size, self.rng)
+                lim.sampled += updates
+                c.sampled_transitions += req.batch_size
+                reply = m.SampleReply(status="ok", table_size=len(self.table), batch=batch)
+            q.reply(q.key_expr, m.encode(reply))
+        finally:
+            q.drop()
+
+    # ------------------------------------------------------------------ stats
+    def stats(self) -> dict[str, float]:
+        lim, c = self.limiter, self.counters
+        actors = self.seqs.actors
+        values = {
+            "size": len(self.table), "inserted": lim.inserted, "sampled": c.sampled_transitions,
+            "sampled_updates": lim.sampled, "insert_per_s": self.insert_rate(lim.inserted),
+            "sample_per_s": self.sample_rate(c.sampled_transitions), "rejected": self.rejects.total,
+            "rate_limited": c.rate_limited, "not_ready": c.not_ready, "sample_requests": c.sample_requests,
+            "samples_per_insert": lim.sampled / lim.inserted if lim.inserted else 0.0,
+            "samples_per_insert_target": lim.ratio, "error_buffer": lim.error_buffer,
+            "min_size": lim.min_size, "sample_budget": lim.budget(), "learner_behind": lim.behind(),
+            "data_outrun": max(0.0, lim.behind() - lim.error_buffer),
+            "priority_updates": c.priority_updates,
+            "stale_priorities": getattr(self.table, "stale_updates", 0),
+            "actors": len(actors), "chunks": sum(s.chunks for s in actors.values()),
+            "gaps": sum(s.gaps for s in actors.values()),
+            "duplicates": sum(s.duplicates for s in actors.values()),
+            "actor_restarts": sum(s.restarts for s in actors.values()), "checkpoints": c.checkpoints,
+        }
+        for a in sorted(actors)[:MAX_ACTOR_STATS]:
+            s = actors[a]
+            values.update({f"actor.{a}.chunks": s.chunks, f"actor.{a}.transitions": s.transitions,
+                           f"actor.{a}.gaps": s.gaps, f"actor.{a}.duplicates": s.duplicates})
+        return values
+
+    # ------------------------------------------------------------------ checkpoints
+    def checkpoint(self) -> None:
+        arrays = {f"table/{k}": np.ascontiguousarray(v) for k, v in self.table.state_dict().items()}
+        lim = self.limiter
+        meta = {
+            "limiter": json.dumps({"inserted": lim.inserted, "sampled": lim.sampled}),
+            "counters": json.dumps(asdict(self.counters)),
+            "seqs": json.dumps(self.seqs.state()),
+            "rng": json.dumps(self.rng.bit_generator.state),
+            "replay": json.dumps(asdict(self.cfg.replay)),
+        }
+        self.counters.checkpoints += 1
+        atomic_write_bytes(self.path, st_save(arrays, metadata=meta))
+
+    def restore(self) -> None:
+        try:
+            arrays = load_file(str(self.path))
+            with safe_open(str(self.path), framework="np") as f:
+                meta = f.metadata() or {}
+            self.table.load_state_dict({k[6:]: v for k, v in arrays.items() if k.startswith("table/")})
+            limiter = json.loads(meta["limiter"])
+            counters = json.loads(meta["counters"])
+            self.seqs.load_state(json.loads(meta["seqs"]))
+            self.rng.bit_generator.state = json.loads(meta["rng"])
+        except (ValueError, KeyError, TypeError, OSError) as e:
+            raise ConfigError(f"cannot restore the replay checkpoint {self.path} ({type(e).__name__}: {e}); "
+                              "fix it, move it away or start with --no-resume") from None
+        self.limiter.inserted, self.limiter.sampled = int(limiter["inserted"]), float(limiter["sampled"])
+        self.counters = Counters(**counters)
+        self.logger.info("restored %s: %d transitions, %d inserted, %d actors", self.path, len(self.table),
+                         self.limiter.inserted, len(self.seqs.actors))
+
+    # ------------------------------------------------------------------ loop
+    def run(self, stop: threading.Event) -> None:
+        every = self.cfg.replay_service.checkpoint_every_s
+        next_checkpoint = time.monotonic() + every if every > 0 else float("inf")
+        self.logger.info("serving %s (table %s, capacity %d, min_size %d, R %g, error buffer %g)",
+                         keys.replay_sample(self.cfg.bus.run_id), self.cfg.replay.kind,
+                         self.cfg.replay.capacity, self.limiter.min_size, self.limiter.ratio,
+                         self.limiter.error_buffer)
+        while not stop.is_set():
+            busy = False
+            for item in self.chunks.drain(64):
+                self.take_chunk(item)
+                busy = True
+            for item in self.priorities.drain(256):
+                self.take_priorities(item)
+                busy = True
+            for _ in range(64):
+                q = self.queries.recv(0 if busy else 0.002)
+                if q is None:
+                    break
+                self.answer(q)
+                busy = True
+            self.presence.tick(self.stats)
+            if time.monotonic() >= next_checkpoint:
+                self.checkpoint()
+                next_checkpoint = time.monotonic() + every
+
+    def close(self) -> None:
+        """Checkpoint, then undeclare everything (before the session closes)."""
+        if not hasattr(self, "presence"):  # connect failed part-way: nothing was served
+            return
+        self.presence.publish(self.stats())
+        self.presence.log("final: ")
+        self.queries.close()
+        self.chunks.close()
+        self.priorities.close()
+        self.presence.close()
+        self.checkpoint()
+        self.logger.info("checkpoint written to %s", self.path)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = sc.parser(PROG, "Run the prioritized replay service: transition chunks in, sampled batches out "
+                  "(rate-limited), priority updates in; checkpoints under <run dir>/replay.")
+    p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
+                   help="restore <run dir>/replay/checkpoint.safetensors if it exists (default: yes)")
+    return p
+
+
+def check_config(cfg: Config) -> None:
+    rs = cfg.replay_service
+    sc.positive("replay_service", rs, ("samples_per_insert", "stats_every_s", "log_every_s", "inbox"))
+    sc.positive("replay_service", rs, ("checkpoint_every_s",), allow_zero=True)
+    sc.require(rs.error_buffer >= 1, "replay_service.error_buffer", f"must be >= 1 update, got {rs.error_buffer!r}")
+    sc.require(cfg.replay.min_size >= 0, "replay.min_size", f"must be >= 0, got {cfg.replay.min_size!r}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+
+    def body() -> int:
+        cfg, run_dir = sc.load_service_config(args)
+        check_config(cfg)
+        logger = sc.setup_logging("replay")
+        service = sc.construct(lambda: ReplayService(cfg, run_dir, args.resume, logger))
+        stop = bus.install_shutdown()
+        session = sc.open_session_or_stop(cfg, stop, logger)
+        if session is None:
+            logger.info("stopped before connecting")
+            sc.exit_now(0)
+        try:
+            service.connect(session)
+            try:
+                service.run(stop)
+            finally:
+                service.close()
+        finally:
+            session.close()
+        logger.info("stopped")
+        return 0
+
+    return sc.run_guarded(PROG, body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,252 @@
+"""Plumbing the Zenoh services (`sguide replay | learner | actor`) share.
+
+- The common command-line options (`add_common_args`) and how they become a Config and a
+  run directory (`load_service_config`): ``--config FILE``, ``--run-id ID`` (= bus.run_id),
+  ``--connect ENDPOINT`` (repeatable, replaces bus.connect), ``--run-dir DIR`` (default
+  ``runs/<run-id>``), ``--set section.key=value`` (repeatable). Explicit flags win over
+  ``--set``. Any problem is a ConfigError: the service prints it and exits 2.
+- `open_session_or_stop`: open the session while SIGTERM / SIGINT stay honoured (a client
+  waits for its router, so start order does not matter, and a stop during that wait still
+  exits 0).
+- `Presence`: one service instance on the bus: its liveliness token
+  ``sg/<run>/alive/<service>/<id>``, its stats ``sg/<run>/stats/<service>/<id>`` (a
+  StatsMessage about once a second, DROP congestion: stats may be lost, never block) with
+  a heartbeat beside them, an answer to ``sg/<run>/status/<service>`` queries (the latest
+  stats), and the same figures as a status line on stdout every few seconds, so
+  supervisord's logs show progress.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TypeVar
+
+import zenoh
+
+from common import bus, keys
+from common import messages as m
+from common.config import Config, ConfigError, describe_config, load_config
+
+LOG_FORMAT = "%(asctime)s %(name)s: %(message)s"
+
+
+def add_common_args(p: argparse.ArgumentParser) -> None:
+    """The options every service takes."""
+    p.add_argument("--config", type=Path, metavar="FILE", help="run config TOML (common.config)")
+    p.add_argument("--run-id", metavar="ID", help="run id (= bus.run_id): every key lives under sg/<run-id>/")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; replaces bus.connect)")
+    p.add_argument("--run-dir", type=Path, metavar="DIR", help="run directory (default runs/<run-id>)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="config override, e.g. replay.min_size=500 (repeatable)")
+
+
+def parser(prog: str, description: str) -> argparse.ArgumentParser:
+    """An argparse parser with the common options and the config fields in its epilog."""
+    p = argparse.ArgumentParser(
+        prog=prog, description=description,
+        epilog="Config sections and fields (use --set SECTION.KEY=VALUE):\n" + describe_config(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_common_args(p)
+    return p
+
+
+def load_service_config(args: argparse.Namespace, overrides: Iterable[str] = ()) -> tuple[Config, Path]:
+    """(config, run directory) from the common options; `overrides` come after --set."""
+    cfg = load_config(args.config, [*args.set, *overrides])
+    if args.run_id is not None:
+        cfg.bus.run_id = args.run_id
+    if args.connect:
+        cfg.bus.connect = list(args.connect)
+    try:
+        keys.check_chunk(cfg.bus.run_id, "run id")
+    except keys.KeyExprError as e:
+        raise ConfigError(f"bus.run_id: {e}") from None
+    try:
+        bus.bus_zenoh_config(cfg.bus)
+    except ValueError as e:
+        raise ConfigError(f"bus: {e}") from None
+    run_dir = args.run_dir if args.run_dir is not None else Path("runs") / cfg.bus.run_id
+    return cfg, Path(run_dir)
+
+
+def require(condition: bool, where: str, problem: str) -> None:
+    """ConfigError('<where> <problem>') unless `condition`."""
+    if not condition:
+        raise ConfigError(f"{where} {problem}")
+
+
+def positive(section: str, obj: object, names: Iterable[str], allow_zero: bool = False) -> None:
+    """Each named field of a config section must be > 0 (or >= 0)."""
+    for name in names:
+        value = getattr(obj, name)
+        ok = value >= 0 if allow_zero else value > 0
+        require(ok, f"{section}.{name}", f"must be {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+
+
+def service_dir(configured: str, run_dir: Path, name: str) -> Path:
+    """A service's checkpoint directory: `configured`, else <run dir>/<name>."""
+    return Path(configured) if configured else run_dir / name
+
+
+def setup_logging(name: str) -> logging.Logger:
+    """Log lines (status lines, dropped messages) to stdout, timestamped."""
+    logging.basicConfig(level=logging.INFO, format=LOG_FORMAT, stream=sys.stdout, force=True)
+    return logging.getLogger(name)
+
+
+def open_session_or_stop(cfg: Config, stop: threading.Event, logger: logging.Logger) -> zenoh.Session | None:
+    """Open the session in a helper thread; None if a stop came first (the caller then
+    leaves with `exit_now`: the abandoned open cannot be cancelled). Raises what open raised."""
+    result: dict[str, object] = {}
+
+    def _open() -> None:
+        try:
+            result["session"] = zenoh.open(bus.bus_zenoh_config(cfg.bus))
+        except Exception as e:  # re-raised in the caller's thread
+            result["error"] = e
+
+    opener = threading.Thread(target=_open, name="zenoh-open", daemon=True)
+    opener.start()
+    logger.info("connecting to %s (run %s)", ", ".join(cfg.bus.connect) or "peers", cfg.bus.run_id)
+    while opener.is_alive():
+        if stop.wait(0.1):
+            return None
+    if "error" in result:
+        raise result["error"]  # type: ignore[misc]
+    return result["session"]  # type: ignore[return-value]
+
+
+def exit_now(code: int) -> None:
+    """Flush and leave at once (a zenoh.open still waiting for its router would hang a
+    normal interpreter exit)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+class RateMeter:
+    """Per-second rate of a growing counter between successive readings."""
+
+    def __init__(self) -> None:
+        self._t = time.monotonic()
+        self._v = 0.0
+        self._first = True
+
+    def __call__(self, value: float) -> float:
+        now = time.monotonic()
+        if self._first:  # the first reading only sets the origin
+            self._first, self._t, self._v = False, now, float(value)
+            return 0.0
+        dt = max(1e-9, now - self._t)
+        rate = (float(value) - self._v) / dt
+        self._t, self._v = now, float(value)
+        return rate
+
+
+def status_line(values: dict[str, float], fields: Iterable[str]) -> str:
+    """``name value`` pairs of the named stats, compactly formatted."""
+    parts = []
+    for name in fields:
+        if name in values:
+            v = values[name]
+            text = str(int(v)) if float(v).is_integer() and abs(v) < 1e15 else f"{v:.4g}"
+            parts.append(f"{name} {text}")
+    return ", ".join(parts)
+
+
+@dataclass
+class PresenceConfig:
+    service: str
+    instance: str
+    stats_every_s: float
+    log_every_s: float
+    log_fields: tuple[str, ...]
+
+
+class Presence:
+    """A service instance on the bus: liveliness token, stats + heartbeat, status replies,
+    stdout status lines. Call `tick` from the service's own loop (it is cheap when nothing
+    is due); `close` before the session closes."""
+
+    def __init__(self, session: zenoh.Session, run_id: str, pc: PresenceConfig, logger: logging.Logger) -> None:
+        self.pc, self.run_id, self.logger = pc, run_id, logger
+        self._token = bus.declare_token(session, keys.alive(run_id, pc.service, pc.instance))
+        self._stats = bus.declare_publisher(session, keys.stats(run_id, pc.service, pc.instance), block=False)
+        self._heartbeat = bus.declare_publisher(session, keys.heartbeat(run_id, pc.service, pc.instance),
+                                                block=False)
+        self._status = bus.QueryInbox(session, keys.status(run_id, pc.service))
+        self._beat = 0
+        self.last: dict[str, float] = {}
+        now = time.monotonic()
+        self._next_stats = now
+        self._next_log = now + pc.log_every_s
+
+    def _message(self) -> bytes:
+        return m.encode(m.StatsMessage(self.pc.service, self.pc.instance, time.time(), self.last))
+
+    def publish(self, values: dict[str, float]) -> None:
+        """Send `values` now (non-finite ones are left out) with a heartbeat."""
+        self.last = {k: float(v) for k, v in values.items() if math.isfinite(float(v))}
+        self._stats.put(self._message())
+        self._heartbeat.put(m.encode(m.Heartbeat(self.pc.service, self.pc.instance, self._beat, time.time())))
+        self._beat += 1
+
+    def log(self, prefix: str = "") -> None:
+        self.logger.info("%s%s", prefix, status_line(self.last, self.pc.log_fields))
+
+    def tick(self, values: Callable[[], dict[str, float]]) -> None:
+        """Answer status queries; publish stats (and log a status line) when due."""
+        while (q := self._status.recv(0)) is not None:
+            try:
+                q.reply(q.key_expr, self._message())
+            finally:
+                q.drop()
+        now = time.monotonic()
+        if now < self._next_stats:
+            return
+        self._next_stats = now + self.pc.stats_every_s
+        self.publish(values())
+        if now >= self._next_log:
+            self._next_log = now + self.pc.log_every_s
+            self.log()
+
+    def close(self) -> None:
+        self._status.close()
+        self._stats.undeclare()
+        self._heartbeat.undeclare()
+        self._token.undeclare()
+
+
+T = TypeVar("T")
+
+
+def construct(build: Callable[[], T]) -> T:
+    """`build()`, with a ValueError (a bad world, table or learner setting) turned into a
+    ConfigError: services build their parts from config before connecting."""
+    try:
+        return build()
+    except ConfigError:
+        raise
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+def run_guarded(prog: str, body: Callable[[], int]) -> int:
+    """Run a service body; a ConfigError (also one raised while starting) exits 2 with its
+    message on stderr."""
+    try:
+        return body()
+    except ConfigError as e:
+        print(f"{prog}: {e}", file=sys.stderr, flush=True)
+        return 2

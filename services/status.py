@@ -1,0 +1,284 @@
+"""`sguide status`: what a running stack is doing, read from its stats and liveliness.
+
+Connects to a Zenoh router as a client, listens to ``sg/<run>/stats/**`` (each service
+publishes about once a second) and to the liveliness tokens ``sg/<run>/alive/**`` for
+about two seconds, then prints live actors, replay size and rates, learner step and
+updates/s, weight version and lag. ``--json`` prints one JSON object instead.
+
+`StackWatch` is the reader behind it; `sguide up` and `sguide bench system` use it too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from common import keys
+from common.bus import AliveWatch, Inbox, query, zenoh_config
+from common.messages import Rejects, StatsMessage, decode_stats
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+# Stats older than this no longer count toward the live figures (services publish at ~1 Hz).
+STALE_S = 5.0
+
+
+@dataclass
+class Seen:
+    """The newest stats message of one service instance and when it arrived (monotonic)."""
+
+    message: StatsMessage
+    received: float
+
+
+def _num(values: dict[str, float], name: str) -> float | None:
+    return values.get(name)
+
+
+def _int_or_none(value: float | None) -> int | None:
+    return None if value is None else int(value)
+
+
+class StackWatch:
+    """Keeps the newest stats of every service of one run and the set of live ones.
+
+    Call `update()` often enough (a few times a second is plenty); `snapshot()` sums it up.
+    Close it before closing the session."""
+
+    def __init__(self, session: zenoh.Session, run_id: str) -> None:
+        self.run_id = keys.check_chunk(run_id, "run id")
+        self._session = session
+        # latest_only: a ring of recent samples, so a slow reader never blocks the session.
+        self._inbox = Inbox.subscribe(session, keys.stats(run_id), capacity=512, latest_only=True)
+        self._alive = AliveWatch(session, keys.alive(run_id))
+        self.rejects = Rejects("status")
+        self.seen: dict[tuple[str, str], Seen] = {}
+        self.alive: set[tuple[str, str]] = set()
+
+    def update(self) -> None:
+        now = time.monotonic()
+        for _key, msg in self._inbox.drain_decoded(decode_stats, self.rejects):
+            self.seen[(msg.service, msg.id)] = Seen(msg, now)
+        self.alive = {keys.service_and_id(k) for k in self._alive.update()}
+
+    def ask(self, timeout: float = 1.0) -> None:
+        """Query every service's status queryable (each replies with its latest stats), so
+        an answer need not wait for the next once-a-second stats message."""
+        for reply in query(self._session, keys.status(self.run_id), timeout=timeout):
+            msg = self.rejects.decode(decode_stats, reply.payload, sender=reply.key) if reply.ok else None
+            if msg is not None and (msg.service, msg.id) not in self.seen:
+                self.seen[(msg.service, msg.id)] = Seen(msg, time.monotonic())
+
+    def answered(self) -> bool:
+        """Anything of this run heard: a liveliness token or a stats message."""
+        return bool(self.alive or self.seen)
+
+    def complete(self) -> bool:
+        """Every live service instance has sent stats at least once."""
+        return bool(self.alive) and all(k in self.seen for k in self.alive)
+
+    def fresh(self, service: str, now: float | None = None) -> dict[str, Seen]:
+        """Instances of `service` whose stats are recent, by id."""
+        now = time.monotonic() if now is None else now
+        return {i: s for (svc, i), s in self.seen.items() if svc == service and now - s.received < STALE_S}
+
+    def wait(self, timeout: float, min_wait: float = 0.3) -> bool:
+        """Update until every live instance has reported (after at least `min_wait` s, for the
+        liveliness history to arrive) or `timeout`; True if anything of the run was heard."""
+        start = time.monotonic()
+        self.ask(min(timeout, 1.0))
+        while True:
+            self.update()
+            elapsed = time.monotonic() - start
+            if elapsed >= timeout or (elapsed >= min_wait and self.complete()):
+                return self.answered()
+            time.sleep(0.05)
+
+    def snapshot(self) -> dict[str, Any]:
+        """One summary of the run: the fields `sguide status --json` prints."""
+        now = time.monotonic()
+        alive_by_service: dict[str, list[str]] = {}
+        for svc, i in sorted(self.alive):
+            alive_by_service.setdefault(svc, []).append(i)
+        replay = _newest(self.fresh("replay", now))
+        learner = _newest(self.fresh("learner", now))
+        rv = replay.message.values if replay else {}
+        lv = learner.message.values if learner else {}
+        weight_version = _int_or_none(_num(lv, "weight_version"))
+        actors = {}
+        for i, s in sorted(self.fresh("actor", now).items(), key=lambda kv: _id_order(kv[0])):
+            v = s.message.values
+            av = _int_or_none(_num(v, "weight_version"))
+            actors[i] = {
+                "alive": ("actor", i) in self.alive,
+                "env_step": _int_or_none(_num(v, "env_step")),
+                "steps_per_s": _num(v, "steps_per_s"),
+                "episodes": _int_or_none(_num(v, "episodes")),
+                "weight_version": av,
+                "weight_lag": None if av is None or weight_version is None else weight_version - av,
+                "success_rate": _num(v, "success_rate"),
+                "episode_return": _num(v, "episode_return"),
+            }
+        live = [a for a in actors.values() if a["alive"]]
+        lags = [a["weight_lag"] for a in live if a["weight_lag"] is not None]
+        return {
+            "run_id": self.run_id,
+            "alive": alive_by_service,
+            "actors_alive": len(alive_by_service.get("actor", [])),
+            "replay_alive": bool(alive_by_service.get("replay")),
+            "learner_alive": bool(alive_by_service.get("learner")),
+            "env_steps": _sum(a["env_step"] for a in live),
+            "env_steps_per_s": _sum(a["steps_per_s"] for a in live),
+            "replay_size": _int_or_none(_num(rv, "size")),
+            "replay_inserted": _int_or_none(_num(rv, "inserted")),
+            "replay_insert_per_s": _num(rv, "insert_per_s"),
+            "replay_sample_per_s": _num(rv, "sample_per_s"),
+            "replay_rejected": _int_or_none(_num(rv, "rejected")),
+            "replay_rate_limited": _int_or_none(_num(rv, "rate_limited")),
+            "learner_step": _int_or_none(_num(lv, "step")),
+            "learner_updates_per_s": _num(lv, "updates_per_s"),
+            "weight_version": weight_version,
+            "weight_lag_mean": _num(lv, "weight_lag_mean"),
+            "actor_weight_lag_max": max(lags) if lags else None,
+            "episodes": _int_or_none(_num(lv, "episodes")),
+            "success_rate": _num(lv, "success_rate") if lv else _mean(a["success_rate"] for a in live),
+            "mean_return": _num(lv, "mean_return"),
+            "critic_loss": _num(lv, "critic_loss"),
+            "actor_loss": _num(lv, "actor_loss"),
+            "actors": actors,
+            "stats": {f"{svc}/{i}": {**s.message.values, "age_s": round(now - s.received, 2)}
+                      for (svc, i), s in sorted(self.seen.items())},
+        }
+
+    def close(self) -> None:
+        self._inbox.close()
+        self._alive.close()
+
+
+def _newest(items: dict[str, Seen]) -> Seen | None:
+    return max(items.values(), key=lambda s: s.received, default=None)
+
+
+def _id_order(i: str) -> tuple[int, str]:
+    return (int(i), i) if i.isdigit() else (1 << 30, i)
+
+
+def _sum(values: Any) -> float | None:
+    present = [v for v in values if v is not None]
+    return sum(present) if present else None
+
+
+def _mean(values: Any) -> float | None:
+    present = [v for v in values if v is not None]
+    return sum(present) / len(present) if present else None
+
+
+def _fmt(value: float | None, spec: str = ".0f", none: str = "-") -> str:
+    return none if value is None else format(value, spec)
+
+
+def one_line(s: dict[str, Any]) -> str:
+    """The snapshot as one progress line (what `sguide up` prints every few seconds)."""
+    lag = s["weight_lag_mean"]
+    return (
+        f"actors {s['actors_alive']} alive, env {_fmt(s['env_steps'])} ({_fmt(s['env_steps_per_s'])}/s) | "
+        f"replay {_fmt(s['replay_size'])} (+{_fmt(s['replay_insert_per_s'])}/s) | "
+        f"learner {_fmt(s['learner_step'])} ({_fmt(s['learner_updates_per_s'], '.1f')} upd/s) | "
+        f"weights v{_fmt(s['weight_version'])}" + (f" lag {lag:.1f}" if lag is not None else "")
+        + f" | success {_fmt(s['success_rate'], '.2f')}"
+    )
+
+
+def report(s: dict[str, Any], connect: list[str]) -> str:
+    """The snapshot as a few human-readable lines."""
+    alive = ", ".join(f"{svc} {'/'.join(ids)}" for svc, ids in s["alive"].items()) or "none"
+    lines = [
+        f"run {s['run_id']} via {', '.join(connect)}",
+        f"  alive      {alive}",
+        f"  actors     {s['actors_alive']} alive, {_fmt(s['env_steps'])} env steps, "
+        f"{_fmt(s['env_steps_per_s'], '.1f')} steps/s",
+        f"  replay     size {_fmt(s['replay_size'])}, insert {_fmt(s['replay_insert_per_s'], '.1f')}/s, "
+        f"sample {_fmt(s['replay_sample_per_s'], '.1f')}/s, rejected {_fmt(s['replay_rejected'])}, "
+        f"rate-limited {_fmt(s['replay_rate_limited'])}",
+        f"  learner    step {_fmt(s['learner_step'])}, {_fmt(s['learner_updates_per_s'], '.1f')} updates/s, "
+        f"critic loss {_fmt(s['critic_loss'], '.4g')}, actor loss {_fmt(s['actor_loss'], '.4g')}",
+        f"  weights    version {_fmt(s['weight_version'])}, experience lag {_fmt(s['weight_lag_mean'], '.2f')}, "
+        f"max actor lag {_fmt(s['actor_weight_lag_max'])}",
+        f"  episodes   {_fmt(s['episodes'])}, success {_fmt(s['success_rate'], '.2f')}, "
+        f"mean return {_fmt(s['mean_return'], '.2f')}",
+    ]
+    for i, a in s["actors"].items():
+        lines.append(
+            f"  actor {i:<4} {'alive' if a['alive'] else 'GONE '} env {_fmt(a['env_step'])}, "
+            f"{_fmt(a['steps_per_s'], '.1f')} steps/s, episodes {_fmt(a['episodes'])}, "
+            f"weights v{_fmt(a['weight_version'])} (lag {_fmt(a['weight_lag'])}), "
+            f"success {_fmt(a['success_rate'], '.2f')}"
+        )
+    return "\n".join(lines)
+
+
+def open_client(connect: list[str], timeout_s: float) -> zenoh.Session:
+    """A client session to one of `connect`; raises zenoh.ZError if none answers in time."""
+    return zenoh.open(zenoh_config("client", connect=connect, connect_timeout_ms=max(1, int(timeout_s * 1000))))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="sguide status",
+        description="Show a running stack: live actors, replay size and rates, learner step and "
+        "updates/s, weight version and lag (from the services' stats and liveliness over Zenoh).",
+    )
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help=f"Zenoh router to ask (repeatable; default {DEFAULT_CONNECT})")
+    p.add_argument("--run-id", default="default", help="run id (default: default)")
+    p.add_argument("--timeout", type=float, default=2.0,
+                   help="seconds to listen for the services (default 2)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    connect = args.connect or [DEFAULT_CONNECT]
+    if not args.timeout > 0:
+        print(f"sguide status: --timeout must be > 0, got {args.timeout}", file=sys.stderr)
+        return 2
+    try:
+        keys.check_chunk(args.run_id, "--run-id")
+        session = open_client(connect, args.timeout)
+    except keys.KeyExprError as e:
+        print(f"sguide status: {e}", file=sys.stderr)
+        return 2
+    except ValueError as e:
+        print(f"sguide status: bad --connect: {e}", file=sys.stderr)
+        return 2
+    except zenoh.ZError as e:
+        reason = str(e).split(" at /", 1)[0]  # zenoh appends its Rust source location
+        print(f"sguide status: no Zenoh router answered at {', '.join(connect)} within {args.timeout:g} s "
+              f"({reason}); is the stack up (`sguide up`)? Otherwise pass --connect.", file=sys.stderr)
+        return 1
+    try:
+        watch = StackWatch(session, args.run_id)
+        try:
+            heard = watch.wait(args.timeout)
+            snap = watch.snapshot()
+        finally:
+            watch.close()
+    finally:
+        session.close()
+    if not heard:
+        print(f"sguide status: the router at {', '.join(connect)} is up, but no service of run "
+              f"{args.run_id!r} answered within {args.timeout:g} s; is the run id right (--run-id)?",
+              file=sys.stderr)
+        return 1
+    print(json.dumps(snap) if args.json else report(snap, connect))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

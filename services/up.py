@@ -1,0 +1,441 @@
+"""`sguide up`: the whole stack on this machine under supervisord, in the foreground.
+
+Fills deploy/supervisord.conf.template into runs/<run-id>/supervisord.conf (a router on
+127.0.0.1:<port>, replay, learner and N actors, each restarted if it dies; per-service logs
+in runs/<run-id>/logs/), runs ``supervisord -n`` on it as a child process and prints one
+progress line every few seconds, read from the services' stats over Zenoh. Ctrl-C or
+SIGTERM stops supervisord (which stops the services, actors first), checks that no
+process of the stack is left, and exits 0.
+
+`Stack` is the same thing as a library (``sguide bench system`` and the tests use it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import hashlib
+import math
+import os
+import re
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import xmlrpc.client
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from common import keys
+from common.bus import install_shutdown
+from common.config import ConfigError, load_config
+
+TEMPLATE = Path(__file__).resolve().parents[1] / "deploy" / "supervisord.conf.template"
+_PLACEHOLDER = re.compile(r"%\(ENV_(SG_[A-Z0-9_]+)\)s")
+_MAX_SOCKET_PATH = 100  # sun_path holds 108 bytes on Linux
+STACK_MARK = "SG_STACK"  # environment variable every process of a stack inherits
+
+
+class StackError(RuntimeError):
+    """The stack could not be started or controlled; the message says why and where to look."""
+
+
+@dataclass
+class StackOptions:
+    """What `sguide up` starts. Paths are resolved against the current directory."""
+
+    run_id: str = "default"
+    run_dir: Path | None = None  # default runs/<run-id>
+    port: int = 7447
+    actors: int = 2
+    config: str | None = None
+    overrides: list[str] = field(default_factory=list)
+    steps: int | None = None  # total env-step budget, split over the actors
+    router_listen: list[str] = field(default_factory=list)
+    router_connect: list[str] = field(default_factory=list)
+    viewer_port: int = 9876
+
+    @property
+    def directory(self) -> Path:
+        return (self.run_dir or Path("runs") / self.run_id).resolve()
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.port}"
+
+    def steps_per_actor(self) -> int | None:
+        return None if self.steps is None or self.actors == 0 else math.ceil(self.steps / self.actors)
+
+
+def socket_path(run_dir: Path) -> Path:
+    """supervisord's control socket: in the run directory, or under the temp directory when
+    that path would be too long for a unix socket."""
+    p = Path(run_dir).resolve() / "supervisor.sock"
+    if len(str(p)) <= _MAX_SOCKET_PATH:
+        return p
+    digest = hashlib.sha1(str(p).encode()).hexdigest()[:12]
+    return Path(tempfile.gettempdir()) / f"sguide-{digest}.sock"
+
+
+def template_values(opts: StackOptions) -> dict[str, str]:
+    """The SG_* placeholders of the template for these options."""
+    run_dir = opts.directory
+    common_args = (["--config", str(Path(opts.config).resolve())] if opts.config else [])
+    for item in opts.overrides:
+        common_args += ["--set", item]
+    router_args = [w for ep in opts.router_listen for w in ("--listen", ep)]
+    router_args += [w for ep in opts.router_connect for w in ("--connect", ep)]
+    per_actor = opts.steps_per_actor()
+    return {
+        "SG_PYTHON": shlex.quote(sys.executable),
+        "SG_BIN": str(Path(sys.executable).parent),
+        "SG_WORKDIR": str(Path.cwd()),
+        "SG_RUN_ID": opts.run_id,
+        "SG_RUN_DIR": str(run_dir),
+        "SG_LOG_DIR": str(run_dir / "logs"),
+        "SG_SOCKET": str(socket_path(run_dir)),
+        "SG_PORT": str(opts.port),
+        "SG_ROUTER_ARGS": shlex.join(router_args + common_args),
+        "SG_SERVICE_ARGS": shlex.join(common_args),
+        "SG_ACTOR_ARGS": shlex.join(["--steps", str(per_actor)] if per_actor is not None else []),
+        "SG_ACTORS": str(max(1, opts.actors)),  # numprocs must be >= 1; 0 actors = none autostarted
+        "SG_ACTOR_AUTOSTART": "true" if opts.actors > 0 else "false",
+        "SG_ACTOR_AUTORESTART": "unexpected" if per_actor is not None else "true",
+        "SG_VIEWER_PORT": str(opts.viewer_port),
+    }
+
+
+def render_config(template: str, values: dict[str, str]) -> str:
+    """The template with every %(ENV_SG_x)s replaced (values escaped for supervisord's
+    own %-expansion); supervisord's %(program_name)s and the like stay."""
+    missing: set[str] = set()
+
+    def fill(m: re.Match[str]) -> str:
+        if m.group(1) not in values:
+            missing.add(m.group(1))
+            return m.group(0)
+        return values[m.group(1)].replace("%", "%%")
+
+    out = _PLACEHOLDER.sub(fill, template)
+    if missing:
+        raise StackError(f"no value for template placeholder(s) {', '.join(sorted(missing))}")
+    return out
+
+
+def port_in_use(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return True
+    return False
+
+
+def rpc(sock: Path) -> Any:
+    """An XML-RPC proxy to the supervisord listening on unix socket `sock`."""
+    from supervisor.xmlrpc import SupervisorTransport
+
+    return xmlrpc.client.ServerProxy("http://127.0.0.1", transport=SupervisorTransport(None, None, f"unix://{sock}"))
+
+
+def stack_pids(mark: str) -> list[int]:
+    """Pids of live processes whose environment carries SG_STACK=`mark` (every process
+    supervisord started for one stack, and their children). Linux /proc only."""
+    needle = f"{STACK_MARK}={mark}".encode()
+    pids = []
+    for entry in Path("/proc").iterdir() if Path("/proc").is_dir() else []:
+        if not entry.name.isdigit():
+            continue
+        try:
+            if needle in (entry / "environ").read_bytes().split(b"\0"):
+                stat = (entry / "stat").read_text()
+                if stat.rsplit(")", 1)[1].split()[0] != "Z":  # zombies are dead already
+                    pids.append(int(entry.name))
+        except OSError:
+            continue
+    return pids
+
+
+def _die_with_parent() -> None:
+    """In the supervisord child: get SIGTERM if `sguide up` itself dies (Linux prctl)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+class Stack:
+    """One supervisord running the stack of `opts`; `start()`, then `stop()` (or `with`)."""
+
+    def __init__(self, opts: StackOptions) -> None:
+        keys.check_chunk(opts.run_id, "run id")
+        if opts.actors < 0:
+            raise StackError(f"--actors must be >= 0, got {opts.actors}")
+        if not 0 < opts.port < 65536:
+            raise StackError(f"--port must be in 1..65535, got {opts.port}")
+        if opts.steps is not None and opts.steps < 1:
+            raise StackError(f"--steps must be >= 1, got {opts.steps}")
+        self.opts = opts
+        self.run_dir = opts.directory
+        self.log_dir = self.run_dir / "logs"
+        self.conf = self.run_dir / "supervisord.conf"
+        self.socket = socket_path(self.run_dir)
+        self.proc: subprocess.Popen | None = None
+
+    # -- start ------------------------------------------------------------------------
+    def start(self, timeout: float = 30.0) -> None:
+        """Write the config, start supervisord, wait until it answers on its socket."""
+        if self.socket.exists() and self._answers():
+            raise StackError(f"run {self.opts.run_id!r} is already up (supervisord on {self.socket}); "
+                             f"stop it first, or pick another --run-id")
+        if port_in_use(self.opts.port):
+            raise StackError(f"port {self.opts.port} on 127.0.0.1 is in use (another `sguide up` or "
+                             f"router?); pick another with --port")
+        if not TEMPLATE.is_file():
+            raise StackError(f"supervisord template {TEMPLATE} not found")
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.conf.write_text(render_config(TEMPLATE.read_text(), self.values()))
+        out = (self.log_dir / "supervisord.out").open("wb")
+        cmd = [sys.executable, "-m", "supervisor.supervisord", "-n", "-c", str(self.conf)]
+        env = {**os.environ, STACK_MARK: self.mark}
+        # Own session: a terminal's Ctrl-C reaches only `sguide up`, which stops supervisord
+        # in order; supervisord gets SIGTERM should `sguide up` die without doing so.
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
+                                     env=env, start_new_session=True,
+                                     preexec_fn=_die_with_parent if sys.platform == "linux" else None)
+        out.close()
+        deadline = time.monotonic() + timeout
+        while not self._answers():
+            if self.proc.poll() is not None:
+                tail = (self.log_dir / "supervisord.out").read_text(errors="replace")[-2000:]
+                raise StackError(f"supervisord exited with code {self.proc.returncode}:\n{tail}")
+            if time.monotonic() > deadline:
+                self.stop()
+                raise StackError(f"supervisord did not answer on {self.socket} within {timeout:g} s")
+            time.sleep(0.1)
+
+    def values(self) -> dict[str, str]:
+        return template_values(self.opts)
+
+    @property
+    def mark(self) -> str:
+        return str(self.socket)
+
+    def _answers(self) -> bool:
+        try:
+            return rpc(self.socket).supervisor.getState()["statename"] == "RUNNING"
+        except (OSError, xmlrpc.client.Error):
+            return False
+
+    # -- inspect ----------------------------------------------------------------------
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def processes(self) -> list[dict[str, Any]]:
+        """supervisord's view: name, group, statename, pid, exitstatus... of every program
+        process (the viewer proxy included); [] if supervisord does not answer."""
+        try:
+            return list(rpc(self.socket).supervisor.getAllProcessInfo())
+        except (OSError, xmlrpc.client.Error):
+            return []
+
+    def pid(self, name: str) -> int:
+        """Pid of process `name` (e.g. ``actor_01``), 0 if not running."""
+        for p in self.processes():
+            if p["name"] == name:
+                return int(p["pid"])
+        return 0
+
+    def actors_done(self) -> bool:
+        """With a step budget: every actor has exited 0 (finished its share)."""
+        actors = [p for p in self.processes() if p["group"] == "actor"]
+        return bool(actors) and all(p["statename"] == "EXITED" and p["exitstatus"] == 0 for p in actors)
+
+    # -- stop -------------------------------------------------------------------------
+    def stop(self, timeout: float = 120.0) -> list[int]:
+        """SIGTERM supervisord (it stops the programs, actors first), wait for it, then kill
+        any process of the stack still alive. Returns the pids that had to be killed."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        leftovers = stack_pids(self.mark)
+        for pid in leftovers:
+            try:
+                os.killpg(os.getpgid(pid), signal.SIGKILL)
+            except OSError:
+                pass
+        return leftovers
+
+    def __enter__(self) -> Stack:
+        self.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.stop()
+
+
+# ----------------------------------------------------------------------------- foreground
+
+
+def connect_watch(endpoint: str, run_id: str, timeout: float = 1.0) -> tuple[Any, Any] | None:
+    """A client session and a StackWatch on it (close both: watch first), or None if the
+    router does not answer within `timeout` s (not up yet)."""
+    import zenoh
+
+    from services.status import StackWatch, open_client
+
+    try:
+        session = open_client([endpoint], timeout)
+    except zenoh.ZError:
+        return None
+    return session, StackWatch(session, run_id)
+
+
+def _process_events(procs: list[dict[str, Any]], last: dict[str, tuple[str, int]], log_dir: Path) -> list[str]:
+    """Lines about restarts and failures since the previous look at supervisord."""
+    lines = []
+    for p in procs:
+        name, state, pid = p["name"], p["statename"], int(p["pid"])
+        before = last.get(name)
+        last[name] = (state, pid)
+        if before is None or p["group"] == "viewer-proxy" and state == "STOPPED":
+            continue
+        log = os.path.relpath(log_dir / f"{name}.log")
+        if before[1] and pid and pid != before[1]:
+            lines.append(f"{name} restarted by supervisord (pid {before[1]} -> {pid})")
+        elif state == before[0]:
+            continue
+        elif state == "EXITED" and p["exitstatus"] == 0:
+            lines.append(f"{name} finished")
+        elif state == "EXITED":
+            lines.append(f"{name} exited with status {p['exitstatus']}; see {log}")
+        elif state == "BACKOFF":
+            lines.append(f"{name} exited while starting, supervisord retries; see {log}")
+        elif state == "FATAL":
+            lines.append(f"{name} kept failing to start, supervisord gave up on it; see {log}")
+    return lines
+
+
+def watch_until_stopped(stack: Stack, stop: Any, every: float) -> int:
+    """Print a progress line every `every` s until `stop` is set (0), the step budget is
+    done (0) or supervisord dies (1). Leaves stopping the stack to the caller."""
+    from services.status import one_line
+
+    opts = stack.opts
+    rel = os.path.relpath(stack.run_dir)
+    print(f"sguide up: run {opts.run_id!r}: router {opts.endpoint}, replay, learner, {opts.actors} actor(s)"
+          + (f", {opts.steps} env steps in all" if opts.steps else ", until Ctrl-C"), flush=True)
+    print(f"sguide up: logs {rel}/logs/, config {rel}/supervisord.conf; watch with "
+          f"`sguide status --run-id {opts.run_id} --connect {opts.endpoint}`", flush=True)
+    start = time.monotonic()
+    next_line = start + every
+    opened = None
+    states: dict[str, tuple[str, int]] = {}
+    try:
+        while not stop.wait(0.25):
+            if not stack.running():
+                print(f"sguide up: supervisord exited unexpectedly (code {stack.proc.returncode}); "
+                      f"see {rel}/logs/supervisord.log", file=sys.stderr, flush=True)
+                return 1
+            if opened is None:
+                opened = connect_watch(opts.endpoint, opts.run_id)
+            else:
+                opened[1].update()
+            now = time.monotonic()
+            if now < next_line:
+                continue
+            next_line = now + every
+            procs = stack.processes()
+            for line in _process_events(procs, states, stack.log_dir):
+                print(f"sguide up: {line}", flush=True)
+            elapsed = time.strftime("%H:%M:%S", time.gmtime(now - start))
+            if opened is not None and opened[1].answered():
+                print(f"[{elapsed}] {one_line(opened[1].snapshot())}", flush=True)
+            else:
+                waiting = ", ".join(f"{p['name']} {p['statename']}" for p in procs if p["group"] != "viewer-proxy")
+                print(f"[{elapsed}] starting: {waiting}", flush=True)
+            if opts.steps is not None and stack.actors_done():
+                print(f"sguide up: every actor finished its share of {opts.steps} env steps", flush=True)
+                return 0
+        return 0
+    finally:
+        if opened is not None:
+            opened[1].close()
+            opened[0].close()
+
+
+# ----------------------------------------------------------------------------- command
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="sguide up",
+        description="Train with the whole stack on this machine: a Zenoh router, the replay, the learner and "
+        "N actors under supervisord (each restarted if it dies). Runs in the foreground with a progress "
+        "line every few seconds; Ctrl-C (or SIGTERM) stops everything and exits 0. Logs and the "
+        "generated supervisord.conf go to runs/<run-id>/.",
+        epilog="Watch from another terminal: sguide status --run-id ID [--connect tcp/127.0.0.1:PORT]\n"
+        "Control: supervisorctl -c runs/ID/supervisord.conf status | restart actor:actor_00 | "
+        "start viewer-proxy",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--run-id", default="default", help="run id: keys sg/<run-id>/..., runs/<run-id>/ (default: default)")
+    p.add_argument("--run-dir", type=Path, help="run directory (default runs/<run-id>)")
+    p.add_argument("--actors", type=int, default=2, help="actor processes (default 2; 0: none here)")
+    p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default 7447)")
+    p.add_argument("--config", help="run config TOML, passed to every service")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="config override passed to every service (repeatable)")
+    p.add_argument("--steps", type=int, help="total env-step budget, split over the actors; when every actor "
+                   "has done its share the stack stops (default: run until Ctrl-C). A killed actor comes "
+                   "back and does its share again")
+    p.add_argument("--router-listen", action="append", default=[], metavar="ENDPOINT",
+                   help="extra endpoint for the router, e.g. tcp/<lan-address>:7447 for other machines")
+    p.add_argument("--router-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="another machine's router to mesh with (repeatable)")
+    p.add_argument("--viewer-port", type=int, default=9876, help="port of the (off by default) Rerun viewer proxy")
+    p.add_argument("--every", type=float, default=5.0, help="seconds between progress lines (default 5)")
+    return p
+
+
+def options_from_args(args: argparse.Namespace) -> StackOptions:
+    return StackOptions(run_id=args.run_id, run_dir=args.run_dir, port=args.port, actors=args.actors,
+                        config=args.config, overrides=list(args.set), steps=args.steps,
+                        router_listen=list(args.router_listen), router_connect=list(args.router_connect),
+                        viewer_port=args.viewer_port)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    stop = install_shutdown()
+    try:
+        if not args.every > 0:
+            raise StackError(f"--every must be > 0, got {args.every}")
+        load_config(args.config, args.set)  # a bad file or override fails here, not in every service
+        stack = Stack(options_from_args(args))
+        stack.start()
+    except (ConfigError, keys.KeyExprError, StackError) as e:
+        print(f"sguide up: {e}", file=sys.stderr)
+        return 2
+    rc = 1
+    try:
+        rc = watch_until_stopped(stack, stop, args.every)
+    finally:
+        print("sguide up: stopping (actors, learner, replay, router)...", flush=True)
+        leftovers = stack.stop()
+        if leftovers:
+            print(f"sguide up: killed {len(leftovers)} process(es) left behind: {leftovers}", file=sys.stderr)
+        print(f"sguide up: stopped; logs in {stack.log_dir}", flush=True)
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())
