@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml scripts/setup-venv.sh
 	touch $(STAMP)
 
 train: $(STAMP)
-	$(VENV)/bin/sguide train --out runs/default
+	$(VENV)/bin/sguide up
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -199,7 +199,9 @@ class Inbox:
         while not done.wait(0.001):
             try:
                 self.drain()
-            except zenoh.ZError:  # undeclared meanwhile
+            except (zenoh.ZError, RuntimeError):
+                # Undeclared meanwhile; pyo3 reports the concurrent undeclare as a
+                # RuntimeError ("Already mutably borrowed"). Either way nothing is left to drain.
                 break
         done.wait(10)
 

@@ -210,7 +210,8 @@ class LearnerServiceConfig:
     policy_every: int = _f(1000, "Updates between writes of <run dir>/policy.safetensors.")
     dir: str = _f("", "Checkpoint directory (default <run dir>/learner).")
     sample_timeout_s: float = _f(2.0, "Timeout of one sample request to the replay, seconds.")
-    backoff_s: float = _f(0.02, "Pause before asking again after a not-ready or rate-limited reply.")
+    backoff_s: float = _f(0.02, "Pause before asking again after a not-ready or rate-limited reply "
+                          "(doubling while refused, up to 16x).")
     recent_episodes: int = _f(100, "Actor episodes in mean_return / success_rate / weight_lag_mean.")
     stats_every_s: float = _f(1.0, "Seconds between stats messages.")
     log_every_s: float = _f(5.0, "Seconds between status lines on stdout.")
@@ -229,6 +230,10 @@ class ActorServiceConfig:
     weights_wait_s: float = _f(
         2.0, "At start, seconds to wait for the learner's weights before acting with locally "
         "initialised ones (version 0, seeded like the learner's); never waited for afterwards."
+    )
+    replay_wait_s: float = _f(
+        10.0, "At start, seconds to wait for a subscriber of the actor's transitions (the replay) "
+        "before stepping, so the first chunks are not sent to nobody."
     )
     recent_episodes: int = _f(100, "Episodes in the actor's success_rate.")
 

@@ -91,6 +91,30 @@ def summarise(runs: dict[str, list[Path]], target: float) -> dict:
     return out
 
 
+def curve_table(summary: dict) -> list[str]:
+    """Mean ± std DDPG-alone success per evaluation point (steps bucketed to the eval period)."""
+    steps = [s for v in summary.values() for c in v["curves"] for s, _ in c]
+    gaps = [b - a for v in summary.values() for c in v["curves"] for (a, _), (b, _) in zip(c, c[1:], strict=False)]
+    if not steps or not gaps:
+        return []
+    period = max(1.0, float(np.median(gaps)))
+    buckets: dict[int, dict[str, list[float]]] = {}
+    for variant, v in summary.items():
+        for c in v["curves"]:
+            for step, success in c:
+                b = int(round(step / period) * period)
+                buckets.setdefault(b, {}).setdefault(variant, []).append(success)
+    variants = list(summary)
+    lines = ["| env steps | " + " | ".join(variants) + " |", "|---" * (len(variants) + 1) + "|"]
+    for b in sorted(buckets):
+        cells = []
+        for variant in variants:
+            xs = buckets[b].get(variant, [])
+            cells.append(f"{np.mean(xs):.2f} ± {np.std(xs):.2f}" if xs else "—")
+        lines.append(f"| {b} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def format_summary(name: str, summary: dict, target: float) -> str:
     lines = [
         f"experiment {name}: DDPG-alone success on the fixed evaluation goals",
@@ -104,6 +128,9 @@ def format_summary(name: str, summary: dict, target: float) -> str:
             f"| {v} | {s['seeds']} | {s['final_success_mean']:.2f} ± {s['final_success_std']:.2f} | "
             f"{s['best_success_mean']:.2f} ± {s['best_success_std']:.2f} | {s['seeds_reaching_target']} | {med} |"
         )
+    curve = curve_table(summary)
+    if curve:
+        lines += ["", "DDPG-alone success rate during training (mean ± std over seeds):", "", *curve]
     return "\n".join(lines)
 
 

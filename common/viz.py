@@ -68,7 +68,6 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -79,7 +78,7 @@ import rerun as rr
 from common.config import VizConfig
 from common.types import CONTROLLERS
 from common.viz_blueprint import default_blueprint
-from common.viz_scalars import KEY, ScalarBuffer
+from common.viz_scalars import KEY, ScalarBuffer, ScalarLogging
 from common.viz_sinks import (
     APPLICATION_ID,
     DEFAULT_URL,
@@ -108,6 +107,7 @@ from common.viz_world import (
     laser_rays,
     segments,
     strips_array,
+    usage_shares,
     world_geometry,
 )
 
@@ -117,6 +117,14 @@ __all__ = [
     "CONTROLLER_COLORS", "EVENT_COLORS", "Box", "Viz", "VizSinkWarning", "WorldGeometry", "recording_id",
 ]
 
+
+def _check_config(cfg: VizConfig) -> None:
+    if cfg.sink not in ("save", "spawn", "connect", "off"):
+        raise ValueError(f"viz.sink = {cfg.sink!r} is not one of save, spawn, connect, off")
+    if not cfg.max_hz > 0:
+        raise ValueError(f"viz.max_hz must be > 0, got {cfg.max_hz!r}")
+    if cfg.keep_episodes < 0 or cfg.success_window < 1:
+        raise ValueError("viz.keep_episodes must be >= 0 and viz.success_window >= 1")
 
 
 def _actor_name(actor: int | str) -> str:
@@ -137,14 +145,11 @@ class _Track:
     event: str | None = None  # set when the episode has ended
 
 
-class Viz:
+class Viz(ScalarLogging):
     """One process's Rerun logger (see the module docstring)."""
 
     def __init__(self, rec: rr.RecordingStream | None, cfg: VizConfig, sink: str, path: Path | None = None):
-        if not cfg.max_hz > 0:
-            raise ValueError(f"viz.max_hz must be > 0, got {cfg.max_hz!r}")
-        if cfg.keep_episodes < 0 or cfg.success_window < 1:
-            raise ValueError("viz.keep_episodes must be >= 0 and viz.success_window >= 1")
+        _check_config(cfg)
         self._rec = rec
         self.cfg = cfg
         self.sink = sink  # the sink in use after any fallback: save | spawn | connect | off
@@ -174,10 +179,9 @@ class Viz:
     ) -> Viz:
         """A Viz for one process of run `run_id`; never raises for an absent viewer."""
         rid = recording_id(run_id)
+        _check_config(cfg)
         if cfg.sink == "off":
             return cls(None, cfg, "off")
-        if cfg.sink not in ("save", "spawn", "connect"):
-            raise ValueError(f"viz.sink = {cfg.sink!r} is not one of save, spawn, connect, off")
         directory = Path(cfg.dir) if cfg.dir else Path(run_dir if run_dir is not None else Path("runs") / run_id) / "viz"
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=rid)
         blueprint = default_blueprint()
@@ -313,11 +317,13 @@ class Viz:
             self._sim_step[name] = int(sim_step) if sim_step is not None else self._sim_step.get(name, 0) + 1
         if angles is not None:
             self._angles[name] = np.asarray(angles, dtype=np.float64)
+        if goal is not None and tr.goal is None:
+            tr.goal = (float(goal[0]), float(goal[1]))
         now = time.monotonic()
         if now < self._next_due.get(name, 0.0):
             return
         self._next_due[name] = now + self._period
-        if goal is not None:
+        if goal is not None:  # a goal that moved mid-episode is picked up here, at the max_hz rate
             tr.goal = (float(goal[0]), float(goal[1]))
         self._set_actor_time(name, tr)
         if tr.goal is not None and tr.goal != self._goal_shown.get(name):
@@ -346,7 +352,7 @@ class Viz:
         tr = self._tracks.pop(name, None) or _Track(episode=self._next_episode(name))
         if sim_step is not None:
             self._sim_step[name] = int(sim_step)
-        shares = self._usage_shares(usage, tr.controllers)
+        shares = usage_shares(usage, tr.controllers)
         tr.event = event
         self._set_actor_time(name, tr)
         self._log_trajectory(name, tr)
@@ -358,42 +364,6 @@ class Viz:
         self._scalars.add(f"curves/success_rate/{name}", sum(reached) / len(reached), timelines, steps)
         for i, ctl in enumerate(CONTROLLERS):
             self._scalars.add(f"curves/usage/{name}/{ctl}", float(shares[i]), timelines, steps, color=CONTROLLER_COLORS[i])
-
-    # ------------------------------------------------------------------ scalars
-    def scalars(self, values: Mapping[str, float], step: int, timeline: str = "env_step") -> None:
-        """Buffer one value per entity path (e.g. ``{"learner/critic_loss": 0.3}``) at `step`."""
-        if self._rec is None:
-            return
-        for key, value in values.items():
-            self._scalars.add(self._scalars.checked_key(key), value, (timeline,), (int(step),))
-        self._scalars.maybe_flush(time.monotonic())
-
-    def log_scalars(self, prefix: str, values: Mapping[str, float], step: int, timeline: str = "env_step") -> None:
-        """`scalars` with every key under `prefix` (``log_scalars("learner", {...}, n)``)."""
-        if self._rec is None:
-            return
-        self.scalars({f"{prefix}/{k}": v for k, v in values.items()}, step, timeline)
-
-    def learner_stats(self, stats: Mapping[str, float], update: int) -> None:
-        """critic_loss, actor_loss, mean_q, switch_entropy, baseline_error, updates_per_s, weight_lag, ..."""
-        self.log_scalars("learner", stats, update, timeline="update")
-
-    def replay_stats(self, stats: Mapping[str, float], step: int, timeline: str = "replay_step") -> None:
-        """size, insert_rate, sample_rate, ... on the replay service's own counter."""
-        self.log_scalars("replay", stats, step, timeline=timeline)
-
-    def eval_result(self, result: Mapping[str, Any], env_step: int) -> None:
-        """A DDPG-alone evaluation (`sguide eval`'s keys); numbers only, under curves/eval."""
-        numbers = {k: v for k, v in result.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
-        self.log_scalars("curves/eval", numbers, env_step, timeline="env_step")
-
-    def usage_overall(self, shares: Any, step: int, timeline: str = "env_step") -> None:
-        """Overall controller shares [3] across actors (whoever sees all episodes logs it)."""
-        if self._rec is None:
-            return
-        p = self._usage_shares(shares, [])
-        for i, ctl in enumerate(CONTROLLERS):
-            self._scalars.add(f"curves/usage/all/{ctl}", float(p[i]), (timeline,), (int(step),), color=CONTROLLER_COLORS[i])
 
     # ------------------------------------------------------------------ actor loop hook
     def observe(self, event: str, **data: Any) -> None:
@@ -464,14 +434,3 @@ class Viz:
             keep = self.cfg.keep_episodes
             slot = tr.episode % keep if keep else tr.episode
             self._rec.log(f"world/actors/{name}/trajectory/{slot}", batches(*parts))
-
-    @staticmethod
-    def _usage_shares(usage: Any, controllers: list) -> np.ndarray:
-        if usage is None:
-            counts = np.bincount(np.asarray(controllers, dtype=np.int64), minlength=3)[:3].astype(np.float64)
-        else:
-            counts = np.asarray(usage, dtype=np.float64).reshape(-1)
-            if counts.shape != (3,) or not np.all(np.isfinite(counts)) or np.any(counts < 0):
-                raise ValueError(f"viz: usage must be 3 finite non-negative numbers (ddpg, pid, oa), got {usage!r}")
-        total = counts.sum()
-        return counts / total if total > 0 else counts

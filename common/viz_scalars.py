@@ -1,19 +1,25 @@
-"""Buffered scalar time series for `common.viz.Viz`: every value kept, sent in columns.
+"""Scalar time series for `common.viz.Viz`: every value kept, buffered, sent in columns.
 
-`add` only appends to a list; `flush` sends each entity path's rows with one
+`ScalarBuffer.add` only appends to a list; `flush` sends each entity path's rows with one
 `rr.send_columns` call, with the caller's sequence timelines and a `log_time` column (the
 wall clock at `add`), so buffered values line up with directly logged data.
+`ScalarLogging` holds the public scalar methods of `Viz` (scalars, log_scalars,
+learner_stats, replay_stats, eval_result, usage_overall).
 """
 
 from __future__ import annotations
 
 import re
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import rerun as rr
+
+from common.types import CONTROLLERS
+from common.viz_world import CONTROLLER_COLORS, usage_shares
 
 KEY = re.compile(r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$")
 
@@ -81,3 +87,45 @@ class ScalarBuffer:
         indexes += [rr.TimeColumn(t, sequence=steps[:, i]) for i, t in enumerate(series.timelines)]
         self._rec.send_columns(path, indexes=indexes, columns=rr.Scalars.columns(scalars=series.values))
         series.steps, series.values, series.wall_ns = [], [], []
+
+
+class ScalarLogging:
+    """The scalar half of `common.viz.Viz`, which sets `self._rec` (None when off) and `self._scalars`."""
+
+    _rec: rr.RecordingStream | None
+    _scalars: ScalarBuffer
+
+    def scalars(self, values: Mapping[str, float], step: int, timeline: str = "env_step") -> None:
+        """Buffer one value per entity path (e.g. ``{"learner/critic_loss": 0.3}``) at `step`."""
+        if self._rec is None:
+            return
+        for key, value in values.items():
+            self._scalars.add(self._scalars.checked_key(key), value, (timeline,), (int(step),))
+        self._scalars.maybe_flush(time.monotonic())
+
+    def log_scalars(self, prefix: str, values: Mapping[str, float], step: int, timeline: str = "env_step") -> None:
+        """`scalars` with every key under `prefix` (``log_scalars("learner", {...}, n)``)."""
+        if self._rec is None:
+            return
+        self.scalars({f"{prefix}/{k}": v for k, v in values.items()}, step, timeline)
+
+    def learner_stats(self, stats: Mapping[str, float], update: int) -> None:
+        """critic_loss, actor_loss, mean_q, switch_entropy, baseline_error, updates_per_s, weight_lag, ..."""
+        self.log_scalars("learner", stats, update, timeline="update")
+
+    def replay_stats(self, stats: Mapping[str, float], step: int, timeline: str = "replay_step") -> None:
+        """size, insert_rate, sample_rate, ... on the replay service's own counter."""
+        self.log_scalars("replay", stats, step, timeline=timeline)
+
+    def eval_result(self, result: Mapping[str, Any], env_step: int) -> None:
+        """A DDPG-alone evaluation (`sguide eval`'s keys); numbers only, under curves/eval."""
+        numbers = {k: v for k, v in result.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        self.log_scalars("curves/eval", numbers, env_step, timeline="env_step")
+
+    def usage_overall(self, shares: Any, step: int, timeline: str = "env_step") -> None:
+        """Overall controller shares [3] across actors (whoever sees all episodes logs it)."""
+        if self._rec is None:
+            return
+        p = usage_shares(shares, [])
+        for i, ctl in enumerate(CONTROLLERS):
+            self._scalars.add(f"curves/usage/all/{ctl}", float(p[i]), (timeline,), (int(step),), color=CONTROLLER_COLORS[i])

@@ -214,3 +214,16 @@ class Styles:
                 labels.append(event)
             self._marks[key] = batches(rr.Points2D.from_fields(radii=radii, colors=pack_colors(np.array(colors)), labels=labels))
         return self._marks[key]
+
+
+def usage_shares(usage: Any, controllers: list) -> np.ndarray:
+    """Per-controller shares [3] from `usage` (shares or counts, normalised here), or, when it
+    is None, from the controller index of each step; ValueError for anything else."""
+    if usage is None:
+        counts = np.bincount(np.asarray(controllers, dtype=np.int64), minlength=3)[:3].astype(np.float64)
+    else:
+        counts = np.asarray(usage, dtype=np.float64).reshape(-1)
+        if counts.shape != (3,) or not np.all(np.isfinite(counts)) or np.any(counts < 0):
+            raise ValueError(f"viz: usage must be 3 finite non-negative numbers (ddpg, pid, oa), got {usage!r}")
+    total = counts.sum()
+    return counts / total if total > 0 else counts

@@ -135,6 +135,25 @@ def exit_now(code: int) -> None:
     os._exit(code)
 
 
+def close_inbox(inbox: bus.Inbox, timeout: float = 10.0) -> None:
+    """`inbox.close()`, tolerating the RuntimeError ("Already mutably borrowed") that its
+    drain loop can meet while its own undeclare thread holds the subscriber: then keep
+    draining (so a BLOCK sender cannot stall the undeclare) until it is undeclared."""
+    try:
+        inbox.close()
+        return
+    except RuntimeError:
+        pass
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            inbox.try_recv()
+        except RuntimeError:  # still being undeclared
+            time.sleep(0.001)
+        except zenoh.ZError:  # undeclared
+            return
+
+
 class RateMeter:
     """Per-second rate of a growing counter between successive readings."""
 
@@ -244,9 +263,12 @@ def construct(build: Callable[[], T]) -> T:
 
 def run_guarded(prog: str, body: Callable[[], int]) -> int:
     """Run a service body; a ConfigError (also one raised while starting) exits 2 with its
-    message on stderr."""
+    message on stderr, a Zenoh error (e.g. no router within bus.connect_timeout_ms) exits 1."""
     try:
         return body()
     except ConfigError as e:
         print(f"{prog}: {e}", file=sys.stderr, flush=True)
         return 2
+    except zenoh.ZError as e:
+        print(f"{prog}: zenoh: {e}", file=sys.stderr, flush=True)
+        return 1

@@ -53,8 +53,10 @@ class StackWatch:
     def __init__(self, session: zenoh.Session, run_id: str) -> None:
         self.run_id = keys.check_chunk(run_id, "run id")
         self._session = session
-        # latest_only: a ring of recent samples, so a slow reader never blocks the session.
-        self._inbox = Inbox.subscribe(session, keys.stats(run_id), capacity=512, latest_only=True)
+        # A ring of recent samples: a slow reader never blocks the session, so closing is a
+        # plain undeclare (Inbox.close drains from a second thread, which can race and raise).
+        self._stats_sub = session.declare_subscriber(keys.stats(run_id), zenoh.handlers.RingChannel(512))
+        self._inbox = Inbox(self._stats_sub)
         self._alive = AliveWatch(session, keys.alive(run_id))
         self.rejects = Rejects("status")
         self.seen: dict[tuple[str, str], Seen] = {}
@@ -156,7 +158,7 @@ class StackWatch:
         }
 
     def close(self) -> None:
-        self._inbox.close()
+        self._stats_sub.undeclare()
         self._alive.close()
 
 

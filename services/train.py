@@ -36,7 +36,7 @@ from services.replay.table import make_table
 METRICS_FIELDS = [
     "env_step", "episode", "steps", "episode_return", "success", "event", "usage_ddpg", "usage_pid",
     "usage_oa", "window_heuristic_share", "guidance_exec_prob", "learner_step", "critic_loss",
-    "actor_loss", "mean_q", "switch_loss", "baseline_loss", "switch_entropy", "wall_s",
+    "actor_loss", "q_mean", "switch_loss", "baseline_loss", "switch_entropy", "wall_s",
 ]
 EVAL_FIELDS = ["env_step", "success_rate", "crash_rate", "timeout_rate", "mean_return", "episodes", "wall_s"]
 
@@ -127,7 +127,7 @@ class Trainer:
             "guidance_exec_prob": round(g.exec_probability(s.env_step), 4), "learner_step": self.learner.step,
             "wall_s": round(self.wall(), 2),
         }
-        for k in ("critic_loss", "actor_loss", "mean_q"):
+        for k in ("critic_loss", "actor_loss", "q_mean"):
             if k in self.last_metrics:
                 row[k] = round(float(self.last_metrics[k]), 6)
         for k in ("switch_loss", "baseline_loss", "switch_entropy"):

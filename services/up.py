@@ -198,7 +198,7 @@ class Stack:
         if not TEMPLATE.is_file():
             raise StackError(f"supervisord template {TEMPLATE} not found")
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        self.conf.write_text(render_config(TEMPLATE.read_text(), self.values()))
+        self.conf.write_text(render_config(TEMPLATE.read_text(), template_values(self.opts)))
         out = (self.log_dir / "supervisord.out").open("wb")
         cmd = [sys.executable, "-m", "supervisor.supervisord", "-n", "-c", str(self.conf)]
         env = {**os.environ, STACK_MARK: self.mark}
@@ -217,9 +217,6 @@ class Stack:
                 self.stop()
                 raise StackError(f"supervisord did not answer on {self.socket} within {timeout:g} s")
             time.sleep(0.1)
-
-    def values(self) -> dict[str, str]:
-        return template_values(self.opts)
 
     @property
     def mark(self) -> str:
@@ -242,13 +239,6 @@ class Stack:
             return list(rpc(self.socket).supervisor.getAllProcessInfo())
         except (OSError, xmlrpc.client.Error):
             return []
-
-    def pid(self, name: str) -> int:
-        """Pid of process `name` (e.g. ``actor_01``), 0 if not running."""
-        for p in self.processes():
-            if p["name"] == name:
-                return int(p["pid"])
-        return 0
 
     def actors_done(self) -> bool:
         """With a step budget: every actor has exited 0 (finished its share)."""
@@ -305,7 +295,7 @@ def _process_events(procs: list[dict[str, Any]], last: dict[str, tuple[str, int]
     for p in procs:
         name, state, pid = p["name"], p["statename"], int(p["pid"])
         before = last.get(name)
-        last[name] = (state, pid)
+        last[name] = (state, pid or (before[1] if before else 0))  # remember the last live pid
         if before is None or p["group"] == "viewer-proxy" and state == "STOPPED":
             continue
         log = os.path.relpath(log_dir / f"{name}.log")
@@ -357,7 +347,7 @@ def watch_until_stopped(stack: Stack, stop: Any, every: float) -> int:
             for line in _process_events(procs, states, stack.log_dir):
                 print(f"sguide up: {line}", flush=True)
             elapsed = time.strftime("%H:%M:%S", time.gmtime(now - start))
-            if opened is not None and opened[1].answered():
+            if opened is not None and opened[1].seen:
                 print(f"[{elapsed}] {one_line(opened[1].snapshot())}", flush=True)
             else:
                 waiting = ", ".join(f"{p['name']} {p['statename']}" for p in procs if p["group"] != "viewer-proxy")
@@ -378,10 +368,10 @@ def watch_until_stopped(stack: Stack, stop: Any, every: float) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="sguide up",
-        description="Train with the whole stack on this machine: a Zenoh router, the replay, the learner and "
-        "N actors under supervisord (each restarted if it dies). Runs in the foreground with a progress "
-        "line every few seconds; Ctrl-C (or SIGTERM) stops everything and exits 0. Logs and the "
-        "generated supervisord.conf go to runs/<run-id>/.",
+        description="Train with the whole stack on this machine: a Zenoh router, the replay, the learner\n"
+        "and N actors under supervisord (each restarted if it dies). Runs in the foreground with a\n"
+        "progress line every few seconds; Ctrl-C (or SIGTERM) stops everything and exits 0.\n"
+        "Logs and the generated supervisord.conf go to runs/<run-id>/.",
         epilog="Watch from another terminal: sguide status --run-id ID [--connect tcp/127.0.0.1:PORT]\n"
         "Control: supervisorctl -c runs/ID/supervisord.conf status | restart actor:actor_00 | "
         "start viewer-proxy",
@@ -433,7 +423,11 @@ def main(argv: list[str] | None = None) -> int:
         leftovers = stack.stop()
         if leftovers:
             print(f"sguide up: killed {len(leftovers)} process(es) left behind: {leftovers}", file=sys.stderr)
-        print(f"sguide up: stopped; logs in {stack.log_dir}", flush=True)
+        print(f"sguide up: stopped; logs in {os.path.relpath(stack.log_dir)}", flush=True)
+        policy = stack.run_dir / "policy.safetensors"
+        if policy.is_file():
+            print(f"sguide up: policy {os.path.relpath(policy)} (sguide eval --policy {os.path.relpath(policy)})",
+                  flush=True)
     return rc
 
 

@@ -18,6 +18,10 @@ import uuid
 from collections.abc import Callable, Iterator
 
 import pytest
+import torch
+
+# Tests run beside each other on a 2-core machine: one intra-op thread each is faster.
+torch.set_num_threads(1)
 
 
 def _free_port() -> int:

@@ -14,8 +14,6 @@ from services.learner import losses
 from services.learner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from services.learner.learner import Learner
 
-torch.set_num_threads(1)  # tiny ops: one thread avoids OpenMP contention on a busy machine
-
 LASER = ObsLayout("laser", 3)
 
 

@@ -10,8 +10,6 @@ import torch
 from common.nets import Actor, Critic
 from services.learner import losses
 
-torch.set_num_threads(1)  # tiny ops: one thread avoids OpenMP contention on a busy machine
-
 
 def tiny_nets():
     """1-unit actor and critic with hand-set weights.

@@ -16,8 +16,6 @@ from common.policy import Policy, feature_dim, policy_weight_shapes
 from common.switch import probs as switch_probs
 from services.learner.learner import Learner
 
-torch.set_num_threads(1)  # tiny ops: one thread avoids OpenMP contention on a busy machine
-
 LASER = ObsLayout("laser", 3)
 DEPTH = ObsLayout("depth", 3)
 

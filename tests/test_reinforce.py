@@ -14,8 +14,6 @@ from common.types import SwitchEpisode
 from services.learner import losses
 from services.learner.learner import Learner
 
-torch.set_num_threads(1)  # tiny ops: one thread avoids OpenMP contention on a busy machine
-
 SPEC = switch_spec(SwitchConfig())  # stick-breaking over (ddpg, pid, oa)
 # Two equally likely contexts with a common reward level (what b^c removes) and different
 # levels per context (what b(x) removes),

@@ -14,8 +14,6 @@ from common.config import ConfigError, SwitchConfig
 from common.switch import choose, log_probs, probs, probs_numpy, switch_spec
 from common.types import DDPG, OA, PID
 
-torch.set_num_threads(1)  # tiny ops: one thread avoids OpenMP contention on a busy machine
-
 
 def sig(x: float) -> float:
     return 1.0 / (1.0 + math.exp(-x))

@@ -31,7 +31,6 @@ from services.up import (
     template_values,
 )
 
-REPO = Path(__file__).resolve().parents[1]
 # Small enough that the learner starts within seconds; no .rrd files.
 FAST = ["--set", "replay.min_size=200", "--set", "viz.sink=off"]
 
@@ -96,7 +95,8 @@ def test_rendered_config_is_what_supervisord_reads(tmp_path: Path) -> None:
     from supervisor.options import ServerOptions
 
     opts = StackOptions(run_id="cfg-check", run_dir=tmp_path / "run", port=7999, actors=3,
-                        overrides=["sim.world=stage", "train.out=50%done"])
+                        overrides=["sim.world=stage", "train.out=50%done"],
+                        router_listen=["tcp/machine-a:7447"], router_connect=["tcp/machine-b:7447"])
     values = template_values(opts)
     (tmp_path / "run" / "logs").mkdir(parents=True)
     conf = tmp_path / "supervisord.conf"
@@ -113,6 +113,9 @@ def test_rendered_config_is_what_supervisord_reads(tmp_path: Path) -> None:
         assert "tcp/127.0.0.1:7999" in words and "--run-id" in words and "cfg-check" in words
         assert "train.out=50%done" in p.command  # a literal % survives supervisord's expansion
         assert p.stdout_logfile == str(tmp_path / "run" / "logs" / f"actor_{i:02d}.log")
+    router = groups["router"].process_configs[0].command.split()
+    assert router[router.index("router") + 1:router.index("router") + 7] == [
+        "--listen", "tcp/127.0.0.1:7999", "--listen", "tcp/machine-a:7447", "--connect", "tcp/machine-b:7447"]
     prio = {name: g.priority for name, g in groups.items()}
     assert prio["router"] < prio["replay"] < prio["learner"] < prio["actor"]
     for name in ("router", "replay", "learner", "actor"):
@@ -191,7 +194,9 @@ def test_killed_actor_is_restarted_and_rejoins_then_sigterm_stops_everything(tmp
         service_pids = [int(supervisorctl(conf, "pid", name)) for name in
                         ("router", "replay", "learner", "actor:actor_00")] + [old_pid]
         assert all(service_pids), service_pids
+        watch.update()
         step_before = watch.snapshot()["learner_step"]
+        assert step_before is not None
         killed_at = time.time()
         os.kill(old_pid, signal.SIGKILL)
 
@@ -207,6 +212,7 @@ def test_killed_actor_is_restarted_and_rejoins_then_sigterm_stops_everything(tmp
         service_pids.append(new_pid)
         wait_until(lambda: (watch.snapshot()["learner_step"] or 0) > step_before, 60,
                    "the learner to keep stepping", watch.update)
+        watch.update()
         assert watch.snapshot()["actors_alive"] == 2
         wait_until(lambda: "actor_01 restarted by supervisord" in out.text(), 10, "up to report the restart")
         assert any(line.startswith("[") and "actors 2 alive" in line for line in out.lines), out.text()
@@ -220,6 +226,8 @@ def test_killed_actor_is_restarted_and_rejoins_then_sigterm_stops_everything(tmp
         assert stack_pids(mark) == []
         for pid in service_pids:
             assert not Path(f"/proc/{pid}").exists() or "Z" in Path(f"/proc/{pid}/stat").read_text().split()[2]
+    except AssertionError as e:
+        raise AssertionError(f"{e}\n--- sguide up said ---\n{out.text()}") from None
     finally:
         if opened is not None:
             opened[1].close()

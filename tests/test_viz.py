@@ -405,3 +405,39 @@ def test_a_real_stage_episode_is_logged_pose_for_pose(tmp_path: Path) -> None:
     assert np.allclose(marks["goal"], info["goal"], atol=1e-5)
     assert len(rows["world/static/obstacles"][0]["LineStrips2D:strips"]) == 4
     assert decode_trajectory(episode_rows(rows, 0)[0])[0].shape == (t + 1, 2)
+
+
+def test_the_docs_renderer_draws_a_saved_recording(tmp_path: Path) -> None:
+    from PIL import Image
+
+    from common.viz_render import main as render_main
+
+    viz = open_save(tmp_path)
+    viz.log_world(WORLD)
+    poses, ctl = scripted_episode(60)
+    viz.episode_start(0, 0, goal=(3.0, 3.0), pose=poses[0])
+    for t in range(60):
+        viz.step(0, poses[t + 1], int(ctl[t]), ranges=np.full(40, 2.0))
+    viz.episode_end(0, "crash", -5.0)
+    viz.close()
+    out = tmp_path / "viz.png"
+    assert render_main([str(viz.path), "-o", str(out)]) == 0
+    image = Image.open(out).convert("RGB")
+    map_pixels = set(image.crop((0, 0, image.height, image.height)).getdata())  # the map, not the legend
+    for color in (*(CONTROLLER_COLORS[c] for c in set(ctl.tolist())), EVENT_COLORS["crash"]):
+        assert color in map_pixels, f"{color} drawn on the map"
+    assert EVENT_COLORS["reach"] not in map_pixels
+    with pytest.raises(SystemExit):
+        render_main([str(tmp_path / "missing.rrd"), "-o", str(out)])
+
+
+def test_depth_images_are_logged_per_actor(tmp_path: Path) -> None:
+    viz = open_save(tmp_path, max_hz=0.01)  # one slot per 100 s: the second step is not due
+    depth = np.linspace(0.2, 5.0, 60 * 80, dtype=np.float32).reshape(60, 80)
+    viz.step(2, (0.0, 0.0, 0.0), DDPG, depth=depth)
+    viz.step(2, (0.1, 0.0, 0.0), OA, depth=depth)
+    viz.close()
+    rows = read_rrd(viz.path)
+    images = [r for r in rows["actors/2/depth"] if r.get("DepthImage:buffer")]
+    assert len(images) == 1
+    assert np.allclose(np.frombuffer(bytes(images[0]["DepthImage:buffer"][0]), dtype=np.float32).reshape(60, 80), depth)

@@ -6,7 +6,8 @@
     does before inserting: decode + validate every chunk, then copy it into a preallocated
     numpy ring that stands for the table. Reference, in the same run: the same publishers
     put the same bytes raw (encoded once) and the subscriber only counts them (no codec,
-    no validation, no copy). Figures: transitions/s received, and the ratio.
+    no validation, no copy). The two modes alternate in 4 rounds on the same processes, so
+    that load from other programs hits both alike. Figures: transitions/s received, ratio.
 (b) Weights: the full weight set the actors need (actor + switch of the laser nets,
     ~180 KB of safetensors) is broadcast through the latest-value publisher to 8 spawned
     subscriber processes, which decode and validate it; latency = receive time minus the
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import queue
 import socket
 import time
 import uuid
@@ -125,9 +127,11 @@ class _Ring:
         self.head = (start + n) % self.capacity
 
 
-def _ingest_subscriber(endpoint: str, run: str, window: Any, ready: Any, stop: Any, results: Any) -> None:
+def _ingest_subscriber(endpoint: str, run: str, window: Any, ack: Any, ready: Any, stop: Any,
+                       results: Any) -> None:
     """Receives both modes; while `window` is non-zero (RAW or CODEC), counts that mode's
-    transitions; when it returns to 0, reports (mode, transitions, seconds, rejected)."""
+    transitions (and acknowledges the start in `ack`, so that a window is never missed on
+    a loaded machine); when it returns to 0, reports (mode, transitions, seconds, cpu, rejected)."""
     ring = _Ring(RING_CAPACITY, OBS_DIM)
     rejects = m.Rejects("bench-ingest")
     with bus.open_session(_bus(endpoint, run)) as s:
@@ -143,6 +147,7 @@ def _ingest_subscriber(endpoint: str, run: str, window: Any, ready: Any, stop: A
                 if measuring:
                     results.put((measuring, counts[measuring], now - t0, cpu - cpu0, rejects.total))
                 measuring, t0, cpu0, counts = w, now, cpu, {RAW: 0, CODEC: 0}
+                ack.value = w
             raw_items = raw_in.drain(64)
             counts[RAW] += CHUNK * len(raw_items)  # the reference: count only
             codec_items = codec_in.drain(64)
@@ -157,14 +162,22 @@ def _ingest_subscriber(endpoint: str, run: str, window: Any, ready: Any, stop: A
         raw_in.close()
 
 
+def _wait_for(condition: Any, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise RuntimeError(what)
+        time.sleep(0.005)
+
+
 def run_ingest(endpoint: str, publishers: int, seconds: float, rounds: int = 4) -> dict[int, float]:
     """Alternate raw and codec phases on the same processes (`rounds` of each, `seconds`
     in total per mode), so a change of machine load hits both alike; transitions/s by mode."""
     ctx = bus.spawn_context()
     run = f"bench-{uuid.uuid4().hex[:6]}"
-    mode, window = ctx.Value("i", 0), ctx.Value("i", 0)
+    mode, window, ack = ctx.Value("i", 0), ctx.Value("i", 0), ctx.Value("i", 0)
     ready, stop, results = ctx.Event(), ctx.Event(), ctx.Queue()
-    sub = ctx.Process(target=_ingest_subscriber, args=(endpoint, run, window, ready, stop, results))
+    sub = ctx.Process(target=_ingest_subscriber, args=(endpoint, run, window, ack, ready, stop, results))
     pubs = [ctx.Process(target=_ingest_publisher, args=(endpoint, run, i, mode, stop)) for i in range(publishers)]
     totals = {RAW: [0, 0.0], CODEC: [0, 0.0]}
     sub.start()
@@ -177,9 +190,13 @@ def run_ingest(endpoint: str, publishers: int, seconds: float, rounds: int = 4) 
             mode.value = phase
             time.sleep(1.0 if phase == RAW and not any(totals[RAW]) else 0.5)  # settle: sessions up, old mode flushed
             window.value = phase
+            _wait_for(lambda p=phase: ack.value == p, 120, "the ingest subscriber did not start a window")
             time.sleep(seconds / rounds)
             window.value = 0
-            got, transitions, elapsed, cpu, rejected = results.get(timeout=60)
+            try:
+                got, transitions, elapsed, cpu, rejected = results.get(timeout=120)
+            except queue.Empty:
+                raise RuntimeError("the ingest subscriber reported no figures") from None
             print(f"  {'raw  ' if got == RAW else 'codec'} round: {transitions / elapsed:12,.0f} transitions/s, "
                   f"subscriber CPU {cpu / elapsed:.0%}", flush=True)
             if rejected:
@@ -252,7 +269,10 @@ def run_weights(endpoint: str, subscribers: int, broadcasts: int, interval: floa
                 time.sleep(interval)
             lat: list[float] = []
             for _ in procs:
-                lat += results.get(timeout=60)[2]
+                try:
+                    lat += results.get(timeout=120)[2]
+                except queue.Empty:
+                    raise RuntimeError("a weight subscriber reported no latencies") from None
             pub.close()
         finally:
             for p in procs:
@@ -268,7 +288,8 @@ def run_weights(endpoint: str, subscribers: int, broadcasts: int, interval: floa
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="sguide bench transport", description=__doc__.split("\n\n")[0])
-    p.add_argument("--seconds", type=float, default=3.0, help="measured ingest seconds per mode, split over 4 alternating rounds (default 3)")
+    p.add_argument("--seconds", type=float, default=3.0,
+                   help="measured ingest seconds per mode, split over 4 alternating rounds (default 3)")
     p.add_argument("--publishers", type=int, default=PUBLISHERS, help="ingest publisher processes")
     p.add_argument("--subscribers", type=int, default=WEIGHT_SUBSCRIBERS, help="weight subscriber processes")
     p.add_argument("--broadcasts", type=int, default=100, help="weight broadcasts timed")
@@ -283,18 +304,21 @@ def main(argv: list[str] | None = None) -> int:
     router.start()
     try:
         print(f"router on {endpoint}; chunk = {CHUNK} transitions x {OBS_DIM}-dim obs, "
-              f"{args.publishers} publishers, {args.seconds:g} s each", flush=True)
+              f"{args.publishers} publishers, {args.seconds:g} s per mode", flush=True)
         rates = run_ingest(endpoint, args.publishers, args.seconds)
         raw, ours = rates[RAW], rates[CODEC]
+        if raw <= 0 or ours <= 0:
+            raise RuntimeError(f"no transitions received (raw {raw:.0f}/s, codec {ours:.0f}/s)")
         print(f"raw zenoh puts (no codec):       {raw:12,.0f} transitions/s", flush=True)
         print(f"codec + validation + ring copy:  {ours:12,.0f} transitions/s  ({ours / raw:.2f} of raw)", flush=True)
         lat, size = run_weights(endpoint, args.subscribers, args.broadcasts, args.interval)
-        expected = args.subscribers * args.broadcasts
+        if not lat:
+            raise RuntimeError("no weight broadcast was received")
         ms = np.array(lat) * 1000
-        p99 = float(np.percentile(ms, 99)) if len(ms) else float("nan")
-        p50 = float(np.percentile(ms, 50)) if len(ms) else float("nan")
-        print(f"weights: {size / 1024:.0f} KB to {args.subscribers} subscribers, {len(lat)}/{expected} "
-              f"received; latency p50 {p50:.1f} ms, p99 {p99:.1f} ms", flush=True)
+        p50, p99 = (float(x) for x in np.percentile(ms, [50, 99]))
+        print(f"weights: {size / 1024:.0f} KB to {args.subscribers} subscribers, {len(lat)}/"
+              f"{args.subscribers * args.broadcasts} received; latency p50 {p50:.1f} ms, p99 {p99:.1f} ms",
+              flush=True)
     finally:
         stop_router.set()
         router.join(10)
@@ -302,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
             router.terminate()
     print(json.dumps({
         "transitions_per_s": round(ours), "raw_zenoh_transitions_per_s": round(raw),
-        "ratio_to_raw": round(ours / raw, 3) if raw else 0.0, "publishers": args.publishers,
+        "ratio_to_raw": round(ours / raw, 3), "publishers": args.publishers,
         "weights_p99_ms": round(p99, 2), "weight_subscribers": args.subscribers,
     }))
     return 0

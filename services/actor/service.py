@@ -2,8 +2,10 @@
 
 The loop (services/actor/loop.py) steps its observation source (services/actor/sources.py:
 the sim now, a ROS 2 robot next) and hands experience to a `ZenohSink` and takes weights
-from a `ZenohWeightSource` (services/actor/transport.py). It never waits on the learner:
-at start it waits at most actor.weights_wait_s for the learner's (cached) weights, then
+from a `ZenohWeightSource` (services/actor/transport.py). At start it waits at most
+actor.replay_wait_s for the replay to subscribe to its transitions (so the first chunks
+are not sent to nobody). It never waits on the learner: at start it waits at most
+actor.weights_wait_s for the learner's (cached) weights, then
 acts with locally initialised ones, version 0 (the learner's own step-0 weights: same
 seed, same construction) until newer ones arrive. Seeded with train.seed + actor id.
 
@@ -69,6 +71,9 @@ class ActorService:
         self.presence = sc.Presence(session, run, sc.PresenceConfig(
             "actor", str(self.actor_id), cfg.actor.stats_every_s, cfg.actor.log_every_s, LOG_FIELDS),
             self.logger)
+        if not self.sink.wait_for_subscriber(cfg.actor.replay_wait_s, stop):
+            self.logger.info("no replay subscribed within %gs: acting anyway (the replay will report "
+                             "the chunks it missed as gaps)", cfg.actor.replay_wait_s)
         if not self.weights.wait(cfg.actor.weights_wait_s, stop):
             self.logger.info("no weights from the learner within %gs: acting with local version-0 weights",
                              cfg.actor.weights_wait_s)
@@ -84,7 +89,7 @@ class ActorService:
             "weight_version": loop.version, "weights_received": self.weights.received,
             "weights_rejected": self.weights.rejects.total, "chunks_sent": sink.chunks_sent,
             "transitions_sent": sink.transitions_sent, "episodes_sent": sink.episodes_sent,
-            "episode_return": self.last_return,
+            "episode_return": self.last_return, "replay_subscribed": float(sink.subscribed),
             "success_rate": sum(self.recent) / len(self.recent) if self.recent else 0.0,
         }
 
@@ -103,7 +108,7 @@ class ActorService:
         try:
             if hasattr(self, "loop"):
                 self.loop.flush()
-                self.presence.publish(self.stats())
+                self.presence.publish({**self.stats(), "stopped": 1})
                 self.presence.log("final: ")
                 time.sleep(CLOSE_LINGER_S)
         finally:
@@ -123,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
 def check_config(cfg: Config, steps: int | None) -> None:
     a = cfg.actor
     sc.positive("actor", a, ("chunk", "stats_every_s", "log_every_s", "recent_episodes"))
-    sc.positive("actor", a, ("weights_wait_s",), allow_zero=True)
+    sc.positive("actor", a, ("weights_wait_s", "replay_wait_s"), allow_zero=True)
     sc.require(a.id >= 0, "actor.id (--id)", f"must be >= 0, got {a.id!r}")
     sc.require(steps is None or steps >= 0, "--steps", f"must be >= 0, got {steps!r}")
 

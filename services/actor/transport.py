@@ -25,6 +25,7 @@ from common import bus, keys
 from common import messages as m
 from common.interfaces import Weights
 from common.types import SwitchEpisode, TransitionBatch
+from services.service_common import close_inbox
 
 
 class ZenohSink:
@@ -37,6 +38,20 @@ class ZenohSink:
         self.chunks_sent = 0  # also the next chunk's sequence number
         self.transitions_sent = 0  # also the next transition's sequence number
         self.episodes_sent = 0
+
+    @property
+    def subscribed(self) -> bool:
+        """Whether anyone (the replay) subscribes to this actor's transitions now."""
+        return bool(self._chunks.matching_status.matching)
+
+    def wait_for_subscriber(self, timeout: float, stop: threading.Event | None = None) -> bool:
+        """Wait up to `timeout` s for a subscriber of the transitions; True once there is one."""
+        deadline = time.monotonic() + timeout
+        while not self.subscribed:
+            if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
+                return False
+            time.sleep(0.02)
+        return True
 
     def add_transitions(self, batch: TransitionBatch, version: int) -> None:
         chunk = m.TransitionChunk(actor=self.actor_id, seq=self.chunks_sent, first=self.transitions_sent,
@@ -119,4 +134,4 @@ class ZenohWeightSource:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(5)
-        self._inbox.close()
+        close_inbox(self._inbox)

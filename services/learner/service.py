@@ -48,6 +48,7 @@ from services.learner.learner import Learner
 
 PROG = "sguide learner"
 CHECKPOINT = "checkpoint.safetensors"
+MAX_BACKOFF_FACTOR = 16  # repeated refusals stretch the pause up to this many backoff_s
 LOG_FIELDS = ("step", "updates_per_s", "weight_version", "weight_lag_mean", "episodes", "mean_return",
               "success_rate", "critic_loss", "actor_loss", "refused")
 
@@ -71,7 +72,7 @@ class Prefetcher:
 
     def _run(self) -> None:
         pending: deque[bus.PendingQuery] = deque()
-        hold_until = 0.0
+        hold_until, pause = 0.0, self.backoff
         while not self._stop.is_set():
             now = time.monotonic()
             if now >= hold_until:
@@ -79,10 +80,13 @@ class Prefetcher:
                     request = m.encode(m.SampleRequest(batch_size=self.batch_size, step=int(self.step())))
                     pending.append(bus.start_query(self.session, self.key, request, timeout=self.timeout))
             if not pending:
-                self._stop.wait(min(self.backoff, max(0.0, hold_until - now)) or 0.005)
+                self._stop.wait(max(0.001, min(pause, hold_until - now)))
                 continue
-            if not self._take(pending.popleft().result()):
-                hold_until = time.monotonic() + self.backoff
+            if self._take(pending.popleft().result()):
+                pause = self.backoff
+            elif time.monotonic() >= hold_until:  # refused again after a pause: pause longer
+                hold_until = time.monotonic() + pause
+                pause = min(pause * 2, self.backoff * MAX_BACKOFF_FACTOR)
 
     def _take(self, replies: list[bus.Reply]) -> bool:
         """Queue the batches among `replies`; False if the replay refused or did not answer."""
@@ -259,7 +263,7 @@ class LearnerService:
             self.logger.info("checkpoint written to %s", self.path)
         finally:
             self.presence.close()
-            self.episodes.close()
+            sc.close_inbox(self.episodes)
             self.weights.close()
             self.priorities.undeclare()
 

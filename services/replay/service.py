@@ -257,6 +257,7 @@ class ReplayService:
             "duplicates": sum(s.duplicates for s in actors.values()),
             "actor_restarts": sum(s.restarts for s in actors.values()), "checkpoints": c.checkpoints,
         }
+        values.update({f"rejected.{reason}": n for reason, n in self.rejects.counts().items()})
         for a in sorted(actors)[:MAX_ACTOR_STATS]:
             s = actors[a]
             values.update({f"actor.{a}.chunks": s.chunks, f"actor.{a}.transitions": s.transitions,
@@ -329,8 +330,8 @@ class ReplayService:
         self.presence.publish(self.stats())
         self.presence.log("final: ")
         self.queries.close()
-        self.chunks.close()
-        self.priorities.close()
+        sc.close_inbox(self.chunks)
+        sc.close_inbox(self.priorities)
         self.presence.close()
         self.checkpoint()
         self.logger.info("checkpoint written to %s", self.path)

@@ -1,0 +1,381 @@
+"""The Zenoh services as real processes on 127.0.0.1: router, replay, learner, actors.
+
+Every process is `python -m common.cli <service>` with explicit endpoints (a free port per
+test, multicast scouting off); the test watches the services' stats over its own client
+session. Every wait is bounded by a deadline on a condition (no sleeps that assume a
+speed), and every process is killed in `finally`.
+"""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from common import bus, keys
+from common import messages as m
+from common.config import BusConfig
+from common.policy_file import read_policy_file
+from common.types import TransitionBatch
+from services.service_common import close_inbox
+
+REPO = Path(__file__).resolve().parents[1]
+OBS_DIM = 124  # the stage world's laser observation
+# Generous: a loaded 2-core CI machine may take many seconds to import torch per process.
+START_TIMEOUT = 120.0
+
+
+class Stack:
+    """Service processes of one run, their logs, and a client session watching stats."""
+
+    def __init__(self, tmp_path: Path, port: int) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.run_id = f"t{uuid.uuid4().hex[:8]}"
+        self.run_dir = tmp_path / "run"
+        self.logs = tmp_path / "logs"
+        self.logs.mkdir(parents=True, exist_ok=True)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.running: set[str] = set()  # started and expected to be running
+        self.session = None
+        self.stats_inbox: bus.Inbox | None = None
+        self.latest: dict[tuple[str, str], dict[str, float]] = {}
+        self.history: list[m.StatsMessage] = []
+
+    # -- processes ------------------------------------------------------------------
+    def common(self) -> list[str]:
+        return ["--connect", self.endpoint, "--run-id", self.run_id, "--run-dir", str(self.run_dir)]
+
+    def start(self, name: str, *args: str) -> subprocess.Popen:
+        log = (self.logs / f"{name}.log").open("a")
+        proc = subprocess.Popen([sys.executable, "-m", "common.cli", *args], cwd=REPO,
+                                stdout=log, stderr=subprocess.STDOUT)
+        log.close()
+        self.procs[name] = proc
+        self.running.add(name)
+        return proc
+
+    def start_router(self) -> None:
+        self.start("router", "router", "--listen", self.endpoint)
+        cfg = BusConfig(run_id=self.run_id, connect=[self.endpoint], connect_timeout_ms=int(START_TIMEOUT * 1000))
+        self.session_cm = bus.open_session(cfg)
+        self.session = self.session_cm.__enter__()
+        self.stats_inbox = bus.Inbox.subscribe(self.session, keys.stats(self.run_id), capacity=4096)
+
+    def start_service(self, name: str, service: str, *args: str) -> subprocess.Popen:
+        return self.start(name, service, *self.common(), *args)
+
+    def stop(self, name: str, sig: int = signal.SIGTERM, timeout: float = 60.0) -> int:
+        proc = self.procs[name]
+        self.running.discard(name)
+        if proc.poll() is None:
+            proc.send_signal(sig)
+        try:
+            return proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+            raise AssertionError(f"{name} did not stop within {timeout}s after signal {sig}\n{self.log(name)}") from None
+
+    def log(self, name: str) -> str:
+        path = self.logs / f"{name}.log"
+        return path.read_text() if path.exists() else ""
+
+    def all_logs(self) -> str:
+        return "\n".join(f"===== {n}\n{self.log(n)[-4000:]}" for n in self.procs)
+
+    def close(self) -> None:
+        """Kill whatever is left (services first, the router last), close the session."""
+        for _name, proc in sorted(self.procs.items(), key=lambda kv: kv[0] == "router"):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(10)
+        if self.stats_inbox is not None:
+            close_inbox(self.stats_inbox)
+        if self.session is not None:
+            self.session_cm.__exit__(None, None, None)
+
+    # -- stats ----------------------------------------------------------------------
+    def update(self) -> None:
+        for _key, msg in self.stats_inbox.drain_decoded(m.decode_stats, m.Rejects("test")):
+            self.latest[(msg.service, msg.id)] = msg.values
+            self.history.append(msg)
+
+    def values(self, service: str, id: str = "0") -> dict[str, float]:
+        return self.latest.get((service, id), {})
+
+    def wait_for(self, what: str, condition: Callable[[], bool], timeout: float = START_TIMEOUT) -> None:
+        """Poll stats until `condition()`; fail with the logs after `timeout` seconds."""
+        deadline = time.monotonic() + timeout
+        while True:
+            self.update()
+            if condition():
+                return
+            for name in self.running:
+                if self.procs[name].poll() is not None:
+                    raise AssertionError(f"{name} exited ({self.procs[name].returncode}) while waiting "
+                                         f"for {what}\n{self.all_logs()}")
+            if time.monotonic() > deadline:
+                raise AssertionError(f"timed out waiting for {what}; latest stats {self.latest}\n{self.all_logs()}")
+            time.sleep(0.05)
+
+
+def make_chunk(actor: int, seq: int, n: int, rng: np.random.Generator) -> m.TransitionChunk:
+    batch = TransitionBatch(
+        obs=rng.uniform(-0.5, 0.5, (n, OBS_DIM)).astype(np.float32),
+        action=rng.uniform(-0.5, 0.5, (n, 2)).astype(np.float32),
+        reward=rng.standard_normal(n).astype(np.float32),
+        next_obs=rng.uniform(-0.5, 0.5, (n, OBS_DIM)).astype(np.float32),
+        done=(rng.random(n) < 0.05).astype(np.float32),
+        controller=rng.integers(0, 3, n).astype(np.int8),
+    )
+    return m.TransitionChunk(actor=actor, seq=seq, first=seq * n, version=0, batch=batch)
+
+
+def publish_until_counted(stack: Stack, pub, chunk: m.TransitionChunk, counted: Callable[[], bool]) -> None:
+    """Publish `chunk` (again, if needed: the route may not exist yet) until `counted()`."""
+    payload = m.encode(chunk)
+    deadline = time.monotonic() + START_TIMEOUT
+    while True:
+        pub.put(payload)
+        resend = time.monotonic() + 3.0
+        while time.monotonic() < resend:
+            stack.update()
+            if counted():
+                return
+            time.sleep(0.05)
+        assert time.monotonic() < deadline, f"chunk never counted; {stack.latest}\n{stack.all_logs()}"
+
+
+def sample_once(stack: Stack, batch_size: int = 16) -> m.SampleReply:
+    replies = bus.query(stack.session, keys.replay_sample(stack.run_id),
+                        m.encode(m.SampleRequest(batch_size=batch_size)), timeout=10.0)
+    assert len(replies) == 1 and replies[0].ok, replies
+    return m.decode_sample_reply(replies[0].payload, obs_dim=OBS_DIM)
+
+
+# ----------------------------------------------------------------------------- tests
+
+RATIO, BUFFER, MIN_SIZE, BROADCAST_EVERY = 0.05, 20.0, 200, 20
+
+
+def test_stack_delivers_every_transition_once_and_holds_the_rate(tmp_path: Path, free_port: int) -> None:
+    stack = Stack(tmp_path, free_port)
+    sets = ["--set", f"replay.min_size={MIN_SIZE}", "--set", "replay.capacity=50000",
+            "--set", f"replay_service.samples_per_insert={RATIO}", "--set", f"replay_service.error_buffer={BUFFER}",
+            "--set", "replay_service.checkpoint_every_s=0", "--set", f"learner.broadcast_every={BROADCAST_EVERY}",
+            "--set", "learner.checkpoint_every=100000", "--set", "learner.policy_every=100"]
+    for section in ("replay_service", "learner", "actor"):
+        sets += ["--set", f"{section}.stats_every_s=0.25"]
+    try:
+        stack.start_router()
+        stack.start_service("replay", "replay", *sets)
+        stack.start_service("learner", "learner", *sets)
+        # Actor 0 waits for the learner's first weights; actor 1 starts at once with its own
+        # version-0 weights: both paths of an actor's start.
+        stack.start_service("actor0", "actor", "--id", "0", *sets, "--set", "actor.weights_wait_s=120")
+        stack.start_service("actor1", "actor", "--id", "1", *sets, "--set", "actor.weights_wait_s=0")
+
+        def actors_have_new_weights() -> bool:
+            return all(stack.values("actor", i).get("weights_received", 0) >= 3
+                       and stack.values("actor", i).get("weight_version", 0) >= 2 * BROADCAST_EVERY
+                       for i in ("0", "1"))
+
+        stack.wait_for("both actors to receive new weight versions", actors_have_new_weights)
+        stack.wait_for("the learner's step to advance", lambda: stack.values("learner").get("step", 0)
+                       >= 2 * BROADCAST_EVERY, timeout=30)
+        for name in ("actor0", "actor1"):
+            assert stack.stop(name) == 0, stack.log(name)
+        stack.wait_for("the actors' final stats", lambda: all(
+            stack.values("actor", i).get("stopped") == 1 for i in ("0", "1")), timeout=30)
+        sent = {i: stack.values("actor", i) for i in ("0", "1")}
+        for v in sent.values():
+            assert v["transitions_sent"] == v["env_step"] > 0, v  # the final stats: all flushed
+
+        def replay_has_everything() -> bool:
+            r = stack.values("replay")
+            return all(r.get(f"actor.{i}.chunks") == v["chunks_sent"] for i, v in sent.items())
+
+        stack.wait_for("the replay to count every chunk", replay_has_everything, timeout=30)
+        r = stack.values("replay")
+        for i, v in sent.items():  # exactly once: no gaps, no duplicates, every transition
+            assert r[f"actor.{i}.transitions"] == v["transitions_sent"]
+            assert r[f"actor.{i}.gaps"] == 0 and r[f"actor.{i}.duplicates"] == 0
+        total = sum(v["transitions_sent"] for v in sent.values())
+        assert r["inserted"] == total and r["rejected"] == 0
+
+        # With no more data the learner uses up the sampling budget, then is refused.
+        budget = RATIO * (total - MIN_SIZE) + BUFFER
+
+        def learner_saturated() -> bool:
+            r = stack.values("replay")
+            return r.get("rate_limited", 0) > 0 and r.get("sampled_updates", 0) > budget - 1
+
+        stack.wait_for("the learner to reach the rate limit", learner_saturated, timeout=90)
+        replay_stats = [s.values for s in stack.history if s.service == "replay"]
+        for v in replay_stats:  # the limiter held at every moment
+            assert v["sample_budget"] == RATIO * (v["inserted"] - MIN_SIZE) + BUFFER
+            if v["inserted"] < MIN_SIZE:
+                assert v["sampled_updates"] == 0, v
+            else:
+                assert v["sampled_updates"] <= v["sample_budget"], v
+        r = stack.values("replay")
+        assert budget - 1 < r["sampled_updates"] <= budget
+        assert r["samples_per_insert"] <= RATIO + BUFFER / total
+        assert r["sampled"] == r["sampled_updates"] * 32
+        learner = stack.values("learner")
+        assert learner["step"] <= r["sampled_updates"]
+        assert learner["episodes"] > 0 and learner["refused"] > 0
+
+        for name in ("learner", "replay"):
+            assert stack.stop(name) == 0, stack.log(name)
+        assert "final:" in stack.log("learner") and "final:" in stack.log("replay")
+        assert (stack.run_dir / "learner" / "checkpoint.safetensors").is_file()
+        assert (stack.run_dir / "replay" / "checkpoint.safetensors").is_file()
+        weights, meta = read_policy_file(stack.run_dir / "policy.safetensors")
+        assert "actor.fc0.weight" in weights and int(meta["learner_step"]) >= 2 * BROADCAST_EVERY
+        assert stack.stop("router") == 0
+    finally:
+        stack.close()
+
+
+def test_replay_drops_a_malformed_chunk_and_keeps_serving(tmp_path: Path, free_port: int) -> None:
+    stack = Stack(tmp_path, free_port)
+    rng = np.random.default_rng(3)
+    try:
+        # Started before its router: the client waits for it (start order does not matter).
+        stack.start_service("replay", "replay", "--set", "replay.min_size=20",
+                            "--set", "replay_service.stats_every_s=0.2")
+        stack.start_router()
+        pub = bus.declare_publisher(stack.session, keys.transitions(stack.run_id, 5))
+        publish_until_counted(stack, pub, make_chunk(5, 0, 20, rng),
+                              lambda: stack.values("replay").get("actor.5.chunks") == 1)
+        pub.put(b"\x93\x01\x02 definitely not a chunk")
+        wrong_actor = make_chunk(6, 1, 20, rng)  # claims actor 6 on actor 5's key
+        pub.put(m.encode(wrong_actor))
+        pub.put(m.encode(make_chunk(5, 1, 20, rng)))
+        stack.wait_for("the bad chunks to be counted and the good one inserted",
+                       lambda: stack.values("replay").get("rejected") == 2
+                       and stack.values("replay").get("actor.5.chunks") == 2, timeout=30)
+        r = stack.values("replay")
+        assert r["size"] == 40 and r["inserted"] == 40 and r["actors"] == 1
+        assert r["rejected.garbage"] == 1 and r["rejected.actor"] == 1
+        bad = bus.query(stack.session, keys.replay_sample(stack.run_id), b"not a request", timeout=10.0)
+        assert len(bad) == 1 and not bad[0].ok  # an explicit error reply, not silence
+        assert sample_once(stack).status == "ok"  # still serving
+        stack.wait_for("the bad query to be counted", lambda: stack.values("replay").get("rejected") == 3,
+                       timeout=30)
+        assert "dropped a message from sg/" in stack.log("replay")
+        assert stack.stop("replay") == 0
+    finally:
+        stack.close()
+
+
+def test_actor_stops_after_steps_and_stamps_its_chunks(tmp_path: Path, free_port: int) -> None:
+    """No learner at all: the actor acts on its own weights and never waits; --steps ends it."""
+    stack = Stack(tmp_path, free_port)
+    steps, chunk = 300, 40
+    try:
+        stack.start_router()
+        chunks = bus.Inbox.subscribe(stack.session, keys.transitions(stack.run_id), capacity=4096)
+        episodes = bus.Inbox.subscribe(stack.session, keys.episodes(stack.run_id), capacity=4096)
+        try:
+            # The subscriptions reach the router before the actor's session opens.
+            time.sleep(0.5)
+            actor = stack.start_service("actor", "actor", "--id", "3", "--steps", str(steps),
+                                        "--set", f"actor.chunk={chunk}", "--set", "actor.weights_wait_s=0")
+            assert actor.wait(START_TIMEOUT) == 0, stack.log("actor")
+            stack.running.discard("actor")
+            got: list[m.TransitionChunk] = []
+            deadline = time.monotonic() + 30
+            while sum(len(c.batch) for c in got) < steps and time.monotonic() < deadline:
+                got += [c for _, c in chunks.drain_decoded(m.decode_transition_chunk, m.Rejects(), obs_dim=OBS_DIM)]
+                time.sleep(0.05)
+            eps = [e for _, e in episodes.drain_decoded(m.decode_episode, m.Rejects(), obs_dim=OBS_DIM)]
+        finally:
+            close_inbox(chunks)
+            close_inbox(episodes)
+        seqs = [c.seq for c in got]
+        assert seqs == list(range(len(got))), seqs  # in order, none lost, none twice
+        first = np.cumsum([0] + [len(c.batch) for c in got])[:-1]
+        assert [c.first for c in got] == first.tolist()
+        assert sum(len(c.batch) for c in got) == steps
+        assert all(c.actor == 3 and c.version == 0 and len(c.batch) <= chunk for c in got)
+        assert eps and [e.seq for e in eps] == list(range(len(eps)))
+        assert "local version-0 weights" in stack.log("actor") and "final: env_step 300" in stack.log("actor")
+    finally:
+        stack.close()
+
+
+def test_services_refuse_a_bad_config(tmp_path: Path) -> None:
+    bad = tmp_path / "run.toml"
+    bad.write_text("[replay_service]\nsamples_per_insert = -1\n")
+    for service, needle in (("replay", "replay_service.samples_per_insert"), ("learner", "learner.prefetch"),
+                            ("actor", "unknown key actor.nope")):
+        args = {"replay": ["--config", str(bad)], "learner": ["--set", "learner.prefetch=0"],
+                "actor": ["--set", "actor.nope=1"]}[service]
+        proc = subprocess.run([sys.executable, "-m", "common.cli", service, *args, "--connect", "tcp/127.0.0.1:9"],
+                              cwd=REPO, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and needle in proc.stderr, (service, proc.stdout, proc.stderr)
+
+
+# ----------------------------------------------------------------------------- in-process units
+
+
+def test_rate_limiter_follows_the_ratio_with_its_error_buffer() -> None:
+    from services.replay.service import RateLimiter
+
+    lim = RateLimiter(ratio=0.5, min_size=100, error_buffer=4)
+    lim.inserted = 99
+    assert not lim.ready() and not lim.can_sample(1)
+    lim.inserted = 100  # budget = error buffer
+    served = 0
+    while lim.can_sample(1):
+        lim.sampled += 1
+        served += 1
+    assert served == 4 and lim.behind() == -4
+    lim.inserted += 10  # 10 more transitions allow 5 more updates
+    while lim.can_sample(1):
+        lim.sampled += 1
+        served += 1
+    assert served == 9 and lim.sampled == lim.budget() == 9
+    assert not lim.can_sample(0.5)  # requests count in updates: half a batch does not fit either
+    lim.inserted += 1000  # data outruns the learner: inserts are never refused
+    assert lim.behind() == 0.5 * 1010 - 9 and lim.can_sample(1)
+
+
+def test_seq_tracker_counts_gaps_duplicates_late_chunks_and_restarts() -> None:
+    from services.replay.service import SeqTracker
+
+    t = SeqTracker()
+    assert [t.accept(1, s) for s in (0, 1, 2)] == [True, True, True]
+    assert t.accept(1, 1) is False and t.actors[1].duplicates == 1
+    assert t.accept(1, 5) is True and t.actors[1].gaps == 2  # 3 and 4 missing
+    assert t.accept(1, 4) is True and t.actors[1].gaps == 1  # a late chunk fills its gap
+    assert t.accept(1, 4) is False and t.actors[1].duplicates == 2
+    assert t.accept(2, 0) is True and t.actors[2].gaps == 0  # actors are independent
+    assert t.accept(1, 0) is True  # seq 0 again: the actor restarted
+    s = t.actors[1]
+    assert s.restarts == 1 and s.next_seq == 1 and s.gaps == 1 and s.missing == []
+    restored = SeqTracker()
+    restored.load_state(t.state())
+    assert restored.actors == t.actors
+
+
+def test_service_stopped_while_waiting_for_its_router_exits_0(tmp_path: Path, free_port: int) -> None:
+    stack = Stack(tmp_path, free_port)  # no router is ever started on this port
+    try:
+        stack.start_service("replay", "replay")
+        deadline = time.monotonic() + START_TIMEOUT
+        while "connecting to" not in stack.log("replay"):
+            assert time.monotonic() < deadline and stack.procs["replay"].poll() is None, stack.log("replay")
+            time.sleep(0.05)
+        assert stack.stop("replay") == 0
+        assert "stopped before connecting" in stack.log("replay")
+    finally:
+        stack.close()

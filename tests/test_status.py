@@ -1,0 +1,104 @@
+"""`sguide status` against a real stack (supervisord, router, replay, learner, one actor on a
+free loopback port), and with nothing to answer it. Every wait is bounded."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Iterator
+
+import pytest
+
+from services.up import Stack, StackOptions, connect_watch, stack_pids
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def status(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "common.cli", "status", *args], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    """A learning stack with one actor; stopped (and checked for leftovers) afterwards."""
+    run_id = f"st-{uuid.uuid4().hex[:8]}"
+    opts = StackOptions(run_id=run_id, run_dir=tmp_path_factory.mktemp("status") / run_id, port=_free_port(),
+                        actors=1, overrides=["replay.min_size=200", "viz.sink=off"])
+    s = Stack(opts)
+    s.start()
+    opened = None
+    try:
+        deadline = time.monotonic() + 150
+        while True:
+            assert s.running() and time.monotonic() < deadline, f"stack did not start learning; logs {s.log_dir}"
+            if opened is None:
+                opened = connect_watch(opts.endpoint, run_id)
+            else:
+                opened[1].update()
+                snap = opened[1].snapshot()
+                if snap["actors_alive"] == 1 and (snap["learner_step"] or 0) > 0 and snap["replay_alive"]:
+                    break
+            time.sleep(0.2)
+        opened[1].close()
+        opened[0].close()
+        opened = None
+        yield s
+    finally:
+        if opened is not None:
+            opened[1].close()
+            opened[0].close()
+        leftovers = s.stop()
+        assert leftovers == [] and stack_pids(s.mark) == []
+
+
+def test_status_json_reports_the_running_stack(stack: Stack) -> None:
+    opts = stack.opts
+    done = status("--run-id", opts.run_id, "--connect", opts.endpoint, "--json")
+    assert done.returncode == 0, done.stderr
+    snap = json.loads(done.stdout.strip().splitlines()[-1])
+    assert snap["run_id"] == opts.run_id
+    assert snap["actors_alive"] == 1 and snap["alive"]["actor"] == ["0"]
+    assert snap["alive"]["replay"] and snap["alive"]["learner"]
+    assert isinstance(snap["replay_size"], int) and snap["replay_size"] >= 200  # past min_size: learning
+    assert isinstance(snap["learner_step"], int) and snap["learner_step"] > 0
+    assert isinstance(snap["weight_version"], int) and snap["weight_version"] >= 0
+    assert snap["env_steps"] > 0 and snap["env_steps_per_s"] >= 0
+    assert snap["learner_updates_per_s"] >= 0 and snap["replay_insert_per_s"] >= 0
+    assert snap["actors"]["0"]["alive"] and snap["actors"]["0"]["env_step"] > 0
+    assert snap["weight_lag_mean"] is None or snap["weight_lag_mean"] >= 0
+    assert snap["success_rate"] is None or 0.0 <= snap["success_rate"] <= 1.0
+
+
+def test_status_text_names_the_parts(stack: Stack) -> None:
+    done = status("--run-id", stack.opts.run_id, "--connect", stack.opts.endpoint)
+    assert done.returncode == 0, done.stderr
+    out = done.stdout
+    assert f"run {stack.opts.run_id}" in out and "actors     1 alive" in out
+    assert "replay     size" in out and "learner    step" in out and "weights    version" in out
+
+
+def test_status_of_another_run_on_a_live_router_says_nobody_answered(stack: Stack) -> None:
+    done = status("--run-id", "nobody-here", "--connect", stack.opts.endpoint, "--timeout", "1")
+    assert done.returncode == 1
+    assert "no service of run 'nobody-here' answered" in done.stderr and done.stdout == ""
+
+
+def test_status_with_no_router_says_so() -> None:
+    port = _free_port()
+    done = status("--connect", f"tcp/127.0.0.1:{port}", "--timeout", "1")
+    assert done.returncode == 1
+    assert f"no Zenoh router answered at tcp/127.0.0.1:{port}" in done.stderr and done.stdout == ""
+
+
+def test_status_refuses_a_bad_run_id() -> None:
+    done = status("--run-id", "a/b", "--connect", f"tcp/127.0.0.1:{_free_port()}")
+    assert done.returncode == 2 and "--run-id" in done.stderr
