@@ -77,6 +77,7 @@ import rerun as rr
 
 from common.config import VizConfig
 from common.types import CONTROLLERS
+from common.viz_arrow import arrows, line_strips, points
 from common.viz_blueprint import default_blueprint
 from common.viz_scalars import KEY, ScalarBuffer, ScalarLogging
 from common.viz_sinks import (
@@ -101,12 +102,10 @@ from common.viz_world import (
     Styles,
     WorldGeometry,
     arena_outline,
-    batches,
     box_outline,
     default_angles,
     laser_rays,
     segments,
-    strips_array,
     usage_shares,
     world_geometry,
 )
@@ -145,6 +144,20 @@ class _Track:
     event: str | None = None  # set when the episode has ended
 
 
+@dataclass
+class _Actor:
+    """What a Viz keeps per actor, across episodes."""
+
+    name: str  # the entity path part
+    reached: deque  # reach (True) or not, of the last success_window episodes
+    track: _Track | None = None  # the episode in progress
+    sim_step: int = 0
+    next_due: float = 0.0  # monotonic time of the next max_hz logging slot
+    last_episode: int = -1
+    angles: np.ndarray | None = None
+    goal_shown: tuple[float, float] | None = None
+
+
 class Viz(ScalarLogging):
     """One process's Rerun logger (see the module docstring)."""
 
@@ -155,17 +168,19 @@ class Viz(ScalarLogging):
         self.sink = sink  # the sink in use after any fallback: save | spawn | connect | off
         self.path = path  # the .rrd file for sink=save
         self._period = 1.0 / cfg.max_hz
-        self._tracks: dict[str, _Track] = {}
-        self._sim_step: dict[str, int] = {}
-        self._angles: dict[str, np.ndarray] = {}
-        self._next_due: dict[str, float] = {}  # per actor, across episodes: the max_hz slot
-        self._goal_shown: dict[str, tuple[float, float]] = {}
-        self._last_episode: dict[str, int] = {}
-        self._reached: dict[str, deque] = {}
+        self._actors: dict[Any, _Actor] = {}  # by the id callers pass (and by its name)
         # Curves need no 10 Hz: at most two sends a second (one send_columns per path each).
         scalar_period = max(self._period, SCALAR_PERIOD_S)
         self._scalars = ScalarBuffer(rec, scalar_period) if rec is not None else None
         self._styles = Styles() if rec is not None else None
+
+    def _actor(self, actor: int | str) -> _Actor:
+        st = self._actors.get(actor)
+        if st is None:
+            name = _actor_name(actor)
+            st = self._actors.get(name) or _Actor(name=name, reached=deque(maxlen=self.cfg.success_window))
+            self._actors[actor] = self._actors[name] = st
+        return st
 
     # ------------------------------------------------------------------ opening / closing
     @classmethod
@@ -215,9 +230,10 @@ class Viz(ScalarLogging):
         """Send what is buffered (scalars, open trajectories) and wait briefly for it."""
         if self._rec is None:
             return
-        for actor, tr in self._tracks.items():
-            self._set_actor_time(actor, tr)
-            self._log_trajectory(actor, tr)
+        for st in {id(st): st for st in self._actors.values()}.values():
+            if st.track is not None:
+                self._set_actor_time(st, st.track)
+                self._log_trajectory(st, st.track)
         self._scalars.flush()
         try:
             self._rec.flush(timeout_sec=2.0)
@@ -265,28 +281,25 @@ class Viz(ScalarLogging):
         """A new episode of `actor` starts at `pose` (x, y, yaw) with `goal` (x, y)."""
         if self._rec is None:
             return
-        name = _actor_name(actor)
-        if name in self._tracks:  # the previous episode never ended: keep what it drew
-            old = self._tracks.pop(name)
-            self._set_actor_time(name, old)
-            self._log_trajectory(name, old)
-        tr = _Track(episode=int(episode))
-        self._tracks[name] = tr
+        st = self._actor(actor)
+        if st.track is not None:  # the previous episode never ended: keep what it drew
+            self._set_actor_time(st, st.track)
+            self._log_trajectory(st, st.track)
+        tr = st.track = _Track(episode=int(episode))
         if sim_step is not None:
-            self._sim_step[name] = int(sim_step)
+            st.sim_step = int(sim_step)
         if pose is not None:
             tr.xy.append((float(pose[0]), float(pose[1])))
         if goal is not None:
             tr.goal = (float(goal[0]), float(goal[1]))
-        self._last_episode[name] = tr.episode
-        self._set_actor_time(name, tr)
+        st.last_episode = tr.episode
 
     def set_laser_angles(self, actor: int | str, angles: np.ndarray) -> None:
         """Beam bearings (radians, relative to the heading) of `actor`'s ranges, e.g.
         `env.layout.beam_angles()`; without it ranges are spread over 240 degrees."""
         if self._rec is None:
             return
-        self._angles[_actor_name(actor)] = np.asarray(angles, dtype=np.float64).reshape(-1)
+        self._actor(actor).angles = np.asarray(angles, dtype=np.float64).reshape(-1)
 
     def step(
         self,
@@ -304,32 +317,30 @@ class Viz(ScalarLogging):
             return
         if controller not in (0, 1, 2):
             raise ValueError(f"viz.step: controller must be 0 (ddpg), 1 (pid) or 2 (oa), got {controller!r}")
-        name = str(actor)
-        tr = self._tracks.get(name)
+        st = self._actors.get(actor) or self._actor(actor)
+        tr = st.track
         if tr is None:  # no episode_start: this pose starts an episode, it has no segment yet
-            self.episode_start(actor, self._next_episode(name), goal=goal, pose=pose, sim_step=sim_step)
-            tr = self._tracks[name]
-            if sim_step is None:
-                self._sim_step[name] = self._sim_step.get(name, 0) + 1
+            self.episode_start(actor, st.last_episode + 1, goal=goal, pose=pose)
+            tr = st.track
         else:
             tr.xy.append((float(pose[0]), float(pose[1])))
             tr.controllers.append(int(controller))
-            self._sim_step[name] = int(sim_step) if sim_step is not None else self._sim_step.get(name, 0) + 1
+        st.sim_step = int(sim_step) if sim_step is not None else st.sim_step + 1
         if angles is not None:
-            self._angles[name] = np.asarray(angles, dtype=np.float64)
+            st.angles = np.asarray(angles, dtype=np.float64).reshape(-1)
         if goal is not None and tr.goal is None:
             tr.goal = (float(goal[0]), float(goal[1]))
         now = time.monotonic()
-        if now < self._next_due.get(name, 0.0):
+        if now < st.next_due:
             return
-        self._next_due[name] = now + self._period
+        st.next_due = now + self._period
         if goal is not None:  # a goal that moved mid-episode is picked up here, at the max_hz rate
             tr.goal = (float(goal[0]), float(goal[1]))
-        self._set_actor_time(name, tr)
-        if tr.goal is not None and tr.goal != self._goal_shown.get(name):
-            self._log_goal(name, tr.goal)
-        self._log_robot(name, pose, controller, ranges, depth)
-        self._log_trajectory(name, tr)
+        self._set_actor_time(st, tr)
+        if tr.goal is not None and tr.goal != st.goal_shown:
+            self._log_goal(st, tr.goal)
+        self._log_robot(st, pose, controller, ranges, depth)
+        self._log_trajectory(st, tr)
         self._scalars.maybe_flush(now)
 
     def episode_end(
@@ -348,22 +359,24 @@ class Viz(ScalarLogging):
             return
         if event not in EVENT_COLORS:
             raise ValueError(f"viz.episode_end: event must be one of {', '.join(EVENTS)}, got {event!r}")
-        name = _actor_name(actor)
-        tr = self._tracks.pop(name, None) or _Track(episode=self._next_episode(name))
+        st = self._actor(actor)
+        tr = st.track or _Track(episode=st.last_episode + 1)
+        st.track = None
+        st.last_episode = tr.episode
         if sim_step is not None:
-            self._sim_step[name] = int(sim_step)
+            st.sim_step = int(sim_step)
         shares = usage_shares(usage, tr.controllers)
         tr.event = event
-        self._set_actor_time(name, tr)
-        self._log_trajectory(name, tr)
-        reached = self._reached.setdefault(name, deque(maxlen=self.cfg.success_window))
-        reached.append(event == "reach")
-        steps = (self._sim_step.get(name, 0), tr.episode)
+        self._set_actor_time(st, tr)
+        self._log_trajectory(st, tr)
+        st.reached.append(event == "reach")
+        steps = (st.sim_step, tr.episode)
         timelines = ("env_step", "episode")
-        self._scalars.add(f"curves/episode_return/{name}", float(episode_return), timelines, steps)
-        self._scalars.add(f"curves/success_rate/{name}", sum(reached) / len(reached), timelines, steps)
+        name, add = st.name, self._scalars.add
+        add(f"curves/episode_return/{name}", episode_return, timelines, steps)
+        add(f"curves/success_rate/{name}", sum(st.reached) / len(st.reached), timelines, steps)
         for i, ctl in enumerate(CONTROLLERS):
-            self._scalars.add(f"curves/usage/{name}/{ctl}", float(shares[i]), timelines, steps, color=CONTROLLER_COLORS[i])
+            add(f"curves/usage/{name}/{ctl}", shares[i], timelines, steps, color=CONTROLLER_COLORS[i])
 
     # ------------------------------------------------------------------ actor loop hook
     def observe(self, event: str, **data: Any) -> None:
@@ -373,7 +386,8 @@ class Viz(ScalarLogging):
         info = data.get("info") or {}
         actor = data.get("actor", 0)
         if event == "episode_start":
-            self.episode_start(actor, data.get("episode", self._next_episode(str(actor))), info.get("goal"), info.get("pose"))
+            episode = data.get("episode", self._actor(actor).last_episode + 1)
+            self.episode_start(actor, episode, info.get("goal"), info.get("pose"))
         elif event == "step":
             self.step(actor, info["pose"], int(data["controller"]), info.get("ranges"), None, info.get("depth"), goal=info.get("goal"))
         elif event == "episode_end":
@@ -381,56 +395,41 @@ class Viz(ScalarLogging):
             self.episode_end(actor, s.event, s.episode_return, s.usage)
 
     # ------------------------------------------------------------------ internals
-    def _next_episode(self, name: str) -> int:
-        return self._last_episode.get(name, -1) + 1
-
-    def _set_actor_time(self, name: str, tr: _Track) -> None:
-        self._rec.set_time("env_step", sequence=self._sim_step.get(name, 0))
+    def _set_actor_time(self, st: _Actor, tr: _Track) -> None:
+        self._rec.set_time("env_step", sequence=st.sim_step)
         self._rec.set_time("episode", sequence=tr.episode)
 
-    def _log_goal(self, name: str, goal: tuple[float, float]) -> None:
-        self._goal_shown[name] = goal
-        xy = np.array([goal], dtype=np.float32)
-        self._rec.log(f"world/actors/{name}/goal", batches(rr.Points2D.from_fields(positions=xy), self._styles.goal(name)))
+    def _log_goal(self, st: _Actor, goal: tuple[float, float]) -> None:
+        st.goal_shown = goal
+        self._rec.log(f"world/actors/{st.name}/goal", [*points(np.array([goal])), *self._styles.goal(st.name)])
 
-    def _log_robot(self, name: str, pose: Any, controller: int, ranges: Any, depth: Any) -> None:
+    def _log_robot(self, st: _Actor, pose: Any, controller: int, ranges: Any, depth: Any) -> None:
+        name = st.name
         x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
         xy = np.array([[x, y]], dtype=np.float32)
         heading = np.array([[0.4 * math.cos(yaw), 0.4 * math.sin(yaw)]], dtype=np.float32)
-        self._rec.log(
-            f"world/actors/{name}/robot",
-            batches(
-                rr.Points2D.from_fields(positions=xy),
-                rr.Arrows2D.from_fields(origins=xy, vectors=heading),
-                self._styles.robot(name, controller),
-            ),
-        )
+        self._rec.log(f"world/actors/{name}/robot", [*points(xy), *arrows(xy, heading), *self._styles.robot(name, controller)])
         if ranges is not None:
             r = np.asarray(ranges, dtype=np.float64).reshape(-1)
-            angles = self._angles.get(name)
-            if angles is None or len(angles) != len(r):
-                angles = self._angles[name] = default_angles(len(r))
-            rays = strips_array(laser_rays(x, y, yaw, r, angles))
-            self._rec.log(f"world/actors/{name}/laser", batches(rr.LineStrips2D.from_fields(strips=rays), self._styles.laser))
+            if st.angles is None or len(st.angles) != len(r):
+                st.angles = default_angles(len(r))
+            rays = laser_rays(x, y, yaw, r, st.angles)
+            self._rec.log(f"world/actors/{name}/laser", [*line_strips(rays), *self._styles.laser])
         if depth is not None:
             self._rec.log(f"actors/{name}/depth", rr.DepthImage(np.asarray(depth, dtype=np.float32), meter=1.0))
 
-    def _log_trajectory(self, name: str, tr: _Track) -> None:
-        """One row: every segment so far (coloured by controller), plus the episode's goal and,
-        once it ended, the end marker, as Points2D. One log call per row keeps it cheap."""
+    def _log_trajectory(self, st: _Actor, tr: _Track) -> None:
+        """One row, one log call: every segment so far (coloured by controller), plus the
+        episode's goal and, once it ended, the end marker, as Points2D."""
         parts: list = []
         if tr.controllers:
-            strips = strips_array(segments(np.asarray(tr.xy, dtype=np.float32)))
             colors = PACKED_CONTROLLER_COLORS[np.asarray(tr.controllers, dtype=np.int64)]
-            parts += [rr.LineStrips2D.from_fields(strips=strips, colors=colors), self._styles.trajectory]
+            parts += [*line_strips(segments(np.asarray(tr.xy, dtype=np.float32)), colors), *self._styles.trajectory]
         event = tr.event if tr.xy else None
         marks = ([tr.goal] if tr.goal is not None else []) + ([tr.xy[-1]] if event is not None else [])
         if marks:
-            parts += [
-                rr.Points2D.from_fields(positions=np.array(marks, dtype=np.float32)),
-                self._styles.marks(tr.goal is not None, event),
-            ]
+            parts += [*points(np.array(marks)), *self._styles.marks(tr.goal is not None, event)]
         if parts:
             keep = self.cfg.keep_episodes
             slot = tr.episode % keep if keep else tr.episode
-            self._rec.log(f"world/actors/{name}/trajectory/{slot}", batches(*parts))
+            self._rec.log(f"world/actors/{st.name}/trajectory/{slot}", parts)

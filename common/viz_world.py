@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
 import rerun as rr
 
 from common.types import DDPG, OA, PID
@@ -133,26 +132,10 @@ def pack_colors(rgb: np.ndarray) -> np.ndarray:
 
 PACKED_CONTROLLER_COLORS = pack_colors(np.array(CONTROLLER_COLORS))
 
-# Rerun's LineStrip2D arrow type; building the array directly is several times faster than
-# letting the SDK convert numpy, and this module checks at import that the type still matches.
-_STRIPS_TYPE = pa.list_(pa.field("item", pa.list_(pa.field("item", pa.float32(), nullable=False), 2), nullable=False))
-_FAST_STRIPS = getattr(rr.components.LineStrip2DBatch, "_ARROW_DATATYPE", None) == _STRIPS_TYPE
-
-
 def segments(points: np.ndarray) -> np.ndarray:
     """Consecutive points [n+1, 2] as n two-point segments [n, 2, 2]."""
     points = np.asarray(points, dtype=np.float32)
     return np.stack([points[:-1], points[1:]], axis=1)
-
-
-def strips_array(segs: np.ndarray) -> pa.Array | np.ndarray:
-    """Two-point strips [n, 2, 2] in the form `rr.LineStrips2D` takes fastest."""
-    segs = np.ascontiguousarray(segs, dtype=np.float32)
-    if not _FAST_STRIPS:
-        return segs
-    inner = pa.FixedSizeListArray.from_arrays(pa.array(segs.reshape(-1)), type=_STRIPS_TYPE.value_type)
-    offsets = pa.array(np.arange(0, 2 * len(segs) + 1, 2, dtype=np.int32))
-    return pa.ListArray.from_arrays(offsets, inner, type=_STRIPS_TYPE)
 
 
 def _packed(color: tuple[int, ...]) -> np.ndarray:
@@ -216,14 +199,18 @@ class Styles:
         return self._marks[key]
 
 
-def usage_shares(usage: Any, controllers: list) -> np.ndarray:
+def usage_shares(usage: Any, controllers: list) -> list[float]:
     """Per-controller shares [3] from `usage` (shares or counts, normalised here), or, when it
-    is None, from the controller index of each step; ValueError for anything else."""
+    is None, from the controller index of each step; ValueError for anything else.
+    (Plain Python: for three numbers it is several times faster than numpy.)"""
     if usage is None:
-        counts = np.bincount(np.asarray(controllers, dtype=np.int64), minlength=3)[:3].astype(np.float64)
+        counts = [float(controllers.count(c)) for c in range(3)]
     else:
-        counts = np.asarray(usage, dtype=np.float64).reshape(-1)
-        if counts.shape != (3,) or not np.all(np.isfinite(counts)) or np.any(counts < 0):
+        try:
+            counts = [float(u) for u in usage]
+        except (TypeError, ValueError):
+            counts = []
+        if len(counts) != 3 or not all(math.isfinite(c) and c >= 0 for c in counts):
             raise ValueError(f"viz: usage must be 3 finite non-negative numbers (ddpg, pid, oa), got {usage!r}")
-    total = counts.sum()
-    return counts / total if total > 0 else counts
+    total = sum(counts)
+    return [c / total for c in counts] if total > 0 else counts

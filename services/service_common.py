@@ -10,8 +10,8 @@
   exits 0).
 - `Presence`: one service instance on the bus: its liveliness token
   ``sg/<run>/alive/<service>/<id>``, its stats ``sg/<run>/stats/<service>/<id>`` (a
-  StatsMessage about once a second, DROP congestion: stats may be lost, never block) with
-  a heartbeat beside them, an answer to ``sg/<run>/status/<service>`` queries (the latest
+  StatsMessage about once a second, DROP congestion: stats may be lost, never block; each
+  also carries ``uptime_s``, so a restarted instance is told apart) with a heartbeat beside them, an answer to ``sg/<run>/status/<service>`` queries (the latest
   stats), and the same figures as a status line on stdout every few seconds, so
   supervisord's logs show progress.
 """
@@ -135,25 +135,6 @@ def exit_now(code: int) -> None:
     os._exit(code)
 
 
-def close_inbox(inbox: bus.Inbox, timeout: float = 10.0) -> None:
-    """`inbox.close()`, tolerating the RuntimeError ("Already mutably borrowed") that its
-    drain loop can meet while its own undeclare thread holds the subscriber: then keep
-    draining (so a BLOCK sender cannot stall the undeclare) until it is undeclared."""
-    try:
-        inbox.close()
-        return
-    except RuntimeError:
-        pass
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            inbox.try_recv()
-        except RuntimeError:  # still being undeclared
-            time.sleep(0.001)
-        except zenoh.ZError:  # undeclared
-            return
-
-
 class RateMeter:
     """Per-second rate of a growing counter between successive readings."""
 
@@ -207,7 +188,7 @@ class Presence:
         self._status = bus.QueryInbox(session, keys.status(run_id, pc.service))
         self._beat = 0
         self.last: dict[str, float] = {}
-        now = time.monotonic()
+        now = self._started = time.monotonic()
         self._next_stats = now
         self._next_log = now + pc.log_every_s
 
@@ -215,8 +196,9 @@ class Presence:
         return m.encode(m.StatsMessage(self.pc.service, self.pc.instance, time.time(), self.last))
 
     def publish(self, values: dict[str, float]) -> None:
-        """Send `values` now (non-finite ones are left out) with a heartbeat."""
+        """Send `values` (non-finite ones are left out) and ``uptime_s`` now, with a heartbeat."""
         self.last = {k: float(v) for k, v in values.items() if math.isfinite(float(v))}
+        self.last["uptime_s"] = time.monotonic() - self._started
         self._stats.put(self._message())
         self._heartbeat.put(m.encode(m.Heartbeat(self.pc.service, self.pc.instance, self._beat, time.time())))
         self._beat += 1

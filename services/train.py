@@ -27,6 +27,7 @@ from common.evaluate import EvalResult, policy_act, run_episodes
 from common.policy import Policy
 from common.policy_file import save_policy_file
 from common.progress import Progress
+from common.viz import Viz
 from services.actor.loop import ActorLoop, EpisodeSummary
 from services.learner.checkpoint import load_checkpoint, save_checkpoint
 from services.learner.learner import Learner
@@ -70,7 +71,12 @@ class Trainer:
         self.sink = TableSink(self.table)
         self.weights = LatestWeights()
         self.weights.publish(0, self.learner.policy_weights())
-        self.actor = ActorLoop(self.env, self.layout, cfg, Policy(self.layout, cfg), self.sink, self.weights, seed=t.seed)
+        # The live view: runs/<out>/viz/train-0.rrd by default (viz.sink=save).
+        self.viz = Viz.open(cfg.viz, run_id=self.out.name or "train", service="train", instance=0, run_dir=self.out)
+        self.viz.log_world(self.env.unwrapped.world)
+        self.viz.set_laser_angles(0, self.layout.beam_angles())
+        self.actor = ActorLoop(self.env, self.layout, cfg, Policy(self.layout, cfg), self.sink, self.weights,
+                               seed=t.seed, observer=self.viz.observe if self.viz.enabled else None)
         self.sample_rng = np.random.default_rng(t.seed + 1)
         self.eval_env = TurtlebotEnv(config=cfg.sim)
         self.eval_goals = sample_goal_set(self.eval_env.unwrapped.world, t.eval_episodes, t.eval_seed)
@@ -94,11 +100,15 @@ class Trainer:
             batch = self.table.sample(cfg.ddpg.batch_size, self.sample_rng)  # β annealed by the table
             priorities, self.last_metrics = self.learner.update(batch)
             self.table.update_priorities(batch.indices, batch.keys, priorities)
+            if self.viz.enabled and self.learner.step % 100 == 0:
+                self.viz.learner_stats({**self.last_metrics, "replay_size": len(self.table)}, self.learner.step)
             if self.learner.step % cfg.learner.broadcast_every == 0:
                 self.weights.publish(self.learner.step, self.learner.policy_weights())
         episodes = self.sink.take_episodes(cfg.switch.episodes_per_update)
         if episodes:
             self.last_switch = self.learner.update_switch(episodes) or self.last_switch
+            if self.viz.enabled and self.last_switch:
+                self.viz.learner_stats(self.last_switch, self.learner.step)
 
     def evaluate(self) -> EvalResult:
         self.eval_policy.load(self.learner.policy_weights())
@@ -218,6 +228,8 @@ class Trainer:
             if summary is not None:
                 self._append("metrics.csv", METRICS_FIELDS, self._episode_row(summary))
                 recent = (recent + [summary])[-50:]
+                if self.viz.enabled:
+                    self.viz.usage_overall(np.mean([r.usage for r in recent], axis=0), step)
                 # Evaluate and checkpoint at episode boundaries: a resumed run then starts
                 # a fresh episode exactly as the uninterrupted one would.
                 if pending_eval:
@@ -238,6 +250,7 @@ class Trainer:
 
     def _record_eval(self, result: EvalResult) -> None:
         self.last_eval = result
+        self.viz.eval_result(result.summary(), self.actor.env_step)
         self._append("eval.csv", EVAL_FIELDS, {"env_step": self.actor.env_step, **result.summary(), "wall_s": round(self.wall(), 2)})
         if result.success_rate > self.best_success:
             self.best_success = result.success_rate
@@ -256,6 +269,7 @@ class Trainer:
                 f"ddpg/pid/oa {usage[0]:.2f}/{usage[1]:.2f}/{usage[2]:.2f} learner {self.learner.step}")
 
     def close(self) -> None:
+        self.viz.close()
         self.env.close()
         self.eval_env.close()
 

@@ -19,7 +19,6 @@ from test_services import START_TIMEOUT, Stack, make_chunk, publish_until_counte
 from common import bus, keys
 from common import messages as m
 from services.learner.checkpoint import load_checkpoint
-from services.service_common import close_inbox
 
 
 def test_replay_restores_its_contents_after_sigkill(tmp_path: Path, free_port: int) -> None:
@@ -43,9 +42,7 @@ def test_replay_restores_its_contents_after_sigkill(tmp_path: Path, free_port: i
 
         saved = load_file(str(stack.run_dir / "replay" / "checkpoint.safetensors"))
         assert saved["table/store.obs"].shape == (120, 124)
-        stack.latest.clear()
-        stack.start_service("replay2", "replay", *sets)
-        stack.wait_for("the restarted replay", lambda: "size" in stack.values("replay"))
+        stack.restart("replay2", "replay", *sets)
         r = stack.values("replay")
         assert r["size"] == 120 and r["inserted"] == 120 and r["actor.2.chunks"] == 6
         assert r["actor.2.transitions"] == 120 and r["actor.2.gaps"] == 0
@@ -57,10 +54,11 @@ def test_replay_restores_its_contents_after_sigkill(tmp_path: Path, free_port: i
         for row in reply.batch.transitions.obs:
             assert np.any(np.all(published == row, axis=1))
         # The per-actor sequence state came back too: seq 3 again is a duplicate, seq 6 is new.
+        dups = r["actor.2.duplicates"]  # seq 0 may have been sent twice while the route formed
         pub.put(m.encode(chunks[3]))
         pub.put(m.encode(chunks[6]))
         stack.wait_for("the duplicate and the new chunk", lambda: stack.values("replay").get("actor.2.chunks") == 7
-                       and stack.values("replay").get("actor.2.duplicates") == 1, timeout=30)
+                       and stack.values("replay").get("actor.2.duplicates") == dups + 1, timeout=30)
         r = stack.values("replay")
         assert r["size"] == 140 and r["actor.2.gaps"] == 0
         assert stack.stop("replay2") == 0
@@ -102,12 +100,11 @@ def test_learner_resumes_its_checkpoint_after_sigkill(tmp_path: Path, free_port:
         try:
             time.sleep(0.5)
             weights.drain()  # anything the killed learner had sent
-            stack.latest.pop(("learner", "0"), None)
-            stack.start_service("learner2", "learner", *sets)
+            stack.restart("learner2", "learner", *sets)
             item = weights.recv(START_TIMEOUT)
             assert item is not None, stack.all_logs()
         finally:
-            close_inbox(weights)
+            weights.close()
         msg = m.decode_weights(item.payload)
         assert msg.version == budget
         for name, value in msg.weights.items():
@@ -122,9 +119,8 @@ def test_learner_resumes_its_checkpoint_after_sigkill(tmp_path: Path, free_port:
 
         # Restart with more data: it learns on from the checkpointed step, not from 0, and
         # stops by itself at --max-updates.
-        stack.latest.pop(("learner", "0"), None)
-        learner3 = stack.start_service("learner3", "learner", *sets, "--max-updates", str(budget + 120))
-        stack.wait_for("the third learner", lambda: stack.values("learner").get("step") == budget)
+        learner3 = stack.restart("learner3", "learner", *sets, "--max-updates", str(budget + 120))
+        assert stack.values("learner")["step"] == budget
         for seq in range(20, 24):
             pub.put(m.encode(make_chunk(0, seq, 50, rng)))
         assert learner3.wait(START_TIMEOUT) == 0, stack.log("learner3")

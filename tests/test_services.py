@@ -23,7 +23,6 @@ from common import messages as m
 from common.config import BusConfig
 from common.policy_file import read_policy_file
 from common.types import TransitionBatch
-from services.service_common import close_inbox
 
 REPO = Path(__file__).resolve().parents[1]
 OBS_DIM = 124  # the stage world's laser observation
@@ -96,7 +95,7 @@ class Stack:
                 proc.kill()
                 proc.wait(10)
         if self.stats_inbox is not None:
-            close_inbox(self.stats_inbox)
+            self.stats_inbox.close()
         if self.session is not None:
             self.session_cm.__exit__(None, None, None)
 
@@ -108,6 +107,16 @@ class Stack:
 
     def values(self, service: str, id: str = "0") -> dict[str, float]:
         return self.latest.get((service, id), {})
+
+    def restart(self, name: str, service: str, *args: str) -> subprocess.Popen:
+        """Start another instance of a service; forget the stats of the one before (the
+        new one's come with a smaller uptime than the time since this call)."""
+        started = time.monotonic()
+        proc = self.start_service(name, service, *args)
+        stats_id = ("actor", args[args.index("--id") + 1]) if "--id" in args else (service, "0")
+        self.wait_for(f"{name}'s first stats", lambda: self.values(*stats_id).get("uptime_s", 1e9)
+                      < time.monotonic() - started)
+        return proc
 
     def wait_for(self, what: str, condition: Callable[[], bool], timeout: float = START_TIMEOUT) -> None:
         """Poll stats until `condition()`; fail with the logs after `timeout` seconds."""
@@ -153,9 +162,14 @@ def publish_until_counted(stack: Stack, pub, chunk: m.TransitionChunk, counted: 
 
 
 def sample_once(stack: Stack, batch_size: int = 16) -> m.SampleReply:
-    replies = bus.query(stack.session, keys.replay_sample(stack.run_id),
-                        m.encode(m.SampleRequest(batch_size=batch_size)), timeout=10.0)
-    assert len(replies) == 1 and replies[0].ok, replies
+    """One sample request to the replay (asked again while no replay answers yet)."""
+    deadline = time.monotonic() + 30
+    while True:
+        replies = bus.query(stack.session, keys.replay_sample(stack.run_id),
+                            m.encode(m.SampleRequest(batch_size=batch_size)), timeout=5.0)
+        if replies or time.monotonic() > deadline:
+            break
+    assert len(replies) == 1 and replies[0].ok, (replies, stack.all_logs())
     return m.decode_sample_reply(replies[0].payload, obs_dim=OBS_DIM)
 
 
@@ -228,9 +242,10 @@ def test_stack_delivers_every_transition_once_and_holds_the_rate(tmp_path: Path,
         assert budget - 1 < r["sampled_updates"] <= budget
         assert r["samples_per_insert"] <= RATIO + BUFFER / total
         assert r["sampled"] == r["sampled_updates"] * 32
+        stack.wait_for("the learner to see the refusals", lambda: stack.values("learner").get("refused", 0) > 0,
+                       timeout=30)
         learner = stack.values("learner")
-        assert learner["step"] <= r["sampled_updates"]
-        assert learner["episodes"] > 0 and learner["refused"] > 0
+        assert learner["step"] <= r["sampled_updates"] and learner["episodes"] > 0
 
         for name in ("learner", "replay"):
             assert stack.stop(name) == 0, stack.log(name)
@@ -298,8 +313,8 @@ def test_actor_stops_after_steps_and_stamps_its_chunks(tmp_path: Path, free_port
                 time.sleep(0.05)
             eps = [e for _, e in episodes.drain_decoded(m.decode_episode, m.Rejects(), obs_dim=OBS_DIM)]
         finally:
-            close_inbox(chunks)
-            close_inbox(episodes)
+            chunks.close()
+            episodes.close()
         seqs = [c.seq for c in got]
         assert seqs == list(range(len(got))), seqs  # in order, none lost, none twice
         first = np.cumsum([0] + [len(c.batch) for c in got])[:-1]

@@ -110,6 +110,7 @@ def measure(cfg: Config, steps: int, chunk: int, seed: int, viz_dir: Path, max_h
     return {
         "without": statistics.median(chunk / t for t in without.cpu[1:]),
         "with": statistics.median(chunk / (t + per_chunk_extra) for t in with_viz.cpu[1:]),
+        "with_main_only": statistics.median(chunk / t for t in with_viz.cpu[1:]),
         "wall_without": chunk * n / sum(without.wall[1:]),
         "wall_with": chunk * n / sum(with_viz.wall[1:]),
         "extra_ms": extra * 1e3,
@@ -139,6 +140,7 @@ def main(argv: list[str]) -> int:
         r = measure(cfg, args.steps, args.chunk, args.seed, root, args.max_hz)
     print(f"{args.steps} steps per variant in chunks of {args.chunk}, {r['episodes']} episodes, .rrd {r['rrd_kb']:.0f} kB")
     print(f"Rerun threads + close: {r['extra_ms']:.0f} ms CPU, charged to the run with the view")
+    print(f"main thread only: with {r['with_main_only']:.1f} steps/s, overhead {1 - r['with_main_only'] / r['without']:.3f}")
     print(f"wall clock (reference): with {r['wall_with']:.1f} steps/s, without {r['wall_without']:.1f} steps/s")
     overhead = 1.0 - r["with"] / r["without"]
     print(f"median CPU time: with {r['with']:.1f} steps/s, without {r['without']:.1f} steps/s, overhead {overhead:.3f} (target <= 0.10)")

@@ -71,10 +71,14 @@ class ActorService:
         self.presence = sc.Presence(session, run, sc.PresenceConfig(
             "actor", str(self.actor_id), cfg.actor.stats_every_s, cfg.actor.log_every_s, LOG_FIELDS),
             self.logger)
-        if not self.sink.wait_for_subscriber(cfg.actor.replay_wait_s, stop):
+        def starting() -> None:  # stats while waiting: alive, not stepping yet
+            self.presence.tick(lambda: {"env_step": 0, "starting": 1,
+                                        "replay_subscribed": float(self.sink.subscribed)})
+
+        if not self.sink.wait_for_subscriber(cfg.actor.replay_wait_s, stop, starting):
             self.logger.info("no replay subscribed within %gs: acting anyway (the replay will report "
                              "the chunks it missed as gaps)", cfg.actor.replay_wait_s)
-        if not self.weights.wait(cfg.actor.weights_wait_s, stop):
+        if not self.weights.wait(cfg.actor.weights_wait_s, stop, starting):
             self.logger.info("no weights from the learner within %gs: acting with local version-0 weights",
                              cfg.actor.weights_wait_s)
             self.weights.offer(0, initial_weights(self.source, cfg))

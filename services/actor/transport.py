@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 
 import zenoh
 
@@ -25,7 +26,6 @@ from common import bus, keys
 from common import messages as m
 from common.interfaces import Weights
 from common.types import SwitchEpisode, TransitionBatch
-from services.service_common import close_inbox
 
 
 class ZenohSink:
@@ -44,14 +44,11 @@ class ZenohSink:
         """Whether anyone (the replay) subscribes to this actor's transitions now."""
         return bool(self._chunks.matching_status.matching)
 
-    def wait_for_subscriber(self, timeout: float, stop: threading.Event | None = None) -> bool:
-        """Wait up to `timeout` s for a subscriber of the transitions; True once there is one."""
-        deadline = time.monotonic() + timeout
-        while not self.subscribed:
-            if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
-                return False
-            time.sleep(0.02)
-        return True
+    def wait_for_subscriber(self, timeout: float, stop: threading.Event | None = None,
+                            idle: Callable[[], None] | None = None) -> bool:
+        """Wait up to `timeout` s for a subscriber of the transitions (calling `idle` now and
+        then); True once there is one."""
+        return _wait(lambda: self.subscribed, timeout, stop, idle)
 
     def add_transitions(self, batch: TransitionBatch, version: int) -> None:
         chunk = m.TransitionChunk(actor=self.actor_id, seq=self.chunks_sent, first=self.transitions_sent,
@@ -116,14 +113,11 @@ class ZenohWeightSource:
             if version > self._version:
                 self._version, self._weights = version, weights
 
-    def wait(self, timeout: float, stop: threading.Event | None = None) -> bool:
-        """Wait up to `timeout` s for the first weights; True once there are some."""
-        deadline = time.monotonic() + timeout
-        while self.version < 0:
-            if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
-                return False
-            time.sleep(0.02)
-        return True
+    def wait(self, timeout: float, stop: threading.Event | None = None,
+             idle: Callable[[], None] | None = None) -> bool:
+        """Wait up to `timeout` s for the first weights (calling `idle` now and then); True
+        once there are some."""
+        return _wait(lambda: self.version >= 0, timeout, stop, idle)
 
     def poll(self, have: int) -> tuple[int, Weights] | None:
         with self._lock:
@@ -134,4 +128,16 @@ class ZenohWeightSource:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(5)
-        close_inbox(self._inbox)
+        self._inbox.close()
+
+
+def _wait(done: Callable[[], bool], timeout: float, stop: threading.Event | None,
+          idle: Callable[[], None] | None) -> bool:
+    deadline = time.monotonic() + timeout
+    while not done():
+        if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
+            return False
+        if idle is not None:
+            idle()
+        time.sleep(0.02)
+    return True

@@ -263,7 +263,7 @@ class LearnerService:
             self.logger.info("checkpoint written to %s", self.path)
         finally:
             self.presence.close()
-            sc.close_inbox(self.episodes)
+            self.episodes.close()
             self.weights.close()
             self.priorities.undeclare()
 

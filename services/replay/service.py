@@ -45,7 +45,7 @@ from safetensors.numpy import save as st_save
 from common import bus, keys
 from common import messages as m
 from common.config import Config, ConfigError
-from common.policy_file import atomic_write_bytes
+from common.atomic import atomic_write_bytes
 from services import service_common as sc
 from services.replay.table import make_table
 
@@ -330,8 +330,8 @@ class ReplayService:
         self.presence.publish(self.stats())
         self.presence.log("final: ")
         self.queries.close()
-        sc.close_inbox(self.chunks)
-        sc.close_inbox(self.priorities)
+        self.chunks.close()
+        self.priorities.close()
         self.presence.close()
         self.checkpoint()
         self.logger.info("checkpoint written to %s", self.path)
