@@ -44,8 +44,8 @@ from safetensors.numpy import save as st_save
 
 from common import bus, keys
 from common import messages as m
-from common.config import Config, ConfigError
 from common.atomic import atomic_write_bytes
+from common.config import Config, ConfigError
 from services import service_common as sc
 from services.replay.table import make_table
 
