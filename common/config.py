@@ -190,9 +190,20 @@ class ReplayServiceConfig:
         1.0, "Rate limit R, in learner updates (sampled batches of ddpg.batch_size transitions) per "
         "inserted transition; 1.0 = the paper's one update per env step. Sampling is allowed while "
         "updates sampled + request <= R*(inserted - replay.min_size) + error_buffer (Reverb's "
-        "SampleToInsertRatio); inserts are never refused."
+        "SampleToInsertRatio). Inserts are never refused (nothing is lost); instead actors with "
+        "actor.throttle pace themselves so that R*(inserted - replay.min_size) - sampled stays "
+        "<= error_buffer (the data does not outrun the learner)."
     )
-    error_buffer: float = _f(100.0, "Slack of the rate limiter, in updates (>= 1).")
+    error_buffer: float = _f(
+        200.0, "Slack of the rate limiter, in updates (>= 1), on both sides: the learner may run this far "
+        "ahead of the data, the data this far ahead of the learner (plus up to about one actor.chunk "
+        "per actor still on its way). Keep 2*error_buffer >= R * actors * actor.chunk, or the learner "
+        "waits on partial chunks: 200 suits up to 8 actors of the default chunk of 50."
+    )
+    limiter_every_s: float = _f(
+        0.05, "Seconds between publications of the limiter state on sg/<run>/replay/limiter (the "
+        "actors pace themselves by it)."
+    )
     checkpoint_every_s: float = _f(60.0, "Seconds between replay checkpoints (0: only on shutdown).")
     dir: str = _f("", "Checkpoint directory (default <run dir>/replay).")
     stats_every_s: float = _f(1.0, "Seconds between stats messages.")
@@ -236,6 +247,16 @@ class ActorServiceConfig:
         "before stepping, so the first chunks are not sent to nobody."
     )
     recent_episodes: int = _f(100, "Episodes in the actor's success_rate.")
+    throttle: bool = _f(
+        True, "Pace env steps to the replay's rate limiter (sg/<run>/replay/limiter): wait, before a "
+        "step, while this actor's share of the insert allowance is used up (the data does not "
+        "outrun the learner; weights are never waited for). Off: step flat out."
+    )
+    limiter_stale_s: float = _f(
+        2.0, "With throttle on: when no limiter message has arrived for this many seconds (no "
+        "replay yet, or it is down), step unthrottled; the data can then outrun the learner, "
+        "nothing is lost."
+    )
 
 
 @dataclass

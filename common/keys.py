@@ -9,6 +9,7 @@ bridged by zenoh-bridge-ros2dds under their ROS names (DESIGN.md §4, §7).
 | ``sg/<run>/episodes/<actor>``          | put (BLOCK) | actor ``<actor>``            | learner (REINFORCE, on-policy)    | EpisodeMessage               |
 | ``sg/<run>/replay/sample``             | queryable   | replay (replies)             | learner (``get`` with a timeout)  | SampleRequest → SampleReply  |
 | ``sg/<run>/replay/priorities``         | put (BLOCK) | learner                      | replay                            | PriorityUpdate               |
+| ``sg/<run>/replay/limiter``            | put (DROP)  | replay (every ~50 ms)        | actors (newest only: pacing)      | LimiterMessage               |
 | ``sg/<run>/weights``                   | put, cached | learner (latest value kept)  | actors, late joiners get it at once | WeightsMessage             |
 | ``sg/<run>/stats/<service>/<id>``      | put (DROP)  | every service                | ``sguide status``, viz, tests     | StatsMessage                 |
 | ``sg/<run>/alive/<service>/<id>``      | liveliness  | every service (token)        | ``sguide status``, learner, tests | (token, no payload)          |
@@ -93,6 +94,11 @@ def replay_sample(run_id: str) -> str:
 def replay_priorities(run_id: str) -> str:
     """Priority updates from the learner to the replay."""
     return f"{prefix(run_id)}/replay/priorities"
+
+
+def replay_limiter(run_id: str) -> str:
+    """The replay's rate-limiter state, which actors pace their inserts by."""
+    return f"{prefix(run_id)}/replay/limiter"
 
 
 def weights(run_id: str) -> str:

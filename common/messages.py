@@ -34,7 +34,9 @@ from common.types import SampledBatch, SwitchEpisode, TransitionBatch
 SCHEMA_VERSION = 1
 DTYPES = frozenset({"<f4", "<f8", "<i4", "<i8", "|i1", "|u1"})
 EVENTS = ("reach", "crash", "timeout")
-SAMPLE_STATUSES = ("ok", "not_ready")
+# not_ready: the table is below replay.min_size; rate_limited: the learner is ahead of the
+# data by the limiter's error buffer. Both mean "ask again shortly".
+SAMPLE_STATUSES = ("ok", "not_ready", "rate_limited")
 N_CONTROLLERS = 3
 _NP_DTYPES = {name: np.dtype(name) for name in DTYPES}
 _I64_MAX = 2**63 - 1
@@ -100,7 +102,7 @@ class SampleRequest:
 
 @dataclass
 class SampleReply:
-    status: str  # "ok" | "not_ready"
+    status: str  # "ok" | "not_ready" | "rate_limited"
     table_size: int
     batch: SampledBatch | None = None  # present iff status == "ok"
 
@@ -129,9 +131,30 @@ class Heartbeat:
     time: float
 
 
+@dataclass
+class LimiterMessage:
+    """The replay's sample-to-insert limiter, for the actors to pace their inserts by.
+
+    Counts are in transitions (inserted) and learner updates (sampled). ``allowance`` is
+    the number of transitions that may still be inserted before the data is more than
+    ``error_buffer`` updates ahead of the learner:
+    ``min_size + (sampled + error_buffer) / samples_per_insert - inserted`` (negative once
+    overshot). ``actors`` is how many actors share it (live ones, at least 1)."""
+
+    seq: int  # message count of this replay process
+    time: float  # sender wall clock
+    inserted: int
+    sampled: float
+    samples_per_insert: float
+    error_buffer: float
+    min_size: int
+    actors: int
+    allowance: float
+
+
 Message = (
     TransitionChunk | EpisodeMessage | PriorityUpdate | SampleRequest | SampleReply
-    | WeightsMessage | StatsMessage | Heartbeat
+    | WeightsMessage | StatsMessage | Heartbeat | LimiterMessage
 )
 
 # ----------------------------------------------------------------------------- field helpers
@@ -557,18 +580,62 @@ def decode_heartbeat(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> Heartbe
     return _heartbeat(obj, limits)
 
 
+# ----------------------------------------------------------------------------- limiter
+
+MAX_ACTORS = 1_000_000
+
+
+def encode_limiter(m: LimiterMessage, limits: Limits = DEFAULT_LIMITS) -> bytes:
+    _check_limiter(m)
+    return _pack("limiter", {
+        "seq": int(m.seq), "time": float(m.time), "inserted": int(m.inserted), "sampled": float(m.sampled),
+        "samples_per_insert": float(m.samples_per_insert), "error_buffer": float(m.error_buffer),
+        "min_size": int(m.min_size), "actors": int(m.actors), "allowance": float(m.allowance),
+    }, limits)
+
+
+def _check_limiter(m: LimiterMessage) -> None:
+    for name in ("sampled", "samples_per_insert", "error_buffer", "allowance", "time"):
+        if not math.isfinite(getattr(m, name)):
+            raise MessageError("not_finite", f"field {name!r} = {getattr(m, name)} is not finite")
+    if m.samples_per_insert <= 0:
+        raise MessageError("range", f"field 'samples_per_insert' = {m.samples_per_insert} must be > 0")
+    for name in ("sampled", "error_buffer"):
+        if getattr(m, name) < 0:
+            raise MessageError("range", f"field {name!r} = {getattr(m, name)} must be >= 0")
+    if not 1 <= m.actors <= MAX_ACTORS:
+        raise MessageError("range", f"field 'actors' = {m.actors} is outside [1, {MAX_ACTORS}]")
+
+
+def _limiter(obj: dict, limits: Limits) -> LimiterMessage:
+    msg = LimiterMessage(
+        seq=_int(obj, "seq"), time=_float(obj, "time"), inserted=_int(obj, "inserted"),
+        sampled=_float(obj, "sampled"), samples_per_insert=_float(obj, "samples_per_insert"),
+        error_buffer=_float(obj, "error_buffer"), min_size=_int(obj, "min_size"),
+        actors=_int(obj, "actors", 1, MAX_ACTORS), allowance=_float(obj, "allowance"),
+    )
+    _check_limiter(msg)
+    return msg
+
+
+def decode_limiter(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> LimiterMessage:
+    obj = _unpack(payload, limits)
+    _expect_kind(obj, "limiter")
+    return _limiter(obj, limits)
+
+
 # ----------------------------------------------------------------------------- any
 
 _DECODERS: dict[str, Callable[[dict, Limits], Any]] = {
     "transitions": _transition_chunk, "episode": _episode, "priorities": _priority_update,
     "sample_request": _sample_request, "sample_reply": _sample_reply, "weights": _weights,
-    "stats": _stats, "heartbeat": _heartbeat,
+    "stats": _stats, "heartbeat": _heartbeat, "limiter": _limiter,
 }
 _ENCODERS: dict[type, Callable[..., bytes]] = {
     TransitionChunk: encode_transition_chunk, EpisodeMessage: encode_episode,
     PriorityUpdate: encode_priority_update, SampleRequest: encode_sample_request,
     SampleReply: encode_sample_reply, WeightsMessage: encode_weights, StatsMessage: encode_stats,
-    Heartbeat: encode_heartbeat,
+    Heartbeat: encode_heartbeat, LimiterMessage: encode_limiter,
 }
 KINDS = tuple(_DECODERS)
 

@@ -14,6 +14,9 @@
   also carries ``uptime_s``, so a restarted instance is told apart) with a heartbeat beside them, an answer to ``sg/<run>/status/<service>`` queries (the latest
   stats), and the same figures as a status line on stdout every few seconds, so
   supervisord's logs show progress.
+- `serve`: the life of a built service (`Service`: connect, run, close) on the bus, the
+  same for every service: SIGTERM / SIGINT handler, session, connect, run until stopped,
+  close the service, then the session; exit code 0.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TypeVar
+from typing import Protocol, TypeVar
 
 import zenoh
 
@@ -241,6 +244,43 @@ def construct(build: Callable[[], T]) -> T:
         raise
     except ValueError as e:
         raise ConfigError(str(e)) from None
+
+
+class Service(Protocol):
+    """What `serve` drives: a service built from config, not yet on the bus."""
+
+    def connect(self, session: zenoh.Session, stop: threading.Event) -> None:
+        """Declare its publishers, subscribers and queryables (may wait, honouring `stop`)."""
+
+    def run(self, stop: threading.Event) -> None:
+        """Work until `stop` is set (or the service's own end, e.g. --steps)."""
+
+    def close(self) -> None:
+        """Final stats and checkpoints, undeclare everything; safe after a partial connect
+        or none at all."""
+
+
+def serve(cfg: Config, service: Service, logger: logging.Logger) -> int:
+    """Put `service` on the bus until SIGTERM / SIGINT (or its own end): open the session
+    (waiting for the router while still honouring a stop: then close the service and leave
+    at once with exit code 0), connect, run, and close the service, then the session, even
+    when one of them raised. Returns the exit code, 0."""
+    stop = bus.install_shutdown()
+    session = open_session_or_stop(cfg, stop, logger)
+    if session is None:
+        logger.info("stopped before connecting")
+        service.close()
+        exit_now(0)
+    try:
+        try:
+            service.connect(session, stop)
+            service.run(stop)
+        finally:
+            service.close()
+    finally:
+        session.close()
+    logger.info("stopped")
+    return 0
 
 
 def run_guarded(prog: str, body: Callable[[], int]) -> int:

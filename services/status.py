@@ -5,6 +5,12 @@ publishes about once a second) and to the liveliness tokens ``sg/<run>/alive/**`
 about two seconds, then prints live actors, replay size and rates, learner step and
 updates/s, weight version and lag. ``--json`` prints one JSON object instead.
 
+An actor's weight lag is the learner's latest announced weight version minus the version
+the actor acts with, never negative (`weight_lags`): stats arrive about once a second from
+each service independently, so an actor's report can be newer than the learner's, and
+any version an actor holds was announced by the learner, so the latest announced version
+is the newest of the learner's and the actors' reports.
+
 `StackWatch` is the reader behind it; `sguide up` and `sguide bench system` use it too.
 """
 
@@ -42,6 +48,20 @@ def _num(values: dict[str, float], name: str) -> float | None:
 
 def _int_or_none(value: float | None) -> int | None:
     return None if value is None else int(value)
+
+
+def weight_lags(learner_version: int | None,
+                actor_versions: dict[str, int | None]) -> tuple[int | None, dict[str, int | None]]:
+    """(the latest announced weight version, each actor's lag behind it).
+
+    The latest announced version is the newest of the learner's report and the actors'
+    (an actor only holds versions the learner announced; its report may be newer than the
+    learner's); each lag is that minus the actor's version, so never negative. None where
+    nothing is known: no version anywhere, or an actor that reported none."""
+    known = [v for v in (learner_version, *actor_versions.values()) if v is not None and v >= 0]
+    latest = max(known) if known else learner_version
+    lags = {i: None if v is None or latest is None else max(0, latest - v) for i, v in actor_versions.items()}
+    return latest, lags
 
 
 class StackWatch:
@@ -111,18 +131,20 @@ class StackWatch:
         learner = _newest(self.fresh("learner", now))
         rv = replay.message.values if replay else {}
         lv = learner.message.values if learner else {}
-        weight_version = _int_or_none(_num(lv, "weight_version"))
+        fresh_actors = sorted(self.fresh("actor", now).items(), key=lambda kv: _id_order(kv[0]))
+        weight_version, lag_of = weight_lags(
+            _int_or_none(_num(lv, "weight_version")),
+            {i: _int_or_none(_num(s.message.values, "weight_version")) for i, s in fresh_actors})
         actors = {}
-        for i, s in sorted(self.fresh("actor", now).items(), key=lambda kv: _id_order(kv[0])):
+        for i, s in fresh_actors:
             v = s.message.values
-            av = _int_or_none(_num(v, "weight_version"))
             actors[i] = {
                 "alive": ("actor", i) in self.alive,
                 "env_step": _int_or_none(_num(v, "env_step")),
                 "steps_per_s": _num(v, "steps_per_s"),
                 "episodes": _int_or_none(_num(v, "episodes")),
-                "weight_version": av,
-                "weight_lag": None if av is None or weight_version is None else weight_version - av,
+                "weight_version": _int_or_none(_num(v, "weight_version")),
+                "weight_lag": lag_of[i],
                 "success_rate": _num(v, "success_rate"),
                 "episode_return": _num(v, "episode_return"),
             }

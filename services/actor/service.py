@@ -9,6 +9,18 @@ actor.weights_wait_s for the learner's (cached) weights, then
 acts with locally initialised ones, version 0 (the learner's own step-0 weights: same
 seed, same construction) until newer ones arrive. Seeded with train.seed + actor id.
 
+Pacing (actor.throttle, default on): before each step the actor checks its share of the
+replay's insert allowance (``sg/<run>/replay/limiter``, services/actor/transport.py
+`Pacer`) and, while it is used up, waits in small sleeps (still publishing stats, still
+honouring a stop) until the learner has sampled enough: the data does not outrun the
+learner, and nothing is lost. With no limiter message for actor.limiter_stale_s (no
+replay, or it is down) it steps unthrottled (then the data can outrun the learner). It
+never waits on the learner's weights.
+
+The Rerun view (common.viz, sink from viz.*; default ``<run dir>/viz/actor-<id>.rrd``):
+the world, and the loop's episodes and steps through its observer hook (trajectories
+coloured by controller, robot, laser, goal, returns, usage).
+
 Stats on ``sg/<run>/stats/actor/<id>`` about once a second, a liveliness token on
 ``sg/<run>/alive/actor/<id>``, a status line on stdout every few seconds. ``--steps N``
 stops after N env steps; otherwise it runs until SIGTERM / SIGINT. Either way the last
@@ -23,22 +35,24 @@ import sys
 import threading
 import time
 from collections import deque
+from pathlib import Path
 
 import zenoh
 
-from common import bus
 from common.config import Config, ConfigError
 from common.policy import Policy, policy_weight_shapes
+from common.viz import Viz
 from services import service_common as sc
 from services.actor.loop import ActorLoop
 from services.actor.sources import ActorSource, make_source
-from services.actor.transport import ZenohSink, ZenohWeightSource
+from services.actor.transport import Pacer, ZenohLimiter, ZenohSink, ZenohWeightSource
 
 PROG = "sguide actor"
 LOG_FIELDS = ("env_step", "steps_per_s", "episodes", "weight_version", "weights_received", "chunks_sent",
-              "episode_return", "success_rate")
+              "throttled_s", "episode_return", "success_rate")
 # Pause after the last chunk before closing, so zenoh sends what is still queued.
 CLOSE_LINGER_S = 0.5
+THROTTLE_SLEEP_S = 0.005  # one pause while this actor's insert allowance is used up
 
 
 def initial_weights(source: ActorSource, cfg: Config) -> dict:
@@ -54,13 +68,28 @@ def initial_weights(source: ActorSource, cfg: Config) -> dict:
 class ActorService:
     """One ActorLoop wired to Zenoh, with stats."""
 
-    def __init__(self, cfg: Config, actor_id: int, logger: logging.Logger) -> None:
-        """Open the observation source (before connecting: a bad world is reported at once)."""
-        self.cfg, self.actor_id, self.logger = cfg, actor_id, logger
+    def __init__(self, cfg: Config, actor_id: int, logger: logging.Logger, run_dir: Path | None = None,
+                 steps: int | None = None) -> None:
+        """Open the observation source and the view (before connecting: a bad world is
+        reported at once). `run` ends after `steps` env steps (None: when stopped)."""
+        self.cfg, self.actor_id, self.logger, self.steps = cfg, actor_id, logger, steps
         self.source = make_source(cfg)
         self.recent: deque[bool] = deque(maxlen=cfg.actor.recent_episodes)
         self.last_return = 0.0
         self.step_rate = sc.RateMeter()
+        self.pacer = Pacer(cfg.actor.limiter_stale_s)
+        self.paced = False  # whether the last pacing check had a fresh limiter
+        self.throttled_s = 0.0  # time spent waiting for the allowance
+        self.throttle_waits = 0
+        self.viz = self._open_viz(run_dir)
+
+    def _open_viz(self, run_dir: Path | None) -> Viz:
+        viz = Viz.open(self.cfg.viz, self.cfg.bus.run_id, "actor", self.actor_id, run_dir)
+        world = getattr(self.source, "world", None)  # a robot has no world file
+        if world is not None:
+            viz.log_world(world)
+        viz.set_laser_angles(self.actor_id, self.source.layout.beam_angles())
+        return viz
 
     def connect(self, session: zenoh.Session, stop: threading.Event) -> None:
         """Declare the sink, the weight source and the stats on `session`; take the first
@@ -68,6 +97,7 @@ class ActorService:
         cfg, run, layout = self.cfg, self.cfg.bus.run_id, self.source.layout
         self.sink = ZenohSink(session, run, self.actor_id)
         self.weights = ZenohWeightSource(session, run, policy_weight_shapes(layout, cfg), self.logger)
+        self.limiter = ZenohLimiter(session, run, self.logger)
         self.presence = sc.Presence(session, run, sc.PresenceConfig(
             "actor", str(self.actor_id), cfg.actor.stats_every_s, cfg.actor.log_every_s, LOG_FIELDS),
             self.logger)
@@ -83,7 +113,8 @@ class ActorService:
                              cfg.actor.weights_wait_s)
             self.weights.offer(0, initial_weights(self.source, cfg))
         self.loop = ActorLoop(self.source, layout, cfg, Policy(layout, cfg), self.sink, self.weights,
-                              seed=cfg.train.seed + self.actor_id, actor_id=self.actor_id)
+                              seed=cfg.train.seed + self.actor_id, actor_id=self.actor_id,
+                              observer=self.viz.observe if self.viz.enabled else None)
         self.step_rate(0)
 
     def stats(self) -> dict[str, float]:
@@ -95,12 +126,53 @@ class ActorService:
             "transitions_sent": sink.transitions_sent, "episodes_sent": sink.episodes_sent,
             "episode_return": self.last_return, "replay_subscribed": float(sink.subscribed),
             "success_rate": sum(self.recent) / len(self.recent) if self.recent else 0.0,
+            "throttle": float(self.cfg.actor.throttle), "paced": float(self.paced),
+            "throttled_s": self.throttled_s, "throttle_waits": self.throttle_waits,
+            "limiter_received": self.limiter.received, "limiter_rejected": self.limiter.rejects.total,
+            "insert_share": self.pacer.share,
         }
 
-    def run(self, stop: threading.Event, steps: int | None) -> None:
-        self.logger.info("actor %d acting (source %s, weights version %d)", self.actor_id,
-                         self.cfg.actor.source, self.loop.version)
+    def take_limiter(self) -> bool:
+        """Take the newest limiter message; True while the limiter is fresh (logs changes)."""
+        msg = self.limiter.poll()
+        now = time.monotonic()
+        if msg is not None:
+            self.pacer.update(msg, self.loop.env_step, now)
+        fresh = self.pacer.fresh(now)
+        if fresh != self.paced:
+            self.paced = fresh
+            if fresh:
+                lim = self.pacer.latest
+                self.logger.info("pacing to the replay's rate limiter (R %g, error buffer %g, %d actor(s))",
+                                 lim.samples_per_insert, lim.error_buffer, lim.actors)
+            else:
+                self.logger.info("no limiter message for %gs: stepping unthrottled (the data can outrun the "
+                                 "learner; nothing is lost)", self.pacer.stale_s)
+        return fresh
+
+    def pace(self, stop: threading.Event) -> None:
+        """Before a step: wait while this actor's share of the insert allowance is used up."""
+        if not self.take_limiter() or self.pacer.may_step(self.loop.env_step, time.monotonic()):
+            return
+        started = time.monotonic()
+        self.throttle_waits += 1
+        while not stop.wait(THROTTLE_SLEEP_S):
+            self.take_limiter()
+            if self.pacer.may_step(self.loop.env_step, time.monotonic()):
+                break
+            self.presence.tick(self.stats)
+        self.throttled_s += time.monotonic() - started
+
+    def run(self, stop: threading.Event) -> None:
+        steps, throttle = self.steps, self.cfg.actor.throttle
+        self.logger.info("actor %d acting (source %s, weights version %d, %s)", self.actor_id,
+                         self.cfg.actor.source, self.loop.version,
+                         "paced by the replay's limiter" if throttle else "throttle off")
         while not stop.is_set() and (steps is None or self.loop.env_step < steps):
+            if throttle:
+                self.pace(stop)
+                if stop.is_set():
+                    break
             summary = self.loop.step()
             if summary is not None:
                 self.recent.append(summary.event == "reach")
@@ -108,7 +180,8 @@ class ActorService:
             self.presence.tick(self.stats)
 
     def close(self) -> None:
-        """Flush the partial chunk, send final stats, undeclare (before the session closes)."""
+        """Flush the partial chunk, send final stats, undeclare (before the session
+        closes), close the view."""
         try:
             if hasattr(self, "loop"):
                 self.loop.flush()
@@ -116,9 +189,10 @@ class ActorService:
                 self.presence.log("final: ")
                 time.sleep(CLOSE_LINGER_S)
         finally:
-            for part in ("presence", "weights", "sink"):
+            for part in ("presence", "limiter", "weights", "sink"):
                 if hasattr(self, part):
                     getattr(self, part).close()
+            self.viz.close()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -132,7 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
 def check_config(cfg: Config, steps: int | None) -> None:
     a = cfg.actor
     sc.positive("actor", a, ("chunk", "stats_every_s", "log_every_s", "recent_episodes"))
-    sc.positive("actor", a, ("weights_wait_s", "replay_wait_s"), allow_zero=True)
+    sc.positive("actor", a, ("weights_wait_s", "replay_wait_s", "limiter_stale_s"), allow_zero=True)
     sc.require(a.id >= 0, "actor.id (--id)", f"must be >= 0, got {a.id!r}")
     sc.require(steps is None or steps >= 0, "--steps", f"must be >= 0, got {steps!r}")
 
@@ -141,32 +215,18 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
     def body() -> int:
-        cfg, _run_dir = sc.load_service_config(args)
+        cfg, run_dir = sc.load_service_config(args)
         if args.id is not None:
             cfg.actor.id = args.id
         check_config(cfg, args.steps)
         if cfg.actor.source == "ros2":
             raise ConfigError("actor.source = ros2 is not implemented yet (a later issue); use sim")
         logger = sc.setup_logging(f"actor.{cfg.actor.id}")
-        service = sc.construct(lambda: ActorService(cfg, cfg.actor.id, logger))
+        service = sc.construct(lambda: ActorService(cfg, cfg.actor.id, logger, run_dir, args.steps))
         try:
-            stop = bus.install_shutdown()
-            session = sc.open_session_or_stop(cfg, stop, logger)
-            if session is None:
-                logger.info("stopped before connecting")
-                sc.exit_now(0)
-            try:
-                service.connect(session, stop)
-                try:
-                    service.run(stop, args.steps)
-                finally:
-                    service.close()
-            finally:
-                session.close()
+            return sc.serve(cfg, service, logger)
         finally:
             service.source.close()
-        logger.info("stopped")
-        return 0
 
     return sc.run_guarded(PROG, body)
 

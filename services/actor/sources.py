@@ -27,6 +27,7 @@ class ActorSource(Protocol):
     """Observations and actions of one robot, simulated or real."""
 
     layout: ObsLayout
+    world: Any  # the common.sim World, for the view; None for a real robot
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]: ...
 
@@ -43,6 +44,7 @@ class SimSource:
 
         self.env = TurtlebotEnv(config=cfg.sim)
         self.layout: ObsLayout = self.env.layout
+        self.world = self.env.world
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         return self.env.reset(seed=seed, options=options)

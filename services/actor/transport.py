@@ -11,6 +11,14 @@
   background thread decodes and checks each message against the policy's weight names
   and shapes and keeps the newest in a locked slot; `poll` only reads that slot, so it
   never blocks and the loop swaps new weights in between steps.
+- `ZenohLimiter` + `Pacer`: the replay's limiter state (``sg/<run>/replay/limiter``, newest
+  only) and the decision whether the actor may take its next env step. On each message
+  the actor's share is the insert allowance divided by the live actors; it may step while
+  its steps since that message are below the share. Transitions not yet counted by the
+  replay (the partial chunk, chunks in flight) are not known to it, so the data can run
+  ahead of the ratio by the error buffer plus about one chunk per actor, no more. No
+  message for `stale_s` (no replay, or it went away): step freely (the data can then
+  outrun the learner; nothing is lost).
 """
 
 from __future__ import annotations
@@ -141,3 +149,51 @@ def _wait(done: Callable[[], bool], timeout: float, stop: threading.Event | None
             idle()
         time.sleep(0.02)
     return True
+
+
+class Pacer:
+    """Whether an actor may step now, from the newest limiter message (pure: no bus)."""
+
+    def __init__(self, stale_s: float) -> None:
+        self.stale_s = float(stale_s)
+        self.latest: m.LimiterMessage | None = None
+        self.share = 0.0  # transitions this actor may add after `base_step`
+        self.base_step = 0
+        self._received = -float("inf")  # monotonic time of the newest message
+
+    def update(self, msg: m.LimiterMessage, env_step: int, now: float) -> None:
+        """Take a newer limiter message, received when the actor had taken `env_step` steps."""
+        self.latest = msg
+        self.share = msg.allowance / max(1, msg.actors)
+        self.base_step = int(env_step)
+        self._received = now
+
+    def fresh(self, now: float) -> bool:
+        """A limiter message arrived within `stale_s`."""
+        return now - self._received <= self.stale_s
+
+    def may_step(self, env_step: int, now: float) -> bool:
+        """True unless this actor's share is used up while the limiter is fresh."""
+        return not self.fresh(now) or env_step - self.base_step < self.share
+
+
+class ZenohLimiter:
+    """The newest valid LimiterMessage of the run's replay (`poll` never blocks)."""
+
+    def __init__(self, session: zenoh.Session, run_id: str, logger: logging.Logger | None = None) -> None:
+        self.rejects = m.Rejects("limiter", logger=logger)
+        self.received = 0
+        self._inbox = bus.Inbox.subscribe(session, keys.replay_limiter(run_id), capacity=4, latest_only=True)
+
+    def poll(self) -> m.LimiterMessage | None:
+        """The newest message queued since the last poll (None if nothing new and valid)."""
+        newest = None
+        for _key, msg in self._inbox.drain_decoded(m.decode_limiter, self.rejects):
+            newest = msg
+        if newest is None:
+            return None
+        self.received += 1
+        return newest
+
+    def close(self) -> None:
+        self._inbox.close()

@@ -2,8 +2,10 @@
 
 - Batches come from the replay's queryable ``sg/<run>/replay/sample``: a `Prefetcher`
   thread keeps learner.prefetch requests in flight, so the round trip overlaps the
-  updates. A ``not_ready`` or rate-limited reply (the replay's sample-to-insert limiter)
-  makes it pause learner.backoff_s before asking again; no reply (no replay yet) is retried.
+  updates. A ``not_ready`` or ``rate_limited`` reply (the replay's sample-to-insert
+  limiter) makes it pause learner.backoff_s before asking again (doubling while refused);
+  no reply (no replay yet) is retried. Both refusals are counted (``refused``,
+  ``rate_limited``, ``not_ready``).
 - Each update's new priorities go back on ``sg/<run>/replay/priorities`` (BLOCK).
 - The switch learns from the on-policy switch episodes actors publish on
   ``sg/<run>/episodes/*`` (REINFORCE, switch.episodes_per_update at a time), never from
@@ -18,6 +20,11 @@
   on shutdown; restored at start unless --no-resume. ``<run dir>/policy.safetensors``
   (common.policy_file, for ``sguide eval --policy``) every learner.policy_every updates and
   at every checkpoint.
+- The Rerun view (common.viz, sink from viz.*; default a file
+  ``<run dir>/viz/learner-0.rrd``): every VIZ_EVERY updates the losses, q_mean,
+  updates_per_s, weight_lag and the switch's figures on the ``update`` timeline; the
+  overall controller shares of the switch's decisions over the recent episodes
+  (``curves/usage/all``) as episodes arrive.
 """
 
 from __future__ import annotations
@@ -42,6 +49,7 @@ from common import messages as m
 from common.config import Config, ConfigError, to_dict
 from common.policy_file import save_policy_file
 from common.types import SampledBatch
+from common.viz import Viz
 from services import service_common as sc
 from services.learner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from services.learner.learner import Learner
@@ -51,6 +59,27 @@ CHECKPOINT = "checkpoint.safetensors"
 MAX_BACKOFF_FACTOR = 16  # repeated refusals stretch the pause up to this many backoff_s
 LOG_FIELDS = ("step", "updates_per_s", "weight_version", "weight_lag_mean", "episodes", "mean_return",
               "success_rate", "critic_loss", "actor_loss", "refused")
+VIZ_EVERY = 100  # updates between learner figures in the Rerun view
+USAGE_EPISODES = 50  # recent switch episodes in the overall controller shares
+SWITCH_FIELDS = ("switch_loss", "baseline_loss", "switch_entropy", "p_ddpg", "p_pid", "p_oa")
+
+
+def take_replies(replies: list[bus.Reply], rejects: m.Rejects, obs_dim: int) -> tuple[list[SampledBatch], list[str]]:
+    """The batches among the replay's `replies`, and the statuses of the refusals
+    (``not_ready`` / ``rate_limited``); a bad reply is counted in `rejects` and dropped."""
+    batches, refusals = [], []
+    for r in replies:
+        if not r.ok:
+            rejects.add("reply_err", "replay", r.payload[:80].decode(errors="replace"))
+            continue
+        reply = rejects.decode(m.decode_sample_reply, r.payload, sender=r.key, obs_dim=obs_dim)
+        if reply is None:
+            continue
+        if reply.batch is None:
+            refusals.append(reply.status)
+        else:
+            batches.append(reply.batch)
+    return batches, refusals
 
 
 class Prefetcher:
@@ -64,7 +93,8 @@ class Prefetcher:
         self.timeout, self.backoff = lc.sample_timeout_s, lc.backoff_s
         self.step, self.rejects = step, rejects
         self.ready: queue.Queue[SampledBatch] = queue.Queue()
-        self.refused = 0  # not_ready / rate-limited replies
+        self.refused = 0  # not_ready / rate_limited replies
+        self.refusals = {"not_ready": 0, "rate_limited": 0}
         self.unanswered = 0  # requests no replay answered in time
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="prefetch", daemon=True)
@@ -93,20 +123,13 @@ class Prefetcher:
         if not replies:
             self.unanswered += 1
             return False
-        served = False
-        for r in replies:
-            if not r.ok:
-                self.rejects.add("reply_err", "replay", r.payload[:80].decode(errors="replace"))
-                continue
-            reply = self.rejects.decode(m.decode_sample_reply, r.payload, sender=r.key, obs_dim=self.obs_dim)
-            if reply is None:
-                continue
-            if reply.batch is None:
-                self.refused += 1
-                continue
-            self.ready.put(reply.batch)
-            served = True
-        return served
+        batches, refusals = take_replies(replies, self.rejects, self.obs_dim)
+        for status in refusals:
+            self.refused += 1
+            self.refusals[status] = self.refusals.get(status, 0) + 1
+        for batch in batches:
+            self.ready.put(batch)
+        return bool(batches)
 
     def get(self, timeout: float) -> SampledBatch | None:
         try:
@@ -122,12 +145,13 @@ class Prefetcher:
 class LearnerService:
     """The Learner, its bus endpoints and its files; `run` until stopped or max updates."""
 
-    def __init__(self, cfg: Config, run_dir: Path, resume: bool, logger: logging.Logger) -> None:
-        """Build the Learner and restore its checkpoint (before connecting: a bad config or
-        checkpoint is reported at once)."""
+    def __init__(self, cfg: Config, run_dir: Path, resume: bool, logger: logging.Logger,
+                 max_updates: int | None = None) -> None:
+        """Build the Learner, restore its checkpoint and open the view (before connecting:
+        a bad config or checkpoint is reported at once). `run` ends at `max_updates`."""
         from common.sim import layout_for
 
-        self.cfg, self.run_dir, self.logger = cfg, run_dir, logger
+        self.cfg, self.run_dir, self.logger, self.max_updates = cfg, run_dir, logger, max_updates
         lc = cfg.learner
         torch.set_num_threads(cfg.train.threads)
         torch.manual_seed(cfg.train.seed)
@@ -146,8 +170,11 @@ class LearnerService:
         self.switch_metrics: dict[str, float] = {}
         self.weight_version = -1
         self.update_rate = sc.RateMeter()
+        self.viz = Viz.open(cfg.viz, cfg.bus.run_id, "learner", 0, run_dir)
+        self.viz_rate = sc.RateMeter()  # its own: the stats' meter is read at another pace
+        self.usage: deque[np.ndarray] = deque(maxlen=USAGE_EPISODES)  # decisions per controller
 
-    def connect(self, session: zenoh.Session) -> None:
+    def connect(self, session: zenoh.Session, stop: threading.Event | None = None) -> None:
         """Declare the subscribers, publishers and the prefetcher on `session`."""
         run, lc = self.cfg.bus.run_id, self.cfg.learner
         self.episodes = bus.Inbox.subscribe(session, keys.episodes(run), capacity=1024)
@@ -172,18 +199,24 @@ class LearnerService:
         lc = self.cfg.learner
         if step % lc.broadcast_every == 0:
             self.broadcast()
+        if step % VIZ_EVERY == 0 and self.viz.enabled:
+            self.view_stats()
         if step % lc.checkpoint_every == 0:
             self.checkpoint()
         elif step % lc.policy_every == 0:
             self.save_policy()
 
     def take_episodes(self) -> None:
-        for key, msg in self.episodes.drain_decoded(m.decode_episode, self.rejects, max_items=256,
-                                                    obs_dim=self.layout.dim):
+        received = self.episodes.drain_decoded(m.decode_episode, self.rejects, max_items=256,
+                                               obs_dim=self.layout.dim)
+        for key, msg in received:
             ep = msg.episode
             self.episodes_seen += 1
             self.recent.append((ep.episode_return, ep.event == "reach", self.weight_version - msg.version))
             self.pending_episodes.append((key, ep))
+            self.usage.append(np.bincount(ep.decision, minlength=3)[:3])
+        if received and self.viz.enabled:
+            self.viz.usage_overall(np.sum(self.usage, axis=0), self.learner.step, timeline="update")
         n = self.cfg.switch.episodes_per_update
         while len(self.pending_episodes) >= n:
             batch, self.pending_episodes = self.pending_episodes[:n], self.pending_episodes[n:]
@@ -191,6 +224,17 @@ class LearnerService:
                 self.switch_metrics = self.learner.update_switch([ep for _, ep in batch]) or self.switch_metrics
             except ValueError as e:  # e.g. a decision for a controller not in play
                 self.rejects.add("episode", batch[0][0], str(e))
+
+    def view_stats(self) -> None:
+        """The learner's figures in the Rerun view, on the ``update`` timeline."""
+        recent = self.recent
+        values = {"updates_per_s": self.viz_rate(self.learner.step),
+                  "weight_lag": float(np.mean([r[2] for r in recent])) if recent else 0.0}
+        for k in ("critic_loss", "actor_loss", "q_mean", "td_abs_mean"):
+            if k in self.metrics:
+                values[k] = self.metrics[k]
+        values.update({k: self.switch_metrics[k] for k in SWITCH_FIELDS if k in self.switch_metrics})
+        self.viz.learner_stats(values, self.learner.step)
 
     # ------------------------------------------------------------------ files
     def save_policy(self) -> None:
@@ -225,20 +269,24 @@ class LearnerService:
             "mean_return": float(np.mean([r[0] for r in recent])) if recent else 0.0,
             "success_rate": float(np.mean([r[1] for r in recent])) if recent else 0.0,
             "refused": self.prefetch.refused, "unanswered": self.prefetch.unanswered,
+            "rate_limited": self.prefetch.refusals.get("rate_limited", 0),
+            "not_ready": self.prefetch.refusals.get("not_ready", 0),
             "prefetched": self.prefetch.ready.qsize(), "rejected": self.rejects.total,
             "checkpoints": self.checkpoints,
         }
         for k in ("critic_loss", "actor_loss", "q_mean", "td_abs_mean"):
             if k in self.metrics:
                 values[k] = self.metrics[k]
-        for k in ("switch_loss", "baseline_loss", "switch_entropy", "p_ddpg", "p_pid", "p_oa"):
+        for k in SWITCH_FIELDS:
             if k in self.switch_metrics:
                 values[k] = self.switch_metrics[k]
         return values
 
     # ------------------------------------------------------------------ loop
-    def run(self, stop: threading.Event, max_updates: int | None) -> None:
+    def run(self, stop: threading.Event) -> None:
+        max_updates = self.max_updates
         self.update_rate(self.learner.step)
+        self.viz_rate(self.learner.step)
         self.broadcast()
         self.logger.info("learning from %s at step %d (%s engine); weights on %s",
                          keys.replay_sample(self.cfg.bus.run_id), self.learner.step, self.learner.impl,
@@ -251,8 +299,9 @@ class LearnerService:
             self.presence.tick(self.stats)
 
     def close(self) -> None:
-        """Checkpoint and undeclare everything (before the session closes)."""
+        """Checkpoint and undeclare everything (before the session closes); close the view."""
         if not hasattr(self, "prefetch"):  # connect failed part-way: nothing was learned
+            self.viz.close()
             return
         try:
             self.prefetch.close()
@@ -266,6 +315,7 @@ class LearnerService:
             self.episodes.close()
             self.weights.close()
             self.priorities.undeclare()
+            self.viz.close()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -296,22 +346,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg, run_dir = sc.load_service_config(args)
         check_config(cfg, args.max_updates)
         logger = sc.setup_logging("learner")
-        service = sc.construct(lambda: LearnerService(cfg, run_dir, args.resume, logger))
-        stop = bus.install_shutdown()
-        session = sc.open_session_or_stop(cfg, stop, logger)
-        if session is None:
-            logger.info("stopped before connecting")
-            sc.exit_now(0)
-        try:
-            service.connect(session)
-            try:
-                service.run(stop, args.max_updates)
-            finally:
-                service.close()
-        finally:
-            session.close()
-        logger.info("stopped")
-        return 0
+        service = sc.construct(lambda: LearnerService(cfg, run_dir, args.resume, logger, args.max_updates))
+        return sc.serve(cfg, service, logger)
 
     return sc.run_guarded(PROG, body)
 

@@ -16,13 +16,24 @@
   transition = per env step, as in the paper), a request is served only if
   ``inserted >= replay.min_size`` and ``sampled + request <= R*(inserted - min_size) +
   error_buffer``; otherwise it gets an explicit reply (status ``not_ready`` before
-  min_size, else the rate-limited status) and the learner retries after a short pause.
-  Inserts are never refused: actors never wait. When data outruns the learner, the data
-  is simply more than the ratio needs; that excess is published as ``data_outrun``
-  (updates the learner is behind beyond the error buffer) and ``learner_behind``.
+  min_size, else ``rate_limited``) and the learner retries after a short pause.
+- The other side of the ratio (Reverb blocks the inserter): inserts are never refused here
+  (nothing is lost), but every replay_service.limiter_every_s the limiter's state goes out
+  as a LimiterMessage on ``sg/<run>/replay/limiter`` (DROP: the newest is all that
+  matters), with the insert allowance ``min_size + (sampled + error_buffer)/R - inserted``
+  and the number of live actors (liveliness tokens) who share it. Actors with
+  actor.throttle wait before stepping while their share is used up (services/actor), so
+  ``R*(inserted - min_size) - sampled`` stays within the error buffer plus about one chunk
+  per actor. An actor with throttle off, or one that hears no limiter for
+  actor.limiter_stale_s, steps flat out: then the data outruns the learner, and the
+  excess is published as ``data_outrun`` (updates the learner is behind beyond the error
+  buffer) and ``learner_behind``.
 - The table, counters, limiter and per-actor sequence state are checkpointed atomically
   (safetensors, temp file + rename) every checkpoint_every_s and on shutdown into
   ``<run dir>/replay/checkpoint.safetensors``, and restored on restart (unless --no-resume).
+- The Rerun view (common.viz, sink from viz.*; default a file
+  ``<run dir>/viz/replay-0.rrd``): size, insert and sample rates, samples per insert,
+  learner_behind and refusals, with every stats message.
 """
 
 from __future__ import annotations
@@ -46,18 +57,19 @@ from common import bus, keys
 from common import messages as m
 from common.atomic import atomic_write_bytes
 from common.config import Config, ConfigError
+from common.viz import Viz
 from services import service_common as sc
 from services.replay.table import make_table
 
 PROG = "sguide replay"
 CHECKPOINT = "checkpoint.safetensors"
-# The reply a rate-limited request gets: its own status once messages.SAMPLE_STATUSES has
-# one, else "not_ready" (the learner treats both as "retry shortly").
-RATE_LIMITED = "rate_limited" if "rate_limited" in m.SAMPLE_STATUSES else "not_ready"
+RATE_LIMITED = "rate_limited"  # the reply to a request beyond the limiter's budget
 MAX_MISSING = 10_000  # per actor: gaps remembered (a late chunk may still fill them)
 MAX_ACTOR_STATS = 100  # actors with their own per-actor stats entries
 LOG_FIELDS = ("size", "inserted", "insert_per_s", "sample_per_s", "samples_per_insert", "rate_limited",
-              "rejected", "gaps", "duplicates", "actors")
+              "learner_behind", "rejected", "gaps", "duplicates", "actors")
+VIZ_FIELDS = ("size", "insert_per_s", "sample_per_s", "samples_per_insert", "learner_behind", "data_outrun",
+              "rate_limited", "not_ready", "rejected", "gaps")
 
 
 class RateLimiter:
@@ -81,6 +93,18 @@ class RateLimiter:
     def behind(self) -> float:
         """Updates the learner is behind the exact ratio (negative: ahead, within the buffer)."""
         return self.ratio * max(0, self.inserted - self.min_size) - self.sampled
+
+    def insert_allowance(self) -> float:
+        """Transitions that may still be inserted before the data is more than the error
+        buffer ahead of the learner (R*(inserted - min_size) - sampled <= error_buffer);
+        negative once overshot."""
+        return self.min_size + (self.sampled + self.error_buffer) / self.ratio - self.inserted
+
+    def message(self, seq: int, actors: int) -> m.LimiterMessage:
+        """The state the actors pace themselves by."""
+        return m.LimiterMessage(seq=seq, time=time.time(), inserted=self.inserted, sampled=self.sampled,
+                                samples_per_insert=self.ratio, error_buffer=self.error_buffer,
+                                min_size=self.min_size, actors=max(1, actors), allowance=self.insert_allowance())
 
 
 @dataclass
@@ -158,7 +182,7 @@ class ReplayService:
         checkpoint is reported at once)."""
         from common.sim import layout_for  # the observation size of the configured world
 
-        self.cfg, self.logger = cfg, logger
+        self.cfg, self.run_dir, self.logger = cfg, run_dir, logger
         self.obs_dim = layout_for(cfg.sim, cfg.sim.world).dim
         self.batch_size = cfg.ddpg.batch_size
         self.table = make_table(cfg.replay, self.obs_dim)
@@ -172,13 +196,18 @@ class ReplayService:
         if resume and self.path.exists():
             self.restore()
         self.insert_rate, self.sample_rate = sc.RateMeter(), sc.RateMeter()
+        self.limiter_sent = 0
+        self.viz = Viz.open(cfg.viz, cfg.bus.run_id, "replay", 0, run_dir)
+        self.viz_tick = 0
 
-    def connect(self, session: zenoh.Session) -> None:
-        """Declare the subscribers and the queryable on `session`."""
+    def connect(self, session: zenoh.Session, stop: threading.Event | None = None) -> None:
+        """Declare the subscribers, the queryable and the limiter publisher on `session`."""
         run, rs = self.cfg.bus.run_id, self.cfg.replay_service
         self.chunks = bus.Inbox.subscribe(session, keys.transitions(run), capacity=rs.inbox)
         self.priorities = bus.Inbox.subscribe(session, keys.replay_priorities(run), capacity=1024)
         self.queries = bus.QueryInbox(session, keys.replay_sample(run), capacity=256)
+        self.limiter_pub = bus.declare_publisher(session, keys.replay_limiter(run), block=False, express=True)
+        self.actors_alive = bus.AliveWatch(session, keys.alive(run, "actor"))
         self.presence = sc.Presence(session, run, sc.PresenceConfig(
             "replay", "0", rs.stats_every_s, rs.log_every_s, LOG_FIELDS), self.logger)
 
@@ -237,7 +266,20 @@ class ReplayService:
         finally:
             q.drop()
 
+    def publish_limiter(self) -> None:
+        actors = len(self.actors_alive.update())
+        self.limiter_pub.put(m.encode(self.limiter.message(self.limiter_sent, actors)))
+        self.limiter_sent += 1
+
     # ------------------------------------------------------------------ stats
+    def stats_and_view(self) -> dict[str, float]:
+        """The stats (for Presence), also logged to the Rerun view."""
+        values = self.stats()
+        if self.viz.enabled:
+            self.viz.replay_stats({k: values[k] for k in VIZ_FIELDS}, self.viz_tick)
+            self.viz_tick += 1
+        return values
+
     def stats(self) -> dict[str, float]:
         lim, c = self.limiter, self.counters
         actors = self.seqs.actors
@@ -249,6 +291,7 @@ class ReplayService:
             "samples_per_insert": lim.sampled / lim.inserted if lim.inserted else 0.0,
             "samples_per_insert_target": lim.ratio, "error_buffer": lim.error_buffer,
             "min_size": lim.min_size, "sample_budget": lim.budget(), "learner_behind": lim.behind(),
+            "insert_allowance": lim.insert_allowance(), "limiter_sent": self.limiter_sent,
             "data_outrun": max(0.0, lim.behind() - lim.error_buffer),
             "priority_updates": c.priority_updates,
             "stale_priorities": getattr(self.table, "stale_updates", 0),
@@ -299,7 +342,9 @@ class ReplayService:
     # ------------------------------------------------------------------ loop
     def run(self, stop: threading.Event) -> None:
         every = self.cfg.replay_service.checkpoint_every_s
+        limiter_every = self.cfg.replay_service.limiter_every_s
         next_checkpoint = time.monotonic() + every if every > 0 else float("inf")
+        next_limiter = time.monotonic()
         self.logger.info("serving %s (table %s, capacity %d, min_size %d, R %g, error buffer %g)",
                          keys.replay_sample(self.cfg.bus.run_id), self.cfg.replay.kind,
                          self.cfg.replay.capacity, self.limiter.min_size, self.limiter.ratio,
@@ -318,23 +363,31 @@ class ReplayService:
                     break
                 self.answer(q)
                 busy = True
-            self.presence.tick(self.stats)
+            if time.monotonic() >= next_limiter:
+                self.publish_limiter()
+                next_limiter = time.monotonic() + limiter_every
+            self.presence.tick(self.stats_and_view)
             if time.monotonic() >= next_checkpoint:
                 self.checkpoint()
                 next_checkpoint = time.monotonic() + every
 
     def close(self) -> None:
-        """Checkpoint, then undeclare everything (before the session closes)."""
-        if not hasattr(self, "presence"):  # connect failed part-way: nothing was served
-            return
-        self.presence.publish(self.stats())
-        self.presence.log("final: ")
-        self.queries.close()
-        self.chunks.close()
-        self.priorities.close()
-        self.presence.close()
-        self.checkpoint()
-        self.logger.info("checkpoint written to %s", self.path)
+        """Checkpoint, then undeclare everything (before the session closes); close the view."""
+        try:
+            if not hasattr(self, "presence"):  # connect failed part-way: nothing was served
+                return
+            self.presence.publish(self.stats_and_view())
+            self.presence.log("final: ")
+            self.queries.close()
+            self.chunks.close()
+            self.priorities.close()
+            self.limiter_pub.undeclare()
+            self.actors_alive.close()
+            self.presence.close()
+            self.checkpoint()
+            self.logger.info("checkpoint written to %s", self.path)
+        finally:
+            self.viz.close()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -347,7 +400,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def check_config(cfg: Config) -> None:
     rs = cfg.replay_service
-    sc.positive("replay_service", rs, ("samples_per_insert", "stats_every_s", "log_every_s", "inbox"))
+    sc.positive("replay_service", rs, ("samples_per_insert", "stats_every_s", "log_every_s", "inbox",
+                                       "limiter_every_s"))
     sc.positive("replay_service", rs, ("checkpoint_every_s",), allow_zero=True)
     sc.require(rs.error_buffer >= 1, "replay_service.error_buffer", f"must be >= 1 update, got {rs.error_buffer!r}")
     sc.require(cfg.replay.min_size >= 0, "replay.min_size", f"must be >= 0, got {cfg.replay.min_size!r}")
@@ -361,21 +415,7 @@ def main(argv: list[str] | None = None) -> int:
         check_config(cfg)
         logger = sc.setup_logging("replay")
         service = sc.construct(lambda: ReplayService(cfg, run_dir, args.resume, logger))
-        stop = bus.install_shutdown()
-        session = sc.open_session_or_stop(cfg, stop, logger)
-        if session is None:
-            logger.info("stopped before connecting")
-            sc.exit_now(0)
-        try:
-            service.connect(session)
-            try:
-                service.run(stop)
-            finally:
-                service.close()
-        finally:
-            session.close()
-        logger.info("stopped")
-        return 0
+        return sc.serve(cfg, service, logger)
 
     return sc.run_guarded(PROG, body)
 
