@@ -47,7 +47,12 @@ EXPERIMENTS: dict[str, dict[str, list[str]]] = {
     },
     "turn-off": {
         "usage": [],
+        "fixed-50k": ["--turn-off", "fixed", "--set", "switch.turn_off_step=50000"],
         "never": ["--turn-off", "never"],
+    },
+    "returns": {
+        "episode": [],
+        "to-go": ["--set", "switch.return_kind=to_go"],
     },
 }
 

@@ -139,7 +139,9 @@ class LimiterMessage:
     the number of transitions that may still be inserted before the data is more than
     ``error_buffer`` updates ahead of the learner:
     ``min_size + (sampled + error_buffer) / samples_per_insert - inserted`` (negative once
-    overshot). ``actors`` is how many actors share it (live ones, at least 1)."""
+    overshot). ``actors`` is how many actors share it (live ones, at least 1). ``counted``:
+    per actor id, the transitions of its current run (``first + len`` of its newest chunk)
+    the replay has counted, so an actor knows what of its own is still on the way."""
 
     seq: int  # message count of this replay process
     time: float  # sender wall clock
@@ -150,6 +152,7 @@ class LimiterMessage:
     min_size: int
     actors: int
     allowance: float
+    counted: dict[str, int]
 
 
 Message = (
@@ -591,6 +594,7 @@ def encode_limiter(m: LimiterMessage, limits: Limits = DEFAULT_LIMITS) -> bytes:
         "seq": int(m.seq), "time": float(m.time), "inserted": int(m.inserted), "sampled": float(m.sampled),
         "samples_per_insert": float(m.samples_per_insert), "error_buffer": float(m.error_buffer),
         "min_size": int(m.min_size), "actors": int(m.actors), "allowance": float(m.allowance),
+        "counted": {str(k): int(v) for k, v in m.counted.items()},
     }, limits)
 
 
@@ -605,6 +609,8 @@ def _check_limiter(m: LimiterMessage) -> None:
             raise MessageError("range", f"field {name!r} = {getattr(m, name)} must be >= 0")
     if not 1 <= m.actors <= MAX_ACTORS:
         raise MessageError("range", f"field 'actors' = {m.actors} is outside [1, {MAX_ACTORS}]")
+    if any(v < 0 for v in m.counted.values()):
+        raise MessageError("range", "field 'counted' holds a negative count")
 
 
 def _limiter(obj: dict, limits: Limits) -> LimiterMessage:
@@ -613,9 +619,29 @@ def _limiter(obj: dict, limits: Limits) -> LimiterMessage:
         sampled=_float(obj, "sampled"), samples_per_insert=_float(obj, "samples_per_insert"),
         error_buffer=_float(obj, "error_buffer"), min_size=_int(obj, "min_size"),
         actors=_int(obj, "actors", 1, MAX_ACTORS), allowance=_float(obj, "allowance"),
+        counted=_counts(obj, "counted", limits),
     )
     _check_limiter(msg)
     return msg
+
+
+def _counts(obj: dict, name: str, limits: Limits) -> dict[str, int]:
+    """A map of key chunks (ids) to non-negative integers."""
+    values = _get(obj, name)
+    if not isinstance(values, dict):
+        raise MessageError("type", f"field {name!r} must be a map")
+    if len(values) > limits.max_entries:
+        raise MessageError("limit", f"field {name!r} has {len(values)} entries, more than {limits.max_entries}")
+    out = {}
+    for k in values:
+        if not isinstance(k, str):
+            raise MessageError("type", f"field {name!r}: key {k!r} must be a string")
+        try:
+            check_chunk(k, f"field {name!r} key")
+        except KeyExprError as e:
+            raise MessageError("range", str(e)) from None
+        out[k] = _int(values, k)
+    return out
 
 
 def decode_limiter(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> LimiterMessage:

@@ -77,7 +77,7 @@ class ActorService:
         self.recent: deque[bool] = deque(maxlen=cfg.actor.recent_episodes)
         self.last_return = 0.0
         self.step_rate = sc.RateMeter()
-        self.pacer = Pacer(cfg.actor.limiter_stale_s)
+        self.pacer = Pacer(actor_id, cfg.actor.limiter_stale_s)
         self.paced = False  # whether the last pacing check had a fresh limiter
         self.throttled_s = 0.0  # time spent waiting for the allowance
         self.throttle_waits = 0
@@ -137,7 +137,7 @@ class ActorService:
         msg = self.limiter.poll()
         now = time.monotonic()
         if msg is not None:
-            self.pacer.update(msg, self.loop.env_step, now)
+            self.pacer.update(msg, now)
         fresh = self.pacer.fresh(now)
         if fresh != self.paced:
             self.paced = fresh
@@ -150,15 +150,20 @@ class ActorService:
                                  "learner; nothing is lost)", self.pacer.stale_s)
         return fresh
 
+    def may_step(self) -> bool:
+        return self.pacer.may_step(self.loop.env_step, self.sink.transitions_sent, time.monotonic())
+
     def pace(self, stop: threading.Event) -> None:
-        """Before a step: wait while this actor's share of the insert allowance is used up."""
-        if not self.take_limiter() or self.pacer.may_step(self.loop.env_step, time.monotonic()):
+        """Before a step: wait while this actor's share of the insert allowance is used up.
+        Its partial chunk goes out first, so that the replay (and the learner) can count it."""
+        if not self.take_limiter() or self.may_step():
             return
         started = time.monotonic()
         self.throttle_waits += 1
+        self.loop.flush()
         while not stop.wait(THROTTLE_SLEEP_S):
             self.take_limiter()
-            if self.pacer.may_step(self.loop.env_step, time.monotonic()):
+            if self.may_step():
                 break
             self.presence.tick(self.stats)
         self.throttled_s += time.monotonic() - started

@@ -12,13 +12,16 @@
   and shapes and keeps the newest in a locked slot; `poll` only reads that slot, so it
   never blocks and the loop swaps new weights in between steps.
 - `ZenohLimiter` + `Pacer`: the replay's limiter state (``sg/<run>/replay/limiter``, newest
-  only) and the decision whether the actor may take its next env step. On each message
-  the actor's share is the insert allowance divided by the live actors; it may step while
-  its steps since that message are below the share. Transitions not yet counted by the
-  replay (the partial chunk, chunks in flight) are not known to it, so the data can run
-  ahead of the ratio by the error buffer plus about one chunk per actor, no more. No
-  message for `stale_s` (no replay, or it went away): step freely (the data can then
-  outrun the learner; nothing is lost).
+  only) and the decision whether the actor may take its next env step. Each message is a
+  snapshot: the insert allowance, the live actors who share it, and per actor the
+  transitions the replay has counted. This actor may step while its transitions beyond
+  those counted (its partial chunk and chunks on the way) stay below its share
+  (allowance / actors), so all actors together stay within the allowance (up to one
+  step each, and a share taken twice by an actor that joins before the replay counts it).
+  Its own unsent partial chunk counts against it: the actor flushes it when held (else
+  a share smaller than a chunk would never be reached). No message for `stale_s` (no
+  replay, or it went away): step freely (the data can then outrun the learner; nothing
+  is lost).
 """
 
 from __future__ import annotations
@@ -152,29 +155,37 @@ def _wait(done: Callable[[], bool], timeout: float, stop: threading.Event | None
 
 
 class Pacer:
-    """Whether an actor may step now, from the newest limiter message (pure: no bus)."""
+    """Whether actor `actor_id` may step now, from the newest limiter message (pure: no bus)."""
 
-    def __init__(self, stale_s: float) -> None:
+    def __init__(self, actor_id: int, stale_s: float) -> None:
+        self.actor_id = str(actor_id)
         self.stale_s = float(stale_s)
         self.latest: m.LimiterMessage | None = None
-        self.share = 0.0  # transitions this actor may add after `base_step`
-        self.base_step = 0
+        self.share = 0.0  # this actor's part of the allowance in the newest message
         self._received = -float("inf")  # monotonic time of the newest message
 
-    def update(self, msg: m.LimiterMessage, env_step: int, now: float) -> None:
-        """Take a newer limiter message, received when the actor had taken `env_step` steps."""
+    def update(self, msg: m.LimiterMessage, now: float) -> None:
+        """Take a newer limiter message."""
         self.latest = msg
         self.share = msg.allowance / max(1, msg.actors)
-        self.base_step = int(env_step)
         self._received = now
 
     def fresh(self, now: float) -> bool:
         """A limiter message arrived within `stale_s`."""
         return now - self._received <= self.stale_s
 
-    def may_step(self, env_step: int, now: float) -> bool:
-        """True unless this actor's share is used up while the limiter is fresh."""
-        return not self.fresh(now) or env_step - self.base_step < self.share
+    def uncounted(self, produced: int, sent: int) -> int:
+        """This actor's transitions the replay had not counted at the newest message, of
+        `produced` so far (`sent` of them published)."""
+        counted = self.latest.counted.get(self.actor_id, 0) if self.latest is not None else 0
+        if counted > sent:  # a count from an earlier run of this actor id (it restarted)
+            counted = 0
+        return produced - counted
+
+    def may_step(self, produced: int, sent: int, now: float) -> bool:
+        """True unless the limiter is fresh and this actor's uncounted transitions have
+        reached its share."""
+        return not self.fresh(now) or self.uncounted(produced, sent) < self.share
 
 
 class ZenohLimiter:

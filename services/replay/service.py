@@ -100,11 +100,12 @@ class RateLimiter:
         negative once overshot."""
         return self.min_size + (self.sampled + self.error_buffer) / self.ratio - self.inserted
 
-    def message(self, seq: int, actors: int) -> m.LimiterMessage:
-        """The state the actors pace themselves by."""
+    def message(self, seq: int, actors: int, counted: dict[str, int]) -> m.LimiterMessage:
+        """The state the actors pace themselves by (`counted`: see LimiterMessage)."""
         return m.LimiterMessage(seq=seq, time=time.time(), inserted=self.inserted, sampled=self.sampled,
                                 samples_per_insert=self.ratio, error_buffer=self.error_buffer,
-                                min_size=self.min_size, actors=max(1, actors), allowance=self.insert_allowance())
+                                min_size=self.min_size, actors=max(1, actors), allowance=self.insert_allowance(),
+                                counted=counted)
 
 
 @dataclass
@@ -118,6 +119,7 @@ class ActorSeqs:
     duplicates: int = 0  # chunks seen again (not inserted)
     lost: int = 0  # gaps forgotten (MAX_MISSING or a restart of the actor)
     restarts: int = 0
+    through: int = 0  # transitions of the actor's current run through its newest chunk (first + len)
 
     @property
     def gaps(self) -> int:
@@ -136,7 +138,7 @@ class SeqTracker:
         s = self.actors.setdefault(actor, ActorSeqs())
         if seq == 0 and s.next_seq > 0 and (not s.missing or s.missing[0] != 0):
             s.lost += len(s.missing)  # the actor restarted: its old gaps will never fill
-            s.missing, s.next_seq = [], 0
+            s.missing, s.next_seq, s.through = [], 0, 0
             s.restarts += 1
         if seq >= s.next_seq:
             s.missing.extend(range(s.next_seq, seq))
@@ -152,10 +154,17 @@ class SeqTracker:
         s.duplicates += 1
         return False
 
-    def inserted(self, actor: int, n: int) -> None:
+    def inserted(self, actor: int, n: int, through: int) -> None:
+        """A chunk of `n` transitions of `actor` went in; `through` = its first + n."""
         s = self.actors[actor]
         s.chunks += 1
         s.transitions += n
+        s.through = max(s.through, through)
+
+    def counted(self, first: set[str], limit: int) -> dict[str, int]:
+        """{actor id: through} for at most `limit` actors, those in `first` first."""
+        ids = sorted(self.actors, key=lambda a: (str(a) not in first, a))[:limit]
+        return {str(a): self.actors[a].through for a in ids}
 
     def state(self) -> dict:
         return {str(a): asdict(s) for a, s in self.actors.items()}
@@ -228,7 +237,7 @@ class ReplayService:
             self.rejects.add("insert", item.key, str(e))
             return
         n = len(chunk.batch)
-        self.seqs.inserted(chunk.actor, n)
+        self.seqs.inserted(chunk.actor, n, chunk.first + n)
         self.limiter.inserted += n
 
     def take_priorities(self, item: bus.Received) -> None:
@@ -267,8 +276,9 @@ class ReplayService:
             q.drop()
 
     def publish_limiter(self) -> None:
-        actors = len(self.actors_alive.update())
-        self.limiter_pub.put(m.encode(self.limiter.message(self.limiter_sent, actors)))
+        alive = {keys.last_chunk(k) for k in self.actors_alive.update()}
+        counted = self.seqs.counted(alive, m.DEFAULT_LIMITS.max_entries)
+        self.limiter_pub.put(m.encode(self.limiter.message(self.limiter_sent, len(alive), counted)))
         self.limiter_sent += 1
 
     # ------------------------------------------------------------------ stats

@@ -1,0 +1,208 @@
+"""The sample-to-insert ratio held from both sides: the replay refuses samples beyond the
+budget, and throttled actors pace their env steps to the limiter's insert allowance.
+
+The stack test runs real processes on 127.0.0.1 (router, replay, learner, a throttled
+actor, then an unthrottled one) and reads the services' stats; every wait is bounded by a
+deadline on a condition. The units test the pieces in-process.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+from test_services import Stack
+
+from common import bus
+from common import messages as m
+from services.actor.transport import Pacer
+from services.learner.service import take_replies
+from services.replay.service import RateLimiter
+
+R, BUFFER, MIN_SIZE, CHUNK = 1.0, 30.0, 200, 10
+WINDOW = 400  # inserted transitions in the steady window
+# Over a window of W inserts the updates may differ from R*W by what the limits allow at
+# its two ends: the learner up to BUFFER ahead, the data up to BUFFER (+ one step) ahead.
+RATIO_SLACK = (2 * BUFFER + 1) / WINDOW
+
+
+def ahead(v: dict[str, float]) -> float:
+    """Updates the data is ahead of the learner: R*(inserted - min_size) - sampled."""
+    return R * max(0.0, v["inserted"] - MIN_SIZE) - v["sampled_updates"]
+
+
+def test_throttled_actor_holds_the_ratio_and_an_unthrottled_one_runs_ahead(tmp_path: Path,
+                                                                           free_port: int) -> None:
+    stack = Stack(tmp_path, free_port)
+    sets = ["--set", f"replay.min_size={MIN_SIZE}", "--set", "replay.capacity=50000",
+            "--set", f"replay_service.samples_per_insert={R}", "--set", f"replay_service.error_buffer={BUFFER}",
+            "--set", "replay_service.checkpoint_every_s=0", "--set", f"actor.chunk={CHUNK}",
+            "--set", "learner.checkpoint_every=100000", "--set", "learner.policy_every=100000",
+            "--set", "viz.sink=off"]
+    for section in ("replay_service", "learner", "actor"):
+        sets += ["--set", f"{section}.stats_every_s=0.25"]
+    try:
+        stack.start_router()
+        stack.start_service("replay", "replay", *sets)
+        stack.start_service("actor0", "actor", "--id", "0", *sets, "--set", "actor.weights_wait_s=0")
+        # No learner yet: the throttled actor fills min_size plus the error buffer, then waits.
+        stack.wait_for("the actor to wait on the limiter", lambda: stack.values("actor", "0").get("throttle_waits", 0)
+                       > 0 and stack.values("replay").get("inserted", 0) >= MIN_SIZE)
+        stack.start_service("learner", "learner", *sets)
+        stack.wait_for("the learner to update", lambda: stack.values("learner").get("step", 0) >= 50)
+
+        start = stack.values("replay")
+        stack.wait_for(f"{WINDOW} more transitions", lambda: stack.values("replay").get("inserted", 0)
+                       >= start["inserted"] + WINDOW, timeout=90)
+        end = stack.values("replay")
+        ratio = (end["sampled_updates"] - start["sampled_updates"]) / (end["inserted"] - start["inserted"])
+        assert max(0.7, 1 - RATIO_SLACK) * R <= ratio <= R * (1 + RATIO_SLACK), (ratio, start, end)
+        replay_stats = [s.values for s in stack.history if s.service == "replay"]
+        for v in replay_stats:  # at every moment: the learner within the budget, the data too
+            assert v["sampled_updates"] <= v["sample_budget"] == R * (v["inserted"] - MIN_SIZE) + BUFFER, v
+            assert ahead(v) <= BUFFER + R, v  # one step of rounding
+        actor0 = stack.values("actor", "0")
+        assert actor0["paced"] == 1 and actor0["throttled_s"] > 0 and actor0["limiter_received"] > 0
+
+        # An actor with throttle off steps flat out: the data outruns the learner, while the
+        # throttled one holds still (its share is negative).
+        held = stack.values("actor", "0")["env_step"]
+        stack.start_service("actor1", "actor", "--id", "1", *sets, "--set", "actor.weights_wait_s=0",
+                            "--set", "actor.throttle=false")
+        stack.wait_for("the unthrottled actor to run ahead", lambda: ahead(stack.values("replay"))
+                       > 10 * BUFFER)
+        v = stack.values("actor", "1")
+        assert v["throttle"] == 0 and v["throttle_waits"] == 0
+        assert stack.values("actor", "0")["env_step"] - held <= BUFFER / R + 1
+
+        # Nothing was lost on the way: every transition of both actors is in the table.
+        for name in ("actor1", "actor0"):
+            assert stack.stop(name) == 0, stack.log(name)
+        stack.wait_for("the actors' final stats", lambda: all(
+            stack.values("actor", i).get("stopped") == 1 for i in ("0", "1")), timeout=30)
+        sent = {i: stack.values("actor", i)["transitions_sent"] for i in ("0", "1")}
+        stack.wait_for("the replay to count every transition", lambda: all(
+            stack.values("replay").get(f"actor.{i}.transitions") == n for i, n in sent.items()), timeout=30)
+        r = stack.values("replay")
+        assert r["gaps"] == 0 and r["duplicates"] == 0 and r["inserted"] == sum(sent.values())
+        for name in ("learner", "replay", "router"):
+            assert stack.stop(name) == 0, stack.log(name)
+    finally:
+        stack.close()
+
+
+# ----------------------------------------------------------------------------- units
+
+
+def limiter_message(lim: RateLimiter, actors: int = 1, counted: dict[str, int] | None = None) -> m.LimiterMessage:
+    return m.decode_limiter(m.encode(lim.message(seq=0, actors=actors, counted=counted or {})))
+
+
+def test_insert_allowance_is_what_keeps_the_data_within_the_buffer() -> None:
+    lim = RateLimiter(ratio=0.5, min_size=100, error_buffer=4)
+    assert lim.insert_allowance() == 100 + 8  # before min_size: fill it, plus the buffer's worth
+    lim.inserted = 100 + 8
+    assert lim.insert_allowance() == 0 and lim.behind() == lim.error_buffer
+    while lim.can_sample(1):  # the learner takes the whole budget: 2 * buffer updates
+        lim.sampled += 1
+    assert lim.sampled == 8 and lim.insert_allowance() == 16  # 8 updates at R 0.5 = 16 transitions
+    lim.inserted += 20  # an overshoot shows as a negative allowance
+    assert lim.insert_allowance() == -4
+    msg = limiter_message(lim, actors=2, counted={"0": 100, "7": 28})
+    assert (msg.inserted, msg.sampled, msg.allowance, msg.actors) == (128, 8.0, -4.0, 2)
+    assert msg.counted == {"0": 100, "7": 28}
+    assert (msg.samples_per_insert, msg.error_buffer, msg.min_size) == (0.5, 4.0, 100)
+
+
+def test_pacer_counts_its_uncounted_transitions_against_its_share() -> None:
+    lim = RateLimiter(ratio=1.0, min_size=0, error_buffer=10)
+    pacer = Pacer(actor_id=3, stale_s=2.0)
+    assert pacer.may_step(10_000, 10_000, now=100.0)  # nothing heard: not held
+    lim.inserted = 40  # 40 of this actor's 50 counted (10 on the way); the other actor none yet
+    lim.sampled = 40  # allowance 10, 5 for each of 2 actors
+    pacer.update(limiter_message(lim, actors=2, counted={"3": 40}), now=100.0)
+    assert pacer.share == 5 and pacer.uncounted(50, 50) == 10
+    assert not pacer.may_step(50, 50, now=100.1)  # 10 uncounted > 5: held
+    # The same snapshot again grants nothing new: held until the replay counts more or the
+    # learner samples more.
+    pacer.update(limiter_message(lim, actors=2, counted={"3": 40}), now=100.2)
+    assert not pacer.may_step(50, 50, now=100.3)
+    lim.inserted = 50  # the 10 arrived: 0 uncounted, allowance 0
+    pacer.update(limiter_message(lim, actors=2, counted={"3": 50}), now=100.4)
+    assert not pacer.may_step(50, 50, now=100.5)
+    lim.sampled = 60  # the learner sampled 20: 10 each
+    pacer.update(limiter_message(lim, actors=2, counted={"3": 50}), now=100.6)
+    assert [pacer.may_step(s, 50, now=100.7) for s in (50, 59, 60)] == [True, True, False]
+    # A count larger than what this actor ever sent is from its former run (restarted).
+    assert pacer.uncounted(5, 0) == 5
+    assert pacer.fresh(102.6) and not pacer.fresh(102.7) and pacer.may_step(60, 50, now=102.7)
+
+
+def test_limiter_message_validation() -> None:
+    good = limiter_message(RateLimiter(1.0, 10, 5))
+    assert m.decode_any(m.encode(good)) == good
+    for field, bad in (("samples_per_insert", 0.0), ("error_buffer", -1.0), ("actors", 0),
+                       ("allowance", float("nan")), ("sampled", -2.0)):
+        obj = msgpack.unpackb(m.encode(good))
+        obj[field] = bad
+        with pytest.raises(m.MessageError):
+            m.decode_limiter(msgpack.packb(obj))
+
+
+def test_learner_treats_rate_limited_and_not_ready_as_refusals() -> None:
+    from common.types import SampledBatch, TransitionBatch
+
+    n, d = 4, 124
+    batch = SampledBatch(
+        transitions=TransitionBatch(obs=np.zeros((n, d), np.float32), action=np.zeros((n, 2), np.float32),
+                                    reward=np.zeros(n, np.float32), next_obs=np.zeros((n, d), np.float32),
+                                    done=np.zeros(n, np.float32), controller=np.zeros(n, np.int8)),
+        indices=np.arange(n, dtype=np.int64), keys=np.arange(n, dtype=np.int64), weights=np.ones(n, np.float32))
+    replies = [bus.Reply(key, m.encode(msg), True) for key, msg in (
+        ("a", m.SampleReply(status="rate_limited", table_size=9)),
+        ("b", m.SampleReply(status="not_ready", table_size=3)),
+        ("c", m.SampleReply(status="ok", table_size=9, batch=batch)))]
+    rejects = m.Rejects("test")
+    batches, refusals = take_replies(replies, rejects, obs_dim=d)
+    assert refusals == ["rate_limited", "not_ready"] and len(batches) == 1 and rejects.total == 0
+    assert take_replies(replies[:1], rejects, obs_dim=d) == ([], ["rate_limited"])
+
+
+def test_paced_actor_waits_without_blocking_a_stop() -> None:
+    """`ActorService.pace` waits while the share is used up and returns once a stop is set."""
+    from services.actor.service import ActorService
+
+    svc = ActorService.__new__(ActorService)  # only the pacing parts: no sim, no bus
+    svc.pacer, svc.paced, svc.throttled_s, svc.throttle_waits = Pacer(0, stale_s=60.0), False, 0.0, 0
+    svc.logger = logging.getLogger("test")
+    flushed = []
+    svc.loop = type("Loop", (), {"env_step": 7, "flush": lambda self: flushed.append(1)})()
+    svc.sink = type("Sink", (), {"transitions_sent": 5})()
+    svc.presence = type("P", (), {"tick": lambda self, values: None})()
+    lim = RateLimiter(1.0, 0, 1)
+    lim.inserted = 50  # far ahead of the learner
+    msg = limiter_message(lim)
+
+    class OneMessage:
+        received, sent = 0, False
+
+        def poll(self) -> m.LimiterMessage | None:
+            if self.sent:
+                return None
+            self.sent = True
+            return msg
+
+    svc.limiter = OneMessage()
+    stop = threading.Event()
+    pacing = threading.Thread(target=svc.pace, args=(stop,), daemon=True)
+    pacing.start()
+    pacing.join(0.3)
+    assert pacing.is_alive() and svc.throttle_waits == 1 and svc.paced  # held: no allowance
+    assert flushed == [1]  # its partial chunk went out for the replay to count
+    stop.set()
+    pacing.join(10)
+    assert not pacing.is_alive() and svc.throttled_s > 0
