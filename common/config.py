@@ -196,9 +196,9 @@ class ReplayServiceConfig:
     )
     error_buffer: float = _f(
         200.0, "Slack of the rate limiter, in updates (>= 1), on both sides: the learner may run this far "
-        "ahead of the data, the data this far ahead of the learner (plus up to about one actor.chunk "
-        "per actor still on its way). Keep 2*error_buffer >= R * actors * actor.chunk, or the learner "
-        "waits on partial chunks: 200 suits up to 8 actors of the default chunk of 50."
+        "ahead of the data, and throttled actors keep the data within this far ahead of the learner. "
+        "Keep 2*error_buffer >= R * actors * actor.chunk, or the learner keeps waiting on the actors' "
+        "partial chunks: 200 suits up to 8 actors of the default chunk of 50."
     )
     limiter_every_s: float = _f(
         0.05, "Seconds between publications of the limiter state on sg/<run>/replay/limiter (the "

@@ -244,7 +244,9 @@ def _arr(obj: dict, name: str, dtype: str, ndim: int, limits: Limits) -> np.ndar
     arr = np.frombuffer(bytearray(data), dtype=np_dtype)  # bytearray: a writable copy
     if ndim == 2:
         arr = arr.reshape(n, d)
-    if np_dtype.kind == "f" and not np.isfinite(arr).all():
+    # One float64 sum is finite iff every element is (NaN and ±inf propagate; float32 values
+    # cannot overflow a float64 sum), and needs no temporary boolean array.
+    if np_dtype.kind == "f" and not math.isfinite(arr.sum(dtype=np.float64)):
         raise MessageError("not_finite", f"array {name!r} holds NaN or infinity")
     return arr
 

@@ -66,6 +66,9 @@ def all_messages() -> list[m.Message]:
         m.SampleReply(status="not_ready", table_size=10), make_weights(),
         m.StatsMessage(service="actor", id="3", time=1.5, values={"fps": 120.0, "episodes": 4}),
         m.Heartbeat(service="replay", id="0", seq=11, time=2.5),
+        m.SampleReply(status="rate_limited", table_size=10),
+        m.LimiterMessage(seq=3, time=1.5, inserted=500, sampled=280.0, samples_per_insert=1.0, error_buffer=200.0,
+                         min_size=100, actors=2, allowance=20.0, counted={"0": 260, "1": 240}),
     ]
 
 

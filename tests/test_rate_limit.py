@@ -35,6 +35,15 @@ def ahead(v: dict[str, float]) -> float:
     return R * max(0.0, v["inserted"] - MIN_SIZE) - v["sampled_updates"]
 
 
+def next_stats(stack: Stack, actor: str) -> dict[str, float]:
+    """The actor's next stats message (sent after this call)."""
+    stack.update()
+    seen = len(stack.history)
+    stack.wait_for(f"actor {actor}'s next stats", lambda: any(
+        s.service == "actor" and s.id == actor for s in stack.history[seen:]), timeout=30)
+    return stack.values("actor", actor)
+
+
 def test_throttled_actor_holds_the_ratio_and_an_unthrottled_one_runs_ahead(tmp_path: Path,
                                                                            free_port: int) -> None:
     stack = Stack(tmp_path, free_port)
@@ -63,21 +72,22 @@ def test_throttled_actor_holds_the_ratio_and_an_unthrottled_one_runs_ahead(tmp_p
         assert max(0.7, 1 - RATIO_SLACK) * R <= ratio <= R * (1 + RATIO_SLACK), (ratio, start, end)
         replay_stats = [s.values for s in stack.history if s.service == "replay"]
         for v in replay_stats:  # at every moment: the learner within the budget, the data too
-            assert v["sampled_updates"] <= v["sample_budget"] == R * (v["inserted"] - MIN_SIZE) + BUFFER, v
+            assert v["sample_budget"] == R * (v["inserted"] - MIN_SIZE) + BUFFER, v
+            assert v["sampled_updates"] <= max(0.0, v["sample_budget"]), v
             assert ahead(v) <= BUFFER + R, v  # one step of rounding
         actor0 = stack.values("actor", "0")
         assert actor0["paced"] == 1 and actor0["throttled_s"] > 0 and actor0["limiter_received"] > 0
 
         # An actor with throttle off steps flat out: the data outruns the learner, while the
-        # throttled one holds still (its share is negative).
-        held = stack.values("actor", "0")["env_step"]
+        # throttled one holds still (the allowance is negative).
         stack.start_service("actor1", "actor", "--id", "1", *sets, "--set", "actor.weights_wait_s=0",
                             "--set", "actor.throttle=false")
-        stack.wait_for("the unthrottled actor to run ahead", lambda: ahead(stack.values("replay"))
-                       > 10 * BUFFER)
+        stack.wait_for("the unthrottled actor to run ahead", lambda: ahead(stack.values("replay")) > 10 * BUFFER)
+        held = next_stats(stack, "0")["env_step"]
+        stack.wait_for("it to run further ahead", lambda: ahead(stack.values("replay")) > 20 * BUFFER)
+        assert next_stats(stack, "0")["env_step"] - held <= 1  # one step of rounding at most
         v = stack.values("actor", "1")
-        assert v["throttle"] == 0 and v["throttle_waits"] == 0
-        assert stack.values("actor", "0")["env_step"] - held <= BUFFER / R + 1
+        assert v["throttle"] == 0 and v["throttle_waits"] == 0 and v["env_step"] > 10 * BUFFER
 
         # Nothing was lost on the way: every transition of both actors is in the table.
         for name in ("actor1", "actor0"):
@@ -146,7 +156,8 @@ def test_limiter_message_validation() -> None:
     good = limiter_message(RateLimiter(1.0, 10, 5))
     assert m.decode_any(m.encode(good)) == good
     for field, bad in (("samples_per_insert", 0.0), ("error_buffer", -1.0), ("actors", 0),
-                       ("allowance", float("nan")), ("sampled", -2.0)):
+                       ("allowance", float("nan")), ("sampled", -2.0), ("counted", {"0": -1}),
+                       ("counted", {"a/b": 1}), ("counted", [1])):
         obj = msgpack.unpackb(m.encode(good))
         obj[field] = bad
         with pytest.raises(m.MessageError):

@@ -25,7 +25,7 @@ def test_replay_restores_its_contents_after_sigkill(tmp_path: Path, free_port: i
     stack = Stack(tmp_path, free_port)
     rng = np.random.default_rng(11)
     sets = ["--set", "replay.min_size=20", "--set", "replay_service.stats_every_s=0.2",
-            "--set", "replay_service.checkpoint_every_s=0.5"]
+            "--set", "replay_service.checkpoint_every_s=0.5", "--set", "viz.sink=off"]
     chunks = [make_chunk(2, seq, 20, rng) for seq in range(7)]
     try:
         stack.start_router()
@@ -75,7 +75,7 @@ def test_learner_resumes_its_checkpoint_after_sigkill(tmp_path: Path, free_port:
     sets = ["--set", f"replay.min_size={MIN_SIZE}", "--set", "replay_service.samples_per_insert=1",
             "--set", f"replay_service.error_buffer={BUFFER}", "--set", "replay_service.stats_every_s=0.2",
             "--set", "learner.stats_every_s=0.2", "--set", f"learner.checkpoint_every={CHECKPOINT_EVERY}",
-            "--set", "learner.broadcast_every=10"]
+            "--set", "learner.broadcast_every=10", "--set", "viz.sink=off"]
     ckpt = stack.run_dir / "learner" / "checkpoint.safetensors"
     try:
         stack.start_router()

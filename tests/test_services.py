@@ -23,6 +23,7 @@ from common import messages as m
 from common.config import BusConfig
 from common.policy_file import read_policy_file
 from common.types import TransitionBatch
+from common.viz_read import read_rrd, trajectories
 
 REPO = Path(__file__).resolve().parents[1]
 OBS_DIM = 124  # the stage world's laser observation
@@ -183,7 +184,8 @@ def test_stack_delivers_every_transition_once_and_holds_the_rate(tmp_path: Path,
     sets = ["--set", f"replay.min_size={MIN_SIZE}", "--set", "replay.capacity=50000",
             "--set", f"replay_service.samples_per_insert={RATIO}", "--set", f"replay_service.error_buffer={BUFFER}",
             "--set", "replay_service.checkpoint_every_s=0", "--set", f"learner.broadcast_every={BROADCAST_EVERY}",
-            "--set", "learner.checkpoint_every=100000", "--set", "learner.policy_every=100"]
+            "--set", "learner.checkpoint_every=100000", "--set", "learner.policy_every=100",
+            "--set", "viz.sink=off"]
     for section in ("replay_service", "learner", "actor"):
         sets += ["--set", f"{section}.stats_every_s=0.25"]
     try:
@@ -265,7 +267,7 @@ def test_replay_drops_a_malformed_chunk_and_keeps_serving(tmp_path: Path, free_p
     try:
         # Started before its router: the client waits for it (start order does not matter).
         stack.start_service("replay", "replay", "--set", "replay.min_size=20",
-                            "--set", "replay_service.stats_every_s=0.2")
+                            "--set", "replay_service.stats_every_s=0.2", "--set", "viz.sink=off")
         stack.start_router()
         pub = bus.declare_publisher(stack.session, keys.transitions(stack.run_id, 5))
         publish_until_counted(stack, pub, make_chunk(5, 0, 20, rng),
@@ -292,7 +294,8 @@ def test_replay_drops_a_malformed_chunk_and_keeps_serving(tmp_path: Path, free_p
 
 
 def test_actor_stops_after_steps_and_stamps_its_chunks(tmp_path: Path, free_port: int) -> None:
-    """No learner at all: the actor acts on its own weights and never waits; --steps ends it."""
+    """No learner and no replay at all: the actor acts on its own weights and never waits
+    (no limiter to pace it); --steps ends it. Its Rerun file holds every step it took."""
     stack = Stack(tmp_path, free_port)
     steps, chunk = 300, 40
     try:
@@ -323,6 +326,18 @@ def test_actor_stops_after_steps_and_stamps_its_chunks(tmp_path: Path, free_port
         assert all(c.actor == 3 and c.version == 0 and len(c.batch) <= chunk for c in got)
         assert eps and [e.seq for e in eps] == list(range(len(eps)))
         assert "local version-0 weights" in stack.log("actor") and "final: env_step 300" in stack.log("actor")
+        assert "throttled_s 0," in stack.log("actor")
+
+        # The view (viz.sink=save by default): runs/<id>/viz/actor-3.rrd, read back whole. Its
+        # trajectories, episode by episode, are the steps of the chunks, coloured by the
+        # controller that drove each one.
+        rrd = stack.run_dir / "viz" / "actor-3.rrd"
+        rows = read_rrd(rrd)
+        assert "world/static/arena" in rows and any(e.startswith("world/actors/3/trajectory/") for e in rows)
+        drawn = trajectories(rows, 3)
+        assert len(drawn) in (len(eps), len(eps) + 1)  # the finished episodes, and the one cut off
+        controllers = np.concatenate([c.batch.controller for c in got]).astype(np.int64)
+        np.testing.assert_array_equal(np.concatenate([ctl for _, ctl in drawn.values()]), controllers)
     finally:
         stack.close()
 

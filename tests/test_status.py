@@ -13,6 +13,8 @@ from collections.abc import Iterator
 
 import pytest
 
+from common.messages import StatsMessage
+from services.status import Seen, StackWatch, weight_lags
 from services.up import Stack, StackOptions, connect_watch, stack_pids
 
 
@@ -102,3 +104,33 @@ def test_status_with_no_router_says_so() -> None:
 def test_status_refuses_a_bad_run_id() -> None:
     done = status("--run-id", "a/b", "--connect", f"tcp/127.0.0.1:{_free_port()}")
     assert done.returncode == 2 and "--run-id" in done.stderr
+
+
+# ----------------------------------------------------------------------------- weight lag
+
+
+def test_weight_lag_is_measured_from_the_latest_announced_version_never_negative() -> None:
+    # The learner's stats said 100, but an actor already holds 300: the learner announced
+    # at least 300 by now (its stats were older than the actor's).
+    latest, lags = weight_lags(100, {"0": 300, "1": 200, "2": None})
+    assert latest == 300 and lags == {"0": 0, "1": 100, "2": None}
+    assert weight_lags(400, {"0": 300}) == (400, {"0": 100})
+    assert weight_lags(None, {"0": 5}) == (5, {"0": 0})  # no learner stats: the actors' newest
+    assert weight_lags(None, {"0": None}) == (None, {"0": None})
+    assert weight_lags(-1, {"0": -1}) == (-1, {"0": 0})  # nothing broadcast yet
+
+
+def test_snapshot_reports_no_negative_lag_when_the_learner_stats_are_stale() -> None:
+    watch = StackWatch.__new__(StackWatch)  # the summary only: no session
+    now = time.monotonic()
+    watch.run_id = "lag"
+    watch.alive = {("learner", "0"), ("actor", "0"), ("actor", "1")}
+    watch.seen = {
+        ("learner", "0"): Seen(StatsMessage("learner", "0", 1.0, {"step": 120, "weight_version": 100}), now - 1),
+        ("actor", "0"): Seen(StatsMessage("actor", "0", 2.0, {"env_step": 9, "weight_version": 200}), now),
+        ("actor", "1"): Seen(StatsMessage("actor", "1", 2.0, {"env_step": 9, "weight_version": 150}), now),
+    }
+    snap = watch.snapshot()
+    assert snap["weight_version"] == 200
+    assert snap["actors"]["0"]["weight_lag"] == 0 and snap["actors"]["1"]["weight_lag"] == 50
+    assert snap["actor_weight_lag_max"] == 50

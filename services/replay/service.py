@@ -17,17 +17,15 @@
   ``inserted >= replay.min_size`` and ``sampled + request <= R*(inserted - min_size) +
   error_buffer``; otherwise it gets an explicit reply (status ``not_ready`` before
   min_size, else ``rate_limited``) and the learner retries after a short pause.
-- The other side of the ratio (Reverb blocks the inserter): inserts are never refused here
-  (nothing is lost), but every replay_service.limiter_every_s the limiter's state goes out
-  as a LimiterMessage on ``sg/<run>/replay/limiter`` (DROP: the newest is all that
-  matters), with the insert allowance ``min_size + (sampled + error_buffer)/R - inserted``
-  and the number of live actors (liveliness tokens) who share it. Actors with
-  actor.throttle wait before stepping while their share is used up (services/actor), so
-  ``R*(inserted - min_size) - sampled`` stays within the error buffer plus about one chunk
-  per actor. An actor with throttle off, or one that hears no limiter for
-  actor.limiter_stale_s, steps flat out: then the data outruns the learner, and the
-  excess is published as ``data_outrun`` (updates the learner is behind beyond the error
-  buffer) and ``learner_behind``.
+- The other side of the ratio (Reverb blocks the inserter): inserts are never refused
+  (nothing is lost); instead, every replay_service.limiter_every_s, a LimiterMessage on
+  ``sg/<run>/replay/limiter`` (DROP) gives the insert allowance
+  ``min_size + (sampled + error_buffer)/R - inserted``, the live actors (liveliness) who
+  share it and each actor's counted transitions; throttled actors pace their steps by
+  it (services/actor/transport.py `Pacer`), so ``R*(inserted - min_size) - sampled``
+  stays within the error buffer. An unthrottled actor (throttle off, or no limiter heard
+  for actor.limiter_stale_s) lets the data outrun the learner: the excess shows as
+  ``data_outrun`` (beyond the error buffer) and ``learner_behind``.
 - The table, counters, limiter and per-actor sequence state are checkpointed atomically
   (safetensors, temp file + rename) every checkpoint_every_s and on shutdown into
   ``<run dir>/replay/checkpoint.safetensors``, and restored on restart (unless --no-resume).
