@@ -113,7 +113,7 @@ class SwitchConfig:
     centring: str = _f("learned", "How b^c is fitted: learned (a scalar trained on Eq. 9's square) | moving-average.")
     centring_decay: float = _f(0.99, "Moving-average b^c: b^c <- decay*b^c + (1-decay)*mean(R - b(x)).")
     episodes_per_update: int = _f(1, "Switch episodes per REINFORCE update.")
-    return_kind: str = _f("episode", "episode (Eq. 8: each decision gets the episode's discounted return) | to_go.")
+    return_kind: str = _f("to_go", "to_go (default: decision k is credited with the discounted return from its step on; the same expected gradient as Eq. 8, less variance) | episode (Eq. 8 as written: every decision gets the episode's discounted return).")
     turn_off: str = _f("usage", "usage | fixed | never: when guidance is turned off.")
     turn_off_threshold: float = _f(0.15, "Heuristic usage share below which turn-off starts.")
     turn_off_window: int = _f(2000, "Env steps in the sliding usage window.")

@@ -51,8 +51,8 @@ EXPERIMENTS: dict[str, dict[str, list[str]]] = {
         "never": ["--turn-off", "never"],
     },
     "returns": {
-        "episode": [],
-        "to-go": ["--set", "switch.return_kind=to_go"],
+        "to-go": [],
+        "episode": ["--set", "switch.return_kind=episode"],
     },
 }
 

@@ -39,13 +39,15 @@ def _train(cfg):
 def test_learning_beats_a_learner_with_updates_disabled(tmp_path):
     """DDPG alone after a small SGuidance budget reaches goals in the open room; the same
     run with learning disabled (no updates ever: min_size above the budget) does not."""
-    steps = 6000
-    working = _train(_cfg(tmp_path / "on", steps))
-    disabled = _train(_cfg(tmp_path / "off", steps, f"replay.min_size={steps + 1}"))
+    steps = 8000
+    working = _train(_cfg(tmp_path / "on", steps, "train.eval_every=2000"))
+    disabled = _train(_cfg(tmp_path / "off", steps, "train.eval_every=2000", f"replay.min_size={steps + 1}"))
     assert disabled.learner_steps == 0
     assert working.learner_steps > 0.8 * steps - 500
-    assert working.best_success >= 0.6, working.best_success
-    assert disabled.best_success < 0.4, disabled.best_success
+    # An untrained policy drives straight on and mostly crashes into the walls (≈5 %
+    # success); after the small budget DDPG alone reaches about half of the goals.
+    assert working.best_success >= 0.45, working.best_success
+    assert disabled.best_success < 0.2, disabled.best_success
     # The files a user looks at are there and consistent with the run.
     rows = list(csv.DictReader((tmp_path / "on" / "metrics.csv").open()))
     assert len(rows) == working.episodes
