@@ -80,6 +80,7 @@ class ControllerConfig:
     kp: list = _f([1.0, 1.0], "K_p of the P-controller: gains on [x_local, y_local].")
     oa_beta: float = _f(1.2, "OA safety distance beta, m.")
     oa_beam_fraction: float = _f(0.5, "OA looks at this central fraction of the beams.")
+    oa_alone_v: float = _f(0.4, "OA proposes only ω (its v is DDPG's); alone (sguide eval --controller oa) it drives at this v, m/s.")
 
 
 @dataclass
@@ -407,7 +408,26 @@ def validate(cfg: Config, source: str = "config") -> Config:
     cfg.controllers.kp = [_coerce(v, float, f"{source}: controllers.kp") for v in cfg.controllers.kp]
     if cfg.replay.capacity < cfg.ddpg.batch_size:
         raise ConfigError(f"{source}: replay.capacity must be at least ddpg.batch_size")
+    _validate_more(cfg, source)
     return cfg
+
+
+def _validate_more(cfg: Config, source: str) -> None:
+    """Range checks of the sensor, replay-table and replay-service fields."""
+    for section, key in (("sim", "laser_height"), ("sim", "camera_height"), ("sim", "camera_near"),
+                         ("sim", "depth_range"), ("replay_service", "samples_per_insert")):
+        if not getattr(getattr(cfg, section), key) > 0:
+            raise ConfigError(f"{source}: {section}.{key} must be > 0, got {getattr(getattr(cfg, section), key)!r}")
+    if not cfg.sim.camera_near < cfg.sim.depth_range:
+        raise ConfigError(f"{source}: sim.camera_near must be < sim.depth_range ({cfg.sim.depth_range!r}), "
+                          f"got {cfg.sim.camera_near!r}")
+    for key in ("alpha_proportional", "beta0_proportional"):
+        if not 0.0 < getattr(cfg.replay, key) <= 1.0:
+            raise ConfigError(f"{source}: replay.{key} must be in (0, 1], got {getattr(cfg.replay, key)!r}")
+    for section, key, lo in (("replay", "beta_steps", 1), ("replay", "resort_every", 1), ("replay", "min_size", 0),
+                             ("replay_service", "error_buffer", 1)):
+        if not getattr(getattr(cfg, section), key) >= lo:
+            raise ConfigError(f"{source}: {section}.{key} must be >= {lo}, got {getattr(getattr(cfg, section), key)!r}")
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:

@@ -75,10 +75,10 @@ def run_episodes(env, act: ActFn, goals: list, progress: Progress | None = None)
 def controller_act(name: str, layout, cfg: Config, seed: int) -> ActFn:
     """An act function for a heuristic controller alone.
 
-    OA alone has no DDPG policy to take v from: it drives at the middle of the v range."""
+    OA alone has no DDPG policy to take v from: it drives at `controllers.oa_alone_v`."""
     ctl = Controllers(layout, cfg.controllers, cfg.sim)
     rng = np.random.default_rng(seed)
-    cruise = 0.5 * (cfg.sim.v_min + cfg.sim.v_max)
+    cruise = cfg.controllers.oa_alone_v
     if name == "pid":
         return lambda obs, info: ctl.pid(obs)
     if name == "oa":

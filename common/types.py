@@ -25,11 +25,16 @@ class TransitionBatch(NamedTuple):
     done: np.ndarray  # [N] float32: 1 on reach/crash (terminal); 0 on time-out and mid-episode
     controller: np.ndarray  # [N] int8: which controller the switch chose (CONTROLLERS index)
 
-    def __len__(self) -> int:  # type: ignore[override]
+    # A property, not __len__: namedtuple's _replace and _make check len() against the
+    # field count, so overriding __len__ breaks them (len(batch) is the 6 fields).
+    @property
+    def size(self) -> int:
+        """The number of transitions N."""
         return int(self.reward.shape[0])
 
     @staticmethod
     def concat(batches: list[TransitionBatch]) -> TransitionBatch:
+        """One batch of all the transitions of `batches`, in order, field by field."""
         return TransitionBatch(*(np.concatenate(parts) for parts in zip(*batches, strict=True)))
 
 

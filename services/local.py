@@ -39,7 +39,7 @@ class TableSink:
 
     def add_transitions(self, batch: TransitionBatch, version: int) -> None:
         self.table.insert(batch)
-        self.inserted += len(batch)
+        self.inserted += batch.size
 
     def add_switch_episode(self, episode: SwitchEpisode, version: int) -> None:
         self.episodes.append(episode)

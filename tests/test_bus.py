@@ -279,7 +279,7 @@ def test_spawned_process_publishes(zenoh_router) -> None:
         finally:
             child.terminate()
             child.join(10)
-        assert got is not None and got[1].actor == 5 and len(got[1].batch) == 20
+        assert got is not None and got[1].actor == 5 and got[1].batch.size == 20
 
 
 def test_shutdown_event_set_by_sigterm() -> None:

@@ -29,11 +29,6 @@ def make_batch(rng: np.random.Generator, b: int = 32, dim: int = LASER.dim) -> S
     return SampledBatch(t, np.arange(b), np.arange(b), rng.uniform(0.2, 1.0, b).astype(np.float32))
 
 
-def with_fields(t: TransitionBatch, **fields) -> TransitionBatch:
-    # Not t._replace: TransitionBatch overrides __len__, which namedtuple's _replace relies on.
-    return TransitionBatch(**{**t._asdict(), **fields})
-
-
 def make_episode(rng: np.random.Generator, learner: Learner, t: int = 30) -> SwitchEpisode:
     decision = rng.choice(learner.spec.order, t).astype(np.int8)
     ret = np.full(t, rng.normal(0, 3), dtype=np.float32)
@@ -180,7 +175,7 @@ def test_critic_step_uses_the_batch_action_not_the_policy(impl):
     assert np.array_equal(a.update(batch)[0], b.update(batch)[0])
     # ... a different executed action does.
     moved = batch._replace(
-        transitions=with_fields(batch.transitions, action=batch.transitions.action[::-1].copy())
+        transitions=batch.transitions._replace(action=batch.transitions.action[::-1].copy())
     )
     c = Learner(LASER, cfg, 0, impl=impl)
     assert not np.allclose(c.update(moved)[0], Learner(LASER, cfg, 0, impl=impl).update(batch)[0])
@@ -283,7 +278,7 @@ def test_update_rejects_a_malformed_batch():
     with pytest.raises(ValueError, match=r"obs has shape \(32, 10\)"):
         learner.update(
             batch._replace(
-                transitions=with_fields(batch.transitions, obs=batch.transitions.obs[:, :10])
+                transitions=batch.transitions._replace(obs=batch.transitions.obs[:, :10])
             )
         )
     with pytest.raises(ValueError, match="weights"):
@@ -347,7 +342,7 @@ def test_critic_learns_terminal_rewards():
     for i in range(300):
         batch = make_batch(rng)
         t = batch.transitions
-        t = with_fields(t, reward=2 * t.obs[:, 0], done=np.ones(32, np.float32))
+        t = t._replace(reward=2 * t.obs[:, 0], done=np.ones(32, np.float32))
         _, m = learner.update(batch._replace(transitions=t, weights=np.ones(32, np.float32)))
         if i < 10:
             first.append(m["critic_loss"])

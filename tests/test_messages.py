@@ -101,7 +101,7 @@ def test_round_trip_every_message(msg: m.Message) -> None:
 
 def test_per_message_decoders_and_kind_mismatch() -> None:
     chunk = m.decode_transition_chunk(m.encode_transition_chunk(make_chunk()), obs_dim=D)
-    assert chunk.batch.obs.flags.writeable and len(chunk.batch) == 5
+    assert chunk.batch.obs.flags.writeable and chunk.batch.size == 5
     assert m.decode_sample_reply(m.encode(make_sample_reply())).batch.indices.dtype == np.int64
     with pytest.raises(m.MessageError) as e:
         m.decode_weights(m.encode(make_chunk()))

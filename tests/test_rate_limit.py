@@ -21,7 +21,7 @@ from common import bus
 from common import messages as m
 from services.actor.transport import Pacer
 from services.learner.service import take_replies
-from services.replay.service import RateLimiter
+from services.replay.limiter import RateLimiter
 
 R, BUFFER, MIN_SIZE, CHUNK = 1.0, 30.0, 200, 10
 WINDOW = 400  # inserted transitions in the steady window

@@ -311,7 +311,7 @@ def test_actor_stops_after_steps_and_stamps_its_chunks(tmp_path: Path, free_port
             stack.running.discard("actor")
             got: list[m.TransitionChunk] = []
             deadline = time.monotonic() + 30
-            while sum(len(c.batch) for c in got) < steps and time.monotonic() < deadline:
+            while sum(c.batch.size for c in got) < steps and time.monotonic() < deadline:
                 got += [c for _, c in chunks.drain_decoded(m.decode_transition_chunk, m.Rejects(), obs_dim=OBS_DIM)]
                 time.sleep(0.05)
             eps = [e for _, e in episodes.drain_decoded(m.decode_episode, m.Rejects(), obs_dim=OBS_DIM)]
@@ -320,10 +320,10 @@ def test_actor_stops_after_steps_and_stamps_its_chunks(tmp_path: Path, free_port
             episodes.close()
         seqs = [c.seq for c in got]
         assert seqs == list(range(len(got))), seqs  # in order, none lost, none twice
-        first = np.cumsum([0] + [len(c.batch) for c in got])[:-1]
+        first = np.cumsum([0] + [c.batch.size for c in got])[:-1]
         assert [c.first for c in got] == first.tolist()
-        assert sum(len(c.batch) for c in got) == steps
-        assert all(c.actor == 3 and c.version == 0 and len(c.batch) <= chunk for c in got)
+        assert sum(c.batch.size for c in got) == steps
+        assert all(c.actor == 3 and c.version == 0 and c.batch.size <= chunk for c in got)
         assert eps and [e.seq for e in eps] == list(range(len(eps)))
         assert "local version-0 weights" in stack.log("actor") and "final: env_step 300" in stack.log("actor")
         assert "throttled_s 0," in stack.log("actor")
@@ -358,7 +358,7 @@ def test_services_refuse_a_bad_config(tmp_path: Path) -> None:
 
 
 def test_rate_limiter_follows_the_ratio_with_its_error_buffer() -> None:
-    from services.replay.service import RateLimiter
+    from services.replay.limiter import RateLimiter
 
     lim = RateLimiter(ratio=0.5, min_size=100, error_buffer=4)
     lim.inserted = 99
@@ -380,7 +380,7 @@ def test_rate_limiter_follows_the_ratio_with_its_error_buffer() -> None:
 
 
 def test_seq_tracker_counts_gaps_duplicates_late_chunks_and_restarts() -> None:
-    from services.replay.service import SeqTracker
+    from services.replay.limiter import SeqTracker
 
     t = SeqTracker()
     assert [t.accept(1, s) for s in (0, 1, 2)] == [True, True, True]

@@ -92,7 +92,7 @@ def _torchrl(capacity: int, obs_dim: int, batch: int, rng: np.random.Generator) 
 
     buffer = PrioritizedReplayBuffer(alpha=0.6, beta=0.4, storage=LazyTensorStorage(capacity), batch_size=batch)
     for c, priorities in _chunks(capacity, obs_dim, rng):
-        td = TensorDict({name: torch.from_numpy(np.asarray(v)) for name, v in c._asdict().items()}, batch_size=[len(c)])
+        td = TensorDict({name: torch.from_numpy(np.asarray(v)) for name, v in c._asdict().items()}, batch_size=[c.size])
         index = buffer.extend(td)
         buffer.update_priority(index, torch.from_numpy(priorities.astype(np.float32)))
 

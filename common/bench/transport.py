@@ -117,7 +117,7 @@ class _Ring:
         self.capacity, self.head = capacity, 0
 
     def insert(self, b: TransitionBatch) -> None:
-        n, start = len(b), self.head
+        n, start = b.size, self.head
         first = min(n, self.capacity - start)  # slices, not fancy indexing: wrap in two parts
         for name in ("obs", "next_obs", "action", "reward", "done", "controller"):
             dst, src = getattr(self, name), getattr(b, name)
@@ -155,7 +155,7 @@ def _ingest_subscriber(endpoint: str, run: str, window: Any, ack: Any, ready: An
                 chunk = rejects.decode(m.decode_transition_chunk, payload, sender=key, obs_dim=OBS_DIM)
                 if chunk is not None:
                     ring.insert(chunk.batch)
-                    counts[CODEC] += len(chunk.batch)
+                    counts[CODEC] += chunk.batch.size
             if not raw_items and not codec_items:
                 time.sleep(0.0002)
         codec_in.close()

@@ -1,8 +1,8 @@
 """pybullet bodies: the floor, the walls and boxes of a World, and the Turtlebot 2 (Kobuki base).
 
-The robot is built from primitives with `createMultiBody` (no URDF file): a cylinder base
-(r 0.176 m, h 0.11 m, 2.4 kg), two driven wheels (r 0.035 m, 0.23 m apart) on revolute joints
-about the base's y axis, and two frictionless caster spheres, front and back.
+The robot is loaded from the URDF the project writes from primitives (common/sim/urdf.py): a
+cylinder base (r 0.176 m, h 0.11 m, 2.4 kg), two driven wheels (r 0.035 m, 0.23 m apart) on
+continuous joints about the base's y axis, and two frictionless caster spheres, front and back.
 All walls and boxes are one static body, so one query checks every obstacle.
 """
 
@@ -13,22 +13,21 @@ from dataclasses import dataclass
 
 import pybullet as p
 
+# Kobuki base (Turtlebot 2) dimensions, metres and kilograms: see common/sim/urdf.py.
+from common.sim.urdf import (  # noqa: E402,F401 - re-exported for the drive and sensors
+    BASE_CLEARANCE,
+    BASE_HEIGHT,
+    BASE_MASS,
+    BASE_RADIUS,
+    BASE_Z,
+    CASTER_OFFSET,
+    CASTER_RADIUS,
+    WHEEL_RADIUS,
+    WHEEL_SEPARATION,
+    WHEEL_WIDTH,
+    robot_urdf_path,
+)
 from common.sim.world import World
-
-# Kobuki base (Turtlebot 2), metres and kilograms.
-BASE_RADIUS = 0.176
-BASE_HEIGHT = 0.11
-BASE_MASS = 2.4
-BASE_CLEARANCE = 0.015  # floor to the underside of the base
-WHEEL_RADIUS = 0.035
-WHEEL_SEPARATION = 0.23
-WHEEL_WIDTH = 0.02
-WHEEL_MASS = 0.1
-CASTER_RADIUS = BASE_CLEARANCE
-CASTER_OFFSET = 0.115  # caster distance ahead of / behind the wheel axle
-CASTER_MASS = 0.01
-# Height of the base's centre of mass above the floor when resting on its wheels.
-BASE_Z = BASE_CLEARANCE + BASE_HEIGHT / 2
 
 LEFT_WHEEL, RIGHT_WHEEL = 0, 1  # joint indices
 FLOOR_FRICTION = 1.0
@@ -98,43 +97,11 @@ def build_floor(client: int, world: World) -> int:
 
 
 def build_robot(client: int) -> int:
-    """The Turtlebot 2 as a multibody: base, left/right wheel (joints 0, 1), casters (2, 3)."""
-    base_col = p.createCollisionShape(
-        p.GEOM_CYLINDER, radius=BASE_RADIUS, height=BASE_HEIGHT, physicsClientId=client
-    )
-    base_vis = p.createVisualShape(
-        p.GEOM_CYLINDER, radius=BASE_RADIUS, length=BASE_HEIGHT,
-        rgbaColor=[0.2, 0.2, 0.25, 1.0], physicsClientId=client,
-    )
-    # Wheel cylinders lie along the y axis (pybullet cylinders are along z).
-    axle = p.getQuaternionFromEuler([math.pi / 2, 0, 0])
-    wheel_col = p.createCollisionShape(
-        p.GEOM_CYLINDER, radius=WHEEL_RADIUS, height=WHEEL_WIDTH,
-        collisionFrameOrientation=axle, physicsClientId=client,
-    )
-    caster_col = p.createCollisionShape(
-        p.GEOM_SPHERE, radius=CASTER_RADIUS, physicsClientId=client
-    )
-    wheel_z = WHEEL_RADIUS - BASE_Z
-    caster_z = CASTER_RADIUS - BASE_Z
-    half_sep = WHEEL_SEPARATION / 2
-    robot = p.createMultiBody(
-        baseMass=BASE_MASS,
-        baseCollisionShapeIndex=base_col,
-        baseVisualShapeIndex=base_vis,
-        basePosition=[0, 0, BASE_Z],
-        linkMasses=[WHEEL_MASS, WHEEL_MASS, CASTER_MASS, CASTER_MASS],
-        linkCollisionShapeIndices=[wheel_col, wheel_col, caster_col, caster_col],
-        linkVisualShapeIndices=[-1, -1, -1, -1],
-        linkPositions=[[0, half_sep, wheel_z], [0, -half_sep, wheel_z],
-                       [CASTER_OFFSET, 0, caster_z], [-CASTER_OFFSET, 0, caster_z]],
-        linkOrientations=[[0, 0, 0, 1]] * 4,
-        linkInertialFramePositions=[[0, 0, 0]] * 4,
-        linkInertialFrameOrientations=[[0, 0, 0, 1]] * 4,
-        linkParentIndices=[0, 0, 0, 0],
-        linkJointTypes=[p.JOINT_REVOLUTE, p.JOINT_REVOLUTE, p.JOINT_FIXED, p.JOINT_FIXED],
-        linkJointAxis=[[0, 1, 0], [0, 1, 0], [0, 0, 1], [0, 0, 1]],
-        physicsClientId=client,
+    """The Turtlebot 2 from its URDF (common/sim/urdf.py): base, left/right wheel (joints
+    0, 1), casters (2, 3). Implicit cylinders: exact shapes, not tessellated hulls."""
+    robot = p.loadURDF(
+        str(robot_urdf_path()), basePosition=[0, 0, BASE_Z],
+        flags=p.URDF_USE_INERTIA_FROM_FILE | p.URDF_USE_IMPLICIT_CYLINDER, physicsClientId=client,
     )
     for wheel in (LEFT_WHEEL, RIGHT_WHEEL):
         p.changeDynamics(robot, wheel, lateralFriction=WHEEL_FRICTION, physicsClientId=client)

@@ -66,7 +66,7 @@ class ZenohSink:
                                   version=max(0, int(version)), batch=batch)
         self._chunks.put(m.encode(chunk))
         self.chunks_sent += 1
-        self.transitions_sent += len(batch)
+        self.transitions_sent += batch.size
 
     def add_switch_episode(self, episode: SwitchEpisode, version: int) -> None:
         msg = m.EpisodeMessage(actor=self.actor_id, seq=self.episodes_sent, version=max(0, int(version)),

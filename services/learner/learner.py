@@ -135,7 +135,7 @@ class Learner:
         """One DDPG update on a sampled batch; returns (new priorities |td| + eps, metrics).
         `beta` is unused: the batch's importance weights already include it."""
         t = batch.transitions
-        b = len(t)
+        b = t.size
         d = self.layout.dim
         _check_shape("obs", t.obs, (b, d))
         _check_shape("next_obs", t.next_obs, (b, d))

@@ -82,7 +82,7 @@ class TransitionStore:
 
     def write(self, batch: TransitionBatch) -> np.ndarray:
         """Append `batch` (already checked) FIFO; return the slots written (int64)."""
-        n = len(batch)
+        n = batch.size
         if self.obs_dim is None:
             self._allocate(int(np.shape(batch.obs)[-1]))
         skip = max(0, n - self.capacity)  # more than capacity: the first ones would be evicted at once
