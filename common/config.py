@@ -271,6 +271,9 @@ class VizConfig:
     spawn_port: int = _f(9876, "Port of the local viewer that sink=spawn starts (bound to 127.0.0.1).")
     keep_episodes: int = _f(20, "Trajectories shown per actor on the map (entity slots reused; older ones stay in the recording). 0: all.")
     success_window: int = _f(100, "Episodes in each actor's rolling success rate.")
+    trajectory_hz: float = _f(2.0, "Maximum rate (per second, per actor) of re-logging an episode in progress whole; every episode is logged whole at its end.")
+    scalar_period_s: float = _f(2.0, "Seconds between sends of the buffered curves (every value is kept; larger is cheaper).")
+    flush_tick_s: float = _f(1.0, "Rerun's batcher flush interval in seconds (larger: fewer, bigger chunks, less CPU, more latency).")
 
 
 @dataclass

@@ -12,7 +12,9 @@ transitions in every array, one obs dim, action dim 2), finiteness of floats, va
 ``weights``) and whose message names the field (the framing, array encoding and field
 validators live in common/wire.py). Services drop, count and log such
 messages with ``Rejects``; a bad message is never fatal. Decoded arrays are fresh,
-writable copies. Unknown extra fields are ignored (forward compatibility within a version).
+writable copies, except those of ``decode_transition_chunk``: read-only views of the
+payload (the hot ingest path; the replay copies them into its table; ``decode_any``
+still copies). Unknown extra fields are ignored (forward compatibility within a version).
 """
 
 from __future__ import annotations
@@ -168,8 +170,8 @@ def _pack_transitions(b: TransitionBatch) -> dict[str, Any]:
     return {name: pack_array(getattr(b, name), dt) for name, dt, _ in _TRANSITION_FIELDS}
 
 
-def _unpack_transitions(obj: dict, limits: Limits, obs_dim: int | None) -> TransitionBatch:
-    a = {name: array_field(obj, name, dt, nd, limits) for name, dt, nd in _TRANSITION_FIELDS}
+def _unpack_transitions(obj: dict, limits: Limits, obs_dim: int | None, copy: bool = True) -> TransitionBatch:
+    a = {name: array_field(obj, name, dt, nd, limits, copy) for name, dt, nd in _TRANSITION_FIELDS}
     n = a["obs"].shape[0]
     if n < 1:
         raise MessageError("shape", "a batch of transitions must not be empty")
@@ -195,11 +197,11 @@ def encode_transition_chunk(m: TransitionChunk, limits: Limits = DEFAULT_LIMITS)
     return pack("transitions", fields, limits)
 
 
-def _transition_chunk(obj: dict, limits: Limits, obs_dim: int | None = None) -> TransitionChunk:
-    batch = _unpack_transitions(obj, limits, obs_dim)
+def _transition_chunk(obj: dict, limits: Limits, obs_dim: int | None = None, copy: bool = True) -> TransitionChunk:
+    batch = _unpack_transitions(obj, limits, obs_dim, copy)
     prio = None
     if obj.get("priorities") is not None:
-        prio = array_field(obj, "priorities", "<f4", 1, limits)
+        prio = array_field(obj, "priorities", "<f4", 1, limits, copy)
         check_rows("priorities", prio, batch.size)
         check_non_negative("priorities", prio)
     return TransitionChunk(actor=int_field(obj, "actor"), seq=int_field(obj, "seq"), first=int_field(obj, "first"),
@@ -208,9 +210,11 @@ def _transition_chunk(obj: dict, limits: Limits, obs_dim: int | None = None) -> 
 
 def decode_transition_chunk(payload: bytes, obs_dim: int | None = None,
                             limits: Limits = DEFAULT_LIMITS) -> TransitionChunk:
+    """Decode and validate a chunk. Its arrays are READ-ONLY views of the payload's bytes
+    (no copy: the replay copies them into its table anyway); ``.copy()`` one to modify it."""
     obj = unpack(payload, limits, _DECODERS)
     expect_kind(obj, "transitions")
-    return _transition_chunk(obj, limits, obs_dim)
+    return _transition_chunk(obj, limits, obs_dim, copy=False)
 
 
 # ----------------------------------------------------------------------------- episodes

@@ -26,21 +26,25 @@ API (call from one thread per `Viz`)::
     viz.close()                                       # flush and finalise the file
 
 `step` gives the pose *after* the step; the segment that led to it is coloured by
-`controller` (0 DDPG, 1 PID, 2 OA; `CONTROLLER_COLORS`). Every pose is kept: the trajectory
-is re-logged whole at most `max_hz` times a second per actor and at episode end, while
-robot, laser, depth and goal are logged at that rate only.
-Scalars are buffered and sent in columns (`rr.send_columns`) at most twice a second (or
-`max_hz` if lower); every value is kept.
+`controller` (0 DDPG, 1 PID, 2 OA; `CONTROLLER_COLORS`). Every pose is kept: an episode in
+progress is re-logged whole at most `trajectory_hz` (and `max_hz`) times a second per actor,
+and every episode is logged whole once when it ends (at its own env_step/episode; ended
+episodes are sent together at the next `max_hz` slot or flush, so they appear up to
+1/max_hz s later). Robot, laser, depth and goal are logged at the `max_hz` rate only.
+What never changes on an entity (radii, labels, the laser's colour) is logged there once,
+static; rows carry only what changes. Scalars are buffered and sent in columns
+(`rr.send_columns`) every `scalar_period_s` (or 1/max_hz if longer); every value is kept.
+Rerun's batcher flushes every `flush_tick_s` (fewer, bigger chunks: less CPU).
 
 Entity paths::
 
     world                                     static y-up transform (2D views draw y down)
     world/static/arena, world/static/obstacles  LineStrips2D outlines
-    world/actors/<a>/robot                    Points2D (radius 0.176, coloured by controller) + Arrows2D heading
+    world/actors/<a>/robot                    Points2D (radius 0.176 and label static, coloured by controller) + Arrows2D heading
     world/actors/<a>/laser                    LineStrips2D, one segment per beam from the robot
-    world/actors/<a>/goal                     Points2D, the current goal
+    world/actors/<a>/goal                     Points2D, the current goal (style static)
     world/actors/<a>/trajectory/<slot>        LineStrips2D: one two-point strip per step, coloured
-                                              by its controller; + Points2D: the episode's goal
+                                              by its controller (width static); + Points2D: the episode's goal
                                               (label "goal") and, once ended, a marker at the
                                               last pose labelled and coloured by the event.
                                               slot = episode mod keep_episodes (the episode
@@ -110,8 +114,6 @@ from common.viz_world import (
     world_geometry,
 )
 
-SCALAR_PERIOD_S = 0.5
-
 __all__ = [
     "CONTROLLER_COLORS", "EVENT_COLORS", "Box", "Viz", "VizSinkWarning", "WorldGeometry", "recording_id",
 ]
@@ -122,6 +124,9 @@ def _check_config(cfg: VizConfig) -> None:
         raise ValueError(f"viz.sink = {cfg.sink!r} is not one of save, spawn, connect, off")
     if not cfg.max_hz > 0:
         raise ValueError(f"viz.max_hz must be > 0, got {cfg.max_hz!r}")
+    for name in ("trajectory_hz", "scalar_period_s", "flush_tick_s"):
+        if not getattr(cfg, name) > 0:
+            raise ValueError(f"viz.{name} must be > 0, got {getattr(cfg, name)!r}")
     if cfg.keep_episodes < 0 or cfg.success_window < 1:
         raise ValueError("viz.keep_episodes must be >= 0 and viz.success_window >= 1")
 
@@ -153,6 +158,7 @@ class _Actor:
     track: _Track | None = None  # the episode in progress
     sim_step: int = 0
     next_due: float = 0.0  # monotonic time of the next max_hz logging slot
+    trajectory_due: float = 0.0  # ... and of the next trajectory_hz re-log of the open episode
     last_episode: int = -1
     angles: np.ndarray | None = None
     goal_shown: tuple[float, float] | None = None
@@ -168,11 +174,17 @@ class Viz(ScalarLogging):
         self.sink = sink  # the sink in use after any fallback: save | spawn | connect | off
         self.path = path  # the .rrd file for sink=save
         self._period = 1.0 / cfg.max_hz
+        self._trajectory_period = max(self._period, 1.0 / cfg.trajectory_hz)
         self._actors: dict[Any, _Actor] = {}  # by the id callers pass (and by its name)
-        # Curves need no 10 Hz: at most two sends a second (one send_columns per path each).
-        scalar_period = max(self._period, SCALAR_PERIOD_S)
+        # Curves need no 10 Hz: one send_columns per path every scalar_period_s.
+        scalar_period = max(self._period, cfg.scalar_period_s)
         self._scalars = ScalarBuffer(rec, scalar_period) if rec is not None else None
         self._styles = Styles() if rec is not None else None
+        self._static_done: set[str] = set()  # entities whose constant style is logged (static)
+        # Ended episodes not yet logged: (actor, env_step at the end, track), sent
+        # together at the next max_hz slot (or flush): Rerun's code runs in bursts.
+        self._ended: list[tuple[_Actor, int, _Track]] = []
+        self._ended_due = 0.0
 
     def _actor(self, actor: int | str) -> _Actor:
         st = self._actors.get(actor)
@@ -198,7 +210,9 @@ class Viz(ScalarLogging):
         if cfg.sink == "off":
             return cls(None, cfg, "off")
         directory = Path(cfg.dir) if cfg.dir else Path(run_dir if run_dir is not None else Path("runs") / run_id) / "viz"
-        rec = rr.RecordingStream(APPLICATION_ID, recording_id=rid)
+        # A long flush tick: fewer, bigger chunks, so Rerun's threads spend less CPU per row.
+        batcher = rr.ChunkBatcherConfig(flush_tick=cfg.flush_tick_s)
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=rid, batcher_config=batcher)
         blueprint = default_blueprint()
         sink, path = cfg.sink, None
         try:
@@ -230,6 +244,7 @@ class Viz(ScalarLogging):
         """Send what is buffered (scalars, open trajectories) and wait briefly for it."""
         if self._rec is None:
             return
+        self._log_ended()
         for st in {id(st): st for st in self._actors.values()}.values():
             if st.track is not None:
                 self._set_actor_time(st, st.track)
@@ -283,8 +298,7 @@ class Viz(ScalarLogging):
             return
         st = self._actor(actor)
         if st.track is not None:  # the previous episode never ended: keep what it drew
-            self._set_actor_time(st, st.track)
-            self._log_trajectory(st, st.track)
+            self._ended.append((st, st.sim_step, st.track))
         tr = st.track = _Track(episode=int(episode))
         if sim_step is not None:
             st.sim_step = int(sim_step)
@@ -336,11 +350,14 @@ class Viz(ScalarLogging):
         st.next_due = now + self._period
         if goal is not None:  # a goal that moved mid-episode is picked up here, at the max_hz rate
             tr.goal = (float(goal[0]), float(goal[1]))
+        self._log_ended()
         self._set_actor_time(st, tr)
         if tr.goal is not None and tr.goal != st.goal_shown:
             self._log_goal(st, tr.goal)
         self._log_robot(st, pose, controller, ranges, depth)
-        self._log_trajectory(st, tr)
+        if now >= st.trajectory_due:
+            st.trajectory_due = now + self._trajectory_period
+            self._log_trajectory(st, tr)
         self._scalars.maybe_flush(now)
 
     def episode_end(
@@ -367,8 +384,9 @@ class Viz(ScalarLogging):
             st.sim_step = int(sim_step)
         shares = usage_shares(usage, tr.controllers)
         tr.event = event
-        self._set_actor_time(st, tr)
-        self._log_trajectory(st, tr)
+        self._ended.append((st, st.sim_step, tr))
+        if time.monotonic() >= self._ended_due:  # no step() calls to carry them: bound the wait
+            self._log_ended()
         st.reached.append(event == "reach")
         steps = (st.sim_step, tr.episode)
         timelines = ("env_step", "episode")
@@ -395,26 +413,53 @@ class Viz(ScalarLogging):
             self.episode_end(actor, s.event, s.episode_return, s.usage)
 
     # ------------------------------------------------------------------ internals
+    def _log_ended(self) -> None:
+        """Log the whole trajectory (and end marker) of every episode that ended since the
+        last call, each at its own env_step/episode."""
+        self._ended_due = time.monotonic() + self._period
+        ended, self._ended = self._ended, []
+        for st, sim_step, tr in ended:
+            self._rec.set_time("env_step", sequence=sim_step)
+            self._rec.set_time("episode", sequence=tr.episode)
+            self._log_trajectory(st, tr)
+
+    def _trajectory_path(self, st: _Actor, tr: _Track) -> str:
+        keep = self.cfg.keep_episodes
+        return f"world/actors/{st.name}/trajectory/{tr.episode % keep if keep else tr.episode}"
+
     def _set_actor_time(self, st: _Actor, tr: _Track) -> None:
         self._rec.set_time("env_step", sequence=st.sim_step)
         self._rec.set_time("episode", sequence=tr.episode)
 
+    def _log_static_once(self, path: str, parts: Any) -> None:
+        """Constant style of `path` (radii, labels, ...), logged static the first time:
+        rows then carry only what changes, fewer components for Rerun to convert."""
+        if path not in self._static_done:
+            self._static_done.add(path)
+            self._rec.log(path, parts() if callable(parts) else parts, static=True)
+
     def _log_goal(self, st: _Actor, goal: tuple[float, float]) -> None:
         st.goal_shown = goal
-        self._rec.log(f"world/actors/{st.name}/goal", [*points(np.array([goal])), *self._styles.goal(st.name)])
+        path = f"world/actors/{st.name}/goal"
+        self._log_static_once(path, lambda: self._styles.goal(st.name))
+        self._rec.log(path, points(np.array([goal])))
 
     def _log_robot(self, st: _Actor, pose: Any, controller: int, ranges: Any, depth: Any) -> None:
         name = st.name
         x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
         xy = np.array([[x, y]], dtype=np.float32)
         heading = np.array([[0.4 * math.cos(yaw), 0.4 * math.sin(yaw)]], dtype=np.float32)
-        self._rec.log(f"world/actors/{name}/robot", [*points(xy), *arrows(xy, heading), *self._styles.robot(name, controller)])
+        path = f"world/actors/{name}/robot"
+        self._log_static_once(path, lambda: self._styles.robot(name))
+        self._rec.log(path, [*points(xy), *arrows(xy, heading), *self._styles.robot_colors(controller)])
         if ranges is not None:
             r = np.asarray(ranges, dtype=np.float64).reshape(-1)
             if st.angles is None or len(st.angles) != len(r):
                 st.angles = default_angles(len(r))
             rays = laser_rays(x, y, yaw, r, st.angles)
-            self._rec.log(f"world/actors/{name}/laser", [*line_strips(rays), *self._styles.laser])
+            path = f"world/actors/{name}/laser"
+            self._log_static_once(path, self._styles.laser)
+            self._rec.log(path, line_strips(rays))
         if depth is not None:
             self._rec.log(f"actors/{name}/depth", rr.DepthImage(np.asarray(depth, dtype=np.float32), meter=1.0))
 
@@ -424,12 +469,12 @@ class Viz(ScalarLogging):
         parts: list = []
         if tr.controllers:
             colors = PACKED_CONTROLLER_COLORS[np.asarray(tr.controllers, dtype=np.int64)]
-            parts += [*line_strips(segments(np.asarray(tr.xy, dtype=np.float32)), colors), *self._styles.trajectory]
+            parts += line_strips(segments(np.asarray(tr.xy, dtype=np.float32)), colors)
         event = tr.event if tr.xy else None
         marks = ([tr.goal] if tr.goal is not None else []) + ([tr.xy[-1]] if event is not None else [])
         if marks:
             parts += [*points(np.array(marks)), *self._styles.marks(tr.goal is not None, event)]
         if parts:
-            keep = self.cfg.keep_episodes
-            slot = tr.episode % keep if keep else tr.episode
-            self._rec.log(f"world/actors/{st.name}/trajectory/{slot}", parts)
+            path = self._trajectory_path(st, tr)
+            self._log_static_once(path, self._styles.trajectory)
+            self._rec.log(path, parts)

@@ -34,6 +34,7 @@ GOAL_COLOR = (230, 180, 0)
 LASER_COLOR = (255, 60, 60, 110)
 ROBOT_RADIUS = 0.176  # Turtlebot 2 (DESIGN.md §3)
 GOAL_RADIUS = 0.3  # the default reach distance
+END_RADIUS = 0.12  # an episode's end marker
 LASER_FOV_DEG = 240.0  # the default laser; used only when a caller gives ranges without angles
 
 
@@ -157,44 +158,49 @@ class Styles:
     Building a Rerun archetype costs tens of microseconds per keyword, and each archetype
     passed to `rec.log` costs as much again; logging a row as one list of component batches
     (`batches`) of `rr.X.from_fields(<what changes>)` and these cached lists keeps a call
-    near the price of the data that actually changes.
+    near the price of the data that actually changes. What never changes on an entity
+    (radii, labels, the laser's colour) is logged there once, static (`common.viz.Viz`).
     """
 
     def __init__(self) -> None:
         self.laser = batches(rr.LineStrips2D.from_fields(colors=_packed(LASER_COLOR), radii=0.008))
-        self.trajectory = batches(rr.LineStrips2D.from_fields(radii=0.03))
-        self._robot: dict[tuple[str, int], list] = {}
-        self._goal: dict[str, list] = {}
+        # Static on each trajectory slot: strip width, and the radii of its goal and end marker.
+        self.trajectory = batches(rr.LineStrips2D.from_fields(radii=0.03), rr.Points2D.from_fields(radii=[GOAL_RADIUS, END_RADIUS]))
+        self._robot: dict[int, list] = {}
         self._marks: dict[tuple[bool, str | None], list] = {}
 
-    def robot(self, name: str, controller: int) -> list:
-        key = (name, controller)
-        if key not in self._robot:
+    def robot(self, name: str) -> list:
+        """The robot's constant style (radius, label, arrow width): logged static, once."""
+        return batches(
+            rr.Points2D.from_fields(radii=ROBOT_RADIUS, labels=[name]),
+            rr.Arrows2D.from_fields(radii=0.025),
+        )
+
+    def robot_colors(self, controller: int) -> list:
+        """The robot's colour (point and heading arrow), which follows the controller."""
+        if controller not in self._robot:
             color = PACKED_CONTROLLER_COLORS[controller : controller + 1]
-            self._robot[key] = batches(
-                rr.Points2D.from_fields(radii=ROBOT_RADIUS, colors=color, labels=[name]),
-                rr.Arrows2D.from_fields(colors=color, radii=0.025),
-            )
-        return self._robot[key]
+            self._robot[controller] = batches(rr.Points2D.from_fields(colors=color), rr.Arrows2D.from_fields(colors=color))
+        return self._robot[controller]
 
     def goal(self, name: str) -> list:
-        if name not in self._goal:
-            self._goal[name] = batches(rr.Points2D.from_fields(radii=GOAL_RADIUS, colors=_packed(GOAL_COLOR), labels=[f"goal {name}"]))
-        return self._goal[name]
+        """The goal's constant style: logged static, once."""
+        return batches(rr.Points2D.from_fields(radii=GOAL_RADIUS, colors=_packed(GOAL_COLOR), labels=[f"goal {name}"]))
 
     def marks(self, goal: bool, event: str | None) -> list:
         """Style of an episode's labelled points: its goal first (if known), then its end."""
         key = (goal, event)
         if key not in self._marks:
             radii, colors, labels = [], [], []
+            colors, labels = [], []
             if goal:
-                radii.append(GOAL_RADIUS)
                 colors.append(GOAL_COLOR)
                 labels.append("goal")
             if event is not None:
-                radii.append(0.12)
                 colors.append(EVENT_COLORS[event])
                 labels.append(event)
+            # The static radii (goal, end) fit unless there is no goal: then the end's own.
+            radii = None if goal else [END_RADIUS]
             self._marks[key] = batches(rr.Points2D.from_fields(radii=radii, colors=pack_colors(np.array(colors)), labels=labels))
         return self._marks[key]
 

@@ -9,6 +9,7 @@ validator raises ``MessageError`` with a short ``reason`` code and a message nam
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Container, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -23,6 +24,7 @@ SCHEMA_VERSION = 1
 DTYPES = frozenset({"<f4", "<f8", "<i4", "<i8", "|i1", "|u1"})
 NP_DTYPES = {name: np.dtype(name) for name in DTYPES}
 I64_MAX = 2**63 - 1
+_BYTE_VALUES = bytes(range(256))
 
 
 class MessageError(ValueError):
@@ -101,9 +103,11 @@ def chunk_field(obj: dict, name: str, limits: Limits) -> str:
         raise MessageError("range", str(e)) from None
 
 
-def array_field(obj: dict, name: str, dtype: str, ndim: int, limits: Limits) -> np.ndarray:
+def array_field(obj: dict, name: str, dtype: str, ndim: int, limits: Limits, copy: bool = True) -> np.ndarray:
     """A validated 1-D or 2-D array field: dtype equal to `dtype` (whitelisted), [N] or
-    [N, D] with N <= max_n and D <= max_dim, bytes matching the shape, floats finite."""
+    [N, D] with N <= max_n and D <= max_dim, bytes matching the shape, floats finite.
+    ``copy=True``: a fresh, writable array; ``copy=False``: a read-only view of the payload's
+    bytes (for callers that copy into their own storage anyway, e.g. the replay insert)."""
     v = obj.get(name)
     if type(v) is not dict:
         if v is None and name not in obj:
@@ -129,14 +133,26 @@ def array_field(obj: dict, name: str, dtype: str, ndim: int, limits: Limits) -> 
         raise MessageError("type", f"array {name!r} data must be bytes, got {type(data).__name__}")
     if len(data) != n * d * np_dtype.itemsize:
         raise MessageError("shape", f"array {name!r}: {len(data)} bytes do not match shape {shape} of {dt}")
-    arr = np.frombuffer(bytearray(data), dtype=np_dtype)  # bytearray: a writable copy
-    if ndim == 2:
-        arr = arr.reshape(n, d)
-    # One float64 sum is finite iff every element is (NaN and ±inf propagate; float32 values
-    # cannot overflow a float64 sum), and needs no temporary boolean array.
-    if np_dtype.kind == "f" and not math.isfinite(arr.sum(dtype=np.float64)):
+    # bytes are immutable, so frombuffer(bytes) is a read-only view; bytearray makes a writable copy.
+    arr = np.frombuffer(bytearray(data) if copy else data, dtype=np_dtype)
+    if np_dtype.kind == "f" and not all_finite(arr):
         raise MessageError("not_finite", f"array {name!r} holds NaN or infinity")
-    return arr
+    return arr.reshape(n, d) if ndim == 2 else arr
+
+
+_zeros: dict[np.dtype, np.ndarray] = {}  # by float dtype: zeros at least as long as any array checked yet
+
+
+def all_finite(flat: np.ndarray) -> bool:
+    """Whether every element of the 1-D float array `flat` is finite.
+
+    One BLAS dot product with zeros: each finite element times 0 is exactly 0, while NaN
+    and ±inf give NaN, so the result is 0 iff every element is finite. One fast pass, no
+    temporary, and no overflow on large finite values (as a sum or a sum of squares has)."""
+    zeros = _zeros.get(flat.dtype)
+    if zeros is None or zeros.shape[0] < flat.shape[0]:
+        zeros = _zeros[flat.dtype] = np.zeros(max(flat.shape[0], 1 << 16), flat.dtype)
+    return math.isfinite(np.dot(flat, zeros[: flat.shape[0]]))
 
 
 def check_rows(name: str, arr: np.ndarray, n: int) -> None:
@@ -145,12 +161,18 @@ def check_rows(name: str, arr: np.ndarray, n: int) -> None:
 
 
 def check_flags(name: str, arr: np.ndarray) -> None:
-    if not ((arr == 0) | (arr == 1)).all():
+    # Every value is 0 or 1 iff the non-zero ones are exactly the ones equal to 1 (NaN is
+    # non-zero and not 1): two counting passes, no boolean OR temporary.
+    if np.count_nonzero(arr) != np.count_nonzero(arr == 1):
         raise MessageError("range", f"array {name!r} holds values other than 0 and 1")
 
 
 def check_indices_below(name: str, arr: np.ndarray, n: int) -> None:
-    if arr.size and (arr.min() < 0 or arr.max() >= n):
+    if arr.dtype.itemsize == 1 and 0 <= n <= 128:  # 1-byte ints: delete the allowed bytes 0..n-1; anything left is out of range
+        bad = len(arr.tobytes().translate(None, _BYTE_VALUES[:n])) > 0
+    else:
+        bad = arr.size > 0 and (arr.min() < 0 or arr.max() >= n)
+    if bad:
         raise MessageError("range", f"array {name!r} holds values outside [0, {n - 1}]")
 
 
@@ -162,8 +184,19 @@ def check_non_negative(name: str, arr: np.ndarray) -> None:
 # ----------------------------------------------------------------------------- framing
 
 
+_packers = threading.local()
+
+
 def pack(kind: str, fields: dict[str, Any], limits: Limits) -> bytes:
-    out = msgpack.packb({"v": SCHEMA_VERSION, "kind": kind, **fields}, use_bin_type=True)
+    # One Packer per thread, reused: msgpack.packb builds a new one (and its buffer) per call.
+    packer = getattr(_packers, "packer", None)
+    if packer is None:
+        packer = _packers.packer = msgpack.Packer(use_bin_type=True)
+    try:
+        out = packer.pack({"v": SCHEMA_VERSION, "kind": kind, **fields})
+    except BaseException:
+        packer.reset()  # a failed pack must not leave half a message in the next one's buffer
+        raise
     if len(out) > limits.max_bytes:
         raise MessageError("too_large", f"{kind} message of {len(out)} bytes exceeds {limits.max_bytes}")
     return out

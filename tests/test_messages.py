@@ -99,9 +99,27 @@ def test_round_trip_every_message(msg: m.Message) -> None:
     assert_same(msg, m.decode_any(payload))
 
 
+def test_huge_finite_floats_are_accepted() -> None:
+    # The finiteness check's fast path (a float32 dot product) overflows on values like
+    # these; they are finite, so the exact fallback must accept them.
+    c = make_chunk()
+    big = np.full_like(c.batch.obs, 3e38)
+    c.batch = c.batch._replace(obs=big, next_obs=-big)
+    got = m.decode_transition_chunk(m.encode(c), obs_dim=D)
+    np.testing.assert_array_equal(got.batch.obs, big)
+    np.testing.assert_array_equal(got.batch.next_obs, -big)
+
+
 def test_per_message_decoders_and_kind_mismatch() -> None:
     chunk = m.decode_transition_chunk(m.encode_transition_chunk(make_chunk()), obs_dim=D)
-    assert chunk.batch.obs.flags.writeable and chunk.batch.size == 5
+    # Transition chunks decode to READ-ONLY views of the payload (the replay copies them into
+    # its table); every other decoder returns fresh, writable copies.
+    assert chunk.batch.size == 5
+    assert all(not getattr(chunk.batch, f).flags.writeable for f in chunk.batch._fields)
+    with pytest.raises(ValueError):
+        chunk.batch.obs[0, 0] = 1.0
+    assert m.decode_any(m.encode(make_chunk())).batch.obs.flags.writeable
+    assert m.decode_sample_reply(m.encode(make_sample_reply())).batch.transitions.obs.flags.writeable
     assert m.decode_sample_reply(m.encode(make_sample_reply())).batch.indices.dtype == np.int64
     with pytest.raises(m.MessageError) as e:
         m.decode_weights(m.encode(make_chunk()))
@@ -176,6 +194,10 @@ bad_payloads = {
     "inf reward": (msgpack.packb(raw_chunk(reward=arr(np.array([0, 0, np.inf, 0, 0], np.float32)))), "not_finite"),
     "controller 7": (msgpack.packb(raw_chunk(controller=arr(np.array([0, 1, 7, 0, 0], np.int8)))), "range"),
     "done 0.5": (msgpack.packb(raw_chunk(done=arr(np.full(5, 0.5, np.float32)))), "range"),
+    "done NaN": (msgpack.packb(raw_chunk(done=arr(np.array([0, 1, np.nan, 0, 0], np.float32)))), "not_finite"),
+    "controller -1": (msgpack.packb(raw_chunk(controller=arr(np.array([0, -1, 2, 0, 0], np.int8)))), "range"),
+    "one -inf in obs": (msgpack.packb(raw_chunk(obs=arr(np.where(np.arange(5 * D).reshape(5, D) == 17, -np.inf,
+                                                                   0).astype(np.float32)))), "not_finite"),
     "negative priority": (msgpack.packb(raw_chunk(priorities=arr(-np.ones(5, np.float32)))), "range"),
     "too many rows": (msgpack.packb(raw_chunk(obs=arr(np.zeros((9000, 1), np.float32)))), "limit"),
     "oversized": (b"\x00" * (m.DEFAULT_LIMITS.max_bytes + 1), "too_large"),

@@ -115,6 +115,10 @@ def test_saved_recording_holds_world_episode_and_curves(tmp_path: Path) -> None:
     assert set(strip_colors) <= set(CONTROLLER_COLORS)
 
     assert final["Points2D:labels"] == ["goal", "reach"]
+    # Constant styles sit in one static row per entity, so each temporal row carries only data.
+    styles = [r for r in rows["world/actors/0/trajectory/0"] if r["static"]]
+    assert len(styles) == 1 and styles[0]["LineStrips2D:radii"] == [pytest.approx(0.03)]
+    assert [r["Points2D:labels"] for r in rows["world/actors/0/robot"] if r["static"]] == [["0"]]
     marks = episode_marks(final)
     assert np.allclose(marks["reach"], poses[-1, :2], atol=1e-5), "end marker at the last pose"
     assert np.allclose(marks["goal"], (3.0, -2.5))
@@ -329,6 +333,9 @@ def test_bad_input_gets_a_clear_error(tmp_path: Path) -> None:
         Viz.open(VizConfig(max_hz=0.0), "r", "actor", 0, run_dir=tmp_path)
     with pytest.raises(ValueError, match="sink"):
         Viz.open(VizConfig(sink="screen"), "r", "actor", 0, run_dir=tmp_path)
+    for name in ("trajectory_hz", "scalar_period_s", "flush_tick_s"):
+        with pytest.raises(ValueError, match=name):
+            Viz.open(VizConfig(**{name: 0.0}), "r", "actor", 0, run_dir=tmp_path)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         fallback = Viz.open(VizConfig(sink="connect", url="http://x/proxy"), "r", "actor", 1, run_dir=tmp_path)

@@ -6,8 +6,9 @@
     does before inserting: decode + validate every chunk, then copy it into a preallocated
     numpy ring that stands for the table. Reference, in the same run: the same publishers
     put the same bytes raw (encoded once) and the subscriber only counts them (no codec,
-    no validation, no copy). The two modes alternate in 4 rounds on the same processes, so
-    that load from other programs hits both alike. Figures: transitions/s received, ratio.
+    no validation, no copy). The two modes alternate in 4 rounds (--rounds) on the same processes,
+    so that load from other programs hits both alike. Figures: transitions/s received, the
+    ratio of the totals, and the median over rounds of codec / the raw round before it.
 (b) Weights: the full weight set the actors need (actor + switch of the laser nets,
     ~180 KB of safetensors) is broadcast through the latest-value publisher to 8 spawned
     subscriber processes, which decode and validate it; latency = receive time minus the
@@ -170,9 +171,12 @@ def _wait_for(condition: Any, timeout: float, what: str) -> None:
         time.sleep(0.005)
 
 
-def run_ingest(endpoint: str, publishers: int, seconds: float, rounds: int = 4) -> dict[int, float]:
+def run_ingest(endpoint: str, publishers: int, seconds: float, rounds: int = 4) -> tuple[dict[int, float], float]:
     """Alternate raw and codec phases on the same processes (`rounds` of each, `seconds`
-    in total per mode), so a change of machine load hits both alike; transitions/s by mode."""
+    in total per mode), so a change of machine load hits both alike. Returns transitions/s
+    by mode and the median over rounds of codec / raw (each codec round against the raw
+    round just before it): less swayed than the totals by one round that other programs'
+    load slowed or sped up."""
     ctx = bus.spawn_context()
     run = f"bench-{uuid.uuid4().hex[:6]}"
     mode, window, ack = ctx.Value("i", 0), ctx.Value("i", 0), ctx.Value("i", 0)
@@ -180,6 +184,7 @@ def run_ingest(endpoint: str, publishers: int, seconds: float, rounds: int = 4) 
     sub = ctx.Process(target=_ingest_subscriber, args=(endpoint, run, window, ack, ready, stop, results))
     pubs = [ctx.Process(target=_ingest_publisher, args=(endpoint, run, i, mode, stop)) for i in range(publishers)]
     totals = {RAW: [0, 0.0], CODEC: [0, 0.0]}
+    round_rates: dict[int, list[float]] = {RAW: [], CODEC: []}
     sub.start()
     try:
         if not ready.wait(60):
@@ -203,6 +208,7 @@ def run_ingest(endpoint: str, publishers: int, seconds: float, rounds: int = 4) 
                 raise RuntimeError(f"{rejected} chunks were rejected in the ingest benchmark")
             totals[got][0] += transitions
             totals[got][1] += elapsed
+            round_rates[got].append(transitions / elapsed if elapsed > 0 else 0.0)
     finally:
         mode.value = 0
         stop.set()
@@ -211,7 +217,9 @@ def run_ingest(endpoint: str, publishers: int, seconds: float, rounds: int = 4) 
             if p.is_alive():
                 p.terminate()
                 p.join(5)
-    return {k: n / t if t > 0 else 0.0 for k, (n, t) in totals.items()}
+    pairs = [c / r for r, c in zip(round_rates[RAW], round_rates[CODEC], strict=False) if r > 0]
+    median = float(np.median(pairs)) if pairs else 0.0
+    return {k: n / t if t > 0 else 0.0 for k, (n, t) in totals.items()}, median
 
 
 # ----------------------------------------------------------------------------- (b) weights
@@ -289,14 +297,15 @@ def run_weights(endpoint: str, subscribers: int, broadcasts: int, interval: floa
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="sguide bench transport", description=__doc__.split("\n\n")[0])
     p.add_argument("--seconds", type=float, default=3.0,
-                   help="measured ingest seconds per mode, split over 4 alternating rounds (default 3)")
+                   help="measured ingest seconds per mode, split over the alternating rounds (default 3)")
+    p.add_argument("--rounds", type=int, default=4, help="alternating raw/codec rounds (default 4)")
     p.add_argument("--publishers", type=int, default=PUBLISHERS, help="ingest publisher processes")
     p.add_argument("--subscribers", type=int, default=WEIGHT_SUBSCRIBERS, help="weight subscriber processes")
     p.add_argument("--broadcasts", type=int, default=100, help="weight broadcasts timed")
     p.add_argument("--interval", type=float, default=0.02, help="seconds between weight broadcasts")
     args = p.parse_args(argv)
-    if args.seconds <= 0 or args.publishers < 1 or args.subscribers < 1 or args.broadcasts < 1:
-        p.error("--seconds, --publishers, --subscribers and --broadcasts must be positive")
+    if args.seconds <= 0 or min(args.rounds, args.publishers, args.subscribers, args.broadcasts) < 1:
+        p.error("--seconds, --rounds, --publishers, --subscribers and --broadcasts must be positive")
     ctx = bus.spawn_context()
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     stop_router = ctx.Event()
@@ -305,12 +314,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         print(f"router on {endpoint}; chunk = {CHUNK} transitions x {OBS_DIM}-dim obs, "
               f"{args.publishers} publishers, {args.seconds:g} s per mode", flush=True)
-        rates = run_ingest(endpoint, args.publishers, args.seconds)
+        rates, round_ratio = run_ingest(endpoint, args.publishers, args.seconds, args.rounds)
         raw, ours = rates[RAW], rates[CODEC]
         if raw <= 0 or ours <= 0:
             raise RuntimeError(f"no transitions received (raw {raw:.0f}/s, codec {ours:.0f}/s)")
         print(f"raw zenoh puts (no codec):       {raw:12,.0f} transitions/s", flush=True)
-        print(f"codec + validation + ring copy:  {ours:12,.0f} transitions/s  ({ours / raw:.2f} of raw)", flush=True)
+        print(f"codec + validation + ring copy:  {ours:12,.0f} transitions/s  ({ours / raw:.2f} of raw; "
+              f"median of the {args.rounds} round pairs {round_ratio:.2f})", flush=True)
         lat, size = run_weights(endpoint, args.subscribers, args.broadcasts, args.interval)
         if not lat:
             raise RuntimeError("no weight broadcast was received")
@@ -326,7 +336,8 @@ def main(argv: list[str] | None = None) -> int:
             router.terminate()
     print(json.dumps({
         "transitions_per_s": round(ours), "raw_zenoh_transitions_per_s": round(raw),
-        "ratio_to_raw": round(ours / raw, 3), "publishers": args.publishers,
+        "ratio_to_raw": round(ours / raw, 3), "ratio_median_of_rounds": round(round_ratio, 3),
+        "publishers": args.publishers,
         "weights_p99_ms": round(p99, 2), "weight_subscribers": args.subscribers,
     }))
     return 0

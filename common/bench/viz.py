@@ -121,7 +121,7 @@ def measure(cfg: Config, steps: int, chunk: int, seed: int, viz_dir: Path, max_h
 
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="sguide bench viz", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--steps", type=int, default=6000, help="actor steps of each variant (default 6000)")
+    ap.add_argument("--steps", type=int, default=12000, help="actor steps of each variant (default 12000: more chunks, a steadier median)")
     ap.add_argument("--chunk", type=int, default=250, help="steps per alternation (default 250)")
     ap.add_argument("--seed", type=int, default=1, help="seed of both loops (default 1)")
     ap.add_argument("--max-hz", type=float, default=VizConfig().max_hz, help="VizConfig.max_hz (default %(default)s)")
