@@ -267,7 +267,7 @@ class VizConfig:
     sink: str = _f("save", "save (an .rrd file per process) | spawn (a local viewer) | connect (viewer at url) | off.")
     url: str = _f("", "Viewer gRPC URL for sink=connect (default rerun+http://127.0.0.1:9876/proxy).")
     dir: str = _f("", "Directory for .rrd files (default <run dir>/viz).")
-    max_hz: float = _f(10.0, "Maximum rate (per second, per actor) of robot/laser/depth logging; trajectories stay complete.")
+    max_hz: float = _f(5.0, "Maximum rate (per second, per actor) of robot/laser/depth logging (default: the 5 Hz control rate, i.e. every step of a real-time robot); trajectories stay complete.")
     spawn_port: int = _f(9876, "Port of the local viewer that sink=spawn starts (bound to 127.0.0.1).")
     keep_episodes: int = _f(20, "Trajectories shown per actor on the map (entity slots reused; older ones stay in the recording). 0: all.")
     success_window: int = _f(100, "Episodes in each actor's rolling success rate.")
