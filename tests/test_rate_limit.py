@@ -15,7 +15,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-from test_services import Stack
+from test_services import Stack, small_stack_sets
 
 from common import bus
 from common import messages as m
@@ -47,13 +47,7 @@ def next_stats(stack: Stack, actor: str) -> dict[str, float]:
 def test_throttled_actor_holds_the_ratio_and_an_unthrottled_one_runs_ahead(tmp_path: Path,
                                                                            free_port: int) -> None:
     stack = Stack(tmp_path, free_port)
-    sets = ["--set", f"replay.min_size={MIN_SIZE}", "--set", "replay.capacity=50000",
-            "--set", f"replay_service.samples_per_insert={R}", "--set", f"replay_service.error_buffer={BUFFER}",
-            "--set", "replay_service.checkpoint_every_s=0", "--set", f"actor.chunk={CHUNK}",
-            "--set", "learner.checkpoint_every=100000", "--set", "learner.policy_every=100000",
-            "--set", "viz.sink=off"]
-    for section in ("replay_service", "learner", "actor"):
-        sets += ["--set", f"{section}.stats_every_s=0.25"]
+    sets = small_stack_sets(MIN_SIZE, R, BUFFER, f"actor.chunk={CHUNK}", "learner.policy_every=100000")
     try:
         stack.start_router()
         stack.start_service("replay", "replay", *sets)

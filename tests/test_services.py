@@ -179,15 +179,19 @@ def sample_once(stack: Stack, batch_size: int = 16) -> m.SampleReply:
 RATIO, BUFFER, MIN_SIZE, BROADCAST_EVERY = 0.05, 20.0, 200, 20
 
 
+def small_stack_sets(min_size: int, ratio: float, buffer: int, *extra: str) -> list[str]:
+    """--set options of a small, quick stack: no periodic checkpoints, no view, stats at 4 Hz."""
+    items = [f"replay.min_size={min_size}", "replay.capacity=50000", f"replay_service.samples_per_insert={ratio}",
+             f"replay_service.error_buffer={buffer}", "replay_service.checkpoint_every_s=0",
+             "learner.checkpoint_every=100000", "viz.sink=off", *extra]
+    items += [f"{section}.stats_every_s=0.25" for section in ("replay_service", "learner", "actor")]
+    return [arg for item in items for arg in ("--set", item)]
+
+
 def test_stack_delivers_every_transition_once_and_holds_the_rate(tmp_path: Path, free_port: int) -> None:
     stack = Stack(tmp_path, free_port)
-    sets = ["--set", f"replay.min_size={MIN_SIZE}", "--set", "replay.capacity=50000",
-            "--set", f"replay_service.samples_per_insert={RATIO}", "--set", f"replay_service.error_buffer={BUFFER}",
-            "--set", "replay_service.checkpoint_every_s=0", "--set", f"learner.broadcast_every={BROADCAST_EVERY}",
-            "--set", "learner.checkpoint_every=100000", "--set", "learner.policy_every=100",
-            "--set", "viz.sink=off"]
-    for section in ("replay_service", "learner", "actor"):
-        sets += ["--set", f"{section}.stats_every_s=0.25"]
+    sets = small_stack_sets(MIN_SIZE, RATIO, BUFFER, f"learner.broadcast_every={BROADCAST_EVERY}",
+                            "learner.policy_every=100")
     try:
         stack.start_router()
         stack.start_service("replay", "replay", *sets)
