@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml scripts/setup-venv.sh
 	touch $(STAMP)
 
 train: $(STAMP)
-	$(VENV)/bin/sguide up
+	$(VENV)/bin/sguide up --steps 100000
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
