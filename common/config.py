@@ -433,30 +433,42 @@ def _validate_more(cfg: Config, source: str) -> None:
             raise ConfigError(f"{source}: {section}.{key} must be >= {lo}, got {getattr(getattr(cfg, section), key)!r}")
 
 
+def read_toml(path: str | Path, error: type[ValueError], what: str) -> dict[str, Any]:
+    """The TOML table in the `what` file at `path`; `error(...)` naming the file if it is
+    missing, not text, or not valid TOML. Shared by run configs and world files."""
+    p = Path(path)
+    if not p.is_file():
+        raise error(f"{p}: {what} not found")
+    try:
+        return tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise error(f"{p}: not valid TOML: {e}") from None
+    except UnicodeDecodeError as e:
+        raise error(f"{p}: not a text file: {e}") from None
+
+
+def apply_overrides(cfg: Config, overrides: list[str]) -> None:
+    """Set each `section.key=value` on `cfg` (validated per field, not as a whole)."""
+    for item in overrides:
+        lhs, sep, value = item.partition("=")
+        section, dot, key = lhs.strip().partition(".")
+        if not sep or not dot:
+            raise ConfigError(f"override {item!r}: expected section.key=value")
+        set_value(cfg, section, key, value, "override")
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
     """Defaults, then the TOML file at `path`, then `section.key=value` overrides."""
     cfg = Config()
     source = "defaults"
     if path is not None:
-        p = Path(path)
-        source = str(p)
-        if not p.is_file():
-            raise ConfigError(f"{p}: config file not found")
-        try:
-            data = tomllib.loads(p.read_text())
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"{p}: not valid TOML: {e}") from None
-        for section, table in data.items():
+        source = str(path)
+        for section, table in read_toml(path, ConfigError, "config file").items():
             if not isinstance(table, dict):
-                raise ConfigError(f"{p}: top-level key {section!r} must be a table [{section}]")
+                raise ConfigError(f"{path}: top-level key {section!r} must be a table [{section}]")
             for key, value in table.items():
-                set_value(cfg, section, key, value, str(p))
-    for item in overrides or []:
-        if "=" not in item or "." not in item.split("=", 1)[0]:
-            raise ConfigError(f"override {item!r}: expected section.key=value")
-        lhs, value = item.split("=", 1)
-        section, key = lhs.strip().split(".", 1)
-        set_value(cfg, section, key, value, "override")
+                set_value(cfg, section, key, value, source)
+    apply_overrides(cfg, overrides or [])
     return validate(cfg, source if not overrides else f"{source} + overrides")
 
 

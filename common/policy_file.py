@@ -16,7 +16,7 @@ from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
 from common.atomic import atomic_write_bytes
-from common.config import Config, ConfigError, set_value, to_dict, validate
+from common.config import Config, ConfigError, apply_overrides, set_value, to_dict, validate
 
 CONFIG_KEY = "sguide_config"
 
@@ -62,13 +62,7 @@ def config_from_metadata(meta: dict[str, str], overrides: list[str], source: str
             set_value(cfg, section, key, value, source)
         except ConfigError:
             continue  # a field this version no longer has
-    if overrides:
-        for item in overrides:
-            lhs, sep, value = item.partition("=")
-            section, dot, key = lhs.strip().partition(".")
-            if not sep or not dot:
-                raise ConfigError(f"override {item!r}: expected section.key=value")
-            set_value(cfg, section, key, value, "override")
+    apply_overrides(cfg, overrides)
     return validate(cfg, source)
 
 

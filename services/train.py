@@ -167,7 +167,6 @@ class Trainer:
             "update_debt": repr(self.update_debt),
             "best_success": repr(self.best_success),
             "wall_s": repr(self.wall()),
-            "pending_episodes": str(len(self.sink.episodes)),
         }
         save_checkpoint(self.out / "checkpoint.safetensors", tensors, meta)
 

@@ -80,3 +80,16 @@ def test_a_toml_file_sets_values_and_a_bad_one_names_the_file_and_key(tmp_path):
 
 def test_the_defaults_validate():
     load_config()
+
+
+def test_a_missing_binary_or_broken_config_file_is_a_config_error_naming_it(tmp_path):
+    with pytest.raises(ConfigError, match=r"nope\.toml: config file not found"):
+        load_config(tmp_path / "nope.toml")
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\xff\xfe\x00\x01")
+    with pytest.raises(ConfigError, match=r"binary\.toml: not a text file"):
+        load_config(binary)
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[sim\nworld = 1\n")
+    with pytest.raises(ConfigError, match=r"broken\.toml: not valid TOML"):
+        load_config(broken)

@@ -28,15 +28,11 @@ file, the key and the problem. `resolve_world(name_or_path)` takes a shipped nam
 from __future__ import annotations
 
 import math
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from common.config import read_toml
 
 WORLDS_DIR = Path(__file__).resolve().parent / "worlds"
 SENSOR_KINDS = ("laser", "depth")
@@ -266,16 +262,8 @@ def parse_world(data: dict[str, Any], source: str) -> World:
 
 def load_world(path: str | Path) -> World:
     """Read and validate a world file; WorldError names the file, key and problem."""
-    p = Path(path)
-    if not p.is_file():
-        raise WorldError(f"{p}: world file not found")
-    try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise WorldError(f"{p}: not valid TOML: {e}") from None
-    except UnicodeDecodeError as e:
-        raise WorldError(f"{p}: not a text file: {e}") from None
-    return parse_world(data, str(p))
+    data = read_toml(path, WorldError, "world file")
+    return parse_world(data, str(path))
 
 
 def shipped_worlds() -> list[str]:
