@@ -20,18 +20,16 @@ import numpy as np
 
 from common.config import Config
 from common.obs import ObsLayout
+from services.actor.loop import ObservationSource
 
 
 @runtime_checkable
-class ActorSource(Protocol):
-    """Observations and actions of one robot, simulated or real."""
+class ActorSource(ObservationSource, Protocol):
+    """Observations and actions of one robot, simulated or real: the loop's
+    ObservationSource (reset / step) plus what the actor service needs around it."""
 
     layout: ObsLayout
     world: Any  # the common.sim World, for the view; None for a real robot
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]: ...
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]: ...
 
     def close(self) -> None: ...
 
