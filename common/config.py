@@ -44,9 +44,13 @@ class SimConfig:
     """The simulated Turtlebot 2, its sensors, the episode rules and the reward (Eq. 1)."""
 
     world: str = _f("stage", "Shipped world name (stage, gazebo) or path to a world TOML file.")
-    motion: str = _f("auto", "kinematic | wheels | auto (kinematic for laser worlds, wheels for depth).")
+    motion: str = _f(
+        "auto", "kinematic | wheels | auto (kinematic for laser worlds, wheels for depth)."
+    )
     control_dt: float = _f(0.2, "Seconds of sim time per env step (5 Hz control).")
-    physics_hz: float = _f(50.0, "pybullet physics rate in wheels mode (substeps = control_dt*physics_hz).")
+    physics_hz: float = _f(
+        50.0, "pybullet physics rate in wheels mode (substeps = control_dt*physics_hz)."
+    )
     max_steps: int = _f(200, "Episode time-out in env steps (not terminal for bootstrapping).")
     v_min: float = _f(0.05, "Minimum linear velocity command, m/s.")
     v_max: float = _f(0.5, "Maximum linear velocity command, m/s.")
@@ -65,7 +69,9 @@ class SimConfig:
     depth_range: float = _f(5.0, "Depth camera far clip, m; depth is scaled d/range.")
     max_wheel_accel: float = _f(1.0, "Wheels mode: linear acceleration limit of the base, m/s^2.")
     max_wheel_angular_accel: float = _f(3.0, "Wheels mode: angular acceleration limit, rad/s^2.")
-    laser_height: float = _f(0.2, "Laser scan plane above the floor, m (above the 0.125 m base top).")
+    laser_height: float = _f(
+        0.2, "Laser scan plane above the floor, m (above the 0.125 m base top)."
+    )
     camera_height: float = _f(0.3, "Depth camera height above the floor, m (looks straight ahead).")
     camera_near: float = _f(0.05, "Depth camera near clip, m.")
 
@@ -80,7 +86,10 @@ class ControllerConfig:
     kp: list = _f([1.0, 1.0], "K_p of the P-controller: gains on [x_local, y_local].")
     oa_beta: float = _f(1.2, "OA safety distance beta, m.")
     oa_beam_fraction: float = _f(0.5, "OA looks at this central fraction of the beams.")
-    oa_alone_v: float = _f(0.4, "OA proposes only ω (its v is DDPG's); alone (sguide eval --controller oa) it drives at this v, m/s.")
+    oa_alone_v: float = _f(
+        0.4,
+        "OA proposes only ω (its v is DDPG's); alone (sguide eval --controller oa) it drives at this v, m/s.",
+    )
 
 
 @dataclass
@@ -96,7 +105,10 @@ class DDPGConfig:
     ou_theta: float = _f(0.2, "Ornstein-Uhlenbeck exploration noise theta.")
     ou_sigma: float = _f(0.1, "Ornstein-Uhlenbeck exploration noise sigma.")
     critic_weight_decay: float = _f(0.0, "L2 weight decay of the critic.")
-    impl: str = _f("auto", "Learner update: fused (hand-written backward, laser only) | plain (autograd) | auto.")
+    impl: str = _f(
+        "auto",
+        "Learner update: fused (hand-written backward, laser only) | plain (autograd) | auto.",
+    )
 
 
 @dataclass
@@ -104,21 +116,35 @@ class SwitchConfig:
     """The stochastic switch (Eq. 5-6), REINFORCE (Eq. 7-9) and the guidance turn-off."""
 
     kind: str = _f("stick-breaking", "stick-breaking | softmax | uniform | argmax.")
-    order: list = _f(["ddpg", "pid", "oa"], "Stick-breaking order of the controllers (first gets eta_1).")
-    controllers: list = _f(["ddpg", "pid", "oa"], "Controllers the switch chooses among; must include ddpg.")
+    order: list = _f(
+        ["ddpg", "pid", "oa"], "Stick-breaking order of the controllers (first gets eta_1)."
+    )
+    controllers: list = _f(
+        ["ddpg", "pid", "oa"], "Controllers the switch chooses among; must include ddpg."
+    )
     decision_every: int = _f(5, "Env steps between switch decisions (5 = 1 Hz at 5 Hz control).")
     hidden: int = _f(100, "Hidden units of the switch and baseline networks.")
     lr: float = _f(1e-3, "Switch learning rate.")
     lr_baseline: float = _f(1e-3, "Learning rate of b(x) and the centring constant b^c.")
     control_variates: bool = _f(True, "Use b^c and b(x) (Eq. 9); False is the no-CV variant.")
-    centring: str = _f("learned", "How b^c is fitted: learned (a scalar trained on Eq. 9's square) | moving-average.")
-    centring_decay: float = _f(0.99, "Moving-average b^c: b^c <- decay*b^c + (1-decay)*mean(R - b(x)).")
+    centring: str = _f(
+        "learned",
+        "How b^c is fitted: learned (a scalar trained on Eq. 9's square) | moving-average.",
+    )
+    centring_decay: float = _f(
+        0.99, "Moving-average b^c: b^c <- decay*b^c + (1-decay)*mean(R - b(x))."
+    )
     episodes_per_update: int = _f(1, "Switch episodes per REINFORCE update.")
-    return_kind: str = _f("to_go", "to_go (default: decision k is credited with the discounted return from its step on; the same expected gradient as Eq. 8, less variance) | episode (Eq. 8 as written: every decision gets the episode's discounted return).")
+    return_kind: str = _f(
+        "to_go",
+        "to_go (default: decision k is credited with the discounted return from its step on; the same expected gradient as Eq. 8, less variance) | episode (Eq. 8 as written: every decision gets the episode's discounted return).",
+    )
     turn_off: str = _f("usage", "usage | fixed | never: when guidance is turned off.")
     turn_off_threshold: float = _f(0.15, "Heuristic usage share below which turn-off starts.")
     turn_off_window: int = _f(2000, "Env steps in the sliding usage window.")
-    turn_off_span: int = _f(10000, "Env steps over which heuristic execution probability falls to 0.")
+    turn_off_span: int = _f(
+        10000, "Env steps over which heuristic execution probability falls to 0."
+    )
     turn_off_step: int = _f(60000, "Env step at which the fixed schedule starts turning off.")
 
 
@@ -132,8 +158,12 @@ class ReplayConfig:
     beta0: float = _f(0.5, "Rank table: initial importance-sampling exponent, annealed to 1.")
     alpha_proportional: float = _f(0.6, "Proportional table: exponent on (priority + eps).")
     beta0_proportional: float = _f(0.4, "Proportional table: initial importance-sampling exponent.")
-    beta_steps: int = _f(100_000, "Table sample() calls (learner updates) over which beta anneals linearly to 1.")
-    resort_every: int = _f(1000, "Rank table: full exact re-sort after this many insert/update_priorities calls.")
+    beta_steps: int = _f(
+        100_000, "Table sample() calls (learner updates) over which beta anneals linearly to 1."
+    )
+    resort_every: int = _f(
+        1000, "Rank table: full exact re-sort after this many insert/update_priorities calls."
+    )
     eps: float = _f(1e-6, "Proportional table: added to |TD| so nothing has zero priority.")
     min_size: int = _f(1000, "Transitions stored before learning starts.")
 
@@ -178,8 +208,9 @@ class RouterConfig:
     connect: list = _f([], "Other routers to mesh with (each retried in the background until up).")
     multicast_scouting: bool = _f(False, "Zenoh multicast scouting (off: explicit endpoints only).")
     connect_timeout_ms: int = _f(
-        1000, "How long start-up waits for the `connect` routers before going on; must be > 0 "
-        "(zenoh 1.10 retries in the background only then)."
+        1000,
+        "How long start-up waits for the `connect` routers before going on; must be > 0 "
+        "(zenoh 1.10 retries in the background only then).",
     )
 
 
@@ -188,28 +219,35 @@ class ReplayServiceConfig:
     """`sguide replay`."""
 
     samples_per_insert: float = _f(
-        1.0, "Rate limit R, in learner updates (sampled batches of ddpg.batch_size transitions) per "
+        1.0,
+        "Rate limit R, in learner updates (sampled batches of ddpg.batch_size transitions) per "
         "inserted transition; 1.0 = the paper's one update per env step. Sampling is allowed while "
         "updates sampled + request <= R*(inserted - replay.min_size) + error_buffer (Reverb's "
         "SampleToInsertRatio). Inserts are never refused (nothing is lost); instead actors with "
         "actor.throttle pace themselves so that R*(inserted - replay.min_size) - sampled stays "
-        "<= error_buffer (the data does not outrun the learner)."
+        "<= error_buffer (the data does not outrun the learner).",
     )
     error_buffer: float = _f(
-        200.0, "Slack of the rate limiter, in updates (>= 1), on both sides: the learner may run this far "
+        200.0,
+        "Slack of the rate limiter, in updates (>= 1), on both sides: the learner may run this far "
         "ahead of the data, and throttled actors keep the data within this far ahead of the learner. "
         "Keep 2*error_buffer >= R * actors * actor.chunk, or the learner keeps waiting on the actors' "
-        "partial chunks: 200 suits up to 8 actors of the default chunk of 50."
+        "partial chunks: 200 suits up to 8 actors of the default chunk of 50.",
     )
     limiter_every_s: float = _f(
-        0.05, "Seconds between publications of the limiter state on sg/<run>/replay/limiter (the "
-        "actors pace themselves by it)."
+        0.05,
+        "Seconds between publications of the limiter state on sg/<run>/replay/limiter (the "
+        "actors pace themselves by it).",
     )
-    checkpoint_every_s: float = _f(60.0, "Seconds between replay checkpoints (0: only on shutdown).")
+    checkpoint_every_s: float = _f(
+        60.0, "Seconds between replay checkpoints (0: only on shutdown)."
+    )
     dir: str = _f("", "Checkpoint directory (default <run dir>/replay).")
     stats_every_s: float = _f(1.0, "Seconds between stats messages.")
     log_every_s: float = _f(5.0, "Seconds between status lines on stdout.")
-    inbox: int = _f(1024, "Transition chunks zenoh queues for the replay before back-pressure reaches actors.")
+    inbox: int = _f(
+        1024, "Transition chunks zenoh queues for the replay before back-pressure reaches actors."
+    )
 
 
 @dataclass
@@ -218,13 +256,20 @@ class LearnerServiceConfig:
 
     broadcast_every: int = _f(100, "Updates between weight broadcasts (version = learner step).")
     prefetch: int = _f(4, "Sample requests kept in flight to the replay (and batches queued).")
-    checkpoint_every: int = _f(5000, "Updates between learner checkpoints (also written on shutdown).")
+    checkpoint_every: int = _f(
+        5000, "Updates between learner checkpoints (also written on shutdown)."
+    )
     policy_every: int = _f(1000, "Updates between writes of <run dir>/policy.safetensors.")
     dir: str = _f("", "Checkpoint directory (default <run dir>/learner).")
     sample_timeout_s: float = _f(2.0, "Timeout of one sample request to the replay, seconds.")
-    backoff_s: float = _f(0.02, "Pause before asking again after a not-ready or rate-limited reply "
-                          "(doubling while refused, up to 16x).")
-    recent_episodes: int = _f(100, "Actor episodes in mean_return / success_rate / weight_lag_mean.")
+    backoff_s: float = _f(
+        0.02,
+        "Pause before asking again after a not-ready or rate-limited reply "
+        "(doubling while refused, up to 16x).",
+    )
+    recent_episodes: int = _f(
+        100, "Actor episodes in mean_return / success_rate / weight_lag_mean."
+    )
     stats_every_s: float = _f(1.0, "Seconds between stats messages.")
     log_every_s: float = _f(5.0, "Seconds between status lines on stdout.")
 
@@ -240,23 +285,27 @@ class ActorServiceConfig:
     source: str = _f("sim", "sim | ros2: where observations come from.")
     ros_namespace: str = _f("", "ROS 2 bridge namespace prefix (e.g. bot1).")
     weights_wait_s: float = _f(
-        2.0, "At start, seconds to wait for the learner's weights before acting with locally "
-        "initialised ones (version 0, seeded like the learner's); never waited for afterwards."
+        2.0,
+        "At start, seconds to wait for the learner's weights before acting with locally "
+        "initialised ones (version 0, seeded like the learner's); never waited for afterwards.",
     )
     replay_wait_s: float = _f(
-        10.0, "At start, seconds to wait for a subscriber of the actor's transitions (the replay) "
-        "before stepping, so the first chunks are not sent to nobody."
+        10.0,
+        "At start, seconds to wait for a subscriber of the actor's transitions (the replay) "
+        "before stepping, so the first chunks are not sent to nobody.",
     )
     recent_episodes: int = _f(100, "Episodes in the actor's success_rate.")
     throttle: bool = _f(
-        True, "Pace env steps to the replay's rate limiter (sg/<run>/replay/limiter): wait, before a "
+        True,
+        "Pace env steps to the replay's rate limiter (sg/<run>/replay/limiter): wait, before a "
         "step, while this actor's share of the insert allowance is used up (the data does not "
-        "outrun the learner; weights are never waited for). Off: step flat out."
+        "outrun the learner; weights are never waited for). Off: step flat out.",
     )
     limiter_stale_s: float = _f(
-        2.0, "With throttle on: when no limiter message has arrived for this many seconds (no "
+        2.0,
+        "With throttle on: when no limiter message has arrived for this many seconds (no "
         "replay yet, or it is down), step unthrottled; the data can then outrun the learner, "
-        "nothing is lost."
+        "nothing is lost.",
     )
 
 
@@ -264,16 +313,38 @@ class ActorServiceConfig:
 class VizConfig:
     """Rerun logging shared by all services."""
 
-    sink: str = _f("save", "save (an .rrd file per process) | spawn (a local viewer) | connect (viewer at url) | off.")
-    url: str = _f("", "Viewer gRPC URL for sink=connect (default rerun+http://127.0.0.1:9876/proxy).")
+    sink: str = _f(
+        "save",
+        "save (an .rrd file per process) | spawn (a local viewer) | connect (viewer at url) | off.",
+    )
+    url: str = _f(
+        "", "Viewer gRPC URL for sink=connect (default rerun+http://127.0.0.1:9876/proxy)."
+    )
     dir: str = _f("", "Directory for .rrd files (default <run dir>/viz).")
-    max_hz: float = _f(5.0, "Maximum rate (per second, per actor) of robot/laser/depth logging (default: the 5 Hz control rate, i.e. every step of a real-time robot); trajectories stay complete.")
-    spawn_port: int = _f(9876, "Port of the local viewer that sink=spawn starts (bound to 127.0.0.1).")
-    keep_episodes: int = _f(20, "Trajectories shown per actor on the map (entity slots reused; older ones stay in the recording). 0: all.")
+    max_hz: float = _f(
+        5.0,
+        "Maximum rate (per second, per actor) of robot/laser/depth logging (default: the 5 Hz control rate, i.e. every step of a real-time robot); trajectories stay complete.",
+    )
+    spawn_port: int = _f(
+        9876, "Port of the local viewer that sink=spawn starts (bound to 127.0.0.1)."
+    )
+    keep_episodes: int = _f(
+        20,
+        "Trajectories shown per actor on the map (entity slots reused; older ones stay in the recording). 0: all.",
+    )
     success_window: int = _f(100, "Episodes in each actor's rolling success rate.")
-    trajectory_hz: float = _f(2.0, "Maximum rate (per second, per actor) of re-logging an episode in progress whole; every episode is logged whole at its end.")
-    scalar_period_s: float = _f(2.0, "Seconds between sends of the buffered curves (every value is kept; larger is cheaper).")
-    flush_tick_s: float = _f(1.0, "Rerun's batcher flush interval in seconds (larger: fewer, bigger chunks, less CPU, more latency).")
+    trajectory_hz: float = _f(
+        2.0,
+        "Maximum rate (per second, per actor) of re-logging an episode in progress whole; every episode is logged whole at its end.",
+    )
+    scalar_period_s: float = _f(
+        2.0,
+        "Seconds between sends of the buffered curves (every value is kept; larger is cheaper).",
+    )
+    flush_tick_s: float = _f(
+        1.0,
+        "Rerun's batcher flush interval in seconds (larger: fewer, bigger chunks, less CPU, more latency).",
+    )
 
 
 @dataclass
@@ -369,7 +440,9 @@ def set_value(cfg: Config, section: str, key: str, value: Any, source: str) -> N
     sub = getattr(cfg, section)
     names = {f.name for f in dataclasses.fields(sub)}
     if key not in names:
-        raise ConfigError(f"{source}: unknown key {section}.{key} (known: {', '.join(sorted(names))})")
+        raise ConfigError(
+            f"{source}: unknown key {section}.{key} (known: {', '.join(sorted(names))})"
+        )
     where = f"{source}: {section}.{key}"
     setattr(sub, key, _coerce(value, _field_type(type(sub), key), where))
 
@@ -379,25 +452,44 @@ def validate(cfg: Config, source: str = "config") -> Config:
     for (section, key), choices in _CHOICES.items():
         v = getattr(getattr(cfg, section), key)
         if v not in choices:
-            raise ConfigError(f"{source}: {section}.{key} = {v!r} is not one of {', '.join(choices)}")
+            raise ConfigError(
+                f"{source}: {section}.{key} = {v!r} is not one of {', '.join(choices)}"
+            )
     sw = cfg.switch
     for key in ("controllers", "order"):
         names = getattr(sw, key)
         bad = [n for n in names if n not in CONTROLLER_NAMES]
         if bad or len(set(names)) != len(names):
-            raise ConfigError(f"{source}: switch.{key} = {names!r}: names must be distinct, from {CONTROLLER_NAMES}")
+            raise ConfigError(
+                f"{source}: switch.{key} = {names!r}: names must be distinct, from {CONTROLLER_NAMES}"
+            )
     if "ddpg" not in sw.controllers:
         raise ConfigError(f"{source}: switch.controllers = {sw.controllers!r} must include ddpg")
     positive = [
-        ("sim", "control_dt"), ("sim", "max_steps"), ("sim", "laser_beams"), ("sim", "laser_range"),
-        ("sim", "stack"), ("sim", "depth_width"), ("sim", "depth_height"), ("sim", "v_max"),
-        ("sim", "w_max"), ("sim", "reach_distance"), ("ddpg", "batch_size"), ("ddpg", "hidden"),
-        ("switch", "decision_every"), ("replay", "capacity"), ("sim", "laser_fov_deg"),
-        ("controllers", "oa_beta"), ("train", "eval_episodes"), ("sim", "physics_hz"),
+        ("sim", "control_dt"),
+        ("sim", "max_steps"),
+        ("sim", "laser_beams"),
+        ("sim", "laser_range"),
+        ("sim", "stack"),
+        ("sim", "depth_width"),
+        ("sim", "depth_height"),
+        ("sim", "v_max"),
+        ("sim", "w_max"),
+        ("sim", "reach_distance"),
+        ("ddpg", "batch_size"),
+        ("ddpg", "hidden"),
+        ("switch", "decision_every"),
+        ("replay", "capacity"),
+        ("sim", "laser_fov_deg"),
+        ("controllers", "oa_beta"),
+        ("train", "eval_episodes"),
+        ("sim", "physics_hz"),
     ]
     for section, key in positive:
         if not getattr(getattr(cfg, section), key) > 0:
-            raise ConfigError(f"{source}: {section}.{key} must be > 0, got {getattr(getattr(cfg, section), key)!r}")
+            raise ConfigError(
+                f"{source}: {section}.{key} must be > 0, got {getattr(getattr(cfg, section), key)!r}"
+            )
     if not 0 <= cfg.sim.v_min <= cfg.sim.v_max:
         raise ConfigError(f"{source}: sim.v_min must be in [0, sim.v_max], got {cfg.sim.v_min!r}")
     if not 0.0 < cfg.ddpg.gamma <= 1.0:
@@ -407,8 +499,12 @@ def validate(cfg: Config, source: str = "config") -> Config:
     if not 0.0 < cfg.controllers.oa_beam_fraction <= 1.0:
         raise ConfigError(f"{source}: controllers.oa_beam_fraction must be in (0, 1]")
     if len(cfg.controllers.kp) != 2:
-        raise ConfigError(f"{source}: controllers.kp must have 2 values, got {cfg.controllers.kp!r}")
-    cfg.controllers.kp = [_coerce(v, float, f"{source}: controllers.kp") for v in cfg.controllers.kp]
+        raise ConfigError(
+            f"{source}: controllers.kp must have 2 values, got {cfg.controllers.kp!r}"
+        )
+    cfg.controllers.kp = [
+        _coerce(v, float, f"{source}: controllers.kp") for v in cfg.controllers.kp
+    ]
     if cfg.replay.capacity < cfg.ddpg.batch_size:
         raise ConfigError(f"{source}: replay.capacity must be at least ddpg.batch_size")
     _validate_more(cfg, source)
@@ -417,20 +513,37 @@ def validate(cfg: Config, source: str = "config") -> Config:
 
 def _validate_more(cfg: Config, source: str) -> None:
     """Range checks of the sensor, replay-table and replay-service fields."""
-    for section, key in (("sim", "laser_height"), ("sim", "camera_height"), ("sim", "camera_near"),
-                         ("sim", "depth_range"), ("replay_service", "samples_per_insert")):
+    for section, key in (
+        ("sim", "laser_height"),
+        ("sim", "camera_height"),
+        ("sim", "camera_near"),
+        ("sim", "depth_range"),
+        ("replay_service", "samples_per_insert"),
+    ):
         if not getattr(getattr(cfg, section), key) > 0:
-            raise ConfigError(f"{source}: {section}.{key} must be > 0, got {getattr(getattr(cfg, section), key)!r}")
+            raise ConfigError(
+                f"{source}: {section}.{key} must be > 0, got {getattr(getattr(cfg, section), key)!r}"
+            )
     if not cfg.sim.camera_near < cfg.sim.depth_range:
-        raise ConfigError(f"{source}: sim.camera_near must be < sim.depth_range ({cfg.sim.depth_range!r}), "
-                          f"got {cfg.sim.camera_near!r}")
+        raise ConfigError(
+            f"{source}: sim.camera_near must be < sim.depth_range ({cfg.sim.depth_range!r}), "
+            f"got {cfg.sim.camera_near!r}"
+        )
     for key in ("alpha_proportional", "beta0_proportional"):
         if not 0.0 < getattr(cfg.replay, key) <= 1.0:
-            raise ConfigError(f"{source}: replay.{key} must be in (0, 1], got {getattr(cfg.replay, key)!r}")
-    for section, key, lo in (("replay", "beta_steps", 1), ("replay", "resort_every", 1), ("replay", "min_size", 0),
-                             ("replay_service", "error_buffer", 1)):
+            raise ConfigError(
+                f"{source}: replay.{key} must be in (0, 1], got {getattr(cfg.replay, key)!r}"
+            )
+    for section, key, lo in (
+        ("replay", "beta_steps", 1),
+        ("replay", "resort_every", 1),
+        ("replay", "min_size", 0),
+        ("replay_service", "error_buffer", 1),
+    ):
         if not getattr(getattr(cfg, section), key) >= lo:
-            raise ConfigError(f"{source}: {section}.{key} must be >= {lo}, got {getattr(getattr(cfg, section), key)!r}")
+            raise ConfigError(
+                f"{source}: {section}.{key} must be >= {lo}, got {getattr(getattr(cfg, section), key)!r}"
+            )
 
 
 def read_toml(path: str | Path, error: type[ValueError], what: str) -> dict[str, Any]:

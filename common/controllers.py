@@ -12,14 +12,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import ControllerConfig, SimConfig
-from common.obs import ObsLayout
+from sguide.common.config import ControllerConfig, SimConfig
+from sguide.common.obs import ObsLayout
 
 
 def clip_action(action: np.ndarray, sim: SimConfig) -> np.ndarray:
     """(v, ω) clipped to [v_min, v_max] × [−ω_max, ω_max]."""
     return np.array(
-        [min(max(float(action[0]), sim.v_min), sim.v_max), min(max(float(action[1]), -sim.w_max), sim.w_max)],
+        [
+            min(max(float(action[0]), sim.v_min), sim.v_max),
+            min(max(float(action[1]), -sim.w_max), sim.w_max),
+        ],
         dtype=np.float32,
     )
 
@@ -29,7 +32,9 @@ def pid_action(goal_local: np.ndarray, ctl: ControllerConfig, sim: SimConfig) ->
     return clip_action(np.array([ctl.kp[0] * goal_local[0], ctl.kp[1] * goal_local[1]]), sim)
 
 
-def oa_omega(ranges: np.ndarray, angles: np.ndarray, ctl: ControllerConfig, sim: SimConfig) -> float:
+def oa_omega(
+    ranges: np.ndarray, angles: np.ndarray, ctl: ControllerConfig, sim: SimConfig
+) -> float:
     """Eq. 3's ω from one scan (metres) and its beam bearings (radians, left positive)."""
     n = len(ranges)
     keep = max(1, int(round(n * ctl.oa_beam_fraction)))
@@ -46,7 +51,9 @@ def oa_omega(ranges: np.ndarray, angles: np.ndarray, ctl: ControllerConfig, sim:
     return -magnitude if angles[lo + i] >= 0.0 else magnitude
 
 
-def oa_action(ranges: np.ndarray, angles: np.ndarray, v_policy: float, ctl: ControllerConfig, sim: SimConfig) -> np.ndarray:
+def oa_action(
+    ranges: np.ndarray, angles: np.ndarray, v_policy: float, ctl: ControllerConfig, sim: SimConfig
+) -> np.ndarray:
     """Eq. 3: OA's ω with the DDPG policy's v."""
     return clip_action(np.array([v_policy, oa_omega(ranges, angles, ctl, sim)]), sim)
 

@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import Config, ConfigError, load_config
-from common.controllers import Controllers, clip_action
-from common.progress import Progress
+from sguide.common.config import Config, ConfigError, load_config
+from sguide.common.controllers import Controllers, clip_action
+from sguide.common.progress import Progress
 
 ActFn = Callable[[np.ndarray, dict], np.ndarray]
 
@@ -117,18 +117,28 @@ def build_parser() -> argparse.ArgumentParser:
         "switch off) on a fixed seeded goal set. Last line: JSON summary.",
     )
     who = p.add_mutually_exclusive_group(required=True)
-    who.add_argument("--controller", choices=("pid", "oa", "random"), help="a heuristic controller alone")
-    who.add_argument("--policy", type=Path, help="a DDPG policy file (policy.safetensors from sguide train)")
-    p.add_argument("--world", default=None, help="shipped world name (stage, gazebo) or a world TOML file")
-    p.add_argument("--episodes", type=int, default=100, help="episodes, one per goal of the set (default 100)")
+    who.add_argument(
+        "--controller", choices=("pid", "oa", "random"), help="a heuristic controller alone"
+    )
+    who.add_argument(
+        "--policy", type=Path, help="a DDPG policy file (policy.safetensors from sguide train)"
+    )
+    p.add_argument(
+        "--world", default=None, help="shipped world name (stage, gazebo) or a world TOML file"
+    )
+    p.add_argument(
+        "--episodes", type=int, default=100, help="episodes, one per goal of the set (default 100)"
+    )
     p.add_argument("--seed", type=int, default=12345, help="seed of the goal set (default 12345)")
     p.add_argument("--config", type=Path, help="run config TOML")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="config override")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="config override"
+    )
     return p
 
 
 def main(argv: list[str]) -> int:
-    from common.sim import TurtlebotEnv, sample_goal_set
+    from sguide.common.sim import TurtlebotEnv, sample_goal_set
 
     args = build_parser().parse_args(argv)
     if args.episodes <= 0:
@@ -137,7 +147,7 @@ def main(argv: list[str]) -> int:
     try:
         overrides = list(args.set) + ([f"sim.world={args.world}"] if args.world else [])
         if args.policy is not None:
-            from common.policy_file import load_policy_file
+            from sguide.common.policy_file import load_policy_file
 
             policy, cfg = load_policy_file(args.policy, overrides)
         else:
@@ -150,7 +160,10 @@ def main(argv: list[str]) -> int:
     if args.policy is not None:
         act, title = policy_act(policy), f"DDPG policy {args.policy} alone"
     else:
-        act, title = controller_act(args.controller, layout, cfg, args.seed), f"{args.controller.upper()} alone"
+        act, title = (
+            controller_act(args.controller, layout, cfg, args.seed),
+            f"{args.controller.upper()} alone",
+        )
     goals = sample_goal_set(env.unwrapped.world, args.episodes, args.seed)
     try:
         result = run_episodes(env, act, goals, Progress(args.episodes, "eval"))

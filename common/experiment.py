@@ -61,7 +61,10 @@ def read_eval(path: Path) -> list[dict[str, float]]:
     if not path.exists():
         return []
     with path.open() as f:
-        return [{k: float(v) for k, v in row.items() if v not in ("", None)} for row in csv.DictReader(f)]
+        return [
+            {k: float(v) for k, v in row.items() if v not in ("", None)}
+            for row in csv.DictReader(f)
+        ]
 
 
 def summarise(runs: dict[str, list[Path]], target: float) -> dict:
@@ -99,7 +102,12 @@ def summarise(runs: dict[str, list[Path]], target: float) -> dict:
 def curve_table(summary: dict) -> list[str]:
     """Mean ± std DDPG-alone success per evaluation point (steps bucketed to the eval period)."""
     steps = [s for v in summary.values() for c in v["curves"] for s, _ in c]
-    gaps = [b - a for v in summary.values() for c in v["curves"] for (a, _), (b, _) in zip(c, c[1:], strict=False)]
+    gaps = [
+        b - a
+        for v in summary.values()
+        for c in v["curves"]
+        for (a, _), (b, _) in zip(c, c[1:], strict=False)
+    ]
     if not steps or not gaps:
         return []
     period = max(1.0, float(np.median(gaps)))
@@ -135,7 +143,12 @@ def format_summary(name: str, summary: dict, target: float) -> str:
         )
     curve = curve_table(summary)
     if curve:
-        lines += ["", "DDPG-alone success rate during training (mean ± std over seeds):", "", *curve]
+        lines += [
+            "",
+            "DDPG-alone success rate during training (mean ± std over seeds):",
+            "",
+            *curve,
+        ]
     return "\n".join(lines)
 
 
@@ -143,16 +156,27 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="sguide experiment",
         description="Run one of the paper's comparisons over several seeds and summarise DDPG-alone success. "
-        + "Experiments: " + "; ".join(f"{k} ({', '.join(v)})" for k, v in EXPERIMENTS.items()) + ".",
+        + "Experiments: "
+        + "; ".join(f"{k} ({', '.join(v)})" for k, v in EXPERIMENTS.items())
+        + ".",
     )
     p.add_argument("name", choices=sorted(EXPERIMENTS), help="which comparison")
     p.add_argument("--seeds", type=int, default=5, help="seeds per variant (default 5)")
     p.add_argument("--steps", type=int, default=100_000, help="env steps per run (default 100000)")
-    p.add_argument("--jobs", type=int, default=max(1, (os.cpu_count() or 2)), help="runs in parallel (default: cores)")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=max(1, (os.cpu_count() or 2)),
+        help="runs in parallel (default: cores)",
+    )
     p.add_argument("--out", type=Path, default=None, help="folder (default runs/experiments/NAME)")
     p.add_argument("--variants", help="comma-separated subset of the experiment's variants")
-    p.add_argument("--target", type=float, default=0.8, help="success rate counted as solved (default 0.8)")
-    p.add_argument("--summarise-only", action="store_true", help="only summarise runs already on disk")
+    p.add_argument(
+        "--target", type=float, default=0.8, help="success rate counted as solved (default 0.8)"
+    )
+    p.add_argument(
+        "--summarise-only", action="store_true", help="only summarise runs already on disk"
+    )
     p.epilog = "Options after a lone -- go to every `sguide train` run, e.g. -- --set train.eval_every=5000"
     return p
 
@@ -168,7 +192,10 @@ def main(argv: list[str]) -> int:
         chosen = [v.strip() for v in args.variants.split(",")]
         unknown = [v for v in chosen if v not in variants]
         if unknown:
-            print(f"sguide experiment: unknown variants {unknown}; {args.name} has {list(variants)}", file=sys.stderr)
+            print(
+                f"sguide experiment: unknown variants {unknown}; {args.name} has {list(variants)}",
+                file=sys.stderr,
+            )
             return 2
         variants = {v: variants[v] for v in chosen}
     out = args.out or Path("runs/experiments") / args.name
@@ -178,8 +205,21 @@ def main(argv: list[str]) -> int:
         for variant, flags in variants.items():
             d = out / variant / f"seed{seed}"
             runs[variant].append(d)
-            cmd = [sys.executable, "-m", "common.cli", "train", "--quiet", "--seed", str(seed), "--steps",
-                   str(args.steps), "--out", str(d), *flags, *extra]
+            cmd = [
+                sys.executable,
+                "-m",
+                "sguide.cli",
+                "train",
+                "--quiet",
+                "--seed",
+                str(seed),
+                "--steps",
+                str(args.steps),
+                "--out",
+                str(d),
+                *flags,
+                *extra,
+            ]
             jobs.append((variant, seed, d, cmd))
     if not args.summarise_only:
         pending, running, failed = list(jobs), [], []
@@ -189,19 +229,35 @@ def main(argv: list[str]) -> int:
                 variant, seed, d, cmd = pending.pop(0)
                 d.mkdir(parents=True, exist_ok=True)
                 log = (d / "train.log").open("w")
-                running.append((variant, seed, d, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log))
+                running.append(
+                    (
+                        variant,
+                        seed,
+                        d,
+                        subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT),
+                        log,
+                    )
+                )
             time.sleep(1.0)
             for item in list(running):
                 variant, seed, d, proc, log = item
                 if proc.poll() is not None:
                     log.close()
                     running.remove(item)
-                    status = "ok" if proc.returncode == 0 else f"FAILED (exit {proc.returncode}, see {d / 'train.log'})"
+                    status = (
+                        "ok"
+                        if proc.returncode == 0
+                        else f"FAILED (exit {proc.returncode}, see {d / 'train.log'})"
+                    )
                     if proc.returncode != 0:
                         failed.append(d)
                     done = len(jobs) - len(pending) - len(running)
-                    print(f"[{done}/{len(jobs)}] {variant} seed {seed}: {status} "
-                          f"({time.monotonic() - start:.0f}s elapsed)", file=sys.stderr, flush=True)
+                    print(
+                        f"[{done}/{len(jobs)}] {variant} seed {seed}: {status} "
+                        f"({time.monotonic() - start:.0f}s elapsed)",
+                        file=sys.stderr,
+                        flush=True,
+                    )
         if failed:
             print(f"sguide experiment: {len(failed)} runs failed", file=sys.stderr)
     summary = summarise(runs, args.target)
@@ -210,7 +266,22 @@ def main(argv: list[str]) -> int:
     text = format_summary(args.name, summary, args.target)
     (out / "summary.md").write_text(text + "\n")
     print(text)
-    print(json.dumps({v: {k: s[k] for k in ("seeds", "final_success_mean", "final_success_std", "best_success_mean",
-                                            "seeds_reaching_target", "median_steps_to_target")}
-                      for v, s in summary.items()}))
+    print(
+        json.dumps(
+            {
+                v: {
+                    k: s[k]
+                    for k in (
+                        "seeds",
+                        "final_success_mean",
+                        "final_success_std",
+                        "best_success_mean",
+                        "seeds_reaching_target",
+                        "median_steps_to_target",
+                    )
+                }
+                for v, s in summary.items()
+            }
+        )
+    )
     return 0

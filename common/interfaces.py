@@ -7,7 +7,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from common.types import SampledBatch, SwitchEpisode, TransitionBatch
+from sguide.common.types import SampledBatch, SwitchEpisode, TransitionBatch
 
 Weights = dict[str, np.ndarray]
 
@@ -39,4 +39,6 @@ class Table(Protocol):
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> SampledBatch: ...
 
-    def update_priorities(self, indices: np.ndarray, keys: np.ndarray, priorities: np.ndarray) -> int: ...
+    def update_priorities(
+        self, indices: np.ndarray, keys: np.ndarray, priorities: np.ndarray
+    ) -> int: ...

@@ -24,9 +24,9 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from common.config import Config
-from common.obs import N_STATE, ObsLayout
-from common.switch import SwitchSpec, switch_spec
+from sguide.common.config import Config
+from sguide.common.obs import N_STATE, ObsLayout
+from sguide.common.switch import SwitchSpec, switch_spec
 
 CONV_CHANNELS = (8, 16, 32)
 CONV_KERNEL = 4

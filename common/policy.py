@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import Config
-from common.obs import N_STATE, ObsLayout
-from common.switch import probs_numpy, switch_spec
+from sguide.common.config import Config
+from sguide.common.obs import N_STATE, ObsLayout
+from sguide.common.switch import probs_numpy, switch_spec
 
 # Mirrors common.nets (kept literal here so that this module need not import torch).
 CONV_CHANNELS = (8, 16, 32)

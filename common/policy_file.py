@@ -15,13 +15,15 @@ from safetensors import SafetensorError
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
-from common.atomic import atomic_write_bytes
-from common.config import Config, ConfigError, apply_overrides, set_value, to_dict, validate
+from sguide.common.atomic import atomic_write_bytes
+from sguide.common.config import Config, ConfigError, apply_overrides, set_value, to_dict, validate
 
 CONFIG_KEY = "sguide_config"
 
 
-def save_policy_file(path: Path, weights: dict[str, np.ndarray], cfg: Config, extra: dict | None = None) -> None:
+def save_policy_file(
+    path: Path, weights: dict[str, np.ndarray], cfg: Config, extra: dict | None = None
+) -> None:
     meta = {CONFIG_KEY: json.dumps(to_dict(cfg))}
     for k, v in (extra or {}).items():
         meta[k] = str(v)
@@ -45,7 +47,9 @@ def read_policy_file(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]
 
 def config_from_metadata(meta: dict[str, str], overrides: list[str], source: str) -> Config:
     if CONFIG_KEY not in meta:
-        raise ValueError(f"{source}: policy file has no {CONFIG_KEY} metadata (not written by sguide train?)")
+        raise ValueError(
+            f"{source}: policy file has no {CONFIG_KEY} metadata (not written by sguide train?)"
+        )
     try:
         sections = json.loads(meta[CONFIG_KEY])
     except json.JSONDecodeError as e:
@@ -68,8 +72,8 @@ def config_from_metadata(meta: dict[str, str], overrides: list[str], source: str
 
 def load_policy_file(path: Path, overrides: list[str] | None = None):
     """(Policy with the file's weights, the Config it was trained with + overrides)."""
-    from common.policy import Policy
-    from common.sim import layout_for, resolve_world
+    from sguide.common.policy import Policy
+    from sguide.common.sim import layout_for, resolve_world
 
     weights, meta = read_policy_file(path)
     cfg = config_from_metadata(meta, overrides or [], str(path))

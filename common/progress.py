@@ -20,5 +20,8 @@ class Progress:
         rate = done / max(1e-9, now - self.start)
         eta = (self.total - done) / rate if rate > 0 else float("inf")
         pct = 100.0 * done / max(1, self.total)
-        print(f"{self.label}: {done}/{self.total} ({pct:.0f}%) {rate:.1f}/s eta {eta:.0f}s {extra}".rstrip(),
-              file=self.stream, flush=True)
+        print(
+            f"{self.label}: {done}/{self.total} ({pct:.0f}%) {rate:.1f}/s eta {eta:.0f}s {extra}".rstrip(),
+            file=self.stream,
+            flush=True,
+        )

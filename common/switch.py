@@ -23,8 +23,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from common.config import ConfigError, SwitchConfig
-from common.types import CONTROLLER_INDEX, CONTROLLERS, DDPG
+from sguide.common.config import ConfigError, SwitchConfig
+from sguide.common.types import CONTROLLER_INDEX, CONTROLLERS, DDPG
 
 if TYPE_CHECKING:
     import torch

@@ -1,19 +1,19 @@
 """Record a few episodes of the actor loop driven by a trained policy file (for docs/viz.png).
 
 usage: python scripts/record_policy_run.py POLICY.safetensors OUT_DIR [EPISODES]
-then:  python -m common.viz_render OUT_DIR/viz/actor-0.rrd -o docs/viz.png --episodes 12
+then:  python -m sguide.common.viz.render OUT_DIR/viz/actor-0.rrd -o docs/viz.png --episodes 12
 """
 
 import sys
 from pathlib import Path
 
-from common.config import VizConfig
-from common.policy import Policy
-from common.policy_file import config_from_metadata, read_policy_file
-from common.sim import TurtlebotEnv
-from common.viz import Viz
-from services.actor.loop import ActorLoop
-from services.local import LatestWeights
+from sguide.common.config import VizConfig
+from sguide.common.policy import Policy
+from sguide.common.policy_file import config_from_metadata, read_policy_file
+from sguide.common.sim import TurtlebotEnv
+from sguide.common.viz import Viz
+from sguide.services.actor.loop import ActorLoop
+from sguide.services.local import LatestWeights
 
 
 class NullSink:
@@ -36,7 +36,16 @@ def main() -> None:
     viz.set_laser_angles(0, env.layout.beam_angles())
     source = LatestWeights()
     source.publish(1, weights)
-    loop = ActorLoop(env, env.layout, cfg, Policy(env.layout, cfg), NullSink(), source, seed=3, observer=viz.observe)
+    loop = ActorLoop(
+        env,
+        env.layout,
+        cfg,
+        Policy(env.layout, cfg),
+        NullSink(),
+        source,
+        seed=3,
+        observer=viz.observe,
+    )
     try:
         while loop.episodes < episodes:
             loop.step()

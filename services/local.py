@@ -6,8 +6,8 @@ import threading
 
 import numpy as np
 
-from common.interfaces import Table, Weights
-from common.types import SwitchEpisode, TransitionBatch
+from sguide.common.interfaces import Table, Weights
+from sguide.common.types import SwitchEpisode, TransitionBatch
 
 
 class LatestWeights:

@@ -13,8 +13,8 @@ import sys
 
 import zenoh
 
-from common.bus import install_shutdown, zenoh_config
-from common.config import ConfigError, load_config
+from sguide.common.config import ConfigError, load_config
+from sguide.common.transport.bus import install_shutdown, zenoh_config
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -23,12 +23,25 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run a Zenoh router (mode router, explicit endpoints, multicast scouting off).",
     )
     p.add_argument("--config", help="run config TOML; its [router] table sets listen/connect")
-    p.add_argument("--listen", action="append", metavar="ENDPOINT",
-                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; replaces router.listen)")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help="another router to mesh with (repeatable; replaces router.connect)")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="config override, e.g. router.multicast_scouting=true")
+    p.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; replaces router.listen)",
+    )
+    p.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="another router to mesh with (repeatable; replaces router.connect)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="config override, e.g. router.multicast_scouting=true",
+    )
     return p
 
 
@@ -49,9 +62,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     stop = install_shutdown()
     try:
-        zcfg = zenoh_config("router", connect=connect, listen=listen,
-                            multicast_scouting=cfg.multicast_scouting,
-                            connect_timeout_ms=cfg.connect_timeout_ms)
+        zcfg = zenoh_config(
+            "router",
+            connect=connect,
+            listen=listen,
+            multicast_scouting=cfg.multicast_scouting,
+            connect_timeout_ms=cfg.connect_timeout_ms,
+        )
         session = zenoh.open(zcfg)
     except (ValueError, zenoh.ZError) as e:
         print(f"sguide router: cannot open the router: {e}", file=sys.stderr)

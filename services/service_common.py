@@ -35,9 +35,9 @@ from typing import Protocol, TypeVar
 
 import zenoh
 
-from common import bus, keys
-from common import messages as m
-from common.config import Config, ConfigError, describe_config, load_config
+from sguide.common.config import Config, ConfigError, describe_config, load_config
+from sguide.common.transport import bus, keys
+from sguide.common.transport import messages as m
 
 LOG_FORMAT = "%(asctime)s %(name)s: %(message)s"
 
@@ -45,18 +45,32 @@ LOG_FORMAT = "%(asctime)s %(name)s: %(message)s"
 def add_common_args(p: argparse.ArgumentParser) -> None:
     """The options every service takes."""
     p.add_argument("--config", type=Path, metavar="FILE", help="run config TOML (common.config)")
-    p.add_argument("--run-id", metavar="ID", help="run id (= bus.run_id): every key lives under sg/<run-id>/")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; replaces bus.connect)")
-    p.add_argument("--run-dir", type=Path, metavar="DIR", help="run directory (default runs/<run-id>)")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="config override, e.g. replay.min_size=500 (repeatable)")
+    p.add_argument(
+        "--run-id", metavar="ID", help="run id (= bus.run_id): every key lives under sg/<run-id>/"
+    )
+    p.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; replaces bus.connect)",
+    )
+    p.add_argument(
+        "--run-dir", type=Path, metavar="DIR", help="run directory (default runs/<run-id>)"
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="config override, e.g. replay.min_size=500 (repeatable)",
+    )
 
 
 def parser(prog: str, description: str) -> argparse.ArgumentParser:
     """An argparse parser with the common options and the config fields in its epilog."""
     p = argparse.ArgumentParser(
-        prog=prog, description=description,
+        prog=prog,
+        description=description,
         epilog="Config sections and fields (use --set SECTION.KEY=VALUE):\n" + describe_config(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -64,7 +78,9 @@ def parser(prog: str, description: str) -> argparse.ArgumentParser:
     return p
 
 
-def load_service_config(args: argparse.Namespace, overrides: Iterable[str] = ()) -> tuple[Config, Path]:
+def load_service_config(
+    args: argparse.Namespace, overrides: Iterable[str] = ()
+) -> tuple[Config, Path]:
     """(config, run directory) from the common options; `overrides` come after --set."""
     cfg = load_config(args.config, [*args.set, *overrides])
     if args.run_id is not None:
@@ -94,7 +110,9 @@ def positive(section: str, obj: object, names: Iterable[str], allow_zero: bool =
     for name in names:
         value = getattr(obj, name)
         ok = value >= 0 if allow_zero else value > 0
-        require(ok, f"{section}.{name}", f"must be {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+        require(
+            ok, f"{section}.{name}", f"must be {'>= 0' if allow_zero else '> 0'}, got {value!r}"
+        )
 
 
 def service_dir(configured: str, run_dir: Path, name: str) -> Path:
@@ -108,7 +126,9 @@ def setup_logging(name: str) -> logging.Logger:
     return logging.getLogger(name)
 
 
-def open_session_or_stop(cfg: Config, stop: threading.Event, logger: logging.Logger) -> zenoh.Session | None:
+def open_session_or_stop(
+    cfg: Config, stop: threading.Event, logger: logging.Logger
+) -> zenoh.Session | None:
     """Open the session in a helper thread; None if a stop came first (the caller then
     leaves with `exit_now`: the abandoned open cannot be cancelled). Raises what open raised."""
     result: dict[str, object] = {}
@@ -182,12 +202,17 @@ class Presence:
     stdout status lines. Call `tick` from the service's own loop (it is cheap when nothing
     is due); `close` before the session closes."""
 
-    def __init__(self, session: zenoh.Session, run_id: str, pc: PresenceConfig, logger: logging.Logger) -> None:
+    def __init__(
+        self, session: zenoh.Session, run_id: str, pc: PresenceConfig, logger: logging.Logger
+    ) -> None:
         self.pc, self.run_id, self.logger = pc, run_id, logger
         self._token = bus.declare_token(session, keys.alive(run_id, pc.service, pc.instance))
-        self._stats = bus.declare_publisher(session, keys.stats(run_id, pc.service, pc.instance), block=False)
-        self._heartbeat = bus.declare_publisher(session, keys.heartbeat(run_id, pc.service, pc.instance),
-                                                block=False)
+        self._stats = bus.declare_publisher(
+            session, keys.stats(run_id, pc.service, pc.instance), block=False
+        )
+        self._heartbeat = bus.declare_publisher(
+            session, keys.heartbeat(run_id, pc.service, pc.instance), block=False
+        )
         self._status = bus.QueryInbox(session, keys.status(run_id, pc.service))
         self._beat = 0
         self.last: dict[str, float] = {}
@@ -203,7 +228,9 @@ class Presence:
         self.last = {k: float(v) for k, v in values.items() if math.isfinite(float(v))}
         self.last["uptime_s"] = time.monotonic() - self._started
         self._stats.put(self._message())
-        self._heartbeat.put(m.encode(m.Heartbeat(self.pc.service, self.pc.instance, self._beat, time.time())))
+        self._heartbeat.put(
+            m.encode(m.Heartbeat(self.pc.service, self.pc.instance, self._beat, time.time()))
+        )
         self._beat += 1
 
     def log(self, prefix: str = "") -> None:

@@ -25,9 +25,9 @@ from typing import Any
 
 import zenoh
 
-from common import keys
-from common.bus import AliveWatch, Inbox, query, zenoh_config
-from common.messages import Rejects, StatsMessage, decode_stats
+from sguide.common.transport import keys
+from sguide.common.transport.bus import AliveWatch, Inbox, query, zenoh_config
+from sguide.common.transport.messages import Rejects, StatsMessage, decode_stats
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 # Stats older than this no longer count toward the live figures (services publish at ~1 Hz).
@@ -50,8 +50,9 @@ def _int_or_none(value: float | None) -> int | None:
     return None if value is None else int(value)
 
 
-def weight_lags(learner_version: int | None,
-                actor_versions: dict[str, int | None]) -> tuple[int | None, dict[str, int | None]]:
+def weight_lags(
+    learner_version: int | None, actor_versions: dict[str, int | None]
+) -> tuple[int | None, dict[str, int | None]]:
     """(the latest announced weight version, each actor's lag behind it).
 
     The latest announced version is the newest of the learner's report and the actors'
@@ -60,7 +61,10 @@ def weight_lags(learner_version: int | None,
     nothing is known: no version anywhere, or an actor that reported none."""
     known = [v for v in (learner_version, *actor_versions.values()) if v is not None and v >= 0]
     latest = max(known) if known else learner_version
-    lags = {i: None if v is None or latest is None else max(0, latest - v) for i, v in actor_versions.items()}
+    lags = {
+        i: None if v is None or latest is None else max(0, latest - v)
+        for i, v in actor_versions.items()
+    }
     return latest, lags
 
 
@@ -75,7 +79,9 @@ class StackWatch:
         self._session = session
         # A ring of recent samples: a slow reader never blocks the session, so closing is a
         # plain undeclare (Inbox.close drains from a second thread, which can race and raise).
-        self._stats_sub = session.declare_subscriber(keys.stats(run_id), zenoh.handlers.RingChannel(512))
+        self._stats_sub = session.declare_subscriber(
+            keys.stats(run_id), zenoh.handlers.RingChannel(512)
+        )
         self._inbox = Inbox(self._stats_sub)
         self._alive = AliveWatch(session, keys.alive(run_id))
         self.rejects = Rejects("status")
@@ -92,7 +98,11 @@ class StackWatch:
         """Query every service's status queryable (each replies with its latest stats), so
         an answer need not wait for the next once-a-second stats message."""
         for reply in query(self._session, keys.status(self.run_id), timeout=timeout):
-            msg = self.rejects.decode(decode_stats, reply.payload, sender=reply.key) if reply.ok else None
+            msg = (
+                self.rejects.decode(decode_stats, reply.payload, sender=reply.key)
+                if reply.ok
+                else None
+            )
             if msg is not None and (msg.service, msg.id) not in self.seen:
                 self.seen[(msg.service, msg.id)] = Seen(msg, time.monotonic())
 
@@ -107,7 +117,11 @@ class StackWatch:
     def fresh(self, service: str, now: float | None = None) -> dict[str, Seen]:
         """Instances of `service` whose stats are recent, by id."""
         now = time.monotonic() if now is None else now
-        return {i: s for (svc, i), s in self.seen.items() if svc == service and now - s.received < STALE_S}
+        return {
+            i: s
+            for (svc, i), s in self.seen.items()
+            if svc == service and now - s.received < STALE_S
+        }
 
     def wait(self, timeout: float, min_wait: float = 0.3) -> bool:
         """Update until every live instance has reported (after at least `min_wait` s, for the
@@ -134,7 +148,8 @@ class StackWatch:
         fresh_actors = sorted(self.fresh("actor", now).items(), key=lambda kv: _id_order(kv[0]))
         weight_version, lag_of = weight_lags(
             _int_or_none(_num(lv, "weight_version")),
-            {i: _int_or_none(_num(s.message.values, "weight_version")) for i, s in fresh_actors})
+            {i: _int_or_none(_num(s.message.values, "weight_version")) for i, s in fresh_actors},
+        )
         actors = {}
         for i, s in fresh_actors:
             v = s.message.values
@@ -170,13 +185,17 @@ class StackWatch:
             "weight_lag_mean": _num(lv, "weight_lag_mean"),
             "actor_weight_lag_max": max(lags) if lags else None,
             "episodes": _int_or_none(_num(lv, "episodes")),
-            "success_rate": _num(lv, "success_rate") if lv else _mean(a["success_rate"] for a in live),
+            "success_rate": _num(lv, "success_rate")
+            if lv
+            else _mean(a["success_rate"] for a in live),
             "mean_return": _num(lv, "mean_return"),
             "critic_loss": _num(lv, "critic_loss"),
             "actor_loss": _num(lv, "actor_loss"),
             "actors": actors,
-            "stats": {f"{svc}/{i}": {**s.message.values, "age_s": round(now - s.received, 2)}
-                      for (svc, i), s in sorted(self.seen.items())},
+            "stats": {
+                f"{svc}/{i}": {**s.message.values, "age_s": round(now - s.received, 2)}
+                for (svc, i), s in sorted(self.seen.items())
+            },
         }
 
     def close(self) -> None:
@@ -213,7 +232,8 @@ def one_line(s: dict[str, Any]) -> str:
         f"actors {s['actors_alive']} alive, env {_fmt(s['env_steps'])} ({_fmt(s['env_steps_per_s'])}/s) | "
         f"replay {_fmt(s['replay_size'])} (+{_fmt(s['replay_insert_per_s'])}/s) | "
         f"learner {_fmt(s['learner_step'])} ({_fmt(s['learner_updates_per_s'], '.1f')} upd/s) | "
-        f"weights v{_fmt(s['weight_version'])}" + (f" lag {lag:.1f}" if lag is not None else "")
+        f"weights v{_fmt(s['weight_version'])}"
+        + (f" lag {lag:.1f}" if lag is not None else "")
         + f" | success {_fmt(s['success_rate'], '.2f')}"
     )
 
@@ -248,7 +268,9 @@ def report(s: dict[str, Any], connect: list[str]) -> str:
 
 def open_client(connect: list[str], timeout_s: float) -> zenoh.Session:
     """A client session to one of `connect`; raises zenoh.ZError if none answers in time."""
-    return zenoh.open(zenoh_config("client", connect=connect, connect_timeout_ms=max(1, int(timeout_s * 1000))))
+    return zenoh.open(
+        zenoh_config("client", connect=connect, connect_timeout_ms=max(1, int(timeout_s * 1000)))
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -257,11 +279,16 @@ def build_parser() -> argparse.ArgumentParser:
         description="Show a running stack: live actors, replay size and rates, learner step and "
         "updates/s, weight version and lag (from the services' stats and liveliness over Zenoh).",
     )
-    p.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help=f"Zenoh router to ask (repeatable; default {DEFAULT_CONNECT})")
+    p.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"Zenoh router to ask (repeatable; default {DEFAULT_CONNECT})",
+    )
     p.add_argument("--run-id", default="default", help="run id (default: default)")
-    p.add_argument("--timeout", type=float, default=2.0,
-                   help="seconds to listen for the services (default 2)")
+    p.add_argument(
+        "--timeout", type=float, default=2.0, help="seconds to listen for the services (default 2)"
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return p
 
@@ -283,8 +310,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except zenoh.ZError as e:
         reason = str(e).split(" at /", 1)[0]  # zenoh appends its Rust source location
-        print(f"sguide status: no Zenoh router answered at {', '.join(connect)} within {args.timeout:g} s "
-              f"({reason}); is the stack up (`sguide up`)? Otherwise pass --connect.", file=sys.stderr)
+        print(
+            f"sguide status: no Zenoh router answered at {', '.join(connect)} within {args.timeout:g} s "
+            f"({reason}); is the stack up (`sguide up`)? Otherwise pass --connect.",
+            file=sys.stderr,
+        )
         return 1
     try:
         watch = StackWatch(session, args.run_id)
@@ -296,9 +326,11 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         session.close()
     if not heard:
-        print(f"sguide status: the router at {', '.join(connect)} is up, but no service of run "
-              f"{args.run_id!r} answered within {args.timeout:g} s; is the run id right (--run-id)?",
-              file=sys.stderr)
+        print(
+            f"sguide status: the router at {', '.join(connect)} is up, but no service of run "
+            f"{args.run_id!r} answered within {args.timeout:g} s; is the run id right (--run-id)?",
+            file=sys.stderr,
+        )
         return 1
     print(json.dumps(snap) if args.json else report(snap, connect))
     return 0

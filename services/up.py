@@ -30,11 +30,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from common import keys
-from common.bus import install_shutdown
-from common.config import ConfigError, load_config
+from sguide import deploy
+from sguide.common.config import ConfigError, load_config
+from sguide.common.transport import keys
+from sguide.common.transport.bus import install_shutdown
 
-TEMPLATE = Path(__file__).resolve().parents[1] / "deploy" / "supervisord.conf.template"
+TEMPLATE = deploy.ROOT / "supervisord.conf.template"  # package data: works from a wheel too
 _PLACEHOLDER = re.compile(r"%\(ENV_(SG_[A-Z0-9_]+)\)s")
 _MAX_SOCKET_PATH = 100  # sun_path holds 108 bytes on Linux
 STACK_MARK = "SG_STACK"  # environment variable every process of a stack inherits
@@ -68,7 +69,9 @@ class StackOptions:
         return f"tcp/127.0.0.1:{self.port}"
 
     def steps_per_actor(self) -> int | None:
-        return None if self.steps is None or self.actors == 0 else math.ceil(self.steps / self.actors)
+        return (
+            None if self.steps is None or self.actors == 0 else math.ceil(self.steps / self.actors)
+        )
 
 
 def socket_path(run_dir: Path) -> Path:
@@ -84,7 +87,7 @@ def socket_path(run_dir: Path) -> Path:
 def template_values(opts: StackOptions) -> dict[str, str]:
     """The SG_* placeholders of the template for these options."""
     run_dir = opts.directory
-    common_args = (["--config", str(Path(opts.config).resolve())] if opts.config else [])
+    common_args = ["--config", str(Path(opts.config).resolve())] if opts.config else []
     for item in opts.overrides:
         common_args += ["--set", item]
     router_args = [w for ep in opts.router_listen for w in ("--listen", ep)]
@@ -139,7 +142,9 @@ def rpc(sock: Path) -> Any:
     """An XML-RPC proxy to the supervisord listening on unix socket `sock`."""
     from supervisor.xmlrpc import SupervisorTransport
 
-    return xmlrpc.client.ServerProxy("http://127.0.0.1", transport=SupervisorTransport(None, None, f"unix://{sock}"))
+    return xmlrpc.client.ServerProxy(
+        "http://127.0.0.1", transport=SupervisorTransport(None, None, f"unix://{sock}")
+    )
 
 
 def stack_pids(mark: str) -> list[int]:
@@ -190,11 +195,15 @@ class Stack:
     def start(self, timeout: float = 30.0) -> None:
         """Write the config, start supervisord, wait until it answers on its socket."""
         if self.socket.exists() and self._answers():
-            raise StackError(f"run {self.opts.run_id!r} is already up (supervisord on {self.socket}); "
-                             f"stop it first, or pick another --run-id")
+            raise StackError(
+                f"run {self.opts.run_id!r} is already up (supervisord on {self.socket}); "
+                f"stop it first, or pick another --run-id"
+            )
         if port_in_use(self.opts.port):
-            raise StackError(f"port {self.opts.port} on 127.0.0.1 is in use (another `sguide up` or "
-                             f"router?); pick another with --port")
+            raise StackError(
+                f"port {self.opts.port} on 127.0.0.1 is in use (another `sguide up` or "
+                f"router?); pick another with --port"
+            )
         if not TEMPLATE.is_file():
             raise StackError(f"supervisord template {TEMPLATE} not found")
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -204,9 +213,15 @@ class Stack:
         env = {**os.environ, STACK_MARK: self.mark}
         # Own session: a terminal's Ctrl-C reaches only `sguide up`, which stops supervisord
         # in order; supervisord gets SIGTERM should `sguide up` die without doing so.
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
-                                     env=env, start_new_session=True,
-                                     preexec_fn=_die_with_parent if sys.platform == "linux" else None)
+        self.proc = subprocess.Popen(
+            cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+            preexec_fn=_die_with_parent if sys.platform == "linux" else None,
+        )
         out.close()
         deadline = time.monotonic() + timeout
         while not self._answers():
@@ -215,7 +230,9 @@ class Stack:
                 raise StackError(f"supervisord exited with code {self.proc.returncode}:\n{tail}")
             if time.monotonic() > deadline:
                 self.stop()
-                raise StackError(f"supervisord did not answer on {self.socket} within {timeout:g} s")
+                raise StackError(
+                    f"supervisord did not answer on {self.socket} within {timeout:g} s"
+                )
             time.sleep(0.1)
 
     @property
@@ -243,7 +260,9 @@ class Stack:
     def actors_done(self) -> bool:
         """With a step budget: every actor has exited 0 (finished its share)."""
         actors = [p for p in self.processes() if p["group"] == "actor"]
-        return bool(actors) and all(p["statename"] == "EXITED" and p["exitstatus"] == 0 for p in actors)
+        return bool(actors) and all(
+            p["statename"] == "EXITED" and p["exitstatus"] == 0 for p in actors
+        )
 
     # -- stop -------------------------------------------------------------------------
     def stop(self, timeout: float = 120.0) -> list[int]:
@@ -280,7 +299,7 @@ def connect_watch(endpoint: str, run_id: str, timeout: float = 1.0) -> tuple[Any
     router does not answer within `timeout` s (not up yet)."""
     import zenoh
 
-    from services.status import StackWatch, open_client
+    from sguide.services.status import StackWatch, open_client
 
     try:
         session = open_client([endpoint], timeout)
@@ -289,7 +308,9 @@ def connect_watch(endpoint: str, run_id: str, timeout: float = 1.0) -> tuple[Any
     return session, StackWatch(session, run_id)
 
 
-def _process_events(procs: list[dict[str, Any]], last: dict[str, tuple[str, int]], log_dir: Path) -> list[str]:
+def _process_events(
+    procs: list[dict[str, Any]], last: dict[str, tuple[str, int]], log_dir: Path
+) -> list[str]:
     """Lines about restarts and failures since the previous look at supervisord."""
     lines = []
     for p in procs:
@@ -317,14 +338,20 @@ def _process_events(procs: list[dict[str, Any]], last: dict[str, tuple[str, int]
 def watch_until_stopped(stack: Stack, stop: Any, every: float) -> int:
     """Print a progress line every `every` s until `stop` is set (0), the step budget is
     done (0) or supervisord dies (1). Leaves stopping the stack to the caller."""
-    from services.status import one_line
+    from sguide.services.status import one_line
 
     opts = stack.opts
     rel = os.path.relpath(stack.run_dir)
-    print(f"sguide up: run {opts.run_id!r}: router {opts.endpoint}, replay, learner, {opts.actors} actor(s)"
-          + (f", {opts.steps} env steps in all" if opts.steps else ", until Ctrl-C"), flush=True)
-    print(f"sguide up: logs {rel}/logs/, config {rel}/supervisord.conf; watch with "
-          f"`sguide status --run-id {opts.run_id} --connect {opts.endpoint}`", flush=True)
+    print(
+        f"sguide up: run {opts.run_id!r}: router {opts.endpoint}, replay, learner, {opts.actors} actor(s)"
+        + (f", {opts.steps} env steps in all" if opts.steps else ", until Ctrl-C"),
+        flush=True,
+    )
+    print(
+        f"sguide up: logs {rel}/logs/, config {rel}/supervisord.conf; watch with "
+        f"`sguide status --run-id {opts.run_id} --connect {opts.endpoint}`",
+        flush=True,
+    )
     start = time.monotonic()
     next_line = start + every
     opened = None
@@ -332,8 +359,12 @@ def watch_until_stopped(stack: Stack, stop: Any, every: float) -> int:
     try:
         while not stop.wait(0.25):
             if not stack.running():
-                print(f"sguide up: supervisord exited unexpectedly (code {stack.proc.returncode}); "
-                      f"see {rel}/logs/supervisord.log", file=sys.stderr, flush=True)
+                print(
+                    f"sguide up: supervisord exited unexpectedly (code {stack.proc.returncode}); "
+                    f"see {rel}/logs/supervisord.log",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 return 1
             if opened is None:
                 opened = connect_watch(opts.endpoint, opts.run_id)
@@ -350,10 +381,15 @@ def watch_until_stopped(stack: Stack, stop: Any, every: float) -> int:
             if opened is not None and opened[1].seen:
                 print(f"[{elapsed}] {one_line(opened[1].snapshot())}", flush=True)
             else:
-                waiting = ", ".join(f"{p['name']} {p['statename']}" for p in procs if p["group"] != "viewer-proxy")
+                waiting = ", ".join(
+                    f"{p['name']} {p['statename']}" for p in procs if p["group"] != "viewer-proxy"
+                )
                 print(f"[{elapsed}] starting: {waiting}", flush=True)
             if opts.steps is not None and stack.actors_done():
-                print(f"sguide up: every actor finished its share of {opts.steps} env steps", flush=True)
+                print(
+                    f"sguide up: every actor finished its share of {opts.steps} env steps",
+                    flush=True,
+                )
                 return 0
         return 0
     finally:
@@ -377,30 +413,70 @@ def build_parser() -> argparse.ArgumentParser:
         "start viewer-proxy",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--run-id", default="default", help="run id: keys sg/<run-id>/..., runs/<run-id>/ (default: default)")
+    p.add_argument(
+        "--run-id",
+        default="default",
+        help="run id: keys sg/<run-id>/..., runs/<run-id>/ (default: default)",
+    )
     p.add_argument("--run-dir", type=Path, help="run directory (default runs/<run-id>)")
-    p.add_argument("--actors", type=int, default=2, help="actor processes (default 2; 0: none here)")
+    p.add_argument(
+        "--actors", type=int, default=2, help="actor processes (default 2; 0: none here)"
+    )
     p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default 7447)")
     p.add_argument("--config", help="run config TOML, passed to every service")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="config override passed to every service (repeatable)")
-    p.add_argument("--steps", type=int, help="total env-step budget, split over the actors; when every actor "
-                   "has done its share the stack stops (default: run until Ctrl-C). A killed actor comes "
-                   "back and does its share again")
-    p.add_argument("--router-listen", action="append", default=[], metavar="ENDPOINT",
-                   help="extra endpoint for the router, e.g. tcp/<lan-address>:7447 for other machines")
-    p.add_argument("--router-connect", action="append", default=[], metavar="ENDPOINT",
-                   help="another machine's router to mesh with (repeatable)")
-    p.add_argument("--viewer-port", type=int, default=9876, help="port of the (off by default) Rerun viewer proxy")
-    p.add_argument("--every", type=float, default=5.0, help="seconds between progress lines (default 5)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="config override passed to every service (repeatable)",
+    )
+    p.add_argument(
+        "--steps",
+        type=int,
+        help="total env-step budget, split over the actors; when every actor "
+        "has done its share the stack stops (default: run until Ctrl-C). A killed actor comes "
+        "back and does its share again",
+    )
+    p.add_argument(
+        "--router-listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="extra endpoint for the router, e.g. tcp/<lan-address>:7447 for other machines",
+    )
+    p.add_argument(
+        "--router-connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="another machine's router to mesh with (repeatable)",
+    )
+    p.add_argument(
+        "--viewer-port",
+        type=int,
+        default=9876,
+        help="port of the (off by default) Rerun viewer proxy",
+    )
+    p.add_argument(
+        "--every", type=float, default=5.0, help="seconds between progress lines (default 5)"
+    )
     return p
 
 
 def options_from_args(args: argparse.Namespace) -> StackOptions:
-    return StackOptions(run_id=args.run_id, run_dir=args.run_dir, port=args.port, actors=args.actors,
-                        config=args.config, overrides=list(args.set), steps=args.steps,
-                        router_listen=list(args.router_listen), router_connect=list(args.router_connect),
-                        viewer_port=args.viewer_port)
+    return StackOptions(
+        run_id=args.run_id,
+        run_dir=args.run_dir,
+        port=args.port,
+        actors=args.actors,
+        config=args.config,
+        overrides=list(args.set),
+        steps=args.steps,
+        router_listen=list(args.router_listen),
+        router_connect=list(args.router_connect),
+        viewer_port=args.viewer_port,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -409,7 +485,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if not args.every > 0:
             raise StackError(f"--every must be > 0, got {args.every}")
-        load_config(args.config, args.set)  # a bad file or override fails here, not in every service
+        load_config(
+            args.config, args.set
+        )  # a bad file or override fails here, not in every service
         stack = Stack(options_from_args(args))
         stack.start()
     except (ConfigError, keys.KeyExprError, StackError) as e:
@@ -422,12 +500,17 @@ def main(argv: list[str] | None = None) -> int:
         print("sguide up: stopping (actors, learner, replay, router)...", flush=True)
         leftovers = stack.stop()
         if leftovers:
-            print(f"sguide up: killed {len(leftovers)} process(es) left behind: {leftovers}", file=sys.stderr)
+            print(
+                f"sguide up: killed {len(leftovers)} process(es) left behind: {leftovers}",
+                file=sys.stderr,
+            )
         print(f"sguide up: stopped; logs in {os.path.relpath(stack.log_dir)}", flush=True)
         policy = stack.run_dir / "policy.safetensors"
         if policy.is_file():
-            print(f"sguide up: policy {os.path.relpath(policy)} (sguide eval --policy {os.path.relpath(policy)})",
-                  flush=True)
+            print(
+                f"sguide up: policy {os.path.relpath(policy)} (sguide eval --policy {os.path.relpath(policy)})",
+                flush=True,
+            )
     return rc
 
 

@@ -50,7 +50,7 @@ class ZenohRouter:
         return f"tcp/127.0.0.1:{self.port}"
 
     def bus_config(self, **overrides: object):
-        from common.config import BusConfig
+        from sguide.common.config import BusConfig
 
         fields: dict[str, object] = {
             "run_id": f"test-{uuid.uuid4().hex[:8]}",
@@ -68,7 +68,7 @@ class ZenohRouter:
 def zenoh_router(free_port: int) -> Iterator[ZenohRouter]:
     import zenoh
 
-    from common.bus import zenoh_config
+    from sguide.common.transport.bus import zenoh_config
 
     session = zenoh.open(zenoh_config("router", listen=[f"tcp/127.0.0.1:{free_port}"]))
     try:
@@ -84,7 +84,7 @@ def bus_config(zenoh_router: ZenohRouter):
 
 @pytest.fixture
 def zenoh_session(bus_config) -> Iterator[object]:
-    from common.bus import open_session
+    from sguide.common.transport.bus import open_session
 
     with open_session(bus_config) as session:
         yield session

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import bus, keys
-from common import messages as m
-from common.config import BusConfig
-from common.types import TransitionBatch
+from sguide.common.config import BusConfig
+from sguide.common.transport import bus, keys
+from sguide.common.transport import messages as m
+from sguide.common.types import TransitionBatch
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -27,9 +27,12 @@ REPO = Path(__file__).resolve().parents[1]
 def make_chunk_message(actor: int, n: int, seq: int = 3, d: int = 124) -> m.TransitionChunk:
     rng = np.random.default_rng(seq)
     batch = TransitionBatch(
-        obs=rng.standard_normal((n, d), dtype=np.float32), action=rng.standard_normal((n, 2), dtype=np.float32),
-        reward=rng.standard_normal(n, dtype=np.float32), next_obs=rng.standard_normal((n, d), dtype=np.float32),
-        done=np.zeros(n, np.float32), controller=rng.integers(0, 3, n).astype(np.int8),
+        obs=rng.standard_normal((n, d), dtype=np.float32),
+        action=rng.standard_normal((n, 2), dtype=np.float32),
+        reward=rng.standard_normal(n, dtype=np.float32),
+        next_obs=rng.standard_normal((n, d), dtype=np.float32),
+        done=np.zeros(n, np.float32),
+        controller=rng.integers(0, 3, n).astype(np.int8),
     )
     return m.TransitionChunk(actor=actor, seq=seq, first=seq * n, version=2, batch=batch)
 
@@ -57,13 +60,20 @@ def test_chunk_through_router_arrives_intact(bus_config: BusConfig) -> None:
         deadline = time.monotonic() + 10
         while got is None and time.monotonic() < deadline:  # until the subscription has propagated
             pub.put(m.encode(chunk))
-            got = recv_decoded(inbox, m.decode_transition_chunk, m.Rejects(), timeout=0.5, obs_dim=124)
+            got = recv_decoded(
+                inbox, m.decode_transition_chunk, m.Rejects(), timeout=0.5, obs_dim=124
+            )
         assert got is not None, "no chunk delivered through the router"
         key, msg = got
         assert key == keys.transitions(run, 4) and keys.last_chunk(key) == "4"
         np.testing.assert_array_equal(msg.batch.obs, chunk.batch.obs)
         np.testing.assert_array_equal(msg.batch.controller, chunk.batch.controller)
-        assert (msg.actor, msg.seq, msg.first, msg.version) == (4, chunk.seq, chunk.first, chunk.version)
+        assert (msg.actor, msg.seq, msg.first, msg.version) == (
+            4,
+            chunk.seq,
+            chunk.first,
+            chunk.version,
+        )
 
 
 def test_malformed_payload_dropped_and_counted_good_one_delivered(bus_config: BusConfig) -> None:
@@ -108,8 +118,11 @@ def test_drain_decoded_counts_rejects(bus_config: BusConfig) -> None:
 
 def test_late_joiner_gets_latest_weights(bus_config: BusConfig) -> None:
     run = bus_config.run_id
-    with bus.open_session(bus_config) as learner, bus.open_session(bus_config) as early, \
-            bus.open_session(bus_config) as actor:
+    with (
+        bus.open_session(bus_config) as learner,
+        bus.open_session(bus_config) as early,
+        bus.open_session(bus_config) as actor,
+    ):
         pub = bus.LatestPublisher(learner, keys.weights(run))
         w = {"actor.w": np.zeros((4, 3), np.float32)}
         # An early subscriber proves the puts have gone through the router (and waits out
@@ -120,7 +133,11 @@ def test_late_joiner_gets_latest_weights(bus_config: BusConfig) -> None:
         while seen < 3 and time.monotonic() < deadline:
             seen += 1
             w["actor.w"][:] = seen
-            pub.put(m.encode(m.WeightsMessage(version=seen, step=seen * 10, time=time.time(), weights=w)))
+            pub.put(
+                m.encode(
+                    m.WeightsMessage(version=seen, step=seen * 10, time=time.time(), weights=w)
+                )
+            )
             item = early_inbox.recv(0.5)
             if item is None:
                 seen = 0  # not routed yet: start the sequence again
@@ -150,7 +167,9 @@ def test_liveliness_token_appears_and_disappears(bus_config: BusConfig) -> None:
             # The snapshot query may lag the subscription by a moment: poll it, bounded.
             expected = [keys.alive(run, "actor", 7)]
             deadline = time.monotonic() + 5
-            while bus.alive_keys(watcher, keys.alive(run)) != expected and time.monotonic() < deadline:
+            while (
+                bus.alive_keys(watcher, keys.alive(run)) != expected and time.monotonic() < deadline
+            ):
                 time.sleep(0.05)
             assert bus.alive_keys(watcher, keys.alive(run)) == expected
             assert bus.alive_keys(actor_session, keys.alive(run)) == expected  # own token once
@@ -182,8 +201,12 @@ def test_query_round_trip(bus_config: BusConfig) -> None:
             replies: list = []
             deadline = time.monotonic() + 10
             while not replies and time.monotonic() < deadline:  # until the queryable is known
-                replies = bus.query(learner, keys.replay_sample(run),
-                                    m.encode(m.SampleRequest(batch_size=32)), timeout=1.0)
+                replies = bus.query(
+                    learner,
+                    keys.replay_sample(run),
+                    m.encode(m.SampleRequest(batch_size=32)),
+                    timeout=1.0,
+                )
             assert len(replies) == 1 and replies[0].ok
             assert m.decode_sample_reply(replies[0].payload).table_size == 320
         finally:
@@ -222,11 +245,15 @@ def test_client_started_before_router_connects(free_port: int) -> None:
 def test_routers_mesh_even_when_started_in_the_wrong_order(free_port_factory) -> None:
     """Router B lists router A in `connect` but starts first; clients on A and B talk once A is up."""
     a_end, b_end = (f"tcp/127.0.0.1:{free_port_factory()}" for _ in range(2))
-    router_b = zenoh.open(bus.zenoh_config("router", connect=[a_end], listen=[b_end], connect_timeout_ms=300))
+    router_b = zenoh.open(
+        bus.zenoh_config("router", connect=[a_end], listen=[b_end], connect_timeout_ms=300)
+    )
     router_a = zenoh.open(bus.zenoh_config("router", listen=[a_end]))
     try:
-        with bus.open_session(BusConfig(connect=[a_end], connect_timeout_ms=5000)) as on_a, \
-                bus.open_session(BusConfig(connect=[b_end], connect_timeout_ms=5000)) as on_b:
+        with (
+            bus.open_session(BusConfig(connect=[a_end], connect_timeout_ms=5000)) as on_a,
+            bus.open_session(BusConfig(connect=[b_end], connect_timeout_ms=5000)) as on_b,
+        ):
             inbox = bus.Inbox.subscribe(on_b, "sg/mesh/ping")
             got = None
             deadline = time.monotonic() + 15
@@ -294,14 +321,25 @@ def test_shutdown_event_set_by_sigterm() -> None:
 
 def test_router_command_starts_and_stops_on_sigterm(free_port: int) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port}"
-    proc = subprocess.Popen([sys.executable, "-m", "common.cli", "router", "--listen", endpoint],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sguide.cli", "router", "--listen", endpoint],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     lines: list[str] = []
-    reader = threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True)
+    reader = threading.Thread(
+        target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True
+    )
     reader.start()  # a thread, so that a router that never prints cannot block the test
     try:
         deadline = time.monotonic() + 30
-        while not any("ready" in x for x in lines) and time.monotonic() < deadline and proc.poll() is None:
+        while (
+            not any("ready" in x for x in lines)
+            and time.monotonic() < deadline
+            and proc.poll() is None
+        ):
             time.sleep(0.05)
         assert any("ready" in x for x in lines), "".join(lines)
         assert any(endpoint in x for x in lines)
@@ -321,6 +359,11 @@ def test_router_command_starts_and_stops_on_sigterm(free_port: int) -> None:
 def test_router_command_rejects_bad_config(tmp_path: Path) -> None:
     bad = tmp_path / "run.toml"
     bad.write_text("[router]\nlisten = 5\n")
-    proc = subprocess.run([sys.executable, "-m", "common.cli", "router", "--config", str(bad)],
-                          cwd=REPO, capture_output=True, text=True, timeout=30)
+    proc = subprocess.run(
+        [sys.executable, "-m", "sguide.cli", "router", "--config", str(bad)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert proc.returncode == 2 and "router.listen" in proc.stderr

@@ -4,16 +4,24 @@ import re
 
 import pytest
 
-from common.config import ConfigError, load_config
+from sguide.common.config import ConfigError, load_config
 
 BAD_VALUES = [
-    ("sim.laser_height", "0"), ("sim.laser_height", "-0.1"),
-    ("sim.camera_height", "0"), ("sim.camera_near", "0"), ("sim.camera_near", "-1"),
+    ("sim.laser_height", "0"),
+    ("sim.laser_height", "-0.1"),
+    ("sim.camera_height", "0"),
+    ("sim.camera_near", "0"),
+    ("sim.camera_near", "-1"),
     ("sim.camera_near", "5.0"),  # not below the default depth_range of 5.0
-    ("replay.alpha_proportional", "0"), ("replay.alpha_proportional", "1.5"),
-    ("replay.beta0_proportional", "0"), ("replay.beta0_proportional", "nan"),
-    ("replay.beta_steps", "0"), ("replay.resort_every", "0"), ("replay.min_size", "-1"),
-    ("replay_service.error_buffer", "0.5"), ("replay_service.samples_per_insert", "0"),
+    ("replay.alpha_proportional", "0"),
+    ("replay.alpha_proportional", "1.5"),
+    ("replay.beta0_proportional", "0"),
+    ("replay.beta0_proportional", "nan"),
+    ("replay.beta_steps", "0"),
+    ("replay.resort_every", "0"),
+    ("replay.min_size", "-1"),
+    ("replay_service.error_buffer", "0.5"),
+    ("replay_service.samples_per_insert", "0"),
     ("replay_service.samples_per_insert", "-1"),
 ]
 
@@ -32,16 +40,29 @@ def test_camera_near_is_checked_against_depth_range():
 
 
 def test_boundary_values_are_accepted():
-    cfg = load_config(overrides=["replay.alpha_proportional=1", "replay.beta0_proportional=1",
-                                 "replay.beta_steps=1", "replay.resort_every=1", "replay.min_size=0",
-                                 "replay_service.error_buffer=1"])
+    cfg = load_config(
+        overrides=[
+            "replay.alpha_proportional=1",
+            "replay.beta0_proportional=1",
+            "replay.beta_steps=1",
+            "replay.resort_every=1",
+            "replay.min_size=0",
+            "replay_service.error_buffer=1",
+        ]
+    )
     assert cfg.replay.alpha_proportional == 1.0 and cfg.replay.min_size == 0
     assert cfg.replay_service.error_buffer == 1.0
 
 
 def test_overrides_parse_to_the_field_types():
-    cfg = load_config(overrides=["replay.beta_steps=2500", "sim.laser_height=0.25",
-                                 "replay_service.samples_per_insert=0.5", "replay.kind=proportional"])
+    cfg = load_config(
+        overrides=[
+            "replay.beta_steps=2500",
+            "sim.laser_height=0.25",
+            "replay_service.samples_per_insert=0.5",
+            "replay.kind=proportional",
+        ]
+    )
     assert cfg.replay.beta_steps == 2500 and isinstance(cfg.replay.beta_steps, int)
     assert cfg.sim.laser_height == 0.25 and cfg.replay_service.samples_per_insert == 0.5
     assert cfg.replay.kind == "proportional"

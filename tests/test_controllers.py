@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from common.config import ControllerConfig, SimConfig
-from common.controllers import Controllers, clip_action, oa_action, oa_omega, pid_action
-from common.obs import ObsLayout
+from sguide.common.config import ControllerConfig, SimConfig
+from sguide.common.controllers import Controllers, clip_action, oa_action, oa_omega, pid_action
+from sguide.common.obs import ObsLayout
 
 SIM = SimConfig()
 CTL = ControllerConfig()

@@ -11,11 +11,11 @@ import pybullet as p
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import common.sim  # noqa: F401  (registers the env ids)
-from common.config import SimConfig
-from common.obs import ObsLayout
-from common.sim import TurtlebotEnv, layout_for, resolve_world, sample_goal_set
-from common.sim.scene import BASE_RADIUS
+import sguide.common.sim  # noqa: F401  (registers the env ids)
+from sguide.common.config import SimConfig
+from sguide.common.obs import ObsLayout
+from sguide.common.sim import TurtlebotEnv, layout_for, resolve_world, sample_goal_set
+from sguide.common.sim.scene import BASE_RADIUS
 
 C = SimConfig().time_penalty
 
@@ -136,7 +136,12 @@ def test_layout_and_motion_follow_the_config():
 
 def _stage_bar_distance(x: float, y: float) -> float:
     """Independent geometry: distance to the four stage bars and the walls of DESIGN.md §3."""
-    bars = [(-0.5, 0.5, 1.0, 1.5), (-0.5, 0.5, -1.5, -1.0), (-2.0, -1.5, -1.0, 1.0), (1.5, 2.0, -1.0, 1.0)]
+    bars = [
+        (-0.5, 0.5, 1.0, 1.5),
+        (-0.5, 0.5, -1.5, -1.0),
+        (-2.0, -1.5, -1.0, 1.0),
+        (1.5, 2.0, -1.0, 1.0),
+    ]
     d = min(4.0 - abs(x), 4.0 - abs(y))
     for x0, x1, y0, y1 in bars:
         d = min(d, math.hypot(max(x0 - x, 0, x - x1), max(y0 - y, 0, y - y1)))
@@ -162,7 +167,9 @@ def test_goal_sampling_respects_exclusion_and_clearance():
         for box in world.boxes:
             corners = np.array(box.corners() + box.corners()[:1])
             t = np.linspace(0, 1, 200)[:, None]
-            outline = np.concatenate([a + t * (b - a) for a, b in zip(corners[:-1], corners[1:], strict=True)])
+            outline = np.concatenate(
+                [a + t * (b - a) for a, b in zip(corners[:-1], corners[1:], strict=True)]
+            )
             assert np.min(np.hypot(outline[:, 0] - x, outline[:, 1] - y)) >= world.clearance - 1e-3
 
 
@@ -186,7 +193,9 @@ def test_start_is_collision_free(name):
         for seed in range(5):
             _, info = env.reset(seed=seed)
             assert info["pose"][:2] == env.world.start
-            points = p.getClosestPoints(env.scene.robot, env.scene.obstacles, 0.05, physicsClientId=env.client)
+            points = p.getClosestPoints(
+                env.scene.robot, env.scene.obstacles, 0.05, physicsClientId=env.client
+            )
             assert points == () or min(pt[8] for pt in points) > 0
     finally:
         env.close()
@@ -254,8 +263,10 @@ def test_make_accepts_world_and_config(tmp_path):
         env.close()
 
 
-@pytest.mark.parametrize("env_id, motion, dim", [("sguide/Stage-v0", "kinematic", 124),
-                                                  ("sguide/Gazebo-v0", "wheels", 3 * 80 * 60 + 4)])
+@pytest.mark.parametrize(
+    "env_id, motion, dim",
+    [("sguide/Stage-v0", "kinematic", 124), ("sguide/Gazebo-v0", "wheels", 3 * 80 * 60 + 4)],
+)
 def test_shipped_worlds_run_a_random_episode(env_id, motion, dim):
     env = gym.make(env_id)
     try:

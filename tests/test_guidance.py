@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from common.config import SwitchConfig
-from common.types import DDPG, OA, PID
-from services.actor.guidance import GuidanceSchedule, OrnsteinUhlenbeck
+from sguide.common.config import SwitchConfig
+from sguide.common.types import DDPG, OA, PID
+from sguide.services.actor.guidance import GuidanceSchedule, OrnsteinUhlenbeck
 
 
 def _feed(s: GuidanceSchedule, decisions, step0=0, hold=5):
@@ -25,7 +25,9 @@ def test_usage_window_shares_sum_to_one_and_slide():
 
 
 def test_turn_off_starts_below_threshold_and_is_monotone_to_zero():
-    cfg = SwitchConfig(turn_off="usage", turn_off_threshold=0.15, turn_off_window=100, turn_off_span=1000)
+    cfg = SwitchConfig(
+        turn_off="usage", turn_off_threshold=0.15, turn_off_window=100, turn_off_span=1000
+    )
     s = GuidanceSchedule(cfg)
     step = _feed(s, [PID, OA, DDPG, DDPG] * 50)  # 50 % heuristic: no turn-off
     assert s.started_at is None and s.exec_probability(step) == 1.0

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from common.config import Config, ConfigError
-from common.obs import ObsLayout
-from common.policy import policy_weight_shapes
-from common.types import SampledBatch, SwitchEpisode, TransitionBatch
-from services.learner import losses
-from services.learner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from services.learner.learner import Learner
+from sguide.common.config import Config, ConfigError
+from sguide.common.obs import ObsLayout
+from sguide.common.policy import policy_weight_shapes
+from sguide.common.types import SampledBatch, SwitchEpisode, TransitionBatch
+from sguide.services.learner import losses
+from sguide.services.learner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from sguide.services.learner.learner import Learner
 
 LASER = ObsLayout("laser", 3)
 
@@ -93,7 +93,7 @@ def test_fused_update_matches_plain(name):
 
 def test_fused_engine_fallback_adam_matches_plain(monkeypatch):
     """Without torch's fused CPU Adam kernel the engine runs Adam op by op: same result."""
-    import services.learner.fused as fused_module
+    import sguide.services.learner.fused as fused_module
 
     monkeypatch.setattr(fused_module, "_HAS_FUSED_ADAM", False)
     cfg = config({"ddpg.critic_weight_decay": 0.01})

@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
-from common.nets import Actor, Critic
-from services.learner import losses
+from sguide.common.nets import Actor, Critic
+from sguide.services.learner import losses
 
 
 def tiny_nets():

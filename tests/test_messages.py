@@ -12,9 +12,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from common import keys
-from common import messages as m
-from common.types import SampledBatch, SwitchEpisode, TransitionBatch
+from sguide.common.transport import keys
+from sguide.common.transport import messages as m
+from sguide.common.types import SampledBatch, SwitchEpisode, TransitionBatch
 
 D = 124
 
@@ -33,42 +33,73 @@ def make_batch(n: int = 5, d: int = D, seed: int = 0) -> TransitionBatch:
 
 def make_chunk(n: int = 5, d: int = D, priorities: bool = True) -> m.TransitionChunk:
     prio = np.linspace(0.1, 1.0, n, dtype=np.float32) if priorities else None
-    return m.TransitionChunk(actor=3, seq=7, first=350, version=12, batch=make_batch(n, d), priorities=prio)
+    return m.TransitionChunk(
+        actor=3, seq=7, first=350, version=12, batch=make_batch(n, d), priorities=prio
+    )
 
 
 def make_episode(t: int = 4) -> m.EpisodeMessage:
     rng = np.random.default_rng(1)
-    ep = SwitchEpisode(obs=rng.standard_normal((t, D), dtype=np.float32),
-                       decision=np.array([0, 1, 2, 0][:t], dtype=np.int8),
-                       ret=rng.standard_normal(t, dtype=np.float32), episode_return=3.5, event="reach")
+    ep = SwitchEpisode(
+        obs=rng.standard_normal((t, D), dtype=np.float32),
+        decision=np.array([0, 1, 2, 0][:t], dtype=np.int8),
+        ret=rng.standard_normal(t, dtype=np.float32),
+        episode_return=3.5,
+        event="reach",
+    )
     return m.EpisodeMessage(actor=1, seq=2, version=3, episode=ep)
 
 
 def make_sample_reply(b: int = 6) -> m.SampleReply:
-    sampled = SampledBatch(transitions=make_batch(b), indices=np.arange(b, dtype=np.int64) * 3,
-                           keys=np.arange(b, dtype=np.int64) + 100, weights=np.linspace(0.2, 1, b, dtype=np.float32))
+    sampled = SampledBatch(
+        transitions=make_batch(b),
+        indices=np.arange(b, dtype=np.int64) * 3,
+        keys=np.arange(b, dtype=np.int64) + 100,
+        weights=np.linspace(0.2, 1, b, dtype=np.float32),
+    )
     return m.SampleReply(status="ok", table_size=5000, batch=sampled)
 
 
 def make_weights() -> m.WeightsMessage:
     rng = np.random.default_rng(2)
-    w = {"actor.0.weight": rng.standard_normal((100, D), dtype=np.float32),
-         "actor.0.bias": np.zeros(100, np.float32), "switch.out.weight": np.ones((2, 100), np.float32)}
+    w = {
+        "actor.0.weight": rng.standard_normal((100, D), dtype=np.float32),
+        "actor.0.bias": np.zeros(100, np.float32),
+        "switch.out.weight": np.ones((2, 100), np.float32),
+    }
     return m.WeightsMessage(version=4, step=400, time=1.7e9, weights=w)
 
 
 def all_messages() -> list[m.Message]:
     return [
-        make_chunk(), make_chunk(priorities=False), make_episode(),
-        m.PriorityUpdate(indices=np.array([1, 5, 9]), keys=np.array([10, 50, 90]),
-                         priorities=np.array([0.5, 1.5, 0.0], np.float32), step=17),
-        m.SampleRequest(batch_size=32, step=9), make_sample_reply(),
-        m.SampleReply(status="not_ready", table_size=10), make_weights(),
+        make_chunk(),
+        make_chunk(priorities=False),
+        make_episode(),
+        m.PriorityUpdate(
+            indices=np.array([1, 5, 9]),
+            keys=np.array([10, 50, 90]),
+            priorities=np.array([0.5, 1.5, 0.0], np.float32),
+            step=17,
+        ),
+        m.SampleRequest(batch_size=32, step=9),
+        make_sample_reply(),
+        m.SampleReply(status="not_ready", table_size=10),
+        make_weights(),
         m.StatsMessage(service="actor", id="3", time=1.5, values={"fps": 120.0, "episodes": 4}),
         m.Heartbeat(service="replay", id="0", seq=11, time=2.5),
         m.SampleReply(status="rate_limited", table_size=10),
-        m.LimiterMessage(seq=3, time=1.5, inserted=500, sampled=280.0, samples_per_insert=1.0, error_buffer=200.0,
-                         min_size=100, actors=2, allowance=20.0, counted={"0": 260, "1": 240}),
+        m.LimiterMessage(
+            seq=3,
+            time=1.5,
+            inserted=500,
+            sampled=280.0,
+            samples_per_insert=1.0,
+            error_buffer=200.0,
+            min_size=100,
+            actors=2,
+            allowance=20.0,
+            counted={"0": 260, "1": 240},
+        ),
     ]
 
 
@@ -119,7 +150,9 @@ def test_per_message_decoders_and_kind_mismatch() -> None:
     with pytest.raises(ValueError):
         chunk.batch.obs[0, 0] = 1.0
     assert m.decode_any(m.encode(make_chunk())).batch.obs.flags.writeable
-    assert m.decode_sample_reply(m.encode(make_sample_reply())).batch.transitions.obs.flags.writeable
+    assert m.decode_sample_reply(
+        m.encode(make_sample_reply())
+    ).batch.transitions.obs.flags.writeable
     assert m.decode_sample_reply(m.encode(make_sample_reply())).batch.indices.dtype == np.int64
     with pytest.raises(m.MessageError) as e:
         m.decode_weights(m.encode(make_chunk()))
@@ -128,7 +161,8 @@ def test_per_message_decoders_and_kind_mismatch() -> None:
 
 @settings(max_examples=30, deadline=None)
 @given(
-    n=st.integers(1, 20), d=st.integers(1, 40),
+    n=st.integers(1, 20),
+    d=st.integers(1, 40),
     data=st.data(),
 )
 def test_transition_chunk_round_trip_property(n: int, d: int, data: st.DataObject) -> None:
@@ -144,11 +178,18 @@ def test_transition_chunk_round_trip_property(n: int, d: int, data: st.DataObjec
 
 
 @settings(max_examples=20, deadline=None)
-@given(weights=st.dictionaries(
-    st.text("abcdefgh._0123456789", min_size=1, max_size=12),
-    hnp.arrays(np.float32, hnp.array_shapes(max_dims=3, max_side=8),
-               elements=st.floats(-10, 10, width=32)),
-    min_size=1, max_size=5))
+@given(
+    weights=st.dictionaries(
+        st.text("abcdefgh._0123456789", min_size=1, max_size=12),
+        hnp.arrays(
+            np.float32,
+            hnp.array_shapes(max_dims=3, max_side=8),
+            elements=st.floats(-10, 10, width=32),
+        ),
+        min_size=1,
+        max_size=5,
+    )
+)
 def test_weights_round_trip_property(weights: dict[str, np.ndarray]) -> None:
     msg = m.WeightsMessage(version=1, step=2, time=3.0, weights=weights)
     assert_same(msg, m.decode_weights(m.encode(msg)))
@@ -169,7 +210,11 @@ def raw_chunk(**changes: object) -> dict:
 
 
 def arr(a: np.ndarray, dtype: str | None = None, shape: list | None = None) -> dict:
-    return {"dtype": dtype or a.dtype.str, "shape": list(a.shape) if shape is None else shape, "data": a.tobytes()}
+    return {
+        "dtype": dtype or a.dtype.str,
+        "shape": list(a.shape) if shape is None else shape,
+        "data": a.tobytes(),
+    }
 
 
 nan_obs = np.full((5, D), np.nan, np.float32)
@@ -184,28 +229,65 @@ bad_payloads = {
     "wrong type (actor a string)": (msgpack.packb(raw_chunk(actor="three")), "type"),
     "wrong type (obs a list)": (msgpack.packb(raw_chunk(obs=[[1.0] * D] * 5)), "type"),
     "negative seq": (msgpack.packb(raw_chunk(seq=-1)), "range"),
-    "wrong dtype (float64 obs)": (msgpack.packb(raw_chunk(obs=arr(np.zeros((5, D)), "<f8"))), "dtype"),
-    "non-whitelisted dtype": (msgpack.packb(raw_chunk(obs=arr(np.zeros((5, D), np.float32), "O"))), "dtype"),
-    "shape vs bytes": (msgpack.packb(raw_chunk(obs=arr(np.zeros((5, D), np.float32), shape=[5, D + 1]))), "shape"),
+    "wrong dtype (float64 obs)": (
+        msgpack.packb(raw_chunk(obs=arr(np.zeros((5, D)), "<f8"))),
+        "dtype",
+    ),
+    "non-whitelisted dtype": (
+        msgpack.packb(raw_chunk(obs=arr(np.zeros((5, D), np.float32), "O"))),
+        "dtype",
+    ),
+    "shape vs bytes": (
+        msgpack.packb(raw_chunk(obs=arr(np.zeros((5, D), np.float32), shape=[5, D + 1]))),
+        "shape",
+    ),
     "wrong N in reward": (msgpack.packb(raw_chunk(reward=arr(np.zeros(4, np.float32)))), "shape"),
     "action dim 3": (msgpack.packb(raw_chunk(action=arr(np.zeros((5, 3), np.float32)))), "shape"),
-    "next_obs dim differs": (msgpack.packb(raw_chunk(next_obs=arr(np.zeros((5, D - 1), np.float32)))), "shape"),
+    "next_obs dim differs": (
+        msgpack.packb(raw_chunk(next_obs=arr(np.zeros((5, D - 1), np.float32)))),
+        "shape",
+    ),
     "NaN obs": (msgpack.packb(raw_chunk(obs=arr(nan_obs))), "not_finite"),
-    "inf reward": (msgpack.packb(raw_chunk(reward=arr(np.array([0, 0, np.inf, 0, 0], np.float32)))), "not_finite"),
-    "controller 7": (msgpack.packb(raw_chunk(controller=arr(np.array([0, 1, 7, 0, 0], np.int8)))), "range"),
+    "inf reward": (
+        msgpack.packb(raw_chunk(reward=arr(np.array([0, 0, np.inf, 0, 0], np.float32)))),
+        "not_finite",
+    ),
+    "controller 7": (
+        msgpack.packb(raw_chunk(controller=arr(np.array([0, 1, 7, 0, 0], np.int8)))),
+        "range",
+    ),
     "done 0.5": (msgpack.packb(raw_chunk(done=arr(np.full(5, 0.5, np.float32)))), "range"),
-    "done NaN": (msgpack.packb(raw_chunk(done=arr(np.array([0, 1, np.nan, 0, 0], np.float32)))), "not_finite"),
-    "controller -1": (msgpack.packb(raw_chunk(controller=arr(np.array([0, -1, 2, 0, 0], np.int8)))), "range"),
-    "one -inf in obs": (msgpack.packb(raw_chunk(obs=arr(np.where(np.arange(5 * D).reshape(5, D) == 17, -np.inf,
-                                                                   0).astype(np.float32)))), "not_finite"),
-    "negative priority": (msgpack.packb(raw_chunk(priorities=arr(-np.ones(5, np.float32)))), "range"),
+    "done NaN": (
+        msgpack.packb(raw_chunk(done=arr(np.array([0, 1, np.nan, 0, 0], np.float32)))),
+        "not_finite",
+    ),
+    "controller -1": (
+        msgpack.packb(raw_chunk(controller=arr(np.array([0, -1, 2, 0, 0], np.int8)))),
+        "range",
+    ),
+    "one -inf in obs": (
+        msgpack.packb(
+            raw_chunk(
+                obs=arr(
+                    np.where(np.arange(5 * D).reshape(5, D) == 17, -np.inf, 0).astype(np.float32)
+                )
+            )
+        ),
+        "not_finite",
+    ),
+    "negative priority": (
+        msgpack.packb(raw_chunk(priorities=arr(-np.ones(5, np.float32)))),
+        "range",
+    ),
     "too many rows": (msgpack.packb(raw_chunk(obs=arr(np.zeros((9000, 1), np.float32)))), "limit"),
     "oversized": (b"\x00" * (m.DEFAULT_LIMITS.max_bytes + 1), "too_large"),
 }
 
 
 @pytest.mark.parametrize("case", list(bad_payloads), ids=str)
-def test_malformed_chunk_is_rejected_and_counted(case: str, caplog: pytest.LogCaptureFixture) -> None:
+def test_malformed_chunk_is_rejected_and_counted(
+    case: str, caplog: pytest.LogCaptureFixture
+) -> None:
     payload, reason = bad_payloads[case]
     with pytest.raises(m.MessageError) as e:
         m.decode_transition_chunk(payload)
@@ -233,15 +315,27 @@ def test_corrupted_payloads_raise_only_message_error(data: st.DataObject) -> Non
         pass
 
 
-@given(obj=st.recursive(
-    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=8)
-    | st.binary(max_size=16),
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4),
-    max_leaves=20))
+@given(
+    obj=st.recursive(
+        st.none()
+        | st.booleans()
+        | st.integers(-(2**63), 2**64 - 1)
+        | st.floats()
+        | st.text(max_size=8)
+        | st.binary(max_size=16),
+        lambda inner: (
+            st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4)
+        ),
+        max_leaves=20,
+    )
+)
 @settings(max_examples=200, deadline=None)
 def test_arbitrary_msgpack_values_raise_only_message_error(obj: object) -> None:
-    for framed in (obj, {"v": 1, "kind": "transitions", "obs": obj, "actor": obj},
-                   {"v": 1, "kind": "stats", "service": "a", "id": "0", "time": 1.0, "values": obj}):
+    for framed in (
+        obj,
+        {"v": 1, "kind": "transitions", "obs": obj, "actor": obj},
+        {"v": 1, "kind": "stats", "service": "a", "id": "0", "time": 1.0, "values": obj},
+    ):
         try:
             m.decode_any(msgpack.packb(framed))
         except m.MessageError:
@@ -268,17 +362,45 @@ def test_other_messages_rejected() -> None:
     cases = [
         ({**good_w, "tensors": b"\x10\x00\x00\x00\x00\x00\x00\x00{not json}"}, "weights"),
         ({**good_w, "time": float("nan")}, "not_finite"),
-        ({"v": 1, "kind": "stats", "service": "a/b", "id": "0", "time": 1.0, "values": {}}, "range"),
-        ({"v": 1, "kind": "stats", "service": "actor", "id": "0", "time": 1.0, "values": {"x": "1"}}, "type"),
-        ({"v": 1, "kind": "stats", "service": "actor", "id": "0", "time": 1.0, "values": {"x": math.inf}}, "not_finite"),
-        ({"v": 1, "kind": "heartbeat", "service": "actor", "id": "0", "seq": True, "time": 1.0}, "type"),
+        (
+            {"v": 1, "kind": "stats", "service": "a/b", "id": "0", "time": 1.0, "values": {}},
+            "range",
+        ),
+        (
+            {
+                "v": 1,
+                "kind": "stats",
+                "service": "actor",
+                "id": "0",
+                "time": 1.0,
+                "values": {"x": "1"},
+            },
+            "type",
+        ),
+        (
+            {
+                "v": 1,
+                "kind": "stats",
+                "service": "actor",
+                "id": "0",
+                "time": 1.0,
+                "values": {"x": math.inf},
+            },
+            "not_finite",
+        ),
+        (
+            {"v": 1, "kind": "heartbeat", "service": "actor", "id": "0", "seq": True, "time": 1.0},
+            "type",
+        ),
         ({"v": 1, "kind": "sample_request", "batch_size": 0, "step": 0}, "range"),
         ({"v": 1, "kind": "sample_reply", "status": "maybe", "table_size": 0}, "range"),
     ]
     ep = msgpack.unpackb(m.encode(make_episode()), raw=False)
     cases.append(({**ep, "event": "exploded"}, "range"))
     cases.append(({**ep, "ret": arr(np.zeros(3, np.float32))}, "shape"))
-    pu = msgpack.unpackb(m.encode(m.PriorityUpdate(np.arange(3), np.arange(3), np.ones(3, np.float32))), raw=False)
+    pu = msgpack.unpackb(
+        m.encode(m.PriorityUpdate(np.arange(3), np.arange(3), np.ones(3, np.float32))), raw=False
+    )
     cases.append(({**pu, "keys": arr(np.arange(4, dtype=np.int64))}, "shape"))
     cases.append(({**pu, "priorities": arr(np.array([1, np.nan, 1], np.float32))}, "not_finite"))
     rejects = m.Rejects("test", log_every_s=60)

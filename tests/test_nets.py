@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from common.config import Config
-from common.nets import Actor, Critic, build_nets, conv_out_hw
-from common.obs import ObsLayout
-from common.policy import Policy, feature_dim, policy_weight_shapes
-from common.switch import probs as switch_probs
-from services.learner.learner import Learner
+from sguide.common.config import Config
+from sguide.common.nets import Actor, Critic, build_nets, conv_out_hw
+from sguide.common.obs import ObsLayout
+from sguide.common.policy import Policy, feature_dim, policy_weight_shapes
+from sguide.common.switch import probs as switch_probs
+from sguide.services.learner.learner import Learner
 
 LASER = ObsLayout("laser", 3)
 DEPTH = ObsLayout("depth", 3)

@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 from test_services import Stack, small_stack_sets
 
-from common import bus
-from common import messages as m
-from services.actor.transport import Pacer
-from services.learner.service import take_replies
-from services.replay.limiter import RateLimiter
+from sguide.common.transport import bus
+from sguide.common.transport import messages as m
+from sguide.services.actor.transport import Pacer
+from sguide.services.learner.service import take_replies
+from sguide.services.replay.limiter import RateLimiter
 
 R, BUFFER, MIN_SIZE, CHUNK = 1.0, 30.0, 200, 10
 WINDOW = 400  # inserted transitions in the steady window
@@ -39,30 +39,50 @@ def next_stats(stack: Stack, actor: str) -> dict[str, float]:
     """The actor's next stats message (sent after this call)."""
     stack.update()
     seen = len(stack.history)
-    stack.wait_for(f"actor {actor}'s next stats", lambda: any(
-        s.service == "actor" and s.id == actor for s in stack.history[seen:]), timeout=30)
+    stack.wait_for(
+        f"actor {actor}'s next stats",
+        lambda: any(s.service == "actor" and s.id == actor for s in stack.history[seen:]),
+        timeout=30,
+    )
     return stack.values("actor", actor)
 
 
-def test_throttled_actor_holds_the_ratio_and_an_unthrottled_one_runs_ahead(tmp_path: Path,
-                                                                           free_port: int) -> None:
+def test_throttled_actor_holds_the_ratio_and_an_unthrottled_one_runs_ahead(
+    tmp_path: Path, free_port: int
+) -> None:
     stack = Stack(tmp_path, free_port)
-    sets = small_stack_sets(MIN_SIZE, R, BUFFER, f"actor.chunk={CHUNK}", "learner.policy_every=100000")
+    sets = small_stack_sets(
+        MIN_SIZE, R, BUFFER, f"actor.chunk={CHUNK}", "learner.policy_every=100000"
+    )
     try:
         stack.start_router()
         stack.start_service("replay", "replay", *sets)
-        stack.start_service("actor0", "actor", "--id", "0", *sets, "--set", "actor.weights_wait_s=0")
+        stack.start_service(
+            "actor0", "actor", "--id", "0", *sets, "--set", "actor.weights_wait_s=0"
+        )
         # No learner yet: the throttled actor fills min_size plus the error buffer, then waits.
-        stack.wait_for("the actor to wait on the limiter", lambda: stack.values("actor", "0").get("throttle_waits", 0)
-                       > 0 and stack.values("replay").get("inserted", 0) >= MIN_SIZE)
+        stack.wait_for(
+            "the actor to wait on the limiter",
+            lambda: (
+                stack.values("actor", "0").get("throttle_waits", 0) > 0
+                and stack.values("replay").get("inserted", 0) >= MIN_SIZE
+            ),
+        )
         stack.start_service("learner", "learner", *sets)
-        stack.wait_for("the learner to update", lambda: stack.values("learner").get("step", 0) >= 50)
+        stack.wait_for(
+            "the learner to update", lambda: stack.values("learner").get("step", 0) >= 50
+        )
 
         start = stack.values("replay")
-        stack.wait_for(f"{WINDOW} more transitions", lambda: stack.values("replay").get("inserted", 0)
-                       >= start["inserted"] + WINDOW, timeout=90)
+        stack.wait_for(
+            f"{WINDOW} more transitions",
+            lambda: stack.values("replay").get("inserted", 0) >= start["inserted"] + WINDOW,
+            timeout=90,
+        )
         end = stack.values("replay")
-        ratio = (end["sampled_updates"] - start["sampled_updates"]) / (end["inserted"] - start["inserted"])
+        ratio = (end["sampled_updates"] - start["sampled_updates"]) / (
+            end["inserted"] - start["inserted"]
+        )
         assert max(0.7, 1 - RATIO_SLACK) * R <= ratio <= R * (1 + RATIO_SLACK), (ratio, start, end)
         replay_stats = [s.values for s in stack.history if s.service == "replay"]
         for v in replay_stats:  # at every moment: the learner within the budget, the data too
@@ -74,11 +94,25 @@ def test_throttled_actor_holds_the_ratio_and_an_unthrottled_one_runs_ahead(tmp_p
 
         # An actor with throttle off steps flat out: the data outruns the learner, while the
         # throttled one holds still (the allowance is negative).
-        stack.start_service("actor1", "actor", "--id", "1", *sets, "--set", "actor.weights_wait_s=0",
-                            "--set", "actor.throttle=false")
-        stack.wait_for("the unthrottled actor to run ahead", lambda: ahead(stack.values("replay")) > 10 * BUFFER)
+        stack.start_service(
+            "actor1",
+            "actor",
+            "--id",
+            "1",
+            *sets,
+            "--set",
+            "actor.weights_wait_s=0",
+            "--set",
+            "actor.throttle=false",
+        )
+        stack.wait_for(
+            "the unthrottled actor to run ahead",
+            lambda: ahead(stack.values("replay")) > 10 * BUFFER,
+        )
         held = next_stats(stack, "0")["env_step"]
-        stack.wait_for("it to run further ahead", lambda: ahead(stack.values("replay")) > 20 * BUFFER)
+        stack.wait_for(
+            "it to run further ahead", lambda: ahead(stack.values("replay")) > 20 * BUFFER
+        )
         assert next_stats(stack, "0")["env_step"] - held <= 1  # one step of rounding at most
         v = stack.values("actor", "1")
         assert v["throttle"] == 0 and v["throttle_waits"] == 0 and v["env_step"] > 10 * BUFFER
@@ -86,11 +120,19 @@ def test_throttled_actor_holds_the_ratio_and_an_unthrottled_one_runs_ahead(tmp_p
         # Nothing was lost on the way: every transition of both actors is in the table.
         for name in ("actor1", "actor0"):
             assert stack.stop(name) == 0, stack.log(name)
-        stack.wait_for("the actors' final stats", lambda: all(
-            stack.values("actor", i).get("stopped") == 1 for i in ("0", "1")), timeout=30)
+        stack.wait_for(
+            "the actors' final stats",
+            lambda: all(stack.values("actor", i).get("stopped") == 1 for i in ("0", "1")),
+            timeout=30,
+        )
         sent = {i: stack.values("actor", i)["transitions_sent"] for i in ("0", "1")}
-        stack.wait_for("the replay to count every transition", lambda: all(
-            stack.values("replay").get(f"actor.{i}.transitions") == n for i, n in sent.items()), timeout=30)
+        stack.wait_for(
+            "the replay to count every transition",
+            lambda: all(
+                stack.values("replay").get(f"actor.{i}.transitions") == n for i, n in sent.items()
+            ),
+            timeout=30,
+        )
         r = stack.values("replay")
         assert r["gaps"] == 0 and r["duplicates"] == 0 and r["inserted"] == sum(sent.values())
         for name in ("learner", "replay", "router"):
@@ -102,7 +144,9 @@ def test_throttled_actor_holds_the_ratio_and_an_unthrottled_one_runs_ahead(tmp_p
 # ----------------------------------------------------------------------------- units
 
 
-def limiter_message(lim: RateLimiter, actors: int = 1, counted: dict[str, int] | None = None) -> m.LimiterMessage:
+def limiter_message(
+    lim: RateLimiter, actors: int = 1, counted: dict[str, int] | None = None
+) -> m.LimiterMessage:
     return m.decode_limiter(m.encode(lim.message(seq=0, actors=actors, counted=counted or {})))
 
 
@@ -149,9 +193,16 @@ def test_pacer_counts_its_uncounted_transitions_against_its_share() -> None:
 def test_limiter_message_validation() -> None:
     good = limiter_message(RateLimiter(1.0, 10, 5))
     assert m.decode_any(m.encode(good)) == good
-    for field, bad in (("samples_per_insert", 0.0), ("error_buffer", -1.0), ("actors", 0),
-                       ("allowance", float("nan")), ("sampled", -2.0), ("counted", {"0": -1}),
-                       ("counted", {"a/b": 1}), ("counted", [1])):
+    for field, bad in (
+        ("samples_per_insert", 0.0),
+        ("error_buffer", -1.0),
+        ("actors", 0),
+        ("allowance", float("nan")),
+        ("sampled", -2.0),
+        ("counted", {"0": -1}),
+        ("counted", {"a/b": 1}),
+        ("counted", [1]),
+    ):
         obj = msgpack.unpackb(m.encode(good))
         obj[field] = bad
         with pytest.raises(m.MessageError):
@@ -159,18 +210,30 @@ def test_limiter_message_validation() -> None:
 
 
 def test_learner_treats_rate_limited_and_not_ready_as_refusals() -> None:
-    from common.types import SampledBatch, TransitionBatch
+    from sguide.common.types import SampledBatch, TransitionBatch
 
     n, d = 4, 124
     batch = SampledBatch(
-        transitions=TransitionBatch(obs=np.zeros((n, d), np.float32), action=np.zeros((n, 2), np.float32),
-                                    reward=np.zeros(n, np.float32), next_obs=np.zeros((n, d), np.float32),
-                                    done=np.zeros(n, np.float32), controller=np.zeros(n, np.int8)),
-        indices=np.arange(n, dtype=np.int64), keys=np.arange(n, dtype=np.int64), weights=np.ones(n, np.float32))
-    replies = [bus.Reply(key, m.encode(msg), True) for key, msg in (
-        ("a", m.SampleReply(status="rate_limited", table_size=9)),
-        ("b", m.SampleReply(status="not_ready", table_size=3)),
-        ("c", m.SampleReply(status="ok", table_size=9, batch=batch)))]
+        transitions=TransitionBatch(
+            obs=np.zeros((n, d), np.float32),
+            action=np.zeros((n, 2), np.float32),
+            reward=np.zeros(n, np.float32),
+            next_obs=np.zeros((n, d), np.float32),
+            done=np.zeros(n, np.float32),
+            controller=np.zeros(n, np.int8),
+        ),
+        indices=np.arange(n, dtype=np.int64),
+        keys=np.arange(n, dtype=np.int64),
+        weights=np.ones(n, np.float32),
+    )
+    replies = [
+        bus.Reply(key, m.encode(msg), True)
+        for key, msg in (
+            ("a", m.SampleReply(status="rate_limited", table_size=9)),
+            ("b", m.SampleReply(status="not_ready", table_size=3)),
+            ("c", m.SampleReply(status="ok", table_size=9, batch=batch)),
+        )
+    ]
     rejects = m.Rejects("test")
     batches, refusals = take_replies(replies, rejects, obs_dim=d)
     assert refusals == ["rate_limited", "not_ready"] and len(batches) == 1 and rejects.total == 0
@@ -179,10 +242,15 @@ def test_learner_treats_rate_limited_and_not_ready_as_refusals() -> None:
 
 def test_paced_actor_waits_without_blocking_a_stop() -> None:
     """`ActorService.pace` waits while the share is used up and returns once a stop is set."""
-    from services.actor.service import ActorService
+    from sguide.services.actor.service import ActorService
 
     svc = ActorService.__new__(ActorService)  # only the pacing parts: no sim, no bus
-    svc.pacer, svc.paced, svc.throttled_s, svc.throttle_waits = Pacer(0, stale_s=60.0), False, 0.0, 0
+    svc.pacer, svc.paced, svc.throttled_s, svc.throttle_waits = (
+        Pacer(0, stale_s=60.0),
+        False,
+        0.0,
+        0,
+    )
     svc.logger = logging.getLogger("test")
     flushed = []
     svc.loop = type("Loop", (), {"env_step": 7, "flush": lambda self: flushed.append(1)})()

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from common.config import Config, SwitchConfig
-from common.obs import ObsLayout
-from common.policy import Policy
-from common.switch import choose, log_probs, switch_spec
-from common.types import SwitchEpisode
-from services.learner import losses
-from services.learner.learner import Learner
+from sguide.common.config import Config, SwitchConfig
+from sguide.common.obs import ObsLayout
+from sguide.common.policy import Policy
+from sguide.common.switch import choose, log_probs, switch_spec
+from sguide.common.types import SwitchEpisode
+from sguide.services.learner import losses
+from sguide.services.learner.learner import Learner
 
 SPEC = switch_spec(SwitchConfig())  # stick-breaking over (ddpg, pid, oa)
 # Two equally likely contexts with a common reward level (what b^c removes) and different

@@ -10,11 +10,11 @@ import pytest
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
-from common.bench import replay as bench_replay
-from common.config import ReplayConfig
-from common.interfaces import Table
-from common.types import SampledBatch, TransitionBatch
-from services.replay.table import ProportionalTable, RankTable, UniformTable, make_table
+from sguide.bench import replay as bench_replay
+from sguide.common.config import ReplayConfig
+from sguide.common.interfaces import Table
+from sguide.common.types import SampledBatch, TransitionBatch
+from sguide.services.replay.table import ProportionalTable, RankTable, UniformTable, make_table
 
 OBS_DIM = 3
 
@@ -33,7 +33,9 @@ def batch(n: int, first_id: int = 0) -> TransitionBatch:
     )
 
 
-def draw_counts(table, n_batches: int, rng: np.random.Generator, batch_size: int = 32) -> np.ndarray:
+def draw_counts(
+    table, n_batches: int, rng: np.random.Generator, batch_size: int = 32
+) -> np.ndarray:
     counts = np.zeros(table.capacity, dtype=np.int64)
     for _ in range(n_batches):
         np.add.at(counts, table.sample(batch_size, rng).indices, 1)
@@ -280,7 +282,9 @@ def test_state_dict_round_trip_gives_identical_samples(kind):
             else:
                 np.testing.assert_array_equal(x, y)
         new = np.random.default_rng(step).uniform(0, 2, 16)
-        assert table.update_priorities(a.indices, a.keys, new) == restored.update_priorities(b.indices, b.keys, new)
+        assert table.update_priorities(a.indices, a.keys, new) == restored.update_priorities(
+            b.indices, b.keys, new
+        )
         if step == 5:
             table.insert(batch(5, first_id=1000))
             restored.insert(batch(5, first_id=1000))
@@ -361,7 +365,9 @@ def test_malformed_calls_name_the_problem():
         table.sample(4, np.random.default_rng(0))
     with pytest.raises(ValueError, match="next_obs"):
         b = batch(4)
-        table.insert(TransitionBatch(b.obs, b.action, b.reward, b.next_obs[:, :2], b.done, b.controller))
+        table.insert(
+            TransitionBatch(b.obs, b.action, b.reward, b.next_obs[:, :2], b.done, b.controller)
+        )
     with pytest.raises(ValueError, match="shape"):
         table.insert(batch(4), np.ones(3))
     table.insert(batch(4))
@@ -374,12 +380,18 @@ def test_malformed_calls_name_the_problem():
 
 
 def test_make_table_builds_each_kind_from_config():
-    cfg = ReplayConfig(capacity=40, alpha=0.5, alpha_proportional=0.3, beta0_proportional=0.2, eps=0.01)
+    cfg = ReplayConfig(
+        capacity=40, alpha=0.5, alpha_proportional=0.3, beta0_proportional=0.2, eps=0.01
+    )
     rank = make_table(cfg, OBS_DIM)
     assert isinstance(rank, RankTable) and rank.alpha == 0.5 and rank.beta == cfg.beta0
     cfg.kind = "proportional"
     prop = make_table(cfg, OBS_DIM)
-    assert isinstance(prop, ProportionalTable) and (prop.alpha, prop.beta, prop.eps) == (0.3, 0.2, 0.01)
+    assert isinstance(prop, ProportionalTable) and (prop.alpha, prop.beta, prop.eps) == (
+        0.3,
+        0.2,
+        0.01,
+    )
     cfg.kind = "uniform"
     assert isinstance(make_table(cfg, OBS_DIM), UniformTable)
     for table in (rank, prop):
@@ -395,13 +407,20 @@ def test_make_table_builds_each_kind_from_config():
 
 
 def test_bench_replay_prints_one_json_line_with_nulls_for_skipped(capsys):
-    rc = bench_replay.main(["--capacity", "3000", "--seconds", "0.05", "--repeats", "1", "--only", "rank,proportional"])
+    rc = bench_replay.main(
+        ["--capacity", "3000", "--seconds", "0.05", "--repeats", "1", "--only", "rank,proportional"]
+    )
     assert rc == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
     figures = json.loads(last)
     assert set(figures) == {
-        "rank_batches_per_s", "proportional_batches_per_s", "cpprb_batches_per_s",
-        "torchrl_batches_per_s", "ratio_to_cpprb", "capacity", "batch",
+        "rank_batches_per_s",
+        "proportional_batches_per_s",
+        "cpprb_batches_per_s",
+        "torchrl_batches_per_s",
+        "ratio_to_cpprb",
+        "capacity",
+        "batch",
     }
     assert figures["rank_batches_per_s"] > 0 and figures["proportional_batches_per_s"] > 0
     assert figures["cpprb_batches_per_s"] is None and figures["ratio_to_cpprb"] is None

@@ -16,28 +16,43 @@ import numpy as np
 from safetensors.numpy import load_file
 from test_services import START_TIMEOUT, Stack, make_chunk, publish_until_counted, sample_once
 
-from common import bus, keys
-from common import messages as m
-from services.learner.checkpoint import load_checkpoint
+from sguide.common.transport import bus, keys
+from sguide.common.transport import messages as m
+from sguide.services.learner.checkpoint import load_checkpoint
 
 
 def test_replay_restores_its_contents_after_sigkill(tmp_path: Path, free_port: int) -> None:
     stack = Stack(tmp_path, free_port)
     rng = np.random.default_rng(11)
-    sets = ["--set", "replay.min_size=20", "--set", "replay_service.stats_every_s=0.2",
-            "--set", "replay_service.checkpoint_every_s=0.5", "--set", "viz.sink=off"]
+    sets = [
+        "--set",
+        "replay.min_size=20",
+        "--set",
+        "replay_service.stats_every_s=0.2",
+        "--set",
+        "replay_service.checkpoint_every_s=0.5",
+        "--set",
+        "viz.sink=off",
+    ]
     chunks = [make_chunk(2, seq, 20, rng) for seq in range(7)]
     try:
         stack.start_router()
         stack.start_service("replay", "replay", *sets)
         pub = bus.declare_publisher(stack.session, keys.transitions(stack.run_id, 2))
-        publish_until_counted(stack, pub, chunks[0], lambda: stack.values("replay").get("actor.2.chunks") == 1)
+        publish_until_counted(
+            stack, pub, chunks[0], lambda: stack.values("replay").get("actor.2.chunks") == 1
+        )
         for chunk in chunks[1:6]:
             pub.put(m.encode(chunk))
-        stack.wait_for("6 chunks", lambda: stack.values("replay").get("actor.2.chunks") == 6, timeout=30)
+        stack.wait_for(
+            "6 chunks", lambda: stack.values("replay").get("actor.2.chunks") == 6, timeout=30
+        )
         done = stack.values("replay")["checkpoints"]
-        stack.wait_for("a periodic checkpoint after them",
-                       lambda: stack.values("replay").get("checkpoints", 0) >= done + 1, timeout=30)
+        stack.wait_for(
+            "a periodic checkpoint after them",
+            lambda: stack.values("replay").get("checkpoints", 0) >= done + 1,
+            timeout=30,
+        )
         stack.stop("replay", signal.SIGKILL)
 
         saved = load_file(str(stack.run_dir / "replay" / "checkpoint.safetensors"))
@@ -57,8 +72,14 @@ def test_replay_restores_its_contents_after_sigkill(tmp_path: Path, free_port: i
         dups = r["actor.2.duplicates"]  # seq 0 may have been sent twice while the route formed
         pub.put(m.encode(chunks[3]))
         pub.put(m.encode(chunks[6]))
-        stack.wait_for("the duplicate and the new chunk", lambda: stack.values("replay").get("actor.2.chunks") == 7
-                       and stack.values("replay").get("actor.2.duplicates") == dups + 1, timeout=30)
+        stack.wait_for(
+            "the duplicate and the new chunk",
+            lambda: (
+                stack.values("replay").get("actor.2.chunks") == 7
+                and stack.values("replay").get("actor.2.duplicates") == dups + 1
+            ),
+            timeout=30,
+        )
         r = stack.values("replay")
         assert r["size"] == 140 and r["actor.2.gaps"] == 0
         assert stack.stop("replay2") == 0
@@ -66,31 +87,58 @@ def test_replay_restores_its_contents_after_sigkill(tmp_path: Path, free_port: i
         stack.close()
 
 
-MIN_SIZE, BUFFER, CHECKPOINT_EVERY = 100, 50, 50  # budget 1000 - 100 + 50 = 950 updates, a multiple of 50
+MIN_SIZE, BUFFER, CHECKPOINT_EVERY = (
+    100,
+    50,
+    50,
+)  # budget 1000 - 100 + 50 = 950 updates, a multiple of 50
 
 
 def test_learner_resumes_its_checkpoint_after_sigkill(tmp_path: Path, free_port: int) -> None:
     stack = Stack(tmp_path, free_port)
     rng = np.random.default_rng(5)
-    sets = ["--set", f"replay.min_size={MIN_SIZE}", "--set", "replay_service.samples_per_insert=1",
-            "--set", f"replay_service.error_buffer={BUFFER}", "--set", "replay_service.stats_every_s=0.2",
-            "--set", "learner.stats_every_s=0.2", "--set", f"learner.checkpoint_every={CHECKPOINT_EVERY}",
-            "--set", "learner.broadcast_every=10", "--set", "viz.sink=off"]
+    sets = [
+        "--set",
+        f"replay.min_size={MIN_SIZE}",
+        "--set",
+        "replay_service.samples_per_insert=1",
+        "--set",
+        f"replay_service.error_buffer={BUFFER}",
+        "--set",
+        "replay_service.stats_every_s=0.2",
+        "--set",
+        "learner.stats_every_s=0.2",
+        "--set",
+        f"learner.checkpoint_every={CHECKPOINT_EVERY}",
+        "--set",
+        "learner.broadcast_every=10",
+        "--set",
+        "viz.sink=off",
+    ]
     ckpt = stack.run_dir / "learner" / "checkpoint.safetensors"
     try:
         stack.start_router()
         stack.start_service("replay", "replay", *sets)
         pub = bus.declare_publisher(stack.session, keys.transitions(stack.run_id, 0))
-        publish_until_counted(stack, pub, make_chunk(0, 0, 50, rng), lambda: stack.values("replay").get("size") == 50)
+        publish_until_counted(
+            stack, pub, make_chunk(0, 0, 50, rng), lambda: stack.values("replay").get("size") == 50
+        )
         for seq in range(1, 20):
             pub.put(m.encode(make_chunk(0, seq, 50, rng)))
-        stack.wait_for("1000 transitions", lambda: stack.values("replay").get("size") == 1000, timeout=30)
+        stack.wait_for(
+            "1000 transitions", lambda: stack.values("replay").get("size") == 1000, timeout=30
+        )
         budget = 1000 - MIN_SIZE + BUFFER
 
         stack.start_service("learner", "learner", *sets)
-        stack.wait_for("the learner to use the whole budget and checkpoint it", lambda: (
-            stack.values("learner").get("step") == budget and stack.values("learner").get("checkpoints", 0) >= 1
-            and stack.values("replay").get("rate_limited", 0) > 0))
+        stack.wait_for(
+            "the learner to use the whole budget and checkpoint it",
+            lambda: (
+                stack.values("learner").get("step") == budget
+                and stack.values("learner").get("checkpoints", 0) >= 1
+                and stack.values("replay").get("rate_limited", 0) > 0
+            ),
+        )
         stack.stop("learner", signal.SIGKILL)
         saved, meta = load_checkpoint(ckpt)
         assert int(saved["learner.step"]) == int(meta["step"]) == budget
@@ -109,7 +157,9 @@ def test_learner_resumes_its_checkpoint_after_sigkill(tmp_path: Path, free_port:
         assert msg.version == budget
         for name, value in msg.weights.items():
             np.testing.assert_array_equal(value, saved[name].numpy(), err_msg=name)
-        stack.wait_for("the restarted learner's stats", lambda: stack.values("learner").get("step") == budget)
+        stack.wait_for(
+            "the restarted learner's stats", lambda: stack.values("learner").get("step") == budget
+        )
         # No data, no updates: its shutdown checkpoint holds exactly the state it loaded.
         assert stack.stop("learner2") == 0
         again, _ = load_checkpoint(ckpt)

@@ -1,6 +1,6 @@
 """The Zenoh services as real processes on 127.0.0.1: router, replay, learner, actors.
 
-Every process is `python -m common.cli <service>` with explicit endpoints (a free port per
+Every process is `python -m sguide.cli <service>` with explicit endpoints (a free port per
 test, multicast scouting off); the test watches the services' stats over its own client
 session. Every wait is bounded by a deadline on a condition (no sleeps that assume a
 speed), and every process is killed in `finally`.
@@ -18,12 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from common import bus, keys
-from common import messages as m
-from common.config import BusConfig
-from common.policy_file import read_policy_file
-from common.types import TransitionBatch
-from common.viz_read import read_rrd, trajectories
+from sguide.common.config import BusConfig
+from sguide.common.policy_file import read_policy_file
+from sguide.common.transport import bus, keys
+from sguide.common.transport import messages as m
+from sguide.common.types import TransitionBatch
+from sguide.common.viz.read import read_rrd, trajectories
 
 REPO = Path(__file__).resolve().parents[1]
 OBS_DIM = 124  # the stage world's laser observation
@@ -53,8 +53,12 @@ class Stack:
 
     def start(self, name: str, *args: str) -> subprocess.Popen:
         log = (self.logs / f"{name}.log").open("a")
-        proc = subprocess.Popen([sys.executable, "-m", "common.cli", *args], cwd=REPO,
-                                stdout=log, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "sguide.cli", *args],
+            cwd=REPO,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
         log.close()
         self.procs[name] = proc
         self.running.add(name)
@@ -62,7 +66,11 @@ class Stack:
 
     def start_router(self) -> None:
         self.start("router", "router", "--listen", self.endpoint)
-        cfg = BusConfig(run_id=self.run_id, connect=[self.endpoint], connect_timeout_ms=int(START_TIMEOUT * 1000))
+        cfg = BusConfig(
+            run_id=self.run_id,
+            connect=[self.endpoint],
+            connect_timeout_ms=int(START_TIMEOUT * 1000),
+        )
         self.session_cm = bus.open_session(cfg)
         self.session = self.session_cm.__enter__()
         self.stats_inbox = bus.Inbox.subscribe(self.session, keys.stats(self.run_id), capacity=4096)
@@ -80,7 +88,9 @@ class Stack:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(10)
-            raise AssertionError(f"{name} did not stop within {timeout}s after signal {sig}\n{self.log(name)}") from None
+            raise AssertionError(
+                f"{name} did not stop within {timeout}s after signal {sig}\n{self.log(name)}"
+            ) from None
 
     def log(self, name: str) -> str:
         path = self.logs / f"{name}.log"
@@ -115,11 +125,15 @@ class Stack:
         started = time.monotonic()
         proc = self.start_service(name, service, *args)
         stats_id = ("actor", args[args.index("--id") + 1]) if "--id" in args else (service, "0")
-        self.wait_for(f"{name}'s first stats", lambda: self.values(*stats_id).get("uptime_s", 1e9)
-                      < time.monotonic() - started)
+        self.wait_for(
+            f"{name}'s first stats",
+            lambda: self.values(*stats_id).get("uptime_s", 1e9) < time.monotonic() - started,
+        )
         return proc
 
-    def wait_for(self, what: str, condition: Callable[[], bool], timeout: float = START_TIMEOUT) -> None:
+    def wait_for(
+        self, what: str, condition: Callable[[], bool], timeout: float = START_TIMEOUT
+    ) -> None:
         """Poll stats until `condition()`; fail with the logs after `timeout` seconds."""
         deadline = time.monotonic() + timeout
         while True:
@@ -128,10 +142,14 @@ class Stack:
                 return
             for name in self.running:
                 if self.procs[name].poll() is not None:
-                    raise AssertionError(f"{name} exited ({self.procs[name].returncode}) while waiting "
-                                         f"for {what}\n{self.all_logs()}")
+                    raise AssertionError(
+                        f"{name} exited ({self.procs[name].returncode}) while waiting "
+                        f"for {what}\n{self.all_logs()}"
+                    )
             if time.monotonic() > deadline:
-                raise AssertionError(f"timed out waiting for {what}; latest stats {self.latest}\n{self.all_logs()}")
+                raise AssertionError(
+                    f"timed out waiting for {what}; latest stats {self.latest}\n{self.all_logs()}"
+                )
             time.sleep(0.05)
 
 
@@ -147,7 +165,9 @@ def make_chunk(actor: int, seq: int, n: int, rng: np.random.Generator) -> m.Tran
     return m.TransitionChunk(actor=actor, seq=seq, first=seq * n, version=0, batch=batch)
 
 
-def publish_until_counted(stack: Stack, pub, chunk: m.TransitionChunk, counted: Callable[[], bool]) -> None:
+def publish_until_counted(
+    stack: Stack, pub, chunk: m.TransitionChunk, counted: Callable[[], bool]
+) -> None:
     """Publish `chunk` (again, if needed: the route may not exist yet) until `counted()`."""
     payload = m.encode(chunk)
     deadline = time.monotonic() + START_TIMEOUT
@@ -159,15 +179,21 @@ def publish_until_counted(stack: Stack, pub, chunk: m.TransitionChunk, counted: 
             if counted():
                 return
             time.sleep(0.05)
-        assert time.monotonic() < deadline, f"chunk never counted; {stack.latest}\n{stack.all_logs()}"
+        assert time.monotonic() < deadline, (
+            f"chunk never counted; {stack.latest}\n{stack.all_logs()}"
+        )
 
 
 def sample_once(stack: Stack, batch_size: int = 16) -> m.SampleReply:
     """One sample request to the replay (asked again while no replay answers yet)."""
     deadline = time.monotonic() + 30
     while True:
-        replies = bus.query(stack.session, keys.replay_sample(stack.run_id),
-                            m.encode(m.SampleRequest(batch_size=batch_size)), timeout=5.0)
+        replies = bus.query(
+            stack.session,
+            keys.replay_sample(stack.run_id),
+            m.encode(m.SampleRequest(batch_size=batch_size)),
+            timeout=5.0,
+        )
         if replies or time.monotonic() > deadline:
             break
     assert len(replies) == 1 and replies[0].ok, (replies, stack.all_logs())
@@ -181,38 +207,64 @@ RATIO, BUFFER, MIN_SIZE, BROADCAST_EVERY = 0.05, 20.0, 200, 20
 
 def small_stack_sets(min_size: int, ratio: float, buffer: int, *extra: str) -> list[str]:
     """--set options of a small, quick stack: no periodic checkpoints, no view, stats at 4 Hz."""
-    items = [f"replay.min_size={min_size}", "replay.capacity=50000", f"replay_service.samples_per_insert={ratio}",
-             f"replay_service.error_buffer={buffer}", "replay_service.checkpoint_every_s=0",
-             "learner.checkpoint_every=100000", "viz.sink=off", *extra]
+    items = [
+        f"replay.min_size={min_size}",
+        "replay.capacity=50000",
+        f"replay_service.samples_per_insert={ratio}",
+        f"replay_service.error_buffer={buffer}",
+        "replay_service.checkpoint_every_s=0",
+        "learner.checkpoint_every=100000",
+        "viz.sink=off",
+        *extra,
+    ]
     items += [f"{section}.stats_every_s=0.25" for section in ("replay_service", "learner", "actor")]
     return [arg for item in items for arg in ("--set", item)]
 
 
-def test_stack_delivers_every_transition_once_and_holds_the_rate(tmp_path: Path, free_port: int) -> None:
+def test_stack_delivers_every_transition_once_and_holds_the_rate(
+    tmp_path: Path, free_port: int
+) -> None:
     stack = Stack(tmp_path, free_port)
-    sets = small_stack_sets(MIN_SIZE, RATIO, BUFFER, f"learner.broadcast_every={BROADCAST_EVERY}",
-                            "learner.policy_every=100")
+    sets = small_stack_sets(
+        MIN_SIZE,
+        RATIO,
+        BUFFER,
+        f"learner.broadcast_every={BROADCAST_EVERY}",
+        "learner.policy_every=100",
+    )
     try:
         stack.start_router()
         stack.start_service("replay", "replay", *sets)
         stack.start_service("learner", "learner", *sets)
         # Actor 0 waits for the learner's first weights; actor 1 starts at once with its own
         # version-0 weights: both paths of an actor's start.
-        stack.start_service("actor0", "actor", "--id", "0", *sets, "--set", "actor.weights_wait_s=120")
-        stack.start_service("actor1", "actor", "--id", "1", *sets, "--set", "actor.weights_wait_s=0")
+        stack.start_service(
+            "actor0", "actor", "--id", "0", *sets, "--set", "actor.weights_wait_s=120"
+        )
+        stack.start_service(
+            "actor1", "actor", "--id", "1", *sets, "--set", "actor.weights_wait_s=0"
+        )
 
         def actors_have_new_weights() -> bool:
-            return all(stack.values("actor", i).get("weights_received", 0) >= 3
-                       and stack.values("actor", i).get("weight_version", 0) >= 2 * BROADCAST_EVERY
-                       for i in ("0", "1"))
+            return all(
+                stack.values("actor", i).get("weights_received", 0) >= 3
+                and stack.values("actor", i).get("weight_version", 0) >= 2 * BROADCAST_EVERY
+                for i in ("0", "1")
+            )
 
         stack.wait_for("both actors to receive new weight versions", actors_have_new_weights)
-        stack.wait_for("the learner's step to advance", lambda: stack.values("learner").get("step", 0)
-                       >= 2 * BROADCAST_EVERY, timeout=30)
+        stack.wait_for(
+            "the learner's step to advance",
+            lambda: stack.values("learner").get("step", 0) >= 2 * BROADCAST_EVERY,
+            timeout=30,
+        )
         for name in ("actor0", "actor1"):
             assert stack.stop(name) == 0, stack.log(name)
-        stack.wait_for("the actors' final stats", lambda: all(
-            stack.values("actor", i).get("stopped") == 1 for i in ("0", "1")), timeout=30)
+        stack.wait_for(
+            "the actors' final stats",
+            lambda: all(stack.values("actor", i).get("stopped") == 1 for i in ("0", "1")),
+            timeout=30,
+        )
         sent = {i: stack.values("actor", i) for i in ("0", "1")}
         for v in sent.values():
             assert v["transitions_sent"] == v["env_step"] > 0, v  # the final stats: all flushed
@@ -248,8 +300,11 @@ def test_stack_delivers_every_transition_once_and_holds_the_rate(tmp_path: Path,
         assert budget - 1 < r["sampled_updates"] <= budget
         assert r["samples_per_insert"] <= RATIO + BUFFER / total
         assert r["sampled"] == r["sampled_updates"] * 32
-        stack.wait_for("the learner to see the refusals", lambda: stack.values("learner").get("refused", 0) > 0,
-                       timeout=30)
+        stack.wait_for(
+            "the learner to see the refusals",
+            lambda: stack.values("learner").get("refused", 0) > 0,
+            timeout=30,
+        )
         learner = stack.values("learner")
         assert learner["step"] <= r["sampled_updates"] and learner["episodes"] > 0
 
@@ -270,27 +325,49 @@ def test_replay_drops_a_malformed_chunk_and_keeps_serving(tmp_path: Path, free_p
     rng = np.random.default_rng(3)
     try:
         # Started before its router: the client waits for it (start order does not matter).
-        stack.start_service("replay", "replay", "--set", "replay.min_size=20",
-                            "--set", "replay_service.stats_every_s=0.2", "--set", "viz.sink=off")
+        stack.start_service(
+            "replay",
+            "replay",
+            "--set",
+            "replay.min_size=20",
+            "--set",
+            "replay_service.stats_every_s=0.2",
+            "--set",
+            "viz.sink=off",
+        )
         stack.start_router()
         pub = bus.declare_publisher(stack.session, keys.transitions(stack.run_id, 5))
-        publish_until_counted(stack, pub, make_chunk(5, 0, 20, rng),
-                              lambda: stack.values("replay").get("actor.5.chunks") == 1)
+        publish_until_counted(
+            stack,
+            pub,
+            make_chunk(5, 0, 20, rng),
+            lambda: stack.values("replay").get("actor.5.chunks") == 1,
+        )
         pub.put(b"\x93\x01\x02 definitely not a chunk")
         wrong_actor = make_chunk(6, 1, 20, rng)  # claims actor 6 on actor 5's key
         pub.put(m.encode(wrong_actor))
         pub.put(m.encode(make_chunk(5, 1, 20, rng)))
-        stack.wait_for("the bad chunks to be counted and the good one inserted",
-                       lambda: stack.values("replay").get("rejected") == 2
-                       and stack.values("replay").get("actor.5.chunks") == 2, timeout=30)
+        stack.wait_for(
+            "the bad chunks to be counted and the good one inserted",
+            lambda: (
+                stack.values("replay").get("rejected") == 2
+                and stack.values("replay").get("actor.5.chunks") == 2
+            ),
+            timeout=30,
+        )
         r = stack.values("replay")
         assert r["size"] == 40 and r["inserted"] == 40 and r["actors"] == 1
         assert r["rejected.garbage"] == 1 and r["rejected.actor"] == 1
-        bad = bus.query(stack.session, keys.replay_sample(stack.run_id), b"not a request", timeout=10.0)
+        bad = bus.query(
+            stack.session, keys.replay_sample(stack.run_id), b"not a request", timeout=10.0
+        )
         assert len(bad) == 1 and not bad[0].ok  # an explicit error reply, not silence
         assert sample_once(stack).status == "ok"  # still serving
-        stack.wait_for("the bad query to be counted", lambda: stack.values("replay").get("rejected") == 3,
-                       timeout=30)
+        stack.wait_for(
+            "the bad query to be counted",
+            lambda: stack.values("replay").get("rejected") == 3,
+            timeout=30,
+        )
         assert "dropped a message from sg/" in stack.log("replay")
         assert stack.stop("replay") == 0
     finally:
@@ -309,16 +386,33 @@ def test_actor_stops_after_steps_and_stamps_its_chunks(tmp_path: Path, free_port
         try:
             # The subscriptions reach the router before the actor's session opens.
             time.sleep(0.5)
-            actor = stack.start_service("actor", "actor", "--id", "3", "--steps", str(steps),
-                                        "--set", f"actor.chunk={chunk}", "--set", "actor.weights_wait_s=0")
+            actor = stack.start_service(
+                "actor",
+                "actor",
+                "--id",
+                "3",
+                "--steps",
+                str(steps),
+                "--set",
+                f"actor.chunk={chunk}",
+                "--set",
+                "actor.weights_wait_s=0",
+            )
             assert actor.wait(START_TIMEOUT) == 0, stack.log("actor")
             stack.running.discard("actor")
             got: list[m.TransitionChunk] = []
             deadline = time.monotonic() + 30
             while sum(c.batch.size for c in got) < steps and time.monotonic() < deadline:
-                got += [c for _, c in chunks.drain_decoded(m.decode_transition_chunk, m.Rejects(), obs_dim=OBS_DIM)]
+                got += [
+                    c
+                    for _, c in chunks.drain_decoded(
+                        m.decode_transition_chunk, m.Rejects(), obs_dim=OBS_DIM
+                    )
+                ]
                 time.sleep(0.05)
-            eps = [e for _, e in episodes.drain_decoded(m.decode_episode, m.Rejects(), obs_dim=OBS_DIM)]
+            eps = [
+                e for _, e in episodes.drain_decoded(m.decode_episode, m.Rejects(), obs_dim=OBS_DIM)
+            ]
         finally:
             chunks.close()
             episodes.close()
@@ -329,7 +423,9 @@ def test_actor_stops_after_steps_and_stamps_its_chunks(tmp_path: Path, free_port
         assert sum(c.batch.size for c in got) == steps
         assert all(c.actor == 3 and c.version == 0 and c.batch.size <= chunk for c in got)
         assert eps and [e.seq for e in eps] == list(range(len(eps)))
-        assert "local version-0 weights" in stack.log("actor") and "final: env_step 300" in stack.log("actor")
+        assert "local version-0 weights" in stack.log(
+            "actor"
+        ) and "final: env_step 300" in stack.log("actor")
         assert "throttled_s 0," in stack.log("actor")
 
         # The view (viz.sink=save by default): runs/<id>/viz/actor-3.rrd, read back whole. Its
@@ -337,11 +433,15 @@ def test_actor_stops_after_steps_and_stamps_its_chunks(tmp_path: Path, free_port
         # controller that drove each one.
         rrd = stack.run_dir / "viz" / "actor-3.rrd"
         rows = read_rrd(rrd)
-        assert "world/static/arena" in rows and any(e.startswith("world/actors/3/trajectory/") for e in rows)
+        assert "world/static/arena" in rows and any(
+            e.startswith("world/actors/3/trajectory/") for e in rows
+        )
         drawn = trajectories(rows, 3)
         assert len(drawn) in (len(eps), len(eps) + 1)  # the finished episodes, and the one cut off
         controllers = np.concatenate([c.batch.controller for c in got]).astype(np.int64)
-        np.testing.assert_array_equal(np.concatenate([ctl for _, ctl in drawn.values()]), controllers)
+        np.testing.assert_array_equal(
+            np.concatenate([ctl for _, ctl in drawn.values()]), controllers
+        )
     finally:
         stack.close()
 
@@ -349,12 +449,23 @@ def test_actor_stops_after_steps_and_stamps_its_chunks(tmp_path: Path, free_port
 def test_services_refuse_a_bad_config(tmp_path: Path) -> None:
     bad = tmp_path / "run.toml"
     bad.write_text("[replay_service]\nsamples_per_insert = -1\n")
-    for service, needle in (("replay", "replay_service.samples_per_insert"), ("learner", "learner.prefetch"),
-                            ("actor", "unknown key actor.nope")):
-        args = {"replay": ["--config", str(bad)], "learner": ["--set", "learner.prefetch=0"],
-                "actor": ["--set", "actor.nope=1"]}[service]
-        proc = subprocess.run([sys.executable, "-m", "common.cli", service, *args, "--connect", "tcp/127.0.0.1:9"],
-                              cwd=REPO, capture_output=True, text=True, timeout=120)
+    for service, needle in (
+        ("replay", "replay_service.samples_per_insert"),
+        ("learner", "learner.prefetch"),
+        ("actor", "unknown key actor.nope"),
+    ):
+        args = {
+            "replay": ["--config", str(bad)],
+            "learner": ["--set", "learner.prefetch=0"],
+            "actor": ["--set", "actor.nope=1"],
+        }[service]
+        proc = subprocess.run(
+            [sys.executable, "-m", "sguide.cli", service, *args, "--connect", "tcp/127.0.0.1:9"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert proc.returncode == 2 and needle in proc.stderr, (service, proc.stdout, proc.stderr)
 
 
@@ -362,7 +473,7 @@ def test_services_refuse_a_bad_config(tmp_path: Path) -> None:
 
 
 def test_rate_limiter_follows_the_ratio_with_its_error_buffer() -> None:
-    from services.replay.limiter import RateLimiter
+    from sguide.services.replay.limiter import RateLimiter
 
     lim = RateLimiter(ratio=0.5, min_size=100, error_buffer=4)
     lim.inserted = 99
@@ -384,7 +495,7 @@ def test_rate_limiter_follows_the_ratio_with_its_error_buffer() -> None:
 
 
 def test_seq_tracker_counts_gaps_duplicates_late_chunks_and_restarts() -> None:
-    from services.replay.limiter import SeqTracker
+    from sguide.services.replay.limiter import SeqTracker
 
     t = SeqTracker()
     assert [t.accept(1, s) for s in (0, 1, 2)] == [True, True, True]
@@ -401,13 +512,17 @@ def test_seq_tracker_counts_gaps_duplicates_late_chunks_and_restarts() -> None:
     assert restored.actors == t.actors
 
 
-def test_service_stopped_while_waiting_for_its_router_exits_0(tmp_path: Path, free_port: int) -> None:
+def test_service_stopped_while_waiting_for_its_router_exits_0(
+    tmp_path: Path, free_port: int
+) -> None:
     stack = Stack(tmp_path, free_port)  # no router is ever started on this port
     try:
         stack.start_service("replay", "replay")
         deadline = time.monotonic() + START_TIMEOUT
         while "connecting to" not in stack.log("replay"):
-            assert time.monotonic() < deadline and stack.procs["replay"].poll() is None, stack.log("replay")
+            assert time.monotonic() < deadline and stack.procs["replay"].poll() is None, stack.log(
+                "replay"
+            )
             time.sleep(0.05)
         assert stack.stop("replay") == 0
         assert "stopped before connecting" in stack.log("replay")

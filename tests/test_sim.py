@@ -8,9 +8,9 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from common.config import SimConfig
-from common.sim import TurtlebotEnv
-from common.sim.scene import BASE_RADIUS
+from sguide.common.config import SimConfig
+from sguide.common.sim import TurtlebotEnv
+from sguide.common.sim.scene import BASE_RADIUS
 
 # A 20 x 20 m arena (walls 10 m away: beyond the 5.6 m laser) with one bar whose near face
 # is at x = 1.75 m, spanning y in [-1, 1].
@@ -61,8 +61,9 @@ def _ray_to_box(x0: float, y0: float, heading: float) -> float:
     return t_near if t_near <= t_far else math.inf
 
 
-@pytest.mark.parametrize("start, yaw", [((0.0, 0.0), 0.0), ((0.0, -3.0), math.pi / 2),
-                                        ((4.0, 0.5), math.pi - 0.2)])
+@pytest.mark.parametrize(
+    "start, yaw", [((0.0, 0.0), 0.0), ((0.0, -3.0), math.pi / 2), ((4.0, 0.5), math.pi - 0.2)]
+)
 def test_laser_reads_known_distances(world_file, start, yaw):
     env = _env(world_file("laser"))
     try:
@@ -118,7 +119,9 @@ def test_depth_reads_box_distance_at_image_centre(world_file):
             obs, info = env.reset(options={"start": (start_x, 0.0), "yaw": 0.0, "goal": GOAL_FAR})
             lay = env.layout
             assert lay.kind == "depth" and obs.shape == (lay.dim,)
-            frame = obs[lay.sensor_size - lay.frame_size : lay.sensor_size].reshape(lay.height, lay.width)
+            frame = obs[lay.sensor_size - lay.frame_size : lay.sensor_size].reshape(
+                lay.height, lay.width
+            )
             h, w = lay.height // 2, lay.width // 2
             centre = frame[h - 1 : h + 1, w - 1 : w + 1].mean() * lay.max_range
             assert centre == pytest.approx(FACE_X - start_x, abs=0.03)
@@ -126,7 +129,9 @@ def test_depth_reads_box_distance_at_image_centre(world_file):
             # The image's top corners look over the box's edges at nothing: far clip.
             assert frame[0, 0] == pytest.approx(1.0, abs=1e-3)
             # info ranges: centre row as ranges, the middle ones on the face.
-            assert info["ranges"][w] == pytest.approx((FACE_X - start_x) / math.cos(lay.beam_angles()[w]), abs=0.03)
+            assert info["ranges"][w] == pytest.approx(
+                (FACE_X - start_x) / math.cos(lay.beam_angles()[w]), abs=0.03
+            )
     finally:
         env.close()
 
@@ -236,7 +241,9 @@ def test_collision_is_contact_with_an_obstacle(world_file, motion):
                 break
         assert info["event"] == "crash" and r == -5.0
         # It crashed at the face, not before: the base edge is at the box within 2 cm.
-        assert info["pose"][0] + BASE_RADIUS == pytest.approx(FACE_X, abs=0.02 if motion == "wheels" else 0.061)
+        assert info["pose"][0] + BASE_RADIUS == pytest.approx(
+            FACE_X, abs=0.02 if motion == "wheels" else 0.061
+        )
     finally:
         env.close()
 
@@ -244,10 +251,14 @@ def test_collision_is_contact_with_an_obstacle(world_file, motion):
 def test_kinematic_collision_threshold_is_the_base_radius(world_file):
     env = _env(world_file("laser"), motion="kinematic")
     try:
-        env.reset(options={"start": (FACE_X - BASE_RADIUS - 0.015, 0.0), "yaw": 0.0, "goal": GOAL_FAR})
+        env.reset(
+            options={"start": (FACE_X - BASE_RADIUS - 0.015, 0.0), "yaw": 0.0, "goal": GOAL_FAR}
+        )
         *_, info = env.step([0.05, 0.0])  # edge 5 mm from the face
         assert info["event"] is None
-        env.reset(options={"start": (FACE_X - BASE_RADIUS - 0.005, 0.0), "yaw": 0.0, "goal": GOAL_FAR})
+        env.reset(
+            options={"start": (FACE_X - BASE_RADIUS - 0.005, 0.0), "yaw": 0.0, "goal": GOAL_FAR}
+        )
         *_, info = env.step([0.05, 0.0])  # edge 5 mm into the face
         assert info["event"] == "crash"
         with pytest.raises(ValueError, match="collides"):
@@ -267,7 +278,9 @@ def test_envs_in_one_process_do_not_interfere(world_file):
             a.step([0.5, 0.0])
         *_, info = b.step([0.05, 0.0])
         assert info["pose"][0] == pytest.approx(0.01)
-        assert info["ranges"][20] == pytest.approx((FACE_X - 0.01) / math.cos(b.layout.beam_angles()[20]), abs=0.01)
+        assert info["ranges"][20] == pytest.approx(
+            (FACE_X - 0.01) / math.cos(b.layout.beam_angles()[20]), abs=0.01
+        )
     finally:
         a.close()
         b.close()

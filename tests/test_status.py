@@ -13,9 +13,9 @@ from collections.abc import Iterator
 
 import pytest
 
-from common.messages import StatsMessage
-from services.status import Seen, StackWatch, weight_lags
-from services.up import Stack, StackOptions, connect_watch, stack_pids
+from sguide.common.transport.messages import StatsMessage
+from sguide.services.status import Seen, StackWatch, weight_lags
+from sguide.services.up import Stack, StackOptions, connect_watch, stack_pids
 
 
 def _free_port() -> int:
@@ -25,29 +25,44 @@ def _free_port() -> int:
 
 
 def status(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "common.cli", "status", *args], capture_output=True,
-                          text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "sguide.cli", "status", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     """A learning stack with one actor; stopped (and checked for leftovers) afterwards."""
     run_id = f"st-{uuid.uuid4().hex[:8]}"
-    opts = StackOptions(run_id=run_id, run_dir=tmp_path_factory.mktemp("status") / run_id, port=_free_port(),
-                        actors=1, overrides=["replay.min_size=200", "viz.sink=off"])
+    opts = StackOptions(
+        run_id=run_id,
+        run_dir=tmp_path_factory.mktemp("status") / run_id,
+        port=_free_port(),
+        actors=1,
+        overrides=["replay.min_size=200", "viz.sink=off"],
+    )
     s = Stack(opts)
     s.start()
     opened = None
     try:
         deadline = time.monotonic() + 150
         while True:
-            assert s.running() and time.monotonic() < deadline, f"stack did not start learning; logs {s.log_dir}"
+            assert s.running() and time.monotonic() < deadline, (
+                f"stack did not start learning; logs {s.log_dir}"
+            )
             if opened is None:
                 opened = connect_watch(opts.endpoint, run_id)
             else:
                 opened[1].update()
                 snap = opened[1].snapshot()
-                if snap["actors_alive"] == 1 and (snap["learner_step"] or 0) > 0 and snap["replay_alive"]:
+                if (
+                    snap["actors_alive"] == 1
+                    and (snap["learner_step"] or 0) > 0
+                    and snap["replay_alive"]
+                ):
                     break
             time.sleep(0.2)
         opened[1].close()
@@ -70,7 +85,9 @@ def test_status_json_reports_the_running_stack(stack: Stack) -> None:
     assert snap["run_id"] == opts.run_id
     assert snap["actors_alive"] == 1 and snap["alive"]["actor"] == ["0"]
     assert snap["alive"]["replay"] and snap["alive"]["learner"]
-    assert isinstance(snap["replay_size"], int) and snap["replay_size"] >= 200  # past min_size: learning
+    assert (
+        isinstance(snap["replay_size"], int) and snap["replay_size"] >= 200
+    )  # past min_size: learning
     assert isinstance(snap["learner_step"], int) and snap["learner_step"] > 0
     assert isinstance(snap["weight_version"], int) and snap["weight_version"] >= 0
     assert snap["env_steps"] > 0 and snap["env_steps_per_s"] >= 0
@@ -126,9 +143,15 @@ def test_snapshot_reports_no_negative_lag_when_the_learner_stats_are_stale() -> 
     watch.run_id = "lag"
     watch.alive = {("learner", "0"), ("actor", "0"), ("actor", "1")}
     watch.seen = {
-        ("learner", "0"): Seen(StatsMessage("learner", "0", 1.0, {"step": 120, "weight_version": 100}), now - 1),
-        ("actor", "0"): Seen(StatsMessage("actor", "0", 2.0, {"env_step": 9, "weight_version": 200}), now),
-        ("actor", "1"): Seen(StatsMessage("actor", "1", 2.0, {"env_step": 9, "weight_version": 150}), now),
+        ("learner", "0"): Seen(
+            StatsMessage("learner", "0", 1.0, {"step": 120, "weight_version": 100}), now - 1
+        ),
+        ("actor", "0"): Seen(
+            StatsMessage("actor", "0", 2.0, {"env_step": 9, "weight_version": 200}), now
+        ),
+        ("actor", "1"): Seen(
+            StatsMessage("actor", "1", 2.0, {"env_step": 9, "weight_version": 150}), now
+        ),
     }
     snap = watch.snapshot()
     assert snap["weight_version"] == 200

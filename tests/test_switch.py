@@ -10,9 +10,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.config import ConfigError, SwitchConfig
-from common.switch import choose, log_probs, probs, probs_numpy, switch_spec
-from common.types import DDPG, OA, PID
+from sguide.common.config import ConfigError, SwitchConfig
+from sguide.common.switch import choose, log_probs, probs, probs_numpy, switch_spec
+from sguide.common.types import DDPG, OA, PID
 
 
 def sig(x: float) -> float:

@@ -13,18 +13,27 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.config import load_config
-from common.policy_file import load_policy_file, read_policy_file
-from services.train import Trainer
+from sguide.common.config import load_config
+from sguide.common.policy_file import load_policy_file, read_policy_file
+from sguide.services.train import Trainer
 
 OPEN = str(Path(__file__).parent / "data" / "open.toml")
 
 
 def _cfg(out: Path, steps: int, *extra: str):
-    return load_config(None, [
-        f"sim.world={OPEN}", f"train.steps={steps}", f"train.out={out}", "train.eval_episodes=40",
-        "train.eval_every=0", "train.checkpoint_every=0", "replay.min_size=500", *extra,
-    ])
+    return load_config(
+        None,
+        [
+            f"sim.world={OPEN}",
+            f"train.steps={steps}",
+            f"train.out={out}",
+            "train.eval_episodes=40",
+            "train.eval_every=0",
+            "train.checkpoint_every=0",
+            "replay.min_size=500",
+            *extra,
+        ],
+    )
 
 
 def _train(cfg):
@@ -41,7 +50,9 @@ def test_learning_beats_a_learner_with_updates_disabled(tmp_path):
     run with learning disabled (no updates ever: min_size above the budget) does not."""
     steps = 8000
     working = _train(_cfg(tmp_path / "on", steps, "train.eval_every=2000"))
-    disabled = _train(_cfg(tmp_path / "off", steps, "train.eval_every=2000", f"replay.min_size={steps + 1}"))
+    disabled = _train(
+        _cfg(tmp_path / "off", steps, "train.eval_every=2000", f"replay.min_size={steps + 1}")
+    )
     assert disabled.learner_steps == 0
     assert working.learner_steps > 0.8 * steps - 500
     # An untrained policy drives straight on and mostly crashes into the walls (≈5 %
@@ -53,7 +64,9 @@ def test_learning_beats_a_learner_with_updates_disabled(tmp_path):
     assert len(rows) == working.episodes
     assert int(rows[-1]["env_step"]) <= steps
     for r in rows:
-        assert abs(float(r["usage_ddpg"]) + float(r["usage_pid"]) + float(r["usage_oa"]) - 1.0) < 1e-3
+        assert (
+            abs(float(r["usage_ddpg"]) + float(r["usage_pid"]) + float(r["usage_oa"]) - 1.0) < 1e-3
+        )
     policy, cfg = load_policy_file(tmp_path / "on" / "policy.safetensors")
     assert cfg.sim.world == OPEN
 
@@ -73,9 +86,28 @@ def test_same_seed_same_run(tmp_path):
 
 
 def _cmd(out: Path, steps: int, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "common.cli", "train", "--quiet", "--world", OPEN, "--steps", str(steps),
-            "--out", str(out), "--set", "train.eval_every=0", "--set", "train.checkpoint_every=800",
-            "--set", "replay.min_size=300", "--set", "train.eval_episodes=5", *extra]
+    return [
+        sys.executable,
+        "-m",
+        "sguide.cli",
+        "train",
+        "--quiet",
+        "--world",
+        OPEN,
+        "--steps",
+        str(steps),
+        "--out",
+        str(out),
+        "--set",
+        "train.eval_every=0",
+        "--set",
+        "train.checkpoint_every=800",
+        "--set",
+        "replay.min_size=300",
+        "--set",
+        "train.eval_episodes=5",
+        *extra,
+    ]
 
 
 def test_killed_run_resumes_where_it_stopped(tmp_path):
@@ -92,7 +124,9 @@ def test_killed_run_resumes_where_it_stopped(tmp_path):
     assert proc.poll() is None, "run finished before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    done = subprocess.run(_cmd(out, steps, "--resume"), check=True, timeout=600, capture_output=True, text=True)
+    done = subprocess.run(
+        _cmd(out, steps, "--resume"), check=True, timeout=600, capture_output=True, text=True
+    )
     assert "resumed from" in done.stderr
     ref, _ = read_policy_file(tmp_path / "ref" / "policy.safetensors")
     got, _ = read_policy_file(out / "policy.safetensors")
@@ -105,9 +139,26 @@ def test_killed_run_resumes_where_it_stopped(tmp_path):
 
 
 def test_bad_option_is_a_clear_error(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "common.cli", "train", "--set", "ddpg.gamma=2", "--out", str(tmp_path)],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sguide.cli",
+            "train",
+            "--set",
+            "ddpg.gamma=2",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2 and "ddpg.gamma" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "common.cli", "train", "--world", str(tmp_path / "nope.toml")],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "sguide.cli", "train", "--world", str(tmp_path / "nope.toml")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2 and "nope.toml" in r.stderr

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from common.types import TransitionBatch
+from sguide.common.types import TransitionBatch
 
 
 def make_batch(n: int, dim: int = 4, start: float = 0.0) -> TransitionBatch:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from services.up import (
+from sguide.services.up import (
     TEMPLATE,
     StackOptions,
     connect_watch,
@@ -41,7 +41,12 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def wait_until(condition: Callable[[], bool], timeout: float, what: str, poll: Callable[[], None] = lambda: None) -> None:
+def wait_until(
+    condition: Callable[[], bool],
+    timeout: float,
+    what: str,
+    poll: Callable[[], None] = lambda: None,
+) -> None:
     deadline = time.monotonic() + timeout
     while True:
         poll()
@@ -53,13 +58,22 @@ def wait_until(condition: Callable[[], bool], timeout: float, what: str, poll: C
 
 
 def sguide(*args: str, cwd: Path, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "common.cli", *args], cwd=cwd, capture_output=True,
-                          text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "sguide.cli", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def supervisorctl(conf: Path, *args: str) -> str:
-    done = subprocess.run([sys.executable, "-m", "supervisor.supervisorctl", "-c", str(conf), *args],
-                          capture_output=True, text=True, timeout=30)
+    done = subprocess.run(
+        [sys.executable, "-m", "supervisor.supervisorctl", "-c", str(conf), *args],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     return done.stdout.strip()
 
 
@@ -94,9 +108,15 @@ def test_rendered_config_is_what_supervisord_reads(tmp_path: Path) -> None:
     """The template, filled in, parses in supervisord itself with the contract's settings."""
     from supervisor.options import ServerOptions
 
-    opts = StackOptions(run_id="cfg-check", run_dir=tmp_path / "run", port=7999, actors=3,
-                        overrides=["sim.world=stage", "train.out=50%done"],
-                        router_listen=["tcp/machine-a:7447"], router_connect=["tcp/machine-b:7447"])
+    opts = StackOptions(
+        run_id="cfg-check",
+        run_dir=tmp_path / "run",
+        port=7999,
+        actors=3,
+        overrides=["sim.world=stage", "train.out=50%done"],
+        router_listen=["tcp/machine-a:7447"],
+        router_connect=["tcp/machine-b:7447"],
+    )
     values = template_values(opts)
     (tmp_path / "run" / "logs").mkdir(parents=True)
     conf = tmp_path / "supervisord.conf"
@@ -114,8 +134,14 @@ def test_rendered_config_is_what_supervisord_reads(tmp_path: Path) -> None:
         assert "train.out=50%done" in p.command  # a literal % survives supervisord's expansion
         assert p.stdout_logfile == str(tmp_path / "run" / "logs" / f"actor_{i:02d}.log")
     router = groups["router"].process_configs[0].command.split()
-    assert router[router.index("router") + 1:router.index("router") + 7] == [
-        "--listen", "tcp/127.0.0.1:7999", "--listen", "tcp/machine-a:7447", "--connect", "tcp/machine-b:7447"]
+    assert router[router.index("router") + 1 : router.index("router") + 7] == [
+        "--listen",
+        "tcp/127.0.0.1:7999",
+        "--listen",
+        "tcp/machine-a:7447",
+        "--connect",
+        "tcp/machine-b:7447",
+    ]
     prio = {name: g.priority for name, g in groups.items()}
     assert prio["router"] < prio["replay"] < prio["learner"] < prio["actor"]
     for name in ("router", "replay", "learner", "actor"):
@@ -141,16 +167,23 @@ def test_long_run_dir_gets_a_short_socket(tmp_path: Path) -> None:
     assert socket_path(deep) != socket_path(tmp_path / ("d" * 60) / ("f" * 60))
 
 
-@pytest.mark.parametrize(("args", "expected"), [
-    (["--run-id", "bad id"], "run id"),
-    (["--set", "nosuch.key=1"], "unknown section"),
-    (["--actors", "-1"], "--actors"),
-])
-def test_bad_input_is_refused_with_a_clear_message(tmp_path: Path, args: list[str], expected: str) -> None:
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (["--run-id", "bad id"], "run id"),
+        (["--set", "nosuch.key=1"], "unknown section"),
+        (["--actors", "-1"], "--actors"),
+    ],
+)
+def test_bad_input_is_refused_with_a_clear_message(
+    tmp_path: Path, args: list[str], expected: str
+) -> None:
     done = sguide("up", "--port", str(_free_port()), *args, cwd=tmp_path)
     assert done.returncode == 2
     assert expected in done.stderr
-    assert not (tmp_path / "runs").exists() or not list((tmp_path / "runs").rglob("supervisord.pid"))
+    assert not (tmp_path / "runs").exists() or not list(
+        (tmp_path / "runs").rglob("supervisord.pid")
+    )
 
 
 def test_port_in_use_is_refused(tmp_path: Path) -> None:
@@ -164,16 +197,37 @@ def test_port_in_use_is_refused(tmp_path: Path) -> None:
 # ----------------------------------------------------------------------------- the stack
 
 
-def test_killed_actor_is_restarted_and_rejoins_then_sigterm_stops_everything(tmp_path: Path) -> None:
+def test_killed_actor_is_restarted_and_rejoins_then_sigterm_stops_everything(
+    tmp_path: Path,
+) -> None:
     run_id, port = f"up-{uuid.uuid4().hex[:8]}", _free_port()
     run_dir = tmp_path / "runs" / run_id
     conf, mark = run_dir / "supervisord.conf", str(socket_path(run_dir))
-    proc = subprocess.Popen([sys.executable, "-m", "common.cli", "up", "--actors", "2", "--run-id", run_id,
-                             "--port", str(port), "--every", "1", *FAST],
-                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sguide.cli",
+            "up",
+            "--actors",
+            "2",
+            "--run-id",
+            run_id,
+            "--port",
+            str(port),
+            "--every",
+            "1",
+            *FAST,
+        ],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     out = Output(proc)
     opened = None
     try:
+
         def router_up() -> bool:
             nonlocal opened
             assert proc.poll() is None, f"sguide up exited early:\n{out.text()}"
@@ -191,8 +245,10 @@ def test_killed_actor_is_restarted_and_rejoins_then_sigterm_stops_everything(tmp
         assert conf.is_file() and (run_dir / "logs" / "actor_01.log").is_file()
 
         old_pid = int(supervisorctl(conf, "pid", "actor:actor_01"))
-        service_pids = [int(supervisorctl(conf, "pid", name)) for name in
-                        ("router", "replay", "learner", "actor:actor_00")] + [old_pid]
+        service_pids = [
+            int(supervisorctl(conf, "pid", name))
+            for name in ("router", "replay", "learner", "actor:actor_00")
+        ] + [old_pid]
         assert all(service_pids), service_pids
         watch.update()
         step_before = watch.snapshot()["learner_step"]
@@ -200,22 +256,38 @@ def test_killed_actor_is_restarted_and_rejoins_then_sigterm_stops_everything(tmp
         killed_at = time.time()
         os.kill(old_pid, signal.SIGKILL)
 
-        wait_until(lambda: ("actor", "1") not in watch.alive, 20, "actor 1's token to vanish", watch.update)
+        wait_until(
+            lambda: ("actor", "1") not in watch.alive, 20, "actor 1's token to vanish", watch.update
+        )
 
         def rejoined() -> bool:
             seen = watch.seen.get(("actor", "1"))
-            return ("actor", "1") in watch.alive and seen is not None and seen.message.time > killed_at + 0.5
+            return (
+                ("actor", "1") in watch.alive
+                and seen is not None
+                and seen.message.time > killed_at + 0.5
+            )
 
         wait_until(rejoined, 90, "actor 1 back (liveliness and fresh stats)", watch.update)
         new_pid = int(supervisorctl(conf, "pid", "actor:actor_01"))
         assert new_pid not in (0, old_pid)
         service_pids.append(new_pid)
-        wait_until(lambda: (watch.snapshot()["learner_step"] or 0) > step_before, 60,
-                   "the learner to keep stepping", watch.update)
+        wait_until(
+            lambda: (watch.snapshot()["learner_step"] or 0) > step_before,
+            60,
+            "the learner to keep stepping",
+            watch.update,
+        )
         watch.update()
         assert watch.snapshot()["actors_alive"] == 2
-        wait_until(lambda: "actor_01 restarted by supervisord" in out.text(), 10, "up to report the restart")
-        assert any(line.startswith("[") and "actors 2 alive" in line for line in out.lines), out.text()
+        wait_until(
+            lambda: "actor_01 restarted by supervisord" in out.text(),
+            10,
+            "up to report the restart",
+        )
+        assert any(line.startswith("[") and "actors 2 alive" in line for line in out.lines), (
+            out.text()
+        )
 
         opened[1].close()
         opened[0].close()
@@ -225,7 +297,10 @@ def test_killed_actor_is_restarted_and_rejoins_then_sigterm_stops_everything(tmp
         assert "stopped" in out.text()
         assert stack_pids(mark) == []
         for pid in service_pids:
-            assert not Path(f"/proc/{pid}").exists() or "Z" in Path(f"/proc/{pid}/stat").read_text().split()[2]
+            assert (
+                not Path(f"/proc/{pid}").exists()
+                or "Z" in Path(f"/proc/{pid}/stat").read_text().split()[2]
+            )
     except AssertionError as e:
         raise AssertionError(f"{e}\n--- sguide up said ---\n{out.text()}") from None
     finally:

@@ -19,10 +19,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.config import VizConfig
-from common.types import DDPG, OA, PID
-from common.viz import CONTROLLER_COLORS, EVENT_COLORS, Box, Viz, VizSinkWarning, WorldGeometry
-from common.viz_read import (
+from sguide.common.config import VizConfig
+from sguide.common.types import DDPG, OA, PID
+from sguide.common.viz import (
+    CONTROLLER_COLORS,
+    EVENT_COLORS,
+    Box,
+    Viz,
+    VizSinkWarning,
+    WorldGeometry,
+)
+from sguide.common.viz.read import (
     decode_trajectory,
     episode_marks,
     episode_rows,
@@ -33,10 +40,12 @@ from common.viz_read import (
     trajectories,
     unpack_color,
 )
-from common.viz_world import world_geometry
+from sguide.common.viz.world import world_geometry
 
 REPO = Path(__file__).resolve().parents[1]
-WORLD = WorldGeometry(arena_size=(8.0, 8.0), boxes=(Box((0.0, 1.25), (1.0, 0.5)), Box((1.75, 0.0), (0.5, 2.0), 0.3)))
+WORLD = WorldGeometry(
+    arena_size=(8.0, 8.0), boxes=(Box((0.0, 1.25), (1.0, 0.5)), Box((1.75, 0.0), (0.5, 2.0), 0.3))
+)
 
 
 def scripted_episode(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -46,12 +55,18 @@ def scripted_episode(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     poses = np.zeros((n + 1, 3))
     for t in range(n):
         x, y, yaw = poses[t]
-        poses[t + 1] = (x + 0.04 * math.cos(yaw), y + 0.04 * math.sin(yaw), yaw + rng.normal(0, 0.2))
+        poses[t + 1] = (
+            x + 0.04 * math.cos(yaw),
+            y + 0.04 * math.sin(yaw),
+            yaw + rng.normal(0, 0.2),
+        )
     decisions = rng.integers(0, 3, size=(n + 4) // 5)
     return poses, np.repeat(decisions, 5)[:n]
 
 
-def open_save(tmp_path: Path, run_id: str = "t1", service: str = "actor", instance: int | str = 0, **cfg) -> Viz:
+def open_save(
+    tmp_path: Path, run_id: str = "t1", service: str = "actor", instance: int | str = 0, **cfg
+) -> Viz:
     viz = Viz.open(VizConfig(sink="save", **cfg), run_id, service, instance, run_dir=tmp_path)
     assert viz.sink == "save" and viz.path is not None
     return viz
@@ -74,16 +89,25 @@ def test_saved_recording_holds_world_episode_and_curves(tmp_path: Path) -> None:
     assert recording_ids(viz.path) == ["sguide-t1"]
     import rerun as rr
 
-    assert rr.chunk.RrdReader(viz.path).blueprints(), "the default blueprint is saved with the recording"
+    assert rr.chunk.RrdReader(viz.path).blueprints(), (
+        "the default blueprint is saved with the recording"
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # close() finalised the file: it has its footer
         rr.chunk.RrdReader(viz.path).store()
     rows = read_rrd(viz.path)
     for entity in (
-        "world/static/arena", "world/static/obstacles", "world/actors/0/robot", "world/actors/0/laser",
-        "world/actors/0/goal", "world/actors/0/trajectory/0",
-        "curves/usage/0/ddpg", "curves/usage/0/pid", "curves/usage/0/oa",
-        "curves/episode_return/0", "curves/success_rate/0",
+        "world/static/arena",
+        "world/static/obstacles",
+        "world/actors/0/robot",
+        "world/actors/0/laser",
+        "world/actors/0/goal",
+        "world/actors/0/trajectory/0",
+        "curves/usage/0/ddpg",
+        "curves/usage/0/pid",
+        "curves/usage/0/oa",
+        "curves/episode_return/0",
+        "curves/success_rate/0",
     ):
         assert entity in rows, entity
 
@@ -103,7 +127,9 @@ def test_saved_recording_holds_world_episode_and_curves(tmp_path: Path) -> None:
     laser = last_with(rows["world/actors/0/laser"], "LineStrips2D:strips")
     rays = np.asarray(laser["LineStrips2D:strips"])
     assert rays.shape == (40, 2, 2)
-    assert np.allclose(np.linalg.norm(rays[:, 1] - rays[:, 0], axis=1), ranges[laser["env_step"] - 1], atol=1e-4)
+    assert np.allclose(
+        np.linalg.norm(rays[:, 1] - rays[:, 0], axis=1), ranges[laser["env_step"] - 1], atol=1e-4
+    )
     assert np.allclose(rays[:, 0], poses[laser["env_step"], :2], atol=1e-5)
 
     # The trajectory is complete despite the rate limit, and coloured by controller.
@@ -127,13 +153,18 @@ def test_saved_recording_holds_world_episode_and_curves(tmp_path: Path) -> None:
     assert np.allclose(goal["Points2D:positions"][0], (3.0, -2.5))
 
     # Curves: usage shares per controller sum to 1 and match the controllers fed in.
-    shares = [scalar_series(rows[f"curves/usage/0/{c}"], "episode")[1] for c in ("ddpg", "pid", "oa")]
+    shares = [
+        scalar_series(rows[f"curves/usage/0/{c}"], "episode")[1] for c in ("ddpg", "pid", "oa")
+    ]
     assert all(len(s) == 1 for s in shares)
     got = np.array([s[0] for s in shares])
     assert got.sum() == pytest.approx(1.0)
     assert np.allclose(got, np.bincount(ctl, minlength=3) / len(ctl))
     assert scalar_series(rows["curves/episode_return/0"], "episode")[1].tolist() == [4.25]
-    assert scalar_series(rows["curves/success_rate/0"], "env_step") == (pytest.approx([120]), pytest.approx([1.0]))
+    assert scalar_series(rows["curves/success_rate/0"], "env_step") == (
+        pytest.approx([120]),
+        pytest.approx([1.0]),
+    )
 
 
 def test_every_scalar_arrives_in_order_despite_batching(tmp_path: Path) -> None:
@@ -153,7 +184,10 @@ def test_every_scalar_arrives_in_order_despite_batching(tmp_path: Path) -> None:
     assert scalar_series(rows["learner/updates_per_s"], "update")[1][-1] == pytest.approx(599.0)
     assert scalar_series(rows["curves/eval/success_rate"], "env_step")[1].tolist() == [0.68]
     assert scalar_series(rows["curves/eval/episodes"], "env_step")[1].tolist() == [100.0]
-    overall = [scalar_series(rows[f"curves/usage/all/{c}"], "env_step")[1][0] for c in ("ddpg", "pid", "oa")]
+    overall = [
+        scalar_series(rows[f"curves/usage/all/{c}"], "env_step")[1][0]
+        for c in ("ddpg", "pid", "oa")
+    ]
     assert np.allclose(overall, [0.6, 0.3, 0.1])
     assert scalar_series(rows["replay/size"], "replay_step")[1].tolist() == [1234.0]
 
@@ -189,28 +223,42 @@ def test_the_map_keeps_the_last_episodes_and_the_recording_keeps_all(tmp_path: P
     viz.close()
     rows = read_rrd(viz.path)
     slots = sorted(e for e in rows if e.startswith("world/actors/0/trajectory/"))
-    assert slots == ["world/actors/0/trajectory/0", "world/actors/0/trajectory/1"], "a bounded entity tree"
+    assert slots == ["world/actors/0/trajectory/0", "world/actors/0/trajectory/1"], (
+        "a bounded entity tree"
+    )
     # What the map shows now (latest row of each slot): the two most recent episodes.
     assert sorted(rows[s][-1]["episode"] for s in slots) == [3, 4]
     # Every episode is still in the recording, pose for pose.
     got = trajectories(rows, 0)
     assert sorted(got) == [0, 1, 2, 3, 4]
     for ep, (poses, ctl) in fed.items():
-        assert np.allclose(got[ep][0], poses[:, :2], atol=1e-5) and got[ep][1].tolist() == ctl.tolist()
-    assert scalar_series(rows["curves/success_rate/0"], "episode")[1].tolist() == [0.0, 0.0, 1 / 3, 0.25, 0.2]
+        assert (
+            np.allclose(got[ep][0], poses[:, :2], atol=1e-5) and got[ep][1].tolist() == ctl.tolist()
+        )
+    assert scalar_series(rows["curves/success_rate/0"], "episode")[1].tolist() == [
+        0.0,
+        0.0,
+        1 / 3,
+        0.25,
+        0.2,
+    ]
 
 
 def run_script(code: str, timeout: float = 90.0) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-c", textwrap.dedent(code)], cwd=REPO, capture_output=True, text=True, timeout=timeout
+        [sys.executable, "-c", textwrap.dedent(code)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
     )
 
 
 def test_file_of_a_killed_writer_is_readable(tmp_path: Path) -> None:
     code = f"""
         import sys, time
-        from common.config import VizConfig
-        from common.viz import Viz, WorldGeometry
+        from sguide.common.config import VizConfig
+        from sguide.common.viz import Viz, WorldGeometry
         viz = Viz.open(VizConfig(sink="save"), "killed", "actor", 0, run_dir={str(tmp_path)!r})
         viz.log_world(WorldGeometry((8.0, 8.0)))
         viz.episode_start(0, 0, goal=(2.0, 2.0), pose=(0.0, 0.0, 0.0))
@@ -220,7 +268,9 @@ def test_file_of_a_killed_writer_is_readable(tmp_path: Path) -> None:
         print("ready", flush=True)
         time.sleep(120)
     """
-    proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], cwd=REPO, stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(code)], cwd=REPO, stdout=subprocess.PIPE, text=True
+    )
     try:
         assert proc.stdout.readline().strip() == "ready"
         proc.send_signal(signal.SIGKILL)
@@ -236,11 +286,13 @@ def test_file_of_a_killed_writer_is_readable(tmp_path: Path) -> None:
     assert controllers.tolist() == [t % 3 for t in range(50)]
 
 
-def test_connect_without_a_viewer_warns_falls_back_and_exits(tmp_path: Path, free_port: int) -> None:
+def test_connect_without_a_viewer_warns_falls_back_and_exits(
+    tmp_path: Path, free_port: int
+) -> None:
     code = f"""
         import json, warnings
-        from common.config import VizConfig
-        from common.viz import Viz
+        from sguide.common.config import VizConfig
+        from sguide.common.viz import Viz
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             viz = Viz.open(VizConfig(sink="connect", url="rerun+http://127.0.0.1:{free_port}/proxy"),
@@ -263,21 +315,26 @@ def test_connect_without_a_viewer_warns_falls_back_and_exits(tmp_path: Path, fre
 def test_a_viewer_that_goes_away_does_not_stop_the_service(tmp_path: Path, free_port: int) -> None:
     # A real Rerun gRPC server (what `rerun --serve-grpc` hosts), bound to 127.0.0.1.
     server = subprocess.Popen(
-        [sys.executable, "-c", textwrap.dedent(f"""
+        [
+            sys.executable,
+            "-c",
+            textwrap.dedent(f"""
             import time, rerun as rr
             rec = rr.RecordingStream("viewer", recording_id="viewer")
             rec.set_sinks(rr.GrpcServerSink(bind_ip="127.0.0.1", port={free_port}))
             print("up", flush=True)
             time.sleep(120)
-        """)],
-        stdout=subprocess.PIPE, text=True,
+        """),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
     )
     try:
         assert server.stdout.readline().strip() == "up"
         code = f"""
             import json, os, signal, sys
-            from common.config import VizConfig
-            from common.viz import Viz
+            from sguide.common.config import VizConfig
+            from sguide.common.viz import Viz
             viz = Viz.open(VizConfig(sink="connect", url="rerun+http://127.0.0.1:{free_port}/proxy"),
                            "goesaway", "actor", 0, run_dir={str(tmp_path)!r})
             sink = viz.sink
@@ -338,18 +395,25 @@ def test_bad_input_gets_a_clear_error(tmp_path: Path) -> None:
             Viz.open(VizConfig(**{name: 0.0}), "r", "actor", 0, run_dir=tmp_path)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        fallback = Viz.open(VizConfig(sink="connect", url="http://x/proxy"), "r", "actor", 1, run_dir=tmp_path)
+        fallback = Viz.open(
+            VizConfig(sink="connect", url="http://x/proxy"), "r", "actor", 1, run_dir=tmp_path
+        )
     assert fallback.sink == "save"
-    assert any(issubclass(w.category, VizSinkWarning) and "scheme" in str(w.message) for w in caught)
+    assert any(
+        issubclass(w.category, VizSinkWarning) and "scheme" in str(w.message) for w in caught
+    )
     fallback.close()
 
 
 def test_world_geometry_accepts_the_sim_world_and_toml_tables() -> None:
-    from common.sim import resolve_world
+    from sguide.common.sim import resolve_world
 
     stage = world_geometry(resolve_world("stage"))
     assert stage.arena_size == (8.0, 8.0) and len(stage.boxes) == 4
-    table = {"arena": {"size": [6, 4]}, "boxes": [{"center": [1, 1], "size": [0.5, 0.5], "yaw": 0.5}]}
+    table = {
+        "arena": {"size": [6, 4]},
+        "boxes": [{"center": [1, 1], "size": [0.5, 0.5], "yaw": 0.5}],
+    }
     geo = world_geometry(table)
     assert geo.arena_size == (6.0, 4.0) and geo.boxes[0].yaw == 0.5
     with pytest.raises(ValueError, match="arena_size"):
@@ -363,22 +427,34 @@ def test_actor_loop_events_are_understood(tmp_path: Path) -> None:
 
     viz = open_save(tmp_path)
     poses, ctl = scripted_episode(12)
-    viz.observe("episode_start", actor=1, episode=7, info={"pose": tuple(poses[0]), "goal": (2.0, 1.0)})
+    viz.observe(
+        "episode_start", actor=1, episode=7, info={"pose": tuple(poses[0]), "goal": (2.0, 1.0)}
+    )
     for t in range(12):
-        viz.observe("step", actor=1, controller=int(ctl[t]), info={"pose": tuple(poses[t + 1]), "ranges": np.ones(40)})
-    summary = SimpleNamespace(event="crash", episode_return=-5.0, usage=np.bincount(ctl, minlength=3) / 12)
+        viz.observe(
+            "step",
+            actor=1,
+            controller=int(ctl[t]),
+            info={"pose": tuple(poses[t + 1]), "ranges": np.ones(40)},
+        )
+    summary = SimpleNamespace(
+        event="crash", episode_return=-5.0, usage=np.bincount(ctl, minlength=3) / 12
+    )
     viz.observe("episode_end", actor=1, summary=summary, info={})
     viz.close()
     rows = read_rrd(viz.path)
     points, controllers = trajectories(rows, 1)[7]
     assert np.allclose(points, poses[:, :2], atol=1e-5) and controllers.tolist() == ctl.tolist()
-    assert episode_marks(episode_rows(rows, 1)[7]) == {"goal": (2.0, 1.0), "crash": tuple(np.float32(poses[-1, :2]))}
+    assert episode_marks(episode_rows(rows, 1)[7]) == {
+        "goal": (2.0, 1.0),
+        "crash": tuple(np.float32(poses[-1, :2])),
+    }
 
 
 def test_a_real_stage_episode_is_logged_pose_for_pose(tmp_path: Path) -> None:
     import gymnasium as gym
 
-    import common.sim  # noqa: F401  (registers sguide/Stage-v0)
+    import sguide.common.sim  # noqa: F401  (registers sguide/Stage-v0)
 
     env = gym.make("sguide/Stage-v0")
     try:
@@ -395,7 +471,14 @@ def test_a_real_stage_episode_is_logged_pose_for_pose(tmp_path: Path) -> None:
             action = rng.uniform(env.action_space.low, env.action_space.high)
             _, reward, terminated, truncated, info = env.step(action)
             t += 1
-            viz.step(0, info["pose"], controller, ranges=info["ranges"], angles=base.layout.beam_angles(), sim_step=t)
+            viz.step(
+                0,
+                info["pose"],
+                controller,
+                ranges=info["ranges"],
+                angles=base.layout.beam_angles(),
+                sim_step=t,
+            )
             sim_poses.append(info["pose"])
             controllers.append(controller)
             done = terminated or truncated
@@ -417,7 +500,7 @@ def test_a_real_stage_episode_is_logged_pose_for_pose(tmp_path: Path) -> None:
 def test_the_docs_renderer_draws_a_saved_recording(tmp_path: Path) -> None:
     from PIL import Image
 
-    from common.viz_render import main as render_main
+    from sguide.common.viz.render import main as render_main
 
     viz = open_save(tmp_path)
     viz.log_world(WORLD)
@@ -430,7 +513,9 @@ def test_the_docs_renderer_draws_a_saved_recording(tmp_path: Path) -> None:
     out = tmp_path / "viz.png"
     assert render_main([str(viz.path), "-o", str(out)]) == 0
     image = Image.open(out).convert("RGB")
-    map_pixels = set(image.crop((0, 0, image.height, image.height)).getdata())  # the map, not the legend
+    map_pixels = set(
+        image.crop((0, 0, image.height, image.height)).getdata()
+    )  # the map, not the legend
     for color in (*(CONTROLLER_COLORS[c] for c in set(ctl.tolist())), EVENT_COLORS["crash"]):
         assert color in map_pixels, f"{color} drawn on the map"
     assert EVENT_COLORS["reach"] not in map_pixels
@@ -447,4 +532,7 @@ def test_depth_images_are_logged_per_actor(tmp_path: Path) -> None:
     rows = read_rrd(viz.path)
     images = [r for r in rows["actors/2/depth"] if r.get("DepthImage:buffer")]
     assert len(images) == 1
-    assert np.allclose(np.frombuffer(bytes(images[0]["DepthImage:buffer"][0]), dtype=np.float32).reshape(60, 80), depth)
+    assert np.allclose(
+        np.frombuffer(bytes(images[0]["DepthImage:buffer"][0]), dtype=np.float32).reshape(60, 80),
+        depth,
+    )

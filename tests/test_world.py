@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from common.sim.world import (
+from sguide.common.sim.world import (
     ROBOT_RADIUS,
     Box,
     WorldError,
@@ -47,13 +47,23 @@ def test_stage_world_matches_the_paper():
     assert w.start == (0.0, 0.0) and w.start_yaw is None
     assert w.exclude_center == 2.0 and w.clearance == 0.25
     bars = sorted(
-        (b.center[0] - b.size[0] / 2, b.center[0] + b.size[0] / 2,
-         b.center[1] - b.size[1] / 2, b.center[1] + b.size[1] / 2)
+        (
+            b.center[0] - b.size[0] / 2,
+            b.center[0] + b.size[0] / 2,
+            b.center[1] - b.size[1] / 2,
+            b.center[1] + b.size[1] / 2,
+        )
         for b in w.boxes
     )
     assert all(b.yaw == 0.0 for b in w.boxes)
-    assert bars == sorted([(-0.5, 0.5, 1.0, 1.5), (-0.5, 0.5, -1.5, -1.0),
-                           (-2.0, -1.5, -1.0, 1.0), (1.5, 2.0, -1.0, 1.0)])
+    assert bars == sorted(
+        [
+            (-0.5, 0.5, 1.0, 1.5),
+            (-0.5, 0.5, -1.5, -1.0),
+            (-2.0, -1.5, -1.0, 1.0),
+            (1.5, 2.0, -1.0, 1.0),
+        ]
+    )
 
 
 def test_gazebo_world_is_a_cluttered_depth_room():
@@ -93,12 +103,17 @@ def test_box_distance_matches_brute_force():
     c, s = math.cos(box.yaw), math.sin(box.yaw)
     # Dense points on the box outline, in world coordinates.
     t = np.linspace(-0.5, 0.5, 401)
-    local = np.concatenate([
-        np.stack([t * 1.2, np.full_like(t, 0.2)], 1), np.stack([t * 1.2, np.full_like(t, -0.2)], 1),
-        np.stack([np.full_like(t, 0.6), t * 0.4], 1), np.stack([np.full_like(t, -0.6), t * 0.4], 1),
-    ])
-    outline = np.stack([1.0 + c * local[:, 0] - s * local[:, 1],
-                        -0.5 + s * local[:, 0] + c * local[:, 1]], 1)
+    local = np.concatenate(
+        [
+            np.stack([t * 1.2, np.full_like(t, 0.2)], 1),
+            np.stack([t * 1.2, np.full_like(t, -0.2)], 1),
+            np.stack([np.full_like(t, 0.6), t * 0.4], 1),
+            np.stack([np.full_like(t, -0.6), t * 0.4], 1),
+        ]
+    )
+    outline = np.stack(
+        [1.0 + c * local[:, 0] - s * local[:, 1], -0.5 + s * local[:, 0] + c * local[:, 1]], 1
+    )
     rng = np.random.default_rng(1)
     for x, y in rng.uniform(-2, 3, size=(50, 2)):
         brute = np.min(np.hypot(outline[:, 0] - x, outline[:, 1] - y))
@@ -142,13 +157,18 @@ MALFORMED = [
     (_replace('kind = "laser"', 'kind = "sonar"'), "sensor.kind", "laser, depth"),
     (_replace('kind = "laser"', ""), "sensor.kind", "missing"),
     (_NO_SENSOR, "sensor", "missing table"),
-    (_NO_SENSOR.replace('name = "t"', 'name = "t"\nsensor = "laser"'), "sensor", "expected a table"),
+    (
+        _NO_SENSOR.replace('name = "t"', 'name = "t"\nsensor = "laser"'),
+        "sensor",
+        "expected a table",
+    ),
     (_replace("[[boxes]]", "[[boxes]"), "TOML", "line 4"),
 ]
 
 
-@pytest.mark.parametrize("text, key, problem", MALFORMED,
-                         ids=[f"{k}-{i}" for i, (_, k, _) in enumerate(MALFORMED)])
+@pytest.mark.parametrize(
+    "text, key, problem", MALFORMED, ids=[f"{k}-{i}" for i, (_, k, _) in enumerate(MALFORMED)]
+)
 def test_malformed_world_names_file_key_and_problem(tmp_path, text, key, problem):
     path = _write(tmp_path, text, "bad_world.toml")
     with pytest.raises(WorldError) as err:

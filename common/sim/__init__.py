@@ -46,9 +46,16 @@ from __future__ import annotations
 
 from gymnasium.envs.registration import register, registry
 
-from common.sim.env import TurtlebotEnv, layout_for, motion_for
-from common.sim.goals import sample_goal, sample_goal_set, start_yaw
-from common.sim.world import Box, World, WorldError, load_world, resolve_world, shipped_worlds
+from sguide.common.sim.env import TurtlebotEnv, layout_for, motion_for
+from sguide.common.sim.goals import sample_goal, sample_goal_set, start_yaw
+from sguide.common.sim.world import (
+    Box,
+    World,
+    WorldError,
+    load_world,
+    resolve_world,
+    shipped_worlds,
+)
 
 ENV_IDS = {"sguide/Stage-v0": "stage", "sguide/Gazebo-v0": "gazebo"}
 
@@ -57,6 +64,17 @@ for _env_id, _world in ENV_IDS.items():
         register(id=_env_id, entry_point="common.sim.env:TurtlebotEnv", kwargs={"world": _world})
 
 __all__ = [
-    "ENV_IDS", "Box", "TurtlebotEnv", "World", "WorldError", "layout_for", "load_world",
-    "motion_for", "resolve_world", "sample_goal", "sample_goal_set", "shipped_worlds", "start_yaw",
+    "ENV_IDS",
+    "Box",
+    "TurtlebotEnv",
+    "World",
+    "WorldError",
+    "layout_for",
+    "load_world",
+    "motion_for",
+    "resolve_world",
+    "sample_goal",
+    "sample_goal_set",
+    "shipped_worlds",
+    "start_yaw",
 ]

@@ -11,13 +11,13 @@ import gymnasium as gym
 import numpy as np
 import pybullet as p
 
-from common.config import SimConfig
-from common.obs import ObsLayout
-from common.sim.goals import sample_goal, start_yaw
-from common.sim.motion import KinematicDrive, WheelDrive
-from common.sim.scene import build_scene
-from common.sim.sensors import DepthCamera, Laser
-from common.sim.world import World, resolve_world
+from sguide.common.config import SimConfig
+from sguide.common.obs import ObsLayout
+from sguide.common.sim.goals import sample_goal, start_yaw
+from sguide.common.sim.motion import KinematicDrive, WheelDrive
+from sguide.common.sim.scene import build_scene
+from sguide.common.sim.sensors import DepthCamera, Laser
+from sguide.common.sim.world import World, resolve_world
 
 MOTIONS = ("auto", "kinematic", "wheels")
 RESET_OPTIONS = ("goal", "yaw", "start")
@@ -27,10 +27,21 @@ def layout_for(cfg: SimConfig, world: World | str) -> ObsLayout:
     """The observation layout of `world`'s sensor under `cfg`."""
     w = resolve_world(world)
     if w.sensor == "laser":
-        return ObsLayout(kind="laser", stack=cfg.stack, beams=cfg.laser_beams,
-                         fov_deg=cfg.laser_fov_deg, max_range=cfg.laser_range)
-    return ObsLayout(kind="depth", stack=cfg.stack, fov_deg=cfg.depth_fov_deg,
-                     max_range=cfg.depth_range, height=cfg.depth_height, width=cfg.depth_width)
+        return ObsLayout(
+            kind="laser",
+            stack=cfg.stack,
+            beams=cfg.laser_beams,
+            fov_deg=cfg.laser_fov_deg,
+            max_range=cfg.laser_range,
+        )
+    return ObsLayout(
+        kind="depth",
+        stack=cfg.stack,
+        fov_deg=cfg.depth_fov_deg,
+        max_range=cfg.depth_range,
+        height=cfg.depth_height,
+        width=cfg.depth_width,
+    )
 
 
 def motion_for(cfg: SimConfig, world: World) -> str:
@@ -48,8 +59,10 @@ def _check_config(cfg: SimConfig) -> None:
     if cfg.stack < 1:
         raise ValueError(f"sim.stack must be >= 1, got {cfg.stack}")
     if not 0 <= cfg.v_min <= cfg.v_max or cfg.w_max <= 0:
-        raise ValueError(f"sim velocity limits need 0 <= v_min <= v_max and w_max > 0, got "
-                         f"v_min={cfg.v_min}, v_max={cfg.v_max}, w_max={cfg.w_max}")
+        raise ValueError(
+            f"sim velocity limits need 0 <= v_min <= v_max and w_max > 0, got "
+            f"v_min={cfg.v_min}, v_max={cfg.v_max}, w_max={cfg.w_max}"
+        )
     if not 0 < cfg.camera_near < cfg.depth_range:
         raise ValueError(f"sim.camera_near must be in (0, depth_range), got {cfg.camera_near}")
     if cfg.max_steps < 1 or cfg.control_dt <= 0:
@@ -75,8 +88,12 @@ class TurtlebotEnv(gym.Env):
 
     metadata = {"render_modes": [], "render_fps": 5}
 
-    def __init__(self, world: str | Path | World | None = None, config: SimConfig | None = None,
-                 render_mode: str | None = None) -> None:
+    def __init__(
+        self,
+        world: str | Path | World | None = None,
+        config: SimConfig | None = None,
+        render_mode: str | None = None,
+    ) -> None:
         if render_mode is not None:
             raise ValueError(f"render_mode {render_mode!r} not supported (use common.viz)")
         cfg = dataclasses.replace(config) if config is not None else SimConfig()
@@ -106,7 +123,8 @@ class TurtlebotEnv(gym.Env):
 
         self.action_space = gym.spaces.Box(
             low=np.array([cfg.v_min, -cfg.w_max], dtype=np.float32),
-            high=np.array([cfg.v_max, cfg.w_max], dtype=np.float32), dtype=np.float32,
+            high=np.array([cfg.v_max, cfg.w_max], dtype=np.float32),
+            dtype=np.float32,
         )
         low = np.full(lay.dim, sensor_low, dtype=np.float32)
         high = np.full(lay.dim, sensor_high, dtype=np.float32)
@@ -136,18 +154,24 @@ class TurtlebotEnv(gym.Env):
         options = dict(options or {})
         unknown = sorted(set(options) - set(RESET_OPTIONS))
         if unknown:
-            raise ValueError(f"reset: unknown option(s) {unknown}; known: {', '.join(RESET_OPTIONS)}")
+            raise ValueError(
+                f"reset: unknown option(s) {unknown}; known: {', '.join(RESET_OPTIONS)}"
+            )
         w = self.world
         start = _pair(options["start"], "start") if "start" in options else w.start
         # Same draw order as goals.sample_goal_set: goal, then heading.
-        goal = _pair(options["goal"], "goal") if "goal" in options else sample_goal(w, self.np_random)
+        goal = (
+            _pair(options["goal"], "goal") if "goal" in options else sample_goal(w, self.np_random)
+        )
         if "yaw" in options:
             try:
                 yaw = float(options["yaw"])
             except (TypeError, ValueError):
                 yaw = math.nan
             if not math.isfinite(yaw):
-                raise ValueError(f"reset option 'yaw': expected a finite number, got {options['yaw']!r}")
+                raise ValueError(
+                    f"reset option 'yaw': expected a finite number, got {options['yaw']!r}"
+                )
         else:
             yaw = start_yaw(w, self.np_random)
         if self._drive.reset(start[0], start[1], yaw):

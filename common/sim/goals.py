@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from common.sim.world import World, WorldError, resolve_world
+from sguide.common.sim.world import World, WorldError, resolve_world
 
 MAX_GOAL_TRIES = 10_000
 

@@ -15,8 +15,8 @@ import math
 
 import pybullet as p
 
-from common.config import SimConfig
-from common.sim.scene import (
+from sguide.common.config import SimConfig
+from sguide.common.sim.scene import (
     BASE_Z,
     LEFT_WHEEL,
     RIGHT_WHEEL,
@@ -62,7 +62,9 @@ class KinematicDrive:
     def _place(self) -> None:
         half = self.yaw / 2
         p.resetBasePositionAndOrientation(
-            self.scene.robot, [self.x, self.y, BASE_Z], [0.0, 0.0, math.sin(half), math.cos(half)],
+            self.scene.robot,
+            [self.x, self.y, BASE_Z],
+            [0.0, 0.0, math.sin(half), math.cos(half)],
             physicsClientId=self.scene.client,
         )
 
@@ -70,7 +72,10 @@ class KinematicDrive:
         # The base cylinder alone: wheels and casters lie within its footprint, below it, so
         # any box rising above the 15 mm ground clearance touches the base first.
         points = p.getClosestPoints(
-            self.scene.robot, self.scene.obstacles, 0.0, linkIndexA=-1,
+            self.scene.robot,
+            self.scene.obstacles,
+            0.0,
+            linkIndexA=-1,
             physicsClientId=self.scene.client,
         )
         return any(pt[8] <= 0.0 for pt in points)
@@ -94,7 +99,9 @@ class WheelDrive:
         self.dw_max = cfg.max_wheel_angular_accel * self.sub_dt
         p.setGravity(0, 0, -9.81, physicsClientId=client)
         p.setPhysicsEngineParameter(
-            fixedTimeStep=self.sub_dt, numSubSteps=0, deterministicOverlappingPairs=1,
+            fixedTimeStep=self.sub_dt,
+            numSubSteps=0,
+            deterministicOverlappingPairs=1,
             physicsClientId=client,
         )
         self._wheels = [LEFT_WHEEL, RIGHT_WHEEL]
@@ -108,11 +115,15 @@ class WheelDrive:
         # Lift the robot clear of everything and let the broadphase drop its contact
         # manifolds: their warm-start impulses would otherwise carry over from the last
         # episode and break same-seed determinism.
-        p.resetBasePositionAndOrientation(s.robot, [0, 0, 1e3], [0, 0, 0, 1], physicsClientId=s.client)
+        p.resetBasePositionAndOrientation(
+            s.robot, [0, 0, 1e3], [0, 0, 0, 1], physicsClientId=s.client
+        )
         p.performCollisionDetection(physicsClientId=s.client)
         half = yaw / 2
         p.resetBasePositionAndOrientation(
-            s.robot, [x, y, BASE_Z], [0.0, 0.0, math.sin(half), math.cos(half)],
+            s.robot,
+            [x, y, BASE_Z],
+            [0.0, 0.0, math.sin(half), math.cos(half)],
             physicsClientId=s.client,
         )
         p.resetBaseVelocity(s.robot, [0, 0, 0], [0, 0, 0], physicsClientId=s.client)
@@ -127,10 +138,15 @@ class WheelDrive:
     def _set_wheels(self) -> None:
         half_turn = self.w_now * WHEEL_SEPARATION / 2
         p.setJointMotorControlArray(
-            self.scene.robot, self._wheels, p.VELOCITY_CONTROL,
-            targetVelocities=[(self.v_now - half_turn) / WHEEL_RADIUS,
-                              (self.v_now + half_turn) / WHEEL_RADIUS],
-            forces=self._forces, physicsClientId=self.scene.client,
+            self.scene.robot,
+            self._wheels,
+            p.VELOCITY_CONTROL,
+            targetVelocities=[
+                (self.v_now - half_turn) / WHEEL_RADIUS,
+                (self.v_now + half_turn) / WHEEL_RADIUS,
+            ],
+            forces=self._forces,
+            physicsClientId=self.scene.client,
         )
 
     def step(self, v: float, w: float) -> bool:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import pybullet as p
 
 # Kobuki base (Turtlebot 2) dimensions, metres and kilograms: see common/sim/urdf.py.
-from common.sim.urdf import (  # noqa: E402,F401 - re-exported for the drive and sensors
+from sguide.common.sim.urdf import (  # noqa: E402,F401 - re-exported for the drive and sensors
     BASE_CLEARANCE,
     BASE_HEIGHT,
     BASE_MASS,
@@ -27,7 +27,7 @@ from common.sim.urdf import (  # noqa: E402,F401 - re-exported for the drive and
     WHEEL_WIDTH,
     robot_urdf_path,
 )
-from common.sim.world import World
+from sguide.common.sim.world import World
 
 LEFT_WHEEL, RIGHT_WHEEL = 0, 1  # joint indices
 FLOOR_FRICTION = 1.0
@@ -56,11 +56,17 @@ def build_obstacles(client: int, world: World) -> int:
     hx, hy = world.half_extents
     t, wh = world.wall_thickness, world.wall_height
     half_extents = [
-        [hx + t, t / 2, wh / 2], [hx + t, t / 2, wh / 2],
-        [t / 2, hy + t, wh / 2], [t / 2, hy + t, wh / 2],
+        [hx + t, t / 2, wh / 2],
+        [hx + t, t / 2, wh / 2],
+        [t / 2, hy + t, wh / 2],
+        [t / 2, hy + t, wh / 2],
     ]
-    positions = [[0, hy + t / 2, wh / 2], [0, -hy - t / 2, wh / 2],
-                 [hx + t / 2, 0, wh / 2], [-hx - t / 2, 0, wh / 2]]
+    positions = [
+        [0, hy + t / 2, wh / 2],
+        [0, -hy - t / 2, wh / 2],
+        [hx + t / 2, 0, wh / 2],
+        [-hx - t / 2, 0, wh / 2],
+    ]
     orientations = [[0.0, 0.0, 0.0, 1.0]] * 4
     colours = [[0.55, 0.55, 0.6, 1.0]] * 4
     for box in world.boxes:
@@ -68,17 +74,30 @@ def build_obstacles(client: int, world: World) -> int:
         positions.append([box.center[0], box.center[1], box.height / 2])
         orientations.append(_quat_z(box.yaw))
         colours.append([0.8, 0.5, 0.3, 1.0])
-    collisions = [p.createCollisionShape(p.GEOM_BOX, halfExtents=h, physicsClientId=client)
-                  for h in half_extents]
-    visuals = [p.createVisualShape(p.GEOM_BOX, halfExtents=h, rgbaColor=c, physicsClientId=client)
-               for h, c in zip(half_extents, colours, strict=True)]
+    collisions = [
+        p.createCollisionShape(p.GEOM_BOX, halfExtents=h, physicsClientId=client)
+        for h in half_extents
+    ]
+    visuals = [
+        p.createVisualShape(p.GEOM_BOX, halfExtents=h, rgbaColor=c, physicsClientId=client)
+        for h, c in zip(half_extents, colours, strict=True)
+    ]
     n = len(collisions)
     return p.createMultiBody(
-        baseMass=0, baseCollisionShapeIndex=-1, baseVisualShapeIndex=-1, basePosition=[0, 0, 0],
-        linkMasses=[0] * n, linkCollisionShapeIndices=collisions, linkVisualShapeIndices=visuals,
-        linkPositions=positions, linkOrientations=orientations,
-        linkInertialFramePositions=[[0, 0, 0]] * n, linkInertialFrameOrientations=[[0, 0, 0, 1]] * n,
-        linkParentIndices=[0] * n, linkJointTypes=[p.JOINT_FIXED] * n, linkJointAxis=[[0, 0, 1]] * n,
+        baseMass=0,
+        baseCollisionShapeIndex=-1,
+        baseVisualShapeIndex=-1,
+        basePosition=[0, 0, 0],
+        linkMasses=[0] * n,
+        linkCollisionShapeIndices=collisions,
+        linkVisualShapeIndices=visuals,
+        linkPositions=positions,
+        linkOrientations=orientations,
+        linkInertialFramePositions=[[0, 0, 0]] * n,
+        linkInertialFrameOrientations=[[0, 0, 0, 1]] * n,
+        linkParentIndices=[0] * n,
+        linkJointTypes=[p.JOINT_FIXED] * n,
+        linkJointAxis=[[0, 0, 1]] * n,
         physicsClientId=client,
     )
 
@@ -88,8 +107,11 @@ def build_floor(client: int, world: World) -> int:
     hx, hy = world.half_extents
     # A thin box as the floor's visual: the tiny renderer draws it reliably.
     visual = p.createVisualShape(
-        p.GEOM_BOX, halfExtents=[hx + 1, hy + 1, 0.005], visualFramePosition=[0, 0, -0.005],
-        rgbaColor=[0.9, 0.9, 0.9, 1.0], physicsClientId=client,
+        p.GEOM_BOX,
+        halfExtents=[hx + 1, hy + 1, 0.005],
+        visualFramePosition=[0, 0, -0.005],
+        rgbaColor=[0.9, 0.9, 0.9, 1.0],
+        physicsClientId=client,
     )
     floor = p.createMultiBody(0, collision, visual, physicsClientId=client)
     p.changeDynamics(floor, -1, lateralFriction=FLOOR_FRICTION, physicsClientId=client)
@@ -100,16 +122,24 @@ def build_robot(client: int) -> int:
     """The Turtlebot 2 from its URDF (common/sim/urdf.py): base, left/right wheel (joints
     0, 1), casters (2, 3). Implicit cylinders: exact shapes, not tessellated hulls."""
     robot = p.loadURDF(
-        str(robot_urdf_path()), basePosition=[0, 0, BASE_Z],
-        flags=p.URDF_USE_INERTIA_FROM_FILE | p.URDF_USE_IMPLICIT_CYLINDER, physicsClientId=client,
+        str(robot_urdf_path()),
+        basePosition=[0, 0, BASE_Z],
+        flags=p.URDF_USE_INERTIA_FROM_FILE | p.URDF_USE_IMPLICIT_CYLINDER,
+        physicsClientId=client,
     )
     for wheel in (LEFT_WHEEL, RIGHT_WHEEL):
         p.changeDynamics(robot, wheel, lateralFriction=WHEEL_FRICTION, physicsClientId=client)
         # Free the wheels from pybullet's default velocity motors; the drive sets its own.
         p.setJointMotorControl2(robot, wheel, p.VELOCITY_CONTROL, force=0, physicsClientId=client)
     for caster in (2, 3):
-        p.changeDynamics(robot, caster, lateralFriction=0.0, rollingFriction=0.0,
-                         spinningFriction=0.0, physicsClientId=client)
+        p.changeDynamics(
+            robot,
+            caster,
+            lateralFriction=0.0,
+            rollingFriction=0.0,
+            spinningFriction=0.0,
+            physicsClientId=client,
+        )
     return robot
 
 

@@ -12,8 +12,8 @@ from operator import itemgetter
 import numpy as np
 import pybullet as p
 
-from common.obs import ObsLayout
-from common.sim.scene import BASE_Z
+from sguide.common.obs import ObsLayout
+from sguide.common.sim.scene import BASE_Z
 
 _HIT_FRACTION = itemgetter(2)
 
@@ -35,15 +35,23 @@ class Laser:
         self.ray_from = np.zeros((self.beams, 3))
         self.ray_from[:, 2] = z
         self.ray_to = np.stack(
-            [self.max_range * np.cos(angles), self.max_range * np.sin(angles),
-             np.full(self.beams, z)], axis=1,
+            [
+                self.max_range * np.cos(angles),
+                self.max_range * np.sin(angles),
+                np.full(self.beams, z),
+            ],
+            axis=1,
         )
 
     def fractions(self) -> np.ndarray:
         """Hit fraction of each beam in [0, 1] (1 = nothing within range); range = f·max_range."""
         hits = p.rayTestBatch(
-            self.ray_from, self.ray_to, parentObjectUniqueId=self.robot, parentLinkIndex=-1,
-            numThreads=1, physicsClientId=self.client,
+            self.ray_from,
+            self.ray_to,
+            parentObjectUniqueId=self.robot,
+            parentLinkIndex=-1,
+            numThreads=1,
+            physicsClientId=self.client,
         )
         return np.fromiter(map(_HIT_FRACTION, hits), np.float64, self.beams)
 
@@ -73,12 +81,19 @@ class DepthCamera:
         """One image as a flat float32 array of H·W scaled depths, row-major."""
         h = self.mount_height
         view = p.computeViewMatrix(
-            [x, y, h], [x + math.cos(yaw), y + math.sin(yaw), h], [0, 0, 1],
+            [x, y, h],
+            [x + math.cos(yaw), y + math.sin(yaw), h],
+            [0, 0, 1],
             physicsClientId=self.client,
         )
         image = p.getCameraImage(
-            self.width, self.height_px, view, self.projection, shadow=0,
-            renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
+            self.width,
+            self.height_px,
+            view,
+            self.projection,
+            shadow=0,
+            renderer=p.ER_TINY_RENDERER,
+            flags=p.ER_NO_SEGMENTATION_MASK,
             physicsClientId=self.client,
         )
         buffer = np.asarray(image[3], dtype=np.float32).reshape(-1)

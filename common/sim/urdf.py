@@ -13,7 +13,7 @@ import hashlib
 import tempfile
 from pathlib import Path
 
-from common.atomic import atomic_write_bytes
+from sguide.common.atomic import atomic_write_bytes
 
 BASE_RADIUS = 0.176
 BASE_HEIGHT = 0.11
@@ -83,7 +83,9 @@ def _caster(name: str, x: float) -> str:
 def robot_urdf() -> str:
     """The URDF text. Joint order (pybullet joint indices): left wheel 0, right wheel 1,
     front caster 2, back caster 3."""
-    base_geometry = f'<geometry><cylinder radius="{BASE_RADIUS}" length="{BASE_HEIGHT}"/></geometry>'
+    base_geometry = (
+        f'<geometry><cylinder radius="{BASE_RADIUS}" length="{BASE_HEIGHT}"/></geometry>'
+    )
     return f"""<?xml version="1.0"?>
 <!-- Turtlebot 2 (Kobuki base) from primitives, written by common/sim/urdf.py -->
 <robot name="turtlebot2">

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from common.config import read_toml
+from sguide.common.config import read_toml
 
 WORLDS_DIR = Path(__file__).resolve().parent / "worlds"
 SENSOR_KINDS = ("laser", "depth")
@@ -149,8 +149,15 @@ class _Reader:
                 prefix + unknown[0], f"unknown key (allowed: {', '.join(sorted(allowed))})"
             )
 
-    def number(self, table: dict, key: str, where: str, default: float | None = None,
-               minimum: float | None = None, strict: bool = False) -> float:
+    def number(
+        self,
+        table: dict,
+        key: str,
+        where: str,
+        default: float | None = None,
+        minimum: float | None = None,
+        strict: bool = False,
+    ) -> float:
         name = f"{where}.{key}" if where else key
         if key not in table:
             if default is None:
@@ -167,7 +174,9 @@ class _Reader:
             raise self.fail(name, f"must be {relation} {minimum:g}, got {value:g}")
         return value
 
-    def pair(self, table: dict, key: str, where: str, positive: bool = False) -> tuple[float, float]:
+    def pair(
+        self, table: dict, key: str, where: str, positive: bool = False
+    ) -> tuple[float, float]:
         name = f"{where}.{key}"
         if key not in table:
             raise self.fail(name, "missing key")
@@ -178,7 +187,11 @@ class _Reader:
             raise self.fail(name, f"expected 2 numbers, got {len(value)}")
         out = []
         for i, item in enumerate(value):
-            if isinstance(item, bool) or not isinstance(item, (int, float)) or not math.isfinite(item):
+            if (
+                isinstance(item, bool)
+                or not isinstance(item, (int, float))
+                or not math.isfinite(item)
+            ):
                 raise self.fail(name, f"element {i} must be a finite number, got {item!r}")
             if positive and item <= 0:
                 raise self.fail(name, f"sizes must be > 0, got {item!r}")
@@ -246,17 +259,30 @@ def parse_world(data: dict[str, Any], source: str) -> World:
         raise r.fail("sensor.kind", f"expected one of {', '.join(SENSOR_KINDS)}, got {kind!r}")
 
     world = World(
-        name=name, source=source, arena_size=size, boxes=tuple(boxes), start=pose,
-        start_yaw=start_yaw, exclude_center=exclude_center, clearance=clearance,
-        sensor=kind, wall_thickness=wall_thickness, wall_height=wall_height,
+        name=name,
+        source=source,
+        arena_size=size,
+        boxes=tuple(boxes),
+        start=pose,
+        start_yaw=start_yaw,
+        exclude_center=exclude_center,
+        clearance=clearance,
+        sensor=kind,
+        wall_thickness=wall_thickness,
+        wall_height=wall_height,
     )
     if world.wall_distance(*pose) < ROBOT_RADIUS:
-        raise r.fail("start.pose", f"start {pose} leaves no room for the robot (radius "
-                     f"{ROBOT_RADIUS} m) inside the walls")
+        raise r.fail(
+            "start.pose",
+            f"start {pose} leaves no room for the robot (radius {ROBOT_RADIUS} m) inside the walls",
+        )
     for i, box in enumerate(world.boxes):
         if box.distance(*pose) < ROBOT_RADIUS:
-            raise r.fail("start.pose", f"start {pose} is inside or within the robot radius "
-                         f"({ROBOT_RADIUS} m) of obstacle boxes[{i}]")
+            raise r.fail(
+                "start.pose",
+                f"start {pose} is inside or within the robot radius "
+                f"({ROBOT_RADIUS} m) of obstacle boxes[{i}]",
+            )
     return world
 
 

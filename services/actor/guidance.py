@@ -13,8 +13,8 @@ from collections import deque
 
 import numpy as np
 
-from common.config import SwitchConfig
-from common.types import DDPG
+from sguide.common.config import SwitchConfig
+from sguide.common.types import DDPG
 
 
 class GuidanceSchedule:
@@ -41,7 +41,11 @@ class GuidanceSchedule:
             self._counts[d] -= s
             self._held -= s
         if self.started_at is None:
-            if self.mode == "usage" and self._held >= self.window and self.heuristic_share() < self.threshold:
+            if (
+                self.mode == "usage"
+                and self._held >= self.window
+                and self.heuristic_share() < self.threshold
+            ):
                 self.started_at = step
             elif self.mode == "fixed" and step >= self.fixed_step:
                 self.started_at = self.fixed_step
@@ -83,8 +87,15 @@ class GuidanceSchedule:
 class OrnsteinUhlenbeck:
     """OU exploration noise on the DDPG action, one process per action dimension."""
 
-    def __init__(self, theta: float, sigma: float, scale: np.ndarray, rng: np.random.Generator) -> None:
-        self.theta, self.sigma, self.scale, self.rng = theta, sigma, np.asarray(scale, np.float64), rng
+    def __init__(
+        self, theta: float, sigma: float, scale: np.ndarray, rng: np.random.Generator
+    ) -> None:
+        self.theta, self.sigma, self.scale, self.rng = (
+            theta,
+            sigma,
+            np.asarray(scale, np.float64),
+            rng,
+        )
         self.x = np.zeros(len(scale))
 
     def reset(self) -> None:

@@ -18,19 +18,21 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from common.config import Config
-from common.controllers import Controllers
-from common.interfaces import TransitionSink, WeightSource
-from common.obs import ObsLayout
-from common.switch import choose
-from common.types import DDPG, SwitchEpisode, TransitionBatch
-from services.actor.guidance import GuidanceSchedule, OrnsteinUhlenbeck
+from sguide.common.config import Config
+from sguide.common.controllers import Controllers
+from sguide.common.interfaces import TransitionSink, WeightSource
+from sguide.common.obs import ObsLayout
+from sguide.common.switch import choose
+from sguide.common.types import DDPG, SwitchEpisode, TransitionBatch
+from sguide.services.actor.guidance import GuidanceSchedule, OrnsteinUhlenbeck
 
 
 class ObservationSource(Protocol):
     """The sim or a real robot: Gymnasium's reset/step with the env's info keys."""
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]: ...
+    def reset(
+        self, *, seed: int | None = None, options: dict | None = None
+    ) -> tuple[np.ndarray, dict]: ...
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]: ...
 
@@ -72,7 +74,9 @@ class _Episode:
     executed_counts: np.ndarray = field(default_factory=lambda: np.zeros(3, dtype=np.int64))
 
 
-def credited_returns(rewards: np.ndarray, decision_steps: np.ndarray, gamma: float, kind: str) -> np.ndarray:
+def credited_returns(
+    rewards: np.ndarray, decision_steps: np.ndarray, gamma: float, kind: str
+) -> np.ndarray:
     """The return R each switch decision is credited with.
 
     `episode` (the paper's Eq. 8): every decision gets the episode's discounted return
@@ -111,7 +115,10 @@ class ActorLoop:
         sim = cfg.sim
         self.controllers = Controllers(layout, cfg.controllers, sim)
         self.noise = OrnsteinUhlenbeck(
-            cfg.ddpg.ou_theta, cfg.ddpg.ou_sigma, np.array([sim.v_max - sim.v_min, 2 * sim.w_max]) / 2, self.rng
+            cfg.ddpg.ou_theta,
+            cfg.ddpg.ou_sigma,
+            np.array([sim.v_max - sim.v_min, 2 * sim.w_max]) / 2,
+            self.rng,
         )
         self.guidance = GuidanceSchedule(cfg.switch)
         self.active = np.array([name in cfg.switch.controllers for name in ("ddpg", "pid", "oa")])
@@ -146,7 +153,9 @@ class ActorLoop:
         self._held = 0
         self.noise.reset()
         if self.observer:
-            self.observer("episode_start", actor=self.actor_id, episode=self.episodes, info=self._info)
+            self.observer(
+                "episode_start", actor=self.actor_id, episode=self.episodes, info=self._info
+            )
 
     def _decide(self, obs: np.ndarray) -> None:
         probs = self.policy.switch_probs(obs) * self.active
@@ -167,7 +176,9 @@ class ActorLoop:
         obs = self._obs
         if self._held % self.cfg.switch.decision_every == 0:
             if self._held:
-                self.guidance.record(self._ep.decisions[-1], self.cfg.switch.decision_every, self.env_step)
+                self.guidance.record(
+                    self._ep.decisions[-1], self.cfg.switch.decision_every, self.env_step
+                )
             if self.env_step % self.poll_every == 0:
                 self.poll_weights()
             self._decide(obs)
@@ -181,7 +192,9 @@ class ActorLoop:
         self._held += 1
         self.env_step += 1
         if self.observer:
-            self.observer("step", actor=self.actor_id, controller=self._executed, info=info, action=action)
+            self.observer(
+                "step", actor=self.actor_id, controller=self._executed, info=info, action=action
+            )
         if len(self._chunk) >= self.cfg.actor.chunk:
             self.flush()
         self._obs, self._info = next_obs, info
@@ -191,11 +204,15 @@ class ActorLoop:
 
     def _end_episode(self, info: dict) -> EpisodeSummary:
         ep = self._ep
-        self.guidance.record(ep.decisions[-1], (self._held - 1) % self.cfg.switch.decision_every + 1, self.env_step)
+        self.guidance.record(
+            ep.decisions[-1], (self._held - 1) % self.cfg.switch.decision_every + 1, self.env_step
+        )
         self.flush()
         event = info.get("event") or "timeout"
         rewards = np.asarray(ep.rewards, dtype=np.float64)
-        returns = credited_returns(rewards, np.asarray(ep.decision_steps), self.cfg.ddpg.gamma, self.cfg.switch.return_kind)
+        returns = credited_returns(
+            rewards, np.asarray(ep.decision_steps), self.cfg.ddpg.gamma, self.cfg.switch.return_kind
+        )
         episode = SwitchEpisode(
             obs=np.stack(ep.decision_obs).astype(np.float32),
             decision=np.asarray(ep.decisions, dtype=np.int8),
@@ -205,7 +222,9 @@ class ActorLoop:
         )
         self.sink.add_switch_episode(episode, self.version)
         usage = ep.executed_counts / max(1, ep.executed_counts.sum())
-        summary = EpisodeSummary(self.episodes, len(rewards), float(rewards.sum()), event, usage, self.env_step)
+        summary = EpisodeSummary(
+            self.episodes, len(rewards), float(rewards.sum()), event, usage, self.env_step
+        )
         if self.observer:
             self.observer("episode_end", actor=self.actor_id, summary=summary, info=info)
         self.episodes += 1

@@ -39,17 +39,26 @@ from pathlib import Path
 
 import zenoh
 
-from common.config import Config, ConfigError
-from common.policy import Policy, policy_weight_shapes
-from common.viz import Viz
-from services import service_common as sc
-from services.actor.loop import ActorLoop
-from services.actor.sources import ActorSource, make_source
-from services.actor.transport import Pacer, ZenohLimiter, ZenohSink, ZenohWeightSource
+from sguide.common.config import Config, ConfigError
+from sguide.common.policy import Policy, policy_weight_shapes
+from sguide.common.viz import Viz
+from sguide.services import service_common as sc
+from sguide.services.actor.loop import ActorLoop
+from sguide.services.actor.sources import ActorSource, make_source
+from sguide.services.actor.transport import Pacer, ZenohLimiter, ZenohSink, ZenohWeightSource
 
 PROG = "sguide actor"
-LOG_FIELDS = ("env_step", "steps_per_s", "episodes", "weight_version", "weights_received", "chunks_sent",
-              "throttled_s", "episode_return", "success_rate")
+LOG_FIELDS = (
+    "env_step",
+    "steps_per_s",
+    "episodes",
+    "weight_version",
+    "weights_received",
+    "chunks_sent",
+    "throttled_s",
+    "episode_return",
+    "success_rate",
+)
 # Pause after the last chunk before closing, so zenoh sends what is still queued.
 CLOSE_LINGER_S = 0.5
 THROTTLE_SLEEP_S = 0.005  # one pause while this actor's insert allowance is used up
@@ -59,7 +68,7 @@ def initial_weights(source: ActorSource, cfg: Config) -> dict:
     """The learner's step-0 policy weights, built locally (torch only on this path)."""
     import torch
 
-    from services.learner.learner import Learner
+    from sguide.services.learner.learner import Learner
 
     torch.set_num_threads(1)
     return Learner(source.layout, cfg, cfg.train.seed).policy_weights()
@@ -68,8 +77,14 @@ def initial_weights(source: ActorSource, cfg: Config) -> dict:
 class ActorService:
     """One ActorLoop wired to Zenoh, with stats."""
 
-    def __init__(self, cfg: Config, actor_id: int, logger: logging.Logger, run_dir: Path | None = None,
-                 steps: int | None = None) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        actor_id: int,
+        logger: logging.Logger,
+        run_dir: Path | None = None,
+        steps: int | None = None,
+    ) -> None:
         """Open the observation source and the view (before connecting: a bad world is
         reported at once). `run` ends after `steps` env steps (None: when stopped)."""
         self.cfg, self.actor_id, self.logger, self.steps = cfg, actor_id, logger, steps
@@ -96,39 +111,78 @@ class ActorService:
         weights (at most actor.weights_wait_s from the learner, else local ones)."""
         cfg, run, layout = self.cfg, self.cfg.bus.run_id, self.source.layout
         self.sink = ZenohSink(session, run, self.actor_id)
-        self.weights = ZenohWeightSource(session, run, policy_weight_shapes(layout, cfg), self.logger)
+        self.weights = ZenohWeightSource(
+            session, run, policy_weight_shapes(layout, cfg), self.logger
+        )
         self.limiter = ZenohLimiter(session, run, self.logger)
-        self.presence = sc.Presence(session, run, sc.PresenceConfig(
-            "actor", str(self.actor_id), cfg.actor.stats_every_s, cfg.actor.log_every_s, LOG_FIELDS),
-            self.logger)
+        self.presence = sc.Presence(
+            session,
+            run,
+            sc.PresenceConfig(
+                "actor",
+                str(self.actor_id),
+                cfg.actor.stats_every_s,
+                cfg.actor.log_every_s,
+                LOG_FIELDS,
+            ),
+            self.logger,
+        )
+
         def starting() -> None:  # stats while waiting: alive, not stepping yet
-            self.presence.tick(lambda: {"env_step": 0, "starting": 1,
-                                        "replay_subscribed": float(self.sink.subscribed)})
+            self.presence.tick(
+                lambda: {
+                    "env_step": 0,
+                    "starting": 1,
+                    "replay_subscribed": float(self.sink.subscribed),
+                }
+            )
 
         if not self.sink.wait_for_subscriber(cfg.actor.replay_wait_s, stop, starting):
-            self.logger.info("no replay subscribed within %gs: acting anyway (the replay will report "
-                             "the chunks it missed as gaps)", cfg.actor.replay_wait_s)
+            self.logger.info(
+                "no replay subscribed within %gs: acting anyway (the replay will report "
+                "the chunks it missed as gaps)",
+                cfg.actor.replay_wait_s,
+            )
         if not self.weights.wait(cfg.actor.weights_wait_s, stop, starting):
-            self.logger.info("no weights from the learner within %gs: acting with local version-0 weights",
-                             cfg.actor.weights_wait_s)
+            self.logger.info(
+                "no weights from the learner within %gs: acting with local version-0 weights",
+                cfg.actor.weights_wait_s,
+            )
             self.weights.offer(0, initial_weights(self.source, cfg))
-        self.loop = ActorLoop(self.source, layout, cfg, Policy(layout, cfg), self.sink, self.weights,
-                              seed=cfg.train.seed + self.actor_id, actor_id=self.actor_id,
-                              observer=self.viz.observe if self.viz.enabled else None)
+        self.loop = ActorLoop(
+            self.source,
+            layout,
+            cfg,
+            Policy(layout, cfg),
+            self.sink,
+            self.weights,
+            seed=cfg.train.seed + self.actor_id,
+            actor_id=self.actor_id,
+            observer=self.viz.observe if self.viz.enabled else None,
+        )
         self.step_rate(0)
 
     def stats(self) -> dict[str, float]:
         loop, sink = self.loop, self.sink
         return {
-            "env_step": loop.env_step, "steps_per_s": self.step_rate(loop.env_step), "episodes": loop.episodes,
-            "weight_version": loop.version, "weights_received": self.weights.received,
-            "weights_rejected": self.weights.rejects.total, "chunks_sent": sink.chunks_sent,
-            "transitions_sent": sink.transitions_sent, "episodes_sent": sink.episodes_sent,
-            "episode_return": self.last_return, "replay_subscribed": float(sink.subscribed),
+            "env_step": loop.env_step,
+            "steps_per_s": self.step_rate(loop.env_step),
+            "episodes": loop.episodes,
+            "weight_version": loop.version,
+            "weights_received": self.weights.received,
+            "weights_rejected": self.weights.rejects.total,
+            "chunks_sent": sink.chunks_sent,
+            "transitions_sent": sink.transitions_sent,
+            "episodes_sent": sink.episodes_sent,
+            "episode_return": self.last_return,
+            "replay_subscribed": float(sink.subscribed),
             "success_rate": sum(self.recent) / len(self.recent) if self.recent else 0.0,
-            "throttle": float(self.cfg.actor.throttle), "paced": float(self.paced),
-            "throttled_s": self.throttled_s, "throttle_waits": self.throttle_waits,
-            "limiter_received": self.limiter.received, "limiter_rejected": self.limiter.rejects.total,
+            "throttle": float(self.cfg.actor.throttle),
+            "paced": float(self.paced),
+            "throttled_s": self.throttled_s,
+            "throttle_waits": self.throttle_waits,
+            "limiter_received": self.limiter.received,
+            "limiter_rejected": self.limiter.rejects.total,
             "insert_share": self.pacer.share,
         }
 
@@ -143,11 +197,18 @@ class ActorService:
             self.paced = fresh
             if fresh:
                 lim = self.pacer.latest
-                self.logger.info("pacing to the replay's rate limiter (R %g, error buffer %g, %d actor(s))",
-                                 lim.samples_per_insert, lim.error_buffer, lim.actors)
+                self.logger.info(
+                    "pacing to the replay's rate limiter (R %g, error buffer %g, %d actor(s))",
+                    lim.samples_per_insert,
+                    lim.error_buffer,
+                    lim.actors,
+                )
             else:
-                self.logger.info("no limiter message for %gs: stepping unthrottled (the data can outrun the "
-                                 "learner; nothing is lost)", self.pacer.stale_s)
+                self.logger.info(
+                    "no limiter message for %gs: stepping unthrottled (the data can outrun the "
+                    "learner; nothing is lost)",
+                    self.pacer.stale_s,
+                )
         return fresh
 
     def may_step(self) -> bool:
@@ -170,9 +231,13 @@ class ActorService:
 
     def run(self, stop: threading.Event) -> None:
         steps, throttle = self.steps, self.cfg.actor.throttle
-        self.logger.info("actor %d acting (source %s, weights version %d, %s)", self.actor_id,
-                         self.cfg.actor.source, self.loop.version,
-                         "paced by the replay's limiter" if throttle else "throttle off")
+        self.logger.info(
+            "actor %d acting (source %s, weights version %d, %s)",
+            self.actor_id,
+            self.cfg.actor.source,
+            self.loop.version,
+            "paced by the replay's limiter" if throttle else "throttle off",
+        )
         while not stop.is_set() and (steps is None or self.loop.env_step < steps):
             if throttle:
                 self.pace(stop)
@@ -201,10 +266,15 @@ class ActorService:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = sc.parser(PROG, "Run one actor: the sim (or a robot) stepped by controllers and the stochastic "
-                  "switch, experience published to the replay, weights taken from the learner.")
+    p = sc.parser(
+        PROG,
+        "Run one actor: the sim (or a robot) stepped by controllers and the stochastic "
+        "switch, experience published to the replay, weights taken from the learner.",
+    )
     p.add_argument("--id", type=int, help="actor id, unique in the run (default actor.id)")
-    p.add_argument("--steps", type=int, metavar="N", help="stop after N env steps (default: run until stopped)")
+    p.add_argument(
+        "--steps", type=int, metavar="N", help="stop after N env steps (default: run until stopped)"
+    )
     return p
 
 

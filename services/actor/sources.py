@@ -18,9 +18,9 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from common.config import Config
-from common.obs import ObsLayout
-from services.actor.loop import ObservationSource
+from sguide.common.config import Config
+from sguide.common.obs import ObsLayout
+from sguide.services.actor.loop import ObservationSource
 
 
 @runtime_checkable
@@ -38,13 +38,15 @@ class SimSource:
     """The pybullet Turtlebot 2 of `cfg.sim` (its world, sensor, reward and episode rules)."""
 
     def __init__(self, cfg: Config) -> None:
-        from common.sim import TurtlebotEnv  # pybullet: only where the sim is used
+        from sguide.common.sim import TurtlebotEnv  # pybullet: only where the sim is used
 
         self.env = TurtlebotEnv(config=cfg.sim)
         self.layout: ObsLayout = self.env.layout
         self.world = self.env.world
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+    def reset(
+        self, *, seed: int | None = None, options: dict | None = None
+    ) -> tuple[np.ndarray, dict]:
         return self.env.reset(seed=seed, options=options)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:

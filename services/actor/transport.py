@@ -33,10 +33,10 @@ from collections.abc import Callable
 
 import zenoh
 
-from common import bus, keys
-from common import messages as m
-from common.interfaces import Weights
-from common.types import SwitchEpisode, TransitionBatch
+from sguide.common.interfaces import Weights
+from sguide.common.transport import bus, keys
+from sguide.common.transport import messages as m
+from sguide.common.types import SwitchEpisode, TransitionBatch
 
 
 class ZenohSink:
@@ -55,22 +55,35 @@ class ZenohSink:
         """Whether anyone (the replay) subscribes to this actor's transitions now."""
         return bool(self._chunks.matching_status.matching)
 
-    def wait_for_subscriber(self, timeout: float, stop: threading.Event | None = None,
-                            idle: Callable[[], None] | None = None) -> bool:
+    def wait_for_subscriber(
+        self,
+        timeout: float,
+        stop: threading.Event | None = None,
+        idle: Callable[[], None] | None = None,
+    ) -> bool:
         """Wait up to `timeout` s for a subscriber of the transitions (calling `idle` now and
         then); True once there is one."""
         return _wait(lambda: self.subscribed, timeout, stop, idle)
 
     def add_transitions(self, batch: TransitionBatch, version: int) -> None:
-        chunk = m.TransitionChunk(actor=self.actor_id, seq=self.chunks_sent, first=self.transitions_sent,
-                                  version=max(0, int(version)), batch=batch)
+        chunk = m.TransitionChunk(
+            actor=self.actor_id,
+            seq=self.chunks_sent,
+            first=self.transitions_sent,
+            version=max(0, int(version)),
+            batch=batch,
+        )
         self._chunks.put(m.encode(chunk))
         self.chunks_sent += 1
         self.transitions_sent += batch.size
 
     def add_switch_episode(self, episode: SwitchEpisode, version: int) -> None:
-        msg = m.EpisodeMessage(actor=self.actor_id, seq=self.episodes_sent, version=max(0, int(version)),
-                               episode=episode)
+        msg = m.EpisodeMessage(
+            actor=self.actor_id,
+            seq=self.episodes_sent,
+            version=max(0, int(version)),
+            episode=episode,
+        )
         self._episodes.put(m.encode(msg))
         self.episodes_sent += 1
 
@@ -82,8 +95,13 @@ class ZenohSink:
 class ZenohWeightSource:
     """The newest valid weights from the learner, for `poll` (never blocks)."""
 
-    def __init__(self, session: zenoh.Session, run_id: str, shapes: dict[str, tuple[int, ...]],
-                 logger: logging.Logger | None = None) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run_id: str,
+        shapes: dict[str, tuple[int, ...]],
+        logger: logging.Logger | None = None,
+    ) -> None:
         self.shapes = shapes
         self.rejects = m.Rejects("weights", logger=logger)
         self.received = 0  # messages that brought a newer version
@@ -124,8 +142,12 @@ class ZenohWeightSource:
             if version > self._version:
                 self._version, self._weights = version, weights
 
-    def wait(self, timeout: float, stop: threading.Event | None = None,
-             idle: Callable[[], None] | None = None) -> bool:
+    def wait(
+        self,
+        timeout: float,
+        stop: threading.Event | None = None,
+        idle: Callable[[], None] | None = None,
+    ) -> bool:
         """Wait up to `timeout` s for the first weights (calling `idle` now and then); True
         once there are some."""
         return _wait(lambda: self.version >= 0, timeout, stop, idle)
@@ -142,8 +164,12 @@ class ZenohWeightSource:
         self._inbox.close()
 
 
-def _wait(done: Callable[[], bool], timeout: float, stop: threading.Event | None,
-          idle: Callable[[], None] | None) -> bool:
+def _wait(
+    done: Callable[[], bool],
+    timeout: float,
+    stop: threading.Event | None,
+    idle: Callable[[], None] | None,
+) -> bool:
     deadline = time.monotonic() + timeout
     while not done():
         if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
@@ -191,10 +217,14 @@ class Pacer:
 class ZenohLimiter:
     """The newest valid LimiterMessage of the run's replay (`poll` never blocks)."""
 
-    def __init__(self, session: zenoh.Session, run_id: str, logger: logging.Logger | None = None) -> None:
+    def __init__(
+        self, session: zenoh.Session, run_id: str, logger: logging.Logger | None = None
+    ) -> None:
         self.rejects = m.Rejects("limiter", logger=logger)
         self.received = 0
-        self._inbox = bus.Inbox.subscribe(session, keys.replay_limiter(run_id), capacity=4, latest_only=True)
+        self._inbox = bus.Inbox.subscribe(
+            session, keys.replay_limiter(run_id), capacity=4, latest_only=True
+        )
 
     def poll(self) -> m.LimiterMessage | None:
         """The newest message queued since the last poll (None if nothing new and valid)."""

@@ -15,7 +15,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
-from common.atomic import atomic_write_bytes
+from sguide.common.atomic import atomic_write_bytes
 
 
 class CheckpointError(RuntimeError):

@@ -16,11 +16,11 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from common.switch import log_probs as switch_log_probs
-from services.learner.learner import ADAM_BETAS, ADAM_EPS, Engine, switch_metrics
+from sguide.common.switch import log_probs as switch_log_probs
+from sguide.services.learner.learner import ADAM_BETAS, ADAM_EPS, Engine, switch_metrics
 
 if TYPE_CHECKING:
-    from services.learner.learner import Learner
+    from sguide.services.learner.learner import Learner
 
 _threshold_backward = torch.ops.aten.threshold_backward.grad_input  # grad * (input > 0)
 _HAS_FUSED_ADAM = hasattr(torch, "_fused_adam_")

@@ -21,13 +21,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from common.config import Config, ConfigError
-from common.nets import Nets, build_nets
-from common.obs import ObsLayout
-from common.switch import log_probs as switch_log_probs
-from common.switch import switch_spec
-from common.types import SampledBatch, SwitchEpisode
-from services.learner import losses
+from sguide.common.config import Config, ConfigError
+from sguide.common.nets import Nets, build_nets
+from sguide.common.obs import ObsLayout
+from sguide.common.switch import log_probs as switch_log_probs
+from sguide.common.switch import switch_spec
+from sguide.common.types import SampledBatch, SwitchEpisode
+from sguide.services.learner import losses
 
 IMPLS = ("auto", "fused", "plain")
 CENTRINGS = ("learned", "moving-average")
@@ -65,7 +65,7 @@ class Learner:
         self.step = 0  # DDPG updates done
         self.switch_step = 0  # switch updates done
         if impl == "fused":
-            from services.learner.fused import FusedEngine
+            from sguide.services.learner.fused import FusedEngine
 
             self._engine: Engine = FusedEngine(self)
         else:

@@ -44,27 +44,39 @@ import numpy as np
 import torch
 import zenoh
 
-from common import bus, keys
-from common import messages as m
-from common.config import Config, ConfigError, to_dict
-from common.policy_file import save_policy_file
-from common.types import SampledBatch
-from common.viz import Viz
-from services import service_common as sc
-from services.learner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from services.learner.learner import Learner
+from sguide.common.config import Config, ConfigError, to_dict
+from sguide.common.policy_file import save_policy_file
+from sguide.common.transport import bus, keys
+from sguide.common.transport import messages as m
+from sguide.common.types import SampledBatch
+from sguide.common.viz import Viz
+from sguide.services import service_common as sc
+from sguide.services.learner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from sguide.services.learner.learner import Learner
 
 PROG = "sguide learner"
 CHECKPOINT = "checkpoint.safetensors"
 MAX_BACKOFF_FACTOR = 16  # repeated refusals stretch the pause up to this many backoff_s
-LOG_FIELDS = ("step", "updates_per_s", "weight_version", "weight_lag_mean", "episodes", "mean_return",
-              "success_rate", "critic_loss", "actor_loss", "refused")
+LOG_FIELDS = (
+    "step",
+    "updates_per_s",
+    "weight_version",
+    "weight_lag_mean",
+    "episodes",
+    "mean_return",
+    "success_rate",
+    "critic_loss",
+    "actor_loss",
+    "refused",
+)
 VIZ_EVERY = 100  # updates between learner figures in the Rerun view
 USAGE_EPISODES = 50  # recent switch episodes in the overall controller shares
 SWITCH_FIELDS = ("switch_loss", "baseline_loss", "switch_entropy", "p_ddpg", "p_pid", "p_oa")
 
 
-def take_replies(replies: list[bus.Reply], rejects: m.Rejects, obs_dim: int) -> tuple[list[SampledBatch], list[str]]:
+def take_replies(
+    replies: list[bus.Reply], rejects: m.Rejects, obs_dim: int
+) -> tuple[list[SampledBatch], list[str]]:
     """The batches among the replay's `replies`, and the statuses of the refusals
     (``not_ready`` / ``rate_limited``); a bad reply is counted in `rejects` and dropped."""
     batches, refusals = [], []
@@ -85,8 +97,15 @@ def take_replies(replies: list[bus.Reply], rejects: m.Rejects, obs_dim: int) -> 
 class Prefetcher:
     """Keeps `depth` sample requests in flight; the decoded batches queue in `ready`."""
 
-    def __init__(self, session: zenoh.Session, run_id: str, cfg: Config, obs_dim: int,
-                 step: Callable[[], int], rejects: m.Rejects) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run_id: str,
+        cfg: Config,
+        obs_dim: int,
+        step: Callable[[], int],
+        rejects: m.Rejects,
+    ) -> None:
         lc = cfg.learner
         self.session, self.key, self.obs_dim = session, keys.replay_sample(run_id), obs_dim
         self.batch_size, self.depth = cfg.ddpg.batch_size, lc.prefetch
@@ -107,8 +126,12 @@ class Prefetcher:
             now = time.monotonic()
             if now >= hold_until:
                 while len(pending) + self.ready.qsize() < self.depth:
-                    request = m.encode(m.SampleRequest(batch_size=self.batch_size, step=int(self.step())))
-                    pending.append(bus.start_query(self.session, self.key, request, timeout=self.timeout))
+                    request = m.encode(
+                        m.SampleRequest(batch_size=self.batch_size, step=int(self.step()))
+                    )
+                    pending.append(
+                        bus.start_query(self.session, self.key, request, timeout=self.timeout)
+                    )
             if not pending:
                 self._stop.wait(max(0.001, min(pause, hold_until - now)))
                 continue
@@ -145,11 +168,17 @@ class Prefetcher:
 class LearnerService:
     """The Learner, its bus endpoints and its files; `run` until stopped or max updates."""
 
-    def __init__(self, cfg: Config, run_dir: Path, resume: bool, logger: logging.Logger,
-                 max_updates: int | None = None) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        run_dir: Path,
+        resume: bool,
+        logger: logging.Logger,
+        max_updates: int | None = None,
+    ) -> None:
         """Build the Learner, restore its checkpoint and open the view (before connecting:
         a bad config or checkpoint is reported at once). `run` ends at `max_updates`."""
-        from common.sim import layout_for
+        from sguide.common.sim import layout_for
 
         self.cfg, self.run_dir, self.logger, self.max_updates = cfg, run_dir, logger, max_updates
         lc = cfg.learner
@@ -164,7 +193,9 @@ class LearnerService:
         if resume and self.path.exists():
             self.restore()
         self.rejects = m.Rejects("rejects", logger=logger)
-        self.recent: deque[tuple[float, bool, int]] = deque(maxlen=lc.recent_episodes)  # return, reach, lag
+        self.recent: deque[tuple[float, bool, int]] = deque(
+            maxlen=lc.recent_episodes
+        )  # return, reach, lag
         self.pending_episodes: list = []
         self.metrics: dict[str, float] = {}
         self.switch_metrics: dict[str, float] = {}
@@ -180,15 +211,22 @@ class LearnerService:
         self.episodes = bus.Inbox.subscribe(session, keys.episodes(run), capacity=1024)
         self.priorities = bus.declare_publisher(session, keys.replay_priorities(run))
         self.weights = bus.LatestPublisher(session, keys.weights(run))
-        self.presence = sc.Presence(session, run, sc.PresenceConfig(
-            "learner", "0", lc.stats_every_s, lc.log_every_s, LOG_FIELDS), self.logger)
-        self.prefetch = Prefetcher(session, run, self.cfg, self.layout.dim, lambda: self.learner.step,
-                                   self.rejects)
+        self.presence = sc.Presence(
+            session,
+            run,
+            sc.PresenceConfig("learner", "0", lc.stats_every_s, lc.log_every_s, LOG_FIELDS),
+            self.logger,
+        )
+        self.prefetch = Prefetcher(
+            session, run, self.cfg, self.layout.dim, lambda: self.learner.step, self.rejects
+        )
 
     # ------------------------------------------------------------------ learning
     def broadcast(self) -> None:
         step = self.learner.step
-        msg = m.WeightsMessage(version=step, step=step, time=time.time(), weights=self.learner.policy_weights())
+        msg = m.WeightsMessage(
+            version=step, step=step, time=time.time(), weights=self.learner.policy_weights()
+        )
         self.weights.put(m.encode(msg))
         self.weight_version = step
 
@@ -207,12 +245,15 @@ class LearnerService:
             self.save_policy()
 
     def take_episodes(self) -> None:
-        received = self.episodes.drain_decoded(m.decode_episode, self.rejects, max_items=256,
-                                               obs_dim=self.layout.dim)
+        received = self.episodes.drain_decoded(
+            m.decode_episode, self.rejects, max_items=256, obs_dim=self.layout.dim
+        )
         for key, msg in received:
             ep = msg.episode
             self.episodes_seen += 1
-            self.recent.append((ep.episode_return, ep.event == "reach", self.weight_version - msg.version))
+            self.recent.append(
+                (ep.episode_return, ep.event == "reach", self.weight_version - msg.version)
+            )
             self.pending_episodes.append((key, ep))
             self.usage.append(np.bincount(ep.decision, minlength=3)[:3])
         if received and self.viz.enabled:
@@ -221,29 +262,42 @@ class LearnerService:
         while len(self.pending_episodes) >= n:
             batch, self.pending_episodes = self.pending_episodes[:n], self.pending_episodes[n:]
             try:
-                self.switch_metrics = self.learner.update_switch([ep for _, ep in batch]) or self.switch_metrics
+                self.switch_metrics = (
+                    self.learner.update_switch([ep for _, ep in batch]) or self.switch_metrics
+                )
             except ValueError as e:  # e.g. a decision for a controller not in play
                 self.rejects.add("episode", batch[0][0], str(e))
 
     def view_stats(self) -> None:
         """The learner's figures in the Rerun view, on the ``update`` timeline."""
         recent = self.recent
-        values = {"updates_per_s": self.viz_rate(self.learner.step),
-                  "weight_lag": float(np.mean([r[2] for r in recent])) if recent else 0.0}
+        values = {
+            "updates_per_s": self.viz_rate(self.learner.step),
+            "weight_lag": float(np.mean([r[2] for r in recent])) if recent else 0.0,
+        }
         for k in ("critic_loss", "actor_loss", "q_mean", "td_abs_mean"):
             if k in self.metrics:
                 values[k] = self.metrics[k]
-        values.update({k: self.switch_metrics[k] for k in SWITCH_FIELDS if k in self.switch_metrics})
+        values.update(
+            {k: self.switch_metrics[k] for k in SWITCH_FIELDS if k in self.switch_metrics}
+        )
         self.viz.learner_stats(values, self.learner.step)
 
     # ------------------------------------------------------------------ files
     def save_policy(self) -> None:
-        save_policy_file(self.policy_path, self.learner.policy_weights(), self.cfg,
-                         {"learner_step": self.learner.step})
+        save_policy_file(
+            self.policy_path,
+            self.learner.policy_weights(),
+            self.cfg,
+            {"learner_step": self.learner.step},
+        )
 
     def checkpoint(self) -> None:
-        meta = {"config": json.dumps(to_dict(self.cfg)), "step": str(self.learner.step),
-                "episodes_seen": str(self.episodes_seen)}
+        meta = {
+            "config": json.dumps(to_dict(self.cfg)),
+            "step": str(self.learner.step),
+            "episodes_seen": str(self.episodes_seen),
+        }
         save_checkpoint(self.path, self.learner.state_dict(), meta)
         self.checkpoints += 1
         self.save_policy()
@@ -254,24 +308,30 @@ class LearnerService:
             self.learner.load_state_dict(tensors)
             self.episodes_seen = int(meta.get("episodes_seen", "0"))
         except (CheckpointError, ValueError, KeyError) as e:
-            raise ConfigError(f"cannot restore the learner checkpoint {self.path} ({e}); "
-                              "fix it, move it away or start with --no-resume") from None
+            raise ConfigError(
+                f"cannot restore the learner checkpoint {self.path} ({e}); "
+                "fix it, move it away or start with --no-resume"
+            ) from None
         self.logger.info("restored %s at step %d", self.path, self.learner.step)
 
     # ------------------------------------------------------------------ stats
     def stats(self) -> dict[str, float]:
         recent = self.recent
         values = {
-            "step": self.learner.step, "updates_per_s": self.update_rate(self.learner.step),
-            "switch_step": self.learner.switch_step, "weight_version": self.weight_version,
+            "step": self.learner.step,
+            "updates_per_s": self.update_rate(self.learner.step),
+            "switch_step": self.learner.switch_step,
+            "weight_version": self.weight_version,
             "weight_lag_mean": float(np.mean([r[2] for r in recent])) if recent else 0.0,
             "episodes": self.episodes_seen,
             "mean_return": float(np.mean([r[0] for r in recent])) if recent else 0.0,
             "success_rate": float(np.mean([r[1] for r in recent])) if recent else 0.0,
-            "refused": self.prefetch.refused, "unanswered": self.prefetch.unanswered,
+            "refused": self.prefetch.refused,
+            "unanswered": self.prefetch.unanswered,
             "rate_limited": self.prefetch.refusals.get("rate_limited", 0),
             "not_ready": self.prefetch.refusals.get("not_ready", 0),
-            "prefetched": self.prefetch.ready.qsize(), "rejected": self.rejects.total,
+            "prefetched": self.prefetch.ready.qsize(),
+            "rejected": self.rejects.total,
             "checkpoints": self.checkpoints,
         }
         for k in ("critic_loss", "actor_loss", "q_mean", "td_abs_mean"):
@@ -288,9 +348,13 @@ class LearnerService:
         self.update_rate(self.learner.step)
         self.viz_rate(self.learner.step)
         self.broadcast()
-        self.logger.info("learning from %s at step %d (%s engine); weights on %s",
-                         keys.replay_sample(self.cfg.bus.run_id), self.learner.step, self.learner.impl,
-                         keys.weights(self.cfg.bus.run_id))
+        self.logger.info(
+            "learning from %s at step %d (%s engine); weights on %s",
+            keys.replay_sample(self.cfg.bus.run_id),
+            self.learner.step,
+            self.learner.impl,
+            keys.weights(self.cfg.bus.run_id),
+        )
         while not stop.is_set() and (max_updates is None or self.learner.step < max_updates):
             self.take_episodes()
             batch = self.prefetch.get(timeout=0.02)
@@ -319,24 +383,51 @@ class LearnerService:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = sc.parser(PROG, "Run the learner: DDPG on batches sampled from the replay service, REINFORCE on "
-                  "the actors' switch episodes, versioned weight broadcasts; checkpoints under "
-                  "<run dir>/learner, the policy in <run dir>/policy.safetensors.")
-    p.add_argument("--max-updates", type=int, metavar="N",
-                   help="stop once the learner step reaches N (default: run until stopped)")
-    p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
-                   help="restore <run dir>/learner/checkpoint.safetensors if it exists (default: yes)")
+    p = sc.parser(
+        PROG,
+        "Run the learner: DDPG on batches sampled from the replay service, REINFORCE on "
+        "the actors' switch episodes, versioned weight broadcasts; checkpoints under "
+        "<run dir>/learner, the policy in <run dir>/policy.safetensors.",
+    )
+    p.add_argument(
+        "--max-updates",
+        type=int,
+        metavar="N",
+        help="stop once the learner step reaches N (default: run until stopped)",
+    )
+    p.add_argument(
+        "--resume",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="restore <run dir>/learner/checkpoint.safetensors if it exists (default: yes)",
+    )
     return p
 
 
 def check_config(cfg: Config, max_updates: int | None) -> None:
     lc = cfg.learner
-    sc.positive("learner", lc, ("broadcast_every", "prefetch", "checkpoint_every", "policy_every",
-                                "sample_timeout_s", "backoff_s", "recent_episodes", "stats_every_s",
-                                "log_every_s"))
+    sc.positive(
+        "learner",
+        lc,
+        (
+            "broadcast_every",
+            "prefetch",
+            "checkpoint_every",
+            "policy_every",
+            "sample_timeout_s",
+            "backoff_s",
+            "recent_episodes",
+            "stats_every_s",
+            "log_every_s",
+        ),
+    )
     sc.positive("switch", cfg.switch, ("episodes_per_update",))
     sc.positive("train", cfg.train, ("threads",))
-    sc.require(max_updates is None or max_updates >= 0, "--max-updates", f"must be >= 0, got {max_updates!r}")
+    sc.require(
+        max_updates is None or max_updates >= 0,
+        "--max-updates",
+        f"must be >= 0, got {max_updates!r}",
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -346,7 +437,9 @@ def main(argv: list[str] | None = None) -> int:
         cfg, run_dir = sc.load_service_config(args)
         check_config(cfg, args.max_updates)
         logger = sc.setup_logging("learner")
-        service = sc.construct(lambda: LearnerService(cfg, run_dir, args.resume, logger, args.max_updates))
+        service = sc.construct(
+            lambda: LearnerService(cfg, run_dir, args.resume, logger, args.max_updates)
+        )
         return sc.serve(cfg, service, logger)
 
     return sc.run_guarded(PROG, body)

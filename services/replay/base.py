@@ -6,31 +6,41 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.types import SampledBatch, TransitionBatch
-from services.replay import kernels
-from services.replay.storage import TransitionStore
+from sguide.common.types import SampledBatch, TransitionBatch
+from sguide.services.replay import kernels
+from sguide.services.replay.storage import TransitionStore
 
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 FLOAT64_MAX = float(np.finfo(np.float64).max)
 
 
-def check_priorities(priorities: object, n: int, where: str, limit: float = FLOAT64_MAX) -> np.ndarray:
+def check_priorities(
+    priorities: object, n: int, where: str, limit: float = FLOAT64_MAX
+) -> np.ndarray:
     """`priorities` as float64 [n], or ValueError naming what is wrong with them."""
     try:
         p = np.asarray(priorities, dtype=np.float64)
     except (TypeError, ValueError):
-        raise ValueError(f"{where}: priorities must be numbers, got {type(priorities).__name__}") from None
+        raise ValueError(
+            f"{where}: priorities must be numbers, got {type(priorities).__name__}"
+        ) from None
     if p.shape != (n,):
         raise ValueError(f"{where}: priorities have shape {p.shape}, expected ({n},)")
     if n and not (p.min() >= 0.0 and p.max() <= limit):  # one pass each; NaN and inf fail
         if np.isnan(p).any():
-            raise ValueError(f"{where}: priorities contain NaN at positions {np.flatnonzero(np.isnan(p))[:8].tolist()}")
+            raise ValueError(
+                f"{where}: priorities contain NaN at positions {np.flatnonzero(np.isnan(p))[:8].tolist()}"
+            )
         if np.isinf(p).any():
-            raise ValueError(f"{where}: priorities contain inf at positions {np.flatnonzero(np.isinf(p))[:8].tolist()}")
+            raise ValueError(
+                f"{where}: priorities contain inf at positions {np.flatnonzero(np.isinf(p))[:8].tolist()}"
+            )
         if (p < 0).any():
             raise ValueError(f"{where}: priorities must be >= 0, got {float(p.min())!r}")
         kept_as = "float32" if limit == FLOAT32_MAX else "float64"
-        raise ValueError(f"{where}: priorities must be <= {limit:g} (kept as {kept_as}), got {float(p.max())!r}")
+        raise ValueError(
+            f"{where}: priorities must be <= {limit:g} (kept as {kept_as}), got {float(p.max())!r}"
+        )
     return p
 
 
@@ -77,9 +87,11 @@ class ReplayTable:
         if n == 0:
             return
         slots = self.store.write(batch)
-        self._set(slots, p[n - slots.shape[0]:])
+        self._set(slots, p[n - slots.shape[0] :])
 
-    def sample(self, batch_size: int, rng: np.random.Generator, beta: float | None = None) -> SampledBatch:
+    def sample(
+        self, batch_size: int, rng: np.random.Generator, beta: float | None = None
+    ) -> SampledBatch:
         n = self.store.size
         if n == 0:
             raise ValueError("replay sample: the table is empty")
@@ -95,7 +107,9 @@ class ReplayTable:
         kernels.importance_weights(probs, n, float(beta), weights)
         return SampledBatch(self.store.gather(slots), slots, self.store.keys[slots], weights)
 
-    def update_priorities(self, indices: np.ndarray, keys: np.ndarray, priorities: np.ndarray) -> int:
+    def update_priorities(
+        self, indices: np.ndarray, keys: np.ndarray, priorities: np.ndarray
+    ) -> int:
         indices = np.asarray(indices, dtype=np.int64)
         keys = np.asarray(keys, dtype=np.int64)
         p = np.asarray(priorities, dtype=np.float64)
@@ -106,7 +120,9 @@ class ReplayTable:
                 "must be equal 1-D shapes"
             )
         live = np.empty(n, dtype=np.bool_)
-        applied = kernels.check_update(indices, keys, self.store.keys, p, self._priority_limit, live)
+        applied = kernels.check_update(
+            indices, keys, self.store.keys, p, self._priority_limit, live
+        )
         if applied < 0:  # say exactly what was wrong
             self.store.live(indices, keys)
             check_priorities(p, n, "update_priorities", self._priority_limit)
@@ -138,8 +154,12 @@ class ReplayTable:
         try:
             kind = bytes(np.asarray(state["table.kind"], dtype=np.uint8)).decode(errors="replace")
             if kind != self.kind:
-                raise ValueError(f"replay state is of a {kind!r} table, this table is {self.kind!r}")
-            samples_drawn, stale_updates = (int(v) for v in np.asarray(state["table.counters"]).reshape(2))
+                raise ValueError(
+                    f"replay state is of a {kind!r} table, this table is {self.kind!r}"
+                )
+            samples_drawn, stale_updates = (
+                int(v) for v in np.asarray(state["table.counters"]).reshape(2)
+            )
             store = self.store.parse_state(state)
             priority = self._parse_priority_state(state, store["size"])
         except KeyError as e:
@@ -178,5 +198,3 @@ class ReplayTable:
 def strata(batch_size: int, total: float, rng: np.random.Generator) -> np.ndarray:
     """One uniform point in each of `batch_size` equal segments of [0, total)."""
     return (np.arange(batch_size) + rng.random(batch_size)) * (total / batch_size)
-
-

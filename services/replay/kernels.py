@@ -114,7 +114,9 @@ def _radix_sort_desc(pri, slots):
 
 
 @njit(cache=True)
-def heap_resort(heap_pri, heap_slot, slot_pos, size, snap_pri, snap_slot, snap_size, dirty, dirty_list, n_dirty):
+def heap_resort(
+    heap_pri, heap_slot, slot_pos, size, snap_pri, snap_slot, snap_size, dirty, dirty_list, n_dirty
+):
     """Sort the heap array exactly by descending priority (a sorted array is a valid
     heap) and make it the new snapshot; clears the dirty set. Returns the snapshot size.
 

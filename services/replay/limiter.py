@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from common import messages as m
+from sguide.common.transport import messages as m
 
 MAX_MISSING = 10_000  # per actor: gaps remembered (a late chunk may still fill them)
 
@@ -21,7 +21,11 @@ class RateLimiter:
     """Sample-to-insert ratio with an error buffer, counted in updates (see module doc)."""
 
     def __init__(self, ratio: float, min_size: int, error_buffer: float) -> None:
-        self.ratio, self.min_size, self.error_buffer = float(ratio), int(min_size), float(error_buffer)
+        self.ratio, self.min_size, self.error_buffer = (
+            float(ratio),
+            int(min_size),
+            float(error_buffer),
+        )
         self.inserted = 0  # transitions ever inserted
         self.sampled = 0.0  # updates ever served
 
@@ -47,10 +51,18 @@ class RateLimiter:
 
     def message(self, seq: int, actors: int, counted: dict[str, int]) -> m.LimiterMessage:
         """The state the actors pace themselves by (`counted`: see LimiterMessage)."""
-        return m.LimiterMessage(seq=seq, time=time.time(), inserted=self.inserted, sampled=self.sampled,
-                                samples_per_insert=self.ratio, error_buffer=self.error_buffer,
-                                min_size=self.min_size, actors=max(1, actors), allowance=self.insert_allowance(),
-                                counted=counted)
+        return m.LimiterMessage(
+            seq=seq,
+            time=time.time(),
+            inserted=self.inserted,
+            sampled=self.sampled,
+            samples_per_insert=self.ratio,
+            error_buffer=self.error_buffer,
+            min_size=self.min_size,
+            actors=max(1, actors),
+            allowance=self.insert_allowance(),
+            counted=counted,
+        )
 
 
 @dataclass
@@ -64,7 +76,9 @@ class ActorSeqs:
     duplicates: int = 0  # chunks seen again (not inserted)
     lost: int = 0  # gaps forgotten (MAX_MISSING or a restart of the actor)
     restarts: int = 0
-    through: int = 0  # transitions of the actor's current run through its newest chunk (first + len)
+    through: int = (
+        0  # transitions of the actor's current run through its newest chunk (first + len)
+    )
 
     @property
     def gaps(self) -> int:

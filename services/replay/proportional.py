@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.replay import kernels
-from services.replay.base import ReplayTable, check_priorities, strata
+from sguide.services.replay import kernels
+from sguide.services.replay.base import ReplayTable, check_priorities, strata
 
 
 class ProportionalTable(ReplayTable):
@@ -31,7 +31,9 @@ class ProportionalTable(ReplayTable):
             raise ValueError(f"replay eps must be >= 0, got {eps!r}")
         self.alpha = float(alpha)
         self.eps = float(eps)
-        self.leaf0 = 1 << max(0, (self.capacity - 1).bit_length())  # leaves: [leaf0, leaf0 + capacity)
+        self.leaf0 = 1 << max(
+            0, (self.capacity - 1).bit_length()
+        )  # leaves: [leaf0, leaf0 + capacity)
         self.tree_sum = np.zeros(2 * self.leaf0)  # of (p + eps)^alpha
         self.tree_max = np.zeros(2 * self.leaf0)  # of the raw p
 
@@ -48,7 +50,9 @@ class ProportionalTable(ReplayTable):
     def _draw(self, batch_size: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         total = self.tree_sum[1]
         slots = np.empty(batch_size, dtype=np.int64)
-        kernels.tree_find(self.tree_sum, self.leaf0, strata(batch_size, total, rng), self.store.size, slots)
+        kernels.tree_find(
+            self.tree_sum, self.leaf0, strata(batch_size, total, rng), self.store.size, slots
+        )
         return slots, self.tree_sum[self.leaf0 + slots] / total
 
     def _priority_state(self) -> dict[str, np.ndarray]:
@@ -58,7 +62,9 @@ class ProportionalTable(ReplayTable):
     def _parse_priority_state(self, state: dict[str, np.ndarray], size: int) -> dict:
         p = np.asarray(state["proportional.priorities"], dtype=np.float64)
         if p.shape != (size,):
-            raise ValueError(f"replay state: proportional.priorities has shape {p.shape}, expected ({size},)")
+            raise ValueError(
+                f"replay state: proportional.priorities has shape {p.shape}, expected ({size},)"
+            )
         check_priorities(p, size, "replay state")
         return {"priorities": p}
 

@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.replay import kernels
-from services.replay.base import FLOAT32_MAX, ReplayTable
+from sguide.services.replay import kernels
+from sguide.services.replay.base import FLOAT32_MAX, ReplayTable
 
 
 class RankTable(ReplayTable):
@@ -67,17 +67,31 @@ class RankTable(ReplayTable):
     def resort(self) -> None:
         """Sort the heap array exactly by descending priority (it stays a valid heap)."""
         self.snap_size = kernels.heap_resort(
-            self.heap_pri, self.heap_slot, self.slot_pos, self.heap_size,
-            self.snap_pri, self.snap_slot, self.snap_size, self.dirty, self.dirty_list, self.n_dirty,
+            self.heap_pri,
+            self.heap_slot,
+            self.slot_pos,
+            self.heap_size,
+            self.snap_pri,
+            self.snap_slot,
+            self.snap_size,
+            self.dirty,
+            self.dirty_list,
+            self.n_dirty,
         )
         self.n_dirty = 0
         self.changes_since_sort = 0
 
     def _set(self, slots: np.ndarray, priorities: np.ndarray) -> None:
         self.heap_size, self.n_dirty = kernels.heap_set(
-            self.heap_pri, self.heap_slot, self.slot_pos, self.heap_size,
-            slots, priorities,  # cast to the heap's int32/float32 inside
-            self.dirty, self.dirty_list, self.n_dirty,
+            self.heap_pri,
+            self.heap_slot,
+            self.slot_pos,
+            self.heap_size,
+            slots,
+            priorities,  # cast to the heap's int32/float32 inside
+            self.dirty,
+            self.dirty_list,
+            self.n_dirty,
         )
         self.changes_since_sort += 1
         if self.changes_since_sort >= self.resort_every:
@@ -93,7 +107,13 @@ class RankTable(ReplayTable):
         slots = np.empty(batch_size, dtype=np.int64)
         probs = np.empty(batch_size)
         kernels.rank_draw(
-            self.cum_mass, self.heap_size, self.alpha, rng.random(batch_size), self.heap_slot, slots, probs
+            self.cum_mass,
+            self.heap_size,
+            self.alpha,
+            rng.random(batch_size),
+            self.heap_slot,
+            slots,
+            probs,
         )
         return slots, probs
 

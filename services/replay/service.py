@@ -51,23 +51,44 @@ from safetensors import safe_open
 from safetensors.numpy import load_file
 from safetensors.numpy import save as st_save
 
-from common import bus, keys
-from common import messages as m
-from common.atomic import atomic_write_bytes
-from common.config import Config, ConfigError
-from common.viz import Viz
-from services import service_common as sc
-from services.replay.limiter import RateLimiter, SeqTracker
-from services.replay.table import make_table
+from sguide.common.atomic import atomic_write_bytes
+from sguide.common.config import Config, ConfigError
+from sguide.common.transport import bus, keys
+from sguide.common.transport import messages as m
+from sguide.common.viz import Viz
+from sguide.services import service_common as sc
+from sguide.services.replay.limiter import RateLimiter, SeqTracker
+from sguide.services.replay.table import make_table
 
 PROG = "sguide replay"
 CHECKPOINT = "checkpoint.safetensors"
 RATE_LIMITED = "rate_limited"  # the reply to a request beyond the limiter's budget
 MAX_ACTOR_STATS = 100  # actors with their own per-actor stats entries
-LOG_FIELDS = ("size", "inserted", "insert_per_s", "sample_per_s", "samples_per_insert", "rate_limited",
-              "learner_behind", "rejected", "gaps", "duplicates", "actors")
-VIZ_FIELDS = ("size", "insert_per_s", "sample_per_s", "samples_per_insert", "learner_behind", "data_outrun",
-              "rate_limited", "not_ready", "rejected", "gaps")
+LOG_FIELDS = (
+    "size",
+    "inserted",
+    "insert_per_s",
+    "sample_per_s",
+    "samples_per_insert",
+    "rate_limited",
+    "learner_behind",
+    "rejected",
+    "gaps",
+    "duplicates",
+    "actors",
+)
+VIZ_FIELDS = (
+    "size",
+    "insert_per_s",
+    "sample_per_s",
+    "samples_per_insert",
+    "learner_behind",
+    "data_outrun",
+    "rate_limited",
+    "not_ready",
+    "rejected",
+    "gaps",
+)
 
 
 @dataclass
@@ -86,7 +107,7 @@ class ReplayService:
     def __init__(self, cfg: Config, run_dir: Path, resume: bool, logger: logging.Logger) -> None:
         """Build the table and restore its checkpoint (before connecting: a bad config or
         checkpoint is reported at once)."""
-        from common.sim import layout_for  # the observation size of the configured world
+        from sguide.common.sim import layout_for  # the observation size of the configured world
 
         self.cfg, self.run_dir, self.logger = cfg, run_dir, logger
         self.obs_dim = layout_for(cfg.sim, cfg.sim.world).dim
@@ -112,19 +133,28 @@ class ReplayService:
         self.chunks = bus.Inbox.subscribe(session, keys.transitions(run), capacity=rs.inbox)
         self.priorities = bus.Inbox.subscribe(session, keys.replay_priorities(run), capacity=1024)
         self.queries = bus.QueryInbox(session, keys.replay_sample(run), capacity=256)
-        self.limiter_pub = bus.declare_publisher(session, keys.replay_limiter(run), block=False, express=True)
+        self.limiter_pub = bus.declare_publisher(
+            session, keys.replay_limiter(run), block=False, express=True
+        )
         self.actors_alive = bus.AliveWatch(session, keys.alive(run, "actor"))
-        self.presence = sc.Presence(session, run, sc.PresenceConfig(
-            "replay", "0", rs.stats_every_s, rs.log_every_s, LOG_FIELDS), self.logger)
+        self.presence = sc.Presence(
+            session,
+            run,
+            sc.PresenceConfig("replay", "0", rs.stats_every_s, rs.log_every_s, LOG_FIELDS),
+            self.logger,
+        )
 
     # ------------------------------------------------------------------ handling
     def take_chunk(self, item: bus.Received) -> None:
-        chunk = self.rejects.decode(m.decode_transition_chunk, item.payload, sender=item.key,
-                                    obs_dim=self.obs_dim)
+        chunk = self.rejects.decode(
+            m.decode_transition_chunk, item.payload, sender=item.key, obs_dim=self.obs_dim
+        )
         if chunk is None:
             return
         if str(chunk.actor) != keys.last_chunk(item.key):
-            self.rejects.add("actor", item.key, f"chunk of actor {chunk.actor} on the key of another actor")
+            self.rejects.add(
+                "actor", item.key, f"chunk of actor {chunk.actor} on the key of another actor"
+            )
             return
         if not self.seqs.accept(chunk.actor, chunk.seq):
             return
@@ -150,7 +180,9 @@ class ReplayService:
 
     def answer(self, q: zenoh.Query) -> None:
         try:
-            req = self.rejects.decode(m.decode_sample_request, bus.query_payload(q), sender="sample query")
+            req = self.rejects.decode(
+                m.decode_sample_request, bus.query_payload(q), sender="sample query"
+            )
             if req is None:
                 q.reply_err(b"bad sample request")
                 return
@@ -191,27 +223,45 @@ class ReplayService:
         lim, c = self.limiter, self.counters
         actors = self.seqs.actors
         values = {
-            "size": len(self.table), "inserted": lim.inserted, "sampled": c.sampled_transitions,
-            "sampled_updates": lim.sampled, "insert_per_s": self.insert_rate(lim.inserted),
-            "sample_per_s": self.sample_rate(c.sampled_transitions), "rejected": self.rejects.total,
-            "rate_limited": c.rate_limited, "not_ready": c.not_ready, "sample_requests": c.sample_requests,
+            "size": len(self.table),
+            "inserted": lim.inserted,
+            "sampled": c.sampled_transitions,
+            "sampled_updates": lim.sampled,
+            "insert_per_s": self.insert_rate(lim.inserted),
+            "sample_per_s": self.sample_rate(c.sampled_transitions),
+            "rejected": self.rejects.total,
+            "rate_limited": c.rate_limited,
+            "not_ready": c.not_ready,
+            "sample_requests": c.sample_requests,
             "samples_per_insert": lim.sampled / lim.inserted if lim.inserted else 0.0,
-            "samples_per_insert_target": lim.ratio, "error_buffer": lim.error_buffer,
-            "min_size": lim.min_size, "sample_budget": lim.budget(), "learner_behind": lim.behind(),
-            "insert_allowance": lim.insert_allowance(), "limiter_sent": self.limiter_sent,
+            "samples_per_insert_target": lim.ratio,
+            "error_buffer": lim.error_buffer,
+            "min_size": lim.min_size,
+            "sample_budget": lim.budget(),
+            "learner_behind": lim.behind(),
+            "insert_allowance": lim.insert_allowance(),
+            "limiter_sent": self.limiter_sent,
             "data_outrun": max(0.0, lim.behind() - lim.error_buffer),
             "priority_updates": c.priority_updates,
             "stale_priorities": getattr(self.table, "stale_updates", 0),
-            "actors": len(actors), "chunks": sum(s.chunks for s in actors.values()),
+            "actors": len(actors),
+            "chunks": sum(s.chunks for s in actors.values()),
             "gaps": sum(s.gaps for s in actors.values()),
             "duplicates": sum(s.duplicates for s in actors.values()),
-            "actor_restarts": sum(s.restarts for s in actors.values()), "checkpoints": c.checkpoints,
+            "actor_restarts": sum(s.restarts for s in actors.values()),
+            "checkpoints": c.checkpoints,
         }
         values.update({f"rejected.{reason}": n for reason, n in self.rejects.counts().items()})
         for a in sorted(actors)[:MAX_ACTOR_STATS]:
             s = actors[a]
-            values.update({f"actor.{a}.chunks": s.chunks, f"actor.{a}.transitions": s.transitions,
-                           f"actor.{a}.gaps": s.gaps, f"actor.{a}.duplicates": s.duplicates})
+            values.update(
+                {
+                    f"actor.{a}.chunks": s.chunks,
+                    f"actor.{a}.transitions": s.transitions,
+                    f"actor.{a}.gaps": s.gaps,
+                    f"actor.{a}.duplicates": s.duplicates,
+                }
+            )
         return values
 
     # ------------------------------------------------------------------ checkpoints
@@ -233,18 +283,30 @@ class ReplayService:
             arrays = load_file(str(self.path))
             with safe_open(str(self.path), framework="np") as f:
                 meta = f.metadata() or {}
-            self.table.load_state_dict({k[6:]: v for k, v in arrays.items() if k.startswith("table/")})
+            self.table.load_state_dict(
+                {k[6:]: v for k, v in arrays.items() if k.startswith("table/")}
+            )
             limiter = json.loads(meta["limiter"])
             counters = json.loads(meta["counters"])
             self.seqs.load_state(json.loads(meta["seqs"]))
             self.rng.bit_generator.state = json.loads(meta["rng"])
         except (ValueError, KeyError, TypeError, OSError) as e:
-            raise ConfigError(f"cannot restore the replay checkpoint {self.path} ({type(e).__name__}: {e}); "
-                              "fix it, move it away or start with --no-resume") from None
-        self.limiter.inserted, self.limiter.sampled = int(limiter["inserted"]), float(limiter["sampled"])
+            raise ConfigError(
+                f"cannot restore the replay checkpoint {self.path} ({type(e).__name__}: {e}); "
+                "fix it, move it away or start with --no-resume"
+            ) from None
+        self.limiter.inserted, self.limiter.sampled = (
+            int(limiter["inserted"]),
+            float(limiter["sampled"]),
+        )
         self.counters = Counters(**counters)
-        self.logger.info("restored %s: %d transitions, %d inserted, %d actors", self.path, len(self.table),
-                         self.limiter.inserted, len(self.seqs.actors))
+        self.logger.info(
+            "restored %s: %d transitions, %d inserted, %d actors",
+            self.path,
+            len(self.table),
+            self.limiter.inserted,
+            len(self.seqs.actors),
+        )
 
     # ------------------------------------------------------------------ loop
     def run(self, stop: threading.Event) -> None:
@@ -252,10 +314,15 @@ class ReplayService:
         limiter_every = self.cfg.replay_service.limiter_every_s
         next_checkpoint = time.monotonic() + every if every > 0 else float("inf")
         next_limiter = time.monotonic()
-        self.logger.info("serving %s (table %s, capacity %d, min_size %d, R %g, error buffer %g)",
-                         keys.replay_sample(self.cfg.bus.run_id), self.cfg.replay.kind,
-                         self.cfg.replay.capacity, self.limiter.min_size, self.limiter.ratio,
-                         self.limiter.error_buffer)
+        self.logger.info(
+            "serving %s (table %s, capacity %d, min_size %d, R %g, error buffer %g)",
+            keys.replay_sample(self.cfg.bus.run_id),
+            self.cfg.replay.kind,
+            self.cfg.replay.capacity,
+            self.limiter.min_size,
+            self.limiter.ratio,
+            self.limiter.error_buffer,
+        )
         while not stop.is_set():
             busy = False
             for item in self.chunks.drain(64):
@@ -298,20 +365,36 @@ class ReplayService:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = sc.parser(PROG, "Run the prioritized replay service: transition chunks in, sampled batches out "
-                  "(rate-limited), priority updates in; checkpoints under <run dir>/replay.")
-    p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
-                   help="restore <run dir>/replay/checkpoint.safetensors if it exists (default: yes)")
+    p = sc.parser(
+        PROG,
+        "Run the prioritized replay service: transition chunks in, sampled batches out "
+        "(rate-limited), priority updates in; checkpoints under <run dir>/replay.",
+    )
+    p.add_argument(
+        "--resume",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="restore <run dir>/replay/checkpoint.safetensors if it exists (default: yes)",
+    )
     return p
 
 
 def check_config(cfg: Config) -> None:
     rs = cfg.replay_service
-    sc.positive("replay_service", rs, ("samples_per_insert", "stats_every_s", "log_every_s", "inbox",
-                                       "limiter_every_s"))
+    sc.positive(
+        "replay_service",
+        rs,
+        ("samples_per_insert", "stats_every_s", "log_every_s", "inbox", "limiter_every_s"),
+    )
     sc.positive("replay_service", rs, ("checkpoint_every_s",), allow_zero=True)
-    sc.require(rs.error_buffer >= 1, "replay_service.error_buffer", f"must be >= 1 update, got {rs.error_buffer!r}")
-    sc.require(cfg.replay.min_size >= 0, "replay.min_size", f"must be >= 0, got {cfg.replay.min_size!r}")
+    sc.require(
+        rs.error_buffer >= 1,
+        "replay_service.error_buffer",
+        f"must be >= 1 update, got {rs.error_buffer!r}",
+    )
+    sc.require(
+        cfg.replay.min_size >= 0, "replay.min_size", f"must be >= 0, got {cfg.replay.min_size!r}"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

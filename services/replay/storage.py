@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.types import TransitionBatch
+from sguide.common.types import TransitionBatch
 
 # Per-transition fields: name -> (dtype handed out, trailing shape; None stands for the
 # obs dim). All are kept as float32 columns of one row per slot (controller indices are
@@ -29,8 +29,11 @@ def _columns(obs_dim: int) -> dict[str, slice]:
     """Where each field lives in a row."""
     d = obs_dim
     return {
-        "obs": slice(0, d), "next_obs": slice(d, 2 * d), "action": slice(2 * d, 2 * d + 2),
-        "reward": slice(2 * d + 2, 2 * d + 3), "done": slice(2 * d + 3, 2 * d + 4),
+        "obs": slice(0, d),
+        "next_obs": slice(d, 2 * d),
+        "action": slice(2 * d, 2 * d + 2),
+        "reward": slice(2 * d + 2, 2 * d + 3),
+        "done": slice(2 * d + 3, 2 * d + 4),
         "controller": slice(2 * d + 4, 2 * d + 5),
     }
 
@@ -71,7 +74,9 @@ class TransitionStore:
             raise TypeError(f"replay insert expects a TransitionBatch, got {type(batch).__name__}")
         n = int(np.shape(batch.reward)[0]) if np.ndim(batch.reward) == 1 else -1
         if n < 0:
-            raise ValueError(f"replay insert: reward must be 1-D [N], got shape {np.shape(batch.reward)}")
+            raise ValueError(
+                f"replay insert: reward must be 1-D [N], got shape {np.shape(batch.reward)}"
+            )
         obs_dim = self.obs_dim if self.obs_dim is not None else int(np.shape(batch.obs)[-1])
         for name, (_, shape) in FIELDS.items():
             want = (n, *(obs_dim if d is None else d for d in shape))
@@ -85,7 +90,9 @@ class TransitionStore:
         n = batch.size
         if self.obs_dim is None:
             self._allocate(int(np.shape(batch.obs)[-1]))
-        skip = max(0, n - self.capacity)  # more than capacity: the first ones would be evicted at once
+        skip = max(
+            0, n - self.capacity
+        )  # more than capacity: the first ones would be evicted at once
         self.next_slot = (self.next_slot + skip) % self.capacity
         self.next_key += skip
         n -= skip
@@ -107,6 +114,7 @@ class TransitionStore:
             values = rows[:, self.columns[name]]
             fields[name] = np.ascontiguousarray(values if shape else values[:, 0], dtype=dtype)
         return TransitionBatch(**fields)
+
     def live(self, indices: np.ndarray, keys: np.ndarray) -> np.ndarray:
         """Mask of (index, key) pairs whose slot still holds that transition."""
         if indices.shape != keys.shape or indices.ndim != 1:
@@ -126,20 +134,35 @@ class TransitionStore:
         state = {f"store.{name}": self.field(name, slice(0, n)) for name in self.columns}
         state["store.keys"] = self.keys[:n].copy()
         state["store.counters"] = np.array(
-            [self.capacity, -1 if self.obs_dim is None else self.obs_dim, n, self.next_slot, self.next_key],
+            [
+                self.capacity,
+                -1 if self.obs_dim is None else self.obs_dim,
+                n,
+                self.next_slot,
+                self.next_key,
+            ],
             dtype=np.int64,
         )
         return state
 
     def parse_state(self, state: dict[str, np.ndarray]) -> dict:
         """Check `state_dict()` output against this store; no side effects."""
-        capacity, obs_dim, n, next_slot, next_key = (int(v) for v in np.asarray(state["store.counters"]).reshape(5))
+        capacity, obs_dim, n, next_slot, next_key = (
+            int(v) for v in np.asarray(state["store.counters"]).reshape(5)
+        )
         if capacity != self.capacity:
             raise ValueError(f"replay state has capacity {capacity}, this table {self.capacity}")
         if obs_dim > 0 and self.obs_dim is not None and obs_dim != self.obs_dim:
             raise ValueError(f"replay state has obs_dim {obs_dim}, this table {self.obs_dim}")
-        if not 0 <= n <= capacity or not 0 <= next_slot < capacity or next_key < n or (obs_dim <= 0 and n):
-            raise ValueError(f"replay state counters out of range: size {n}, next slot {next_slot}, next key {next_key}")
+        if (
+            not 0 <= n <= capacity
+            or not 0 <= next_slot < capacity
+            or next_key < n
+            or (obs_dim <= 0 and n)
+        ):
+            raise ValueError(
+                f"replay state counters out of range: size {n}, next slot {next_slot}, next key {next_key}"
+            )
         keys = np.asarray(state["store.keys"], dtype=np.int64)
         if keys.shape != (n,):
             raise ValueError(f"replay state: store.keys has shape {keys.shape}, expected ({n},)")
@@ -149,9 +172,18 @@ class TransitionStore:
                 src = np.asarray(state[f"store.{name}"])
                 want = (n, *(obs_dim if d is None else d for d in shape))
                 if src.shape != want:
-                    raise ValueError(f"replay state: store.{name} has shape {src.shape}, expected {want}")
+                    raise ValueError(
+                        f"replay state: store.{name} has shape {src.shape}, expected {want}"
+                    )
                 fields[name] = src
-        return {"obs_dim": obs_dim, "size": n, "next_slot": next_slot, "next_key": next_key, "keys": keys, "fields": fields}
+        return {
+            "obs_dim": obs_dim,
+            "size": n,
+            "next_slot": next_slot,
+            "next_key": next_key,
+            "keys": keys,
+            "fields": fields,
+        }
 
     def apply_state(self, parsed: dict) -> None:
         """Replace the contents with a `parse_state` result."""

@@ -41,14 +41,19 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import ReplayConfig
-from common.interfaces import Table
-from services.replay.base import ReplayTable, check_priorities, strata
-from services.replay.proportional import ProportionalTable
-from services.replay.rank import RankTable
+from sguide.common.config import ReplayConfig
+from sguide.common.interfaces import Table
+from sguide.services.replay.base import ReplayTable, check_priorities, strata
+from sguide.services.replay.proportional import ProportionalTable
+from sguide.services.replay.rank import RankTable
 
 __all__ = [
-    "ProportionalTable", "RankTable", "ReplayTable", "UniformTable", "check_priorities", "make_table",
+    "ProportionalTable",
+    "RankTable",
+    "ReplayTable",
+    "UniformTable",
+    "check_priorities",
+    "make_table",
 ]
 
 
@@ -89,9 +94,14 @@ class UniformTable(ReplayTable):
     def _parse_priority_state(self, state: dict[str, np.ndarray], size: int) -> dict:
         p = np.asarray(state["uniform.priorities"], dtype=np.float64)
         if p.shape != (size,):
-            raise ValueError(f"replay state: uniform.priorities has shape {p.shape}, expected ({size},)")
+            raise ValueError(
+                f"replay state: uniform.priorities has shape {p.shape}, expected ({size},)"
+            )
         check_priorities(p, size, "replay state")
-        return {"priorities": p, "max_seen": float(np.asarray(state["uniform.max_seen"]).reshape(1)[0])}
+        return {
+            "priorities": p,
+            "max_seen": float(np.asarray(state["uniform.max_seen"]).reshape(1)[0]),
+        }
 
     def _apply_priority_state(self, parsed: dict) -> None:
         n = parsed["priorities"].shape[0]
@@ -104,13 +114,21 @@ def make_table(cfg: ReplayConfig, obs_dim: int) -> Table:
     """The table `cfg.kind` names, sized and parameterised from `cfg`."""
     if cfg.kind == "rank":
         return RankTable(
-            cfg.capacity, obs_dim, alpha=cfg.alpha, beta0=cfg.beta0,
-            beta_steps=cfg.beta_steps, resort_every=cfg.resort_every,
+            cfg.capacity,
+            obs_dim,
+            alpha=cfg.alpha,
+            beta0=cfg.beta0,
+            beta_steps=cfg.beta_steps,
+            resort_every=cfg.resort_every,
         )
     if cfg.kind == "proportional":
         return ProportionalTable(
-            cfg.capacity, obs_dim, alpha=cfg.alpha_proportional, beta0=cfg.beta0_proportional,
-            beta_steps=cfg.beta_steps, eps=cfg.eps,
+            cfg.capacity,
+            obs_dim,
+            alpha=cfg.alpha_proportional,
+            beta0=cfg.beta0_proportional,
+            beta_steps=cfg.beta_steps,
+            eps=cfg.eps,
         )
     if cfg.kind == "uniform":
         return UniformTable(cfg.capacity, obs_dim)

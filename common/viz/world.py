@@ -16,11 +16,15 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
-from common.types import DDPG, OA, PID
+from sguide.common.types import DDPG, OA, PID
 
 # Three fixed, distinct colours, indexed by controller (common.types: DDPG, PID, OA = 0, 1, 2):
 # DDPG blue, PID orange, OA purple. Event colours below are kept distinct from these.
-CONTROLLER_COLORS: tuple[tuple[int, int, int], ...] = ((31, 119, 180), (255, 127, 14), (148, 103, 189))
+CONTROLLER_COLORS: tuple[tuple[int, int, int], ...] = (
+    (31, 119, 180),
+    (255, 127, 14),
+    (148, 103, 189),
+)
 assert (DDPG, PID, OA) == (0, 1, 2)
 EVENT_COLORS: dict[str, tuple[int, int, int]] = {
     "reach": (44, 160, 44),
@@ -111,7 +115,9 @@ def arena_outline(size: tuple[float, float]) -> np.ndarray:
     return box_outline(Box(center=(0.0, 0.0), size=size))
 
 
-def laser_rays(x: float, y: float, yaw: float, ranges: np.ndarray, angles: np.ndarray) -> np.ndarray:
+def laser_rays(
+    x: float, y: float, yaw: float, ranges: np.ndarray, angles: np.ndarray
+) -> np.ndarray:
     """Segments [n, 2, 2] from the robot to each beam's end; angles relative to the heading."""
     a = yaw + angles
     ends = np.stack([x + ranges * np.cos(a), y + ranges * np.sin(a)], axis=-1)
@@ -132,6 +138,7 @@ def pack_colors(rgb: np.ndarray) -> np.ndarray:
 
 
 PACKED_CONTROLLER_COLORS = pack_colors(np.array(CONTROLLER_COLORS))
+
 
 def segments(points: np.ndarray) -> np.ndarray:
     """Consecutive points [n+1, 2] as n two-point segments [n, 2, 2]."""
@@ -165,7 +172,10 @@ class Styles:
     def __init__(self) -> None:
         self.laser = batches(rr.LineStrips2D.from_fields(colors=_packed(LASER_COLOR), radii=0.008))
         # Static on each trajectory slot: strip width, and the radii of its goal and end marker.
-        self.trajectory = batches(rr.LineStrips2D.from_fields(radii=0.03), rr.Points2D.from_fields(radii=[GOAL_RADIUS, END_RADIUS]))
+        self.trajectory = batches(
+            rr.LineStrips2D.from_fields(radii=0.03),
+            rr.Points2D.from_fields(radii=[GOAL_RADIUS, END_RADIUS]),
+        )
         self._robot: dict[int, list] = {}
         self._marks: dict[tuple[bool, str | None], list] = {}
 
@@ -180,12 +190,18 @@ class Styles:
         """The robot's colour (point and heading arrow), which follows the controller."""
         if controller not in self._robot:
             color = PACKED_CONTROLLER_COLORS[controller : controller + 1]
-            self._robot[controller] = batches(rr.Points2D.from_fields(colors=color), rr.Arrows2D.from_fields(colors=color))
+            self._robot[controller] = batches(
+                rr.Points2D.from_fields(colors=color), rr.Arrows2D.from_fields(colors=color)
+            )
         return self._robot[controller]
 
     def goal(self, name: str) -> list:
         """The goal's constant style: logged static, once."""
-        return batches(rr.Points2D.from_fields(radii=GOAL_RADIUS, colors=_packed(GOAL_COLOR), labels=[f"goal {name}"]))
+        return batches(
+            rr.Points2D.from_fields(
+                radii=GOAL_RADIUS, colors=_packed(GOAL_COLOR), labels=[f"goal {name}"]
+            )
+        )
 
     def marks(self, goal: bool, event: str | None) -> list:
         """Style of an episode's labelled points: its goal first (if known), then its end."""
@@ -201,7 +217,11 @@ class Styles:
                 labels.append(event)
             # The static radii (goal, end) fit unless there is no goal: then the end's own.
             radii = None if goal else [END_RADIUS]
-            self._marks[key] = batches(rr.Points2D.from_fields(radii=radii, colors=pack_colors(np.array(colors)), labels=labels))
+            self._marks[key] = batches(
+                rr.Points2D.from_fields(
+                    radii=radii, colors=pack_colors(np.array(colors)), labels=labels
+                )
+            )
         return self._marks[key]
 
 
@@ -217,6 +237,8 @@ def usage_shares(usage: Any, controllers: list) -> list[float]:
         except (TypeError, ValueError):
             counts = []
         if len(counts) != 3 or not all(math.isfinite(c) and c >= 0 for c in counts):
-            raise ValueError(f"viz: usage must be 3 finite non-negative numbers (ddpg, pid, oa), got {usage!r}")
+            raise ValueError(
+                f"viz: usage must be 3 finite non-negative numbers (ddpg, pid, oa), got {usage!r}"
+            )
     total = sum(counts)
     return [c / total for c in counts] if total > 0 else counts

@@ -5,7 +5,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-from common.bench import NAMES
+from sguide.bench import NAMES
 
 
 def main(argv: list[str]) -> int:
@@ -15,6 +15,9 @@ def main(argv: list[str]) -> int:
         return 0
     name, rest = argv[0], argv[1:]
     if name not in NAMES:
-        print(f"sguide bench: unknown benchmark {name!r}; choose from {', '.join(NAMES)}", file=sys.stderr)
+        print(
+            f"sguide bench: unknown benchmark {name!r}; choose from {', '.join(NAMES)}",
+            file=sys.stderr,
+        )
         return 2
     return int(importlib.import_module(f"common.bench.{name}").main(rest) or 0)

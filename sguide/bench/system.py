@@ -37,8 +37,11 @@ def _free_port() -> int:
 
 def _counter(watch, service: str, name: str) -> dict[str, tuple[float, float]]:
     """{id: (sender time, value)} of counter `name` in the newest stats of each `service`."""
-    return {i: (s.message.time, s.message.values[name]) for (svc, i), s in watch.seen.items()
-            if svc == service and name in s.message.values}
+    return {
+        i: (s.message.time, s.message.values[name])
+        for (svc, i), s in watch.seen.items()
+        if svc == service and name in s.message.values
+    }
 
 
 def _rate(start: dict[str, tuple[float, float]], end: dict[str, tuple[float, float]]) -> float:
@@ -55,14 +58,21 @@ def _rate(start: dict[str, tuple[float, float]], end: dict[str, tuple[float, flo
     return total
 
 
-def measure_stack(actors: int, seconds: float, warmup: float, overrides: list[str]) -> dict[str, float]:
+def measure_stack(
+    actors: int, seconds: float, warmup: float, overrides: list[str]
+) -> dict[str, float]:
     """Start the stack with `actors` actors, measure it, stop it (always)."""
-    from services.up import Stack, StackOptions, connect_watch
+    from sguide.services.up import Stack, StackOptions, connect_watch
 
     run_id = f"bench-{uuid.uuid4().hex[:8]}"
     with tempfile.TemporaryDirectory(prefix="sguide-bench-") as tmp:
-        opts = StackOptions(run_id=run_id, run_dir=Path(tmp) / run_id, port=_free_port(), actors=actors,
-                            overrides=overrides)
+        opts = StackOptions(
+            run_id=run_id,
+            run_dir=Path(tmp) / run_id,
+            port=_free_port(),
+            actors=actors,
+            overrides=overrides,
+        )
         stack = Stack(opts)
         stack.start()
         opened = None
@@ -80,15 +90,20 @@ def measure_stack(actors: int, seconds: float, warmup: float, overrides: list[st
                 if snap["actors_alive"] == actors and (snap["learner_step"] or 0) > 0:
                     break
                 if time.monotonic() > deadline or not stack.running():
-                    raise RuntimeError(f"the stack did not warm up within {warmup:g} s (last: actors "
-                                       f"{snap['actors_alive']}, replay {snap['replay_size']}, learner "
-                                       f"{snap['learner_step']}); logs: {stack.log_dir}")
+                    raise RuntimeError(
+                        f"the stack did not warm up within {warmup:g} s (last: actors "
+                        f"{snap['actors_alive']}, replay {snap['replay_size']}, learner "
+                        f"{snap['learner_step']}); logs: {stack.log_dir}"
+                    )
                 time.sleep(0.2)
             _sleep_updating(watch, SETTLE_S)
             env0, upd0 = _counter(watch, "actor", "env_step"), _counter(watch, "learner", "step")
             _sleep_updating(watch, seconds)
             env1, upd1 = _counter(watch, "actor", "env_step"), _counter(watch, "learner", "step")
-            result = {"env_steps_per_s": round(_rate(env0, env1), 2), "updates_per_s": round(_rate(upd0, upd1), 2)}
+            result = {
+                "env_steps_per_s": round(_rate(env0, env1), 2),
+                "updates_per_s": round(_rate(upd0, upd1), 2),
+            }
         finally:
             if opened is not None:
                 opened[1].close()
@@ -110,14 +125,23 @@ def _sleep_updating(watch, seconds: float) -> None:
 def single_process_worker(seconds: float, warmup: float, overrides: list[str]) -> dict[str, float]:
     """sguide train's loop (Trainer: actor step, then the learner's share of updates),
     measured after the same warm-up as the stack. Runs in its own process."""
-    from common.config import load_config
-    from services.train import Trainer
+    from sguide.common.config import load_config
+    from sguide.services.train import Trainer
 
     with tempfile.TemporaryDirectory(prefix="sguide-bench-train-") as tmp:
-        cfg = load_config(None, ["train.eval_every=0", "train.checkpoint_every=0", f"train.out={tmp}",
-                                 "train.eval_episodes=1", *overrides])
+        cfg = load_config(
+            None,
+            [
+                "train.eval_every=0",
+                "train.checkpoint_every=0",
+                f"train.out={tmp}",
+                "train.eval_episodes=1",
+                *overrides,
+            ],
+        )
         trainer = Trainer(cfg, quiet=True)
         try:
+
             def run_for(limit: float, until_learning: bool = False) -> None:
                 end = time.monotonic() + limit
                 while time.monotonic() < end and not (until_learning and trainer.learner.step > 0):
@@ -133,12 +157,23 @@ def single_process_worker(seconds: float, warmup: float, overrides: list[str]) -
             s1, u1, t1 = trainer.actor.env_step, trainer.learner.step, time.monotonic()
         finally:
             trainer.close()
-    return {"env_steps_per_s": round((s1 - s0) / (t1 - t0), 2), "updates_per_s": round((u1 - u0) / (t1 - t0), 2)}
+    return {
+        "env_steps_per_s": round((s1 - s0) / (t1 - t0), 2),
+        "updates_per_s": round((u1 - u0) / (t1 - t0), 2),
+    }
 
 
 def measure_single_process(seconds: float, warmup: float, overrides: list[str]) -> dict[str, float]:
-    cmd = [sys.executable, "-m", "common.bench.system", "--single-process-worker",
-           "--seconds", str(seconds), "--warmup", str(warmup)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "common.bench.system",
+        "--single-process-worker",
+        "--seconds",
+        str(seconds),
+        "--warmup",
+        str(warmup),
+    ]
     for item in overrides:
         cmd += ["--set", item]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=warmup + seconds + 300)
@@ -153,11 +188,22 @@ def build_parser() -> argparse.ArgumentParser:
         description="Env steps/s and learner updates/s of the distributed stack with 1 and 2 actors, "
         "beside `sguide train` in one process, each over a steady window after warm-up.",
     )
-    p.add_argument("--seconds", type=float, default=20.0, help="steady-state window per setup (default 20)")
-    p.add_argument("--warmup", type=float, default=180.0,
-                   help="longest wait for a setup to start learning (default 180)")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="config override for every run (repeatable)")
+    p.add_argument(
+        "--seconds", type=float, default=20.0, help="steady-state window per setup (default 20)"
+    )
+    p.add_argument(
+        "--warmup",
+        type=float,
+        default=180.0,
+        help="longest wait for a setup to start learning (default 180)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="config override for every run (repeatable)",
+    )
     p.add_argument("--single-process-worker", action="store_true", help=argparse.SUPPRESS)
     return p
 
@@ -170,18 +216,30 @@ def main(argv: list[str] | None = None) -> int:
     if args.single_process_worker:
         print(json.dumps(single_process_worker(args.seconds, args.warmup, args.set)))
         return 0
-    print(f"bench system: {args.seconds:g} s windows; warm-up until the learner updates, then {SETTLE_S:g} s",
-          flush=True)
+    print(
+        f"bench system: {args.seconds:g} s windows; warm-up until the learner updates, then {SETTLE_S:g} s",
+        flush=True,
+    )
     try:
         single = measure_single_process(args.seconds, args.warmup, args.set)
-        print(f"  single process (sguide train): {single['env_steps_per_s']:.1f} env steps/s, "
-              f"{single['updates_per_s']:.1f} updates/s", flush=True)
+        print(
+            f"  single process (sguide train): {single['env_steps_per_s']:.1f} env steps/s, "
+            f"{single['updates_per_s']:.1f} updates/s",
+            flush=True,
+        )
         stacks = {}
         for n in (1, 2):
             stacks[str(n)] = r = measure_stack(n, args.seconds, args.warmup, args.set)
-            ratio = r["env_steps_per_s"] / single["env_steps_per_s"] if single["env_steps_per_s"] else float("nan")
-            print(f"  stack, {n} actor(s): {r['env_steps_per_s']:.1f} env steps/s ({ratio:.2f}x single), "
-                  f"{r['updates_per_s']:.1f} updates/s", flush=True)
+            ratio = (
+                r["env_steps_per_s"] / single["env_steps_per_s"]
+                if single["env_steps_per_s"]
+                else float("nan")
+            )
+            print(
+                f"  stack, {n} actor(s): {r['env_steps_per_s']:.1f} env steps/s ({ratio:.2f}x single), "
+                f"{r['updates_per_s']:.1f} updates/s",
+                flush=True,
+            )
     except (RuntimeError, subprocess.TimeoutExpired) as e:
         print(f"sguide bench system: {e}", file=sys.stderr)
         return 1

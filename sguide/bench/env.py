@@ -22,10 +22,10 @@ import time
 import numpy as np
 import pybullet as p
 
-from common.config import SimConfig
-from common.sim import TurtlebotEnv
-from common.sim.motion import WHEEL_MAX_TORQUE
-from common.sim.scene import (
+from sguide.common.config import SimConfig
+from sguide.common.sim import TurtlebotEnv
+from sguide.common.sim.motion import WHEEL_MAX_TORQUE
+from sguide.common.sim.scene import (
     BASE_Z,
     LEFT_WHEEL,
     RIGHT_WHEEL,
@@ -33,7 +33,7 @@ from common.sim.scene import (
     WHEEL_SEPARATION,
     build_scene,
 )
-from common.sim.sensors import DepthCamera, Laser
+from sguide.common.sim.sensors import DepthCamera, Laser
 
 WHEELS = [LEFT_WHEEL, RIGHT_WHEEL]
 
@@ -78,8 +78,14 @@ def _floor_stage(env: TurtlebotEnv, trace: list) -> float:
         for position, orientation in poses:
             p.resetBasePositionAndOrientation(robot, position, orientation, physicsClientId=client)
             p.getClosestPoints(robot, obstacles, 0.0, linkIndexA=-1, physicsClientId=client)
-            p.rayTestBatch(ray_from, ray_to, parentObjectUniqueId=robot, parentLinkIndex=-1,
-                           numThreads=1, physicsClientId=client)
+            p.rayTestBatch(
+                ray_from,
+                ray_to,
+                parentObjectUniqueId=robot,
+                parentLinkIndex=-1,
+                numThreads=1,
+                physicsClientId=client,
+            )
         return time.perf_counter() - start
     finally:
         p.disconnect(physicsClientId=client)
@@ -94,8 +100,12 @@ def _floor_gazebo(env: TurtlebotEnv, trace: list) -> float:
         camera = DepthCamera(client, env.layout, cfg.camera_height, cfg.camera_near)
         robot, obstacles = scene.robot, scene.obstacles
         p.setGravity(0, 0, -9.81, physicsClientId=client)
-        p.setPhysicsEngineParameter(fixedTimeStep=1 / cfg.physics_hz, numSubSteps=0,
-                                    deterministicOverlappingPairs=1, physicsClientId=client)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=1 / cfg.physics_hz,
+            numSubSteps=0,
+            deterministicOverlappingPairs=1,
+            physicsClientId=client,
+        )
         substeps = range(int(round(cfg.control_dt * cfg.physics_hz)))
         forces = [WHEEL_MAX_TORQUE, WHEEL_MAX_TORQUE]
         h = cfg.camera_height
@@ -113,24 +123,48 @@ def _floor_gazebo(env: TurtlebotEnv, trace: list) -> float:
         for is_step, targets, eye, target in plan:
             if is_step:
                 for _ in substeps:
-                    p.setJointMotorControlArray(robot, WHEELS, p.VELOCITY_CONTROL, targetVelocities=targets,
-                                                forces=forces, physicsClientId=client)
+                    p.setJointMotorControlArray(
+                        robot,
+                        WHEELS,
+                        p.VELOCITY_CONTROL,
+                        targetVelocities=targets,
+                        forces=forces,
+                        physicsClientId=client,
+                    )
                     p.stepSimulation(physicsClientId=client)
                     p.getContactPoints(robot, obstacles, physicsClientId=client)
                 p.getBasePositionAndOrientation(robot, physicsClientId=client)
             else:
-                p.resetBasePositionAndOrientation(robot, [0, 0, 1e3], [0, 0, 0, 1], physicsClientId=client)
+                p.resetBasePositionAndOrientation(
+                    robot, [0, 0, 1e3], [0, 0, 0, 1], physicsClientId=client
+                )
                 p.performCollisionDetection(physicsClientId=client)
-                p.resetBasePositionAndOrientation(robot, targets[0], targets[1], physicsClientId=client)
+                p.resetBasePositionAndOrientation(
+                    robot, targets[0], targets[1], physicsClientId=client
+                )
                 p.resetBaseVelocity(robot, [0, 0, 0], [0, 0, 0], physicsClientId=client)
                 for wheel in WHEELS:
                     p.resetJointState(robot, wheel, 0.0, 0.0, physicsClientId=client)
-                p.setJointMotorControlArray(robot, WHEELS, p.VELOCITY_CONTROL, targetVelocities=[0, 0],
-                                            forces=forces, physicsClientId=client)
+                p.setJointMotorControlArray(
+                    robot,
+                    WHEELS,
+                    p.VELOCITY_CONTROL,
+                    targetVelocities=[0, 0],
+                    forces=forces,
+                    physicsClientId=client,
+                )
                 p.getClosestPoints(robot, obstacles, 0.0, physicsClientId=client)
             view = p.computeViewMatrix(eye, target, [0, 0, 1], physicsClientId=client)
-            p.getCameraImage(w, hp, view, proj, shadow=0, renderer=p.ER_TINY_RENDERER,
-                             flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=client)
+            p.getCameraImage(
+                w,
+                hp,
+                view,
+                proj,
+                shadow=0,
+                renderer=p.ER_TINY_RENDERER,
+                flags=p.ER_NO_SEGMENTATION_MASK,
+                physicsClientId=client,
+            )
         return time.perf_counter() - start
     finally:
         p.disconnect(physicsClientId=client)
@@ -150,24 +184,38 @@ def bench_case(name: str, world: str, floor, steps: int, repeats: int, seed: int
     finally:
         env.close()
     env_sps, floor_sps = statistics.median(env_rates), statistics.median(floor_rates)
-    print(f"{name}: {env.motion} motion, {env.layout.kind} sensor, obs dim {env.layout.dim}, "
-          f"{steps} steps with {resets} resets, {repeats} repeats")
+    print(
+        f"{name}: {env.motion} motion, {env.layout.kind} sensor, obs dim {env.layout.dim}, "
+        f"{steps} steps with {resets} resets, {repeats} repeats"
+    )
     print(f"  env   {env_sps:9.0f} steps/s  (runs: {', '.join(f'{r:.0f}' for r in env_rates)})")
     print(f"  floor {floor_sps:9.0f} steps/s  (runs: {', '.join(f'{r:.0f}' for r in floor_rates)})")
     print(f"  env costs {floor_sps / env_sps:.2f}x its pybullet floor")
-    return {"steps_per_s": round(env_sps, 1), "floor_steps_per_s": round(floor_sps, 1),
-            "ratio_to_floor": round(floor_sps / env_sps, 3)}
+    return {
+        "steps_per_s": round(env_sps, 1),
+        "floor_steps_per_s": round(floor_sps, 1),
+        "ratio_to_floor": round(floor_sps / env_sps, 3),
+    }
 
 
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(
-        prog="sguide bench env", description=__doc__.split("\n\n")[0],
-        epilog="Last line: {\"stage\": {steps_per_s, floor_steps_per_s, ratio_to_floor}, \"gazebo\": {...}}",
+        prog="sguide bench env",
+        description=__doc__.split("\n\n")[0],
+        epilog='Last line: {"stage": {steps_per_s, floor_steps_per_s, ratio_to_floor}, "gazebo": {...}}',
     )
-    parser.add_argument("--steps", type=int, default=5000, help="env steps per repeat, stage world (default 5000)")
-    parser.add_argument("--gazebo-steps", type=int, default=None,
-                        help="env steps per repeat, gazebo world (default steps/5)")
-    parser.add_argument("--repeats", type=int, default=3, help="timed repeats; medians reported (default 3)")
+    parser.add_argument(
+        "--steps", type=int, default=5000, help="env steps per repeat, stage world (default 5000)"
+    )
+    parser.add_argument(
+        "--gazebo-steps",
+        type=int,
+        default=None,
+        help="env steps per repeat, gazebo world (default steps/5)",
+    )
+    parser.add_argument(
+        "--repeats", type=int, default=3, help="timed repeats; medians reported (default 3)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the actions and episodes")
     args = parser.parse_args(argv)
     gazebo_steps = args.gazebo_steps if args.gazebo_steps is not None else max(1, args.steps // 5)
@@ -175,7 +223,9 @@ def main(argv: list[str]) -> int:
         parser.error("--steps, --gazebo-steps and --repeats must be >= 1")
     result = {
         "stage": bench_case("stage", "stage", _floor_stage, args.steps, args.repeats, args.seed),
-        "gazebo": bench_case("gazebo", "gazebo", _floor_gazebo, gazebo_steps, args.repeats, args.seed),
+        "gazebo": bench_case(
+            "gazebo", "gazebo", _floor_gazebo, gazebo_steps, args.repeats, args.seed
+        ),
     }
     print(json.dumps(result))
     return 0

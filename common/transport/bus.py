@@ -30,7 +30,7 @@ from typing import Any, NamedTuple
 import zenoh
 from zenoh import ext
 
-from common.config import BusConfig
+from sguide.common.config import BusConfig
 
 BLOCK = zenoh.CongestionControl.BLOCK
 DROP = zenoh.CongestionControl.DROP
@@ -72,8 +72,14 @@ def zenoh_config(
 
 def bus_zenoh_config(cfg: BusConfig) -> zenoh.Config:
     """The zenoh.Config of a service's session."""
-    return zenoh_config(cfg.mode, cfg.connect, cfg.listen, cfg.multicast_scouting,
-                        cfg.connect_timeout_ms, cfg.shared_memory)
+    return zenoh_config(
+        cfg.mode,
+        cfg.connect,
+        cfg.listen,
+        cfg.multicast_scouting,
+        cfg.connect_timeout_ms,
+        cfg.shared_memory,
+    )
 
 
 @contextmanager
@@ -89,10 +95,13 @@ def open_session(cfg: BusConfig | zenoh.Config) -> Iterator[zenoh.Session]:
 # ----------------------------------------------------------------------------- publish
 
 
-def declare_publisher(session: zenoh.Session, key: str, *, block: bool = True,
-                      express: bool = False) -> zenoh.Publisher:
+def declare_publisher(
+    session: zenoh.Session, key: str, *, block: bool = True, express: bool = False
+) -> zenoh.Publisher:
     """A publisher; BLOCK congestion control unless `block` is False (stats, heartbeats)."""
-    return session.declare_publisher(key, congestion_control=BLOCK if block else DROP, express=express)
+    return session.declare_publisher(
+        key, congestion_control=BLOCK if block else DROP, express=express
+    )
 
 
 class LatestPublisher:
@@ -101,7 +110,10 @@ class LatestPublisher:
 
     def __init__(self, session: zenoh.Session, key: str) -> None:
         self._pub = ext.declare_advanced_publisher(
-            session, key, congestion_control=BLOCK, cache=ext.CacheConfig(1),
+            session,
+            key,
+            congestion_control=BLOCK,
+            cache=ext.CacheConfig(1),
             publisher_detection=True,
         )
 
@@ -135,8 +147,9 @@ class Inbox:
         self._source = source  # a zenoh Subscriber / AdvancedSubscriber with a channel handler
 
     @classmethod
-    def subscribe(cls, session: zenoh.Session, key: str, *, capacity: int = 1024,
-                  latest_only: bool = False) -> Inbox:
+    def subscribe(
+        cls, session: zenoh.Session, key: str, *, capacity: int = 1024, latest_only: bool = False
+    ) -> Inbox:
         return cls(session.declare_subscriber(key, _channel(capacity, latest_only)))
 
     @classmethod
@@ -144,7 +157,9 @@ class Inbox:
         """Subscribe to a LatestPublisher's key: the cached value arrives at once, also from
         a publisher that starts later; only the newest `capacity` samples are kept."""
         sub = ext.declare_advanced_subscriber(
-            session, key, _channel(capacity, True),
+            session,
+            key,
+            _channel(capacity, True),
             history=ext.HistoryConfig(detect_late_publishers=True, max_samples=1),
         )
         return cls(sub)
@@ -167,8 +182,9 @@ class Inbox:
             out.append(item)
         return out
 
-    def drain_decoded(self, decoder: Callable[..., Any], rejects: Any, max_items: int = 1 << 30,
-                      **kwargs: Any) -> list[tuple[str, Any]]:
+    def drain_decoded(
+        self, decoder: Callable[..., Any], rejects: Any, max_items: int = 1 << 30, **kwargs: Any
+    ) -> list[tuple[str, Any]]:
         """Drain and decode: ``[(key, message)]`` of the valid ones; each bad one is counted
         and logged by `rejects` (a messages.Rejects) with its key as the sender, then dropped."""
         out = []
@@ -215,7 +231,11 @@ class Inbox:
 def _channel(capacity: int, latest_only: bool) -> Any:
     if capacity < 1:
         raise ValueError(f"channel capacity must be >= 1, got {capacity}")
-    return zenoh.handlers.RingChannel(capacity) if latest_only else zenoh.handlers.FifoChannel(capacity)
+    return (
+        zenoh.handlers.RingChannel(capacity)
+        if latest_only
+        else zenoh.handlers.FifoChannel(capacity)
+    )
 
 
 def _poll(try_recv: Callable[[], Any], timeout: float) -> Any:
@@ -260,17 +280,26 @@ class PendingQuery:
         return out
 
 
-def start_query(session: zenoh.Session, key: str, payload: bytes | None = None, *,
-                timeout: float = 2.0) -> PendingQuery:
+def start_query(
+    session: zenoh.Session, key: str, payload: bytes | None = None, *, timeout: float = 2.0
+) -> PendingQuery:
     """Send a query now; collect the replies later with ``.result()`` (prefetching)."""
     # No consolidation: several repliers on one key (replay shards) must all be heard.
-    return PendingQuery(session.get(key, zenoh.handlers.FifoChannel(64), payload=payload,
-                                    timeout=timeout, congestion_control=BLOCK,
-                                    consolidation=zenoh.ConsolidationMode.NONE))
+    return PendingQuery(
+        session.get(
+            key,
+            zenoh.handlers.FifoChannel(64),
+            payload=payload,
+            timeout=timeout,
+            congestion_control=BLOCK,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        )
+    )
 
 
-def query(session: zenoh.Session, key: str, payload: bytes | None = None, *,
-          timeout: float = 2.0) -> list[Reply]:
+def query(
+    session: zenoh.Session, key: str, payload: bytes | None = None, *, timeout: float = 2.0
+) -> list[Reply]:
     """Query `key` and wait for the replies (at most `timeout` seconds)."""
     return start_query(session, key, payload, timeout=timeout).result()
 
@@ -316,8 +345,9 @@ class AliveWatch:
     """Tracks the liveliness tokens matching `pattern` (existing ones included)."""
 
     def __init__(self, session: zenoh.Session, pattern: str) -> None:
-        self._sub = session.liveliness().declare_subscriber(pattern, zenoh.handlers.FifoChannel(1024),
-                                                            history=True)
+        self._sub = session.liveliness().declare_subscriber(
+            pattern, zenoh.handlers.FifoChannel(1024), history=True
+        )
         self._alive: set[str] = set()
 
     def update(self) -> set[str]:
@@ -359,8 +389,9 @@ def spawn_context() -> multiprocessing.context.SpawnContext:
     return multiprocessing.get_context("spawn")
 
 
-def spawn_process(target: Callable[..., Any], *args: Any, name: str | None = None,
-                  daemon: bool = True) -> multiprocessing.process.BaseProcess:
+def spawn_process(
+    target: Callable[..., Any], *args: Any, name: str | None = None, daemon: bool = True
+) -> multiprocessing.process.BaseProcess:
     """Start `target(*args)` in a fresh spawned interpreter; `target` must be importable."""
     proc = spawn_context().Process(target=target, args=args, name=name, daemon=daemon)
     proc.start()

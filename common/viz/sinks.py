@@ -56,7 +56,9 @@ def parse_url(url: str) -> tuple[str, int]:
     """(host, port) of a Rerun gRPC URL; ValueError naming what is wrong."""
     parts = urlsplit(url)
     if parts.scheme not in _URL_SCHEMES:
-        raise ValueError(f"viz.url {url!r}: scheme must be one of {', '.join(sorted(_URL_SCHEMES))}")
+        raise ValueError(
+            f"viz.url {url!r}: scheme must be one of {', '.join(sorted(_URL_SCHEMES))}"
+        )
     if parts.path != "/proxy":
         raise ValueError(f"viz.url {url!r}: the path must be /proxy")
     if not parts.hostname:
@@ -98,7 +100,16 @@ def attach_spawn(rec: rr.RecordingStream, port: int, blueprint: object) -> subpr
     viewer = None
     if not is_listening("127.0.0.1", port, timeout_s=0.2):
         viewer = subprocess.Popen(
-            [sys.executable, "-m", "rerun_cli", "--port", str(port), "--bind", "127.0.0.1", "--expect-data-soon"],
+            [
+                sys.executable,
+                "-m",
+                "rerun_cli",
+                "--port",
+                str(port),
+                "--bind",
+                "127.0.0.1",
+                "--expect-data-soon",
+            ],
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
@@ -111,7 +122,9 @@ def attach_spawn(rec: rr.RecordingStream, port: int, blueprint: object) -> subpr
                 break
             time.sleep(0.1)
         if viewer.poll() is not None:
-            raise ConnectionError(f"the Rerun viewer exited at start (code {viewer.returncode}); no display?")
+            raise ConnectionError(
+                f"the Rerun viewer exited at start (code {viewer.returncode}); no display?"
+            )
     attach_connect(rec, f"rerun+http://127.0.0.1:{port}/proxy", blueprint)
     return viewer
 

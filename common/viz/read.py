@@ -17,7 +17,7 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 
-from common.viz_world import CONTROLLER_COLORS
+from sguide.common.viz.world import CONTROLLER_COLORS
 
 _ROW_ID = "rerun.controls.RowId"
 
@@ -43,7 +43,10 @@ def read_rrd(paths: str | Path | Iterable[str | Path]) -> dict[str, list[dict[st
                 row["static"] = chunk.is_static
                 keyed.setdefault(entity, []).append((row_id, row))
     # Row ids are time-ordered (TUIDs, big-endian), so byte order is logging order.
-    return {entity: [row for _, row in sorted(rows, key=lambda r: r[0])] for entity, rows in keyed.items()}
+    return {
+        entity: [row for _, row in sorted(rows, key=lambda r: r[0])]
+        for entity, rows in keyed.items()
+    }
 
 
 def recording_ids(path: str | Path) -> list[str]:
@@ -81,7 +84,9 @@ def decode_trajectory(row: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     for strip, color in zip(strips, colors, strict=True):
         points.extend(strip if not points else strip[1:])
         controllers.extend([controller_of_color(color)] * (len(strip) - 1))
-    return np.asarray(points, dtype=np.float64).reshape(-1, 2), np.asarray(controllers, dtype=np.int64)
+    return np.asarray(points, dtype=np.float64).reshape(-1, 2), np.asarray(
+        controllers, dtype=np.int64
+    )
 
 
 def episode_marks(row: dict[str, Any]) -> dict[str, tuple[float, float]]:
@@ -90,7 +95,9 @@ def episode_marks(row: dict[str, Any]) -> dict[str, tuple[float, float]]:
     return {label: tuple(xy) for label, xy in zip(labels, row["Points2D:positions"], strict=True)}
 
 
-def episode_rows(rows_by_entity: dict[str, list[dict[str, Any]]], actor: int | str) -> dict[int, dict[str, Any]]:
+def episode_rows(
+    rows_by_entity: dict[str, list[dict[str, Any]]], actor: int | str
+) -> dict[int, dict[str, Any]]:
     """The last logged trajectory row of each episode of `actor`, by episode (from the
     rows' `episode` timeline: trajectory entities are slots that later episodes reuse)."""
     prefix = f"world/actors/{actor}/trajectory/"
@@ -98,12 +105,16 @@ def episode_rows(rows_by_entity: dict[str, list[dict[str, Any]]], actor: int | s
     for entity, rows in rows_by_entity.items():
         if entity.startswith(prefix) and entity[len(prefix) :].isdigit():
             for row in rows:
-                if row.get("episode") is not None and (row.get("LineStrips2D:strips") or row.get("Points2D:positions")):
+                if row.get("episode") is not None and (
+                    row.get("LineStrips2D:strips") or row.get("Points2D:positions")
+                ):
                     out[row["episode"]] = row  # rows are in logging order: the last one wins
     return dict(sorted(out.items()))
 
 
-def trajectories(rows_by_entity: dict[str, list[dict[str, Any]]], actor: int | str) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+def trajectories(
+    rows_by_entity: dict[str, list[dict[str, Any]]], actor: int | str
+) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """Each episode's final logged trajectory of `actor`: {episode: (points, controllers)}."""
     return {
         episode: decode_trajectory(row)

@@ -20,10 +20,10 @@ import time
 import numpy as np
 import torch
 
-from common.config import Config
-from common.obs import ObsLayout
-from common.types import SampledBatch, SwitchEpisode, TransitionBatch
-from services.learner.learner import Learner
+from sguide.common.config import Config
+from sguide.common.obs import ObsLayout
+from sguide.common.types import SampledBatch, SwitchEpisode, TransitionBatch
+from sguide.services.learner.learner import Learner
 
 
 def _batches(rng: np.random.Generator, n: int, b: int, dim: int) -> list[SampledBatch]:

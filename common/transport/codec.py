@@ -18,7 +18,7 @@ import msgpack
 import numpy as np
 import safetensors.numpy
 
-from common.keys import KeyExprError, check_chunk
+from sguide.common.transport.keys import KeyExprError, check_chunk
 
 SCHEMA_VERSION = 1
 DTYPES = frozenset({"<f4", "<f8", "<i4", "<i8", "|i1", "|u1"})
@@ -103,7 +103,9 @@ def chunk_field(obj: dict, name: str, limits: Limits) -> str:
         raise MessageError("range", str(e)) from None
 
 
-def array_field(obj: dict, name: str, dtype: str, ndim: int, limits: Limits, copy: bool = True) -> np.ndarray:
+def array_field(
+    obj: dict, name: str, dtype: str, ndim: int, limits: Limits, copy: bool = True
+) -> np.ndarray:
     """A validated 1-D or 2-D array field: dtype equal to `dtype` (whitelisted), [N] or
     [N, D] with N <= max_n and D <= max_dim, bytes matching the shape, floats finite.
     ``copy=True``: a fresh, writable array; ``copy=False``: a read-only view of the payload's
@@ -115,24 +117,36 @@ def array_field(obj: dict, name: str, dtype: str, ndim: int, limits: Limits, cop
         raise MessageError("type", f"array {name!r} must be a map with dtype/shape/data")
     dt, shape, data = v.get("dtype"), v.get("shape"), v.get("data")
     if dt != dtype:
-        allowed = "" if isinstance(dt, str) and dt in DTYPES else f" (not an allowed dtype; allowed: {sorted(DTYPES)})"
+        allowed = (
+            ""
+            if isinstance(dt, str) and dt in DTYPES
+            else f" (not an allowed dtype; allowed: {sorted(DTYPES)})"
+        )
         raise MessageError("dtype", f"array {name!r} has dtype {dt!r}, expected {dtype}{allowed}")
     if type(shape) is not list or len(shape) != ndim:
-        raise MessageError("shape" if type(shape) is list else "type",
-                           f"array {name!r} shape {shape!r} must be a list of {ndim} integers")
+        raise MessageError(
+            "shape" if type(shape) is list else "type",
+            f"array {name!r} shape {shape!r} must be a list of {ndim} integers",
+        )
     n = shape[0]
     d = shape[1] if ndim == 2 else 1
     if type(n) is not int or type(d) is not int or n < 0 or d < 0:
-        raise MessageError("type", f"array {name!r} shape {shape!r} must hold non-negative integers")
+        raise MessageError(
+            "type", f"array {name!r} shape {shape!r} must hold non-negative integers"
+        )
     if n > limits.max_n:
         raise MessageError("limit", f"array {name!r} has {n} rows, more than {limits.max_n}")
     if d > limits.max_dim:
-        raise MessageError("limit", f"array {name!r} shape {shape} exceeds dim limit {limits.max_dim}")
+        raise MessageError(
+            "limit", f"array {name!r} shape {shape} exceeds dim limit {limits.max_dim}"
+        )
     np_dtype = NP_DTYPES[dt]
     if type(data) is not bytes:
         raise MessageError("type", f"array {name!r} data must be bytes, got {type(data).__name__}")
     if len(data) != n * d * np_dtype.itemsize:
-        raise MessageError("shape", f"array {name!r}: {len(data)} bytes do not match shape {shape} of {dt}")
+        raise MessageError(
+            "shape", f"array {name!r}: {len(data)} bytes do not match shape {shape} of {dt}"
+        )
     # bytes are immutable, so frombuffer(bytes) is a read-only view; bytearray makes a writable copy.
     arr = np.frombuffer(bytearray(data) if copy else data, dtype=np_dtype)
     if np_dtype.kind == "f" and not all_finite(arr):
@@ -140,7 +154,9 @@ def array_field(obj: dict, name: str, dtype: str, ndim: int, limits: Limits, cop
     return arr.reshape(n, d) if ndim == 2 else arr
 
 
-_zeros: dict[np.dtype, np.ndarray] = {}  # by float dtype: zeros at least as long as any array checked yet
+_zeros: dict[
+    np.dtype, np.ndarray
+] = {}  # by float dtype: zeros at least as long as any array checked yet
 
 
 def all_finite(flat: np.ndarray) -> bool:
@@ -168,7 +184,9 @@ def check_flags(name: str, arr: np.ndarray) -> None:
 
 
 def check_indices_below(name: str, arr: np.ndarray, n: int) -> None:
-    if arr.dtype.itemsize == 1 and 0 <= n <= 128:  # 1-byte ints: delete the allowed bytes 0..n-1; anything left is out of range
+    if (
+        arr.dtype.itemsize == 1 and 0 <= n <= 128
+    ):  # 1-byte ints: delete the allowed bytes 0..n-1; anything left is out of range
         bad = len(arr.tobytes().translate(None, _BYTE_VALUES[:n])) > 0
     else:
         bad = arr.size > 0 and (arr.min() < 0 or arr.max() >= n)
@@ -198,7 +216,9 @@ def pack(kind: str, fields: dict[str, Any], limits: Limits) -> bytes:
         packer.reset()  # a failed pack must not leave half a message in the next one's buffer
         raise
     if len(out) > limits.max_bytes:
-        raise MessageError("too_large", f"{kind} message of {len(out)} bytes exceeds {limits.max_bytes}")
+        raise MessageError(
+            "too_large", f"{kind} message of {len(out)} bytes exceeds {limits.max_bytes}"
+        )
     return out
 
 
@@ -208,14 +228,23 @@ def unpack(payload: Any, limits: Limits, kinds: Container[str]) -> dict:
         try:
             payload = bytes(payload)  # e.g. a zenoh.ZBytes
         except Exception:
-            raise MessageError("type", f"payload must be bytes, got {type(payload).__name__}") from None
+            raise MessageError(
+                "type", f"payload must be bytes, got {type(payload).__name__}"
+            ) from None
     if len(payload) > limits.max_bytes:
-        raise MessageError("too_large", f"payload of {len(payload)} bytes exceeds {limits.max_bytes}")
+        raise MessageError(
+            "too_large", f"payload of {len(payload)} bytes exceeds {limits.max_bytes}"
+        )
     try:
         obj = msgpack.unpackb(
-            payload, raw=False, strict_map_key=True, use_list=True,
-            max_str_len=limits.max_bytes, max_bin_len=limits.max_bytes,
-            max_array_len=limits.max_dim, max_map_len=max(64, limits.max_entries * 2),
+            payload,
+            raw=False,
+            strict_map_key=True,
+            use_list=True,
+            max_str_len=limits.max_bytes,
+            max_bin_len=limits.max_bytes,
+            max_array_len=limits.max_dim,
+            max_map_len=max(64, limits.max_entries * 2),
         )
     except Exception as e:
         raise MessageError("garbage", f"not a msgpack message ({type(e).__name__}: {e})") from None
@@ -250,7 +279,9 @@ def weights_from_bytes(data: bytes, limits: Limits = DEFAULT_LIMITS) -> dict[str
     try:
         out = safetensors.numpy.load(bytes(data))
     except Exception as e:
-        raise MessageError("weights", f"not valid safetensors data ({type(e).__name__}: {e})") from None
+        raise MessageError(
+            "weights", f"not valid safetensors data ({type(e).__name__}: {e})"
+        ) from None
     if len(out) > limits.max_entries:
         raise MessageError("limit", f"{len(out)} tensors, more than {limits.max_entries}")
     for name, arr in out.items():
@@ -261,7 +292,9 @@ def weights_from_bytes(data: bytes, limits: Limits = DEFAULT_LIMITS) -> dict[str
     return out
 
 
-def check_weights(weights: Mapping[str, np.ndarray], expected: Mapping[str, tuple[int, ...]]) -> None:
+def check_weights(
+    weights: Mapping[str, np.ndarray], expected: Mapping[str, tuple[int, ...]]
+) -> None:
     """Raise MessageError('weights') unless `weights` has exactly the expected names and shapes."""
     missing = sorted(set(expected) - set(weights))
     extra = sorted(set(weights) - set(expected))
@@ -270,4 +303,6 @@ def check_weights(weights: Mapping[str, np.ndarray], expected: Mapping[str, tupl
     for name, shape in expected.items():
         got = tuple(weights[name].shape)
         if got != tuple(shape):
-            raise MessageError("weights", f"tensor {name!r} has shape {got}, expected {tuple(shape)}")
+            raise MessageError(
+                "weights", f"tensor {name!r} has shape {got}, expected {tuple(shape)}"
+            )

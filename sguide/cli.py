@@ -10,16 +10,16 @@ import importlib
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "up": ("services.up", "start router, replay, learner and N actors under supervisord"),
-    "status": ("services.status", "show live actors, replay size, learner step, weight lag"),
-    "router": ("services.router", "run a Zenoh router"),
-    "replay": ("services.replay.service", "run the prioritized replay service"),
-    "learner": ("services.learner.service", "run the learner service"),
-    "actor": ("services.actor.service", "run one actor (sim or robot)"),
-    "train": ("services.train", "train with all roles in one process"),
-    "eval": ("common.evaluate", "evaluate a controller or a trained DDPG policy"),
-    "experiment": ("common.experiment", "run a named experiment (several seeds/variants)"),
-    "bench": ("common.bench.cli", "run a benchmark: env, learner, replay, transport, system, viz"),
+    "up": ("sguide.services.up", "start router, replay, learner and N actors under supervisord"),
+    "status": ("sguide.services.status", "show live actors, replay size, learner step, weight lag"),
+    "router": ("sguide.services.router", "run a Zenoh router"),
+    "replay": ("sguide.services.replay.service", "run the prioritized replay service"),
+    "learner": ("sguide.services.learner.service", "run the learner service"),
+    "actor": ("sguide.services.actor.service", "run one actor (sim or robot)"),
+    "train": ("sguide.services.train", "train with all roles in one process"),
+    "eval": ("sguide.common.evaluate", "evaluate a controller or a trained DDPG policy"),
+    "experiment": ("sguide.common.experiment", "run a named experiment (several seeds/variants)"),
+    "bench": ("sguide.bench.cli", "run a benchmark: env, learner, replay, transport, system, viz"),
 }
 
 

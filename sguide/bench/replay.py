@@ -25,7 +25,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from common.types import TransitionBatch
+from sguide.common.types import TransitionBatch
 
 IMPLEMENTATIONS = ("rank", "proportional", "cpprb", "torchrl")
 FILL_CHUNK = 10_000
@@ -37,18 +37,21 @@ def _chunks(capacity: int, obs_dim: int, rng: np.random.Generator):
     for start in range(0, capacity, FILL_CHUNK):
         n = min(FILL_CHUNK, capacity - start)
         obs = rng.standard_normal((n, obs_dim), dtype=np.float32)
-        yield TransitionBatch(
-            obs=obs,
-            action=rng.uniform(-1, 1, (n, 2)).astype(np.float32),
-            reward=rng.standard_normal(n, dtype=np.float32),
-            next_obs=obs + np.float32(0.01),
-            done=(rng.random(n) < 0.01).astype(np.float32),
-            controller=rng.integers(0, 3, n).astype(np.int8),
-        ), rng.random(n)
+        yield (
+            TransitionBatch(
+                obs=obs,
+                action=rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+                reward=rng.standard_normal(n, dtype=np.float32),
+                next_obs=obs + np.float32(0.01),
+                done=(rng.random(n) < 0.01).astype(np.float32),
+                controller=rng.integers(0, 3, n).astype(np.int8),
+            ),
+            rng.random(n),
+        )
 
 
 def _ours(kind: str, capacity: int, obs_dim: int, batch: int, rng: np.random.Generator) -> Step:
-    from services.replay.table import ProportionalTable, RankTable
+    from sguide.services.replay.table import ProportionalTable, RankTable
 
     table = RankTable(capacity, obs_dim) if kind == "rank" else ProportionalTable(capacity, obs_dim)
     for chunk, priorities in _chunks(capacity, obs_dim, rng):
@@ -69,14 +72,25 @@ def _cpprb(capacity: int, obs_dim: int, batch: int, rng: np.random.Generator) ->
     buffer = PrioritizedReplayBuffer(
         capacity,
         {
-            "obs": {"shape": obs_dim}, "act": {"shape": 2}, "rew": {}, "next_obs": {"shape": obs_dim},
-            "done": {}, "controller": {"dtype": np.int8},
+            "obs": {"shape": obs_dim},
+            "act": {"shape": 2},
+            "rew": {},
+            "next_obs": {"shape": obs_dim},
+            "done": {},
+            "controller": {"dtype": np.int8},
         },
         alpha=0.6,
     )
     for c, priorities in _chunks(capacity, obs_dim, rng):
-        buffer.add(obs=c.obs, act=c.action, rew=c.reward, next_obs=c.next_obs, done=c.done,
-                   controller=c.controller, priorities=priorities)
+        buffer.add(
+            obs=c.obs,
+            act=c.action,
+            rew=c.reward,
+            next_obs=c.next_obs,
+            done=c.done,
+            controller=c.controller,
+            priorities=priorities,
+        )
 
     def step(rng: np.random.Generator) -> None:
         s = buffer.sample(batch, beta=0.4)
@@ -90,9 +104,14 @@ def _torchrl(capacity: int, obs_dim: int, batch: int, rng: np.random.Generator) 
     from tensordict import TensorDict
     from torchrl.data import LazyTensorStorage, PrioritizedReplayBuffer
 
-    buffer = PrioritizedReplayBuffer(alpha=0.6, beta=0.4, storage=LazyTensorStorage(capacity), batch_size=batch)
+    buffer = PrioritizedReplayBuffer(
+        alpha=0.6, beta=0.4, storage=LazyTensorStorage(capacity), batch_size=batch
+    )
     for c, priorities in _chunks(capacity, obs_dim, rng):
-        td = TensorDict({name: torch.from_numpy(np.asarray(v)) for name, v in c._asdict().items()}, batch_size=[c.size])
+        td = TensorDict(
+            {name: torch.from_numpy(np.asarray(v)) for name, v in c._asdict().items()},
+            batch_size=[c.size],
+        )
         index = buffer.extend(td)
         buffer.update_priority(index, torch.from_numpy(priorities.astype(np.float32)))
 
@@ -112,7 +131,9 @@ def _build(name: str, capacity: int, obs_dim: int, batch: int, seed: int) -> Ste
             return _cpprb(capacity, obs_dim, batch, rng)
         return _torchrl(capacity, obs_dim, batch, rng)
     except ImportError as e:
-        print(f"{name}: not installed ({e}); reported as null. Install the bench extra: pip install cpprb torchrl")
+        print(
+            f"{name}: not installed ({e}); reported as null. Install the bench extra: pip install cpprb torchrl"
+        )
     except RuntimeError as e:
         print(f"{name}: unavailable ({str(e).splitlines()[0]}); reported as null")
     return None
@@ -133,20 +154,31 @@ def _rate(step: Step, seconds: float, rng: np.random.Generator) -> float:
 
 
 def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="sguide bench replay", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--capacity", type=int, default=1_000_000, help="transitions in each buffer")
+    parser = argparse.ArgumentParser(
+        prog="sguide bench replay", description=__doc__.split("\n\n")[0]
+    )
+    parser.add_argument(
+        "--capacity", type=int, default=1_000_000, help="transitions in each buffer"
+    )
     parser.add_argument("--batch", type=int, default=32, help="transitions per sample")
-    parser.add_argument("--seconds", type=float, default=0.5, help="timed seconds per buffer per round")
+    parser.add_argument(
+        "--seconds", type=float, default=0.5, help="timed seconds per buffer per round"
+    )
     parser.add_argument("--repeats", type=int, default=9, help="rounds; figures are medians")
     parser.add_argument("--obs-dim", type=int, default=124, help="observation size")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--only", default=",".join(IMPLEMENTATIONS),
-                        help=f"comma-separated subset of {','.join(IMPLEMENTATIONS)}; the rest are null")
+    parser.add_argument(
+        "--only",
+        default=",".join(IMPLEMENTATIONS),
+        help=f"comma-separated subset of {','.join(IMPLEMENTATIONS)}; the rest are null",
+    )
     args = parser.parse_args(argv)
     chosen = [n.strip() for n in args.only.split(",") if n.strip()]
     unknown = sorted(set(chosen) - set(IMPLEMENTATIONS))
     if unknown:
-        parser.error(f"--only: unknown implementation(s) {', '.join(unknown)}; choose from {', '.join(IMPLEMENTATIONS)}")
+        parser.error(
+            f"--only: unknown implementation(s) {', '.join(unknown)}; choose from {', '.join(IMPLEMENTATIONS)}"
+        )
     if args.capacity < args.batch or args.batch <= 0 or args.seconds <= 0 or args.repeats <= 0:
         parser.error("need capacity >= batch > 0, seconds > 0 and repeats > 0")
 
@@ -157,8 +189,10 @@ def main(argv: list[str]) -> int:
     except ImportError:
         pass
 
-    print(f"replay bench: capacity {args.capacity}, batch {args.batch}, obs dim {args.obs_dim}, "
-          f"{args.repeats} rounds of {args.seconds:g} s per buffer; step = sample + update_priorities")
+    print(
+        f"replay bench: capacity {args.capacity}, batch {args.batch}, obs dim {args.obs_dim}, "
+        f"{args.repeats} rounds of {args.seconds:g} s per buffer; step = sample + update_priorities"
+    )
     steps: dict[str, Step] = {}
     for name in chosen:
         t0 = time.perf_counter()
@@ -170,25 +204,36 @@ def main(argv: list[str]) -> int:
     rates: dict[str, list[float]] = {name: [] for name in steps}
     rng = np.random.default_rng(args.seed + 1)
     for round_ in range(args.repeats):
-        order = list(steps)[round_ % max(1, len(steps)):] + list(steps)[: round_ % max(1, len(steps))]
+        order = (
+            list(steps)[round_ % max(1, len(steps)) :] + list(steps)[: round_ % max(1, len(steps))]
+        )
         for name in order:
             rates[name].append(_rate(steps[name], args.seconds, rng))
         print(f"round {round_ + 1}: " + ", ".join(f"{n} {rates[n][-1]:,.0f}/s" for n in steps))
 
-    median = {name: statistics.median(rates[name]) if name in rates else None for name in IMPLEMENTATIONS}
+    median = {
+        name: statistics.median(rates[name]) if name in rates else None for name in IMPLEMENTATIONS
+    }
     for name, value in median.items():
-        print(f"{name:>12}: " + (f"{value:,.0f} batches/s (median)" if value is not None else "not measured"))
+        print(
+            f"{name:>12}: "
+            + (f"{value:,.0f} batches/s (median)" if value is not None else "not measured")
+        )
     ratio = None
     if median["rank"] is not None and median["cpprb"]:
         ratio = median["rank"] / median["cpprb"]
         print(f"rank / cpprb = {ratio:.2f}")
-    print(json.dumps({
-        "rank_batches_per_s": median["rank"],
-        "proportional_batches_per_s": median["proportional"],
-        "cpprb_batches_per_s": median["cpprb"],
-        "torchrl_batches_per_s": median["torchrl"],
-        "ratio_to_cpprb": ratio,
-        "capacity": args.capacity,
-        "batch": args.batch,
-    }))
+    print(
+        json.dumps(
+            {
+                "rank_batches_per_s": median["rank"],
+                "proportional_batches_per_s": median["proportional"],
+                "cpprb_batches_per_s": median["cpprb"],
+                "torchrl_batches_per_s": median["torchrl"],
+                "ratio_to_cpprb": ratio,
+                "capacity": args.capacity,
+                "batch": args.batch,
+            }
+        )
+    )
     return 0

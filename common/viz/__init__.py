@@ -79,12 +79,12 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
-from common.config import VizConfig
-from common.types import CONTROLLERS
-from common.viz_arrow import arrows, line_strips, points
-from common.viz_blueprint import default_blueprint
-from common.viz_scalars import KEY, ScalarBuffer, ScalarLogging
-from common.viz_sinks import (
+from sguide.common.config import VizConfig
+from sguide.common.types import CONTROLLERS
+from sguide.common.viz.arrow import arrows, line_strips, points
+from sguide.common.viz.blueprint import default_blueprint
+from sguide.common.viz.scalars import KEY, ScalarBuffer, ScalarLogging
+from sguide.common.viz.sinks import (
     APPLICATION_ID,
     DEFAULT_URL,
     VizSinkWarning,
@@ -95,7 +95,7 @@ from common.viz_sinks import (
     rrd_path,
     warn_fallback,
 )
-from common.viz_world import (
+from sguide.common.viz.world import (
     CONTROLLER_COLORS,
     EVENT_COLORS,
     EVENTS,
@@ -115,7 +115,13 @@ from common.viz_world import (
 )
 
 __all__ = [
-    "CONTROLLER_COLORS", "EVENT_COLORS", "Box", "Viz", "VizSinkWarning", "WorldGeometry", "recording_id",
+    "CONTROLLER_COLORS",
+    "EVENT_COLORS",
+    "Box",
+    "Viz",
+    "VizSinkWarning",
+    "WorldGeometry",
+    "recording_id",
 ]
 
 
@@ -167,7 +173,9 @@ class _Actor:
 class Viz(ScalarLogging):
     """One process's Rerun logger (see the module docstring)."""
 
-    def __init__(self, rec: rr.RecordingStream | None, cfg: VizConfig, sink: str, path: Path | None = None):
+    def __init__(
+        self, rec: rr.RecordingStream | None, cfg: VizConfig, sink: str, path: Path | None = None
+    ):
         _check_config(cfg)
         self._rec = rec
         self.cfg = cfg
@@ -190,7 +198,9 @@ class Viz(ScalarLogging):
         st = self._actors.get(actor)
         if st is None:
             name = _actor_name(actor)
-            st = self._actors.get(name) or _Actor(name=name, reached=deque(maxlen=self.cfg.success_window))
+            st = self._actors.get(name) or _Actor(
+                name=name, reached=deque(maxlen=self.cfg.success_window)
+            )
             self._actors[actor] = self._actors[name] = st
         return st
 
@@ -209,7 +219,11 @@ class Viz(ScalarLogging):
         _check_config(cfg)
         if cfg.sink == "off":
             return cls(None, cfg, "off")
-        directory = Path(cfg.dir) if cfg.dir else Path(run_dir if run_dir is not None else Path("runs") / run_id) / "viz"
+        directory = (
+            Path(cfg.dir)
+            if cfg.dir
+            else Path(run_dir if run_dir is not None else Path("runs") / run_id) / "viz"
+        )
         # A long flush tick: fewer, bigger chunks, so Rerun's threads spend less CPU per row.
         batcher = rr.ChunkBatcherConfig(flush_tick=cfg.flush_tick_s)
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=rid, batcher_config=batcher)
@@ -280,10 +294,18 @@ class Viz(ScalarLogging):
         geo = world_geometry(world)
         rec = self._rec
         rec.log("world", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
-        rec.log("world/static/arena", rr.LineStrips2D([arena_outline(geo.arena_size)], colors=WALL_COLOR, radii=0.04), static=True)
+        rec.log(
+            "world/static/arena",
+            rr.LineStrips2D([arena_outline(geo.arena_size)], colors=WALL_COLOR, radii=0.04),
+            static=True,
+        )
         if geo.boxes:
             outlines = [box_outline(b) for b in geo.boxes]
-            rec.log("world/static/obstacles", rr.LineStrips2D(outlines, colors=OBSTACLE_COLOR, radii=0.03), static=True)
+            rec.log(
+                "world/static/obstacles",
+                rr.LineStrips2D(outlines, colors=OBSTACLE_COLOR, radii=0.03),
+                static=True,
+            )
 
     def episode_start(
         self,
@@ -330,7 +352,9 @@ class Viz(ScalarLogging):
         if self._rec is None:
             return
         if controller not in (0, 1, 2):
-            raise ValueError(f"viz.step: controller must be 0 (ddpg), 1 (pid) or 2 (oa), got {controller!r}")
+            raise ValueError(
+                f"viz.step: controller must be 0 (ddpg), 1 (pid) or 2 (oa), got {controller!r}"
+            )
         st = self._actors.get(actor) or self._actor(actor)
         tr = st.track
         if tr is None:  # no episode_start: this pose starts an episode, it has no segment yet
@@ -375,7 +399,9 @@ class Viz(ScalarLogging):
         if self._rec is None:
             return
         if event not in EVENT_COLORS:
-            raise ValueError(f"viz.episode_end: event must be one of {', '.join(EVENTS)}, got {event!r}")
+            raise ValueError(
+                f"viz.episode_end: event must be one of {', '.join(EVENTS)}, got {event!r}"
+            )
         st = self._actor(actor)
         tr = st.track or _Track(episode=st.last_episode + 1)
         st.track = None
@@ -394,7 +420,13 @@ class Viz(ScalarLogging):
         add(f"curves/episode_return/{name}", episode_return, timelines, steps)
         add(f"curves/success_rate/{name}", sum(st.reached) / len(st.reached), timelines, steps)
         for i, ctl in enumerate(CONTROLLERS):
-            add(f"curves/usage/{name}/{ctl}", shares[i], timelines, steps, color=CONTROLLER_COLORS[i])
+            add(
+                f"curves/usage/{name}/{ctl}",
+                shares[i],
+                timelines,
+                steps,
+                color=CONTROLLER_COLORS[i],
+            )
 
     # ------------------------------------------------------------------ actor loop hook
     def observe(self, event: str, **data: Any) -> None:
@@ -407,7 +439,15 @@ class Viz(ScalarLogging):
             episode = data.get("episode", self._actor(actor).last_episode + 1)
             self.episode_start(actor, episode, info.get("goal"), info.get("pose"))
         elif event == "step":
-            self.step(actor, info["pose"], int(data["controller"]), info.get("ranges"), None, info.get("depth"), goal=info.get("goal"))
+            self.step(
+                actor,
+                info["pose"],
+                int(data["controller"]),
+                info.get("ranges"),
+                None,
+                info.get("depth"),
+                goal=info.get("goal"),
+            )
         elif event == "episode_end":
             s = data["summary"]
             self.episode_end(actor, s.event, s.episode_return, s.usage)
@@ -451,7 +491,9 @@ class Viz(ScalarLogging):
         heading = np.array([[0.4 * math.cos(yaw), 0.4 * math.sin(yaw)]], dtype=np.float32)
         path = f"world/actors/{name}/robot"
         self._log_static_once(path, lambda: self._styles.robot(name))
-        self._rec.log(path, [*points(xy), *arrows(xy, heading), *self._styles.robot_colors(controller)])
+        self._rec.log(
+            path, [*points(xy), *arrows(xy, heading), *self._styles.robot_colors(controller)]
+        )
         if ranges is not None:
             r = np.asarray(ranges, dtype=np.float64).reshape(-1)
             if st.angles is None or len(st.angles) != len(r):
@@ -461,7 +503,10 @@ class Viz(ScalarLogging):
             self._log_static_once(path, self._styles.laser)
             self._rec.log(path, line_strips(rays))
         if depth is not None:
-            self._rec.log(f"actors/{name}/depth", rr.DepthImage(np.asarray(depth, dtype=np.float32), meter=1.0))
+            self._rec.log(
+                f"actors/{name}/depth",
+                rr.DepthImage(np.asarray(depth, dtype=np.float32), meter=1.0),
+            )
 
     def _log_trajectory(self, st: _Actor, tr: _Track) -> None:
         """One row, one log call: every segment so far (coloured by controller), plus the
@@ -471,7 +516,9 @@ class Viz(ScalarLogging):
             colors = PACKED_CONTROLLER_COLORS[np.asarray(tr.controllers, dtype=np.int64)]
             parts += line_strips(segments(np.asarray(tr.xy, dtype=np.float32)), colors)
         event = tr.event if tr.xy else None
-        marks = ([tr.goal] if tr.goal is not None else []) + ([tr.xy[-1]] if event is not None else [])
+        marks = ([tr.goal] if tr.goal is not None else []) + (
+            [tr.xy[-1]] if event is not None else []
+        )
         if marks:
             parts += [*points(np.array(marks)), *self._styles.marks(tr.goal is not None, event)]
         if parts:

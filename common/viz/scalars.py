@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
-from common.types import CONTROLLERS
-from common.viz_world import CONTROLLER_COLORS, usage_shares
+from sguide.common.types import CONTROLLERS
+from sguide.common.viz.world import CONTROLLER_COLORS, usage_shares
 
 KEY = re.compile(r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$")
 
@@ -49,11 +49,20 @@ class ScalarBuffer:
         """`key` if it is a valid entity path; ValueError naming it otherwise."""
         if key not in self._keys_ok:
             if not isinstance(key, str) or not KEY.match(key):
-                raise ValueError(f"viz.scalars: key {key!r} must be path parts of letters, digits, '_', '-', '.'")
+                raise ValueError(
+                    f"viz.scalars: key {key!r} must be path parts of letters, digits, '_', '-', '.'"
+                )
             self._keys_ok.add(key)
         return key
 
-    def add(self, path: str, value: Any, timelines: tuple[str, ...], steps: tuple[int, ...], color: Any = None) -> None:
+    def add(
+        self,
+        path: str,
+        value: Any,
+        timelines: tuple[str, ...],
+        steps: tuple[int, ...],
+        color: Any = None,
+    ) -> None:
         try:
             v = float(value)
         except (TypeError, ValueError):
@@ -66,7 +75,9 @@ class ScalarBuffer:
         if path not in self._styled:  # a name (and colour) for the plot legend, once
             self._styled.add(path)
             name = path.rsplit("/", 1)[-1]
-            self._rec.log(path, rr.SeriesLines(names=[name], colors=[color] if color else None), static=True)
+            self._rec.log(
+                path, rr.SeriesLines(names=[name], colors=[color] if color else None), static=True
+            )
         series.steps.append(steps)
         series.values.append(v)
         series.wall_ns.append(time.time_ns())
@@ -83,9 +94,13 @@ class ScalarBuffer:
 
     def _send(self, path: str, series: _Series) -> None:
         steps = np.asarray(series.steps, dtype=np.int64).reshape(len(series.values), -1)
-        indexes = [rr.TimeColumn("log_time", timestamp=np.asarray(series.wall_ns, dtype="datetime64[ns]"))]
+        indexes = [
+            rr.TimeColumn("log_time", timestamp=np.asarray(series.wall_ns, dtype="datetime64[ns]"))
+        ]
         indexes += [rr.TimeColumn(t, sequence=steps[:, i]) for i, t in enumerate(series.timelines)]
-        self._rec.send_columns(path, indexes=indexes, columns=rr.Scalars.columns(scalars=series.values))
+        self._rec.send_columns(
+            path, indexes=indexes, columns=rr.Scalars.columns(scalars=series.values)
+        )
         series.steps, series.values, series.wall_ns = [], [], []
 
 
@@ -103,7 +118,9 @@ class ScalarLogging:
             self._scalars.add(self._scalars.checked_key(key), value, (timeline,), (int(step),))
         self._scalars.maybe_flush(time.monotonic())
 
-    def log_scalars(self, prefix: str, values: Mapping[str, float], step: int, timeline: str = "env_step") -> None:
+    def log_scalars(
+        self, prefix: str, values: Mapping[str, float], step: int, timeline: str = "env_step"
+    ) -> None:
         """`scalars` with every key under `prefix` (``log_scalars("learner", {...}, n)``)."""
         if self._rec is None:
             return
@@ -113,13 +130,19 @@ class ScalarLogging:
         """critic_loss, actor_loss, mean_q, switch_entropy, baseline_error, updates_per_s, weight_lag, ..."""
         self.log_scalars("learner", stats, update, timeline="update")
 
-    def replay_stats(self, stats: Mapping[str, float], step: int, timeline: str = "replay_step") -> None:
+    def replay_stats(
+        self, stats: Mapping[str, float], step: int, timeline: str = "replay_step"
+    ) -> None:
         """size, insert_rate, sample_rate, ... on the replay service's own counter."""
         self.log_scalars("replay", stats, step, timeline=timeline)
 
     def eval_result(self, result: Mapping[str, Any], env_step: int) -> None:
         """A DDPG-alone evaluation (`sguide eval`'s keys); numbers only, under curves/eval."""
-        numbers = {k: v for k, v in result.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        numbers = {
+            k: v
+            for k, v in result.items()
+            if isinstance(v, (int, float)) and not isinstance(v, bool)
+        }
         self.log_scalars("curves/eval", numbers, env_step, timeline="env_step")
 
     def usage_overall(self, shares: Any, step: int, timeline: str = "env_step") -> None:
@@ -128,4 +151,10 @@ class ScalarLogging:
             return
         p = usage_shares(shares, [])
         for i, ctl in enumerate(CONTROLLERS):
-            self._scalars.add(f"curves/usage/all/{ctl}", float(p[i]), (timeline,), (int(step),), color=CONTROLLER_COLORS[i])
+            self._scalars.add(
+                f"curves/usage/all/{ctl}",
+                float(p[i]),
+                (timeline,),
+                (int(step),),
+                color=CONTROLLER_COLORS[i],
+            )

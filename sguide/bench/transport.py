@@ -31,10 +31,10 @@ from typing import Any
 
 import numpy as np
 
-from common import bus, keys
-from common import messages as m
-from common.config import BusConfig
-from common.types import TransitionBatch
+from sguide.common.config import BusConfig
+from sguide.common.transport import bus, keys
+from sguide.common.transport import messages as m
+from sguide.common.types import TransitionBatch
 
 OBS_DIM = 124
 CHUNK = 50
@@ -122,14 +122,15 @@ class _Ring:
         first = min(n, self.capacity - start)  # slices, not fancy indexing: wrap in two parts
         for name in ("obs", "next_obs", "action", "reward", "done", "controller"):
             dst, src = getattr(self, name), getattr(b, name)
-            dst[start:start + first] = src[:first]
+            dst[start : start + first] = src[:first]
             if first < n:
                 dst[: n - first] = src[first:]
         self.head = (start + n) % self.capacity
 
 
-def _ingest_subscriber(endpoint: str, run: str, window: Any, ack: Any, ready: Any, stop: Any,
-                       results: Any) -> None:
+def _ingest_subscriber(
+    endpoint: str, run: str, window: Any, ack: Any, ready: Any, stop: Any, results: Any
+) -> None:
     """Receives both modes; while `window` is non-zero (RAW or CODEC), counts that mode's
     transitions (and acknowledges the start in `ack`, so that a window is never missed on
     a loaded machine); when it returns to 0, reports (mode, transitions, seconds, cpu, rejected)."""
@@ -153,7 +154,9 @@ def _ingest_subscriber(endpoint: str, run: str, window: Any, ack: Any, ready: An
             counts[RAW] += CHUNK * len(raw_items)  # the reference: count only
             codec_items = codec_in.drain(64)
             for key, payload in codec_items:
-                chunk = rejects.decode(m.decode_transition_chunk, payload, sender=key, obs_dim=OBS_DIM)
+                chunk = rejects.decode(
+                    m.decode_transition_chunk, payload, sender=key, obs_dim=OBS_DIM
+                )
                 if chunk is not None:
                     ring.insert(chunk.batch)
                     counts[CODEC] += chunk.batch.size
@@ -171,7 +174,9 @@ def _wait_for(condition: Any, timeout: float, what: str) -> None:
         time.sleep(0.005)
 
 
-def run_ingest(endpoint: str, publishers: int, seconds: float, rounds: int = 4) -> tuple[dict[int, float], float]:
+def run_ingest(
+    endpoint: str, publishers: int, seconds: float, rounds: int = 4
+) -> tuple[dict[int, float], float]:
     """Alternate raw and codec phases on the same processes (`rounds` of each, `seconds`
     in total per mode), so a change of machine load hits both alike. Returns transitions/s
     by mode and the median over rounds of codec / raw (each codec round against the raw
@@ -181,8 +186,13 @@ def run_ingest(endpoint: str, publishers: int, seconds: float, rounds: int = 4) 
     run = f"bench-{uuid.uuid4().hex[:6]}"
     mode, window, ack = ctx.Value("i", 0), ctx.Value("i", 0), ctx.Value("i", 0)
     ready, stop, results = ctx.Event(), ctx.Event(), ctx.Queue()
-    sub = ctx.Process(target=_ingest_subscriber, args=(endpoint, run, window, ack, ready, stop, results))
-    pubs = [ctx.Process(target=_ingest_publisher, args=(endpoint, run, i, mode, stop)) for i in range(publishers)]
+    sub = ctx.Process(
+        target=_ingest_subscriber, args=(endpoint, run, window, ack, ready, stop, results)
+    )
+    pubs = [
+        ctx.Process(target=_ingest_publisher, args=(endpoint, run, i, mode, stop))
+        for i in range(publishers)
+    ]
     totals = {RAW: [0, 0.0], CODEC: [0, 0.0]}
     round_rates: dict[int, list[float]] = {RAW: [], CODEC: []}
     sub.start()
@@ -193,17 +203,24 @@ def run_ingest(endpoint: str, publishers: int, seconds: float, rounds: int = 4) 
             p.start()
         for phase in [RAW, CODEC] * rounds:
             mode.value = phase
-            time.sleep(1.0 if phase == RAW and not any(totals[RAW]) else 0.5)  # settle: sessions up, old mode flushed
+            time.sleep(
+                1.0 if phase == RAW and not any(totals[RAW]) else 0.5
+            )  # settle: sessions up, old mode flushed
             window.value = phase
-            _wait_for(lambda p=phase: ack.value == p, 120, "the ingest subscriber did not start a window")
+            _wait_for(
+                lambda p=phase: ack.value == p, 120, "the ingest subscriber did not start a window"
+            )
             time.sleep(seconds / rounds)
             window.value = 0
             try:
                 got, transitions, elapsed, cpu, rejected = results.get(timeout=120)
             except queue.Empty:
                 raise RuntimeError("the ingest subscriber reported no figures") from None
-            print(f"  {'raw  ' if got == RAW else 'codec'} round: {transitions / elapsed:12,.0f} transitions/s, "
-                  f"subscriber CPU {cpu / elapsed:.0%}", flush=True)
+            print(
+                f"  {'raw  ' if got == RAW else 'codec'} round: {transitions / elapsed:12,.0f} transitions/s, "
+                f"subscriber CPU {cpu / elapsed:.0%}",
+                flush=True,
+            )
             if rejected:
                 raise RuntimeError(f"{rejected} chunks were rejected in the ingest benchmark")
             totals[got][0] += transitions
@@ -228,10 +245,20 @@ def run_ingest(endpoint: str, publishers: int, seconds: float, rounds: int = 4) 
 def laser_weights(seed: int = 0) -> dict[str, np.ndarray]:
     """The tensors an actor needs: DDPG actor 124-100-100-2 and the switch 124-100-100-3."""
     rng = np.random.default_rng(seed)
-    shapes = {"actor.l1.weight": (100, OBS_DIM), "actor.l1.bias": (100,), "actor.l2.weight": (100, 100),
-              "actor.l2.bias": (100,), "actor.out.weight": (2, 100), "actor.out.bias": (2,),
-              "switch.l1.weight": (100, OBS_DIM), "switch.l1.bias": (100,), "switch.l2.weight": (100, 100),
-              "switch.l2.bias": (100,), "switch.out.weight": (3, 100), "switch.out.bias": (3,)}
+    shapes = {
+        "actor.l1.weight": (100, OBS_DIM),
+        "actor.l1.bias": (100,),
+        "actor.l2.weight": (100, 100),
+        "actor.l2.bias": (100,),
+        "actor.out.weight": (2, 100),
+        "actor.out.bias": (2,),
+        "switch.l1.weight": (100, OBS_DIM),
+        "switch.l1.bias": (100,),
+        "switch.l2.weight": (100, 100),
+        "switch.l2.bias": (100,),
+        "switch.out.weight": (3, 100),
+        "switch.out.bias": (3,),
+    }
     return {k: rng.normal(0, 0.1, v).astype(np.float32) for k, v in shapes.items()}
 
 
@@ -254,12 +281,16 @@ def _weights_subscriber(endpoint: str, run: str, index: int, broadcasts: int, re
     results.put(("weights", index, list(latencies.values())))
 
 
-def run_weights(endpoint: str, subscribers: int, broadcasts: int, interval: float) -> tuple[list[float], int]:
+def run_weights(
+    endpoint: str, subscribers: int, broadcasts: int, interval: float
+) -> tuple[list[float], int]:
     ctx = bus.spawn_context()
     run = f"bench-{uuid.uuid4().hex[:6]}"
     results = ctx.Queue()
-    procs = [ctx.Process(target=_weights_subscriber, args=(endpoint, run, i, broadcasts, results))
-             for i in range(subscribers)]
+    procs = [
+        ctx.Process(target=_weights_subscriber, args=(endpoint, run, i, broadcasts, results))
+        for i in range(subscribers)
+    ]
     weights = laser_weights()
     size = len(m.weights_to_bytes(weights))
     with bus.open_session(_bus(endpoint, run)) as s:
@@ -296,50 +327,76 @@ def run_weights(endpoint: str, subscribers: int, broadcasts: int, interval: floa
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="sguide bench transport", description=__doc__.split("\n\n")[0])
-    p.add_argument("--seconds", type=float, default=3.0,
-                   help="measured ingest seconds per mode, split over the alternating rounds (default 3)")
+    p.add_argument(
+        "--seconds",
+        type=float,
+        default=3.0,
+        help="measured ingest seconds per mode, split over the alternating rounds (default 3)",
+    )
     p.add_argument("--rounds", type=int, default=4, help="alternating raw/codec rounds (default 4)")
     p.add_argument("--publishers", type=int, default=PUBLISHERS, help="ingest publisher processes")
-    p.add_argument("--subscribers", type=int, default=WEIGHT_SUBSCRIBERS, help="weight subscriber processes")
+    p.add_argument(
+        "--subscribers", type=int, default=WEIGHT_SUBSCRIBERS, help="weight subscriber processes"
+    )
     p.add_argument("--broadcasts", type=int, default=100, help="weight broadcasts timed")
     p.add_argument("--interval", type=float, default=0.02, help="seconds between weight broadcasts")
     args = p.parse_args(argv)
-    if args.seconds <= 0 or min(args.rounds, args.publishers, args.subscribers, args.broadcasts) < 1:
-        p.error("--seconds, --rounds, --publishers, --subscribers and --broadcasts must be positive")
+    if (
+        args.seconds <= 0
+        or min(args.rounds, args.publishers, args.subscribers, args.broadcasts) < 1
+    ):
+        p.error(
+            "--seconds, --rounds, --publishers, --subscribers and --broadcasts must be positive"
+        )
     ctx = bus.spawn_context()
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     stop_router = ctx.Event()
     router = ctx.Process(target=_router, args=(endpoint, stop_router))
     router.start()
     try:
-        print(f"router on {endpoint}; chunk = {CHUNK} transitions x {OBS_DIM}-dim obs, "
-              f"{args.publishers} publishers, {args.seconds:g} s per mode", flush=True)
+        print(
+            f"router on {endpoint}; chunk = {CHUNK} transitions x {OBS_DIM}-dim obs, "
+            f"{args.publishers} publishers, {args.seconds:g} s per mode",
+            flush=True,
+        )
         rates, round_ratio = run_ingest(endpoint, args.publishers, args.seconds, args.rounds)
         raw, ours = rates[RAW], rates[CODEC]
         if raw <= 0 or ours <= 0:
             raise RuntimeError(f"no transitions received (raw {raw:.0f}/s, codec {ours:.0f}/s)")
         print(f"raw zenoh puts (no codec):       {raw:12,.0f} transitions/s", flush=True)
-        print(f"codec + validation + ring copy:  {ours:12,.0f} transitions/s  ({ours / raw:.2f} of raw; "
-              f"median of the {args.rounds} round pairs {round_ratio:.2f})", flush=True)
+        print(
+            f"codec + validation + ring copy:  {ours:12,.0f} transitions/s  ({ours / raw:.2f} of raw; "
+            f"median of the {args.rounds} round pairs {round_ratio:.2f})",
+            flush=True,
+        )
         lat, size = run_weights(endpoint, args.subscribers, args.broadcasts, args.interval)
         if not lat:
             raise RuntimeError("no weight broadcast was received")
         ms = np.array(lat) * 1000
         p50, p99 = (float(x) for x in np.percentile(ms, [50, 99]))
-        print(f"weights: {size / 1024:.0f} KB to {args.subscribers} subscribers, {len(lat)}/"
-              f"{args.subscribers * args.broadcasts} received; latency p50 {p50:.1f} ms, p99 {p99:.1f} ms",
-              flush=True)
+        print(
+            f"weights: {size / 1024:.0f} KB to {args.subscribers} subscribers, {len(lat)}/"
+            f"{args.subscribers * args.broadcasts} received; latency p50 {p50:.1f} ms, p99 {p99:.1f} ms",
+            flush=True,
+        )
     finally:
         stop_router.set()
         router.join(10)
         if router.is_alive():
             router.terminate()
-    print(json.dumps({
-        "transitions_per_s": round(ours), "raw_zenoh_transitions_per_s": round(raw),
-        "ratio_to_raw": round(ours / raw, 3), "ratio_median_of_rounds": round(round_ratio, 3),
-        "publishers": args.publishers,
-        "weights_p99_ms": round(p99, 2), "weight_subscribers": args.subscribers,
-    }))
+    print(
+        json.dumps(
+            {
+                "transitions_per_s": round(ours),
+                "raw_zenoh_transitions_per_s": round(raw),
+                "ratio_to_raw": round(ours / raw, 3),
+                "ratio_median_of_rounds": round(round_ratio, 3),
+                "publishers": args.publishers,
+                "weights_p99_ms": round(p99, 2),
+                "weight_subscribers": args.subscribers,
+            }
+        )
+    )
     return 0
 
 

@@ -52,9 +52,15 @@ def line_strips(segs: np.ndarray, colors: np.ndarray | None = None) -> list:
         return rr.LineStrips2D.from_fields(strips=segs, colors=colors).as_component_batches()
     n = len(segs)
     offsets = pa.array(np.arange(0, 2 * n + 1, 2, dtype=np.int32))
-    out = [rr.DescribedComponentBatch(_Arrow(pa.ListArray.from_arrays(offsets, _vec2(segs), type=_STRIPS)), _D_STRIPS)]
+    out = [
+        rr.DescribedComponentBatch(
+            _Arrow(pa.ListArray.from_arrays(offsets, _vec2(segs), type=_STRIPS)), _D_STRIPS
+        )
+    ]
     if colors is not None:
-        out.append(rr.DescribedComponentBatch(_Arrow(pa.array(colors, type=pa.uint32())), _D_STRIP_COLORS))
+        out.append(
+            rr.DescribedComponentBatch(_Arrow(pa.array(colors, type=pa.uint32())), _D_STRIP_COLORS)
+        )
     return out
 
 

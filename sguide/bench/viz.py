@@ -28,9 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import Config, VizConfig
-from common.interfaces import Weights
-from common.types import SwitchEpisode, TransitionBatch
+from sguide.common.config import Config, VizConfig
+from sguide.common.interfaces import Weights
+from sguide.common.types import SwitchEpisode, TransitionBatch
 
 
 class _DropSink:
@@ -54,14 +54,26 @@ class _FixedWeights:
 
 
 def _actor_loop(cfg: Config, seed: int, observer=None):
-    from common.policy import Policy, policy_weight_shapes
-    from common.sim import TurtlebotEnv
-    from services.actor.loop import ActorLoop
+    from sguide.common.policy import Policy, policy_weight_shapes
+    from sguide.common.sim import TurtlebotEnv
+    from sguide.services.actor.loop import ActorLoop
 
     env = TurtlebotEnv(world=cfg.sim.world, config=cfg.sim)
     rng = np.random.default_rng(seed)
-    weights = {k: rng.normal(0.0, 0.1, size=s).astype(np.float32) for k, s in policy_weight_shapes(env.layout, cfg).items()}
-    loop = ActorLoop(env, env.layout, cfg, Policy(env.layout, cfg), _DropSink(), _FixedWeights(weights), seed=seed, observer=observer)
+    weights = {
+        k: rng.normal(0.0, 0.1, size=s).astype(np.float32)
+        for k, s in policy_weight_shapes(env.layout, cfg).items()
+    }
+    loop = ActorLoop(
+        env,
+        env.layout,
+        cfg,
+        Policy(env.layout, cfg),
+        _DropSink(),
+        _FixedWeights(weights),
+        seed=seed,
+        observer=observer,
+    )
     return env, loop
 
 
@@ -85,9 +97,11 @@ class _Timed:
 
 def measure(cfg: Config, steps: int, chunk: int, seed: int, viz_dir: Path, max_hz: float) -> dict:
     """Alternate the two loops; return the per-variant figures (see the module docstring)."""
-    from common.viz import Viz
+    from sguide.common.viz import Viz
 
-    viz = Viz.open(VizConfig(sink="save", max_hz=max_hz), f"bench-{seed}", "actor", 0, run_dir=viz_dir)
+    viz = Viz.open(
+        VizConfig(sink="save", max_hz=max_hz), f"bench-{seed}", "actor", 0, run_dir=viz_dir
+    )
     env_without, loop_without = _actor_loop(cfg, seed)
     env_with, loop_with = _actor_loop(cfg, seed, observer=viz.observe)
     without, with_viz = _Timed(loop_without), _Timed(loop_with)
@@ -120,13 +134,32 @@ def measure(cfg: Config, steps: int, chunk: int, seed: int, viz_dir: Path, max_h
 
 
 def main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="sguide bench viz", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--steps", type=int, default=12000, help="actor steps of each variant (default 12000: more chunks, a steadier median)")
+    ap = argparse.ArgumentParser(
+        prog="sguide bench viz",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument(
+        "--steps",
+        type=int,
+        default=12000,
+        help="actor steps of each variant (default 12000: more chunks, a steadier median)",
+    )
     ap.add_argument("--chunk", type=int, default=250, help="steps per alternation (default 250)")
     ap.add_argument("--seed", type=int, default=1, help="seed of both loops (default 1)")
-    ap.add_argument("--max-hz", type=float, default=VizConfig().max_hz, help="VizConfig.max_hz (default %(default)s)")
+    ap.add_argument(
+        "--max-hz",
+        type=float,
+        default=VizConfig().max_hz,
+        help="VizConfig.max_hz (default %(default)s)",
+    )
     ap.add_argument("--world", default="stage", help="world name or file (default stage)")
-    ap.add_argument("--keep", type=Path, default=None, help="keep the recording under this directory (default: a temporary one)")
+    ap.add_argument(
+        "--keep",
+        type=Path,
+        default=None,
+        help="keep the recording under this directory (default: a temporary one)",
+    )
     args = ap.parse_args(argv)
     if args.chunk < 1 or args.steps < 2 * args.chunk:
         ap.error("--chunk must be >= 1 and --steps at least twice --chunk")
@@ -138,11 +171,27 @@ def main(argv: list[str]) -> int:
     with tempfile.TemporaryDirectory(prefix="sguide-bench-viz-") as tmp:
         root = args.keep if args.keep is not None else Path(tmp)
         r = measure(cfg, args.steps, args.chunk, args.seed, root, args.max_hz)
-    print(f"{args.steps} steps per variant in chunks of {args.chunk}, {r['episodes']} episodes, .rrd {r['rrd_kb']:.0f} kB")
+    print(
+        f"{args.steps} steps per variant in chunks of {args.chunk}, {r['episodes']} episodes, .rrd {r['rrd_kb']:.0f} kB"
+    )
     print(f"Rerun threads + close: {r['extra_ms']:.0f} ms CPU, charged to the run with the view")
-    print(f"main thread only: with {r['with_main_only']:.1f} steps/s, overhead {1 - r['with_main_only'] / r['without']:.3f}")
-    print(f"wall clock (reference): with {r['wall_with']:.1f} steps/s, without {r['wall_without']:.1f} steps/s")
+    print(
+        f"main thread only: with {r['with_main_only']:.1f} steps/s, overhead {1 - r['with_main_only'] / r['without']:.3f}"
+    )
+    print(
+        f"wall clock (reference): with {r['wall_with']:.1f} steps/s, without {r['wall_without']:.1f} steps/s"
+    )
     overhead = 1.0 - r["with"] / r["without"]
-    print(f"median CPU time: with {r['with']:.1f} steps/s, without {r['without']:.1f} steps/s, overhead {overhead:.3f} (target <= 0.10)")
-    print(json.dumps({"steps_per_s_with": round(r["with"], 1), "steps_per_s_without": round(r["without"], 1), "overhead": round(overhead, 4)}))
+    print(
+        f"median CPU time: with {r['with']:.1f} steps/s, without {r['without']:.1f} steps/s, overhead {overhead:.3f} (target <= 0.10)"
+    )
+    print(
+        json.dumps(
+            {
+                "steps_per_s_with": round(r["with"], 1),
+                "steps_per_s_without": round(r["without"], 1),
+                "overhead": round(overhead, 4),
+            }
+        )
+    )
     return 0

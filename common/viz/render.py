@@ -1,6 +1,6 @@
 """Draw a saved recording as a PNG: the map with trajectories, and the switch-usage curve.
 
-    python -m common.viz_render runs/<id>/viz/*.rrd -o docs/viz.png [--episodes 12] [--actor 0]
+    python -m sguide.common.viz.render runs/<id>/viz/*.rrd -o docs/viz.png [--episodes 12] [--actor 0]
 
 For docs and headless checks (the Rerun viewer needs a GPU or a Vulkan rasteriser). It reads
 the .rrd back with `common.viz_read` and draws with Pillow (a dependency of rerun-sdk), using
@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 from PIL import Image, ImageDraw
 
-from common.types import CONTROLLERS
-from common.viz_read import (
+from sguide.common.types import CONTROLLERS
+from sguide.common.viz.read import (
     decode_trajectory,
     episode_marks,
     episode_rows,
@@ -28,7 +28,7 @@ from common.viz_read import (
     scalar_series,
     unpack_color,
 )
-from common.viz_world import CONTROLLER_COLORS, EVENT_COLORS, GOAL_COLOR, ROBOT_RADIUS
+from sguide.common.viz.world import CONTROLLER_COLORS, EVENT_COLORS, GOAL_COLOR, ROBOT_RADIUS
 
 BACKGROUND = (250, 250, 250)
 INK = (40, 40, 40)
@@ -55,7 +55,9 @@ def _actors(rows: dict[str, list]) -> list[str]:
     return sorted(found, key=lambda a: (not a.isdigit(), int(a) if a.isdigit() else 0, a))
 
 
-def _draw_map(draw: ImageDraw.ImageDraw, rows: dict[str, list], m: _Map, actors: list[str], episodes: int) -> None:
+def _draw_map(
+    draw: ImageDraw.ImageDraw, rows: dict[str, list], m: _Map, actors: list[str], episodes: int
+) -> None:
     for entity, width in (("world/static/obstacles", 3), ("world/static/arena", 4)):
         row = last_with(rows.get(entity, []), "LineStrips2D:strips")
         for strip in (row or {}).get("LineStrips2D:strips", []):
@@ -65,7 +67,9 @@ def _draw_map(draw: ImageDraw.ImageDraw, rows: dict[str, list], m: _Map, actors:
             if final.get("LineStrips2D:strips"):
                 points, controllers = decode_trajectory(final)
                 for i, c in enumerate(controllers):
-                    draw.line([m.px(points[i]), m.px(points[i + 1])], fill=CONTROLLER_COLORS[c], width=3)
+                    draw.line(
+                        [m.px(points[i]), m.px(points[i + 1])], fill=CONTROLLER_COLORS[c], width=3
+                    )
             if final.get("Points2D:positions"):
                 for label, xy in episode_marks(final).items():
                     if label == "goal":
@@ -85,7 +89,9 @@ def _draw_map(draw: ImageDraw.ImageDraw, rows: dict[str, list], m: _Map, actors:
                 draw.line([m.px(xy), m.px((xy[0] + v[0], xy[1] + v[1]))], fill=INK, width=3)
 
 
-def _draw_usage(draw: ImageDraw.ImageDraw, rows: dict[str, list], actor: str, box: tuple[int, int, int, int]) -> None:
+def _draw_usage(
+    draw: ImageDraw.ImageDraw, rows: dict[str, list], actor: str, box: tuple[int, int, int, int]
+) -> None:
     """Per-episode controller shares of `actor` (a moving average over 10 episodes)."""
     left, top, right, bottom = box
     draw.rectangle(box, outline=INK)
@@ -110,18 +116,24 @@ def _legend(draw: ImageDraw.ImageDraw, x: int, y: int) -> None:
         y += 18
 
 
-def render(paths: list[Path], out: Path, episodes: int = 12, actor: str | None = None, size: int = 640) -> Path:
+def render(
+    paths: list[Path], out: Path, episodes: int = 12, actor: str | None = None, size: int = 640
+) -> Path:
     rows = read_rrd(paths)
     arena = last_with(rows.get("world/static/arena", []), "LineStrips2D:strips")
     if arena is None:
-        raise ValueError(f"{', '.join(map(str, paths))}: no world/static/arena logged (call Viz.log_world)")
+        raise ValueError(
+            f"{', '.join(map(str, paths))}: no world/static/arena logged (call Viz.log_world)"
+        )
     corners = np.asarray(arena["LineStrips2D:strips"][0])
     half_w, half_h = np.abs(corners).max(axis=0) * 1.04
     actors = _actors(rows) if actor is None else [actor]
     img = Image.new("RGB", (size + 300, size + 20), BACKGROUND)
     draw = ImageDraw.Draw(img)
     _draw_map(draw, rows, _Map(half_w, half_h, 10, 10, size), actors, episodes)
-    draw.text((size + 24, 14), f"last {episodes} episodes of actor(s) {', '.join(actors)}", fill=INK)
+    draw.text(
+        (size + 24, 14), f"last {episodes} episodes of actor(s) {', '.join(actors)}", fill=INK
+    )
     _legend(draw, size + 24, 40)
     if actors:
         _draw_usage(draw, rows, actors[0], (size + 20, 220, size + 290, 420))
@@ -131,7 +143,11 @@ def render(paths: list[Path], out: Path, episodes: int = 12, actor: str | None =
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m common.viz_render", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m sguide.common.viz.render",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ap.add_argument("rrd", nargs="+", type=Path, help=".rrd files of one run")
     ap.add_argument("-o", "--out", type=Path, required=True, help="PNG to write")
     ap.add_argument("--episodes", type=int, default=12, help="most recent episodes drawn per actor")

@@ -29,11 +29,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from common.keys import KeyExprError, check_chunk
-from common.types import SampledBatch, SwitchEpisode, TransitionBatch
-
 # The wire layer; names re-exported here are part of this module's public API.
-from common.wire import (  # noqa: F401
+from sguide.common.transport.codec import (  # noqa: F401
     DEFAULT_LIMITS,
     DTYPES,
     SCHEMA_VERSION,
@@ -57,6 +54,8 @@ from common.wire import (  # noqa: F401
     weights_from_bytes,
     weights_to_bytes,
 )
+from sguide.common.transport.keys import KeyExprError, check_chunk
+from sguide.common.types import SampledBatch, SwitchEpisode, TransitionBatch
 
 EVENTS = ("reach", "crash", "timeout")
 # not_ready: the table is below replay.min_size; rate_limited: the learner is ahead of the
@@ -156,21 +155,36 @@ class LimiterMessage:
 
 
 Message = (
-    TransitionChunk | EpisodeMessage | PriorityUpdate | SampleRequest | SampleReply
-    | WeightsMessage | StatsMessage | Heartbeat | LimiterMessage
+    TransitionChunk
+    | EpisodeMessage
+    | PriorityUpdate
+    | SampleRequest
+    | SampleReply
+    | WeightsMessage
+    | StatsMessage
+    | Heartbeat
+    | LimiterMessage
 )
 
 # ----------------------------------------------------------------------------- transitions
 
-_TRANSITION_FIELDS = (("obs", "<f4", 2), ("action", "<f4", 2), ("reward", "<f4", 1),
-                      ("next_obs", "<f4", 2), ("done", "<f4", 1), ("controller", "|i1", 1))
+_TRANSITION_FIELDS = (
+    ("obs", "<f4", 2),
+    ("action", "<f4", 2),
+    ("reward", "<f4", 1),
+    ("next_obs", "<f4", 2),
+    ("done", "<f4", 1),
+    ("controller", "|i1", 1),
+)
 
 
 def _pack_transitions(b: TransitionBatch) -> dict[str, Any]:
     return {name: pack_array(getattr(b, name), dt) for name, dt, _ in _TRANSITION_FIELDS}
 
 
-def _unpack_transitions(obj: dict, limits: Limits, obs_dim: int | None, copy: bool = True) -> TransitionBatch:
+def _unpack_transitions(
+    obj: dict, limits: Limits, obs_dim: int | None, copy: bool = True
+) -> TransitionBatch:
     a = {name: array_field(obj, name, dt, nd, limits, copy) for name, dt, nd in _TRANSITION_FIELDS}
     n = a["obs"].shape[0]
     if n < 1:
@@ -190,26 +204,40 @@ def _unpack_transitions(obj: dict, limits: Limits, obs_dim: int | None, copy: bo
 
 
 def encode_transition_chunk(m: TransitionChunk, limits: Limits = DEFAULT_LIMITS) -> bytes:
-    fields = {"actor": int(m.actor), "seq": int(m.seq), "first": int(m.first),
-              "version": int(m.version), **_pack_transitions(m.batch)}
+    fields = {
+        "actor": int(m.actor),
+        "seq": int(m.seq),
+        "first": int(m.first),
+        "version": int(m.version),
+        **_pack_transitions(m.batch),
+    }
     if m.priorities is not None:
         fields["priorities"] = pack_array(m.priorities, "<f4")
     return pack("transitions", fields, limits)
 
 
-def _transition_chunk(obj: dict, limits: Limits, obs_dim: int | None = None, copy: bool = True) -> TransitionChunk:
+def _transition_chunk(
+    obj: dict, limits: Limits, obs_dim: int | None = None, copy: bool = True
+) -> TransitionChunk:
     batch = _unpack_transitions(obj, limits, obs_dim, copy)
     prio = None
     if obj.get("priorities") is not None:
         prio = array_field(obj, "priorities", "<f4", 1, limits, copy)
         check_rows("priorities", prio, batch.size)
         check_non_negative("priorities", prio)
-    return TransitionChunk(actor=int_field(obj, "actor"), seq=int_field(obj, "seq"), first=int_field(obj, "first"),
-                           version=int_field(obj, "version"), batch=batch, priorities=prio)
+    return TransitionChunk(
+        actor=int_field(obj, "actor"),
+        seq=int_field(obj, "seq"),
+        first=int_field(obj, "first"),
+        version=int_field(obj, "version"),
+        batch=batch,
+        priorities=prio,
+    )
 
 
-def decode_transition_chunk(payload: bytes, obs_dim: int | None = None,
-                            limits: Limits = DEFAULT_LIMITS) -> TransitionChunk:
+def decode_transition_chunk(
+    payload: bytes, obs_dim: int | None = None, limits: Limits = DEFAULT_LIMITS
+) -> TransitionChunk:
     """Decode and validate a chunk. Its arrays are READ-ONLY views of the payload's bytes
     (no copy: the replay copies them into its table anyway); ``.copy()`` one to modify it."""
     obj = unpack(payload, limits, _DECODERS)
@@ -222,11 +250,20 @@ def decode_transition_chunk(payload: bytes, obs_dim: int | None = None,
 
 def encode_episode(m: EpisodeMessage, limits: Limits = DEFAULT_LIMITS) -> bytes:
     e = m.episode
-    return pack("episode", {
-        "actor": int(m.actor), "seq": int(m.seq), "version": int(m.version),
-        "obs": pack_array(e.obs, "<f4"), "decision": pack_array(e.decision, "|i1"),
-        "ret": pack_array(e.ret, "<f4"), "episode_return": float(e.episode_return), "event": str(e.event),
-    }, limits)
+    return pack(
+        "episode",
+        {
+            "actor": int(m.actor),
+            "seq": int(m.seq),
+            "version": int(m.version),
+            "obs": pack_array(e.obs, "<f4"),
+            "decision": pack_array(e.decision, "|i1"),
+            "ret": pack_array(e.ret, "<f4"),
+            "episode_return": float(e.episode_return),
+            "event": str(e.event),
+        },
+        limits,
+    )
 
 
 def _episode(obj: dict, limits: Limits, obs_dim: int | None = None) -> EpisodeMessage:
@@ -241,13 +278,24 @@ def _episode(obj: dict, limits: Limits, obs_dim: int | None = None) -> EpisodeMe
     if obs_dim is not None and obs.shape[1] != obs_dim:
         raise MessageError("shape", f"obs dim {obs.shape[1]}, expected {obs_dim}")
     check_indices_below("decision", decision, N_CONTROLLERS)
-    episode = SwitchEpisode(obs=obs, decision=decision, ret=ret, episode_return=float_field(obj, "episode_return"),
-                            event=text_field(obj, "event", limits, EVENTS))
-    return EpisodeMessage(actor=int_field(obj, "actor"), seq=int_field(obj, "seq"), version=int_field(obj, "version"),
-                          episode=episode)
+    episode = SwitchEpisode(
+        obs=obs,
+        decision=decision,
+        ret=ret,
+        episode_return=float_field(obj, "episode_return"),
+        event=text_field(obj, "event", limits, EVENTS),
+    )
+    return EpisodeMessage(
+        actor=int_field(obj, "actor"),
+        seq=int_field(obj, "seq"),
+        version=int_field(obj, "version"),
+        episode=episode,
+    )
 
 
-def decode_episode(payload: bytes, obs_dim: int | None = None, limits: Limits = DEFAULT_LIMITS) -> EpisodeMessage:
+def decode_episode(
+    payload: bytes, obs_dim: int | None = None, limits: Limits = DEFAULT_LIMITS
+) -> EpisodeMessage:
     obj = unpack(payload, limits, _DECODERS)
     expect_kind(obj, "episode")
     return _episode(obj, limits, obs_dim)
@@ -257,10 +305,16 @@ def decode_episode(payload: bytes, obs_dim: int | None = None, limits: Limits = 
 
 
 def encode_priority_update(m: PriorityUpdate, limits: Limits = DEFAULT_LIMITS) -> bytes:
-    return pack("priorities", {
-        "indices": pack_array(m.indices, "<i8"), "keys": pack_array(m.keys, "<i8"),
-        "priorities": pack_array(m.priorities, "<f4"), "step": int(m.step),
-    }, limits)
+    return pack(
+        "priorities",
+        {
+            "indices": pack_array(m.indices, "<i8"),
+            "keys": pack_array(m.keys, "<i8"),
+            "priorities": pack_array(m.priorities, "<f4"),
+            "step": int(m.step),
+        },
+        limits,
+    )
 
 
 def _priority_update(obj: dict, limits: Limits) -> PriorityUpdate:
@@ -287,7 +341,9 @@ def encode_sample_request(m: SampleRequest, limits: Limits = DEFAULT_LIMITS) -> 
 
 
 def _sample_request(obj: dict, limits: Limits) -> SampleRequest:
-    return SampleRequest(batch_size=int_field(obj, "batch_size", 1, limits.max_n), step=int_field(obj, "step"))
+    return SampleRequest(
+        batch_size=int_field(obj, "batch_size", 1, limits.max_n), step=int_field(obj, "step")
+    )
 
 
 def decode_sample_request(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> SampleRequest:
@@ -304,8 +360,12 @@ def encode_sample_reply(m: SampleReply, limits: Limits = DEFAULT_LIMITS) -> byte
     fields: dict[str, Any] = {"status": m.status, "table_size": int(m.table_size)}
     if m.batch is not None:
         b = m.batch
-        fields.update(_pack_transitions(b.transitions), indices=pack_array(b.indices, "<i8"),
-                      keys=pack_array(b.keys, "<i8"), weights=pack_array(b.weights, "<f4"))
+        fields.update(
+            _pack_transitions(b.transitions),
+            indices=pack_array(b.indices, "<i8"),
+            keys=pack_array(b.keys, "<i8"),
+            weights=pack_array(b.weights, "<f4"),
+        )
     return pack("sample_reply", fields, limits)
 
 
@@ -324,7 +384,9 @@ def _sample_reply(obj: dict, limits: Limits, obs_dim: int | None = None) -> Samp
     return SampleReply(status, size, SampledBatch(transitions=t, indices=idx, keys=keys, weights=w))
 
 
-def decode_sample_reply(payload: bytes, obs_dim: int | None = None, limits: Limits = DEFAULT_LIMITS) -> SampleReply:
+def decode_sample_reply(
+    payload: bytes, obs_dim: int | None = None, limits: Limits = DEFAULT_LIMITS
+) -> SampleReply:
     obj = unpack(payload, limits, _DECODERS)
     expect_kind(obj, "sample_reply")
     return _sample_reply(obj, limits, obs_dim)
@@ -334,16 +396,28 @@ def decode_sample_reply(payload: bytes, obs_dim: int | None = None, limits: Limi
 
 
 def encode_weights(m: WeightsMessage, limits: Limits = DEFAULT_LIMITS) -> bytes:
-    return pack("weights", {"version": int(m.version), "step": int(m.step), "time": float(m.time),
-                             "tensors": weights_to_bytes(m.weights)}, limits)
+    return pack(
+        "weights",
+        {
+            "version": int(m.version),
+            "step": int(m.step),
+            "time": float(m.time),
+            "tensors": weights_to_bytes(m.weights),
+        },
+        limits,
+    )
 
 
 def _weights(obj: dict, limits: Limits) -> WeightsMessage:
     data = get_field(obj, "tensors")
     if not isinstance(data, bytes):
         raise MessageError("type", "field 'tensors' must be bytes")
-    return WeightsMessage(version=int_field(obj, "version"), step=int_field(obj, "step"), time=float_field(obj, "time"),
-                          weights=weights_from_bytes(data, limits))
+    return WeightsMessage(
+        version=int_field(obj, "version"),
+        step=int_field(obj, "step"),
+        time=float_field(obj, "time"),
+        weights=weights_from_bytes(data, limits),
+    )
 
 
 def decode_weights(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> WeightsMessage:
@@ -360,7 +434,11 @@ def encode_stats(m: StatsMessage, limits: Limits = DEFAULT_LIMITS) -> bytes:
     bad = [k for k, v in values.items() if not math.isfinite(v)]
     if bad:
         raise MessageError("not_finite", f"stats values {bad} are not finite")
-    return pack("stats", {"service": m.service, "id": str(m.id), "time": float(m.time), "values": values}, limits)
+    return pack(
+        "stats",
+        {"service": m.service, "id": str(m.id), "time": float(m.time), "values": values},
+        limits,
+    )
 
 
 def _stats(obj: dict, limits: Limits) -> StatsMessage:
@@ -374,8 +452,12 @@ def _stats(obj: dict, limits: Limits) -> StatsMessage:
         if not isinstance(k, str) or len(k) > limits.max_text:
             raise MessageError("type", f"stats key {k!r} must be a short string")
         clean[k] = float_field(values, k)
-    return StatsMessage(service=chunk_field(obj, "service", limits), id=chunk_field(obj, "id", limits),
-                        time=float_field(obj, "time"), values=clean)
+    return StatsMessage(
+        service=chunk_field(obj, "service", limits),
+        id=chunk_field(obj, "id", limits),
+        time=float_field(obj, "time"),
+        values=clean,
+    )
 
 
 def decode_stats(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> StatsMessage:
@@ -385,12 +467,20 @@ def decode_stats(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> StatsMessag
 
 
 def encode_heartbeat(m: Heartbeat, limits: Limits = DEFAULT_LIMITS) -> bytes:
-    return pack("heartbeat", {"service": m.service, "id": str(m.id), "seq": int(m.seq), "time": float(m.time)}, limits)
+    return pack(
+        "heartbeat",
+        {"service": m.service, "id": str(m.id), "seq": int(m.seq), "time": float(m.time)},
+        limits,
+    )
 
 
 def _heartbeat(obj: dict, limits: Limits) -> Heartbeat:
-    return Heartbeat(service=chunk_field(obj, "service", limits), id=chunk_field(obj, "id", limits),
-                     seq=int_field(obj, "seq"), time=float_field(obj, "time"))
+    return Heartbeat(
+        service=chunk_field(obj, "service", limits),
+        id=chunk_field(obj, "id", limits),
+        seq=int_field(obj, "seq"),
+        time=float_field(obj, "time"),
+    )
 
 
 def decode_heartbeat(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> Heartbeat:
@@ -406,12 +496,22 @@ MAX_ACTORS = 1_000_000
 
 def encode_limiter(m: LimiterMessage, limits: Limits = DEFAULT_LIMITS) -> bytes:
     _check_limiter(m)
-    return pack("limiter", {
-        "seq": int(m.seq), "time": float(m.time), "inserted": int(m.inserted), "sampled": float(m.sampled),
-        "samples_per_insert": float(m.samples_per_insert), "error_buffer": float(m.error_buffer),
-        "min_size": int(m.min_size), "actors": int(m.actors), "allowance": float(m.allowance),
-        "counted": {str(k): int(v) for k, v in m.counted.items()},
-    }, limits)
+    return pack(
+        "limiter",
+        {
+            "seq": int(m.seq),
+            "time": float(m.time),
+            "inserted": int(m.inserted),
+            "sampled": float(m.sampled),
+            "samples_per_insert": float(m.samples_per_insert),
+            "error_buffer": float(m.error_buffer),
+            "min_size": int(m.min_size),
+            "actors": int(m.actors),
+            "allowance": float(m.allowance),
+            "counted": {str(k): int(v) for k, v in m.counted.items()},
+        },
+        limits,
+    )
 
 
 def _check_limiter(m: LimiterMessage) -> None:
@@ -419,7 +519,9 @@ def _check_limiter(m: LimiterMessage) -> None:
         if not math.isfinite(getattr(m, name)):
             raise MessageError("not_finite", f"field {name!r} = {getattr(m, name)} is not finite")
     if m.samples_per_insert <= 0:
-        raise MessageError("range", f"field 'samples_per_insert' = {m.samples_per_insert} must be > 0")
+        raise MessageError(
+            "range", f"field 'samples_per_insert' = {m.samples_per_insert} must be > 0"
+        )
     for name in ("sampled", "error_buffer"):
         if getattr(m, name) < 0:
             raise MessageError("range", f"field {name!r} = {getattr(m, name)} must be >= 0")
@@ -431,10 +533,15 @@ def _check_limiter(m: LimiterMessage) -> None:
 
 def _limiter(obj: dict, limits: Limits) -> LimiterMessage:
     msg = LimiterMessage(
-        seq=int_field(obj, "seq"), time=float_field(obj, "time"), inserted=int_field(obj, "inserted"),
-        sampled=float_field(obj, "sampled"), samples_per_insert=float_field(obj, "samples_per_insert"),
-        error_buffer=float_field(obj, "error_buffer"), min_size=int_field(obj, "min_size"),
-        actors=int_field(obj, "actors", 1, MAX_ACTORS), allowance=float_field(obj, "allowance"),
+        seq=int_field(obj, "seq"),
+        time=float_field(obj, "time"),
+        inserted=int_field(obj, "inserted"),
+        sampled=float_field(obj, "sampled"),
+        samples_per_insert=float_field(obj, "samples_per_insert"),
+        error_buffer=float_field(obj, "error_buffer"),
+        min_size=int_field(obj, "min_size"),
+        actors=int_field(obj, "actors", 1, MAX_ACTORS),
+        allowance=float_field(obj, "allowance"),
         counted=_counts(obj, "counted", limits),
     )
     _check_limiter(msg)
@@ -447,7 +554,9 @@ def _counts(obj: dict, name: str, limits: Limits) -> dict[str, int]:
     if not isinstance(values, dict):
         raise MessageError("type", f"field {name!r} must be a map")
     if len(values) > limits.max_entries:
-        raise MessageError("limit", f"field {name!r} has {len(values)} entries, more than {limits.max_entries}")
+        raise MessageError(
+            "limit", f"field {name!r} has {len(values)} entries, more than {limits.max_entries}"
+        )
     out = {}
     for k in values:
         if not isinstance(k, str):
@@ -469,15 +578,26 @@ def decode_limiter(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> LimiterMe
 # ----------------------------------------------------------------------------- any
 
 _DECODERS: dict[str, Callable[[dict, Limits], Any]] = {
-    "transitions": _transition_chunk, "episode": _episode, "priorities": _priority_update,
-    "sample_request": _sample_request, "sample_reply": _sample_reply, "weights": _weights,
-    "stats": _stats, "heartbeat": _heartbeat, "limiter": _limiter,
+    "transitions": _transition_chunk,
+    "episode": _episode,
+    "priorities": _priority_update,
+    "sample_request": _sample_request,
+    "sample_reply": _sample_reply,
+    "weights": _weights,
+    "stats": _stats,
+    "heartbeat": _heartbeat,
+    "limiter": _limiter,
 }
 _ENCODERS: dict[type, Callable[..., bytes]] = {
-    TransitionChunk: encode_transition_chunk, EpisodeMessage: encode_episode,
-    PriorityUpdate: encode_priority_update, SampleRequest: encode_sample_request,
-    SampleReply: encode_sample_reply, WeightsMessage: encode_weights, StatsMessage: encode_stats,
-    Heartbeat: encode_heartbeat, LimiterMessage: encode_limiter,
+    TransitionChunk: encode_transition_chunk,
+    EpisodeMessage: encode_episode,
+    PriorityUpdate: encode_priority_update,
+    SampleRequest: encode_sample_request,
+    SampleReply: encode_sample_reply,
+    WeightsMessage: encode_weights,
+    StatsMessage: encode_stats,
+    Heartbeat: encode_heartbeat,
+    LimiterMessage: encode_limiter,
 }
 KINDS = tuple(_DECODERS)
 
@@ -506,8 +626,12 @@ class Rejects:
     """Counts dropped messages by reason and logs them, at most once per `log_every_s`
     per reason (with the number suppressed since). Thread-safe; never raises."""
 
-    def __init__(self, name: str = "messages", log_every_s: float = 10.0,
-                 logger: logging.Logger | None = None) -> None:
+    def __init__(
+        self,
+        name: str = "messages",
+        log_every_s: float = 10.0,
+        logger: logging.Logger | None = None,
+    ) -> None:
         self.name = name
         self.log_every_s = log_every_s
         self.logger = logger or logging.getLogger("sguide.messages")
@@ -527,12 +651,16 @@ class Rejects:
             self._last_log[reason] = now
             more = self._suppressed.pop(reason, 0)
         tail = f" (+{more} more since last report)" if more else ""
-        self.logger.warning("%s: dropped a message from %s: %s%s", self.name, sender, detail or reason, tail)
+        self.logger.warning(
+            "%s: dropped a message from %s: %s%s", self.name, sender, detail or reason, tail
+        )
 
     def reject(self, error: MessageError, sender: str = "?") -> None:
         self.add(error.reason, sender, str(error))
 
-    def decode(self, decoder: Callable[..., T], payload: Any, sender: str = "?", **kwargs: Any) -> T | None:
+    def decode(
+        self, decoder: Callable[..., T], payload: Any, sender: str = "?", **kwargs: Any
+    ) -> T | None:
         """``decoder(payload, **kwargs)``, or None after counting and logging a MessageError."""
         try:
             return decoder(payload, **kwargs)

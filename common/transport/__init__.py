@@ -1,0 +1,4 @@
+"""The transport layer: every Zenoh key (`keys`), the wire codec (`codec`: framing, array
+encoding, field validators), every message schema (`messages`) and Zenoh sessions with their
+publish / subscribe / query helpers (`bus`). Nothing above this package touches msgpack or
+Zenoh key strings directly."""
