@@ -6,7 +6,10 @@ named after the dataclasses' section names below, then by CLI overrides
 (``--set section.field=value``, or the sub-command's own flags).
 
 Each field's docstring is the string in its ``metadata["help"]``; ``sguide <cmd> --help``
-and ``describe_config()`` print them.
+and ``describe_config()`` print them. Each field's value check is its ``metadata["check"]``
+(`positive`, `one_of(...)`, ...), run by `check_value` when a file or override sets it and
+by `validate` on the whole config; only checks that relate fields live elsewhere, in
+`check_across_fields`.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import math
 import sys
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,10 +34,80 @@ class ConfigError(ValueError):
     """A bad configuration value: the message names the source, the key and the problem."""
 
 
-def _f(default: Any, help: str, **kw: Any) -> Any:
+# ----------------------------------------------------------------------------- value checks
+# A field's check takes its value and says what is wrong with it ("must be > 0"), or None.
+# `check_value` runs it and names the section.key, the value and where it came from.
+
+Check = Callable[[Any], "str | None"]
+CONTROLLER_NAMES = ("ddpg", "pid", "oa")
+SWITCH_KINDS = ("stick-breaking", "softmax", "uniform", "argmax")
+
+
+def positive(value: Any) -> str | None:
+    return None if value > 0 else "must be > 0"
+
+
+def non_negative(value: Any) -> str | None:
+    return None if value >= 0 else "must be >= 0"
+
+
+def at_least(lo: float) -> Check:
+    def check(value: Any) -> str | None:
+        return None if value >= lo else f"must be >= {lo}"
+
+    return check
+
+
+def in_range(lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) -> Check:
+    text = f"must be in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+
+    def check(value: Any) -> str | None:
+        above = value > lo if lo_open else value >= lo
+        below = value < hi if hi_open else value <= hi
+        return None if above and below else text
+
+    return check
+
+
+def one_of(*choices: str) -> Check:
+    def check(value: Any) -> str | None:
+        return None if value in choices else f"must be one of {', '.join(choices)}"
+
+    check.choices = choices  # type: ignore[attr-defined]  # read by `choices_of`
+    return check
+
+
+def n_numbers(n: int) -> Check:
+    def check(value: Any) -> str | None:
+        if len(value) != n:
+            return f"must have {n} values"
+        for v in value:
+            try:
+                float(v)
+            except (TypeError, ValueError):
+                return f"must be {n} numbers"
+        return None
+
+    return check
+
+
+def controller_names(value: Any) -> str | None:
+    bad = [n for n in value if n not in CONTROLLER_NAMES]
+    if bad or len(set(value)) != len(value):
+        return f"names must be distinct, from {', '.join(CONTROLLER_NAMES)}"
+    return None
+
+
+def controllers_in_play(value: Any) -> str | None:
+    return controller_names(value) or (None if "ddpg" in value else "must include ddpg")
+
+
+def _f(default: Any, help: str, check: Check | None = None) -> Any:
+    """A config field: its default, its help text, and the check of its value."""
+    metadata = {"help": help, "check": check}
     if isinstance(default, (list, dict)):
-        return field(default_factory=lambda d=default: type(d)(d), metadata={"help": help, **kw})
-    return field(default=default, metadata={"help": help, **kw})
+        return field(default_factory=lambda d=default: type(d)(d), metadata=metadata)
+    return field(default=default, metadata=metadata)
 
 
 # ----------------------------------------------------------------------------- simulation
@@ -45,35 +119,53 @@ class SimConfig:
 
     world: str = _f("stage", "Shipped world name (stage, gazebo) or path to a world TOML file.")
     motion: str = _f(
-        "auto", "kinematic | wheels | auto (kinematic for laser worlds, wheels for depth)."
+        "auto",
+        "kinematic | wheels | auto (kinematic for laser worlds, wheels for depth).",
+        check=one_of("auto", "kinematic", "wheels"),
     )
-    control_dt: float = _f(0.2, "Seconds of sim time per env step (5 Hz control).")
+    control_dt: float = _f(0.2, "Seconds of sim time per env step (5 Hz control).", check=positive)
     physics_hz: float = _f(
-        50.0, "pybullet physics rate in wheels mode (substeps = control_dt*physics_hz)."
+        50.0,
+        "pybullet physics rate in wheels mode (substeps = control_dt*physics_hz).",
+        check=positive,
     )
-    max_steps: int = _f(200, "Episode time-out in env steps (not terminal for bootstrapping).")
-    v_min: float = _f(0.05, "Minimum linear velocity command, m/s.")
-    v_max: float = _f(0.5, "Maximum linear velocity command, m/s.")
-    w_max: float = _f(math.pi / 3, "Maximum |angular velocity| command, rad/s.")
-    reach_distance: float = _f(0.3, "Goal counts as reached when the distance falls below this, m.")
+    max_steps: int = _f(
+        200, "Episode time-out in env steps (not terminal for bootstrapping).", check=positive
+    )
+    v_min: float = _f(0.05, "Minimum linear velocity command, m/s.", check=non_negative)
+    v_max: float = _f(0.5, "Maximum linear velocity command, m/s.", check=positive)
+    w_max: float = _f(math.pi / 3, "Maximum |angular velocity| command, rad/s.", check=positive)
+    reach_distance: float = _f(
+        0.3, "Goal counts as reached when the distance falls below this, m.", check=positive
+    )
     reach_reward: float = _f(5.0, "R_reach of Eq. 1.")
     crash_reward: float = _f(-5.0, "R_crash of Eq. 1.")
     time_penalty: float = _f(0.01, "C of Eq. 1: constant per-step penalty.")
-    laser_beams: int = _f(40, "Laser beams per scan.")
-    laser_fov_deg: float = _f(240.0, "Laser field of view, degrees, centred on the heading.")
-    laser_range: float = _f(5.6, "Laser maximum range, m; beams are scaled d/range - 0.5.")
-    stack: int = _f(3, "Number of most recent scans or depth frames stacked in the observation.")
-    depth_width: int = _f(80, "Depth image width, pixels.")
-    depth_height: int = _f(60, "Depth image height, pixels.")
+    laser_beams: int = _f(40, "Laser beams per scan.", check=at_least(2))
+    laser_fov_deg: float = _f(
+        240.0, "Laser field of view, degrees, centred on the heading.", check=positive
+    )
+    laser_range: float = _f(
+        5.6, "Laser maximum range, m; beams are scaled d/range - 0.5.", check=positive
+    )
+    stack: int = _f(
+        3, "Number of most recent scans or depth frames stacked in the observation.", check=positive
+    )
+    depth_width: int = _f(80, "Depth image width, pixels.", check=positive)
+    depth_height: int = _f(60, "Depth image height, pixels.", check=positive)
     depth_fov_deg: float = _f(58.0, "Depth camera horizontal field of view, degrees (Kinect-like).")
-    depth_range: float = _f(5.0, "Depth camera far clip, m; depth is scaled d/range.")
+    depth_range: float = _f(
+        5.0, "Depth camera far clip, m; depth is scaled d/range.", check=positive
+    )
     max_wheel_accel: float = _f(1.0, "Wheels mode: linear acceleration limit of the base, m/s^2.")
     max_wheel_angular_accel: float = _f(3.0, "Wheels mode: angular acceleration limit, rad/s^2.")
     laser_height: float = _f(
-        0.2, "Laser scan plane above the floor, m (above the 0.125 m base top)."
+        0.2, "Laser scan plane above the floor, m (above the 0.125 m base top).", check=positive
     )
-    camera_height: float = _f(0.3, "Depth camera height above the floor, m (looks straight ahead).")
-    camera_near: float = _f(0.05, "Depth camera near clip, m.")
+    camera_height: float = _f(
+        0.3, "Depth camera height above the floor, m (looks straight ahead).", check=positive
+    )
+    camera_near: float = _f(0.05, "Depth camera near clip, m.", check=positive)
 
 
 # ----------------------------------------------------------------------------- method
@@ -83,9 +175,15 @@ class SimConfig:
 class ControllerConfig:
     """The heuristic controllers: PID (Eq. 2) and OA (Eq. 3)."""
 
-    kp: list = _f([1.0, 1.0], "K_p of the P-controller: gains on [x_local, y_local].")
-    oa_beta: float = _f(1.2, "OA safety distance beta, m.")
-    oa_beam_fraction: float = _f(0.5, "OA looks at this central fraction of the beams.")
+    kp: list = _f(
+        [1.0, 1.0], "K_p of the P-controller: gains on [x_local, y_local].", check=n_numbers(2)
+    )
+    oa_beta: float = _f(1.2, "OA safety distance beta, m.", check=positive)
+    oa_beam_fraction: float = _f(
+        0.5,
+        "OA looks at this central fraction of the beams.",
+        check=in_range(0.0, 1.0, lo_open=True),
+    )
     oa_alone_v: float = _f(
         0.4,
         "OA proposes only ω (its v is DDPG's); alone (sguide eval --controller oa) it drives at this v, m/s.",
@@ -96,18 +194,19 @@ class ControllerConfig:
 class DDPGConfig:
     """DDPG networks and optimisation (Lillicrap et al.; paper §3.1)."""
 
-    hidden: int = _f(100, "Units in each hidden layer of actor and critic.")
+    hidden: int = _f(100, "Units in each hidden layer of actor and critic.", check=positive)
     lr_actor: float = _f(1e-4, "Actor learning rate.")
     lr_critic: float = _f(1e-3, "Critic learning rate.")
-    gamma: float = _f(0.99, "Discount factor.")
-    tau: float = _f(0.001, "Soft target update rate.")
-    batch_size: int = _f(32, "Transitions per update.")
+    gamma: float = _f(0.99, "Discount factor.", check=in_range(0.0, 1.0, lo_open=True))
+    tau: float = _f(0.001, "Soft target update rate.", check=in_range(0.0, 1.0, lo_open=True))
+    batch_size: int = _f(32, "Transitions per update.", check=positive)
     ou_theta: float = _f(0.2, "Ornstein-Uhlenbeck exploration noise theta.")
     ou_sigma: float = _f(0.1, "Ornstein-Uhlenbeck exploration noise sigma.")
     critic_weight_decay: float = _f(0.0, "L2 weight decay of the critic.")
     impl: str = _f(
         "auto",
         "Learner update: fused (hand-written backward, laser only) | plain (autograd) | auto.",
+        check=one_of("auto", "fused", "plain"),
     )
 
 
@@ -115,31 +214,49 @@ class DDPGConfig:
 class SwitchConfig:
     """The stochastic switch (Eq. 5-6), REINFORCE (Eq. 7-9) and the guidance turn-off."""
 
-    kind: str = _f("stick-breaking", "stick-breaking | softmax | uniform | argmax.")
+    kind: str = _f(
+        "stick-breaking",
+        "stick-breaking | softmax | uniform | argmax.",
+        check=one_of(*SWITCH_KINDS),
+    )
     order: list = _f(
-        ["ddpg", "pid", "oa"], "Stick-breaking order of the controllers (first gets eta_1)."
+        ["ddpg", "pid", "oa"],
+        "Stick-breaking order of the controllers (first gets eta_1).",
+        check=controller_names,
     )
     controllers: list = _f(
-        ["ddpg", "pid", "oa"], "Controllers the switch chooses among; must include ddpg."
+        ["ddpg", "pid", "oa"],
+        "Controllers the switch chooses among; must include ddpg.",
+        check=controllers_in_play,
     )
-    decision_every: int = _f(5, "Env steps between switch decisions (5 = 1 Hz at 5 Hz control).")
-    hidden: int = _f(100, "Hidden units of the switch and baseline networks.")
+    decision_every: int = _f(
+        5, "Env steps between switch decisions (5 = 1 Hz at 5 Hz control).", check=positive
+    )
+    hidden: int = _f(100, "Hidden units of the switch and baseline networks.", check=positive)
     lr: float = _f(1e-3, "Switch learning rate.")
     lr_baseline: float = _f(1e-3, "Learning rate of b(x) and the centring constant b^c.")
     control_variates: bool = _f(True, "Use b^c and b(x) (Eq. 9); False is the no-CV variant.")
     centring: str = _f(
         "learned",
         "How b^c is fitted: learned (a scalar trained on Eq. 9's square) | moving-average.",
+        check=one_of("learned", "moving-average"),
     )
     centring_decay: float = _f(
-        0.99, "Moving-average b^c: b^c <- decay*b^c + (1-decay)*mean(R - b(x))."
+        0.99,
+        "Moving-average b^c: b^c <- decay*b^c + (1-decay)*mean(R - b(x)).",
+        check=in_range(0.0, 1.0, hi_open=True),
     )
-    episodes_per_update: int = _f(1, "Switch episodes per REINFORCE update.")
+    episodes_per_update: int = _f(1, "Switch episodes per REINFORCE update.", check=positive)
     return_kind: str = _f(
         "to_go",
         "to_go (default: decision k is credited with the discounted return from its step on; the same expected gradient as Eq. 8, less variance) | episode (Eq. 8 as written: every decision gets the episode's discounted return).",
+        check=one_of("to_go", "episode"),
     )
-    turn_off: str = _f("usage", "usage | fixed | never: when guidance is turned off.")
+    turn_off: str = _f(
+        "usage",
+        "usage | fixed | never: when guidance is turned off.",
+        check=one_of("usage", "fixed", "never"),
+    )
     turn_off_threshold: float = _f(0.15, "Heuristic usage share below which turn-off starts.")
     turn_off_window: int = _f(2000, "Env steps in the sliding usage window.")
     turn_off_span: int = _f(
@@ -152,20 +269,34 @@ class SwitchConfig:
 class ReplayConfig:
     """The prioritized replay table (Schaul et al.)."""
 
-    kind: str = _f("rank", "rank | proportional | uniform.")
-    capacity: int = _f(100_000, "Transitions kept; FIFO eviction beyond.")
+    kind: str = _f(
+        "rank", "rank | proportional | uniform.", check=one_of("rank", "proportional", "uniform")
+    )
+    capacity: int = _f(100_000, "Transitions kept; FIFO eviction beyond.", check=positive)
     alpha: float = _f(0.7, "Rank table: exponent on 1/rank (P(i) = rank^-alpha / sum).")
     beta0: float = _f(0.5, "Rank table: initial importance-sampling exponent, annealed to 1.")
-    alpha_proportional: float = _f(0.6, "Proportional table: exponent on (priority + eps).")
-    beta0_proportional: float = _f(0.4, "Proportional table: initial importance-sampling exponent.")
+    alpha_proportional: float = _f(
+        0.6,
+        "Proportional table: exponent on (priority + eps).",
+        check=in_range(0.0, 1.0, lo_open=True),
+    )
+    beta0_proportional: float = _f(
+        0.4,
+        "Proportional table: initial importance-sampling exponent.",
+        check=in_range(0.0, 1.0, lo_open=True),
+    )
     beta_steps: int = _f(
-        100_000, "Table sample() calls (learner updates) over which beta anneals linearly to 1."
+        100_000,
+        "Table sample() calls (learner updates) over which beta anneals linearly to 1.",
+        check=at_least(1),
     )
     resort_every: int = _f(
-        1000, "Rank table: full exact re-sort after this many insert/update_priorities calls."
+        1000,
+        "Rank table: full exact re-sort after this many insert/update_priorities calls.",
+        check=at_least(1),
     )
     eps: float = _f(1e-6, "Proportional table: added to |TD| so nothing has zero priority.")
-    min_size: int = _f(1000, "Transitions stored before learning starts.")
+    min_size: int = _f(1000, "Transitions stored before learning starts.", check=non_negative)
 
 
 # ----------------------------------------------------------------------------- run / services
@@ -180,11 +311,11 @@ class TrainConfig:
     out: str = _f("runs/train", "Run directory: metrics.csv, checkpoints, policy.safetensors.")
     updates_per_step: float = _f(1.0, "Learner updates per env step once replay is warm.")
     eval_every: int = _f(10_000, "Env steps between DDPG-alone evaluations (0: never).")
-    eval_episodes: int = _f(100, "Episodes per evaluation, on fixed seeded goals.")
+    eval_episodes: int = _f(100, "Episodes per evaluation, on fixed seeded goals.", check=positive)
     eval_seed: int = _f(12345, "Seed of the fixed evaluation goal set.")
     checkpoint_every: int = _f(10_000, "Env steps between checkpoints (0: only at the end).")
     log_every: int = _f(1000, "Env steps between progress lines.")
-    threads: int = _f(1, "torch intra-op threads.")
+    threads: int = _f(1, "torch intra-op threads.", check=positive)
 
 
 @dataclass
@@ -192,7 +323,11 @@ class BusConfig:
     """How a service opens its Zenoh session."""
 
     run_id: str = _f("default", "Run id: every key lives under sg/<run-id>/.")
-    mode: str = _f("client", "Zenoh mode of services: client | peer | router.")
+    mode: str = _f(
+        "client",
+        "Zenoh mode of services: client | peer | router.",
+        check=one_of("client", "peer", "router"),
+    )
     connect: list = _f(["tcp/127.0.0.1:7447"], "Endpoints to connect to.")
     listen: list = _f([], "Endpoints to listen on.")
     multicast_scouting: bool = _f(False, "Zenoh multicast scouting (off: explicit endpoints only).")
@@ -211,6 +346,7 @@ class RouterConfig:
         1000,
         "How long start-up waits for the `connect` routers before going on; must be > 0 "
         "(zenoh 1.10 retries in the background only then).",
+        check=positive,
     )
 
 
@@ -226,6 +362,7 @@ class ReplayServiceConfig:
         "SampleToInsertRatio). Inserts are never refused (nothing is lost); instead actors with "
         "actor.throttle pace themselves so that R*(inserted - replay.min_size) - sampled stays "
         "<= error_buffer (the data does not outrun the learner).",
+        check=positive,
     )
     error_buffer: float = _f(
         200.0,
@@ -233,20 +370,24 @@ class ReplayServiceConfig:
         "ahead of the data, and throttled actors keep the data within this far ahead of the learner. "
         "Keep 2*error_buffer >= R * actors * actor.chunk, or the learner keeps waiting on the actors' "
         "partial chunks: 200 suits up to 8 actors of the default chunk of 50.",
+        check=at_least(1),
     )
     limiter_every_s: float = _f(
         0.05,
         "Seconds between publications of the limiter state on sg/<run>/replay/limiter (the "
         "actors pace themselves by it).",
+        check=positive,
     )
     checkpoint_every_s: float = _f(
-        60.0, "Seconds between replay checkpoints (0: only on shutdown)."
+        60.0, "Seconds between replay checkpoints (0: only on shutdown).", check=non_negative
     )
     dir: str = _f("", "Checkpoint directory (default <run dir>/replay).")
-    stats_every_s: float = _f(1.0, "Seconds between stats messages.")
-    log_every_s: float = _f(5.0, "Seconds between status lines on stdout.")
+    stats_every_s: float = _f(1.0, "Seconds between stats messages.", check=positive)
+    log_every_s: float = _f(5.0, "Seconds between status lines on stdout.", check=positive)
     inbox: int = _f(
-        1024, "Transition chunks zenoh queues for the replay before back-pressure reaches actors."
+        1024,
+        "Transition chunks zenoh queues for the replay before back-pressure reaches actors.",
+        check=positive,
     )
 
 
@@ -254,47 +395,60 @@ class ReplayServiceConfig:
 class LearnerServiceConfig:
     """`sguide learner`."""
 
-    broadcast_every: int = _f(100, "Updates between weight broadcasts (version = learner step).")
-    prefetch: int = _f(4, "Sample requests kept in flight to the replay (and batches queued).")
-    checkpoint_every: int = _f(
-        5000, "Updates between learner checkpoints (also written on shutdown)."
+    broadcast_every: int = _f(
+        100, "Updates between weight broadcasts (version = learner step).", check=positive
     )
-    policy_every: int = _f(1000, "Updates between writes of <run dir>/policy.safetensors.")
+    prefetch: int = _f(
+        4, "Sample requests kept in flight to the replay (and batches queued).", check=positive
+    )
+    checkpoint_every: int = _f(
+        5000, "Updates between learner checkpoints (also written on shutdown).", check=positive
+    )
+    policy_every: int = _f(
+        1000, "Updates between writes of <run dir>/policy.safetensors.", check=positive
+    )
     dir: str = _f("", "Checkpoint directory (default <run dir>/learner).")
-    sample_timeout_s: float = _f(2.0, "Timeout of one sample request to the replay, seconds.")
+    sample_timeout_s: float = _f(
+        2.0, "Timeout of one sample request to the replay, seconds.", check=positive
+    )
     backoff_s: float = _f(
         0.02,
         "Pause before asking again after a not-ready or rate-limited reply "
         "(doubling while refused, up to 16x).",
+        check=positive,
     )
     recent_episodes: int = _f(
-        100, "Actor episodes in mean_return / success_rate / weight_lag_mean."
+        100, "Actor episodes in mean_return / success_rate / weight_lag_mean.", check=positive
     )
-    stats_every_s: float = _f(1.0, "Seconds between stats messages.")
-    log_every_s: float = _f(5.0, "Seconds between status lines on stdout.")
+    stats_every_s: float = _f(1.0, "Seconds between stats messages.", check=positive)
+    log_every_s: float = _f(5.0, "Seconds between status lines on stdout.", check=positive)
 
 
 @dataclass
 class ActorServiceConfig:
     """`sguide actor`."""
 
-    id: int = _f(0, "Actor id, unique in a run (--id overrides).")
-    chunk: int = _f(50, "Transitions per published chunk.")
-    stats_every_s: float = _f(1.0, "Seconds between stats messages.")
-    log_every_s: float = _f(5.0, "Seconds between status lines on stdout.")
-    source: str = _f("sim", "sim | ros2: where observations come from.")
+    id: int = _f(0, "Actor id, unique in a run (--id overrides).", check=non_negative)
+    chunk: int = _f(50, "Transitions per published chunk.", check=positive)
+    stats_every_s: float = _f(1.0, "Seconds between stats messages.", check=positive)
+    log_every_s: float = _f(5.0, "Seconds between status lines on stdout.", check=positive)
+    source: str = _f(
+        "sim", "sim | ros2: where observations come from.", check=one_of("sim", "ros2")
+    )
     ros_namespace: str = _f("", "ROS 2 bridge namespace prefix (e.g. bot1).")
     weights_wait_s: float = _f(
         2.0,
         "At start, seconds to wait for the learner's weights before acting with locally "
         "initialised ones (version 0, seeded like the learner's); never waited for afterwards.",
+        check=non_negative,
     )
     replay_wait_s: float = _f(
         10.0,
         "At start, seconds to wait for a subscriber of the actor's transitions (the replay) "
         "before stepping, so the first chunks are not sent to nobody.",
+        check=non_negative,
     )
-    recent_episodes: int = _f(100, "Episodes in the actor's success_rate.")
+    recent_episodes: int = _f(100, "Episodes in the actor's success_rate.", check=positive)
     throttle: bool = _f(
         True,
         "Pace env steps to the replay's rate limiter (sg/<run>/replay/limiter): wait, before a "
@@ -306,7 +460,29 @@ class ActorServiceConfig:
         "With throttle on: when no limiter message has arrived for this many seconds (no "
         "replay yet, or it is down), step unthrottled; the data can then outrun the learner, "
         "nothing is lost.",
+        check=non_negative,
     )
+
+
+@dataclass
+class EvaluatorConfig:
+    """`sguide evaluator`: DDPG-alone evaluation of the learner's weights beside the stack
+    (goals: train.eval_episodes from train.eval_seed, the set `sguide train` uses)."""
+
+    eval_every: int = _f(
+        10_000,
+        "Learner updates between evaluations: the newest weights are evaluated once their step "
+        "passes the next multiple of this (after a slow evaluation, only the newest).",
+        check=positive,
+    )
+    nice: int = _f(
+        10,
+        "Niceness the evaluator process adds to itself at start (0-19): on a shared machine its "
+        "evaluations yield the CPU to the learner and the actors.",
+        check=in_range(0, 19),
+    )
+    stats_every_s: float = _f(1.0, "Seconds between stats messages.", check=positive)
+    log_every_s: float = _f(5.0, "Seconds between status lines on stdout.", check=positive)
 
 
 @dataclass
@@ -316,6 +492,7 @@ class VizConfig:
     sink: str = _f(
         "save",
         "save (an .rrd file per process) | spawn (a local viewer) | connect (viewer at url) | off.",
+        check=one_of("save", "spawn", "connect", "off"),
     )
     url: str = _f(
         "", "Viewer gRPC URL for sink=connect (default rerun+http://127.0.0.1:9876/proxy)."
@@ -324,6 +501,7 @@ class VizConfig:
     max_hz: float = _f(
         5.0,
         "Maximum rate (per second, per actor) of robot/laser/depth logging (default: the 5 Hz control rate, i.e. every step of a real-time robot); trajectories stay complete.",
+        check=positive,
     )
     spawn_port: int = _f(
         9876, "Port of the local viewer that sink=spawn starts (bound to 127.0.0.1)."
@@ -331,19 +509,25 @@ class VizConfig:
     keep_episodes: int = _f(
         20,
         "Trajectories shown per actor on the map (entity slots reused; older ones stay in the recording). 0: all.",
+        check=non_negative,
     )
-    success_window: int = _f(100, "Episodes in each actor's rolling success rate.")
+    success_window: int = _f(
+        100, "Episodes in each actor's rolling success rate.", check=at_least(1)
+    )
     trajectory_hz: float = _f(
         2.0,
         "Maximum rate (per second, per actor) of re-logging an episode in progress whole; every episode is logged whole at its end.",
+        check=positive,
     )
     scalar_period_s: float = _f(
         2.0,
         "Seconds between sends of the buffered curves (every value is kept; larger is cheaper).",
+        check=positive,
     )
     flush_tick_s: float = _f(
         1.0,
         "Rerun's batcher flush interval in seconds (larger: fewer, bigger chunks, less CPU, more latency).",
+        check=positive,
     )
 
 
@@ -362,24 +546,11 @@ class Config:
     replay_service: ReplayServiceConfig = field(default_factory=ReplayServiceConfig)
     learner: LearnerServiceConfig = field(default_factory=LearnerServiceConfig)
     actor: ActorServiceConfig = field(default_factory=ActorServiceConfig)
+    evaluator: EvaluatorConfig = field(default_factory=EvaluatorConfig)
     viz: VizConfig = field(default_factory=VizConfig)
 
 
 # ----------------------------------------------------------------------------- loading
-
-_CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
-    ("sim", "motion"): ("auto", "kinematic", "wheels"),
-    ("switch", "kind"): ("stick-breaking", "softmax", "uniform", "argmax"),
-    ("switch", "turn_off"): ("usage", "fixed", "never"),
-    ("switch", "return_kind"): ("episode", "to_go"),
-    ("switch", "centring"): ("learned", "moving-average"),
-    ("ddpg", "impl"): ("auto", "fused", "plain"),
-    ("replay", "kind"): ("rank", "proportional", "uniform"),
-    ("bus", "mode"): ("client", "peer", "router"),
-    ("actor", "source"): ("sim", "ros2"),
-    ("viz", "sink"): ("save", "spawn", "connect", "off"),
-}
-CONTROLLER_NAMES = ("ddpg", "pid", "oa")
 
 
 def _field_type(cls: type, name: str) -> Any:
@@ -444,106 +615,72 @@ def set_value(cfg: Config, section: str, key: str, value: Any, source: str) -> N
             f"{source}: unknown key {section}.{key} (known: {', '.join(sorted(names))})"
         )
     where = f"{source}: {section}.{key}"
-    setattr(sub, key, _coerce(value, _field_type(type(sub), key), where))
+    value = _coerce(value, _field_type(type(sub), key), where)
+    check_value(type(sub), section, key, value, source)
+    setattr(sub, key, value)
+
+
+def _field(section_cls: type, key: str) -> dataclasses.Field:
+    return {f.name: f for f in dataclasses.fields(section_cls)}[key]
+
+
+def choices_of(section_cls: type, key: str) -> tuple[str, ...]:
+    """The allowed values of a one_of field, e.g. choices_of(DDPGConfig, "impl")."""
+    return _field(section_cls, key).metadata["check"].choices
+
+
+def check_value(section_cls: type, section: str, key: str, value: Any, source: str) -> None:
+    """Run the check of field `key` of `section_cls` on `value`; ConfigError naming
+    `source: section.key`, the problem and the value."""
+    check = _field(section_cls, key).metadata.get("check")
+    if check is None:
+        return
+    try:
+        problem = check(value)
+    except TypeError:  # set directly in Python to the wrong type (files and --set are coerced)
+        problem = f"has the wrong type {type(value).__name__}"
+    if problem:
+        raise ConfigError(f"{source}: {section}.{key} {problem}, got {value!r}")
+
+
+def check_section(obj: Any, section: str, source: str = "config") -> None:
+    """The value check of every field of one section (e.g. cfg.viz, "viz")."""
+    for f in dataclasses.fields(obj):
+        check_value(type(obj), section, f.name, getattr(obj, f.name), source)
+
+
+def check_across_fields(cfg: Config, source: str = "config") -> None:
+    """The checks that relate two or more fields; single values are checked by their fields."""
+    s, sw = cfg.sim, cfg.switch
+    if not s.v_min <= s.v_max:
+        raise ConfigError(
+            f"{source}: sim.v_min must be <= sim.v_max ({s.v_max!r}), got {s.v_min!r}"
+        )
+    if not s.camera_near < s.depth_range:
+        raise ConfigError(
+            f"{source}: sim.camera_near must be < sim.depth_range ({s.depth_range!r}), "
+            f"got {s.camera_near!r}"
+        )
+    missing = [n for n in sw.controllers if n not in sw.order]
+    if missing:
+        raise ConfigError(
+            f"{source}: switch.order = {list(sw.order)!r} lacks controllers in play "
+            f"(switch.controllers): {missing}"
+        )
+    if cfg.replay.capacity < cfg.ddpg.batch_size:
+        raise ConfigError(
+            f"{source}: replay.capacity must be at least ddpg.batch_size "
+            f"({cfg.ddpg.batch_size!r}), got {cfg.replay.capacity!r}"
+        )
 
 
 def validate(cfg: Config, source: str = "config") -> Config:
-    """Check values that a type alone does not; raise ConfigError naming the key."""
-    for (section, key), choices in _CHOICES.items():
-        v = getattr(getattr(cfg, section), key)
-        if v not in choices:
-            raise ConfigError(
-                f"{source}: {section}.{key} = {v!r} is not one of {', '.join(choices)}"
-            )
-    sw = cfg.switch
-    for key in ("controllers", "order"):
-        names = getattr(sw, key)
-        bad = [n for n in names if n not in CONTROLLER_NAMES]
-        if bad or len(set(names)) != len(names):
-            raise ConfigError(
-                f"{source}: switch.{key} = {names!r}: names must be distinct, from {CONTROLLER_NAMES}"
-            )
-    if "ddpg" not in sw.controllers:
-        raise ConfigError(f"{source}: switch.controllers = {sw.controllers!r} must include ddpg")
-    positive = [
-        ("sim", "control_dt"),
-        ("sim", "max_steps"),
-        ("sim", "laser_beams"),
-        ("sim", "laser_range"),
-        ("sim", "stack"),
-        ("sim", "depth_width"),
-        ("sim", "depth_height"),
-        ("sim", "v_max"),
-        ("sim", "w_max"),
-        ("sim", "reach_distance"),
-        ("ddpg", "batch_size"),
-        ("ddpg", "hidden"),
-        ("switch", "decision_every"),
-        ("replay", "capacity"),
-        ("sim", "laser_fov_deg"),
-        ("controllers", "oa_beta"),
-        ("train", "eval_episodes"),
-        ("sim", "physics_hz"),
-    ]
-    for section, key in positive:
-        if not getattr(getattr(cfg, section), key) > 0:
-            raise ConfigError(
-                f"{source}: {section}.{key} must be > 0, got {getattr(getattr(cfg, section), key)!r}"
-            )
-    if not 0 <= cfg.sim.v_min <= cfg.sim.v_max:
-        raise ConfigError(f"{source}: sim.v_min must be in [0, sim.v_max], got {cfg.sim.v_min!r}")
-    if not 0.0 < cfg.ddpg.gamma <= 1.0:
-        raise ConfigError(f"{source}: ddpg.gamma must be in (0, 1], got {cfg.ddpg.gamma!r}")
-    if not 0.0 < cfg.ddpg.tau <= 1.0:
-        raise ConfigError(f"{source}: ddpg.tau must be in (0, 1], got {cfg.ddpg.tau!r}")
-    if not 0.0 < cfg.controllers.oa_beam_fraction <= 1.0:
-        raise ConfigError(f"{source}: controllers.oa_beam_fraction must be in (0, 1]")
-    if len(cfg.controllers.kp) != 2:
-        raise ConfigError(
-            f"{source}: controllers.kp must have 2 values, got {cfg.controllers.kp!r}"
-        )
-    cfg.controllers.kp = [
-        _coerce(v, float, f"{source}: controllers.kp") for v in cfg.controllers.kp
-    ]
-    if cfg.replay.capacity < cfg.ddpg.batch_size:
-        raise ConfigError(f"{source}: replay.capacity must be at least ddpg.batch_size")
-    _validate_more(cfg, source)
+    """Check every field's value, then the cross-field checks; ConfigError naming the key."""
+    for sec in dataclasses.fields(Config):
+        check_section(getattr(cfg, sec.name), sec.name, source)
+    check_across_fields(cfg, source)
+    cfg.controllers.kp = [float(v) for v in cfg.controllers.kp]  # "1" from --set, checked above
     return cfg
-
-
-def _validate_more(cfg: Config, source: str) -> None:
-    """Range checks of the sensor, replay-table and replay-service fields."""
-    for section, key in (
-        ("sim", "laser_height"),
-        ("sim", "camera_height"),
-        ("sim", "camera_near"),
-        ("sim", "depth_range"),
-        ("replay_service", "samples_per_insert"),
-    ):
-        if not getattr(getattr(cfg, section), key) > 0:
-            raise ConfigError(
-                f"{source}: {section}.{key} must be > 0, got {getattr(getattr(cfg, section), key)!r}"
-            )
-    if not cfg.sim.camera_near < cfg.sim.depth_range:
-        raise ConfigError(
-            f"{source}: sim.camera_near must be < sim.depth_range ({cfg.sim.depth_range!r}), "
-            f"got {cfg.sim.camera_near!r}"
-        )
-    for key in ("alpha_proportional", "beta0_proportional"):
-        if not 0.0 < getattr(cfg.replay, key) <= 1.0:
-            raise ConfigError(
-                f"{source}: replay.{key} must be in (0, 1], got {getattr(cfg.replay, key)!r}"
-            )
-    for section, key, lo in (
-        ("replay", "beta_steps", 1),
-        ("replay", "resort_every", 1),
-        ("replay", "min_size", 0),
-        ("replay_service", "error_buffer", 1),
-    ):
-        if not getattr(getattr(cfg, section), key) >= lo:
-            raise ConfigError(
-                f"{source}: {section}.{key} must be >= {lo}, got {getattr(getattr(cfg, section), key)!r}"
-            )
 
 
 def read_toml(path: str | Path, error: type[ValueError], what: str) -> dict[str, Any]:

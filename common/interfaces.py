@@ -42,3 +42,19 @@ class Table(Protocol):
     def update_priorities(
         self, indices: np.ndarray, keys: np.ndarray, priorities: np.ndarray
     ) -> int: ...
+
+
+@runtime_checkable
+class WeightSink(Protocol):
+    """Where the learner puts policy weights: the other side of a WeightSource."""
+
+    def publish(self, version: int, weights: Weights) -> None: ...
+
+
+@runtime_checkable
+class PrioritySink(Protocol):
+    """Where the learner sends the new priorities of a sampled batch (a Table has this)."""
+
+    def update_priorities(
+        self, indices: np.ndarray, keys: np.ndarray, priorities: np.ndarray
+    ) -> int | None: ...

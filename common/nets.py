@@ -21,28 +21,23 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
+from sguide.common.arch import (
+    ACTION_DIM,
+    CONV_CHANNELS,
+    CONV_KERNEL,
+    CONV_STRIDE,
+    FINAL_INIT,
+    FINAL_INIT_PIXELS,
+    action_squash,
+    feature_dim,
+)
 from sguide.common.config import Config
-from sguide.common.obs import N_STATE, ObsLayout
+from sguide.common.obs import ObsLayout
 from sguide.common.switch import SwitchSpec, switch_spec
-
-CONV_CHANNELS = (8, 16, 32)
-CONV_KERNEL = 4
-CONV_STRIDE = 2
-FINAL_INIT = 3e-3
-FINAL_INIT_PIXELS = 3e-4
-
-
-def conv_out_hw(height: int, width: int) -> tuple[int, int]:
-    """Spatial size after the three unpadded stride-2 4x4 convolutions."""
-    for _ in CONV_CHANNELS:
-        height = (height - CONV_KERNEL) // CONV_STRIDE + 1
-        width = (width - CONV_KERNEL) // CONV_STRIDE + 1
-    if height < 1 or width < 1:
-        raise ValueError(f"depth image too small for the CNN: ends at {height}x{width}")
-    return height, width
 
 
 class LaserPerception(nn.Module):
@@ -66,8 +61,7 @@ class DepthPerception(nn.Module):
         self.conv0 = nn.Conv2d(layout.stack, c0, CONV_KERNEL, stride=CONV_STRIDE)
         self.conv1 = nn.Conv2d(c0, c1, CONV_KERNEL, stride=CONV_STRIDE)
         self.conv2 = nn.Conv2d(c1, c2, CONV_KERNEL, stride=CONV_STRIDE)
-        h, w = conv_out_hw(layout.height, layout.width)
-        self.out_dim = c2 * h * w + N_STATE
+        self.out_dim = feature_dim(layout)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         lay = self.layout
@@ -79,31 +73,31 @@ class DepthPerception(nn.Module):
 
 
 class Actor(nn.Module):
-    """mu(x): 100-100 ReLU; v = v_min + (v_max - v_min) sigmoid(z0), w = w_max tanh(z1).
-    Output columns are (v, w), the action layout of TransitionBatch."""
+    """mu(x): two ReLU hidden layers, then (v, w) squashed into the action bounds by
+    common/arch.py's ActionSquash. Output columns are (v, w), the action layout of
+    TransitionBatch."""
 
     def __init__(self, in_dim: int, hidden: int, v_min: float, v_max: float, w_max: float):
         super().__init__()
         self.fc0 = nn.Linear(in_dim, hidden)
         self.fc1 = nn.Linear(hidden, hidden)
-        self.out = nn.Linear(hidden, 2)
-        self.v_min, self.v_range, self.w_max = float(v_min), float(v_max - v_min), float(w_max)
+        self.out = nn.Linear(hidden, ACTION_DIM)
+        # Plain tensors, not buffers: the state dict holds only the weights actors receive.
+        self.squash = action_squash(v_min, v_max, w_max).to(torch.from_numpy)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         h = torch.relu(self.fc1(torch.relu(self.fc0(features))))
-        z = self.out(h)
-        v = self.v_min + self.v_range * torch.sigmoid(z[:, 0])
-        w = self.w_max * torch.tanh(z[:, 1])
-        return torch.stack([v, w], dim=1)
+        return self.squash(self.out(h), torch)
 
 
 class Critic(nn.Module):
-    """Q(x, a): 100 on the features, the action (v, w) concatenated, then 100, then 1."""
+    """Q(x, a): a hidden layer on the features, the action (v, w) appended to its output
+    (common/arch.py: it enters at layer 2), a second hidden layer, then 1."""
 
     def __init__(self, in_dim: int, hidden: int):
         super().__init__()
         self.fc0 = nn.Linear(in_dim, hidden)
-        self.fc1 = nn.Linear(hidden + 2, hidden)
+        self.fc1 = nn.Linear(hidden + ACTION_DIM, hidden)
         self.out = nn.Linear(hidden, 1)
 
     def forward(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -192,3 +186,28 @@ def build_nets(layout: ObsLayout, cfg: Config, generator: torch.Generator) -> Ne
             baseline = Baseline(feat, cfg.switch.hidden)
             ddpg_init_(baseline, baseline.out, final_scale, generator)
     return Nets(perception, actor, critic, switch, baseline, spec)
+
+
+def seeded_nets(layout: ObsLayout, cfg: Config, seed: int) -> Nets:
+    """All networks initialised from `seed`: the learner's at step 0."""
+    return build_nets(layout, cfg, torch.Generator().manual_seed(int(seed)))
+
+
+POLICY_MODULES = ("perception", "actor", "switch")  # what actors run
+
+
+def policy_weights(nets: Nets) -> dict[str, np.ndarray]:
+    """What actors need (perception, actor, switch) by state-dict name, float32 copies."""
+    out = {}
+    for prefix in POLICY_MODULES:
+        module = getattr(nets, prefix)
+        if module is not None:
+            for k, p in module.named_parameters():
+                out[f"{prefix}.{k}"] = p.detach().numpy().astype(np.float32, copy=True)
+    return out
+
+
+def initial_policy_weights(layout: ObsLayout, cfg: Config, seed: int) -> dict[str, np.ndarray]:
+    """The policy weights a Learner built with `seed` publishes at step 0, without its
+    targets and optimisers."""
+    return policy_weights(seeded_nets(layout, cfg, seed))

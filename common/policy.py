@@ -2,64 +2,37 @@
 
 No torch here: an actor process stays light and one observation is answered in tens of
 microseconds. The maths mirrors common/nets.py exactly (same weight names, same
-layouts); tests check the two agree.
+layouts, both read common/arch.py); tests check the two agree.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from sguide.common.arch import (
+    ACTION_DIM,
+    CONV_CHANNELS,
+    CONV_KERNEL,
+    CONV_STRIDE,
+    action_squash,
+    conv_out,
+    feature_dim,
+    mlp_shapes,
+    perception_shapes,
+)
 from sguide.common.config import Config
-from sguide.common.obs import N_STATE, ObsLayout
+from sguide.common.obs import ObsLayout
 from sguide.common.switch import probs_numpy, switch_spec
-
-# Mirrors common.nets (kept literal here so that this module need not import torch).
-CONV_CHANNELS = (8, 16, 32)
-CONV_KERNEL = 4
-CONV_STRIDE = 2
-
-
-def _conv_out(n: int) -> int:
-    return (n - CONV_KERNEL) // CONV_STRIDE + 1
-
-
-def feature_dim(layout: ObsLayout) -> int:
-    """Size of the perception output for `layout` (the heads' input)."""
-    if layout.kind == "laser":
-        return layout.dim
-    h, w = layout.height, layout.width
-    for _ in CONV_CHANNELS:
-        h, w = _conv_out(h), _conv_out(w)
-    if h < 1 or w < 1:
-        raise ValueError(f"depth image {layout.height}x{layout.width} too small for the CNN")
-    return CONV_CHANNELS[-1] * h * w + N_STATE
 
 
 def policy_weight_shapes(layout: ObsLayout, cfg: Config) -> dict[str, tuple[int, ...]]:
     """Every weight an actor needs, by name, with its shape."""
-    shapes: dict[str, tuple[int, ...]] = {}
-    if layout.kind == "depth":
-        c_in = layout.stack
-        for i, c_out in enumerate(CONV_CHANNELS):
-            shapes[f"perception.conv{i}.weight"] = (c_out, c_in, CONV_KERNEL, CONV_KERNEL)
-            shapes[f"perception.conv{i}.bias"] = (c_out,)
-            c_in = c_out
-    elif layout.kind != "laser":
-        raise ValueError(f"ObsLayout.kind must be laser or depth, got {layout.kind!r}")
     feat = feature_dim(layout)
-
-    def mlp(prefix: str, hidden: int, out: int) -> None:
-        shapes[f"{prefix}.fc0.weight"] = (hidden, feat)
-        shapes[f"{prefix}.fc0.bias"] = (hidden,)
-        shapes[f"{prefix}.fc1.weight"] = (hidden, hidden)
-        shapes[f"{prefix}.fc1.bias"] = (hidden,)
-        shapes[f"{prefix}.out.weight"] = (out, hidden)
-        shapes[f"{prefix}.out.bias"] = (out,)
-
-    mlp("actor", cfg.ddpg.hidden, 2)
+    shapes = perception_shapes(layout)
+    shapes.update(mlp_shapes("actor", feat, cfg.ddpg.hidden, ACTION_DIM))
     spec = switch_spec(cfg.switch)
     if spec.trainable:
-        mlp("switch", cfg.switch.hidden, spec.n_logits)
+        shapes.update(mlp_shapes("switch", feat, cfg.switch.hidden, spec.n_logits))
     return shapes
 
 
@@ -74,9 +47,7 @@ class Policy:
         self.layout = layout
         self.spec = switch_spec(cfg.switch)
         self.shapes = policy_weight_shapes(layout, cfg)
-        self.v_min = np.float32(cfg.sim.v_min)
-        self.v_range = np.float32(cfg.sim.v_max - cfg.sim.v_min)
-        self.w_max = np.float32(cfg.sim.w_max)
+        self.squash = action_squash(cfg.sim.v_min, cfg.sim.v_max, cfg.sim.w_max)
         self._w: dict[str, np.ndarray] | None = None
         self._last_obs: np.ndarray | None = None
         self._last_features: np.ndarray | None = None
@@ -144,7 +115,7 @@ class Policy:
         """One 4x4 stride-2 unpadded conv + ReLU by im2col: x [N, C, H, W] -> [N, C', H', W']."""
         w = self._weights()
         n, c, h, wd = x.shape
-        ho, wo = _conv_out(h), _conv_out(wd)
+        ho, wo = conv_out(h), conv_out(wd)
         win = np.lib.stride_tricks.sliding_window_view(x, (CONV_KERNEL, CONV_KERNEL), axis=(2, 3))
         win = win[
             :, :, : CONV_STRIDE * ho : CONV_STRIDE, : CONV_STRIDE * wo : CONV_STRIDE
@@ -182,9 +153,7 @@ class Policy:
         x = self._check_obs(obs)
         single = x.ndim == 1
         z = self._mlp("actor", self.features(x.reshape(1, -1) if single else x))
-        # sigmoid(z) = (1 + tanh(z/2)) / 2 avoids exp overflow for very negative z.
-        v = self.v_min + self.v_range * (0.5 + 0.5 * np.tanh(0.5 * z[:, 0]))
-        a = np.stack([v, self.w_max * np.tanh(z[:, 1])], axis=1).astype(np.float32)
+        a = self.squash(z, np).astype(np.float32, copy=False)
         return a[0] if single else a
 
     def switch_probs(self, obs: np.ndarray) -> np.ndarray:

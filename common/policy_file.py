@@ -11,11 +11,8 @@ import json
 from pathlib import Path
 
 import numpy as np
-from safetensors import SafetensorError
-from safetensors.numpy import load as st_load
-from safetensors.numpy import save as st_save
 
-from sguide.common.atomic import atomic_write_bytes
+from sguide.common import tensorfile
 from sguide.common.config import Config, ConfigError, apply_overrides, set_value, to_dict, validate
 
 CONFIG_KEY = "sguide_config"
@@ -27,22 +24,23 @@ def save_policy_file(
     meta = {CONFIG_KEY: json.dumps(to_dict(cfg))}
     for k, v in (extra or {}).items():
         meta[k] = str(v)
-    tensors = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in weights.items()}
-    atomic_write_bytes(Path(path), st_save(tensors, metadata=meta))
+    tensors = {k: np.asarray(v, dtype=np.float32) for k, v in weights.items()}
+    tensorfile.save(path, "policy", tensors, meta)
 
 
 def read_policy_file(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: policy file not found")
-    data = path.read_bytes()
     try:
-        weights = st_load(data)
-        header_len = int.from_bytes(data[:8], "little")
-        header = json.loads(data[8 : 8 + header_len])
-    except (SafetensorError, ValueError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: not a valid safetensors policy file ({e})") from None
-    return weights, header.get("__metadata__", {}) or {}
+        weights, meta = tensorfile.loads(path.read_bytes(), str(path))
+    except tensorfile.TensorFileError as e:
+        raise ValueError(f"not a valid safetensors policy file: {e}") from None
+    # Policy files from before the format stamp hold the same layout: accept them.
+    stamp = meta.get(tensorfile.FORMAT_KEY)
+    if stamp is not None and stamp != f"policy/{tensorfile.FORMATS['policy']}":
+        raise ValueError(f"{path}: not a policy file (it is a {stamp!r} file)")
+    return weights, meta
 
 
 def config_from_metadata(meta: dict[str, str], overrides: list[str], source: str) -> Config:

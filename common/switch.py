@@ -23,13 +23,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from sguide.common.config import ConfigError, SwitchConfig
+from sguide.common.config import SWITCH_KINDS, SwitchConfig
 from sguide.common.types import CONTROLLER_INDEX, CONTROLLERS, DDPG
 
 if TYPE_CHECKING:
     import torch
 
-KINDS = ("stick-breaking", "softmax", "uniform", "argmax")
+KINDS = SWITCH_KINDS
+STICK_BREAKING_KINDS = ("stick-breaking", "argmax")  # argmax acts differently, trains the same
 
 
 @dataclass(frozen=True)
@@ -80,24 +81,9 @@ class SwitchSpec:
 
 
 def switch_spec(cfg: SwitchConfig) -> SwitchSpec:
-    """The spec for a SwitchConfig: `order` filtered to `controllers`."""
-    if cfg.kind not in KINDS:
-        raise ConfigError(f"switch.kind = {cfg.kind!r} is not one of {', '.join(KINDS)}")
-    unknown = [n for n in list(cfg.controllers) + list(cfg.order) if n not in CONTROLLER_INDEX]
-    if unknown:
-        raise ConfigError(
-            f"switch: unknown controller names {unknown} (known: {', '.join(CONTROLLERS)})"
-        )
-    if "ddpg" not in cfg.controllers:
-        raise ConfigError(f"switch.controllers = {list(cfg.controllers)!r} must include ddpg")
-    missing = [n for n in cfg.controllers if n not in cfg.order]
-    if missing:
-        raise ConfigError(
-            f"switch.order = {list(cfg.order)!r} lacks controllers in play: {missing}"
-        )
+    """The spec for a SwitchConfig that common/config.py validated: `order` filtered to
+    `controllers`."""
     order = tuple(CONTROLLER_INDEX[n] for n in cfg.order if n in cfg.controllers)
-    if len(set(order)) != len(order):
-        raise ConfigError(f"switch.order = {list(cfg.order)!r} names a controller twice")
     return SwitchSpec(kind=cfg.kind, order=order)
 
 
@@ -106,6 +92,12 @@ def _check_logits(n: int, spec: SwitchSpec) -> None:
         raise ValueError(
             f"{spec.kind} switch over {spec.names} takes {spec.n_logits} logits, got {n}"
         )
+
+
+def _check_stick_breaking(spec: SwitchSpec) -> None:
+    """The last branch of each construction: refuse a kind it does not know."""
+    if spec.kind not in STICK_BREAKING_KINDS:
+        raise ValueError(f"unknown switch kind {spec.kind!r} (known: {', '.join(KINDS)})")
 
 
 # ----------------------------------------------------------------------------- torch
@@ -129,7 +121,8 @@ def log_probs(logits: torch.Tensor, spec: SwitchSpec) -> torch.Tensor:
         inner = logits.new_full((*batch, k), -float(np.log(k)))
     elif spec.kind == "softmax":
         inner = F.log_softmax(logits, dim=-1)
-    else:  # stick-breaking, argmax
+    else:
+        _check_stick_breaking(spec)
         log_eta = F.logsigmoid(logits)
         log_rest = torch.cumsum(F.logsigmoid(-logits), dim=-1)  # log prod_{i<=k}(1 - eta_i)
         before = torch.cat([logits.new_zeros(*batch, 1), log_rest[..., :-1]], dim=-1)
@@ -166,6 +159,7 @@ def probs_numpy(logits: np.ndarray, spec: SwitchSpec) -> np.ndarray:
         z = np.exp(x - x.max(axis=-1, keepdims=True))
         inner = z / z.sum(axis=-1, keepdims=True)
     else:
+        _check_stick_breaking(spec)
         log_rest = np.cumsum(_log_sigmoid(-x), axis=-1)
         before = np.concatenate([np.zeros((*batch, 1)), log_rest[..., :-1]], axis=-1)
         inner = np.exp(np.concatenate([_log_sigmoid(x) + before, log_rest[..., -1:]], axis=-1))

@@ -1,37 +1,63 @@
-"""Record a few episodes of the actor loop driven by a trained policy file (for docs/viz.png).
+"""Record a trained policy's episodes, and screenshot the real Rerun viewer (docs/viz.png).
 
-usage: python scripts/record_policy_run.py POLICY.safetensors OUT_DIR [EPISODES]
-then:  python -m sguide.common.viz.render OUT_DIR/viz/actor-0.rrd -o docs/viz.png --episodes 12
+    python scripts/record_policy_run.py record POLICY.safetensors OUT_DIR [--episodes 14]
+        [--screenshot PNG]      # the actor loop, driven by the policy and its switch
+    python scripts/record_policy_run.py screenshot FILE.rrd [FILE.rrd ...] -o docs/viz.png
+
+`screenshot` serves the recordings with `rerun --web-viewer --bind 127.0.0.1` on free ports,
+opens them in headless Chromium (`sguide.common.viz.web`; needs the `chromium` package and
+Playwright), waits until the map and the curves are drawn and the picture is steady, and
+saves it. docs/viz.png is `screenshot` of a training run's recording
+(`sguide train --steps 30000 --out runs/vizrun`, then `runs/vizrun/viz/train-0.rrd`): its
+last episodes on the map, its curves and losses beside.
 """
 
+from __future__ import annotations
+
+import argparse
 import sys
+import time
 from pathlib import Path
 
-from sguide.common.config import VizConfig
-from sguide.common.policy import Policy
-from sguide.common.policy_file import config_from_metadata, read_policy_file
-from sguide.common.sim import TurtlebotEnv
-from sguide.common.viz import Viz
-from sguide.services.actor.loop import ActorLoop
-from sguide.services.local import LatestWeights
+import numpy as np
+from PIL import Image
+
+from sguide.common.viz.web import (
+    Browser,
+    ViewerError,
+    WebViewer,
+    check_recordings,
+    grid_cells,
+    missing_on_map,
+    panel_boxes,
+    saturated_pixels,
+)
+
+STEADY_S = 60.0  # at most this long for the drawing to stop changing once everything shows
 
 
-class NullSink:
-    """The transitions of a recording run are not needed."""
+def record(policy: Path, out_dir: Path, episodes: int) -> Path:
+    from sguide.common.config import VizConfig
+    from sguide.common.policy import Policy
+    from sguide.common.policy_file import config_from_metadata, read_policy_file
+    from sguide.common.sim import TurtlebotEnv
+    from sguide.common.viz import Viz
+    from sguide.services.actor.loop import ActorLoop
+    from sguide.services.local import LatestWeights
 
-    def add_transitions(self, batch, version):
-        pass
+    class NullSink:
+        """The transitions of a recording run are not needed."""
 
-    def add_switch_episode(self, episode, version):
-        pass
+        def add_transitions(self, batch, version):
+            pass
 
+        def add_switch_episode(self, episode, version):
+            pass
 
-def main() -> None:
-    weights, meta = read_policy_file(Path(sys.argv[1]))
-    cfg = config_from_metadata(meta, [], sys.argv[1])
-    episodes = int(sys.argv[3]) if len(sys.argv) > 3 else 14
+    weights, meta = read_policy_file(policy)
+    cfg = config_from_metadata(meta, [], str(policy))
     env = TurtlebotEnv(config=cfg.sim)
-    viz = Viz.open(VizConfig(sink="save"), "screenshot", "actor", 0, run_dir=Path(sys.argv[2]))
+    viz = Viz.open(VizConfig(sink="save"), "screenshot", "actor", 0, run_dir=out_dir)
     viz.log_world(env.world)
     viz.set_laser_angles(0, env.layout.beam_angles())
     source = LatestWeights()
@@ -52,8 +78,71 @@ def main() -> None:
     finally:
         viz.close()
         env.close()
-    print(viz.path)
+    return viz.path
+
+
+def _not_drawn(image: Image.Image) -> list[str]:
+    """What a docs picture needs and the screenshot does not show yet."""
+    boxes = panel_boxes(image.size)
+    missing = missing_on_map(image, ["DDPG"])
+    if saturated_pixels(image, boxes["curves"]) < 150:
+        missing.append("the switch-usage curves")
+    if saturated_pixels(image, grid_cells(boxes["stats"], 4)[0]) < 150:
+        missing.append("the critic loss")
+    return missing
+
+
+def screenshot(recordings: list[Path], out: Path, timeout_s: float = 300.0) -> Path:
+    with WebViewer(recordings) as viewer, Browser() as browser:
+        page = browser.open(viewer.url)
+        image = page.wait_for(_not_drawn, timeout_s=timeout_s)
+        # The viewer keeps loading for a while after the first picture: wait until it settles.
+        deadline = time.monotonic() + STEADY_S
+        while time.monotonic() < deadline:
+            time.sleep(3.0)
+            newer = page.screenshot()
+            changed = np.mean(np.any(np.asarray(newer) != np.asarray(image), axis=-1))
+            image = newer
+            if changed < 0.001:
+                break
+    out.parent.mkdir(parents=True, exist_ok=True)
+    image.save(out)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="scripts/record_policy_run.py",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = ap.add_subparsers(dest="command", required=True)
+    rec = sub.add_parser("record", help="record a policy's episodes into OUT_DIR/viz/actor-0.rrd")
+    rec.add_argument("policy", type=Path, help="policy file (sguide train's policy*.safetensors)")
+    rec.add_argument("out_dir", type=Path)
+    rec.add_argument("--episodes", type=int, default=14)
+    rec.add_argument("--screenshot", type=Path, default=None, help="then screenshot it to this PNG")
+    shot = sub.add_parser("screenshot", help="screenshot recordings in the real viewer")
+    shot.add_argument("rrd", nargs="+", type=Path, help=".rrd files of one run")
+    shot.add_argument("-o", "--out", type=Path, required=True, help="PNG to write")
+    args = ap.parse_args(argv)
+    try:
+        if args.command == "record":
+            if not args.policy.is_file():
+                raise ValueError(f"{args.policy}: no such policy file")
+            if args.episodes < 1:
+                raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+            path = record(args.policy, args.out_dir, args.episodes)
+            print(path)
+            if args.screenshot:
+                print(screenshot([path], args.screenshot))
+        else:
+            print(screenshot(check_recordings(args.rrd), args.out))
+    except (ValueError, ViewerError) as e:
+        print(f"record_policy_run.py: {e}", file=sys.stderr)
+        return 2
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

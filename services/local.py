@@ -44,10 +44,9 @@ class TableSink:
     def add_switch_episode(self, episode: SwitchEpisode, version: int) -> None:
         self.episodes.append(episode)
 
-    def take_episodes(self, n: int) -> list[SwitchEpisode]:
-        if len(self.episodes) < n:
-            return []
-        out, self.episodes = self.episodes[:n], self.episodes[n:]
+    def drain_episodes(self) -> list[SwitchEpisode]:
+        """Every switch episode added since the last call."""
+        out, self.episodes = self.episodes, []
         return out
 
 

@@ -16,7 +16,9 @@
   supervisord's logs show progress.
 - `serve`: the life of a built service (`Service`: connect, run, close) on the bus, the
   same for every service: SIGTERM / SIGINT handler, session, connect, run until stopped,
-  close the service, then the session; exit code 0.
+  close the service, then the session; exit code 0, without the interpreter's teardown.
+- `run_guarded`: a service's main; until `serve` takes over, SIGTERM / SIGINT end the
+  process at once with exit code 0 (nothing is on the bus or unsaved yet).
 """
 
 from __future__ import annotations
@@ -25,13 +27,14 @@ import argparse
 import logging
 import math
 import os
+import signal
 import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol, TypeVar
+from typing import Any, NoReturn, Protocol, TypeVar
 
 import zenoh
 
@@ -150,12 +153,26 @@ def open_session_or_stop(
     return result["session"]  # type: ignore[return-value]
 
 
-def exit_now(code: int) -> None:
-    """Flush and leave at once (a zenoh.open still waiting for its router would hang a
-    normal interpreter exit)."""
-    sys.stdout.flush()
-    sys.stderr.flush()
+def exit_now(code: int) -> NoReturn:
+    """Flush stdout / stderr and end the process at once, skipping the interpreter's
+    teardown (see `serve`; a zenoh.open still waiting for its router would hang it too)."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, RuntimeError, ValueError):  # closed, or called mid-write by a signal
+            pass
     os._exit(code)
+
+
+def leave_on_stop() -> dict[int, Any]:
+    """SIGTERM / SIGINT end the process at once with exit code 0: for a service still
+    building its parts (importing torch, loading a checkpoint), which has nothing to save
+    yet. `serve` replaces this with its stop event. Returns the handlers it replaced."""
+
+    def _leave(_signum: int, _frame: Any) -> None:
+        exit_now(0)
+
+    return {s: signal.signal(s, _leave) for s in bus.STOP_SIGNALS}
 
 
 class RateMeter:
@@ -287,11 +304,11 @@ class Service(Protocol):
         or none at all."""
 
 
-def serve(cfg: Config, service: Service, logger: logging.Logger) -> int:
+def serve(cfg: Config, service: Service, logger: logging.Logger) -> NoReturn:
     """Put `service` on the bus until SIGTERM / SIGINT (or its own end): open the session
-    (waiting for the router while still honouring a stop: then close the service and leave
-    at once with exit code 0), connect, run, and close the service, then the session, even
-    when one of them raised. Returns the exit code, 0."""
+    (waiting for the router while still honouring a stop), connect, run, and close the
+    service, then the session, even when one of them raised (then the error propagates).
+    After a clean stop the process ends with exit code 0 at once (`exit_now`)."""
     stop = bus.install_shutdown()
     session = open_session_or_stop(cfg, stop, logger)
     if session is None:
@@ -307,12 +324,19 @@ def serve(cfg: Config, service: Service, logger: logging.Logger) -> int:
     finally:
         session.close()
     logger.info("stopped")
-    return 0
+    # Everything worth keeping is written and the session is closed, so skip the
+    # interpreter's teardown: under load, that is where a stopped service's time went
+    # (1-6 s after "stopped" at load 15-24 on 2 cores, growing with the load): a full GC
+    # over the ~200k objects torch, numba and pybullet make, module teardown, zenoh's
+    # objects dropped. exit_now takes ~0.1 s.
+    exit_now(0)
 
 
 def run_guarded(prog: str, body: Callable[[], int]) -> int:
     """Run a service body; a ConfigError (also one raised while starting) exits 2 with its
-    message on stderr, a Zenoh error (e.g. no router within bus.connect_timeout_ms) exits 1."""
+    message on stderr, a Zenoh error (e.g. no router within bus.connect_timeout_ms) exits 1.
+    A stop before `serve` installs its handler ends the process at once (`leave_on_stop`)."""
+    previous = leave_on_stop()
     try:
         return body()
     except ConfigError as e:
@@ -321,3 +345,6 @@ def run_guarded(prog: str, body: Callable[[], int]) -> int:
     except zenoh.ZError as e:
         print(f"{prog}: zenoh: {e}", file=sys.stderr, flush=True)
         return 1
+    finally:  # a body that returns (an error) leaves the caller's handlers as they were
+        for s, handler in previous.items():
+            signal.signal(s, handler)

@@ -3,7 +3,10 @@
 Connects to a Zenoh router as a client, listens to ``sg/<run>/stats/**`` (each service
 publishes about once a second) and to the liveliness tokens ``sg/<run>/alive/**`` for
 about two seconds, then prints live actors, replay size and rates, learner step and
-updates/s, weight version and lag. ``--json`` prints one JSON object instead.
+updates/s, weight version and lag, and two success figures, labelled apart: the *guided*
+success (episodes the actors drove with the switch and heuristics, the learner's rolling
+rate) and the *policy* success (the DDPG policy alone on fixed goals, the evaluator's last
+evaluation). ``--json`` prints one JSON object instead.
 
 An actor's weight lag is the learner's latest announced weight version minus the version
 the actor acts with, never negative (`weight_lags`): stats arrive about once a second from
@@ -143,8 +146,10 @@ class StackWatch:
             alive_by_service.setdefault(svc, []).append(i)
         replay = _newest(self.fresh("replay", now))
         learner = _newest(self.fresh("learner", now))
+        evaluator = _newest(self.fresh("evaluator", now))
         rv = replay.message.values if replay else {}
         lv = learner.message.values if learner else {}
+        ev = evaluator.message.values if evaluator else {}
         fresh_actors = sorted(self.fresh("actor", now).items(), key=lambda kv: _id_order(kv[0]))
         weight_version, lag_of = weight_lags(
             _int_or_none(_num(lv, "weight_version")),
@@ -160,7 +165,7 @@ class StackWatch:
                 "episodes": _int_or_none(_num(v, "episodes")),
                 "weight_version": _int_or_none(_num(v, "weight_version")),
                 "weight_lag": lag_of[i],
-                "success_rate": _num(v, "success_rate"),
+                "guided_success": _num(v, "success_rate"),
                 "episode_return": _num(v, "episode_return"),
             }
         live = [a for a in actors.values() if a["alive"]]
@@ -185,9 +190,15 @@ class StackWatch:
             "weight_lag_mean": _num(lv, "weight_lag_mean"),
             "actor_weight_lag_max": max(lags) if lags else None,
             "episodes": _int_or_none(_num(lv, "episodes")),
-            "success_rate": _num(lv, "success_rate")
+            "guided_success": _num(lv, "success_rate")
             if lv
-            else _mean(a["success_rate"] for a in live),
+            else _mean(a["guided_success"] for a in live),
+            "evaluator_alive": bool(alive_by_service.get("evaluator")),
+            "policy_success": _num(ev, "policy_success"),
+            "policy_best_success": _num(ev, "policy_best_success"),
+            "policy_crash_rate": _num(ev, "policy_crash_rate"),
+            "policy_eval_learner_step": _int_or_none(_num(ev, "eval_learner_step")),
+            "policy_eval_env_step": _int_or_none(_num(ev, "eval_env_step")),
             "mean_return": _num(lv, "mean_return"),
             "critic_loss": _num(lv, "critic_loss"),
             "actor_loss": _num(lv, "actor_loss"),
@@ -234,7 +245,8 @@ def one_line(s: dict[str, Any]) -> str:
         f"learner {_fmt(s['learner_step'])} ({_fmt(s['learner_updates_per_s'], '.1f')} upd/s) | "
         f"weights v{_fmt(s['weight_version'])}"
         + (f" lag {lag:.1f}" if lag is not None else "")
-        + f" | success {_fmt(s['success_rate'], '.2f')}"
+        + f" | guided success {_fmt(s['guided_success'], '.2f')}"
+        + f" | policy success {_fmt(s['policy_success'], '.2f')}"
     )
 
 
@@ -253,15 +265,18 @@ def report(s: dict[str, Any], connect: list[str]) -> str:
         f"critic loss {_fmt(s['critic_loss'], '.4g')}, actor loss {_fmt(s['actor_loss'], '.4g')}",
         f"  weights    version {_fmt(s['weight_version'])}, experience lag {_fmt(s['weight_lag_mean'], '.2f')}, "
         f"max actor lag {_fmt(s['actor_weight_lag_max'])}",
-        f"  episodes   {_fmt(s['episodes'])}, success {_fmt(s['success_rate'], '.2f')}, "
-        f"mean return {_fmt(s['mean_return'], '.2f')}",
+        f"  episodes   {_fmt(s['episodes'])}, mean return {_fmt(s['mean_return'], '.2f')}",
+        f"  success    guided success {_fmt(s['guided_success'], '.2f')} (actors, with guidance), "
+        f"policy success {_fmt(s['policy_success'], '.2f')} (DDPG alone, best "
+        f"{_fmt(s['policy_best_success'], '.2f')}; weights of learner step "
+        f"{_fmt(s['policy_eval_learner_step'])}, env step {_fmt(s['policy_eval_env_step'])})",
     ]
     for i, a in s["actors"].items():
         lines.append(
             f"  actor {i:<4} {'alive' if a['alive'] else 'GONE '} env {_fmt(a['env_step'])}, "
             f"{_fmt(a['steps_per_s'], '.1f')} steps/s, episodes {_fmt(a['episodes'])}, "
             f"weights v{_fmt(a['weight_version'])} (lag {_fmt(a['weight_lag'])}), "
-            f"success {_fmt(a['success_rate'], '.2f')}"
+            f"guided success {_fmt(a['guided_success'], '.2f')}"
         )
     return "\n".join(lines)
 
@@ -277,7 +292,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="sguide status",
         description="Show a running stack: live actors, replay size and rates, learner step and "
-        "updates/s, weight version and lag (from the services' stats and liveliness over Zenoh).",
+        "updates/s, weight version and lag, guided success (actors with the switch) and policy "
+        "success (DDPG alone, the evaluator's) (from the services' stats and liveliness over Zenoh).",
     )
     p.add_argument(
         "--connect",

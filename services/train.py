@@ -1,11 +1,14 @@
 """`sguide train`: every role in one process, wired through the role interfaces.
 
-actor loop (env + controllers + switch) → TableSink → replay table → Learner → LatestWeights
-→ actor. The same ActorLoop, table and Learner run as separate services under `sguide up`.
+actor loop (env + controllers + switch) → TableSink → replay table → LearningLoop →
+LatestWeights → actor. The same ActorLoop, table and LearningLoop run as separate services
+under `sguide up`, and both write one run-directory layout (`common.rundir`): a run begun
+here continues under `sguide up --run-id <name>` and the reverse.
 
 Outputs under --out: metrics.csv (one row per episode), eval.csv (one row per DDPG-alone
-evaluation), checkpoint.safetensors (everything needed to resume, written atomically),
-policy.safetensors (the last DDPG policy) and policy_best.safetensors (best evaluation).
+evaluation), the learner's and the replay's checkpoints, train/checkpoint.safetensors (this
+process's actor: RNG, noise, guidance — so a resumed run acts exactly as the uninterrupted
+one), policy.safetensors (the last DDPG policy) and policy_best.safetensors (best evaluation).
 """
 
 from __future__ import annotations
@@ -16,22 +19,31 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from sguide.common.config import Config, ConfigError, describe_config, load_config, to_dict
-from sguide.common.evaluate import EvalResult, policy_act, run_episodes
+from sguide.common import tensorfile
+from sguide.common.config import Config, ConfigError, describe_config, load_config
+from sguide.common.evaluate import EvalResult
 from sguide.common.policy import Policy
-from sguide.common.policy_file import save_policy_file
 from sguide.common.progress import Progress
+from sguide.common.rundir import RunDir
 from sguide.common.viz import Viz
 from sguide.services.actor.loop import ActorLoop, EpisodeSummary
-from sguide.services.learner.checkpoint import load_checkpoint, save_checkpoint
+from sguide.services.evaluator.evaluator import PolicyEvaluator
+from sguide.services.learner.checkpoint import CheckpointError
 from sguide.services.learner.learner import Learner
+from sguide.services.learner.loop import LearningLoop
 from sguide.services.local import LatestWeights, TableSink, rng_state, set_rng_state
+from sguide.services.replay.checkpoint import (
+    ReplayBooks,
+    ReplayCheckpointError,
+    load_replay,
+    save_replay,
+)
 from sguide.services.replay.table import make_table
 
 METRICS_FIELDS = [
@@ -55,15 +67,8 @@ METRICS_FIELDS = [
     "switch_entropy",
     "wall_s",
 ]
-EVAL_FIELDS = [
-    "env_step",
-    "success_rate",
-    "crash_rate",
-    "timeout_rate",
-    "mean_return",
-    "episodes",
-    "wall_s",
-]
+# The checkpoint of an earlier layout (one file for everything): refused, never half-read.
+OLD_LAYOUT_CHECKPOINT = "checkpoint.safetensors"
 
 
 @dataclass
@@ -80,12 +85,13 @@ class Trainer:
     """Holds the wired roles of one in-process run; `run()` trains to cfg.train.steps."""
 
     def __init__(self, cfg: Config, quiet: bool = False) -> None:
-        from sguide.common.sim import TurtlebotEnv, sample_goal_set
+        from sguide.common.sim import TurtlebotEnv
 
         self.cfg, self.quiet = cfg, quiet
         t = cfg.train
         self.out = Path(t.out)
         self.out.mkdir(parents=True, exist_ok=True)
+        self.run_dir = RunDir(self.out)
         torch.set_num_threads(t.threads)
         torch.manual_seed(t.seed)
         self.env = TurtlebotEnv(config=cfg.sim)
@@ -94,13 +100,22 @@ class Trainer:
         self.table = make_table(cfg.replay, self.layout.dim)
         self.sink = TableSink(self.table)
         self.weights = LatestWeights()
-        self.weights.publish(0, self.learner.policy_weights())
         # The live view: runs/<out>/viz/train-0.rrd by default (viz.sink=save).
         self.viz = Viz.open(
             cfg.viz, run_id=self.out.name or "train", service="train", instance=0, run_dir=self.out
         )
         self.viz.log_world(self.env.unwrapped.world)
         self.viz.set_laser_angles(0, self.layout.beam_angles())
+        self.loop = LearningLoop(
+            cfg,
+            self.learner,
+            self.run_dir,
+            self.weights,
+            self.table,
+            self.viz,
+            view_extra=lambda: {"replay_size": len(self.table)},
+        )
+        self.loop.broadcast()
         self.actor = ActorLoop(
             self.env,
             self.layout,
@@ -112,18 +127,15 @@ class Trainer:
             observer=self.viz.observe if self.viz.enabled else None,
         )
         self.sample_rng = np.random.default_rng(t.seed + 1)
-        self.eval_env = TurtlebotEnv(config=cfg.sim)
-        self.eval_goals = sample_goal_set(
-            self.eval_env.unwrapped.world, t.eval_episodes, t.eval_seed
-        )
-        self.eval_policy = Policy(self.layout, cfg)
+        self.evaluator = PolicyEvaluator(cfg, self.out, self.viz)
         self.update_debt = 0.0
-        self.last_metrics: dict[str, float] = {}
-        self.last_switch: dict[str, float] = {}
-        self.best_success = -1.0
         self.last_eval: EvalResult | None = None
         self.wall_offset = 0.0
         self.t0 = time.monotonic()
+
+    @property
+    def best_success(self) -> float:
+        return self.evaluator.best_success
 
     # -- one iteration ------------------------------------------------------------------
     def _learn(self) -> None:
@@ -136,37 +148,29 @@ class Trainer:
             batch = self.table.sample(
                 cfg.ddpg.batch_size, self.sample_rng
             )  # β annealed by the table
-            priorities, self.last_metrics = self.learner.update(batch)
-            self.table.update_priorities(batch.indices, batch.keys, priorities)
-            if self.viz.enabled and self.learner.step % 100 == 0:
-                self.viz.learner_stats(
-                    {**self.last_metrics, "replay_size": len(self.table)}, self.learner.step
-                )
-            if self.learner.step % cfg.learner.broadcast_every == 0:
-                self.weights.publish(self.learner.step, self.learner.policy_weights())
-        episodes = self.sink.take_episodes(cfg.switch.episodes_per_update)
-        if episodes:
-            self.last_switch = self.learner.update_switch(episodes) or self.last_switch
-            if self.viz.enabled and self.last_switch:
-                self.viz.learner_stats(self.last_switch, self.learner.step)
+            self.loop.update(batch)
+        for problem in self.loop.add_episodes(self.sink.drain_episodes()):
+            print(f"sguide train: switch episode dropped: {problem}", file=sys.stderr)
 
     def evaluate(self) -> EvalResult:
-        self.eval_policy.load(self.learner.policy_weights())
-        return run_episodes(self.eval_env, policy_act(self.eval_policy), self.eval_goals)
+        result = self.evaluator.evaluate(
+            self.learner.policy_weights(), self.actor.env_step, self.learner.step, self.wall()
+        )
+        self.last_eval = result
+        if not self.quiet:
+            print(
+                f"eval @ {self.actor.env_step}: policy success {result.success_rate:.2f} "
+                f"crash {result.crash_rate:.2f} timeout {result.timeout_rate:.2f} "
+                f"return {result.mean_return:.2f}",
+                file=sys.stderr,
+                flush=True,
+            )
+        return result
 
     def wall(self) -> float:
         return self.wall_offset + time.monotonic() - self.t0
 
     # -- files ----------------------------------------------------------------------
-    def _append(self, name: str, fields: list[str], row: dict) -> None:
-        path = self.out / name
-        new = not path.exists()
-        with path.open("a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
-            if new:
-                w.writeheader()
-            w.writerow(row)
-
     def _episode_row(self, s: EpisodeSummary) -> dict:
         g = self.actor.guidance
         row = {
@@ -184,73 +188,94 @@ class Trainer:
             "learner_step": self.learner.step,
             "wall_s": round(self.wall(), 2),
         }
-        for k in ("critic_loss", "actor_loss", "q_mean"):
-            if k in self.last_metrics:
-                row[k] = round(float(self.last_metrics[k]), 6)
-        for k in ("switch_loss", "baseline_loss", "switch_entropy"):
-            if k in self.last_switch:
-                row[k] = round(float(self.last_switch[k]), 6)
+        figures = self.loop.figures()
+        row.update({k: round(float(figures[k]), 6) for k in METRICS_FIELDS if k in figures})
         return row
 
-    def save_policy(self, name: str) -> None:
-        save_policy_file(
-            self.out / name,
-            self.learner.policy_weights(),
-            self.cfg,
-            {"env_step": self.actor.env_step, "learner_step": self.learner.step},
-        )
-
     def checkpoint(self) -> None:
+        """The learner's, the replay's and this actor's state, in the run directory's layout
+        (each file atomic; the trainer file, written last, names the learner step and the
+        replay's count it belongs with, so a resume can tell a half-written set)."""
         # The actor takes the newest weights at every checkpoint, so a resumed run (which
         # can only restore the newest) acts exactly as the uninterrupted one.
-        self.weights.publish(self.learner.step, self.learner.policy_weights())
+        self.loop.broadcast()
         self.actor.poll_weights()
-        tensors: dict = {f"learner/{k}": v for k, v in self.learner.state_dict().items()}
-        tensors.update(
-            {
-                f"replay/{k}": torch.from_numpy(np.ascontiguousarray(v))
-                for k, v in self.table.state_dict().items()
-            }
+        a = self.actor
+        self.loop.checkpoint({"env_step": a.env_step})
+        books = ReplayBooks(
+            inserted=self.sink.inserted,
+            sampled=float(self.learner.step),
+            rng=rng_state(self.sample_rng),
+            replay_config=asdict(self.cfg.replay),
         )
+        save_replay(self.run_dir.replay_checkpoint, self.table, books)
         meta = {
-            "config": json.dumps(to_dict(self.cfg)),
-            "env_step": str(self.actor.env_step),
-            "episodes": str(self.actor.episodes),
-            "actor_rng": json.dumps(rng_state(self.actor.rng)),
-            "ou_state": json.dumps(self.actor.noise.x.tolist()),
-            "sample_rng": json.dumps(rng_state(self.sample_rng)),
-            "guidance": json.dumps(self.actor.guidance.state()),
+            "env_step": str(a.env_step),
+            "episodes": str(a.episodes),
+            "learner_step": str(self.learner.step),
+            "replay_inserted": str(self.sink.inserted),
+            "actor_rng": json.dumps(rng_state(a.rng)),
+            "guidance": json.dumps(a.guidance.state()),
             "update_debt": repr(self.update_debt),
-            "best_success": repr(self.best_success),
             "wall_s": repr(self.wall()),
         }
-        save_checkpoint(self.out / "checkpoint.safetensors", tensors, meta)
+        tensorfile.save(self.run_dir.trainer_checkpoint, "trainer", {"ou_state": a.noise.x}, meta)
 
     def resume(self) -> bool:
-        path = self.out / "checkpoint.safetensors"
-        if not path.exists():
+        """Continue from the run directory, whichever way it was written; False if there is
+        nothing to continue. A run written by `sguide up` has no trainer state: the actor
+        then starts a fresh episode at the replay's env-step count."""
+        run = self.run_dir
+        if not run.learner_checkpoint.exists():
+            if (self.out / OLD_LAYOUT_CHECKPOINT).exists():
+                raise ConfigError(
+                    f"{self.out / OLD_LAYOUT_CHECKPOINT} is a checkpoint of an older sguide layout "
+                    "(one file); this version cannot continue it: start a new run directory"
+                )
             return False
-        tensors, meta = load_checkpoint(path)
-        self.learner.load_state_dict(
-            {k[8:]: v for k, v in tensors.items() if k.startswith("learner/")}
-        )
-        self.table.load_state_dict(
-            {k[7:]: v.numpy() for k, v in tensors.items() if k.startswith("replay/")}
-        )
+        try:
+            self.loop.restore()
+            books = (
+                load_replay(run.replay_checkpoint, self.table)
+                if run.replay_checkpoint.exists()
+                else ReplayBooks()
+            )
+            tensors, meta = (
+                tensorfile.load(run.trainer_checkpoint, "trainer")
+                if run.trainer_checkpoint.exists()
+                else ({}, {})
+            )
+        except (CheckpointError, ReplayCheckpointError, tensorfile.TensorFileError) as e:
+            raise ConfigError(f"cannot resume {self.out}: {e}") from None
         a = self.actor
-        a.env_step, a.episodes = int(meta["env_step"]), int(meta["episodes"])
-        set_rng_state(a.rng, json.loads(meta["actor_rng"]))
-        set_rng_state(self.sample_rng, json.loads(meta["sample_rng"]))
-        a.guidance.load_state(json.loads(meta["guidance"]))
-        a.noise.x[:] = json.loads(meta["ou_state"])
-        self.update_debt = float(meta["update_debt"])
-        self.best_success = float(meta["best_success"])
-        self.wall_offset = float(meta["wall_s"])
-        self.weights.publish(self.learner.step, self.learner.policy_weights())
+        self.sink.inserted = books.inserted
+        if books.rng is not None:
+            set_rng_state(self.sample_rng, books.rng)
+        exact = meta.get("learner_step") == str(self.learner.step) and meta.get(
+            "replay_inserted"
+        ) == str(books.inserted)
+        if exact:
+            a.env_step, a.episodes = int(meta["env_step"]), int(meta["episodes"])
+            set_rng_state(a.rng, json.loads(meta["actor_rng"]))
+            a.guidance.load_state(json.loads(meta["guidance"]))
+            a.noise.x[:] = tensors["ou_state"]
+            self.update_debt = float(meta["update_debt"])
+            self.wall_offset = float(meta["wall_s"])
+        else:
+            a.env_step = books.inserted
+            if meta and not self.quiet:
+                print(
+                    f"sguide train: {run.trainer_checkpoint} does not match the learner and replay "
+                    "checkpoints (a stop between writes, or the stack ran since): continuing from "
+                    "the learner and the replay with a fresh episode",
+                    file=sys.stderr,
+                )
+        self.loop.broadcast()
         a.poll_weights()
         # Rows written after the checkpoint (by a run that was then killed) come again.
-        for name in ("metrics.csv", "eval.csv"):
-            self._truncate_after(self.out / name, a.env_step)
+        for path in (run.metrics, run.evals):
+            self._truncate_after(path, a.env_step)
+        self.evaluator.reload()
         return True
 
     @staticmethod
@@ -270,6 +295,15 @@ class Trainer:
             w.writerows(keep)
         os.replace(tmp, path)
 
+    def _append_metrics(self, row: dict) -> None:
+        path = self.run_dir.metrics
+        new = not path.exists()
+        with path.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=METRICS_FIELDS, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow(row)
+
     # -- the run --------------------------------------------------------------------
     def run(self) -> TrainResult:
         t = self.cfg.train
@@ -285,25 +319,20 @@ class Trainer:
             if t.checkpoint_every and step % t.checkpoint_every == 0:
                 pending_checkpoint = True
             if summary is not None:
-                self._append("metrics.csv", METRICS_FIELDS, self._episode_row(summary))
+                self._append_metrics(self._episode_row(summary))
                 recent = (recent + [summary])[-50:]
-                if self.viz.enabled:
-                    self.viz.usage_overall(np.mean([r.usage for r in recent], axis=0), step)
                 # Evaluate and checkpoint at episode boundaries: a resumed run then starts
                 # a fresh episode exactly as the uninterrupted one would.
                 if pending_eval:
                     pending_eval = False
-                    self._record_eval(self.evaluate())
+                    self.evaluate()
                 if pending_checkpoint:
                     pending_checkpoint = False
-                    self.save_policy("policy.safetensors")
                     self.checkpoint()
             if progress:
                 progress.update(step, self._progress_text(recent))
         self.actor.flush()
         final = self.evaluate()
-        self._record_eval(final)
-        self.save_policy("policy.safetensors")
         self.checkpoint()
         return TrainResult(
             self.actor.env_step,
@@ -314,40 +343,24 @@ class Trainer:
             self.out,
         )
 
-    def _record_eval(self, result: EvalResult) -> None:
-        self.last_eval = result
-        self.viz.eval_result(result.summary(), self.actor.env_step)
-        self._append(
-            "eval.csv",
-            EVAL_FIELDS,
-            {"env_step": self.actor.env_step, **result.summary(), "wall_s": round(self.wall(), 2)},
-        )
-        if result.success_rate > self.best_success:
-            self.best_success = result.success_rate
-            self.save_policy("policy_best.safetensors")
-        if not self.quiet:
-            print(
-                f"eval @ {self.actor.env_step}: success {result.success_rate:.2f} crash {result.crash_rate:.2f} "
-                f"timeout {result.timeout_rate:.2f} return {result.mean_return:.2f}",
-                file=sys.stderr,
-                flush=True,
-            )
-
     def _progress_text(self, recent: list[EpisodeSummary]) -> str:
+        policy = self.last_eval.success_rate if self.last_eval else None
+        policy_text = f"policy success {policy:.2f}" if policy is not None else "policy success -"
         if not recent:
-            return f"learner {self.learner.step}"
+            return f"{policy_text} learner {self.learner.step}"
         usage = np.mean([s.usage for s in recent], axis=0)
         success = np.mean([s.event == "reach" for s in recent])
         ret = np.mean([s.episode_return for s in recent])
         return (
-            f"ep {self.actor.episodes} return {ret:.2f} success {success:.2f} usage "
-            f"ddpg/pid/oa {usage[0]:.2f}/{usage[1]:.2f}/{usage[2]:.2f} learner {self.learner.step}"
+            f"ep {self.actor.episodes} return {ret:.2f} guided success {success:.2f} "
+            f"{policy_text} usage ddpg/pid/oa {usage[0]:.2f}/{usage[1]:.2f}/{usage[2]:.2f} "
+            f"learner {self.learner.step}"
         )
 
     def close(self) -> None:
         self.viz.close()
         self.env.close()
-        self.eval_env.close()
+        self.evaluator.close()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -382,7 +395,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--turn-off", choices=("usage", "fixed", "never"), help="guidance turn-off schedule"
     )
     p.add_argument(
-        "--resume", action="store_true", help="continue from --out/checkpoint.safetensors"
+        "--resume",
+        action="store_true",
+        help="continue the run in --out (begun by sguide train or by sguide up)",
     )
     p.add_argument(
         "--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="config override"
@@ -421,9 +436,15 @@ def main(argv: list[str]) -> int:
         return 2
     try:
         if args.resume:
-            if trainer.resume():
+            try:
+                resumed = trainer.resume()
+            except ConfigError as e:
+                print(f"sguide train: {e}", file=sys.stderr)
+                return 2
+            if resumed:
                 print(
-                    f"resumed from {trainer.out / 'checkpoint.safetensors'} at env step {trainer.actor.env_step}",
+                    f"resumed {trainer.out} at env step {trainer.actor.env_step}, "
+                    f"learner step {trainer.learner.step}",
                     file=sys.stderr,
                 )
             else:

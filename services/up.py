@@ -1,9 +1,12 @@
 """`sguide up`: the whole stack on this machine under supervisord, in the foreground.
 
 Fills deploy/supervisord.conf.template into runs/<run-id>/supervisord.conf (a router on
-127.0.0.1:<port>, replay, learner and N actors, each restarted if it dies; per-service logs
-in runs/<run-id>/logs/), runs ``supervisord -n`` on it as a child process and prints one
-progress line every few seconds, read from the services' stats over Zenoh. Ctrl-C or
+127.0.0.1:<port>, replay, learner, the evaluator and N actors, each restarted if it dies;
+per-service logs in runs/<run-id>/logs/), runs ``supervisord -n`` on it as a child process
+and prints one progress line every few seconds, read from the services' stats over Zenoh:
+among its figures ``guided success`` (the actors' rolling success, switch and heuristics
+included) and ``policy success`` (the DDPG policy alone, the evaluator's last
+evaluation; the best policy so far is runs/<run-id>/policy_best.safetensors). Ctrl-C or
 SIGTERM stops supervisord (which stops the services, actors first), checks that no
 process of the stack is left, and exits 0.
 
@@ -32,8 +35,10 @@ from typing import Any
 
 from sguide import deploy
 from sguide.common.config import ConfigError, load_config
+from sguide.common.rundir import RunDir
 from sguide.common.transport import keys
 from sguide.common.transport.bus import install_shutdown
+from sguide.services.replay.checkpoint import ReplayCheckpointError, env_steps_done
 
 TEMPLATE = deploy.ROOT / "supervisord.conf.template"  # package data: works from a wheel too
 _PLACEHOLDER = re.compile(r"%\(ENV_(SG_[A-Z0-9_]+)\)s")
@@ -59,6 +64,7 @@ class StackOptions:
     router_listen: list[str] = field(default_factory=list)
     router_connect: list[str] = field(default_factory=list)
     viewer_port: int = 9876
+    steps_done: int = 0  # env steps the run already has (a continued run): from its replay books
 
     @property
     def directory(self) -> Path:
@@ -69,9 +75,10 @@ class StackOptions:
         return f"tcp/127.0.0.1:{self.port}"
 
     def steps_per_actor(self) -> int | None:
-        return (
-            None if self.steps is None or self.actors == 0 else math.ceil(self.steps / self.actors)
-        )
+        """Each actor's share of the env steps still to go."""
+        if self.steps is None or self.actors == 0:
+            return None
+        return math.ceil(max(0, self.steps - self.steps_done) / self.actors)
 
 
 def socket_path(run_dir: Path) -> Path:
@@ -186,6 +193,10 @@ class Stack:
             raise StackError(f"--steps must be >= 1, got {opts.steps}")
         self.opts = opts
         self.run_dir = opts.directory
+        try:  # a run begun earlier (by sguide up or sguide train) continues where it stopped
+            opts.steps_done = env_steps_done(RunDir(self.run_dir).replay_checkpoint)
+        except ReplayCheckpointError as e:
+            raise StackError(f"{e}; move it away or pick another --run-id") from None
         self.log_dir = self.run_dir / "logs"
         self.conf = self.run_dir / "supervisord.conf"
         self.socket = socket_path(self.run_dir)
@@ -343,8 +354,10 @@ def watch_until_stopped(stack: Stack, stop: Any, every: float) -> int:
     opts = stack.opts
     rel = os.path.relpath(stack.run_dir)
     print(
-        f"sguide up: run {opts.run_id!r}: router {opts.endpoint}, replay, learner, {opts.actors} actor(s)"
-        + (f", {opts.steps} env steps in all" if opts.steps else ", until Ctrl-C"),
+        f"sguide up: run {opts.run_id!r}: router {opts.endpoint}, replay, learner, evaluator, "
+        f"{opts.actors} actor(s)"
+        + (f", {opts.steps} env steps in all" if opts.steps else ", until Ctrl-C")
+        + (f", continuing at env step {opts.steps_done}" if opts.steps_done else ""),
         flush=True,
     )
     print(
@@ -404,9 +417,10 @@ def watch_until_stopped(stack: Stack, stop: Any, every: float) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="sguide up",
-        description="Train with the whole stack on this machine: a Zenoh router, the replay, the learner\n"
-        "and N actors under supervisord (each restarted if it dies). Runs in the foreground with a\n"
-        "progress line every few seconds; Ctrl-C (or SIGTERM) stops everything and exits 0.\n"
+        description="Train with the whole stack on this machine: a Zenoh router, the replay, the learner,\n"
+        "the evaluator and N actors under supervisord (each restarted if it dies). Runs in the\n"
+        "foreground with a progress line every few seconds (guided success: the actors' episodes;\n"
+        "policy success: the DDPG policy alone); Ctrl-C (or SIGTERM) stops everything and exits 0.\n"
         "Logs and the generated supervisord.conf go to runs/<run-id>/.",
         epilog="Watch from another terminal: sguide status --run-id ID [--connect tcp/127.0.0.1:PORT]\n"
         "Control: supervisorctl -c runs/ID/supervisord.conf status | restart actor:actor_00 | "
@@ -489,6 +503,13 @@ def main(argv: list[str] | None = None) -> int:
             args.config, args.set
         )  # a bad file or override fails here, not in every service
         stack = Stack(options_from_args(args))
+        opts = stack.opts
+        if opts.steps is not None and opts.steps_done >= opts.steps:
+            print(
+                f"sguide up: run {opts.run_id!r} already has {opts.steps_done} env steps "
+                f"(--steps {opts.steps}); nothing to do — give a larger --steps to continue it"
+            )
+            return 0
         stack.start()
     except (ConfigError, keys.KeyExprError, StackError) as e:
         print(f"sguide up: {e}", file=sys.stderr)
@@ -497,7 +518,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rc = watch_until_stopped(stack, stop, args.every)
     finally:
-        print("sguide up: stopping (actors, learner, replay, router)...", flush=True)
+        print("sguide up: stopping (actors, evaluator, learner, replay, router)...", flush=True)
         leftovers = stack.stop()
         if leftovers:
             print(
@@ -505,12 +526,11 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
         print(f"sguide up: stopped; logs in {os.path.relpath(stack.log_dir)}", flush=True)
-        policy = stack.run_dir / "policy.safetensors"
-        if policy.is_file():
-            print(
-                f"sguide up: policy {os.path.relpath(policy)} (sguide eval --policy {os.path.relpath(policy)})",
-                flush=True,
-            )
+        run = RunDir(stack.run_dir)
+        for what, path in (("policy", run.policy), ("best policy", run.policy_best)):
+            if path.is_file():
+                rel = os.path.relpath(path)
+                print(f"sguide up: {what} {rel} (sguide eval --policy {rel})", flush=True)
     return rc
 
 

@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("sguide.services.replay.service", "run the prioritized replay service"),
     "learner": ("sguide.services.learner.service", "run the learner service"),
     "actor": ("sguide.services.actor.service", "run one actor (sim or robot)"),
+    "evaluator": ("sguide.services.evaluator.service", "run the DDPG-alone evaluator service"),
     "train": ("sguide.services.train", "train with all roles in one process"),
     "eval": ("sguide.common.evaluate", "evaluate a controller or a trained DDPG policy"),
     "experiment": ("sguide.common.experiment", "run a named experiment (several seeds/variants)"),

@@ -1,4 +1,5 @@
-"""Shared fixtures: free loopback ports and a real Zenoh router on 127.0.0.1.
+"""Shared fixtures: free loopback ports and a real Zenoh router on 127.0.0.1 (the plain
+helpers, free_port and the rest, are in helpers.py).
 
 - ``free_port``: an int, a TCP port on 127.0.0.1 free a moment ago.
 - ``free_port_factory``: a callable returning another free port each call.
@@ -13,21 +14,15 @@
 from __future__ import annotations
 
 import dataclasses
-import socket
 import uuid
 from collections.abc import Callable, Iterator
 
 import pytest
 import torch
+from helpers import free_port as _free_port
 
 # Tests run beside each other on a 2-core machine: one intra-op thread each is faster.
 torch.set_num_threads(1)
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture

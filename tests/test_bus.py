@@ -15,26 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from helpers import REPO, Stack, make_chunk, wait_until
 
 from sguide.common.config import BusConfig
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
-from sguide.common.types import TransitionBatch
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def make_chunk_message(actor: int, n: int, seq: int = 3, d: int = 124) -> m.TransitionChunk:
-    rng = np.random.default_rng(seq)
-    batch = TransitionBatch(
-        obs=rng.standard_normal((n, d), dtype=np.float32),
-        action=rng.standard_normal((n, 2), dtype=np.float32),
-        reward=rng.standard_normal(n, dtype=np.float32),
-        next_obs=rng.standard_normal((n, d), dtype=np.float32),
-        done=np.zeros(n, np.float32),
-        controller=rng.integers(0, 3, n).astype(np.int8),
-    )
-    return m.TransitionChunk(actor=actor, seq=seq, first=seq * n, version=2, batch=batch)
 
 
 def recv_decoded(inbox: bus.Inbox, decoder, rejects: m.Rejects, timeout: float = 5.0, **kw):
@@ -51,7 +36,7 @@ def recv_decoded(inbox: bus.Inbox, decoder, rejects: m.Rejects, timeout: float =
 
 def test_chunk_through_router_arrives_intact(bus_config: BusConfig) -> None:
     run = bus_config.run_id
-    chunk = make_chunk_message(actor=4, n=50)
+    chunk = make_chunk(actor=4, seq=3, n=50, rng=3, version=2)
     with bus.open_session(bus_config) as pub_s, bus.open_session(bus_config) as sub_s:
         inbox = bus.Inbox.subscribe(sub_s, keys.transitions(run))
         pub = bus.declare_publisher(pub_s, keys.transitions(run, 4))
@@ -87,7 +72,7 @@ def test_malformed_payload_dropped_and_counted_good_one_delivered(bus_config: Bu
             pub.put(b"probe")
         inbox.drain()
         rejects = m.Rejects("replay")
-        good = make_chunk_message(actor=1, n=10)
+        good = make_chunk(actor=1, seq=3, n=10, rng=3, version=2)
         pub.put(b"\x93\x01\x02 definitely not a chunk")
         pub.put(m.encode(good))
         got = recv_decoded(inbox, m.decode_transition_chunk, rejects, timeout=5)
@@ -104,7 +89,7 @@ def test_drain_decoded_counts_rejects(bus_config: BusConfig) -> None:
         while inbox.recv(0.2) is None and time.monotonic() < deadline:
             s.put(keys.episodes(run, 0), b"probe")
         inbox.drain()
-        chunk = m.encode(make_chunk_message(actor=0, n=3))
+        chunk = m.encode(make_chunk(actor=0, seq=3, n=3, rng=3, version=2))
         for payload in (chunk, b"bad", chunk):
             s.put(keys.episodes(run, 0), payload, congestion_control=bus.BLOCK)
         rejects = m.Rejects()
@@ -166,12 +151,12 @@ def test_liveliness_token_appears_and_disappears(bus_config: BusConfig) -> None:
             assert watch.wait_for(lambda alive: keys.alive(run, "actor", 7) in alive, timeout=5)
             # The snapshot query may lag the subscription by a moment: poll it, bounded.
             expected = [keys.alive(run, "actor", 7)]
-            deadline = time.monotonic() + 5
-            while (
-                bus.alive_keys(watcher, keys.alive(run)) != expected and time.monotonic() < deadline
-            ):
-                time.sleep(0.05)
-            assert bus.alive_keys(watcher, keys.alive(run)) == expected
+            wait_until(
+                f"the tokens {expected}",
+                lambda: bus.alive_keys(watcher, keys.alive(run)) == expected,
+                5,
+                details=lambda: str(bus.alive_keys(watcher, keys.alive(run))),
+            )
             assert bus.alive_keys(actor_session, keys.alive(run)) == expected  # own token once
         finally:
             actor_session.close()
@@ -292,7 +277,7 @@ def publish_one_chunk(endpoint: str, run: str, actor: int) -> None:
     with bus.open_session(cfg) as s:
         pub = bus.declare_publisher(s, keys.transitions(run, actor))
         for seq in range(200):  # until the parent has received one: it then stops the child
-            pub.put(m.encode(make_chunk_message(actor=actor, n=20, seq=seq)))
+            pub.put(m.encode(make_chunk(actor=actor, seq=seq, n=20, rng=seq, version=2)))
             time.sleep(0.05)
 
 
@@ -319,41 +304,24 @@ def test_shutdown_event_set_by_sigterm() -> None:
         signal.signal(signal.SIGTERM, previous)
 
 
-def test_router_command_starts_and_stops_on_sigterm(free_port: int) -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port}"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sguide.cli", "router", "--listen", endpoint],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    lines: list[str] = []
-    reader = threading.Thread(
-        target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True
-    )
-    reader.start()  # a thread, so that a router that never prints cannot block the test
+@pytest.mark.slow
+def test_router_command_starts_and_stops_on_sigterm(tmp_path: Path, free_port: int) -> None:
+    stack = Stack(tmp_path, free_port)
     try:
-        deadline = time.monotonic() + 30
-        while (
-            not any("ready" in x for x in lines)
-            and time.monotonic() < deadline
-            and proc.poll() is None
-        ):
-            time.sleep(0.05)
-        assert any("ready" in x for x in lines), "".join(lines)
-        assert any(endpoint in x for x in lines)
+        stack.start("router", "router", "--listen", stack.endpoint)
+        wait_until(
+            "the router to be ready",
+            lambda: "ready" in stack.log("router") or stack.procs["router"].poll() is not None,
+            30,
+        )
+        assert "ready" in stack.log("router") and stack.endpoint in stack.log("router")
         # A client can use it.
-        with bus.open_session(BusConfig(connect=[endpoint], connect_timeout_ms=5000)) as s:
+        with bus.open_session(BusConfig(connect=[stack.endpoint], connect_timeout_ms=5000)) as s:
             assert len(s.info.routers_zid()) == 1
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=20) == 0, "".join(lines)
-        reader.join(5)
-        assert any("stopped" in x for x in lines), "".join(lines)
+        assert stack.stop("router", timeout=20) == 0, stack.log("router")
+        assert "stopped" in stack.log("router")
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(10)
+        stack.close()
 
 
 def test_router_command_rejects_bad_config(tmp_path: Path) -> None:

@@ -1,10 +1,20 @@
-"""common.config: bad values, unknown keys and sections fail naming the key; overrides parse."""
+"""common.config: bad values, unknown keys and sections fail naming the key; overrides parse;
+each field's value check (its metadata) and each cross-field check fires with a clear message."""
 
+import dataclasses
 import re
 
 import pytest
 
-from sguide.common.config import ConfigError, load_config
+from sguide.common.config import (
+    Config,
+    ConfigError,
+    DDPGConfig,
+    VizConfig,
+    choices_of,
+    load_config,
+    validate,
+)
 
 BAD_VALUES = [
     ("sim.laser_height", "0"),
@@ -114,3 +124,174 @@ def test_a_missing_binary_or_broken_config_file_is_a_config_error_naming_it(tmp_
     broken.write_text("[sim\nworld = 1\n")
     with pytest.raises(ConfigError, match=r"broken\.toml: not valid TOML"):
         load_config(broken)
+
+
+# ----------------------------------------------------------------------------- field checks
+# Every single-value check lives in its field's metadata (common/config.py). One bad value
+# per checked field, with what the message must say: moved here from validate, the
+# services' check_config, Learner.__init__, Viz and switch_spec.
+FIELD_CHECKS = [
+    ("sim.motion", "teleport", "must be one of auto, kinematic, wheels"),
+    ("sim.control_dt", "0", "must be > 0"),
+    ("sim.physics_hz", "-50", "must be > 0"),
+    ("sim.max_steps", "0", "must be > 0"),
+    ("sim.v_min", "-0.1", "must be >= 0"),
+    ("sim.v_max", "0", "must be > 0"),
+    ("sim.w_max", "0", "must be > 0"),
+    ("sim.reach_distance", "0", "must be > 0"),
+    ("sim.laser_beams", "1", "must be >= 2"),
+    ("sim.laser_fov_deg", "0", "must be > 0"),
+    ("sim.laser_range", "0", "must be > 0"),
+    ("sim.stack", "0", "must be > 0"),
+    ("sim.depth_width", "0", "must be > 0"),
+    ("sim.depth_height", "-1", "must be > 0"),
+    ("sim.depth_range", "0", "must be > 0"),
+    ("sim.laser_height", "0", "must be > 0"),
+    ("sim.camera_height", "0", "must be > 0"),
+    ("sim.camera_near", "0", "must be > 0"),
+    ("controllers.kp", "1.0", "must have 2 values"),
+    ("controllers.oa_beta", "0", "must be > 0"),
+    ("controllers.oa_beam_fraction", "1.5", r"must be in \(0.0, 1.0\]"),
+    ("ddpg.hidden", "0", "must be > 0"),
+    ("ddpg.gamma", "0", r"must be in \(0.0, 1.0\]"),
+    ("ddpg.tau", "1.5", r"must be in \(0.0, 1.0\]"),
+    ("ddpg.batch_size", "0", "must be > 0"),
+    ("ddpg.impl", "jit", "must be one of auto, fused, plain"),
+    ("switch.kind", "gumbel", "must be one of stick-breaking, softmax, uniform, argmax"),
+    ("switch.order", "ddpg,pid,pid", "names must be distinct, from ddpg, pid, oa"),
+    ("switch.controllers", "pid,oa", "must include ddpg"),
+    ("switch.decision_every", "0", "must be > 0"),
+    ("switch.hidden", "0", "must be > 0"),
+    ("switch.centring", "median", "must be one of learned, moving-average"),
+    ("switch.centring_decay", "1.0", r"must be in \[0.0, 1.0\)"),
+    ("switch.episodes_per_update", "0", "must be > 0"),
+    ("switch.return_kind", "sum", "must be one of to_go, episode"),
+    ("switch.turn_off", "sometimes", "must be one of usage, fixed, never"),
+    ("replay.kind", "fifo", "must be one of rank, proportional, uniform"),
+    ("replay.capacity", "0", "must be > 0"),
+    ("replay.alpha_proportional", "0", r"must be in \(0.0, 1.0\]"),
+    ("replay.beta0_proportional", "1.01", r"must be in \(0.0, 1.0\]"),
+    ("replay.beta_steps", "0", "must be >= 1"),
+    ("replay.resort_every", "0", "must be >= 1"),
+    ("replay.min_size", "-1", "must be >= 0"),
+    ("train.eval_episodes", "0", "must be > 0"),
+    ("train.threads", "0", "must be > 0"),
+    ("bus.mode", "mesh", "must be one of client, peer, router"),
+    ("router.connect_timeout_ms", "0", "must be > 0"),
+    ("replay_service.samples_per_insert", "0", "must be > 0"),
+    ("replay_service.error_buffer", "0.5", "must be >= 1"),
+    ("replay_service.limiter_every_s", "0", "must be > 0"),
+    ("replay_service.checkpoint_every_s", "-1", "must be >= 0"),
+    ("replay_service.stats_every_s", "0", "must be > 0"),
+    ("replay_service.log_every_s", "0", "must be > 0"),
+    ("replay_service.inbox", "0", "must be > 0"),
+    ("learner.broadcast_every", "0", "must be > 0"),
+    ("learner.prefetch", "0", "must be > 0"),
+    ("learner.checkpoint_every", "0", "must be > 0"),
+    ("learner.policy_every", "0", "must be > 0"),
+    ("learner.sample_timeout_s", "0", "must be > 0"),
+    ("learner.backoff_s", "0", "must be > 0"),
+    ("learner.recent_episodes", "0", "must be > 0"),
+    ("learner.stats_every_s", "0", "must be > 0"),
+    ("learner.log_every_s", "0", "must be > 0"),
+    ("actor.id", "-1", "must be >= 0"),
+    ("actor.chunk", "0", "must be > 0"),
+    ("actor.stats_every_s", "0", "must be > 0"),
+    ("actor.log_every_s", "0", "must be > 0"),
+    ("actor.source", "carrier-pigeon", "must be one of sim, ros2"),
+    ("actor.weights_wait_s", "-1", "must be >= 0"),
+    ("actor.replay_wait_s", "-1", "must be >= 0"),
+    ("actor.recent_episodes", "0", "must be > 0"),
+    ("actor.limiter_stale_s", "-0.5", "must be >= 0"),
+    ("evaluator.eval_every", "0", "must be > 0"),
+    ("evaluator.nice", "20", r"must be in \[0, 19\]"),
+    ("evaluator.stats_every_s", "0", "must be > 0"),
+    ("evaluator.log_every_s", "0", "must be > 0"),
+    ("viz.sink", "printer", "must be one of save, spawn, connect, off"),
+    ("viz.max_hz", "0", "must be > 0"),
+    ("viz.keep_episodes", "-1", "must be >= 0"),
+    ("viz.success_window", "0", "must be >= 1"),
+    ("viz.trajectory_hz", "0", "must be > 0"),
+    ("viz.scalar_period_s", "0", "must be > 0"),
+    ("viz.flush_tick_s", "0", "must be > 0"),
+]
+
+
+@pytest.mark.parametrize(("key", "value", "problem"), FIELD_CHECKS)
+def test_each_field_check_fires_naming_the_key_the_problem_and_the_value(key, value, problem):
+    with pytest.raises(ConfigError, match=rf"^override: {re.escape(key)} {problem}, got "):
+        load_config(overrides=[f"{key}={value}"])
+
+
+def test_every_checked_field_has_a_bad_value_above():
+    checked = {
+        f"{sec.name}.{f.name}"
+        for sec in dataclasses.fields(Config)
+        for f in dataclasses.fields(sec.default_factory())
+        if f.metadata.get("check") is not None
+    }
+    listed = [key for key, _, _ in FIELD_CHECKS]
+    assert len(listed) == len(set(listed))
+    assert checked == set(listed)
+
+
+def test_a_file_value_is_checked_naming_the_file(tmp_path):
+    p = tmp_path / "run.toml"
+    p.write_text('[viz]\nsink = "printer"\n')
+    with pytest.raises(ConfigError, match=r"run\.toml: viz\.sink must be one of .*'printer'"):
+        load_config(p)
+
+
+def test_validate_checks_values_set_in_python():
+    cfg = Config()
+    cfg.learner.prefetch = 0
+    with pytest.raises(ConfigError, match=r"^here: learner\.prefetch must be > 0, got 0$"):
+        validate(cfg, "here")
+    cfg = Config()
+    cfg.sim.v_max = "fast"
+    with pytest.raises(ConfigError, match=r"sim\.v_max has the wrong type str"):
+        validate(cfg)
+
+
+CROSS_FIELD_CHECKS = [
+    (["sim.v_min=0.6"], r"sim\.v_min must be <= sim\.v_max \(0\.5\), got 0\.6"),
+    (["sim.depth_range=0.04"], r"sim\.camera_near must be < sim\.depth_range"),
+    (["switch.order=ddpg,pid"], r"switch\.order = \['ddpg', 'pid'\] lacks .*\['oa'\]"),
+    (["replay.capacity=16"], r"replay\.capacity must be at least ddpg\.batch_size \(32\)"),
+]
+
+
+@pytest.mark.parametrize(("overrides", "message"), CROSS_FIELD_CHECKS)
+def test_each_cross_field_check_fires(overrides, message):
+    with pytest.raises(ConfigError, match=message):
+        load_config(overrides=overrides)
+
+
+def test_the_switch_order_needs_only_the_controllers_in_play():
+    cfg = load_config(overrides=["switch.controllers=ddpg,oa", "switch.order=oa,ddpg"])
+    assert cfg.switch.order == ["oa", "ddpg"]
+
+
+def test_the_callers_use_the_field_checks():
+    # Viz, the Learner and the actor's --id (set after load_config) run the same checks.
+    from sguide.common.obs import ObsLayout
+    from sguide.common.viz import Viz
+    from sguide.services.actor.service import check_config as check_actor
+    from sguide.services.learner.learner import Learner
+
+    with pytest.raises(ConfigError, match=r"Viz: viz\.max_hz must be > 0, got 0"):
+        Viz.open(dataclasses.replace(VizConfig(), max_hz=0), "run", "test")
+    with pytest.raises(ConfigError, match=r"Learner\(impl=\.\.\.\): ddpg\.impl must be one of"):
+        Learner(ObsLayout("laser", 3), Config(), 0, impl="jit")
+    cfg = Config()
+    cfg.switch.centring_decay = 1.0
+    with pytest.raises(ConfigError, match=r"switch\.centring_decay must be in \[0\.0, 1\.0\)"):
+        Learner(ObsLayout("laser", 3), cfg, 0)
+    cfg = Config()
+    cfg.actor.id = -2
+    with pytest.raises(ConfigError, match=r"^--id: actor\.id must be >= 0, got -2$"):
+        check_actor(cfg, None)
+
+
+def test_choices_of_reads_a_fields_choices():
+    assert choices_of(DDPGConfig, "impl") == ("auto", "fused", "plain")

@@ -6,12 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from sguide.common.config import Config, ConfigError
+from sguide.common.config import SWITCH_KINDS, Config, ConfigError
+from sguide.common.nets import initial_policy_weights
 from sguide.common.obs import ObsLayout
 from sguide.common.policy import policy_weight_shapes
+from sguide.common.switch import SwitchSpec
 from sguide.common.types import SampledBatch, SwitchEpisode, TransitionBatch
 from sguide.services.learner import losses
-from sguide.services.learner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from sguide.services.learner.checkpoint import CheckpointError, load_learner, save_learner
+from sguide.services.learner.fused import FusedEngine
 from sguide.services.learner.learner import Learner
 
 LASER = ObsLayout("laser", 3)
@@ -114,13 +117,10 @@ def test_checkpoint_resume_gives_the_same_next_update(tmp_path, impl):
     for _ in range(4):
         a.update(make_batch(rng))
         a.update_switch([make_episode(rng, a)])
-    path = save_checkpoint(
-        tmp_path / "learner.safetensors", a.state_dict(), {"impl": impl, "step": str(a.step)}
-    )
-    tensors, meta = load_checkpoint(path)
-    assert meta == {"impl": impl, "step": "4"}
+    path = save_learner(tmp_path / "learner.safetensors", a, cfg, {"impl": impl})
     b = Learner(LASER, cfg, 123, impl=impl)  # different init, overwritten by the checkpoint
-    b.load_state_dict(tensors)
+    meta = load_learner(path, b)
+    assert meta["impl"] == impl and meta["step"] == "4"
     assert b.step == 4 and b.switch_step == 4
     batch, episode = make_batch(rng), make_episode(rng, a)
     pa, ma = a.update(batch)
@@ -319,6 +319,35 @@ def test_impl_choice():
         Learner(LASER, Config(), 0, impl="jit")
 
 
+def test_fused_engine_refuses_a_switch_kind_it_has_no_gradient_for():
+    # A construction added to common/switch.py but not to the fused engine's backward pass
+    # must fail loudly at construction, not train with another kind's gradient.
+    learner = Learner(LASER, Config(), 0, impl="plain")
+    learner.spec = SwitchSpec(kind="sparsemax", order=learner.spec.order)
+    with pytest.raises(ValueError, match="no switch gradient for switch.kind = 'sparsemax'"):
+        FusedEngine(learner)
+    # Every kind the config accepts trains, or has nothing to train (uniform).
+    for kind in SWITCH_KINDS:
+        cfg = Config()
+        cfg.switch.kind = kind
+        assert Learner(LASER, cfg, 0, impl="fused").impl == "fused"
+
+
+@pytest.mark.parametrize(
+    "layout,overrides",
+    [(LASER, {}), (LASER, {"switch.kind": "uniform"}), (ObsLayout("depth", 3), {})],
+)
+def test_initial_policy_weights_equal_the_learners_at_step_0(layout, overrides):
+    cfg = config(overrides)
+    for seed in (0, 7):
+        built = initial_policy_weights(layout, cfg, seed)
+        published = Learner(layout, cfg, seed).policy_weights()
+        assert built.keys() == published.keys()
+        assert all(np.array_equal(built[k], published[k]) for k in built)
+    other = initial_policy_weights(layout, cfg, 1)
+    assert not np.array_equal(other["actor.fc0.weight"], built["actor.fc0.weight"])
+
+
 def test_depth_learner_trains_the_shared_perception_with_the_critic():
     layout = ObsLayout("depth", 3)
     learner = Learner(layout, Config(), 0)
@@ -350,27 +379,19 @@ def test_critic_learns_terminal_rewards():
     assert last < 0.2 * np.mean(first)
 
 
-def test_checkpoint_file_errors_and_atomicity(tmp_path):
-    with pytest.raises(CheckpointError, match="missing.safetensors: file not found"):
-        load_checkpoint(tmp_path / "missing.safetensors")
+def test_checkpoint_file_errors_name_the_file(tmp_path):
+    learner = Learner(LASER, Config(), 0)
+    with pytest.raises(CheckpointError, match="missing.safetensors"):
+        load_learner(tmp_path / "missing.safetensors", learner)
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json")
-    with pytest.raises(CheckpointError, match="bad.safetensors: not a readable safetensors"):
-        load_checkpoint(bad)
-    path = tmp_path / "ck.safetensors"
-    save_checkpoint(path, {"a": np.arange(3, dtype=np.float32), "b": torch.ones(2, 2)}, {"k": "v"})
-    tensors, meta = load_checkpoint(path)
-    assert (
-        tensors["a"].tolist() == [0.0, 1.0, 2.0]
-        and tensors["b"].shape == (2, 2)
-        and meta == {"k": "v"}
-    )
-    with pytest.raises(TypeError, match="'c' is a list"):
-        save_checkpoint(path, {"c": [1, 2]}, {})
-    with pytest.raises(TypeError, match="metadata"):
-        save_checkpoint(path, {"a": torch.zeros(1)}, {"n": 3})
-    assert load_checkpoint(path)[1] == {"k": "v"}  # the previous checkpoint is intact
-    assert sorted(p.name for p in tmp_path.iterdir()) == [
-        "bad.safetensors",
-        "ck.safetensors",
-    ]  # no temp files
+    with pytest.raises(CheckpointError, match="bad.safetensors"):
+        load_learner(bad, learner)
+    # A checkpoint of another network (no switch head) is refused, the learner untouched.
+    other_cfg = Config()
+    other_cfg.switch.kind = "uniform"
+    path = save_learner(tmp_path / "other.safetensors", Learner(LASER, other_cfg, 1), other_cfg, {})
+    before = learner.state_dict()
+    with pytest.raises(CheckpointError, match="other.safetensors.*missing"):
+        load_learner(path, learner)
+    assert max_state_diff(before, learner.state_dict()) == 0.0

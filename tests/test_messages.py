@@ -8,6 +8,7 @@ import math
 import msgpack
 import numpy as np
 import pytest
+from helpers import make_batch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -17,18 +18,6 @@ from sguide.common.transport import messages as m
 from sguide.common.types import SampledBatch, SwitchEpisode, TransitionBatch
 
 D = 124
-
-
-def make_batch(n: int = 5, d: int = D, seed: int = 0) -> TransitionBatch:
-    rng = np.random.default_rng(seed)
-    return TransitionBatch(
-        obs=rng.standard_normal((n, d), dtype=np.float32),
-        action=rng.standard_normal((n, 2), dtype=np.float32),
-        reward=rng.standard_normal(n, dtype=np.float32),
-        next_obs=rng.standard_normal((n, d), dtype=np.float32),
-        done=(rng.random(n) < 0.3).astype(np.float32),
-        controller=rng.integers(0, 3, n).astype(np.int8),
-    )
 
 
 def make_chunk(n: int = 5, d: int = D, priorities: bool = True) -> m.TransitionChunk:

@@ -9,10 +9,17 @@ import numpy as np
 import pytest
 import torch
 
+from sguide.common.arch import (
+    action_squash,
+    conv_out_hw,
+    critic_action_columns,
+    critic_state_columns,
+    feature_dim,
+)
 from sguide.common.config import Config
-from sguide.common.nets import Actor, Critic, build_nets, conv_out_hw
+from sguide.common.nets import Actor, Critic, build_nets, policy_weights
 from sguide.common.obs import ObsLayout
-from sguide.common.policy import Policy, feature_dim, policy_weight_shapes
+from sguide.common.policy import Policy, policy_weight_shapes
 from sguide.common.switch import probs as switch_probs
 from sguide.services.learner.learner import Learner
 
@@ -25,6 +32,7 @@ def gen(seed=0):
 
 
 def test_actor_bounds_even_for_extreme_outputs():
+    torch.manual_seed(0)  # some draws put every output at one end (the last assert)
     cfg = Config()
     actor = Actor(LASER.dim, 100, cfg.sim.v_min, cfg.sim.v_max, cfg.sim.w_max)
     with torch.no_grad():
@@ -43,6 +51,42 @@ def test_critic_takes_the_action_at_the_second_layer():
     x = torch.randn(5, LASER.dim)
     q1, q2 = c(x, torch.zeros(5, 2)), c(x, torch.ones(5, 2))
     assert q1.shape == (5,) and not torch.allclose(q1, q2)
+
+
+def test_the_critic_reads_the_action_through_the_arch_columns_only():
+    c = Critic(LASER.dim, 100)
+    x = torch.randn(5, LASER.dim)
+    with torch.no_grad():
+        c.fc1.weight[:, critic_action_columns(100)] = 0.0
+    assert torch.equal(c(x, torch.zeros(5, 2)), c(x, torch.ones(5, 2)))
+    assert critic_state_columns(100).stop == critic_action_columns(100).start == 100
+
+
+def test_action_squash_maps_onto_the_bounds_and_its_derivative_is_exact():
+    cfg = Config()
+    s = cfg.sim
+    sq = action_squash(s.v_min, s.v_max, s.w_max).to(lambda a: torch.from_numpy(a).double())
+    z = torch.linspace(-6, 6, 25, dtype=torch.float64).reshape(-1, 1).repeat(1, 2)
+    z.requires_grad_(True)
+    a = sq(z, torch)
+    # The paper's form: v = v_min + (v_max - v_min) sigmoid(z0), w = w_max tanh(z1).
+    expected_v = s.v_min + (s.v_max - s.v_min) * torch.sigmoid(z[:, 0])
+    torch.testing.assert_close(a[:, 0], expected_v)
+    torch.testing.assert_close(a[:, 1], s.w_max * torch.tanh(z[:, 1]))
+    (grad,) = torch.autograd.grad(a.sum(), z)
+    torch.testing.assert_close(sq.dz(sq.inner(z, torch), torch).detach(), grad)
+    # numpy and torch read the same numbers.
+    np_sq = action_squash(s.v_min, s.v_max, s.w_max)
+    np.testing.assert_allclose(np_sq(z.detach().numpy(), np), a.detach().numpy(), atol=1e-6)
+
+
+@pytest.mark.parametrize("layout", [LASER, DEPTH])
+@pytest.mark.parametrize("kind", ["stick-breaking", "softmax", "uniform"])
+def test_the_torch_nets_have_the_arch_shapes(layout, kind):
+    cfg = Config()
+    cfg.switch.kind = kind
+    weights = policy_weights(build_nets(layout, cfg, gen()))
+    assert {k: v.shape for k, v in weights.items()} == policy_weight_shapes(layout, cfg)
 
 
 def test_ddpg_init_and_seeding():
@@ -192,5 +236,7 @@ def test_policy_load_validates():
 
 
 def test_policy_module_does_not_import_torch():
-    code = "import sys, common.policy, common.switch; sys.exit('torch' in sys.modules)"
+    code = (
+        "import sys, sguide.common.policy, sguide.common.switch; sys.exit('torch' in sys.modules)"
+    )
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0

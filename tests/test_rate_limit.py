@@ -15,7 +15,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-from test_services import Stack, small_stack_sets
+from helpers import Stack, make_batch, small_stack_sets
 
 from sguide.common.transport import bus
 from sguide.common.transport import messages as m
@@ -47,6 +47,7 @@ def next_stats(stack: Stack, actor: str) -> dict[str, float]:
     return stack.values("actor", actor)
 
 
+@pytest.mark.slow
 def test_throttled_actor_holds_the_ratio_and_an_unthrottled_one_runs_ahead(
     tmp_path: Path, free_port: int
 ) -> None:
@@ -210,18 +211,11 @@ def test_limiter_message_validation() -> None:
 
 
 def test_learner_treats_rate_limited_and_not_ready_as_refusals() -> None:
-    from sguide.common.types import SampledBatch, TransitionBatch
+    from sguide.common.types import SampledBatch
 
     n, d = 4, 124
     batch = SampledBatch(
-        transitions=TransitionBatch(
-            obs=np.zeros((n, d), np.float32),
-            action=np.zeros((n, 2), np.float32),
-            reward=np.zeros(n, np.float32),
-            next_obs=np.zeros((n, d), np.float32),
-            done=np.zeros(n, np.float32),
-            controller=np.zeros(n, np.int8),
-        ),
+        transitions=make_batch(n, d),
         indices=np.arange(n, dtype=np.int64),
         keys=np.arange(n, dtype=np.int64),
         weights=np.ones(n, np.float32),

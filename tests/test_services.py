@@ -8,161 +8,30 @@ speed), and every process is killed in `finally`.
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
 import time
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pytest
+from helpers import (
+    OBS_DIM,
+    REPO,
+    START_TIMEOUT,
+    Stack,
+    make_chunk,
+    small_stack_sets,
+)
 
-from sguide.common.config import BusConfig
 from sguide.common.policy_file import read_policy_file
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
-from sguide.common.types import TransitionBatch
 from sguide.common.viz.read import read_rrd, trajectories
 
-REPO = Path(__file__).resolve().parents[1]
-OBS_DIM = 124  # the stage world's laser observation
-# Generous: a loaded 2-core CI machine may take many seconds to import torch per process.
-START_TIMEOUT = 120.0
-
-
-class Stack:
-    """Service processes of one run, their logs, and a client session watching stats."""
-
-    def __init__(self, tmp_path: Path, port: int) -> None:
-        self.endpoint = f"tcp/127.0.0.1:{port}"
-        self.run_id = f"t{uuid.uuid4().hex[:8]}"
-        self.run_dir = tmp_path / "run"
-        self.logs = tmp_path / "logs"
-        self.logs.mkdir(parents=True, exist_ok=True)
-        self.procs: dict[str, subprocess.Popen] = {}
-        self.running: set[str] = set()  # started and expected to be running
-        self.session = None
-        self.stats_inbox: bus.Inbox | None = None
-        self.latest: dict[tuple[str, str], dict[str, float]] = {}
-        self.history: list[m.StatsMessage] = []
-
-    # -- processes ------------------------------------------------------------------
-    def common(self) -> list[str]:
-        return ["--connect", self.endpoint, "--run-id", self.run_id, "--run-dir", str(self.run_dir)]
-
-    def start(self, name: str, *args: str) -> subprocess.Popen:
-        log = (self.logs / f"{name}.log").open("a")
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "sguide.cli", *args],
-            cwd=REPO,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-        )
-        log.close()
-        self.procs[name] = proc
-        self.running.add(name)
-        return proc
-
-    def start_router(self) -> None:
-        self.start("router", "router", "--listen", self.endpoint)
-        cfg = BusConfig(
-            run_id=self.run_id,
-            connect=[self.endpoint],
-            connect_timeout_ms=int(START_TIMEOUT * 1000),
-        )
-        self.session_cm = bus.open_session(cfg)
-        self.session = self.session_cm.__enter__()
-        self.stats_inbox = bus.Inbox.subscribe(self.session, keys.stats(self.run_id), capacity=4096)
-
-    def start_service(self, name: str, service: str, *args: str) -> subprocess.Popen:
-        return self.start(name, service, *self.common(), *args)
-
-    def stop(self, name: str, sig: int = signal.SIGTERM, timeout: float = 60.0) -> int:
-        proc = self.procs[name]
-        self.running.discard(name)
-        if proc.poll() is None:
-            proc.send_signal(sig)
-        try:
-            return proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
-            raise AssertionError(
-                f"{name} did not stop within {timeout}s after signal {sig}\n{self.log(name)}"
-            ) from None
-
-    def log(self, name: str) -> str:
-        path = self.logs / f"{name}.log"
-        return path.read_text() if path.exists() else ""
-
-    def all_logs(self) -> str:
-        return "\n".join(f"===== {n}\n{self.log(n)[-4000:]}" for n in self.procs)
-
-    def close(self) -> None:
-        """Kill whatever is left (services first, the router last), close the session."""
-        for _name, proc in sorted(self.procs.items(), key=lambda kv: kv[0] == "router"):
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(10)
-        if self.stats_inbox is not None:
-            self.stats_inbox.close()
-        if self.session is not None:
-            self.session_cm.__exit__(None, None, None)
-
-    # -- stats ----------------------------------------------------------------------
-    def update(self) -> None:
-        for _key, msg in self.stats_inbox.drain_decoded(m.decode_stats, m.Rejects("test")):
-            self.latest[(msg.service, msg.id)] = msg.values
-            self.history.append(msg)
-
-    def values(self, service: str, id: str = "0") -> dict[str, float]:
-        return self.latest.get((service, id), {})
-
-    def restart(self, name: str, service: str, *args: str) -> subprocess.Popen:
-        """Start another instance of a service; forget the stats of the one before (the
-        new one's come with a smaller uptime than the time since this call)."""
-        started = time.monotonic()
-        proc = self.start_service(name, service, *args)
-        stats_id = ("actor", args[args.index("--id") + 1]) if "--id" in args else (service, "0")
-        self.wait_for(
-            f"{name}'s first stats",
-            lambda: self.values(*stats_id).get("uptime_s", 1e9) < time.monotonic() - started,
-        )
-        return proc
-
-    def wait_for(
-        self, what: str, condition: Callable[[], bool], timeout: float = START_TIMEOUT
-    ) -> None:
-        """Poll stats until `condition()`; fail with the logs after `timeout` seconds."""
-        deadline = time.monotonic() + timeout
-        while True:
-            self.update()
-            if condition():
-                return
-            for name in self.running:
-                if self.procs[name].poll() is not None:
-                    raise AssertionError(
-                        f"{name} exited ({self.procs[name].returncode}) while waiting "
-                        f"for {what}\n{self.all_logs()}"
-                    )
-            if time.monotonic() > deadline:
-                raise AssertionError(
-                    f"timed out waiting for {what}; latest stats {self.latest}\n{self.all_logs()}"
-                )
-            time.sleep(0.05)
-
-
-def make_chunk(actor: int, seq: int, n: int, rng: np.random.Generator) -> m.TransitionChunk:
-    batch = TransitionBatch(
-        obs=rng.uniform(-0.5, 0.5, (n, OBS_DIM)).astype(np.float32),
-        action=rng.uniform(-0.5, 0.5, (n, 2)).astype(np.float32),
-        reward=rng.standard_normal(n).astype(np.float32),
-        next_obs=rng.uniform(-0.5, 0.5, (n, OBS_DIM)).astype(np.float32),
-        done=(rng.random(n) < 0.05).astype(np.float32),
-        controller=rng.integers(0, 3, n).astype(np.int8),
-    )
-    return m.TransitionChunk(actor=actor, seq=seq, first=seq * n, version=0, batch=batch)
+# test_service_checkpoints.py and test_evaluator.py import Stack, make_chunk and
+# START_TIMEOUT from here (they live in helpers.py).
 
 
 def publish_until_counted(
@@ -205,22 +74,7 @@ def sample_once(stack: Stack, batch_size: int = 16) -> m.SampleReply:
 RATIO, BUFFER, MIN_SIZE, BROADCAST_EVERY = 0.05, 20.0, 200, 20
 
 
-def small_stack_sets(min_size: int, ratio: float, buffer: int, *extra: str) -> list[str]:
-    """--set options of a small, quick stack: no periodic checkpoints, no view, stats at 4 Hz."""
-    items = [
-        f"replay.min_size={min_size}",
-        "replay.capacity=50000",
-        f"replay_service.samples_per_insert={ratio}",
-        f"replay_service.error_buffer={buffer}",
-        "replay_service.checkpoint_every_s=0",
-        "learner.checkpoint_every=100000",
-        "viz.sink=off",
-        *extra,
-    ]
-    items += [f"{section}.stats_every_s=0.25" for section in ("replay_service", "learner", "actor")]
-    return [arg for item in items for arg in ("--set", item)]
-
-
+@pytest.mark.slow
 def test_stack_delivers_every_transition_once_and_holds_the_rate(
     tmp_path: Path, free_port: int
 ) -> None:
@@ -320,6 +174,7 @@ def test_stack_delivers_every_transition_once_and_holds_the_rate(
         stack.close()
 
 
+@pytest.mark.slow
 def test_replay_drops_a_malformed_chunk_and_keeps_serving(tmp_path: Path, free_port: int) -> None:
     stack = Stack(tmp_path, free_port)
     rng = np.random.default_rng(3)
@@ -374,6 +229,7 @@ def test_replay_drops_a_malformed_chunk_and_keeps_serving(tmp_path: Path, free_p
         stack.close()
 
 
+@pytest.mark.slow
 def test_actor_stops_after_steps_and_stamps_its_chunks(tmp_path: Path, free_port: int) -> None:
     """No learner and no replay at all: the actor acts on its own weights and never waits
     (no limiter to pace it); --steps ends it. Its Rerun file holds every step it took."""
@@ -446,6 +302,7 @@ def test_actor_stops_after_steps_and_stamps_its_chunks(tmp_path: Path, free_port
         stack.close()
 
 
+@pytest.mark.slow
 def test_services_refuse_a_bad_config(tmp_path: Path) -> None:
     bad = tmp_path / "run.toml"
     bad.write_text("[replay_service]\nsamples_per_insert = -1\n")
@@ -510,21 +367,3 @@ def test_seq_tracker_counts_gaps_duplicates_late_chunks_and_restarts() -> None:
     restored = SeqTracker()
     restored.load_state(t.state())
     assert restored.actors == t.actors
-
-
-def test_service_stopped_while_waiting_for_its_router_exits_0(
-    tmp_path: Path, free_port: int
-) -> None:
-    stack = Stack(tmp_path, free_port)  # no router is ever started on this port
-    try:
-        stack.start_service("replay", "replay")
-        deadline = time.monotonic() + START_TIMEOUT
-        while "connecting to" not in stack.log("replay"):
-            assert time.monotonic() < deadline and stack.procs["replay"].poll() is None, stack.log(
-                "replay"
-            )
-            time.sleep(0.05)
-        assert stack.stop("replay") == 0
-        assert "stopped before connecting" in stack.log("replay")
-    finally:
-        stack.close()

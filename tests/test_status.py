@@ -4,6 +4,7 @@ free loopback port), and with nothing to answer it. Every wait is bounded."""
 from __future__ import annotations
 
 import json
+import re
 import socket
 import subprocess
 import sys
@@ -14,7 +15,7 @@ from collections.abc import Iterator
 import pytest
 
 from sguide.common.transport.messages import StatsMessage
-from sguide.services.status import Seen, StackWatch, weight_lags
+from sguide.services.status import Seen, StackWatch, one_line, report, weight_lags
 from sguide.services.up import Stack, StackOptions, connect_watch, stack_pids
 
 
@@ -94,7 +95,8 @@ def test_status_json_reports_the_running_stack(stack: Stack) -> None:
     assert snap["learner_updates_per_s"] >= 0 and snap["replay_insert_per_s"] >= 0
     assert snap["actors"]["0"]["alive"] and snap["actors"]["0"]["env_step"] > 0
     assert snap["weight_lag_mean"] is None or snap["weight_lag_mean"] >= 0
-    assert snap["success_rate"] is None or 0.0 <= snap["success_rate"] <= 1.0
+    assert snap["guided_success"] is None or 0.0 <= snap["guided_success"] <= 1.0
+    assert snap["evaluator_alive"] and "policy_success" in snap  # None before its first evaluation
 
 
 def test_status_text_names_the_parts(stack: Stack) -> None:
@@ -103,6 +105,7 @@ def test_status_text_names_the_parts(stack: Stack) -> None:
     out = done.stdout
     assert f"run {stack.opts.run_id}" in out and "actors     1 alive" in out
     assert "replay     size" in out and "learner    step" in out and "weights    version" in out
+    assert re.search(r"success    guided success (-|\d\.\d\d) .*policy success (-|\d\.\d\d)", out)
 
 
 def test_status_of_another_run_on_a_live_router_says_nobody_answered(stack: Stack) -> None:
@@ -157,3 +160,32 @@ def test_snapshot_reports_no_negative_lag_when_the_learner_stats_are_stale() -> 
     assert snap["weight_version"] == 200
     assert snap["actors"]["0"]["weight_lag"] == 0 and snap["actors"]["1"]["weight_lag"] == 50
     assert snap["actor_weight_lag_max"] == 50
+
+
+def test_guided_and_policy_success_come_from_the_learner_and_the_evaluator() -> None:
+    watch = StackWatch.__new__(StackWatch)  # the summary only: no session
+    now = time.monotonic()
+    watch.run_id = "both"
+    watch.alive = {("learner", "0"), ("evaluator", "0"), ("actor", "0")}
+    watch.seen = {
+        ("learner", "0"): Seen(StatsMessage("learner", "0", 1.0, {"success_rate": 0.9}), now),
+        ("actor", "0"): Seen(StatsMessage("actor", "0", 1.0, {"success_rate": 0.8}), now),
+        ("evaluator", "0"): Seen(
+            StatsMessage(
+                "evaluator",
+                "0",
+                1.0,
+                {"policy_success": 0.42, "policy_best_success": 0.6, "eval_learner_step": 5000},
+            ),
+            now,
+        ),
+    }
+    snap = watch.snapshot()
+    assert snap["guided_success"] == 0.9 and snap["actors"]["0"]["guided_success"] == 0.8
+    assert snap["policy_success"] == 0.42 and snap["policy_best_success"] == 0.6
+    assert snap["policy_eval_learner_step"] == 5000
+    assert one_line(snap).endswith("| guided success 0.90 | policy success 0.42")
+    text = report(snap, ["tcp/127.0.0.1:7447"])
+    assert "guided success 0.90" in text and "policy success 0.42 (DDPG alone, best 0.60" in text
+    del watch.seen[("evaluator", "0")]  # no evaluation heard yet: a dash, not a zero
+    assert one_line(watch.snapshot()).endswith("| policy success -")

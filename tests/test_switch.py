@@ -10,8 +10,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sguide.common.config import ConfigError, SwitchConfig
-from sguide.common.switch import choose, log_probs, probs, probs_numpy, switch_spec
+from sguide.common.config import SwitchConfig
+from sguide.common.switch import SwitchSpec, choose, log_probs, probs, probs_numpy, switch_spec
 from sguide.common.types import DDPG, OA, PID
 
 
@@ -158,13 +158,14 @@ def test_choose_rejects_bad_probabilities():
 
 
 def test_spec_errors_name_the_problem():
-    with pytest.raises(ConfigError, match="must include ddpg"):
-        spec(controllers=("pid", "oa"))
-    with pytest.raises(ConfigError, match="lacks controllers"):
-        spec(order=("ddpg", "pid"))
-    with pytest.raises(ConfigError, match="switch.kind"):
-        spec(kind="gumbel")
+    # Bad switch configs are refused by common/config.py (tests/test_config.py); the spec
+    # itself refuses decisions and logits that do not fit it, and a kind it cannot build.
     with pytest.raises(ValueError, match="not in play"):
         spec(controllers=("ddpg", "pid")).position(np.array([0, 2]))
     with pytest.raises(ValueError, match="takes 2 logits"):
         probs(torch.zeros(1, 3), spec())
+    unknown = SwitchSpec(kind="gumbel", order=(DDPG, PID, OA))
+    with pytest.raises(ValueError, match="unknown switch kind 'gumbel'"):
+        log_probs(torch.zeros(1, unknown.n_logits), unknown)
+    with pytest.raises(ValueError, match="unknown switch kind 'gumbel'"):
+        probs_numpy(np.zeros((1, unknown.n_logits)), unknown)

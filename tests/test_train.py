@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import re
 import os
 import signal
 import subprocess
@@ -15,6 +16,7 @@ import pytest
 
 from sguide.common.config import load_config
 from sguide.common.policy_file import load_policy_file, read_policy_file
+from sguide.common.rundir import RunDir
 from sguide.services.train import Trainer
 
 OPEN = str(Path(__file__).parent / "data" / "open.toml")
@@ -117,7 +119,7 @@ def test_killed_run_resumes_where_it_stopped(tmp_path):
     subprocess.run(_cmd(tmp_path / "ref", steps), check=True, timeout=600)
     out = tmp_path / "killed"
     proc = subprocess.Popen(_cmd(out, steps))
-    ckpt = out / "checkpoint.safetensors"
+    ckpt = RunDir(out).trainer_checkpoint  # written last of the checkpoint's files
     deadline = time.monotonic() + 300
     while not ckpt.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -127,7 +129,7 @@ def test_killed_run_resumes_where_it_stopped(tmp_path):
     done = subprocess.run(
         _cmd(out, steps, "--resume"), check=True, timeout=600, capture_output=True, text=True
     )
-    assert "resumed from" in done.stderr
+    assert re.search(r"resumed .* at env step (8[0-9][0-9]|9[0-9][0-9]|1[0-9]{3}),", done.stderr)
     ref, _ = read_policy_file(tmp_path / "ref" / "policy.safetensors")
     got, _ = read_policy_file(out / "policy.safetensors")
     for k in ref:

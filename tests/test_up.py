@@ -9,6 +9,7 @@ is bounded; processes are cleaned up in `finally` whatever happens.
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -124,7 +125,7 @@ def test_rendered_config_is_what_supervisord_reads(tmp_path: Path) -> None:
     so = ServerOptions()
     so.realize(["-c", str(conf)])
     groups = {g.name: g for g in so.process_group_configs}
-    assert set(groups) == {"router", "replay", "learner", "actor", "viewer-proxy"}
+    assert set(groups) == {"router", "replay", "learner", "evaluator", "actor", "viewer-proxy"}
     actors = groups["actor"].process_configs
     assert [p.name for p in actors] == ["actor_00", "actor_01", "actor_02"]
     for i, p in enumerate(actors):
@@ -142,9 +143,13 @@ def test_rendered_config_is_what_supervisord_reads(tmp_path: Path) -> None:
         "--connect",
         "tcp/machine-b:7447",
     ]
+    evaluator = groups["evaluator"].process_configs[0].command.split()
+    assert evaluator[evaluator.index("sguide.cli") + 1] == "evaluator"
+    assert "tcp/127.0.0.1:7999" in evaluator and "cfg-check" in evaluator
+    assert str(tmp_path / "run") in evaluator and "train.out=50%done" in evaluator
     prio = {name: g.priority for name, g in groups.items()}
-    assert prio["router"] < prio["replay"] < prio["learner"] < prio["actor"]
-    for name in ("router", "replay", "learner", "actor"):
+    assert prio["router"] < prio["replay"] < prio["learner"] < prio["evaluator"] < prio["actor"]
+    for name in ("router", "replay", "learner", "evaluator", "actor"):
         for p in groups[name].process_configs:
             assert p.autostart and p.autorestart is not False and p.stopasgroup and p.killasgroup
             assert p.startsecs <= 2
@@ -285,9 +290,13 @@ def test_killed_actor_is_restarted_and_rejoins_then_sigterm_stops_everything(
             10,
             "up to report the restart",
         )
-        assert any(line.startswith("[") and "actors 2 alive" in line for line in out.lines), (
-            out.text()
-        )
+        progress = [line for line in out.lines if line.startswith("[") and "actors 2 alive" in line]
+        assert progress, out.text()
+        # Two success figures, labelled apart (policy: "-" until the first evaluation).
+        assert all(
+            re.search(r"\| guided success (-|\d\.\d\d) \| policy success (-|\d\.\d\d)$", line)
+            for line in progress
+        ), progress
 
         opened[1].close()
         opened[0].close()

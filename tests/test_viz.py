@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import signal
 import subprocess
 import sys
@@ -40,7 +41,7 @@ from sguide.common.viz.read import (
     trajectories,
     unpack_color,
 )
-from sguide.common.viz.world import world_geometry
+from sguide.common.viz.world import GOAL_COLOR, GOAL_RADIUS, world_geometry
 
 REPO = Path(__file__).resolve().parents[1]
 WORLD = WorldGeometry(
@@ -140,17 +141,37 @@ def test_saved_recording_holds_world_episode_and_curves(tmp_path: Path) -> None:
     strip_colors = [unpack_color(c)[:3] for c in final["LineStrips2D:colors"]]
     assert set(strip_colors) <= set(CONTROLLER_COLORS)
 
-    assert final["Points2D:labels"] == ["goal", "reach"]
+    assert final["Points2D:labels"] == ["reach"]
+    assert final["Points2D:show_labels"] == [False], "labels on hover: the map stays readable"
     # Constant styles sit in one static row per entity, so each temporal row carries only data.
     styles = [r for r in rows["world/actors/0/trajectory/0"] if r["static"]]
     assert len(styles) == 1 and styles[0]["LineStrips2D:radii"] == [pytest.approx(0.03)]
+    # No Points2D part in it: the viewer would draw the goal's centre as a point of its own.
+    assert not any(k.startswith("Points2D:") for k in styles[0] if styles[0][k] is not None)
     assert [r["Points2D:labels"] for r in rows["world/actors/0/robot"] if r["static"]] == [["0"]]
     marks = episode_marks(final)
     assert np.allclose(marks["reach"], poses[-1, :2], atol=1e-5), "end marker at the last pose"
     assert np.allclose(marks["goal"], (3.0, -2.5))
-    assert unpack_color(final["Points2D:colors"][1])[:3] == EVENT_COLORS["reach"]
-    goal = last_with(rows["world/actors/0/goal"], "Points2D:positions")
-    assert np.allclose(goal["Points2D:positions"][0], (3.0, -2.5))
+    assert unpack_color(final["Points2D:colors"][0])[:3] == EVENT_COLORS["reach"]
+    # Goals are outlines of the reach circle, thin, drawn under the trajectories (Ellipses2D:
+    # draw order 10 < 20 of lines), with their label on hover only.
+    for entity in ("world/actors/0/goal", "world/actors/0/trajectory/0"):
+        (style,) = [r for r in rows[entity] if r["static"]]
+        assert style["Ellipses2D:half_sizes"] == [[pytest.approx(GOAL_RADIUS)] * 2]
+        assert style["Ellipses2D:line_radii"][0] < style.get("LineStrips2D:radii", [0.03])[0]
+        assert style["Ellipses2D:show_labels"] == [False]
+        assert style.get("Ellipses2D:draw_order") is None
+    goal = last_with(rows["world/actors/0/goal"], "Ellipses2D:centers")
+    assert np.allclose(goal["Ellipses2D:centers"][0], (3.0, -2.5))
+    # The legend: one labelled dot per controller, end event and the goal, in their colours.
+    (legend,) = rows["legend"]
+    assert legend["static"]
+    assert legend["Points2D:labels"] == ["DDPG", "PID", "OA", "reach", "crash", "timeout", "goal"]
+    assert [unpack_color(c)[:3] for c in legend["Points2D:colors"]] == [
+        *CONTROLLER_COLORS,
+        *EVENT_COLORS.values(),
+        GOAL_COLOR,
+    ]
 
     # Curves: usage shares per controller sum to 1 and match the controllers fed in.
     shares = [
@@ -497,30 +518,103 @@ def test_a_real_stage_episode_is_logged_pose_for_pose(tmp_path: Path) -> None:
     assert decode_trajectory(episode_rows(rows, 0)[0])[0].shape == (t + 1, 2)
 
 
-def test_the_docs_renderer_draws_a_saved_recording(tmp_path: Path) -> None:
-    from PIL import Image
+def _views(part) -> list:
+    """Every view under a blueprint container, depth first."""
+    if hasattr(part, "contents") and not hasattr(part, "origin"):
+        return [v for child in part.contents for v in _views(child)]
+    return [part]
 
-    from sguide.common.viz.render import main as render_main
 
+def test_the_layout_gives_each_loss_its_own_scale_and_names_its_tabs() -> None:
+    from sguide.common.viz.blueprint import (
+        CURVES_TABS,
+        LEARNER_KEYS,
+        LOSS_KEYS,
+        STATS_TABS,
+        default_blueprint,
+    )
+    from sguide.services.learner.loop import LOSS_FIELDS, SWITCH_FIELDS
+
+    learner_figures = set(LOSS_FIELDS) | set(SWITCH_FIELDS)
+    assert set(LOSS_KEYS) <= learner_figures, "the losses are named as the learner logs them"
+    assert {"critic_loss", "actor_loss", "switch_loss", "baseline_loss"} == set(LOSS_KEYS)
+    assert set(LEARNER_KEYS) - {"updates_per_s", "weight_lag"} <= learner_figures
+    views = {str(v.name): v for v in _views(default_blueprint().root_container)}
+    for key in (*LOSS_KEYS, *LEARNER_KEYS):
+        assert str(views[key].origin) == f"/learner/{key}", f"{key}: a plot of its own"
+    assert {"Map", "Legend", *CURVES_TABS, *set(STATS_TABS) - {"Losses", "Learner"}} <= set(views)
+    # Each tab can be the open one; a name that is no tab is a clear error.
+    for curves_tab in CURVES_TABS:
+        for stats_tab in STATS_TABS:
+            default_blueprint(curves_tab, stats_tab)
+    with pytest.raises(ValueError, match="tabs are"):
+        default_blueprint(curves_tab="Lossses")
+
+
+def test_guided_and_policy_success_are_two_named_series(tmp_path: Path) -> None:
     viz = open_save(tmp_path)
-    viz.log_world(WORLD)
-    poses, ctl = scripted_episode(60)
-    viz.episode_start(0, 0, goal=(3.0, 3.0), pose=poses[0])
-    for t in range(60):
-        viz.step(0, poses[t + 1], int(ctl[t]), ranges=np.full(40, 2.0))
-    viz.episode_end(0, "crash", -5.0)
+    viz.episode_start(0, 0, goal=(1.0, 1.0), pose=(0.0, 0.0, 0.0))
+    viz.step(0, (0.1, 0.0, 0.0), DDPG)
+    viz.episode_end(0, "reach", 5.0)
+    viz.eval_result(
+        {"success_rate": 0.7, "crash_rate": 0.2, "mean_return": 3.0, "episodes": 100}, 500
+    )
     viz.close()
-    out = tmp_path / "viz.png"
-    assert render_main([str(viz.path), "-o", str(out)]) == 0
-    image = Image.open(out).convert("RGB")
-    map_pixels = set(
-        image.crop((0, 0, image.height, image.height)).getdata()
-    )  # the map, not the legend
-    for color in (*(CONTROLLER_COLORS[c] for c in set(ctl.tolist())), EVENT_COLORS["crash"]):
-        assert color in map_pixels, f"{color} drawn on the map"
-    assert EVENT_COLORS["reach"] not in map_pixels
-    with pytest.raises(SystemExit):
-        render_main([str(tmp_path / "missing.rrd"), "-o", str(out)])
+    rows = read_rrd(viz.path)
+
+    def name(entity: str) -> str:
+        (style,) = [r for r in rows[entity] if r["static"]]
+        return style["SeriesLines:names"][0]
+
+    assert name("curves/success_rate/0") == "guided success (actor 0)"
+    assert name("curves/eval/success_rate") == "policy success (DDPG alone)"
+    assert name("curves/episode_return/0") == "guided return (actor 0)"
+    assert name("curves/eval/mean_return") == "policy return (DDPG alone)"
+    assert name("curves/eval/crash_rate") == "crash_rate"
+    assert scalar_series(rows["curves/eval/success_rate"], "env_step")[1].tolist() == [0.7]
+    assert "curves/eval/episodes" in rows
+
+
+# A `rerun` command: the word at the start of a command (line start, after a shell operator,
+# a path or an opening backtick), followed by a space, outside prose.
+_RERUN_COMMAND = re.compile(r"(?:^|[\s;&|(/`])rerun[ \t]+(?P<args>[^`\n]*)")
+_NO_SERVER = ("analytics", "rrd", "man", "help", "--help", "--version")
+
+
+def rerun_commands_without_loopback(text: str) -> list[str]:
+    """The `rerun` invocations in the code of `text` (fenced blocks, `inline code`,
+    supervisord `command=` lines) that do not pass --bind 127.0.0.1."""
+    code: list[str] = []
+    fenced = False
+    for line in text.splitlines():
+        if line.lstrip().startswith("```"):
+            fenced = not fenced
+            continue
+        if fenced or line.startswith("command="):
+            code.append(line)
+        else:
+            code += re.findall(r"`([^`]+)`", line)
+    bad = []
+    for snippet in code:
+        for m in _RERUN_COMMAND.finditer(snippet):
+            args = m.group("args").split()
+            if args and args[0] in _NO_SERVER:
+                continue
+            if "--bind 127.0.0.1" not in " ".join(args).split("&&")[0]:
+                bad.append(snippet.strip())
+    return bad
+
+
+def test_every_documented_rerun_command_binds_loopback() -> None:
+    assert rerun_commands_without_loopback("```sh\nrerun runs/r1/viz/*.rrd\n```") != []
+    assert rerun_commands_without_loopback("or `scp a . && rerun viz/*.rrd`") != []
+    assert rerun_commands_without_loopback("`rerun --bind 127.0.0.1 a.rrd`, `rerun rrd`") == []
+    docs = [REPO / "README.md", REPO / "deploy" / "supervisord.conf.template"]
+    docs += sorted((REPO / "deploy").rglob("*.md")) + sorted((REPO / "docs").rglob("*.md"))
+    found = {str(p.relative_to(REPO)): rerun_commands_without_loopback(p.read_text()) for p in docs}
+    assert all(not bad for bad in found.values()), {k: v for k, v in found.items() if v}
+    template = (REPO / "deploy" / "supervisord.conf.template").read_text()
+    assert "rerun --serve-grpc --bind 127.0.0.1" in template, "the viewer program is checked"
 
 
 def test_depth_images_are_logged_per_actor(tmp_path: Path) -> None:

@@ -61,7 +61,9 @@ ENV_IDS = {"sguide/Stage-v0": "stage", "sguide/Gazebo-v0": "gazebo"}
 
 for _env_id, _world in ENV_IDS.items():
     if _env_id not in registry:
-        register(id=_env_id, entry_point="common.sim.env:TurtlebotEnv", kwargs={"world": _world})
+        register(
+            id=_env_id, entry_point="sguide.common.sim.env:TurtlebotEnv", kwargs={"world": _world}
+        )
 
 __all__ = [
     "ENV_IDS",

@@ -36,6 +36,9 @@ BLOCK = zenoh.CongestionControl.BLOCK
 DROP = zenoh.CongestionControl.DROP
 _POLL_MIN_S = 0.0002
 _POLL_MAX_S = 0.005
+# How long closing an Inbox waits for zenoh to undeclare it (a service's whole stop has 5 s).
+UNDECLARE_WAIT_S = 2.0
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 
 def zenoh_config(
@@ -202,7 +205,8 @@ class Inbox:
     def close(self) -> None:
         """Undeclare the subscriber while discarding what still arrives: with a full FIFO
         and BLOCK publishers, zenoh's receive thread waits on the channel, and a plain
-        undeclare (or session close) would wait with it."""
+        undeclare (or session close) would wait with it. Waits at most UNDECLARE_WAIT_S
+        (the session's close then ends the subscription anyway)."""
         done = threading.Event()
 
         def undeclare() -> None:
@@ -212,14 +216,15 @@ class Inbox:
                 done.set()
 
         threading.Thread(target=undeclare, name="inbox-undeclare", daemon=True).start()
-        while not done.wait(0.001):
+        deadline = time.monotonic() + UNDECLARE_WAIT_S
+        while not done.wait(0.001) and time.monotonic() < deadline:
             try:
                 self.drain()
             except (zenoh.ZError, RuntimeError):
                 # Undeclared meanwhile; pyo3 reports the concurrent undeclare as a
                 # RuntimeError ("Already mutably borrowed"). Either way nothing is left to drain.
                 break
-        done.wait(10)
+        done.wait(max(0.0, deadline - time.monotonic()))
 
     def __enter__(self) -> Inbox:
         return self
@@ -371,7 +376,7 @@ class AliveWatch:
 # ----------------------------------------------------------------------------- processes
 
 
-def install_shutdown(signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT)) -> threading.Event:
+def install_shutdown(signals: Sequence[int] = STOP_SIGNALS) -> threading.Event:
     """An Event set on SIGTERM / SIGINT; service loops check it, exit and close their
     sessions. Call from the main thread."""
     stop = threading.Event()

@@ -16,8 +16,8 @@ from typing import Any
 
 import msgpack
 import numpy as np
-import safetensors.numpy
 
+from sguide.common import tensorfile
 from sguide.common.transport.keys import KeyExprError, check_chunk
 
 SCHEMA_VERSION = 1
@@ -271,17 +271,15 @@ def expect_kind(obj: dict, kind: str) -> None:
 
 def weights_to_bytes(weights: Mapping[str, np.ndarray]) -> bytes:
     """safetensors bytes of a name → array dict (arrays made contiguous)."""
-    return safetensors.numpy.save({str(k): np.ascontiguousarray(v) for k, v in weights.items()})
+    return tensorfile.dumps(weights)
 
 
 def weights_from_bytes(data: bytes, limits: Limits = DEFAULT_LIMITS) -> dict[str, np.ndarray]:
     """Load safetensors bytes (never pickle); whitelisted dtypes, finite floats."""
     try:
-        out = safetensors.numpy.load(bytes(data))
-    except Exception as e:
-        raise MessageError(
-            "weights", f"not valid safetensors data ({type(e).__name__}: {e})"
-        ) from None
+        out, _ = tensorfile.loads(data, "weights")
+    except tensorfile.TensorFileError as e:
+        raise MessageError("weights", str(e)) from None
     if len(out) > limits.max_entries:
         raise MessageError("limit", f"{len(out)} tensors, more than {limits.max_entries}")
     for name, arr in out.items():

@@ -10,8 +10,9 @@ bridged by zenoh-bridge-ros2dds under their ROS names (DESIGN.md §4, §7).
 | ``sg/<run>/replay/sample``             | queryable   | replay (replies)             | learner (``get`` with a timeout)  | SampleRequest → SampleReply  |
 | ``sg/<run>/replay/priorities``         | put (BLOCK) | learner                      | replay                            | PriorityUpdate               |
 | ``sg/<run>/replay/limiter``            | put (DROP)  | replay (every ~50 ms)        | actors (newest only: pacing)      | LimiterMessage               |
-| ``sg/<run>/weights``                   | put, cached | learner (latest value kept)  | actors, late joiners get it at once | WeightsMessage             |
-| ``sg/<run>/stats/<service>/<id>``      | put (DROP)  | every service                | ``sguide status``, viz, tests     | StatsMessage                 |
+| ``sg/<run>/weights``                   | put, cached | learner (latest value kept)  | actors, evaluator (late joiners get it at once) | WeightsMessage |
+| ``sg/<run>/eval``                      | put, cached | evaluator (latest value kept) | anyone (tests; status reads the evaluator's stats) | EvalMessage |
+| ``sg/<run>/stats/<service>/<id>``      | put (DROP)  | every service                | ``sguide status``, viz, tests; evaluator (replay's: env steps) | StatsMessage |
 | ``sg/<run>/alive/<service>/<id>``      | liveliness  | every service (token)        | ``sguide status``, learner, tests | (token, no payload)          |
 | ``sg/<run>/heartbeat/<service>/<id>``  | put (DROP)  | every service                | ``sguide status``                 | Heartbeat                    |
 | ``sg/<run>/status/<service>``          | queryable   | that service (replies)       | ``sguide status``                 | StatsMessage (reply)         |
@@ -104,6 +105,11 @@ def replay_limiter(run_id: str) -> str:
 def weights(run_id: str) -> str:
     """The learner's latest weights (cached for late joiners)."""
     return f"{prefix(run_id)}/weights"
+
+
+def eval_result(run_id: str) -> str:
+    """The evaluator's DDPG-alone evaluation results (the newest cached for late joiners)."""
+    return f"{prefix(run_id)}/eval"
 
 
 def stats(run_id: str, service: str | None = None, id: str | int | None = None) -> str:

@@ -154,6 +154,23 @@ class LimiterMessage:
     counted: dict[str, int]
 
 
+@dataclass
+class EvalMessage:
+    """One DDPG-alone evaluation (no noise, switch off, fixed seeded goals) by the evaluator:
+    the rates of `sguide eval`'s JSON line, of the weights of learner step `learner_step`,
+    at `env_step` env steps of the run; `best_success` is the best success rate so far."""
+
+    env_step: int
+    learner_step: int
+    success_rate: float
+    crash_rate: float
+    timeout_rate: float
+    mean_return: float
+    episodes: int
+    best_success: float
+    time: float  # sender wall clock
+
+
 Message = (
     TransitionChunk
     | EpisodeMessage
@@ -164,6 +181,7 @@ Message = (
     | StatsMessage
     | Heartbeat
     | LimiterMessage
+    | EvalMessage
 )
 
 # ----------------------------------------------------------------------------- transitions
@@ -575,6 +593,66 @@ def decode_limiter(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> LimiterMe
     return _limiter(obj, limits)
 
 
+# ----------------------------------------------------------------------------- evaluation
+
+EVAL_RATES = ("success_rate", "crash_rate", "timeout_rate", "best_success")
+
+
+def encode_eval(m: EvalMessage, limits: Limits = DEFAULT_LIMITS) -> bytes:
+    _check_eval(m)
+    return pack(
+        "eval",
+        {
+            "env_step": int(m.env_step),
+            "learner_step": int(m.learner_step),
+            "success_rate": float(m.success_rate),
+            "crash_rate": float(m.crash_rate),
+            "timeout_rate": float(m.timeout_rate),
+            "mean_return": float(m.mean_return),
+            "episodes": int(m.episodes),
+            "best_success": float(m.best_success),
+            "time": float(m.time),
+        },
+        limits,
+    )
+
+
+def _check_eval(m: EvalMessage) -> None:
+    for name in (*EVAL_RATES, "mean_return", "time"):
+        if not math.isfinite(getattr(m, name)):
+            raise MessageError("not_finite", f"field {name!r} = {getattr(m, name)} is not finite")
+    for name in EVAL_RATES:
+        if not 0.0 <= getattr(m, name) <= 1.0:
+            raise MessageError("range", f"field {name!r} = {getattr(m, name)} is outside [0, 1]")
+    if m.episodes < 1:
+        raise MessageError("range", f"field 'episodes' = {m.episodes} must be >= 1")
+    for name in ("env_step", "learner_step"):
+        if getattr(m, name) < 0:
+            raise MessageError("range", f"field {name!r} = {getattr(m, name)} must be >= 0")
+
+
+def _eval(obj: dict, limits: Limits) -> EvalMessage:
+    msg = EvalMessage(
+        env_step=int_field(obj, "env_step"),
+        learner_step=int_field(obj, "learner_step"),
+        success_rate=float_field(obj, "success_rate"),
+        crash_rate=float_field(obj, "crash_rate"),
+        timeout_rate=float_field(obj, "timeout_rate"),
+        mean_return=float_field(obj, "mean_return"),
+        episodes=int_field(obj, "episodes", 1),
+        best_success=float_field(obj, "best_success"),
+        time=float_field(obj, "time"),
+    )
+    _check_eval(msg)
+    return msg
+
+
+def decode_eval(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> EvalMessage:
+    obj = unpack(payload, limits, _DECODERS)
+    expect_kind(obj, "eval")
+    return _eval(obj, limits)
+
+
 # ----------------------------------------------------------------------------- any
 
 _DECODERS: dict[str, Callable[[dict, Limits], Any]] = {
@@ -587,6 +665,7 @@ _DECODERS: dict[str, Callable[[dict, Limits], Any]] = {
     "stats": _stats,
     "heartbeat": _heartbeat,
     "limiter": _limiter,
+    "eval": _eval,
 }
 _ENCODERS: dict[type, Callable[..., bytes]] = {
     TransitionChunk: encode_transition_chunk,
@@ -598,6 +677,7 @@ _ENCODERS: dict[type, Callable[..., bytes]] = {
     StatsMessage: encode_stats,
     Heartbeat: encode_heartbeat,
     LimiterMessage: encode_limiter,
+    EvalMessage: encode_eval,
 }
 KINDS = tuple(_DECODERS)
 

@@ -42,24 +42,30 @@ Entity paths::
     world/static/arena, world/static/obstacles  LineStrips2D outlines
     world/actors/<a>/robot                    Points2D (radius 0.176 and label static, coloured by controller) + Arrows2D heading
     world/actors/<a>/laser                    LineStrips2D, one segment per beam from the robot
-    world/actors/<a>/goal                     Points2D, the current goal (style static)
+    world/actors/<a>/goal                     Ellipses2D, the current goal: the outline of the
+                                              reach circle, under the trajectories (style static)
     world/actors/<a>/trajectory/<slot>        LineStrips2D: one two-point strip per step, coloured
-                                              by its controller (width static); + Points2D: the episode's goal
-                                              (label "goal") and, once ended, a marker at the
-                                              last pose labelled and coloured by the event.
+                                              by its controller (width static); + Ellipses2D: the
+                                              episode's goal, outlined; + Points2D, once ended: a
+                                              marker at the last pose coloured by the event.
+                                              Labels ("goal", the event) show on hover only.
                                               slot = episode mod keep_episodes (the episode
                                               itself when 0): the map shows the last
                                               keep_episodes episodes with no clearing and a
                                               bounded entity tree; each row's `episode`
                                               timeline says whose it is, scrubbing back shows
                                               older ones
+    legend                                    Points2D, static: a labelled dot per controller,
+                                              event and the goal (`world.LEGEND`), in its own view
     actors/<a>/depth                          DepthImage (metres)
     curves/usage/<a>/<ddpg|pid|oa>            share of the episode's steps per controller
     curves/usage/all/<ddpg|pid|oa>            overall shares (`usage_overall`, e.g. from the learner)
-    curves/episode_return/<a>, curves/success_rate/<a>   per episode (rolling success window)
-    curves/eval/<key>                         DDPG-alone evaluation (success_rate, crash_rate, ...)
-    learner/<key>                             critic_loss, actor_loss, mean_q, switch_entropy,
-                                              baseline_error, updates_per_s, weight_lag, ...
+    curves/episode_return/<a>                 per episode, the guided return
+    curves/success_rate/<a>                   guided success: rolling over success_window episodes
+    curves/eval/<key>                         policy (DDPG-alone) evaluation (`eval_result`):
+                                              success_rate, crash_rate, timeout_rate, mean_return
+    learner/<key>                             critic_loss, actor_loss, switch_loss, baseline_loss,
+                                              q_mean, switch_entropy, updates_per_s, weight_lag, ...
     replay/<key>                              size, insert_rate, sample_rate, ...
 
 Timelines: ``env_step`` (the actor's env steps), ``episode`` (the actor's episode index),
@@ -79,9 +85,9 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
-from sguide.common.config import VizConfig
+from sguide.common.config import VizConfig, check_section
 from sguide.common.types import CONTROLLERS
-from sguide.common.viz.arrow import arrows, line_strips, points
+from sguide.common.viz.arrow import arrows, ellipse_centers, line_strips, points
 from sguide.common.viz.blueprint import default_blueprint
 from sguide.common.viz.scalars import KEY, ScalarBuffer, ScalarLogging
 from sguide.common.viz.sinks import (
@@ -109,6 +115,7 @@ from sguide.common.viz.world import (
     box_outline,
     default_angles,
     laser_rays,
+    legend,
     segments,
     usage_shares,
     world_geometry,
@@ -123,18 +130,6 @@ __all__ = [
     "WorldGeometry",
     "recording_id",
 ]
-
-
-def _check_config(cfg: VizConfig) -> None:
-    if cfg.sink not in ("save", "spawn", "connect", "off"):
-        raise ValueError(f"viz.sink = {cfg.sink!r} is not one of save, spawn, connect, off")
-    if not cfg.max_hz > 0:
-        raise ValueError(f"viz.max_hz must be > 0, got {cfg.max_hz!r}")
-    for name in ("trajectory_hz", "scalar_period_s", "flush_tick_s"):
-        if not getattr(cfg, name) > 0:
-            raise ValueError(f"viz.{name} must be > 0, got {getattr(cfg, name)!r}")
-    if cfg.keep_episodes < 0 or cfg.success_window < 1:
-        raise ValueError("viz.keep_episodes must be >= 0 and viz.success_window >= 1")
 
 
 def _actor_name(actor: int | str) -> str:
@@ -176,7 +171,7 @@ class Viz(ScalarLogging):
     def __init__(
         self, rec: rr.RecordingStream | None, cfg: VizConfig, sink: str, path: Path | None = None
     ):
-        _check_config(cfg)
+        check_section(cfg, "viz", "Viz")
         self._rec = rec
         self.cfg = cfg
         self.sink = sink  # the sink in use after any fallback: save | spawn | connect | off
@@ -216,7 +211,7 @@ class Viz(ScalarLogging):
     ) -> Viz:
         """A Viz for one process of run `run_id`; never raises for an absent viewer."""
         rid = recording_id(run_id)
-        _check_config(cfg)
+        check_section(cfg, "viz", "Viz")
         if cfg.sink == "off":
             return cls(None, cfg, "off")
         directory = (
@@ -244,6 +239,7 @@ class Viz(ScalarLogging):
                 warn_fallback("sink=save", e, "visualisation is off")
                 return cls(None, cfg, "off")
         rec.send_recording_name(run_id)
+        rec.log("legend", legend(), static=True)  # every process: the same static rows
         return cls(rec, cfg, sink, path)
 
     @classmethod
@@ -417,8 +413,20 @@ class Viz(ScalarLogging):
         steps = (st.sim_step, tr.episode)
         timelines = ("env_step", "episode")
         name, add = st.name, self._scalars.add
-        add(f"curves/episode_return/{name}", episode_return, timelines, steps)
-        add(f"curves/success_rate/{name}", sum(st.reached) / len(st.reached), timelines, steps)
+        add(
+            f"curves/episode_return/{name}",
+            episode_return,
+            timelines,
+            steps,
+            name=f"guided return (actor {name})",
+        )
+        add(
+            f"curves/success_rate/{name}",
+            sum(st.reached) / len(st.reached),
+            timelines,
+            steps,
+            name=f"guided success (actor {name})",
+        )
         for i, ctl in enumerate(CONTROLLERS):
             add(
                 f"curves/usage/{name}/{ctl}",
@@ -482,7 +490,7 @@ class Viz(ScalarLogging):
         st.goal_shown = goal
         path = f"world/actors/{st.name}/goal"
         self._log_static_once(path, lambda: self._styles.goal(st.name))
-        self._rec.log(path, points(np.array([goal])))
+        self._rec.log(path, ellipse_centers(np.array([goal])))
 
     def _log_robot(self, st: _Actor, pose: Any, controller: int, ranges: Any, depth: Any) -> None:
         name = st.name
@@ -509,18 +517,16 @@ class Viz(ScalarLogging):
             )
 
     def _log_trajectory(self, st: _Actor, tr: _Track) -> None:
-        """One row, one log call: every segment so far (coloured by controller), plus the
-        episode's goal and, once it ended, the end marker, as Points2D."""
+        """One row, one log call: every segment so far (coloured by controller), the
+        episode's goal (an outlined circle) and, once it ended, the end marker (Points2D)."""
         parts: list = []
         if tr.controllers:
             colors = PACKED_CONTROLLER_COLORS[np.asarray(tr.controllers, dtype=np.int64)]
             parts += line_strips(segments(np.asarray(tr.xy, dtype=np.float32)), colors)
-        event = tr.event if tr.xy else None
-        marks = ([tr.goal] if tr.goal is not None else []) + (
-            [tr.xy[-1]] if event is not None else []
-        )
-        if marks:
-            parts += [*points(np.array(marks)), *self._styles.marks(tr.goal is not None, event)]
+        if tr.goal is not None:
+            parts += ellipse_centers(np.array([tr.goal]))
+        if tr.event is not None and tr.xy:
+            parts += [*points(np.array([tr.xy[-1]])), *self._styles.end(tr.event)]
         if parts:
             path = self._trajectory_path(st, tr)
             self._log_static_once(path, self._styles.trajectory)

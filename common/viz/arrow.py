@@ -25,6 +25,7 @@ FAST = (
 _D_STRIPS = rr.LineStrips2D.descriptor_strips()
 _D_STRIP_COLORS = rr.LineStrips2D.descriptor_colors()
 _D_POSITIONS = rr.Points2D.descriptor_positions()
+_D_CENTERS = rr.Ellipses2D.descriptor_centers()
 _D_ORIGINS = rr.Arrows2D.descriptor_origins()
 _D_VECTORS = rr.Arrows2D.descriptor_vectors()
 
@@ -69,6 +70,13 @@ def points(xy: np.ndarray) -> list:
     if not FAST:
         return rr.Points2D.from_fields(positions=xy).as_component_batches()
     return [rr.DescribedComponentBatch(_Arrow(_vec2(xy)), _D_POSITIONS)]
+
+
+def ellipse_centers(xy: np.ndarray) -> list:
+    """Ellipses2D centres [n, 2] (the rest of the style is static)."""
+    if not FAST:
+        return rr.Ellipses2D.from_fields(centers=xy).as_component_batches()
+    return [rr.DescribedComponentBatch(_Arrow(_vec2(xy)), _D_CENTERS)]
 
 
 def arrows(origins: np.ndarray, vectors: np.ndarray) -> list:

@@ -1,4 +1,4 @@
-"""Reading a saved recording back (tests, the docs renderer, offline checks).
+"""Reading a saved recording back (tests, offline checks).
 
 Uses `rr.chunk.RrdReader(path).stream()`, which also reads a file whose writer was killed
 (no footer). Rows come back per entity path (no leading slash) in the order they were
@@ -90,9 +90,14 @@ def decode_trajectory(row: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def episode_marks(row: dict[str, Any]) -> dict[str, tuple[float, float]]:
-    """The labelled points of a trajectory row: {"goal": (x, y), "<event>": (x, y)}."""
+    """The marks of a trajectory row: {"goal": (x, y)} (the centre of its outline) and, once
+    the episode ended, {"<event>": (x, y)} (the end marker)."""
+    marks = {}
+    if row.get("Ellipses2D:centers"):
+        marks["goal"] = tuple(row["Ellipses2D:centers"][0])
     labels = row.get("Points2D:labels") or []
-    return {label: tuple(xy) for label, xy in zip(labels, row["Points2D:positions"], strict=True)}
+    marks.update(zip(labels, map(tuple, row.get("Points2D:positions") or []), strict=True))
+    return marks
 
 
 def episode_rows(
@@ -106,7 +111,9 @@ def episode_rows(
         if entity.startswith(prefix) and entity[len(prefix) :].isdigit():
             for row in rows:
                 if row.get("episode") is not None and (
-                    row.get("LineStrips2D:strips") or row.get("Points2D:positions")
+                    row.get("LineStrips2D:strips")
+                    or row.get("Points2D:positions")
+                    or row.get("Ellipses2D:centers")
                 ):
                     out[row["episode"]] = row  # rows are in logging order: the last one wins
     return dict(sorted(out.items()))

@@ -22,6 +22,12 @@ from sguide.common.types import CONTROLLERS
 from sguide.common.viz.world import CONTROLLER_COLORS, usage_shares
 
 KEY = re.compile(r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$")
+# Legend names of the evaluation's series that share a plot with the guided ones
+# (`common.viz.blueprint`): the policy alone beside the policy under guidance.
+EVAL_SERIES_NAMES = {
+    "success_rate": "policy success (DDPG alone)",
+    "mean_return": "policy return (DDPG alone)",
+}
 
 
 @dataclass
@@ -62,7 +68,10 @@ class ScalarBuffer:
         timelines: tuple[str, ...],
         steps: tuple[int, ...],
         color: Any = None,
+        name: str | None = None,
     ) -> None:
+        """Buffer one value; `name` (default: the last path part) and `color` label the
+        series in the plot legend, set by the path's first value."""
         try:
             v = float(value)
         except (TypeError, ValueError):
@@ -74,7 +83,7 @@ class ScalarBuffer:
             series = self._series[path] = _Series(timelines)
         if path not in self._styled:  # a name (and colour) for the plot legend, once
             self._styled.add(path)
-            name = path.rsplit("/", 1)[-1]
+            name = name or path.rsplit("/", 1)[-1]
             self._rec.log(
                 path, rr.SeriesLines(names=[name], colors=[color] if color else None), static=True
             )
@@ -127,7 +136,7 @@ class ScalarLogging:
         self.scalars({f"{prefix}/{k}": v for k, v in values.items()}, step, timeline)
 
     def learner_stats(self, stats: Mapping[str, float], update: int) -> None:
-        """critic_loss, actor_loss, mean_q, switch_entropy, baseline_error, updates_per_s, weight_lag, ..."""
+        """critic_loss, actor_loss, switch_loss, baseline_loss, q_mean, updates_per_s, ..."""
         self.log_scalars("learner", stats, update, timeline="update")
 
     def replay_stats(
@@ -137,13 +146,16 @@ class ScalarLogging:
         self.log_scalars("replay", stats, step, timeline=timeline)
 
     def eval_result(self, result: Mapping[str, Any], env_step: int) -> None:
-        """A DDPG-alone evaluation (`sguide eval`'s keys); numbers only, under curves/eval."""
-        numbers = {
-            k: v
-            for k, v in result.items()
-            if isinstance(v, (int, float)) and not isinstance(v, bool)
-        }
-        self.log_scalars("curves/eval", numbers, env_step, timeline="env_step")
+        """A DDPG-alone evaluation (`sguide eval`'s keys); numbers only, under curves/eval.
+        The one call for the policy's own success, whoever evaluates (train, the evaluator)."""
+        if self._rec is None:
+            return
+        for key, value in result.items():
+            if isinstance(value, (int, float)) and not isinstance(value, bool):
+                path = self._scalars.checked_key(f"curves/eval/{key}")
+                name = EVAL_SERIES_NAMES.get(key)
+                self._scalars.add(path, value, ("env_step",), (int(env_step),), name=name)
+        self._scalars.maybe_flush(time.monotonic())
 
     def usage_overall(self, shares: Any, step: int, timeline: str = "env_step") -> None:
         """Overall controller shares [3] across actors (whoever sees all episodes logs it)."""

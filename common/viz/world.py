@@ -35,9 +35,11 @@ EVENTS = tuple(EVENT_COLORS)
 WALL_COLOR = (60, 60, 60)
 OBSTACLE_COLOR = (90, 90, 90)
 GOAL_COLOR = (230, 180, 0)
-LASER_COLOR = (255, 60, 60, 110)
+# Opaque light red: translucent lines render darker in the web viewer and read as crash red.
+LASER_COLOR = (255, 170, 170)
 ROBOT_RADIUS = 0.176  # Turtlebot 2 (DESIGN.md §3)
-GOAL_RADIUS = 0.3  # the default reach distance
+GOAL_RADIUS = 0.3  # the default reach distance: a goal is drawn as this circle's outline
+GOAL_LINE_RADIUS = 0.015  # ... thin, and under the trajectories (Ellipses2D draw before lines)
 END_RADIUS = 0.12  # an episode's end marker
 LASER_FOV_DEG = 240.0  # the default laser; used only when a caller gives ranges without angles
 
@@ -171,13 +173,12 @@ class Styles:
 
     def __init__(self) -> None:
         self.laser = batches(rr.LineStrips2D.from_fields(colors=_packed(LASER_COLOR), radii=0.008))
-        # Static on each trajectory slot: strip width, and the radii of its goal and end marker.
-        self.trajectory = batches(
-            rr.LineStrips2D.from_fields(radii=0.03),
-            rr.Points2D.from_fields(radii=[GOAL_RADIUS, END_RADIUS]),
-        )
+        # Static on each trajectory slot: strip width and the goal's outline. Not the end
+        # marker's style: a Points2D part on an entity without Points2D positions makes the
+        # viewer draw the goal's centre as a point in a colour of its own.
+        self.trajectory = batches(rr.LineStrips2D.from_fields(radii=0.03), _goal_style(["goal"]))
         self._robot: dict[int, list] = {}
-        self._marks: dict[tuple[bool, str | None], list] = {}
+        self._ends: dict[str, list] = {}
 
     def robot(self, name: str) -> list:
         """The robot's constant style (radius, label, arrow width): logged static, once."""
@@ -196,33 +197,55 @@ class Styles:
         return self._robot[controller]
 
     def goal(self, name: str) -> list:
-        """The goal's constant style: logged static, once."""
-        return batches(
-            rr.Points2D.from_fields(
-                radii=GOAL_RADIUS, colors=_packed(GOAL_COLOR), labels=[f"goal {name}"]
-            )
-        )
+        """The current goal's constant style: logged static, once."""
+        return batches(_goal_style([f"goal {name}"]))
 
-    def marks(self, goal: bool, event: str | None) -> list:
-        """Style of an episode's labelled points: its goal first (if known), then its end."""
-        key = (goal, event)
-        if key not in self._marks:
-            radii, colors, labels = [], [], []
-            colors, labels = [], []
-            if goal:
-                colors.append(GOAL_COLOR)
-                labels.append("goal")
-            if event is not None:
-                colors.append(EVENT_COLORS[event])
-                labels.append(event)
-            # The static radii (goal, end) fit unless there is no goal: then the end's own.
-            radii = None if goal else [END_RADIUS]
-            self._marks[key] = batches(
+    def end(self, event: str) -> list:
+        """Style of an episode's end marker: its colour, and its label shown on hover only
+        (so that twenty episodes do not bury the map in text)."""
+        if event not in self._ends:
+            self._ends[event] = batches(
                 rr.Points2D.from_fields(
-                    radii=radii, colors=pack_colors(np.array(colors)), labels=labels
+                    radii=END_RADIUS,
+                    colors=_packed(EVENT_COLORS[event]),
+                    labels=[event],
+                    show_labels=False,
                 )
             )
-        return self._marks[key]
+        return self._ends[event]
+
+
+def _goal_style(labels: list[str]) -> rr.Ellipses2D:
+    """A goal: the outline of the reach circle, its label shown on hover."""
+    return rr.Ellipses2D.from_fields(
+        half_sizes=[(GOAL_RADIUS, GOAL_RADIUS)],
+        colors=_packed(GOAL_COLOR),
+        line_radii=GOAL_LINE_RADIUS,
+        labels=labels,
+        show_labels=False,
+    )
+
+
+# The map's legend, a row of labelled dots in a view of its own (`common.viz.blueprint`):
+# the controllers' colours, then the end markers', then the goal's.
+LEGEND: tuple[tuple[str, tuple[int, int, int]], ...] = (
+    ("DDPG", CONTROLLER_COLORS[DDPG]),
+    ("PID", CONTROLLER_COLORS[PID]),
+    ("OA", CONTROLLER_COLORS[OA]),
+    *((event, color) for event, color in EVENT_COLORS.items()),
+    ("goal", GOAL_COLOR),
+)
+LEGEND_SPACING = 1.0  # metres of legend space between entries (the view fits them all)
+
+
+def legend() -> rr.Points2D:
+    n = len(LEGEND)
+    return rr.Points2D(
+        positions=[(i * LEGEND_SPACING, 0.0) for i in range(n)],
+        colors=[color for _, color in LEGEND],
+        labels=[label for label, _ in LEGEND],
+        radii=0.12,
+    )
 
 
 def usage_shares(usage: Any, controllers: list) -> list[float]:

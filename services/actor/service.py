@@ -39,7 +39,7 @@ from pathlib import Path
 
 import zenoh
 
-from sguide.common.config import Config, ConfigError
+from sguide.common.config import ActorServiceConfig, Config, ConfigError, check_value
 from sguide.common.policy import Policy, policy_weight_shapes
 from sguide.common.viz import Viz
 from sguide.services import service_common as sc
@@ -65,13 +65,14 @@ THROTTLE_SLEEP_S = 0.005  # one pause while this actor's insert allowance is use
 
 
 def initial_weights(source: ActorSource, cfg: Config) -> dict:
-    """The learner's step-0 policy weights, built locally (torch only on this path)."""
+    """The learner's step-0 policy weights, built locally: the networks only, no targets
+    or optimisers (torch only on this path)."""
     import torch
 
-    from sguide.services.learner.learner import Learner
+    from sguide.common.nets import initial_policy_weights
 
     torch.set_num_threads(1)
-    return Learner(source.layout, cfg, cfg.train.seed).policy_weights()
+    return initial_policy_weights(source.layout, cfg, cfg.train.seed)
 
 
 class ActorService:
@@ -137,13 +138,18 @@ class ActorService:
                 }
             )
 
-        if not self.sink.wait_for_subscriber(cfg.actor.replay_wait_s, stop, starting):
+        replay_subscribed = self.sink.wait_for_subscriber(cfg.actor.replay_wait_s, stop, starting)
+        if stop.is_set():
+            return  # stopped while waiting: build nothing more (`run` returns at once)
+        if not replay_subscribed:
             self.logger.info(
                 "no replay subscribed within %gs: acting anyway (the replay will report "
                 "the chunks it missed as gaps)",
                 cfg.actor.replay_wait_s,
             )
         if not self.weights.wait(cfg.actor.weights_wait_s, stop, starting):
+            if stop.is_set():
+                return
             self.logger.info(
                 "no weights from the learner within %gs: acting with local version-0 weights",
                 cfg.actor.weights_wait_s,
@@ -230,6 +236,8 @@ class ActorService:
         self.throttled_s += time.monotonic() - started
 
     def run(self, stop: threading.Event) -> None:
+        if not hasattr(self, "loop"):  # stopped while connecting
+            return
         steps, throttle = self.steps, self.cfg.actor.throttle
         self.logger.info(
             "actor %d acting (source %s, weights version %d, %s)",
@@ -251,7 +259,7 @@ class ActorService:
 
     def close(self) -> None:
         """Flush the partial chunk, send final stats, undeclare (before the session
-        closes), close the view."""
+        closes), close the view and the observation source."""
         try:
             if hasattr(self, "loop"):
                 self.loop.flush()
@@ -263,6 +271,7 @@ class ActorService:
                 if hasattr(self, part):
                     getattr(self, part).close()
             self.viz.close()
+            self.source.close()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -279,10 +288,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def check_config(cfg: Config, steps: int | None) -> None:
-    a = cfg.actor
-    sc.positive("actor", a, ("chunk", "stats_every_s", "log_every_s", "recent_episodes"))
-    sc.positive("actor", a, ("weights_wait_s", "replay_wait_s", "limiter_stale_s"), allow_zero=True)
-    sc.require(a.id >= 0, "actor.id (--id)", f"must be >= 0, got {a.id!r}")
+    """What load_config could not check: --id (set after it) and --steps."""
+    check_value(ActorServiceConfig, "actor", "id", cfg.actor.id, "--id")
     sc.require(steps is None or steps >= 0, "--steps", f"must be >= 0, got {steps!r}")
 
 
@@ -298,10 +305,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError("actor.source = ros2 is not implemented yet (a later issue); use sim")
         logger = sc.setup_logging(f"actor.{cfg.actor.id}")
         service = sc.construct(lambda: ActorService(cfg, cfg.actor.id, logger, run_dir, args.steps))
-        try:
-            return sc.serve(cfg, service, logger)
-        finally:
-            service.source.close()
+        return sc.serve(cfg, service, logger)
 
     return sc.run_guarded(PROG, body)
 

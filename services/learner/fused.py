@@ -7,20 +7,34 @@ checkpoints see the same numbers), the forward passes write into preallocated
 buffers, the backward passes are written out by hand, Adam is one fused call per group,
 and the soft target update is one lerp_ over the flat buffer.
 
-Laser worlds only (perception = identity); tests check it against PlainEngine.
+The network shapes, the critic's action columns and the action squashing come from
+common/arch.py, as for the torch nets and the actors' numpy Policy. Laser worlds only
+(perception = identity), and only the switch kinds it has a hand-written gradient for
+(`_LOG_PROB_GRADIENTS`: any other is refused at construction); tests check it against
+PlainEngine.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Callable
 
 import torch
 
+from sguide.common.arch import (
+    ACTION_DIM,
+    MLP_LAYERS,
+    action_squash,
+    critic_action_columns,
+    critic_state_columns,
+)
 from sguide.common.switch import log_probs as switch_log_probs
-from sguide.services.learner.learner import ADAM_BETAS, ADAM_EPS, Engine, switch_metrics
-
-if TYPE_CHECKING:
-    from sguide.services.learner.learner import Learner
+from sguide.services.learner.engine import (
+    ADAM_BETAS,
+    ADAM_EPS,
+    Engine,
+    LearnerParts,
+    switch_metrics,
+)
 
 _threshold_backward = torch.ops.aten.threshold_backward.grad_input  # grad * (input > 0)
 _HAS_FUSED_ADAM = hasattr(torch, "_fused_adam_")
@@ -115,14 +129,20 @@ class _Head:
         torch.sum(g0, 0, out=self.gb0)
 
 
-_LAYERS = ("fc0.weight", "fc0.bias", "fc1.weight", "fc1.bias", "out.weight", "out.bias")
+_LAYERS = tuple(f"{layer}.{p}" for layer in MLP_LAYERS for p in ("weight", "bias"))
 
 
 class FusedEngine(Engine):
-    def __init__(self, learner: Learner):
+    def __init__(self, learner: LearnerParts):
         if learner.layout.kind != "laser":
             raise ValueError(
                 "FusedEngine supports laser worlds only (perception must be the identity)"
+            )
+        kind = learner.spec.kind
+        if learner.spec.trainable and kind not in _LOG_PROB_GRADIENTS:
+            raise ValueError(
+                f"FusedEngine has no switch gradient for switch.kind = {kind!r} (it has "
+                f"{', '.join(_LOG_PROB_GRADIENTS)}); use ddpg.impl = plain"
             )
         self.learner = learner
         cfg = learner.cfg
@@ -144,18 +164,17 @@ class FusedEngine(Engine):
         self.H = cfg.ddpg.hidden
         self.gamma, self.tau = float(cfg.ddpg.gamma), float(cfg.ddpg.tau)
         s = cfg.sim
-        v_range = s.v_max - s.v_min
-        # v = v_min + v_range sigmoid(z0) = off0 + so0 tanh(z0 / 2); w = w_max tanh(z1).
-        self.act_in = torch.tensor([0.5, 1.0])
-        self.act_out = torch.tensor([0.5 * v_range, s.w_max])
-        self.act_off = torch.tensor([s.v_min + 0.5 * v_range, 0.0])
-        self.act_dz = -(self.act_in * self.act_out)  # d act / d z = -act_dz * (t^2 - 1)
+        self.squash = action_squash(s.v_min, s.v_max, s.w_max).to(torch.from_numpy)
+        # Critic fc1 reads [h0, action]: its weight's column blocks, and the action's in cin.
+        self.state_cols = critic_state_columns(self.H)
+        self.action_cols = critic_action_columns(self.H)
         self.actor_head = _Head(self.ddpg, "actor")
         self.target_actor_head = _Head(self.ddpg, "actor", self.target)
         self._crit = _critic_views(self.ddpg, self.ddpg.theta)
         self._tcrit = _critic_views(self.ddpg, self.target)
         self._gcrit = _critic_views(self.ddpg, self.ddpg.grad)
         self._buffers: dict[int, dict[str, torch.Tensor]] = {}
+        self._dlogp = _LOG_PROB_GRADIENTS.get(kind)
         self.switch = self.baseline = None
         if "switch" in groups:
             self.switch = FlatGroup(groups["switch"], lrs["switch"])
@@ -169,27 +188,29 @@ class FusedEngine(Engine):
     def _bufs(self, b: int) -> dict[str, torch.Tensor]:
         bufs = self._buffers.get(b)
         if bufs is None:
-            H = self.H
+            H, A = self.H, ACTION_DIM
             shapes = {
-                "h0": (b, H), "h1": (b, H), "z": (b, 2), "t": (b, 2), "cin": (b, H + 2), "c0": (b, H),
-                "c1": (b, H), "q": (b, 1), "y": (b, 1), "disc": (b, 1), "td": (b, 1), "wtd": (b, 1),
-                "gq": (b, 1), "g0": (b, H), "g1": (b, H), "ga": (b, 2), "gz": (b, 2), "t2": (b, 2),
+                "h0": (b, H), "h1": (b, H), "z": (b, A), "t": (b, A), "cin": (b, self.action_cols.stop),
+                "c0": (b, H), "c1": (b, H), "q": (b, 1), "y": (b, 1), "disc": (b, 1), "td": (b, 1),
+                "wtd": (b, 1), "gq": (b, 1), "g0": (b, H), "g1": (b, H), "ga": (b, A), "gz": (b, A),
             }  # fmt: skip
             bufs = {k: torch.empty(s) for k, s in shapes.items()}
             self._buffers[b] = bufs
         return bufs
 
-    def _actor_forward(
-        self, head: _Head, x: torch.Tensor, bufs: dict, action_out: torch.Tensor
-    ) -> None:
+    def _actor_forward(self, head: _Head, x: torch.Tensor, bufs: dict) -> None:
+        """mu(x) into the critic's action columns of bufs['cin']; keeps the squash's
+        tanh in bufs['t'] for the backward pass."""
         head.forward(x, bufs["h0"], bufs["h1"], bufs["z"])
-        torch.mul(bufs["z"], self.act_in, out=bufs["t"]).tanh_()
-        torch.addcmul(self.act_off, bufs["t"], self.act_out, out=action_out)
+        self.squash.inner(bufs["z"], torch, out=bufs["t"])
+        self.squash.outer(bufs["t"], torch, out=bufs["cin"][:, self.action_cols])
 
     def _critic_forward(self, c: dict, x: torch.Tensor, bufs: dict) -> torch.Tensor:
-        """Q into bufs['q']; expects the action already in bufs['cin'][:, H:]."""
-        H, cin = self.H, bufs["cin"]
-        torch.clamp(torch.addmm(c["b0"], x, c["W0"].T, out=bufs["c0"]), min=0.0, out=cin[:, :H])
+        """Q into bufs['q']; expects the action already in bufs['cin'][:, action_cols]."""
+        cin = bufs["cin"]
+        torch.clamp(
+            torch.addmm(c["b0"], x, c["W0"].T, out=bufs["c0"]), min=0.0, out=cin[:, self.state_cols]
+        )
         torch.addmm(c["b1"], cin, c["W1"].T, out=bufs["c1"]).relu_()
         return torch.addmm(c["bo"], bufs["c1"], c["Wo"].T, out=bufs["q"])
 
@@ -199,12 +220,12 @@ class FusedEngine(Engine):
         c, gc = self._crit, self._gcrit
         with torch.no_grad():
             # y = r + gamma (1 - done) Q'(x', mu'(x'))
-            self._actor_forward(self.target_actor_head, next_obs, bufs, bufs["cin"][:, H:])
+            self._actor_forward(self.target_actor_head, next_obs, bufs)
             q_next = self._critic_forward(self._tcrit, next_obs, bufs)
             torch.mul(done.view(b, 1), -self.gamma, out=bufs["disc"]).add_(self.gamma)
             y = torch.addcmul(reward.view(b, 1), bufs["disc"], q_next, out=bufs["y"])
             # Critic step at the executed action: loss = mean w (y - Q)^2.
-            bufs["cin"][:, H:].copy_(action)
+            bufs["cin"][:, self.action_cols] = action
             q = self._critic_forward(c, obs, bufs)
             td = torch.sub(y, q, out=bufs["td"])
             wtd = torch.mul(td, weights.view(b, 1), out=bufs["wtd"])
@@ -219,22 +240,24 @@ class FusedEngine(Engine):
             torch.mm(g1.T, bufs["cin"], out=gc["W1"])
             torch.sum(g1, 0, out=gc["b1"])
             g0 = _threshold_backward(
-                torch.mm(g1, c["W1"][:, :H], out=bufs["g0"]), bufs["c0"], 0, grad_input=bufs["g0"]
+                torch.mm(g1, c["W1"][:, self.state_cols], out=bufs["g0"]),
+                bufs["c0"],
+                0,
+                grad_input=bufs["g0"],
             )
             torch.mm(g0.T, obs, out=gc["W0"])
             torch.sum(g0, 0, out=gc["b0"])
             self.critic.adam_step()
             td_out = td.view(-1).clone()
             # Actor step with the updated critic: loss = -mean Q(x, mu(x)).
-            self._actor_forward(self.actor_head, obs, bufs, bufs["cin"][:, H:])
+            self._actor_forward(self.actor_head, obs, bufs)
             q_pi = self._critic_forward(c, obs, bufs)
             actor_loss = -q_pi.mean()
             g1 = _threshold_backward(
                 torch.mul(c["Wo"], -1.0 / b).expand(b, H), bufs["c1"], 0, grad_input=bufs["g1"]
             )
-            ga = torch.mm(g1, c["W1"][:, H:], out=bufs["ga"])
-            t2 = torch.mul(bufs["t"], bufs["t"], out=bufs["t2"]).sub_(1.0)
-            gz = torch.mul(t2, ga, out=bufs["gz"]).mul_(self.act_dz)
+            ga = torch.mm(g1, c["W1"][:, self.action_cols], out=bufs["ga"])
+            gz = torch.mul(self.squash.dz(bufs["t"], torch, out=bufs["gz"]), ga, out=bufs["gz"])
             self.actor_head.backward(gz, obs, bufs["h0"], bufs["h1"], bufs["g0"], bufs["g1"])
             self.actor.adam_step()
             self.target.lerp_(self.ddpg.theta, self.tau)
@@ -258,13 +281,7 @@ class FusedEngine(Engine):
             sh.forward(obs, h0, h1, logits)
             lp = switch_log_probs(logits, spec)
             pos = torch.from_numpy(spec.position(decision))
-            # d log pi(s|x) / d logits, by construction.
-            cols = torch.arange(spec.n_logits).unsqueeze(0)
-            at = (cols == pos.unsqueeze(1)).float()
-            if spec.kind == "softmax":
-                dlogp = at - torch.softmax(logits, dim=1)
-            else:  # stick-breaking / argmax: at_k - sigmoid(a_k) [k <= pos]
-                dlogp = at - torch.sigmoid(logits) * (cols <= pos.unsqueeze(1)).float()
+            dlogp = self._dlogp(logits, pos)
             taken = lp.gather(1, torch.from_numpy(decision).long().unsqueeze(1)).squeeze(1)
             cv = sw.control_variates  # then the baseline net exists (Learner builds it)
             if cv:
@@ -321,6 +338,29 @@ class FusedEngine(Engine):
             group.step.fill_(float(int(state[f"optim.{g}.step"])))
 
 
+def _softmax_dlogp(logits: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+    """d log softmax(logits)[pos] / d logits = onehot(pos) - softmax(logits)."""
+    cols = torch.arange(logits.shape[1]).unsqueeze(0)
+    return (cols == pos.unsqueeze(1)).float() - torch.softmax(logits, dim=1)
+
+
+def _stick_breaking_dlogp(logits: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+    """d log xi_pos / d a_k = [k == pos] - sigmoid(a_k) [k <= pos] (the last controller,
+    pos = n_logits, has log xi = sum_k log(1 - eta_k))."""
+    cols = torch.arange(logits.shape[1]).unsqueeze(0)
+    at = (cols == pos.unsqueeze(1)).float()
+    return at - torch.sigmoid(logits) * (cols <= pos.unsqueeze(1)).float()
+
+
+# d log pi(s|x) / d logits for each switch construction this engine can train, by kind
+# (common/switch.py); argmax trains exactly like stick-breaking. Any other kind is refused.
+_LOG_PROB_GRADIENTS: dict[str, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = {
+    "stick-breaking": _stick_breaking_dlogp,
+    "argmax": _stick_breaking_dlogp,
+    "softmax": _softmax_dlogp,
+}
+
+
 class _SubGroup(FlatGroup):
     """A contiguous slice [start, stop) of a FlatGroup with its own Adam state."""
 
@@ -339,12 +379,6 @@ class _SubGroup(FlatGroup):
 
 
 def _critic_views(group: FlatGroup, flat: torch.Tensor) -> dict[str, torch.Tensor]:
-    keys = {
-        "W0": "fc0.weight",
-        "b0": "fc0.bias",
-        "W1": "fc1.weight",
-        "b1": "fc1.bias",
-        "Wo": "out.weight",
-        "bo": "out.bias",
-    }
-    return {k: group.view(flat, f"critic.{v}") for k, v in keys.items()}
+    """W0, b0, W1, b1, Wo, bo of the critic (MLP_LAYERS) inside `flat`."""
+    keys = [f"{w}{i}" for i in ("0", "1", "o") for w in ("W", "b")]
+    return {k: group.view(flat, f"critic.{v}") for k, v in zip(keys, _LAYERS, strict=True)}

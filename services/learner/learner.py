@@ -21,42 +21,31 @@ import numpy as np
 import torch
 from torch import nn
 
-from sguide.common.config import Config, ConfigError
-from sguide.common.nets import Nets, build_nets
+from sguide.common.config import Config, ConfigError, DDPGConfig, check_value, validate
+from sguide.common.nets import Nets, policy_weights, seeded_nets
 from sguide.common.obs import ObsLayout
 from sguide.common.switch import log_probs as switch_log_probs
 from sguide.common.switch import switch_spec
 from sguide.common.types import SampledBatch, SwitchEpisode
 from sguide.services.learner import losses
-
-IMPLS = ("auto", "fused", "plain")
-CENTRINGS = ("learned", "moving-average")
-ADAM_BETAS = (0.9, 0.999)
-ADAM_EPS = 1e-8
+from sguide.services.learner.engine import ADAM_BETAS, ADAM_EPS, Engine, switch_metrics
+from sguide.services.learner.fused import FusedEngine
 
 
 class Learner:
     """Owns every network, target, optimiser state and counter of the learning core."""
 
     def __init__(self, layout: ObsLayout, cfg: Config, seed: int, impl: str | None = None):
+        validate(cfg, "Learner config")  # also for configs built in Python, not loaded
         impl = impl or cfg.ddpg.impl
-        if impl not in IMPLS:
-            raise ConfigError(f"ddpg.impl = {impl!r} is not one of {', '.join(IMPLS)}")
-        if cfg.switch.centring not in CENTRINGS:
-            raise ConfigError(
-                f"switch.centring = {cfg.switch.centring!r} is not one of {', '.join(CENTRINGS)}"
-            )
-        if not 0.0 <= cfg.switch.centring_decay < 1.0:
-            raise ConfigError(
-                f"switch.centring_decay must be in [0, 1), got {cfg.switch.centring_decay!r}"
-            )
+        check_value(DDPGConfig, "ddpg", "impl", impl, "Learner(impl=...)")
         if impl == "auto":
             impl = "fused" if layout.kind == "laser" else "plain"
         if impl == "fused" and layout.kind != "laser":
             raise ConfigError("ddpg.impl = fused supports laser worlds only; use plain or auto")
         self.layout, self.cfg, self.impl = layout, cfg, impl
         self.spec = switch_spec(cfg.switch)
-        self.nets: Nets = build_nets(layout, cfg, torch.Generator().manual_seed(int(seed)))
+        self.nets: Nets = seeded_nets(layout, cfg, seed)
         self.target_perception = _frozen_copy(self.nets.perception)
         self.target_actor = _frozen_copy(self.nets.actor)
         self.target_critic = _frozen_copy(self.nets.critic)
@@ -65,8 +54,6 @@ class Learner:
         self.step = 0  # DDPG updates done
         self.switch_step = 0  # switch updates done
         if impl == "fused":
-            from sguide.services.learner.fused import FusedEngine
-
             self._engine: Engine = FusedEngine(self)
         else:
             self._engine = PlainEngine(self)
@@ -189,13 +176,7 @@ class Learner:
 
     def policy_weights(self) -> dict[str, np.ndarray]:
         """What actors need (perception, actor, switch), float32 numpy copies."""
-        out = {}
-        for prefix in ("perception", "actor", "switch"):
-            module = getattr(self.nets, prefix)
-            if module is not None:
-                for k, p in module.named_parameters():
-                    out[f"{prefix}.{k}"] = p.detach().numpy().astype(np.float32, copy=True)
-        return out
+        return policy_weights(self.nets)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """All state: nets, targets, b^c, optimiser moments and steps, counters (copies)."""
@@ -232,26 +213,6 @@ class Learner:
         self._engine.load_optim_state(state)
         self.step = int(state["learner.step"])
         self.switch_step = int(state["learner.switch_step"])
-
-
-class Engine:
-    """What an update engine provides (PlainEngine, fused.FusedEngine)."""
-
-    def ddpg_update(
-        self, obs, action, reward, next_obs, done, weights
-    ) -> tuple[torch.Tensor, dict[str, float]]:
-        raise NotImplementedError
-
-    def switch_update(
-        self, obs: torch.Tensor, decision: np.ndarray, ret: torch.Tensor, n_episodes: int
-    ) -> dict[str, float]:
-        raise NotImplementedError
-
-    def optim_state(self) -> dict[str, torch.Tensor]:
-        raise NotImplementedError
-
-    def load_optim_state(self, state: dict[str, torch.Tensor]) -> None:
-        raise NotImplementedError
 
 
 class PlainEngine(Engine):
@@ -366,25 +327,6 @@ class PlainEngine(Engine):
                     "exp_avg": state[f"optim.{name}.exp_avg"].clone().to(p.dtype),
                     "exp_avg_sq": state[f"optim.{name}.exp_avg_sq"].clone().to(p.dtype),
                 }
-
-
-def switch_metrics(lp, policy_loss, baseline_loss, advantage, ret, centring) -> dict[str, float]:
-    """Logged figures of a switch update (lp: [M, 3] log-probabilities, detached)."""
-    p = lp.exp()
-    entropy = -(torch.where(p > 0, p * lp, torch.zeros_like(p))).sum(1).mean()
-    mean_p = p.mean(0)
-    return {
-        "switch_loss": policy_loss.item(),
-        "baseline_loss": baseline_loss.item(),
-        "advantage_mean": float(advantage.mean()),
-        "advantage_std": float(advantage.std(unbiased=False)),
-        "return_mean": float(ret.mean()),
-        "centring": centring.item(),
-        "switch_entropy": float(entropy),
-        "p_ddpg": float(mean_p[0]),
-        "p_pid": float(mean_p[1]),
-        "p_oa": float(mean_p[2]),
-    }
 
 
 def _frozen_copy(module: nn.Module) -> nn.Module:

@@ -30,7 +30,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import queue
 import sys
@@ -44,18 +43,18 @@ import numpy as np
 import torch
 import zenoh
 
-from sguide.common.config import Config, ConfigError, to_dict
-from sguide.common.policy_file import save_policy_file
+from sguide.common.config import Config, ConfigError
+from sguide.common.rundir import RunDir
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
 from sguide.common.types import SampledBatch
 from sguide.common.viz import Viz
 from sguide.services import service_common as sc
-from sguide.services.learner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from sguide.services.learner.checkpoint import CheckpointError
 from sguide.services.learner.learner import Learner
+from sguide.services.learner.loop import LearningLoop, LoopSchedule
 
 PROG = "sguide learner"
-CHECKPOINT = "checkpoint.safetensors"
 MAX_BACKOFF_FACTOR = 16  # repeated refusals stretch the pause up to this many backoff_s
 LOG_FIELDS = (
     "step",
@@ -69,9 +68,6 @@ LOG_FIELDS = (
     "actor_loss",
     "refused",
 )
-VIZ_EVERY = 100  # updates between learner figures in the Rerun view
-USAGE_EPISODES = 50  # recent switch episodes in the overall controller shares
-SWITCH_FIELDS = ("switch_loss", "baseline_loss", "switch_entropy", "p_ddpg", "p_pid", "p_oa")
 
 
 def take_replies(
@@ -165,8 +161,38 @@ class Prefetcher:
         self._thread.join(self.timeout + 3)
 
 
+class ZenohWeights:
+    """The WeightSink on the bus: a versioned WeightsMessage through the latest-value
+    publisher (late joiners get the newest at once)."""
+
+    def __init__(self, session: zenoh.Session, run_id: str) -> None:
+        self.publisher = bus.LatestPublisher(session, keys.weights(run_id))
+
+    def publish(self, version: int, weights: dict[str, np.ndarray]) -> None:
+        msg = m.WeightsMessage(version=version, step=version, time=time.time(), weights=weights)
+        self.publisher.put(m.encode(msg))
+
+    def close(self) -> None:
+        self.publisher.close()
+
+
+class ZenohPriorities:
+    """The PrioritySink on the bus: a PriorityUpdate per batch, stamped with the step."""
+
+    def __init__(self, session: zenoh.Session, run_id: str, step: Callable[[], int]) -> None:
+        self.publisher = bus.declare_publisher(session, keys.replay_priorities(run_id))
+        self.step = step
+
+    def update_priorities(self, indices, keys_, priorities) -> None:
+        update = m.PriorityUpdate(indices, keys_, priorities, int(self.step()))
+        self.publisher.put(m.encode(update))
+
+    def close(self) -> None:
+        self.publisher.undeclare()
+
+
 class LearnerService:
-    """The Learner, its bus endpoints and its files; `run` until stopped or max updates."""
+    """The learning loop fed from the replay service; `run` until stopped or max updates."""
 
     def __init__(
         self,
@@ -180,37 +206,38 @@ class LearnerService:
         a bad config or checkpoint is reported at once). `run` ends at `max_updates`."""
         from sguide.common.sim import layout_for
 
-        self.cfg, self.run_dir, self.logger, self.max_updates = cfg, run_dir, logger, max_updates
-        lc = cfg.learner
+        self.cfg, self.logger, self.max_updates = cfg, logger, max_updates
+        self.run_dir = RunDir(run_dir)
         torch.set_num_threads(cfg.train.threads)
         torch.manual_seed(cfg.train.seed)
         self.layout = layout_for(cfg.sim, cfg.sim.world)
         self.learner = Learner(self.layout, cfg, cfg.train.seed)
-        self.path = sc.service_dir(lc.dir, run_dir, "learner") / CHECKPOINT
-        self.policy_path = run_dir / "policy.safetensors"
-        self.episodes_seen = 0
-        self.checkpoints = 0
-        if resume and self.path.exists():
-            self.restore()
         self.rejects = m.Rejects("rejects", logger=logger)
         self.recent: deque[tuple[float, bool, int]] = deque(
-            maxlen=lc.recent_episodes
+            maxlen=cfg.learner.recent_episodes
         )  # return, reach, lag
-        self.pending_episodes: list = []
-        self.metrics: dict[str, float] = {}
-        self.switch_metrics: dict[str, float] = {}
-        self.weight_version = -1
         self.update_rate = sc.RateMeter()
-        self.viz = Viz.open(cfg.viz, cfg.bus.run_id, "learner", 0, run_dir)
         self.viz_rate = sc.RateMeter()  # its own: the stats' meter is read at another pace
-        self.usage: deque[np.ndarray] = deque(maxlen=USAGE_EPISODES)  # decisions per controller
+        self.viz = Viz.open(cfg.viz, cfg.bus.run_id, "learner", 0, run_dir)
+        self.resume = resume
 
     def connect(self, session: zenoh.Session, stop: threading.Event | None = None) -> None:
         """Declare the subscribers, publishers and the prefetcher on `session`."""
         run, lc = self.cfg.bus.run_id, self.cfg.learner
         self.episodes = bus.Inbox.subscribe(session, keys.episodes(run), capacity=1024)
-        self.priorities = bus.declare_publisher(session, keys.replay_priorities(run))
-        self.weights = bus.LatestPublisher(session, keys.weights(run))
+        self.weights = ZenohWeights(session, run)
+        self.priorities = ZenohPriorities(session, run, lambda: self.learner.step)
+        self.loop = LearningLoop(
+            self.cfg,
+            self.learner,
+            self.run_dir,
+            self.weights,
+            self.priorities,
+            self.viz,
+            LoopSchedule(checkpoint_every=lc.checkpoint_every, policy_every=lc.policy_every),
+            view_extra=self.view_extra,
+        )
+        self.restore()
         self.presence = sc.Presence(
             session,
             run,
@@ -221,109 +248,46 @@ class LearnerService:
             session, run, self.cfg, self.layout.dim, lambda: self.learner.step, self.rejects
         )
 
-    # ------------------------------------------------------------------ learning
-    def broadcast(self) -> None:
-        step = self.learner.step
-        msg = m.WeightsMessage(
-            version=step, step=step, time=time.time(), weights=self.learner.policy_weights()
-        )
-        self.weights.put(m.encode(msg))
-        self.weight_version = step
-
-    def update(self, batch: SampledBatch) -> None:
-        priorities, self.metrics = self.learner.update(batch)
-        step = self.learner.step
-        self.priorities.put(m.encode(m.PriorityUpdate(batch.indices, batch.keys, priorities, step)))
-        lc = self.cfg.learner
-        if step % lc.broadcast_every == 0:
-            self.broadcast()
-        if step % VIZ_EVERY == 0 and self.viz.enabled:
-            self.view_stats()
-        if step % lc.checkpoint_every == 0:
-            self.checkpoint()
-        elif step % lc.policy_every == 0:
-            self.save_policy()
+    def restore(self) -> None:
+        if not self.resume:
+            return
+        try:
+            restored = self.loop.restore()
+        except CheckpointError as e:
+            raise ConfigError(f"{e}; fix it, move it away or start with --no-resume") from None
+        if restored:
+            self.logger.info(
+                "restored %s at step %d", self.run_dir.learner_checkpoint, self.learner.step
+            )
 
     def take_episodes(self) -> None:
         received = self.episodes.drain_decoded(
             m.decode_episode, self.rejects, max_items=256, obs_dim=self.layout.dim
         )
-        for key, msg in received:
+        for _, msg in received:
             ep = msg.episode
-            self.episodes_seen += 1
             self.recent.append(
-                (ep.episode_return, ep.event == "reach", self.weight_version - msg.version)
+                (ep.episode_return, ep.event == "reach", self.loop.weight_version - msg.version)
             )
-            self.pending_episodes.append((key, ep))
-            self.usage.append(np.bincount(ep.decision, minlength=3)[:3])
-        if received and self.viz.enabled:
-            self.viz.usage_overall(np.sum(self.usage, axis=0), self.learner.step, timeline="update")
-        n = self.cfg.switch.episodes_per_update
-        while len(self.pending_episodes) >= n:
-            batch, self.pending_episodes = self.pending_episodes[:n], self.pending_episodes[n:]
-            try:
-                self.switch_metrics = (
-                    self.learner.update_switch([ep for _, ep in batch]) or self.switch_metrics
-                )
-            except ValueError as e:  # e.g. a decision for a controller not in play
-                self.rejects.add("episode", batch[0][0], str(e))
+        for problem in self.loop.add_episodes(msg.episode for _, msg in received):
+            self.rejects.add("episode", received[0][0] if received else "episodes", problem)
 
-    def view_stats(self) -> None:
-        """The learner's figures in the Rerun view, on the ``update`` timeline."""
-        recent = self.recent
-        values = {
-            "updates_per_s": self.viz_rate(self.learner.step),
-            "weight_lag": float(np.mean([r[2] for r in recent])) if recent else 0.0,
-        }
-        for k in ("critic_loss", "actor_loss", "q_mean", "td_abs_mean"):
-            if k in self.metrics:
-                values[k] = self.metrics[k]
-        values.update(
-            {k: self.switch_metrics[k] for k in SWITCH_FIELDS if k in self.switch_metrics}
-        )
-        self.viz.learner_stats(values, self.learner.step)
+    def lag(self) -> float:
+        return float(np.mean([r[2] for r in self.recent])) if self.recent else 0.0
 
-    # ------------------------------------------------------------------ files
-    def save_policy(self) -> None:
-        save_policy_file(
-            self.policy_path,
-            self.learner.policy_weights(),
-            self.cfg,
-            {"learner_step": self.learner.step},
-        )
-
-    def checkpoint(self) -> None:
-        meta = {
-            "config": json.dumps(to_dict(self.cfg)),
-            "step": str(self.learner.step),
-            "episodes_seen": str(self.episodes_seen),
-        }
-        save_checkpoint(self.path, self.learner.state_dict(), meta)
-        self.checkpoints += 1
-        self.save_policy()
-
-    def restore(self) -> None:
-        try:
-            tensors, meta = load_checkpoint(self.path)
-            self.learner.load_state_dict(tensors)
-            self.episodes_seen = int(meta.get("episodes_seen", "0"))
-        except (CheckpointError, ValueError, KeyError) as e:
-            raise ConfigError(
-                f"cannot restore the learner checkpoint {self.path} ({e}); "
-                "fix it, move it away or start with --no-resume"
-            ) from None
-        self.logger.info("restored %s at step %d", self.path, self.learner.step)
+    def view_extra(self) -> dict[str, float]:
+        return {"updates_per_s": self.viz_rate(self.learner.step), "weight_lag": self.lag()}
 
     # ------------------------------------------------------------------ stats
     def stats(self) -> dict[str, float]:
-        recent = self.recent
+        recent, loop = self.recent, self.loop
         values = {
             "step": self.learner.step,
             "updates_per_s": self.update_rate(self.learner.step),
             "switch_step": self.learner.switch_step,
-            "weight_version": self.weight_version,
-            "weight_lag_mean": float(np.mean([r[2] for r in recent])) if recent else 0.0,
-            "episodes": self.episodes_seen,
+            "weight_version": loop.weight_version,
+            "weight_lag_mean": self.lag(),
+            "episodes": loop.episodes_seen,
             "mean_return": float(np.mean([r[0] for r in recent])) if recent else 0.0,
             "success_rate": float(np.mean([r[1] for r in recent])) if recent else 0.0,
             "refused": self.prefetch.refused,
@@ -332,14 +296,9 @@ class LearnerService:
             "not_ready": self.prefetch.refusals.get("not_ready", 0),
             "prefetched": self.prefetch.ready.qsize(),
             "rejected": self.rejects.total,
-            "checkpoints": self.checkpoints,
+            "checkpoints": loop.checkpoints,
         }
-        for k in ("critic_loss", "actor_loss", "q_mean", "td_abs_mean"):
-            if k in self.metrics:
-                values[k] = self.metrics[k]
-        for k in SWITCH_FIELDS:
-            if k in self.switch_metrics:
-                values[k] = self.switch_metrics[k]
+        values.update(loop.figures())
         return values
 
     # ------------------------------------------------------------------ loop
@@ -347,7 +306,7 @@ class LearnerService:
         max_updates = self.max_updates
         self.update_rate(self.learner.step)
         self.viz_rate(self.learner.step)
-        self.broadcast()
+        self.loop.broadcast()
         self.logger.info(
             "learning from %s at step %d (%s engine); weights on %s",
             keys.replay_sample(self.cfg.bus.run_id),
@@ -359,7 +318,7 @@ class LearnerService:
             self.take_episodes()
             batch = self.prefetch.get(timeout=0.02)
             if batch is not None:
-                self.update(batch)
+                self.loop.update(batch)
             self.presence.tick(self.stats)
 
     def close(self) -> None:
@@ -369,16 +328,16 @@ class LearnerService:
             return
         try:
             self.prefetch.close()
-            self.checkpoint()
-            self.broadcast()
+            self.loop.checkpoint()
+            self.loop.broadcast()
             self.presence.publish(self.stats())
             self.presence.log("final: ")
-            self.logger.info("checkpoint written to %s", self.path)
+            self.logger.info("checkpoint written to %s", self.run_dir.learner_checkpoint)
         finally:
             self.presence.close()
             self.episodes.close()
             self.weights.close()
-            self.priorities.undeclare()
+            self.priorities.close()
             self.viz.close()
 
 
@@ -405,24 +364,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def check_config(cfg: Config, max_updates: int | None) -> None:
-    lc = cfg.learner
-    sc.positive(
-        "learner",
-        lc,
-        (
-            "broadcast_every",
-            "prefetch",
-            "checkpoint_every",
-            "policy_every",
-            "sample_timeout_s",
-            "backoff_s",
-            "recent_episodes",
-            "stats_every_s",
-            "log_every_s",
-        ),
-    )
-    sc.positive("switch", cfg.switch, ("episodes_per_update",))
-    sc.positive("train", cfg.train, ("threads",))
+    """What load_config could not check (its fields check themselves): --max-updates."""
     sc.require(
         max_updates is None or max_updates >= 0,
         "--max-updates",

@@ -37,7 +37,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 import threading
@@ -47,16 +46,18 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
-from safetensors import safe_open
-from safetensors.numpy import load_file
-from safetensors.numpy import save as st_save
 
-from sguide.common.atomic import atomic_write_bytes
 from sguide.common.config import Config, ConfigError
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
 from sguide.common.viz import Viz
 from sguide.services import service_common as sc
+from sguide.services.replay.checkpoint import (
+    ReplayBooks,
+    ReplayCheckpointError,
+    load_replay,
+    save_replay,
+)
 from sguide.services.replay.limiter import RateLimiter, SeqTracker
 from sguide.services.replay.table import make_table
 
@@ -266,40 +267,30 @@ class ReplayService:
 
     # ------------------------------------------------------------------ checkpoints
     def checkpoint(self) -> None:
-        arrays = {f"table/{k}": np.ascontiguousarray(v) for k, v in self.table.state_dict().items()}
-        lim = self.limiter
-        meta = {
-            "limiter": json.dumps({"inserted": lim.inserted, "sampled": lim.sampled}),
-            "counters": json.dumps(asdict(self.counters)),
-            "seqs": json.dumps(self.seqs.state()),
-            "rng": json.dumps(self.rng.bit_generator.state),
-            "replay": json.dumps(asdict(self.cfg.replay)),
-        }
         self.counters.checkpoints += 1
-        atomic_write_bytes(self.path, st_save(arrays, metadata=meta))
+        books = ReplayBooks(
+            inserted=self.limiter.inserted,
+            sampled=self.limiter.sampled,
+            seqs=self.seqs.state(),
+            rng=self.rng.bit_generator.state,
+            counters=asdict(self.counters),
+            replay_config=asdict(self.cfg.replay),
+        )
+        save_replay(self.path, self.table, books)
 
     def restore(self) -> None:
         try:
-            arrays = load_file(str(self.path))
-            with safe_open(str(self.path), framework="np") as f:
-                meta = f.metadata() or {}
-            self.table.load_state_dict(
-                {k[6:]: v for k, v in arrays.items() if k.startswith("table/")}
-            )
-            limiter = json.loads(meta["limiter"])
-            counters = json.loads(meta["counters"])
-            self.seqs.load_state(json.loads(meta["seqs"]))
-            self.rng.bit_generator.state = json.loads(meta["rng"])
-        except (ValueError, KeyError, TypeError, OSError) as e:
+            books = load_replay(self.path, self.table)
+            self.seqs.load_state(books.seqs)
+            if books.rng is not None:
+                self.rng.bit_generator.state = books.rng
+            self.counters = Counters(**books.counters)
+        except (ReplayCheckpointError, TypeError, ValueError, KeyError) as e:
             raise ConfigError(
-                f"cannot restore the replay checkpoint {self.path} ({type(e).__name__}: {e}); "
+                f"cannot restore the replay checkpoint {self.path} ({e}); "
                 "fix it, move it away or start with --no-resume"
             ) from None
-        self.limiter.inserted, self.limiter.sampled = (
-            int(limiter["inserted"]),
-            float(limiter["sampled"]),
-        )
-        self.counters = Counters(**counters)
+        self.limiter.inserted, self.limiter.sampled = books.inserted, books.sampled
         self.logger.info(
             "restored %s: %d transitions, %d inserted, %d actors",
             self.path,
@@ -379,30 +370,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def check_config(cfg: Config) -> None:
-    rs = cfg.replay_service
-    sc.positive(
-        "replay_service",
-        rs,
-        ("samples_per_insert", "stats_every_s", "log_every_s", "inbox", "limiter_every_s"),
-    )
-    sc.positive("replay_service", rs, ("checkpoint_every_s",), allow_zero=True)
-    sc.require(
-        rs.error_buffer >= 1,
-        "replay_service.error_buffer",
-        f"must be >= 1 update, got {rs.error_buffer!r}",
-    )
-    sc.require(
-        cfg.replay.min_size >= 0, "replay.min_size", f"must be >= 0, got {cfg.replay.min_size!r}"
-    )
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
     def body() -> int:
-        cfg, run_dir = sc.load_service_config(args)
-        check_config(cfg)
+        cfg, run_dir = sc.load_service_config(args)  # every value checked by its config field
         logger = sc.setup_logging("replay")
         service = sc.construct(lambda: ReplayService(cfg, run_dir, args.resume, logger))
         return sc.serve(cfg, service, logger)

@@ -20,4 +20,4 @@ def main(argv: list[str]) -> int:
             file=sys.stderr,
         )
         return 2
-    return int(importlib.import_module(f"common.bench.{name}").main(rest) or 0)
+    return int(importlib.import_module(f"sguide.bench.{name}").main(rest) or 0)

@@ -167,7 +167,7 @@ def measure_single_process(seconds: float, warmup: float, overrides: list[str]) 
     cmd = [
         sys.executable,
         "-m",
-        "common.bench.system",
+        "sguide.bench.system",
         "--single-process-worker",
         "--seconds",
         str(seconds),
