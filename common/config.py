@@ -381,7 +381,6 @@ class ReplayServiceConfig:
     checkpoint_every_s: float = _f(
         60.0, "Seconds between replay checkpoints (0: only on shutdown).", check=non_negative
     )
-    dir: str = _f("", "Checkpoint directory (default <run dir>/replay).")
     stats_every_s: float = _f(1.0, "Seconds between stats messages.", check=positive)
     log_every_s: float = _f(5.0, "Seconds between status lines on stdout.", check=positive)
     inbox: int = _f(
@@ -407,7 +406,6 @@ class LearnerServiceConfig:
     policy_every: int = _f(
         1000, "Updates between writes of <run dir>/policy.safetensors.", check=positive
     )
-    dir: str = _f("", "Checkpoint directory (default <run dir>/learner).")
     sample_timeout_s: float = _f(
         2.0, "Timeout of one sample request to the replay, seconds.", check=positive
     )

@@ -118,11 +118,6 @@ def positive(section: str, obj: object, names: Iterable[str], allow_zero: bool =
         )
 
 
-def service_dir(configured: str, run_dir: Path, name: str) -> Path:
-    """A service's checkpoint directory: `configured`, else <run dir>/<name>."""
-    return Path(configured) if configured else run_dir / name
-
-
 def setup_logging(name: str) -> logging.Logger:
     """Log lines (status lines, dropped messages) to stdout, timestamped."""
     logging.basicConfig(level=logging.INFO, format=LOG_FORMAT, stream=sys.stdout, force=True)

@@ -13,12 +13,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-from safetensors.numpy import load_file
 from test_services import START_TIMEOUT, Stack, make_chunk, publish_until_counted, sample_once
 
+from sguide.common import tensorfile
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
-from sguide.services.learner.checkpoint import load_checkpoint
 
 
 def test_replay_restores_its_contents_after_sigkill(tmp_path: Path, free_port: int) -> None:
@@ -55,7 +54,7 @@ def test_replay_restores_its_contents_after_sigkill(tmp_path: Path, free_port: i
         )
         stack.stop("replay", signal.SIGKILL)
 
-        saved = load_file(str(stack.run_dir / "replay" / "checkpoint.safetensors"))
+        saved, _ = tensorfile.load(stack.run_dir / "replay" / "checkpoint.safetensors", "replay")
         assert saved["table/store.obs"].shape == (120, 124)
         stack.restart("replay2", "replay", *sets)
         r = stack.values("replay")
@@ -140,7 +139,7 @@ def test_learner_resumes_its_checkpoint_after_sigkill(tmp_path: Path, free_port:
             ),
         )
         stack.stop("learner", signal.SIGKILL)
-        saved, meta = load_checkpoint(ckpt)
+        saved, meta = tensorfile.load(ckpt, "learner")
         assert int(saved["learner.step"]) == int(meta["step"]) == budget
 
         # Restart: the first broadcast is the checkpoint's policy at the checkpoint's step.
@@ -156,16 +155,16 @@ def test_learner_resumes_its_checkpoint_after_sigkill(tmp_path: Path, free_port:
         msg = m.decode_weights(item.payload)
         assert msg.version == budget
         for name, value in msg.weights.items():
-            np.testing.assert_array_equal(value, saved[name].numpy(), err_msg=name)
+            np.testing.assert_array_equal(value, saved[name], err_msg=name)
         stack.wait_for(
             "the restarted learner's stats", lambda: stack.values("learner").get("step") == budget
         )
         # No data, no updates: its shutdown checkpoint holds exactly the state it loaded.
         assert stack.stop("learner2") == 0
-        again, _ = load_checkpoint(ckpt)
+        again, _ = tensorfile.load(ckpt, "learner")
         assert set(again) == set(saved)
         for name in saved:
-            assert again[name].equal(saved[name]), name
+            assert np.array_equal(again[name], saved[name]), name
 
         # Restart with more data: it learns on from the checkpointed step, not from 0, and
         # stops by itself at --max-updates.
@@ -175,9 +174,9 @@ def test_learner_resumes_its_checkpoint_after_sigkill(tmp_path: Path, free_port:
             pub.put(m.encode(make_chunk(0, seq, 50, rng)))
         assert learner3.wait(START_TIMEOUT) == 0, stack.log("learner3")
         stack.running.discard("learner3")
-        final, _ = load_checkpoint(ckpt)
+        final, _ = tensorfile.load(ckpt, "learner")
         assert int(final["learner.step"]) == budget + 120
-        assert not final["actor.fc0.weight"].equal(saved["actor.fc0.weight"])
+        assert not np.array_equal(final["actor.fc0.weight"], saved["actor.fc0.weight"])
         assert stack.stop("replay") == 0
     finally:
         stack.close()

@@ -225,7 +225,7 @@ class FusedEngine(Engine):
             torch.mul(done.view(b, 1), -self.gamma, out=bufs["disc"]).add_(self.gamma)
             y = torch.addcmul(reward.view(b, 1), bufs["disc"], q_next, out=bufs["y"])
             # Critic step at the executed action: loss = mean w (y - Q)^2.
-            bufs["cin"][:, self.action_cols] = action
+            bufs["cin"][:, self.action_cols].copy_(action)
             q = self._critic_forward(c, obs, bufs)
             td = torch.sub(y, q, out=bufs["td"])
             wtd = torch.mul(td, weights.view(b, 1), out=bufs["wtd"])

@@ -48,6 +48,7 @@ import numpy as np
 import zenoh
 
 from sguide.common.config import Config, ConfigError
+from sguide.common.rundir import RunDir
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
 from sguide.common.viz import Viz
@@ -62,7 +63,6 @@ from sguide.services.replay.limiter import RateLimiter, SeqTracker
 from sguide.services.replay.table import make_table
 
 PROG = "sguide replay"
-CHECKPOINT = "checkpoint.safetensors"
 RATE_LIMITED = "rate_limited"  # the reply to a request beyond the limiter's budget
 MAX_ACTOR_STATS = 100  # actors with their own per-actor stats entries
 LOG_FIELDS = (
@@ -120,7 +120,7 @@ class ReplayService:
         self.counters = Counters()
         self.rng = np.random.default_rng(cfg.train.seed + 1)
         self.rejects = m.Rejects("rejects", logger=logger)
-        self.path = sc.service_dir(rs.dir, run_dir, "replay") / CHECKPOINT
+        self.path = RunDir(run_dir).replay_checkpoint
         if resume and self.path.exists():
             self.restore()
         self.insert_rate, self.sample_rate = sc.RateMeter(), sc.RateMeter()
