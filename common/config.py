@@ -117,7 +117,11 @@ def _f(default: Any, help: str, check: Check | None = None) -> Any:
 class SimConfig:
     """The simulated Turtlebot 2, its sensors, the episode rules and the reward (Eq. 1)."""
 
-    world: str = _f("stage", "Shipped world name (stage, gazebo) or path to a world TOML file.")
+    world: str = _f(
+        "stage",
+        "Shipped world name (stage, gazebo, corridor, office, cluttered, warehouse), path to a "
+        "world TOML file, or random (generated worlds, a new one every world_every episodes).",
+    )
     motion: str = _f(
         "auto",
         "kinematic | wheels | auto (kinematic for laser worlds, wheels for depth).",
@@ -166,6 +170,50 @@ class SimConfig:
         0.3, "Depth camera height above the floor, m (looks straight ahead).", check=positive
     )
     camera_near: float = _f(0.05, "Depth camera near clip, m.", check=positive)
+    world_every: int = _f(
+        5,
+        "world = random: episodes on one generated world before the actor's env draws the next.",
+        check=positive,
+    )
+    realism: str = _f(
+        "auto",
+        "Sim-to-real realism (the laser_* noise and the action_latency / wheel_* fields below): "
+        "on | off | auto (on for world = random, off for named worlds and files).",
+        check=one_of("auto", "on", "off"),
+    )
+    laser_noise_std: float = _f(
+        0.01,
+        "Realism: Gaussian noise on each laser range that hit something, std in m.",
+        check=non_negative,
+    )
+    laser_no_return: float = _f(
+        0.01,
+        "Realism: chance a beam returns nothing (scan reads inf, REP-117; the observation "
+        "reads it as max range).",
+        check=in_range(0.0, 1.0),
+    )
+    laser_invalid: float = _f(
+        0.005,
+        "Realism: chance a beam reads invalid (scan reads NaN, REP-117; the observation "
+        "interpolates it from the nearest valid beams).",
+        check=in_range(0.0, 1.0),
+    )
+    action_latency: float = _f(
+        1.0,
+        "Realism: each episode's command latency is drawn uniform in [0, this] control "
+        "steps; until it passes, the previous command drives the base.",
+        check=in_range(0.0, 1.0),
+    )
+    wheel_gain_std: float = _f(
+        0.05,
+        "Realism: velocity tracking error, per wheel and episode: wheel speed x (1 + N(0, this)).",
+        check=in_range(0.0, 0.5),
+    )
+    wheel_slip_std: float = _f(
+        0.03,
+        "Realism: wheel slip, per wheel and step: wheel speed x (1 + N(0, this)).",
+        check=in_range(0.0, 0.5),
+    )
 
 
 # ----------------------------------------------------------------------------- method
@@ -381,6 +429,13 @@ class ReplayServiceConfig:
     checkpoint_every_s: float = _f(
         60.0, "Seconds between replay checkpoints (0: only on shutdown).", check=non_negative
     )
+    log_sync_s: float = _f(
+        0.2,
+        "Seconds between fsyncs of the chunk log (<run dir>/replay/log-*.bin, every accepted "
+        "chunk since the last checkpoint); a chunk is acknowledged to its actor as durable once "
+        "synced, and replayed from the log after a crash.",
+        check=positive,
+    )
     stats_every_s: float = _f(1.0, "Seconds between stats messages.", check=positive)
     log_every_s: float = _f(5.0, "Seconds between status lines on stdout.", check=positive)
     inbox: int = _f(
@@ -458,6 +513,24 @@ class ActorServiceConfig:
         "With throttle on: when no limiter message has arrived for this many seconds (no "
         "replay yet, or it is down), step unthrottled; the data can then outrun the learner, "
         "nothing is lost.",
+        check=non_negative,
+    )
+    outbox_chunks: int = _f(
+        400,
+        "Sent chunks kept until the replay says they are durable (in its log or checkpoint), "
+        "to be sent again after a replay or router restart. A full outbox pauses the actor "
+        "(nothing is dropped).",
+        check=positive,
+    )
+    resend_after_s: float = _f(
+        2.0,
+        "Send the unacknowledged chunks again when the replay has counted nothing new of this "
+        "actor's for this long while some are on the way (a router outage lost them).",
+        check=positive,
+    )
+    drain_s: float = _f(
+        2.0,
+        "At exit, seconds to wait for the replay to acknowledge the last chunks as durable.",
         check=non_negative,
     )
 

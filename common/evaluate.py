@@ -4,6 +4,10 @@ The DDPG policy is evaluated alone: no noise, switch off. Episodes use a fixed g
 drawn from `--seed`, so two evaluations with the same seed see the same goals and
 headings. The last line printed is one JSON object:
 {"success_rate", "crash_rate", "timeout_rate", "mean_return", "episodes"}.
+
+`--world DIR` (a folder of world files, or a shipped set such as `heldout`) evaluates every
+world in it, `--episodes` each on its own goal set of `--seed`: a table per world, and the
+JSON line holds the total over all of them plus "per_world" (file stem -> that world's keys).
 """
 
 from __future__ import annotations
@@ -72,6 +76,23 @@ def run_episodes(env, act: ActFn, goals: list, progress: Progress | None = None)
     )
 
 
+def pooled(results: list[EvalResult]) -> EvalResult:
+    """The rates and means over all episodes of several evaluations."""
+    n = sum(r.episodes for r in results)
+
+    def mean(attr: str) -> float:
+        return sum(getattr(r, attr) * r.episodes for r in results) / n
+
+    return EvalResult(
+        success_rate=mean("success_rate"),
+        crash_rate=mean("crash_rate"),
+        timeout_rate=mean("timeout_rate"),
+        mean_return=mean("mean_return"),
+        episodes=n,
+        mean_steps=mean("mean_steps"),
+    )
+
+
 def controller_act(name: str, layout, cfg: Config, seed: int) -> ActFn:
     """An act function for a heuristic controller alone.
 
@@ -124,7 +145,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--policy", type=Path, help="a DDPG policy file (policy.safetensors from sguide train)"
     )
     p.add_argument(
-        "--world", default=None, help="shipped world name (stage, gazebo) or a world TOML file"
+        "--world",
+        default=None,
+        help="shipped world name (stage, gazebo, corridor, office, cluttered, warehouse), a "
+        "world TOML file, or a folder of them / a shipped set (heldout): every world in it",
     )
     p.add_argument(
         "--episodes", type=int, default=100, help="episodes, one per goal of the set (default 100)"
@@ -139,13 +163,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     from sguide.common.sim import TurtlebotEnv, sample_goal_set
+    from sguide.common.sim.world import WorldError, load_world, world_files, world_folder
 
     args = build_parser().parse_args(argv)
     if args.episodes <= 0:
         print("sguide eval: --episodes must be positive", file=sys.stderr)
         return 2
+    folder = world_folder(args.world) if args.world else None
     try:
-        overrides = list(args.set) + ([f"sim.world={args.world}"] if args.world else [])
+        # A folder's worlds are all read (and checked) before any episode runs.
+        worlds = [load_world(f) for f in world_files(folder)] if folder else []
+        world_override = [f"sim.world={worlds[0].source if worlds else args.world}"]
+        overrides = list(args.set) + (world_override if args.world else [])
         if args.policy is not None:
             from sguide.common.policy_file import load_policy_file
 
@@ -153,7 +182,9 @@ def main(argv: list[str]) -> int:
         else:
             cfg = load_config(args.config, overrides)
         env = TurtlebotEnv(config=cfg.sim)
-    except (ConfigError, ValueError, FileNotFoundError) as e:
+        for w in worlds:  # every world must fit the env's (and policy's) observation layout
+            env.set_world(w)
+    except (ConfigError, WorldError, ValueError, FileNotFoundError) as e:
         print(f"sguide eval: {e}", file=sys.stderr)
         return 2
     layout = env.unwrapped.layout
@@ -164,11 +195,23 @@ def main(argv: list[str]) -> int:
             controller_act(args.controller, layout, cfg, args.seed),
             f"{args.controller.upper()} alone",
         )
-    goals = sample_goal_set(env.unwrapped.world, args.episodes, args.seed)
+    per_world: dict[str, EvalResult] = {}
     try:
-        result = run_episodes(env, act, goals, Progress(args.episodes, "eval"))
+        for w in worlds or [env.unwrapped.world]:
+            if worlds:
+                env.set_world(w)
+            goals = sample_goal_set(w, args.episodes, args.seed)
+            label = f"eval {w.name}" if worlds else "eval"
+            result = run_episodes(env, act, goals, Progress(args.episodes, label))
+            print(format_table(result, f"{title} in world {w.name}"))
+            per_world[Path(w.source).stem if worlds else w.name] = result
     finally:
         env.close()
-    print(format_table(result, f"{title} in world {env.unwrapped.world.name}"))
-    print(json.dumps(result.summary()))
+    if not worlds:
+        print(json.dumps(result.summary()))
+        return 0
+    total = pooled(list(per_world.values()))
+    print(format_table(total, f"{title}, all {len(worlds)} worlds of {folder}"))
+    summary = total.summary() | {"per_world": {k: r.summary() for k, r in per_world.items()}}
+    print(json.dumps(summary))
     return 0

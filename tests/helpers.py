@@ -48,12 +48,17 @@ def wait_until(
     what: str,
     condition: Callable[[], object],
     timeout: float,
-    poll_s: float = 0.05,
+    refresh: Callable[[], object] = lambda: None,
     details: Callable[[], str] = lambda: "",
+    poll_s: float = 0.05,
 ) -> None:
-    """Poll `condition()` until it is true; AssertionError (with `details()`) after `timeout` s."""
+    """Call `refresh()` then `condition()` until the condition is true; AssertionError
+    naming `what` (with `details()`) after `timeout` s."""
     deadline = time.monotonic() + timeout
-    while not condition():
+    while True:
+        refresh()
+        if condition():
+            return
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout:g} s waiting for {what}\n{details()}")
         time.sleep(poll_s)
@@ -229,7 +234,6 @@ class Stack:
         at once when a service expected to run has exited."""
 
         def reached() -> bool:
-            self.update()
             if condition():
                 return True
             for name in self.running:
@@ -241,7 +245,11 @@ class Stack:
             return False
 
         wait_until(
-            what, reached, timeout, details=lambda: f"latest stats {self.latest}\n{self.all_logs()}"
+            what,
+            reached,
+            timeout,
+            refresh=self.update,
+            details=lambda: f"latest stats {self.latest}\n{self.all_logs()}",
         )
 
 

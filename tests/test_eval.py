@@ -9,6 +9,9 @@ from pathlib import Path
 
 import pytest
 
+# Each test runs `sguide eval` (or `sguide train`) as a process of its own.
+pytestmark = pytest.mark.slow
+
 OPEN = str(Path(__file__).parent / "data" / "open.toml")
 
 

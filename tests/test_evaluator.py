@@ -244,6 +244,7 @@ def publish_weights(pub: bus.LatestPublisher, version: int, weights: dict) -> No
     pub.put(m.encode(m.WeightsMessage(version, version, time.time(), weights)))
 
 
+@pytest.mark.slow
 def test_service_evaluates_due_weights_only_and_goes_on_after_a_restart(
     tmp_path: Path, free_port: int
 ) -> None:
@@ -317,9 +318,20 @@ def test_service_evaluates_due_weights_only_and_goes_on_after_a_restart(
         stack.close()
 
 
+def test_the_service_refuses_a_bad_eval_csv_naming_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "eval.csv").write_text("env_step,success_rate\n10,0.5\n")
+    args = ["--connect", f"tcp/127.0.0.1:{_free_port()}", "--run-dir", str(tmp_path)]
+    sets = ["--set", "evaluator.nice=0", "--set", "viz.sink=off"]  # nice=0: this is pytest
+    assert evaluator_main([*args, *sets]) == 2
+    assert f"{tmp_path / 'eval.csv'}: header" in capsys.readouterr().err
+
+
 # ----------------------------------------------------------------------------- in the stack
 
 
+@pytest.mark.slow
 def test_evaluator_in_the_stack_writes_policy_best_and_reports_policy_success(
     tmp_path: Path,
 ) -> None:
@@ -345,7 +357,15 @@ def test_evaluator_in_the_stack_writes_policy_best_and_reports_policy_success(
     try:
         deadline = time.monotonic() + 240
         snap: dict = {}
-        while not (snap.get("policy_success") is not None and (run_dir / "eval.csv").is_file()):
+
+        def replay_counted_rows() -> list[dict[str, str]]:
+            """Rows whose env steps came from the replay's books (past min_size: the
+            learner stepped). The very first may say 0: no replay stats heard yet."""
+            if not (run_dir / "eval.csv").is_file():
+                return []
+            return [r for r in eval_rows(run_dir) if int(r["env_step"]) >= 200]
+
+        while snap.get("policy_success") is None or not replay_counted_rows():
             assert stack.running() and time.monotonic() < deadline, (
                 f"no policy success reported; last snapshot {snap}; logs in {stack.log_dir}:\n"
                 + (stack.log_dir / "evaluator.log").read_text(errors="replace")[-3000:]
@@ -360,9 +380,9 @@ def test_evaluator_in_the_stack_writes_policy_best_and_reports_policy_success(
         _, meta = read_policy_file(run_dir / "policy_best.safetensors")
         assert int(meta["learner_step"]) >= 100
         rows = eval_rows(run_dir)
-        assert int(rows[0]["learner_step"]) >= 100 and rows[0]["episodes"] == "5"
-        # Env steps from the replay's books: past min_size before the learner stepped.
-        assert int(rows[0]["env_step"]) >= 200
+        assert all(int(r["learner_step"]) >= 100 and r["episodes"] == "5" for r in rows)
+        for name in ("env_step", "learner_step"):
+            assert [int(r[name]) for r in rows] == sorted(int(r[name]) for r in rows)
 
         # Both success figures, labelled, in the progress line and in `sguide status`.
         assert 0.0 <= snap["policy_success"] <= 1.0 and snap["evaluator_alive"]

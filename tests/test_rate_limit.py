@@ -17,8 +17,10 @@ import numpy as np
 import pytest
 from helpers import Stack, make_batch, small_stack_sets
 
+from sguide.common.config import Config
 from sguide.common.transport import bus
 from sguide.common.transport import messages as m
+from sguide.services.actor.outbox import Outbox
 from sguide.services.actor.transport import Pacer
 from sguide.services.learner.service import take_replies
 from sguide.services.replay.limiter import RateLimiter
@@ -248,7 +250,12 @@ def test_paced_actor_waits_without_blocking_a_stop() -> None:
     svc.logger = logging.getLogger("test")
     flushed = []
     svc.loop = type("Loop", (), {"env_step": 7, "flush": lambda self: flushed.append(1)})()
-    svc.sink = type("Sink", (), {"transitions_sent": 5})()
+    svc.sink = type(
+        "Sink",
+        (),
+        {"transitions_sent": 5, "outbox": Outbox(0, 1, 10, 2.0), "take_limiter": lambda s, m: 0},
+    )()
+    svc.cfg = Config()
     svc.presence = type("P", (), {"tick": lambda self, values: None})()
     lim = RateLimiter(1.0, 0, 1)
     lim.inserted = 50  # far ahead of the learner

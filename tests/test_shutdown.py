@@ -11,10 +11,13 @@ code. A stopped service closes its session and ends without the interpreter's te
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
-from helpers import START_TIMEOUT, Stack, cpu_burner, small_stack_sets, wait_until
+from helpers import REPO, START_TIMEOUT, Stack, cpu_burner, small_stack_sets, wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -166,3 +169,27 @@ def test_broadcasting_learner_and_a_busy_stack_stop(tmp_path: Path, free_port: i
         stops_under_load(stack, "router")
     finally:
         stack.close()
+
+
+def test_replay_compiles_its_table_kernels_before_it_serves() -> None:
+    """The replay runs every table kernel once while it is built (where a stop ends it at
+    once), so no stop waits on a numba compile in the serving loop: in a fresh
+    interpreter, warming the three table kinds leaves no public kernel uncompiled."""
+    code = (
+        "import json\n"
+        "from numba.core.registry import CPUDispatcher\n"
+        "from sguide.common.config import load_config\n"
+        "from sguide.services.replay import kernels\n"
+        "from sguide.services.replay.service import warm_table_kernels\n"
+        "for kind in ('rank', 'proportional', 'uniform'):\n"
+        "    warm_table_kernels(load_config(None, [f'replay.kind={kind}']).replay, 124)\n"
+        "public = {n: f for n, f in vars(kernels).items()\n"
+        "          if isinstance(f, CPUDispatcher) and not n.startswith('_')}\n"
+        "print(json.dumps([sorted(public), sorted(n for n, f in public.items() if not f.signatures)]))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr
+    kernel_names, uncompiled = json.loads(done.stdout.strip().splitlines()[-1])
+    assert len(kernel_names) >= 5 and uncompiled == [], done.stdout

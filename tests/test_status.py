@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import re
-import socket
 import subprocess
 import sys
 import time
@@ -13,16 +12,11 @@ import uuid
 from collections.abc import Iterator
 
 import pytest
+from helpers import free_port
 
 from sguide.common.transport.messages import StatsMessage
 from sguide.services.status import Seen, StackWatch, one_line, report, weight_lags
 from sguide.services.up import Stack, StackOptions, connect_watch, stack_pids
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def status(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
@@ -41,7 +35,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     opts = StackOptions(
         run_id=run_id,
         run_dir=tmp_path_factory.mktemp("status") / run_id,
-        port=_free_port(),
+        port=free_port(),
         actors=1,
         overrides=["replay.min_size=200", "viz.sink=off"],
     )
@@ -78,6 +72,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         assert leftovers == [] and stack_pids(s.mark) == []
 
 
+@pytest.mark.slow
 def test_status_json_reports_the_running_stack(stack: Stack) -> None:
     opts = stack.opts
     done = status("--run-id", opts.run_id, "--connect", opts.endpoint, "--json")
@@ -99,6 +94,7 @@ def test_status_json_reports_the_running_stack(stack: Stack) -> None:
     assert snap["evaluator_alive"] and "policy_success" in snap  # None before its first evaluation
 
 
+@pytest.mark.slow
 def test_status_text_names_the_parts(stack: Stack) -> None:
     done = status("--run-id", stack.opts.run_id, "--connect", stack.opts.endpoint)
     assert done.returncode == 0, done.stderr
@@ -108,21 +104,23 @@ def test_status_text_names_the_parts(stack: Stack) -> None:
     assert re.search(r"success    guided success (-|\d\.\d\d) .*policy success (-|\d\.\d\d)", out)
 
 
+@pytest.mark.slow
 def test_status_of_another_run_on_a_live_router_says_nobody_answered(stack: Stack) -> None:
     done = status("--run-id", "nobody-here", "--connect", stack.opts.endpoint, "--timeout", "1")
     assert done.returncode == 1
     assert "no service of run 'nobody-here' answered" in done.stderr and done.stdout == ""
 
 
+@pytest.mark.slow
 def test_status_with_no_router_says_so() -> None:
-    port = _free_port()
+    port = free_port()
     done = status("--connect", f"tcp/127.0.0.1:{port}", "--timeout", "1")
     assert done.returncode == 1
     assert f"no Zenoh router answered at tcp/127.0.0.1:{port}" in done.stderr and done.stdout == ""
 
 
 def test_status_refuses_a_bad_run_id() -> None:
-    done = status("--run-id", "a/b", "--connect", f"tcp/127.0.0.1:{_free_port()}")
+    done = status("--run-id", "a/b", "--connect", f"tcp/127.0.0.1:{free_port()}")
     assert done.returncode == 2 and "--run-id" in done.stderr
 
 

@@ -17,10 +17,10 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from helpers import free_port, wait_until
 
 from sguide.services.up import (
     TEMPLATE,
@@ -34,28 +34,6 @@ from sguide.services.up import (
 
 # Small enough that the learner starts within seconds; no .rrd files.
 FAST = ["--set", "replay.min_size=200", "--set", "viz.sink=off"]
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def wait_until(
-    condition: Callable[[], bool],
-    timeout: float,
-    what: str,
-    poll: Callable[[], None] = lambda: None,
-) -> None:
-    deadline = time.monotonic() + timeout
-    while True:
-        poll()
-        if condition():
-            return
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
-        time.sleep(0.1)
 
 
 def sguide(*args: str, cwd: Path, timeout: float = 60) -> subprocess.CompletedProcess:
@@ -183,7 +161,7 @@ def test_long_run_dir_gets_a_short_socket(tmp_path: Path) -> None:
 def test_bad_input_is_refused_with_a_clear_message(
     tmp_path: Path, args: list[str], expected: str
 ) -> None:
-    done = sguide("up", "--port", str(_free_port()), *args, cwd=tmp_path)
+    done = sguide("up", "--port", str(free_port()), *args, cwd=tmp_path)
     assert done.returncode == 2
     assert expected in done.stderr
     assert not (tmp_path / "runs").exists() or not list(
@@ -202,10 +180,11 @@ def test_port_in_use_is_refused(tmp_path: Path) -> None:
 # ----------------------------------------------------------------------------- the stack
 
 
+@pytest.mark.slow
 def test_killed_actor_is_restarted_and_rejoins_then_sigterm_stops_everything(
     tmp_path: Path,
 ) -> None:
-    run_id, port = f"up-{uuid.uuid4().hex[:8]}", _free_port()
+    run_id, port = f"up-{uuid.uuid4().hex[:8]}", free_port()
     run_dir = tmp_path / "runs" / run_id
     conf, mark = run_dir / "supervisord.conf", str(socket_path(run_dir))
     proc = subprocess.Popen(
@@ -239,14 +218,14 @@ def test_killed_actor_is_restarted_and_rejoins_then_sigterm_stops_everything(
             opened = opened or connect_watch(f"tcp/127.0.0.1:{port}", run_id)
             return opened is not None
 
-        wait_until(router_up, 60, "the router")
+        wait_until("the router", router_up, 60)
         watch = opened[1]
 
         def learning() -> bool:
             s = watch.snapshot()
             return {("actor", "0"), ("actor", "1")} <= watch.alive and (s["learner_step"] or 0) > 0
 
-        wait_until(learning, 150, "both actors alive and the learner stepping", watch.update)
+        wait_until("both actors alive and the learner stepping", learning, 150, watch.update)
         assert conf.is_file() and (run_dir / "logs" / "actor_01.log").is_file()
 
         old_pid = int(supervisorctl(conf, "pid", "actor:actor_01"))
@@ -262,7 +241,7 @@ def test_killed_actor_is_restarted_and_rejoins_then_sigterm_stops_everything(
         os.kill(old_pid, signal.SIGKILL)
 
         wait_until(
-            lambda: ("actor", "1") not in watch.alive, 20, "actor 1's token to vanish", watch.update
+            "actor 1's token to vanish", lambda: ("actor", "1") not in watch.alive, 20, watch.update
         )
 
         def rejoined() -> bool:
@@ -273,22 +252,22 @@ def test_killed_actor_is_restarted_and_rejoins_then_sigterm_stops_everything(
                 and seen.message.time > killed_at + 0.5
             )
 
-        wait_until(rejoined, 90, "actor 1 back (liveliness and fresh stats)", watch.update)
+        wait_until("actor 1 back (liveliness and fresh stats)", rejoined, 90, watch.update)
         new_pid = int(supervisorctl(conf, "pid", "actor:actor_01"))
         assert new_pid not in (0, old_pid)
         service_pids.append(new_pid)
         wait_until(
+            "the learner to keep stepping",
             lambda: (watch.snapshot()["learner_step"] or 0) > step_before,
             60,
-            "the learner to keep stepping",
             watch.update,
         )
         watch.update()
         assert watch.snapshot()["actors_alive"] == 2
         wait_until(
+            "up to report the restart",
             lambda: "actor_01 restarted by supervisord" in out.text(),
             10,
-            "up to report the restart",
         )
         progress = [line for line in out.lines if line.startswith("[") and "actors 2 alive" in line]
         assert progress, out.text()

@@ -40,10 +40,13 @@ from sguide.common.viz.web import (
     saturated_pixels,
 )
 
-pytestmark = pytest.mark.skipif(
-    chromium_path() is None or importlib.util.find_spec("playwright") is None,
-    reason=f"the browser test needs Chromium and Playwright: {INSTALL_HINT}",
-)
+pytestmark = [
+    pytest.mark.slow,  # a real browser on a real run
+    pytest.mark.skipif(
+        chromium_path() is None or importlib.util.find_spec("playwright") is None,
+        reason=f"the browser test needs Chromium and Playwright: {INSTALL_HINT}",
+    ),
+]
 
 # A small walled room with one box: a few hundred steps of training give reaches and crashes.
 SMALL_WORLD = """

@@ -15,12 +15,15 @@ from sguide.common.config import SimConfig
 from sguide.common.obs import ObsLayout
 from sguide.common.sim.goals import sample_goal, start_yaw
 from sguide.common.sim.motion import KinematicDrive, WheelDrive
+from sguide.common.sim.realism import Realism, realism_on
 from sguide.common.sim.scene import build_scene
-from sguide.common.sim.sensors import DepthCamera, Laser
-from sguide.common.sim.world import World, resolve_world
+from sguide.common.sim.sensors import DepthCamera, Laser, rep117_scan, scan_fractions
+from sguide.common.sim.world import RANDOM_WORLD, World, resolve_world
+from sguide.common.sim.worldgen import draw_training_world
 
 MOTIONS = ("auto", "kinematic", "wheels")
 RESET_OPTIONS = ("goal", "yaw", "start")
+WORLD_STREAM = 0x3017  # mixed into a reset's seed for the world draw, apart from goal draws
 
 
 def layout_for(cfg: SimConfig, world: World | str) -> ObsLayout:
@@ -102,20 +105,21 @@ class TurtlebotEnv(gym.Env):
         self.world: World = resolve_world(world if world is not None else cfg.world)
         if world is not None:  # keep config.world saying which world this env runs
             cfg.world = world.source if isinstance(world, World) else str(world)
+        # world = random: a generated world, a new one every `world_every` episodes (reset).
+        self.random_worlds = cfg.world == RANDOM_WORLD
+        self._episodes_on_world = cfg.world_every  # the first reset draws the first world
+        self._world_rng = np.random.default_rng()
+        self.realism: Realism | None = Realism(cfg) if realism_on(cfg, self.random_worlds) else None
+        self._last_command = (0.0, 0.0)  # what the base followed last step (latency)
         self.layout: ObsLayout = layout_for(cfg, self.world)
         self.motion = motion_for(cfg, self.world)
         self.client = p.connect(p.DIRECT)
         self._closed = False
-        self.scene = build_scene(self.client, self.world)
-        drive_cls = KinematicDrive if self.motion == "kinematic" else WheelDrive
-        self._drive = drive_cls(self.scene, cfg)
+        self._build()
         lay = self.layout
-        self._laser: Laser | None = None
         if lay.kind == "laser":
-            self._laser = Laser(self.client, self.scene.robot, lay, cfg.laser_height)
             sensor_low, sensor_high = -0.5, 0.5
         else:
-            self._camera = DepthCamera(self.client, lay, cfg.camera_height, cfg.camera_near)
             centre = lay.height // 2 * lay.width
             self._centre_row = slice(centre, centre + lay.width)
             self._row_to_range = lay.max_range / np.cos(lay.beam_angles())
@@ -140,11 +144,43 @@ class TurtlebotEnv(gym.Env):
         self._newest, self._state = self._obs[s - f : s], self._obs[s:]
         self._max_range = lay.max_range
         self._ranges = np.full(lay.frame_size if lay.kind == "laser" else lay.width, lay.max_range)
+        self._scan = np.full(lay.beams, np.inf)  # the latest REP-117 scan (laser worlds)
         self.goal: tuple[float, float] = (0.0, 0.0)
         self.distance = 0.0
         self.steps = 0
         self.velocity: tuple[float, float] = (0.0, 0.0)
         self.event: str | None = None
+        self._needs_reset = True
+
+    def _build(self) -> None:
+        """Scene, drive and sensor of `self.world` in this env's (empty) physics client."""
+        cfg, lay = self.config, self.layout
+        self.scene = build_scene(self.client, self.world)
+        drive_cls = KinematicDrive if self.motion == "kinematic" else WheelDrive
+        self._drive = drive_cls(self.scene, cfg)
+        self._laser: Laser | None = None
+        if lay.kind == "laser":
+            self._laser = Laser(self.client, self.scene.robot, lay, cfg.laser_height)
+        else:
+            self._camera = DepthCamera(self.client, lay, cfg.camera_height, cfg.camera_near)
+
+    def set_world(self, world: str | Path | World) -> None:
+        """Move this env to another world of the same observation layout (same sensor).
+
+        pybullet's resetSimulation frees every body and shape of the old world, so switching
+        leaks nothing; the next step needs a reset()."""
+        new = resolve_world(world)
+        if (
+            layout_for(self.config, new) != self.layout
+            or motion_for(self.config, new) != self.motion
+        ):
+            raise ValueError(
+                f"set_world: world {new.name!r} ({new.source}) has a {new.sensor} sensor; this "
+                f"env observes with {self.layout.kind} and drives {self.motion}"
+            )
+        p.resetSimulation(physicsClientId=self.client)
+        self.world = new
+        self._build()
         self._needs_reset = True
 
     # ------------------------------------------------------------------ gym API
@@ -157,6 +193,14 @@ class TurtlebotEnv(gym.Env):
             raise ValueError(
                 f"reset: unknown option(s) {unknown}; known: {', '.join(RESET_OPTIONS)}"
             )
+        if seed is not None:
+            self._world_rng = np.random.default_rng([seed, WORLD_STREAM])
+        # A reset given a goal keeps the world: the goal belongs to it (fixed evaluation sets).
+        if self.random_worlds and "goal" not in options:
+            if self._episodes_on_world >= self.config.world_every:
+                self.set_world(draw_training_world(self._world_rng).world)
+                self._episodes_on_world = 0
+            self._episodes_on_world += 1
         w = self.world
         start = _pair(options["start"], "start") if "start" in options else w.start
         # Same draw order as goals.sample_goal_set: goal, then heading.
@@ -176,6 +220,9 @@ class TurtlebotEnv(gym.Env):
             yaw = start_yaw(w, self.np_random)
         if self._drive.reset(start[0], start[1], yaw):
             raise ValueError(f"reset: the robot at start {start} collides with an obstacle")
+        if self.realism is not None:  # drawn after goal and heading: sample_goal_set's order
+            self.realism.new_episode(self.np_random)
+        self._last_command = (0.0, 0.0)
         self.goal = goal
         self.steps = 0
         self.velocity = (0.0, 0.0)
@@ -196,7 +243,13 @@ class TurtlebotEnv(gym.Env):
         cfg = self.config
         v = min(max(v, cfg.v_min), cfg.v_max)
         w = min(max(w, -cfg.w_max), cfg.w_max)
-        collided = self._drive.step(v, w)
+        if self.realism is None:
+            collided = self._drive.step(v, w)
+        else:
+            followed = self.realism.command(v, w, self.np_random)
+            held = (*self._last_command, self.realism.latency_s)
+            collided = self._drive.step(*followed, held=held)
+            self._last_command = followed
         self.steps += 1
         self.velocity = (v, w)
 
@@ -243,6 +296,10 @@ class TurtlebotEnv(gym.Env):
         """Write the newest frame into the observation's last slot; update the metric ranges."""
         if self._laser is not None:
             fractions = self._laser.fractions()
+            self._scan = rep117_scan(fractions, self._max_range)
+            if self.realism is not None:
+                self._scan = self.realism.scan(self._scan, self._max_range, self.np_random)
+                fractions = scan_fractions(self._scan, self._max_range)
             self._ranges = fractions * self._max_range
             np.subtract(fractions, 0.5, out=self._newest)  # d/range - 0.5 = fraction - 0.5
         else:
@@ -266,6 +323,7 @@ class TurtlebotEnv(gym.Env):
             "goal": self.goal,
             "event": self.event,
             "ranges": self._ranges,
+            **({"scan": self._scan} if self._laser is not None else {}),
             "velocity": self.velocity,
             "steps": self.steps,
         }

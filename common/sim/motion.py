@@ -1,5 +1,8 @@
 """The two ways the base follows a (v, ω) command for one control step.
 
+Both take an optional `held` (v, w, seconds): with command latency (realism.py) the
+previous command drives the base for the first `seconds` of the step.
+
 `KinematicDrive` (like ROS Stage): the command is followed exactly; the unicycle is
 integrated in closed form (an arc) over the step and the base pose is reset there. No
 physics step; a collision is any overlap of the robot with the obstacle body at the end pose.
@@ -26,6 +29,19 @@ from sguide.common.sim.scene import (
 )
 
 WHEEL_MAX_TORQUE = 1.5  # N·m per wheel motor: ample for the acceleration limits
+# Command latency: the previous (v, w) keeps driving for this many seconds of the step.
+Held = tuple[float, float, float]
+
+
+def wheel_speeds(v: float, w: float) -> tuple[float, float]:
+    """(left, right) wheel rim speeds, m/s, of the differential-drive command (v, w)."""
+    half_turn = w * WHEEL_SEPARATION / 2
+    return v - half_turn, v + half_turn
+
+
+def body_velocity(left: float, right: float) -> tuple[float, float]:
+    """(v, w) of the base whose wheel rims move at (left, right) m/s; wheel_speeds inverted."""
+    return (left + right) / 2, (right - left) / WHEEL_SEPARATION
 
 
 class KinematicDrive:
@@ -42,9 +58,20 @@ class KinematicDrive:
         self._place()
         return self.in_collision()
 
-    def step(self, v: float, w: float) -> bool:
-        """Follow (v, w) for dt; True on collision at the new pose."""
-        dt, yaw = self.dt, self.yaw
+    def step(self, v: float, w: float, held: Held | None = None) -> bool:
+        """Follow (v, w) for dt (after `held`, if given); True on collision at the new pose."""
+        if held is None:
+            self._arc(v, w, self.dt)
+        else:
+            delay = min(max(held[2], 0.0), self.dt)
+            self._arc(held[0], held[1], delay)
+            self._arc(v, w, self.dt - delay)
+        self._place()
+        return self.in_collision()
+
+    def _arc(self, v: float, w: float, dt: float) -> None:
+        """Integrate the unicycle in closed form for `dt` seconds."""
+        yaw = self.yaw
         if abs(w) > 1e-9:
             new_yaw = yaw + w * dt
             r = v / w
@@ -56,8 +83,6 @@ class KinematicDrive:
             self.y += v * dt * math.sin(yaw)
         # Keep yaw in (−π, π] so long episodes do not lose float precision.
         self.yaw = math.atan2(math.sin(new_yaw), math.cos(new_yaw))
-        self._place()
-        return self.in_collision()
 
     def _place(self) -> None:
         half = self.yaw / 2
@@ -136,24 +161,25 @@ class WheelDrive:
         return any(pt[8] <= 0.0 for pt in points)
 
     def _set_wheels(self) -> None:
-        half_turn = self.w_now * WHEEL_SEPARATION / 2
+        left, right = wheel_speeds(self.v_now, self.w_now)
         p.setJointMotorControlArray(
             self.scene.robot,
             self._wheels,
             p.VELOCITY_CONTROL,
-            targetVelocities=[
-                (self.v_now - half_turn) / WHEEL_RADIUS,
-                (self.v_now + half_turn) / WHEEL_RADIUS,
-            ],
+            targetVelocities=[left / WHEEL_RADIUS, right / WHEEL_RADIUS],
             forces=self._forces,
             physicsClientId=self.scene.client,
         )
 
-    def step(self, v: float, w: float) -> bool:
-        """Drive toward (v, w) for control_dt; True on any contact with an obstacle."""
+    def step(self, v: float, w: float, held: Held | None = None) -> bool:
+        """Drive toward (v, w) for control_dt (toward `held`'s command for its first
+        substeps, if given); True on any contact with an obstacle."""
         s = self.scene
         collided = False
-        for _ in range(self.substeps):
+        delayed = 0 if held is None else min(round(held[2] / self.sub_dt), self.substeps)
+        target = (v, w)
+        for i in range(self.substeps):
+            v, w = held[:2] if i < delayed else target  # type: ignore[index]
             # Velocity smoother: move the tracked command toward the target within the limits.
             self.v_now += min(max(v - self.v_now, -self.dv_max), self.dv_max)
             self.w_now += min(max(w - self.w_now, -self.dw_max), self.dw_max)

@@ -2,6 +2,9 @@
 
 Both follow common/obs.py: laser beam i at −fov/2 + i·fov/(n−1), right to left; depth
 images row-major, top row first, left column first, linear z-depth scaled d/range in [0, 1].
+
+A scan as a real driver reports it (REP-117: `inf` no return, `-inf` too close, `NaN`
+invalid) becomes policy input through `scan_fractions`, the same way for the sim and a robot.
 """
 
 from __future__ import annotations
@@ -99,3 +102,25 @@ class DepthCamera:
         buffer = np.asarray(image[3], dtype=np.float32).reshape(-1)
         scaled = self._a / (self.far - self._b * buffer)
         return np.clip(scaled, 0.0, 1.0, out=scaled)
+
+
+def rep117_scan(fractions: np.ndarray, max_range: float) -> np.ndarray:
+    """Ranges in metres as a driver reports them: `inf` where a beam hit nothing in range."""
+    return np.where(fractions >= 1.0, np.inf, fractions * max_range)
+
+
+def scan_fractions(scan: np.ndarray, max_range: float) -> np.ndarray:
+    """Policy input of a REP-117 scan: each range / max_range, in [0, 1].
+
+    `inf` (no return) reads as max range, like a beam that hit nothing; `-inf` (too close) as
+    0; `NaN` (invalid) is interpolated from the nearest valid beams of the same scan (as
+    ROS laser_filters' InterpolationFilter does: no state across scans), or max range when
+    no beam is valid. Finite ranges are clipped to [0, max_range]."""
+    out = np.clip(np.nan_to_num(scan, nan=np.nan, posinf=max_range, neginf=0.0), 0.0, max_range)
+    invalid = np.isnan(out)
+    if invalid.all():
+        out[:] = max_range
+    elif invalid.any():
+        index = np.arange(len(out))
+        out[invalid] = np.interp(index[invalid], index[~invalid], out[~invalid])
+    return out / max_range

@@ -22,7 +22,8 @@ kind = "laser"             # laser | depth
 ```
 
 `load_world(path)` validates every field and raises `WorldError` (a ValueError) naming the
-file, the key and the problem. `resolve_world(name_or_path)` takes a shipped name or a path.
+file, the key and the problem. `resolve_world(name_or_path)` takes a shipped name, a path, or
+"random" (generated worlds, common/sim/worldgen.py). `world_to_toml(world)` writes the format.
 """
 
 from __future__ import annotations
@@ -35,6 +36,8 @@ from typing import Any
 from sguide.common.config import read_toml
 
 WORLDS_DIR = Path(__file__).resolve().parent / "worlds"
+# `--world random`: procedurally generated worlds, a new one every few episodes (env.py).
+RANDOM_WORLD = "random"
 SENSOR_KINDS = ("laser", "depth")
 
 # Kobuki base radius (m): the start pose must leave the whole footprint free.
@@ -297,11 +300,35 @@ def shipped_worlds() -> list[str]:
     return sorted(p.stem for p in WORLDS_DIR.glob("*.toml"))
 
 
+def world_folder(text: str | Path) -> Path | None:
+    """The folder `text` names: a directory, or a shipped set (e.g. "heldout"); else None."""
+    p = Path(text).expanduser()
+    if p.is_dir():
+        return p
+    shipped = WORLDS_DIR / str(text)
+    return shipped if "/" not in str(text) and shipped.is_dir() else None
+
+
+def world_files(folder: Path) -> list[Path]:
+    """The world files (*.toml, sorted) of `folder`; WorldError if it holds none."""
+    files = sorted(folder.glob("*.toml"))
+    if not files:
+        raise WorldError(f"{folder}: the folder holds no world files (*.toml)")
+    return files
+
+
 def resolve_world(world: str | Path | World) -> World:
-    """A World from a shipped name ("stage", "gazebo"), a path to a TOML file, or a World."""
+    """A World from a shipped name ("stage", "gazebo"), a path to a TOML file, or a World.
+
+    "random" gives the first world of the training seed space (common/sim/worldgen.py): the
+    world an env with `--world random` shows before its first reset draws its own."""
     if isinstance(world, World):
         return world
     text = str(world)
+    if text == RANDOM_WORLD:
+        from sguide.common.sim.worldgen import generate_world  # it builds on this module
+
+        return generate_world(0).world
     if text in shipped_worlds():
         return load_world(WORLDS_DIR / f"{text}.toml")
     p = Path(text).expanduser()
@@ -311,3 +338,41 @@ def resolve_world(world: str | Path | World) -> World:
         f"unknown world {text!r}: give a shipped name ({', '.join(shipped_worlds())}) "
         "or the path to a world .toml file"
     )
+
+
+def _toml_number(value: float) -> str:
+    return repr(float(value))
+
+
+def _toml_pair(pair: tuple[float, float]) -> str:
+    return f"[{_toml_number(pair[0])}, {_toml_number(pair[1])}]"
+
+
+def world_to_toml(world: World, header: str = "") -> str:
+    """The world file text of `world` (the format above; `load_world` reads it back equal).
+
+    `header` becomes leading `#` comment lines."""
+    lines = [f"# {line}".rstrip() for line in header.splitlines()]
+    lines += [f"name = {_toml_string(world.name)}", "", "[arena]"]
+    lines += [f"size = {_toml_pair(world.arena_size)}"]
+    lines += [f"wall_thickness = {_toml_number(world.wall_thickness)}"]
+    lines += [f"wall_height = {_toml_number(world.wall_height)}"]
+    for box in world.boxes:
+        lines += ["", "[[boxes]]", f"center = {_toml_pair(box.center)}"]
+        lines += [f"size = {_toml_pair(box.size)}", f"yaw = {_toml_number(box.yaw)}"]
+        lines += [f"height = {_toml_number(box.height)}"]
+    lines += ["", "[start]", f"pose = {_toml_pair(world.start)}"]
+    if world.start_yaw is not None:
+        lines += [f"yaw = {_toml_number(world.start_yaw)}"]
+    lines += ["", "[goals]", f"exclude_center = {_toml_number(world.exclude_center)}"]
+    lines += [f"clearance = {_toml_number(world.clearance)}"]
+    lines += ["", "[sensor]", f"kind = {_toml_string(world.sensor)}", ""]
+    return "\n".join(lines)
+
+
+def _toml_string(text: str) -> str:
+    # A TOML basic string: backslash and quote escaped; control characters are not allowed
+    # in world names (parse_world takes whatever TOML decoded, so refuse them here).
+    if any(ord(ch) < 0x20 for ch in text):
+        raise WorldError(f"world name {text!r}: control characters cannot be written")
+    return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'

@@ -24,7 +24,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 import numpy as np
@@ -75,6 +75,7 @@ class TransitionChunk:
     version: int  # weights version the actor acted with
     batch: TransitionBatch
     priorities: np.ndarray | None = None  # [N] float32 >= 0, the actor's estimate
+    incarnation: int = 0  # random per actor process: a new one means the actor restarted
 
 
 @dataclass
@@ -152,6 +153,10 @@ class LimiterMessage:
     actors: int
     allowance: float
     counted: dict[str, int]
+    epoch: int = 0  # random per replay process: a new one means the replay restarted
+    # Per "<actor>-<incarnation>": chunks below this seq are durable in the replay (logged
+    # or checkpointed); the actor may forget them. The rest it sends again if they get lost.
+    durable: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass
@@ -227,6 +232,7 @@ def encode_transition_chunk(m: TransitionChunk, limits: Limits = DEFAULT_LIMITS)
         "seq": int(m.seq),
         "first": int(m.first),
         "version": int(m.version),
+        "incarnation": int(m.incarnation),
         **_pack_transitions(m.batch),
     }
     if m.priorities is not None:
@@ -250,6 +256,7 @@ def _transition_chunk(
         version=int_field(obj, "version"),
         batch=batch,
         priorities=prio,
+        incarnation=int_field(obj, "incarnation"),
     )
 
 
@@ -527,6 +534,8 @@ def encode_limiter(m: LimiterMessage, limits: Limits = DEFAULT_LIMITS) -> bytes:
             "actors": int(m.actors),
             "allowance": float(m.allowance),
             "counted": {str(k): int(v) for k, v in m.counted.items()},
+            "epoch": int(m.epoch),
+            "durable": {str(k): int(v) for k, v in m.durable.items()},
         },
         limits,
     )
@@ -545,8 +554,9 @@ def _check_limiter(m: LimiterMessage) -> None:
             raise MessageError("range", f"field {name!r} = {getattr(m, name)} must be >= 0")
     if not 1 <= m.actors <= MAX_ACTORS:
         raise MessageError("range", f"field 'actors' = {m.actors} is outside [1, {MAX_ACTORS}]")
-    if any(v < 0 for v in m.counted.values()):
-        raise MessageError("range", "field 'counted' holds a negative count")
+    for name in ("counted", "durable"):
+        if any(v < 0 for v in getattr(m, name).values()):
+            raise MessageError("range", f"field {name!r} holds a negative count")
 
 
 def _limiter(obj: dict, limits: Limits) -> LimiterMessage:
@@ -561,6 +571,8 @@ def _limiter(obj: dict, limits: Limits) -> LimiterMessage:
         actors=int_field(obj, "actors", 1, MAX_ACTORS),
         allowance=float_field(obj, "allowance"),
         counted=_counts(obj, "counted", limits),
+        epoch=int_field(obj, "epoch"),
+        durable=_counts(obj, "durable", limits),
     )
     _check_limiter(msg)
     return msg

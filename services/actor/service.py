@@ -62,6 +62,7 @@ LOG_FIELDS = (
 # Pause after the last chunk before closing, so zenoh sends what is still queued.
 CLOSE_LINGER_S = 0.5
 THROTTLE_SLEEP_S = 0.005  # one pause while this actor's insert allowance is used up
+WAIT_REPORT_S = 5.0  # a wait without progress this long is logged, with whom it waits for
 
 
 def initial_weights(source: ActorSource, cfg: Config) -> dict:
@@ -111,7 +112,9 @@ class ActorService:
         """Declare the sink, the weight source and the stats on `session`; take the first
         weights (at most actor.weights_wait_s from the learner, else local ones)."""
         cfg, run, layout = self.cfg, self.cfg.bus.run_id, self.source.layout
-        self.sink = ZenohSink(session, run, self.actor_id)
+        self.sink = ZenohSink(
+            session, run, self.actor_id, cfg.actor.outbox_chunks, cfg.actor.resend_after_s
+        )
         self.weights = ZenohWeightSource(
             session, run, policy_weight_shapes(layout, cfg), self.logger
         )
@@ -178,6 +181,8 @@ class ActorService:
             "weights_received": self.weights.received,
             "weights_rejected": self.weights.rejects.total,
             "chunks_sent": sink.chunks_sent,
+            "outbox": len(sink.outbox),
+            "chunks_resent": sink.outbox.resent,
             "transitions_sent": sink.transitions_sent,
             "episodes_sent": sink.episodes_sent,
             "episode_return": self.last_return,
@@ -198,6 +203,16 @@ class ActorService:
         now = time.monotonic()
         if msg is not None:
             self.pacer.update(msg, now)
+            resent = self.sink.take_limiter(msg)
+            if resent:
+                self.logger.info(
+                    "sent %d unacknowledged chunk(s) again (replay epoch %x, it had counted %d "
+                    "of my %d transitions)",
+                    resent,
+                    msg.epoch,
+                    msg.counted.get(str(self.actor_id), 0),
+                    self.sink.transitions_sent,
+                )
         fresh = self.pacer.fresh(now)
         if fresh != self.paced:
             self.paced = fresh
@@ -218,14 +233,23 @@ class ActorService:
         return fresh
 
     def may_step(self) -> bool:
+        """False while the outbox is full (the replay has not acknowledged enough) or, with
+        throttle on and a fresh limiter, while this actor's insert share is used up."""
+        if self.sink.outbox.full:
+            return False
+        fresh = self.pacer.fresh(time.monotonic())
+        if not (self.cfg.actor.throttle and fresh):
+            return True
         return self.pacer.may_step(self.loop.env_step, self.sink.transitions_sent, time.monotonic())
 
     def pace(self, stop: threading.Event) -> None:
-        """Before a step: wait while this actor's share of the insert allowance is used up.
-        Its partial chunk goes out first, so that the replay (and the learner) can count it."""
-        if not self.take_limiter() or self.may_step():
+        """Before a step: wait while `may_step` says no. Its partial chunk goes out first, so
+        that the replay (and the learner) can count it. A wait that sees no progress for
+        WAIT_REPORT_S says whom it waits for (and the outbox sends again what may be lost)."""
+        self.take_limiter()
+        if self.may_step():
             return
-        started = time.monotonic()
+        started = report_at = time.monotonic()
         self.throttle_waits += 1
         self.loop.flush()
         while not stop.wait(THROTTLE_SLEEP_S):
@@ -233,7 +257,35 @@ class ActorService:
             if self.may_step():
                 break
             self.presence.tick(self.stats)
+            now = time.monotonic()
+            if now - report_at >= WAIT_REPORT_S:
+                report_at = now
+                self.logger.warning("waiting %.0fs: %s", now - started, self.waiting_for())
         self.throttled_s += time.monotonic() - started
+
+    def waiting_for(self) -> str:
+        """Who this actor waits for, in words (for the log)."""
+        outbox, lim = self.sink.outbox, self.pacer.latest
+        if outbox.full:
+            return (
+                f"the replay to acknowledge {len(outbox)} sent chunk(s) as durable (outbox full; "
+                f"replay epoch {outbox.epoch if outbox.epoch is None else f'{outbox.epoch:x}'})"
+            )
+        uncounted = self.pacer.uncounted(self.loop.env_step, self.sink.transitions_sent)
+        return (
+            f"the learner: the replay's insert allowance is used up (my uncounted transitions "
+            f"{uncounted} >= my share {self.pacer.share:.0f}; replay inserted {lim.inserted}, "
+            f"learner sampled {lim.sampled:.0f} updates)"
+        )
+
+    def drain(self, timeout: float) -> int:
+        """Wait up to `timeout` s for the replay to acknowledge every sent chunk; returns how
+        many are still unacknowledged."""
+        deadline = time.monotonic() + timeout
+        while len(self.sink.outbox) and time.monotonic() < deadline:
+            self.take_limiter()
+            time.sleep(0.02)
+        return len(self.sink.outbox)
 
     def run(self, stop: threading.Event) -> None:
         if not hasattr(self, "loop"):  # stopped while connecting
@@ -247,10 +299,9 @@ class ActorService:
             "paced by the replay's limiter" if throttle else "throttle off",
         )
         while not stop.is_set() and (steps is None or self.loop.env_step < steps):
-            if throttle:
-                self.pace(stop)
-                if stop.is_set():
-                    break
+            self.pace(stop)
+            if stop.is_set():
+                break
             summary = self.loop.step()
             if summary is not None:
                 self.recent.append(summary.event == "reach")
@@ -263,6 +314,13 @@ class ActorService:
         try:
             if hasattr(self, "loop"):
                 self.loop.flush()
+                left = self.drain(self.cfg.actor.drain_s)
+                if left:
+                    self.logger.warning(
+                        "%d sent chunk(s) not acknowledged as durable by the replay within %gs",
+                        left,
+                        self.cfg.actor.drain_s,
+                    )
                 self.presence.publish({**self.stats(), "stopped": 1})
                 self.presence.log("final: ")
                 time.sleep(CLOSE_LINGER_S)

@@ -27,6 +27,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -37,15 +38,25 @@ from sguide.common.interfaces import Weights
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
 from sguide.common.types import SwitchEpisode, TransitionBatch
+from sguide.services.actor.outbox import Outbox
 
 
 class ZenohSink:
     """Publishes an actor's transition chunks and switch episodes."""
 
-    def __init__(self, session: zenoh.Session, run_id: str, actor_id: int) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run_id: str,
+        actor_id: int,
+        outbox_chunks: int = 400,
+        resend_after_s: float = 2.0,
+    ) -> None:
         self.actor_id = int(actor_id)
         self._chunks = bus.declare_publisher(session, keys.transitions(run_id, self.actor_id))
         self._episodes = bus.declare_publisher(session, keys.episodes(run_id, self.actor_id))
+        self.incarnation = int.from_bytes(os.urandom(7), "little")  # this process's chunks
+        self.outbox = Outbox(self.actor_id, self.incarnation, outbox_chunks, resend_after_s)
         self.chunks_sent = 0  # also the next chunk's sequence number
         self.transitions_sent = 0  # also the next transition's sequence number
         self.episodes_sent = 0
@@ -72,10 +83,21 @@ class ZenohSink:
             first=self.transitions_sent,
             version=max(0, int(version)),
             batch=batch,
+            incarnation=self.incarnation,
         )
-        self._chunks.put(m.encode(chunk))
+        payload = m.encode(chunk)
+        self._chunks.put(payload)
+        self.outbox.add(chunk.seq, chunk.first, batch.size, payload, time.monotonic())
         self.chunks_sent += 1
         self.transitions_sent += batch.size
+
+    def take_limiter(self, msg: m.LimiterMessage) -> int:
+        """Forget what the replay holds durably; send again what it may have lost.
+        Returns how many chunks were sent again."""
+        again = self.outbox.take(msg, time.monotonic())
+        for payload in again:
+            self._chunks.put(payload)
+        return len(again)
 
     def add_switch_episode(self, episode: SwitchEpisode, version: int) -> None:
         msg = m.EpisodeMessage(

@@ -12,7 +12,8 @@
   newest weights are evaluated; a restarted evaluator goes on after the last row.
 - Env steps of a row: the replay's ``inserted`` (its stats on
   ``sg/<run>/stats/replay/0``, checkpointed, so it keeps counting across restarts), as
-  heard when the evaluation starts; 0 before the replay has reported.
+  last heard when the evaluation starts (the replay reports about once a second, so it
+  may lag by that much); 0 until the replay has reported.
 - Each result goes out as an EvalMessage on ``sg/<run>/eval`` (cached: a late joiner gets
   the newest) and into this service's stats (``policy_success``, ``policy_best_success``,
   ...), which `sguide status` and the `sguide up` progress line read. Stats keep flowing
@@ -44,7 +45,6 @@ from sguide.services.actor.transport import ZenohWeightSource
 from sguide.services.evaluator.evaluator import EvaluationStopped, PolicyEvaluator
 
 PROG = "sguide evaluator"
-MAX_NICE = 19
 LOG_FIELDS = (
     "weight_version",
     "evaluations",
@@ -69,7 +69,7 @@ class EvaluatorService:
     def __init__(self, cfg: Config, run_dir: Path, logger: logging.Logger) -> None:
         """Build the evaluator (its env, goal set, eval.csv's best) and open the view before
         connecting: a bad world or eval.csv is reported at once."""
-        self.cfg, self.run_dir, self.logger = cfg, run_dir, logger
+        self.cfg, self.logger = cfg, logger
         self.viz = Viz.open(cfg.viz, cfg.bus.run_id, "evaluator", 0, run_dir)
         try:
             self.evaluator = PolicyEvaluator(cfg, run_dir, self.viz)
@@ -82,7 +82,6 @@ class EvaluatorService:
         self.evaluations = 0
         self.evaluating = False
         self.eval_s = 0.0
-        self.last = self.evaluator.last_row  # the newest result (from eval.csv at start)
         self.rejects = m.Rejects("replay stats", logger=logger)
 
     def connect(self, session: zenoh.Session, stop: threading.Event | None = None) -> None:
@@ -129,7 +128,6 @@ class EvaluatorService:
             self.evaluating = False
         self.eval_s = time.monotonic() - started
         self.evaluations += 1
-        self.last = self.evaluator.last_row
         self.next_eval_step = next_due(version, self.cfg.evaluator.eval_every)
         best = self.evaluator.best_success
         self.results.put(
@@ -173,16 +171,17 @@ class EvaluatorService:
             "next_eval_step": self.next_eval_step,
             "eval_s": self.eval_s,
         }
-        if self.last is not None:  # before any evaluation there is no policy figure at all
+        last = self.evaluator.last_row  # the newest result (at start: eval.csv's last row)
+        if last is not None:  # before any evaluation there is no policy figure at all
             values.update(
                 {
-                    "policy_success": float(self.last["success_rate"]),
-                    "policy_crash_rate": float(self.last["crash_rate"]),
-                    "policy_timeout_rate": float(self.last["timeout_rate"]),
-                    "policy_mean_return": float(self.last["mean_return"]),
+                    "policy_success": float(last["success_rate"]),
+                    "policy_crash_rate": float(last["crash_rate"]),
+                    "policy_timeout_rate": float(last["timeout_rate"]),
+                    "policy_mean_return": float(last["mean_return"]),
                     "policy_best_success": self.evaluator.best_success,
-                    "eval_learner_step": float(self.last["learner_step"]),
-                    "eval_env_step": float(self.last["env_step"]),
+                    "eval_learner_step": float(last["learner_step"]),
+                    "eval_env_step": float(last["env_step"]),
                 }
             )
         return values
@@ -231,20 +230,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
 
 
-def check_config(cfg: Config) -> None:
-    ec = cfg.evaluator
-    sc.positive("evaluator", ec, ("eval_every", "stats_every_s", "log_every_s"))
-    sc.require(
-        0 <= ec.nice <= MAX_NICE, "evaluator.nice", f"must be in 0..{MAX_NICE}, got {ec.nice!r}"
-    )
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
     def body() -> int:
-        cfg, run_dir = sc.load_service_config(args)
-        check_config(cfg)
+        cfg, run_dir = sc.load_service_config(args)  # evaluator.* fields check themselves
         logger = sc.setup_logging("evaluator")
         if cfg.evaluator.nice:
             os.nice(cfg.evaluator.nice)

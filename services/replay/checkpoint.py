@@ -33,6 +33,7 @@ class ReplayBooks:
     rng: dict | None = None  # the sampling Generator's bit_generator.state
     counters: dict = field(default_factory=dict)  # the service's Counters, as a dict
     replay_config: dict = field(default_factory=dict)
+    log_generation: int = 0  # the chunk log (chunklog.py) to re-insert from after a crash
 
 
 def save_replay(path: Path, table: Table, books: ReplayBooks) -> Path:
@@ -44,6 +45,7 @@ def save_replay(path: Path, table: Table, books: ReplayBooks) -> Path:
         "rng": json.dumps(books.rng),
         "counters": json.dumps(books.counters),
         "replay": json.dumps(books.replay_config),
+        "log_generation": str(int(books.log_generation)),
     }
     return tensorfile.save(path, KIND, arrays, meta)
 
@@ -61,6 +63,7 @@ def load_replay(path: Path, table: Table) -> ReplayBooks:
             rng=json.loads(meta["rng"]),
             counters=json.loads(meta["counters"]),
             replay_config=json.loads(meta["replay"]),
+            log_generation=int(meta["log_generation"]),
         )
         table.load_state_dict({k[6:]: v for k, v in arrays.items() if k.startswith("table/")})
     except (tensorfile.TensorFileError, KeyError, TypeError, ValueError) as e:

@@ -79,6 +79,8 @@ class ActorSeqs:
     through: int = (
         0  # transitions of the actor's current run through its newest chunk (first + len)
     )
+    incarnation: int = 0  # of the actor process these seqs belong to
+    durable: int = 0  # chunks below this seq are in the log or a checkpoint (acknowledged)
 
     @property
     def gaps(self) -> int:
@@ -92,12 +94,20 @@ class SeqTracker:
     def __init__(self) -> None:
         self.actors: dict[int, ActorSeqs] = {}
 
-    def accept(self, actor: int, seq: int) -> bool:
-        """True if chunk `seq` of `actor` is new (insert it), False for a duplicate."""
-        s = self.actors.setdefault(actor, ActorSeqs())
-        if seq == 0 and s.next_seq > 0 and (not s.missing or s.missing[0] != 0):
+    def accept(self, actor: int, seq: int, incarnation: int = 0) -> bool:
+        """True if chunk `seq` of `actor` is new (insert it), False for a duplicate.
+        A new `incarnation` means the actor process restarted (seqs from 0 again); without
+        one (0), a seq 0 after later ones is taken as a restart."""
+        s = self.actors.setdefault(actor, ActorSeqs(incarnation=incarnation))
+        if incarnation != s.incarnation or (
+            incarnation == 0
+            and seq == 0
+            and s.next_seq > 0
+            and (not s.missing or s.missing[0] != 0)
+        ):
             s.lost += len(s.missing)  # the actor restarted: its old gaps will never fill
-            s.missing, s.next_seq, s.through = [], 0, 0
+            s.missing, s.next_seq, s.through, s.durable = [], 0, 0, 0
+            s.incarnation = incarnation
             s.restarts += 1
         if seq >= s.next_seq:
             s.missing.extend(range(s.next_seq, seq))
@@ -124,6 +134,16 @@ class SeqTracker:
         """{actor id: through} for at most `limit` actors, those in `first` first."""
         ids = sorted(self.actors, key=lambda a: (str(a) not in first, a))[:limit]
         return {str(a): self.actors[a].through for a in ids}
+
+    def mark_durable(self) -> None:
+        """Everything accepted so far is durable (logged and synced, or checkpointed)."""
+        for s in self.actors.values():
+            s.durable = s.missing[0] if s.missing else s.next_seq
+
+    def durable_map(self, first: set[str], limit: int) -> dict[str, int]:
+        """{"<actor>-<incarnation>": durable seq} for at most `limit` actors, `first` first."""
+        ids = sorted(self.actors, key=lambda a: (str(a) not in first, a))[:limit]
+        return {f"{a}-{self.actors[a].incarnation}": self.actors[a].durable for a in ids}
 
     def state(self) -> dict:
         return {str(a): asdict(s) for a, s in self.actors.items()}

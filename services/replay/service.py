@@ -38,19 +38,21 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
-from sguide.common.config import Config, ConfigError
+from sguide.common.config import Config, ConfigError, ReplayConfig
 from sguide.common.rundir import RunDir
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
+from sguide.common.types import TransitionBatch
 from sguide.common.viz import Viz
 from sguide.services import service_common as sc
 from sguide.services.replay.checkpoint import (
@@ -59,6 +61,7 @@ from sguide.services.replay.checkpoint import (
     load_replay,
     save_replay,
 )
+from sguide.services.replay.chunklog import ChunkLog, log_files, read_records
 from sguide.services.replay.limiter import RateLimiter, SeqTracker
 from sguide.services.replay.table import make_table
 
@@ -102,6 +105,21 @@ class Counters:
     checkpoints: int = 0
 
 
+def warm_table_kernels(cfg: ReplayConfig, obs_dim: int) -> None:
+    """Call each numba kernel of a `cfg.kind` table once, on a small throwaway table. The
+    first call compiles it (or loads numba's cache): ~30 s under load on a fresh checkout.
+    Here, before connecting, a stop still ends the process at once; in the serving loop
+    the compile would hold a stop that long."""
+    table = make_table(replace(cfg, capacity=64, resort_every=1), obs_dim)
+    n, obs = 8, np.zeros((8, obs_dim), np.float32)
+    zeros = np.zeros(n, np.float32)
+    table.insert(
+        TransitionBatch(obs, np.zeros((n, 2), np.float32), zeros, obs, zeros, np.zeros(n, np.int8))
+    )
+    drawn = table.sample(4, np.random.default_rng(0))
+    table.update_priorities(drawn.indices, drawn.keys, np.full(4, 2.0))
+
+
 class ReplayService:
     """The table, the limiter and the bus endpoints; `run` until the stop event is set."""
 
@@ -114,6 +132,7 @@ class ReplayService:
         self.obs_dim = layout_for(cfg.sim, cfg.sim.world).dim
         self.batch_size = cfg.ddpg.batch_size
         self.table = make_table(cfg.replay, self.obs_dim)
+        warm_table_kernels(cfg.replay, self.obs_dim)
         rs = cfg.replay_service
         self.limiter = RateLimiter(rs.samples_per_insert, cfg.replay.min_size, rs.error_buffer)
         self.seqs = SeqTracker()
@@ -121,8 +140,15 @@ class ReplayService:
         self.rng = np.random.default_rng(cfg.train.seed + 1)
         self.rejects = m.Rejects("rejects", logger=logger)
         self.path = RunDir(run_dir).replay_checkpoint
+        # Random per process: actors that see a new epoch send their unacknowledged chunks again.
+        self.epoch = int.from_bytes(os.urandom(7), "little")
+        self.log_generation = 0
+        if not resume:  # a fresh table: the old log belongs to the data thrown away
+            for _g, old in log_files(self.path.parent):
+                old.unlink()
         if resume and self.path.exists():
             self.restore()
+        self.replay_log()
         self.insert_rate, self.sample_rate = sc.RateMeter(), sc.RateMeter()
         self.limiter_sent = 0
         self.viz = Viz.open(cfg.viz, cfg.bus.run_id, "replay", 0, run_dir)
@@ -147,26 +173,51 @@ class ReplayService:
 
     # ------------------------------------------------------------------ handling
     def take_chunk(self, item: bus.Received) -> None:
+        self.insert_chunk(item.payload, item.key)
+
+    def insert_chunk(self, payload: bytes, key: str | None) -> bool:
+        """Decode, check and insert one chunk (`key` None: re-inserted from the chunk log);
+        a new one goes into the log. True if it was inserted."""
+        sender = key or "chunk log"
         chunk = self.rejects.decode(
-            m.decode_transition_chunk, item.payload, sender=item.key, obs_dim=self.obs_dim
+            m.decode_transition_chunk, payload, sender=sender, obs_dim=self.obs_dim
         )
         if chunk is None:
-            return
-        if str(chunk.actor) != keys.last_chunk(item.key):
+            return False
+        if key is not None and str(chunk.actor) != keys.last_chunk(key):
             self.rejects.add(
-                "actor", item.key, f"chunk of actor {chunk.actor} on the key of another actor"
+                "actor", key, f"chunk of actor {chunk.actor} on the key of another actor"
             )
-            return
-        if not self.seqs.accept(chunk.actor, chunk.seq):
-            return
+            return False
+        if not self.seqs.accept(chunk.actor, chunk.seq, chunk.incarnation):
+            return False
         try:
             self.table.insert(chunk.batch, chunk.priorities)
         except ValueError as e:  # validated already; a table-side refusal is still not fatal
-            self.rejects.add("insert", item.key, str(e))
-            return
+            self.rejects.add("insert", sender, str(e))
+            return False
         n = chunk.batch.size
         self.seqs.inserted(chunk.actor, n, chunk.first + n)
         self.limiter.inserted += n
+        if key is not None:
+            self.log.append(bytes(payload))
+        return True
+
+    def replay_log(self) -> None:
+        """Re-insert what the chunk log holds beyond the checkpoint, then keep logging."""
+        files = log_files(self.path.parent, self.log_generation)
+        replayed = 0
+        for _g, path in files:
+            for record in read_records(path):
+                replayed += self.insert_chunk(record, None)
+        generation = max([self.log_generation] + [g for g, _ in files])
+        self.log = ChunkLog(self.path.parent, generation)
+        self.seqs.mark_durable()
+        if replayed:
+            self.logger.info(
+                "re-inserted %d chunk(s) from the chunk log (what arrived after the checkpoint)",
+                replayed,
+            )
 
     def take_priorities(self, item: bus.Received) -> None:
         upd = self.rejects.decode(m.decode_priority_update, item.payload, sender=item.key)
@@ -207,8 +258,10 @@ class ReplayService:
 
     def publish_limiter(self) -> None:
         alive = {keys.last_chunk(k) for k in self.actors_alive.update()}
-        counted = self.seqs.counted(alive, m.DEFAULT_LIMITS.max_entries)
-        self.limiter_pub.put(m.encode(self.limiter.message(self.limiter_sent, len(alive), counted)))
+        limit = m.DEFAULT_LIMITS.max_entries
+        msg = self.limiter.message(self.limiter_sent, len(alive), self.seqs.counted(alive, limit))
+        msg.epoch, msg.durable = self.epoch, self.seqs.durable_map(alive, limit)
+        self.limiter_pub.put(m.encode(msg))
         self.limiter_sent += 1
 
     # ------------------------------------------------------------------ stats
@@ -267,8 +320,12 @@ class ReplayService:
 
     # ------------------------------------------------------------------ checkpoints
     def checkpoint(self) -> None:
+        """The table and its books; the chunk log starts a new generation first, so the
+        checkpoint holds everything of the older ones, which are then deleted."""
         self.counters.checkpoints += 1
+        generation = self.log.rotate()
         books = ReplayBooks(
+            log_generation=generation,
             inserted=self.limiter.inserted,
             sampled=self.limiter.sampled,
             seqs=self.seqs.state(),
@@ -277,6 +334,8 @@ class ReplayService:
             replay_config=asdict(self.cfg.replay),
         )
         save_replay(self.path, self.table, books)
+        self.seqs.mark_durable()
+        self.log.drop_before(generation)
 
     def restore(self) -> None:
         try:
@@ -291,6 +350,7 @@ class ReplayService:
                 "fix it, move it away or start with --no-resume"
             ) from None
         self.limiter.inserted, self.limiter.sampled = books.inserted, books.sampled
+        self.log_generation = books.log_generation
         self.logger.info(
             "restored %s: %d transitions, %d inserted, %d actors",
             self.path,
@@ -305,6 +365,8 @@ class ReplayService:
         limiter_every = self.cfg.replay_service.limiter_every_s
         next_checkpoint = time.monotonic() + every if every > 0 else float("inf")
         next_limiter = time.monotonic()
+        sync_every = self.cfg.replay_service.log_sync_s
+        next_sync = time.monotonic() + sync_every
         self.logger.info(
             "serving %s (table %s, capacity %d, min_size %d, R %g, error buffer %g)",
             keys.replay_sample(self.cfg.bus.run_id),
@@ -328,6 +390,10 @@ class ReplayService:
                     break
                 self.answer(q)
                 busy = True
+            if time.monotonic() >= next_sync:
+                if self.log.sync():  # what arrived is durable now: tell the actors
+                    self.seqs.mark_durable()
+                next_sync = time.monotonic() + sync_every
             if time.monotonic() >= next_limiter:
                 self.publish_limiter()
                 next_limiter = time.monotonic() + limiter_every
@@ -352,6 +418,7 @@ class ReplayService:
             self.checkpoint()
             self.logger.info("checkpoint written to %s", self.path)
         finally:
+            self.log.close()
             self.viz.close()
 
 

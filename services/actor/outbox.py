@@ -1,0 +1,79 @@
+"""The actor's outbox: sent chunks kept until the replay says they are durable.
+
+Zero loss across restarts: a chunk leaves the outbox only when the replay's limiter
+message lists it as durable (``durable["<actor>-<incarnation>"]`` = the seq below which
+every chunk of this actor process is in the replay's synced log or a checkpoint). The
+actor sends what is still in the outbox again
+
+- when the replay's ``epoch`` changes (the replay restarted and restored its log, which
+  may lack the newest chunks), and
+- when the replay has counted nothing new of this actor's for `resend_after_s` while
+  chunks are on the way (a router restart dropped them in flight).
+
+The replay drops repeats by (actor, incarnation, seq), so a chunk is stored once. A full
+outbox pauses the actor (`full`): nothing is ever dropped. Pure logic, no bus: the sink
+(transport.py) does the sending.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+from sguide.common.transport import messages as m
+
+
+@dataclass
+class Sent:
+    first: int  # sequence number of the chunk's first transition
+    n: int  # transitions
+    payload: bytes  # the encoded TransitionChunk, sent again as it was
+
+
+class Outbox:
+    """Chunks by seq, oldest first, with the resend decisions."""
+
+    def __init__(self, actor_id: int, incarnation: int, capacity: int, resend_after_s: float):
+        self.key = f"{actor_id}-{incarnation}"
+        self.actor = str(actor_id)
+        self.capacity, self.resend_after_s = int(capacity), float(resend_after_s)
+        self.chunks: OrderedDict[int, Sent] = OrderedDict()
+        self.epoch: int | None = None  # of the replay that sent the newest limiter message
+        self.counted = 0  # transitions of this actor the replay had counted, newest message
+        self.progress_at = 0.0  # monotonic time the replay last counted something new
+        self.acked_at = 0.0
+        self.resent = 0  # chunks sent again, in all
+
+    def __len__(self) -> int:
+        return len(self.chunks)
+
+    @property
+    def full(self) -> bool:
+        return len(self.chunks) >= self.capacity
+
+    def add(self, seq: int, first: int, n: int, payload: bytes, now: float) -> None:
+        if not self.chunks:
+            self.progress_at = now  # the stall clock runs only while something is on the way
+        self.chunks[seq] = Sent(first, n, payload)
+
+    def take(self, msg: m.LimiterMessage, now: float) -> list[bytes]:
+        """Apply a limiter message; returns the payloads to send again (oldest first)."""
+        durable = msg.durable.get(self.key)
+        if durable is not None:
+            while self.chunks and next(iter(self.chunks)) < durable:
+                self.chunks.popitem(last=False)
+                self.acked_at = now
+        counted = msg.counted.get(self.actor, 0)
+        restarted = self.epoch is not None and msg.epoch != self.epoch
+        self.epoch = msg.epoch
+        if counted != self.counted:
+            self.counted, self.progress_at = counted, now
+        if restarted:
+            again = list(self.chunks.values())
+        elif self.chunks and now - self.progress_at >= self.resend_after_s:
+            again = [s for s in self.chunks.values() if s.first + s.n > counted]
+        else:
+            return []
+        self.progress_at = now
+        self.resent += len(again)
+        return [s.payload for s in again]
