@@ -1,4 +1,5 @@
-"""`sguide eval`: a controller (PID, OA, random) or a trained DDPG policy alone.
+"""`sguide eval`: a controller (PID, OA, random, the MoveBase and Oracle planners) or a trained
+DDPG policy alone.
 
 The DDPG policy is evaluated alone: no noise, switch off. Episodes use a fixed goal set
 drawn from `--seed`, so two evaluations with the same seed see the same goals and
@@ -18,14 +19,20 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from sguide.common.config import Config, ConfigError, load_config
 from sguide.common.controllers import Controllers, clip_action
+from sguide.common.planners import PLANNERS
 from sguide.common.progress import Progress
 
+if TYPE_CHECKING:
+    from sguide.common.sim.world import World
+
 ActFn = Callable[[np.ndarray, dict], np.ndarray]
+CONTROLLER_NAMES = ("pid", "oa", "random", *PLANNERS)
 
 
 @dataclass
@@ -93,10 +100,19 @@ def pooled(results: list[EvalResult]) -> EvalResult:
     )
 
 
-def controller_act(name: str, layout, cfg: Config, seed: int) -> ActFn:
-    """An act function for a heuristic controller alone.
+def controller_act(
+    name: str, layout, cfg: Config, seed: int, world_of: Callable[[], World] | None = None
+) -> ActFn:
+    """An act function for a heuristic controller or a planner baseline alone.
 
-    OA alone has no DDPG policy to take v from: it drives at `controllers.oa_alone_v`."""
+    OA alone has no DDPG policy to take v from: it drives at `controllers.oa_alone_v`. The
+    planners (common/planners) read the world the env runs now from `world_of()`."""
+    if name in PLANNERS:
+        if world_of is None:
+            raise ValueError(f"controller {name!r} needs the world: pass world_of")
+        from sguide.common.planners.move_base import MoveBase  # networkx only when planning
+
+        return MoveBase(name, world_of, layout, cfg.sim)
     ctl = Controllers(layout, cfg.controllers, cfg.sim)
     rng = np.random.default_rng(seed)
     cruise = cfg.controllers.oa_alone_v
@@ -108,7 +124,7 @@ def controller_act(name: str, layout, cfg: Config, seed: int) -> ActFn:
         low = np.array([cfg.sim.v_min, -cfg.sim.w_max])
         high = np.array([cfg.sim.v_max, cfg.sim.w_max])
         return lambda obs, info: clip_action(rng.uniform(low, high), cfg.sim)
-    raise ValueError(f"unknown controller {name!r}: choose pid, oa or random")
+    raise ValueError(f"unknown controller {name!r}: choose {', '.join(CONTROLLER_NAMES)}")
 
 
 def policy_act(policy) -> ActFn:
@@ -139,7 +155,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     who = p.add_mutually_exclusive_group(required=True)
     who.add_argument(
-        "--controller", choices=("pid", "oa", "random"), help="a heuristic controller alone"
+        "--controller",
+        choices=CONTROLLER_NAMES,
+        help="a heuristic controller or a planner baseline alone (movebase: no map; oracle: "
+        "the world's true map)",
     )
     who.add_argument(
         "--policy", type=Path, help="a DDPG policy file (policy.safetensors from sguide train)"
@@ -192,7 +211,7 @@ def main(argv: list[str]) -> int:
         act, title = policy_act(policy), f"DDPG policy {args.policy} alone"
     else:
         act, title = (
-            controller_act(args.controller, layout, cfg, args.seed),
+            controller_act(args.controller, layout, cfg, args.seed, lambda: env.unwrapped.world),
             f"{args.controller.upper()} alone",
         )
     per_world: dict[str, EvalResult] = {}

@@ -6,6 +6,7 @@ stack) read and write the same files, so either continues a run the other began:
 | path                                   | written by                          |
 |----------------------------------------|-------------------------------------|
 | ``learner/checkpoint.safetensors``     | the learning loop (train, learner)  |
+| ``learner/progress.json``              | sguide learner: its generation (starts) and newest broadcast step |
 | ``replay/checkpoint.safetensors``      | the replay table's owner            |
 | ``train/checkpoint.safetensors``       | sguide train only: its actor's RNG, noise, guidance — for an exact resume |
 | ``policy.safetensors``                 | the newest DDPG policy              |
@@ -28,6 +29,10 @@ class RunDir:
     @property
     def learner_checkpoint(self) -> Path:
         return self.root / "learner" / "checkpoint.safetensors"
+
+    @property
+    def learner_progress(self) -> Path:
+        return self.root / "learner" / "progress.json"
 
     @property
     def replay_checkpoint(self) -> Path:

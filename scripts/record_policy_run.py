@@ -33,7 +33,8 @@ from sguide.common.viz.web import (
     saturated_pixels,
 )
 
-STEADY_S = 60.0  # at most this long for the drawing to stop changing once everything shows
+STEADY_S = 30.0  # the picture is done when it has not changed for this long
+POLL_S = 5.0
 
 
 def record(policy: Path, out_dir: Path, episodes: int) -> Path:
@@ -92,19 +93,23 @@ def _not_drawn(image: Image.Image) -> list[str]:
     return missing
 
 
-def screenshot(recordings: list[Path], out: Path, timeout_s: float = 300.0) -> Path:
+def screenshot(recordings: list[Path], out: Path, timeout_s: float = 900.0) -> Path:
+    """The viewer on `recordings` once everything shows and the picture has stopped changing:
+    the viewer takes data in at its own pace (minutes for a few MB on a software rasteriser),
+    following the newest, so the last episodes appear last."""
+    deadline = time.monotonic() + timeout_s
     with WebViewer(recordings) as viewer, Browser() as browser:
         page = browser.open(viewer.url)
         image = page.wait_for(_not_drawn, timeout_s=timeout_s)
-        # The viewer keeps loading for a while after the first picture: wait until it settles.
-        deadline = time.monotonic() + STEADY_S
-        while time.monotonic() < deadline:
-            time.sleep(3.0)
+        steady_since = time.monotonic()
+        while time.monotonic() - steady_since < STEADY_S:
+            if time.monotonic() > deadline:
+                raise ViewerError(f"the view was still changing after {timeout_s:.0f} s")
+            time.sleep(POLL_S)
             newer = page.screenshot()
-            changed = np.mean(np.any(np.asarray(newer) != np.asarray(image), axis=-1))
+            if np.mean(np.any(np.asarray(newer) != np.asarray(image), axis=-1)) > 0.001:
+                steady_since = time.monotonic()
             image = newer
-            if changed < 0.001:
-                break
     out.parent.mkdir(parents=True, exist_ok=True)
     image.save(out)
     return out

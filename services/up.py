@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import hashlib
+import json
 import math
 import os
 import re
@@ -38,6 +39,7 @@ from sguide.common.config import ConfigError, load_config
 from sguide.common.rundir import RunDir
 from sguide.common.transport import keys
 from sguide.common.transport.bus import install_shutdown
+from sguide.services.books import run_books
 from sguide.services.replay.checkpoint import ReplayCheckpointError, env_steps_done
 
 TEMPLATE = deploy.ROOT / "supervisord.conf.template"  # package data: works from a wheel too
@@ -526,11 +528,16 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
         print(f"sguide up: stopped; logs in {os.path.relpath(stack.log_dir)}", flush=True)
+        try:  # the run's books, as the last line: what was sent against what was stored
+            books = run_books(stack.run_dir)
+        except (OSError, ValueError, KeyError) as e:
+            books = {"error": f"cannot read the run's books: {e}"}
         run = RunDir(stack.run_dir)
         for what, path in (("policy", run.policy), ("best policy", run.policy_best)):
             if path.is_file():
                 rel = os.path.relpath(path)
                 print(f"sguide up: {what} {rel} (sguide eval --policy {rel})", flush=True)
+        print(json.dumps(books), flush=True)
     return rc
 
 

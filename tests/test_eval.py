@@ -104,3 +104,54 @@ def test_missing_or_bad_policy_file_is_a_clear_error(tmp_path):
         timeout=120,
     )
     assert r.returncode == 2 and "bad.safetensors" in r.stderr
+
+
+def _eval_fails(*args: str) -> str:
+    r = subprocess.run(
+        [sys.executable, "-m", "sguide.cli", "eval", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2, r.stdout
+    return r.stderr
+
+
+def test_world_dir_reports_each_world_and_the_total(tmp_path):
+    from sguide.common.sim.world import world_to_toml
+    from sguide.common.sim.worldgen import generate_world
+
+    for seed in (3, 4):
+        g = generate_world(seed)
+        (tmp_path / f"{g.world.name}.toml").write_text(world_to_toml(g.world))
+    args = ("--controller", "pid", "--episodes", "4", "--seed", "2")
+    total, r = _eval(*args, "--world", str(tmp_path))
+    keys = {"success_rate", "crash_rate", "timeout_rate", "mean_return", "episodes"}
+    assert set(total) == keys | {"per_world"}
+    assert set(total["per_world"]) == {"gen-3", "gen-4"}
+    assert total["episodes"] == 8
+    for name, result in total["per_world"].items():
+        assert set(result) == keys and result["episodes"] == 4
+        # The same as evaluating that world's file alone with the same goal seed.
+        alone, _ = _eval(*args, "--world", str(tmp_path / f"{name}.toml"))
+        assert alone == result
+        assert f"in world {name}" in r.stdout
+    for key in ("success_rate", "crash_rate", "timeout_rate", "mean_return"):
+        per = [result[key] for result in total["per_world"].values()]
+        assert total[key] == pytest.approx(sum(per) / 2)
+
+
+def test_empty_world_dir_or_a_bad_world_file_is_a_clear_error(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    err = _eval_fails("--controller", "pid", "--world", str(empty))
+    assert str(empty) in err and "no world files" in err
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "a.toml").write_text((Path(OPEN)).read_text())
+    (bad / "b.toml").write_text(Path(OPEN).read_text().replace('kind = "laser"', 'kind = "sonar"'))
+    err = _eval_fails("--controller", "pid", "--world", str(bad))
+    assert "b.toml" in err and "sensor.kind" in err and "sonar" in err
+    (bad / "b.toml").write_bytes(b"\xff\xfe not toml")
+    err = _eval_fails("--controller", "pid", "--world", str(bad))
+    assert "b.toml" in err

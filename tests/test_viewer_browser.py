@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import csv
 import importlib.util
+import math
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from PIL import Image
 
@@ -39,6 +41,7 @@ from sguide.common.viz.web import (
     panel_boxes,
     saturated_pixels,
 )
+from sguide.common.viz.world import ROBOT_RADIUS, WALL_COLOR
 
 pytestmark = [
     pytest.mark.slow,  # a real browser on a real run
@@ -52,7 +55,7 @@ pytestmark = [
 SMALL_WORLD = """
 name = "small"
 [arena]
-size = [3.0, 3.0]
+size = [3.0, 3.0]  # ARENA_M
 [[boxes]]
 center = [0.9, 0.0]
 size = [0.3, 0.8]
@@ -64,7 +67,8 @@ clearance = 0.3
 [sensor]
 kind = "laser"
 """
-MAP_MARKS = ("DDPG", "PID", "OA", "reach", "crash")
+ARENA_M = 3.0  # the small world's width
+CONTROLLERS = ("DDPG", "PID", "OA")
 DRAWN = 150  # coloured pixels of a drawn curve (a plot legend's swatch alone is ~50)
 LOAD_S = 300.0  # the first frame with data
 SWITCH_S = 150.0  # a newly sent layout drawn
@@ -93,6 +97,16 @@ def _drawn(image: Image.Image, box: tuple[int, int, int, int]) -> bool:
     return saturated_pixels(image, box) >= DRAWN
 
 
+def robot_disc_pixels(image: Image.Image) -> float:
+    """The area of the robot's disc on the map, scaled from the arena's outline."""
+    left, top, right, bottom = panel_boxes(image.size)["map"]
+    px = np.asarray(image.crop((left, top, right, bottom)), dtype=np.int64)
+    xs = np.nonzero((np.abs(px - np.array(WALL_COLOR)).max(axis=2) <= 6).any(axis=0))[0]
+    assert len(xs), "the map shows the arena's walls"
+    per_metre = (xs.max() - xs.min()) / ARENA_M
+    return math.pi * (ROBOT_RADIUS * per_metre) ** 2
+
+
 def test_the_live_view_shows_a_real_run_in_a_real_browser(run: Path, tmp_path: Path) -> None:
     with (run / "metrics.csv").open() as f:
         episodes = list(csv.DictReader(f))
@@ -112,7 +126,11 @@ def test_the_live_view_shows_a_real_run_in_a_real_browser(run: Path, tmp_path: P
 
         def first_tabs_missing(image: Image.Image) -> list[str]:
             boxes = panel_boxes(image.size)
-            missing = [f"{name} on the map" for name in missing_on_map(image, MAP_MARKS)]
+            # More of each controller's colour than the robot's disc alone (it wears the colour
+            # of whoever drives), and some of each end marker's.
+            least = round(robot_disc_pixels(image)) + 500
+            missing = [f"{n} on the map" for n in missing_on_map(image, CONTROLLERS, least)]
+            missing += [f"{n} on the map" for n in missing_on_map(image, ("reach", "crash"))]
             legend = boxes["legend"]
             missing += [
                 f"{name} in the legend"
@@ -135,9 +153,6 @@ def test_the_live_view_shows_a_real_run_in_a_real_browser(run: Path, tmp_path: P
             if page.last_image is not None:
                 page.last_image.save(tmp_path / "failed.png")  # for whoever reads the failure
         image.save(tmp_path / "view.png")
-        boxes = panel_boxes(image.size)
-        # The map shows the markers, not the legend's dots: the legend lies outside its box.
-        assert color_pixels(image, boxes["map"], LEGEND_COLORS["crash"]) > 100
 
         # Every other curve tab: a layout with that tab open, sent to the viewer.
         for curves_tab, stats_tab in (
@@ -182,5 +197,5 @@ def test_a_browser_without_webgl_fails_with_the_consoles_reason(run: Path) -> No
     with WebViewer(recordings) as viewer, Browser(args=no_webgl) as browser:
         page = browser.open(viewer.url)
         with pytest.raises(ViewerError, match="webgl2 not available") as failed:
-            page.wait_for(lambda image: missing_on_map(image, MAP_MARKS), timeout_s=LOAD_S)
+            page.wait_for(lambda image: missing_on_map(image, CONTROLLERS), timeout_s=LOAD_S)
     assert "the viewer failed" in str(failed.value)

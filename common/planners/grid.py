@@ -83,10 +83,8 @@ class SeenMap:
         for x, y in points:
             i, j = self.grid.cell(x, y)
             self.hits[i, j] = (x, y)
-            if self.occupied[i, j]:
-                continue
+            new += not self.occupied[i, j]
             self.occupied[i, j] = True
-            new += 1
             rows, cols = self.grid.window(x, y, self.reach)
             d = np.hypot(self._xs[rows, cols] - x, self._ys[rows, cols] - y)
             np.minimum(self.clearance[rows, cols], d, out=self.clearance[rows, cols])

@@ -8,23 +8,23 @@ inflated grid) and a DWA local planner on the laser, at the policy's 5 Hz and ac
 
 Both remember the laser's hits, so the local planner still avoids an obstacle that has left
 the field of view. Each is an `act(obs, info)` function for `sguide eval`: `info` gives the
-pose and the goal, the observation the newest scan.
+pose and the goal, the observation the newest scan, `world_of()` the world file.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from sguide.common.config import SimConfig
 from sguide.common.obs import ObsLayout
+from sguide.common.planners import PLANNERS
 from sguide.common.planners.dwa import DWA
 from sguide.common.planners.global_plan import PathTracker, plan_path
 from sguide.common.planners.grid import Grid, SeenMap, world_clearance
 from sguide.common.sim.world import ROBOT_RADIUS, World
-
-PLANNERS = ("oracle", "movebase")
 
 
 @dataclass(frozen=True)
@@ -45,9 +45,7 @@ class PlannerSettings:
         return ROBOT_RADIUS + self.clearance
 
 
-def scan_points(
-    layout: ObsLayout, obs: np.ndarray, pose: tuple[float, float, float]
-) -> np.ndarray:
+def scan_points(layout: ObsLayout, obs: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
     """The newest scan's hits (beams that returned before their maximum range), world frame."""
     ranges = layout.latest_ranges(obs)
     angles = layout.beam_angles()
@@ -65,22 +63,27 @@ class MoveBase:
     def __init__(
         self,
         name: str,
-        world: World,
+        world_of: Callable[[], World],
         layout: ObsLayout,
         sim: SimConfig,
         settings: PlannerSettings | None = None,
     ) -> None:
+        """`world_of()` is the world the env runs now: read at each episode's first step."""
         if name not in PLANNERS:
             raise ValueError(f"unknown planner {name!r}: choose {' or '.join(PLANNERS)}")
-        self.name, self.layout = name, layout
+        self.name, self.world_of, self.layout = name, world_of, layout
         self.settings = s = settings or PlannerSettings()
-        self.grid = Grid.for_world(world, s.resolution)
-        self.true_clearance = world_clearance(world, self.grid) if name == "oracle" else None
         self.dwa = DWA(sim, s.horizon, s.safety)
-        self.seen = SeenMap(self.grid, s.inflation)
+        self.world: World | None = None
         self.tracker: PathTracker | None = None
         self.since_plan = 0
         self.replans = 0  # plans made in the current episode
+
+    def set_world(self, world: World) -> None:
+        """Build the grid of `world`, and for the oracle its true clearances."""
+        self.world = world
+        self.grid = Grid.for_world(world, self.settings.resolution)
+        self.true_clearance = world_clearance(world, self.grid) if self.name == "oracle" else None
 
     def planning_clearance(self) -> np.ndarray:
         """The grid the global planner searches: the true map, or what has been seen."""
@@ -92,7 +95,9 @@ class MoveBase:
             self.grid, self.planning_clearance(), position, goal, s.lethal, s.inflation
         )
         # No way through what is known: head straight for the goal, the DWA keeps it safe.
-        self.tracker = PathTracker(waypoints if waypoints is not None else np.stack([position, goal]))
+        self.tracker = PathTracker(
+            waypoints if waypoints is not None else np.stack([position, goal])
+        )
         self.since_plan = 0
         self.replans += 1
 
@@ -108,6 +113,9 @@ class MoveBase:
 
     def __call__(self, obs: np.ndarray, info: dict) -> np.ndarray:
         if info.get("steps", 0) == 0:  # a new episode: forget the last one's hits and plan
+            world = self.world_of()
+            if world != self.world:
+                self.set_world(world)
             self.seen = SeenMap(self.grid, self.settings.inflation)
             self.tracker = None
             self.replans = 0

@@ -27,8 +27,15 @@ depth), `pose` (x, y, yaw), `goal`, `distance`, `velocity`, `steps`, `client` (p
   the executed (clipped) command; after max_steps (200) truncated=True, terminated=False.
   Stepping a finished episode raises RuntimeError.
 - info: distance (m), pose (x, y, yaw), goal (x, y), event (None | "reach" | "crash" |
-  "timeout"), ranges (latest scan in metres, float64 [beams]; depth worlds: the centre
-  image row as ranges [width]), velocity (executed v, w), steps (in this episode).
+  "timeout"), ranges (latest scan in metres as the observation reads it, float64 [beams];
+  depth worlds: the centre image row as ranges [width]), scan (laser worlds: the latest scan
+  as a driver reports it, REP-117: inf no return, NaN invalid), velocity (commanded v, w),
+  steps (in this episode).
+- world "random" (config.world): generated worlds (worldgen.py), a new one drawn from the
+  reset's seed every `config.world_every` episodes; a reset given a goal keeps the world.
+  `set_world(world)` moves an env to another world of the same sensor (resetSimulation:
+  nothing leaks). `realism` (realism.py): laser noise and REP-117 dropouts, command
+  latency, wheel tracking error and slip; config.realism "auto" = on only for "random".
 - Collision: kinematic mode, any overlap of the base cylinder with a wall or box at the
   end of the step (getClosestPoints); wheels mode, any contact of any robot link with them
   during the physics substeps. The floor never counts.
@@ -37,6 +44,8 @@ depth), `pose` (x, y, yaw), `goal`, `distance`, `velocity`, `steps`, `client` (p
 - close() disconnects its own p.DIRECT client; several envs coexist in one process.
 
 Helpers: `layout_for(cfg, world) -> ObsLayout`, `resolve_world(name_or_path) -> World`,
+`generate_world(seed) -> Generated` (worldgen.py), `world_problems(world, clearance)`
+(occupancy.py: the reachability check),
 `load_world(path) -> World`, `shipped_worlds() -> list[str]`, `WorldError(ValueError)`,
 `sample_goal(world, rng) -> (x, y)`, `sample_goal_set(world, n, seed) -> [((x, y), yaw)]`
 (deterministic; pass as reset options for fixed evaluation sets).

@@ -113,6 +113,9 @@ class WeightsMessage:
     step: int
     time: float  # sender wall clock (time.time()), for latency / lag
     weights: dict[str, np.ndarray]
+    # Counts the learner's starts: weights of a newer generation replace any of an older
+    # one whatever their versions (a restarted learner resumes from an earlier step).
+    generation: int = 0
 
 
 @dataclass
@@ -427,6 +430,7 @@ def encode_weights(m: WeightsMessage, limits: Limits = DEFAULT_LIMITS) -> bytes:
             "version": int(m.version),
             "step": int(m.step),
             "time": float(m.time),
+            "generation": int(m.generation),
             "tensors": weights_to_bytes(m.weights),
         },
         limits,
@@ -442,6 +446,7 @@ def _weights(obj: dict, limits: Limits) -> WeightsMessage:
         step=int_field(obj, "step"),
         time=float_field(obj, "time"),
         weights=weights_from_bytes(data, limits),
+        generation=int_field(obj, "generation"),
     )
 
 

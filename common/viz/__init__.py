@@ -9,7 +9,7 @@ Sinks (`VizConfig.sink`): ``save`` writes ``<run dir>/viz/<service>-<instance>.r
 ``spawn`` starts a local viewer on 127.0.0.1:`spawn_port`; ``connect`` streams to the viewer
 at `url`; ``off`` makes every call a cheap no-op. A viewer that is absent never blocks or
 crashes a service: setup errors become a `VizSinkWarning` and the file sink is used instead,
-and a viewer that goes away later only severs the stream (see `common.viz_sinks`).
+and a viewer that goes away later only severs the stream (see `common.viz.sinks`).
 
 API (call from one thread per `Viz`)::
 
@@ -284,7 +284,7 @@ class Viz(ScalarLogging):
 
     # ------------------------------------------------------------------ world and episodes
     def log_world(self, world: Any) -> None:
-        """Arena walls and obstacles, static. `world`: see `common.viz_world.world_geometry`."""
+        """Arena walls and obstacles, static. `world`: see `common.viz.world.world_geometry`."""
         if self._rec is None:
             return
         geo = world_geometry(world)

@@ -11,7 +11,10 @@ Facts checked with rerun-sdk 0.46 and Debian's Chromium 156 on a machine without
   `BROWSER=true` turns that off. The wrapper `python -m rerun_cli` does not pass a SIGTERM
   on to the binary, so the binary is started directly, in a process group of its own.
 - The viewer renders on SwiftShader with `?renderer=webgl` and the ANGLE flags below; the
-  WebGPU path fails there. On a busy 2-core machine the first frame with data takes 20-90 s.
+  WebGPU path fails there. On a busy 2-core machine the first frame with data takes 20-90 s,
+  and the viewer takes the recording in from its gRPC proxy at its own pace (minutes for a
+  few MB), following the newest data: the last episodes appear last.
+- A layout sent to the proxy with the recording's id (`send_blueprint`) replaces the open one.
 - Points are drawn as shaded discs: colours are matched by chromaticity, not exactly.
 Nothing here listens on anything but 127.0.0.1.
 """
@@ -43,6 +46,7 @@ from sguide.common.viz.world import LEGEND
 
 RRD_MAGIC = b"RRF2"  # the first bytes of every .rrd file rerun-sdk 0.46 writes
 VIEWPORT = (1600, 900)  # CSS pixels of the browser page (and of every screenshot)
+SCREENSHOT_MS = 180_000  # Playwright's default of 30 s is too short for a busy SwiftShader
 CHROMIUM_FLAGS = (
     "--no-sandbox",  # as root in a container
     "--use-gl=angle",  # WebGL on the SwiftShader software rasteriser
@@ -202,7 +206,13 @@ class ViewerPage:
         page.on("pageerror", lambda e: self.console.append(f"pageerror: {e}"))
 
     def screenshot(self, path: Path | None = None) -> Image.Image:
-        png = self.page.screenshot(path=str(path) if path else None)
+        """The page as it is drawn now (a busy software rasteriser can take a minute)."""
+        from playwright.sync_api import Error as PlaywrightError
+
+        try:
+            png = self.page.screenshot(path=str(path) if path else None, timeout=SCREENSHOT_MS)
+        except PlaywrightError as e:
+            raise ViewerError(f"no screenshot of the viewer: {e}") from None
         return Image.open(io.BytesIO(png)).convert("RGB")
 
     def panics(self) -> list[str]:

@@ -7,7 +7,8 @@ actor.replay_wait_s for the replay to subscribe to its transitions (so the first
 are not sent to nobody). It never waits on the learner: at start it waits at most
 actor.weights_wait_s for the learner's (cached) weights, then
 acts with locally initialised ones, version 0 (the learner's own step-0 weights: same
-seed, same construction) until newer ones arrive. Seeded with train.seed + actor id.
+seed, same construction) until newer ones arrive. Seeded with train.seed + actor id (and differently
+for a restarted process of the same id, so it does not repeat its predecessor's experience).
 
 Pacing (actor.throttle, default on): before each step the actor checks its share of the
 replay's insert allowance (``sg/<run>/replay/limiter``, services/actor/transport.py
@@ -46,6 +47,7 @@ from sguide.services import service_common as sc
 from sguide.services.actor.loop import ActorLoop
 from sguide.services.actor.sources import ActorSource, make_source
 from sguide.services.actor.transport import Pacer, ZenohLimiter, ZenohSink, ZenohWeightSource
+from sguide.services.books import books_dir, write_actor_books
 
 PROG = "sguide actor"
 LOG_FIELDS = (
@@ -62,6 +64,7 @@ LOG_FIELDS = (
 # Pause after the last chunk before closing, so zenoh sends what is still queued.
 CLOSE_LINGER_S = 0.5
 THROTTLE_SLEEP_S = 0.005  # one pause while this actor's insert allowance is used up
+RESTART_SEED_STRIDE = 100_003  # seed offset per earlier process of the same actor id
 WAIT_REPORT_S = 5.0  # a wait without progress this long is logged, with whom it waits for
 
 
@@ -99,6 +102,8 @@ class ActorService:
         self.throttled_s = 0.0  # time spent waiting for the allowance
         self.throttle_waits = 0
         self.viz = self._open_viz(run_dir)
+        self.run_dir = run_dir
+        self.books_at = 0.0  # monotonic time the books file was last written
 
     def _open_viz(self, run_dir: Path | None) -> Viz:
         viz = Viz.open(self.cfg.viz, self.cfg.bus.run_id, "actor", self.actor_id, run_dir)
@@ -165,11 +170,20 @@ class ActorService:
             Policy(layout, cfg),
             self.sink,
             self.weights,
-            seed=cfg.train.seed + self.actor_id,
+            seed=self.seed(),
             actor_id=self.actor_id,
             observer=self.viz.observe if self.viz.enabled else None,
         )
         self.step_rate(0)
+
+    def seed(self) -> int:
+        """train.seed + actor id; a restarted actor process (an earlier one of this id left
+        its books in the run) draws other episodes, or it would repeat its predecessor's
+        experience transition for transition."""
+        earlier = 0
+        if self.run_dir is not None:
+            earlier = len(list(books_dir(self.run_dir).glob(f"actor-{self.actor_id}-*.json")))
+        return self.cfg.train.seed + self.actor_id + RESTART_SEED_STRIDE * earlier
 
     def stats(self) -> dict[str, float]:
         loop, sink = self.loop, self.sink
@@ -307,6 +321,21 @@ class ActorService:
                 self.recent.append(summary.event == "reach")
                 self.last_return = summary.episode_return
             self.presence.tick(self.stats)
+            if time.monotonic() - self.books_at >= self.cfg.actor.stats_every_s:
+                self.write_books()
+
+    def write_books(self) -> None:
+        """What this process has sent, for the run's books (services/books.py)."""
+        self.books_at = time.monotonic()
+        if self.run_dir is not None:
+            sink = self.sink
+            write_actor_books(
+                self.run_dir,
+                self.actor_id,
+                sink.incarnation,
+                sink.chunks_sent,
+                sink.transitions_sent,
+            )
 
     def close(self) -> None:
         """Flush the partial chunk, send final stats, undeclare (before the session
@@ -314,6 +343,7 @@ class ActorService:
         try:
             if hasattr(self, "loop"):
                 self.loop.flush()
+                self.write_books()
                 left = self.drain(self.cfg.actor.drain_s)
                 if left:
                     self.logger.warning(

@@ -129,6 +129,8 @@ class ZenohWeightSource:
         self.received = 0  # messages that brought a newer version
         self._lock = threading.Lock()
         self._version = -1
+        self._generation = -1
+        self._renewed = False  # weights of a newer learner generation not yet polled
         self._weights: Weights = {}
         self._inbox = bus.Inbox.latest(session, keys.weights(run_id))
         self._stop = threading.Event()
@@ -149,7 +151,11 @@ class ZenohWeightSource:
                 self.rejects.reject(e, item.key)
                 continue
             with self._lock:
-                if msg.version > self._version:
+                newer = (msg.generation, msg.version) > (self._generation, self._version)
+                if newer:
+                    if msg.generation > self._generation and self._version >= 0:
+                        self._renewed = True  # a restarted learner: take it whatever its step
+                    self._generation = msg.generation
                     self._version, self._weights = msg.version, msg.weights
                     self.received += 1
 
@@ -175,8 +181,11 @@ class ZenohWeightSource:
         return _wait(lambda: self.version >= 0, timeout, stop, idle)
 
     def poll(self, have: int) -> tuple[int, Weights] | None:
+        """The newest weights if their version is above `have`, or if a restarted learner
+        (a newer generation) sent them — its versions may be below what the actor had."""
         with self._lock:
-            if self._version > have:
+            if self._version > have or self._renewed:
+                self._renewed = False
                 return self._version, self._weights
         return None
 

@@ -30,6 +30,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import queue
 import sys
@@ -43,6 +44,7 @@ import numpy as np
 import torch
 import zenoh
 
+from sguide.common.atomic import atomic_write_bytes
 from sguide.common.config import Config, ConfigError
 from sguide.common.rundir import RunDir
 from sguide.common.transport import bus, keys
@@ -55,6 +57,7 @@ from sguide.services.learner.learner import Learner
 from sguide.services.learner.loop import LearningLoop, LoopSchedule
 
 PROG = "sguide learner"
+PROGRESS_EVERY_S = 1.0  # learner/progress.json: how stale "updates lost" may be
 MAX_BACKOFF_FACTOR = 16  # repeated refusals stretch the pause up to this many backoff_s
 LOG_FIELDS = (
     "step",
@@ -165,11 +168,18 @@ class ZenohWeights:
     """The WeightSink on the bus: a versioned WeightsMessage through the latest-value
     publisher (late joiners get the newest at once)."""
 
-    def __init__(self, session: zenoh.Session, run_id: str) -> None:
+    def __init__(self, session: zenoh.Session, run_id: str, generation: int) -> None:
         self.publisher = bus.LatestPublisher(session, keys.weights(run_id))
+        self.generation = generation
 
     def publish(self, version: int, weights: dict[str, np.ndarray]) -> None:
-        msg = m.WeightsMessage(version=version, step=version, time=time.time(), weights=weights)
+        msg = m.WeightsMessage(
+            version=version,
+            step=version,
+            time=time.time(),
+            weights=weights,
+            generation=self.generation,
+        )
         self.publisher.put(m.encode(msg))
 
     def close(self) -> None:
@@ -220,12 +230,13 @@ class LearnerService:
         self.viz_rate = sc.RateMeter()  # its own: the stats' meter is read at another pace
         self.viz = Viz.open(cfg.viz, cfg.bus.run_id, "learner", 0, run_dir)
         self.resume = resume
+        self.read_progress()
 
     def connect(self, session: zenoh.Session, stop: threading.Event | None = None) -> None:
         """Declare the subscribers, publishers and the prefetcher on `session`."""
         run, lc = self.cfg.bus.run_id, self.cfg.learner
         self.episodes = bus.Inbox.subscribe(session, keys.episodes(run), capacity=1024)
-        self.weights = ZenohWeights(session, run)
+        self.weights = ZenohWeights(session, run, self.generation)
         self.priorities = ZenohPriorities(session, run, lambda: self.learner.step)
         self.loop = LearningLoop(
             self.cfg,
@@ -256,9 +267,39 @@ class LearnerService:
         except CheckpointError as e:
             raise ConfigError(f"{e}; fix it, move it away or start with --no-resume") from None
         if restored:
+            lost = max(0, self.last_run_step - self.learner.step)
             self.logger.info(
-                "restored %s at step %d", self.run_dir.learner_checkpoint, self.learner.step
+                "restored %s at step %d (generation %d): %d update(s) made after that checkpoint "
+                "are lost",
+                self.run_dir.learner_checkpoint,
+                self.learner.step,
+                self.generation,
+                lost,
             )
+
+    def read_progress(self) -> None:
+        """This start's generation (one more than the last start's) and the newest step the
+        last one broadcast, from learner/progress.json; written back at once, so a start that
+        dies before its first checkpoint still counts."""
+        path = self.run_dir.learner_progress
+        previous = {"generation": 0, "step": 0}
+        if self.resume and path.exists():
+            try:
+                previous = json.loads(path.read_text())
+                previous = {
+                    "generation": int(previous["generation"]),
+                    "step": int(previous["step"]),
+                }
+            except (OSError, ValueError, KeyError, TypeError) as e:
+                self.logger.warning("ignoring unreadable %s (%s)", path, e)
+        self.generation = previous["generation"] + 1
+        self.last_run_step = previous["step"]
+        self.write_progress(previous["step"])
+
+    def write_progress(self, step: int) -> None:
+        self.progress_at = time.monotonic()
+        data = {"generation": self.generation, "step": int(step)}
+        atomic_write_bytes(self.run_dir.learner_progress, json.dumps(data).encode())
 
     def take_episodes(self) -> None:
         received = self.episodes.drain_decoded(
@@ -319,6 +360,8 @@ class LearnerService:
             batch = self.prefetch.get(timeout=0.02)
             if batch is not None:
                 self.loop.update(batch)
+                if time.monotonic() - self.progress_at >= PROGRESS_EVERY_S:
+                    self.write_progress(self.loop.weight_version)
             self.presence.tick(self.stats)
 
     def close(self) -> None:
@@ -330,6 +373,7 @@ class LearnerService:
             self.prefetch.close()
             self.loop.checkpoint()
             self.loop.broadcast()
+            self.write_progress(self.loop.weight_version)
             self.presence.publish(self.stats())
             self.presence.log("final: ")
             self.logger.info("checkpoint written to %s", self.run_dir.learner_checkpoint)

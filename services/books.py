@@ -1,0 +1,103 @@
+"""A run's books: what the actors sent against what the replay stored, from the run's files.
+
+Each actor process writes ``<run dir>/books/actor-<id>-<incarnation>.json`` (chunks and
+transitions it has sent, rewritten about once a second and at exit); the replay's
+checkpoint holds what it stored, per actor id (across that id's processes), and its table.
+`run_books` compares them after a run (`sguide up` prints it as its last line; the fault
+bench checks it). A SIGKILLed actor's file may lag its last second: it can hide a loss
+there, never invent one.
+
+``duplicates_stored`` is counted in the table itself: rows whose (obs, action, next_obs)
+bytes repeat — a simulator never repeats a transition exactly, a resent chunk stored twice
+would.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from sguide.common import tensorfile
+from sguide.common.atomic import atomic_write_bytes
+from sguide.common.rundir import RunDir
+
+FIELDS = (
+    "env_steps",
+    "chunks_sent",
+    "chunks_stored",
+    "transitions_lost",
+    "duplicates_stored",
+    "learner_step",
+)
+
+
+def books_dir(run_dir: Path) -> Path:
+    return Path(run_dir) / "books"
+
+
+def write_actor_books(
+    run_dir: Path, actor: int, incarnation: int, chunks: int, transitions: int
+) -> None:
+    """An actor process's sent counts (atomic: a reader never sees half a file)."""
+    data = {
+        "actor": actor,
+        "incarnation": incarnation,
+        "chunks": chunks,
+        "transitions": transitions,
+    }
+    atomic_write_bytes(
+        books_dir(run_dir) / f"actor-{actor}-{incarnation}.json", json.dumps(data).encode()
+    )
+
+
+def _sent(run_dir: Path) -> dict[int, tuple[int, int]]:
+    """Per actor id: (chunks, transitions) sent by all its processes."""
+    out: dict[int, tuple[int, int]] = {}
+    for p in sorted(books_dir(run_dir).glob("actor-*.json")):
+        d = json.loads(p.read_text())
+        c, t = out.get(int(d["actor"]), (0, 0))
+        out[int(d["actor"])] = (c + int(d["chunks"]), t + int(d["transitions"]))
+    return out
+
+
+def duplicate_rows(arrays: dict[str, np.ndarray]) -> int:
+    """Rows of the table whose transition bytes repeat an earlier row's."""
+    parts = [arrays[f"table/store.{k}"] for k in ("obs", "action", "next_obs")]
+    if any(p.size == 0 for p in parts):
+        return 0
+    seen: set[bytes] = set()
+    dupes = 0
+    for row in zip(*(np.ascontiguousarray(p).reshape(len(p), -1) for p in parts), strict=True):
+        h = hashlib.blake2b(b"".join(r.tobytes() for r in row), digest_size=16).digest()
+        dupes += h in seen
+        seen.add(h)
+    return dupes
+
+
+def run_books(run_dir: Path) -> dict[str, int]:
+    """The books of the run in `run_dir` (FIELDS), from its files."""
+    run = RunDir(Path(run_dir))
+    sent = _sent(run.root)
+    stored: dict[int, tuple[int, int]] = {}
+    env_steps = duplicates = 0
+    if run.replay_checkpoint.exists():
+        arrays, meta = tensorfile.load(run.replay_checkpoint, "replay")
+        env_steps = int(json.loads(meta["limiter"])["inserted"])
+        for a, s in json.loads(meta["seqs"]).items():
+            stored[int(a)] = (int(s["chunks"]), int(s["transitions"]))
+        duplicates = duplicate_rows(arrays)
+    learner_step = 0
+    if run.learner_checkpoint.exists():
+        learner_step = int(tensorfile.load(run.learner_checkpoint, "learner")[1]["step"])
+    lost = sum(max(0, t - stored.get(a, (0, 0))[1]) for a, (_c, t) in sent.items())
+    return {
+        "env_steps": env_steps,
+        "chunks_sent": sum(c for c, _ in sent.values()),
+        "chunks_stored": sum(c for c, _ in stored.values()),
+        "transitions_lost": lost,
+        "duplicates_stored": duplicates,
+        "learner_step": learner_step,
+    }

@@ -1,0 +1,228 @@
+"""Zero loss and no deadlock when services die: the outbox, the chunk log, generations.
+
+Unit tests of the pure parts (Outbox, ChunkLog, SeqTracker incarnations), then the real
+stack under a real supervisord (real Zenoh on 127.0.0.1, a free port) with services
+SIGKILLed mid-run: the run completes its step budget and its books (`sguide up`'s last
+line) show every sent transition stored once.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sguide.common.transport import messages as m
+from sguide.services.actor.outbox import Outbox
+from sguide.services.replay.chunklog import ChunkLog, log_files, read_records
+from sguide.services.replay.limiter import SeqTracker
+
+
+def limiter(epoch: int, counted: dict, durable: dict) -> m.LimiterMessage:
+    return m.LimiterMessage(
+        seq=0,
+        time=0.0,
+        inserted=0,
+        sampled=0.0,
+        samples_per_insert=1.0,
+        error_buffer=1.0,
+        min_size=0,
+        actors=1,
+        allowance=10.0,
+        counted=counted,
+        epoch=epoch,
+        durable=durable,
+    )
+
+
+def test_outbox_forgets_what_is_durable_and_resends_the_rest_after_a_replay_restart() -> None:
+    box = Outbox(actor_id=3, incarnation=77, capacity=4, resend_after_s=2.0)
+    for seq in range(4):
+        box.add(seq, seq * 10, 10, f"chunk{seq}".encode(), now=0.0)
+    assert box.full
+    assert box.take(limiter(1, {"3": 40}, {"3-77": 2}), now=0.1) == []  # first contact
+    assert len(box) == 2 and not box.full  # seqs 0 and 1 are durable
+    # Another process with the same actor id (another incarnation) acknowledges nothing here.
+    assert box.take(limiter(1, {"3": 40}, {"3-78": 4}), now=0.2) == [] and len(box) == 2
+    # A new replay epoch: it restored an older state; everything unacknowledged goes again.
+    assert box.take(limiter(2, {"3": 20}, {"3-77": 2}), now=0.3) == [b"chunk2", b"chunk3"]
+    assert box.resent == 2
+
+
+def test_outbox_resends_what_the_replay_never_counted_after_a_stall() -> None:
+    box = Outbox(actor_id=0, incarnation=5, capacity=10, resend_after_s=2.0)
+    for seq in range(3):
+        box.add(seq, seq * 10, 10, bytes([seq]), now=0.0)
+    assert box.take(limiter(9, {"0": 10}, {}), now=0.5) == []
+    assert box.take(limiter(9, {"0": 10}, {}), now=1.5) == []  # not stalled long enough
+    # Two seconds without the replay counting more: the chunks it never counted go again.
+    assert box.take(limiter(9, {"0": 10}, {}), now=2.6) == [bytes([1]), bytes([2])]
+    assert box.take(limiter(9, {"0": 30}, {"0-5": 3}), now=2.7) == [] and len(box) == 0
+
+
+def test_chunk_log_survives_a_torn_tail_and_rotates(tmp_path: Path) -> None:
+    log = ChunkLog(tmp_path, 0)
+    for i in range(3):
+        log.append(bytes([i]) * (i + 1))
+    assert log.sync() and not log.sync()
+    log.close()
+    with (tmp_path / "log-0.bin").open("ab") as f:  # killed mid-write
+        f.write((100).to_bytes(8, "little") + b"half")
+    assert list(read_records(tmp_path / "log-0.bin")) == [b"\x00", b"\x01\x01", b"\x02\x02\x02"]
+    log = ChunkLog(tmp_path, 0)  # reopening cuts the torn tail before appending
+    log.append(b"next")
+    assert log.rotate() == 1
+    log.append(b"newer")
+    log.sync()
+    assert list(read_records(tmp_path / "log-0.bin"))[-1] == b"next"
+    log.drop_before(1)
+    assert [g for g, _ in log_files(tmp_path)] == [1]
+    assert list(read_records(tmp_path / "log-1.bin")) == [b"newer"]
+    log.close()
+
+
+def test_seq_tracker_tells_a_resend_from_a_restarted_actor() -> None:
+    seqs = SeqTracker()
+    assert all(seqs.accept(0, s, incarnation=11) for s in range(3))
+    assert not seqs.accept(0, 0, incarnation=11)  # a resend of chunk 0: a duplicate
+    seqs.mark_durable()
+    assert seqs.durable_map(set(), 10) == {"0-11": 3}
+    assert seqs.accept(0, 0, incarnation=12)  # a new process of actor 0
+    assert seqs.actors[0].restarts == 1 and seqs.durable_map(set(), 10) == {"0-12": 0}
+
+
+def test_weights_of_a_restarted_learner_replace_newer_versions() -> None:
+    """A restarted learner (new generation) resumes at an earlier step: its weights win."""
+    import threading
+
+    from sguide.services.actor.transport import ZenohWeightSource
+
+    src = ZenohWeightSource.__new__(ZenohWeightSource)  # the acceptance rule only: no bus
+    src._lock, src._version, src._generation, src._renewed = threading.Lock(), -1, -1, False
+    src._weights, src.received = {}, 0
+
+    def deliver(generation: int, version: int) -> None:
+        msg = m.WeightsMessage(version, version, 0.0, {"w": np.full(1, version)}, generation)
+        with src._lock:
+            if (msg.generation, msg.version) > (src._generation, src._version):
+                if msg.generation > src._generation and src._version >= 0:
+                    src._renewed = True
+                src._generation, src._version, src._weights = (
+                    msg.generation,
+                    msg.version,
+                    msg.weights,
+                )
+
+    deliver(1, 500)
+    assert src.poll(-1)[0] == 500 and src.poll(500) is None
+    deliver(1, 400)  # a late, older message of the same learner: ignored
+    assert src.poll(500) is None
+    deliver(2, 300)  # the restarted learner, from its checkpoint at step 300
+    version, weights = src.poll(500)
+    assert version == 300 and weights["w"][0] == 300
+
+
+# ----------------------------------------------------------------------------- the stack
+
+SMALL = [
+    "--set",
+    "replay.min_size=300",
+    "--set",
+    "viz.sink=off",
+    "--set",
+    "learner.checkpoint_every=1000",
+]
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _pid(conf: Path, name: str) -> int:
+    done = subprocess.run(
+        [sys.executable, "-m", "supervisor.supervisorctl", "-c", str(conf), "pid", name],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    return int(done.stdout.strip())
+
+
+def run_with_kills(tmp_path: Path, steps: int, kills: list[tuple[float, str]]) -> dict:
+    """`sguide up --actors 2 --steps STEPS`, SIGKILLing each named program at its time
+    (seconds after the replay first reports); returns the books line. Every wait bounded."""
+    import os
+    import signal
+
+    out = (tmp_path / "up.log").open("w")
+    run_id = "faults"
+    proc = subprocess.Popen(
+        [
+            sys.executable, "-m", "sguide.cli", "up", "--run-id", run_id, "--actors", "2",
+            "--port", str(_free_port()), "--steps", str(steps), "--every", "1",
+            # No periodic replay checkpoint before the kills: only the chunk log holds the data.
+            "--set", "replay_service.checkpoint_every_s=600", *SMALL,
+        ],
+        cwd=tmp_path,
+        stdout=out,
+        stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    conf = tmp_path / "runs" / run_id / "supervisord.conf"
+    log = tmp_path / "up.log"
+    try:
+        deadline = time.monotonic() + 120
+        while not re.search(r"\| replay [1-9]", log.read_text()):
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
+            time.sleep(0.2)
+        start = time.monotonic()
+        for at, name in kills:
+            time.sleep(max(0.0, start + at - time.monotonic()))
+            assert proc.poll() is None, (
+                f"the run ended before the {name} kill: {log.read_text()[-2000:]}"
+            )
+            os.kill(_pid(conf, name), signal.SIGKILL)
+        assert proc.wait(timeout=400) == 0, log.read_text()[-4000:]
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(60)
+        out.close()
+    text = log.read_text()
+    assert "every actor finished its share" in text, text[-3000:]
+    return json.loads(text.strip().splitlines()[-1])
+
+
+@pytest.mark.slow
+def test_a_replay_killed_before_its_first_checkpoint_loses_nothing(tmp_path: Path) -> None:
+    books = run_with_kills(tmp_path, 8000, [(4.0, "replay")])
+    assert books["env_steps"] >= 8000
+    assert books["transitions_lost"] == 0 and books["duplicates_stored"] == 0
+    assert books["chunks_stored"] == books["chunks_sent"] > 0
+    assert books["learner_step"] > 0
+    replay_log = (tmp_path / "runs" / "faults" / "logs" / "replay.log").read_text()
+    assert "re-inserted" in replay_log  # the restarted replay read its chunk log
+
+
+@pytest.mark.slow
+def test_replay_router_actor_and_learner_killed_in_turn_the_run_completes(tmp_path: Path) -> None:
+    books = run_with_kills(
+        tmp_path,
+        12000,
+        [(3.0, "replay"), (7.0, "router"), (11.0, "actor:actor_01"), (15.0, "learner")],
+    )
+    assert books["env_steps"] >= 12000
+    assert books["transitions_lost"] == 0 and books["duplicates_stored"] == 0
+    learner_log = (tmp_path / "runs" / "faults" / "logs" / "learner.log").read_text()
+    assert (
+        "generation 2" in learner_log
+        and "update(s) made after that checkpoint are lost" in learner_log
+    )
