@@ -381,6 +381,11 @@ class BusConfig:
     multicast_scouting: bool = _f(False, "Zenoh multicast scouting (off: explicit endpoints only).")
     connect_timeout_ms: int = _f(-1, "Zenoh connect/timeout_ms (-1 waits for the router).")
     shared_memory: bool = _f(True, "Use Zenoh shared memory on one machine.")
+    credentials: str = _f(
+        "",
+        "Zenoh client config file (JSON5) with this role's user and password, as `sguide up "
+        "--secure` writes to runs/<run-id>/secrets/<role>.json5 (empty: none).",
+    )
 
 
 @dataclass

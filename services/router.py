@@ -14,7 +14,7 @@ import sys
 import zenoh
 
 from sguide.common.config import ConfigError, load_config
-from sguide.common.transport.bus import install_shutdown, zenoh_config
+from sguide.common.transport.bus import install_shutdown, load_zenoh_file, zenoh_config
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,11 +42,19 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SECTION.KEY=VALUE",
         help="config override, e.g. router.multicast_scouting=true",
     )
+    p.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="Zenoh router config (JSON5) whose auth, access control and TLS settings apply "
+        "(e.g. runs/<run-id>/secrets/router.json5 of `sguide up --secure`, or "
+        "deploy/zenoh/router-secure.json5); endpoints and scouting still come from here",
+    )
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    stop = install_shutdown()  # first: a stop while it starts still ends it with exit code 0
     try:
         cfg = load_config(args.config, args.set).router
     except ConfigError as e:
@@ -60,14 +68,15 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.connect_timeout_ms <= 0:
         print("sguide router: router.connect_timeout_ms must be > 0", file=sys.stderr)
         return 2
-    stop = install_shutdown()
     try:
+        base = load_zenoh_file(args.zenoh_config, "router config") if args.zenoh_config else None
         zcfg = zenoh_config(
             "router",
             connect=connect,
             listen=listen,
             multicast_scouting=cfg.multicast_scouting,
             connect_timeout_ms=cfg.connect_timeout_ms,
+            base=base,
         )
         session = zenoh.open(zcfg)
     except (ValueError, zenoh.ZError) as e:

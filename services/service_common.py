@@ -60,12 +60,23 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--run-dir", type=Path, metavar="DIR", help="run directory (default runs/<run-id>)"
     )
+    add_credentials_arg(p)
     p.add_argument(
         "--set",
         action="append",
         default=[],
         metavar="SECTION.KEY=VALUE",
         help="config override, e.g. replay.min_size=500 (repeatable)",
+    )
+
+
+def add_credentials_arg(p: argparse.ArgumentParser) -> None:
+    """``--credentials FILE`` (= bus.credentials): this role's Zenoh client config."""
+    p.add_argument(
+        "--credentials",
+        metavar="FILE",
+        help="Zenoh client config (JSON5) with this role's user and password, e.g. "
+        "runs/<run-id>/secrets/learner.json5 of `sguide up --secure` (= bus.credentials)",
     )
 
 
@@ -90,6 +101,8 @@ def load_service_config(
         cfg.bus.run_id = args.run_id
     if args.connect:
         cfg.bus.connect = list(args.connect)
+    if args.credentials is not None:
+        cfg.bus.credentials = args.credentials
     try:
         keys.check_chunk(cfg.bus.run_id, "run id")
     except keys.KeyExprError as e:
@@ -133,7 +146,7 @@ def open_session_or_stop(
 
     def _open() -> None:
         try:
-            result["session"] = zenoh.open(bus.bus_zenoh_config(cfg.bus))
+            result["session"] = bus.open_bus_session(cfg.bus)
         except Exception as e:  # re-raised in the caller's thread
             result["error"] = e
 

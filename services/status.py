@@ -28,9 +28,18 @@ from typing import Any
 
 import zenoh
 
+from sguide.common.config import BusConfig
 from sguide.common.transport import keys
-from sguide.common.transport.bus import AliveWatch, Inbox, query, zenoh_config
+from sguide.common.transport.bus import (
+    AliveWatch,
+    Inbox,
+    SessionRefused,
+    load_zenoh_file,
+    open_bus_session,
+    query,
+)
 from sguide.common.transport.messages import Rejects, StatsMessage, decode_stats
+from sguide.services.service_common import add_credentials_arg
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 # Stats older than this no longer count toward the live figures (services publish at ~1 Hz).
@@ -281,10 +290,16 @@ def report(s: dict[str, Any], connect: list[str]) -> str:
     return "\n".join(lines)
 
 
-def open_client(connect: list[str], timeout_s: float) -> zenoh.Session:
-    """A client session to one of `connect`; raises zenoh.ZError if none answers in time."""
-    return zenoh.open(
-        zenoh_config("client", connect=connect, connect_timeout_ms=max(1, int(timeout_s * 1000)))
+def open_client(connect: list[str], timeout_s: float, credentials: str = "") -> zenoh.Session:
+    """A client session to one of `connect` (with a credentials file, if given); raises
+    zenoh.ZError if none answers in time (bus.SessionRefused if one refused the session)."""
+    return open_bus_session(
+        BusConfig(
+            mode="client",
+            connect=list(connect),
+            connect_timeout_ms=max(1, int(timeout_s * 1000)),
+            credentials=credentials,
+        )
     )
 
 
@@ -306,6 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--timeout", type=float, default=2.0, help="seconds to listen for the services (default 2)"
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    add_credentials_arg(p)
     return p
 
 
@@ -317,12 +333,18 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         keys.check_chunk(args.run_id, "--run-id")
-        session = open_client(connect, args.timeout)
+        if args.credentials:
+            load_zenoh_file(args.credentials)  # a missing or bad file is named as such
+        session = open_client(connect, args.timeout, args.credentials or "")
+    except SessionRefused as e:
+        print(f"sguide status: {e}", file=sys.stderr)
+        return 1
     except keys.KeyExprError as e:
         print(f"sguide status: {e}", file=sys.stderr)
         return 2
     except ValueError as e:
-        print(f"sguide status: bad --connect: {e}", file=sys.stderr)
+        what = "" if "credentials file" in str(e) else "bad --connect: "
+        print(f"sguide status: {what}{e}", file=sys.stderr)
         return 2
     except zenoh.ZError as e:
         reason = str(e).split(" at /", 1)[0]  # zenoh appends its Rust source location

@@ -41,11 +41,14 @@ from sguide.common.transport import keys
 from sguide.common.transport.bus import install_shutdown
 from sguide.services.books import run_books
 from sguide.services.replay.checkpoint import ReplayCheckpointError, env_steps_done
+from sguide.services.secure import ACTOR_ROLE, ROUTER_FILE, role_file, write_secrets
 
 TEMPLATE = deploy.ROOT / "supervisord.conf.template"  # package data: works from a wheel too
 _PLACEHOLDER = re.compile(r"%\(ENV_(SG_[A-Z0-9_]+)\)s")
 _MAX_SOCKET_PATH = 100  # sun_path holds 108 bytes on Linux
 STACK_MARK = "SG_STACK"  # environment variable every process of a stack inherits
+# Placeholders whose values are already in supervisord's syntax (they use %(process_num)d).
+RAW_VALUES = frozenset({"SG_ACTOR_CREDENTIALS"})
 
 
 class StackError(RuntimeError):
@@ -67,6 +70,15 @@ class StackOptions:
     router_connect: list[str] = field(default_factory=list)
     viewer_port: int = 9876
     steps_done: int = 0  # env steps the run already has (a continued run): from its replay books
+    secure: bool = False  # per-run credentials, router with auth + ACL (services/secure.py)
+
+    @property
+    def secrets_dir(self) -> Path:
+        return self.directory / "secrets"
+
+    def credentials(self, role: str) -> str:
+        """The credentials file of `role` when the run is secure, else ""."""
+        return str(role_file(self.secrets_dir, role)) if self.secure else ""
 
     @property
     def directory(self) -> Path:
@@ -101,7 +113,15 @@ def template_values(opts: StackOptions) -> dict[str, str]:
         common_args += ["--set", item]
     router_args = [w for ep in opts.router_listen for w in ("--listen", ep)]
     router_args += [w for ep in opts.router_connect for w in ("--connect", ep)]
+    if opts.secure:
+        router_args += ["--zenoh-config", str(opts.secrets_dir / ROUTER_FILE)]
     per_actor = opts.steps_per_actor()
+
+    def credentials(role: str) -> str:
+        return shlex.join(["--credentials", opts.credentials(role)]) if opts.secure else ""
+
+    # actor-<id>.json5 (secure.actor_role), the id filled in by supervisord
+    actor_prefix = shlex.quote(str(opts.secrets_dir / f"{ACTOR_ROLE}-"))
     return {
         "SG_PYTHON": shlex.quote(sys.executable),
         "SG_BIN": str(Path(sys.executable).parent),
@@ -118,6 +138,14 @@ def template_values(opts: StackOptions) -> dict[str, str]:
         "SG_ACTOR_AUTOSTART": "true" if opts.actors > 0 else "false",
         "SG_ACTOR_AUTORESTART": "unexpected" if per_actor is not None else "true",
         "SG_VIEWER_PORT": str(opts.viewer_port),
+        "SG_CREDENTIALS_REPLAY": credentials("replay"),
+        "SG_CREDENTIALS_LEARNER": credentials("learner"),
+        "SG_CREDENTIALS_EVALUATOR": credentials("evaluator"),
+        "SG_ACTOR_CREDENTIALS": (
+            f"--credentials {actor_prefix.replace('%', '%%')}%(process_num)d.json5"
+            if opts.secure
+            else ""
+        ),
     }
 
 
@@ -130,7 +158,8 @@ def render_config(template: str, values: dict[str, str]) -> str:
         if m.group(1) not in values:
             missing.add(m.group(1))
             return m.group(0)
-        return values[m.group(1)].replace("%", "%%")
+        value = values[m.group(1)]
+        return value if m.group(1) in RAW_VALUES else value.replace("%", "%%")
 
     out = _PLACEHOLDER.sub(fill, template)
     if missing:
@@ -220,6 +249,8 @@ class Stack:
         if not TEMPLATE.is_file():
             raise StackError(f"supervisord template {TEMPLATE} not found")
         self.log_dir.mkdir(parents=True, exist_ok=True)
+        if self.opts.secure:  # fresh credentials for every start; passwords go to files only
+            write_secrets(self.run_dir, self.opts.run_id, self.opts.endpoint, self.opts.actors)
         self.conf.write_text(render_config(TEMPLATE.read_text(), template_values(self.opts)))
         out = (self.log_dir / "supervisord.out").open("wb")
         cmd = [sys.executable, "-m", "supervisor.supervisord", "-n", "-c", str(self.conf)]
@@ -307,15 +338,17 @@ class Stack:
 # ----------------------------------------------------------------------------- foreground
 
 
-def connect_watch(endpoint: str, run_id: str, timeout: float = 1.0) -> tuple[Any, Any] | None:
-    """A client session and a StackWatch on it (close both: watch first), or None if the
-    router does not answer within `timeout` s (not up yet)."""
+def connect_watch(
+    endpoint: str, run_id: str, timeout: float = 1.0, credentials: str = ""
+) -> tuple[Any, Any] | None:
+    """A client session (with a credentials file, if given) and a StackWatch on it (close
+    both: watch first), or None if the router does not answer within `timeout` s (not up yet)."""
     import zenoh
 
     from sguide.services.status import StackWatch, open_client
 
     try:
-        session = open_client([endpoint], timeout)
+        session = open_client([endpoint], timeout, credentials)
     except zenoh.ZError:
         return None
     return session, StackWatch(session, run_id)
@@ -367,6 +400,13 @@ def watch_until_stopped(stack: Stack, stop: Any, every: float) -> int:
         f"`sguide status --run-id {opts.run_id} --connect {opts.endpoint}`",
         flush=True,
     )
+    status_credentials = opts.credentials("status")
+    if status_credentials:
+        print(
+            f"sguide up: secure run: credentials per role in {os.path.relpath(opts.secrets_dir)}/ "
+            f"(sguide status --credentials {os.path.relpath(status_credentials)})",
+            flush=True,
+        )
     start = time.monotonic()
     next_line = start + every
     opened = None
@@ -382,7 +422,7 @@ def watch_until_stopped(stack: Stack, stop: Any, every: float) -> int:
                 )
                 return 1
             if opened is None:
-                opened = connect_watch(opts.endpoint, opts.run_id)
+                opened = connect_watch(opts.endpoint, opts.run_id, credentials=status_credentials)
             else:
                 opened[1].update()
             now = time.monotonic()
@@ -475,6 +515,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="port of the (off by default) Rerun viewer proxy",
     )
     p.add_argument(
+        "--secure",
+        action="store_true",
+        help="authenticate and restrict every service: fresh credentials per role in "
+        "runs/<run-id>/secrets/ (mode 0600), router with usrpwd auth and an access-control list "
+        "from the key table (see deploy/README.md, Security)",
+    )
+    p.add_argument(
         "--every", type=float, default=5.0, help="seconds between progress lines (default 5)"
     )
     return p
@@ -492,6 +539,7 @@ def options_from_args(args: argparse.Namespace) -> StackOptions:
         router_listen=list(args.router_listen),
         router_connect=list(args.router_connect),
         viewer_port=args.viewer_port,
+        secure=args.secure,
     )
 
 

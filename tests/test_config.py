@@ -214,6 +214,18 @@ FIELD_CHECKS = [
     ("viz.trajectory_hz", "0", "must be > 0"),
     ("viz.scalar_period_s", "0", "must be > 0"),
     ("viz.flush_tick_s", "0", "must be > 0"),
+    ("actor.drain_s", "-1", "must be >= 0"),
+    ("actor.outbox_chunks", "0", "must be > 0"),
+    ("actor.resend_after_s", "0", "must be > 0"),
+    ("replay_service.log_sync_s", "0", "must be > 0"),
+    ("sim.action_latency", "2", re.escape("must be in [0.0, 1.0]")),
+    ("sim.laser_invalid", "-0.1", re.escape("must be in [0.0, 1.0]")),
+    ("sim.laser_no_return", "1.5", re.escape("must be in [0.0, 1.0]")),
+    ("sim.laser_noise_std", "-0.1", "must be >= 0"),
+    ("sim.realism", "sometimes", "must be one of auto, on, off"),
+    ("sim.wheel_gain_std", "0.6", re.escape("must be in [0.0, 0.5]")),
+    ("sim.wheel_slip_std", "-0.1", re.escape("must be in [0.0, 0.5]")),
+    ("sim.world_every", "0", "must be > 0"),
 ]
 
 

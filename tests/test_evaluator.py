@@ -6,14 +6,14 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import socket
 import time
 import uuid
 from pathlib import Path
 
 import numpy as np
 import pytest
-from test_services import Stack as ServiceStack
+from helpers import Stack as ServiceStack
+from helpers import free_port
 
 from sguide.common.config import Config, load_config
 from sguide.common.policy import policy_weight_shapes
@@ -30,12 +30,6 @@ from sguide.services.status import one_line, report
 from sguide.services.up import Stack, StackOptions, connect_watch, stack_pids
 
 GOALS = 20  # on the default stage goal set of seed 12345: zero weights 0/20, steering 2/20
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _cfg(*extra: str) -> Config:
@@ -233,7 +227,7 @@ def test_a_bad_eval_message_is_refused_naming_the_field(
 def test_the_service_refuses_a_bad_config(
     setting: str, expected: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    rc = evaluator_main(["--connect", f"tcp/127.0.0.1:{_free_port()}", "--set", setting])
+    rc = evaluator_main(["--connect", f"tcp/127.0.0.1:{free_port()}", "--set", setting])
     assert rc == 2 and expected in capsys.readouterr().err
 
 
@@ -322,7 +316,7 @@ def test_the_service_refuses_a_bad_eval_csv_naming_it(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     (tmp_path / "eval.csv").write_text("env_step,success_rate\n10,0.5\n")
-    args = ["--connect", f"tcp/127.0.0.1:{_free_port()}", "--run-dir", str(tmp_path)]
+    args = ["--connect", f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(tmp_path)]
     sets = ["--set", "evaluator.nice=0", "--set", "viz.sink=off"]  # nice=0: this is pytest
     assert evaluator_main([*args, *sets]) == 2
     assert f"{tmp_path / 'eval.csv'}: header" in capsys.readouterr().err
@@ -339,7 +333,7 @@ def test_evaluator_in_the_stack_writes_policy_best_and_reports_policy_success(
     opts = StackOptions(
         run_id=run_id,
         run_dir=tmp_path / run_id,
-        port=_free_port(),
+        port=free_port(),
         actors=1,
         overrides=[
             "replay.min_size=200",

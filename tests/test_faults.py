@@ -9,16 +9,14 @@ line) show every sent transition stored once.
 from __future__ import annotations
 
 import json
-import re
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from sguide.bench.faults import run_with_kills
 from sguide.common.transport import messages as m
 from sguide.services.actor.outbox import Outbox
 from sguide.services.replay.chunklog import ChunkLog, log_files, read_records
@@ -131,79 +129,19 @@ def test_weights_of_a_restarted_learner_replace_newer_versions() -> None:
 
 # ----------------------------------------------------------------------------- the stack
 
-SMALL = [
-    "--set",
-    "replay.min_size=300",
-    "--set",
-    "viz.sink=off",
-    "--set",
-    "learner.checkpoint_every=1000",
-]
 
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _pid(conf: Path, name: str) -> int:
-    done = subprocess.run(
-        [sys.executable, "-m", "supervisor.supervisorctl", "-c", str(conf), "pid", name],
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
-    return int(done.stdout.strip())
-
-
-def run_with_kills(tmp_path: Path, steps: int, kills: list[tuple[float, str]]) -> dict:
-    """`sguide up --actors 2 --steps STEPS`, SIGKILLing each named program at its time
-    (seconds after the replay first reports); returns the books line. Every wait bounded."""
-    import os
-    import signal
-
-    out = (tmp_path / "up.log").open("w")
-    run_id = "faults"
-    proc = subprocess.Popen(
-        [
-            sys.executable, "-m", "sguide.cli", "up", "--run-id", run_id, "--actors", "2",
-            "--port", str(_free_port()), "--steps", str(steps), "--every", "1",
-            # No periodic replay checkpoint before the kills: only the chunk log holds the data.
-            "--set", "replay_service.checkpoint_every_s=600", *SMALL,
-        ],
-        cwd=tmp_path,
-        stdout=out,
-        stderr=subprocess.STDOUT,
-    )  # fmt: skip
-    conf = tmp_path / "runs" / run_id / "supervisord.conf"
-    log = tmp_path / "up.log"
-    try:
-        deadline = time.monotonic() + 120
-        while not re.search(r"\| replay [1-9]", log.read_text()):
-            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
-            time.sleep(0.2)
-        start = time.monotonic()
-        for at, name in kills:
-            time.sleep(max(0.0, start + at - time.monotonic()))
-            assert proc.poll() is None, (
-                f"the run ended before the {name} kill: {log.read_text()[-2000:]}"
-            )
-            os.kill(_pid(conf, name), signal.SIGKILL)
-        assert proc.wait(timeout=400) == 0, log.read_text()[-4000:]
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(60)
-        out.close()
-    text = log.read_text()
-    assert "every actor finished its share" in text, text[-3000:]
-    return json.loads(text.strip().splitlines()[-1])
+def books_after_kills(tmp_path: Path, steps: int, kills: list[tuple[float, str]]) -> dict:
+    """`sguide up --actors 2 --steps STEPS` with the kills of `sguide bench faults`; the run
+    must complete its budget; returns its books line."""
+    run, rc = run_with_kills(tmp_path, steps, kills)
+    assert rc == 0, run.text()[-4000:]
+    assert "every actor finished its share" in run.text(), run.text()[-3000:]
+    return run.books()
 
 
 @pytest.mark.slow
 def test_a_replay_killed_before_its_first_checkpoint_loses_nothing(tmp_path: Path) -> None:
-    books = run_with_kills(tmp_path, 8000, [(4.0, "replay")])
+    books = books_after_kills(tmp_path, 8000, [(4.0, "replay")])
     assert books["env_steps"] >= 8000
     assert books["transitions_lost"] == 0 and books["duplicates_stored"] == 0
     assert books["chunks_stored"] == books["chunks_sent"] > 0
@@ -214,15 +152,25 @@ def test_a_replay_killed_before_its_first_checkpoint_loses_nothing(tmp_path: Pat
 
 @pytest.mark.slow
 def test_replay_router_actor_and_learner_killed_in_turn_the_run_completes(tmp_path: Path) -> None:
-    books = run_with_kills(
-        tmp_path,
-        12000,
-        [(3.0, "replay"), (7.0, "router"), (11.0, "actor:actor_01"), (15.0, "learner")],
-    )
+    kills = [(3.0, "replay"), (4.0, "router"), (4.0, "actor:actor_01"), (4.0, "learner")]
+    books = books_after_kills(tmp_path, 12000, kills)
     assert books["env_steps"] >= 12000
     assert books["transitions_lost"] == 0 and books["duplicates_stored"] == 0
-    learner_log = (tmp_path / "runs" / "faults" / "logs" / "learner.log").read_text()
-    assert (
-        "generation 2" in learner_log
-        and "update(s) made after that checkpoint are lost" in learner_log
-    )
+    run_dir = tmp_path / "runs" / "faults"
+    learner_log = (run_dir / "logs" / "learner.log").read_text()
+    assert "generation 2" in learner_log
+    assert "made after that checkpoint are lost" in learner_log
+
+
+@pytest.mark.slow
+def test_bench_faults_prints_its_books(tmp_path: Path) -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", "sguide.cli", "bench", "faults", "--rounds", "3", "--seed", "1",
+         "--no-reference", "--steps", "6000"],
+        capture_output=True, text=True, timeout=600, cwd=tmp_path,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["rounds"] == 3 and sum(result["kills"].values()) == 3
+    assert result["completed"] is True
+    assert result["transitions_lost"] == 0 and result["duplicates_stored"] == 0

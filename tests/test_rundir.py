@@ -8,13 +8,13 @@ Also: checkpoints of an older layout are refused with a clear error, never half-
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import free_port
 
 from sguide.common import tensorfile
 from sguide.common.rundir import RunDir
@@ -34,12 +34,6 @@ SMALL = [
     "--set",
     f"sim.world={OPEN}",
 ]
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def sguide(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -76,7 +70,7 @@ def test_train_then_up_then_train_continue_one_run(tmp_path: Path) -> None:
         "--actors",
         "1",
         "--port",
-        str(_free_port()),
+        str(free_port()),
         "--steps",
         "3000",
         "--every",
@@ -91,7 +85,9 @@ def test_train_then_up_then_train_continue_one_run(tmp_path: Path) -> None:
     # The stack took the replay's contents and the learner's step, and added its share.
     assert env_after_up >= 3000, (env_after_up, up.stdout[-2000:])
     assert learner_after_up > learner_step
-    assert len(tensorfile.load(run.replay_checkpoint, "replay")[0]["table/store.keys"]) >= table_size
+    assert (
+        len(tensorfile.load(run.replay_checkpoint, "replay")[0]["table/store.keys"]) >= table_size
+    )
 
     again = sguide(
         "train",

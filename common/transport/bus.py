@@ -21,10 +21,12 @@ import json
 import multiprocessing
 import multiprocessing.context
 import signal
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import zenoh
@@ -39,6 +41,10 @@ _POLL_MAX_S = 0.005
 # How long closing an Inbox waits for zenoh to undeclare it (a service's whole stop has 5 s).
 UNDECLARE_WAIT_S = 2.0
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+# A client that waits for its router opens in attempts of this length: a router that accepts
+# TCP but refuses the session (wrong or no credentials) makes zenoh retry forever otherwise.
+OPEN_ATTEMPT_MS = 3000
+REFUSALS_BEFORE_ERROR = 2  # one slow handshake under load is not yet a refusal
 
 
 def zenoh_config(
@@ -48,9 +54,11 @@ def zenoh_config(
     multicast_scouting: bool = False,
     connect_timeout_ms: int = -1,
     shared_memory: bool = True,
+    base: zenoh.Config | None = None,
 ) -> zenoh.Config:
     """A zenoh.Config with explicit endpoints (listen is set even when empty, so a peer
-    never binds all interfaces by default) and timestamping on."""
+    never binds all interfaces by default) and timestamping on, set over `base` (e.g. a
+    credentials file: its auth, TLS and access control stay) or over the defaults."""
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"zenoh mode {mode!r} is not one of client, peer, router")
     if mode == "client" and not connect:
@@ -58,7 +66,7 @@ def zenoh_config(
     for endpoint in [*connect, *listen]:
         if not isinstance(endpoint, str) or "/" not in endpoint:
             raise ValueError(f"zenoh endpoint {endpoint!r} must look like tcp/127.0.0.1:7447")
-    c = zenoh.Config()
+    c = zenoh.Config() if base is None else base
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
@@ -73,22 +81,84 @@ def zenoh_config(
     return c
 
 
-def bus_zenoh_config(cfg: BusConfig) -> zenoh.Config:
-    """The zenoh.Config of a service's session."""
+class SessionRefused(zenoh.ZError):
+    """A router answered but refused the session (wrong or no credentials)."""
+
+
+def load_zenoh_file(path: str | Path, what: str = "credentials") -> zenoh.Config:
+    """A Zenoh config file (JSON5) as a zenoh.Config; ValueError naming the file otherwise."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{what} file {str(p)!r} does not exist")
+    try:
+        return zenoh.Config.from_file(str(p))
+    except zenoh.ZError as e:
+        raise ValueError(f"{what} file {str(p)!r} is not a Zenoh config: {e}") from None
+
+
+def bus_zenoh_config(cfg: BusConfig, connect_timeout_ms: int | None = None) -> zenoh.Config:
+    """The zenoh.Config of a service's session (over its credentials file, if any)."""
     return zenoh_config(
         cfg.mode,
         cfg.connect,
         cfg.listen,
         cfg.multicast_scouting,
-        cfg.connect_timeout_ms,
+        cfg.connect_timeout_ms if connect_timeout_ms is None else connect_timeout_ms,
         cfg.shared_memory,
+        base=load_zenoh_file(cfg.credentials) if cfg.credentials else None,
     )
+
+
+def _accepts_tcp(endpoint: str) -> bool:
+    """Whether something listens at a tcp/ or tls/ endpoint (host:port) right now."""
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.split("#")[0].rpartition(":")
+    if proto not in ("tcp", "tls") or not port.isdigit():
+        return False
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=1.0):
+            return True
+    except OSError:
+        return False
+
+
+def open_bus_session(cfg: BusConfig) -> zenoh.Session:
+    """Open a service's session. A client that waits for its router (connect_timeout_ms
+    -1) tries in attempts of OPEN_ATTEMPT_MS; when a router answers at the TCP level but
+    refuses the session REFUSALS_BEFORE_ERROR times in a row, a zenoh.ZError says which
+    credentials file (or none) was refused and what zenoh answered, instead of waiting for
+    ever. Any other failure is also raised with the credentials file named."""
+    used = f"credentials {cfg.credentials!r}" if cfg.credentials else "no credentials"
+    waits = cfg.mode == "client" and cfg.connect_timeout_ms < 0
+    refusals = 0
+    while True:
+        try:
+            attempt_ms = OPEN_ATTEMPT_MS if waits else None
+            return zenoh.open(bus_zenoh_config(cfg, attempt_ms))
+        except zenoh.ZError as e:
+            reachable = [ep for ep in cfg.connect if _accepts_tcp(ep)]
+            if waits and not reachable:
+                refusals = 0  # the router is not up yet: keep waiting, as -1 asks
+                continue
+            refusals += 1
+            if waits and refusals < REFUSALS_BEFORE_ERROR:
+                continue
+            if not reachable:
+                raise zenoh.ZError(
+                    f"no router answered at {', '.join(cfg.connect)} ({used}); zenoh said: {e}"
+                ) from None
+            hint = "" if cfg.credentials else " (a secured router needs --credentials FILE)"
+            raise SessionRefused(
+                f"the router at {', '.join(reachable)} refused a session with {used}{hint}; "
+                f"zenoh said: {e}"
+            ) from None
 
 
 @contextmanager
 def open_session(cfg: BusConfig | zenoh.Config) -> Iterator[zenoh.Session]:
-    """Open a session (blocks up to connect_timeout_ms for a router) and always close it."""
-    session = zenoh.open(cfg if isinstance(cfg, zenoh.Config) else bus_zenoh_config(cfg))
+    """Open a session (a client waits for its router as `open_bus_session` does) and
+    always close it."""
+    session = zenoh.open(cfg) if isinstance(cfg, zenoh.Config) else open_bus_session(cfg)
     try:
         yield session
     finally:

@@ -3,13 +3,13 @@
 All service traffic lives under ``sg/<run-id>/``; the robot side's ROS 2 topics are
 bridged by zenoh-bridge-ros2dds under their ROS names (DESIGN.md §4, §7).
 
-| key expression                         | kind        | publisher / replier          | subscribers / queriers            | message (common/messages.py) |
+| key expression                         | kind        | publisher / replier          | subscribers / queriers            | message (transport/messages.py) |
 |----------------------------------------|-------------|------------------------------|-----------------------------------|------------------------------|
 | ``sg/<run>/transitions/<actor>``       | put (BLOCK) | actor ``<actor>``            | replay                            | TransitionChunk              |
 | ``sg/<run>/episodes/<actor>``          | put (BLOCK) | actor ``<actor>``            | learner (REINFORCE, on-policy)    | EpisodeMessage               |
 | ``sg/<run>/replay/sample``             | queryable   | replay (replies)             | learner (``get`` with a timeout)  | SampleRequest → SampleReply  |
 | ``sg/<run>/replay/priorities``         | put (BLOCK) | learner                      | replay                            | PriorityUpdate               |
-| ``sg/<run>/replay/limiter``            | put (DROP)  | replay (every ~50 ms)        | actors (newest only: pacing)      | LimiterMessage               |
+| ``sg/<run>/replay/limiter``            | put (DROP)  | replay (every ~50 ms)        | actors (newest only: pacing, durable acks) | LimiterMessage      |
 | ``sg/<run>/weights``                   | put, cached | learner (latest value kept)  | actors, evaluator (late joiners get it at once) | WeightsMessage |
 | ``sg/<run>/eval``                      | put, cached | evaluator (latest value kept) | anyone (tests; status reads the evaluator's stats) | EvalMessage |
 | ``sg/<run>/stats/<service>/<id>``      | put (DROP)  | every service                | ``sguide status``, viz, tests; evaluator (replay's: env steps) | StatsMessage |

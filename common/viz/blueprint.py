@@ -15,6 +15,7 @@ clock every service shares, so the curves of all processes line up.
 
 from __future__ import annotations
 
+import rerun as rr
 import rerun.blueprint as rrb
 
 from sguide.common.viz.world import LEGEND, LEGEND_SPACING
@@ -30,11 +31,22 @@ COLUMN_SHARES = (3.0, 2.0)
 MAP_LEGEND_SHARES = (14.0, 1.0)
 
 _SHARE = rrb.ScalarAxis(range=(0.0, 1.0))  # shares and rates: always the whole 0..1
+# Every plot spans the whole run: a viewer following live data would otherwise scroll a
+# window of the last minute or so past.
+_WHOLE_RUN = rrb.TimeAxis(
+    view_range=rr.TimeRange(
+        start=rr.TimeRangeBoundary.infinite(), end=rr.TimeRangeBoundary.infinite()
+    )
+)
+
+
+def _plot(**kwargs: object) -> rrb.TimeSeriesView:
+    return rrb.TimeSeriesView(axis_x=_WHOLE_RUN, **kwargs)
 
 
 def _plots(name: str, keys: tuple[str, ...], prefix: str) -> rrb.Grid:
     """One plot per key, each on its own y scale."""
-    views = [rrb.TimeSeriesView(name=k, origin=f"/{prefix}/{k}") for k in keys]
+    views = [_plot(name=k, origin=f"/{prefix}/{k}") for k in keys]
     return rrb.Grid(*views, name=name, grid_columns=2)
 
 
@@ -68,19 +80,19 @@ def default_blueprint(
             ),
             rrb.Vertical(
                 rrb.Tabs(
-                    rrb.TimeSeriesView(name="Switch usage", origin="/curves/usage", axis_y=_SHARE),
-                    rrb.TimeSeriesView(
+                    _plot(name="Switch usage", origin="/curves/usage", axis_y=_SHARE),
+                    _plot(
                         name="Episode return",
                         origin="/curves",
                         contents=["+ /curves/episode_return/**", "+ /curves/eval/mean_return"],
                     ),
-                    rrb.TimeSeriesView(
+                    _plot(
                         name="Success",
                         origin="/curves",
                         contents=["+ /curves/success_rate/**", "+ /curves/eval/success_rate"],
                         axis_y=_SHARE,
                     ),
-                    rrb.TimeSeriesView(
+                    _plot(
                         name="Evaluation",
                         origin="/curves/eval",
                         contents=[f"+ /curves/eval/{k}" for k in EVAL_RATE_KEYS],
@@ -91,7 +103,7 @@ def default_blueprint(
                 rrb.Tabs(
                     _plots("Losses", LOSS_KEYS, "learner"),
                     _plots("Learner", LEARNER_KEYS, "learner"),
-                    rrb.TimeSeriesView(name="Replay", origin="/replay"),
+                    _plot(name="Replay", origin="/replay"),
                     rrb.Spatial2DView(name="Depth", origin="/actors"),
                     active_tab=STATS_TABS.index(stats_tab),  # by index: names find views only
                 ),

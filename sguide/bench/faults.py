@@ -1,0 +1,230 @@
+"""`sguide bench faults --rounds N [--seed S]`: the real stack under SIGKILLs, then its books.
+
+Starts `sguide up` (real supervisord, real Zenoh on 127.0.0.1, a free port, two actors) and,
+for N rounds, SIGKILLs one of router, replay, learner or an actor — which, and when (1–4 s
+after the previous one is running again), drawn from a seeded generator — then lets the
+run finish its step budget and reads its books (`services/books.py`: what the actors sent
+against what the replay stored; duplicate rows in the table) and the learner's logs (updates
+each restart lost). The reference is the same budget without faults in the same run
+(`--reference`, on by default): its wall time, and the ratio of the two.
+
+Last line, JSON: {"rounds", "kills": {"router", "replay", "learner", "actor"}, "chunks_sent",
+"chunks_stored", "transitions_lost", "duplicates_stored", "learner_updates_lost",
+"completed", "wall_s", "reference_wall_s", "wall_ratio"}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+PROGRAMS = ("router", "replay", "learner", "actor")
+SMALL = [
+    "--set", "replay.min_size=300",
+    "--set", "viz.sink=off",
+    "--set", "learner.checkpoint_every=1000",
+    # Periodic replay checkpoints rarely: the chunk log has to carry the data across kills.
+    "--set", "replay_service.checkpoint_every_s=30",
+]  # fmt: skip
+LOST = re.compile(r"(\d+) update\(s\) made after that checkpoint are lost")
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _ctl(conf: Path, *args: str) -> str:
+    done = subprocess.run(
+        [sys.executable, "-m", "supervisor.supervisorctl", "-c", str(conf), *args],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    return done.stdout.strip()
+
+
+class UpRun:
+    """One `sguide up` in `folder`, its output in up.log; every wait bounded."""
+
+    def __init__(self, folder: Path, steps: int, actors: int, run_id: str = "faults") -> None:
+        self.folder, self.run_id = folder, run_id
+        self.log = folder / "up.log"
+        self.conf = folder / "runs" / run_id / "supervisord.conf"
+        cmd = [
+            sys.executable, "-m", "sguide.cli", "up", "--run-id", run_id,
+            "--actors", str(actors), "--port", str(_free_port()), "--steps", str(steps),
+            "--every", "1", *SMALL,
+        ]  # fmt: skip
+        self.out = self.log.open("w")
+        self.started = time.monotonic()
+        self.proc = subprocess.Popen(
+            cmd, cwd=folder, stdout=self.out, stderr=subprocess.STDOUT, start_new_session=True
+        )
+
+    def text(self) -> str:
+        return self.log.read_text(errors="replace")
+
+    def wait_for_replay(self, timeout: float = 120) -> None:
+        deadline = time.monotonic() + timeout
+        while not re.search(r"\| replay [1-9]", self.text()):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the stack did not start:\n{self.text()[-3000:]}")
+            time.sleep(0.2)
+
+    def running(self) -> bool:
+        return self.proc.poll() is None
+
+    def programs(self) -> dict[str, tuple[str, int]]:
+        """{name: (state, pid)} from supervisorctl (actors as actor:actor_NN)."""
+        out = {}
+        for line in _ctl(self.conf, "status").splitlines():
+            parts = line.split()
+            if len(parts) >= 2:
+                pid = re.search(r"pid (\d+)", line)
+                out[parts[0]] = (parts[1], int(pid.group(1)) if pid else 0)
+        return out
+
+    def kill(self, name: str) -> bool:
+        """SIGKILL program `name` if it is running; True if it was."""
+        state, pid = self.programs().get(name, ("", 0))
+        if state != "RUNNING" or pid <= 0:
+            return False
+        os.kill(pid, signal.SIGKILL)
+        return True
+
+    def wait_running(self, name: str, timeout: float = 60) -> None:
+        deadline = time.monotonic() + timeout
+        while self.running() and time.monotonic() < deadline:
+            state = self.programs().get(name, ("", 0))[0]
+            if state in ("RUNNING", "EXITED"):
+                return
+            time.sleep(0.2)
+
+    def finish(self, timeout: float) -> int:
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.send_signal(signal.SIGTERM)
+            return self.proc.wait(120)
+        finally:
+            self.out.close()
+
+    def books(self) -> dict:
+        for line in reversed(self.text().strip().splitlines()):
+            if line.startswith("{"):
+                return json.loads(line)
+        return {}
+
+
+def run_with_kills(
+    folder: Path, steps: int, kills: list[tuple[float, str]], actors: int = 2
+) -> tuple[UpRun, int]:
+    """Run `sguide up` and SIGKILL each (delay, program) in turn, each delay counted from
+    when the previous victim was running again; returns the run and its exit code."""
+    run = UpRun(folder, steps, actors)
+    try:
+        run.wait_for_replay()
+        for delay, name in kills:
+            time.sleep(delay)
+            if not run.running():
+                break
+            if run.kill(name):
+                print(f"killed {name} at {time.monotonic() - run.started:.1f}s", flush=True)
+                run.wait_running(name)
+        rc = run.finish(timeout=600)
+    except BaseException:
+        if run.running():
+            run.proc.send_signal(signal.SIGTERM)
+            run.proc.wait(120)
+        raise
+    return run, rc
+
+
+def updates_lost(run_dir: Path) -> int:
+    log = run_dir / "logs" / "learner.log"
+    return sum(int(n) for n in LOST.findall(log.read_text())) if log.exists() else 0
+
+
+def plan(rounds: int, seed: int, actors: int) -> list[tuple[float, str]]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(rounds):
+        what = PROGRAMS[int(rng.integers(len(PROGRAMS)))]
+        name = f"actor:actor_{int(rng.integers(actors)):02d}" if what == "actor" else what
+        out.append((float(rng.uniform(1.0, 4.0)), name))
+    return out
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(
+        prog="sguide bench faults",
+        description="SIGKILL router, replay, learner and actors of a real stack at seeded random "
+        "times, then check the run's books (zero lost, zero duplicated, completed).",
+    )
+    p.add_argument("--rounds", type=int, default=20, help="kills (default 20)")
+    p.add_argument("--seed", type=int, default=0, help="seed of which and when (default 0)")
+    p.add_argument("--actors", type=int, default=2, help="actors (default 2)")
+    p.add_argument(
+        "--steps", type=int, help="env-step budget (default 1500 per round, at least 6000)"
+    )
+    p.add_argument(
+        "--reference",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also run the same budget without faults, for the wall-time ratio (default yes)",
+    )
+    args = p.parse_args(argv)
+    if args.rounds < 0 or args.actors < 1:
+        print("sguide bench faults: --rounds must be >= 0 and --actors >= 1", file=sys.stderr)
+        return 2
+    steps = args.steps or max(6000, 1500 * args.rounds)
+    kills = plan(args.rounds, args.seed, args.actors)
+    counts = {k: sum(1 for _, n in kills if n.split(":")[0] == k) for k in PROGRAMS}
+    print(f"faults: {args.rounds} kills over {steps} env steps: {counts}", flush=True)
+    reference_s = None
+    with tempfile.TemporaryDirectory(prefix="sguide-faults-") as tmp:
+        for name in ("ref", "faults"):
+            Path(tmp, name).mkdir()
+        if args.reference:
+            ref, rc = run_with_kills(Path(tmp) / "ref", steps, [], args.actors)
+            reference_s = time.monotonic() - ref.started
+            print(f"reference (no faults): {reference_s:.1f}s, exit {rc}", flush=True)
+        run, rc = run_with_kills(Path(tmp) / "faults", steps, kills, args.actors)
+        wall = time.monotonic() - run.started
+        books = run.books()
+        completed = rc == 0 and "every actor finished its share" in run.text()
+        lost_updates = updates_lost(Path(tmp) / "faults" / "runs" / run.run_id)
+    result = {
+        "rounds": args.rounds,
+        "kills": counts,
+        "chunks_sent": books.get("chunks_sent"),
+        "chunks_stored": books.get("chunks_stored"),
+        "transitions_lost": books.get("transitions_lost"),
+        "duplicates_stored": books.get("duplicates_stored"),
+        "learner_updates_lost": lost_updates,
+        "completed": completed,
+        "wall_s": round(wall, 1),
+        "reference_wall_s": None if reference_s is None else round(reference_s, 1),
+        "wall_ratio": None if reference_s is None else round(wall / reference_s, 2),
+    }
+    print(
+        f"books: sent {result['chunks_sent']} chunks, stored {result['chunks_stored']}, "
+        f"lost {result['transitions_lost']} transitions, duplicates {result['duplicates_stored']}, "
+        f"learner updates lost to restarts {lost_updates}; completed {completed}",
+        flush=True,
+    )
+    print(json.dumps(result), flush=True)
+    return 0 if completed else 1

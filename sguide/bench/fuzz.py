@@ -1,0 +1,552 @@
+"""`sguide bench fuzz`: mutated messages on every key a service subscribes to or answers.
+
+Runs the real stack (router, replay, learner, evaluator, `--actors` actors under supervisord,
+as `sguide up` does, on a free loopback port, viz off), waits until the learner updates, then
+sends `--messages` mutated messages on each key in turn: transitions and episodes (of an
+actor id no real actor has), priorities, sample queries (a `get` with the mutated payload),
+weights and the limiter. Each is built from a valid message by a seeded `Mutator`
+(truncated, bit-flipped, wrong types, wrong schema version, huge declared sizes, NaN/inf,
+wrong shapes, missing fields, wrong kind, empty, random bytes) and first decoded here with
+the project's own decoder: a mutation that still decodes is valid, counted apart and not
+sent. Every one sent must show in the reject counters of every service that receives it
+(the replay's and learner's ``rejected``, the actors' and evaluator's
+``weights_rejected``, the actors' ``limiter_rejected``, from their stats). The latest-only
+subscribers (weights, limiter: a ring of 4) get at most `WINDOW_LATEST` uncounted messages
+at a time, so none is overwritten unseen; the queued ones at most `WINDOW_QUEUED`.
+
+The last line is one JSON object: ``{"sent", "rejected", "crashes", "services_alive",
+"training_advanced", "valid_skipped", "per_key": {key: {"sent", "rejected", "valid_skipped",
+"sample_ok_replies"?}}}``; `rejected` is, per key, the count every receiver reported (the
+least of them), summed; `crashes` the service processes that exited or were restarted by
+supervisord during the fuzzing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+import tempfile
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from sguide.bench.system import _free_port
+from sguide.common.transport import bus, keys
+from sguide.common.transport import messages as m
+
+FUZZ_ACTOR = 9999  # an actor id no real actor of the stack has
+KEY_NAMES = ("transitions", "episodes", "priorities", "sample", "weights", "limiter")
+WINDOW_QUEUED = 256  # uncounted messages in flight to a FIFO subscriber / queryable
+WINDOW_LATEST = 2  # ... to a latest-only one (a ring of 4, real messages arrive there too)
+STALL_S = 10.0  # no counter progress this long: stop waiting, report the shortfall
+STATS_EVERY_S = 0.05  # the services' stats interval during the bench (the counters' feedback)
+MUTATIONS = (
+    "truncated",
+    "bit_flip",
+    "wrong_type",
+    "schema_version",
+    "huge_size",
+    "not_finite",
+    "wrong_shape",
+    "missing_field",
+    "wrong_kind",
+    "empty",
+    "random_bytes",
+)
+_WRONG_VALUES: tuple[Any, ...] = (
+    None,
+    "x",
+    [1, 2],
+    {"a": 1},
+    1.5,
+    -1,
+    True,
+    b"\x00\x01",
+    2**64 - 1,
+)
+
+
+# ----------------------------------------------------------------------------- mutator
+
+
+def _arrays(obj: dict) -> list[str]:
+    """Fields of `obj` that are encoded arrays (maps with dtype/shape/data)."""
+    return [k for k, v in obj.items() if isinstance(v, dict) and "shape" in v and "data" in v]
+
+
+class Mutator:
+    """Seeded mutations of one valid encoded message (msgpack, our own bytes)."""
+
+    def __init__(self, valid: bytes, seed: int) -> None:
+        self.valid = valid
+        self.obj = msgpack.unpackb(valid, raw=False)
+        self.rng = np.random.default_rng(seed)
+
+    def _pick(self, items: list) -> Any:
+        return items[int(self.rng.integers(len(items)))]
+
+    def mutate(self) -> tuple[str, bytes]:
+        """(mutation name, payload)."""
+        name = self._pick(list(MUTATIONS))
+        return name, getattr(self, name)()
+
+    def _pack(self, obj: dict) -> bytes:
+        return msgpack.packb(obj, use_bin_type=True)
+
+    def truncated(self) -> bytes:
+        return self.valid[: int(self.rng.integers(len(self.valid)))]
+
+    def bit_flip(self) -> bytes:
+        data = bytearray(self.valid)
+        for _ in range(int(self.rng.integers(1, 9))):
+            i = int(self.rng.integers(len(data)))
+            data[i] ^= 1 << int(self.rng.integers(8))
+        return bytes(data)
+
+    def wrong_type(self) -> bytes:
+        obj = copy.deepcopy(self.obj)
+        name = self._pick(sorted(obj))
+        target = obj
+        if name in _arrays(obj) and self.rng.random() < 0.5:  # inside the array's map
+            target, name = obj[name], self._pick(["dtype", "shape", "data"])
+        target[name] = self._pick(list(_WRONG_VALUES))
+        return self._pack(obj)
+
+    def schema_version(self) -> bytes:
+        obj = copy.deepcopy(self.obj)
+        obj["v"] = self._pick([0, 2, 99, -1, "1", 1.0])
+        return self._pack(obj)
+
+    def huge_size(self) -> bytes:
+        obj = copy.deepcopy(self.obj)
+        arrays = _arrays(obj)
+        blobs = [k for k, v in obj.items() if isinstance(v, bytes) and len(v) >= 8]
+        choice = int(self.rng.integers(3))
+        if choice == 0 and arrays:  # an array that declares far more rows or columns
+            a = obj[self._pick(arrays)]
+            a["shape"] = [2**31] + a["shape"][1:] if self.rng.random() < 0.5 else [2**40, 2**40]
+            return self._pack(obj)
+        if choice == 1 and blobs:  # a safetensors header length of 2**63 - 1
+            name = self._pick(blobs)
+            obj[name] = b"\xff" * 7 + b"\x7f" + obj[name][8:]
+            return self._pack(obj)
+        # msgpack headers that declare 4 G entries / bytes the payload does not hold
+        return (
+            self._pick([b"\xdf\xff\xff\xff\xff", b"\xc6\xff\xff\xff\xff", b"\xdd\xff\xff\xff\xff"])
+            + self.valid[1:]
+        )
+
+    def not_finite(self) -> bytes:
+        obj = copy.deepcopy(self.obj)
+        value = self._pick([float("nan"), float("inf"), float("-inf")])
+        floats = [k for k in _arrays(obj) if obj[k].get("dtype") in ("<f4", "<f8")]
+        if floats and self.rng.random() < 0.7:
+            a = obj[self._pick(floats)]
+            arr = np.frombuffer(a["data"], a["dtype"]).copy()
+            arr[int(self.rng.integers(arr.size))] = value
+            a["data"] = arr.tobytes()
+        else:
+            scalars = [k for k, v in obj.items() if type(v) in (int, float) and k != "v"]
+            obj[self._pick(scalars or ["v"])] = value
+        return self._pack(obj)
+
+    def wrong_shape(self) -> bytes:
+        obj = copy.deepcopy(self.obj)
+        arrays = _arrays(obj)
+        if not arrays:
+            return self.wrong_type()
+        a = obj[self._pick(arrays)]
+        shape = list(a["shape"])
+        a["shape"] = self._pick(
+            [[shape[0] + 1, *shape[1:]], [max(0, shape[0] - 1), *shape[1:]], [*shape, 1], [], [0]]
+        )
+        return self._pack(obj)
+
+    def missing_field(self) -> bytes:
+        obj = copy.deepcopy(self.obj)
+        del obj[self._pick(sorted(obj))]
+        return self._pack(obj)
+
+    def wrong_kind(self) -> bytes:
+        obj = copy.deepcopy(self.obj)
+        obj["kind"] = self._pick([k for k in m.KINDS if k != obj["kind"]] + ["", "x" * 200, 7])
+        return self._pack(obj)
+
+    def empty(self) -> bytes:
+        return b""
+
+    def random_bytes(self) -> bytes:
+        return self.rng.bytes(int(self.rng.integers(1, 2048)))
+
+
+# ----------------------------------------------------------------------------- targets
+
+
+@dataclass
+class Target:
+    """One key: a valid message, the project's decoder for it, and who counts its rejects:
+    (service, counter) -- every live instance of that service must count each one."""
+
+    name: str
+    key: str
+    valid: bytes
+    decode: Callable[[bytes], Any]
+    counters: list[tuple[str, str]]
+    window: int
+    query: bool = False  # a `get` with the payload instead of a put
+
+
+def targets(run_id: str, obs_dim: int) -> list[Target]:
+    """The keys services subscribe to or answer, each with a valid message of its kind."""
+    rng = np.random.default_rng(0)
+    n = 8
+    f32 = np.float32
+    batch = m.TransitionBatch(
+        rng.standard_normal((n, obs_dim)).astype(f32),
+        rng.uniform(-1, 1, (n, 2)).astype(f32),
+        rng.standard_normal(n).astype(f32),
+        rng.standard_normal((n, obs_dim)).astype(f32),
+        np.zeros(n, f32),
+        rng.integers(0, 3, n).astype(np.int8),
+    )
+    chunk = m.TransitionChunk(FUZZ_ACTOR, 0, 0, 0, batch, np.ones(n, f32), incarnation=1)
+    episode = m.EpisodeMessage(
+        FUZZ_ACTOR,
+        0,
+        0,
+        m.SwitchEpisode(
+            rng.standard_normal((4, obs_dim)).astype(f32),
+            np.array([0, 1, 2, 0], np.int8),
+            np.ones(4, f32),
+            1.0,
+            "reach",
+        ),
+    )
+    idx = np.arange(n, dtype=np.int64)
+    prio = m.PriorityUpdate(idx, idx.copy(), np.ones(n, f32), step=1)
+    weights = m.WeightsMessage(1, 1, time.time(), {"w": np.ones((2, 3), f32)}, generation=0)
+    limiter = m.LimiterMessage(
+        1, time.time(), 100, 10.0, 1.0, 100.0, 50, 1, 10.0, {"0": 10}, 1, {"0-1": 1}
+    )
+    actor = [("actor", "weights_rejected")]
+    return [
+        Target(
+            "transitions",
+            keys.transitions(run_id, FUZZ_ACTOR),
+            m.encode(chunk),
+            lambda p: m.decode_transition_chunk(p, obs_dim=obs_dim),
+            [("replay", "rejected")],
+            WINDOW_QUEUED,
+        ),
+        Target(
+            "episodes",
+            keys.episodes(run_id, FUZZ_ACTOR),
+            m.encode(episode),
+            lambda p: m.decode_episode(p, obs_dim=obs_dim),
+            [("learner", "rejected")],
+            WINDOW_QUEUED,
+        ),
+        Target(
+            "priorities",
+            keys.replay_priorities(run_id),
+            m.encode(prio),
+            m.decode_priority_update,
+            [("replay", "rejected")],
+            WINDOW_QUEUED,
+        ),
+        Target(
+            "sample",
+            keys.replay_sample(run_id),
+            m.encode(m.SampleRequest(32, 1)),
+            m.decode_sample_request,
+            [("replay", "rejected")],
+            32,
+            query=True,
+        ),
+        Target(
+            "weights",
+            keys.weights(run_id),
+            m.encode(weights),
+            m.decode_weights,
+            [*actor, ("evaluator", "weights_rejected")],
+            WINDOW_LATEST,
+        ),
+        Target(
+            "limiter",
+            keys.replay_limiter(run_id),
+            m.encode(limiter),
+            m.decode_limiter,
+            [("actor", "limiter_rejected")],
+            WINDOW_LATEST,
+        ),
+    ]
+
+
+# ----------------------------------------------------------------------------- fuzzing
+
+
+@dataclass
+class KeyResult:
+    sent: int = 0
+    rejected: int = 0  # the least any receiver counted
+    valid_skipped: int = 0
+    by_receiver: dict[str, int] = field(default_factory=dict)
+    unaccounted: int = 0  # sent but not counted by some receiver within STALL_S
+    sample_ok_replies: int = 0  # a mutated sample query answered with a batch (must be 0)
+    decoder_errors: list[str] = field(default_factory=list)  # not a MessageError: a bug
+
+
+def _counts(watch: Any, counters: list[tuple[str, str]]) -> dict[str, float]:
+    """{"service/id counter": value} of every instance's newest stats."""
+    watch.update()
+    return {
+        f"{svc}/{i} {name}": s.message.values.get(name, 0.0)
+        for (svc, i), s in watch.seen.items()
+        for service, name in counters
+        if svc == service
+    }
+
+
+def fuzz_key(session: Any, watch: Any, target: Target, n: int, seed: int) -> KeyResult:
+    """Send `n` invalid mutations of `target`'s message; wait until each receiver counts them."""
+    res = KeyResult()
+    base = _counts(watch, target.counters)
+    mutator = Mutator(target.valid, seed)
+    pub = None if target.query else bus.declare_publisher(session, target.key)
+    pending: list[bus.PendingQuery] = []
+
+    def progress() -> int:
+        now = _counts(watch, target.counters)
+        res.by_receiver = {k: int(now.get(k, 0) - v) for k, v in base.items()}
+        return min(res.by_receiver.values(), default=0)
+
+    def wait_until(done: int) -> int:
+        """Until the receivers counted `done` (less what stalls gave up on); the count."""
+        last, since = progress() + res.unaccounted, time.monotonic()
+        while last < done:
+            if time.monotonic() - since > STALL_S:  # lost, or counted elsewhere: go on
+                res.unaccounted += done - last
+                return done
+            time.sleep(0.01)
+            now = progress() + res.unaccounted
+            if now > last:
+                last, since = now, time.monotonic()
+        return last
+
+    def collect() -> None:
+        for q in pending:
+            res.sample_ok_replies += sum(r.ok for r in q.result())
+        pending.clear()
+
+    counted = 0
+    try:
+        while res.sent < n:
+            mutation, payload = mutator.mutate()
+            try:
+                target.decode(payload)
+                res.valid_skipped += 1
+                continue
+            except m.MessageError:
+                pass
+            except Exception as e:  # the service's decode would raise it too: report, send
+                res.decoder_errors.append(f"{mutation}: {type(e).__name__}: {e}"[:200])
+            if res.sent - counted >= target.window:
+                collect()
+                counted = wait_until(res.sent - target.window + 1)
+            if pub is None:
+                pending.append(bus.start_query(session, target.key, payload, timeout=5.0))
+            else:
+                pub.put(payload)
+            res.sent += 1
+        collect()
+        wait_until(res.sent)
+        res.rejected = progress()
+    finally:
+        if pub is not None:
+            pub.undeclare()
+    return res
+
+
+# ----------------------------------------------------------------------------- the stack
+
+
+def _rss_mb(pid: int) -> float:
+    """Resident memory of process `pid` in MiB (0 if it is gone)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+def _service_pids(stack: Any) -> dict[str, int]:
+    """{process name: pid} of the stack's running services (the viewer proxy left out)."""
+    return {
+        p["name"]: int(p["pid"])
+        for p in stack.processes()
+        if p["group"] != "viewer-proxy" and p["statename"] == "RUNNING"
+    }
+
+
+def run_fuzz(
+    messages: int, actors: int, seed: int, warmup: float, overrides: list[str]
+) -> dict[str, Any]:
+    """Start the stack, fuzz every key while it trains, stop it (always); the figures."""
+    from sguide.common.config import load_config
+    from sguide.common.sim import layout_for
+    from sguide.services.up import Stack, StackOptions, connect_watch
+
+    stats = [f"{s}.stats_every_s={STATS_EVERY_S}" for s in ("replay_service", "learner")]
+    stats += [f"{s}.stats_every_s={STATS_EVERY_S}" for s in ("actor", "evaluator")]
+    overrides = ["viz.sink=off", *stats, *overrides]
+    cfg = load_config(None, overrides)
+    obs_dim = layout_for(cfg.sim, cfg.sim.world).dim
+    run_id = f"fuzz-{uuid.uuid4().hex[:8]}"
+    with tempfile.TemporaryDirectory(prefix="sguide-fuzz-") as tmp:
+        opts = StackOptions(
+            run_id=run_id,
+            run_dir=Path(tmp) / run_id,
+            port=_free_port(),
+            actors=actors,
+            overrides=overrides,
+        )
+        stack = Stack(opts)
+        stack.start()
+        opened = None
+        try:
+            deadline = time.monotonic() + warmup
+            while opened is None:
+                if time.monotonic() > deadline or not stack.running():
+                    raise RuntimeError(f"the stack's router did not come up; logs: {stack.log_dir}")
+                opened = connect_watch(opts.endpoint, run_id)
+            session, watch = opened
+            print("  waiting for the learner to start updating...", flush=True)
+            while True:
+                watch.update()
+                snap = watch.snapshot()
+                services = {svc for svc, _ in watch.seen}
+                if (
+                    snap["actors_alive"] == actors
+                    and (snap["learner_step"] or 0) > 0
+                    and "evaluator" in services
+                ):
+                    break
+                if time.monotonic() > deadline or not stack.running():
+                    raise RuntimeError(
+                        f"the stack did not warm up within {warmup:g} s (actors "
+                        f"{snap['actors_alive']}, learner {snap['learner_step']}); "
+                        f"logs: {stack.log_dir}"
+                    )
+                time.sleep(0.1)
+            pids = _service_pids(stack)
+            rss0 = {name: _rss_mb(pid) for name, pid in pids.items()}
+            step0 = snap["learner_step"]
+            per_key: dict[str, KeyResult] = {}
+            for i, target in enumerate(targets(run_id, obs_dim)):
+                t0 = time.monotonic()
+                per_key[target.name] = r = fuzz_key(session, watch, target, messages, seed + i)
+                print(
+                    f"  {target.name:12s} sent {r.sent}, rejected {r.rejected} "
+                    f"({', '.join(f'{k}: {v}' for k, v in sorted(r.by_receiver.items()))}), "
+                    f"valid skipped {r.valid_skipped}, {time.monotonic() - t0:.1f} s",
+                    flush=True,
+                )
+                for line in r.decoder_errors[:5]:
+                    print(f"    decoder error: {line}", flush=True)
+            time.sleep(3 * STATS_EVERY_S)
+            watch.update()
+            step1 = watch.snapshot()["learner_step"] or 0
+            after = _service_pids(stack)
+            rss_growth = {name: _rss_mb(pid) - rss0[name] for name, pid in pids.items()}
+        finally:
+            if opened is not None:
+                opened[1].close()
+                opened[0].close()
+            leftovers = stack.stop()
+            if leftovers:
+                print(f"  warning: killed leftover processes {leftovers}", file=sys.stderr)
+    crashed = sorted(name for name, pid in pids.items() if after.get(name) != pid)
+    if crashed:
+        print(f"  exited or restarted during the fuzzing: {', '.join(crashed)}", flush=True)
+    print(f"  learner step {step0} -> {step1}", flush=True)
+    grew = ", ".join(f"{k} {v:+.0f}" for k, v in sorted(rss_growth.items()))
+    print(f"  resident memory growth (MiB) during the fuzzing: {grew}", flush=True)
+    return {
+        "sent": sum(r.sent for r in per_key.values()),
+        "rejected": sum(r.rejected for r in per_key.values()),
+        "crashes": len(crashed),
+        "services_alive": sum(name in after for name in pids),
+        "training_advanced": step1 > step0,
+        "valid_skipped": sum(r.valid_skipped for r in per_key.values()),
+        "rss_growth_max_mb": round(max(rss_growth.values(), default=0.0), 1),
+        "per_key": {
+            name: {
+                "sent": r.sent,
+                "rejected": r.rejected,
+                "valid_skipped": r.valid_skipped,
+                "unaccounted": r.unaccounted,
+                "decoder_errors": len(r.decoder_errors),
+                **({"sample_ok_replies": r.sample_ok_replies} if name == "sample" else {}),
+            }
+            for name, r in per_key.items()
+        },
+    }
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="sguide bench fuzz",
+        description="Mutated messages on every key the services subscribe to or answer, while "
+        "the real stack trains; every one must be counted as rejected, no service may crash.",
+    )
+    p.add_argument("--messages", type=int, default=10_000, help="per key (default 10000)")
+    p.add_argument("--actors", type=int, default=2, help="actors in the stack (default 2)")
+    p.add_argument("--seed", type=int, default=0, help="the mutator's seed (default 0)")
+    p.add_argument(
+        "--warmup",
+        type=float,
+        default=180.0,
+        help="longest wait for the stack to start learning (default 180)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="config override for the stack (repeatable)",
+    )
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.messages < 1 or args.actors < 1 or not args.warmup > 0:
+        print(
+            "sguide bench fuzz: --messages and --actors must be >= 1, --warmup > 0", file=sys.stderr
+        )
+        return 2
+    print(
+        f"bench fuzz: {args.messages} mutated messages per key, {args.actors} actor(s)", flush=True
+    )
+    try:
+        result = run_fuzz(args.messages, args.actors, args.seed, args.warmup, args.set)
+    except RuntimeError as e:
+        print(f"sguide bench fuzz: {e}", file=sys.stderr)
+        return 1
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
