@@ -529,12 +529,12 @@ class ActorServiceConfig:
     )
     resend_after_s: float = _f(
         2.0,
-        "Send the unacknowledged chunks again when the replay has counted nothing new of this "
-        "actor's for this long while some are on the way (a router outage lost them).",
+        "Send a chunk again when the replay has not acknowledged it this long after it was sent "
+        "(acks come within a log sync: a router outage lost it in flight).",
         check=positive,
     )
     drain_s: float = _f(
-        2.0,
+        3.0,
         "At exit, seconds to wait for the replay to acknowledge the last chunks as durable.",
         check=non_negative,
     )

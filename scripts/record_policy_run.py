@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from sguide.common.viz.blueprint import default_blueprint
+from sguide.common.viz.read import recording_ids
 from sguide.common.viz.web import (
     Browser,
     ViewerError,
@@ -100,6 +102,8 @@ def screenshot(recordings: list[Path], out: Path, timeout_s: float = 900.0) -> P
     deadline = time.monotonic() + timeout_s
     with WebViewer(recordings) as viewer, Browser() as browser:
         page = browser.open(viewer.url)
+        # Today's layout, also for a recording saved with an older one.
+        viewer.send_blueprint(default_blueprint(), recording_ids(recordings[0])[0])
         image = page.wait_for(_not_drawn, timeout_s=timeout_s)
         steady_since = time.monotonic()
         while time.monotonic() - steady_since < STEADY_S:

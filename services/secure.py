@@ -22,9 +22,12 @@ to these files only, never logged or printed.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import secrets as random_secrets
+import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -103,8 +106,10 @@ def role_sends(run_id: str, role: str) -> dict[str, list[str]]:
     raise ValueError(f"unknown role {role!r}: one of {', '.join(SERVICE_ROLES)} or actor-<id>")
 
 
-def access_control(run_id: str, roles: list[str]) -> dict[str, Any]:
-    """The router's `access_control` section for these roles (their usernames = roles)."""
+def access_control(run_id: str, roles: list[str], relays: Sequence[str] = ()) -> dict[str, Any]:
+    """The router's `access_control` section for these roles (their usernames = roles).
+    `relays` are the users of other routers meshed with this one: they may send anything
+    (each router checks its own clients; across routers, users are not told apart)."""
     rules: list[dict[str, Any]] = [
         {
             "id": "receive-anything",
@@ -121,7 +126,19 @@ def access_control(run_id: str, roles: list[str]) -> dict[str, Any]:
             "key_exprs": _EVERYWHERE,
         },
     ]
+    if relays:
+        rules.append(
+            {
+                "id": "relay-anything",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": _ALL_MESSAGES,
+                "key_exprs": _EVERYWHERE,
+            }
+        )
     subjects = [{"id": f"user-{role}", "usernames": [role]} for role in roles]
+    if relays:
+        subjects.append({"id": "routers", "usernames": list(relays)})
     policies: list[dict[str, Any]] = [
         {
             "id": "everyone-receives",
@@ -129,6 +146,10 @@ def access_control(run_id: str, roles: list[str]) -> dict[str, Any]:
             "subjects": [s["id"] for s in subjects],
         }
     ]
+    if relays:
+        policies.append(
+            {"id": "routers-relay", "rules": ["relay-anything"], "subjects": ["routers"]}
+        )
     for role in roles:
         rule_ids = []
         for message, exprs in role_sends(run_id, role).items():
@@ -212,14 +233,17 @@ class Secrets:
         return role_file(self.directory, role)
 
 
-def write_secrets(run_dir: Path, run_id: str, endpoint: str, actors: int) -> Secrets:
-    """Fresh credentials for every role of a run and the router config that checks them
-    (see the module docstring); returns where they are. Overwrites earlier ones."""
+def write_secrets(
+    run_dir: Path, run_id: str, endpoint: str, actors: int, relays: Sequence[str] = ()
+) -> Secrets:
+    """Fresh credentials for every role of a run, in `run_dir`/secrets/, and the router
+    config that checks them (see the module docstring; `relays`: see `access_control`, each
+    also gets a password); returns where they are. Overwrites earlier ones."""
     directory = Path(run_dir).resolve() / "secrets"
     directory.mkdir(parents=True, exist_ok=True)
     directory.chmod(0o700)
     roles = [*SERVICE_ROLES, *(actor_role(i) for i in range(actors))]
-    passwords = {role: random_secrets.token_urlsafe(24) for role in roles}
+    passwords = {user: random_secrets.token_urlsafe(24) for user in [*roles, *relays]}
     for role in roles:
         write_private(
             role_file(directory, role),
@@ -229,9 +253,45 @@ def write_secrets(run_dir: Path, run_id: str, endpoint: str, actors: int) -> Sec
             ),
         )
     users = directory / USERS_FILE
-    write_private(users, "".join(f"{role}:{passwords[role]}\n" for role in roles))
-    router = router_config(users, random_secrets.token_urlsafe(24), access_control(run_id, roles))
+    write_private(users, "".join(f"{user}:{password}\n" for user, password in passwords.items()))
+    acl = access_control(run_id, roles, list(relays))
+    router = router_config(users, random_secrets.token_urlsafe(24), acl)
     write_private(
         directory / ROUTER_FILE, _json5(f"sguide run {run_id}: router auth and ACL", router)
     )
     return Secrets(directory, roles)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m sguide.services.secure``: a run's secrets for machines run by hand or
+    by systemd (deploy/README.md, Security); `sguide up --secure` makes its own."""
+    p = argparse.ArgumentParser(
+        prog="python -m sguide.services.secure",
+        description="Write fresh credentials per role (<run-dir>/secrets/<role>.json5), the "
+        "router's users.txt and router.json5 (usrpwd auth + access control), all mode 0600.",
+    )
+    p.add_argument("--run-id", required=True, help="run id the access control is written for")
+    p.add_argument("--actors", type=int, required=True, help="actor ids 0..N-1 get a user each")
+    p.add_argument(
+        "--endpoint", default="tcp/127.0.0.1:7447", help="router endpoint in the role files"
+    )
+    p.add_argument("--run-dir", type=Path, required=True, help="secrets go to RUN_DIR/secrets/")
+    p.add_argument(
+        "--relay", action="append", default=[], metavar="USER", help="a meshed router's user"
+    )
+    args = p.parse_args(argv)
+    try:
+        if args.actors < 0:
+            raise ValueError(f"--actors must be >= 0, got {args.actors}")
+        for user in args.relay:
+            keys.check_chunk(user, "--relay user")
+        found = write_secrets(args.run_dir, args.run_id, args.endpoint, args.actors, args.relay)
+    except (ValueError, OSError) as e:
+        print(f"sguide secure: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {len(found.roles)} role files, users.txt and router.json5 in {found.directory}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -432,6 +432,18 @@ def watch_until_stopped(stack: Stack, stop: Any, every: float) -> int:
             procs = stack.processes()
             for line in _process_events(procs, states, stack.log_dir):
                 print(f"sguide up: {line}", flush=True)
+            refused = [
+                p["name"] for p in procs if p["statename"] == "EXITED" and p["exitstatus"] == 2
+            ]
+            if refused:  # a refused configuration or checkpoint: retrying cannot help
+                print(
+                    f"sguide up: {', '.join(refused)} refused the run's configuration or "
+                    f"checkpoint (exit status 2; the reason is the last line of "
+                    f"{', '.join(f'{rel}/logs/{n}.log' for n in refused)}); stopping",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                return 1
             elapsed = time.strftime("%H:%M:%S", time.gmtime(now - start))
             if opened is not None and opened[1].seen:
                 print(f"[{elapsed}] {one_line(opened[1].snapshot())}", flush=True)

@@ -43,7 +43,7 @@ def limiter(epoch: int, counted: dict, durable: dict) -> m.LimiterMessage:
 def test_outbox_forgets_what_is_durable_and_resends_the_rest_after_a_replay_restart() -> None:
     box = Outbox(actor_id=3, incarnation=77, capacity=4, resend_after_s=2.0)
     for seq in range(4):
-        box.add(seq, seq * 10, 10, f"chunk{seq}".encode(), now=0.0)
+        box.add(seq, f"chunk{seq}".encode(), now=0.0)
     assert box.full
     assert box.take(limiter(1, {"3": 40}, {"3-77": 2}), now=0.1) == []  # first contact
     assert len(box) == 2 and not box.full  # seqs 0 and 1 are durable
@@ -54,15 +54,19 @@ def test_outbox_forgets_what_is_durable_and_resends_the_rest_after_a_replay_rest
     assert box.resent == 2
 
 
-def test_outbox_resends_what_the_replay_never_counted_after_a_stall() -> None:
+def test_outbox_resends_a_chunk_left_unacknowledged_too_long() -> None:
+    """A router restart drops chunks in flight: the replay's durable point then waits at the
+    gap, and the chunks behind it stay unacknowledged until sent again."""
     box = Outbox(actor_id=0, incarnation=5, capacity=10, resend_after_s=2.0)
     for seq in range(3):
-        box.add(seq, seq * 10, 10, bytes([seq]), now=0.0)
-    assert box.take(limiter(9, {"0": 10}, {}), now=0.5) == []
-    assert box.take(limiter(9, {"0": 10}, {}), now=1.5) == []  # not stalled long enough
-    # Two seconds without the replay counting more: the chunks it never counted go again.
-    assert box.take(limiter(9, {"0": 10}, {}), now=2.6) == [bytes([1]), bytes([2])]
-    assert box.take(limiter(9, {"0": 30}, {"0-5": 3}), now=2.7) == [] and len(box) == 0
+        box.add(seq, bytes([seq]), now=0.0)
+    box.add(3, bytes([3]), now=1.0)
+    assert box.take(limiter(9, {"0": 40}, {"0-5": 1}), now=0.5) == []  # acks for seq 0
+    assert box.take(limiter(9, {"0": 40}, {"0-5": 1}), now=1.5) == []  # not overdue yet
+    assert box.take(limiter(9, {"0": 40}, {"0-5": 1}), now=2.1) == [bytes([1]), bytes([2])]
+    assert box.take(limiter(9, {"0": 40}, {"0-5": 1}), now=2.5) == []  # just sent again
+    assert box.take(limiter(9, {"0": 40}, {"0-5": 1}), now=3.1) == [bytes([3])]
+    assert box.take(limiter(9, {"0": 40}, {"0-5": 4}), now=3.2) == [] and len(box) == 0
 
 
 def test_chunk_log_survives_a_torn_tail_and_rotates(tmp_path: Path) -> None:

@@ -243,6 +243,7 @@ def test_both_planners_in_stage_command_only_actions_within_the_bounds(name):
     assert result.success_rate >= 5 / 6
 
 
+@pytest.mark.slow
 def test_oracle_alone_reaches_the_stage_goals_through_sguide_eval():
     r = subprocess.run(
         [sys.executable, "-m", "sguide.cli", "eval", "--controller", "oracle"]
@@ -259,6 +260,7 @@ def test_oracle_alone_reaches_the_stage_goals_through_sguide_eval():
     assert "ORACLE alone in world stage" in r.stdout
 
 
+@pytest.mark.slow
 def test_movebase_without_a_map_falls_behind_the_oracle_in_a_dead_end(tmp_path):
     cfg = load_config(None, [f"sim.world={write_world(tmp_path, DEAD_END)}"])
     env = TurtlebotEnv(config=cfg.sim)

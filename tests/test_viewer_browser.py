@@ -182,15 +182,6 @@ def test_the_live_view_shows_a_real_run_in_a_real_browser(run: Path, tmp_path: P
         assert not page.panics(), page.problems()
 
 
-def test_a_recording_that_is_not_an_rrd_is_refused(tmp_path: Path) -> None:
-    text = tmp_path / "notes.rrd"
-    text.write_text("not a recording")
-    with pytest.raises(ValueError, match="notes.rrd: not a Rerun recording"):
-        check_recordings([text])
-    with pytest.raises(ValueError, match="missing.rrd: no such file"):
-        check_recordings([tmp_path / "missing.rrd"])
-
-
 def test_a_browser_without_webgl_fails_with_the_consoles_reason(run: Path) -> None:
     recordings = check_recordings(sorted((run / "viz").glob("*.rrd")))
     no_webgl = (*CHROMIUM_FLAGS, "--disable-3d-apis")

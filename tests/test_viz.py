@@ -617,6 +617,30 @@ def test_every_documented_rerun_command_binds_loopback() -> None:
     assert "rerun --serve-grpc --bind 127.0.0.1" in template, "the viewer program is checked"
 
 
+def test_the_docs_script_refuses_what_is_not_a_recording(tmp_path: Path) -> None:
+    from sguide.common.viz.web import check_recordings
+
+    text = tmp_path / "notes.rrd"
+    text.write_text("not a recording")
+    readme = REPO / "README.md"
+    for path, problem in (
+        (tmp_path / "missing.rrd", "no such file"),
+        (text, "not a Rerun recording (it does not start with"),
+        (readme, "not a Rerun recording (the name must end in .rrd)"),
+    ):
+        with pytest.raises(ValueError, match=re.escape(f"{path}: {problem}")):
+            check_recordings([path])
+        script = [sys.executable, str(REPO / "scripts" / "record_policy_run.py"), "screenshot"]
+        done = subprocess.run(
+            [*script, str(path), "-o", str(tmp_path / "out.png")],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert done.returncode != 0 and f"{path}: {problem}" in done.stderr, done.stderr
+        assert not (tmp_path / "out.png").exists()
+
+
 def test_depth_images_are_logged_per_actor(tmp_path: Path) -> None:
     viz = open_save(tmp_path, max_hz=0.01)  # one slot per 100 s: the second step is not due
     depth = np.linspace(0.2, 5.0, 60 * 80, dtype=np.float32).reshape(60, 80)

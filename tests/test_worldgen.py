@@ -343,6 +343,7 @@ def test_heldout_names_the_shipped_set_and_a_folder_names_itself(tmp_path):
     assert world_folder("stage") is None and world_folder(tmp_path / "none") is None
 
 
+@pytest.mark.slow
 def test_train_with_world_random_runs_and_records_it(tmp_path):
     out = tmp_path / "run"
     r = subprocess.run(

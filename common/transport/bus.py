@@ -44,7 +44,7 @@ STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 # A client that waits for its router opens in attempts of this length: a router that accepts
 # TCP but refuses the session (wrong or no credentials) makes zenoh retry forever otherwise.
 OPEN_ATTEMPT_MS = 3000
-REFUSALS_BEFORE_ERROR = 2  # one slow handshake under load is not yet a refusal
+REFUSALS_BEFORE_ERROR = 3  # a slow handshake or two under load is not yet a refusal
 
 
 def zenoh_config(

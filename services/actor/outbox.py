@@ -7,8 +7,9 @@ actor sends what is still in the outbox again
 
 - when the replay's ``epoch`` changes (the replay restarted and restored its log, which
   may lack the newest chunks), and
-- when the replay has counted nothing new of this actor's for `resend_after_s` while
-  chunks are on the way (a router restart dropped them in flight).
+- when a chunk is still unacknowledged `resend_after_s` after it was sent (acks come
+  within a log sync, a fraction of a second: a router restart dropped it in flight, and
+  the replay's durable point waits at the gap it left).
 
 The replay drops repeats by (actor, incarnation, seq), so a chunk is stored once. A full
 outbox pauses the actor (`full`): nothing is ever dropped. Pure logic, no bus: the sink
@@ -25,9 +26,8 @@ from sguide.common.transport import messages as m
 
 @dataclass
 class Sent:
-    first: int  # sequence number of the chunk's first transition
-    n: int  # transitions
     payload: bytes  # the encoded TransitionChunk, sent again as it was
+    at: float  # monotonic time it was last sent
 
 
 class Outbox:
@@ -35,13 +35,9 @@ class Outbox:
 
     def __init__(self, actor_id: int, incarnation: int, capacity: int, resend_after_s: float):
         self.key = f"{actor_id}-{incarnation}"
-        self.actor = str(actor_id)
         self.capacity, self.resend_after_s = int(capacity), float(resend_after_s)
         self.chunks: OrderedDict[int, Sent] = OrderedDict()
         self.epoch: int | None = None  # of the replay that sent the newest limiter message
-        self.counted = 0  # transitions of this actor the replay had counted, newest message
-        self.progress_at = 0.0  # monotonic time the replay last counted something new
-        self.acked_at = 0.0
         self.resent = 0  # chunks sent again, in all
 
     def __len__(self) -> int:
@@ -51,10 +47,8 @@ class Outbox:
     def full(self) -> bool:
         return len(self.chunks) >= self.capacity
 
-    def add(self, seq: int, first: int, n: int, payload: bytes, now: float) -> None:
-        if not self.chunks:
-            self.progress_at = now  # the stall clock runs only while something is on the way
-        self.chunks[seq] = Sent(first, n, payload)
+    def add(self, seq: int, payload: bytes, now: float) -> None:
+        self.chunks[seq] = Sent(payload, now)
 
     def take(self, msg: m.LimiterMessage, now: float) -> list[bytes]:
         """Apply a limiter message; returns the payloads to send again (oldest first)."""
@@ -62,18 +56,11 @@ class Outbox:
         if durable is not None:
             while self.chunks and next(iter(self.chunks)) < durable:
                 self.chunks.popitem(last=False)
-                self.acked_at = now
-        counted = msg.counted.get(self.actor, 0)
         restarted = self.epoch is not None and msg.epoch != self.epoch
         self.epoch = msg.epoch
-        if counted != self.counted:
-            self.counted, self.progress_at = counted, now
-        if restarted:
-            again = list(self.chunks.values())
-        elif self.chunks and now - self.progress_at >= self.resend_after_s:
-            again = [s for s in self.chunks.values() if s.first + s.n > counted]
-        else:
-            return []
-        self.progress_at = now
+        due = now - self.resend_after_s
+        again = [s for s in self.chunks.values() if restarted or s.at <= due]
+        for s in again:
+            s.at = now
         self.resent += len(again)
         return [s.payload for s in again]

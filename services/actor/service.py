@@ -297,7 +297,8 @@ class ActorService:
         many are still unacknowledged."""
         deadline = time.monotonic() + timeout
         while len(self.sink.outbox) and time.monotonic() < deadline:
-            self.take_limiter()
+            if not self.take_limiter():  # no replay to hear from: waiting cannot help
+                break
             time.sleep(0.02)
         return len(self.sink.outbox)
 

@@ -87,7 +87,7 @@ class ZenohSink:
         )
         payload = m.encode(chunk)
         self._chunks.put(payload)
-        self.outbox.add(chunk.seq, chunk.first, batch.size, payload, time.monotonic())
+        self.outbox.add(chunk.seq, payload, time.monotonic())
         self.chunks_sent += 1
         self.transitions_sent += batch.size
 

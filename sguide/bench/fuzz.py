@@ -15,16 +15,19 @@ subscribers (weights, limiter: a ring of 4) get at most `WINDOW_LATEST` uncounte
 at a time, so none is overwritten unseen; the queued ones at most `WINDOW_QUEUED`.
 
 The last line is one JSON object: ``{"sent", "rejected", "crashes", "services_alive",
-"training_advanced", "valid_skipped", "per_key": {key: {"sent", "rejected", "valid_skipped",
-"sample_ok_replies"?}}}``; `rejected` is, per key, the count every receiver reported (the
-least of them), summed; `crashes` the service processes that exited or were restarted by
-supervisord during the fuzzing.
+"training_advanced", "valid_skipped", "rss_growth_max_mb", "per_key": {key: {"sent",
+"rejected", "not_counted", "by_receiver", "valid_skipped", "decoder_errors",
+"sample_ok_replies" (sample only)}}}``. Per key, `rejected` is the least any receiver
+counted and `not_counted` the rest of `sent`: 0 on the queued keys; on the latest-only ones
+(weights, limiter) what a receiver's ring replaced before it looked (see `STALL_S`).
+`crashes`: service processes that exited or were restarted by supervisord during the
+fuzzing; `training_advanced`: the learner's step grew meanwhile; `rss_growth_max_mb`: the
+largest growth of a service's resident memory meanwhile (training grows it too).
 """
 
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import sys
 import tempfile
@@ -35,9 +38,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import numpy as np
 
+from sguide.bench.mutate import Mutator
 from sguide.bench.system import _free_port
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
@@ -46,146 +49,12 @@ FUZZ_ACTOR = 9999  # an actor id no real actor of the stack has
 KEY_NAMES = ("transitions", "episodes", "priorities", "sample", "weights", "limiter")
 WINDOW_QUEUED = 256  # uncounted messages in flight to a FIFO subscriber / queryable
 WINDOW_LATEST = 2  # ... to a latest-only one (a ring of 4, real messages arrive there too)
-STALL_S = 10.0  # no counter progress this long: stop waiting, report the shortfall
+# No counter progress this long: stop waiting, report the shortfall as not counted. A
+# latest-only ring is refilled by the real senders within ~0.2 s (limiter every 50 ms)
+# whenever its reader pauses (an actor's episode reset): a fuzz message in it then is
+# replaced unseen, by design of newest-only delivery.
+STALL_S = {"queued": 10.0, "latest": 1.5}
 STATS_EVERY_S = 0.05  # the services' stats interval during the bench (the counters' feedback)
-MUTATIONS = (
-    "truncated",
-    "bit_flip",
-    "wrong_type",
-    "schema_version",
-    "huge_size",
-    "not_finite",
-    "wrong_shape",
-    "missing_field",
-    "wrong_kind",
-    "empty",
-    "random_bytes",
-)
-_WRONG_VALUES: tuple[Any, ...] = (
-    None,
-    "x",
-    [1, 2],
-    {"a": 1},
-    1.5,
-    -1,
-    True,
-    b"\x00\x01",
-    2**64 - 1,
-)
-
-
-# ----------------------------------------------------------------------------- mutator
-
-
-def _arrays(obj: dict) -> list[str]:
-    """Fields of `obj` that are encoded arrays (maps with dtype/shape/data)."""
-    return [k for k, v in obj.items() if isinstance(v, dict) and "shape" in v and "data" in v]
-
-
-class Mutator:
-    """Seeded mutations of one valid encoded message (msgpack, our own bytes)."""
-
-    def __init__(self, valid: bytes, seed: int) -> None:
-        self.valid = valid
-        self.obj = msgpack.unpackb(valid, raw=False)
-        self.rng = np.random.default_rng(seed)
-
-    def _pick(self, items: list) -> Any:
-        return items[int(self.rng.integers(len(items)))]
-
-    def mutate(self) -> tuple[str, bytes]:
-        """(mutation name, payload)."""
-        name = self._pick(list(MUTATIONS))
-        return name, getattr(self, name)()
-
-    def _pack(self, obj: dict) -> bytes:
-        return msgpack.packb(obj, use_bin_type=True)
-
-    def truncated(self) -> bytes:
-        return self.valid[: int(self.rng.integers(len(self.valid)))]
-
-    def bit_flip(self) -> bytes:
-        data = bytearray(self.valid)
-        for _ in range(int(self.rng.integers(1, 9))):
-            i = int(self.rng.integers(len(data)))
-            data[i] ^= 1 << int(self.rng.integers(8))
-        return bytes(data)
-
-    def wrong_type(self) -> bytes:
-        obj = copy.deepcopy(self.obj)
-        name = self._pick(sorted(obj))
-        target = obj
-        if name in _arrays(obj) and self.rng.random() < 0.5:  # inside the array's map
-            target, name = obj[name], self._pick(["dtype", "shape", "data"])
-        target[name] = self._pick(list(_WRONG_VALUES))
-        return self._pack(obj)
-
-    def schema_version(self) -> bytes:
-        obj = copy.deepcopy(self.obj)
-        obj["v"] = self._pick([0, 2, 99, -1, "1", 1.0])
-        return self._pack(obj)
-
-    def huge_size(self) -> bytes:
-        obj = copy.deepcopy(self.obj)
-        arrays = _arrays(obj)
-        blobs = [k for k, v in obj.items() if isinstance(v, bytes) and len(v) >= 8]
-        choice = int(self.rng.integers(3))
-        if choice == 0 and arrays:  # an array that declares far more rows or columns
-            a = obj[self._pick(arrays)]
-            a["shape"] = [2**31] + a["shape"][1:] if self.rng.random() < 0.5 else [2**40, 2**40]
-            return self._pack(obj)
-        if choice == 1 and blobs:  # a safetensors header length of 2**63 - 1
-            name = self._pick(blobs)
-            obj[name] = b"\xff" * 7 + b"\x7f" + obj[name][8:]
-            return self._pack(obj)
-        # msgpack headers that declare 4 G entries / bytes the payload does not hold
-        return (
-            self._pick([b"\xdf\xff\xff\xff\xff", b"\xc6\xff\xff\xff\xff", b"\xdd\xff\xff\xff\xff"])
-            + self.valid[1:]
-        )
-
-    def not_finite(self) -> bytes:
-        obj = copy.deepcopy(self.obj)
-        value = self._pick([float("nan"), float("inf"), float("-inf")])
-        floats = [k for k in _arrays(obj) if obj[k].get("dtype") in ("<f4", "<f8")]
-        if floats and self.rng.random() < 0.7:
-            a = obj[self._pick(floats)]
-            arr = np.frombuffer(a["data"], a["dtype"]).copy()
-            arr[int(self.rng.integers(arr.size))] = value
-            a["data"] = arr.tobytes()
-        else:
-            scalars = [k for k, v in obj.items() if type(v) in (int, float) and k != "v"]
-            obj[self._pick(scalars or ["v"])] = value
-        return self._pack(obj)
-
-    def wrong_shape(self) -> bytes:
-        obj = copy.deepcopy(self.obj)
-        arrays = _arrays(obj)
-        if not arrays:
-            return self.wrong_type()
-        a = obj[self._pick(arrays)]
-        shape = list(a["shape"])
-        a["shape"] = self._pick(
-            [[shape[0] + 1, *shape[1:]], [max(0, shape[0] - 1), *shape[1:]], [*shape, 1], [], [0]]
-        )
-        return self._pack(obj)
-
-    def missing_field(self) -> bytes:
-        obj = copy.deepcopy(self.obj)
-        del obj[self._pick(sorted(obj))]
-        return self._pack(obj)
-
-    def wrong_kind(self) -> bytes:
-        obj = copy.deepcopy(self.obj)
-        obj["kind"] = self._pick([k for k in m.KINDS if k != obj["kind"]] + ["", "x" * 200, 7])
-        return self._pack(obj)
-
-    def empty(self) -> bytes:
-        return b""
-
-    def random_bytes(self) -> bytes:
-        return self.rng.bytes(int(self.rng.integers(1, 2048)))
-
 
 # ----------------------------------------------------------------------------- targets
 
@@ -201,6 +70,7 @@ class Target:
     decode: Callable[[bytes], Any]
     counters: list[tuple[str, str]]
     window: int
+    latest_only: bool = False  # its receivers keep only the newest few (a ring)
     query: bool = False  # a `get` with the payload instead of a put
 
 
@@ -278,6 +148,7 @@ def targets(run_id: str, obs_dim: int) -> list[Target]:
             m.decode_weights,
             [*actor, ("evaluator", "weights_rejected")],
             WINDOW_LATEST,
+            latest_only=True,
         ),
         Target(
             "limiter",
@@ -286,6 +157,7 @@ def targets(run_id: str, obs_dim: int) -> list[Target]:
             m.decode_limiter,
             [("actor", "limiter_rejected")],
             WINDOW_LATEST,
+            latest_only=True,
         ),
     ]
 
@@ -299,7 +171,7 @@ class KeyResult:
     rejected: int = 0  # the least any receiver counted
     valid_skipped: int = 0
     by_receiver: dict[str, int] = field(default_factory=dict)
-    unaccounted: int = 0  # sent but not counted by some receiver within STALL_S
+    not_counted: int = 0  # sent, but some receiver did not count it within STALL_S
     sample_ok_replies: int = 0  # a mutated sample query answered with a batch (must be 0)
     decoder_errors: list[str] = field(default_factory=list)  # not a MessageError: a bug
 
@@ -322,6 +194,7 @@ def fuzz_key(session: Any, watch: Any, target: Target, n: int, seed: int) -> Key
     mutator = Mutator(target.valid, seed)
     pub = None if target.query else bus.declare_publisher(session, target.key)
     pending: list[bus.PendingQuery] = []
+    stall_s = STALL_S["latest" if target.latest_only else "queued"]
 
     def progress() -> int:
         now = _counts(watch, target.counters)
@@ -330,13 +203,13 @@ def fuzz_key(session: Any, watch: Any, target: Target, n: int, seed: int) -> Key
 
     def wait_until(done: int) -> int:
         """Until the receivers counted `done` (less what stalls gave up on); the count."""
-        last, since = progress() + res.unaccounted, time.monotonic()
+        last, since = progress() + res.not_counted, time.monotonic()
         while last < done:
-            if time.monotonic() - since > STALL_S:  # lost, or counted elsewhere: go on
-                res.unaccounted += done - last
+            if time.monotonic() - since > stall_s:  # never seen by a receiver: go on
+                res.not_counted += done - last
                 return done
             time.sleep(0.01)
-            now = progress() + res.unaccounted
+            now = progress() + res.not_counted
             if now > last:
                 last, since = now, time.monotonic()
         return last
@@ -351,7 +224,8 @@ def fuzz_key(session: Any, watch: Any, target: Target, n: int, seed: int) -> Key
         while res.sent < n:
             mutation, payload = mutator.mutate()
             try:
-                target.decode(payload)
+                with np.errstate(all="ignore"):  # the finiteness check meets NaN/inf on purpose
+                    target.decode(payload)
                 res.valid_skipped += 1
                 continue
             except m.MessageError:
@@ -369,6 +243,7 @@ def fuzz_key(session: Any, watch: Any, target: Target, n: int, seed: int) -> Key
         collect()
         wait_until(res.sent)
         res.rejected = progress()
+        res.not_counted = res.sent - res.rejected  # a late count, if any, is counted
     finally:
         if pub is not None:
             pub.undeclare()
@@ -435,11 +310,11 @@ def run_fuzz(
             while True:
                 watch.update()
                 snap = watch.snapshot()
-                services = {svc for svc, _ in watch.seen}
+                reporting = [svc for svc, _ in watch.seen]  # every receiver's counters known
                 if (
-                    snap["actors_alive"] == actors
+                    reporting.count("actor") == actors
+                    and "evaluator" in reporting
                     and (snap["learner_step"] or 0) > 0
-                    and "evaluator" in services
                 ):
                     break
                 if time.monotonic() > deadline or not stack.running():
@@ -495,7 +370,8 @@ def run_fuzz(
                 "sent": r.sent,
                 "rejected": r.rejected,
                 "valid_skipped": r.valid_skipped,
-                "unaccounted": r.unaccounted,
+                "not_counted": r.not_counted,
+                "by_receiver": r.by_receiver,
                 "decoder_errors": len(r.decoder_errors),
                 **({"sample_ok_replies": r.sample_ok_replies} if name == "sample" else {}),
             }
