@@ -1,11 +1,11 @@
 """A run's books: what the actors sent against what the replay stored, from the run's files.
 
 Each actor process writes ``<run dir>/books/actor-<id>-<incarnation>.json`` (chunks and
-transitions it has sent, rewritten about once a second and at exit); the replay's
+transitions it has sent, rewritten after every chunk it sends); the replay's
 checkpoint holds what it stored, per actor id (across that id's processes), and its table.
 `run_books` compares them after a run (`sguide up` prints it as its last line; the fault
-bench checks it). A SIGKILLed actor's file may lag its last second: it can hide a loss
-there, never invent one.
+bench checks it). A SIGKILLed actor's file may miss the one chunk it sent as it died: it
+can hide that loss, never invent one.
 
 ``duplicates_stored`` is counted in the table itself: rows whose (obs, action, next_obs)
 bytes repeat — a simulator never repeats a transition exactly, a resent chunk stored twice
@@ -48,9 +48,8 @@ def write_actor_books(
         "chunks": chunks,
         "transitions": transitions,
     }
-    atomic_write_bytes(
-        books_dir(run_dir) / f"actor-{actor}-{incarnation}.json", json.dumps(data).encode()
-    )
+    path = books_dir(run_dir) / f"actor-{actor}-{incarnation}.json"
+    atomic_write_bytes(path, json.dumps(data).encode(), fsync=False)  # rewritten per chunk
 
 
 def _sent(run_dir: Path) -> dict[int, tuple[int, int]]:

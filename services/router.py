@@ -85,6 +85,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         print(f"sguide router: zid {session.zid()}", flush=True)
         print(f"sguide router: listening on {', '.join(listen)}", flush=True)
+        if args.zenoh_config:
+            print(
+                f"sguide router: auth / access control / TLS from {args.zenoh_config}", flush=True
+            )
         if connect:
             print(f"sguide router: meshing with {', '.join(connect)}", flush=True)
         print("sguide router: ready", flush=True)

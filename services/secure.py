@@ -239,6 +239,7 @@ def write_secrets(
     """Fresh credentials for every role of a run, in `run_dir`/secrets/, and the router
     config that checks them (see the module docstring; `relays`: see `access_control`, each
     also gets a password); returns where they are. Overwrites earlier ones."""
+    keys.prefix(run_id)  # a bad run id fails before anything is written
     directory = Path(run_dir).resolve() / "secrets"
     directory.mkdir(parents=True, exist_ok=True)
     directory.chmod(0o700)

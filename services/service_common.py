@@ -3,7 +3,8 @@
 - The common command-line options (`add_common_args`) and how they become a Config and a
   run directory (`load_service_config`): ``--config FILE``, ``--run-id ID`` (= bus.run_id),
   ``--connect ENDPOINT`` (repeatable, replaces bus.connect), ``--run-dir DIR`` (default
-  ``runs/<run-id>``), ``--set section.key=value`` (repeatable). Explicit flags win over
+  ``runs/<run-id>``), ``--credentials FILE`` (= bus.credentials: the role's Zenoh client
+  config of a secure run), ``--set section.key=value`` (repeatable). Explicit flags win over
   ``--set``. Any problem is a ConfigError: the service prints it and exits 2.
 - `open_session_or_stop`: open the session while SIGTERM / SIGINT stay honoured (a client
   waits for its router, so start order does not matter, and a stop during that wait still

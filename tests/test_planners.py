@@ -20,7 +20,8 @@ from sguide.common.planners.global_plan import PathTracker, plan_path
 from sguide.common.planners.grid import Grid, SeenMap, world_clearance
 from sguide.common.planners.move_base import MoveBase, PlannerSettings
 from sguide.common.sim import TurtlebotEnv, sample_goal_set
-from sguide.common.sim.world import ROBOT_RADIUS, load_world, resolve_world
+from sguide.common.sim.resolve import resolve_world
+from sguide.common.sim.world import ROBOT_RADIUS, load_world
 
 LETHAL = PlannerSettings().lethal
 SIM = SimConfig()

@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
+from sguide.common.sim.resolve import resolve_world
 from sguide.common.sim.world import (
     ROBOT_RADIUS,
     Box,
     WorldError,
     load_world,
-    resolve_world,
     shipped_worlds,
 )
 

@@ -19,13 +19,13 @@ from sguide.common.sim.occupancy import (
     passage_radius,
     world_problems,
 )
+from sguide.common.sim.resolve import resolve_world
 from sguide.common.sim.world import (
     ROBOT_RADIUS,
     WORLDS_DIR,
     Box,
     World,
     load_world,
-    resolve_world,
     world_files,
     world_folder,
     world_to_toml,

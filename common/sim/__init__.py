@@ -57,12 +57,12 @@ from gymnasium.envs.registration import register, registry
 
 from sguide.common.sim.env import TurtlebotEnv, layout_for, motion_for
 from sguide.common.sim.goals import sample_goal, sample_goal_set, start_yaw
+from sguide.common.sim.resolve import resolve_world
 from sguide.common.sim.world import (
     Box,
     World,
     WorldError,
     load_world,
-    resolve_world,
     shipped_worlds,
 )
 

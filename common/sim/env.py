@@ -16,9 +16,10 @@ from sguide.common.obs import ObsLayout
 from sguide.common.sim.goals import sample_goal, start_yaw
 from sguide.common.sim.motion import KinematicDrive, WheelDrive
 from sguide.common.sim.realism import Realism, realism_on
+from sguide.common.sim.resolve import resolve_world
 from sguide.common.sim.scene import build_scene
 from sguide.common.sim.sensors import DepthCamera, Laser, rep117_scan, scan_fractions
-from sguide.common.sim.world import RANDOM_WORLD, World, resolve_world
+from sguide.common.sim.world import RANDOM_WORLD, World
 from sguide.common.sim.worldgen import draw_training_world
 
 MOTIONS = ("auto", "kinematic", "wheels")

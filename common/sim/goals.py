@@ -7,7 +7,8 @@ import math
 
 import numpy as np
 
-from sguide.common.sim.world import World, WorldError, resolve_world
+from sguide.common.sim.resolve import resolve_world
+from sguide.common.sim.world import World, WorldError
 
 MAX_GOAL_TRIES = 10_000
 

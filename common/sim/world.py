@@ -22,7 +22,7 @@ kind = "laser"             # laser | depth
 ```
 
 `load_world(path)` validates every field and raises `WorldError` (a ValueError) naming the
-file, the key and the problem. `resolve_world(name_or_path)` takes a shipped name, a path, or
+file, the key and the problem. `resolve_world(name_or_path)` (common/sim/resolve.py) takes a shipped name, a path, or
 "random" (generated worlds, common/sim/worldgen.py). `world_to_toml(world)` writes the format.
 """
 
@@ -315,29 +315,6 @@ def world_files(folder: Path) -> list[Path]:
     if not files:
         raise WorldError(f"{folder}: the folder holds no world files (*.toml)")
     return files
-
-
-def resolve_world(world: str | Path | World) -> World:
-    """A World from a shipped name ("stage", "gazebo"), a path to a TOML file, or a World.
-
-    "random" gives the first world of the training seed space (common/sim/worldgen.py): the
-    world an env with `--world random` shows before its first reset draws its own."""
-    if isinstance(world, World):
-        return world
-    text = str(world)
-    if text == RANDOM_WORLD:
-        from sguide.common.sim.worldgen import generate_world  # it builds on this module
-
-        return generate_world(0).world
-    if text in shipped_worlds():
-        return load_world(WORLDS_DIR / f"{text}.toml")
-    p = Path(text).expanduser()
-    if p.suffix == ".toml" or p.exists() or "/" in text:
-        return load_world(p)
-    raise WorldError(
-        f"unknown world {text!r}: give a shipped name ({', '.join(shipped_worlds())}) "
-        "or the path to a world .toml file"
-    )
 
 
 def _toml_number(value: float) -> str:

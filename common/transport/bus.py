@@ -11,6 +11,8 @@ Rules these helpers encode (DESIGN.md §7, eclipse-zenoh 1.10.2):
   which every session opened here enables.
 - ``connect/timeout_ms`` (-1: wait) makes a client start before its router; peer mode
   connects later by itself.
+- A router that refuses a session (usrpwd auth: wrong or no credentials) makes a waiting
+  client retry for ever: `open_bus_session` tells that from "not up yet" and raises.
 - Processes must be started with the ``spawn`` method (forking a process that opened a
   session hangs the child): use ``spawn_process``.
 """

@@ -103,7 +103,7 @@ class ActorService:
         self.throttle_waits = 0
         self.viz = self._open_viz(run_dir)
         self.run_dir = run_dir
-        self.books_at = 0.0  # monotonic time the books file was last written
+        self.books_chunks = -1  # chunks_sent when the books file was last written
 
     def _open_viz(self, run_dir: Path | None) -> Viz:
         viz = Viz.open(self.cfg.viz, self.cfg.bus.run_id, "actor", self.actor_id, run_dir)
@@ -322,12 +322,12 @@ class ActorService:
                 self.recent.append(summary.event == "reach")
                 self.last_return = summary.episode_return
             self.presence.tick(self.stats)
-            if time.monotonic() - self.books_at >= self.cfg.actor.stats_every_s:
+            if self.sink.chunks_sent != self.books_chunks:
                 self.write_books()
 
     def write_books(self) -> None:
         """What this process has sent, for the run's books (services/books.py)."""
-        self.books_at = time.monotonic()
+        self.books_chunks = self.sink.chunks_sent
         if self.run_dir is not None:
             sink = self.sink
             write_actor_books(

@@ -254,7 +254,7 @@ class ZenohLimiter:
         self.rejects = m.Rejects("limiter", logger=logger)
         self.received = 0
         self._inbox = bus.Inbox.subscribe(
-            session, keys.replay_limiter(run_id), capacity=4, latest_only=True
+            session, keys.replay_limiter(run_id), capacity=64, latest_only=True
         )
 
     def poll(self) -> m.LimiterMessage | None:
