@@ -725,9 +725,10 @@ def check_section(obj: Any, section: str, source: str = "config") -> None:
         check_value(type(obj), section, f.name, getattr(obj, f.name), source)
 
 
-def check_across_fields(cfg: Config, source: str = "config") -> None:
-    """The checks that relate two or more fields; single values are checked by their fields."""
-    s, sw = cfg.sim, cfg.switch
+def check_sim(s: SimConfig, source: str = "config") -> None:
+    """The sim section alone: its fields' checks and the checks between them (the env runs
+    on a SimConfig of its own)."""
+    check_section(s, "sim", source)
     if not s.v_min <= s.v_max:
         raise ConfigError(
             f"{source}: sim.v_min must be <= sim.v_max ({s.v_max!r}), got {s.v_min!r}"
@@ -737,6 +738,12 @@ def check_across_fields(cfg: Config, source: str = "config") -> None:
             f"{source}: sim.camera_near must be < sim.depth_range ({s.depth_range!r}), "
             f"got {s.camera_near!r}"
         )
+
+
+def check_across_fields(cfg: Config, source: str = "config") -> None:
+    """The checks that relate two or more fields; single values are checked by their fields."""
+    sw = cfg.switch
+    check_sim(cfg.sim, source)
     missing = [n for n in sw.controllers if n not in sw.order]
     if missing:
         raise ConfigError(

@@ -65,9 +65,6 @@ def main(argv: list[str] | None = None) -> int:
     if not listen:
         print("sguide router: no listen endpoint (router.listen or --listen)", file=sys.stderr)
         return 2
-    if cfg.connect_timeout_ms <= 0:
-        print("sguide router: router.connect_timeout_ms must be > 0", file=sys.stderr)
-        return 2
     try:
         base = load_zenoh_file(args.zenoh_config, "router config") if args.zenoh_config else None
         zcfg = zenoh_config(

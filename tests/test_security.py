@@ -139,6 +139,7 @@ def test_no_or_wrong_credentials_are_refused_naming_the_file(
     session.close()
 
 
+@pytest.mark.slow
 def test_cli_with_wrong_credentials_exits_non_zero_naming_the_file(
     secure_router: SecureRouter, tmp_path: Path
 ) -> None:
@@ -261,6 +262,7 @@ def make_certificates(directory: Path) -> dict[str, Path]:
     return {"ca": d / "ca.pem", "cert": d / "router.pem", "key": d / "router.key"}
 
 
+@pytest.mark.slow
 def test_shipped_secure_router_config_meshes_two_routers_over_tls(tmp_path: Path) -> None:
     tls = make_certificates(tmp_path)
     users = tmp_path / "users.txt"
@@ -295,6 +297,7 @@ def test_shipped_secure_router_config_meshes_two_routers_over_tls(tmp_path: Path
         router_a.close()
 
 
+@pytest.mark.slow
 def test_secure_up_trains_with_private_secrets(tmp_path: Path) -> None:
     run_id, port = f"secup-{uuid.uuid4().hex[:8]}", free_port()
     run_dir = tmp_path / "runs" / run_id

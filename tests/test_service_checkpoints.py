@@ -13,11 +13,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from test_services import START_TIMEOUT, Stack, make_chunk, publish_until_counted, sample_once
 
 from sguide.common import tensorfile
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
+
+pytestmark = pytest.mark.slow  # real processes, SIGKILLs and restarts
 
 
 def test_replay_restores_its_contents_after_sigkill(tmp_path: Path, free_port: int) -> None:

@@ -73,6 +73,7 @@ def test_learning_beats_a_learner_with_updates_disabled(tmp_path):
     assert cfg.sim.world == OPEN
 
 
+@pytest.mark.slow
 def test_same_seed_same_run(tmp_path):
     a = _train(_cfg(tmp_path / "a", 1200, "replay.min_size=300"))
     b = _train(_cfg(tmp_path / "b", 1200, "replay.min_size=300"))
@@ -112,6 +113,7 @@ def _cmd(out: Path, steps: int, *extra: str) -> list[str]:
     ]
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_where_it_stopped(tmp_path):
     """A run SIGKILLed after a checkpoint and resumed ends with exactly the policy of an
     uninterrupted run (same seed), and metrics.csv has each episode once."""

@@ -11,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pybullet as p
 
-from sguide.common.config import SimConfig
+from sguide.common.config import SimConfig, check_sim
 from sguide.common.obs import ObsLayout
 from sguide.common.sim.goals import sample_goal, start_yaw
 from sguide.common.sim.motion import KinematicDrive, WheelDrive
@@ -57,22 +57,6 @@ def motion_for(cfg: SimConfig, world: World) -> str:
     return "kinematic" if world.sensor == "laser" else "wheels"
 
 
-def _check_config(cfg: SimConfig) -> None:
-    if cfg.laser_beams < 2:
-        raise ValueError(f"sim.laser_beams must be >= 2, got {cfg.laser_beams}")
-    if cfg.stack < 1:
-        raise ValueError(f"sim.stack must be >= 1, got {cfg.stack}")
-    if not 0 <= cfg.v_min <= cfg.v_max or cfg.w_max <= 0:
-        raise ValueError(
-            f"sim velocity limits need 0 <= v_min <= v_max and w_max > 0, got "
-            f"v_min={cfg.v_min}, v_max={cfg.v_max}, w_max={cfg.w_max}"
-        )
-    if not 0 < cfg.camera_near < cfg.depth_range:
-        raise ValueError(f"sim.camera_near must be in (0, depth_range), got {cfg.camera_near}")
-    if cfg.max_steps < 1 or cfg.control_dt <= 0:
-        raise ValueError("sim.max_steps must be >= 1 and sim.control_dt > 0")
-
-
 def _pair(value: Any, name: str) -> tuple[float, float]:
     try:
         x, y = (float(c) for c in value)
@@ -101,7 +85,7 @@ class TurtlebotEnv(gym.Env):
         if render_mode is not None:
             raise ValueError(f"render_mode {render_mode!r} not supported (use common.viz)")
         cfg = dataclasses.replace(config) if config is not None else SimConfig()
-        _check_config(cfg)
+        check_sim(cfg, "TurtlebotEnv")
         self.config = cfg
         self.world: World = resolve_world(world if world is not None else cfg.world)
         if world is not None:  # keep config.world saying which world this env runs
