@@ -313,17 +313,18 @@ class Service(Protocol):
         or none at all."""
 
 
-def serve(cfg: Config, service: Service, logger: logging.Logger) -> NoReturn:
+def serve(cfg: Config, service: Service, logger: logging.Logger) -> int:
     """Put `service` on the bus until SIGTERM / SIGINT (or its own end): open the session
     (waiting for the router while still honouring a stop), connect, run, and close the
     service, then the session, even when one of them raised (then the error propagates).
-    After a clean stop the process ends with exit code 0 at once (`exit_now`)."""
+    Returns 0 after a clean stop; the `sguide` command then ends a service process at once
+    (`exit_now`), skipping the interpreter's teardown."""
     stop = bus.install_shutdown()
     session = open_session_or_stop(cfg, stop, logger)
     if session is None:
         logger.info("stopped before connecting")
         service.close()
-        exit_now(0)
+        return 0
     try:
         try:
             service.connect(session, stop)
@@ -333,12 +334,7 @@ def serve(cfg: Config, service: Service, logger: logging.Logger) -> NoReturn:
     finally:
         session.close()
     logger.info("stopped")
-    # Everything worth keeping is written and the session is closed, so skip the
-    # interpreter's teardown: under load, that is where a stopped service's time went
-    # (1-6 s after "stopped" at load 15-24 on 2 cores, growing with the load): a full GC
-    # over the ~200k objects torch, numba and pybullet make, module teardown, zenoh's
-    # objects dropped. exit_now takes ~0.1 s.
-    exit_now(0)
+    return 0
 
 
 def run_guarded(prog: str, body: Callable[[], int]) -> int:

@@ -25,6 +25,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+# Long-running services, ended at once after their orderly stop (see `main`).
+SERVICES = frozenset({"router", "replay", "learner", "actor", "evaluator"})
+
+
 def usage() -> str:
     width = max(len(c) for c in COMMANDS)
     lines = [
@@ -39,6 +43,7 @@ def usage() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv_from_process = argv is None  # the process's own command line, not a caller's list
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(usage())
@@ -48,7 +53,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sguide: unknown command {cmd!r}\n\n{usage()}", file=sys.stderr)
         return 2
     module = importlib.import_module(COMMANDS[cmd][0])
-    return int(module.main(rest) or 0)
+    rc = int(module.main(rest) or 0)
+    if argv_from_process and cmd in SERVICES:
+        # A service's files are written and its session closed: skip the interpreter's
+        # teardown. Under load that is where a stopped service's time went (1-6 s after
+        # "stopped" at load 15-24 on 2 cores: a full GC over the ~200k objects torch, numba
+        # and pybullet make, module teardown, zenoh's objects dropped); this takes ~0.1 s.
+        from sguide.services.service_common import exit_now
+
+        exit_now(rc)
+    return rc
 
 
 if __name__ == "__main__":
