@@ -44,9 +44,12 @@ class TableSink:
     def add_switch_episode(self, episode: SwitchEpisode, version: int) -> None:
         self.episodes.append(episode)
 
-    def drain_episodes(self) -> list[SwitchEpisode]:
-        """Every switch episode added since the last call."""
-        out, self.episodes = self.episodes, []
+    def take_episodes(self, n: int) -> list[SwitchEpisode]:
+        """The oldest `n` queued switch episodes, or none while fewer are queued (one
+        switch update's worth at a time, interleaved with the DDPG updates)."""
+        if len(self.episodes) < n:
+            return []
+        out, self.episodes = self.episodes[:n], self.episodes[n:]
         return out
 
 

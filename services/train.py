@@ -149,7 +149,8 @@ class Trainer:
                 cfg.ddpg.batch_size, self.sample_rng
             )  # β annealed by the table
             self.loop.update(batch)
-        for problem in self.loop.add_episodes(self.sink.drain_episodes()):
+        episodes = self.sink.take_episodes(cfg.switch.episodes_per_update)
+        for problem in self.loop.add_episodes(episodes):
             print(f"sguide train: switch episode dropped: {problem}", file=sys.stderr)
 
     def evaluate(self) -> EvalResult:
