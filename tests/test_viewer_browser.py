@@ -97,12 +97,14 @@ def _drawn(image: Image.Image, box: tuple[int, int, int, int]) -> bool:
     return saturated_pixels(image, box) >= DRAWN
 
 
-def robot_disc_pixels(image: Image.Image) -> float:
-    """The area of the robot's disc on the map, scaled from the arena's outline."""
+def robot_disc_pixels(image: Image.Image) -> float | None:
+    """The area of the robot's disc on the map, scaled from the arena's outline (None while
+    the walls are not drawn yet)."""
     left, top, right, bottom = panel_boxes(image.size)["map"]
     px = np.asarray(image.crop((left, top, right, bottom)), dtype=np.int64)
     xs = np.nonzero((np.abs(px - np.array(WALL_COLOR)).max(axis=2) <= 6).any(axis=0))[0]
-    assert len(xs), "the map shows the arena's walls"
+    if len(xs) < 2:
+        return None
     per_metre = (xs.max() - xs.min()) / ARENA_M
     return math.pi * (ROBOT_RADIUS * per_metre) ** 2
 
@@ -126,9 +128,12 @@ def test_the_live_view_shows_a_real_run_in_a_real_browser(run: Path, tmp_path: P
 
         def first_tabs_missing(image: Image.Image) -> list[str]:
             boxes = panel_boxes(image.size)
+            disc = robot_disc_pixels(image)
+            if disc is None:  # still loading: the map's walls come first
+                return ["the arena's walls on the map"]
             # More of each controller's colour than the robot's disc alone (it wears the colour
             # of whoever drives), and some of each end marker's.
-            least = round(robot_disc_pixels(image)) + 500
+            least = round(disc) + 500
             missing = [f"{n} on the map" for n in missing_on_map(image, CONTROLLERS, least)]
             missing += [f"{n} on the map" for n in missing_on_map(image, ("reach", "crash"))]
             legend = boxes["legend"]
