@@ -17,7 +17,7 @@ three cannot drift apart. Hidden widths are config fields (`ddpg.hidden`,
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any, Generic, TypeVar
 
 import numpy as np
@@ -97,44 +97,52 @@ A = TypeVar("A")  # numpy arrays or torch tensors
 
 @dataclass(frozen=True)
 class ActionSquash(Generic[A]):
-    """The actor's output squashing, per action column (v, w):
+    """The actor's output squashing, per action column (v, w), with t = tanh(slope * z):
 
-        a = low + scale * (1 + tanh(slope * z)),   d a / d z = gain * (1 - tanh(slope * z)^2)
+        v = v_min + (v_max - v_min) sigmoid(z0) = v_min + half (1 + t0),   slope0 = 1/2
+        w = w_max tanh(z1) = w_max t1,                                       slope1 = 1
+        d a / d z = gain (1 - t^2),  gain = scale * slope
 
-    with gain = scale * slope. v = v_min + (v_max - v_min) sigmoid(z0), written as a tanh
-    since sigmoid(x) = (1 + tanh(x / 2)) / 2 (no exp overflow for very negative z0);
-    w = w_max tanh(z1) = -w_max + w_max (1 + tanh(z1)). `low + scale * (1 + t)` keeps the
-    bounds exact in float32 (never below `low`, since 1 + t >= 0). The fields are arrays of ACTION_DIM values: numpy from
-    `action_squash`, torch through `to`. Each method takes the array module `xp` (numpy
-    or torch) and an optional `out` buffer (the fused engine's preallocated ones).
+    (sigmoid written as a tanh: no exp overflow for very negative z0). Two evaluation orders
+    of the same formula, each kept bit for bit as the code had it before the restructure, so
+    that a run repeats the runs recorded in RESULTS.md: the actor's numpy inference computes
+    ``base + scale * (one + t)`` (base = [v_min, 0], one = [1, 0]); torch (the nets, the fused
+    engine) computes ``offset + scale * t`` (offset = [v_min + half, 0]) and the backward as
+    ``((t^2 - 1) * grad) * -gain``. Each method takes the array module `xp` (numpy or torch)
+    and an optional `out` buffer (the fused engine's preallocated ones).
     """
 
     slope: A
     scale: A
-    low: A
-    gain: A
+    base: A
+    one: A
+    offset: A
+    neg_gain: A
 
     def to(self, convert: Callable[[np.ndarray], Any]) -> ActionSquash:
         """The same squash with each field converted (e.g. by torch.from_numpy)."""
-        return ActionSquash(*(convert(getattr(self, f)) for f in ("slope", "scale", "low", "gain")))
+        return ActionSquash(*(convert(getattr(self, f.name)) for f in fields(self)))
 
     def inner(self, z: A, xp: Any, out: A | None = None) -> A:
-        """t = tanh(slope * z), what `outer` and `dz` read."""
+        """t = tanh(slope * z), what `outer` and `backward` read."""
         return xp.tanh(xp.multiply(z, self.slope, out=out), out=out)
 
     def outer(self, t: A, xp: Any, out: A | None = None) -> A:
-        """The action low + scale * (1 + t)."""
-        one_plus_t = xp.add(t, 1.0, out=out)
-        return xp.add(xp.multiply(one_plus_t, self.scale, out=out), self.low, out=out)
+        """The action from t."""
+        if xp is np:
+            return xp.add(
+                xp.multiply(xp.add(t, self.one, out=out), self.scale, out=out), self.base, out=out
+            )
+        return xp.addcmul(self.offset, t, self.scale, out=out)
 
     def __call__(self, z: A, xp: Any) -> A:
         """Actions [N, 2] for pre-squash outputs z [N, 2]."""
         return self.outer(self.inner(z, xp), xp)
 
-    def dz(self, t: A, xp: Any, out: A | None = None) -> A:
-        """d action / d z at t = inner(z), element-wise: gain - gain * t^2."""
-        t2 = xp.multiply(t, t, out=out)
-        return xp.subtract(self.gain, xp.multiply(t2, self.gain, out=out), out=out)
+    def backward(self, t: A, grad: A, xp: Any, out: A | None = None) -> A:
+        """d loss / d z from d loss / d action `grad`, at t = inner(z)."""
+        t2 = xp.subtract(xp.multiply(t, t, out=out), 1.0, out=out)
+        return xp.multiply(xp.multiply(t2, grad, out=out), self.neg_gain, out=out)
 
 
 def action_squash(v_min: float, v_max: float, w_max: float) -> ActionSquash[np.ndarray]:
@@ -142,5 +150,11 @@ def action_squash(v_min: float, v_max: float, w_max: float) -> ActionSquash[np.n
     half_range = 0.5 * (v_max - v_min)
     slope = np.array([0.5, 1.0], np.float32)
     scale = np.array([half_range, w_max], np.float32)
-    low = np.array([v_min, -w_max], np.float32)
-    return ActionSquash(slope=slope, scale=scale, low=low, gain=scale * slope)
+    return ActionSquash(
+        slope=slope,
+        scale=scale,
+        base=np.array([v_min, 0.0], np.float32),
+        one=np.array([1.0, 0.0], np.float32),
+        offset=np.array([v_min + half_range, 0.0], np.float32),
+        neg_gain=-(slope * scale),
+    )

@@ -73,8 +73,9 @@ def test_action_squash_maps_onto_the_bounds_and_its_derivative_is_exact():
     expected_v = s.v_min + (s.v_max - s.v_min) * torch.sigmoid(z[:, 0])
     torch.testing.assert_close(a[:, 0], expected_v)
     torch.testing.assert_close(a[:, 1], s.w_max * torch.tanh(z[:, 1]))
-    (grad,) = torch.autograd.grad(a.sum(), z)
-    torch.testing.assert_close(sq.dz(sq.inner(z, torch), torch).detach(), grad)
+    upstream = torch.linspace(-1, 2, 50, dtype=torch.float64).reshape(25, 2)
+    (grad,) = torch.autograd.grad((a * upstream).sum(), z)
+    torch.testing.assert_close(sq.backward(sq.inner(z, torch), upstream, torch).detach(), grad)
     # numpy and torch read the same numbers.
     np_sq = action_squash(s.v_min, s.v_max, s.w_max)
     np.testing.assert_allclose(np_sq(z.detach().numpy(), np), a.detach().numpy(), atol=1e-6)

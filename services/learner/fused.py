@@ -257,7 +257,7 @@ class FusedEngine(Engine):
                 torch.mul(c["Wo"], -1.0 / b).expand(b, H), bufs["c1"], 0, grad_input=bufs["g1"]
             )
             ga = torch.mm(g1, c["W1"][:, self.action_cols], out=bufs["ga"])
-            gz = torch.mul(self.squash.dz(bufs["t"], torch, out=bufs["gz"]), ga, out=bufs["gz"])
+            gz = self.squash.backward(bufs["t"], ga, torch, out=bufs["gz"])
             self.actor_head.backward(gz, obs, bufs["h0"], bufs["h1"], bufs["g0"], bufs["g1"])
             self.actor.adam_step()
             self.target.lerp_(self.ddpg.theta, self.tau)
