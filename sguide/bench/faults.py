@@ -20,14 +20,17 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import time
+import xmlrpc.client
 from pathlib import Path
 
 import numpy as np
+
+from sguide.bench.stack import free_port
+from sguide.services.up import rpc, socket_path
 
 PROGRAMS = ("router", "replay", "learner", "actor")
 SMALL = [
@@ -40,22 +43,6 @@ SMALL = [
 LOST = re.compile(r"(\d+) update\(s\) made after that checkpoint are lost")
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _ctl(conf: Path, *args: str) -> str:
-    done = subprocess.run(
-        [sys.executable, "-m", "supervisor.supervisorctl", "-c", str(conf), *args],
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
-    return done.stdout.strip()
-
-
 class UpRun:
     """One `sguide up` in `folder`, its output in up.log; every wait bounded."""
 
@@ -65,7 +52,7 @@ class UpRun:
         self.conf = folder / "runs" / run_id / "supervisord.conf"
         cmd = [
             sys.executable, "-m", "sguide.cli", "up", "--run-id", run_id,
-            "--actors", str(actors), "--port", str(_free_port()), "--steps", str(steps),
+            "--actors", str(actors), "--port", str(free_port()), "--steps", str(steps),
             "--every", "1", *SMALL,
         ]  # fmt: skip
         self.out = self.log.open("w")
@@ -88,14 +75,19 @@ class UpRun:
         return self.proc.poll() is None
 
     def programs(self) -> dict[str, tuple[str, int]]:
-        """{name: (state, pid)} from supervisorctl (actors as actor:actor_NN)."""
-        out = {}
-        for line in _ctl(self.conf, "status").splitlines():
-            parts = line.split()
-            if len(parts) >= 2:
-                pid = re.search(r"pid (\d+)", line)
-                out[parts[0]] = (parts[1], int(pid.group(1)) if pid else 0)
-        return out
+        """{name: (state, pid)} from supervisord, named as supervisorctl names them
+        (actor:actor_NN); {} while it does not answer."""
+        try:
+            infos = rpc(socket_path(self.conf.parent)).supervisor.getAllProcessInfo()
+        except (OSError, xmlrpc.client.Error):
+            return {}
+        return {
+            (p["name"] if p["group"] == p["name"] else f"{p['group']}:{p['name']}"): (
+                p["statename"],
+                int(p["pid"]),
+            )
+            for p in infos
+        }
 
     def kill(self, name: str) -> bool:
         """SIGKILL program `name` if it is running; True if it was."""

@@ -30,18 +30,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 import time
-import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from sguide.bench.mutate import Mutator
-from sguide.bench.system import _free_port
+from sguide.bench.stack import warm_stack
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
 
@@ -280,77 +277,43 @@ def run_fuzz(
     """Start the stack, fuzz every key while it trains, stop it (always); the figures."""
     from sguide.common.config import load_config
     from sguide.common.sim import layout_for
-    from sguide.services.up import Stack, StackOptions, connect_watch
 
     stats = [f"{s}.stats_every_s={STATS_EVERY_S}" for s in ("replay_service", "learner")]
     stats += [f"{s}.stats_every_s={STATS_EVERY_S}" for s in ("actor", "evaluator")]
     overrides = ["viz.sink=off", *stats, *overrides]
     cfg = load_config(None, overrides)
     obs_dim = layout_for(cfg.sim, cfg.sim.world).dim
-    run_id = f"fuzz-{uuid.uuid4().hex[:8]}"
-    with tempfile.TemporaryDirectory(prefix="sguide-fuzz-") as tmp:
-        opts = StackOptions(
-            run_id=run_id,
-            run_dir=Path(tmp) / run_id,
-            port=_free_port(),
-            actors=actors,
-            overrides=overrides,
+
+    def ready(watch, snap: dict) -> bool:
+        reporting = [svc for svc, _ in watch.seen]  # every receiver's counters known
+        return (
+            reporting.count("actor") == actors
+            and "evaluator" in reporting
+            and (snap["learner_step"] or 0) > 0
         )
-        stack = Stack(opts)
-        stack.start()
-        opened = None
-        try:
-            deadline = time.monotonic() + warmup
-            while opened is None:
-                if time.monotonic() > deadline or not stack.running():
-                    raise RuntimeError(f"the stack's router did not come up; logs: {stack.log_dir}")
-                opened = connect_watch(opts.endpoint, run_id)
-            session, watch = opened
-            print("  waiting for the learner to start updating...", flush=True)
-            while True:
-                watch.update()
-                snap = watch.snapshot()
-                reporting = [svc for svc, _ in watch.seen]  # every receiver's counters known
-                if (
-                    reporting.count("actor") == actors
-                    and "evaluator" in reporting
-                    and (snap["learner_step"] or 0) > 0
-                ):
-                    break
-                if time.monotonic() > deadline or not stack.running():
-                    raise RuntimeError(
-                        f"the stack did not warm up within {warmup:g} s (actors "
-                        f"{snap['actors_alive']}, learner {snap['learner_step']}); "
-                        f"logs: {stack.log_dir}"
-                    )
-                time.sleep(0.1)
-            pids = _service_pids(stack)
-            rss0 = {name: _rss_mb(pid) for name, pid in pids.items()}
-            step0 = snap["learner_step"]
-            per_key: dict[str, KeyResult] = {}
-            for i, target in enumerate(targets(run_id, obs_dim)):
-                t0 = time.monotonic()
-                per_key[target.name] = r = fuzz_key(session, watch, target, messages, seed + i)
-                print(
-                    f"  {target.name:12s} sent {r.sent}, rejected {r.rejected} "
-                    f"({', '.join(f'{k}: {v}' for k, v in sorted(r.by_receiver.items()))}), "
-                    f"valid skipped {r.valid_skipped}, {time.monotonic() - t0:.1f} s",
-                    flush=True,
-                )
-                for line in r.decoder_errors[:5]:
-                    print(f"    decoder error: {line}", flush=True)
-            time.sleep(3 * STATS_EVERY_S)
-            watch.update()
-            step1 = watch.snapshot()["learner_step"] or 0
-            after = _service_pids(stack)
-            rss_growth = {name: _rss_mb(pid) - rss0[name] for name, pid in pids.items()}
-        finally:
-            if opened is not None:
-                opened[1].close()
-                opened[0].close()
-            leftovers = stack.stop()
-            if leftovers:
-                print(f"  warning: killed leftover processes {leftovers}", file=sys.stderr)
+
+    with warm_stack("fuzz", actors, overrides, warmup, ready) as (stack, run_id, session, watch):
+        snap = watch.snapshot()
+        pids = _service_pids(stack)
+        rss0 = {name: _rss_mb(pid) for name, pid in pids.items()}
+        step0 = snap["learner_step"]
+        per_key: dict[str, KeyResult] = {}
+        for i, target in enumerate(targets(run_id, obs_dim)):
+            t0 = time.monotonic()
+            per_key[target.name] = r = fuzz_key(session, watch, target, messages, seed + i)
+            print(
+                f"  {target.name:12s} sent {r.sent}, rejected {r.rejected} "
+                f"({', '.join(f'{k}: {v}' for k, v in sorted(r.by_receiver.items()))}), "
+                f"valid skipped {r.valid_skipped}, {time.monotonic() - t0:.1f} s",
+                flush=True,
+            )
+            for line in r.decoder_errors[:5]:
+                print(f"    decoder error: {line}", flush=True)
+        time.sleep(3 * STATS_EVERY_S)
+        watch.update()
+        step1 = watch.snapshot()["learner_step"] or 0
+        after = _service_pids(stack)
+        rss_growth = {name: _rss_mb(pid) - rss0[name] for name, pid in pids.items()}
     crashed = sorted(name for name, pid in pids.items() if after.get(name) != pid)
     if crashed:
         print(f"  exited or restarted during the fuzzing: {', '.join(crashed)}", flush=True)

@@ -18,21 +18,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import subprocess
 import sys
 import tempfile
 import time
-import uuid
-from pathlib import Path
+
+from sguide.bench.stack import warm_stack
 
 SETTLE_S = 3.0  # after the first learner update: numba/torch warm-up, replay past min_size
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _counter(watch, service: str, name: str) -> dict[str, tuple[float, float]]:
@@ -62,56 +55,19 @@ def measure_stack(
     actors: int, seconds: float, warmup: float, overrides: list[str]
 ) -> dict[str, float]:
     """Start the stack with `actors` actors, measure it, stop it (always)."""
-    from sguide.services.up import Stack, StackOptions, connect_watch
 
-    run_id = f"bench-{uuid.uuid4().hex[:8]}"
-    with tempfile.TemporaryDirectory(prefix="sguide-bench-") as tmp:
-        opts = StackOptions(
-            run_id=run_id,
-            run_dir=Path(tmp) / run_id,
-            port=_free_port(),
-            actors=actors,
-            overrides=overrides,
-        )
-        stack = Stack(opts)
-        stack.start()
-        opened = None
-        try:
-            deadline = time.monotonic() + warmup
-            while opened is None:
-                if time.monotonic() > deadline or not stack.running():
-                    raise RuntimeError(f"the stack's router did not come up; logs: {stack.log_dir}")
-                opened = connect_watch(opts.endpoint, run_id)
-            watch = opened[1]
-            print(f"  {actors} actor(s): waiting for the learner to start updating...", flush=True)
-            while True:
-                watch.update()
-                snap = watch.snapshot()
-                if snap["actors_alive"] == actors and (snap["learner_step"] or 0) > 0:
-                    break
-                if time.monotonic() > deadline or not stack.running():
-                    raise RuntimeError(
-                        f"the stack did not warm up within {warmup:g} s (last: actors "
-                        f"{snap['actors_alive']}, replay {snap['replay_size']}, learner "
-                        f"{snap['learner_step']}); logs: {stack.log_dir}"
-                    )
-                time.sleep(0.2)
-            _sleep_updating(watch, SETTLE_S)
-            env0, upd0 = _counter(watch, "actor", "env_step"), _counter(watch, "learner", "step")
-            _sleep_updating(watch, seconds)
-            env1, upd1 = _counter(watch, "actor", "env_step"), _counter(watch, "learner", "step")
-            result = {
-                "env_steps_per_s": round(_rate(env0, env1), 2),
-                "updates_per_s": round(_rate(upd0, upd1), 2),
-            }
-        finally:
-            if opened is not None:
-                opened[1].close()
-                opened[0].close()
-            leftovers = stack.stop()
-            if leftovers:
-                print(f"  warning: killed leftover processes {leftovers}", file=sys.stderr)
-    return result
+    def ready(_watch, snap: dict) -> bool:
+        return snap["actors_alive"] == actors and (snap["learner_step"] or 0) > 0
+
+    with warm_stack("bench", actors, overrides, warmup, ready) as (_stack, _run, _session, watch):
+        _sleep_updating(watch, SETTLE_S)
+        env0, upd0 = _counter(watch, "actor", "env_step"), _counter(watch, "learner", "step")
+        _sleep_updating(watch, seconds)
+        env1, upd1 = _counter(watch, "actor", "env_step"), _counter(watch, "learner", "step")
+    return {
+        "env_steps_per_s": round(_rate(env0, env1), 2),
+        "updates_per_s": round(_rate(upd0, upd1), 2),
+    }
 
 
 def _sleep_updating(watch, seconds: float) -> None:

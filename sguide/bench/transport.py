@@ -24,13 +24,13 @@ from __future__ import annotations
 import argparse
 import json
 import queue
-import socket
 import time
 import uuid
 from typing import Any
 
 import numpy as np
 
+from sguide.bench.stack import free_port
 from sguide.common.config import BusConfig
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
@@ -41,12 +41,6 @@ CHUNK = 50
 PUBLISHERS = 4
 WEIGHT_SUBSCRIBERS = 8
 RING_CAPACITY = 100_000
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _bus(endpoint: str, run: str) -> BusConfig:
@@ -349,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
             "--seconds, --rounds, --publishers, --subscribers and --broadcasts must be positive"
         )
     ctx = bus.spawn_context()
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     stop_router = ctx.Event()
     router = ctx.Process(target=_router, args=(endpoint, stop_router))
     router.start()
