@@ -729,6 +729,10 @@ def check_sim(s: SimConfig, source: str = "config") -> None:
     """The sim section alone: its fields' checks and the checks between them (the env runs
     on a SimConfig of its own)."""
     check_section(s, "sim", source)
+    _check_sim_pairs(s, source)
+
+
+def _check_sim_pairs(s: SimConfig, source: str) -> None:
     if not s.v_min <= s.v_max:
         raise ConfigError(
             f"{source}: sim.v_min must be <= sim.v_max ({s.v_max!r}), got {s.v_min!r}"
@@ -743,7 +747,7 @@ def check_sim(s: SimConfig, source: str = "config") -> None:
 def check_across_fields(cfg: Config, source: str = "config") -> None:
     """The checks that relate two or more fields; single values are checked by their fields."""
     sw = cfg.switch
-    check_sim(cfg.sim, source)
+    _check_sim_pairs(cfg.sim, source)
     missing = [n for n in sw.controllers if n not in sw.order]
     if missing:
         raise ConfigError(

@@ -107,6 +107,27 @@ def load(path: str | Path, kind: str) -> tuple[dict[str, np.ndarray], dict[str, 
     except OSError as e:
         raise TensorFileError(f"{path}: cannot read ({e})") from None
     arrays, meta = loads(data, str(path))
+    _check_kind(path, meta, kind)
+    return arrays, meta
+
+
+def load_meta(path: str | Path, kind: str) -> dict[str, str]:
+    """The metadata of a `kind` file, reading only its header (not the tensors)."""
+    path = Path(path)
+    if not path.is_file():
+        raise TensorFileError(f"{path}: file not found")
+    try:
+        with path.open("rb") as f:
+            head = f.read(8)
+            n = int.from_bytes(head, "little") if len(head) == 8 else 0
+            meta = _metadata(head + f.read(n))
+    except (OSError, ValueError) as e:
+        raise TensorFileError(f"{path}: not a valid safetensors file ({e})") from None
+    _check_kind(path, meta, kind)
+    return meta
+
+
+def _check_kind(path: Path, meta: dict[str, str], kind: str) -> None:
     want = f"{kind}/{FORMATS[kind]}"
     got = meta.get(FORMAT_KEY)
     if got != want:
@@ -115,4 +136,3 @@ def load(path: str | Path, kind: str) -> tuple[dict[str, np.ndarray], dict[str, 
             f"{path}: expected a {want!r} file but it is {held}; it cannot be read by this version "
             "(move it away to start afresh)"
         )
-    return arrays, meta

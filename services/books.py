@@ -90,7 +90,7 @@ def run_books(run_dir: Path) -> dict[str, int]:
         duplicates = duplicate_rows(arrays)
     learner_step = 0
     if run.learner_checkpoint.exists():
-        learner_step = int(tensorfile.load(run.learner_checkpoint, "learner")[1]["step"])
+        learner_step = int(tensorfile.load_meta(run.learner_checkpoint, "learner")["step"])
     lost = sum(max(0, t - stored.get(a, (0, 0))[1]) for a, (_c, t) in sent.items())
     return {
         "env_steps": env_steps,

@@ -152,3 +152,9 @@ def test_tensorfile_refuses_another_kind(tmp_path: Path) -> None:
     (tmp_path / "bad.safetensors").write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json")
     with pytest.raises(tensorfile.TensorFileError, match="bad.safetensors: not valid safetensors"):
         tensorfile.load(tmp_path / "bad.safetensors", "policy")
+    # The header alone: the same metadata, the same refusals.
+    assert tensorfile.load_meta(path, "policy") == meta
+    with pytest.raises(tensorfile.TensorFileError, match="but it is a 'policy/1'"):
+        tensorfile.load_meta(path, "learner")
+    with pytest.raises(tensorfile.TensorFileError, match="bad.safetensors: not a valid"):
+        tensorfile.load_meta(tmp_path / "bad.safetensors", "policy")

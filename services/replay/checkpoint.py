@@ -77,7 +77,7 @@ def env_steps_done(path: Path) -> int:
     if not path.is_file():
         return 0
     try:
-        _, meta = tensorfile.load(path, KIND)
+        meta = tensorfile.load_meta(path, KIND)
         return int(json.loads(meta["limiter"])["inserted"])
     except (tensorfile.TensorFileError, KeyError, TypeError, ValueError) as e:
         raise ReplayCheckpointError(f"replay checkpoint {path}: {type(e).__name__}: {e}") from None
