@@ -267,3 +267,15 @@ def small_stack_sets(min_size: int, ratio: float, buffer: float, *extra: str) ->
     ]
     items += [f"{section}.stats_every_s=0.25" for section in ("replay_service", "learner", "actor")]
     return [arg for item in items for arg in ("--set", item)]
+
+
+def kill_stack(mark: str) -> None:
+    """SIGKILL whatever a `sguide up` stack (marked SG_STACK=`mark`) left running, with
+    each process's group (children such as a viewer's binary)."""
+    from sguide.services.up import stack_pids
+
+    for pid in stack_pids(mark):
+        try:
+            os.killpg(os.getpgid(pid), signal.SIGKILL)
+        except OSError:
+            pass

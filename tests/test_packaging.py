@@ -26,10 +26,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from helpers import kill_stack
 
 from sguide.common.config import read_toml
 from sguide.common.viz.read import read_rrd
-from sguide.services.up import socket_path, stack_pids
+from sguide.services.up import socket_path
 
 REPO = Path(__file__).resolve().parents[1]
 PYPROJECT = read_toml(REPO / "pyproject.toml", ValueError, "pyproject.toml")
@@ -248,8 +249,7 @@ def test_installed_wheel_trains_with_the_stack_and_evaluates_outside_the_checkou
     finally:
         if proc.poll() is None:
             proc.kill()
-        for pid in stack_pids(str(socket_path(run_dir))):
-            os.kill(pid, signal.SIGKILL)
+        kill_stack(str(socket_path(run_dir)))
     assert proc.returncode == 0, f"{out}\n{log_tails(run_dir)}"
     assert "every actor finished its share of 2000 env steps" in out, out
     supervisord_log = (run_dir / "logs" / "supervisord.log").read_text()

@@ -6,7 +6,6 @@ with certificates made by the openssl CLI, and a short secure `sguide up` run.""
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
 import signal
@@ -21,13 +20,13 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from helpers import free_port, wait_until
+from helpers import free_port, kill_stack, wait_until
 
 from sguide import deploy
 from sguide.common.config import BusConfig
 from sguide.common.transport import bus, keys
 from sguide.services.secure import Secrets, access_control, write_secrets
-from sguide.services.up import connect_watch, socket_path, stack_pids
+from sguide.services.up import connect_watch, socket_path
 
 SHIPPED_SECURE_ROUTER = deploy.ROOT / "zenoh" / "router-secure.json5"
 
@@ -381,11 +380,7 @@ def test_secure_up_trains_with_private_secrets(tmp_path: Path) -> None:
                 proc.wait(60)
             except subprocess.TimeoutExpired:
                 proc.kill()
-        for pid in stack_pids(mark):
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except OSError:
-                pass
+        kill_stack(mark)
 
 
 def test_shipped_router_acl_is_the_generated_one() -> None:

@@ -20,7 +20,7 @@ import uuid
 from pathlib import Path
 
 import pytest
-from helpers import free_port, wait_until
+from helpers import free_port, kill_stack, wait_until
 
 from sguide.services.up import (
     TEMPLATE,
@@ -70,14 +70,6 @@ class Output:
 
     def text(self) -> str:
         return "\n".join(self.lines)
-
-
-def kill_stack(mark: str) -> None:
-    for pid in stack_pids(mark):
-        try:
-            os.killpg(os.getpgid(pid), signal.SIGKILL)
-        except OSError:
-            pass
 
 
 # ----------------------------------------------------------------------------- the config

@@ -299,7 +299,9 @@ class LearnerService:
     def write_progress(self, step: int) -> None:
         self.progress_at = time.monotonic()
         data = {"generation": self.generation, "step": int(step)}
-        atomic_write_bytes(self.run_dir.learner_progress, json.dumps(data).encode())
+        # Rewritten every second from the update loop: it must survive a killed process, not a
+        # machine crash, so no fsync on that path.
+        atomic_write_bytes(self.run_dir.learner_progress, json.dumps(data).encode(), fsync=False)
 
     def take_episodes(self) -> None:
         received = self.episodes.drain_decoded(
