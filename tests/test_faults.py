@@ -110,23 +110,15 @@ def test_weights_of_a_restarted_learner_replace_newer_versions() -> None:
     src._lock, src._version, src._generation, src._renewed = threading.Lock(), -1, -1, False
     src._weights, src.received = {}, 0
 
-    def deliver(generation: int, version: int) -> None:
+    def deliver(generation: int, version: int) -> bool:
         msg = m.WeightsMessage(version, version, 0.0, {"w": np.full(1, version)}, generation)
-        with src._lock:
-            if (msg.generation, msg.version) > (src._generation, src._version):
-                if msg.generation > src._generation and src._version >= 0:
-                    src._renewed = True
-                src._generation, src._version, src._weights = (
-                    msg.generation,
-                    msg.version,
-                    msg.weights,
-                )
+        return src.take(msg)
 
-    deliver(1, 500)
+    assert deliver(1, 500)
     assert src.poll(-1)[0] == 500 and src.poll(500) is None
-    deliver(1, 400)  # a late, older message of the same learner: ignored
+    assert not deliver(1, 400)  # a late, older message of the same learner: ignored
     assert src.poll(500) is None
-    deliver(2, 300)  # the restarted learner, from its checkpoint at step 300
+    assert deliver(2, 300)  # the restarted learner, from its checkpoint at step 300
     version, weights = src.poll(500)
     assert version == 300 and weights["w"][0] == 300
 

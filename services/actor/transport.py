@@ -150,14 +150,20 @@ class ZenohWeightSource:
             except m.MessageError as e:  # another run's or another network's weights
                 self.rejects.reject(e, item.key)
                 continue
-            with self._lock:
-                newer = (msg.generation, msg.version) > (self._generation, self._version)
-                if newer:
-                    if msg.generation > self._generation and self._version >= 0:
-                        self._renewed = True  # a restarted learner: take it whatever its step
-                    self._generation = msg.generation
-                    self._version, self._weights = msg.version, msg.weights
-                    self.received += 1
+            self.take(msg)
+
+    def take(self, msg: m.WeightsMessage) -> bool:
+        """Keep `msg` (checked already) if it is newer: a newer learner generation, or a
+        higher version of the same one. True if kept."""
+        with self._lock:
+            if (msg.generation, msg.version) <= (self._generation, self._version):
+                return False
+            if msg.generation > self._generation and self._version >= 0:
+                self._renewed = True  # a restarted learner: take it whatever its step
+            self._generation = msg.generation
+            self._version, self._weights = msg.version, msg.weights
+            self.received += 1
+            return True
 
     @property
     def version(self) -> int:
