@@ -148,9 +148,10 @@ def test_a_replay_killed_before_its_first_checkpoint_loses_nothing(tmp_path: Pat
 
 @pytest.mark.slow
 def test_replay_router_actor_and_learner_killed_in_turn_the_run_completes(tmp_path: Path) -> None:
-    kills = [(3.0, "replay"), (4.0, "router"), (4.0, "actor:actor_01"), (4.0, "learner")]
-    books = books_after_kills(tmp_path, 12000, kills)
-    assert books["env_steps"] >= 12000
+    # The sequence: replay, router, actor 1, learner, ten seconds apart, 40k steps.
+    kills = [(5.0, "replay"), (10.0, "router"), (10.0, "actor:actor_01"), (10.0, "learner")]
+    books = books_after_kills(tmp_path, 40000, kills)
+    assert books["env_steps"] >= 40000
     assert books["transitions_lost"] == 0 and books["duplicates_stored"] == 0
     run_dir = tmp_path / "runs" / "faults"
     learner_log = (run_dir / "logs" / "learner.log").read_text()

@@ -324,6 +324,29 @@ class ActorService:
             self.presence.tick(self.stats)
             if self.sink.chunks_sent != self.books_chunks:
                 self.write_books()
+        if not stop.is_set():  # its step budget is done: deliver everything before leaving
+            self.loop.flush()
+            self.write_books()
+            self.deliver(stop)
+
+    def deliver(self, stop: threading.Event) -> None:
+        """Wait, until stopped, for the replay to acknowledge every sent chunk (sending again
+        what it lost): an actor whose budget is done must not take unacknowledged chunks
+        with it, e.g. while the router is down. Only once a replay has been heard from (one
+        that acknowledges); logged every WAIT_REPORT_S."""
+        outbox = self.sink.outbox
+        started = report_at = time.monotonic()
+        while len(outbox) and outbox.epoch is not None and not stop.wait(THROTTLE_SLEEP_S):
+            self.take_limiter()
+            self.presence.tick(self.stats)
+            now = time.monotonic()
+            if now - report_at >= WAIT_REPORT_S:
+                report_at = now
+                self.logger.warning(
+                    "waiting %.0fs: the replay to acknowledge %d sent chunk(s) before exiting",
+                    now - started,
+                    len(self.sink.outbox),
+                )
 
     def write_books(self) -> None:
         """What this process has sent, for the run's books (services/books.py)."""
