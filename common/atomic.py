@@ -1,9 +1,12 @@
-"""Atomic file writes: a crash mid-write leaves the previous file intact."""
+"""Atomic file writes: a crash mid-write, or a write that fails (a full disk), leaves the
+previous file intact; `write_or_keep` lets a service go on after such a failure."""
 
 from __future__ import annotations
 
+import logging
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 
@@ -30,6 +33,24 @@ def atomic_write_bytes(path: str | Path, data: bytes, fsync: bool = True) -> Pat
     if fsync:
         _fsync_dir(path.parent)
     return path
+
+
+def write_or_keep(write: Callable[[], object], what: str, logger: logging.Logger) -> bool:
+    """Run `write` (atomic writes of `what`, e.g. a checkpoint); True if it succeeded. An
+    OSError (a full disk, a quota, a file-size limit) is logged and gives False: the atomic
+    write left the previous file valid and removed its temp file, and a service goes on
+    (a later try may find space) rather than die for a file it can write again."""
+    try:
+        write()
+    except OSError as e:
+        logger.error(
+            "could not write %s (%s: %s); the previous one stays valid, going on",
+            what,
+            type(e).__name__,
+            e,
+        )
+        return False
+    return True
 
 
 def _fsync_dir(directory: Path) -> None:

@@ -240,7 +240,9 @@ class ControllerConfig:
 
 @dataclass
 class DDPGConfig:
-    """DDPG networks and optimisation (Lillicrap et al.; paper §3.1)."""
+    """DDPG networks and optimisation (Lillicrap et al.; paper §3.1). The defaults add TD3's
+    twin critics, target smoothing and policy delay, and deploy a Polyak-averaged actor:
+    measured over 5 seeds in RESULTS.md; `--preset paper` turns all four off."""
 
     hidden: int = _f(100, "Units in each hidden layer of actor and critic.", check=positive)
     lr_actor: float = _f(1e-4, "Actor learning rate.")
@@ -251,6 +253,34 @@ class DDPGConfig:
     ou_theta: float = _f(0.2, "Ornstein-Uhlenbeck exploration noise theta.")
     ou_sigma: float = _f(0.1, "Ornstein-Uhlenbeck exploration noise sigma.")
     critic_weight_decay: float = _f(0.0, "L2 weight decay of the critic.")
+    twin_critic: bool = _f(
+        True,
+        "TD3's clipped double-Q: a second critic, and the target is the smaller of the two "
+        "target critics' values (Fujimoto et al. 2018). Priorities come from the first critic.",
+    )
+    target_noise: float = _f(
+        0.2,
+        "TD3's target policy smoothing: std of the Gaussian noise on the target action, as a "
+        "fraction of each action's half-range (0 = off).",
+        check=in_range(0.0, 1.0),
+    )
+    target_noise_clip: float = _f(
+        0.5,
+        "The target noise is clipped to this many half-ranges of each action.",
+        check=in_range(0.0, 1.0, lo_open=True),
+    )
+    actor_every: int = _f(
+        2,
+        "Actor and target updates every this many critic updates (TD3's policy delay: 2).",
+        check=positive,
+    )
+    policy_average: float = _f(
+        0.0002,
+        "Rate (per actor update) of a Polyak average of the actor and perception kept beside "
+        "them: the evaluator and the policy files use that average, actors explore with the "
+        "online actor (0 = deploy the actor itself, as in the paper).",
+        check=in_range(0.0, 1.0),
+    )
     impl: str = _f(
         "auto",
         "Learner update: fused (hand-written backward, laser only) | plain (autograd) | auto.",
@@ -494,6 +524,29 @@ class ActorServiceConfig:
         "sim", "sim | ros2: where observations come from.", check=one_of("sim", "ros2")
     )
     ros_namespace: str = _f("", "ROS 2 bridge namespace prefix (e.g. bot1).")
+    ros_keys: str = _f(
+        "bridge",
+        "ROS 2 key format: bridge (zenoh-bridge-ros2dds) | rmw-zenoh (ROS 2's Zenoh middleware).",
+        check=one_of("bridge", "rmw-zenoh"),
+    )
+    ros_domain_id: int = _f(0, "ROS_DOMAIN_ID of the robot (rmw-zenoh keys).", check=non_negative)
+    ros_watchdog_s: float = _f(
+        0.3, "No scan or no odometry for this long: the robot is stopped.", check=positive
+    )
+    ros_estop_m: float = _f(
+        0.3,
+        "Emergency stop: a range in the front sector below this, metres -> forward speed 0 "
+        "(turning allowed).",
+        check=non_negative,
+    )
+    ros_estop_fov_deg: float = _f(
+        60.0, "Width of the e-stop's front sector, degrees.", check=positive
+    )
+    ros_bump_margin_m: float = _f(
+        0.05,
+        "A range below robot radius + this margin, metres, is a bump (ends a live episode).",
+        check=non_negative,
+    )
     weights_wait_s: float = _f(
         2.0,
         "At start, seconds to wait for the learner's weights before acting with locally "
@@ -782,6 +835,30 @@ def read_toml(path: str | Path, error: type[ValueError], what: str) -> dict[str,
         raise error(f"{p}: not valid TOML: {e}") from None
     except UnicodeDecodeError as e:
         raise error(f"{p}: not a text file: {e}") from None
+
+
+# Named configurations, as the overrides they apply (after a config file, before --set). `paper`: the paper's method exactly (plain DDPG critic and actor, Eq. 8's
+# episode return), where the defaults differ from it because measurements said so
+# (RESULTS.md).
+PRESETS: dict[str, list[str]] = {
+    "paper": [
+        "ddpg.twin_critic=false",
+        "ddpg.target_noise=0.0",
+        "ddpg.actor_every=1",
+        "ddpg.policy_average=0.0",
+        "switch.return_kind=episode",
+    ],
+    "default": [],
+}
+
+
+def preset_overrides(name: str | None) -> list[str]:
+    """The overrides of preset `name` (None: none); ConfigError naming the known ones."""
+    if name is None:
+        return []
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
+    return list(PRESETS[name])
 
 
 def apply_overrides(cfg: Config, overrides: list[str]) -> None:

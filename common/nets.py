@@ -37,6 +37,7 @@ from sguide.common.arch import (
 )
 from sguide.common.config import Config
 from sguide.common.obs import ObsLayout
+from sguide.common.policy import AVERAGE_PREFIX, AVERAGED_MODULES
 from sguide.common.switch import SwitchSpec, switch_spec
 
 
@@ -140,6 +141,7 @@ class Nets:
     switch: MLPHead | None
     baseline: Baseline | None
     spec: SwitchSpec
+    critic2: Critic | None = None  # TD3's second critic (ddpg.twin_critic)
 
 
 def make_perception(layout: ObsLayout) -> nn.Module:
@@ -185,7 +187,11 @@ def build_nets(layout: ObsLayout, cfg: Config, generator: torch.Generator) -> Ne
         if cfg.switch.control_variates:
             baseline = Baseline(feat, cfg.switch.hidden)
             ddpg_init_(baseline, baseline.out, final_scale, generator)
-    return Nets(perception, actor, critic, switch, baseline, spec)
+    critic2 = None
+    if cfg.ddpg.twin_critic:  # drawn last, so the other nets are as without it
+        critic2 = Critic(feat, cfg.ddpg.hidden)
+        ddpg_init_(critic2, critic2.out, final_scale, generator)
+    return Nets(perception, actor, critic, switch, baseline, spec, critic2)
 
 
 def seeded_nets(layout: ObsLayout, cfg: Config, seed: int) -> Nets:
@@ -209,5 +215,14 @@ def policy_weights(nets: Nets) -> dict[str, np.ndarray]:
 
 def initial_policy_weights(layout: ObsLayout, cfg: Config, seed: int) -> dict[str, np.ndarray]:
     """The policy weights a Learner built with `seed` publishes at step 0, without its
-    targets and optimisers."""
-    return policy_weights(seeded_nets(layout, cfg, seed))
+    targets and optimisers (with ddpg.policy_average, the average is the start itself)."""
+    out = policy_weights(seeded_nets(layout, cfg, seed))
+    if cfg.ddpg.policy_average > 0:
+        out.update(
+            {
+                AVERAGE_PREFIX + k: v.copy()
+                for k, v in out.items()
+                if k.split(".")[0] in AVERAGED_MODULES
+            }
+        )
+    return out

@@ -63,3 +63,12 @@ class ObsLayout:
 
     def goal_local(self, obs: np.ndarray) -> np.ndarray:
         return obs[..., self.sensor_size + 2 : self.sensor_size + 4]
+
+
+def goal_in_robot_frame(
+    x: float, y: float, yaw: float, goal_x: float, goal_y: float
+) -> tuple[float, float, float]:
+    """(x forward, y left) of the goal seen from a robot at (x, y, yaw), and its distance."""
+    dx, dy = goal_x - x, goal_y - y
+    c, s = math.cos(yaw), math.sin(yaw)
+    return c * dx + s * dy, -s * dx + c * dy, math.hypot(dx, dy)

@@ -24,9 +24,26 @@ from sguide.common.config import Config
 from sguide.common.obs import ObsLayout
 from sguide.common.switch import probs_numpy, switch_spec
 
+# With ddpg.policy_average the learner publishes the averaged perception and actor beside
+# the online ones, under this prefix: actors explore with the online actor (learning is
+# unchanged), the evaluator and the policy files use the average (what is deployed).
+AVERAGE_PREFIX = "average."
+AVERAGED_MODULES = ("perception", "actor")  # what the average covers
+
 
 def policy_weight_shapes(layout: ObsLayout, cfg: Config) -> dict[str, tuple[int, ...]]:
-    """Every weight an actor needs, by name, with its shape."""
+    """Every weight the learner publishes for `cfg`, by name, with its shape."""
+    shapes = acting_weight_shapes(layout, cfg)
+    if cfg.ddpg.policy_average > 0:
+        feat = feature_dim(layout)
+        averaged = perception_shapes(layout)
+        averaged.update(mlp_shapes("actor", feat, cfg.ddpg.hidden, ACTION_DIM))
+        shapes.update({AVERAGE_PREFIX + k: v for k, v in averaged.items()})
+    return shapes
+
+
+def acting_weight_shapes(layout: ObsLayout, cfg: Config) -> dict[str, tuple[int, ...]]:
+    """Every weight a Policy runs on (perception, actor, switch), by name, with its shape."""
     feat = feature_dim(layout)
     shapes = perception_shapes(layout)
     shapes.update(mlp_shapes("actor", feat, cfg.ddpg.hidden, ACTION_DIM))
@@ -36,6 +53,32 @@ def policy_weight_shapes(layout: ObsLayout, cfg: Config) -> dict[str, tuple[int,
     return shapes
 
 
+def split_average(
+    weights: dict[str, np.ndarray],
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(online weights, averaged ones by their online names) of published weights; the
+    second is empty when the learner keeps no average."""
+    online = {k: v for k, v in weights.items() if not k.startswith(AVERAGE_PREFIX)}
+    averaged = {
+        k.removeprefix(AVERAGE_PREFIX): v
+        for k, v in weights.items()
+        if k.startswith(AVERAGE_PREFIX)
+    }
+    return online, averaged
+
+
+def acting_weights(weights: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The published weights an actor explores with: the online ones."""
+    return split_average(weights)[0]
+
+
+def deployed_weights(weights: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The published weights as deployed: the average in place of perception and actor
+    where the learner keeps one, else the online weights."""
+    online, averaged = split_average(weights)
+    return online | averaged
+
+
 def _relu(x: np.ndarray) -> np.ndarray:
     return np.maximum(x, 0.0, out=x)
 
@@ -43,10 +86,13 @@ def _relu(x: np.ndarray) -> np.ndarray:
 class Policy:
     """The actor's copy of the policy: `load` weights, then `act` and `switch_probs`."""
 
-    def __init__(self, layout: ObsLayout, cfg: Config):
+    def __init__(self, layout: ObsLayout, cfg: Config, deployed: bool = False):
+        """`deployed`: run the learner's averaged actor where the weights carry one (the
+        evaluator), not the online one (exploring actors)."""
         self.layout = layout
         self.spec = switch_spec(cfg.switch)
-        self.shapes = policy_weight_shapes(layout, cfg)
+        self.shapes = acting_weight_shapes(layout, cfg)
+        self.deployed = deployed
         self.squash = action_squash(cfg.sim.v_min, cfg.sim.v_max, cfg.sim.w_max)
         self._w: dict[str, np.ndarray] | None = None
         self._last_obs: np.ndarray | None = None
@@ -58,11 +104,13 @@ class Policy:
 
     def load(self, weights: dict[str, np.ndarray]) -> None:
         """Replace the weights; raise ValueError naming any missing, unexpected,
-        misshapen or non-finite entry. Extra learner-only names are not accepted."""
+        misshapen or non-finite entry. Extra learner-only names are not accepted; the
+        learner's averaged weights (AVERAGE_PREFIX) are used or left as `deployed` says."""
         if not isinstance(weights, dict):
             raise ValueError(
                 f"Policy.load: expected a dict of arrays, got {type(weights).__name__}"
             )
+        weights = deployed_weights(weights) if self.deployed else acting_weights(weights)
         missing = sorted(set(self.shapes) - set(weights))
         unexpected = sorted(set(weights) - set(self.shapes))
         if missing or unexpected:

@@ -14,6 +14,7 @@ import numpy as np
 
 from sguide.common import tensorfile
 from sguide.common.config import Config, ConfigError, apply_overrides, set_value, to_dict, validate
+from sguide.common.policy import deployed_weights
 
 CONFIG_KEY = "sguide_config"
 
@@ -21,10 +22,11 @@ CONFIG_KEY = "sguide_config"
 def save_policy_file(
     path: Path, weights: dict[str, np.ndarray], cfg: Config, extra: dict | None = None
 ) -> None:
+    """A policy file holds the deployed policy: the learner's average where it keeps one."""
     meta = {CONFIG_KEY: json.dumps(to_dict(cfg))}
     for k, v in (extra or {}).items():
         meta[k] = str(v)
-    tensors = {k: np.asarray(v, dtype=np.float32) for k, v in weights.items()}
+    tensors = {k: np.asarray(v, dtype=np.float32) for k, v in deployed_weights(weights).items()}
     tensorfile.save(path, "policy", tensors, meta)
 
 

@@ -13,6 +13,8 @@ stack) read and write the same files, so either continues a run the other began:
 | ``policy_best.safetensors``            | the best DDPG-alone evaluation      |
 | ``metrics.csv``, ``eval.csv``          | per-episode rows, evaluations       |
 | ``viz/*.rrd``                          | the Rerun recording, one file a process |
+| ``outbox/actor-<id>-<incarnation>/``   | sguide actor: its sent chunks until the replay acknowledges them |
+| ``books/actor-<id>-<incarnation>.json``| sguide actor: what it has sent (services/books.py) |
 | ``logs/``, ``supervisord.conf``        | sguide up                           |
 """
 
@@ -61,3 +63,7 @@ class RunDir:
     @property
     def viz(self) -> Path:
         return self.root / "viz"
+
+    @property
+    def outbox(self) -> Path:
+        return self.root / "outbox"

@@ -1,11 +1,12 @@
 """A run's books: what the actors sent against what the replay stored, from the run's files.
 
 Each actor process writes ``<run dir>/books/actor-<id>-<incarnation>.json`` (chunks and
-transitions it has sent, rewritten after every chunk it sends); the replay's
-checkpoint holds what it stored, per actor id (across that id's processes), and its table.
-`run_books` compares them after a run (`sguide up` prints it as its last line; the fault
-bench checks it). A SIGKILLed actor's file may miss the one chunk it sent as it died: it
-can hide that loss, never invent one.
+transitions it has sent), rewritten for every chunk after the chunk is in its outbox on
+disk and before it is published; the replay's checkpoint holds what it stored, per actor
+id (across that id's processes), and its table. `run_books` compares them after a run
+(`sguide up` prints it as its last line; the fault bench checks it). A SIGKILLed actor's
+file may miss the one chunk it had just put in its outbox: its next process delivers that
+chunk, so stored can exceed sent by it; a loss is never hidden nor invented.
 
 ``duplicates_stored`` is counted in the table itself: rows whose (obs, action, next_obs)
 bytes repeat — a simulator never repeats a transition exactly, a resent chunk stored twice

@@ -9,12 +9,65 @@ the session and exits 0.
 from __future__ import annotations
 
 import argparse
+import socket
 import sys
 
 import zenoh
 
 from sguide.common.config import ConfigError, load_config
 from sguide.common.transport.bus import install_shutdown, load_zenoh_file, zenoh_config
+
+
+def _host_port(endpoint: str) -> tuple[str, str, int] | None:
+    """(protocol, host, port) of an endpoint such as tcp/machine-a:7447 or tls/[::1]:7447
+    (its ?config and #metadata parts ignored); None if it has no host:port."""
+    proto, _, rest = endpoint.partition("/")
+    address = rest.split("?", 1)[0].split("#", 1)[0]
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit():
+        return None
+    return proto, host.strip("[]"), int(port)
+
+
+def _addresses(host: str) -> set[str]:
+    """The IP addresses `host` resolves to (none if it does not resolve)."""
+    try:
+        return {info[4][0] for info in socket.getaddrinfo(host, None)}
+    except (OSError, UnicodeError):
+        return set()
+
+
+def _is_local(address: str) -> bool:
+    """Whether `address` is one of this machine's own (a socket can be bound to it)."""
+    family = socket.AF_INET6 if ":" in address else socket.AF_INET
+    try:
+        with socket.socket(family, socket.SOCK_STREAM) as s:
+            s.bind((address, 0))
+        return True
+    except OSError:
+        return False
+
+
+def own_endpoints(listen: list[str], connect: list[str]) -> list[str]:
+    """The `connect` endpoints that are this router's own `listen` endpoints: the same
+    protocol and port at an address that resolves to the listened one (or, for a router
+    listening on 0.0.0.0 / [::], to any address of this machine)."""
+    own = []
+    for target in connect:
+        to = _host_port(target)
+        for endpoint in listen:
+            at = _host_port(endpoint)
+            if to is None or at is None or to[0] != at[0] or to[2] != at[2]:
+                continue
+            targets = _addresses(to[1])
+            if at[1] in ("0.0.0.0", "::"):
+                same = any(_is_local(a) for a in targets)
+            else:
+                same = bool(targets & _addresses(at[1]))
+            if target == endpoint or same:
+                own.append(target)
+                break
+    return own
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -64,6 +117,15 @@ def main(argv: list[str] | None = None) -> int:
     connect = args.connect if args.connect else list(cfg.connect)
     if not listen:
         print("sguide router: no listen endpoint (router.listen or --listen)", file=sys.stderr)
+        return 2
+    own = own_endpoints(listen, connect)
+    if own:  # zenoh would link the router to itself, not to the router meant
+        print(
+            f"sguide router: router.connect / --connect lists this router's own endpoint "
+            f"{', '.join(own)} (it listens on {', '.join(listen)}); connect lists the other "
+            f"machines' routers",
+            file=sys.stderr,
+        )
         return 2
     try:
         base = load_zenoh_file(args.zenoh_config, "router config") if args.zenoh_config else None

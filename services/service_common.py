@@ -32,11 +32,13 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn, Protocol, TypeVar
 
+import numpy as np
 import zenoh
 
 from sguide.common.config import Config, ConfigError, describe_config, load_config
@@ -201,6 +203,29 @@ class RateMeter:
         rate = (float(value) - self._v) / dt
         self._t, self._v = now, float(value)
         return rate
+
+
+class RecentDelays:
+    """Delays (seconds) seen in the last `window_s` seconds, summed up as p50 / p99 in ms
+    (the replay's insert-to-first-sample time, an actor's weight delivery time)."""
+
+    def __init__(self, window_s: float, limit: int = 100_000) -> None:
+        self.window_s = float(window_s)
+        self._seen: deque[tuple[float, float]] = deque(maxlen=limit)  # (monotonic time, delay)
+
+    def add(self, now: float, delays: Iterable[float]) -> None:
+        self._seen.extend((now, float(d)) for d in delays)
+
+    def percentiles_ms(self, name: str, now: float) -> dict[str, float]:
+        """{"<name>_p50_ms", "<name>_p99_ms"} of the delays seen since `now` - window_s;
+        empty if none. Safe beside `add` in another thread."""
+        while self._seen and self._seen[0][0] < now - self.window_s:
+            self._seen.popleft()
+        seen = list(self._seen)  # one C-level copy: no Python-level iteration of a deque that grows
+        if not seen:
+            return {}
+        p50, p99 = np.percentile([d for _t, d in seen], [50, 99]) * 1000
+        return {f"{name}_p50_ms": float(p50), f"{name}_p99_ms": float(p99)}
 
 
 def status_line(values: dict[str, float], fields: Iterable[str]) -> str:

@@ -2,8 +2,9 @@
 
 Connects to a Zenoh router as a client, listens to ``sg/<run>/stats/**`` (each service
 publishes about once a second) and to the liveliness tokens ``sg/<run>/alive/**`` for
-about two seconds, then prints live actors, replay size and rates, learner step and
-updates/s, weight version and lag, and two success figures, labelled apart: the *guided*
+about two seconds, then prints live actors, replay size, rates and transitions per source
+(sim actors', robots'), learner step and updates/s, weight version and lag, and two success
+figures, labelled apart: the *guided*
 success (episodes the actors drove with the switch and heuristics, the learner's rolling
 rate) and the *policy* success (the DDPG policy alone on fixed goals, the evaluator's last
 evaluation). ``--json`` prints one JSON object instead.
@@ -193,6 +194,7 @@ class StackWatch:
             "replay_sample_per_s": _num(rv, "sample_per_s"),
             "replay_rejected": _int_or_none(_num(rv, "rejected")),
             "replay_rate_limited": _int_or_none(_num(rv, "rate_limited")),
+            "replay_transitions_by_source": transitions_by_source(rv),
             "learner_step": _int_or_none(_num(lv, "step")),
             "learner_updates_per_s": _num(lv, "updates_per_s"),
             "weight_version": weight_version,
@@ -221,6 +223,16 @@ class StackWatch:
     def close(self) -> None:
         self._stats_sub.undeclare()
         self._alive.close()
+
+
+def transitions_by_source(replay_values: dict[str, float]) -> dict[str, int]:
+    """{source: transitions inserted} from the replay's ``source.<source>.transitions``."""
+    out = {}
+    for k, v in replay_values.items():
+        parts = k.split(".")
+        if len(parts) == 3 and parts[0] == "source" and parts[2] == "transitions":
+            out[parts[1]] = int(v)
+    return dict(sorted(out.items()))
 
 
 def _newest(items: dict[str, Seen]) -> Seen | None:
@@ -269,7 +281,8 @@ def report(s: dict[str, Any], connect: list[str]) -> str:
         f"{_fmt(s['env_steps_per_s'], '.1f')} steps/s",
         f"  replay     size {_fmt(s['replay_size'])}, insert {_fmt(s['replay_insert_per_s'], '.1f')}/s, "
         f"sample {_fmt(s['replay_sample_per_s'], '.1f')}/s, rejected {_fmt(s['replay_rejected'])}, "
-        f"rate-limited {_fmt(s['replay_rate_limited'])}",
+        f"rate-limited {_fmt(s['replay_rate_limited'])}, transitions by source "
+        + (", ".join(f"{k} {n}" for k, n in s["replay_transitions_by_source"].items()) or "-"),
         f"  learner    step {_fmt(s['learner_step'])}, {_fmt(s['learner_updates_per_s'], '.1f')} updates/s, "
         f"critic loss {_fmt(s['critic_loss'], '.4g')}, actor loss {_fmt(s['actor_loss'], '.4g')}",
         f"  weights    version {_fmt(s['weight_version'])}, experience lag {_fmt(s['weight_lag_mean'], '.2f')}, "

@@ -26,7 +26,14 @@ import numpy as np
 import torch
 
 from sguide.common import tensorfile
-from sguide.common.config import Config, ConfigError, describe_config, load_config
+from sguide.common.config import (
+    PRESETS,
+    Config,
+    ConfigError,
+    describe_config,
+    load_config,
+    preset_overrides,
+)
 from sguide.common.evaluate import EvalResult
 from sguide.common.policy import Policy
 from sguide.common.progress import Progress
@@ -375,6 +382,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--config", type=Path, help="run config TOML (tables named after the sections below)"
     )
+    p.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        help="named configuration, applied after --config and before --set: paper = the paper's "
+        "method exactly (the defaults differ from it where RESULTS.md measured better)",
+    )
     p.add_argument("--world", help="shipped world name (stage, gazebo) or a world TOML file")
     p.add_argument("--steps", type=int, help="env steps of training (default 100000)")
     p.add_argument("--seed", type=int, help="seed (default 0)")
@@ -424,7 +437,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
             overrides.append(f"{key}={value}")
     if args.no_control_variates:
         overrides.append("switch.control_variates=false")
-    return load_config(args.config, overrides + list(args.set))
+    return load_config(args.config, preset_overrides(args.preset) + overrides + list(args.set))
 
 
 def main(argv: list[str]) -> int:

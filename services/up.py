@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from sguide import deploy
-from sguide.common.config import ConfigError, load_config
+from sguide.common.config import PRESETS, ConfigError, load_config, preset_overrides
 from sguide.common.rundir import RunDir
 from sguide.common.transport import keys
 from sguide.common.transport.bus import install_shutdown
@@ -493,6 +493,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default 7447)")
     p.add_argument("--config", help="run config TOML, passed to every service")
     p.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        help="named configuration for every service, after --config and before --set "
+        "(paper = the paper's method exactly)",
+    )
+    p.add_argument(
         "--set",
         action="append",
         default=[],
@@ -546,7 +552,7 @@ def options_from_args(args: argparse.Namespace) -> StackOptions:
         port=args.port,
         actors=args.actors,
         config=args.config,
-        overrides=list(args.set),
+        overrides=preset_overrides(args.preset) + list(args.set),
         steps=args.steps,
         router_listen=list(args.router_listen),
         router_connect=list(args.router_connect),
@@ -561,9 +567,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if not args.every > 0:
             raise StackError(f"--every must be > 0, got {args.every}")
-        load_config(
-            args.config, args.set
-        )  # a bad file or override fails here, not in every service
+        # a bad file or override fails here, not in every service
+        load_config(args.config, preset_overrides(args.preset) + list(args.set))
         stack = Stack(options_from_args(args))
         opts = stack.opts
         if opts.steps is not None and opts.steps_done >= opts.steps:

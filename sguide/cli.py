@@ -15,8 +15,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "router": ("sguide.services.router", "run a Zenoh router"),
     "replay": ("sguide.services.replay.service", "run the prioritized replay service"),
     "learner": ("sguide.services.learner.service", "run the learner service"),
-    "actor": ("sguide.services.actor.service", "run one actor (sim or robot)"),
+    "actor": ("sguide.services.actor.main", "run one actor (sim or robot)"),
     "evaluator": ("sguide.services.evaluator.service", "run the DDPG-alone evaluator service"),
+    "robot-sim": (
+        "sguide.services.robot.sim",
+        "the pybullet Turtlebot behind ROS 2 topics on Zenoh (tests, demos)",
+    ),
     "train": ("sguide.services.train", "train with all roles in one process"),
     "eval": ("sguide.common.evaluate", "evaluate a controller or a trained DDPG policy"),
     "worlds": ("sguide.common.sim.worlds_cli", "generate seeded world files, or check world files"),
@@ -26,7 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 # Long-running services, ended at once after their orderly stop (see `main`).
-SERVICES = frozenset({"router", "replay", "learner", "actor", "evaluator"})
+SERVICES = frozenset({"router", "replay", "learner", "actor", "evaluator", "robot-sim"})
 
 
 def usage() -> str:

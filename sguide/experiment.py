@@ -1,25 +1,52 @@
 """`sguide experiment NAME`: the paper's comparisons, several variants × seeds.
 
 Each run is a `sguide train` subprocess (so runs use separate cores) writing under
-runs/experiments/NAME/<variant>/seed<k>/. When all are done the DDPG-alone evaluation
-curves (eval.csv) are summarised per variant: mean and spread of the final and best
-success rates, and the first env step at which the success rate reached the target.
-The summary goes to summary.json and summary.md beside the runs; the last line printed
-is the summary as JSON.
+runs/experiments/NAME/<variant>/seed<k>/. When a run ends, its final policy
+(policy.safetensors) is evaluated DDPG-alone on held-out goals (`sguide eval`, a goal seed
+training never uses) into heldout.json. When all are done the evaluation curves (eval.csv)
+and the held-out results are summarised per variant: mean and spread of the final and best
+success rates, the std of each run's last five evaluations, the held-out success, and the
+first env step at which the success rate reached the target. The summary goes to
+summary.json and summary.md beside the runs; the last line printed is the summary as JSON.
+
+The paper's figures (fig3a ... fig5b, depth, all; sguide/figures.py) run `--preset paper`
+variants into one shared folder (runs/experiments/paper), evaluate the heuristic and planner
+baselines, and draw each figure's CSV and PNG under its figures/ (EXPERIMENTS.md).
+
+Resumable (sguide/runner.py): a run with a done.json is skipped, a run with a checkpoint
+continues (`sguide train --resume`), and a missing heldout.json is evaluated again; so a
+stopped experiment is continued by running the same command.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
+
+from sguide.figure_runs import QUICK_EPISODES, QUICK_SEEDS, QUICK_STEPS, run_figures
+from sguide.figures import (
+    EVAL_COLUMNS,
+    FIGURE_NAMES,
+    FIGURES,
+    RunDataError,
+    eval_period,
+    read_rows,
+)
+from sguide.runner import (
+    HELDOUT,
+    ExperimentError,
+    Job,
+    claim_folder,
+    lock_folder,
+    read_json,
+    run_jobs,
+    set_aside_corrupt,
+)
 
 EXPERIMENTS: dict[str, dict[str, list[str]]] = {
     # SGuidance (PID + OA, stick-breaking, control variates) against vanilla DDPG.
@@ -50,6 +77,33 @@ EXPERIMENTS: dict[str, dict[str, list[str]]] = {
         "fixed-50k": ["--turn-off", "fixed", "--set", "switch.turn_off_step=50000"],
         "never": ["--turn-off", "never"],
     },
+    # Issue 9: what makes the final DDPG-alone policy good and stable.
+    "quality": {
+        "default": [],  # = to-go+td3+avg (RESULTS.md)
+        "default-ddpg": ["--controllers", "ddpg"],  # vanilla DDPG under the defaults
+        "paper": ["--preset", "paper"],
+        "to-go": ["--preset", "paper", "--set", "switch.return_kind=to_go"],
+        "to-go+avg": [
+            "--preset",
+            "paper",
+            "--set",
+            "switch.return_kind=to_go",
+            "--set",
+            "ddpg.policy_average=0.0002",
+        ],
+        "to-go+td3": [
+            "--preset",
+            "paper",
+            "--set",
+            "switch.return_kind=to_go",
+            "--set",
+            "ddpg.twin_critic=true",
+            "--set",
+            "ddpg.target_noise=0.2",
+            "--set",
+            "ddpg.actor_every=2",
+        ],
+    },
     "returns": {
         "to-go": [],
         "episode": ["--set", "switch.return_kind=episode"],
@@ -58,19 +112,25 @@ EXPERIMENTS: dict[str, dict[str, list[str]]] = {
 
 
 def read_eval(path: Path) -> list[dict[str, float]]:
+    """A run's evaluations so far ([] before the first); a corrupt file is reported and left
+    out, never averaged."""
     if not path.exists():
         return []
-    with path.open() as f:
-        return [
-            {k: float(v) for k, v in row.items() if v not in ("", None)}
-            for row in csv.DictReader(f)
-        ]
+    try:
+        return read_rows(path, EVAL_COLUMNS)
+    except RunDataError as e:
+        print(f"sguide experiment: left out of the summary: {e}", file=sys.stderr)
+        return []
+
+
+def _known(xs: list) -> list:
+    return [x for x in xs if x is not None]
 
 
 def summarise(runs: dict[str, list[Path]], target: float) -> dict:
     out = {}
     for variant, dirs in runs.items():
-        finals, bests, reach_steps, curves = [], [], [], []
+        finals, bests, reach_steps, curves, last5, heldout = [], [], [], [], [], []
         for d in dirs:
             rows = read_eval(d / "eval.csv")
             if not rows:
@@ -80,6 +140,9 @@ def summarise(runs: dict[str, list[Path]], target: float) -> dict:
             hit = [r["env_step"] for r in rows if r["success_rate"] >= target]
             reach_steps.append(hit[0] if hit else None)
             curves.append([(r["env_step"], r["success_rate"]) for r in rows])
+            last5.append(float(np.std([r["success_rate"] for r in rows[-5:]])))
+            held = read_json(d / HELDOUT)
+            heldout.append(held.get("success_rate") if held else None)
         if not finals:
             continue
         reached = [s for s in reach_steps if s is not None]
@@ -91,6 +154,13 @@ def summarise(runs: dict[str, list[Path]], target: float) -> dict:
             "best_success_std": float(np.std(bests)),
             "final_success": finals,
             "best_success": bests,
+            "last5_std_mean": float(np.mean(last5)),
+            "last5_std_max": float(np.max(last5)),
+            "last5_std": last5,
+            "heldout_success": heldout,
+            "heldout_success_mean": float(np.mean(held)) if (held := _known(heldout)) else None,
+            "heldout_success_std": float(np.std(held)) if held else None,
+            "heldout_success_min": float(np.min(held)) if held else None,
             "seeds_reaching_target": len(reached),
             "median_steps_to_target": float(np.median(reached)) if reached else None,
             "steps_to_target": reach_steps,
@@ -101,16 +171,10 @@ def summarise(runs: dict[str, list[Path]], target: float) -> dict:
 
 def curve_table(summary: dict) -> list[str]:
     """Mean ± std DDPG-alone success per evaluation point (steps bucketed to the eval period)."""
-    steps = [s for v in summary.values() for c in v["curves"] for s, _ in c]
-    gaps = [
-        b - a
-        for v in summary.values()
-        for c in v["curves"]
-        for (a, _), (b, _) in zip(c, c[1:], strict=False)
-    ]
-    if not steps or not gaps:
+    curves = [[{"env_step": s} for s, _ in c] for v in summary.values() for c in v["curves"]]
+    if not any(len(c) > 1 for c in curves):
         return []
-    period = max(1.0, float(np.median(gaps)))
+    period = eval_period(curves)
     buckets: dict[int, dict[str, list[float]]] = {}
     for variant, v in summary.items():
         for c in v["curves"]:
@@ -130,16 +194,27 @@ def curve_table(summary: dict) -> list[str]:
 
 def format_summary(name: str, summary: dict, target: float) -> str:
     lines = [
-        f"experiment {name}: DDPG-alone success on the fixed evaluation goals",
+        f"experiment {name}: DDPG-alone success (final = the policy at the end of the run, "
+        "best = the best of its evaluations on the fixed goals, held-out = the final policy on "
+        "other goals)",
         "",
-        f"| variant | seeds | final success (mean ± std) | best success (mean ± std) | seeds ≥ {target:.0%} | median steps to {target:.0%} |",
-        "|---|---|---|---|---|---|",
+        f"| variant | seeds | final (mean ± std) | held-out final (mean ± std, min) | best (mean ± std) "
+        f"| last-5 std (mean, max) | seeds ≥ {target:.0%} | median steps to {target:.0%} |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for v, s in summary.items():
         med = "—" if s["median_steps_to_target"] is None else f"{s['median_steps_to_target']:.0f}"
+        held = (
+            "—"
+            if s["heldout_success_mean"] is None
+            else f"{s['heldout_success_mean']:.2f} ± {s['heldout_success_std']:.2f}, "
+            f"{s['heldout_success_min']:.2f}"
+        )
         lines.append(
-            f"| {v} | {s['seeds']} | {s['final_success_mean']:.2f} ± {s['final_success_std']:.2f} | "
-            f"{s['best_success_mean']:.2f} ± {s['best_success_std']:.2f} | {s['seeds_reaching_target']} | {med} |"
+            f"| {v} | {s['seeds']} | {s['final_success_mean']:.2f} ± {s['final_success_std']:.2f} "
+            f"| {held} | {s['best_success_mean']:.2f} ± {s['best_success_std']:.2f} "
+            f"| {s['last5_std_mean']:.3f}, {s['last5_std_max']:.3f} "
+            f"| {s['seeds_reaching_target']} | {med} |"
         )
     curve = curve_table(summary)
     if curve:
@@ -155,113 +230,127 @@ def format_summary(name: str, summary: dict, target: float) -> str:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="sguide experiment",
-        description="Run one of the paper's comparisons over several seeds and summarise DDPG-alone success. "
-        + "Experiments: "
+        description="Run one of the paper's comparisons over several seeds and summarise "
+        "DDPG-alone success, or draw one of the paper's figures. Experiments: "
         + "; ".join(f"{k} ({', '.join(v)})" for k, v in EXPERIMENTS.items())
-        + ".",
+        + ". Figures (--preset paper, shared runs in runs/experiments/paper): "
+        + "; ".join(f"{k} ({', '.join(s.label for s in f.series)})" for k, f in FIGURES.items())
+        + "; all (every figure).",
     )
-    p.add_argument("name", choices=sorted(EXPERIMENTS), help="which comparison")
-    p.add_argument("--seeds", type=int, default=5, help="seeds per variant (default 5)")
-    p.add_argument("--steps", type=int, default=100_000, help="env steps per run (default 100000)")
+    p.add_argument("name", choices=[*sorted(EXPERIMENTS), *FIGURE_NAMES], help="which one")
+    p.add_argument("--seeds", type=int, help="seeds per variant (default 5; depth 3; --quick 2)")
+    p.add_argument(
+        "--steps", type=int, help=f"env steps per run (default 100000; --quick {QUICK_STEPS})"
+    )
     p.add_argument(
         "--jobs",
         type=int,
         default=max(1, (os.cpu_count() or 2)),
         help="runs in parallel (default: cores)",
     )
-    p.add_argument("--out", type=Path, default=None, help="folder (default runs/experiments/NAME)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="folder (default runs/experiments/NAME; figures: runs/experiments/paper, "
+        "--quick: paper-quick)",
+    )
     p.add_argument("--variants", help="comma-separated subset of the experiment's variants")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"figures: a smoke run ({QUICK_SEEDS} seeds x {QUICK_STEPS} steps, "
+        f"{QUICK_EPISODES} evaluation goals): it checks the machinery, not the paper's claims",
+    )
     p.add_argument(
         "--target", type=float, default=0.8, help="success rate counted as solved (default 0.8)"
     )
     p.add_argument(
         "--summarise-only", action="store_true", help="only summarise runs already on disk"
     )
+    p.add_argument(
+        "--heldout-episodes",
+        type=int,
+        help="held-out goals the final policy is evaluated on after each run (0: none; "
+        f"default 200, --quick {QUICK_EPISODES})",
+    )
+    p.add_argument(
+        "--heldout-seed",
+        type=int,
+        default=777,
+        help="goal seed of the held-out evaluation (default 777; training evaluates on 12345)",
+    )
     p.epilog = "Options after a lone -- go to every `sguide train` run, e.g. -- --set train.eval_every=5000"
     return p
 
 
-def main(argv: list[str]) -> int:
+def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
+    """The options and the extra `sguide train` flags (after a lone --); ExperimentError
+    naming a bad value."""
     extra: list[str] = []
     if "--" in argv:
         cut = argv.index("--")
         argv, extra = argv[:cut], argv[cut + 1 :]
     args = build_parser().parse_args(argv)
+    figure = args.name in FIGURE_NAMES
+    if args.quick and not figure:
+        raise ExperimentError(f"--quick is for the figures ({', '.join(FIGURE_NAMES)})")
+    if args.variants and figure:
+        raise ExperimentError(
+            "--variants is for the named experiments; a figure draws all its series"
+        )
+    quick = args.quick
+    args.steps = args.steps if args.steps is not None else QUICK_STEPS if quick else 100_000
+    if args.heldout_episodes is None:
+        args.heldout_episodes = QUICK_EPISODES if quick else 200
+    for name in ("seeds", "steps", "jobs"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise ExperimentError(f"--{name} must be at least 1, not {value}")
+    if args.heldout_episodes < 0:
+        raise ExperimentError(f"--heldout-episodes must be 0 or more, not {args.heldout_episodes}")
+    return args, extra
+
+
+def main(argv: list[str]) -> int:
+    try:
+        args, extra = parse(argv)
+        if args.name in FIGURE_NAMES:
+            return run_figures(args, extra)
+        return run_experiment(args, extra)
+    except ExperimentError as e:
+        print(f"sguide experiment: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("sguide experiment: stopped; the same command continues it", file=sys.stderr)
+        return 130
+
+
+def run_experiment(args: argparse.Namespace, extra: list[str]) -> int:
     variants = EXPERIMENTS[args.name]
     if args.variants:
         chosen = [v.strip() for v in args.variants.split(",")]
         unknown = [v for v in chosen if v not in variants]
         if unknown:
-            print(
-                f"sguide experiment: unknown variants {unknown}; {args.name} has {list(variants)}",
-                file=sys.stderr,
-            )
-            return 2
+            raise ExperimentError(f"unknown variants {unknown}; {args.name} has {list(variants)}")
         variants = {v: variants[v] for v in chosen}
+    seeds = args.seeds or 5
     out = args.out or Path("runs/experiments") / args.name
-    jobs = []
+    claim_folder(out, args.name, args.steps, list(EXPERIMENTS[args.name]))
+    lock = lock_folder(out)
     runs: dict[str, list[Path]] = {v: [] for v in variants}
-    for seed in range(args.seeds):
+    jobs: list[Job] = []
+    for seed in range(seeds):
         for variant, flags in variants.items():
             d = out / variant / f"seed{seed}"
             runs[variant].append(d)
-            cmd = [
-                sys.executable,
-                "-m",
-                "sguide.cli",
-                "train",
-                "--quiet",
-                "--seed",
-                str(seed),
-                "--steps",
-                str(args.steps),
-                "--out",
-                str(d),
-                *flags,
-                *extra,
-            ]
-            jobs.append((variant, seed, d, cmd))
+            jobs.append(Job(variant, seed, d, [*flags, *extra]))
+    set_aside_corrupt(jobs, args.steps)
     if not args.summarise_only:
-        pending, running, failed = list(jobs), [], []
-        start = time.monotonic()
-        while pending or running:
-            while pending and len(running) < args.jobs:
-                variant, seed, d, cmd = pending.pop(0)
-                d.mkdir(parents=True, exist_ok=True)
-                log = (d / "train.log").open("w")
-                running.append(
-                    (
-                        variant,
-                        seed,
-                        d,
-                        subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT),
-                        log,
-                    )
-                )
-            time.sleep(1.0)
-            for item in list(running):
-                variant, seed, d, proc, log = item
-                if proc.poll() is not None:
-                    log.close()
-                    running.remove(item)
-                    status = (
-                        "ok"
-                        if proc.returncode == 0
-                        else f"FAILED (exit {proc.returncode}, see {d / 'train.log'})"
-                    )
-                    if proc.returncode != 0:
-                        failed.append(d)
-                    done = len(jobs) - len(pending) - len(running)
-                    print(
-                        f"[{done}/{len(jobs)}] {variant} seed {seed}: {status} "
-                        f"({time.monotonic() - start:.0f}s elapsed)",
-                        file=sys.stderr,
-                        flush=True,
-                    )
+        failed = run_jobs(jobs, args, lock)
         if failed:
             print(f"sguide experiment: {len(failed)} runs failed", file=sys.stderr)
     summary = summarise(runs, args.target)
-    out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     text = format_summary(args.name, summary, args.target)
     (out / "summary.md").write_text(text + "\n")
@@ -276,6 +365,9 @@ def main(argv: list[str]) -> int:
                         "final_success_mean",
                         "final_success_std",
                         "best_success_mean",
+                        "heldout_success_mean",
+                        "heldout_success_min",
+                        "last5_std_mean",
                         "seeds_reaching_target",
                         "median_steps_to_target",
                     )

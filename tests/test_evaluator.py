@@ -16,7 +16,7 @@ from helpers import Stack as ServiceStack
 from helpers import free_port
 
 from sguide.common.config import Config, load_config
-from sguide.common.policy import policy_weight_shapes
+from sguide.common.policy import acting_weight_shapes
 from sguide.common.policy_file import load_policy_file, read_policy_file
 from sguide.common.sim import layout_for
 from sguide.common.transport import bus, keys
@@ -38,7 +38,7 @@ def _cfg(*extra: str) -> Config:
 
 def zero_weights(cfg: Config, layout) -> dict[str, np.ndarray]:
     """An actor that drives straight on at mid speed whatever it sees."""
-    return {k: np.zeros(s, np.float32) for k, s in policy_weight_shapes(layout, cfg).items()}
+    return {k: np.zeros(s, np.float32) for k, s in acting_weight_shapes(layout, cfg).items()}
 
 
 def steering_weights(cfg: Config, layout, gain: float = 3.0) -> dict[str, np.ndarray]:
@@ -404,3 +404,27 @@ def test_evaluator_in_the_stack_writes_policy_best_and_reports_policy_success(
         leftovers = stack.stop()
     assert leftovers == [] and stack_pids(stack.mark) == []
     assert "final: " in (stack.log_dir / "evaluator.log").read_text()
+
+
+def test_a_random_world_run_is_evaluated_on_validation_worlds_never_the_held_out_set(
+    tmp_path: Path,
+) -> None:
+    from sguide.common.sim.worldgen import HELD_OUT_SEEDS
+    from sguide.services.evaluator.evaluator import EVAL_WORLDS
+
+    cfg = load_config(None, ["sim.world=random", f"train.eval_episodes={EVAL_WORLDS}"])
+    ev = PolicyEvaluator(cfg, tmp_path, Viz.disabled())
+    try:
+        worlds = [w for w, _ in ev.sets]
+        assert len(worlds) == EVAL_WORLDS == len({w.name for w in worlds})
+        assert all(len(goals) == 1 for _, goals in ev.sets)
+        for w in worlds:  # generated worlds are named after their seed
+            seed = int("".join(c for c in w.name if c.isdigit()))
+            assert not HELD_OUT_SEEDS[0] <= seed < HELD_OUT_SEEDS[1], w.name
+        again = PolicyEvaluator(cfg, tmp_path / "again", Viz.disabled())
+        assert [w.name for w, _ in again.sets] == [w.name for w in worlds]  # fixed, seeded
+        again.close()
+        result = ev.evaluate(zero_weights(cfg, ev.layout), env_step=10, learner_step=10)
+        assert result.episodes == EVAL_WORLDS
+    finally:
+        ev.close()

@@ -9,16 +9,24 @@ line) show every sent transition stored once.
 from __future__ import annotations
 
 import json
+import logging
+import re
 import subprocess
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import Stack, make_chunk, wait_until
 
 from sguide.bench.faults import run_with_kills
+from sguide.common import tensorfile
+from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
-from sguide.services.actor.outbox import Outbox
+from sguide.services.actor import outbox as outbox_mod
+from sguide.services.actor.outbox import Outbox, OutboxFiles, load_leftovers, outbox_folder
 from sguide.services.replay.chunklog import ChunkLog, log_files, read_records
 from sguide.services.replay.limiter import SeqTracker
 
@@ -67,6 +75,60 @@ def test_outbox_resends_a_chunk_left_unacknowledged_too_long() -> None:
     assert box.take(limiter(9, {"0": 40}, {"0-5": 1}), now=2.5) == []  # just sent again
     assert box.take(limiter(9, {"0": 40}, {"0-5": 1}), now=3.1) == [bytes([3])]
     assert box.take(limiter(9, {"0": 40}, {"0-5": 4}), now=3.2) == [] and len(box) == 0
+
+
+def chunk_payload(actor: int, incarnation: int, seq: int, obs_dim: int = 4) -> bytes:
+    """An encoded chunk of 2 transitions, its observations marked with `seq`."""
+    obs = np.full((2, obs_dim), seq, np.float32)
+    z = np.zeros(2, np.float32)
+    batch = m.TransitionBatch(obs, np.zeros((2, 2), np.float32), z, obs, z, np.zeros(2, np.int8))
+    return m.encode(m.TransitionChunk(actor, seq, 2 * seq, 0, batch, incarnation=incarnation))
+
+
+def test_outbox_on_disk_is_left_to_the_next_process_and_pruned_as_acknowledged(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(outbox_mod, "ROTATE_CHUNKS", 3)
+    folder = outbox_folder(tmp_path, 2, 41)
+    box = Outbox(2, 41, capacity=100, resend_after_s=2.0, files=OutboxFiles(folder))
+    payloads = [chunk_payload(2, 41, seq) for seq in range(8)]
+    for seq, p in enumerate(payloads):
+        box.add(seq, p, now=0.0)
+    assert [g for g, _ in log_files(folder)] == [0, 1, 2]  # 3 + 3 + 2 chunks
+    box.take(limiter(1, {}, {"2-41": 4}), now=0.1)  # seqs 0-3 durable: file 0 holds only those
+    assert [g for g, _ in log_files(folder)] == [1, 2] and len(box) == 4
+    # SIGKILLed here (no close): the next process of actor 2 finds seqs 3-7 (file 1 holds
+    # the acknowledged 3 too) and sends what the replay has not acknowledged, at once.
+    # Another actor's folder, and an empty one of actor 2, are not its leftovers.
+    other = Outbox(3, 9, capacity=10, resend_after_s=2.0, files=OutboxFiles(tmp_path / "actor-3-9"))
+    other.add(0, chunk_payload(3, 9, 0), now=0.0)
+    OutboxFiles(outbox_folder(tmp_path, 2, 40)).close(empty=False)
+    with (folder / "log-2.bin").open("ab") as f:  # a torn record: killed mid-append
+        f.write((500).to_bytes(8, "little") + b"torn")
+    (left,) = load_leftovers(tmp_path, 2, obs_dim=4, resend_after_s=2.0)
+    assert not outbox_folder(tmp_path, 2, 40).exists()  # nothing in it: deleted
+    assert left.folder == folder and list(left.outbox.chunks) == [3, 4, 5, 6, 7]
+    assert left.outbox.take(limiter(1, {}, {"2-41": 4}), now=50.0) == payloads[4:]
+    assert left.outbox.take(limiter(1, {}, {"2-41": 8}), now=50.1) == [] and not left.outbox
+    left.discard()
+    assert not folder.exists() and (tmp_path / "actor-3-9").exists()
+    # A clean end with everything acknowledged leaves no folder behind.
+    other.take(limiter(1, {}, {"3-9": 1}), now=0.2)
+    other.close()
+    assert not (tmp_path / "actor-3-9").exists()
+
+
+def test_leftovers_skip_records_that_are_not_that_process_s_chunks(tmp_path: Path) -> None:
+    folder = outbox_folder(tmp_path, 1, 7)
+    log = ChunkLog(folder, 0)
+    log.append(chunk_payload(1, 7, 0))
+    log.append(b"not a chunk")
+    log.append(chunk_payload(1, 8, 1))  # another incarnation's chunk
+    log.append(chunk_payload(1, 7, 2, obs_dim=5))  # another world's observation size
+    log.append(chunk_payload(1, 7, 3))
+    log.close()
+    (left,) = load_leftovers(tmp_path, 1, obs_dim=4, resend_after_s=2.0)
+    assert list(left.outbox.chunks) == [0, 3]
 
 
 def test_chunk_log_survives_a_torn_tail_and_rotates(tmp_path: Path) -> None:
@@ -147,6 +209,23 @@ def test_a_replay_killed_before_its_first_checkpoint_loses_nothing(tmp_path: Pat
 
 
 @pytest.mark.slow
+def test_an_actor_killed_right_after_a_router_restart_loses_nothing(tmp_path: Path) -> None:
+    """The router is down for OUTAGE_S (long enough for the actors to send into it), and
+    actor 0 is SIGKILLed half a second after it is back: the chunks it sent into the outage
+    were only in its outbox (without the outbox on disk this lost ~2,500 transitions). Its
+    next process delivers them first, exactly once."""
+    books = books_after_kills(tmp_path, 8000, [(5.0, "outage:router"), (0.5, "actor:actor_00")])
+    assert books["env_steps"] >= 8000
+    assert books["transitions_lost"] == 0 and books["duplicates_stored"] == 0
+    assert books["chunks_stored"] == books["chunks_sent"] > 0
+    run_dir = tmp_path / "runs" / "faults"
+    actor_log = (run_dir / "logs" / "actor_00.log").read_text()
+    assert re.search(r"delivering [1-9]\d* unacknowledged chunk\(s\) left by 1", actor_log)
+    assert "delivered the" in actor_log
+    assert not any((run_dir / "outbox").iterdir())  # every outbox delivered and deleted
+
+
+@pytest.mark.slow
 def test_replay_router_actor_and_learner_killed_in_turn_the_run_completes(tmp_path: Path) -> None:
     # The issue's sequence: replay, router, actor 1, learner, ten seconds apart, 40k steps.
     kills = [(5.0, "replay"), (10.0, "router"), (10.0, "actor:actor_01"), (10.0, "learner")]
@@ -171,3 +250,146 @@ def test_bench_faults_prints_its_books(tmp_path: Path) -> None:
     assert result["rounds"] == 3 and sum(result["kills"].values()) == 3
     assert result["completed"] is True
     assert result["transitions_lost"] == 0 and result["duplicates_stored"] == 0
+
+
+# ----------------------------------------------------------------------------- a full disk
+
+
+@contextmanager
+def small_tmpfs(path: Path, size: str) -> Iterator[Path]:
+    """A real size-limited filesystem (tmpfs) at `path`: writes beyond `size` fail with
+    ENOSPC, as on a full disk. Skips the test where this process may not mount one."""
+    path.mkdir(parents=True, exist_ok=True)
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+        capture_output=True,
+        text=True,
+    )
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a size-limited tmpfs here (needs root): {done.stderr.strip()}")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)
+
+
+def test_a_write_that_does_not_fit_keeps_the_previous_file(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """What the replay and the learner checkpoint through (common.atomic.write_or_keep)."""
+    from sguide.common.atomic import write_or_keep
+
+    logger = logging.getLogger("test.disk")
+    with small_tmpfs(tmp_path / "disk", "1m") as disk:
+        path = disk / "learner" / "checkpoint.safetensors"
+        small = {"w": np.arange(1000, dtype=np.float32)}  # 4 KB
+        assert write_or_keep(lambda: tensorfile.save(path, "learner", small, {}), "it", logger)
+        big = {"w": np.zeros(400_000, np.float32)}  # 1.6 MB: more than the disk holds
+        with caplog.at_level(logging.ERROR, logger="test.disk"):
+            assert not write_or_keep(
+                lambda: tensorfile.save(path, "learner", big, {}), f"the checkpoint {path}", logger
+            )
+        assert f"could not write the checkpoint {path} (OSError: [Errno 28]" in caplog.text
+        arrays, _meta = tensorfile.load(path, "learner")
+        np.testing.assert_array_equal(arrays["w"], small["w"])  # the previous file, whole
+        assert [p.name for p in path.parent.iterdir()] == [path.name]  # no temp file left
+
+
+def test_an_outbox_on_a_full_disk_goes_on_in_memory(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    with small_tmpfs(tmp_path / "disk", "1m") as disk:
+        folder = outbox_folder(disk, 0, 3)
+        box = Outbox(0, 3, capacity=100, resend_after_s=2.0, files=OutboxFiles(folder))
+        payloads = [chunk_payload(0, 3, seq, obs_dim=10_000) for seq in range(10)]  # 160 KB each
+        with caplog.at_level(logging.ERROR):
+            for seq, p in enumerate(payloads):
+                box.add(seq, p, now=0.0)
+        assert "going on in memory only" in caplog.text and "No space left" in caplog.text
+        assert box.files is None and not folder.exists()  # no stale leftovers for a next process
+        assert len(box) == 10  # nothing dropped
+        assert box.take(limiter(1, {}, {"0-3": 4}), now=5.0) == payloads[4:]
+        assert len(box) == 6
+
+
+def test_a_full_disk_fails_replay_checkpoints_but_not_the_replay(
+    tmp_path: Path, free_port: int
+) -> None:
+    """The run directory on a 5 MiB tmpfs; chunks of ~1 KB transitions arrive until a
+    checkpoint (old one + chunk log + the new one's temp file) no longer fits. The replay
+    logs the error, keeps the previous checkpoint valid and keeps serving; restarted on a
+    bigger disk, that checkpoint plus its chunk log give back every transition."""
+    stack = Stack(tmp_path, free_port)
+    sets = [
+        "--set", "replay_service.checkpoint_every_s=0.3",
+        "--set", "replay_service.stats_every_s=0.2",
+        "--set", "replay.capacity=20000",
+        "--set", "viz.sink=off",
+    ]  # fmt: skip
+    with small_tmpfs(tmp_path / "disk", "5m") as disk:
+        stack.run_dir = disk / "run"
+        checkpoint = stack.run_dir / "replay" / "checkpoint.safetensors"
+        try:
+            stack.start_router()
+            pub = bus.declare_publisher(stack.session, keys.transitions(stack.run_id, 0))
+            stack.start_service("replay", "replay", *sets)
+            stack.wait_for("the replay's subscription", lambda: pub.matching_status.matching)
+            seq = 0
+
+            def send(chunks: int, n: int = 50) -> None:
+                nonlocal seq
+                for _ in range(chunks):
+                    pub.put(m.encode(make_chunk(0, seq, n, rng=seq)))
+                    seq += 1
+
+            def inserted() -> float:
+                return stack.values("replay").get("inserted", 0)
+
+            send(20)  # 1,000 transitions: ~1 MB checkpoints fit
+            stack.wait_for("1000 inserted", lambda: inserted() == 1000)
+            wait_until(
+                "a checkpoint of the first 1000",
+                lambda: checkpoint.exists() and meta_inserted(checkpoint) == 1000,
+                30,
+            )
+            send(40)  # 3,000 in all: checkpoint + log + the new checkpoint no longer fit
+            stack.wait_for("3000 inserted", lambda: inserted() == 3000)
+            stack.wait_for(
+                "failed checkpoints",
+                lambda: stack.values("replay").get("checkpoint_failures", 0) >= 2,
+            )
+            log = stack.log("replay")
+            assert "could not write the replay checkpoint" in log, log[-3000:]
+            assert "No space left on device" in log
+            kept = meta_inserted(checkpoint)  # the previous checkpoint, still whole
+            assert 1000 <= kept < 3000
+            assert not list(checkpoint.parent.glob(".*.tmp"))  # no half-written temp file
+            send(1, n=5)  # still serving
+            stack.wait_for("3005 inserted", lambda: inserted() == 3005)
+            assert stack.stop("replay") == 0, stack.log("replay")[-3000:]  # its last try fails
+            assert meta_inserted(checkpoint) == kept
+
+            subprocess.run(["mount", "-o", "remount,size=64m", str(disk)], check=True)
+            started = len(stack.log("replay"))
+            stack.start_service("replay", "replay", *sets)
+            stack.wait_for("serving", lambda: "serving" in stack.log("replay")[started:])
+            restarted = stack.log("replay")[started:]
+            assert f"{kept} inserted" in restarted and "re-inserted" in restarted, restarted
+            stack.update()
+            stack.latest.clear()  # the stats of the process before
+            stack.wait_for("the restored replay's stats", lambda: inserted() == 3005)
+            stack.wait_for(
+                "a checkpoint with room",
+                lambda: (
+                    stack.values("replay").get("checkpoints", 0) >= 1
+                    and meta_inserted(checkpoint) == 3005
+                ),
+            )
+            assert stack.values("replay")["checkpoint_failures"] == 0
+        finally:
+            stack.close()
+
+
+def meta_inserted(path: Path) -> int:
+    """Transitions a replay checkpoint holds the books of."""
+    return int(json.loads(tensorfile.load_meta(path, "replay")["limiter"])["inserted"])

@@ -6,10 +6,17 @@ import numpy as np
 import pytest
 import torch
 
-from sguide.common.config import SWITCH_KINDS, Config, ConfigError
+from sguide.common.config import (
+    SWITCH_KINDS,
+    Config,
+    ConfigError,
+    load_config,
+    preset_overrides,
+)
 from sguide.common.nets import initial_policy_weights
 from sguide.common.obs import ObsLayout
-from sguide.common.policy import policy_weight_shapes
+from sguide.common.policy import Policy, policy_weight_shapes
+from sguide.common.policy_file import load_policy_file, save_policy_file
 from sguide.common.switch import SwitchSpec
 from sguide.common.types import SampledBatch, SwitchEpisode, TransitionBatch
 from sguide.services.learner import losses
@@ -61,6 +68,12 @@ CONFIGS = {
     "no-cv": {"switch.control_variates": False},
     "ddpg+oa-argmax": {"switch.controllers": ["ddpg", "oa"], "switch.kind": "argmax"},
     "uniform-weight-decay": {"switch.kind": "uniform", "ddpg.critic_weight_decay": 0.01},
+    "td3-averaged": {
+        "ddpg.twin_critic": True,
+        "ddpg.target_noise": 0.2,
+        "ddpg.actor_every": 2,
+        "ddpg.policy_average": 0.01,
+    },
 }
 
 
@@ -144,8 +157,13 @@ def test_checkpoint_moves_between_engines():
     assert max_state_diff(plain.state_dict(), fused.state_dict()) < 1e-5
 
 
+def paper_config() -> Config:
+    """The paper's DDPG (one critic, no target noise, no delay, no average)."""
+    return load_config(None, preset_overrides("paper"))
+
+
 def test_priorities_are_abs_td_at_the_executed_action_plus_eps():
-    cfg = Config()
+    cfg = paper_config()
     learner = Learner(LASER, cfg, 0, impl="plain")
     batch = make_batch(np.random.default_rng(3))
     t = batch.transitions
@@ -395,3 +413,139 @@ def test_checkpoint_file_errors_name_the_file(tmp_path):
     with pytest.raises(CheckpointError, match="other.safetensors.*missing"):
         load_learner(path, learner)
     assert max_state_diff(before, learner.state_dict()) == 0.0
+
+
+# ----------------------------------------------------------------------------- TD3 and averaging
+
+TD3 = CONFIGS["td3-averaged"]
+
+
+def test_twin_critic_target_is_the_smaller_target_value():
+    torch.manual_seed(0)
+    learner = Learner(LASER, config({"ddpg.twin_critic": True}), 0, impl="plain")
+    n, rng = learner.nets, np.random.default_rng(0)
+    with torch.no_grad():  # make the two target critics disagree, in both directions
+        learner.target_critic2.out.bias.fill_(0.3)
+        learner.target_critic.out.weight.mul_(300.0)
+    t = make_batch(rng).transitions
+    x, a, r = _t(t.obs), _t(t.action), _t(t.reward)
+    x2, d = _t(t.next_obs), _t(t.done)
+    c = losses.ddpg_critic_loss(
+        n.critic, learner.target_critic, learner.target_actor, x, a, r, x2, d, 0.99,
+        twin=(n.critic2, learner.target_critic2),
+    )  # fmt: skip
+    with torch.no_grad():
+        a2 = learner.target_actor(x2)
+        q1, q2 = learner.target_critic(x2, a2), learner.target_critic2(x2, a2)
+    assert (q1 < q2).any() and (q2 < q1).any()
+    torch.testing.assert_close(c.target, r + 0.99 * (1 - d) * torch.minimum(q1, q2))
+    single = losses.ddpg_critic_loss(
+        n.critic, learner.target_critic, learner.target_actor, x, a, r, x2, d, 0.99
+    )
+    assert c.loss > single.loss or not torch.equal(c.target, single.target)
+
+
+def _t(a: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
+
+
+def test_target_noise_is_clipped_and_the_noisy_action_stays_in_bounds():
+    cfg = config({"ddpg.target_noise": 0.9, "ddpg.target_noise_clip": 0.5})
+    learner = Learner(LASER, cfg, 0)
+    noise = learner._target_noise(4096)
+    s = cfg.sim
+    half = torch.tensor([(s.v_max - s.v_min) / 2, s.w_max])
+    assert (noise.abs() <= 0.5 * half + 1e-6).all()
+    assert (noise.abs() >= 0.5 * half - 1e-6).float().mean() > 0.3  # std 0.9: clipping bites
+    low, high = learner.action_bounds()
+    a = losses.target_action(learner.target_actor, torch.zeros(4096, LASER.dim), noise, (low, high))
+    assert (a >= low).all() and (a <= high).all()
+    assert learner._target_noise(8).shape == (8, 2)
+    assert Learner(LASER, paper_config(), 0)._target_noise(8) is None
+
+
+@pytest.mark.parametrize("impl", ["fused", "plain"])
+def test_actor_every_delays_the_actor_and_the_targets(impl):
+    learner = Learner(LASER, config({"ddpg.actor_every": 2}), 0, impl=impl)
+    rng = np.random.default_rng(3)
+    learner.update(make_batch(rng))  # step 0: critic, actor and targets
+    before = ddpg_state(learner)
+    learner.update(make_batch(rng))  # step 1: the critic only
+    after = ddpg_state(learner)
+    assert not torch.equal(before["critic.fc0.weight"], after["critic.fc0.weight"])
+    for k in ("actor.fc0.weight", "target_actor.out.bias", "target_critic.fc0.weight"):
+        assert torch.equal(before[k], after[k]), k
+    learner.update(make_batch(rng))  # step 2: all again
+    assert not torch.equal(after["actor.fc0.weight"], ddpg_state(learner)["actor.fc0.weight"])
+
+
+@pytest.mark.parametrize("impl", ["fused", "plain"])
+def test_deployed_policy_is_the_polyak_average_of_the_actor(impl, tmp_path):
+    rate = 0.25
+    learner = Learner(LASER, config({"ddpg.policy_average": rate}), 0, impl=impl)
+    start = learner.policy_weights()
+    assert np.array_equal(start["actor.fc0.weight"], learner.nets.actor.fc0.weight.detach().numpy())
+    learner.update(make_batch(np.random.default_rng(4)))
+    online = learner.nets.actor.fc0.weight.detach().numpy()
+    published = learner.policy_weights()["average.actor.fc0.weight"]
+    np.testing.assert_allclose(
+        published,
+        start["actor.fc0.weight"] + rate * (online - start["actor.fc0.weight"]),
+        atol=1e-6,
+    )
+    assert not np.array_equal(published, online)
+    for p in learner.average["actor"].parameters():  # no autograd history kept (it leaked)
+        assert p.grad_fn is None and not p.requires_grad
+    published = learner.policy_weights()
+    assert set(published) == set(policy_weight_shapes(LASER, learner.cfg))
+    np.testing.assert_array_equal(published["actor.fc0.weight"], online)  # actors explore with it
+    acting, deployed = Policy(LASER, learner.cfg), Policy(LASER, learner.cfg, deployed=True)
+    acting.load(published), deployed.load(published)
+    x = np.random.default_rng(0).uniform(-0.5, 0.5, (16, LASER.dim)).astype(np.float32)
+    with torch.no_grad():
+        np.testing.assert_allclose(
+            acting.act(x), learner.nets.actor(torch.from_numpy(x)), atol=1e-5
+        )
+    assert not np.allclose(deployed.act(x), acting.act(x), atol=1e-5)
+    path = tmp_path / "policy.safetensors"  # a policy file holds the deployed policy
+    save_policy_file(path, published, learner.cfg)
+    from_file, _ = load_policy_file(path)
+    np.testing.assert_array_equal(from_file.act(x), deployed.act(x))
+
+
+@pytest.mark.parametrize("impl", ["fused", "plain"])
+def test_td3_averaged_checkpoint_resumes_exactly(tmp_path, impl):
+    cfg = config(TD3)
+    rng = np.random.default_rng(8)
+    a = Learner(LASER, cfg, 0, impl=impl)
+    for _ in range(3):
+        a.update(make_batch(rng))
+    path = save_learner(tmp_path / "learner.safetensors", a, cfg, {"impl": impl})
+    b = Learner(LASER, cfg, 99, impl=impl)
+    load_learner(path, b)
+    batch = make_batch(rng)
+    pa, ma = a.update(batch)
+    pb, mb = b.update(batch)  # same noise draw, same delay phase, same average
+    # (step 3 has no actor step: its actor_loss is the last one logged, not checkpointed)
+    assert np.array_equal(pa, pb) and ma.keys() == mb.keys()
+    assert all(ma[k] == mb[k] for k in ma if k != "actor_loss")
+    assert max_state_diff(a.state_dict(), b.state_dict()) == 0.0
+    assert {"critic2.fc0.weight", "average_actor.fc0.weight", "learner.noise_rng"} <= set(
+        a.state_dict()
+    )
+
+
+@pytest.mark.parametrize("impl", ["fused", "plain"])
+def test_td3_critic_step_touches_both_critics_and_not_the_actor(impl):
+    learner = Learner(
+        LASER, config({"ddpg.twin_critic": True, "ddpg.actor_every": 2}), 0, impl=impl
+    )
+    rng = np.random.default_rng(9)
+    learner.update(make_batch(rng))
+    before = {k: v.clone() for k, v in learner.state_dict().items()}
+    learner.update(make_batch(rng))  # a critic-only step
+    after = learner.state_dict()
+    for k in ("critic.fc0.weight", "critic2.fc0.weight", "critic2.out.bias"):
+        assert not torch.equal(before[k], after[k]), k
+    for k in ("actor.fc0.weight", "target_critic2.fc0.weight", "switch.fc0.weight"):
+        assert torch.equal(before[k], after[k]), k

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import replace
 
 import msgpack
 import numpy as np
@@ -268,6 +269,8 @@ bad_payloads = {
         msgpack.packb(raw_chunk(priorities=arr(-np.ones(5, np.float32)))),
         "range",
     ),
+    "unknown source": (msgpack.packb(raw_chunk(source="lab")), "range"),
+    "source not a string": (msgpack.packb(raw_chunk(source=1)), "type"),
     "too many rows": (msgpack.packb(raw_chunk(obs=arr(np.zeros((9000, 1), np.float32)))), "limit"),
     "oversized": (b"\x00" * (m.DEFAULT_LIMITS.max_bytes + 1), "too_large"),
 }
@@ -443,3 +446,22 @@ def test_keys_built_under_run_prefix() -> None:
 def test_bad_run_ids_are_refused(bad: str) -> None:
     with pytest.raises(keys.KeyExprError, match="run id"):
         keys.transitions(bad, 0)
+
+
+def test_source_tag_of_chunks_and_episodes() -> None:
+    for source in m.SOURCES:
+        chunk = replace(make_chunk(), source=source)
+        assert m.decode_transition_chunk(m.encode(chunk)).source == source
+        episode = replace(make_episode(), source=source)
+        assert m.decode_episode(m.encode(episode)).source == source
+    # A message from before the field (a chunk log or outbox on disk): a sim actor's.
+    assert m.decode_transition_chunk(msgpack.packb(raw_chunk(source=None))).source == "sim"
+    old_episode = msgpack.unpackb(m.encode(make_episode()), raw=False)
+    del old_episode["source"]
+    assert m.decode_episode(msgpack.packb(old_episode)).source == "sim"
+    bad = msgpack.unpackb(m.encode(make_episode()), raw=False) | {"source": "lab"}
+    with pytest.raises(m.MessageError, match="'source'") as e:
+        m.decode_episode(msgpack.packb(bad))
+    assert e.value.reason == "range"
+    with pytest.raises(m.MessageError, match="'source'"):
+        m.encode(replace(make_chunk(), source="lab"))  # a sender learns first

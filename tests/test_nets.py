@@ -19,7 +19,7 @@ from sguide.common.arch import (
 from sguide.common.config import Config
 from sguide.common.nets import Actor, Critic, build_nets, policy_weights
 from sguide.common.obs import ObsLayout
-from sguide.common.policy import Policy, policy_weight_shapes
+from sguide.common.policy import Policy, acting_weight_shapes, policy_weight_shapes
 from sguide.common.switch import probs as switch_probs
 from sguide.services.learner.learner import Learner
 
@@ -87,7 +87,7 @@ def test_the_torch_nets_have_the_arch_shapes(layout, kind):
     cfg = Config()
     cfg.switch.kind = kind
     weights = policy_weights(build_nets(layout, cfg, gen()))
-    assert {k: v.shape for k, v in weights.items()} == policy_weight_shapes(layout, cfg)
+    assert {k: v.shape for k, v in weights.items()} == acting_weight_shapes(layout, cfg)
 
 
 def test_ddpg_init_and_seeding():

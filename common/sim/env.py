@@ -12,7 +12,7 @@ import numpy as np
 import pybullet as p
 
 from sguide.common.config import SimConfig, check_sim
-from sguide.common.obs import ObsLayout
+from sguide.common.obs import ObsLayout, goal_in_robot_frame
 from sguide.common.sim.goals import sample_goal, start_yaw
 from sguide.common.sim.motion import KinematicDrive, WheelDrive
 from sguide.common.sim.realism import Realism, realism_on
@@ -296,10 +296,9 @@ class TurtlebotEnv(gym.Env):
     def _write_state(self, v: float, w: float) -> float:
         """Write (v, w, goal in robot frame) into the observation; return the goal distance."""
         d = self._drive
-        dx, dy = self.goal[0] - d.x, self.goal[1] - d.y
-        c, s = math.cos(d.yaw), math.sin(d.yaw)
-        self._state[:] = (v, w, c * dx + s * dy, -s * dx + c * dy)
-        return math.hypot(dx, dy)
+        gx, gy, distance = goal_in_robot_frame(d.x, d.y, d.yaw, *self.goal)
+        self._state[:] = (v, w, gx, gy)
+        return distance
 
     def _info(self) -> dict[str, Any]:
         return {

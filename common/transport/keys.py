@@ -20,6 +20,14 @@ bridged by zenoh-bridge-ros2dds under their ROS names (DESIGN.md §4, §7).
 | ``[<ns>/]odom``                        | ROS 2 topic | robot (bridge)               | robot-side actor                  | nav_msgs/Odometry, CDR       |
 | ``[<ns>/]goal_pose``                   | ROS 2 topic | operator / RViz (bridge)     | robot-side actor                  | geometry_msgs/PoseStamped    |
 | ``[<ns>/]cmd_vel``                     | ROS 2 topic | robot-side actor             | robot (bridge)                    | geometry_msgs/Twist, CDR     |
+| ``[<ns>/]amcl_pose``                   | ROS 2 topic | robot (AMCL, optional)       | robot-side actor                  | geometry_msgs/PoseWithCovarianceStamped |
+| ``[<ns>/]camera/depth/image_raw``      | ROS 2 topic | robot (depth camera)         | robot-side actor (depth policies) | sensor_msgs/Image, CDR       |
+
+The ROS 2 topics have two key formats (``--keys``): ``bridge`` (above: zenoh-bridge-ros2dds) and
+``rmw-zenoh`` (ROS 2's native Zenoh middleware): ``<domain>/<name>/<dds type>/<RIHS01 hash>``
+(`rmw_zenoh_topic`), plus a liveliness token per publisher / subscriber under ``@ros2_lv/``
+(`rmw_zenoh_liveliness`), as ros2/rmw_zenoh's docs/design.md and
+rmw_zenoh_cpp/src/detail/liveliness_utils.cpp lay them out.
 
 ``<run>``, ``<actor>``, ``<service>`` and ``<id>`` are single key chunks: letters, digits,
 ``_``, ``-`` and ``.`` only (no ``*``, ``$``, ``#``, ``?``, ``/``, spaces...). Passing
@@ -33,12 +41,17 @@ import re
 PREFIX = "sg"
 _CHUNK = re.compile(r"[A-Za-z0-9_.\-]+")
 MAX_CHUNK_LEN = 64
+_RIHS01 = re.compile(r"RIHS01_[0-9a-f]{64}")
 
 ROS_SCAN = "scan"
 ROS_ODOM = "odom"
 ROS_GOAL_POSE = "goal_pose"
 ROS_CMD_VEL = "cmd_vel"
-ROS_TOPICS = (ROS_SCAN, ROS_ODOM, ROS_GOAL_POSE, ROS_CMD_VEL)
+ROS_AMCL_POSE = "amcl_pose"
+ROS_DEPTH_IMAGE = "camera/depth/image_raw"
+ROS_TOPICS = (ROS_SCAN, ROS_ODOM, ROS_GOAL_POSE, ROS_CMD_VEL, ROS_AMCL_POSE, ROS_DEPTH_IMAGE)
+ROS_KEY_FORMATS = ("bridge", "rmw-zenoh")
+RMW_ZENOH_ADMIN = "@ros2_lv"  # rmw_zenoh's liveliness admin space
 
 
 class KeyExprError(ValueError):
@@ -158,4 +171,54 @@ def ros_topic(name: str, namespace: str = "") -> str:
     parts = [p for p in ns.split("/") if p] + topic.split("/")
     for part in parts:
         check_chunk(part, f"ROS name part of {namespace!r}/{name!r}")
+    return "/".join(parts)
+
+
+def ros_name(name: str, namespace: str = "") -> str:
+    """The fully qualified ROS name: ``scan`` in namespace ``bot1`` → ``/bot1/scan``."""
+    return "/" + ros_topic(name, namespace)
+
+
+def _mangle(name: str) -> str:
+    """rmw_zenoh's mangling of a ROS name into one key chunk: ``/`` → ``%``."""
+    return name.replace("/", "%") or "%"
+
+
+def rmw_zenoh_topic(
+    domain_id: int, name: str, namespace: str, dds_type: str, type_hash: str | None
+) -> str:
+    """rmw_zenoh's key of a topic: ``<domain>/<name without slashes>/<dds type>/<hash>``, e.g.
+    ``0/bot1/cmd_vel/geometry_msgs::msg::dds_::Twist_/RIHS01_…``; ``type_hash`` None is the
+    wildcard a subscriber uses (any distribution's hash of the type)."""
+    if isinstance(domain_id, bool) or not isinstance(domain_id, int) or not 0 <= domain_id <= 232:
+        raise KeyExprError(f"ROS domain id must be an integer in 0..232, got {domain_id!r}")
+    if not dds_type or any(c in dds_type for c in "/*$#? "):
+        raise KeyExprError(f"DDS type name {dds_type!r} is not a single key chunk")
+    if type_hash is not None and not _RIHS01.fullmatch(type_hash):
+        raise KeyExprError(f"type hash {type_hash!r} is not RIHS01_ and 64 hex digits")
+    return f"{domain_id}/{ros_topic(name, namespace)}/{dds_type}/{type_hash or '*'}"
+
+
+def rmw_zenoh_liveliness(
+    domain_id: int,
+    zid: str,
+    node_id: int,
+    entity_id: int,
+    kind: str,
+    namespace: str,
+    node: str,
+    topic: tuple[str, str, str, str] | None = None,
+) -> str:
+    """rmw_zenoh's liveliness token of a node (``kind`` NN) or of a publisher / subscription
+    (MP / MS, with ``topic`` = (ROS name, DDS type, type hash, QoS text)):
+    ``@ros2_lv/<domain>/<zid>/<node id>/<entity id>/<kind>/<enclave>/<namespace>/<node>
+    [/<topic>/<type>/<hash>/<qos>]``, every name mangled (``/`` → ``%``, empty → ``%``)."""
+    if kind not in ("NN", "MP", "MS"):
+        raise KeyExprError(f"rmw_zenoh entity kind {kind!r} is not one of NN, MP, MS")
+    ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
+    parts = [RMW_ZENOH_ADMIN, str(domain_id), check_chunk(zid, "zenoh id")]
+    parts += [str(int(node_id)), str(int(entity_id)), kind, "%", _mangle(ns), _mangle(node)]
+    if topic is not None:
+        name, dds_type, type_hash, qos = topic
+        parts += [_mangle(ros_name(name, namespace)), dds_type, type_hash, qos]
     return "/".join(parts)

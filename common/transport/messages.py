@@ -15,6 +15,9 @@ messages with ``Rejects``; a bad message is never fatal. Decoded arrays are fres
 writable copies, except those of ``decode_transition_chunk``: read-only views of the
 payload (the hot ingest path; the replay copies them into its table; ``decode_any``
 still copies). Unknown extra fields are ignored (forward compatibility within a version).
+Transition chunks and switch episodes carry their ``source`` (one of ``SOURCES``: a sim
+actor's or a real robot's experience); one without it is from before the field was added
+(all sim: chunk logs and outboxes on disk keep such messages) and decodes as ``"sim"``.
 """
 
 from __future__ import annotations
@@ -58,6 +61,7 @@ from sguide.common.transport.keys import KeyExprError, check_chunk
 from sguide.common.types import SampledBatch, SwitchEpisode, TransitionBatch
 
 EVENTS = ("reach", "crash", "timeout")
+SOURCES = ("sim", "robot")  # where an actor's experience came from
 # not_ready: the table is below replay.min_size; rate_limited: the learner is ahead of the
 # data by the limiter's error buffer. Both mean "ask again shortly".
 SAMPLE_STATUSES = ("ok", "not_ready", "rate_limited")
@@ -76,6 +80,7 @@ class TransitionChunk:
     batch: TransitionBatch
     priorities: np.ndarray | None = None  # [N] float32 >= 0, the actor's estimate
     incarnation: int = 0  # random per actor process: a new one means the actor restarted
+    source: str = "sim"  # one of SOURCES
 
 
 @dataclass
@@ -84,6 +89,7 @@ class EpisodeMessage:
     seq: int  # episode sequence number of this actor
     version: int
     episode: SwitchEpisode
+    source: str = "sim"  # one of SOURCES
 
 
 @dataclass
@@ -236,6 +242,7 @@ def encode_transition_chunk(m: TransitionChunk, limits: Limits = DEFAULT_LIMITS)
         "first": int(m.first),
         "version": int(m.version),
         "incarnation": int(m.incarnation),
+        "source": _checked_source(m.source),
         **_pack_transitions(m.batch),
     }
     if m.priorities is not None:
@@ -260,7 +267,21 @@ def _transition_chunk(
         batch=batch,
         priorities=prio,
         incarnation=int_field(obj, "incarnation"),
+        source=_source_field(obj, limits),
     )
+
+
+def _checked_source(source: str) -> str:
+    if source not in SOURCES:
+        raise MessageError("range", f"field 'source' = {source!r} is not one of {SOURCES}")
+    return source
+
+
+def _source_field(obj: dict, limits: Limits) -> str:
+    """The message's source; absent: a message from before the field, a sim actor's."""
+    if "source" not in obj:
+        return "sim"
+    return text_field(obj, "source", limits, SOURCES)
 
 
 def decode_transition_chunk(
@@ -289,6 +310,7 @@ def encode_episode(m: EpisodeMessage, limits: Limits = DEFAULT_LIMITS) -> bytes:
             "ret": pack_array(e.ret, "<f4"),
             "episode_return": float(e.episode_return),
             "event": str(e.event),
+            "source": _checked_source(m.source),
         },
         limits,
     )
@@ -318,6 +340,7 @@ def _episode(obj: dict, limits: Limits, obs_dim: int | None = None) -> EpisodeMe
         seq=int_field(obj, "seq"),
         version=int_field(obj, "version"),
         episode=episode,
+        source=_source_field(obj, limits),
     )
 
 

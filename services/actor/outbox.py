@@ -12,16 +12,39 @@ actor sends what is still in the outbox again
   the replay's durable point waits at the gap it left).
 
 The replay drops repeats by (actor, incarnation, seq), so a chunk is stored once. A full
-outbox pauses the actor (`full`): nothing is ever dropped. Pure logic, no bus: the sink
-(transport.py) does the sending.
+outbox pauses the actor (`full`): nothing is ever dropped.
+
+On disk too (`OutboxFiles`), so that a SIGKILLed actor loses nothing it sent: each chunk is
+appended to ``<run dir>/outbox/actor-<id>-<incarnation>/log-<g>.bin`` (the replay chunk
+log's files and framing, services/replay/chunklog.py) *before* it is published, written
+through to the OS at once (a killed process loses nothing written) and fsynced every
+`SYNC_S` (what a machine crash may lose). A new file is started every `ROTATE_CHUNKS`
+chunks; a file is deleted once all its chunks are acknowledged, the folder when the actor
+ends with an empty outbox. The next process of the same actor id reads what an earlier one
+left (`load_leftovers`) and delivers it before sending chunks of its own (service.py).
+A write that fails (a full disk) is logged and the outbox goes on in memory only, its
+folder deleted (so no later process resends what this one goes on to deliver).
+
+Pure logic and files, no bus: the sink (transport.py) does the sending.
 """
 
 from __future__ import annotations
 
+import logging
+import re
+import shutil
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 from sguide.common.transport import messages as m
+from sguide.services.replay.chunklog import ChunkLog, log_files, read_records
+
+LOG = logging.getLogger(__name__)
+ROTATE_CHUNKS = 64  # chunks per outbox file: acknowledged files are deleted whole
+SYNC_S = 0.2  # seconds between fsyncs of the outbox file (as the replay's log_sync_s)
+_FOLDER = re.compile(r"actor-(\d+)-(\d+)")
 
 
 @dataclass
@@ -30,12 +53,74 @@ class Sent:
     at: float  # monotonic time it was last sent
 
 
-class Outbox:
-    """Chunks by seq, oldest first, with the resend decisions."""
+def outbox_folder(root: Path, actor_id: int, incarnation: int) -> Path:
+    """The folder of one actor process's outbox under `root` (RunDir.outbox)."""
+    return Path(root) / f"actor-{actor_id}-{incarnation}"
 
-    def __init__(self, actor_id: int, incarnation: int, capacity: int, resend_after_s: float):
+
+class OutboxFiles:
+    """The on-disk copy of one outbox: append before sending, delete what is acknowledged."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = Path(folder)
+        self.log = ChunkLog(self.folder, 0)
+        self.firsts: dict[int, int] = {}  # generation -> the seq of its first chunk
+        self.in_file = 0  # chunks in the current generation's file
+        self.next_sync = 0.0
+
+    def append(self, seq: int, payload: bytes, now: float) -> None:
+        if self.in_file >= ROTATE_CHUNKS:
+            self.log.rotate()
+            self.in_file = 0
+        if self.in_file == 0:
+            self.firsts[self.log.generation] = seq
+        self.log.append(payload, flush=True)
+        self.in_file += 1
+        self.tick(now)
+
+    def tick(self, now: float) -> None:
+        """fsync if SYNC_S has passed since the last one."""
+        if now >= self.next_sync:
+            self.log.sync()
+            self.next_sync = now + SYNC_S
+
+    def forget_before(self, seq: int) -> None:
+        """Every chunk below `seq` is acknowledged: delete the files that hold only those."""
+        done = [g for g, first in self.firsts.items() if first <= seq]
+        if len(done) > 1:
+            keep = max(done)
+            self.log.drop_before(keep)
+            self.firsts = {g: f for g, f in self.firsts.items() if g >= keep}
+
+    def close(self, empty: bool) -> None:
+        """Close the file; with an `empty` outbox the folder goes too (nothing to deliver)."""
+        self.log.close()
+        if empty:
+            shutil.rmtree(self.folder, ignore_errors=True)
+
+    def discard(self) -> None:
+        """Close and delete, whatever fails (after a failed write)."""
+        try:
+            self.log.close()
+        except OSError:
+            pass
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+class Outbox:
+    """Chunks by seq, oldest first, with the resend decisions (and their files, if any)."""
+
+    def __init__(
+        self,
+        actor_id: int,
+        incarnation: int,
+        capacity: int,
+        resend_after_s: float,
+        files: OutboxFiles | None = None,
+    ):
         self.key = f"{actor_id}-{incarnation}"
         self.capacity, self.resend_after_s = int(capacity), float(resend_after_s)
+        self.files = files
         self.chunks: OrderedDict[int, Sent] = OrderedDict()
         self.epoch: int | None = None  # of the replay that sent the newest limiter message
         self.resent = 0  # chunks sent again, in all
@@ -48,6 +133,8 @@ class Outbox:
         return len(self.chunks) >= self.capacity
 
     def add(self, seq: int, payload: bytes, now: float) -> None:
+        """Keep chunk `seq` (on disk first, when there are files): call before sending it."""
+        self._on_disk(lambda files: files.append(seq, payload, now))
         self.chunks[seq] = Sent(payload, now)
 
     def take(self, msg: m.LimiterMessage, now: float) -> list[bytes]:
@@ -56,6 +143,9 @@ class Outbox:
         if durable is not None:
             while self.chunks and next(iter(self.chunks)) < durable:
                 self.chunks.popitem(last=False)
+            oldest = next(iter(self.chunks), durable)
+            self._on_disk(lambda files: files.forget_before(oldest))
+        self._on_disk(lambda files: files.tick(now))
         restarted = self.epoch is not None and msg.epoch != self.epoch
         self.epoch = msg.epoch
         due = now - self.resend_after_s
@@ -64,3 +154,79 @@ class Outbox:
             s.at = now
         self.resent += len(again)
         return [s.payload for s in again]
+
+    def close(self) -> None:
+        """Close its files (deleted if nothing is left to deliver)."""
+        self._on_disk(lambda files: files.close(empty=not self.chunks))
+
+    def _on_disk(self, action: Callable[[OutboxFiles], None]) -> None:
+        """`action` on the files, if any; an OSError (a full disk) gives them up."""
+        if self.files is None:
+            return
+        try:
+            action(self.files)
+        except OSError as e:
+            LOG.error(
+                "outbox %s: %s: %s; going on in memory only (a SIGKILL now loses its %d "
+                "unacknowledged chunk(s)); deleting the folder",
+                self.files.folder,
+                type(e).__name__,
+                e,
+                len(self.chunks),
+            )
+            files, self.files = self.files, None
+            files.discard()
+
+
+@dataclass
+class Leftover:
+    """What an earlier process of this actor id left unacknowledged in its outbox folder."""
+
+    folder: Path
+    outbox: Outbox  # no files: the folder is deleted once the outbox is empty
+
+    def discard(self) -> None:
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def load_leftovers(
+    root: Path,
+    actor_id: int,
+    obs_dim: int,
+    resend_after_s: float,
+    logger: logging.Logger | None = None,
+) -> list[Leftover]:
+    """The outboxes earlier processes of `actor_id` left under `root`, oldest first (by the
+    folder's last change), each chunk due to be sent at once. Records that are not a valid
+    chunk of that process (a disk error) are skipped and logged: the replay would refuse
+    them, and they would never be acknowledged. Empty folders are deleted."""
+    found = []
+    if Path(root).is_dir():
+        for folder in Path(root).iterdir():
+            match = _FOLDER.fullmatch(folder.name)
+            if match and int(match.group(1)) == actor_id and folder.is_dir():
+                found.append((folder.stat().st_mtime, int(match.group(2)), folder))
+    out = []
+    for _mtime, incarnation, folder in sorted(found):
+        box = Outbox(actor_id, incarnation, capacity=1 << 62, resend_after_s=resend_after_s)
+        bad = 0
+        for _g, path in log_files(folder):
+            for record in read_records(path):
+                try:
+                    chunk = m.decode_transition_chunk(record, obs_dim=obs_dim)
+                except m.MessageError:
+                    bad += 1
+                    continue
+                if chunk.actor != actor_id or chunk.incarnation != incarnation:
+                    bad += 1
+                    continue
+                box.chunks[chunk.seq] = Sent(record, -float("inf"))
+        if bad and logger is not None:
+            logger.warning("%s: skipped %d record(s) that are not valid chunks", folder, bad)
+        box.chunks = OrderedDict(sorted(box.chunks.items()))
+        leftover = Leftover(folder, box)
+        if len(box):
+            out.append(leftover)
+        else:
+            leftover.discard()
+    return out

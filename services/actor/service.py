@@ -4,7 +4,8 @@ The loop (services/actor/loop.py) steps its observation source (services/actor/s
 the sim now, a ROS 2 robot next) and hands experience to a `ZenohSink` and takes weights
 from a `ZenohWeightSource` (services/actor/transport.py). At start it waits at most
 actor.replay_wait_s for the replay to subscribe to its transitions (so the first chunks
-are not sent to nobody). It never waits on the learner: at start it waits at most
+are not sent to nobody); if none does but the router mesh has replays of other runs (their
+liveliness keys name the run), its --run-id is wrong: it exits 2 naming them. It never waits on the learner: at start it waits at most
 actor.weights_wait_s for the learner's (cached) weights, then
 acts with locally initialised ones, version 0 (the learner's own step-0 weights: same
 seed, same construction) until newer ones arrive. Seeded with train.seed + actor id (and differently
@@ -22,6 +23,13 @@ The Rerun view (common.viz, sink from viz.*; default ``<run dir>/viz/actor-<id>.
 the world, and the loop's episodes and steps through its observer hook (trajectories
 coloured by controller, robot, laser, goal, returns, usage).
 
+Zero loss: each sent chunk stays in the outbox (in memory and under
+``<run dir>/outbox/``) until the replay acknowledges it as durable; a restarted actor first
+delivers what its predecessors left there (`deliver_leftovers`), then acts.
+
+``--load RATE --recording FILE`` makes it a load actor (services/actor/load.py): a real
+run's recorded transitions at RATE env steps/s instead of the sim, through all of the above.
+
 Stats on ``sg/<run>/stats/actor/<id>`` about once a second, a liveliness token on
 ``sg/<run>/alive/actor/<id>``, a status line on stdout every few seconds. ``--steps N``
 stops after N env steps; otherwise it runs until SIGTERM / SIGINT. Either way the last
@@ -30,23 +38,30 @@ partial chunk is flushed, final stats are sent and the session is closed; exit c
 
 from __future__ import annotations
 
-import argparse
 import logging
-import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
 
 from sguide.common.config import ActorServiceConfig, Config, ConfigError, check_value
-from sguide.common.policy import Policy, policy_weight_shapes
+from sguide.common.policy import Policy, acting_weight_shapes
+from sguide.common.rundir import RunDir
 from sguide.common.viz import Viz
 from sguide.services import service_common as sc
 from sguide.services.actor.loop import ActorLoop
+from sguide.services.actor.outbox import load_leftovers
 from sguide.services.actor.sources import ActorSource, make_source
-from sguide.services.actor.transport import Pacer, ZenohLimiter, ZenohSink, ZenohWeightSource
+from sguide.services.actor.transport import (
+    Pacer,
+    ZenohLimiter,
+    ZenohSink,
+    ZenohWeightSource,
+    other_runs,
+)
 from sguide.services.books import books_dir, write_actor_books
 
 PROG = "sguide actor"
@@ -82,6 +97,8 @@ def initial_weights(source: ActorSource, cfg: Config) -> dict:
 class ActorService:
     """One ActorLoop wired to Zenoh, with stats."""
 
+    experience_source = "sim"  # the source tag of its chunks and episodes (messages.SOURCES)
+
     def __init__(
         self,
         cfg: Config,
@@ -89,11 +106,13 @@ class ActorService:
         logger: logging.Logger,
         run_dir: Path | None = None,
         steps: int | None = None,
+        source: ActorSource | None = None,
     ) -> None:
-        """Open the observation source and the view (before connecting: a bad world is
-        reported at once). `run` ends after `steps` env steps (None: when stopped)."""
+        """Open the observation source (`source`, else cfg.actor.source's) and the view
+        (before connecting: a bad world is reported at once). `run` ends after `steps` env
+        steps (None: when stopped)."""
         self.cfg, self.actor_id, self.logger, self.steps = cfg, actor_id, logger, steps
-        self.source = make_source(cfg)
+        self.source = source if source is not None else make_source(cfg)
         self.recent: deque[bool] = deque(maxlen=cfg.actor.recent_episodes)
         self.last_return = 0.0
         self.step_rate = sc.RateMeter()
@@ -103,7 +122,6 @@ class ActorService:
         self.throttle_waits = 0
         self.viz = self._open_viz(run_dir)
         self.run_dir = run_dir
-        self.books_chunks = -1  # chunks_sent when the books file was last written
 
     def _open_viz(self, run_dir: Path | None) -> Viz:
         viz = Viz.open(self.cfg.viz, self.cfg.bus.run_id, "actor", self.actor_id, run_dir)
@@ -117,11 +135,25 @@ class ActorService:
         """Declare the sink, the weight source and the stats on `session`; take the first
         weights (at most actor.weights_wait_s from the learner, else local ones)."""
         cfg, run, layout = self.cfg, self.cfg.bus.run_id, self.source.layout
+        outbox_root = RunDir(self.run_dir).outbox if self.run_dir is not None else None
+        leftovers = []  # read before the sink makes this process's own outbox folder
+        if outbox_root is not None:
+            leftovers = load_leftovers(
+                outbox_root, self.actor_id, layout.dim, cfg.actor.resend_after_s, self.logger
+            )
         self.sink = ZenohSink(
-            session, run, self.actor_id, cfg.actor.outbox_chunks, cfg.actor.resend_after_s
+            session,
+            run,
+            self.actor_id,
+            cfg.actor.outbox_chunks,
+            cfg.actor.resend_after_s,
+            outbox_root,
+            on_sent=self.write_books,
+            source=self.experience_source,
         )
+        self.sink.leftovers = leftovers
         self.weights = ZenohWeightSource(
-            session, run, policy_weight_shapes(layout, cfg), self.logger
+            session, run, acting_weight_shapes(layout, cfg), self.logger
         )
         self.limiter = ZenohLimiter(session, run, self.logger)
         self.presence = sc.Presence(
@@ -150,6 +182,13 @@ class ActorService:
         if stop.is_set():
             return  # stopped while waiting: build nothing more (`run` returns at once)
         if not replay_subscribed:
+            others = other_runs(session, run)
+            if others:  # a wrong --run-id: its chunks would go to nobody, forever
+                raise ConfigError(
+                    f"no replay of run {run!r} within {cfg.actor.replay_wait_s:g}s, but this "
+                    f"router mesh serves run(s) {', '.join(map(repr, others))}: is --run-id "
+                    f"(bus.run_id) right?"
+                )
             self.logger.info(
                 "no replay subscribed within %gs: acting anyway (the replay will report "
                 "the chunks it missed as gaps)",
@@ -162,19 +201,27 @@ class ActorService:
                 "no weights from the learner within %gs: acting with local version-0 weights",
                 cfg.actor.weights_wait_s,
             )
-            self.weights.offer(0, initial_weights(self.source, cfg))
-        self.loop = ActorLoop(
+            self.weights.offer(0, self.initial_weights())
+        self.loop = self.make_loop()
+        self.step_rate(0)
+
+    def initial_weights(self) -> dict:
+        """The weights to act with while the learner's have not come."""
+        return initial_weights(self.source, self.cfg)
+
+    def make_loop(self) -> ActorLoop:
+        """What `run` steps (services/actor/load.py steps a recording instead)."""
+        return ActorLoop(
             self.source,
-            layout,
-            cfg,
-            Policy(layout, cfg),
+            self.source.layout,
+            self.cfg,
+            Policy(self.source.layout, self.cfg),
             self.sink,
             self.weights,
             seed=self.seed(),
             actor_id=self.actor_id,
             observer=self.viz.observe if self.viz.enabled else None,
         )
-        self.step_rate(0)
 
     def seed(self) -> int:
         """train.seed + actor id; a restarted actor process (an earlier one of this id left
@@ -194,8 +241,10 @@ class ActorService:
             "weight_version": loop.version,
             "weights_received": self.weights.received,
             "weights_rejected": self.weights.rejects.total,
+            **self.weights.delay_ms(),
             "chunks_sent": sink.chunks_sent,
             "outbox": len(sink.outbox),
+            "outbox_leftover": sum(len(left.outbox) for left in sink.leftovers),
             "chunks_resent": sink.outbox.resent,
             "transitions_sent": sink.transitions_sent,
             "episodes_sent": sink.episodes_sent,
@@ -313,6 +362,7 @@ class ActorService:
             self.loop.version,
             "paced by the replay's limiter" if throttle else "throttle off",
         )
+        self.deliver_leftovers(stop)
         while not stop.is_set() and (steps is None or self.loop.env_step < steps):
             self.pace(stop)
             if stop.is_set():
@@ -322,8 +372,6 @@ class ActorService:
                 self.recent.append(summary.event == "reach")
                 self.last_return = summary.episode_return
             self.presence.tick(self.stats)
-            if self.sink.chunks_sent != self.books_chunks:
-                self.write_books()
         if not stop.is_set():  # its step budget is done: deliver everything before leaving
             self.loop.flush()
             self.write_books()
@@ -333,24 +381,58 @@ class ActorService:
         """Wait, until stopped, for the replay to acknowledge every sent chunk (sending again
         what it lost): an actor whose budget is done must not take unacknowledged chunks
         with it, e.g. while the router is down. Only once a replay has been heard from (one
-        that acknowledges); logged every WAIT_REPORT_S."""
+        that acknowledges)."""
         outbox = self.sink.outbox
+        self.wait_for(
+            lambda: len(outbox) > 0 and outbox.epoch is not None,
+            lambda: f"the replay to acknowledge {len(outbox)} sent chunk(s) before exiting",
+            stop,
+        )
+
+    def deliver_leftovers(self, stop: threading.Event) -> None:
+        """Before its first own chunk, and until stopped: send what earlier processes of this
+        actor id left unacknowledged (their outbox on disk: killed before the replay
+        acknowledged it, e.g. right after a router restart) and wait for the replay to
+        acknowledge it. First, because the replay follows one process of an actor id at a
+        time: the earlier one's chunks must be in before this one's begin."""
+        sink = self.sink
+        if not sink.leftovers:
+            return
+        total = sum(len(left.outbox) for left in sink.leftovers)
+        self.logger.info(
+            "delivering %d unacknowledged chunk(s) left by %d earlier process(es) of actor %d",
+            total,
+            len(sink.leftovers),
+            self.actor_id,
+        )
+        self.wait_for(
+            lambda: bool(sink.leftovers),
+            lambda: (
+                f"the replay to acknowledge {sum(len(x.outbox) for x in sink.leftovers)} "
+                "chunk(s) left by an earlier process of this actor"
+            ),
+            stop,
+        )
+        if not sink.leftovers:
+            self.logger.info("delivered the %d chunk(s) earlier processes left", total)
+
+    def wait_for(
+        self, waiting: Callable[[], bool], whom: Callable[[], str], stop: threading.Event
+    ) -> None:
+        """Take limiter messages (acknowledgements, resends) while `waiting()`, until stopped;
+        says `whom` it waits for every WAIT_REPORT_S."""
         started = report_at = time.monotonic()
-        while len(outbox) and outbox.epoch is not None and not stop.wait(THROTTLE_SLEEP_S):
+        while waiting() and not stop.wait(THROTTLE_SLEEP_S):
             self.take_limiter()
             self.presence.tick(self.stats)
             now = time.monotonic()
             if now - report_at >= WAIT_REPORT_S:
                 report_at = now
-                self.logger.warning(
-                    "waiting %.0fs: the replay to acknowledge %d sent chunk(s) before exiting",
-                    now - started,
-                    len(self.sink.outbox),
-                )
+                self.logger.warning("waiting %.0fs: %s", now - started, whom())
 
     def write_books(self) -> None:
-        """What this process has sent, for the run's books (services/books.py)."""
-        self.books_chunks = self.sink.chunks_sent
+        """What this process has sent, for the run's books (services/books.py); the sink
+        calls it for every chunk, before publishing it."""
         if self.run_dir is not None:
             sink = self.sink
             write_actor_books(
@@ -386,41 +468,7 @@ class ActorService:
             self.source.close()
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = sc.parser(
-        PROG,
-        "Run one actor: the sim (or a robot) stepped by controllers and the stochastic "
-        "switch, experience published to the replay, weights taken from the learner.",
-    )
-    p.add_argument("--id", type=int, help="actor id, unique in the run (default actor.id)")
-    p.add_argument(
-        "--steps", type=int, metavar="N", help="stop after N env steps (default: run until stopped)"
-    )
-    return p
-
-
 def check_config(cfg: Config, steps: int | None) -> None:
     """What load_config could not check: --id (set after it) and --steps."""
     check_value(ActorServiceConfig, "actor", "id", cfg.actor.id, "--id")
     sc.require(steps is None or steps >= 0, "--steps", f"must be >= 0, got {steps!r}")
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-
-    def body() -> int:
-        cfg, run_dir = sc.load_service_config(args)
-        if args.id is not None:
-            cfg.actor.id = args.id
-        check_config(cfg, args.steps)
-        if cfg.actor.source == "ros2":
-            raise ConfigError("actor.source = ros2 is not implemented yet (a later issue); use sim")
-        logger = sc.setup_logging(f"actor.{cfg.actor.id}")
-        service = sc.construct(lambda: ActorService(cfg, cfg.actor.id, logger, run_dir, args.steps))
-        return sc.serve(cfg, service, logger)
-
-    return sc.run_guarded(PROG, body)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

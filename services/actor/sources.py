@@ -1,4 +1,4 @@
-"""Where an actor's observations come from: the interface, the sim, and (next) a robot.
+"""Where an actor's observations come from: the interface, the sim, and a robot.
 
 An `ActorSource` is what `services.actor.loop.ActorLoop` steps: Gymnasium's ``reset`` /
 ``step`` with the env's ``info`` keys (distance, pose, goal, event), plus the observation
@@ -7,9 +7,10 @@ and the same Zenoh transport serve every source, so the learner cannot tell a si
 actor from a real one.
 
 - `SimSource`: the pybullet Turtlebot 2 (`common.sim.TurtlebotEnv(config=cfg.sim)`).
-- `Ros2Source`: a real Turtlebot through ROS 2 topics bridged by zenoh-bridge-ros2dds
-  (``[<ns>/]scan``, ``odom``, ``goal_pose`` in; ``cmd_vel`` out; common/keys.py). Not built
-  yet (a later issue); constructing it raises NotImplementedError with what it will do.
+- `Ros2Source` (services/robot/source.py): a real Turtlebot through ROS 2 topics on
+  Zenoh, bridged by zenoh-bridge-ros2dds or native rmw_zenoh (``[<ns>/]scan``, ``odom``,
+  ``goal_pose``, ``amcl_pose`` in; ``cmd_vel`` out; common/transport/keys.py): observations
+  built as the sim builds them, the robot's safety rules around every command.
 """
 
 from __future__ import annotations
@@ -56,28 +57,14 @@ class SimSource:
         self.env.close()
 
 
-class Ros2Source:
-    """A real Turtlebot over ROS 2 topics through zenoh-bridge-ros2dds (a later issue).
-
-    Planned behaviour, so the interface above is fixed now: subscribe to ``[<ns>/]scan``
-    (sensor_msgs/LaserScan, CDR) and ``odom`` (nav_msgs/Odometry) on the actor's session,
-    resample each scan to the layout's beams, stack the last `stack` scans, append the
-    executed (v, ω) and the goal from ``goal_pose`` in the robot frame; ``step`` publishes
-    ``cmd_vel`` (geometry_msgs/Twist), waits one control period, and computes Eq. 1's
-    reward and the reach / crash (minimum range) / time-out events from odometry.
-    """
-
-    def __init__(self, cfg: Config, session: Any = None) -> None:
-        ns = cfg.actor.ros_namespace or "(none)"
-        raise NotImplementedError(
-            f"actor.source = ros2 (namespace {ns}) is not implemented yet; use actor.source = sim"
-        )
-
-
 def make_source(cfg: Config, session: Any = None) -> ActorSource:
     """The source `cfg.actor.source` names (ros2 sources speak over `session`)."""
     if cfg.actor.source == "sim":
         return SimSource(cfg)
     if cfg.actor.source == "ros2":
+        if session is None:
+            raise ValueError("actor.source = ros2 needs a Zenoh session to reach the robot")
+        from sguide.services.robot.source import Ros2Source  # rosbags: the robot side only
+
         return Ros2Source(cfg, session)
     raise ValueError(f"actor.source = {cfg.actor.source!r} is not one of sim, ros2")

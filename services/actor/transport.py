@@ -5,7 +5,9 @@
   chunk's sequence number (0, 1, 2, ... per actor process), the sequence number of its
   first transition and the weights version the actor acted with; each finished episode's
   switch decisions become an EpisodeMessage on ``sg/<run>/episodes/<actor>``. Both use
-  BLOCK congestion control (nothing is dropped under load).
+  BLOCK congestion control (nothing is dropped under load). Each chunk is kept in the
+  outbox (services/actor/outbox.py; on disk under the run directory) before it is sent,
+  until the replay acknowledges it as durable.
 - `ZenohWeightSource` (a WeightSource): an advanced subscriber with history on
   ``sg/<run>/weights`` (a late joiner gets the learner's latest weights at once). A
   background thread decodes and checks each message against the policy's weight names
@@ -31,14 +33,21 @@ import os
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import zenoh
 
 from sguide.common.interfaces import Weights
+from sguide.common.policy import AVERAGED_MODULES, split_average
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
 from sguide.common.types import SwitchEpisode, TransitionBatch
-from sguide.services.actor.outbox import Outbox
+from sguide.services.actor.outbox import Leftover, Outbox, OutboxFiles, outbox_folder
+from sguide.services.service_common import RecentDelays
+
+DELAY_WINDOW_S = 10.0  # seconds of weight arrivals the actor's delay percentiles cover
+WEIGHTS_RING = 16  # newest weight messages queued for the decoding thread (~180 KB each)
+LIMITER_RING = 64  # newest limiter messages queued for the actor's next poll
 
 
 class ZenohSink:
@@ -51,12 +60,25 @@ class ZenohSink:
         actor_id: int,
         outbox_chunks: int = 400,
         resend_after_s: float = 2.0,
+        outbox_root: Path | None = None,
+        on_sent: Callable[[], None] | None = None,
+        source: str = "sim",
     ) -> None:
+        """`outbox_root` (RunDir.outbox): keep the outbox on disk there too (None: in memory
+        only). `on_sent` is called after a chunk is counted as sent, before it is published.
+        `source` (messages.SOURCES) tags every chunk and episode: a sim's or a robot's."""
         self.actor_id = int(actor_id)
+        self.source = source
         self._chunks = bus.declare_publisher(session, keys.transitions(run_id, self.actor_id))
         self._episodes = bus.declare_publisher(session, keys.episodes(run_id, self.actor_id))
         self.incarnation = int.from_bytes(os.urandom(7), "little")  # this process's chunks
-        self.outbox = Outbox(self.actor_id, self.incarnation, outbox_chunks, resend_after_s)
+        files = None
+        if outbox_root is not None:
+            files = OutboxFiles(outbox_folder(outbox_root, self.actor_id, self.incarnation))
+        self.outbox = Outbox(self.actor_id, self.incarnation, outbox_chunks, resend_after_s, files)
+        # Earlier processes' unacknowledged chunks, delivered before this one's (service.py).
+        self.leftovers: list[Leftover] = []
+        self.on_sent = on_sent
         self.chunks_sent = 0  # also the next chunk's sequence number
         self.transitions_sent = 0  # also the next transition's sequence number
         self.episodes_sent = 0
@@ -84,17 +106,28 @@ class ZenohSink:
             version=max(0, int(version)),
             batch=batch,
             incarnation=self.incarnation,
+            source=self.source,
         )
         payload = m.encode(chunk)
-        self._chunks.put(payload)
+        # Kept (on disk) and counted before it goes out: a kill after this loses nothing.
         self.outbox.add(chunk.seq, payload, time.monotonic())
         self.chunks_sent += 1
         self.transitions_sent += batch.size
+        if self.on_sent is not None:
+            self.on_sent()
+        self._chunks.put(payload)
 
     def take_limiter(self, msg: m.LimiterMessage) -> int:
-        """Forget what the replay holds durably; send again what it may have lost.
+        """Forget what the replay holds durably; send again what it may have lost (the
+        oldest leftover of an earlier process first; it is deleted once all acknowledged).
         Returns how many chunks were sent again."""
-        again = self.outbox.take(msg, time.monotonic())
+        now = time.monotonic()
+        again = []
+        if self.leftovers:
+            again = self.leftovers[0].outbox.take(msg, now)
+            if not self.leftovers[0].outbox:
+                self.leftovers.pop(0).discard()
+        again += self.outbox.take(msg, now)
         for payload in again:
             self._chunks.put(payload)
         return len(again)
@@ -105,6 +138,7 @@ class ZenohSink:
             seq=self.episodes_sent,
             version=max(0, int(version)),
             episode=episode,
+            source=self.source,
         )
         self._episodes.put(m.encode(msg))
         self.episodes_sent += 1
@@ -112,6 +146,7 @@ class ZenohSink:
     def close(self) -> None:
         self._chunks.undeclare()
         self._episodes.undeclare()
+        self.outbox.close()
 
 
 class ZenohWeightSource:
@@ -127,12 +162,15 @@ class ZenohWeightSource:
         self.shapes = shapes
         self.rejects = m.Rejects("weights", logger=logger)
         self.received = 0  # messages that brought a newer version
+        # From the learner's send (its wall clock) to arrival, of recent new versions.
+        self.delays = RecentDelays(DELAY_WINDOW_S)
         self._lock = threading.Lock()
         self._version = -1
         self._generation = -1
         self._renewed = False  # weights of a newer learner generation not yet polled
         self._weights: Weights = {}
-        self._inbox = bus.Inbox.latest(session, keys.weights(run_id))
+        # The thread drains it at once; the room is for bursts (the fuzz bench sends them).
+        self._inbox = bus.Inbox.latest(session, keys.weights(run_id), capacity=WEIGHTS_RING)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._receive, name="weights", daemon=True)
         self._thread.start()
@@ -146,11 +184,22 @@ class ZenohWeightSource:
             if msg is None:
                 continue
             try:
-                m.check_weights(msg.weights, self.shapes)
+                # The online weights exactly; the learner's average (ddpg.policy_average),
+                # if it sends one, of the perception and actor among them. Either way: an
+                # actor trained with or without averaging can join any run.
+                online, averaged = split_average(msg.weights)
+                m.check_weights(online, self.shapes)
+                if averaged:
+                    m.check_weights(
+                        averaged, {k: v for k, v in self.shapes.items() if k in averaged}
+                    )
+                    if set(averaged) != {k for k in online if k.split(".")[0] in AVERAGED_MODULES}:
+                        raise m.MessageError("weights", "the averaged tensors are incomplete")
             except m.MessageError as e:  # another run's or another network's weights
                 self.rejects.reject(e, item.key)
                 continue
-            self.take(msg)
+            if self.take(msg) and self.received > 1:  # the first may be the cached one: old
+                self.delays.add(time.monotonic(), [max(0.0, time.time() - msg.time)])
 
     def take(self, msg: m.WeightsMessage) -> bool:
         """Keep `msg` (checked already) if it is newer: a newer learner generation, or a
@@ -169,6 +218,12 @@ class ZenohWeightSource:
     def version(self) -> int:
         with self._lock:
             return self._version
+
+    def delay_ms(self) -> dict[str, float]:
+        """{"weight_delay_p50_ms", "weight_delay_p99_ms"} of the new versions of the last
+        DELAY_WINDOW_S, from the learner's send to their arrival here (one clock on one
+        machine; across machines, as far as their clocks agree); empty before any."""
+        return self.delays.percentiles_ms("weight_delay", time.monotonic())
 
     def offer(self, version: int, weights: Weights) -> None:
         """Use `weights` unless something newer has arrived (the actor's local start weights)."""
@@ -260,7 +315,7 @@ class ZenohLimiter:
         self.rejects = m.Rejects("limiter", logger=logger)
         self.received = 0
         self._inbox = bus.Inbox.subscribe(
-            session, keys.replay_limiter(run_id), capacity=64, latest_only=True
+            session, keys.replay_limiter(run_id), capacity=LIMITER_RING, latest_only=True
         )
 
     def poll(self) -> m.LimiterMessage | None:
@@ -275,3 +330,10 @@ class ZenohLimiter:
 
     def close(self) -> None:
         self._inbox.close()
+
+
+def other_runs(session: zenoh.Session, run_id: str, timeout: float = 1.0) -> list[str]:
+    """Run ids of the replays alive on this router mesh other than `run_id` (the run id is
+    the second chunk of a replay's liveliness key, ``sg/<run>/alive/replay/<id>``)."""
+    found = bus.alive_keys(session, f"{keys.PREFIX}/*/alive/replay/*", timeout)
+    return sorted({key.split("/")[1] for key in found} - {run_id})

@@ -22,11 +22,13 @@ from collections.abc import Callable
 from pathlib import Path
 
 from sguide.common.config import Config
-from sguide.common.evaluate import ActFn, EvalResult, policy_act, run_episodes
+from sguide.common.evaluate import ActFn, EvalResult, policy_act, pooled, run_episodes
 from sguide.common.policy import Policy
 from sguide.common.policy_file import save_policy_file
 from sguide.common.rundir import RunDir
 from sguide.common.viz import Viz
+
+EVAL_WORLDS = 10  # validation worlds of a `--world random` run
 
 EVAL_FIELDS = [
     "env_step",
@@ -76,6 +78,8 @@ class PolicyEvaluator:
 
     def __init__(self, cfg: Config, run_dir: Path, viz: Viz) -> None:
         from sguide.common.sim import TurtlebotEnv, sample_goal_set
+        from sguide.common.sim.world import RANDOM_WORLD
+        from sguide.common.sim.worldgen import generate_world, world_seeds
 
         self.cfg, self.viz = cfg, viz
         self.run_dir = Path(run_dir)
@@ -84,10 +88,20 @@ class PolicyEvaluator:
         self.csv_path, self.best_path = run.evals, run.policy_best
         self.env = TurtlebotEnv(config=cfg.sim)
         self.layout = self.env.unwrapped.layout
-        self.goals = sample_goal_set(
-            self.env.unwrapped.world, cfg.train.eval_episodes, cfg.train.eval_seed
-        )
-        self.policy = Policy(self.layout, cfg)
+        # (world, goals) pairs: the run's world, or for `--world random` EVAL_WORLDS
+        # generated validation worlds (training seed space, drawn by train.eval_seed: never
+        # the held-out test set, which must not pick the best checkpoint), goals split
+        # evenly among them.
+        worlds = [self.env.unwrapped.world]
+        if cfg.sim.world == RANDOM_WORLD:
+            seeds = world_seeds(cfg.train.eval_seed, EVAL_WORLDS)
+            worlds = [generate_world(s).world for s in seeds]
+        per_world = -(-cfg.train.eval_episodes // len(worlds))
+        self.sets = [
+            (w, sample_goal_set(w, per_world, cfg.train.eval_seed + i))
+            for i, w in enumerate(worlds)
+        ]
+        self.policy = Policy(self.layout, cfg, deployed=True)
         self.started = time.monotonic()
         self.best_success = -1.0  # no evaluation yet: the first one is the best
         self.last_row: dict[str, str] | None = None
@@ -100,6 +114,21 @@ class PolicyEvaluator:
         self.last_row = rows[-1] if rows else None
         best = max((float(r["success_rate"]) for r in rows), default=-1.0)
         self.best_success = best if self.best_path.exists() else -1.0
+
+    @property
+    def goals(self) -> list:
+        """Every evaluation goal (over all the evaluation worlds)."""
+        return [g for _, goals in self.sets for g in goals]
+
+    def run(self, act: ActFn) -> EvalResult:
+        """Any controller `act` on this evaluator's worlds and goals, nothing recorded (so
+        other learners' policies are judged on exactly the same episodes)."""
+        results = []
+        for world, goals in self.sets:
+            if len(self.sets) > 1:
+                self.env.unwrapped.set_world(world)
+            results.append(run_episodes(self.env, act, goals))
+        return pooled(results)
 
     @property
     def last_learner_step(self) -> int | None:
@@ -125,7 +154,7 @@ class PolicyEvaluator:
         act = policy_act(self.policy)
         if between_steps is not None:
             act = _with_hook(act, between_steps)
-        result = run_episodes(self.env, act, self.goals)
+        result = self.run(act)
         row = {
             "env_step": int(env_step),
             "learner_step": int(learner_step),

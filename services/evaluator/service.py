@@ -36,7 +36,7 @@ from pathlib import Path
 import zenoh
 
 from sguide.common.config import Config
-from sguide.common.policy import policy_weight_shapes
+from sguide.common.policy import acting_weight_shapes
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
 from sguide.common.viz import Viz
@@ -76,7 +76,7 @@ class EvaluatorService:
         except Exception:
             self.viz.close()
             raise
-        self.shapes = policy_weight_shapes(self.evaluator.layout, cfg)
+        self.shapes = acting_weight_shapes(self.evaluator.layout, cfg)
         self.next_eval_step = next_due(self.evaluator.last_learner_step, cfg.evaluator.eval_every)
         self.env_step = 0  # the replay's inserted transitions, newest heard
         self.evaluations = 0

@@ -40,8 +40,19 @@ class Engine:
     """What an update engine provides (PlainEngine, fused.FusedEngine)."""
 
     def ddpg_update(
-        self, obs, action, reward, next_obs, done, weights
+        self,
+        obs,
+        action,
+        reward,
+        next_obs,
+        done,
+        weights,
+        target_noise: torch.Tensor | None = None,
+        update_actor: bool = True,
     ) -> tuple[torch.Tensor, dict[str, float]]:
+        """One critic step (TD3's twin critics when the nets have critic2; `target_noise`
+        [B, 2] added to the target action, then clamped to the action bounds) and, when
+        `update_actor`, one actor step and the soft target update. Returns (td [B], metrics)."""
         raise NotImplementedError
 
     def switch_update(

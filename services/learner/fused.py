@@ -173,6 +173,13 @@ class FusedEngine(Engine):
         self._crit = _critic_views(self.ddpg, self.ddpg.theta)
         self._tcrit = _critic_views(self.ddpg, self.target)
         self._gcrit = _critic_views(self.ddpg, self.ddpg.grad)
+        self._crit2 = self._tcrit2 = self._gcrit2 = None  # TD3's second critic
+        if learner.nets.critic2 is not None:
+            self._crit2 = _critic_views(self.ddpg, self.ddpg.theta, "critic2")
+            self._tcrit2 = _critic_views(self.ddpg, self.target, "critic2")
+            self._gcrit2 = _critic_views(self.ddpg, self.ddpg.grad, "critic2")
+        self.action_low, self.action_high = learner.action_bounds()
+        self.actor_loss = 0.0  # the last actor step's, for the steps without one
         self._buffers: dict[int, dict[str, torch.Tensor]] = {}
         self._dlogp = _LOG_PROB_GRADIENTS.get(kind)
         self.switch = self.baseline = None
@@ -194,6 +201,9 @@ class FusedEngine(Engine):
                 "c0": (b, H), "c1": (b, H), "q": (b, 1), "y": (b, 1), "disc": (b, 1), "td": (b, 1),
                 "wtd": (b, 1), "gq": (b, 1), "g0": (b, H), "g1": (b, H), "ga": (b, A), "gz": (b, A),
             }  # fmt: skip
+            if self._crit2 is not None:  # the second critic's activations and gradients
+                for k in ("cin", "c0", "c1", "q", "td", "wtd", "gq", "g0", "g1"):
+                    shapes[k + "2"] = shapes[k]
             bufs = {k: torch.empty(s) for k, s in shapes.items()}
             self._buffers[b] = bufs
         return bufs
@@ -205,65 +215,98 @@ class FusedEngine(Engine):
         self.squash.inner(bufs["z"], torch, out=bufs["t"])
         self.squash.outer(bufs["t"], torch, out=bufs["cin"][:, self.action_cols])
 
-    def _critic_forward(self, c: dict, x: torch.Tensor, bufs: dict) -> torch.Tensor:
-        """Q into bufs['q']; expects the action already in bufs['cin'][:, action_cols]."""
-        cin = bufs["cin"]
+    def _critic_forward(self, c: dict, x: torch.Tensor, bufs: dict, k: str = "") -> torch.Tensor:
+        """Q into bufs['q' + k]; expects the action already in bufs['cin' + k][:, action_cols]
+        (k = '2': the second critic's buffers)."""
+        cin = bufs["cin" + k]
         torch.clamp(
-            torch.addmm(c["b0"], x, c["W0"].T, out=bufs["c0"]), min=0.0, out=cin[:, self.state_cols]
+            torch.addmm(c["b0"], x, c["W0"].T, out=bufs["c0" + k]),
+            min=0.0,
+            out=cin[:, self.state_cols],
         )
-        torch.addmm(c["b1"], cin, c["W1"].T, out=bufs["c1"]).relu_()
-        return torch.addmm(c["bo"], bufs["c1"], c["Wo"].T, out=bufs["q"])
+        torch.addmm(c["b1"], cin, c["W1"].T, out=bufs["c1" + k]).relu_()
+        return torch.addmm(c["bo"], bufs["c1" + k], c["Wo"].T, out=bufs["q" + k])
 
-    def ddpg_update(self, obs, action, reward, next_obs, done, weights):
+    def _critic_step_grads(
+        self, c: dict, gc: dict, x: torch.Tensor, y: torch.Tensor, weights, bufs, k: str = ""
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Gradients of mean w (y - Q)^2 into gc, for the forward pass in bufs[* + k];
+        returns (td [B, 1], loss)."""
+        b = x.shape[0]
+        td = torch.sub(y, bufs["q" + k], out=bufs["td" + k])
+        wtd = torch.mul(td, weights.view(b, 1), out=bufs["wtd" + k])
+        loss = torch.dot(wtd.view(-1), td.view(-1)) / b
+        gq = torch.mul(wtd, -2.0 / b, out=bufs["gq" + k])
+        torch.mm(gq.T, bufs["c1" + k], out=gc["Wo"])
+        torch.sum(gq, 0, out=gc["bo"])
+        g1 = _threshold_backward(
+            torch.mul(gq, c["Wo"], out=bufs["g1" + k]), bufs["c1" + k], 0, grad_input=bufs["g1" + k]
+        )
+        torch.mm(g1.T, bufs["cin" + k], out=gc["W1"])
+        torch.sum(g1, 0, out=gc["b1"])
+        g0 = _threshold_backward(
+            torch.mm(g1, c["W1"][:, self.state_cols], out=bufs["g0" + k]),
+            bufs["c0" + k],
+            0,
+            grad_input=bufs["g0" + k],
+        )
+        torch.mm(g0.T, x, out=gc["W0"])
+        torch.sum(g0, 0, out=gc["b0"])
+        return td, loss
+
+    def ddpg_update(
+        self, obs, action, reward, next_obs, done, weights, target_noise=None, update_actor=True
+    ):
         b, H = obs.shape[0], self.H
         bufs = self._bufs(b)
-        c, gc = self._crit, self._gcrit
+        c, gc, twin = self._crit, self._gcrit, self._crit2 is not None
+        acols = self.action_cols
         with torch.no_grad():
-            # y = r + gamma (1 - done) Q'(x', mu'(x'))
+            # y = r + gamma (1 - done) Q'(x', mu'(x')) (TD3: noisy mu', the smaller Q')
             self._actor_forward(self.target_actor_head, next_obs, bufs)
+            if target_noise is not None:
+                noisy = torch.add(bufs["cin"][:, acols], target_noise)
+                bufs["cin"][:, acols].copy_(
+                    torch.max(torch.min(noisy, self.action_high), self.action_low)
+                )
+            if twin:
+                bufs["cin2"][:, acols].copy_(bufs["cin"][:, acols])
             q_next = self._critic_forward(self._tcrit, next_obs, bufs)
+            if twin:
+                q_next2 = self._critic_forward(self._tcrit2, next_obs, bufs, "2")
+                torch.min(q_next, q_next2, out=q_next)
             torch.mul(done.view(b, 1), -self.gamma, out=bufs["disc"]).add_(self.gamma)
             y = torch.addcmul(reward.view(b, 1), bufs["disc"], q_next, out=bufs["y"])
             # Critic step at the executed action: loss = mean w (y - Q)^2.
-            bufs["cin"][:, self.action_cols].copy_(action)
+            bufs["cin"][:, acols].copy_(action)
             q = self._critic_forward(c, obs, bufs)
-            td = torch.sub(y, q, out=bufs["td"])
-            wtd = torch.mul(td, weights.view(b, 1), out=bufs["wtd"])
-            critic_loss = torch.dot(wtd.view(-1), td.view(-1)) / b
             q_mean = q.mean()
-            gq = torch.mul(wtd, -2.0 / b, out=bufs["gq"])
-            torch.mm(gq.T, bufs["c1"], out=gc["Wo"])
-            torch.sum(gq, 0, out=gc["bo"])
-            g1 = _threshold_backward(
-                torch.mul(gq, c["Wo"], out=bufs["g1"]), bufs["c1"], 0, grad_input=bufs["g1"]
-            )
-            torch.mm(g1.T, bufs["cin"], out=gc["W1"])
-            torch.sum(g1, 0, out=gc["b1"])
-            g0 = _threshold_backward(
-                torch.mm(g1, c["W1"][:, self.state_cols], out=bufs["g0"]),
-                bufs["c0"],
-                0,
-                grad_input=bufs["g0"],
-            )
-            torch.mm(g0.T, obs, out=gc["W0"])
-            torch.sum(g0, 0, out=gc["b0"])
+            td, critic_loss = self._critic_step_grads(c, gc, obs, y, weights, bufs)
+            if twin:
+                bufs["cin2"][:, acols].copy_(action)
+                self._critic_forward(self._crit2, obs, bufs, "2")
+                _, loss2 = self._critic_step_grads(
+                    self._crit2, self._gcrit2, obs, y, weights, bufs, "2"
+                )
+                critic_loss = critic_loss + loss2
             self.critic.adam_step()
             td_out = td.view(-1).clone()
-            # Actor step with the updated critic: loss = -mean Q(x, mu(x)).
-            self._actor_forward(self.actor_head, obs, bufs)
-            q_pi = self._critic_forward(c, obs, bufs)
-            actor_loss = -q_pi.mean()
-            g1 = _threshold_backward(
-                torch.mul(c["Wo"], -1.0 / b).expand(b, H), bufs["c1"], 0, grad_input=bufs["g1"]
-            )
-            ga = torch.mm(g1, c["W1"][:, self.action_cols], out=bufs["ga"])
-            gz = self.squash.backward(bufs["t"], ga, torch, out=bufs["gz"])
-            self.actor_head.backward(gz, obs, bufs["h0"], bufs["h1"], bufs["g0"], bufs["g1"])
-            self.actor.adam_step()
-            self.target.lerp_(self.ddpg.theta, self.tau)
+            if update_actor:
+                # Actor step with the updated critic: loss = -mean Q(x, mu(x)).
+                self._actor_forward(self.actor_head, obs, bufs)
+                q_pi = self._critic_forward(c, obs, bufs)
+                self.actor_loss = (-q_pi.mean()).item()
+                g1 = _threshold_backward(
+                    torch.mul(c["Wo"], -1.0 / b).expand(b, H), bufs["c1"], 0, grad_input=bufs["g1"]
+                )
+                ga = torch.mm(g1, c["W1"][:, acols], out=bufs["ga"])
+                gz = self.squash.backward(bufs["t"], ga, torch, out=bufs["gz"])
+                self.actor_head.backward(gz, obs, bufs["h0"], bufs["h1"], bufs["g0"], bufs["g1"])
+                self.actor.adam_step()
+                self.target.lerp_(self.ddpg.theta, self.tau)
         metrics = {
             "critic_loss": critic_loss.item(),
-            "actor_loss": actor_loss.item(),
+            "actor_loss": self.actor_loss,
             "q_mean": q_mean.item(),
             "td_abs_mean": td_out.abs().mean().item(),
         }
@@ -378,7 +421,9 @@ class _SubGroup(FlatGroup):
         self.lr, self.weight_decay = lr, weight_decay
 
 
-def _critic_views(group: FlatGroup, flat: torch.Tensor) -> dict[str, torch.Tensor]:
-    """W0, b0, W1, b1, Wo, bo of the critic (MLP_LAYERS) inside `flat`."""
+def _critic_views(
+    group: FlatGroup, flat: torch.Tensor, prefix: str = "critic"
+) -> dict[str, torch.Tensor]:
+    """W0, b0, W1, b1, Wo, bo of a critic (MLP_LAYERS) inside `flat`."""
     keys = [f"{w}{i}" for i in ("0", "1", "o") for w in ("W", "b")]
-    return {k: group.view(flat, f"critic.{v}") for k, v in zip(keys, _LAYERS, strict=True)}
+    return {k: group.view(flat, f"{prefix}.{v}") for k, v in zip(keys, _LAYERS, strict=True)}

@@ -24,6 +24,7 @@ from torch import nn
 from sguide.common.config import Config, ConfigError, DDPGConfig, check_value, validate
 from sguide.common.nets import Nets, policy_weights, seeded_nets
 from sguide.common.obs import ObsLayout
+from sguide.common.policy import AVERAGE_PREFIX
 from sguide.common.switch import log_probs as switch_log_probs
 from sguide.common.switch import switch_spec
 from sguide.common.types import SampledBatch, SwitchEpisode
@@ -49,6 +50,18 @@ class Learner:
         self.target_perception = _frozen_copy(self.nets.perception)
         self.target_actor = _frozen_copy(self.nets.actor)
         self.target_critic = _frozen_copy(self.nets.critic)
+        self.target_critic2 = (
+            _frozen_copy(self.nets.critic2) if self.nets.critic2 is not None else None
+        )
+        # The deployed policy: a Polyak average of perception + actor (ddpg.policy_average).
+        self.average: dict[str, nn.Module] = {}
+        if cfg.ddpg.policy_average > 0:
+            self.average = {
+                "perception": _frozen_copy(self.nets.perception),
+                "actor": _frozen_copy(self.nets.actor),
+            }
+        # TD3's target smoothing noise: its own stream, so turning it on changes nothing else.
+        self.noise_rng = torch.Generator().manual_seed(int(seed) + _NOISE_SEED_OFFSET)
         # b^c, the centring control variate (a learned scalar or a moving average).
         self.centring = nn.Parameter(torch.zeros(()), requires_grad=self._learned_centring)
         self.step = 0  # DDPG updates done
@@ -80,7 +93,9 @@ class Learner:
             )
 
         groups = {
-            "critic": named("perception", n.perception) + named("critic", n.critic),
+            "critic": named("perception", n.perception)
+            + named("critic", n.critic)
+            + named("critic2", n.critic2),
             "actor": named("actor", n.actor),
         }
         if n.switch is not None:
@@ -107,7 +122,10 @@ class Learner:
             ("perception", self.target_perception, self.nets.perception),
             ("actor", self.target_actor, self.nets.actor),
             ("critic", self.target_critic, self.nets.critic),
+            ("critic2", self.target_critic2, self.nets.critic2),
         ):
+            if target is None:
+                continue
             for (k, tp), (_, p) in zip(
                 target.named_parameters(), online.named_parameters(), strict=True
             ):
@@ -130,6 +148,7 @@ class Learner:
         for name in ("reward", "done"):
             _check_shape(name, getattr(t, name), (b,))
         _check_shape("weights", batch.weights, (b,))
+        update_actor = self.step % self.cfg.ddpg.actor_every == 0
         td, metrics = self._engine.ddpg_update(
             _tensor(t.obs),
             _tensor(t.action),
@@ -137,10 +156,38 @@ class Learner:
             _tensor(t.next_obs),
             _tensor(t.done),
             _tensor(batch.weights),
+            target_noise=self._target_noise(b),
+            update_actor=update_actor,
         )
+        if update_actor and self.average:
+            online = [*self.nets.perception.parameters(), *self.nets.actor.parameters()]
+            average = [
+                *self.average["perception"].parameters(),
+                *self.average["actor"].parameters(),
+            ]
+            with torch.no_grad():  # else autograd chains every update onto the average
+                torch._foreach_lerp_(average, online, self.cfg.ddpg.policy_average)
         self.step += 1
         priorities = np.abs(td.numpy()) + np.float32(self.cfg.replay.eps)
         return priorities.astype(np.float32, copy=False), metrics
+
+    def _target_noise(self, b: int) -> torch.Tensor | None:
+        """TD3's clipped Gaussian noise for the target actions [b, 2], in action units."""
+        d = self.cfg.ddpg
+        if d.target_noise <= 0:
+            return None
+        s = self.cfg.sim
+        half = torch.tensor([(s.v_max - s.v_min) / 2, s.w_max], dtype=torch.float32)
+        z = torch.randn(b, 2, generator=self.noise_rng).mul_(d.target_noise)
+        return z.clamp_(-d.target_noise_clip, d.target_noise_clip).mul_(half)
+
+    def action_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(low, high) of (v, w): the target action with noise is clamped to them."""
+        s = self.cfg.sim
+        return (
+            torch.tensor([s.v_min, -s.w_max], dtype=torch.float32),
+            torch.tensor([s.v_max, s.w_max], dtype=torch.float32),
+        )
 
     def update_switch(self, episodes: list[SwitchEpisode]) -> dict[str, float]:
         """One REINFORCE + baseline update on whole episodes; {} when nothing is learned
@@ -175,8 +222,16 @@ class Learner:
     # ------------------------------------------------------------------ weights and state
 
     def policy_weights(self) -> dict[str, np.ndarray]:
-        """What actors need (perception, actor, switch), float32 numpy copies."""
-        return policy_weights(self.nets)
+        """What the learner publishes (perception, actor, switch), float32 numpy copies;
+        with ddpg.policy_average also the averaged perception and actor under
+        AVERAGE_PREFIX (common/policy.py: actors explore with the online ones, the
+        evaluator and policy files take the average)."""
+        out = policy_weights(self.nets)
+        for prefix, module in self.average.items():
+            for k, p in module.named_parameters():
+                name = f"{AVERAGE_PREFIX}{prefix}.{k}"
+                out[name] = p.detach().numpy().astype(np.float32, copy=True)
+        return out
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """All state: nets, targets, b^c, optimiser moments and steps, counters (copies)."""
@@ -186,7 +241,12 @@ class Learner:
                 out[name] = p.detach().clone()
         for name, target, _ in self.target_pairs():
             out[name] = target.detach().clone()
+        for prefix, module in self.average.items():
+            for k, p in module.named_parameters():
+                out[f"average_{prefix}.{k}"] = p.detach().clone()
         out["centring"] = self.centring.detach().clone()
+        if self.cfg.ddpg.target_noise > 0:
+            out["learner.noise_rng"] = self.noise_rng.get_state()
         out.update(self._engine.optim_state())
         out["learner.step"] = torch.tensor(self.step, dtype=torch.int64)
         out["learner.switch_step"] = torch.tensor(self.switch_step, dtype=torch.int64)
@@ -209,7 +269,12 @@ class Learner:
                     p.copy_(state[name])
             for name, target, _ in self.target_pairs():
                 target.copy_(state[name])
+            for prefix, module in self.average.items():
+                for k, p in module.named_parameters():
+                    p.copy_(state[f"average_{prefix}.{k}"])
             self.centring.copy_(state["centring"])
+        if "learner.noise_rng" in state:
+            self.noise_rng.set_state(state["learner.noise_rng"].to(torch.uint8))
         self._engine.load_optim_state(state)
         self.step = int(state["learner.step"])
         self.switch_step = int(state["learner.switch_step"])
@@ -234,16 +299,20 @@ class PlainEngine(Engine):
             for g, params in self.groups.items()
         }
         self.pairs = learner.target_pairs()
+        self.actor_loss = 0.0
 
-    def ddpg_update(self, obs, action, reward, next_obs, done, weights):
-        n, cfg = self.learner.nets, self.learner.cfg.ddpg
+    def ddpg_update(
+        self, obs, action, reward, next_obs, done, weights, target_noise=None, update_actor=True
+    ):
+        learner = self.learner
+        n, cfg = learner.nets, learner.cfg.ddpg
         features = n.perception(obs)
         with torch.no_grad():
-            next_features = self.learner.target_perception(next_obs)
+            next_features = learner.target_perception(next_obs)
         c = losses.ddpg_critic_loss(
             n.critic,
-            self.learner.target_critic,
-            self.learner.target_actor,
+            learner.target_critic,
+            learner.target_actor,
             features,
             action,
             reward,
@@ -251,22 +320,27 @@ class PlainEngine(Engine):
             done,
             cfg.gamma,
             weights,
+            twin=(n.critic2, learner.target_critic2) if n.critic2 is not None else None,
+            noise=target_noise,
+            bounds=learner.action_bounds() if target_noise is not None else None,
         )
         self.opts["critic"].zero_grad(set_to_none=True)
         c.loss.backward()
         self.opts["critic"].step()
-        with torch.no_grad():  # features after the critic step; the actor does not train them
-            features = n.perception(obs)
-        a = losses.actor_loss(n.actor, n.critic, features)
-        self.opts["actor"].zero_grad(set_to_none=True)
-        a.loss.backward()
-        self.opts["actor"].step()
-        with torch.no_grad():
-            for _, target, online in self.pairs:
-                target.lerp_(online, cfg.tau)
+        if update_actor:
+            with torch.no_grad():  # features after the critic step; the actor does not train them
+                features = n.perception(obs)
+            a = losses.actor_loss(n.actor, n.critic, features)
+            self.opts["actor"].zero_grad(set_to_none=True)
+            a.loss.backward()
+            self.opts["actor"].step()
+            self.actor_loss = a.loss.item()  # kept for the steps without one (actor_every)
+            with torch.no_grad():
+                for _, target, online in self.pairs:
+                    target.lerp_(online, cfg.tau)
         metrics = {
             "critic_loss": c.loss.item(),
-            "actor_loss": a.loss.item(),
+            "actor_loss": self.actor_loss,
             "q_mean": float(c.q.mean()),
             "td_abs_mean": float(c.td_error.abs().mean()),
         }
@@ -327,6 +401,9 @@ class PlainEngine(Engine):
                     "exp_avg": state[f"optim.{name}.exp_avg"].clone().to(p.dtype),
                     "exp_avg_sq": state[f"optim.{name}.exp_avg_sq"].clone().to(p.dtype),
                 }
+
+
+_NOISE_SEED_OFFSET = 7919  # the target noise's generator is seeded seed + this
 
 
 def _frozen_copy(module: nn.Module) -> nn.Module:

@@ -13,12 +13,14 @@ priority sink); `sguide learner` from the replay service over Zenoh (`ZenohWeigh
 
 from __future__ import annotations
 
+import logging
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
 
+from sguide.common.atomic import write_or_keep
 from sguide.common.config import Config
 from sguide.common.interfaces import PrioritySink, WeightSink
 from sguide.common.policy_file import save_policy_file
@@ -28,6 +30,7 @@ from sguide.common.viz import Viz
 from sguide.services.learner.checkpoint import load_learner, save_learner
 from sguide.services.learner.learner import Learner
 
+LOG = logging.getLogger("learner")  # named as the learner service's logger
 VIZ_EVERY = 100  # updates between learner figures in the Rerun view
 USAGE_EPISODES = 50  # recent switch episodes in the overall controller shares
 LOSS_FIELDS = ("critic_loss", "actor_loss", "q_mean", "td_abs_mean")
@@ -126,22 +129,21 @@ class LearningLoop:
 
     # ------------------------------------------------------------------ files
     def save_policy(self, extra: dict[str, int] | None = None) -> None:
-        save_policy_file(
-            self.run.policy,
-            self.learner.policy_weights(),
-            self.cfg,
-            {"learner_step": self.learner.step, **(extra or {})},
+        meta = {"learner_step": self.learner.step, **(extra or {})}
+        policy = self.learner.policy_weights()
+        write_or_keep(
+            lambda: save_policy_file(self.run.policy, policy, self.cfg, meta),
+            f"the policy file {self.run.policy}",
+            LOG,
         )
 
     def checkpoint(self, extra: dict[str, int] | None = None) -> None:
-        """The learner's checkpoint and the policy file (both atomic)."""
-        save_learner(
-            self.run.learner_checkpoint,
-            self.learner,
-            self.cfg,
-            {"episodes_seen": str(self.episodes_seen)},
-        )
-        self.checkpoints += 1
+        """The learner's checkpoint and the policy file (both atomic; a write that fails,
+        e.g. on a full disk, is logged and leaves the previous file: the loop goes on)."""
+        path, meta = self.run.learner_checkpoint, {"episodes_seen": str(self.episodes_seen)}
+        what = f"the learner checkpoint {path}"
+        if write_or_keep(lambda: save_learner(path, self.learner, self.cfg, meta), what, LOG):
+            self.checkpoints += 1
         self.save_policy(extra)
 
     def restore(self) -> bool:

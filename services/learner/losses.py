@@ -51,6 +51,21 @@ def critic_loss(
     return CriticLoss(loss, td.detach(), q.detach(), target.detach())
 
 
+def target_action(
+    target_actor: nn.Module,
+    next_features: torch.Tensor,
+    noise: torch.Tensor | None = None,
+    bounds: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> torch.Tensor:
+    """mu'(x'), plus TD3's smoothing `noise` (already clipped, action units) clamped back
+    into the action `bounds` (low, high)."""
+    a = target_actor(next_features)
+    if noise is None:
+        return a
+    low, high = bounds
+    return torch.max(torch.min(a + noise, high), low)
+
+
 def ddpg_critic_loss(
     critic: nn.Module,
     target_critic: nn.Module,
@@ -62,12 +77,25 @@ def ddpg_critic_loss(
     done: torch.Tensor,
     gamma: float,
     weights: torch.Tensor | None = None,
+    twin: tuple[nn.Module, nn.Module] | None = None,
+    noise: torch.Tensor | None = None,
+    bounds: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> CriticLoss:
     """The critic's loss on a batch: Q is evaluated at the batch's (executed) `action`;
-    the target nets run without gradient."""
+    the target nets run without gradient. With `twin` = (critic2, target_critic2) it is
+    TD3's clipped double-Q: y uses the smaller target value, both critics regress on it,
+    `loss` is their sum, and td_error / q are the first critic's."""
     with torch.no_grad():
-        next_q = target_critic(next_features, target_actor(next_features))
-    return critic_loss(critic(features, action), td_target(reward, done, next_q, gamma), weights)
+        next_action = target_action(target_actor, next_features, noise, bounds)
+        next_q = target_critic(next_features, next_action)
+        if twin is not None:
+            next_q = torch.min(next_q, twin[1](next_features, next_action))
+    y = td_target(reward, done, next_q, gamma)
+    first = critic_loss(critic(features, action), y, weights)
+    if twin is None:
+        return first
+    second = critic_loss(twin[0](features, action), y, weights)
+    return first._replace(loss=first.loss + second.loss)
 
 
 def actor_loss(actor: nn.Module, critic: nn.Module, features: torch.Tensor) -> ActorLoss:

@@ -11,6 +11,9 @@ Each checkpoint starts a new generation: the replay opens the next log file, wri
 checkpoint (which records the generation to read from), then deletes the older files.
 After a crash, the replay restores its checkpoint and re-inserts the chunks of every log
 file from that generation on; a torn last record (killed mid-write) is ignored.
+
+The actor's outbox (services/actor/outbox.py) keeps its sent, unacknowledged chunks in the
+same files and framing, one folder per actor process.
 """
 
 from __future__ import annotations
@@ -84,9 +87,13 @@ class ChunkLog:
             os.truncate(path, ends[-1] if ends else 0)
         self._file = path.open("ab")
 
-    def append(self, record: bytes) -> None:
+    def append(self, record: bytes, flush: bool = False) -> None:
+        """Append one record; `flush` hands it to the OS at once (then a killed process
+        loses nothing; only `sync` guards against a machine crash)."""
         self._file.write(len(record).to_bytes(_LEN, "little"))
         self._file.write(record)
+        if flush:
+            self._file.flush()
         self.dirty = True
         self.records += 1
 

@@ -6,6 +6,8 @@
   never fatal. Per actor, chunk sequence numbers are tracked (`SeqTracker`): gaps (chunks
   never seen) and duplicates (not inserted twice) are counted and published. A chunk with
   seq 0 from an actor already seen means that actor restarted: its tracking starts over.
+  Inserted transitions are also counted per the chunk's source (sim or robot: stats
+  ``source.<source>.transitions``, kept in the checkpoint).
 - Sample requests arrive on the queryable ``sg/<run>/replay/sample`` (one SampleRequest →
   one SampleReply, one batch per request; a learner keeps several in flight).
 - Priority updates arrive on ``sg/<run>/replay/priorities``; the table's key check skips
@@ -42,12 +44,13 @@ import os
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
+from sguide.common.atomic import write_or_keep
 from sguide.common.config import Config, ConfigError, ReplayConfig
 from sguide.common.rundir import RunDir
 from sguide.common.transport import bus, keys
@@ -62,6 +65,7 @@ from sguide.services.replay.checkpoint import (
     save_replay,
 )
 from sguide.services.replay.chunklog import ChunkLog, log_files, read_records
+from sguide.services.replay.latency import FirstSampleClock
 from sguide.services.replay.limiter import RateLimiter, SeqTracker
 from sguide.services.replay.table import make_table
 
@@ -103,6 +107,9 @@ class Counters:
     not_ready: int = 0
     priority_updates: int = 0
     checkpoints: int = 0
+    checkpoint_failures: int = 0  # writes that failed (a full disk): logged, not fatal
+    # Transitions inserted per chunk source (messages.SOURCES): a sim's or a robot's.
+    source_transitions: dict[str, int] = field(default_factory=dict)
 
 
 def warm_table_kernels(cfg: ReplayConfig, obs_dim: int) -> None:
@@ -132,6 +139,7 @@ class ReplayService:
         self.obs_dim = layout_for(cfg.sim, cfg.sim.world).dim
         self.batch_size = cfg.ddpg.batch_size
         self.table = make_table(cfg.replay, self.obs_dim)
+        self.first_samples = FirstSampleClock(cfg.replay.capacity)
         warm_table_kernels(cfg.replay, self.obs_dim)
         rs = cfg.replay_service
         self.limiter = RateLimiter(rs.samples_per_insert, cfg.replay.min_size, rs.error_buffer)
@@ -197,8 +205,11 @@ class ReplayService:
             self.rejects.add("insert", sender, str(e))
             return False
         n = chunk.batch.size
+        self.first_samples.inserted(self.table.store.next_key, n, time.monotonic())
         self.seqs.inserted(chunk.actor, n, chunk.first + n)
         self.limiter.inserted += n
+        by_source = self.counters.source_transitions
+        by_source[chunk.source] = by_source.get(chunk.source, 0) + n
         if key is not None:
             self.log.append(bytes(payload))
         return True
@@ -249,6 +260,7 @@ class ReplayService:
                 reply = m.SampleReply(status=RATE_LIMITED, table_size=len(self.table))
             else:
                 batch = self.table.sample(req.batch_size, self.rng)
+                self.first_samples.sampled_keys(batch.keys, time.monotonic())
                 lim.sampled += updates
                 c.sampled_transitions += req.batch_size
                 reply = m.SampleReply(status="ok", table_size=len(self.table), batch=batch)
@@ -304,8 +316,11 @@ class ReplayService:
             "duplicates": sum(s.duplicates for s in actors.values()),
             "actor_restarts": sum(s.restarts for s in actors.values()),
             "checkpoints": c.checkpoints,
+            "checkpoint_failures": c.checkpoint_failures,
         }
+        values.update(self.first_samples.percentiles_ms(time.monotonic()))
         values.update({f"rejected.{reason}": n for reason, n in self.rejects.counts().items()})
+        values.update({f"source.{s}.transitions": n for s, n in c.source_transitions.items()})
         for a in sorted(actors)[:MAX_ACTOR_STATS]:
             s = actors[a]
             values.update(
@@ -319,10 +334,11 @@ class ReplayService:
         return values
 
     # ------------------------------------------------------------------ checkpoints
-    def checkpoint(self) -> None:
+    def checkpoint(self) -> bool:
         """The table and its books; the chunk log starts a new generation first, so the
-        checkpoint holds everything of the older ones, which are then deleted."""
-        self.counters.checkpoints += 1
+        checkpoint holds everything of the older ones, which are then deleted. A write that
+        fails (a full disk) is logged and changes nothing: the previous checkpoint and the
+        log files from its generation on still hold everything. True if written."""
         generation = self.log.rotate()
         books = ReplayBooks(
             log_generation=generation,
@@ -330,12 +346,17 @@ class ReplayService:
             sampled=self.limiter.sampled,
             seqs=self.seqs.state(),
             rng=self.rng.bit_generator.state,
-            counters=asdict(self.counters),
+            counters={**asdict(self.counters), "checkpoints": self.counters.checkpoints + 1},
             replay_config=asdict(self.cfg.replay),
         )
-        save_replay(self.path, self.table, books)
+        what = f"the replay checkpoint {self.path}"
+        if not write_or_keep(lambda: save_replay(self.path, self.table, books), what, self.logger):
+            self.counters.checkpoint_failures += 1
+            return False
+        self.counters.checkpoints += 1
         self.seqs.mark_durable()
         self.log.drop_before(generation)
+        return True
 
     def restore(self) -> None:
         try:
@@ -415,8 +436,8 @@ class ReplayService:
             self.limiter_pub.undeclare()
             self.actors_alive.close()
             self.presence.close()
-            self.checkpoint()
-            self.logger.info("checkpoint written to %s", self.path)
+            if self.checkpoint():
+                self.logger.info("checkpoint written to %s", self.path)
         finally:
             self.log.close()
             self.viz.close()

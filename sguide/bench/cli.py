@@ -20,4 +20,5 @@ def main(argv: list[str]) -> int:
             file=sys.stderr,
         )
         return 2
-    return int(importlib.import_module(f"sguide.bench.{name}").main(rest) or 0)
+    module = importlib.import_module(f"sguide.bench.{name.replace('-', '_')}")
+    return int(module.main(rest) or 0)

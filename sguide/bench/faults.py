@@ -40,6 +40,10 @@ SMALL = [
     # Periodic replay checkpoints rarely: the chunk log has to carry the data across kills.
     "--set", "replay_service.checkpoint_every_s=30",
 ]  # fmt: skip
+# "outage:<program>" in a kill list: the program is stopped for this long, then started (a
+# SIGKILLed router is back within ~1 s, sooner than actors stop being paced by the limiter
+# they last heard, so they send little into that outage; a longer one they send into).
+OUTAGE_S = 4.0
 LOST = re.compile(r"(\d+) update\(s\) made after that checkpoint are lost")
 
 
@@ -89,21 +93,34 @@ class UpRun:
             for p in infos
         }
 
-    def kill(self, name: str) -> bool:
-        """SIGKILL program `name` if it is running; True if it was."""
+    def kill(self, name: str) -> int:
+        """SIGKILL program `name` if it is running; its pid if it was, else 0."""
         state, pid = self.programs().get(name, ("", 0))
         if state != "RUNNING" or pid <= 0:
-            return False
+            return 0
         os.kill(pid, signal.SIGKILL)
+        return pid
+
+    def outage(self, name: str, seconds: float) -> bool:
+        """Stop program `name` (SIGTERM), wait `seconds`, start it again (returns once it
+        runs); True if it was running."""
+        if self.programs().get(name, ("", 0))[0] != "RUNNING":
+            return False
+        supervisor = rpc(socket_path(self.conf.parent)).supervisor
+        supervisor.stopProcess(name)
+        time.sleep(seconds)
+        supervisor.startProcess(name)
         return True
 
-    def wait_running(self, name: str, timeout: float = 60) -> None:
+    def wait_running(self, name: str, killed_pid: int, timeout: float = 60) -> None:
+        """Until supervisord runs `name` again in a new process (or it exited for good):
+        right after the kill it still reports the dead one as RUNNING."""
         deadline = time.monotonic() + timeout
         while self.running() and time.monotonic() < deadline:
-            state = self.programs().get(name, ("", 0))[0]
-            if state in ("RUNNING", "EXITED"):
+            state, pid = self.programs().get(name, ("", 0))
+            if (state == "RUNNING" and pid != killed_pid) or state == "EXITED":
                 return
-            time.sleep(0.2)
+            time.sleep(0.1)
 
     def finish(self, timeout: float) -> int:
         try:
@@ -125,7 +142,8 @@ def run_with_kills(
     folder: Path, steps: int, kills: list[tuple[float, str]], actors: int = 2
 ) -> tuple[UpRun, int]:
     """Run `sguide up` and SIGKILL each (delay, program) in turn, each delay counted from
-    when the previous victim was running again; returns the run and its exit code."""
+    when the previous victim was running again ("outage:<program>": stopped for OUTAGE_S
+    instead, then started); returns the run and its exit code."""
     run = UpRun(folder, steps, actors)
     try:
         run.wait_for_replay()
@@ -133,9 +151,16 @@ def run_with_kills(
             time.sleep(delay)
             if not run.running():
                 break
-            if run.kill(name):
+            if name.startswith("outage:"):
+                if run.outage(name.removeprefix("outage:"), OUTAGE_S):
+                    over = time.monotonic() - run.started
+                    print(f"{name} for {OUTAGE_S:g}s, over at {over:.1f}s", flush=True)
+                continue
+            pid = run.kill(name)
+            if pid:
                 print(f"killed {name} at {time.monotonic() - run.started:.1f}s", flush=True)
-                run.wait_running(name)
+                run.wait_running(name, pid)
+                print(f"{name} running again at {time.monotonic() - run.started:.1f}s", flush=True)
         rc = run.finish(timeout=600)
     except BaseException:
         if run.running():

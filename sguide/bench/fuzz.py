@@ -11,8 +11,9 @@ the project's own decoder: a mutation that still decodes is valid, counted apart
 sent. Every one sent must show in the reject counters of every service that receives it
 (the replay's and learner's ``rejected``, the actors' and evaluator's
 ``weights_rejected``, the actors' ``limiter_rejected``, from their stats). The latest-only
-subscribers (weights, limiter: a ring of 4) get at most `WINDOW_LATEST` uncounted messages
-at a time, so none is overwritten unseen; the queued ones at most `WINDOW_QUEUED`.
+subscribers (weights: a ring of 16, limiter: 64, services/actor/transport.py) get at most
+half their ring of uncounted messages at a time, so none is overwritten unseen; the queued
+ones at most `WINDOW_QUEUED`.
 
 The last line is one JSON object: ``{"sent", "rejected", "crashes", "services_alive",
 "training_advanced", "valid_skipped", "rss_growth_max_mb", "per_key": {key: {"sent",
@@ -38,14 +39,18 @@ from typing import Any
 import numpy as np
 
 from sguide.bench.mutate import Mutator
+from sguide.bench.soak import rss_mb, service_pids
 from sguide.bench.stack import warm_stack
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
+from sguide.services.actor.transport import LIMITER_RING, WEIGHTS_RING
 
 FUZZ_ACTOR = 9999  # an actor id no real actor of the stack has
 KEY_NAMES = ("transitions", "episodes", "priorities", "sample", "weights", "limiter")
 WINDOW_QUEUED = 256  # uncounted messages in flight to a FIFO subscriber / queryable
-WINDOW_LATEST = 2  # ... to a latest-only one (a ring of 4, real messages arrive there too)
+# ... to a latest-only one: half its ring (real messages arrive there too).
+WINDOW_WEIGHTS = WEIGHTS_RING // 2
+WINDOW_LIMITER = LIMITER_RING // 2
 # No counter progress this long: stop waiting, report the shortfall as not counted. A
 # latest-only ring is refilled by the real senders within ~0.2 s (limiter every 50 ms)
 # whenever its reader pauses (an actor's episode reset): a fuzz message in it then is
@@ -144,7 +149,7 @@ def targets(run_id: str, obs_dim: int) -> list[Target]:
             m.encode(weights),
             m.decode_weights,
             [*actor, ("evaluator", "weights_rejected")],
-            WINDOW_LATEST,
+            WINDOW_WEIGHTS,
             latest_only=True,
         ),
         Target(
@@ -153,7 +158,7 @@ def targets(run_id: str, obs_dim: int) -> list[Target]:
             m.encode(limiter),
             m.decode_limiter,
             [("actor", "limiter_rejected")],
-            WINDOW_LATEST,
+            WINDOW_LIMITER,
             latest_only=True,
         ),
     ]
@@ -250,27 +255,6 @@ def fuzz_key(session: Any, watch: Any, target: Target, n: int, seed: int) -> Key
 # ----------------------------------------------------------------------------- the stack
 
 
-def _rss_mb(pid: int) -> float:
-    """Resident memory of process `pid` in MiB (0 if it is gone)."""
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return 0.0
-
-
-def _service_pids(stack: Any) -> dict[str, int]:
-    """{process name: pid} of the stack's running services (the viewer proxy left out)."""
-    return {
-        p["name"]: int(p["pid"])
-        for p in stack.processes()
-        if p["group"] != "viewer-proxy" and p["statename"] == "RUNNING"
-    }
-
-
 def run_fuzz(
     messages: int, actors: int, seed: int, warmup: float, overrides: list[str]
 ) -> dict[str, Any]:
@@ -294,8 +278,8 @@ def run_fuzz(
 
     with warm_stack("fuzz", actors, overrides, warmup, ready) as (stack, run_id, session, watch):
         snap = watch.snapshot()
-        pids = _service_pids(stack)
-        rss0 = {name: _rss_mb(pid) for name, pid in pids.items()}
+        pids = service_pids(stack)
+        rss0 = {name: rss_mb(pid) for name, pid in pids.items()}
         step0 = snap["learner_step"]
         per_key: dict[str, KeyResult] = {}
         for i, target in enumerate(targets(run_id, obs_dim)):
@@ -312,8 +296,8 @@ def run_fuzz(
         time.sleep(3 * STATS_EVERY_S)
         watch.update()
         step1 = watch.snapshot()["learner_step"] or 0
-        after = _service_pids(stack)
-        rss_growth = {name: _rss_mb(pid) - rss0[name] for name, pid in pids.items()}
+        after = service_pids(stack)
+        rss_growth = {name: rss_mb(pid) - rss0[name] for name, pid in pids.items()}
     crashed = sorted(name for name, pid in pids.items() if after.get(name) != pid)
     if crashed:
         print(f"  exited or restarted during the fuzzing: {', '.join(crashed)}", flush=True)

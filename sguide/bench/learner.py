@@ -20,7 +20,7 @@ import time
 import numpy as np
 import torch
 
-from sguide.common.config import Config
+from sguide.common.config import PRESETS, load_config, preset_overrides
 from sguide.common.obs import ObsLayout
 from sguide.common.types import SampledBatch, SwitchEpisode, TransitionBatch
 from sguide.services.learner.learner import Learner
@@ -103,6 +103,11 @@ def main(argv: list[str]) -> int:
         "--decisions", type=int, default=40, help="Switch decisions per switch update (default 40)."
     )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        help="the update of a named configuration (paper: one critic, an actor step every update)",
+    )
     args = p.parse_args(argv)
     if (
         args.seconds <= 0
@@ -116,7 +121,7 @@ def main(argv: list[str]) -> int:
         p.error("--updates must be positive")
 
     torch.set_num_threads(1)
-    cfg = Config()
+    cfg = load_config(None, preset_overrides(args.preset))
     cfg.ddpg.batch_size = args.batch
     layout = ObsLayout(kind="laser", stack=cfg.sim.stack, beams=cfg.sim.laser_beams)
     rng = np.random.default_rng(args.seed)

@@ -1,0 +1,185 @@
+"""`sguide actor --load RATE --recording FILE`: a load actor.
+
+It sends transitions recorded from a real run at RATE env steps/s instead of stepping
+pybullet, so that many of them (64+ on a 2-core machine) give the replay, the learner and
+the weight broadcast real traffic. Everything but the stepping is the actor service's own
+(services/actor/service.py): the same outbox and ZenohSink, the same pacing by the replay's
+limiter, the same weight source (the weights it holds stamp its chunks, as an actor's do),
+stats, liveliness and books. It runs no policy and sends no switch episodes.
+
+The recording is a replay checkpoint (``<run dir>/replay/checkpoint.safetensors``, the
+format of services/replay/checkpoint.py, e.g. of ``sguide train --steps 2000``): its
+transitions in the order they were inserted. Each load actor starts at its own seeded
+offset and wraps around at the end (a long load run repeats transitions: the books'
+``duplicates_stored`` then counts those). A file that is not a replay checkpoint, is empty,
+or holds observations of another layout than this actor's config (sim.*) is refused with
+an error naming the file and both layouts.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sguide.common import tensorfile
+from sguide.common.config import Config, ConfigError
+from sguide.common.interfaces import TransitionSink, WeightSource
+from sguide.common.obs import ObsLayout
+from sguide.common.types import TransitionBatch
+from sguide.services.actor.service import ActorService
+from sguide.services.replay.checkpoint import KIND as REPLAY_CHECKPOINT
+from sguide.services.replay.storage import FIELDS
+
+
+@dataclass
+class Recording:
+    """The transitions of a replay checkpoint, oldest first."""
+
+    path: Path
+    batch: TransitionBatch
+
+    @property
+    def size(self) -> int:
+        return self.batch.size
+
+    @classmethod
+    def load(cls, path: Path, layout: ObsLayout) -> Recording:
+        """Read `path`; ConfigError if it is not a replay checkpoint with transitions of
+        `layout`."""
+        try:
+            arrays, _meta = tensorfile.load(Path(path), REPLAY_CHECKPOINT)
+            fields = {name: arrays[f"table/store.{name}"] for name in FIELDS}
+            order = np.argsort(arrays["table/store.keys"], kind="stable")  # insertion order
+        except (tensorfile.TensorFileError, OSError, KeyError, ValueError) as e:
+            raise ConfigError(
+                f"--recording {path}: not a replay checkpoint (<run dir>/replay/"
+                f"checkpoint.safetensors of a run): {type(e).__name__}: {e}"
+            ) from None
+        batch = TransitionBatch(
+            **{name: np.asarray(fields[name], dtype=FIELDS[name][0])[order] for name in FIELDS}
+        )
+        if batch.size == 0:
+            raise ConfigError(f"--recording {path}: the checkpoint holds no transitions")
+        dim = batch.obs.shape[1] if batch.obs.ndim == 2 else -1
+        if dim != layout.dim:
+            raise ConfigError(
+                f"--recording {path}: its observations have {dim} values, this actor's layout "
+                f"({describe(layout)}) has {layout.dim}: record a run with the same world "
+                f"sensor and sim.* settings"
+            )
+        return cls(Path(path), batch)
+
+
+def describe(layout: ObsLayout) -> str:
+    """A layout in words, e.g. "laser, 3 x 40 beams + 4 state values"."""
+    frame = f"{layout.beams} beams" if layout.kind == "laser" else f"{layout.height}x{layout.width}"
+    return (
+        f"{layout.kind}, {layout.stack} x {frame} + {layout.dim - layout.sensor_size} state values"
+    )
+
+
+class RecordingSource:
+    """Stands where the sim does for the actor service: the layout, no world, nothing to
+    step (the RecordedLoop never calls it)."""
+
+    world = None
+
+    def __init__(self, layout: ObsLayout) -> None:
+        self.layout = layout
+
+    def close(self) -> None:
+        pass
+
+
+class RecordedLoop:
+    """What the actor service steps in place of an ActorLoop: one recorded transition per
+    env step, at most `rate` steps/s, flushed to the sink in chunks of `chunk`."""
+
+    def __init__(
+        self,
+        recording: Recording,
+        sink: TransitionSink,
+        weights: WeightSource,
+        rate: float,
+        chunk: int,
+        start: int,
+    ) -> None:
+        self.recording, self.sink, self.weights = recording, sink, weights
+        self.period, self.chunk = 1.0 / rate, chunk
+        self.next_row = start % recording.size
+        self.env_step = 0
+        self.episodes = 0  # recorded terminal transitions (reach, crash) sent
+        self.version = -1
+        self._rows: list[int] = []
+        self._due = -float("inf")  # monotonic time of the next step
+        self.poll_weights()
+
+    def poll_weights(self) -> None:
+        got = self.weights.poll(self.version)
+        if got is not None:
+            self.version = got[0]
+
+    def step(self) -> None:
+        """Wait for the step's time (no catching up after a pause), take the next row."""
+        now = time.monotonic()
+        if self._due > now:
+            time.sleep(self._due - now)
+        self._due = max(self._due, now) + self.period
+        row = self.next_row
+        self.next_row = (row + 1) % self.recording.size
+        self._rows.append(row)
+        self.env_step += 1
+        self.episodes += bool(self.recording.batch.done[row])
+        if len(self._rows) >= self.chunk:
+            self.poll_weights()
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._rows:
+            return
+        rows, self._rows = np.asarray(self._rows), []
+        self.sink.add_transitions(
+            TransitionBatch(*(f[rows] for f in self.recording.batch)), self.version
+        )
+
+
+class LoadActorService(ActorService):
+    """An ActorService whose steps are a recording's transitions, sent at `rate` steps/s."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        actor_id: int,
+        logger: logging.Logger,
+        run_dir: Path | None,
+        steps: int | None,
+        rate: float,
+        recording: Path,
+    ) -> None:
+        from sguide.common.sim.env import layout_for  # the layout only: no pybullet client
+
+        if not rate > 0:
+            raise ConfigError(f"--load must be > 0 env steps/s, got {rate!r}")
+        layout = layout_for(cfg.sim, cfg.sim.world)
+        self.recording = Recording.load(recording, layout)
+        self.rate = float(rate)
+        super().__init__(cfg, actor_id, logger, run_dir, steps, source=RecordingSource(layout))
+        logger.info(
+            "load actor: %d recorded transitions of %s at %g env steps/s",
+            self.recording.size,
+            recording,
+            rate,
+        )
+
+    def initial_weights(self) -> dict:
+        return {}  # nothing acts on them: only their version stamps the chunks
+
+    def make_loop(self) -> RecordedLoop:
+        start = int(np.random.default_rng(self.seed()).integers(self.recording.size))
+        return RecordedLoop(
+            self.recording, self.sink, self.weights, self.rate, self.cfg.actor.chunk, start
+        )

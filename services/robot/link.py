@@ -1,0 +1,187 @@
+"""ROS 2 topics on a Zenoh session, in either key format (common/transport/keys.py).
+
+- ``bridge`` (zenoh-bridge-ros2dds): the key is the ROS name without its leading slash,
+  under the namespace (``bot1/scan``); a plain put of the CDR payload.
+- ``rmw-zenoh`` (ROS 2 Jazzy's native middleware; ros2/rmw_zenoh docs/design.md and
+  rmw_zenoh_cpp/src/detail/liveliness_utils.cpp, attachment_helpers.cpp): the key is
+  ``<domain>/<name>/<dds type>/<RIHS01 hash>``; every sample carries the attachment
+  (sequence number, source timestamp, source gid: common/transport/ros2.py); the node and
+  each publisher / subscription hold a liveliness token under ``@ros2_lv/<domain>/…``, so
+  ``ros2 node list`` / ``ros2 topic echo`` on the robot see this process. Subscribers take
+  any hash of the type (a wildcard: another distribution's hash of the same message) and
+  listen on every type of the name, so a topic of the wrong type is told apart by its key.
+  The entity gid is rmw_zenoh's: XXH3-128 of the entity's liveliness key (`r.entity_gid`).
+
+Receiving never raises: a payload that does not decode (common.transport.ros2.decode), or
+arrives on a key of another type, is dropped, counted by reason and logged with its key
+(messages.Rejects); the last such error is kept for the start-up report.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from sguide.common.transport import bus, keys
+from sguide.common.transport import ros2 as r
+from sguide.common.transport.messages import Rejects
+
+NODE_ID = 0
+# rmw_zenoh's QoS text (liveliness_utils.cpp qos_to_keyexpr: fields equal to its default,
+# reliable / volatile / keep-last 42, left empty): sensors best effort keep-last 5, commands
+# and goals reliable keep-last 10.
+QOS_SENSOR = "2::,5:,:,,"
+QOS_DEFAULT = "::,10:,:,,"
+SENSOR_TOPICS = (keys.ROS_SCAN, keys.ROS_ODOM, keys.ROS_DEPTH_IMAGE)
+
+
+@dataclass
+class LinkConfig:
+    key_format: str = "bridge"  # bridge | rmw-zenoh
+    namespace: str = ""
+    domain_id: int = 0
+    node: str = "sguide_actor"
+
+    def check(self) -> None:
+        if self.key_format not in keys.ROS_KEY_FORMATS:
+            raise ValueError(
+                f"--keys {self.key_format!r} is not one of {', '.join(keys.ROS_KEY_FORMATS)}"
+            )
+        keys.ros_topic("x", self.namespace)  # a bad namespace is refused by name
+
+
+class RosLink:
+    """Publishers and subscribers of ROS 2 topics on one session."""
+
+    def __init__(self, session: zenoh.Session, cfg: LinkConfig, logger: logging.Logger) -> None:
+        cfg.check()
+        self.session, self.cfg, self.logger = session, cfg, logger
+        self.rejects = Rejects("ros2", logger=logger)
+        self._ids = itertools.count(1)
+        self._tokens: list = []
+        self.zid = str(session.info.zid())
+        if self.rmw:
+            node = keys.rmw_zenoh_liveliness(
+                cfg.domain_id, self.zid, NODE_ID, NODE_ID, "NN", cfg.namespace, cfg.node
+            )
+            self._tokens.append(bus.declare_token(session, node))
+
+    @property
+    def rmw(self) -> bool:
+        return self.cfg.key_format == "rmw-zenoh"
+
+    def key(self, topic: str, msgtype: str, any_type: bool = False) -> str:
+        """The key of `topic` (a subscriber's: any hash, with `any_type` any type too)."""
+        c = self.cfg
+        if not self.rmw:
+            return keys.ros_topic(topic, c.namespace)
+        if any_type:
+            return f"{c.domain_id}/{keys.ros_topic(topic, c.namespace)}/*/*"
+        return keys.rmw_zenoh_topic(
+            c.domain_id, topic, c.namespace, r.dds_type_name(msgtype), r.type_hash(msgtype)
+        )
+
+    def _token(self, kind: str, topic: str, msgtype: str) -> bytes:
+        """Declare the entity's liveliness token (rmw-zenoh); its gid."""
+        c = self.cfg
+        qos = QOS_SENSOR if topic in SENSOR_TOPICS else QOS_DEFAULT
+        token = keys.rmw_zenoh_liveliness(
+            c.domain_id,
+            self.zid,
+            NODE_ID,
+            next(self._ids),
+            kind,
+            c.namespace,
+            c.node,
+            (topic, r.dds_type_name(msgtype), r.type_hash(msgtype), qos),
+        )
+        self._tokens.append(bus.declare_token(self.session, token))
+        return r.entity_gid(token)
+
+    def publisher(self, topic: str, msgtype: str) -> RosPublisher:
+        gid = self._token("MP", topic, msgtype) if self.rmw else b""
+        key = self.key(topic, msgtype)
+        pub = bus.declare_publisher(self.session, key, block=False, express=True)
+        return RosPublisher(key, pub, gid)
+
+    def subscriber(self, topic: str, msgtype: str, capacity: int = 8) -> RosSubscriber:
+        if self.rmw:
+            self._token("MS", topic, msgtype)
+        key = self.key(topic, msgtype, any_type=True)
+        inbox = bus.Inbox.subscribe(self.session, key, capacity=capacity, latest_only=True)
+        expected = r.dds_type_name(msgtype) if self.rmw else None
+        return RosSubscriber(key, msgtype, inbox, self.rejects, expected)
+
+    def close(self) -> None:
+        for token in self._tokens:
+            token.undeclare()
+        self._tokens.clear()
+
+
+@dataclass
+class RosPublisher:
+    key: str
+    _pub: zenoh.Publisher
+    gid: bytes  # empty: no attachments (bridge keys)
+    sent: int = 0
+
+    def put(self, payload: bytes) -> None:
+        self.sent += 1
+        if self.gid:
+            attachment = r.encode_attachment(self.sent, time.time_ns(), self.gid)
+            self._pub.put(payload, attachment=attachment)
+        else:
+            self._pub.put(payload)
+
+    def close(self) -> None:
+        self._pub.undeclare()
+
+
+@dataclass
+class RosSubscriber:
+    """Decoded messages of one topic; `poll` returns the newest valid one (or None)."""
+
+    key: str
+    msgtype: str
+    inbox: bus.Inbox
+    rejects: Rejects
+    dds_type: str | None  # rmw-zenoh: the type chunk a sample's key must carry
+    received: int = 0
+    dropped: int = 0
+    wrong_type: str = ""  # the last wrong message type seen (for a clear error)
+    last_error: str = ""
+
+    def _decode(self, key: str, payload: bytes) -> object | None:
+        if self.dds_type is not None:
+            parts = key.split("/")
+            if len(parts) < 3 or parts[-2] != self.dds_type:
+                got = parts[-2] if len(parts) >= 3 else "?"
+                return self.reject(key, f"wrong message type: expected {self.msgtype}, got {got}")
+        try:
+            return r.decode(payload, self.msgtype)
+        except r.RosDecodeError as e:
+            return self.reject(key, str(e))
+
+    def reject(self, key: str, problem: str) -> None:
+        self.dropped += 1
+        self.last_error = problem
+        if problem.startswith("wrong message type"):
+            self.wrong_type = problem
+        self.rejects.add(problem.split(":")[0], sender=key, detail=problem)
+        return None
+
+    def poll(self) -> object | None:
+        newest = None
+        for key, payload in self.inbox.drain():
+            msg = self._decode(key, payload)
+            if msg is not None:
+                self.received += 1
+                newest = msg
+        return newest
+
+    def close(self) -> None:
+        self.inbox.close()

@@ -1,0 +1,158 @@
+"""A real robot's data turned into the policy's observation, exactly as the sim builds it.
+
+- `resample_scan`: any LaserScan (beam count, angle_min/increment, range_min/max) to the
+  layout's beams over its field of view: each model beam owns the sector of bearings nearest
+  to it and takes the nearest obstacle in it (not a single sample). REP-117: ``+inf`` (no
+  return) is max range, ``-inf`` (too close) is 0, ``NaN`` and finite readings outside
+  [range_min, range_max] are invalid and ignored; a sector with no valid reading (or none at
+  all: a narrower scanner) is an obstacle at range_min. The result goes through the sim's own
+  `scan_fractions` (common/sim/sensors.py), so robot and sim scans become the same input.
+- `Localisation`: the robot's pose from odometry, corrected into the ``map`` frame by the
+  newest ``amcl_pose`` when there is one (map ← odom from the AMCL pose and the odometry
+  pose at that time; dead reckoning in between). A goal in ``odom`` is tracked in odom.
+- `ObservationBuilder`: the layout's stacked frames (oldest first; every slot the first
+  frame at an episode start, as `TurtlebotEnv.reset` does) + (v, ω) + the goal in the robot
+  frame (`common.obs.goal_in_robot_frame`), recomputed from the pose at every step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sguide.common.obs import ObsLayout, goal_in_robot_frame
+from sguide.common.sim.sensors import scan_fractions
+from sguide.common.transport.ros2 import Odom, Pose2D, Scan
+
+GOAL_FRAMES = ("odom", "map")
+SAME_GOAL_M = 1e-3  # re-published goals closer than this are the same goal
+
+
+@dataclass(frozen=True)
+class Resampled:
+    ranges: np.ndarray  # metres per model beam, REP-117 (inf = no return), range_min if invalid
+    valid_sectors: int  # sectors with at least one valid reading
+
+    def enough(self) -> bool:
+        """At least half the sectors valid (else the robot must stop)."""
+        return 2 * self.valid_sectors >= len(self.ranges)
+
+
+def resample_scan(scan: Scan, layout: ObsLayout) -> Resampled:
+    """`scan` on the layout's beams (see the module docstring)."""
+    n = layout.beams
+    half = math.radians(layout.fov_deg) / 2
+    spacing = 2 * half / (n - 1)
+    bearings = np.angle(np.exp(1j * scan.angles()))  # wrapped to (-pi, pi]
+    sector = np.rint((bearings + half) / spacing).astype(np.int64)
+    inside = (sector >= 0) & (sector < n)
+    r = scan.ranges
+    too_close = np.isneginf(r)
+    no_return = np.isposinf(r)
+    in_limits = np.isfinite(r) & (r >= scan.range_min) & (r <= scan.range_max)
+    valid = inside & (in_limits | too_close | no_return)
+    value = np.where(too_close, 0.0, np.where(no_return, np.inf, r))
+    nearest = np.full(n, np.inf)
+    np.minimum.at(nearest, sector[valid], value[valid])
+    counted = np.zeros(n, dtype=bool)
+    counted[sector[valid]] = True
+    nearest[~counted] = scan.range_min  # a whole sector invalid: an obstacle at range_min
+    return Resampled(nearest, int(counted.sum()))
+
+
+def scan_frame(resampled: Resampled, layout: ObsLayout) -> np.ndarray:
+    """The observation frame of a resampled scan: the sim's d/range - 0.5."""
+    return scan_fractions(resampled.ranges, layout.max_range) - 0.5
+
+
+def _compose(a: tuple[float, float, float], b: tuple[float, float, float]):
+    """Pose a ∘ b (b given in a's frame)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], a[2] + b[2]
+
+
+def _inverse(a: tuple[float, float, float]):
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return -c * a[0] - s * a[1], s * a[0] - c * a[1], -a[2]
+
+
+class Localisation:
+    """The robot's pose in the odom frame and, once AMCL speaks, in the map frame."""
+
+    def __init__(self) -> None:
+        self.odom: Odom | None = None
+        self.map_from_odom: tuple[float, float, float] | None = None  # from the newest amcl_pose
+
+    def take_odom(self, odom: Odom) -> None:
+        self.odom = odom
+
+    def take_amcl(self, amcl: Pose2D) -> None:
+        """map ← odom from an AMCL pose and the odometry pose now (AMCL's stamp is close to
+        the newest odometry at 25 Hz; the error is one odometry period of motion)."""
+        if self.odom is None:
+            return
+        o = self.odom.pose
+        self.map_from_odom = _compose((amcl.x, amcl.y, amcl.yaw), _inverse((o.x, o.y, o.yaw)))
+
+    @property
+    def amcl(self) -> bool:
+        return self.map_from_odom is not None
+
+    def pose(self, frame: str) -> tuple[float, float, float]:
+        """(x, y, yaw) of the robot in `frame` (odom, or map: odom corrected by AMCL, or
+        odom itself before AMCL has spoken)."""
+        if self.odom is None:
+            raise RuntimeError("no odometry yet")
+        o = self.odom.pose
+        if frame == "map" and self.map_from_odom is not None:
+            return _compose(self.map_from_odom, (o.x, o.y, o.yaw))
+        return o.x, o.y, o.yaw
+
+
+def same_goal(a: Pose2D | None, b: Pose2D | None) -> bool:
+    """Identical goals (frame and position; the stamp and heading do not matter)."""
+    if a is None or b is None:
+        return a is b
+    return a.frame == b.frame and math.hypot(a.x - b.x, a.y - b.y) < SAME_GOAL_M
+
+
+class ObservationBuilder:
+    """The layout's observation vector for a real robot, slot for slot as the sim fills it."""
+
+    def __init__(self, layout: ObsLayout, v_bounds: tuple[float, float], w_max: float) -> None:
+        self.layout = layout
+        self.v_bounds, self.w_max = v_bounds, w_max
+        self.obs = np.zeros(layout.dim, dtype=np.float32)
+
+    def _state(self, frame: np.ndarray, v: float, w: float, goal_local: tuple[float, float]):
+        lay = self.layout
+        s, f = lay.sensor_size, lay.frame_size
+        self.obs[s - f : s] = frame
+        v = min(max(v, self.v_bounds[0]), self.v_bounds[1])
+        w = min(max(w, -self.w_max), self.w_max)
+        self.obs[s:] = (v, w, goal_local[0], goal_local[1])
+        return self.obs.copy()
+
+    def first(
+        self, frame: np.ndarray, v: float, w: float, goal_local: tuple[float, float]
+    ) -> np.ndarray:
+        """An episode's first observation: every stacked slot holds `frame`."""
+        lay = self.layout
+        self.obs[: lay.sensor_size].reshape(lay.stack, -1)[:] = frame
+        return self._state(frame, v, w, goal_local)
+
+    def next(
+        self, frame: np.ndarray, v: float, w: float, goal_local: tuple[float, float]
+    ) -> np.ndarray:
+        """The next observation: frames shift by one slot, `frame` is the newest."""
+        lay = self.layout
+        s, f = lay.sensor_size, lay.frame_size
+        self.obs[: s - f] = self.obs[f:s]
+        return self._state(frame, v, w, goal_local)
+
+
+def goal_local(pose: tuple[float, float, float], goal: Pose2D) -> tuple[float, float, float]:
+    """(x, y) of `goal` in the robot frame and its distance, from the robot's `pose`."""
+    return goal_in_robot_frame(pose[0], pose[1], pose[2], goal.x, goal.y)

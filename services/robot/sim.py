@@ -1,0 +1,294 @@
+"""`sguide robot-sim`: the pybullet Turtlebot 2 behind a robot's ROS 2 topics, in real time.
+
+For end-to-end tests and demos of the robot-side actor (`sguide actor --robot ros2`): the
+sim's world, robot and laser (common/sim: the same scene, drive and ray-cast laser as
+training) on the topics a Turtlebot puts on Zenoh, in either key format (services/robot/link.py):
+
+- ``scan`` (sensor_msgs/LaserScan) at 10 Hz: ``--beams N`` beams over ``--fov-deg`` (a
+  360° scanner by default: not the policy's 40 over 240°, so the actor must resample),
+  REP-117 values (``inf`` where a beam hits nothing within range);
+  depth worlds: ``camera/depth/image_raw`` (sensor_msgs/Image, ``--depth-encoding``
+  32FC1 metres or 16UC1 millimetres, NaN / 0 where nothing is within range) instead;
+- ``odom`` (nav_msgs/Odometry, frame ``odom``) at 25 Hz, the executed (v, ω) as its twist;
+- ``goal_pose`` (geometry_msgs/PoseStamped) once a second: ``--goals N`` goals drawn as
+  training draws them (seeded), the next one after the robot comes within reach of the
+  current one, none after the last; ``--goal-frame odom|map``; a goal not reached within
+  ``--goal-timeout`` seconds is abandoned and the robot put back at the start;
+- ``--amcl``: ``amcl_pose`` (PoseWithCovarianceStamped, ``map``) at 2 Hz, while odometry
+  is offset from the map by ``--odom-offset X Y YAW`` (so only a map-aware actor reaches
+  map-frame goals);
+- ``cmd_vel`` (geometry_msgs/Twist) in; the last command drives (clipped to the robot's
+  bounds) until a newer one arrives; a bump stops the robot where it touched.
+
+One JSON line at exit: goals reached, bumps, commands received, run time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+import pybullet as p
+import zenoh
+
+from sguide.common.config import SimConfig
+from sguide.common.obs import ObsLayout
+from sguide.common.sim.goals import sample_goal, start_yaw
+from sguide.common.sim.motion import KinematicDrive
+from sguide.common.sim.resolve import resolve_world
+from sguide.common.sim.scene import build_scene
+from sguide.common.sim.sensors import DepthCamera, Laser, rep117_scan
+from sguide.common.transport import bus, keys
+from sguide.common.transport import ros2 as r
+from sguide.services.robot.link import LinkConfig, RosLink
+
+PROG = "sguide robot-sim"
+TICK_S = 0.02  # 50 Hz simulation tick: odom every 2nd, scan every 5th
+ODOM_EVERY, SCAN_EVERY, GOAL_EVERY, AMCL_EVERY = 2, 5, 50, 25
+RANGE_MIN = 0.12
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    ap.add_argument("--world", default="stage", help="shipped world name or world file")
+    ap.add_argument("--namespace", default="", help="ROS namespace of the topics (e.g. bot1)")
+    ap.add_argument("--keys", default="bridge", choices=keys.ROS_KEY_FORMATS)
+    ap.add_argument("--domain-id", type=int, default=0, help="ROS_DOMAIN_ID (rmw-zenoh keys)")
+    ap.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh router endpoint")
+    ap.add_argument(
+        "--listen", action="append", metavar="ENDPOINT", help="listen as a peer instead"
+    )
+    ap.add_argument("--goals", type=int, default=1, metavar="N", help="goals to publish")
+    ap.add_argument("--goal-frame", default="odom", choices=("odom", "map"))
+    ap.add_argument("--beams", type=int, default=360, metavar="N", help="laser beams per scan")
+    ap.add_argument("--fov-deg", type=float, default=360.0, help="laser field of view")
+    ap.add_argument("--depth-encoding", default="32FC1", choices=tuple(r.IMAGE_ENCODINGS))
+    ap.add_argument("--seed", type=int, default=0, help="seed of the goals and the heading")
+    ap.add_argument("--yaw", type=float, default=None, help="start heading (default: world's)")
+    ap.add_argument("--amcl", action="store_true", help="publish amcl_pose (map frame)")
+    ap.add_argument(
+        "--odom-offset",
+        type=float,
+        nargs=3,
+        default=(0.0, 0.0, 0.0),
+        metavar=("X", "Y", "YAW"),
+        help="pose of the map origin in the odom frame (with --amcl)",
+    )
+    ap.add_argument(
+        "--goal-timeout",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="a goal not reached in S seconds is abandoned: the robot goes back to the start "
+        "(as a person would put it back) and the next goal is published (0: never)",
+    )
+    ap.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (0: never)")
+    return ap
+
+
+def scanner_layout(beams: int, fov_deg: float, max_range: float) -> ObsLayout:
+    """The simulated scanner's beams: a full circle has no duplicate beam at ±180°."""
+    if beams < 2 or not 0 < fov_deg <= 360:
+        raise ValueError(f"--beams {beams} / --fov-deg {fov_deg}: need >= 2 beams, 0 < fov <= 360")
+    span = fov_deg * (beams - 1) / beams if fov_deg == 360 else fov_deg
+    return ObsLayout(kind="laser", stack=1, beams=beams, fov_deg=span, max_range=max_range)
+
+
+class RobotSim:
+    """The sim robot and its topics; `tick` advances it by TICK_S."""
+
+    def __init__(self, args: argparse.Namespace, session: zenoh.Session, log: logging.Logger):
+        self.args, self.log = args, log
+        self.world = resolve_world(args.world)
+        cfg = self.cfg = replace(SimConfig(), control_dt=TICK_S)
+        self.client = p.connect(p.DIRECT)
+        self.scene = build_scene(self.client, self.world)
+        self.drive = KinematicDrive(self.scene, cfg)
+        self.rng = np.random.default_rng(args.seed)
+        self.goals = [sample_goal(self.world, self.rng) for _ in range(max(0, args.goals))]
+        yaw = args.yaw if args.yaw is not None else start_yaw(self.world, self.rng)
+        self.drive.reset(*self.world.start, yaw)
+        self.link = RosLink(
+            session, LinkConfig(args.keys, args.namespace, args.domain_id, "robot_sim"), log
+        )
+        self.depth = self.world.sensor == "depth"
+        if self.depth:
+            lay = ObsLayout(
+                "depth", 1, fov_deg=cfg.depth_fov_deg, max_range=cfg.depth_range,
+                height=cfg.depth_height, width=cfg.depth_width,
+            )  # fmt: skip
+            self.camera = DepthCamera(self.client, lay, cfg.camera_height, cfg.camera_near)
+            self.image_pub = self.link.publisher(keys.ROS_DEPTH_IMAGE, r.IMAGE)
+        else:
+            self.scanner = scanner_layout(args.beams, args.fov_deg, cfg.laser_range)
+            self.laser = Laser(self.client, self.scene.robot, self.scanner, cfg.laser_height)
+            self.scan_pub = self.link.publisher(keys.ROS_SCAN, r.LASER_SCAN)
+        self.odom_pub = self.link.publisher(keys.ROS_ODOM, r.ODOMETRY)
+        self.goal_pub = self.link.publisher(keys.ROS_GOAL_POSE, r.POSE_STAMPED)
+        self.amcl_pub = self.link.publisher(keys.ROS_AMCL_POSE, r.POSE_COV_STAMPED)
+        self.cmd = self.link.subscriber(keys.ROS_CMD_VEL, r.TWIST)
+        self.command = (0.0, 0.0)
+        self.executed = (0.0, 0.0)
+        self.ticks = self.reached = self.bumps = self.commands = 0
+        self.goal_index = 0
+        self.goal_due = 0  # tick at which the current goal is published next
+        self.goal_since = time.time()
+        self.abandoned = 0
+        log.info(
+            "robot-sim: world %s, %s keys, publishing %s; listening on %s; %d goal(s)",
+            self.world.name, args.keys,
+            ", ".join(pub.key for pub in self.publishers()), self.cmd.key, len(self.goals),
+        )  # fmt: skip
+
+    def publishers(self) -> list:
+        sensor = self.image_pub if self.depth else self.scan_pub
+        return [sensor, self.odom_pub, self.goal_pub] + ([self.amcl_pub] if self.args.amcl else [])
+
+    # -- frames ------------------------------------------------------------------
+    def odom_pose(self) -> tuple[float, float, float]:
+        """The robot's pose in the odom frame: the map pose seen from the odom offset."""
+        ox, oy, oyaw = self.args.odom_offset
+        d = self.drive
+        c, s = math.cos(oyaw), math.sin(oyaw)
+        return ox + c * d.x - s * d.y, oy + s * d.x + c * d.y, d.yaw + oyaw
+
+    def goal_in_frame(self, goal: tuple[float, float]) -> tuple[float, float]:
+        if self.args.goal_frame == "map":
+            return goal
+        ox, oy, oyaw = self.args.odom_offset
+        c, s = math.cos(oyaw), math.sin(oyaw)
+        return ox + c * goal[0] - s * goal[1], oy + s * goal[0] + c * goal[1]
+
+    # -- one tick ------------------------------------------------------------------
+    def tick(self) -> None:
+        cfg, now = self.cfg, time.time()
+        msg = self.cmd.poll()
+        if msg is not None:
+            self.commands += 1
+            v = min(max(msg.v, -cfg.v_max), cfg.v_max)  # the base's limits, not the policy's
+            w = min(max(msg.w, -cfg.w_max), cfg.w_max)
+            self.command = (v, w)
+        d = self.drive
+        before = (d.x, d.y, d.yaw)
+        if d.step(*self.command):  # a bump: the base stops where it touched
+            self.bumps += 1
+            d.reset(*before)
+            self.command = self.executed = (0.0, 0.0)
+        else:
+            self.executed = self.command
+        self.ticks += 1
+        if self.ticks % ODOM_EVERY == 0:
+            self.odom_pub.put(r.encode_odometry(now, *self.odom_pose(), *self.executed))
+        if self.ticks % SCAN_EVERY == 0:
+            self.publish_sensor(now)
+        if self.args.amcl and self.ticks % AMCL_EVERY == 0:
+            self.amcl_pub.put(r.encode_pose_cov_stamped(now, "map", d.x, d.y, d.yaw))
+        self.update_goal(now)
+
+    def publish_sensor(self, now: float) -> None:
+        if self.depth:
+            d = self.drive
+            frame = self.camera.frame(d.x, d.y, d.yaw).reshape(self.cfg.depth_height, -1)
+            metres = np.where(frame >= 1.0, np.nan, frame * self.cfg.depth_range)
+            if self.args.depth_encoding == "16UC1":
+                metres = np.nan_to_num(metres * 1000.0, nan=0.0)  # 0 = no return
+            self.image_pub.put(r.encode_image(now, "camera", metres, self.args.depth_encoding))
+            return
+        lay = self.scanner
+        ranges = rep117_scan(self.laser.fractions(), lay.max_range)
+        ranges = np.where(ranges < RANGE_MIN, -np.inf, ranges)  # too close for the scanner
+        half = math.radians(lay.fov_deg) / 2
+        increment = 2 * half / (lay.beams - 1)
+        scan = r.encode_scan(now, "laser", -half, increment, RANGE_MIN, lay.max_range, ranges)
+        self.scan_pub.put(scan)
+
+    def update_goal(self, now: float) -> None:
+        """Publish the current goal once a second; after a reach, the next one at once."""
+        if self.goal_index >= len(self.goals):
+            return
+        goal = self.goals[self.goal_index]
+        d = self.drive
+        if math.hypot(goal[0] - d.x, goal[1] - d.y) < self.cfg.reach_distance:
+            self.reached += 1
+            self.goal_index += 1
+            self.goal_due = self.ticks
+            self.goal_since = now
+            self.log.info("goal %d reached at (%.2f, %.2f)", self.reached, d.x, d.y)
+        elif self.args.goal_timeout and now - self.goal_since > self.args.goal_timeout:
+            self.abandoned += 1
+            self.goal_index += 1
+            self.goal_due = self.ticks
+            self.goal_since = now
+            self.drive.reset(*self.world.start, d.yaw)  # as a person puts the robot back
+            self.log.info("goal %d abandoned after %gs: robot back at the start",
+                          self.goal_index, self.args.goal_timeout)  # fmt: skip
+        elif self.ticks >= self.goal_due:
+            self.goal_due = self.ticks + GOAL_EVERY
+            gx, gy = self.goal_in_frame(goal)
+            self.goal_pub.put(r.encode_pose_stamped(now, self.args.goal_frame, gx, gy))
+
+    def summary(self, seconds: float) -> dict:
+        return {
+            "goals": len(self.goals),
+            "reached": self.reached,
+            "abandoned": self.abandoned,
+            "bumps": self.bumps,
+            "commands": self.commands,
+            "seconds": round(seconds, 2),
+            "cmd_dropped": self.cmd.dropped,
+        }
+
+    def close(self) -> None:
+        self.cmd.close()
+        for pub in (self.odom_pub, self.goal_pub, self.amcl_pub):
+            pub.close()
+        (self.image_pub if self.depth else self.scan_pub).close()
+        self.link.close()
+        p.disconnect(physicsClientId=self.client)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    log = logging.getLogger("robot-sim")
+    stop = bus.install_shutdown()
+    mode = "client" if args.connect else "peer"
+    try:
+        conf = bus.zenoh_config(
+            mode, args.connect or (), args.listen or (), connect_timeout_ms=5000
+        )
+        session = zenoh.open(conf)
+    except (ValueError, zenoh.ZError) as e:
+        print(f"{PROG}: cannot open a Zenoh session ({', '.join(args.connect or [])}): {e}",
+              file=sys.stderr)  # fmt: skip
+        return 1
+    try:
+        try:
+            sim = RobotSim(args, session, log)
+        except ValueError as e:
+            print(f"{PROG}: {e}", file=sys.stderr)
+            return 2
+        started = next_tick = time.monotonic()
+        try:
+            while not stop.is_set():
+                sim.tick()
+                next_tick += TICK_S
+                if args.duration and next_tick - started >= args.duration:
+                    break
+                stop.wait(max(0.0, next_tick - time.monotonic()))
+        finally:
+            print(json.dumps(sim.summary(time.monotonic() - started)), flush=True)
+            sim.close()
+    finally:
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

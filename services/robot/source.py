@@ -1,0 +1,280 @@
+"""`Ros2Source`: a real Turtlebot as the actor loop's observation source, with its safety rules.
+
+``reset`` waits, without moving, for fresh scan and odometry and a goal (a new one: a goal
+re-published unchanged is the same goal, so after an episode it waits for the next
+``goal_pose``), saying every few seconds what is still missing and what arrives. ``step``:
+
+1. the command, made safe: clamped to the action bounds; forward speed 0 while a range in
+   the front sector is below actor.ros_estop_m (turning allowed); published on ``cmd_vel``;
+2. one control period (sim.control_dt) of listening, ended by the first scan after most of
+   the period (the control tick locks to the scanner: a scan becomes a command in
+   milliseconds). Watchdog: no scan or no odometry for actor.ros_watchdog_s, or a scan with
+   fewer than half its sectors valid → a zero Twist at once, and nothing else published
+   until both are fresh again;
+3. the observation from the newest scan, (v, ω) from odometry and the goal in the robot
+   frame from the pose now (services/robot/observe.py); Eq. 1's reward from the distance;
+   reach, bump (a range below robot radius + actor.ros_bump_margin_m: event "crash") and
+   time-out (sim.max_steps) end the episode with a zero Twist; so does a new goal (as a
+   time-out: the next episode drives to it).
+
+What arrives, and the start-up report, is services/robot/inputs.py. Every fault of the data
+is dropped and counted (services/robot/link.py), never fatal, except at start-up: a topic
+that carries the wrong message type, or a sensor the policy does not use arriving while the
+one it needs does not (`RobotError`, one clear line).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from sguide.common.config import Config
+from sguide.common.obs import ObsLayout
+from sguide.common.sim import layout_for, resolve_world
+from sguide.common.sim.world import ROBOT_RADIUS
+from sguide.common.transport import keys
+from sguide.common.transport import ros2 as r
+from sguide.services.robot.inputs import RobotError, RobotInputs
+from sguide.services.robot.link import LinkConfig, RosLink
+from sguide.services.robot.observe import ObservationBuilder, goal_local, same_goal
+
+POLL_S = 0.002
+__all__ = ["RobotError", "Ros2Source", "StopRequested"]
+
+
+class StopRequested(Exception):
+    """SIGTERM / SIGINT while the source waits."""
+
+
+class Ros2Source:
+    """The robot behind ROS 2 topics: the ActorLoop's reset / step (module docstring)."""
+
+    world = None  # a real robot has no world file
+
+    def __init__(
+        self,
+        cfg: Config,
+        session: zenoh.Session,
+        stop: threading.Event | None = None,
+        logger: logging.Logger | None = None,
+    ) -> None:
+        self.cfg, self.stop = cfg, stop or threading.Event()
+        self.log = logger or logging.getLogger("robot")
+        self.layout: ObsLayout = layout_for(cfg.sim, resolve_world(cfg.sim.world))
+        a = cfg.actor
+        self.link = RosLink(
+            session,
+            LinkConfig(a.ros_keys, a.ros_namespace, a.ros_domain_id, "sguide_actor"),
+            self.log,
+        )
+        self.inputs = RobotInputs(self.link, self.layout, a.ros_watchdog_s, self.log)
+        self.cmd_pub = self.link.publisher(keys.ROS_CMD_VEL, r.TWIST)
+        s = cfg.sim
+        self.builder = ObservationBuilder(self.layout, (min(0.0, s.v_min), s.v_max), s.w_max)
+        self.episode_goal: r.Pose2D | None = None
+        self.distance = 0.0
+        self.steps = 0
+        self.halted = False  # watchdog: a zero Twist is out, nothing else until fresh again
+        self.published = 0
+        self.zero_twists = 0
+        self.estops = 0
+        self.latencies: list[float] = []  # sensor frame received -> cmd_vel sent, seconds
+        self.while_waiting: Callable[[], None] | None = None  # e.g. a service's stats tick
+        # The loop can stall between steps (a learner's weights loading, a full outbox, a
+        # GC): a moving robot is then stopped by this thread, not left on its last command.
+        self._send_lock = threading.Lock()
+        self._last_send = time.monotonic()
+        self._moving = False
+        self._closing = threading.Event()
+        self._guard = threading.Thread(target=self._guard_commands, name="cmd-guard", daemon=True)
+        self._guard.start()
+        self.log.info("listening on %s", ", ".join(self.inputs.listened()))
+        self.log.info("publishing on %s", self.cmd_pub.key)
+
+    def wait(self, seconds: float) -> None:
+        if self.stop.wait(seconds):
+            raise StopRequested
+        if self.while_waiting is not None:
+            self.while_waiting()
+
+    # -- commands ---------------------------------------------------------------------
+    def send(self, v: float, w: float) -> None:
+        with self._send_lock:
+            if self._closing.is_set():
+                return  # closed: its publisher is gone (the last command was a zero Twist)
+            self.cmd_pub.put(r.encode_twist(v, w))
+            self._last_send = time.monotonic()
+            self._moving = v != 0.0 or w != 0.0
+            self.published += 1
+            self.zero_twists += not self._moving
+
+    def _guard_commands(self) -> None:
+        """A zero Twist when a moving robot has had no command for 2 control periods."""
+        limit = 2 * self.cfg.sim.control_dt
+        while not self._closing.wait(0.02):
+            with self._send_lock:
+                stalled = self._moving and time.monotonic() - self._last_send > limit
+            if stalled:
+                self.log.warning(
+                    "no command for %.1fs (the loop stalled): stopping the robot", limit
+                )
+                self.stop_robot()
+
+    def stop_robot(self) -> None:
+        """A zero Twist (on reach, time-out, bump, stop, errors and exit)."""
+        self.send(0.0, 0.0)
+
+    def safe_command(self, action: np.ndarray) -> tuple[float, float]:
+        """Clamped to the action bounds; forward speed 0 inside the e-stop distance."""
+        s, a = self.cfg.sim, self.cfg.actor
+        v, w = float(action[0]), float(action[1])
+        if not (math.isfinite(v) and math.isfinite(w)):
+            self.log.warning("non-finite action %r: sending a zero Twist", action)
+            return 0.0, 0.0
+        v = min(max(v, s.v_min), s.v_max)
+        w = min(max(w, -s.w_max), s.w_max)
+        if self.front_range() < a.ros_estop_m:
+            self.estops += 1
+            v = 0.0
+        return v, w
+
+    def front_range(self) -> float:
+        if self.inputs.ranges is None:  # depth: the centre row of the newest frame
+            return math.inf if self.inputs.frame is None else float(self.front_depth())
+        half = math.radians(self.cfg.actor.ros_estop_fov_deg) / 2
+        front = np.abs(self.layout.beam_angles()) <= half
+        return float(self.inputs.ranges[front].min()) if front.any() else math.inf
+
+    def front_depth(self) -> float:
+        lay = self.layout
+        row = self.inputs.frame.reshape(lay.height, lay.width)[lay.height // 2]
+        return float(row.min() * lay.max_range)
+
+    def nearest(self) -> float:
+        if self.inputs.ranges is not None:
+            return float(self.inputs.ranges.min())
+        return self.front_depth()
+
+    # -- the loop's reset / step -------------------------------------------------------
+    def reset(
+        self, *, seed: int | None = None, options: dict | None = None
+    ) -> tuple[np.ndarray, dict]:
+        """Wait (not moving) for fresh data and a new goal; the episode's first observation."""
+        while True:
+            self.inputs.pump()
+            new_goal = self.inputs.goal is not None and not same_goal(
+                self.inputs.goal, self.episode_goal
+            )
+            if new_goal and self.inputs.fresh():
+                break
+            self.inputs.report(waiting_for_goal=not new_goal)
+            self.wait(POLL_S)
+        self.episode_goal = self.inputs.goal
+        self.steps = 0
+        self.halted = False
+        gx, gy, self.distance = goal_local(self.pose(), self.episode_goal)
+        odom = self.inputs.local.odom
+        obs = self.builder.first(self.inputs.frame, odom.v, odom.w, (gx, gy))
+        self.log.info("episode start: goal %.2f m away", self.distance)
+        return obs, self.info(None)
+
+    def pose(self) -> tuple[float, float, float]:
+        return self.inputs.local.pose(self.episode_goal.frame)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        v, w = self.safe_command(action)
+        self.send(v, w)
+        if self.steps:  # the observation came from a frame `listen_one_period` just took
+            self.latencies.append(time.monotonic() - self.inputs.sensor_at)
+        self.listen_one_period(time.monotonic())
+        cfg = self.cfg.sim
+        self.steps += 1
+        odom = self.inputs.local.odom
+        gx, gy, d = goal_local(self.pose(), self.episode_goal)
+        obs = self.builder.next(self.inputs.frame, odom.v, odom.w, (gx, gy))
+        d_prev, self.distance = self.distance, d
+        event = None
+        if self.nearest() < ROBOT_RADIUS + self.cfg.actor.ros_bump_margin_m:
+            reward, event = cfg.crash_reward, "crash"
+        elif d < cfg.reach_distance:
+            reward, event = cfg.reach_reward, "reach"
+        else:
+            reward = (d_prev - d) * math.cos(w) - cfg.time_penalty
+        terminated = event is not None
+        replaced = not same_goal(
+            self.inputs.goal, self.episode_goal
+        )  # a new goal: drive to it next
+        truncated = not terminated and (self.steps >= cfg.max_steps or replaced)
+        if truncated:
+            event = "timeout"
+        if terminated or truncated:
+            self.stop_robot()
+            self.log.info(
+                "episode end: %s after %d steps (%.2f m from the goal)", event, self.steps, d
+            )
+        return obs, float(reward), terminated, truncated, self.info(event)
+
+    def listen_one_period(self, sent_at: float) -> None:
+        """Until the first sensor frame after most of a control period; the watchdog."""
+        period = self.cfg.sim.control_dt
+        settle = sent_at + period - min(0.5 * self.inputs.sensor_interval, 0.5 * period)
+        while True:
+            got = self.inputs.pump()
+            if not self.inputs.fresh():
+                self.halt()
+                continue
+            if got and time.monotonic() >= settle:
+                return
+            self.wait(POLL_S)
+
+    def halt(self) -> None:
+        """Watchdog: a zero Twist now, then nothing until the data is fresh again."""
+        if not self.halted:
+            self.halted = True
+            self.stop_robot()
+            self.log.warning("stopped the robot: %s", "; ".join(self.inputs.missing()))
+        while not self.inputs.fresh():
+            self.inputs.report(waiting_for_goal=False)
+            self.wait(POLL_S)
+            self.inputs.pump()
+        self.halted = False
+        self.log.info("data fresh again: driving on")
+
+    def info(self, event: str | None) -> dict[str, Any]:
+        x, y, yaw = self.pose()
+        return {
+            "distance": self.distance,
+            "pose": (x, y, yaw),
+            "goal": (self.episode_goal.x, self.episode_goal.y),
+            "event": event,
+            "ranges": self.inputs.ranges if self.inputs.ranges is not None else np.zeros(0),
+            "velocity": (self.inputs.local.odom.v, self.inputs.local.odom.w),
+            "steps": self.steps,
+        }
+
+    def stats(self) -> dict[str, float]:
+        lat = np.asarray(self.latencies[-1000:]) if self.latencies else np.zeros(1)
+        return {
+            "commands": self.published,
+            "zero_twists": self.zero_twists,
+            "estops": self.estops,
+            "dropped": sum(s.dropped for s in self.inputs.subs()),
+            "latency_p50_ms": float(np.percentile(lat, 50) * 1e3),
+            "latency_p99_ms": float(np.percentile(lat, 99) * 1e3),
+        }
+
+    def close(self) -> None:
+        if self._closing.is_set():
+            return
+        self._closing.set()
+        self._guard.join(1.0)
+        self.inputs.close()
+        self.cmd_pub.close()
+        self.link.close()

@@ -1,0 +1,156 @@
+"""Load actors (`sguide actor --load RATE --recording FILE`, services/actor/load.py): the
+transitions of a real run's replay checkpoint sent through the actor's own outbox,
+transport and limiter pacing, into a real replay on a real router (127.0.0.1, free port)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import REPO, wait_until
+
+from sguide.common import tensorfile
+from sguide.common.rundir import RunDir
+from sguide.services.books import run_books
+from sguide.services.replay.latency import FirstSampleClock
+
+ACTORS, RATE, STEPS = 8, 50, 300
+
+
+def sguide(*args: str, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "sguide.cli", *args], cwd=REPO, text=True, **kw)
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The replay checkpoint of a real (short, one-process) run of the stage world."""
+    out = tmp_path_factory.mktemp("recorded") / "run"
+    train = sguide(
+        "train", "--steps", "600", "--out", str(out), "--quiet", "--set", "viz.sink=off",
+        "--set", "train.eval_episodes=1", stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    log, _ = train.communicate(timeout=300)
+    assert train.returncode == 0, log
+    return RunDir(out).replay_checkpoint
+
+
+def row_hashes(arrays: dict[str, np.ndarray], prefix: str = "table/store.") -> set[bytes]:
+    parts = [np.ascontiguousarray(arrays[prefix + k]) for k in ("obs", "action", "next_obs")]
+    return {
+        hashlib.blake2b(b"".join(p[i].tobytes() for p in parts), digest_size=16).digest()
+        for i in range(len(parts[0]))
+    }
+
+
+@pytest.mark.slow
+def test_eight_load_actors_feed_a_real_replay_with_no_loss(
+    tmp_path: Path, zenoh_router, recording: Path
+) -> None:
+    run_dir, run_id = tmp_path / "run", f"load{uuid.uuid4().hex[:6]}"
+    common = ["--connect", zenoh_router.endpoint, "--run-id", run_id, "--run-dir", str(run_dir)]
+    # No learner samples here: a min_size above what they send keeps the limiter's allowance open.
+    common += ["--set", "viz.sink=off", "--set", "replay.min_size=20000"]
+    logs = tmp_path / "logs"
+    logs.mkdir()
+
+    def start(name: str, *args: str) -> subprocess.Popen:
+        with (logs / f"{name}.log").open("w") as log:
+            return sguide(*args, *common, stdout=log, stderr=subprocess.STDOUT)
+
+    def log(name: str) -> str:
+        return (logs / f"{name}.log").read_text()[-3000:]
+
+    replay = start("replay", "replay")
+    actors = [
+        start(f"actor{i}", "actor", "--id", str(i), "--load", str(RATE), "--recording",
+              str(recording), "--steps", str(STEPS))
+        for i in range(ACTORS)
+    ]  # fmt: skip
+    try:
+        wait_until(
+            "every load actor to finish its steps",
+            lambda: all(a.poll() is not None for a in actors) or replay.poll() is not None,
+            timeout=240,
+            details=lambda: log("replay"),
+        )
+        for i, actor in enumerate(actors):
+            assert actor.returncode == 0, log(f"actor{i}")
+        replay.terminate()
+        assert replay.wait(60) == 0, log("replay")
+    finally:
+        for p in [*actors, replay]:
+            if p.poll() is None:
+                p.kill()
+                p.wait(10)
+    books = run_books(run_dir)
+    assert books["env_steps"] == ACTORS * STEPS, books
+    assert books["transitions_lost"] == 0, books
+    assert books["chunks_stored"] == books["chunks_sent"] == ACTORS * STEPS // 50, books
+    stored, _ = tensorfile.load(RunDir(run_dir).replay_checkpoint, "replay")
+    recorded, _ = tensorfile.load(recording, "replay")
+    assert row_hashes(stored) <= row_hashes(recorded)  # what they sent is the recording's
+
+
+def refused(*args: str) -> str:
+    """stderr of a load actor that must refuse to start (exit 2) before connecting."""
+    done = sguide("actor", "--set", "bus.connect_timeout_ms=1000", *args,
+                  stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    out, err = done.communicate(timeout=120)
+    assert done.returncode == 2, out + err
+    return err
+
+
+def test_a_recording_of_another_observation_layout_is_refused(recording: Path) -> None:
+    err = refused("--load", "50", "--recording", str(recording), "--set", "sim.laser_beams=20")
+    assert f"--recording {recording}: its observations have 124 values" in err, err
+    assert "(laser, 3 x 20 beams + 4 state values) has 64" in err, err
+
+
+def test_a_load_actor_refuses_what_is_not_a_replay_checkpoint(recording: Path) -> None:
+    policy = RunDir(recording.parents[1]).policy  # a safetensors file of another kind
+    assert f"--recording {policy}: not a replay checkpoint" in refused(
+        "--load", "50", "--recording", str(policy)
+    )
+    assert "--load and --recording go together" in refused("--load", "50")
+    assert "--load must be > 0" in refused("--load", "0", "--recording", str(recording))
+
+
+def test_the_replay_times_each_transition_to_its_first_sample_only() -> None:
+    clock = FirstSampleClock(capacity=4)
+    assert clock.percentiles_ms(0.0) == {}
+    clock.inserted(end_key=3, n=3, now=10.0)  # keys 0, 1, 2
+    clock.sampled_keys(np.array([0, 0, 2]), now=10.5)  # key 0 twice in one batch: timed once
+    clock.sampled_keys(np.array([0, 1]), now=12.0)  # key 0 again: not a first sample
+    assert clock.percentiles_ms(12.0) == {
+        "insert_to_sample_p50_ms": 500.0,  # of 0.5, 0.5 and 2.0 s
+        "insert_to_sample_p99_ms": pytest.approx(1970.0),
+    }
+    clock.inserted(end_key=5, n=2, now=29.75)  # keys 3, 4: key 4 takes key 0's slot
+    clock.sampled_keys(np.array([4]), now=30.0)
+    # Only the last WINDOW_S (10 s) count: the earlier first samples have left the window.
+    assert clock.percentiles_ms(30.0) == {
+        "insert_to_sample_p50_ms": 250.0,
+        "insert_to_sample_p99_ms": 250.0,
+    }
+
+
+@pytest.mark.slow
+def test_bench_scale_prints_its_figures(tmp_path: Path, recording: Path) -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", "sguide.cli", "bench", "scale", "--actors", "2",
+         "--samples-per-insert", "1", "--seconds", "3", "--recording", str(recording)],
+        capture_output=True, text=True, timeout=600, cwd=tmp_path,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    figures = result["2"]
+    assert figures["offered_per_s"] == 100 and figures["ingest_per_s"] > 0
+    assert figures["chunks_lost"] == 0 and figures["transitions_lost"] == 0
+    for name in ("insert_to_sample_p99_ms", "weight_p99_ms", "router_cpu"):
+        assert figures[name] is not None and figures[name] >= 0, figures
