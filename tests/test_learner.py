@@ -530,7 +530,7 @@ def test_td3_averaged_checkpoint_resumes_exactly(tmp_path, impl):
     assert np.array_equal(pa, pb) and ma.keys() == mb.keys()
     assert all(ma[k] == mb[k] for k in ma if k != "actor_loss")
     assert max_state_diff(a.state_dict(), b.state_dict()) == 0.0
-    assert {"critic2.fc0.weight", "average_actor.fc0.weight", "learner.noise_rng"} <= set(
+    assert {"critic2.fc0.weight", "average.actor.fc0.weight", "learner.noise_rng"} <= set(
         a.state_dict()
     )
 

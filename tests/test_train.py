@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sguide.common.config import load_config
+from sguide.common.config import load_config, preset_overrides
 from sguide.common.policy_file import load_policy_file, read_policy_file
 from sguide.common.rundir import RunDir
 from sguide.services.train import Trainer
@@ -49,12 +49,13 @@ def _train(cfg):
 @pytest.mark.slow
 def test_learning_beats_a_learner_with_updates_disabled(tmp_path):
     """DDPG alone after a small SGuidance budget reaches goals in the open room; the same
-    run with learning disabled (no updates ever: min_size above the budget) does not."""
+    run with learning disabled (no updates ever: min_size above the budget) does not.
+    The paper's DDPG update (with the return-to-go): the default's TD3 critics and averaged
+    actor start slower (RESULTS.md), too slow for a budget this small."""
     steps = 8000
-    working = _train(_cfg(tmp_path / "on", steps, "train.eval_every=2000"))
-    disabled = _train(
-        _cfg(tmp_path / "off", steps, "train.eval_every=2000", f"replay.min_size={steps + 1}")
-    )
+    paper = [*preset_overrides("paper"), "switch.return_kind=to_go", "train.eval_every=2000"]
+    working = _train(_cfg(tmp_path / "on", steps, *paper))
+    disabled = _train(_cfg(tmp_path / "off", steps, *paper, f"replay.min_size={steps + 1}"))
     assert disabled.learner_steps == 0
     assert working.learner_steps > 0.8 * steps - 500
     # An untrained policy drives straight on and mostly crashes into the walls (≈5 %

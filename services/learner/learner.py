@@ -243,7 +243,7 @@ class Learner:
             out[name] = target.detach().clone()
         for prefix, module in self.average.items():
             for k, p in module.named_parameters():
-                out[f"average_{prefix}.{k}"] = p.detach().clone()
+                out[f"{AVERAGE_PREFIX}{prefix}.{k}"] = p.detach().clone()
         out["centring"] = self.centring.detach().clone()
         if self.cfg.ddpg.target_noise > 0:
             out["learner.noise_rng"] = self.noise_rng.get_state()
@@ -271,7 +271,7 @@ class Learner:
                 target.copy_(state[name])
             for prefix, module in self.average.items():
                 for k, p in module.named_parameters():
-                    p.copy_(state[f"average_{prefix}.{k}"])
+                    p.copy_(state[f"{AVERAGE_PREFIX}{prefix}.{k}"])
             self.centring.copy_(state["centring"])
         if "learner.noise_rng" in state:
             self.noise_rng.set_state(state["learner.noise_rng"].to(torch.uint8))
