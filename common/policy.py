@@ -35,10 +35,13 @@ def policy_weight_shapes(layout: ObsLayout, cfg: Config) -> dict[str, tuple[int,
     """Every weight the learner publishes for `cfg`, by name, with its shape."""
     shapes = acting_weight_shapes(layout, cfg)
     if cfg.ddpg.policy_average > 0:
-        feat = feature_dim(layout)
-        averaged = perception_shapes(layout)
-        averaged.update(mlp_shapes("actor", feat, cfg.ddpg.hidden, ACTION_DIM))
-        shapes.update({AVERAGE_PREFIX + k: v for k, v in averaged.items()})
+        shapes.update(
+            {
+                AVERAGE_PREFIX + k: v
+                for k, v in shapes.items()
+                if k.split(".")[0] in AVERAGED_MODULES
+            }
+        )
     return shapes
 
 

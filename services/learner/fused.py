@@ -35,6 +35,7 @@ from sguide.services.learner.engine import (
     LearnerParts,
     switch_metrics,
 )
+from sguide.services.learner.losses import noisy_action
 
 _threshold_backward = torch.ops.aten.threshold_backward.grad_input  # grad * (input > 0)
 _HAS_FUSED_ADAM = hasattr(torch, "_fused_adam_")
@@ -178,7 +179,7 @@ class FusedEngine(Engine):
             self._crit2 = _critic_views(self.ddpg, self.ddpg.theta, "critic2")
             self._tcrit2 = _critic_views(self.ddpg, self.target, "critic2")
             self._gcrit2 = _critic_views(self.ddpg, self.ddpg.grad, "critic2")
-        self.action_low, self.action_high = learner.action_bounds()
+        self.action_bounds = learner.action_bounds()
         self.actor_loss = 0.0  # the last actor step's, for the steps without one
         self._buffers: dict[int, dict[str, torch.Tensor]] = {}
         self._dlogp = _LOG_PROB_GRADIENTS.get(kind)
@@ -265,9 +266,8 @@ class FusedEngine(Engine):
             # y = r + gamma (1 - done) Q'(x', mu'(x')) (TD3: noisy mu', the smaller Q')
             self._actor_forward(self.target_actor_head, next_obs, bufs)
             if target_noise is not None:
-                noisy = torch.add(bufs["cin"][:, acols], target_noise)
                 bufs["cin"][:, acols].copy_(
-                    torch.max(torch.min(noisy, self.action_high), self.action_low)
+                    noisy_action(bufs["cin"][:, acols], target_noise, self.action_bounds)
                 )
             if twin:
                 bufs["cin2"][:, acols].copy_(bufs["cin"][:, acols])

@@ -62,6 +62,10 @@ class Learner:
             }
         # TD3's target smoothing noise: its own stream, so turning it on changes nothing else.
         self.noise_rng = torch.Generator().manual_seed(int(seed) + _NOISE_SEED_OFFSET)
+        s = cfg.sim  # the action bounds, and each action's half-range (the noise's unit)
+        self._action_low = torch.tensor([s.v_min, -s.w_max], dtype=torch.float32)
+        self._action_high = torch.tensor([s.v_max, s.w_max], dtype=torch.float32)
+        self._noise_unit = torch.tensor([(s.v_max - s.v_min) / 2, s.w_max], dtype=torch.float32)
         # b^c, the centring control variate (a learned scalar or a moving average).
         self.centring = nn.Parameter(torch.zeros(()), requires_grad=self._learned_centring)
         self.step = 0  # DDPG updates done
@@ -70,6 +74,12 @@ class Learner:
             self._engine: Engine = FusedEngine(self)
         else:
             self._engine = PlainEngine(self)
+        # (average, online) parameter lists for the Polyak update (the fused engine re-points
+        # the parameters' data, not the Parameter objects, so these stay valid).
+        self._average_pairs = (
+            [p for m in self.average.values() for p in m.parameters()],
+            [*self.nets.perception.parameters(), *self.nets.actor.parameters()],
+        )
 
     # ------------------------------------------------------------------ groups
 
@@ -160,11 +170,7 @@ class Learner:
             update_actor=update_actor,
         )
         if update_actor and self.average:
-            online = [*self.nets.perception.parameters(), *self.nets.actor.parameters()]
-            average = [
-                *self.average["perception"].parameters(),
-                *self.average["actor"].parameters(),
-            ]
+            average, online = self._average_pairs
             with torch.no_grad():  # else autograd chains every update onto the average
                 torch._foreach_lerp_(average, online, self.cfg.ddpg.policy_average)
         self.step += 1
@@ -176,18 +182,12 @@ class Learner:
         d = self.cfg.ddpg
         if d.target_noise <= 0:
             return None
-        s = self.cfg.sim
-        half = torch.tensor([(s.v_max - s.v_min) / 2, s.w_max], dtype=torch.float32)
         z = torch.randn(b, 2, generator=self.noise_rng).mul_(d.target_noise)
-        return z.clamp_(-d.target_noise_clip, d.target_noise_clip).mul_(half)
+        return z.clamp_(-d.target_noise_clip, d.target_noise_clip).mul_(self._noise_unit)
 
     def action_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(low, high) of (v, w): the target action with noise is clamped to them."""
-        s = self.cfg.sim
-        return (
-            torch.tensor([s.v_min, -s.w_max], dtype=torch.float32),
-            torch.tensor([s.v_max, s.w_max], dtype=torch.float32),
-        )
+        return self._action_low, self._action_high
 
     def update_switch(self, episodes: list[SwitchEpisode]) -> dict[str, float]:
         """One REINFORCE + baseline update on whole episodes; {} when nothing is learned

@@ -60,10 +60,15 @@ def target_action(
     """mu'(x'), plus TD3's smoothing `noise` (already clipped, action units) clamped back
     into the action `bounds` (low, high)."""
     a = target_actor(next_features)
-    if noise is None:
-        return a
+    return a if noise is None else noisy_action(a, noise, bounds)
+
+
+def noisy_action(
+    action: torch.Tensor, noise: torch.Tensor, bounds: tuple[torch.Tensor, torch.Tensor]
+) -> torch.Tensor:
+    """action + noise, clamped into the action bounds (low, high): both engines' formula."""
     low, high = bounds
-    return torch.max(torch.min(a + noise, high), low)
+    return torch.max(torch.min(action + noise, high), low)
 
 
 def ddpg_critic_loss(

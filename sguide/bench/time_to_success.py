@@ -14,8 +14,8 @@ Each policy is evaluated alone every --eval-every env steps on the same train.ev
 goals and headings (train.eval_seed) by the same code: sguide's rows come from its eval.csv
 (services/evaluator; `sguide train` counts env steps, the stack's evaluator learner updates,
 which the replay's rate limit keeps at one per env step past replay.min_size); SB3's actor is
-wrapped as a policy callable and driven through a PolicyEvaluator's own env and goal set by
-common.evaluate.run_episodes. `sguide train` and SB3 evaluate their last policy too.
+wrapped as a policy callable and run on a PolicyEvaluator's own worlds and goals by its
+`run`. `sguide train` and SB3 evaluate their last policy too.
 
 Time to success: wall-clock from a contender's process start to the end of its first
 evaluation with success >= --target (for sguide, the moment eval.csv got that row); the
@@ -305,7 +305,6 @@ def run_sb3(algo: str, s: Settings, run_dir: Path, start: float) -> Outcome:
     time.time() this contender's process was started."""
     import torch
 
-    from sguide.common.evaluate import run_episodes
     from sguide.common.sim import TurtlebotEnv
     from sguide.common.viz import Viz
     from sguide.services.evaluator.evaluator import PolicyEvaluator
@@ -331,7 +330,7 @@ def run_sb3(algo: str, s: Settings, run_dir: Path, start: float) -> Outcome:
                     beat[0] = time.time()
                     print(f"  {algo}: {n}/{budget} env steps, {beat[0] - start:.0f} s", flush=True)
                 return True
-            result = run_episodes(evaluator.env, act, evaluator.goals)
+            result = evaluator.run(act)
             row = {"env_step": n, "success_rate": result.success_rate}
             evals.append({**row, "wall_s": round(time.time() - start, 2)})
             announce(algo, evals[-1])
