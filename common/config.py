@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import sys
 import types
 import typing
@@ -100,6 +101,14 @@ def controller_names(value: Any) -> str | None:
 
 def controllers_in_play(value: Any) -> str | None:
     return controller_names(value) or (None if "ddpg" in value else "must include ddpg")
+
+
+def device_name(value: Any) -> str | None:
+    """A torch device name the learner accepts (learner.device); whether it exists is
+    checked when the learner starts (services/learner/learner.py `resolve_device`)."""
+    if value in ("auto", "cpu", "cuda") or re.fullmatch(r"cuda:[0-9]+", value):
+        return None
+    return "must be auto, cpu, cuda or cuda:N"
 
 
 def _f(default: Any, help: str, check: Check | None = None) -> Any:
@@ -283,7 +292,8 @@ class DDPGConfig:
     )
     impl: str = _f(
         "auto",
-        "Learner update: fused (hand-written backward, laser only) | plain (autograd) | auto.",
+        "Learner update: fused (hand-written backward, laser only, CPU only) | plain (autograd) "
+        "| auto (fused for laser worlds on the CPU, else plain).",
         check=one_of("auto", "fused", "plain"),
     )
 
@@ -510,6 +520,15 @@ class LearnerServiceConfig:
     )
     stats_every_s: float = _f(1.0, "Seconds between stats messages.", check=positive)
     log_every_s: float = _f(5.0, "Seconds between status lines on stdout.", check=positive)
+    device: str = _f(
+        "auto",
+        "Where the learner's nets, optimiser state and batches live (sguide learner and "
+        "sguide train): auto (cuda if torch sees a GPU and ddpg.batch_size >= 256, else cpu: "
+        "at small batches the fused one-core engine is faster) | cpu | cuda | cuda:N. The "
+        "fused engine is CPU-only, so on cuda ddpg.impl = auto means plain. Weights, "
+        "checkpoints and priorities are CPU data on either.",
+        check=device_name,
+    )
 
 
 @dataclass

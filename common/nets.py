@@ -143,6 +143,17 @@ class Nets:
     spec: SwitchSpec
     critic2: Critic | None = None  # TD3's second critic (ddpg.twin_critic)
 
+    def to(self, device: torch.device) -> Nets:
+        """Every net moved to `device` in place (the actor's squash constants too: they are
+        plain tensors, which nn.Module.to leaves where they are); returns self."""
+        for module in (
+            self.perception, self.actor, self.critic, self.switch, self.baseline, self.critic2
+        ):  # fmt: skip
+            if module is not None:
+                module.to(device)
+        self.actor.squash = self.actor.squash.to(lambda t: t.to(device))
+        return self
+
 
 def make_perception(layout: ObsLayout) -> nn.Module:
     if layout.kind == "laser":
@@ -209,8 +220,13 @@ def policy_weights(nets: Nets) -> dict[str, np.ndarray]:
         module = getattr(nets, prefix)
         if module is not None:
             for k, p in module.named_parameters():
-                out[f"{prefix}.{k}"] = p.detach().numpy().astype(np.float32, copy=True)
+                out[f"{prefix}.{k}"] = weight_array(p)
     return out
+
+
+def weight_array(p: torch.Tensor) -> np.ndarray:
+    """A float32 numpy copy of a parameter, wherever it lives (CPU or GPU)."""
+    return p.detach().cpu().numpy().astype(np.float32, copy=True)
 
 
 def initial_policy_weights(layout: ObsLayout, cfg: Config, seed: int) -> dict[str, np.ndarray]:

@@ -9,6 +9,9 @@ Outputs under --out: metrics.csv (one row per episode), eval.csv (one row per DD
 evaluation), the learner's and the replay's checkpoints, train/checkpoint.safetensors (this
 process's actor: RNG, noise, guidance — so a resumed run acts exactly as the uninterrupted
 one), policy.safetensors (the last DDPG policy) and policy_best.safetensors (best evaluation).
+A full disk stops none of it: a checkpoint that does not fit is logged and the previous one
+stays whole (common.atomic.write_or_keep); csv rows that do not fit wait in memory and are
+written whole once there is room (common.atomic.CsvAppender).
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import logging
 import os
 import sys
 import time
@@ -26,6 +30,7 @@ import numpy as np
 import torch
 
 from sguide.common import tensorfile
+from sguide.common.atomic import CsvAppender, write_or_keep
 from sguide.common.config import (
     PRESETS,
     Config,
@@ -76,6 +81,7 @@ METRICS_FIELDS = [
 ]
 # The checkpoint of an earlier layout (one file for everything): refused, never half-read.
 OLD_LAYOUT_CHECKPOINT = "checkpoint.safetensors"
+LOG = logging.getLogger("train")
 
 
 @dataclass
@@ -135,6 +141,7 @@ class Trainer:
         )
         self.sample_rng = np.random.default_rng(t.seed + 1)
         self.evaluator = PolicyEvaluator(cfg, self.out, self.viz)
+        self.metrics = CsvAppender(self.run_dir.metrics, METRICS_FIELDS, LOG)
         self.update_debt = 0.0
         self.last_eval: EvalResult | None = None
         self.wall_offset = 0.0
@@ -200,23 +207,44 @@ class Trainer:
         row.update({k: round(float(figures[k]), 6) for k in METRICS_FIELDS if k in figures})
         return row
 
-    def checkpoint(self) -> None:
+    def checkpoint(self) -> bool:
         """The learner's, the replay's and this actor's state, in the run directory's layout
         (each file atomic; the trainer file, written last, names the learner step and the
-        replay's count it belongs with, so a resume can tell a half-written set)."""
+        replay's count it belongs with, so a resume can tell a half-written set). A write
+        that fails (a full disk) is logged and the files after it are not written, so the
+        previous set stays whole for a resume; True if all were written."""
         # The actor takes the newest weights at every checkpoint, so a resumed run (which
         # can only restore the newest) acts exactly as the uninterrupted one.
         self.loop.broadcast()
         self.actor.poll_weights()
+        # A checkpoint vouches for the csv rows before it (a resume redoes only those after):
+        # while some still wait for room, the previous checkpoint stays.
         a = self.actor
-        self.loop.checkpoint({"env_step": a.env_step})
+        waiting = [
+            str(rows.path) for rows in (self.metrics, self.evaluator.rows) if not rows.flush()
+        ]
+        if waiting:
+            LOG.error(
+                "checkpoint at env step %d skipped: rows of %s wait for room",
+                a.env_step,
+                " and ".join(waiting),
+            )
+            return False
+        if not self.loop.checkpoint({"env_step": a.env_step}):
+            return False
         books = ReplayBooks(
             inserted=self.sink.inserted,
             sampled=float(self.learner.step),
             rng=rng_state(self.sample_rng),
             replay_config=asdict(self.cfg.replay),
         )
-        save_replay(self.run_dir.replay_checkpoint, self.table, books)
+        replay_path = self.run_dir.replay_checkpoint
+        if not write_or_keep(
+            lambda: save_replay(replay_path, self.table, books),
+            f"the replay checkpoint {replay_path}",
+            LOG,
+        ):
+            return False
         meta = {
             "env_step": str(a.env_step),
             "episodes": str(a.episodes),
@@ -227,7 +255,12 @@ class Trainer:
             "update_debt": repr(self.update_debt),
             "wall_s": repr(self.wall()),
         }
-        tensorfile.save(self.run_dir.trainer_checkpoint, "trainer", {"ou_state": a.noise.x}, meta)
+        trainer_path = self.run_dir.trainer_checkpoint
+        return write_or_keep(
+            lambda: tensorfile.save(trainer_path, "trainer", {"ou_state": a.noise.x}, meta),
+            f"the trainer checkpoint {trainer_path}",
+            LOG,
+        )
 
     def resume(self) -> bool:
         """Continue from the run directory, whichever way it was written; False if there is
@@ -303,15 +336,6 @@ class Trainer:
             w.writerows(keep)
         os.replace(tmp, path)
 
-    def _append_metrics(self, row: dict) -> None:
-        path = self.run_dir.metrics
-        new = not path.exists()
-        with path.open("a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=METRICS_FIELDS, extrasaction="ignore")
-            if new:
-                w.writeheader()
-            w.writerow(row)
-
     # -- the run --------------------------------------------------------------------
     def run(self) -> TrainResult:
         t = self.cfg.train
@@ -327,7 +351,7 @@ class Trainer:
             if t.checkpoint_every and step % t.checkpoint_every == 0:
                 pending_checkpoint = True
             if summary is not None:
-                self._append_metrics(self._episode_row(summary))
+                self.metrics.append(self._episode_row(summary))
                 recent = (recent + [summary])[-50:]
                 # Evaluate and checkpoint at episode boundaries: a resumed run then starts
                 # a fresh episode exactly as the uninterrupted one would.
@@ -366,6 +390,7 @@ class Trainer:
         )
 
     def close(self) -> None:
+        self.metrics.close()
         self.viz.close()
         self.env.close()
         self.evaluator.close()

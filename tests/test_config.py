@@ -198,6 +198,7 @@ FIELD_CHECKS = [
     ("learner.recent_episodes", "0", "must be > 0"),
     ("learner.stats_every_s", "0", "must be > 0"),
     ("learner.log_every_s", "0", "must be > 0"),
+    ("learner.device", "gpu", "must be auto, cpu, cuda or cuda:N"),
     ("actor.id", "-1", "must be >= 0"),
     ("actor.chunk", "0", "must be > 0"),
     ("actor.stats_every_s", "0", "must be > 0"),

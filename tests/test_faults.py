@@ -8,11 +8,15 @@ line) show every sent transition stored once.
 
 from __future__ import annotations
 
+import csv
+import dataclasses
 import json
 import logging
+import os
 import re
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -23,8 +27,11 @@ from helpers import Stack, make_chunk, wait_until
 
 from sguide.bench.faults import run_with_kills
 from sguide.common import tensorfile
+from sguide.common.policy_file import load_policy_file
+from sguide.common.rundir import RunDir
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
+from sguide.common.transport.bus import open_session
 from sguide.services.actor import outbox as outbox_mod
 from sguide.services.actor.outbox import Outbox, OutboxFiles, load_leftovers, outbox_folder
 from sguide.services.replay.chunklog import ChunkLog, log_files, read_records
@@ -295,6 +302,34 @@ def test_a_write_that_does_not_fit_keeps_the_previous_file(
         assert [p.name for p in path.parent.iterdir()] == [path.name]  # no temp file left
 
 
+def test_csv_rows_on_a_full_disk_wait_whole_and_are_written_once_there_is_room(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """How `sguide train` writes metrics.csv and the evaluator eval.csv: a row that only
+    partly fits (the room left in the file's last page) is cut back off, never left torn;
+    the rows wait, the failure is logged once, and all are written, in order, with room."""
+    from sguide.common.atomic import CsvAppender
+
+    logger = logging.getLogger("test.csv")
+    with small_tmpfs(tmp_path / "disk", "1m") as disk:
+        path = disk / "metrics.csv"
+        rows = CsvAppender(path, ["env_step", "note"], logger)
+        assert rows.append({"env_step": 1, "note": "a"})
+        written = path.read_bytes()
+        ballast = fill_up(disk)
+        long_note = "x" * 6000  # more than the page's room left: a partial write
+        with caplog.at_level(logging.INFO, logger="test.csv"):
+            assert not rows.append({"env_step": 2, "note": long_note})
+            assert not rows.append({"env_step": 3, "note": "c"})
+            assert path.read_bytes() == written  # nothing torn, nothing half there
+            assert caplog.text.count(f"could not write rows of {path}") == 1
+            ballast.unlink()
+            assert rows.append({"env_step": 4, "note": "d"})
+        assert f"wrote rows of {path}" in caplog.text
+        got = [(r["env_step"], r["note"]) for r in whole_rows(path)]
+        assert got == [("1", "a"), ("2", long_note), ("3", "c"), ("4", "d")]
+
+
 def test_an_outbox_on_a_full_disk_goes_on_in_memory(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
@@ -393,3 +428,145 @@ def test_a_full_disk_fails_replay_checkpoints_but_not_the_replay(
 def meta_inserted(path: Path) -> int:
     """Transitions a replay checkpoint holds the books of."""
     return int(json.loads(tensorfile.load_meta(path, "replay")["limiter"])["inserted"])
+
+
+def fill_up(disk: Path) -> Path:
+    """A ballast file taking every free byte of `disk` (delete it to free them)."""
+    ballast = disk / "ballast"
+    with ballast.open("wb", buffering=0) as f:
+        try:
+            while f.write(bytes(1 << 20)):
+                pass
+        except OSError:  # ENOSPC: full
+            pass
+    assert os.statvfs(disk).f_bavail == 0
+    return ballast
+
+
+def test_a_learner_on_a_full_disk_goes_on_and_never_reuses_a_generation(
+    tmp_path: Path, zenoh_router, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The learner starts on a full disk, so its generation cannot be recorded in
+    learner/progress.json: it starts anyway, its failed progress writes are logged once,
+    and its weights are held back (a next start would take the same generation, and
+    actors would refuse its older versions) until a write succeeds once there is room."""
+    from sguide.common.config import load_config
+    from sguide.services.learner.service import LearnerService
+
+    bus_config = zenoh_router.bus_config()
+    cfg = dataclasses.replace(load_config(None, ["viz.sink=off"]), bus=bus_config)
+    logger = logging.getLogger("test.learner")
+    with small_tmpfs(tmp_path / "disk", "2m") as disk, open_session(bus_config) as session:
+        run_dir = disk / "run"
+        progress = RunDir(run_dir).learner_progress
+        progress.parent.mkdir(parents=True)
+        progress.write_text(json.dumps({"generation": 3, "step": 500}))  # an earlier start's
+        ballast = fill_up(disk)
+        weights = bus.Inbox.subscribe(session, keys.weights(bus_config.run_id), capacity=16)
+        with caplog.at_level(logging.INFO, logger="test.learner"):
+            service = LearnerService(cfg, run_dir, resume=True, logger=logger)
+            try:
+                service.connect(session)
+                assert service.generation == 4 and service.weights.held
+                service.loop.broadcast()  # held: not sent
+                assert [service.write_progress(7) for _ in range(3)] == [False] * 3
+                assert json.loads(progress.read_text()) == {"generation": 3, "step": 500}
+                failures = caplog.text.count(f"could not write the progress file {progress}")
+                assert failures == 1, caplog.text  # once per streak, not every try
+                assert "No space left on device" in caplog.text
+                assert not list(progress.parent.glob(".*.tmp"))
+
+                ballast.unlink()
+                released_at = time.time()
+                assert service.write_progress(7)
+                assert json.loads(progress.read_text()) == {"generation": 4, "step": 7}
+                assert f"wrote the progress file {progress} again" in caplog.text
+                assert not service.weights.held
+                first = weights.recv(30.0)
+                assert first is not None, "no weights after the release"
+                sent = m.decode_weights(first.payload)
+                # The first weights out are those released, generation 4: none while held.
+                assert sent.generation == 4 and sent.time >= released_at
+            finally:
+                service.close()
+                weights.close()
+
+
+def train_cmd(out: Path, *extra: str) -> list[str]:
+    """A short `sguide train` in the open room: checkpoints and evaluations every 1000 steps."""
+    sets = [
+        "train.checkpoint_every=1000",
+        "train.eval_every=1000",
+        "train.eval_episodes=3",
+        "replay.min_size=300",
+        "viz.sink=off",
+    ]
+    world = Path(__file__).parent / "data" / "open.toml"
+    cmd = [sys.executable, "-m", "sguide.cli", "train", "--quiet", "--world", str(world)]
+    cmd += ["--steps", "3000", "--out", str(out), *extra]
+    return cmd + [arg for s in sets for arg in ("--set", s)]
+
+
+def whole_rows(path: Path) -> list[dict[str, str]]:
+    """The rows of a csv file, each checked whole: a torn line lacks its last columns."""
+    text = path.read_text()
+    assert text.endswith("\n"), text[-300:]
+    rows = list(csv.DictReader(text.splitlines()))
+    for row in rows:
+        assert None not in row and None not in row.values(), row
+    return rows
+
+
+@pytest.mark.slow
+def test_sguide_train_on_a_disk_that_fills_up_finishes_and_resumes(tmp_path: Path) -> None:
+    """The run directory's disk fills up after the first checkpoint: the run still does all
+    its steps, names what it could not write, leaves no torn csv line, and keeps the last
+    good checkpoint whole; with room again, --resume continues from that checkpoint."""
+    with small_tmpfs(tmp_path / "disk", "64m") as disk:
+        out = disk / "run"
+        run = RunDir(out)
+        log_path = tmp_path / "train.log"  # not on the small disk
+        with log_path.open("w") as log:
+            proc = subprocess.Popen(train_cmd(out), stdout=subprocess.PIPE, stderr=log, text=True)
+            try:
+                wait_until(
+                    "the first checkpoint",
+                    lambda: run.trainer_checkpoint.exists() or proc.poll() is not None,
+                    600,
+                )
+                assert proc.poll() is None, log_path.read_text()[-3000:]
+                ballast = fill_up(disk)
+                stdout, _ = proc.communicate(timeout=900)
+            finally:
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+        err = log_path.read_text()
+        assert proc.returncode == 0, err[-3000:]
+        assert json.loads(stdout.splitlines()[-1])["env_steps"] == 3000
+        assert "No space left on device" in err
+        metrics_failure = f"could not write rows of {run.metrics}"
+        checkpoint_failure = f"could not write the learner checkpoint {run.learner_checkpoint}"
+        assert metrics_failure in err or checkpoint_failure in err, err[-3000:]
+        assert err.count(metrics_failure) <= 1, err[-3000:]  # once while the disk stays full
+        whole_rows(run.metrics)
+        whole_rows(run.evals)
+        # The last good checkpoint, whole.
+        _, trainer_meta = tensorfile.load(run.trainer_checkpoint, "trainer")
+        kept_step = int(trainer_meta["env_step"])
+        assert 1000 <= kept_step < 3000
+        assert not list(out.rglob(".*.tmp"))
+        load_policy_file(run.policy)
+
+        ballast.unlink()
+        done = subprocess.run(
+            train_cmd(out, "--resume"), capture_output=True, text=True, timeout=900
+        )
+        assert done.returncode == 0, done.stderr[-3000:]
+        assert f"resumed {out} at env step {kept_step}," in done.stderr, done.stderr[-3000:]
+        assert "could not write" not in done.stderr
+        rows = whole_rows(run.metrics)
+        assert [int(r["episode"]) for r in rows] == list(range(len(rows)))  # each once
+        assert int(rows[-1]["env_step"]) <= 3000
+        _, trainer_meta = tensorfile.load(run.trainer_checkpoint, "trainer")
+        assert int(trainer_meta["env_step"]) == 3000

@@ -16,11 +16,13 @@ a policy_best file there is no best yet.
 from __future__ import annotations
 
 import csv
+import logging
 import math
 import time
 from collections.abc import Callable
 from pathlib import Path
 
+from sguide.common.atomic import CsvAppender, write_or_keep
 from sguide.common.config import Config
 from sguide.common.evaluate import ActFn, EvalResult, policy_act, pooled, run_episodes
 from sguide.common.policy import Policy
@@ -29,6 +31,7 @@ from sguide.common.rundir import RunDir
 from sguide.common.viz import Viz
 
 EVAL_WORLDS = 10  # validation worlds of a `--world random` run
+LOG = logging.getLogger("evaluator")  # named as the evaluator service's logger
 
 EVAL_FIELDS = [
     "env_step",
@@ -86,6 +89,7 @@ class PolicyEvaluator:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         run = RunDir(self.run_dir)
         self.csv_path, self.best_path = run.evals, run.policy_best
+        self.rows = CsvAppender(self.csv_path, EVAL_FIELDS, LOG)  # whole rows, a full disk too
         self.env = TurtlebotEnv(config=cfg.sim)
         self.layout = self.env.unwrapped.layout
         # (world, goals) pairs: the run's world, or for `--world random` EVAL_WORLDS
@@ -161,32 +165,25 @@ class PolicyEvaluator:
             **result.summary(),
             "wall_s": round(time.monotonic() - self.started if wall_s is None else wall_s, 2),
         }
-        self._append(row)
+        self.rows.append(row)
         self.last_row = {k: str(v) for k, v in row.items()}
         if result.success_rate > self.best_success:
-            self.best_success = result.success_rate
-            save_policy_file(
-                self.best_path,
-                weights,
-                self.cfg,
-                {
-                    "env_step": int(env_step),
-                    "learner_step": int(learner_step),
-                    "success_rate": result.success_rate,
-                },
-            )
+            meta = {
+                "env_step": int(env_step),
+                "learner_step": int(learner_step),
+                "success_rate": result.success_rate,
+            }
+            if write_or_keep(
+                lambda: save_policy_file(self.best_path, weights, self.cfg, meta),
+                f"the best policy {self.best_path}",
+                LOG,
+            ):  # not written (a full disk): the next better one tries again
+                self.best_success = result.success_rate
         self.viz.eval_result(result.summary(), int(env_step))
         return result
 
-    def _append(self, row: dict) -> None:
-        new = not self.csv_path.exists() or self.csv_path.stat().st_size == 0
-        with self.csv_path.open("a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=EVAL_FIELDS)
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
-
     def close(self) -> None:
+        self.rows.close()
         self.env.close()
 
 

@@ -9,8 +9,14 @@ Two engines compute the same maths:
 - `plain`: straightforward eager PyTorch (autograd, torch.optim.Adam, losses.py);
 - `fused`: hand-written forward/backward and Adam over flat parameter buffers
   (services/learner/fused.py), laser worlds only; several times faster on one core.
-`impl="auto"` picks fused for laser worlds. Both read and write the same modules and
-expose the same `state_dict`, so a checkpoint of one resumes in the other.
+`impl="auto"` picks fused for laser worlds on the CPU. Both read and write the same modules
+and expose the same `state_dict`, so a checkpoint of one resumes in the other.
+
+Device (learner.device, `resolve_device`): the nets, targets, optimiser state and each
+batch live there; the fused engine is CPU-only (its flat buffers and the one-core speed it
+exists for), so on cuda the plain engine runs. What the Learner hands out is CPU data on
+either device: priorities and policy weights as numpy, `state_dict` as CPU tensors (so a
+checkpoint written on one device loads on the other).
 """
 
 from __future__ import annotations
@@ -21,8 +27,15 @@ import numpy as np
 import torch
 from torch import nn
 
-from sguide.common.config import Config, ConfigError, DDPGConfig, check_value, validate
-from sguide.common.nets import Nets, policy_weights, seeded_nets
+from sguide.common.config import (
+    Config,
+    ConfigError,
+    DDPGConfig,
+    LearnerServiceConfig,
+    check_value,
+    validate,
+)
+from sguide.common.nets import Nets, policy_weights, seeded_nets, weight_array
 from sguide.common.obs import ObsLayout
 from sguide.common.policy import AVERAGE_PREFIX
 from sguide.common.switch import log_probs as switch_log_probs
@@ -32,21 +45,75 @@ from sguide.services.learner import losses
 from sguide.services.learner.engine import ADAM_BETAS, ADAM_EPS, Engine, switch_metrics
 from sguide.services.learner.fused import FusedEngine
 
+# Below this batch size `auto` keeps the fused one-core CPU engine even where a GPU is seen:
+# at the paper's batch of 32 a GPU's per-update launch and copy overhead dominates (issue 13:
+# "at batch 32 the fused CPU engine stays the default"). Not measured here (no GPU lent):
+# scripts/gpu-check.sh measures both sides.
+AUTO_CUDA_MIN_BATCH = 256
+
+
+def resolve_device(name: str, source: str = "config", batch_size: int = 0) -> torch.device:
+    """The torch device learner.device names (auto: cuda if torch sees a GPU and the batch
+    has at least AUTO_CUDA_MIN_BATCH rows, else cpu). ConfigError naming learner.device for
+    a bad name or a GPU torch cannot use, so a learner asked for cuda on a machine without
+    one stops at start."""
+    check_value(LearnerServiceConfig, "learner", "device", name, source)
+    if name == "auto":
+        big = batch_size >= AUTO_CUDA_MIN_BATCH
+        name = "cuda" if big and torch.cuda.is_available() else "cpu"
+    device = torch.device(name)
+    if device.type != "cuda":
+        return device
+    if not torch.cuda.is_available():
+        why = "torch was built without CUDA" if torch.version.cuda is None else "no GPU visible"
+        raise ConfigError(
+            f"{source}: learner.device = {name}: CUDA is not available "
+            f"(torch {torch.__version__}: {why}); use cpu or auto"
+        )
+    count = torch.cuda.device_count()
+    index = torch.cuda.current_device() if device.index is None else device.index
+    if index >= count:
+        raise ConfigError(
+            f"{source}: learner.device = {name}: torch sees {count} CUDA device(s), "
+            f"cuda:0 to cuda:{count - 1}"
+        )
+    return torch.device("cuda", index)
+
 
 class Learner:
     """Owns every network, target, optimiser state and counter of the learning core."""
 
-    def __init__(self, layout: ObsLayout, cfg: Config, seed: int, impl: str | None = None):
+    def __init__(
+        self,
+        layout: ObsLayout,
+        cfg: Config,
+        seed: int,
+        impl: str | None = None,
+        device: str | None = None,
+    ):
+        """`impl` and `device` override ddpg.impl and learner.device."""
         validate(cfg, "Learner config")  # also for configs built in Python, not loaded
+        self.device = resolve_device(
+            device or cfg.learner.device,
+            "Learner(device=...)" if device else "Learner config",
+            cfg.ddpg.batch_size,
+        )
+        on_cpu = self.device.type == "cpu"
         impl = impl or cfg.ddpg.impl
         check_value(DDPGConfig, "ddpg", "impl", impl, "Learner(impl=...)")
         if impl == "auto":
-            impl = "fused" if layout.kind == "laser" else "plain"
+            impl = "fused" if layout.kind == "laser" and on_cpu else "plain"
         if impl == "fused" and layout.kind != "laser":
             raise ConfigError("ddpg.impl = fused supports laser worlds only; use plain or auto")
+        if impl == "fused" and not on_cpu:
+            raise ConfigError(
+                f"ddpg.impl = fused runs on the CPU only, learner.device is {self.device}; "
+                "use plain or auto"
+            )
         self.layout, self.cfg, self.impl = layout, cfg, impl
         self.spec = switch_spec(cfg.switch)
-        self.nets: Nets = seeded_nets(layout, cfg, seed)
+        # Drawn on the CPU from the seed, then moved: the same start on every device.
+        self.nets: Nets = seeded_nets(layout, cfg, seed).to(self.device)
         self.target_perception = _frozen_copy(self.nets.perception)
         self.target_actor = _frozen_copy(self.nets.actor)
         self.target_critic = _frozen_copy(self.nets.critic)
@@ -60,14 +127,17 @@ class Learner:
                 "perception": _frozen_copy(self.nets.perception),
                 "actor": _frozen_copy(self.nets.actor),
             }
-        # TD3's target smoothing noise: its own stream, so turning it on changes nothing else.
+        # TD3's target smoothing noise: its own stream, so turning it on changes nothing else
+        # (a CPU generator on every device: the same noise on each).
         self.noise_rng = torch.Generator().manual_seed(int(seed) + _NOISE_SEED_OFFSET)
-        s = cfg.sim  # the action bounds, and each action's half-range (the noise's unit)
-        self._action_low = torch.tensor([s.v_min, -s.w_max], dtype=torch.float32)
-        self._action_high = torch.tensor([s.v_max, s.w_max], dtype=torch.float32)
+        s, dev = cfg.sim, self.device  # the action bounds, and each action's half-range
+        self._action_low = torch.tensor([s.v_min, -s.w_max], dtype=torch.float32, device=dev)
+        self._action_high = torch.tensor([s.v_max, s.w_max], dtype=torch.float32, device=dev)
         self._noise_unit = torch.tensor([(s.v_max - s.v_min) / 2, s.w_max], dtype=torch.float32)
         # b^c, the centring control variate (a learned scalar or a moving average).
-        self.centring = nn.Parameter(torch.zeros(()), requires_grad=self._learned_centring)
+        self.centring = nn.Parameter(
+            torch.zeros((), device=dev), requires_grad=self._learned_centring
+        )
         self.step = 0  # DDPG updates done
         self.switch_step = 0  # switch updates done
         if impl == "fused":
@@ -160,12 +230,12 @@ class Learner:
         _check_shape("weights", batch.weights, (b,))
         update_actor = self.step % self.cfg.ddpg.actor_every == 0
         td, metrics = self._engine.ddpg_update(
-            _tensor(t.obs),
-            _tensor(t.action),
-            _tensor(t.reward),
-            _tensor(t.next_obs),
-            _tensor(t.done),
-            _tensor(batch.weights),
+            self._tensor(t.obs),
+            self._tensor(t.action),
+            self._tensor(t.reward),
+            self._tensor(t.next_obs),
+            self._tensor(t.done),
+            self._tensor(batch.weights),
             target_noise=self._target_noise(b),
             update_actor=update_actor,
         )
@@ -174,7 +244,7 @@ class Learner:
             with torch.no_grad():  # else autograd chains every update onto the average
                 torch._foreach_lerp_(average, online, self.cfg.ddpg.policy_average)
         self.step += 1
-        priorities = np.abs(td.numpy()) + np.float32(self.cfg.replay.eps)
+        priorities = np.abs(td.cpu().numpy()) + np.float32(self.cfg.replay.eps)
         return priorities.astype(np.float32, copy=False), metrics
 
     def _target_noise(self, b: int) -> torch.Tensor | None:
@@ -183,7 +253,12 @@ class Learner:
         if d.target_noise <= 0:
             return None
         z = torch.randn(b, 2, generator=self.noise_rng).mul_(d.target_noise)
-        return z.clamp_(-d.target_noise_clip, d.target_noise_clip).mul_(self._noise_unit)
+        z = z.clamp_(-d.target_noise_clip, d.target_noise_clip).mul_(self._noise_unit)
+        return z.to(self.device)
+
+    def _tensor(self, array: np.ndarray) -> torch.Tensor:
+        """A float32 batch field on the learner's device."""
+        return torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32)).to(self.device)
 
     def action_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(low, high) of (v, w): the target action with noise is clamped to them."""
@@ -211,9 +286,9 @@ class Learner:
             raise ValueError("update_switch: episode returns must be finite")
         n_episodes = len(obs)
         metrics = self._engine.switch_update(
-            torch.from_numpy(np.concatenate(obs)),
+            self._tensor(np.concatenate(obs)),
             np.concatenate(decision),
-            torch.from_numpy(r),
+            self._tensor(r),
             n_episodes,
         )
         self.switch_step += 1
@@ -229,22 +304,22 @@ class Learner:
         out = policy_weights(self.nets)
         for prefix, module in self.average.items():
             for k, p in module.named_parameters():
-                name = f"{AVERAGE_PREFIX}{prefix}.{k}"
-                out[name] = p.detach().numpy().astype(np.float32, copy=True)
+                out[f"{AVERAGE_PREFIX}{prefix}.{k}"] = weight_array(p)
         return out
 
     def state_dict(self) -> dict[str, torch.Tensor]:
-        """All state: nets, targets, b^c, optimiser moments and steps, counters (copies)."""
+        """All state: nets, targets, b^c, optimiser moments and steps, counters (CPU copies,
+        whatever the learner's device)."""
         out: dict[str, torch.Tensor] = {}
         for group in self.param_groups().values():
             for name, p in group:
-                out[name] = p.detach().clone()
+                out[name] = cpu_copy(p)
         for name, target, _ in self.target_pairs():
-            out[name] = target.detach().clone()
+            out[name] = cpu_copy(target)
         for prefix, module in self.average.items():
             for k, p in module.named_parameters():
-                out[f"{AVERAGE_PREFIX}{prefix}.{k}"] = p.detach().clone()
-        out["centring"] = self.centring.detach().clone()
+                out[f"{AVERAGE_PREFIX}{prefix}.{k}"] = cpu_copy(p)
+        out["centring"] = cpu_copy(self.centring)
         if self.cfg.ddpg.target_noise > 0:
             out["learner.noise_rng"] = self.noise_rng.get_state()
         out.update(self._engine.optim_state())
@@ -253,7 +328,8 @@ class Learner:
         return out
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        """Restore everything `state_dict` returned; ValueError names any mismatch."""
+        """Restore everything `state_dict` returned (tensors on any device: they are copied
+        to the learner's); ValueError names any mismatch."""
         mine = self.state_dict()
         missing, unexpected = sorted(set(mine) - set(state)), sorted(set(state) - set(mine))
         if missing or unexpected:
@@ -351,7 +427,7 @@ class PlainEngine(Engine):
         with torch.no_grad():
             features = n.perception(obs)
         lp = switch_log_probs(n.switch(features), learner.spec)
-        taken = losses.taken_log_prob(lp, torch.from_numpy(decision))
+        taken = losses.taken_log_prob(lp, torch.from_numpy(decision).to(learner.device))
         baseline = n.baseline(features) if n.baseline is not None else None
         centring = None
         if sw.control_variates:
@@ -380,10 +456,10 @@ class PlainEngine(Engine):
             opt, step = self.opts[g], 0
             for name, p in params:
                 st = opt.state.get(p, {})
-                out[f"optim.{name}.exp_avg"] = st["exp_avg"].clone() if st else torch.zeros_like(p)
-                out[f"optim.{name}.exp_avg_sq"] = (
-                    st["exp_avg_sq"].clone() if st else torch.zeros_like(p)
-                )
+                for moment in ("exp_avg", "exp_avg_sq"):
+                    out[f"optim.{name}.{moment}"] = (
+                        cpu_copy(st[moment]) if st else torch.zeros_like(p, device="cpu")
+                    )
                 step = int(st["step"]) if st else step
             out[f"optim.{g}.step"] = torch.tensor(step, dtype=torch.int64)
         return out
@@ -398,8 +474,8 @@ class PlainEngine(Engine):
                     continue
                 opt.state[p] = {
                     "step": torch.tensor(float(step)),
-                    "exp_avg": state[f"optim.{name}.exp_avg"].clone().to(p.dtype),
-                    "exp_avg_sq": state[f"optim.{name}.exp_avg_sq"].clone().to(p.dtype),
+                    "exp_avg": _like(state[f"optim.{name}.exp_avg"], p),
+                    "exp_avg_sq": _like(state[f"optim.{name}.exp_avg_sq"], p),
                 }
 
 
@@ -416,5 +492,11 @@ def _check_shape(name: str, array: np.ndarray, shape: tuple[int, ...]) -> None:
         raise ValueError(f"Learner: batch {name} has shape {tuple(got)}, expected {shape}")
 
 
-def _tensor(array: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32))
+def cpu_copy(t: torch.Tensor) -> torch.Tensor:
+    """A detached CPU copy of `t`, wherever it lives: what the Learner hands out."""
+    return t.detach().to("cpu", copy=True)
+
+
+def _like(saved: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """A copy of `saved` with the dtype and on the device of parameter `p`."""
+    return saved.to(device=p.device, dtype=p.dtype, copy=True)

@@ -137,14 +137,17 @@ class LearningLoop:
             LOG,
         )
 
-    def checkpoint(self, extra: dict[str, int] | None = None) -> None:
+    def checkpoint(self, extra: dict[str, int] | None = None) -> bool:
         """The learner's checkpoint and the policy file (both atomic; a write that fails,
-        e.g. on a full disk, is logged and leaves the previous file: the loop goes on)."""
+        e.g. on a full disk, is logged and leaves the previous file: the loop goes on).
+        True if the checkpoint was written."""
         path, meta = self.run.learner_checkpoint, {"episodes_seen": str(self.episodes_seen)}
         what = f"the learner checkpoint {path}"
-        if write_or_keep(lambda: save_learner(path, self.learner, self.cfg, meta), what, LOG):
+        written = write_or_keep(lambda: save_learner(path, self.learner, self.cfg, meta), what, LOG)
+        if written:
             self.checkpoints += 1
         self.save_policy(extra)
+        return written
 
     def restore(self) -> bool:
         """Continue from the run's learner checkpoint if there is one (CheckpointError if it

@@ -20,6 +20,12 @@
   on shutdown; restored at start unless --no-resume. ``<run dir>/policy.safetensors``
   (common.policy_file, for ``sguide eval --policy``) every learner.policy_every updates and
   at every checkpoint.
+- ``<run dir>/learner/progress.json``: this start's generation (weights of a restarted
+  learner carry a higher one, so actors take them whatever their version) and the newest
+  step broadcast, rewritten every PROGRESS_EVERY_S. A write that fails (a full disk) is
+  logged once per streak and tried again a second later; until this start's generation is
+  on disk its weights are held back, since a next start would take the same generation
+  and its older versions would be refused.
 - The Rerun view (common.viz, sink from viz.*; default a file
   ``<run dir>/viz/learner-0.rrd``): every VIZ_EVERY updates the losses, q_mean,
   updates_per_s, weight_lag and the switch's figures on the ``update`` timeline; the
@@ -44,7 +50,7 @@ import numpy as np
 import torch
 import zenoh
 
-from sguide.common.atomic import atomic_write_bytes
+from sguide.common.atomic import RepeatedWrite, atomic_write_bytes
 from sguide.common.config import Config, ConfigError
 from sguide.common.rundir import RunDir
 from sguide.common.transport import bus, keys
@@ -166,13 +172,17 @@ class Prefetcher:
 
 class ZenohWeights:
     """The WeightSink on the bus: a versioned WeightsMessage through the latest-value
-    publisher (late joiners get the newest at once)."""
+    publisher (late joiners get the newest at once); nothing is sent while `held`."""
 
-    def __init__(self, session: zenoh.Session, run_id: str, generation: int) -> None:
+    def __init__(
+        self, session: zenoh.Session, run_id: str, generation: int, held: bool = False
+    ) -> None:
         self.publisher = bus.LatestPublisher(session, keys.weights(run_id))
-        self.generation = generation
+        self.generation, self.held = generation, held
 
     def publish(self, version: int, weights: dict[str, np.ndarray]) -> None:
+        if self.held:
+            return
         msg = m.WeightsMessage(
             version=version,
             step=version,
@@ -230,13 +240,20 @@ class LearnerService:
         self.viz_rate = sc.RateMeter()  # its own: the stats' meter is read at another pace
         self.viz = Viz.open(cfg.viz, cfg.bus.run_id, "learner", 0, run_dir)
         self.resume = resume
+        self.progress_write = RepeatedWrite(
+            f"the progress file {self.run_dir.learner_progress}", logger
+        )
+        self.generation_recorded = False  # this start's generation is on disk
+        self.weights: ZenohWeights | None = None  # made by connect
         self.read_progress()
 
     def connect(self, session: zenoh.Session, stop: threading.Event | None = None) -> None:
         """Declare the subscribers, publishers and the prefetcher on `session`."""
         run, lc = self.cfg.bus.run_id, self.cfg.learner
         self.episodes = bus.Inbox.subscribe(session, keys.episodes(run), capacity=1024)
-        self.weights = ZenohWeights(session, run, self.generation)
+        self.weights = ZenohWeights(
+            session, run, self.generation, held=not self.generation_recorded
+        )
         self.priorities = ZenohPriorities(session, run, lambda: self.learner.step)
         self.loop = LearningLoop(
             self.cfg,
@@ -280,7 +297,8 @@ class LearnerService:
     def read_progress(self) -> None:
         """This start's generation (one more than the last start's) and the newest step the
         last one broadcast, from learner/progress.json; written back at once, so a start that
-        dies before its first checkpoint still counts."""
+        dies before its first checkpoint still counts (and if that write fails, the weights
+        wait for a later one: see write_progress)."""
         path = self.run_dir.learner_progress
         previous = {"generation": 0, "step": 0}
         if self.resume and path.exists():
@@ -296,12 +314,23 @@ class LearnerService:
         self.last_run_step = previous["step"]
         self.write_progress(previous["step"])
 
-    def write_progress(self, step: int) -> None:
+    def write_progress(self, step: int) -> bool:
+        """Record this start's generation and `step`; True if written. A failure (a full disk)
+        is logged once per streak and harmless: the caller goes on and tries again later.
+        The first success releases the weights held back until then."""
         self.progress_at = time.monotonic()
-        data = {"generation": self.generation, "step": int(step)}
+        data = json.dumps({"generation": self.generation, "step": int(step)}).encode()
         # Rewritten every second from the update loop: it must survive a killed process, not a
         # machine crash, so no fsync on that path.
-        atomic_write_bytes(self.run_dir.learner_progress, json.dumps(data).encode(), fsync=False)
+        path = self.run_dir.learner_progress
+        if not self.progress_write(lambda: atomic_write_bytes(path, data, fsync=False)):
+            return False
+        if not self.generation_recorded:
+            self.generation_recorded = True
+            if self.weights is not None and self.weights.held:
+                self.weights.held = False
+                self.loop.broadcast()
+        return True
 
     def take_episodes(self) -> None:
         received = self.episodes.drain_decoded(
@@ -351,10 +380,11 @@ class LearnerService:
         self.viz_rate(self.learner.step)
         self.loop.broadcast()
         self.logger.info(
-            "learning from %s at step %d (%s engine); weights on %s",
+            "learning from %s at step %d (%s engine on %s); weights on %s",
             keys.replay_sample(self.cfg.bus.run_id),
             self.learner.step,
             self.learner.impl,
+            self.learner.device,
             keys.weights(self.cfg.bus.run_id),
         )
         while not stop.is_set() and (max_updates is None or self.learner.step < max_updates):
@@ -362,8 +392,10 @@ class LearnerService:
             batch = self.prefetch.get(timeout=0.02)
             if batch is not None:
                 self.loop.update(batch)
-                if time.monotonic() - self.progress_at >= PROGRESS_EVERY_S:
-                    self.write_progress(self.loop.weight_version)
+            # Idle too: weights held back by a failed write must not wait for batches (the
+            # actors may need them to make any).
+            if time.monotonic() - self.progress_at >= PROGRESS_EVERY_S:
+                self.write_progress(self.loop.weight_version)
             self.presence.tick(self.stats)
 
     def close(self) -> None:

@@ -1,4 +1,5 @@
-"""`sguide bench learner`: learner updates per second on one core, fused vs plain eager.
+"""`sguide bench learner`: learner updates per second, fused vs plain eager on one core, or
+on a GPU against the CPU default.
 
 A "full update" here is what the learner does per DDPG step, with the switch's share
 amortised: a critic step (TD loss at the executed action, importance-weighted), an
@@ -7,7 +8,14 @@ one REINFORCE switch step plus the b(x)/b^c regression on `--decisions` switch d
 (one 200-step episode has 40). Laser observations (dim 124), default config, one torch
 thread. The reference is the plain eager engine (autograd, torch.optim.Adam) on the
 same data in the same run; each figure is the median over `--repeats` alternating runs.
-The last line is one JSON object: updates_per_s, plain_updates_per_s, speedup, batch.
+The last line is one JSON object: updates_per_s, plain_updates_per_s, speedup, batch,
+device ("cpu"), engine ("fused").
+
+`--device cuda` (or auto on a machine with a GPU): the plain engine on the GPU (the fused
+one is CPU-only) against the CPU default, the fused engine on one core, in the same run.
+Each update copies its numpy batch to the GPU and reads its priorities and losses back,
+as the learner service does. JSON: updates_per_s (GPU), cpu_updates_per_s, speedup,
+batch, device (e.g. "cuda:0"), engine ("plain"), gpu (its name).
 """
 
 from __future__ import annotations
@@ -20,10 +28,10 @@ import time
 import numpy as np
 import torch
 
-from sguide.common.config import PRESETS, load_config, preset_overrides
+from sguide.common.config import PRESETS, ConfigError, load_config, preset_overrides
 from sguide.common.obs import ObsLayout
 from sguide.common.types import SampledBatch, SwitchEpisode, TransitionBatch
-from sguide.services.learner.learner import Learner
+from sguide.services.learner.learner import Learner, resolve_device
 
 
 def _batches(rng: np.random.Generator, n: int, b: int, dim: int) -> list[SampledBatch]:
@@ -104,6 +112,11 @@ def main(argv: list[str]) -> int:
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
+        "--device",
+        default="auto",
+        help="auto | cpu | cuda | cuda:N (learner.device; default auto: cuda if torch sees a GPU)",
+    )
+    p.add_argument(
         "--preset",
         choices=sorted(PRESETS),
         help="the update of a named configuration (paper: one critic, an actor step every update)",
@@ -119,6 +132,10 @@ def main(argv: list[str]) -> int:
         p.error("--seconds, --repeats, --batch, --switch-every and --decisions must be positive")
     if args.updates is not None and args.updates < 1:
         p.error("--updates must be positive")
+    try:
+        device = resolve_device(args.device, "--device", args.batch)
+    except ConfigError as e:
+        p.error(str(e))
 
     torch.set_num_threads(1)
     cfg = load_config(None, preset_overrides(args.preset))
@@ -128,8 +145,18 @@ def main(argv: list[str]) -> int:
     batches = _batches(rng, 64, args.batch, layout.dim)
     episodes = _episodes(rng, 16, args.decisions, layout.dim)
     print(f"learner bench: laser obs dim {layout.dim}, batch {args.batch}, 1 torch thread, "
-          f"switch update ({args.decisions} decisions) every {args.switch_every} DDPG updates")  # fmt: skip
-    learners = {impl: Learner(layout, cfg, args.seed, impl=impl) for impl in ("fused", "plain")}
+          f"switch update ({args.decisions} decisions) every {args.switch_every} DDPG updates, "
+          f"on {device}")  # fmt: skip
+    # name -> (engine, device); the first is the one measured, the second its reference
+    setups = (
+        {"fused": ("fused", "cpu"), "plain": ("plain", "cpu")}
+        if device.type == "cpu"
+        else {"gpu": ("plain", str(device)), "cpu": ("fused", "cpu")}
+    )
+    learners = {
+        name: Learner(layout, cfg, args.seed, impl=impl, device=dev)
+        for name, (impl, dev) in setups.items()
+    }
     for learner in learners.values():  # warm-up: allocation, first-call dispatch
         _ = _run(learner, batches, episodes, args.switch_every, 50, 0.0)
     rates: dict[str, list[float]] = {impl: [] for impl in learners}
@@ -145,6 +172,8 @@ def main(argv: list[str]) -> int:
                 f"  run {r + 1}/{args.repeats} {impl:5s}: {rate:8.1f} full updates/s"
                 f" ({cpu_rate:.1f} per CPU-second)"
             )
+    if device.type != "cpu":
+        return _report_gpu(device, rates, args.batch)
     fused, plain = statistics.median(rates["fused"]), statistics.median(rates["plain"])
     cpu_f, cpu_p = statistics.median(cpu_rates["fused"]), statistics.median(cpu_rates["plain"])
     print(
@@ -158,6 +187,29 @@ def main(argv: list[str]) -> int:
                 "plain_updates_per_s": round(plain, 1),
                 "speedup": round(fused / plain, 3),
                 "batch": args.batch,
+                "device": str(device),
+                "engine": "fused",
+            }
+        )
+    )
+    return 0
+
+
+def _report_gpu(device: torch.device, rates: dict[str, list[float]], batch: int) -> int:
+    """The GPU run's summary and JSON line (the plain engine there, the fused one on a core)."""
+    gpu, cpu = statistics.median(rates["gpu"]), statistics.median(rates["cpu"])
+    name = torch.cuda.get_device_name(device)
+    print(f"median: {device} ({name}) plain {gpu:.1f}/s, cpu fused {cpu:.1f}/s, {gpu / cpu:.2f}x")
+    print(
+        json.dumps(
+            {
+                "updates_per_s": round(gpu, 1),
+                "cpu_updates_per_s": round(cpu, 1),
+                "speedup": round(gpu / cpu, 3),
+                "batch": batch,
+                "device": str(device),
+                "engine": "plain",
+                "gpu": name,
             }
         )
     )
