@@ -677,6 +677,14 @@ class VizConfig:
         "Rerun's batcher flush interval in seconds (larger: fewer, bigger chunks, less CPU, more latency).",
         check=positive,
     )
+    file_mb: float = _f(
+        8.0,
+        "sink=save: once a process's .rrd file reaches this many MB, its next rows go to the "
+        "next numbered file (<service>-<instance>.1.rrd, ...; open them together). rerun-sdk "
+        "keeps about a file's size in memory until that file ends, so this bounds each "
+        "process's memory on long runs. 0: one file, ever growing.",
+        check=non_negative,
+    )
 
 
 @dataclass

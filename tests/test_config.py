@@ -223,6 +223,7 @@ FIELD_CHECKS = [
     ("viz.keep_episodes", "-1", "must be >= 0"),
     ("viz.success_window", "0", "must be >= 1"),
     ("viz.trajectory_hz", "0", "must be > 0"),
+    ("viz.file_mb", "-1", "must be >= 0"),
     ("viz.scalar_period_s", "0", "must be > 0"),
     ("viz.flush_tick_s", "0", "must be > 0"),
     ("actor.drain_s", "-1", "must be >= 0"),

@@ -265,6 +265,56 @@ def test_the_map_keeps_the_last_episodes_and_the_recording_keeps_all(tmp_path: P
     ]
 
 
+def test_a_saving_process_goes_on_in_numbered_files_and_loses_nothing(tmp_path: Path) -> None:
+    """viz.file_mb: once a file is that big the rows go on in the next numbered file (rerun
+    keeps about a file's size in memory until it ends); every file opens on its own (legend,
+    world and styles again) and all of them together hold every episode and every value."""
+    viz = open_save(tmp_path, file_mb=0.02, keep_episodes=3, max_hz=1000.0)
+    viz.log_world(WORLD)
+    fed = {}
+    for ep in range(12):
+        poses, ctl = scripted_episode(60, seed=ep)
+        fed[ep] = (poses, ctl)
+        viz.episode_start(0, ep, goal=(3, 3), pose=poses[0])
+        for t in range(60):
+            viz.step(0, poses[t + 1], int(ctl[t]))
+            time.sleep(0.002)  # the max_hz slots come due: rows are logged as they go
+        viz.episode_end(0, "reach", 1.0)
+        viz.scalars({"learner/critic_loss": float(ep)}, ep, timeline="update")
+    viz.close()
+    files = viz.files
+    assert len(files) >= 3, f"expected the recording to go on in several files, got {files}"
+    assert [f.name for f in files[:3]] == ["actor-0.rrd", "actor-0.1.rrd", "actor-0.2.rrd"]
+    assert all(f.is_file() and f.stat().st_size > 0 for f in files)
+    for f in files:  # each file on its own: the legend, the world and the styles are there
+        rows = read_rrd(f)
+        assert "legend" in rows and "world/static/arena" in rows, f.name
+        assert recording_ids(f) == ["sguide-t1"]
+    rows = read_rrd(files)
+    got = trajectories(rows, 0)
+    assert sorted(got) == list(range(12)), "every episode once, across the files"
+    for ep, (poses, ctl) in fed.items():
+        assert np.allclose(got[ep][0], poses[:, :2], atol=1e-5)
+        assert got[ep][1].tolist() == ctl.tolist()
+    assert scalar_series(rows["learner/critic_loss"], "update")[1].tolist() == [
+        float(ep) for ep in range(12)
+    ]
+
+
+def test_file_mb_zero_keeps_one_file(tmp_path: Path) -> None:
+    viz = open_save(tmp_path, file_mb=0.0, max_hz=1000.0)
+    for ep in range(4):
+        poses, ctl = scripted_episode(60, seed=ep)
+        viz.episode_start(0, ep, goal=(3, 3), pose=poses[0])
+        for t in range(60):
+            viz.step(0, poses[t + 1], int(ctl[t]))
+            time.sleep(0.002)
+        viz.episode_end(0, "crash", -1.0)
+    viz.close()
+    assert viz.files == [tmp_path / "viz" / "actor-0.rrd"]
+    assert sorted(p.name for p in (tmp_path / "viz").iterdir()) == ["actor-0.rrd"]
+
+
 def run_script(code: str, timeout: float = 90.0) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-c", textwrap.dedent(code)],

@@ -5,7 +5,8 @@ One recording per run: every process logs into recording id ``sguide-<run-id>``
 viewer shows all services and several `Viz` objects can coexist in a process.
 
 Sinks (`VizConfig.sink`): ``save`` writes ``<run dir>/viz/<service>-<instance>.rrd``
-(a numbered sibling if that exists; open them together with ``rerun runs/<id>/viz/*.rrd``);
+(a numbered sibling if that exists, and the next numbered file each time one reaches
+`file_mb`; open them together with ``rerun runs/<id>/viz/*.rrd``);
 ``spawn`` starts a local viewer on 127.0.0.1:`spawn_port`; ``connect`` streams to the viewer
 at `url`; ``off`` makes every call a cheap no-op. A viewer that is absent never blocks or
 crashes a service: setup errors become a `VizSinkWarning` and the file sink is used instead,
@@ -169,13 +170,24 @@ class Viz(ScalarLogging):
     """One process's Rerun logger (see the module docstring)."""
 
     def __init__(
-        self, rec: rr.RecordingStream | None, cfg: VizConfig, sink: str, path: Path | None = None
+        self,
+        rec: rr.RecordingStream | None,
+        cfg: VizConfig,
+        sink: str,
+        path: Path | None = None,
+        file_stem: tuple[str, int | str] | None = None,
+        run_id: str = "",
     ):
         check_section(cfg, "viz", "Viz")
         self._rec = rec
         self.cfg = cfg
         self.sink = sink  # the sink in use after any fallback: save | spawn | connect | off
-        self.path = path  # the .rrd file for sink=save
+        self.path = path  # the .rrd file being written, for sink=save
+        self.files = [path] if path is not None else []  # every .rrd file written, in order
+        self._file_stem = file_stem  # (service, instance): the names of the next files
+        self._run_id = run_id
+        self._world: Any = None  # the world logged, logged again at the top of each new file
+        self._next_size_check = 0.0
         self._period = 1.0 / cfg.max_hz
         self._trajectory_period = max(self._period, 1.0 / cfg.trajectory_hz)
         self._actors: dict[Any, _Actor] = {}  # by the id callers pass (and by its name)
@@ -238,9 +250,50 @@ class Viz(ScalarLogging):
             except Exception as e:
                 warn_fallback("sink=save", e, "visualisation is off")
                 return cls(None, cfg, "off")
-        rec.send_recording_name(run_id)
-        rec.log("legend", legend(), static=True)  # every process: the same static rows
-        return cls(rec, cfg, sink, path)
+        viz = cls(rec, cfg, sink, path, (service, instance), run_id)
+        viz._log_file_header()
+        return viz
+
+    def _log_file_header(self) -> None:
+        """What every file starts with, so each one opens on its own: the recording's name,
+        the legend and the world (static rows)."""
+        self._rec.send_recording_name(self._run_id)
+        self._rec.log("legend", legend(), static=True)  # every process: the same static rows
+        if self._world is not None:
+            self.log_world(self._world)
+
+    def _maybe_next_file(self, now: float) -> None:
+        """sink=save: go on in the next numbered file once this one reaches viz.file_mb.
+        The same RecordingStream gets a new FileSink, which ends the old file (its footer is
+        written and the SDK frees the index it kept for it); a new stream per file would not
+        do: rerun-sdk 0.46 keeps ~1.5 MB of every stream it opened (BENCHMARKS.md, soak)."""
+        # Called at most at the max_hz rate (and per scalars call): one stat() each time.
+        if self.path is None or not self.cfg.file_mb or now < self._next_size_check:
+            return
+        try:
+            if self.path.stat().st_size < self.cfg.file_mb * 1e6:
+                return
+        except OSError:
+            return
+        self._log_ended()
+        self._scalars.flush()
+        service, instance = self._file_stem
+        path = rrd_path(self.path.parent, service, instance)
+        try:
+            self._rec.flush(timeout_sec=2.0)
+            self._rec.set_sinks(rr.FileSink(str(path)), default_blueprint=default_blueprint())
+        except Exception as e:  # a full disk, say: keep writing where it was
+            warn_fallback(f"viz.file_mb: a new file {path}", e, f"going on in {self.path}")
+            self._next_size_check = now + 60.0
+            return
+        self.path = path
+        self.files.append(path)
+        # Static rows are per file: log them again (styles, legend, world, the goals shown).
+        self._static_done.clear()
+        self._scalars.restyle()
+        for st in self._actors.values():
+            st.goal_shown = None
+        self._log_file_header()
 
     @classmethod
     def disabled(cls) -> Viz:
@@ -287,6 +340,7 @@ class Viz(ScalarLogging):
         """Arena walls and obstacles, static. `world`: see `common.viz.world.world_geometry`."""
         if self._rec is None:
             return
+        self._world = world
         geo = world_geometry(world)
         rec = self._rec
         rec.log("world", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
@@ -379,6 +433,7 @@ class Viz(ScalarLogging):
             st.trajectory_due = now + self._trajectory_period
             self._log_trajectory(st, tr)
         self._scalars.maybe_flush(now)
+        self._maybe_next_file(now)
 
     def episode_end(
         self,

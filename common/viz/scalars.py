@@ -47,7 +47,7 @@ class ScalarBuffer:
         self._rec = rec
         self._period = period
         self._series: dict[str, _Series] = {}
-        self._styled: set[str] = set()
+        self._styled: dict[str, tuple[str, Any]] = {}  # path -> (legend name, colour), logged
         self._keys_ok: set[str] = set()
         self._due = 0.0
 
@@ -60,6 +60,17 @@ class ScalarBuffer:
                 )
             self._keys_ok.add(key)
         return key
+
+    def _log_style(self, path: str) -> None:
+        name, color = self._styled[path]
+        self._rec.log(
+            path, rr.SeriesLines(names=[name], colors=[color] if color else None), static=True
+        )
+
+    def restyle(self) -> None:
+        """Log every series' legend name and colour again (static rows: a new file needs them)."""
+        for path in self._styled:
+            self._log_style(path)
 
     def add(
         self,
@@ -82,11 +93,8 @@ class ScalarBuffer:
                 self._send(path, series)
             series = self._series[path] = _Series(timelines)
         if path not in self._styled:  # a name (and colour) for the plot legend, once
-            self._styled.add(path)
-            name = name or path.rsplit("/", 1)[-1]
-            self._rec.log(
-                path, rr.SeriesLines(names=[name], colors=[color] if color else None), static=True
-            )
+            self._styled[path] = (name or path.rsplit("/", 1)[-1], color)
+            self._log_style(path)
         series.steps.append(steps)
         series.values.append(v)
         series.wall_ns.append(time.time_ns())
@@ -125,7 +133,12 @@ class ScalarLogging:
             return
         for key, value in values.items():
             self._scalars.add(self._scalars.checked_key(key), value, (timeline,), (int(step),))
-        self._scalars.maybe_flush(time.monotonic())
+        now = time.monotonic()
+        self._scalars.maybe_flush(now)
+        self._maybe_next_file(now)
+
+    def _maybe_next_file(self, now: float) -> None:
+        """Hook of `common.viz.Viz`: go on in a new file once this one is big enough."""
 
     def log_scalars(
         self, prefix: str, values: Mapping[str, float], step: int, timeline: str = "env_step"
