@@ -1,10 +1,24 @@
-"""`sguide bench fuzz`, short: mutated messages on every key of a real training stack."""
+"""`sguide bench fuzz`, short: mutated messages on every key of a real training stack and
+on the ROS 2 topics of a robot actor (robot-sim behind them) joined to its run."""
 
 from __future__ import annotations
 
+from collections import Counter
+
+import numpy as np
 import pytest
 
-from sguide.bench.fuzz import KEY_NAMES, run_fuzz
+from sguide.bench.fuzz import (
+    KEY_NAMES,
+    ROBOT_ACTOR,
+    ROS_KEY_NAMES,
+    ROS_TOPICS,
+    ros_targets,
+    run_fuzz,
+)
+from sguide.bench.mutate import CdrMutator
+from sguide.common.transport import ros2
+from sguide.common.transport.messages import ros_rejected_stat
 
 MESSAGES = 40  # per key
 LATEST_ONLY = ("weights", "limiter")  # receivers keep the newest few: a pause may drop some
@@ -15,7 +29,7 @@ def test_fuzzed_keys_are_all_rejected_and_the_stack_keeps_training() -> None:
     result = run_fuzz(MESSAGES, actors=1, seed=3, warmup=150.0, overrides=["replay.min_size=200"])
     assert result["crashes"] == 0, result
     assert result["training_advanced"] is True, result
-    assert set(result["per_key"]) == set(KEY_NAMES)
+    assert set(result["per_key"]) == set(KEY_NAMES) | set(ROS_KEY_NAMES)
     for name, r in result["per_key"].items():
         assert r["sent"] == MESSAGES, (name, r)
         assert r["decoder_errors"] == 0, (name, r)
@@ -25,6 +39,36 @@ def test_fuzzed_keys_are_all_rejected_and_the_stack_keeps_training() -> None:
             assert r["rejected"] >= 0.8 * MESSAGES, (name, r)
         else:
             assert r["rejected"] == MESSAGES, (name, r)
+    for name, (topic, _msgtype) in ROS_TOPICS.items():  # the robot actor alone counts them
+        counter = f"actor/{ROBOT_ACTOR} {ros_rejected_stat(topic)}"
+        assert result["per_key"][name]["by_receiver"] == {counter: MESSAGES}, (name, result)
     assert result["per_key"]["sample"]["sample_ok_replies"] == 0
-    # router, replay, learner, evaluator and the actor, all still running
-    assert result["services_alive"] == 5, result
+    # router, replay, learner, evaluator and the actor, all still running; robot-sim and
+    # the robot actor too
+    assert result["services_alive"] == 7, result
+
+
+def test_ros_mutations_pass_or_fail_the_robot_actors_own_checks() -> None:
+    """Each ROS key's valid message passes the actor's checks (decoder and `refusal`);
+    another type's message and the type's bad cases are refused; every mutation is either
+    taken (the bench skips it) or refused with a RosDecodeError, never another exception."""
+    targets = ros_targets()
+    assert [t.name for t in targets] == list(ROS_KEY_NAMES)
+    for target in targets:
+        target.decode(target.valid)
+        mutator = target.mutator(0)
+        assert isinstance(mutator, CdrMutator)
+        for payload in mutator.others + mutator.bad_fields:
+            with pytest.raises(ros2.RosDecodeError):
+                target.decode(payload)
+        outcomes: Counter[str] = Counter()
+        for _ in range(300):
+            name, payload = mutator.mutate()
+            try:
+                with np.errstate(all="ignore"):
+                    target.decode(payload)
+                outcomes["taken"] += 1
+            except ros2.RosDecodeError:
+                outcomes[name] += 1
+        assert {"truncated", "wrong_type", "empty", "random_bytes"} <= set(outcomes), outcomes
+        assert outcomes["taken"] < 150, (target.name, outcomes)

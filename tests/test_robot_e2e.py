@@ -548,3 +548,38 @@ def test_rmw_zenoh_key_of_another_type_is_refused_by_its_type_name(router, procs
     finally:
         stop.set()
         feeder.join(5)
+
+
+def test_a_wrong_type_is_fatal_before_the_first_episode_only(router):
+    """A topic of the wrong type with no valid message yet is a set-up fault at start-up
+    (one clear error); once the robot has driven, it is one more bad message: dropped and
+    counted in the stats (`sguide bench fuzz` sends such messages to a driving robot)."""
+    import logging
+
+    from sguide.common.obs import ObsLayout
+    from sguide.common.transport.messages import ros_rejected_stat
+    from sguide.services.robot.inputs import RobotError, RobotInputs
+
+    _endpoint, session = router
+    log = logging.getLogger("test-inputs")
+    link = RosLink(session, LinkConfig("bridge", "", 0, "test_actor"), log)
+    inputs = RobotInputs(link, ObsLayout(kind="laser", stack=1), 0.3, log)
+    try:
+        twist = r.encode_twist(0.0, 0.0)
+        session.put(keys.ROS_DEPTH_IMAGE, twist)
+        wait_until("the Twist on the image topic", lambda: inputs.image_sub.dropped == 1, 30,
+                   refresh=inputs.pump)  # fmt: skip
+        with pytest.raises(RobotError, match="camera/depth/image_raw: wrong message type"):
+            inputs.check_setup(time.monotonic())
+        inputs.driving = True
+        session.put(keys.ROS_DEPTH_IMAGE, twist)
+        wait_until("the second Twist", lambda: inputs.image_sub.dropped == 2, 30,
+                   refresh=inputs.pump)  # fmt: skip
+        inputs.check_setup(time.monotonic())  # no error: driving
+        counts = {t: s.dropped for t, s in inputs.by_topic().items()}
+        assert counts == {t: 2 * (t == keys.ROS_DEPTH_IMAGE) for t in keys.ROS_TOPICS
+                          if t != keys.ROS_CMD_VEL}  # fmt: skip
+        assert ros_rejected_stat(keys.ROS_DEPTH_IMAGE) == "ros_rejected.camera_depth_image_raw"
+    finally:
+        inputs.close()
+        link.close()

@@ -68,6 +68,14 @@ SAMPLE_STATUSES = ("ok", "not_ready", "rate_limited")
 N_CONTROLLERS = 3
 
 
+def ros_rejected_stat(topic: str) -> str:
+    """The robot actor's stats value (services/robot/source.py): the messages on ROS 2
+    `topic` (keys.ROS_*) it dropped: not decodable, of a wrong type, or refused by its
+    checks (services/robot/inputs.py `refusal`). ``dropped`` is their sum. A slash of the
+    topic becomes ``_`` (stats names are flat: ``ros_rejected.camera_depth_image_raw``)."""
+    return "ros_rejected." + topic.replace("/", "_")
+
+
 # ----------------------------------------------------------------------------- messages
 
 

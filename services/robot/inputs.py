@@ -21,7 +21,7 @@ from sguide.common.obs import ObsLayout
 from sguide.common.transport import keys
 from sguide.common.transport import ros2 as r
 from sguide.services.robot.depth import depth_frame
-from sguide.services.robot.link import RosLink
+from sguide.services.robot.link import RosLink, RosSubscriber
 from sguide.services.robot.observe import (
     GOAL_FRAMES,
     Localisation,
@@ -38,6 +38,17 @@ class RobotError(RuntimeError):
     """A robot set-up the actor cannot drive (wrong message type, wrong sensor): one line."""
 
 
+def refusal(topic: str, msg: object) -> str | None:
+    """Why the actor drops a decoded message of `topic` (its frame), or None: it takes it.
+    The actor's checks beyond the decoder's, made on every message its subscriptions take
+    (`sguide bench fuzz` tells valid mutations by them too)."""
+    if topic == keys.ROS_AMCL_POSE and msg.frame != "map":
+        return f"amcl_pose in frame {msg.frame!r}, not map"
+    if topic == keys.ROS_GOAL_POSE and msg.frame not in GOAL_FRAMES:
+        return f"goal in frame {msg.frame!r}, not one of {GOAL_FRAMES}"
+    return None
+
+
 class RobotInputs:
     """The robot's topics, taken by `pump`; the newest frame, pose and goal."""
 
@@ -46,11 +57,15 @@ class RobotInputs:
     ) -> None:
         self.layout, self.watchdog_s, self.log = layout, watchdog_s, log
         self.depth = layout.kind == "depth"
-        self.scan_sub = link.subscriber(keys.ROS_SCAN, r.LASER_SCAN)
-        self.image_sub = link.subscriber(keys.ROS_DEPTH_IMAGE, r.IMAGE)
-        self.odom_sub = link.subscriber(keys.ROS_ODOM, r.ODOMETRY)
-        self.goal_sub = link.subscriber(keys.ROS_GOAL_POSE, r.POSE_STAMPED)
-        self.amcl_sub = link.subscriber(keys.ROS_AMCL_POSE, r.POSE_COV_STAMPED)
+
+        def sub(topic: str, msgtype: str) -> RosSubscriber:
+            return link.subscriber(topic, msgtype, check=lambda msg: refusal(topic, msg))
+
+        self.scan_sub = sub(keys.ROS_SCAN, r.LASER_SCAN)
+        self.image_sub = sub(keys.ROS_DEPTH_IMAGE, r.IMAGE)
+        self.odom_sub = sub(keys.ROS_ODOM, r.ODOMETRY)
+        self.goal_sub = sub(keys.ROS_GOAL_POSE, r.POSE_STAMPED)
+        self.amcl_sub = sub(keys.ROS_AMCL_POSE, r.POSE_COV_STAMPED)
         self.sensor_sub = self.image_sub if self.depth else self.scan_sub
         self.other_sub = self.scan_sub if self.depth else self.image_sub
         self.local = Localisation()
@@ -61,6 +76,7 @@ class RobotInputs:
         self.sensor_at = self.odom_at = -math.inf
         self.sensor_interval = 0.1  # measured between frames
         self.goal: r.Pose2D | None = None
+        self.driving = False  # an episode has started: the set-up is past its start-up checks
         self.started = time.monotonic()
         self._next_report = self.started + REPORT_EVERY_S
         self._counted = {sub.key: 0 for sub in self.subs()}  # received at the last report
@@ -78,17 +94,12 @@ class RobotInputs:
         if odom is not None:
             self.local.take_odom(odom)
             self.odom_at = now
-        amcl = self.amcl_sub.poll()
+        amcl = self.amcl_sub.poll()  # in the map frame (`refusal` dropped the others)
         if amcl is not None:
-            if amcl.frame != "map":
-                self.amcl_sub.reject(
-                    self.amcl_sub.key, f"amcl_pose in frame {amcl.frame!r}, not map"
-                )
-            else:
-                first = not self.local.amcl
-                self.local.take_amcl(amcl)
-                if first and self.local.amcl:
-                    self.log.info("amcl_pose arrived: localising in the map frame from now on")
+            first = not self.local.amcl
+            self.local.take_amcl(amcl)
+            if first and self.local.amcl:
+                self.log.info("amcl_pose arrived: localising in the map frame from now on")
         goal = self.goal_sub.poll()
         if goal is not None:
             self.take_goal(goal)
@@ -109,11 +120,7 @@ class RobotInputs:
         return True
 
     def take_goal(self, goal: r.Pose2D) -> None:
-        if goal.frame not in GOAL_FRAMES:
-            self.goal_sub.reject(
-                self.goal_sub.key, f"goal in frame {goal.frame!r}, not one of {GOAL_FRAMES}"
-            )
-            return
+        """A new goal (in one of GOAL_FRAMES: the subscription refused the others)."""
         if not same_goal(goal, self.goal):
             self.log.info("new goal (%.2f, %.2f) in the %s frame", goal.x, goal.y, goal.frame)
             if goal.frame == "map" and not self.local.amcl:
@@ -175,7 +182,11 @@ class RobotInputs:
         )
 
     def check_setup(self, now: float) -> None:
-        """Start-up faults that no waiting can cure: one clear error."""
+        """Start-up faults that no waiting can cure: one clear error. Once the robot has
+        driven, a message of the wrong type (on a topic with no valid one yet: amcl_pose,
+        the other sensor's) is a bad message like any other: dropped and counted."""
+        if self.driving:
+            return
         for sub in self.subs():
             if sub.wrong_type and not sub.received:
                 raise RobotError(f"topic {sub.key}: {sub.wrong_type}")
@@ -191,7 +202,17 @@ class RobotInputs:
             )
 
     def subs(self) -> list:
-        return [self.scan_sub, self.image_sub, self.odom_sub, self.goal_sub, self.amcl_sub]
+        return list(self.by_topic().values())
+
+    def by_topic(self) -> dict[str, RosSubscriber]:
+        """The subscriptions by ROS topic name (keys.ROS_*)."""
+        return {
+            keys.ROS_SCAN: self.scan_sub,
+            keys.ROS_DEPTH_IMAGE: self.image_sub,
+            keys.ROS_ODOM: self.odom_sub,
+            keys.ROS_GOAL_POSE: self.goal_sub,
+            keys.ROS_AMCL_POSE: self.amcl_sub,
+        }
 
     def close(self) -> None:
         for sub in self.subs():

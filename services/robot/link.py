@@ -12,9 +12,10 @@
   listen on every type of the name, so a topic of the wrong type is told apart by its key.
   The entity gid is rmw_zenoh's: XXH3-128 of the entity's liveliness key (`r.entity_gid`).
 
-Receiving never raises: a payload that does not decode (common.transport.ros2.decode), or
-arrives on a key of another type, is dropped, counted by reason and logged with its key
-(messages.Rejects); the last such error is kept for the start-up report.
+Receiving never raises: a payload that does not decode (common.transport.ros2.decode),
+arrives on a key of another type or fails the receiver's own check is dropped, counted by
+reason and logged with its key (messages.Rejects); the last such error is kept for the
+start-up report.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from __future__ import annotations
 import itertools
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import zenoh
@@ -37,6 +39,12 @@ NODE_ID = 0
 QOS_SENSOR = "2::,5:,:,,"
 QOS_DEFAULT = "::,10:,:,,"
 SENSOR_TOPICS = (keys.ROS_SCAN, keys.ROS_ODOM, keys.ROS_DEPTH_IMAGE)
+# Samples a subscription keeps, newest only. The actor drains them every few ms (a poll
+# takes the newest valid one), so the size costs nothing in steady state; it bounds a burst
+# of bad messages that are each seen and counted rather than overwritten unseen. `sguide
+# bench fuzz` sends windows of a quarter of it: at 8 (2 per round trip of its stats), its
+# 10,000 per topic would take about four times as long.
+SUBSCRIBER_RING = 32
 
 
 @dataclass
@@ -108,13 +116,20 @@ class RosLink:
         pub = bus.declare_publisher(self.session, key, block=False, express=True)
         return RosPublisher(key, pub, gid)
 
-    def subscriber(self, topic: str, msgtype: str, capacity: int = 8) -> RosSubscriber:
+    def subscriber(
+        self,
+        topic: str,
+        msgtype: str,
+        capacity: int = SUBSCRIBER_RING,
+        check: Callable[[object], str | None] | None = None,
+    ) -> RosSubscriber:
+        """Its newest messages, decoded; `check(msg)`: why a decoded one is refused, or None."""
         if self.rmw:
             self._token("MS", topic, msgtype)
         key = self.key(topic, msgtype, any_type=True)
         inbox = bus.Inbox.subscribe(self.session, key, capacity=capacity, latest_only=True)
         expected = r.dds_type_name(msgtype) if self.rmw else None
-        return RosSubscriber(key, msgtype, inbox, self.rejects, expected)
+        return RosSubscriber(key, msgtype, inbox, self.rejects, expected, check)
 
     def close(self) -> None:
         for token in self._tokens:
@@ -143,13 +158,16 @@ class RosPublisher:
 
 @dataclass
 class RosSubscriber:
-    """Decoded messages of one topic; `poll` returns the newest valid one (or None)."""
+    """Decoded messages of one topic; `poll` returns the newest valid one (or None). Every
+    message that does not decode or fails `check` is rejected (counted), in whatever batch."""
 
     key: str
     msgtype: str
     inbox: bus.Inbox
     rejects: Rejects
     dds_type: str | None  # rmw-zenoh: the type chunk a sample's key must carry
+    # the receiver's own checks of a decoded message (each one, not just a poll's newest)
+    check: Callable[[object], str | None] | None = None
     received: int = 0
     dropped: int = 0
     wrong_type: str = ""  # the last wrong message type seen (for a clear error)
@@ -162,9 +180,11 @@ class RosSubscriber:
                 got = parts[-2] if len(parts) >= 3 else "?"
                 return self.reject(key, f"wrong message type: expected {self.msgtype}, got {got}")
         try:
-            return r.decode(payload, self.msgtype)
+            msg = r.decode(payload, self.msgtype)
         except r.RosDecodeError as e:
             return self.reject(key, str(e))
+        problem = self.check(msg) if self.check is not None else None
+        return self.reject(key, problem) if problem else msg
 
     def reject(self, key: str, problem: str) -> None:
         self.dropped += 1

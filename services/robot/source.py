@@ -40,6 +40,7 @@ from sguide.common.obs import ObsLayout
 from sguide.common.sim import layout_for, resolve_world
 from sguide.common.sim.world import ROBOT_RADIUS
 from sguide.common.transport import keys
+from sguide.common.transport import messages as m
 from sguide.common.transport import ros2 as r
 from sguide.services.robot.inputs import RobotError, RobotInputs
 from sguide.services.robot.link import LinkConfig, RosLink
@@ -177,6 +178,7 @@ class Ros2Source:
             self.inputs.report(waiting_for_goal=not new_goal)
             self.wait(POLL_S)
         self.episode_goal = self.inputs.goal
+        self.inputs.driving = True
         self.steps = 0
         self.halted = False
         gx, gy, self.distance = goal_local(self.pose(), self.episode_goal)
@@ -266,6 +268,7 @@ class Ros2Source:
             "zero_twists": self.zero_twists,
             "estops": self.estops,
             "dropped": sum(s.dropped for s in self.inputs.subs()),
+            **{m.ros_rejected_stat(t): s.dropped for t, s in self.inputs.by_topic().items()},
             "latency_p50_ms": float(np.percentile(lat, 50) * 1e3),
             "latency_p99_ms": float(np.percentile(lat, 99) * 1e3),
         }

@@ -15,38 +15,74 @@ subscribers (weights: a ring of 16, limiter: 64, services/actor/transport.py) ge
 half their ring of uncounted messages at a time, so none is overwritten unseen; the queued
 ones at most `WINDOW_QUEUED`.
 
+The robot phase (off with ``--no-robot``): `sguide robot-sim` in the stack's world and a
+robot actor (``sguide actor --robot ros2 --live``, id `ROBOT_ACTOR`) join the run as soon as
+the stack is warm; once it drives, each ROS 2 topic it subscribes to (`ROS_TOPICS`: scan,
+odom, goal_pose, amcl_pose and the depth image, bridge keys) gets `--messages` mutations
+(`CdrMutator`) of a valid CDR message of its type. Valid is what the actor takes: the
+project's ROS 2 decoder and the actor's own checks (services/robot/inputs.py `refusal`).
+The robot actor alone counts them (its ``ros_rejected.<topic>``, messages.ros_rejected_stat),
+a quarter of its subscription's ring at a time (robot-sim publishes there too).
+
 The last line is one JSON object: ``{"sent", "rejected", "crashes", "services_alive",
 "training_advanced", "valid_skipped", "rss_growth_max_mb", "per_key": {key: {"sent",
 "rejected", "not_counted", "by_receiver", "valid_skipped", "decoder_errors",
 "sample_ok_replies" (sample only)}}}``. Per key, `rejected` is the least any receiver
 counted and `not_counted` the rest of `sent`: 0 on the queued keys; on the latest-only ones
-(weights, limiter) what a receiver's ring replaced before it looked (see `STALL_S`).
-`crashes`: service processes that exited or were restarted by supervisord during the
-fuzzing; `training_advanced`: the learner's step grew meanwhile; `rss_growth_max_mb`: the
-largest growth of a service's resident memory meanwhile (training grows it too).
+(weights, limiter, the ROS keys) what a receiver's ring replaced before it looked (see
+`STALL_S`). The ROS keys are named ``ros_scan``, ``ros_odom``, ... (`ROS_KEY_NAMES`).
+`crashes`: service processes (robot-sim and the robot actor included) that exited or were
+restarted by supervisord during the fuzzing; `services_alive`: those still running;
+`training_advanced`: the learner's step grew meanwhile; `rss_growth_max_mb`: the largest
+growth of a stack service's resident memory meanwhile (training grows it too).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import math
+import shutil
+import signal
+import subprocess
 import sys
+import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from sguide.bench.mutate import Mutator
+from sguide.bench.mutate import CdrMutator, Mutator
 from sguide.bench.soak import rss_mb, service_pids
 from sguide.bench.stack import warm_stack
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
+from sguide.common.transport import ros2 as r
 from sguide.services.actor.transport import LIMITER_RING, WEIGHTS_RING
+from sguide.services.robot.inputs import refusal
+from sguide.services.robot.link import SUBSCRIBER_RING
 
 FUZZ_ACTOR = 9999  # an actor id no real actor of the stack has
+ROBOT_ACTOR = 9998  # the robot actor's id in the run (none of the stack's actors has it)
+ROBOT_INSTANCE = ("actor", str(ROBOT_ACTOR))  # as the stats name it
 KEY_NAMES = ("transitions", "episodes", "priorities", "sample", "weights", "limiter")
+# The robot actor's subscriptions (services/robot/inputs.py): the depth image too, which a
+# laser actor watches to tell a wrong sensor apart.
+ROS_TOPICS = {
+    "ros_scan": (keys.ROS_SCAN, r.LASER_SCAN),
+    "ros_odom": (keys.ROS_ODOM, r.ODOMETRY),
+    "ros_goal_pose": (keys.ROS_GOAL_POSE, r.POSE_STAMPED),
+    "ros_amcl_pose": (keys.ROS_AMCL_POSE, r.POSE_COV_STAMPED),
+    "ros_depth_image": (keys.ROS_DEPTH_IMAGE, r.IMAGE),
+}
+ROS_KEY_NAMES = tuple(ROS_TOPICS)
+# ... to a robot actor's subscription (latest-only, services/robot/link.py): a quarter of
+# its ring, as robot-sim keeps publishing on every key (odom at 25 Hz: 24 slots are ~1 s).
+WINDOW_ROS = SUBSCRIBER_RING // 4
 WINDOW_QUEUED = 256  # uncounted messages in flight to a FIFO subscriber / queryable
 # ... to a latest-only one: half its ring (real messages arrive there too).
 WINDOW_WEIGHTS = WEIGHTS_RING // 2
@@ -55,7 +91,10 @@ WINDOW_LIMITER = LIMITER_RING // 2
 # latest-only ring is refilled by the real senders within ~0.2 s (limiter every 50 ms)
 # whenever its reader pauses (an actor's episode reset): a fuzz message in it then is
 # replaced unseen, by design of newest-only delivery.
-STALL_S = {"queued": 10.0, "latest": 1.5}
+# The robot actor drains its subscriptions every few ms but can be held off the CPU (a
+# learner's weights loading, a loaded machine): its rings (WINDOW_ROS) are deep enough for
+# that, so it is waited for longer.
+STALL_S = {"queued": 10.0, "latest": 1.5, "robot": 5.0}
 STATS_EVERY_S = 0.05  # the services' stats interval during the bench (the counters' feedback)
 
 # ----------------------------------------------------------------------------- targets
@@ -74,6 +113,9 @@ class Target:
     window: int
     latest_only: bool = False  # its receivers keep only the newest few (a ring)
     query: bool = False  # a `get` with the payload instead of a put
+    robot: bool = False  # counted by the robot actor alone (the others: by all but it)
+    mutator: Callable[[int], Any] | None = None  # seed -> a mutator (default: `Mutator`)
+    invalid: tuple[type[Exception], ...] = (m.MessageError,)  # what `decode` raises: rejected
 
 
 def targets(run_id: str, obs_dim: int) -> list[Target]:
@@ -164,6 +206,84 @@ def targets(run_id: str, obs_dim: int) -> list[Target]:
     ]
 
 
+def ros_targets() -> list[Target]:
+    """The robot actor's ROS 2 subscriptions (bridge keys, no namespace: robot-sim's), each
+    with a valid CDR message of its type, made by the project's encoders; the mutations
+    add another type's valid message and the type's own bad cases. Valid is what the actor
+    takes: it decodes (common/transport/ros2.py) and passes its `refusal` checks."""
+    t, f32 = time.time(), np.float32
+    inc = 2 * math.pi / 360
+    valid = {
+        keys.ROS_SCAN: r.encode_scan(t, "laser", -math.pi, inc, 0.12, 3.5, np.full(360, 2.0)),
+        keys.ROS_ODOM: r.encode_odometry(t, 1.0, 2.0, 0.3, 0.1, 0.2),
+        keys.ROS_GOAL_POSE: r.encode_pose_stamped(t, "odom", 1.5, 0.5),
+        keys.ROS_AMCL_POSE: r.encode_pose_cov_stamped(t, "map", 1.0, 1.0, 0.2),
+        keys.ROS_DEPTH_IMAGE: r.encode_image(t, "camera", np.ones((6, 8), f32), "32FC1"),
+    }
+    nan, inf = float("nan"), float("inf")
+    bad_fields = {
+        keys.ROS_SCAN: [
+            r.encode_scan(t, "laser", -math.pi, 0.0, 0.12, 3.5, np.full(360, 2.0)),
+            r.encode_scan(t, "laser", -math.pi, inc, 3.5, 0.12, np.full(360, 2.0)),
+            r.encode_scan(t, "laser", nan, inc, 0.12, 3.5, np.full(360, 2.0)),
+            r.encode_scan(t, "laser", -math.pi, inc, 0.12, inf, np.full(360, 2.0)),
+            r.encode_scan(t, "laser", -math.pi, inc, 0.12, 3.5, np.zeros(0)),
+        ],
+        keys.ROS_ODOM: [
+            r.encode_odometry(t, nan, 2.0, 0.3, 0.1, 0.2),
+            r.encode_odometry(t, 1.0, 2.0, nan, 0.1, 0.2),
+            r.encode_odometry(t, 1.0, 2.0, 0.3, inf, 0.2),
+            r.encode_odometry(t, 1.0, 2.0, 0.3, 0.1, -inf),
+        ],
+        keys.ROS_GOAL_POSE: [
+            r.encode_pose_stamped(t, "base_link", 1.5, 0.5),
+            r.encode_pose_stamped(t, "", 1.5, 0.5),
+            r.encode_pose_stamped(t, "odom", nan, 0.5),
+            r.encode_pose_stamped(t, "map", 1.5, inf),
+        ],
+        keys.ROS_AMCL_POSE: [
+            r.encode_pose_cov_stamped(t, "odom", 1.0, 1.0, 0.2),
+            r.encode_pose_cov_stamped(t, "map", inf, 1.0, 0.2),
+            r.encode_pose_cov_stamped(t, "map", 1.0, 1.0, nan),
+        ],
+        keys.ROS_DEPTH_IMAGE: [
+            r.encode_image(t, "camera", np.ones((0, 8), f32), "32FC1"),
+            r.encode_image(t, "camera", np.ones((6, 0), f32), "32FC1"),
+        ],
+    }
+    twist = r.encode_twist(0.1, 0.2)  # the actor's own output type, on one of its inputs
+
+    def check(topic: str, msgtype: str) -> Callable[[bytes], Any]:
+        def decode(payload: bytes) -> Any:
+            msg = r.decode(payload, msgtype)
+            problem = refusal(topic, msg)
+            if problem:
+                raise r.RosDecodeError(problem)
+            return msg
+
+        return decode
+
+    def mutator(topic: str) -> Callable[[int], CdrMutator]:
+        others = [v for k, v in valid.items() if k != topic] + [twist]
+        return lambda seed: CdrMutator(valid[topic], seed, others, bad_fields[topic])
+
+    return [
+        Target(
+            name,
+            keys.ros_topic(topic),
+            valid[topic],
+            check(topic, msgtype),
+            [("actor", m.ros_rejected_stat(topic))],
+            WINDOW_ROS,
+            latest_only=True,
+            robot=True,
+            mutator=mutator(topic),
+            invalid=(r.RosDecodeError,),
+        )
+        for name, (topic, msgtype) in ROS_TOPICS.items()
+    ]
+
+
 # ----------------------------------------------------------------------------- fuzzing
 
 
@@ -178,28 +298,29 @@ class KeyResult:
     decoder_errors: list[str] = field(default_factory=list)  # not a MessageError: a bug
 
 
-def _counts(watch: Any, counters: list[tuple[str, str]]) -> dict[str, float]:
-    """{"service/id counter": value} of every instance's newest stats."""
+def _counts(watch: Any, target: Target) -> dict[str, float]:
+    """{"service/id counter": value} of every receiving instance's newest stats (the robot
+    actor's alone for a ROS key; every other instance for the rest)."""
     watch.update()
     return {
         f"{svc}/{i} {name}": s.message.values.get(name, 0.0)
         for (svc, i), s in watch.seen.items()
-        for service, name in counters
-        if svc == service
+        for service, name in target.counters
+        if svc == service and ((svc, i) == ROBOT_INSTANCE) == target.robot
     }
 
 
 def fuzz_key(session: Any, watch: Any, target: Target, n: int, seed: int) -> KeyResult:
     """Send `n` invalid mutations of `target`'s message; wait until each receiver counts them."""
     res = KeyResult()
-    base = _counts(watch, target.counters)
-    mutator = Mutator(target.valid, seed)
+    base = _counts(watch, target)
+    mutator = target.mutator(seed) if target.mutator else Mutator(target.valid, seed)
     pub = None if target.query else bus.declare_publisher(session, target.key)
     pending: list[bus.PendingQuery] = []
-    stall_s = STALL_S["latest" if target.latest_only else "queued"]
+    stall_s = STALL_S["robot" if target.robot else "latest" if target.latest_only else "queued"]
 
     def progress() -> int:
-        now = _counts(watch, target.counters)
+        now = _counts(watch, target)
         res.by_receiver = {k: int(now.get(k, 0) - v) for k, v in base.items()}
         return min(res.by_receiver.values(), default=0)
 
@@ -230,7 +351,7 @@ def fuzz_key(session: Any, watch: Any, target: Target, n: int, seed: int) -> Key
                     target.decode(payload)
                 res.valid_skipped += 1
                 continue
-            except m.MessageError:
+            except target.invalid:
                 pass
             except Exception as e:  # the service's decode would raise it too: report, send
                 res.decoder_errors.append(f"{mutation}: {type(e).__name__}: {e}"[:200])
@@ -252,13 +373,102 @@ def fuzz_key(session: Any, watch: Any, target: Target, n: int, seed: int) -> Key
     return res
 
 
+# ----------------------------------------------------------------------------- the robot
+
+
+@dataclass
+class Robot:
+    """`sguide robot-sim` and a robot actor (`--live`) joined to the stack's run."""
+
+    procs: dict[str, subprocess.Popen]  # "robot-sim", "robot-actor"
+    logs: Path
+
+    def alive(self) -> list[str]:
+        return [name for name, proc in self.procs.items() if proc.poll() is None]
+
+    def tail(self, name: str) -> str:
+        return (self.logs / f"{name}.log").read_text(errors="replace")[-2000:]
+
+
+@contextlib.contextmanager
+def robot_joined(cfg: Any, endpoint: str, run_id: str, seed: int) -> Iterator[Robot]:
+    """robot-sim in the stack's world (amcl_pose on, goal after goal) and the robot actor
+    ROBOT_ACTOR of run `run_id`, driving with the learner's step-0 policy until the
+    learner's weights come (as tests/test_robot_e2e.py runs them); stopped on the way out.
+    The logs stay in a temp folder when a process ended early."""
+    from sguide.common.nets import initial_policy_weights
+    from sguide.common.policy_file import save_policy_file
+    from sguide.common.sim import layout_for
+
+    logs = Path(tempfile.mkdtemp(prefix="sguide-fuzz-robot-"))
+    policy = logs / "policy.safetensors"
+    save_policy_file(
+        policy, initial_policy_weights(layout_for(cfg.sim, cfg.sim.world), cfg, 0), cfg
+    )
+    sguide = [sys.executable, "-m", "sguide.cli"]
+    commands = {
+        "robot-sim": [*sguide, "robot-sim", "--connect", endpoint, "--world", cfg.sim.world,
+                      "--goals", "100000", "--goal-timeout", "30", "--amcl", "--seed", str(seed)],
+        "robot-actor": [*sguide, "actor", "--robot", "ros2", "--connect", endpoint,
+                        "--policy", str(policy), "--live", "--run-id", run_id,
+                        "--id", str(ROBOT_ACTOR), "--run-dir", str(logs / "run"),
+                        "--set", f"actor.stats_every_s={STATS_EVERY_S}",
+                        # a loaded machine holds processes off the CPU: no watchdog stops
+                        "--set", "actor.ros_watchdog_s=1.5"],
+    }  # fmt: skip
+    robot = Robot({}, logs)
+    try:
+        for name, cmd in commands.items():
+            with (logs / f"{name}.log").open("w") as out:
+                robot.procs[name] = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
+        yield robot
+    finally:
+        for proc in robot.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in robot.procs.values():
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(10)
+        if all(proc.returncode == 0 for proc in robot.procs.values()):
+            shutil.rmtree(logs, ignore_errors=True)
+        else:
+            print(f"  robot logs kept in {logs}", flush=True)
+
+
+def wait_for_robot(watch: Any, robot: Robot, timeout: float) -> None:
+    """Until the robot actor drives (its first episode began: past the start-up checks,
+    services/robot/inputs.py) and reports its stats; RuntimeError naming why not."""
+    deadline = time.monotonic() + timeout
+    while True:
+        watch.update()
+        seen = watch.seen.get(ROBOT_INSTANCE)
+        values = seen.message.values if seen is not None else {}
+        if values.get("robot") == 1 and values.get("commands", 0) > 0:
+            return
+        ended = [name for name in robot.procs if name not in robot.alive()]
+        if ended or time.monotonic() > deadline:
+            name = ended[0] if ended else "robot-actor"
+            why = f"{name} exited" if ended else f"the robot actor did not drive in {timeout:g} s"
+            raise RuntimeError(f"{why}; its log ends:\n{robot.tail(name)}")
+        time.sleep(0.1)
+
+
 # ----------------------------------------------------------------------------- the stack
 
 
 def run_fuzz(
-    messages: int, actors: int, seed: int, warmup: float, overrides: list[str]
+    messages: int,
+    actors: int,
+    seed: int,
+    warmup: float,
+    overrides: list[str],
+    robot: bool = True,
 ) -> dict[str, Any]:
-    """Start the stack, fuzz every key while it trains, stop it (always); the figures."""
+    """Start the stack (and, with `robot`, robot-sim and a robot actor joined to its run),
+    fuzz every key while it trains, stop it (always); the figures."""
     from sguide.common.config import load_config
     from sguide.common.sim import layout_for
 
@@ -276,13 +486,26 @@ def run_fuzz(
             and (snap["learner_step"] or 0) > 0
         )
 
-    with warm_stack("fuzz", actors, overrides, warmup, ready) as (stack, run_id, session, watch):
+    with (
+        warm_stack("fuzz", actors, overrides, warmup, ready) as (stack, run_id, session, watch),
+        contextlib.ExitStack() as robot_stack,
+    ):
         snap = watch.snapshot()
         pids = service_pids(stack)
         rss0 = {name: rss_mb(pid) for name, pid in pids.items()}
         step0 = snap["learner_step"]
+        # the robot starts now and warms up while the stack's keys are fuzzed
+        bot = (
+            robot_stack.enter_context(robot_joined(cfg, stack.opts.endpoint, run_id, seed))
+            if robot
+            else None
+        )
         per_key: dict[str, KeyResult] = {}
-        for i, target in enumerate(targets(run_id, obs_dim)):
+        stack_keys = targets(run_id, obs_dim)
+        for i, target in enumerate(stack_keys + (ros_targets() if robot else [])):
+            if target.robot and bot is not None and i == len(stack_keys):
+                wait_for_robot(watch, bot, warmup)
+                print(f"  robot actor {ROBOT_ACTOR} driving; its ROS 2 topics:", flush=True)
             t0 = time.monotonic()
             per_key[target.name] = r = fuzz_key(session, watch, target, messages, seed + i)
             print(
@@ -298,7 +521,11 @@ def run_fuzz(
         step1 = watch.snapshot()["learner_step"] or 0
         after = service_pids(stack)
         rss_growth = {name: rss_mb(pid) - rss0[name] for name, pid in pids.items()}
-    crashed = sorted(name for name, pid in pids.items() if after.get(name) != pid)
+        robot_alive = bot.alive() if bot is not None else []
+        robot_ended = sorted(set(bot.procs) - set(robot_alive)) if bot is not None else []
+        for name in robot_ended:
+            print(f"  {name} ended; its log ends:\n{bot.tail(name)}", flush=True)
+    crashed = sorted(name for name, pid in pids.items() if after.get(name) != pid) + robot_ended
     if crashed:
         print(f"  exited or restarted during the fuzzing: {', '.join(crashed)}", flush=True)
     print(f"  learner step {step0} -> {step1}", flush=True)
@@ -308,7 +535,7 @@ def run_fuzz(
         "sent": sum(r.sent for r in per_key.values()),
         "rejected": sum(r.rejected for r in per_key.values()),
         "crashes": len(crashed),
-        "services_alive": sum(name in after for name in pids),
+        "services_alive": sum(name in after for name in pids) + len(robot_alive),
         "training_advanced": step1 > step0,
         "valid_skipped": sum(r.valid_skipped for r in per_key.values()),
         "rss_growth_max_mb": round(max(rss_growth.values(), default=0.0), 1),
@@ -349,6 +576,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SECTION.KEY=VALUE",
         help="config override for the stack (repeatable)",
     )
+    p.add_argument(
+        "--no-robot",
+        action="store_true",
+        help="skip the robot phase (robot-sim and a robot actor joined to the run, its ROS 2 "
+        "topics fuzzed): to fuzz the stack's keys alone, sooner and without the robot's two "
+        "processes (a real-time pybullet sim among them) on a loaded machine",
+    )
     return p
 
 
@@ -363,7 +597,9 @@ def main(argv: list[str] | None = None) -> int:
         f"bench fuzz: {args.messages} mutated messages per key, {args.actors} actor(s)", flush=True
     )
     try:
-        result = run_fuzz(args.messages, args.actors, args.seed, args.warmup, args.set)
+        result = run_fuzz(
+            args.messages, args.actors, args.seed, args.warmup, args.set, robot=not args.no_robot
+        )
     except RuntimeError as e:
         print(f"sguide bench fuzz: {e}", file=sys.stderr)
         return 1

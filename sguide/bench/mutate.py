@@ -5,7 +5,8 @@ it here is safe) and breaks it one way: truncated, bit-flipped, a field of a wro
 wrong schema version, huge declared sizes (array shapes, a safetensors header length,
 msgpack headers declaring 4 G entries), NaN/inf, wrong array shapes, a missing field, a
 wrong kind, empty, random bytes. Some mutations still decode (a flipped bit in float
-data); the caller tells them apart with the project's decoder.
+data); the caller tells them apart with the project's decoder. `CdrMutator` does the same
+for the robot's ROS 2 messages (CDR), with the byte-level mutations and its own.
 """
 
 from __future__ import annotations
@@ -49,12 +50,14 @@ def _arrays(obj: dict) -> list[str]:
     return [k for k, v in obj.items() if isinstance(v, dict) and "shape" in v and "data" in v]
 
 
-class Mutator:
-    """Seeded mutations of one valid encoded message (msgpack, our own bytes)."""
+class ByteMutator:
+    """Seeded mutations of one valid message that need no knowledge of its format: the
+    byte-level ones, shared by `Mutator` (msgpack) and `CdrMutator` (ROS 2 CDR)."""
+
+    mutations: tuple[str, ...] = ("truncated", "bit_flip", "empty", "random_bytes")
 
     def __init__(self, valid: bytes, seed: int) -> None:
         self.valid = valid
-        self.obj = msgpack.unpackb(valid, raw=False)
         self.rng = np.random.default_rng(seed)
 
     def _pick(self, items: list) -> Any:
@@ -62,11 +65,8 @@ class Mutator:
 
     def mutate(self) -> tuple[str, bytes]:
         """(mutation name, payload)."""
-        name = self._pick(list(MUTATIONS))
+        name = self._pick(list(self.mutations))
         return name, getattr(self, name)()
-
-    def _pack(self, obj: dict) -> bytes:
-        return msgpack.packb(obj, use_bin_type=True)
 
     def truncated(self) -> bytes:
         return self.valid[: int(self.rng.integers(len(self.valid)))]
@@ -77,6 +77,25 @@ class Mutator:
             i = int(self.rng.integers(len(data)))
             data[i] ^= 1 << int(self.rng.integers(8))
         return bytes(data)
+
+    def empty(self) -> bytes:
+        return b""
+
+    def random_bytes(self) -> bytes:
+        return self.rng.bytes(int(self.rng.integers(1, 2048)))
+
+
+class Mutator(ByteMutator):
+    """Seeded mutations of one valid encoded message (msgpack, our own bytes)."""
+
+    mutations = MUTATIONS
+
+    def __init__(self, valid: bytes, seed: int) -> None:
+        super().__init__(valid, seed)
+        self.obj = msgpack.unpackb(valid, raw=False)
+
+    def _pack(self, obj: dict) -> bytes:
+        return msgpack.packb(obj, use_bin_type=True)
 
     def wrong_type(self) -> bytes:
         obj = copy.deepcopy(self.obj)
@@ -147,8 +166,63 @@ class Mutator:
         obj["kind"] = self._pick([k for k in m.KINDS if k != obj["kind"]] + ["", "x" * 200, 7])
         return self._pack(obj)
 
-    def empty(self) -> bytes:
-        return b""
 
-    def random_bytes(self) -> bytes:
-        return self.rng.bytes(int(self.rng.integers(1, 2048)))
+# A CDR payload: the 4-byte encapsulation header, then the message, each field aligned to
+# its size from the header's end (common/transport/ros2.py).
+_CDR_BODY = 4
+_HUGE_U32 = (2**31, 2**32 - 1, 2**24, 0x7FFFFFF0)
+_NOT_FINITE = (float("nan"), float("inf"), float("-inf"))
+
+
+class CdrMutator(ByteMutator):
+    """Seeded mutations of one valid ROS 2 message (CDR): the byte-level ones; a huge or
+    wrong length (a string's or sequence's declared size, at an aligned 4-byte slot); NaN
+    or inf in an aligned float32 / float64 slot; a valid message of another type
+    (`others`); and the type's own bad cases, built by the caller with the project's
+    encoders (`bad_fields`: a goal in an unknown frame, inconsistent scan angles ...)."""
+
+    mutations = (
+        "truncated",
+        "bit_flip",
+        "huge_size",
+        "not_finite",
+        "wrong_type",
+        "bad_field",
+        "empty",
+        "random_bytes",
+    )
+
+    def __init__(
+        self, valid: bytes, seed: int, others: list[bytes], bad_fields: list[bytes]
+    ) -> None:
+        if len(valid) < _CDR_BODY + 8 or not others:
+            raise ValueError("CdrMutator needs a CDR message of 12+ bytes and another type's")
+        super().__init__(valid, seed)
+        self.others, self.bad_fields = others, bad_fields
+
+    def _slot(self, size: int) -> int:
+        """A random `size`-aligned offset of the payload (CDR alignment)."""
+        slots = (len(self.valid) - _CDR_BODY) // size
+        return _CDR_BODY + size * int(self.rng.integers(slots))
+
+    def huge_size(self) -> bytes:
+        data = bytearray(self.valid)
+        i = self._slot(4)
+        old = int.from_bytes(data[i : i + 4], "little")
+        value = self._pick([*_HUGE_U32, old + 1, max(0, old - 1)])
+        data[i : i + 4] = int(value).to_bytes(4, "little")
+        return bytes(data)
+
+    def not_finite(self) -> bytes:
+        data = bytearray(self.valid)
+        dtype = self._pick(["<f4", "<f8"])
+        size = np.dtype(dtype).itemsize
+        i = self._slot(size)
+        data[i : i + size] = np.array([self._pick(list(_NOT_FINITE))], dtype).tobytes()
+        return bytes(data)
+
+    def wrong_type(self) -> bytes:
+        return self._pick(self.others)
+
+    def bad_field(self) -> bytes:
+        return self._pick(self.bad_fields) if self.bad_fields else self.not_finite()
