@@ -12,7 +12,7 @@ stack) read and write the same files, so either continues a run the other began:
 | ``policy.safetensors``                 | the newest DDPG policy              |
 | ``policy_best.safetensors``            | the best DDPG-alone evaluation      |
 | ``metrics.csv``, ``eval.csv``          | per-episode rows, evaluations       |
-| ``viz/*.rrd``                          | the Rerun recording, one file a process |
+| ``viz/*.rrd``                          | the Rerun recording, files per process |
 | ``outbox/actor-<id>-<incarnation>/``   | sguide actor: its sent chunks until the replay acknowledges them |
 | ``books/actor-<id>-<incarnation>.json``| sguide actor: what it has sent (services/books.py) |
 | ``logs/``, ``supervisord.conf``        | sguide up                           |

@@ -20,11 +20,14 @@ def test_a_one_minute_soak_samples_every_service_and_loses_nothing() -> None:
         actors=1,
         warmup_minutes=0.25,
         every_s=2.0,
-        overrides=["replay.min_size=300", "viz.sink=off"],
+        overrides=["replay.min_size=300", "replay.capacity=1000", "viz.sink=off"],
     )
     assert set(result["per_service"]) == SERVICES, result
+    # Counting began after the warm-up minutes and once the table was full (1000 rows,
+    # reached in seconds), well before the half-run limit.
+    assert 0.25 <= result["warmup_minutes"] < 0.5, result
     for name, s in result["per_service"].items():
-        assert s["samples"] >= 15, (name, s)  # 45 s after the warm-up, every 2 s
+        assert s["samples"] >= 15, (name, s)  # >= 30 s after the warm-up, every 2 s
         assert s["rss_mb_start"] > 10 and s["rss_mb_end"] > 10, (name, s)  # python + zenoh
         assert s["fds_start"] > 3 and s["fds_end"] > 3, (name, s)  # stdio + sockets
     growths = [s["rss_growth"] for s in result["per_service"].values()]

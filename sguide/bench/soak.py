@@ -7,9 +7,10 @@ resident memory (VmRSS in /proc/<pid>/status) and open file descriptors (/proc/<
 every `--every` seconds. Then it stops the stack and reads the run's books (what the
 actors sent against what the replay stored, services/books.py).
 
-Growth is measured after a warm-up (`--warmup-minutes`, default min(5, M/3)): the replay's
-table fills (its pages are touched as rows arrive), torch and numba allocate their caches
-and the Rerun batchers reach their working size in the first minutes. Per service, growth
+Growth is measured after a warm-up (`--warmup-minutes`, default min(5, M/3), and until the
+replay's table is full, at most M/2): the replay's table fills (its pages are touched as
+rows arrive), torch and numba allocate their caches and the Rerun batchers reach their
+working size in the first minutes. `warmup_minutes` in the result is when counting began. Per service, growth
 is the median of its last 3 samples against the median of its first 3 after the warm-up:
 RSS as a fraction (0.05 = 5 %), fds as a count. A service that supervisord restarted is
 counted in `restarts` and compared from its new process on.
@@ -110,16 +111,38 @@ def run_soak(
     def learning(watch: Any, snap: dict) -> bool:
         return snap["actors_alive"] == actors and (snap["learner_step"] or 0) > 0
 
+    from sguide.common.config import load_config
+
+    capacity = load_config(None, overrides).replay.capacity
     series: dict[str, Series] = {}
     restarts = 0
     with warm_stack("soak", actors, overrides, start_wait, learning) as (stack, _run, _s, watch):
         started = time.monotonic()
         warm_until = started + 60 * warmup_minutes
+        # The replay's table touches new pages until it is full: the warm-up lasts until
+        # then too (on a loaded machine that takes longer than `warmup_minutes`), but at
+        # most half the run, so that growth is always measured over something.
+        latest_warm = started + 30 * minutes
+        warm_at: float | None = None
         end = started + 60 * minutes
         next_line = started
-        print(f"  sampling every {every_s:g} s; growth counted after {warmup_minutes:.3g} min")
+        print(
+            f"  sampling every {every_s:g} s; growth counted after {warmup_minutes:.3g} min "
+            f"and once the replay holds its {capacity} rows (at most after {minutes / 2:.3g} min)"
+        )
         while True:
             now = time.monotonic()
+            if warm_at is None and now >= warm_until:
+                watch.update()
+                full = (watch.snapshot()["replay_size"] or 0) >= capacity
+                if full or now >= latest_warm:
+                    warm_at = now
+                    state = "full" if full else "not full yet"
+                    print(
+                        f"  [{(now - started) / 60:5.1f} min] warm (replay {state}): "
+                        "growth counted from here",
+                        flush=True,
+                    )
             if not stack.running():
                 raise RuntimeError(f"supervisord exited during the soak; logs: {stack.log_dir}")
             pids = service_pids(stack)
@@ -130,7 +153,7 @@ def run_soak(
                     s = None
                 if s is None:
                     s = series[name] = Series(pid)
-                if now >= warm_until:
+                if warm_at is not None:
                     s.rss.append(rss_mb(pid))
                     s.fds.append(open_fds(pid))
             if now >= next_line:
@@ -159,7 +182,7 @@ def run_soak(
             (v["fds_end"] - v["fds_start"] for v in per_service.values()), default=None
         ),
         "transitions_lost": books["transitions_lost"],
-        "warmup_minutes": round(warmup_minutes, 3),
+        "warmup_minutes": round((warm_at - started) / 60, 3) if warm_at else None,
         "actors": actors,
         "restarts": restarts,
         "env_steps": books["env_steps"],
