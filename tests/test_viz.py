@@ -65,6 +65,21 @@ def scripted_episode(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return poses, np.repeat(decisions, 5)[:n]
 
 
+def log_scripted_episode(
+    viz: Viz, episode: int, n: int, event: str, ret: float, pause_s: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Log `scripted_episode(n, seed=episode)` for actor 0 (goal (3, 3)), each step
+    `pause_s` apart; returns its (poses, controllers)."""
+    poses, ctl = scripted_episode(n, seed=episode)
+    viz.episode_start(0, episode, goal=(3, 3), pose=poses[0])
+    for t in range(n):
+        viz.step(0, poses[t + 1], int(ctl[t]))
+        if pause_s:
+            time.sleep(pause_s)
+    viz.episode_end(0, event, ret)
+    return poses, ctl
+
+
 def open_save(
     tmp_path: Path, run_id: str = "t1", service: str = "actor", instance: int | str = 0, **cfg
 ) -> Viz:
@@ -233,14 +248,10 @@ def test_services_share_one_recording_and_never_overwrite(tmp_path: Path) -> Non
 
 def test_the_map_keeps_the_last_episodes_and_the_recording_keeps_all(tmp_path: Path) -> None:
     viz = open_save(tmp_path, keep_episodes=2)
-    fed = {}
-    for ep in range(5):
-        poses, ctl = scripted_episode(10, seed=ep)
-        fed[ep] = (poses, ctl)
-        viz.episode_start(0, ep, goal=(3, 3), pose=poses[0])
-        for t in range(10):
-            viz.step(0, poses[t + 1], int(ctl[t]))
-        viz.episode_end(0, "reach" if ep == 2 else "crash", -5.0)
+    fed = {
+        ep: log_scripted_episode(viz, ep, 10, "reach" if ep == 2 else "crash", -5.0)
+        for ep in range(5)
+    }
     viz.close()
     rows = read_rrd(viz.path)
     slots = sorted(e for e in rows if e.startswith("world/actors/0/trajectory/"))
@@ -273,13 +284,8 @@ def test_a_saving_process_goes_on_in_numbered_files_and_loses_nothing(tmp_path: 
     viz.log_world(WORLD)
     fed = {}
     for ep in range(12):
-        poses, ctl = scripted_episode(60, seed=ep)
-        fed[ep] = (poses, ctl)
-        viz.episode_start(0, ep, goal=(3, 3), pose=poses[0])
-        for t in range(60):
-            viz.step(0, poses[t + 1], int(ctl[t]))
-            time.sleep(0.002)  # the max_hz slots come due: rows are logged as they go
-        viz.episode_end(0, "reach", 1.0)
+        # 2 ms apart: the max_hz slots come due, so rows are logged as they go
+        fed[ep] = log_scripted_episode(viz, ep, 60, "reach", 1.0, pause_s=0.002)
         viz.scalars({"learner/critic_loss": float(ep)}, ep, timeline="update")
     viz.close()
     files = viz.files
@@ -304,12 +310,7 @@ def test_a_saving_process_goes_on_in_numbered_files_and_loses_nothing(tmp_path: 
 def test_file_mb_zero_keeps_one_file(tmp_path: Path) -> None:
     viz = open_save(tmp_path, file_mb=0.0, max_hz=1000.0)
     for ep in range(4):
-        poses, ctl = scripted_episode(60, seed=ep)
-        viz.episode_start(0, ep, goal=(3, 3), pose=poses[0])
-        for t in range(60):
-            viz.step(0, poses[t + 1], int(ctl[t]))
-            time.sleep(0.002)
-        viz.episode_end(0, "crash", -1.0)
+        log_scripted_episode(viz, ep, 60, "crash", -1.0, pause_s=0.002)
     viz.close()
     assert viz.files == [tmp_path / "viz" / "actor-0.rrd"]
     assert sorted(p.name for p in (tmp_path / "viz").iterdir()) == ["actor-0.rrd"]

@@ -187,7 +187,7 @@ class Viz(ScalarLogging):
         self._file_stem = file_stem  # (service, instance): the names of the next files
         self._run_id = run_id
         self._world: Any = None  # the world logged, logged again at the top of each new file
-        self._next_size_check = 0.0
+        self._next_file_retry = 0.0  # after a failed new file, when to try again
         self._period = 1.0 / cfg.max_hz
         self._trajectory_period = max(self._period, 1.0 / cfg.trajectory_hz)
         self._actors: dict[Any, _Actor] = {}  # by the id callers pass (and by its name)
@@ -268,7 +268,7 @@ class Viz(ScalarLogging):
         written and the SDK frees the index it kept for it); a new stream per file would not
         do: rerun-sdk 0.46 keeps ~1.5 MB of every stream it opened (BENCHMARKS.md, soak)."""
         # Called at most at the max_hz rate (and per scalars call): one stat() each time.
-        if self.path is None or not self.cfg.file_mb or now < self._next_size_check:
+        if self.path is None or not self.cfg.file_mb or now < self._next_file_retry:
             return
         try:
             if self.path.stat().st_size < self.cfg.file_mb * 1e6:
@@ -284,7 +284,7 @@ class Viz(ScalarLogging):
             self._rec.set_sinks(rr.FileSink(str(path)), default_blueprint=default_blueprint())
         except Exception as e:  # a full disk, say: keep writing where it was
             warn_fallback(f"viz.file_mb: a new file {path}", e, f"going on in {self.path}")
-            self._next_size_check = now + 60.0
+            self._next_file_retry = now + 60.0
             return
         self.path = path
         self.files.append(path)

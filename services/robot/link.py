@@ -156,6 +156,19 @@ class RosPublisher:
         self._pub.undeclare()
 
 
+def decode_checked(
+    payload: bytes, msgtype: str, check: Callable[[object], str | None] | None
+) -> object:
+    """A subscription's message: decoded (common.transport.ros2.decode) and passed by the
+    receiver's `check`; RosDecodeError naming the problem otherwise (`sguide bench fuzz`
+    tells valid mutations by it too)."""
+    msg = r.decode(payload, msgtype)
+    problem = check(msg) if check is not None else None
+    if problem:
+        raise r.RosDecodeError(problem)
+    return msg
+
+
 @dataclass
 class RosSubscriber:
     """Decoded messages of one topic; `poll` returns the newest valid one (or None). Every
@@ -180,11 +193,9 @@ class RosSubscriber:
                 got = parts[-2] if len(parts) >= 3 else "?"
                 return self.reject(key, f"wrong message type: expected {self.msgtype}, got {got}")
         try:
-            msg = r.decode(payload, self.msgtype)
+            return decode_checked(payload, self.msgtype, self.check)
         except r.RosDecodeError as e:
             return self.reject(key, str(e))
-        problem = self.check(msg) if self.check is not None else None
-        return self.reject(key, problem) if problem else msg
 
     def reject(self, key: str, problem: str) -> None:
         self.dropped += 1

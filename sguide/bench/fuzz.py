@@ -64,7 +64,7 @@ from sguide.common.transport import messages as m
 from sguide.common.transport import ros2 as r
 from sguide.services.actor.transport import LIMITER_RING, WEIGHTS_RING
 from sguide.services.robot.inputs import refusal
-from sguide.services.robot.link import SUBSCRIBER_RING
+from sguide.services.robot.link import SUBSCRIBER_RING, decode_checked
 
 FUZZ_ACTOR = 9999  # an actor id no real actor of the stack has
 ROBOT_ACTOR = 9998  # the robot actor's id in the run (none of the stack's actors has it)
@@ -254,14 +254,7 @@ def ros_targets() -> list[Target]:
     twist = r.encode_twist(0.1, 0.2)  # the actor's own output type, on one of its inputs
 
     def check(topic: str, msgtype: str) -> Callable[[bytes], Any]:
-        def decode(payload: bytes) -> Any:
-            msg = r.decode(payload, msgtype)
-            problem = refusal(topic, msg)
-            if problem:
-                raise r.RosDecodeError(problem)
-            return msg
-
-        return decode
+        return lambda payload: decode_checked(payload, msgtype, lambda msg: refusal(topic, msg))
 
     def mutator(topic: str) -> Callable[[int], CdrMutator]:
         others = [v for k, v in valid.items() if k != topic] + [twist]

@@ -10,10 +10,10 @@ actors sent against what the replay stored, services/books.py).
 Growth is measured after a warm-up (`--warmup-minutes`, default min(5, M/3), and until the
 replay's table is full, at most M/2): the replay's table fills (its pages are touched as
 rows arrive), torch and numba allocate their caches and the Rerun batchers reach their
-working size in the first minutes. `warmup_minutes` in the result is when counting began. Per service, growth
-is the median of its last 3 samples against the median of its first 3 after the warm-up:
-RSS as a fraction (0.05 = 5 %), fds as a count. A service that supervisord restarted is
-counted in `restarts` and compared from its new process on.
+working size in the first minutes. `warmup_minutes` in the result is when counting began.
+Per service, growth is the median of its last 3 samples against the median of its first 3
+after the warm-up: RSS as a fraction (0.05 = 5 %), fds as a count. A service that
+supervisord restarted is counted in `restarts` and compared from its new process on.
 
 Last line, JSON: {"minutes", "rss_growth_max", "fds_growth_max", "transitions_lost",
 "warmup_minutes", "actors", "restarts", "env_steps", "learner_step", "chunks_sent",
