@@ -500,6 +500,22 @@ class LearnerServiceConfig:
     prefetch: int = _f(
         4, "Sample requests kept in flight to the replay (and batches queued).", check=positive
     )
+    batches_per_request: int = _f(
+        4,
+        "Batches asked for in one sample request; the replay sends up to that many in one "
+        "reply (fewer if its rate limiter allows fewer now), fed to the updates one by one. "
+        "1: one batch per request. Bounded by the message limits (messages.MAX_SAMPLE_BATCHES "
+        "batches, Limits.max_n transitions per reply; checked when the learner starts).",
+        check=positive,
+    )
+    priority_batches: int = _f(
+        4,
+        "Updates whose new priorities go to the replay in one message (always sent before "
+        "a checkpoint, while no batch is waiting, and at shutdown). 1: one message per "
+        "update. Bounded by Limits.max_n priorities per message (checked when the learner "
+        "starts).",
+        check=positive,
+    )
     checkpoint_every: int = _f(
         5000, "Updates between learner checkpoints (also written on shutdown).", check=positive
     )
@@ -604,6 +620,14 @@ class ActorServiceConfig:
         "Send a chunk again when the replay has not acknowledged it this long after it was sent "
         "(acks come within a log sync: a router outage lost it in flight).",
         check=positive,
+    )
+    deliver_s: float = _f(
+        600.0,
+        "With its step budget (--steps) done, at most this many seconds to wait for the replay "
+        "to acknowledge every sent chunk before exiting (sending again what was lost: a router "
+        "or replay restart, a replay that started late). What is still unacknowledged then "
+        "stays in the outbox folder for the next process of this actor id. 0: do not wait.",
+        check=non_negative,
     )
     drain_s: float = _f(
         3.0,

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import Stack, make_chunk, wait_until
+from helpers import START_TIMEOUT, Stack, make_chunk, wait_until
 
 from sguide.bench.faults import run_with_kills
 from sguide.common import tensorfile
@@ -230,6 +230,47 @@ def test_an_actor_killed_right_after_a_router_restart_loses_nothing(tmp_path: Pa
     assert re.search(r"delivering [1-9]\d* unacknowledged chunk\(s\) left by 1", actor_log)
     assert "delivered the" in actor_log
     assert not any((run_dir / "outbox").iterdir())  # every outbox delivered and deleted
+
+
+@pytest.mark.slow
+def test_an_actor_done_before_the_replay_starts_waits_for_it_and_loses_nothing(
+    tmp_path: Path, free_port: int
+) -> None:
+    """The replay starts only after an actor has taken its whole step budget (as under
+    `sguide up` on a loaded machine, where a replay took 39 s to start): the actor does not
+    exit with its chunks unacknowledged (it did, when no replay had been heard from), it
+    waits, says whom for, and once the replay is up sends them all again: every transition
+    stored once, the outbox folder gone."""
+    stack = Stack(tmp_path, free_port)
+    steps = 400
+    sets = ["--set", "viz.sink=off", "--set", "replay_service.stats_every_s=0.2"]
+    try:
+        stack.start_router()
+        actor = stack.start_service(
+            "actor", "actor", "--id", "0", "--steps", str(steps), *sets,
+            "--set", "actor.replay_wait_s=0", "--set", "actor.weights_wait_s=0",
+        )  # fmt: skip
+        wait_until(
+            "the actor to finish its budget and wait for a replay",
+            lambda: "none heard from yet" in stack.log("actor"),
+            START_TIMEOUT,
+            details=lambda: stack.log("actor")[-3000:],
+        )
+        assert actor.poll() is None, stack.log("actor")  # still there, holding its chunks
+        assert any((stack.run_dir / "outbox").iterdir())
+        stack.start_service("replay", "replay", *sets)
+        assert actor.wait(START_TIMEOUT) == 0, stack.log("actor")
+        stack.running.discard("actor")
+        stack.wait_for(
+            "the replay to hold every transition",
+            lambda: stack.values("replay").get("actor.0.transitions", 0) == steps,
+        )
+        r = stack.values("replay")
+        assert r["inserted"] == steps and r["actor.0.duplicates"] == 0, r
+        assert "not acknowledged" not in stack.log("actor")
+        assert not any((stack.run_dir / "outbox").iterdir())
+    finally:
+        stack.close()
 
 
 @pytest.mark.slow

@@ -232,7 +232,8 @@ def test_replay_drops_a_malformed_chunk_and_keeps_serving(tmp_path: Path, free_p
 @pytest.mark.slow
 def test_actor_stops_after_steps_and_stamps_its_chunks(tmp_path: Path, free_port: int) -> None:
     """No learner and no replay at all: the actor acts on its own weights and never waits
-    (no limiter to pace it); --steps ends it. Its Rerun file holds every step it took."""
+    (no limiter to pace it); --steps ends it (actor.deliver_s=0: it does not wait for a
+    replay to acknowledge its chunks). Its Rerun file holds every step it took."""
     stack = Stack(tmp_path, free_port)
     steps, chunk = 300, 40
     try:
@@ -253,6 +254,8 @@ def test_actor_stops_after_steps_and_stamps_its_chunks(tmp_path: Path, free_port
                 f"actor.chunk={chunk}",
                 "--set",
                 "actor.weights_wait_s=0",
+                "--set",
+                "actor.deliver_s=0",
             )
             assert actor.wait(START_TIMEOUT) == 0, stack.log("actor")
             stack.running.discard("actor")

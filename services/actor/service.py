@@ -25,7 +25,9 @@ coloured by controller, robot, laser, goal, returns, usage).
 
 Zero loss: each sent chunk stays in the outbox (in memory and under
 ``<run dir>/outbox/``) until the replay acknowledges it as durable; a restarted actor first
-delivers what its predecessors left there (`deliver_leftovers`), then acts.
+delivers what its predecessors left there (`deliver_leftovers`), then acts. With its step
+budget done it waits (at most actor.deliver_s) until the replay has acknowledged every
+chunk, also when no replay has started yet (`deliver`).
 
 ``--load RATE --recording FILE`` makes it a load actor (services/actor/load.py): a real
 run's recorded transitions at RATE env steps/s instead of the sim, through all of the above.
@@ -39,6 +41,7 @@ partial chunk is flushed, final stats are sent and the session is closed; exit c
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -378,16 +381,31 @@ class ActorService:
             self.deliver(stop)
 
     def deliver(self, stop: threading.Event) -> None:
-        """Wait, until stopped, for the replay to acknowledge every sent chunk (sending again
-        what it lost): an actor whose budget is done must not take unacknowledged chunks
-        with it, e.g. while the router is down. Only once a replay has been heard from (one
-        that acknowledges)."""
+        """Wait, until stopped or for actor.deliver_s, for the replay to acknowledge every
+        sent chunk (sending again what it lost): an actor whose budget is done must not take
+        unacknowledged chunks with it, e.g. while the router is down, or before a slow
+        replay has started (then its first limiter message has every chunk sent again).
+        What is left stays in the outbox folder for the next process of this actor id."""
         outbox = self.sink.outbox
-        self.wait_for(
-            lambda: len(outbox) > 0 and outbox.epoch is not None,
-            lambda: f"the replay to acknowledge {len(outbox)} sent chunk(s) before exiting",
-            stop,
-        )
+
+        def whom() -> str:
+            if outbox.epoch is None:
+                run = self.cfg.bus.run_id
+                return (
+                    f"a replay of run {run!r} to acknowledge {len(outbox)} sent chunk(s) before "
+                    "exiting (none heard from yet)"
+                )
+            return f"the replay to acknowledge {len(outbox)} sent chunk(s) before exiting"
+
+        waited = self.wait_for(lambda: len(outbox) > 0, whom, stop, self.cfg.actor.deliver_s)
+        if len(outbox) and not stop.is_set():
+            self.logger.warning(
+                "%d sent chunk(s) not acknowledged by a replay within %gs (actor.deliver_s): "
+                "exiting; they stay in the outbox folder for the next process of actor %d",
+                len(outbox),
+                waited,
+                self.actor_id,
+            )
 
     def deliver_leftovers(self, stop: threading.Event) -> None:
         """Before its first own chunk, and until stopped: send what earlier processes of this
@@ -417,18 +435,25 @@ class ActorService:
             self.logger.info("delivered the %d chunk(s) earlier processes left", total)
 
     def wait_for(
-        self, waiting: Callable[[], bool], whom: Callable[[], str], stop: threading.Event
-    ) -> None:
-        """Take limiter messages (acknowledgements, resends) while `waiting()`, until stopped;
-        says `whom` it waits for every WAIT_REPORT_S."""
+        self,
+        waiting: Callable[[], bool],
+        whom: Callable[[], str],
+        stop: threading.Event,
+        timeout: float = math.inf,
+    ) -> float:
+        """Take limiter messages (acknowledgements, resends) while `waiting()`, until stopped
+        or `timeout` s have passed; says `whom` it waits for every WAIT_REPORT_S. Returns the
+        seconds waited."""
         started = report_at = time.monotonic()
-        while waiting() and not stop.wait(THROTTLE_SLEEP_S):
+        deadline = started + timeout
+        while waiting() and time.monotonic() < deadline and not stop.wait(THROTTLE_SLEEP_S):
             self.take_limiter()
             self.presence.tick(self.stats)
             now = time.monotonic()
             if now - report_at >= WAIT_REPORT_S:
                 report_at = now
                 self.logger.warning("waiting %.0fs: %s", now - started, whom())
+        return time.monotonic() - started
 
     def write_books(self) -> None:
         """What this process has sent, for the run's books (services/books.py); the sink
