@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import logging
-import os
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from sguide.common import tensorfile
-from sguide.common.atomic import CsvAppender, write_or_keep
+from sguide.common.atomic import CsvAppender, atomic_write_bytes, write_or_keep
 from sguide.common.config import (
     PRESETS,
     Config,
@@ -329,12 +329,11 @@ class Trainer:
         keep = [r for r in rows if int(r["env_step"]) <= env_step]
         if fields is None or len(keep) == len(rows):
             return
-        tmp = path.with_suffix(".tmp")
-        with tmp.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(fields))
-            w.writeheader()
-            w.writerows(keep)
-        os.replace(tmp, path)
+        out = io.StringIO(newline="")
+        w = csv.DictWriter(out, fieldnames=list(fields))
+        w.writeheader()
+        w.writerows(keep)
+        atomic_write_bytes(path, out.getvalue().encode())
 
     # -- the run --------------------------------------------------------------------
     def run(self) -> TrainResult:

@@ -81,6 +81,10 @@ class Job:
         last = _last_json_line(log_path)
         name = DONE if cmd[3] == "train" else HELDOUT
         _write_json(self.d / name, last if last is not None else {})
+        if name == DONE:
+            # A finished run is never resumed (its folder holds one --steps), so its replay
+            # checkpoint (~100 MB, most of the run's disk) has no use left.
+            RunDir(self.d).replay_checkpoint.unlink(missing_ok=True)
 
     def problem(self, steps: int) -> str | None:
         """Why a finished run cannot be used (None: it can, or it is not finished)."""

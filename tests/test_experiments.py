@@ -226,6 +226,8 @@ def test_a_killed_run_continues_from_its_checkpoint(quick_fig3a):
     assert step < steps[-1] <= QUICK_STEPS  # the episode cut off at the end is not a row
     assert json.loads((d / "done.json").read_text())["env_steps"] == QUICK_STEPS
     assert check_finished_run(d, QUICK_STEPS) is None
+    # Finished: its replay checkpoint (most of its disk) is gone, the learner's is kept.
+    assert not RunDir(d).replay_checkpoint.exists() and RunDir(d).learner_checkpoint.is_file()
 
 
 @pytest.mark.slow

@@ -4,9 +4,12 @@ Namespace A ("machine-a") runs `sguide router --config deploy/zenoh/router-a.tom
 replay and the learner; namespace B ("machine-b") runs `sguide router --config
 deploy/zenoh/router-b.toml` and an actor. The shipped configs are used as they are: each
 namespace gets its own /etc/hosts (``ip netns exec`` bind-mounts /etc/netns/<name>/hosts)
-naming machine-a and machine-b by their veth addresses. The run trains across the link;
-then the link gets 20 ms delay and 1 % loss (tc netem; a kernel without sch_netem gets a
-warning that this phase did not run); then it goes down for 10 s and up again: the actor
+naming its own machine by its veth address and the other by a relay's (tests/link_relay.py,
+in the namespace, forwarding to the other machine's veth address). The run trains across
+the link; then the link gets 20 ms delay and 1 % loss: tc netem where the kernel has
+sch_netem, else the relays emulate it (each byte held 20 ms per direction, each lost TCP
+segment costing the stream a 200 ms retransmission timeout, which is what a lost packet
+does to TCP); then it goes down for 10 s and up again: the actor
 keeps stepping (its outbox holds what it sends), training goes on, and the run's books
 show nothing lost. Each service is an ``ip netns exec NS sguide SERVICE`` process (a
 supervisord stack is one machine's whole stack; here each machine runs its own part), and
@@ -25,7 +28,6 @@ import subprocess
 import sys
 import time
 import uuid
-import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -39,6 +41,9 @@ from sguide.services.books import run_books
 PREFIX = "sgtm"  # every namespace, veth and /etc/netns entry of this test starts with it
 ADDRESSES = {"a": "192.0.2.1", "b": "192.0.2.2"}  # TEST-NET-1: never a real network
 ENDPOINT = "tcp/127.0.0.1:7447"  # each namespace has its own loopback: the configs' port
+PORT = 7447  # the shipped configs' router port
+RELAY_ADDRESS = "127.0.0.2"  # in each namespace, the relay that stands for the other machine
+RELAY = Path(__file__).with_name("link_relay.py")
 OUTAGE_S = 10.0
 
 
@@ -78,14 +83,19 @@ class Link:
     def __init__(self, prefix: str, tag: str) -> None:
         self.ns = {side: f"{prefix}{side}" for side in "ab"}
         self.dev = {side: f"{tag}{side}" for side in "ab"}  # interface names: <= 15 chars
+        self.relays: dict[str, subprocess.Popen] = {}
+        self.relay_logs: dict[str, Path] = {}
 
     def create(self) -> None:
-        hosts = "".join(f"{addr} machine-{side}\n" for side, addr in ADDRESSES.items())
-        for ns in self.ns.values():
+        for side, ns in self.ns.items():
+            other = "b" if side == "a" else "a"
             _ip("netns", "add", ns)
             etc = Path("/etc/netns") / ns
             etc.mkdir(parents=True, exist_ok=True)
-            (etc / "hosts").write_text(f"127.0.0.1 localhost\n{hosts}")
+            (etc / "hosts").write_text(
+                f"127.0.0.1 localhost\n{ADDRESSES[side]} machine-{side}\n"
+                f"{RELAY_ADDRESS} machine-{other}\n"
+            )
         _ip("link", "add", self.dev["a"], "type", "veth", "peer", "name", self.dev["b"])
         for side, ns in self.ns.items():
             _ip("link", "set", self.dev[side], "netns", ns)
@@ -97,17 +107,75 @@ class Link:
         for side, ns in self.ns.items():
             _ip("-n", ns, "link", "set", self.dev[side], "up" if up else "down")
 
-    def impair(self, delay_ms: int, loss_percent: float) -> str | None:
-        """netem delay and loss on both ends; None if done, else why not (no sch_netem)."""
+    def start_relays(self, logs: Path) -> None:
+        """In each namespace, the relay that stands for the other machine (clean at first)."""
+        for side, ns in self.ns.items():
+            other = "b" if side == "a" else "a"
+            self.relay_logs[side] = logs / f"relay-{side}.log"
+            with self.relay_logs[side].open("w") as log:
+                self.relays[side] = subprocess.Popen(
+                    ["ip", "netns", "exec", ns, sys.executable, str(RELAY),
+                     "--listen", f"{RELAY_ADDRESS}:{PORT}", "--to", f"{ADDRESSES[other]}:{PORT}",
+                     "--delay-ms", "20", "--loss", "0.01", "--seed", str(ord(side))],
+                    stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                )  # fmt: skip
+        for side in self.ns:
+            wait_until(
+                f"relay {side} listening",
+                lambda side=side: self.relay_report(side).get("event") == "listening",
+                30,
+                details=lambda side=side: self.relay_logs[side].read_text(),
+            )
+
+    def direct_connections(self) -> list[str]:
+        """Established TCP connections to the other machine's router port that are not a
+        relay's own (`ss` in each namespace): there should be none."""
+        found = []
+        for side, ns in self.ns.items():
+            other = ADDRESSES["b" if side == "a" else "a"]
+            done = subprocess.run(
+                ["ip", "netns", "exec", ns, "ss", "-tnpH", "state", "established",
+                 "dst", f"{other}:{PORT}"],
+                capture_output=True, text=True, timeout=30, check=True,
+            )  # fmt: skip
+            relay = f"pid={self.relays[side].pid},"
+            found += [f"{side}: {line}" for line in done.stdout.splitlines() if relay not in line]
+        return found
+
+    def relay_report(self, side: str) -> dict:
+        """The relay's last JSON line ({} before its first)."""
+        lines = self.relay_logs[side].read_text().splitlines()
+        return json.loads(lines[-1]) if lines and lines[-1].startswith("{") else {}
+
+    def relay_totals(self) -> dict[str, dict]:
+        """Each relay's totals so far (SIGUSR2 makes it clean and report them)."""
+        for relay in self.relays.values():
+            relay.send_signal(signal.SIGUSR2)
+        for side in self.relays:
+            wait_until(
+                f"relay {side}'s totals",
+                lambda side=side: self.relay_report(side).get("event") == "clean",
+                30,
+                details=lambda side=side: self.relay_logs[side].read_text(),
+            )
+        return {side: self.relay_report(side) for side in self.relays}
+
+    def impair(self) -> str:
+        """20 ms delay and 1 % loss on both ends: tc netem if the kernel has it, else the
+        relays' emulation. Says which."""
         for side, ns in self.ns.items():
             done = subprocess.run(
                 ["ip", "netns", "exec", ns, "tc", "qdisc", "add", "dev", self.dev[side], "root",
-                 "netem", "delay", f"{delay_ms}ms", "loss", f"{loss_percent}%"],
+                 "netem", "delay", "20ms", "loss", "1%"],
                 capture_output=True, text=True, timeout=30,
             )  # fmt: skip
             if done.returncode != 0:
-                return f"tc netem on {self.dev[side]}: {done.stderr.strip()}"
-        return None
+                for relay in self.relays.values():
+                    relay.send_signal(signal.SIGUSR1)
+                return (
+                    f"the relays' emulation (tc netem on {self.dev[side]}: {done.stderr.strip()})"
+                )
+        return "tc netem"
 
 
 class Machine:
@@ -188,6 +256,7 @@ def test_two_machines_train_across_a_link_that_slows_and_fails(tmp_path: Path) -
     common = ["--run-id", run_id, "--run-dir", str(run_dir), "--connect", ENDPOINT]
     common += small_stack_sets(300, 1.0, 200.0)
     with two_machines(tmp_path) as (link, a, b):
+        link.start_relays(tmp_path)
         a.start("router-a", "router", "--config", str(deploy.ROOT / "zenoh" / "router-a.toml"))
         b.start("router-b", "router", "--config", str(deploy.ROOT / "zenoh" / "router-b.toml"))
         a.start("replay", "replay", *common)
@@ -223,20 +292,22 @@ def test_two_machines_train_across_a_link_that_slows_and_fails(tmp_path: Path) -
             timeout=240,
         )
         # A slow, lossy link: training and the weight broadcast go on.
-        why_not = link.impair(20, 1.0)
-        if why_not is None:
-            step, version = snap["learner_step"], actor_figures(snap)["weight_version"]
-            wait(
-                "progress over 20 ms delay and 1 % loss",
-                a,
-                lambda s: (
-                    (s["learner_step"] or 0) > step + 500
-                    and (actor_figures(s).get("weight_version") or 0) > version
-                ),
-                timeout=120,
-            )
-        else:
-            warnings.warn(f"20 ms / 1 % phase not run: {why_not}", stacklevel=1)
+        impaired_by = link.impair()
+        step, version = snap["learner_step"], actor_figures(snap)["weight_version"]
+        wait(
+            f"progress over 20 ms delay and 1 % loss ({impaired_by})",
+            a,
+            lambda s: (
+                (s["learner_step"] or 0) > step + 500
+                and (actor_figures(s).get("weight_version") or 0) > version
+            ),
+            timeout=120,
+        )
+        if impaired_by != "tc netem":  # the relays carried the traffic and lost some of it
+            assert link.direct_connections() == [], "a router linked past the relays"
+            totals = link.relay_totals()
+            assert sum(t["lost"] for t in totals.values()) > 0, totals
+            link.impair()  # and on again, for the outage
         # The link down for 10 s: the actor steps on with its outbox filling, then it drains.
         before = dict(snap)
         link.set_up(False)
