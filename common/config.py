@@ -504,16 +504,15 @@ class LearnerServiceConfig:
         4,
         "Batches asked for in one sample request; the replay sends up to that many in one "
         "reply (fewer if its rate limiter allows fewer now), fed to the updates one by one. "
-        "1: one batch per request. Bounded by the message limits (messages.MAX_SAMPLE_BATCHES "
-        "batches, Limits.max_n transitions per reply; checked when the learner starts).",
+        "1: one batch per request. At most messages.MAX_SAMPLE_BATCHES (64; checked when the "
+        "learner starts); fewer where a reply would pass the message limits (rows, bytes).",
         check=positive,
     )
     priority_batches: int = _f(
         4,
         "Updates whose new priorities go to the replay in one message (always sent before "
         "a checkpoint, while no batch is waiting, and at shutdown). 1: one message per "
-        "update. Bounded by Limits.max_n priorities per message (checked when the learner "
-        "starts).",
+        "update. Fewer where a message would pass the message limits (rows, bytes).",
         check=positive,
     )
     checkpoint_every: int = _f(

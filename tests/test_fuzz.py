@@ -15,8 +15,10 @@ from sguide.bench.fuzz import (
     ROS_TOPICS,
     ros_targets,
     run_fuzz,
+    targets,
 )
-from sguide.bench.mutate import CdrMutator
+from sguide.bench.mutate import CdrMutator, Mutator
+from sguide.common.transport import messages as m
 from sguide.common.transport import ros2
 from sguide.common.transport.messages import ros_rejected_stat
 
@@ -72,3 +74,26 @@ def test_ros_mutations_pass_or_fail_the_robot_actors_own_checks() -> None:
                 outcomes[name] += 1
         assert {"truncated", "wrong_type", "empty", "random_bytes"} <= set(outcomes), outcomes
         assert outcomes["taken"] < 150, (target.name, outcomes)
+
+
+def test_mutations_reach_the_batching_fields_valid_and_invalid() -> None:
+    """The sample query asks for 2 batches and the priorities hold 2 updates, so the
+    mutations hit `batches` / `updates` too: some stay valid (the bench skips them), others
+    are rejected by the decoders naming the field; nothing raises another exception."""
+    by_name = {t.name: t for t in targets("fuzz", 124)}
+    for name, field in (("sample", "batches"), ("priorities", "updates")):
+        target = by_name[name]
+        assert getattr(target.decode(target.valid), field) == 2
+        mutator = Mutator(target.valid, 0)
+        outcomes: Counter[str] = Counter()
+        for _ in range(400):
+            _mutation, payload = mutator.mutate()
+            try:
+                with np.errstate(all="ignore"):
+                    target.decode(payload)
+                outcomes["valid"] += 1
+            except m.MessageError as e:
+                outcomes["rejected"] += 1
+                outcomes[f"rejected naming {field}"] += repr(field) in str(e)
+        assert outcomes["valid"] > 0 and outcomes["rejected"] > 0, (name, outcomes)
+        assert outcomes[f"rejected naming {field}"] > 0, (name, outcomes)

@@ -40,14 +40,18 @@ def make_episode(t: int = 4) -> m.EpisodeMessage:
     return m.EpisodeMessage(actor=1, seq=2, version=3, episode=ep)
 
 
-def make_sample_reply(b: int = 6) -> m.SampleReply:
-    sampled = SampledBatch(
-        transitions=make_batch(b),
-        indices=np.arange(b, dtype=np.int64) * 3,
-        keys=np.arange(b, dtype=np.int64) + 100,
+def make_sampled_batch(b: int = 6, seed: int = 0) -> SampledBatch:
+    return SampledBatch(
+        transitions=make_batch(b, rng=seed),
+        indices=np.arange(b, dtype=np.int64) * 3 + seed,
+        keys=np.arange(b, dtype=np.int64) + 100 + seed,
         weights=np.linspace(0.2, 1, b, dtype=np.float32),
     )
-    return m.SampleReply(status="ok", table_size=5000, batch=sampled)
+
+
+def make_sample_reply(b: int = 6, batches: int = 1) -> m.SampleReply:
+    sampled = [make_sampled_batch(b, seed) for seed in range(batches)]
+    return m.SampleReply(status="ok", table_size=5000, batches=sampled)
 
 
 def make_weights() -> m.WeightsMessage:
@@ -72,7 +76,16 @@ def all_messages() -> list[m.Message]:
             step=17,
         ),
         m.SampleRequest(batch_size=32, step=9),
+        m.SampleRequest(batch_size=32, step=9, batches=4),
         make_sample_reply(),
+        make_sample_reply(b=5, batches=3),
+        m.PriorityUpdate(
+            indices=np.arange(6),
+            keys=np.arange(6) + 40,
+            priorities=np.linspace(0, 2, 6, dtype=np.float32),
+            step=20,
+            updates=3,
+        ),
         m.SampleReply(status="not_ready", table_size=10),
         make_weights(),
         m.StatsMessage(service="actor", id="3", time=1.5, values={"fps": 120.0, "episodes": 4}),
@@ -99,6 +112,10 @@ def assert_same(a: object, b: object) -> None:
         np.testing.assert_array_equal(a, b)
     elif isinstance(a, tuple) and hasattr(a, "_fields"):
         assert type(a) is type(b)
+        for x, y in zip(a, b, strict=True):
+            assert_same(x, y)
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), (a, b)
         for x, y in zip(a, b, strict=True):
             assert_same(x, y)
     elif isinstance(a, dict):
@@ -140,10 +157,12 @@ def test_per_message_decoders_and_kind_mismatch() -> None:
     with pytest.raises(ValueError):
         chunk.batch.obs[0, 0] = 1.0
     assert m.decode_any(m.encode(make_chunk())).batch.obs.flags.writeable
-    assert m.decode_sample_reply(
-        m.encode(make_sample_reply())
-    ).batch.transitions.obs.flags.writeable
-    assert m.decode_sample_reply(m.encode(make_sample_reply())).batch.indices.dtype == np.int64
+    assert (
+        m.decode_sample_reply(m.encode(make_sample_reply()))
+        .batches[0]
+        .transitions.obs.flags.writeable
+    )
+    assert m.decode_sample_reply(m.encode(make_sample_reply())).batches[0].indices.dtype == np.int64
     with pytest.raises(m.MessageError) as e:
         m.decode_weights(m.encode(make_chunk()))
     assert e.value.reason == "kind"
@@ -465,3 +484,87 @@ def test_source_tag_of_chunks_and_episodes() -> None:
     assert e.value.reason == "range"
     with pytest.raises(m.MessageError, match="'source'"):
         m.encode(replace(make_chunk(), source="lab"))  # a sender learns first
+
+
+# ----------------------------------------------------------------------------- batching
+
+
+def test_batching_fields_absent_decode_as_one_as_before_they_existed() -> None:
+    """Messages from before `batches` / `updates` (a learner or replay of the older shape)
+    decode as holding one batch / one update."""
+    req = msgpack.unpackb(m.encode(m.SampleRequest(batch_size=32, step=3)), raw=False)
+    del req["batches"]
+    assert m.decode_sample_request(msgpack.packb(req)) == m.SampleRequest(32, 3, batches=1)
+    rep = msgpack.unpackb(m.encode(make_sample_reply(b=4)), raw=False)
+    del rep["batches"]
+    got = m.decode_sample_reply(msgpack.packb(rep))
+    assert len(got.batches) == 1
+    assert_same(got.batches[0], make_sampled_batch(4))
+    pu = msgpack.unpackb(m.encode(m.PriorityUpdate(np.arange(3), np.arange(3), np.ones(3))))
+    del pu["updates"]
+    assert m.decode_priority_update(msgpack.packb(pu)).updates == 1
+
+
+def test_multi_batch_reply_splits_back_into_its_batches_in_order() -> None:
+    reply = m.decode_sample_reply(m.encode(make_sample_reply(b=5, batches=3)), obs_dim=D)
+    assert [b.transitions.size for b in reply.batches] == [5, 5, 5]
+    for seed, got in enumerate(reply.batches):
+        assert_same(got, make_sampled_batch(5, seed))
+        assert got.transitions.obs.flags.writeable  # fresh copies, as a single batch's
+
+
+def test_split_priority_update_gives_each_updates_part_in_order() -> None:
+    u = m.PriorityUpdate(np.arange(6), np.arange(6) + 10, np.arange(6, dtype=np.float32), 9, 3)
+    parts = m.split_priority_update(u)
+    assert [p[0].tolist() for p in parts] == [[0, 1], [2, 3], [4, 5]]
+    assert [p[1].tolist() for p in parts] == [[10, 11], [12, 13], [14, 15]]
+    assert [p[2].tolist() for p in parts] == [[0.0, 1.0], [2.0, 3.0], [4.0, 5.0]]
+
+
+def test_bad_batching_fields_are_rejected_naming_the_field_and_counted() -> None:
+    req = msgpack.unpackb(m.encode(m.SampleRequest(batch_size=32, batches=2)), raw=False)
+    rep = msgpack.unpackb(m.encode(make_sample_reply(b=4, batches=2)), raw=False)
+    pu = msgpack.unpackb(
+        m.encode(m.PriorityUpdate(np.arange(4), np.arange(4), np.ones(4, np.float32), 1, 2)),
+        raw=False,
+    )
+    cases = [
+        ({**req, "batches": "4"}, "type", "batches"),
+        ({**req, "batches": True}, "type", "batches"),
+        ({**req, "batches": 2.0}, "type", "batches"),
+        ({**req, "batches": 0}, "range", "batches"),
+        ({**req, "batches": -1}, "range", "batches"),
+        ({**req, "batches": m.MAX_SAMPLE_BATCHES + 1}, "range", "batches"),
+        ({**req, "batches": 2**64 - 1}, "range", "batches"),
+        # each within its bounds, together more than a reply's arrays may hold
+        ({**req, "batch_size": 8192, "batches": 2}, "limit", "batches"),
+        ({**rep, "batches": 3}, "shape", "batches"),  # 8 rows do not split in 3
+        ({**rep, "batches": 0}, "range", "batches"),
+        ({**rep, "batches": [2]}, "type", "batches"),
+        ({**rep, "batches": 9}, "shape", "batches"),  # more batches than rows
+        ({**pu, "updates": 3}, "shape", "updates"),
+        ({**pu, "updates": 0}, "range", "updates"),
+        ({**pu, "updates": None}, "type", "updates"),
+        ({**pu, "updates": 10**6}, "range", "updates"),
+    ]
+    rejects = m.Rejects("test", log_every_s=60)
+    for obj, reason, name in cases:
+        with pytest.raises(m.MessageError) as e:
+            m.decode_any(msgpack.packb(obj))
+        assert e.value.reason == reason and name in str(e.value), (obj, str(e.value))
+        assert rejects.decode(m.decode_any, msgpack.packb(obj)) is None
+    assert rejects.total == len(cases)
+
+
+def test_encoders_refuse_batching_the_decoders_would_reject() -> None:
+    with pytest.raises(m.MessageError, match="batches"):
+        m.encode(m.SampleRequest(batch_size=32, batches=0))
+    with pytest.raises(m.MessageError, match="batches"):
+        m.encode(m.SampleRequest(batch_size=4096, batches=4))
+    with pytest.raises(m.MessageError, match="updates"):
+        m.encode(m.PriorityUpdate(np.arange(5), np.arange(5), np.ones(5, np.float32), updates=2))
+    uneven = [make_sampled_batch(4), make_sampled_batch(5)]
+    with pytest.raises(m.MessageError, match="differ in size"):
+        m.encode(m.SampleReply("ok", 10, uneven))
+    with pytest.raises(m.MessageError, match="status 'ok'"):
+        m.encode(m.SampleReply("rate_limited", 10, [make_sampled_batch(4)]))

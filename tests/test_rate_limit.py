@@ -222,18 +222,36 @@ def test_learner_treats_rate_limited_and_not_ready_as_refusals() -> None:
         keys=np.arange(n, dtype=np.int64),
         weights=np.ones(n, np.float32),
     )
+    other = batch._replace(keys=batch.keys + 50)
     replies = [
         bus.Reply(key, m.encode(msg), True)
         for key, msg in (
             ("a", m.SampleReply(status="rate_limited", table_size=9)),
             ("b", m.SampleReply(status="not_ready", table_size=3)),
-            ("c", m.SampleReply(status="ok", table_size=9, batch=batch)),
+            ("c", m.SampleReply(status="ok", table_size=9, batches=[batch])),
+            ("d", m.SampleReply(status="ok", table_size=9, batches=[batch, other])),
         )
     ]
     rejects = m.Rejects("test")
     batches, refusals = take_replies(replies, rejects, obs_dim=d)
-    assert refusals == ["rate_limited", "not_ready"] and len(batches) == 1 and rejects.total == 0
+    assert refusals == ["rate_limited", "not_ready"] and rejects.total == 0
+    # every batch of every reply, in order
+    assert [b.keys.tolist() for b in batches] == [[0, 1, 2, 3], [0, 1, 2, 3], [50, 51, 52, 53]]
     assert take_replies(replies[:1], rejects, obs_dim=d) == ([], ["rate_limited"])
+
+
+def test_batches_allowed_never_exceed_the_budget() -> None:
+    lim = RateLimiter(1.0, 10, 2.5)
+    assert lim.batches_allowed(1.0, 4) == 0  # not ready: below min_size
+    lim.inserted = 10
+    assert lim.batches_allowed(1.0, 4) == 2  # budget 2.5 updates
+    assert lim.batches_allowed(0.5, 4) == 4  # half batches: 5 fit, 4 asked
+    assert lim.batches_allowed(1.0, 1) == 1
+    lim.sampled = 2.0
+    assert lim.batches_allowed(1.0, 4) == 0 and not lim.can_sample(1.0)
+    for n in range(1, 6):  # whatever is asked: within the budget, and as many as fit
+        k = lim.batches_allowed(0.25, n)
+        assert lim.can_sample(k * 0.25) and (k == n or not lim.can_sample((k + 1) * 0.25))
 
 
 def test_paced_actor_waits_without_blocking_a_stop() -> None:

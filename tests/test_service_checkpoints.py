@@ -68,7 +68,7 @@ def test_replay_restores_its_contents_after_sigkill(tmp_path: Path, free_port: i
         published = np.concatenate([c.batch.obs for c in chunks[:6]])
         reply = sample_once(stack, batch_size=64)
         assert reply.status == "ok" and reply.table_size == 120
-        for row in reply.batch.transitions.obs:
+        for row in reply.batches[0].transitions.obs:
             assert np.any(np.all(published == row, axis=1))
         # The per-actor sequence state came back too: seq 3 again is a duplicate, seq 6 is new.
         dups = r["actor.2.duplicates"]  # seq 0 may have been sent twice while the route formed

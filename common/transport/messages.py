@@ -15,6 +15,10 @@ messages with ``Rejects``; a bad message is never fatal. Decoded arrays are fres
 writable copies, except those of ``decode_transition_chunk``: read-only views of the
 payload (the hot ingest path; the replay copies them into its table; ``decode_any``
 still copies). Unknown extra fields are ignored (forward compatibility within a version).
+Batching on the replay's keys stays within schema version 1: a SampleRequest may ask for
+``batches`` batches and a SampleReply carries ``batches`` equal batches concatenated in its
+arrays; a PriorityUpdate holds the priorities of ``updates`` learner updates, concatenated.
+A message without the field is from before it and holds one (it decodes as 1).
 Transition chunks and switch episodes carry their ``source`` (one of ``SOURCES``: a sim
 actor's or a real robot's experience); one without it is from before the field was added
 (all sim: chunk logs and outboxes on disk keep such messages) and decodes as ``"sim"``.
@@ -65,6 +69,7 @@ SOURCES = ("sim", "robot")  # where an actor's experience came from
 # not_ready: the table is below replay.min_size; rate_limited: the learner is ahead of the
 # data by the limiter's error buffer. Both mean "ask again shortly".
 SAMPLE_STATUSES = ("ok", "not_ready", "rate_limited")
+MAX_SAMPLE_BATCHES = 64  # batches one SampleRequest may ask for (one SampleReply carries)
 N_CONTROLLERS = 3
 
 
@@ -105,20 +110,24 @@ class PriorityUpdate:
     indices: np.ndarray  # [B] int64
     keys: np.ndarray  # [B] int64
     priorities: np.ndarray  # [B] float32 >= 0
-    step: int = 0  # learner update count
+    step: int = 0  # learner update count (of the newest update it holds)
+    # Learner updates whose priorities it holds, concatenated: B/updates entries each.
+    updates: int = 1
 
 
 @dataclass
 class SampleRequest:
     batch_size: int
     step: int = 0  # learner update count (the replay anneals beta by it)
+    batches: int = 1  # batches of batch_size wanted, 1..MAX_SAMPLE_BATCHES
 
 
 @dataclass
 class SampleReply:
     status: str  # "ok" | "not_ready" | "rate_limited"
     table_size: int
-    batch: SampledBatch | None = None  # present iff status == "ok"
+    # 1..MAX_SAMPLE_BATCHES batches of the request's batch_size iff status == "ok", else none
+    batches: list[SampledBatch] = field(default_factory=list)
 
 
 @dataclass
@@ -364,6 +373,7 @@ def decode_episode(
 
 
 def encode_priority_update(m: PriorityUpdate, limits: Limits = DEFAULT_LIMITS) -> bytes:
+    _check_parts("updates", m.updates, len(m.indices), limits.max_n)
     return pack(
         "priorities",
         {
@@ -371,6 +381,7 @@ def encode_priority_update(m: PriorityUpdate, limits: Limits = DEFAULT_LIMITS) -
             "keys": pack_array(m.keys, "<i8"),
             "priorities": pack_array(m.priorities, "<f4"),
             "step": int(m.step),
+            "updates": int(m.updates),
         },
         limits,
     )
@@ -384,7 +395,56 @@ def _priority_update(obj: dict, limits: Limits) -> PriorityUpdate:
     check_rows("priorities", prio, idx.shape[0])
     for name, arr in (("indices", idx), ("keys", keys), ("priorities", prio)):
         check_non_negative(name, arr)
-    return PriorityUpdate(indices=idx, keys=keys, priorities=prio, step=int_field(obj, "step"))
+    updates = _parts_field(obj, "updates", limits.max_n)
+    _check_parts("updates", updates, idx.shape[0], limits.max_n)
+    return PriorityUpdate(
+        indices=idx, keys=keys, priorities=prio, step=int_field(obj, "step"), updates=updates
+    )
+
+
+def split_priority_update(u: PriorityUpdate) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(indices, keys, priorities) of each learner update `u` holds, oldest first."""
+    return list(
+        zip(
+            np.split(u.indices, u.updates),
+            np.split(u.keys, u.updates),
+            np.split(u.priorities, u.updates),
+            strict=True,
+        )
+    )
+
+
+PRIORITY_ROW_BYTES = 20  # a PriorityUpdate's bytes per entry: index, key (i8), priority (f4)
+
+
+def sample_row_bytes(obs_dim: int) -> int:
+    """A SampleReply's bytes per transition: obs, next_obs, action, reward, done (f4),
+    controller (i1), index, key (i8), weight (f4)."""
+    return 4 * (2 * obs_dim + 2 + 1 + 1) + 1 + 8 + 8 + 4
+
+
+def parts_that_fit(
+    wanted: int, part_rows: int, row_bytes: int, limits: Limits = DEFAULT_LIMITS
+) -> int:
+    """`wanted` parts (batches, updates) of `part_rows` rows of `row_bytes` each in one
+    message, fewer where it would exceed the limits (max_n rows; half of max_bytes, room
+    for the framing), at least 1 (one part is what a sender of one would send)."""
+    rows = min(limits.max_n, limits.max_bytes // 2 // row_bytes)
+    return max(1, min(wanted, rows // part_rows))
+
+
+def _parts_field(obj: dict, name: str, most: int) -> int:
+    """How many equal parts a message's arrays hold (field `name`, 1..`most`); absent: a
+    message from before the field, which holds one."""
+    return int_field(obj, name, 1, most) if name in obj else 1
+
+
+def _check_parts(name: str, parts: int, rows: int, most: int) -> None:
+    """`rows` must split into `parts` equal parts, 1 <= parts <= `most`."""
+    if isinstance(parts, bool) or not isinstance(parts, int) or not 1 <= parts <= most:
+        raise MessageError("range", f"field {name!r} = {parts!r} is outside [1, {most}]")
+    if rows % parts:
+        raise MessageError("shape", f"{rows} rows do not split into {name!r} = {parts} equal parts")
 
 
 def decode_priority_update(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> PriorityUpdate:
@@ -396,13 +456,35 @@ def decode_priority_update(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> P
 def encode_sample_request(m: SampleRequest, limits: Limits = DEFAULT_LIMITS) -> bytes:
     if not 1 <= m.batch_size <= limits.max_n:
         raise MessageError("range", f"batch_size {m.batch_size} outside [1, {limits.max_n}]")
-    return pack("sample_request", {"batch_size": int(m.batch_size), "step": int(m.step)}, limits)
+    _check_sample_batches(m.batches, m.batch_size, limits)
+    return pack(
+        "sample_request",
+        {"batch_size": int(m.batch_size), "step": int(m.step), "batches": int(m.batches)},
+        limits,
+    )
+
+
+def _check_sample_batches(batches: int, batch_size: int, limits: Limits) -> None:
+    """1..MAX_SAMPLE_BATCHES batches whose transitions one reply's arrays can hold."""
+    if isinstance(batches, bool) or not isinstance(batches, int):
+        raise MessageError("type", f"field 'batches' must be an integer, got {batches!r}")
+    if not 1 <= batches <= MAX_SAMPLE_BATCHES:
+        raise MessageError(
+            "range", f"field 'batches' = {batches} is outside [1, {MAX_SAMPLE_BATCHES}]"
+        )
+    if batches * batch_size > limits.max_n:
+        raise MessageError(
+            "limit",
+            f"{batches} batches of {batch_size} are more than the {limits.max_n} transitions "
+            "a reply holds",
+        )
 
 
 def _sample_request(obj: dict, limits: Limits) -> SampleRequest:
-    return SampleRequest(
-        batch_size=int_field(obj, "batch_size", 1, limits.max_n), step=int_field(obj, "step")
-    )
+    batch_size = int_field(obj, "batch_size", 1, limits.max_n)
+    batches = _parts_field(obj, "batches", MAX_SAMPLE_BATCHES)
+    _check_sample_batches(batches, batch_size, limits)
+    return SampleRequest(batch_size=batch_size, step=int_field(obj, "step"), batches=batches)
 
 
 def decode_sample_request(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> SampleRequest:
@@ -414,16 +496,21 @@ def decode_sample_request(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> Sa
 def encode_sample_reply(m: SampleReply, limits: Limits = DEFAULT_LIMITS) -> bytes:
     if m.status not in SAMPLE_STATUSES:
         raise MessageError("range", f"status {m.status!r} not one of {SAMPLE_STATUSES}")
-    if (m.batch is not None) != (m.status == "ok"):
-        raise MessageError("range", "a batch goes with status 'ok' only")
+    if bool(m.batches) != (m.status == "ok"):
+        raise MessageError("range", "batches go with status 'ok' only, and it needs one")
     fields: dict[str, Any] = {"status": m.status, "table_size": int(m.table_size)}
-    if m.batch is not None:
-        b = m.batch
+    if m.batches:
+        sizes = {b.transitions.size for b in m.batches}
+        if len(sizes) != 1:
+            raise MessageError("shape", f"the batches of a reply differ in size: {sorted(sizes)}")
+        _check_parts("batches", len(m.batches), sizes.pop() * len(m.batches), MAX_SAMPLE_BATCHES)
+        # One set of arrays for all the batches: one decode per field, not per batch.
         fields.update(
-            _pack_transitions(b.transitions),
-            indices=pack_array(b.indices, "<i8"),
-            keys=pack_array(b.keys, "<i8"),
-            weights=pack_array(b.weights, "<f4"),
+            _pack_transitions(TransitionBatch.concat([b.transitions for b in m.batches])),
+            indices=pack_array(np.concatenate([b.indices for b in m.batches]), "<i8"),
+            keys=pack_array(np.concatenate([b.keys for b in m.batches]), "<i8"),
+            weights=pack_array(np.concatenate([b.weights for b in m.batches]), "<f4"),
+            batches=len(m.batches),
         )
     return pack("sample_reply", fields, limits)
 
@@ -440,7 +527,17 @@ def _sample_reply(obj: dict, limits: Limits, obs_dim: int | None = None) -> Samp
     for name, arr in (("indices", idx), ("keys", keys), ("weights", w)):
         check_rows(name, arr, t.size)
         check_non_negative(name, arr)
-    return SampleReply(status, size, SampledBatch(transitions=t, indices=idx, keys=keys, weights=w))
+    n = _parts_field(obj, "batches", MAX_SAMPLE_BATCHES)
+    _check_parts("batches", n, t.size, MAX_SAMPLE_BATCHES)
+    parts = zip(
+        zip(*(np.split(a, n) for a in t), strict=True),
+        np.split(idx, n),
+        np.split(keys, n),
+        np.split(w, n),
+        strict=True,
+    )
+    batches = [SampledBatch(TransitionBatch(*tb), i, k, wb) for tb, i, k, wb in parts]
+    return SampleReply(status, size, batches)
 
 
 def decode_sample_reply(

@@ -58,11 +58,15 @@ class LearningLoop:
         viz: Viz,
         schedule: LoopSchedule = LoopSchedule(),
         view_extra: Callable[[], dict[str, float]] = dict,
+        flush_priorities: Callable[[], None] = lambda: None,
     ) -> None:
-        """`view_extra`: the owner's figures logged beside the learner's (e.g. replay size)."""
+        """`view_extra`: the owner's figures logged beside the learner's (e.g. replay size).
+        `flush_priorities`: sends what a sink that batches priorities holds, called before
+        every checkpoint (a restart resumes from it: what it held would be lost)."""
         self.cfg, self.learner, self.run = cfg, learner, run
         self.weights, self.priorities, self.viz = weights, priorities, viz
         self.schedule, self.view_extra = schedule, view_extra
+        self.flush_priorities = flush_priorities
         self.metrics: dict[str, float] = {}  # of the newest DDPG update
         self.switch_metrics: dict[str, float] = {}  # of the newest switch update
         self.pending: list[SwitchEpisode] = []  # episodes waiting for a switch update
@@ -141,6 +145,7 @@ class LearningLoop:
         """The learner's checkpoint and the policy file (both atomic; a write that fails,
         e.g. on a full disk, is logged and leaves the previous file: the loop goes on).
         True if the checkpoint was written."""
+        self.flush_priorities()
         path, meta = self.run.learner_checkpoint, {"episodes_seen": str(self.episodes_seen)}
         what = f"the learner checkpoint {path}"
         written = write_or_keep(lambda: save_learner(path, self.learner, self.cfg, meta), what, LOG)

@@ -1,12 +1,18 @@
 """`sguide learner`: the Learner (services/learner/learner.py) as a Zenoh service.
 
 - Batches come from the replay's queryable ``sg/<run>/replay/sample``: a `Prefetcher`
-  thread keeps learner.prefetch requests in flight, so the round trip overlaps the
-  updates. A ``not_ready`` or ``rate_limited`` reply (the replay's sample-to-insert
-  limiter) makes it pause learner.backoff_s before asking again (doubling while refused);
-  no reply (no replay yet) is retried. Both refusals are counted (``refused``,
-  ``rate_limited``, ``not_ready``).
-- Each update's new priorities go back on ``sg/<run>/replay/priorities`` (BLOCK).
+  thread keeps learner.prefetch requests in flight (counting the batches queued, in
+  requests' worth), so the round trip overlaps the updates. Each request asks for
+  learner.batches_per_request batches; the reply holds up to that many (what the replay's
+  limiter allows), queued for the updates one by one. A ``not_ready`` or ``rate_limited``
+  reply (the replay's sample-to-insert limiter) makes it pause learner.backoff_s before
+  asking again (doubling while refused); no reply (no replay yet) is retried. Both
+  refusals are counted (``refused``, ``rate_limited``, ``not_ready``).
+- The updates' new priorities go back on ``sg/<run>/replay/priorities`` (BLOCK), those of
+  learner.priority_batches updates in one message (`ZenohPriorities`). What is held back
+  is sent before every checkpoint (a restart resumes from it: nothing of the updates up to
+  it is lost), whenever no batch is waiting (no priorities wait on a refused learner) and
+  at shutdown. Weight broadcasts need no flush: they go to the actors, not the replay.
 - The switch learns from the on-policy switch episodes actors publish on
   ``sg/<run>/episodes/*`` (REINFORCE, switch.episodes_per_update at a time), never from
   the table.
@@ -92,15 +98,16 @@ def take_replies(
         reply = rejects.decode(m.decode_sample_reply, r.payload, sender=r.key, obs_dim=obs_dim)
         if reply is None:
             continue
-        if reply.batch is None:
+        if not reply.batches:
             refusals.append(reply.status)
         else:
-            batches.append(reply.batch)
+            batches.extend(reply.batches)
     return batches, refusals
 
 
 class Prefetcher:
-    """Keeps `depth` sample requests in flight; the decoded batches queue in `ready`."""
+    """Keeps `depth` sample requests of `per_request` batches each in flight, less the
+    requests' worth of batches queued in `ready` (decoded, for the updates one by one)."""
 
     def __init__(
         self,
@@ -114,6 +121,9 @@ class Prefetcher:
         lc = cfg.learner
         self.session, self.key, self.obs_dim = session, keys.replay_sample(run_id), obs_dim
         self.batch_size, self.depth = cfg.ddpg.batch_size, lc.prefetch
+        self.per_request = m.parts_that_fit(
+            lc.batches_per_request, self.batch_size, m.sample_row_bytes(obs_dim)
+        )
         self.timeout, self.backoff = lc.sample_timeout_s, lc.backoff_s
         self.step, self.rejects = step, rejects
         self.ready: queue.Queue[SampledBatch] = queue.Queue()
@@ -130,9 +140,16 @@ class Prefetcher:
         while not self._stop.is_set():
             now = time.monotonic()
             if now >= hold_until:
-                while len(pending) + self.ready.qsize() < self.depth:
+                # In batches: a reply may hold fewer than asked for (the replay's limiter).
+                while (len(pending) * self.per_request + self.ready.qsize()) < (
+                    self.depth * self.per_request
+                ):
                     request = m.encode(
-                        m.SampleRequest(batch_size=self.batch_size, step=int(self.step()))
+                        m.SampleRequest(
+                            batch_size=self.batch_size,
+                            step=int(self.step()),
+                            batches=self.per_request,
+                        )
                     )
                     pending.append(
                         bus.start_query(self.session, self.key, request, timeout=self.timeout)
@@ -197,18 +214,50 @@ class ZenohWeights:
 
 
 class ZenohPriorities:
-    """The PrioritySink on the bus: a PriorityUpdate per batch, stamped with the step."""
+    """The PrioritySink on the bus: the priorities of `per_message` updates in one
+    PriorityUpdate (concatenated, stamped with the step at sending: the newest update's).
+    `flush` sends what is held now; `close` flushes first."""
 
-    def __init__(self, session: zenoh.Session, run_id: str, step: Callable[[], int]) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run_id: str,
+        step: Callable[[], int],
+        per_message: int = 1,
+    ) -> None:
         self.publisher = bus.declare_publisher(session, keys.replay_priorities(run_id))
-        self.step = step
+        self.step, self.per_message = step, per_message
+        self.held: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # one per update
+        self.sent = 0  # messages published
 
-    def update_priorities(self, indices, keys_, priorities) -> None:
-        update = m.PriorityUpdate(indices, keys_, priorities, int(self.step()))
+    def update_priorities(
+        self, indices: np.ndarray, keys_: np.ndarray, priorities: np.ndarray
+    ) -> None:
+        if self.held and len(indices) != len(self.held[0][0]):
+            self.flush()  # a message holds equal parts (PriorityUpdate.updates)
+        self.held.append((indices, keys_, priorities))
+        if len(self.held) >= self.per_message:
+            self.flush()
+
+    def flush(self) -> None:
+        """Publish the priorities held, if any."""
+        if not self.held:
+            return
+        indices, keys_, priorities = (
+            np.concatenate(parts) for parts in zip(*self.held, strict=True)
+        )
+        update = m.PriorityUpdate(
+            indices, keys_, priorities, int(self.step()), updates=len(self.held)
+        )
+        self.held = []
         self.publisher.put(m.encode(update))
+        self.sent += 1
 
     def close(self) -> None:
-        self.publisher.undeclare()
+        try:
+            self.flush()
+        finally:
+            self.publisher.undeclare()
 
 
 class LearnerService:
@@ -254,7 +303,12 @@ class LearnerService:
         self.weights = ZenohWeights(
             session, run, self.generation, held=not self.generation_recorded
         )
-        self.priorities = ZenohPriorities(session, run, lambda: self.learner.step)
+        self.priorities = ZenohPriorities(
+            session,
+            run,
+            lambda: self.learner.step,
+            m.parts_that_fit(lc.priority_batches, self.cfg.ddpg.batch_size, m.PRIORITY_ROW_BYTES),
+        )
         self.loop = LearningLoop(
             self.cfg,
             self.learner,
@@ -264,6 +318,7 @@ class LearnerService:
             self.viz,
             LoopSchedule(checkpoint_every=lc.checkpoint_every, policy_every=lc.policy_every),
             view_extra=self.view_extra,
+            flush_priorities=self.priorities.flush,
         )
         self.restore()
         self.presence = sc.Presence(
@@ -368,6 +423,7 @@ class LearnerService:
             "not_ready": self.prefetch.refusals.get("not_ready", 0),
             "prefetched": self.prefetch.ready.qsize(),
             "rejected": self.rejects.total,
+            "priority_messages": self.priorities.sent,
             "checkpoints": loop.checkpoints,
         }
         values.update(loop.figures())
@@ -392,6 +448,8 @@ class LearnerService:
             batch = self.prefetch.get(timeout=0.02)
             if batch is not None:
                 self.loop.update(batch)
+            else:  # none waiting: send the priorities held rather than let them age
+                self.priorities.flush()
             # Idle too: weights held back by a failed write must not wait for batches (the
             # actors may need them to make any).
             if time.monotonic() - self.progress_at >= PROGRESS_EVERY_S:
@@ -442,11 +500,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def check_config(cfg: Config, max_updates: int | None) -> None:
-    """What load_config could not check (its fields check themselves): --max-updates."""
+    """What load_config could not check (its fields check themselves): --max-updates, and
+    learner.batches_per_request against the messages' bound."""
     sc.require(
         max_updates is None or max_updates >= 0,
         "--max-updates",
         f"must be >= 0, got {max_updates!r}",
+    )
+    sc.require(
+        cfg.learner.batches_per_request <= m.MAX_SAMPLE_BATCHES,
+        "learner.batches_per_request",
+        f"must be <= {m.MAX_SAMPLE_BATCHES}, got {cfg.learner.batches_per_request}",
     )
 
 

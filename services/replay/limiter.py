@@ -39,6 +39,13 @@ class RateLimiter:
     def can_sample(self, updates: float) -> bool:
         return self.ready() and self.sampled + updates <= self.budget()
 
+    def batches_allowed(self, updates: float, most: int) -> int:
+        """How many batches of `updates` each (at most `most`) may be served now."""
+        n = 0
+        while n < most and self.can_sample((n + 1) * updates):
+            n += 1
+        return n
+
     def behind(self) -> float:
         """Updates the learner is behind the exact ratio (negative: ahead, within the buffer)."""
         return self.ratio * max(0, self.inserted - self.min_size) - self.sampled

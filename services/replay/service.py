@@ -9,9 +9,13 @@
   Inserted transitions are also counted per the chunk's source (sim or robot: stats
   ``source.<source>.transitions``, kept in the checkpoint).
 - Sample requests arrive on the queryable ``sg/<run>/replay/sample`` (one SampleRequest →
-  one SampleReply, one batch per request; a learner keeps several in flight).
-- Priority updates arrive on ``sg/<run>/replay/priorities``; the table's key check skips
-  entries for slots overwritten since they were sampled (counted as stale_priorities).
+  one SampleReply; a learner keeps several in flight). A request asks for ``batches``
+  batches; the reply carries as many as the limiter allows now (at least one, else a
+  refusal), each sampled and counted as a request of one batch would be.
+- Priority updates arrive on ``sg/<run>/replay/priorities``, each holding those of one or
+  more learner updates; each update's part is applied to the table as its own call (as if
+  sent alone). The table's key check skips entries for slots overwritten since they were
+  sampled (counted as stale_priorities).
 - The rate limiter (`RateLimiter`, after Reverb's SampleToInsertRatio) counts in *updates*:
   a request of b transitions is b / ddpg.batch_size updates. With R =
   replay_service.samples_per_insert (default 1.0: one update of batch 32 per inserted
@@ -55,7 +59,7 @@ from sguide.common.config import Config, ConfigError, ReplayConfig
 from sguide.common.rundir import RunDir
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
-from sguide.common.types import TransitionBatch
+from sguide.common.types import SampledBatch, TransitionBatch
 from sguide.common.viz import Viz
 from sguide.services import service_common as sc
 from sguide.services.replay.checkpoint import (
@@ -234,12 +238,15 @@ class ReplayService:
         upd = self.rejects.decode(m.decode_priority_update, item.payload, sender=item.key)
         if upd is None:
             return
-        try:
-            self.table.update_priorities(upd.indices, upd.keys, upd.priorities)
-        except ValueError as e:  # e.g. indices beyond the capacity: not fatal
-            self.rejects.add("priorities", item.key, str(e))
-            return
-        self.counters.priority_updates += 1
+        # One table call per learner update, as when each came alone (the rank table
+        # re-sorts every resort_every calls).
+        for indices, keys_, priorities in m.split_priority_update(upd):
+            try:
+                self.table.update_priorities(indices, keys_, priorities)
+            except ValueError as e:  # e.g. indices beyond the capacity: not fatal
+                self.rejects.add("priorities", item.key, str(e))
+                return
+            self.counters.priority_updates += 1
 
     def answer(self, q: zenoh.Query) -> None:
         try:
@@ -251,22 +258,27 @@ class ReplayService:
                 return
             c, lim = self.counters, self.limiter
             c.sample_requests += 1
-            updates = req.batch_size / self.batch_size
+            updates = req.batch_size / self.batch_size  # per batch
             if not lim.ready() or len(self.table) == 0:
                 c.not_ready += 1
                 reply = m.SampleReply(status="not_ready", table_size=len(self.table))
-            elif not lim.can_sample(updates):
+            elif (n := lim.batches_allowed(updates, req.batches)) == 0:
                 c.rate_limited += 1
                 reply = m.SampleReply(status=RATE_LIMITED, table_size=len(self.table))
             else:
-                batch = self.table.sample(req.batch_size, self.rng)
-                self.first_samples.sampled_keys(batch.keys, time.monotonic())
-                lim.sampled += updates
-                c.sampled_transitions += req.batch_size
-                reply = m.SampleReply(status="ok", table_size=len(self.table), batch=batch)
+                batches = [self.sample(req.batch_size, updates) for _ in range(n)]
+                reply = m.SampleReply(status="ok", table_size=len(self.table), batches=batches)
             q.reply(q.key_expr, m.encode(reply))
         finally:
             q.drop()
+
+    def sample(self, batch_size: int, updates: float) -> SampledBatch:
+        """One batch of `batch_size` transitions, counted as `updates` by the limiter."""
+        batch = self.table.sample(batch_size, self.rng)
+        self.first_samples.sampled_keys(batch.keys, time.monotonic())
+        self.limiter.sampled += updates
+        self.counters.sampled_transitions += batch_size
+        return batch
 
     def publish_limiter(self) -> None:
         alive = {keys.last_chunk(k) for k in self.actors_alive.update()}

@@ -145,7 +145,9 @@ def targets(run_id: str, obs_dim: int) -> list[Target]:
         ),
     )
     idx = np.arange(n, dtype=np.int64)
-    prio = m.PriorityUpdate(idx, idx.copy(), np.ones(n, f32), step=1)
+    # Two updates' priorities in one message, a query for two batches: the mutations reach
+    # the batching fields too (`updates`, `batches`).
+    prio = m.PriorityUpdate(idx, idx.copy(), np.ones(n, f32), step=1, updates=2)
     weights = m.WeightsMessage(1, 1, time.time(), {"w": np.ones((2, 3), f32)}, generation=0)
     limiter = m.LimiterMessage(
         1, time.time(), 100, 10.0, 1.0, 100.0, 50, 1, 10.0, {"0": 10}, 1, {"0-1": 1}
@@ -179,7 +181,7 @@ def targets(run_id: str, obs_dim: int) -> list[Target]:
         Target(
             "sample",
             keys.replay_sample(run_id),
-            m.encode(m.SampleRequest(32, 1)),
+            m.encode(m.SampleRequest(32, 1, batches=2)),
             m.decode_sample_request,
             [("replay", "rejected")],
             32,
