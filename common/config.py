@@ -279,8 +279,9 @@ class DDPGConfig:
         check=in_range(0.0, 1.0, lo_open=True),
     )
     actor_every: int = _f(
-        2,
-        "Actor and target updates every this many critic updates (TD3's policy delay: 2).",
+        1,
+        "Actor and target updates every this many critic updates (TD3's policy delay is 2; "
+        "1 measured better here with the averaged actor, RESULTS.md).",
         check=positive,
     )
     policy_average: float = _f(

@@ -81,6 +81,9 @@ EXPERIMENTS: dict[str, dict[str, list[str]]] = {
     "quality": {
         "default": [],  # = to-go+td3+avg (RESULTS.md)
         "default-ddpg": ["--controllers", "ddpg"],  # vanilla DDPG under the defaults
+        # The default with an actor (and averaged-actor) update every critic update.
+        "actor-every-1": ["--set", "ddpg.actor_every=1"],
+        "actor-every-1-ddpg": ["--set", "ddpg.actor_every=1", "--controllers", "ddpg"],
         "paper": ["--preset", "paper"],
         "to-go": ["--preset", "paper", "--set", "switch.return_kind=to_go"],
         "to-go+avg": [
