@@ -63,15 +63,7 @@ def test_ros_mutations_pass_or_fail_the_robot_actors_own_checks() -> None:
         for payload in mutator.others + mutator.bad_fields:
             with pytest.raises(ros2.RosDecodeError):
                 target.decode(payload)
-        outcomes: Counter[str] = Counter()
-        for _ in range(300):
-            name, payload = mutator.mutate()
-            try:
-                with np.errstate(all="ignore"):
-                    target.decode(payload)
-                outcomes["taken"] += 1
-            except ros2.RosDecodeError:
-                outcomes[name] += 1
+        outcomes = mutation_outcomes(mutator, target.decode, ros2.RosDecodeError, 300)
         assert {"truncated", "wrong_type", "empty", "random_bytes"} <= set(outcomes), outcomes
         assert outcomes["taken"] < 150, (target.name, outcomes)
 
@@ -84,16 +76,27 @@ def test_mutations_reach_the_batching_fields_valid_and_invalid() -> None:
     for name, field in (("sample", "batches"), ("priorities", "updates")):
         target = by_name[name]
         assert getattr(target.decode(target.valid), field) == 2
-        mutator = Mutator(target.valid, 0)
-        outcomes: Counter[str] = Counter()
-        for _ in range(400):
-            _mutation, payload = mutator.mutate()
-            try:
-                with np.errstate(all="ignore"):
-                    target.decode(payload)
-                outcomes["valid"] += 1
-            except m.MessageError as e:
-                outcomes["rejected"] += 1
-                outcomes[f"rejected naming {field}"] += repr(field) in str(e)
-        assert outcomes["valid"] > 0 and outcomes["rejected"] > 0, (name, outcomes)
+        outcomes = mutation_outcomes(
+            Mutator(target.valid, 0), target.decode, m.MessageError, 400, naming=field
+        )
+        assert outcomes["taken"] > 0 and outcomes.total() > outcomes["taken"], (name, outcomes)
         assert outcomes[f"rejected naming {field}"] > 0, (name, outcomes)
+
+
+def mutation_outcomes(
+    mutator, decode, error: type[Exception], n: int, naming: str | None = None
+) -> Counter[str]:
+    """`n` mutations decoded: "taken" for those that decode, else the mutation's name (any
+    exception but `error` fails the test); with `naming`, also how many errors name it."""
+    outcomes: Counter[str] = Counter()
+    for _ in range(n):
+        mutation, payload = mutator.mutate()
+        try:
+            with np.errstate(all="ignore"):
+                decode(payload)
+            outcomes["taken"] += 1
+        except error as e:
+            outcomes[mutation] += 1
+            if naming is not None:
+                outcomes[f"rejected naming {naming}"] += repr(naming) in str(e)
+    return outcomes

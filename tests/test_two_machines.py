@@ -119,13 +119,7 @@ class Link:
                      "--delay-ms", "20", "--loss", "0.01", "--seed", str(ord(side))],
                     stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
                 )  # fmt: skip
-        for side in self.ns:
-            wait_until(
-                f"relay {side} listening",
-                lambda side=side: self.relay_report(side).get("event") == "listening",
-                30,
-                details=lambda side=side: self.relay_logs[side].read_text(),
-            )
+        self.wait_for_relays("listening")
 
     def direct_connections(self) -> list[str]:
         """Established TCP connections to the other machine's router port that are not a
@@ -151,14 +145,18 @@ class Link:
         """Each relay's totals so far (SIGUSR2 makes it clean and report them)."""
         for relay in self.relays.values():
             relay.send_signal(signal.SIGUSR2)
+        self.wait_for_relays("clean")
+        return {side: self.relay_report(side) for side in self.relays}
+
+    def wait_for_relays(self, event: str) -> None:
+        """Until each relay's last line reports `event`."""
         for side in self.relays:
             wait_until(
-                f"relay {side}'s totals",
-                lambda side=side: self.relay_report(side).get("event") == "clean",
+                f"relay {side}: {event}",
+                lambda side=side: self.relay_report(side).get("event") == event,
                 30,
                 details=lambda side=side: self.relay_logs[side].read_text(),
             )
-        return {side: self.relay_report(side) for side in self.relays}
 
     def impair(self) -> str:
         """20 ms delay and 1 % loss on both ends: tc netem if the kernel has it, else the
