@@ -412,7 +412,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="named configuration, applied after --config and before --set: paper = the paper's "
         "method exactly (the defaults differ from it where RESULTS.md measured better)",
     )
-    p.add_argument("--world", help="shipped world name (stage, gazebo) or a world TOML file")
+    p.add_argument(
+        "--world",
+        help="shipped world name (stage, gazebo, corridor, office, cluttered, warehouse), a world "
+        "TOML file, or random (generated worlds, a new one every sim.world_every episodes)",
+    )
     p.add_argument("--steps", type=int, help="env steps of training (default 100000)")
     p.add_argument("--seed", type=int, help="seed (default 0)")
     p.add_argument("--out", help="run directory (default runs/train)")

@@ -465,13 +465,18 @@ def encode_sample_request(m: SampleRequest, limits: Limits = DEFAULT_LIMITS) -> 
 
 
 def _check_sample_batches(batches: int, batch_size: int, limits: Limits) -> None:
-    """1..MAX_SAMPLE_BATCHES batches whose transitions one reply's arrays can hold."""
+    """1..MAX_SAMPLE_BATCHES batches (what a sender may ask for), see `_check_reply_room`."""
     if isinstance(batches, bool) or not isinstance(batches, int):
         raise MessageError("type", f"field 'batches' must be an integer, got {batches!r}")
     if not 1 <= batches <= MAX_SAMPLE_BATCHES:
         raise MessageError(
             "range", f"field 'batches' = {batches} is outside [1, {MAX_SAMPLE_BATCHES}]"
         )
+    _check_reply_room(batches, batch_size, limits)
+
+
+def _check_reply_room(batches: int, batch_size: int, limits: Limits) -> None:
+    """The transitions asked for must fit one reply's arrays."""
     if batches * batch_size > limits.max_n:
         raise MessageError(
             "limit",
@@ -482,8 +487,8 @@ def _check_sample_batches(batches: int, batch_size: int, limits: Limits) -> None
 
 def _sample_request(obj: dict, limits: Limits) -> SampleRequest:
     batch_size = int_field(obj, "batch_size", 1, limits.max_n)
-    batches = _parts_field(obj, "batches", MAX_SAMPLE_BATCHES)
-    _check_sample_batches(batches, batch_size, limits)
+    batches = _parts_field(obj, "batches", MAX_SAMPLE_BATCHES)  # type and range checked
+    _check_reply_room(batches, batch_size, limits)
     return SampleRequest(batch_size=batch_size, step=int_field(obj, "step"), batches=batches)
 
 
