@@ -250,10 +250,15 @@ class ControllerConfig:
 @dataclass
 class DDPGConfig:
     """DDPG networks and optimisation (Lillicrap et al.; paper §3.1). The defaults add TD3's
-    twin critics, target smoothing and policy delay, and deploy a Polyak-averaged actor:
-    measured over 5 seeds in RESULTS.md; `--preset paper` turns all four off."""
+    twin critics and target smoothing (no policy delay), and deploy a Polyak-averaged actor:
+    measured over 5 seeds in RESULTS.md; `--preset paper` turns them off."""
 
-    hidden: int = _f(100, "Units in each hidden layer of actor and critic.", check=positive)
+    hidden: int = _f(
+        100,
+        "Units in each hidden layer of actor and critic (256 by default with sim.world = "
+        "random: see RANDOM_WORLD_DEFAULTS).",
+        check=positive,
+    )
     lr_actor: float = _f(1e-4, "Actor learning rate.")
     lr_critic: float = _f(1e-3, "Critic learning rate.")
     gamma: float = _f(0.99, "Discount factor.", check=in_range(0.0, 1.0, lo_open=True))
@@ -361,7 +366,11 @@ class ReplayConfig:
     kind: str = _f(
         "rank", "rank | proportional | uniform.", check=one_of("rank", "proportional", "uniform")
     )
-    capacity: int = _f(100_000, "Transitions kept; FIFO eviction beyond.", check=positive)
+    capacity: int = _f(
+        100_000,
+        "Transitions kept; FIFO eviction beyond.",
+        check=positive,
+    )
     alpha: float = _f(0.7, "Rank table: exponent on 1/rank (P(i) = rank^-alpha / sum).")
     beta0: float = _f(0.5, "Rank table: initial importance-sampling exponent, annealed to 1.")
     alpha_proportional: float = _f(
@@ -897,6 +906,7 @@ PRESETS: dict[str, list[str]] = {
         "ddpg.target_noise=0.0",
         "ddpg.actor_every=1",
         "ddpg.policy_average=0.0",
+        "ddpg.hidden=100",  # the paper's size on every world (RANDOM_WORLD_DEFAULTS)
         "switch.return_kind=episode",
     ],
     "default": [],
@@ -912,20 +922,34 @@ def preset_overrides(name: str | None) -> list[str]:
     return list(PRESETS[name])
 
 
-def apply_overrides(cfg: Config, overrides: list[str]) -> None:
-    """Set each `section.key=value` on `cfg` (validated per field, not as a whole)."""
+# Defaults that differ when training on generated worlds (sim.world = random), applied by
+# `load_config` to the keys neither the config file nor an override sets. Varied worlds
+# need a larger network: 256 units gave 0.90 held-out over 3 seeds against 0.86 with 100
+# (RESULTS.md, "Randomised training worlds").
+RANDOM_WORLD_DEFAULTS: dict[str, Any] = {"ddpg.hidden": 256}
+
+
+def apply_overrides(cfg: Config, overrides: list[str]) -> set[str]:
+    """Set each `section.key=value` on `cfg` (validated per field, not as a whole); the
+    `section.key` names set."""
+    keys = set()
     for item in overrides:
         lhs, sep, value = item.partition("=")
         section, dot, key = lhs.strip().partition(".")
         if not sep or not dot:
             raise ConfigError(f"override {item!r}: expected section.key=value")
+        section, key = section.strip(), key.strip()
         set_value(cfg, section, key, value, "override")
+        keys.add(f"{section}.{key}")
+    return keys
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
-    """Defaults, then the TOML file at `path`, then `section.key=value` overrides."""
+    """Defaults (RANDOM_WORLD_DEFAULTS where sim.world = random), then the TOML file at
+    `path`, then `section.key=value` overrides."""
     cfg = Config()
     source = "defaults"
+    given: set[str] = set()
     if path is not None:
         source = str(path)
         for section, table in read_toml(path, ConfigError, "config file").items():
@@ -933,7 +957,13 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
                 raise ConfigError(f"{path}: top-level key {section!r} must be a table [{section}]")
             for key, value in table.items():
                 set_value(cfg, section, key, value, source)
-    apply_overrides(cfg, overrides or [])
+                given.add(f"{section}.{key}")
+    given |= apply_overrides(cfg, overrides or [])
+    if cfg.sim.world == "random":
+        for name, value in RANDOM_WORLD_DEFAULTS.items():
+            if name not in given:
+                section, _, key = name.partition(".")
+                set_value(cfg, section, key, value, "RANDOM_WORLD_DEFAULTS")
     return validate(cfg, source if not overrides else f"{source} + overrides")
 
 

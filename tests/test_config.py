@@ -7,12 +7,14 @@ import re
 import pytest
 
 from sguide.common.config import (
+    RANDOM_WORLD_DEFAULTS,
     Config,
     ConfigError,
     DDPGConfig,
     VizConfig,
     choices_of,
     load_config,
+    preset_overrides,
     validate,
 )
 
@@ -322,3 +324,20 @@ def test_the_callers_use_the_field_checks():
 
 def test_choices_of_reads_a_fields_choices():
     assert choices_of(DDPGConfig, "impl") == ("auto", "fused", "plain")
+
+
+def test_random_worlds_get_their_defaults_unless_a_file_or_override_sets_them(tmp_path):
+    base = load_config(None, [])
+    generated = load_config(None, ["sim.world=random"])
+    for name, value in RANDOM_WORLD_DEFAULTS.items():
+        section, _, key = name.partition(".")
+        assert getattr(getattr(generated, section), key) == value
+        assert getattr(getattr(base, section), key) != value  # named worlds keep the others
+    assert load_config(None, ["sim.world=random", "ddpg.hidden=64"]).ddpg.hidden == 64
+    path = tmp_path / "run.toml"
+    path.write_text('[sim]\nworld = "random"\n[replay]\ncapacity = 5000\n')
+    from_file = load_config(path)
+    assert from_file.replay.capacity == 5000
+    assert from_file.ddpg.hidden == RANDOM_WORLD_DEFAULTS["ddpg.hidden"]
+    # The paper's preset keeps the paper's network size on generated worlds too.
+    assert load_config(None, preset_overrides("paper") + ["sim.world=random"]).ddpg.hidden == 100

@@ -375,3 +375,6 @@ def test_train_with_world_random_runs_and_records_it(tmp_path):
 
     _, cfg = load_policy_file(out / "policy.safetensors", [])
     assert cfg.sim.world == "random" and cfg.sim.world_every == 1
+    from sguide.common.config import RANDOM_WORLD_DEFAULTS
+
+    assert cfg.ddpg.hidden == RANDOM_WORLD_DEFAULTS["ddpg.hidden"]  # the CLI applied them
