@@ -938,7 +938,6 @@ def apply_overrides(cfg: Config, overrides: list[str]) -> set[str]:
         section, dot, key = lhs.strip().partition(".")
         if not sep or not dot:
             raise ConfigError(f"override {item!r}: expected section.key=value")
-        section, key = section.strip(), key.strip()
         set_value(cfg, section, key, value, "override")
         keys.add(f"{section}.{key}")
     return keys
