@@ -366,11 +366,7 @@ class ReplayConfig:
     kind: str = _f(
         "rank", "rank | proportional | uniform.", check=one_of("rank", "proportional", "uniform")
     )
-    capacity: int = _f(
-        100_000,
-        "Transitions kept; FIFO eviction beyond.",
-        check=positive,
-    )
+    capacity: int = _f(100_000, "Transitions kept; FIFO eviction beyond.", check=positive)
     alpha: float = _f(0.7, "Rank table: exponent on 1/rank (P(i) = rank^-alpha / sum).")
     beta0: float = _f(0.5, "Rank table: initial importance-sampling exponent, annealed to 1.")
     alpha_proportional: float = _f(

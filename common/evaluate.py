@@ -148,6 +148,8 @@ def format_table(result: EvalResult, title: str) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from sguide.common.sim.world import shipped_worlds
+
     p = argparse.ArgumentParser(
         prog="sguide eval",
         description="Evaluate a heuristic controller or a trained DDPG policy (alone, no noise, "
@@ -166,8 +168,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--world",
         default=None,
-        help="shipped world name (stage, gazebo, corridor, office, cluttered, warehouse), a "
-        "world TOML file, or a folder of them / a shipped set (heldout): every world in it",
+        help=f"shipped world name ({', '.join(shipped_worlds())}), a world TOML file, or a "
+        "folder of them / a shipped set (heldout): every world in it",
     )
     p.add_argument(
         "--episodes", type=int, default=100, help="episodes, one per goal of the set (default 100)"

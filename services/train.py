@@ -43,6 +43,7 @@ from sguide.common.evaluate import EvalResult
 from sguide.common.policy import Policy
 from sguide.common.progress import Progress
 from sguide.common.rundir import RunDir
+from sguide.common.sim.world import shipped_worlds
 from sguide.common.viz import Viz
 from sguide.services.actor.loop import ActorLoop, EpisodeSummary
 from sguide.services.evaluator.evaluator import PolicyEvaluator
@@ -414,8 +415,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--world",
-        help="shipped world name (stage, gazebo, corridor, office, cluttered, warehouse), a world "
-        "TOML file, or random (generated worlds, a new one every sim.world_every episodes)",
+        help=f"shipped world name ({', '.join(shipped_worlds())}), a world TOML file, or random "
+        "(generated worlds, a new one every sim.world_every episodes)",
     )
     p.add_argument("--steps", type=int, help="env steps of training (default 100000)")
     p.add_argument("--seed", type=int, help="seed (default 0)")
