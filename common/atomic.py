@@ -13,18 +13,25 @@ import os
 import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import BinaryIO
 
 
 def atomic_write_bytes(path: str | Path, data: bytes, fsync: bool = True) -> Path:
     """Write `data` to `path` via a temp file in the same folder, fsync, rename, fsync the folder.
     `fsync=False` skips both fsyncs: still never half a file after a killed process, but a
     machine crash may keep the previous one (for small, frequently rewritten files)."""
+    return atomic_write(path, lambda f: f.write(data), fsync)
+
+
+def atomic_write(path: str | Path, write: Callable[[BinaryIO], object], fsync: bool = True) -> Path:
+    """`atomic_write_bytes` for content that `write(file)` streams into the temp file (a
+    file of several GB need not be held in memory whole)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            write(f)
             f.flush()
             if fsync:
                 os.fsync(f.fileno())

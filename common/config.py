@@ -391,6 +391,13 @@ class ReplayConfig:
     )
     eps: float = _f(1e-6, "Proportional table: added to |TD| so nothing has zero priority.")
     min_size: int = _f(1000, "Transitions stored before learning starts.", check=non_negative)
+    obs_dtype: str = _f(
+        "auto",
+        "Precision the table keeps observations in: float32 | float16 | auto (float16 for "
+        "depth worlds, float32 for laser). A depth world's 100k transitions take 11.5 GB in "
+        "float32, 5.8 GB in float16, whose step is ~1 mm of the 5 m depth range.",
+        check=one_of("auto", "float32", "float16"),
+    )
 
 
 # ----------------------------------------------------------------------------- run / services

@@ -9,19 +9,28 @@ unpickles or evaluates anything: safetensors is a JSON header and raw little-end
 A file records what it is in its metadata (``sguide_format = "<kind>/<version>"``);
 `load(path, kind)` refuses a file of another kind or an older layout with an error that
 names the file and what it holds, so a checkpoint is never half-read.
+
+Files are streamed, not built in memory: `save` writes each array in slices of
+`CHUNK_BYTES` (a replay checkpoint of a depth world is several GB, and its arrays are
+strided views of the table), and `load` maps large arrays from the file (copy-on-write)
+instead of reading them whole. Network blobs (`dumps`, `loads`) are small; they are parsed
+by the safetensors library, which also checks every file before `load` maps it.
 """
 
 from __future__ import annotations
 
+import io
 import json
+import math
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
+import safetensors
 import safetensors.numpy
 
-from sguide.common.atomic import atomic_write_bytes
+from sguide.common.atomic import atomic_write
 
 FORMAT_KEY = "sguide_format"
 
@@ -39,28 +48,86 @@ class TensorFileError(ValueError):
     """A tensor file or blob that is missing, unreadable, of another kind or layout."""
 
 
-def _contiguous(value: Any) -> np.ndarray:
+# numpy dtype <-> the safetensors dtype code of the header
+DTYPE_CODES = {
+    np.dtype(np.bool_): "BOOL",
+    np.dtype(np.uint8): "U8",
+    np.dtype(np.int8): "I8",
+    np.dtype(np.uint16): "U16",
+    np.dtype(np.int16): "I16",
+    np.dtype(np.float16): "F16",
+    np.dtype(np.uint32): "U32",
+    np.dtype(np.int32): "I32",
+    np.dtype(np.float32): "F32",
+    np.dtype(np.uint64): "U64",
+    np.dtype(np.int64): "I64",
+    np.dtype(np.float64): "F64",
+}
+CODE_DTYPES = {code: dtype for dtype, code in DTYPE_CODES.items()}
+CHUNK_BYTES = 64 << 20  # bytes of an array written (or copied to be written) at a time
+MAP_BYTES = 1 << 20  # arrays at least this big are mapped from the file by `load`
+
+
+def _as_array(name: str, value: Any) -> np.ndarray:
+    """`value` as a little-endian numpy array of a dtype safetensors has (not made contiguous:
+    `_write_array` copies slices of a strided view, never the whole)."""
     if hasattr(value, "detach"):  # a torch tensor, without importing torch here
         value = value.detach().cpu().numpy()
     if isinstance(value, np.generic):
         value = np.asarray(value)
     if not isinstance(value, np.ndarray):
-        raise TypeError(f"{type(value).__name__} is not an array")
-    return np.require(value, requirements="C")  # keeps 0-d arrays 0-d (ascontiguousarray does not)
+        raise TypeError(f"tensor {name!r}: {type(value).__name__} is not an array")
+    if value.dtype.byteorder == ">":
+        value = value.astype(value.dtype.newbyteorder("<"))
+    if value.dtype not in DTYPE_CODES:
+        raise TypeError(f"tensor {name!r}: dtype {value.dtype} has no safetensors code")
+    return value
+
+
+def _write(f: BinaryIO, arrays: Mapping[str, Any], meta: Mapping[str, str] | None) -> None:
+    """Stream `arrays` and `meta` to `f` in the safetensors layout: the header's length (8
+    bytes, little-endian), the JSON header (each tensor's dtype, shape and byte range;
+    `__metadata__`), padded to 8 bytes, then the tensors' bytes in that order (widest
+    dtypes first, so every tensor starts aligned to its item size)."""
+    bad = [k for k, v in (meta or {}).items() if not isinstance(k, str) or not isinstance(v, str)]
+    if bad:
+        raise TypeError(f"metadata keys and values must be str: {bad}")
+    items = sorted(
+        ((str(k), _as_array(str(k), v)) for k, v in arrays.items()),
+        key=lambda kv: (-kv[1].dtype.itemsize, kv[0]),
+    )
+    header: dict[str, Any] = {"__metadata__": dict(meta)} if meta else {}
+    offset = 0
+    for name, a in items:
+        end = offset + a.size * a.dtype.itemsize
+        header[name] = {
+            "dtype": DTYPE_CODES[a.dtype],
+            "shape": list(a.shape),
+            "data_offsets": [offset, end],
+        }
+        offset = end
+    blob = json.dumps(header, separators=(",", ":")).encode()
+    blob += b" " * (-len(blob) % 8)
+    f.write(len(blob).to_bytes(8, "little"))
+    f.write(blob)
+    for _, a in items:
+        _write_array(f, a)
+
+
+def _write_array(f: BinaryIO, a: np.ndarray) -> None:
+    if a.ndim == 0 or a.flags.c_contiguous:
+        f.write(np.ascontiguousarray(a).reshape(-1).view(np.uint8).data)
+        return
+    rows = max(1, CHUNK_BYTES // max(1, a[0].nbytes))
+    for i in range(0, a.shape[0], rows):
+        f.write(np.ascontiguousarray(a[i : i + rows]).reshape(-1).view(np.uint8).data)
 
 
 def dumps(arrays: Mapping[str, Any], meta: Mapping[str, str] | None = None) -> bytes:
     """Safetensors bytes of `arrays` (numpy arrays or torch tensors) with string `meta`."""
-    bad = [k for k, v in (meta or {}).items() if not isinstance(k, str) or not isinstance(v, str)]
-    if bad:
-        raise TypeError(f"metadata keys and values must be str: {bad}")
-    out = {}
-    for name, value in arrays.items():
-        try:
-            out[str(name)] = _contiguous(value)
-        except TypeError as e:
-            raise TypeError(f"tensor {name!r}: {e}") from None
-    return safetensors.numpy.save(out, metadata=dict(meta) if meta else None)
+    buf = io.BytesIO()
+    _write(buf, arrays, meta)
+    return buf.getvalue()
 
 
 def loads(data: bytes, source: str = "data") -> tuple[dict[str, np.ndarray], dict[str, str]]:
@@ -90,24 +157,50 @@ def _metadata(data: bytes) -> dict[str, str]:
 
 
 def save(path: str | Path, kind: str, arrays: Mapping[str, Any], meta: Mapping[str, str]) -> Path:
-    """Write a `kind` file (one of FORMATS) atomically; returns the path."""
+    """Write a `kind` file (one of FORMATS) atomically, streamed; returns the path."""
     if kind not in FORMATS:
         raise ValueError(f"unknown tensor file kind {kind!r}; known: {sorted(FORMATS)}")
     stamped = {**meta, FORMAT_KEY: f"{kind}/{FORMATS[kind]}"}
-    return atomic_write_bytes(Path(path), dumps(arrays, stamped))
+    for name, value in arrays.items():  # a bad array is refused before the file is touched
+        _as_array(str(name), value)
+    return atomic_write(Path(path), lambda f: _write(f, arrays, stamped))
 
 
 def load(path: str | Path, kind: str) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    """Read a `kind` file written by `save` (this layout version only)."""
+    """Read a `kind` file written by `save` (this layout version only). Arrays of
+    `MAP_BYTES` or more are copy-on-write maps of the file: writable, paged in as read,
+    and never written back."""
     path = Path(path)
     if not path.is_file():
         raise TensorFileError(f"{path}: file not found")
     try:
-        data = path.read_bytes()
+        with safetensors.safe_open(str(path), framework="numpy") as checked:  # validates
+            meta = dict(checked.metadata() or {})
+        with path.open("rb") as f:
+            n = int.from_bytes(f.read(8), "little")
+            header = json.loads(f.read(n))
     except OSError as e:
         raise TensorFileError(f"{path}: cannot read ({e})") from None
-    arrays, meta = loads(data, str(path))
+    except Exception as e:  # safetensors raises its own error types
+        raise TensorFileError(
+            f"{path}: not valid safetensors data ({type(e).__name__}: {e})"
+        ) from None
     _check_kind(path, meta, kind)
+    arrays = {}
+    for name, info in header.items():
+        if name == "__metadata__":
+            continue
+        dtype, shape = CODE_DTYPES.get(info["dtype"]), tuple(info["shape"])
+        if dtype is None:
+            raise TensorFileError(
+                f"{path}: tensor {name!r} has dtype {info['dtype']}, not read here"
+            )
+        start = 8 + n + int(info["data_offsets"][0])
+        count = math.prod(shape)
+        if count * dtype.itemsize >= MAP_BYTES:
+            arrays[name] = np.memmap(path, dtype=dtype, mode="c", offset=start, shape=shape)
+        else:
+            arrays[name] = np.fromfile(path, dtype=dtype, count=count, offset=start).reshape(shape)
     return arrays, meta
 
 

@@ -111,7 +111,7 @@ class Trainer:
         self.env = TurtlebotEnv(config=cfg.sim)
         self.layout = self.env.unwrapped.layout
         self.learner = Learner(self.layout, cfg, t.seed)
-        self.table = make_table(cfg.replay, self.layout.dim)
+        self.table = make_table(cfg.replay, self.layout.dim, self.layout.kind)
         self.sink = TableSink(self.table)
         self.weights = LatestWeights()
         # The live view: runs/<out>/viz/train-0.rrd by default (viz.sink=save).

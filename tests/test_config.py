@@ -180,6 +180,7 @@ FIELD_CHECKS = [
     ("replay.beta_steps", "0", "must be >= 1"),
     ("replay.resort_every", "0", "must be >= 1"),
     ("replay.min_size", "-1", "must be >= 0"),
+    ("replay.obs_dtype", "bfloat16", "must be one of auto, float32, float16"),
     ("train.eval_episodes", "0", "must be > 0"),
     ("train.threads", "0", "must be > 0"),
     ("bus.mode", "mesh", "must be one of client, peer, router"),

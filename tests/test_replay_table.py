@@ -7,10 +7,9 @@ import json
 
 import numpy as np
 import pytest
-from safetensors.numpy import load as st_load
-from safetensors.numpy import save as st_save
 
 from sguide.bench import replay as bench_replay
+from sguide.common import tensorfile
 from sguide.common.config import ReplayConfig
 from sguide.common.interfaces import Table
 from sguide.common.types import SampledBatch, TransitionBatch
@@ -269,7 +268,9 @@ def test_state_dict_round_trip_gives_identical_samples(kind):
     for _ in range(7):
         s = table.sample(16, rng)
         table.update_priorities(s.indices, s.keys, rng.uniform(0, 2, 16).round(1))
-    state = st_load(st_save(table.state_dict()))  # through safetensors, as the service saves it
+    # Through safetensors bytes, as a checkpoint holds it (the state's arrays are strided
+    # views of the table: tensorfile writes them slice by slice).
+    state, _ = tensorfile.loads(tensorfile.dumps(table.state_dict()))
     restored = make_table(cfg, OBS_DIM)
     restored.load_state_dict(state)
     rng_a, rng_b = np.random.default_rng(20), np.random.default_rng(20)
@@ -425,3 +426,88 @@ def test_bench_replay_prints_one_json_line_with_nulls_for_skipped(capsys):
     assert figures["rank_batches_per_s"] > 0 and figures["proportional_batches_per_s"] > 0
     assert figures["cpprb_batches_per_s"] is None and figures["ratio_to_cpprb"] is None
     assert (figures["capacity"], figures["batch"]) == (3000, 32)
+
+
+# ----------------------------------------------------------------------------- obs precision
+
+
+def depth_like(n: int, dim: int, seed: int) -> TransitionBatch:
+    """n transitions with observations in [0, 1] (depth scaled by its range) plus the
+    velocities and goal, which may exceed 1."""
+    rng = np.random.default_rng(seed)
+    obs = rng.uniform(0.0, 1.0, (n, dim)).astype(np.float32)
+    obs[:, -4:] = rng.uniform(-8.0, 8.0, (n, 4))
+    ids = np.arange(n, dtype=np.float32)
+    return TransitionBatch(
+        obs=obs,
+        action=rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+        reward=ids * 0.001 - 0.0123,  # rewards keep float32 whatever the obs precision
+        next_obs=np.roll(obs, 1, axis=0),
+        done=(ids % 2).astype(np.float32),
+        controller=(ids % 3).astype(np.int8),
+    )
+
+
+def test_depth_worlds_store_observations_in_float16_and_hand_out_float32():
+    dim = 200
+    cfg = ReplayConfig(capacity=64)
+    depth, laser = make_table(cfg, dim, "depth"), make_table(cfg, dim, "laser")
+    assert depth.store.rows.dtype["obs"].base == np.float16
+    assert laser.store.rows.dtype["obs"].base == np.float32
+    # Half the bytes per slot: the two observations dominate a slot.
+    assert depth.store.rows.dtype.itemsize < 0.52 * laser.store.rows.dtype.itemsize
+    b = depth_like(40, dim, 0)
+    for table in (depth, laser):
+        table.insert(b)
+    slots = np.arange(40)
+    got16, got32 = depth.store.gather(slots), laser.store.gather(slots)
+    assert got16.obs.dtype == np.float32 and got16.next_obs.dtype == np.float32
+    np.testing.assert_array_equal(got32.obs, b.obs)  # float32: exact
+    # float16: within half a step (2^-11 relative), never exact for these uniform draws
+    np.testing.assert_allclose(got16.obs, b.obs, rtol=2**-11, atol=0)
+    np.testing.assert_allclose(got16.next_obs, b.next_obs, rtol=2**-11, atol=0)
+    assert not np.array_equal(got16.obs, b.obs)
+    for name in ("action", "reward", "done", "controller"):  # only observations lose precision
+        np.testing.assert_array_equal(getattr(got16, name), getattr(b, name))
+    forced = make_table(ReplayConfig(capacity=64, obs_dtype="float32"), dim, "depth")
+    assert forced.store.rows.dtype["obs"].base == np.float32
+
+
+def test_a_value_float16_cannot_hold_is_refused_and_nothing_is_stored():
+    table = make_table(ReplayConfig(capacity=64), 10, "depth")
+    table.insert(depth_like(5, 10, 1))
+    bad = depth_like(5, 10, 2)
+    bad.next_obs[3, 2] = 1e6
+    with pytest.raises(ValueError, match=r"next_obs holds \|values\| above 65504.*obs_dtype"):
+        table.insert(bad)
+    assert len(table) == 5
+    ok = depth_like(5, 10, 3)
+    ok.obs[0, 0] = np.inf  # not finite: kept as it is (the sensor's own business)
+    table.insert(ok)
+    assert len(table) == 10
+
+
+def test_a_float16_table_checkpoint_round_trips_and_a_float32_one_loads_into_it(tmp_path):
+    dim = 50
+    cfg = ReplayConfig(capacity=64)
+    table = make_table(cfg, dim, "depth")
+    table.insert(depth_like(60, dim, 4))
+    table.insert(depth_like(30, dim, 5))  # wraps the ring
+    tensorfile.save(tmp_path / "c.st", "replay", table.state_dict(), {})
+    arrays, _ = tensorfile.load(tmp_path / "c.st", "replay")
+    assert arrays["store.obs"].dtype == np.float16  # saved as stored: half the bytes
+    restored = make_table(cfg, dim, "depth")
+    restored.load_state_dict(arrays)
+    slots = np.arange(64)
+    for u, v in zip(table.store.gather(slots), restored.store.gather(slots), strict=True):
+        np.testing.assert_array_equal(u, v)
+    # A float32 table's checkpoint (an older depth run) loads into the float16 table.
+    wide = make_table(ReplayConfig(capacity=64, obs_dtype="float32"), dim, "depth")
+    wide.insert(depth_like(20, dim, 6))
+    narrow = make_table(cfg, dim, "depth")
+    narrow.load_state_dict(tensorfile.loads(tensorfile.dumps(wide.state_dict()))[0])
+    np.testing.assert_allclose(
+        narrow.store.gather(np.arange(20)).obs,
+        wide.store.gather(np.arange(20)).obs,
+        rtol=2**-11,
+    )

@@ -10,10 +10,12 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
 import pytest
+import safetensors.numpy
 from helpers import free_port
 
 from sguide.common import tensorfile
@@ -158,3 +160,80 @@ def test_tensorfile_refuses_another_kind(tmp_path: Path) -> None:
         tensorfile.load_meta(path, "learner")
     with pytest.raises(tensorfile.TensorFileError, match="bad.safetensors: not a valid"):
         tensorfile.load_meta(tmp_path / "bad.safetensors", "policy")
+
+
+def test_tensorfile_streams_strided_views_that_safetensors_reads_back(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A record array's fields are strided views, as a replay table's state hands them out.
+    rows = np.zeros(1000, dtype=[("obs", np.float16, (7,)), ("reward", np.float32), ("c", np.int8)])
+    rng = np.random.default_rng(0)
+    rows["obs"] = rng.uniform(0, 1, (1000, 7))
+    rows["reward"] = rng.normal(size=1000)
+    rows["c"] = rng.integers(0, 3, 1000)
+    arrays = {
+        "obs": rows["obs"][:900],
+        "reward": rows["reward"][:900],
+        "c": rows["c"],
+        "scalar": np.float64(2.5),
+        "empty": np.zeros((0, 4), np.int64),
+    }
+    assert not arrays["obs"].flags.c_contiguous
+    monkeypatch.setattr(tensorfile, "CHUNK_BYTES", 100)  # many slices per array
+    monkeypatch.setattr(tensorfile, "MAP_BYTES", 64)  # the bigger arrays come back mapped
+    path = tensorfile.save(tmp_path / "r.safetensors", "replay", arrays, {"k": "v"})
+    by_library = safetensors.numpy.load_file(str(path))  # the format, as its own reader sees it
+    mine, meta = tensorfile.load(path, "replay")
+    assert meta["k"] == "v"
+    for name, want in arrays.items():
+        for got in (by_library[name], mine[name]):
+            assert got.dtype == want.dtype and got.shape == np.shape(want)
+            np.testing.assert_array_equal(got, want)
+    assert isinstance(mine["obs"], np.memmap)
+    before = path.read_bytes()
+    mine["obs"][0, 0] = 9.0  # copy-on-write: the loaded array is writable, the file unchanged
+    assert path.read_bytes() == before
+    # Network blobs are written the same way and parsed by the library.
+    blob_arrays, _ = tensorfile.loads(tensorfile.dumps(arrays))
+    np.testing.assert_array_equal(blob_arrays["obs"], arrays["obs"])
+
+
+def test_a_replay_checkpoint_is_written_without_a_copy_of_the_table(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Saving holds one slice at a time: a depth run's table is GBs, three copies of it
+    (the state, the bytes, the file buffer) would not fit in memory."""
+    from sguide.common.config import ReplayConfig
+    from sguide.common.types import TransitionBatch
+    from sguide.services.replay.checkpoint import ReplayBooks, load_replay, save_replay
+    from sguide.services.replay.table import make_table
+
+    dim, n = 4804, 3000  # a 2 x 40 x 60 depth stack: ~29 MB of float16 observations
+    cfg = ReplayConfig(capacity=n)
+    table = make_table(cfg, dim, "depth")
+    obs = np.random.default_rng(1).uniform(0, 1, (n, dim)).astype(np.float32)
+    z = np.zeros(n, np.float32)
+    table.insert(TransitionBatch(obs, np.zeros((n, 2), np.float32), z, obs, z, z.astype(np.int8)))
+    del obs
+    stored = table.store.rows.nbytes
+    monkeypatch.setattr(tensorfile, "CHUNK_BYTES", 1 << 20)
+    tracemalloc.start()
+    try:
+        save_replay(tmp_path / "checkpoint.safetensors", table, ReplayBooks())
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < stored / 4, (peak, stored)
+    restored = make_table(cfg, dim, "depth")
+    tracemalloc.start()
+    try:
+        load_replay(tmp_path / "checkpoint.safetensors", restored)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    # The new table itself, plus slices: not the file's contents on top.
+    assert peak < stored * 1.25, (peak, stored)
+    slots = np.arange(0, n, 7)
+    np.testing.assert_array_equal(
+        restored.store.gather(slots).next_obs, table.store.gather(slots).next_obs
+    )

@@ -50,12 +50,19 @@ class ReplayTable:
     kind = ""
     _priority_limit = FLOAT64_MAX
 
-    def __init__(self, capacity: int, obs_dim: int | None, beta0: float, beta_steps: int) -> None:
+    def __init__(
+        self,
+        capacity: int,
+        obs_dim: int | None,
+        beta0: float,
+        beta_steps: int,
+        obs_dtype: str = "float32",
+    ) -> None:
         if not 0.0 <= beta0 <= 1.0:
             raise ValueError(f"replay beta0 must be in [0, 1], got {beta0!r}")
         if int(beta_steps) <= 0:
             raise ValueError(f"replay beta_steps must be > 0, got {beta_steps!r}")
-        self.store = TransitionStore(capacity, obs_dim)
+        self.store = TransitionStore(capacity, obs_dim, obs_dtype)
         self.beta0 = float(beta0)
         self.beta_steps = int(beta_steps)
         self.samples_drawn = 0  # sample() calls so far: drives the β schedule

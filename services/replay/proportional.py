@@ -23,8 +23,9 @@ class ProportionalTable(ReplayTable):
         beta0: float = 0.4,
         beta_steps: int = 100_000,
         eps: float = 1e-6,
+        obs_dtype: str = "float32",
     ) -> None:
-        super().__init__(capacity, obs_dim, beta0, beta_steps)
+        super().__init__(capacity, obs_dim, beta0, beta_steps, obs_dtype)
         if not alpha >= 0.0:
             raise ValueError(f"replay alpha must be >= 0, got {alpha!r}")
         if not eps >= 0.0:

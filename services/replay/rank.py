@@ -37,8 +37,9 @@ class RankTable(ReplayTable):
         beta0: float = 0.5,
         beta_steps: int = 100_000,
         resort_every: int = 1000,
+        obs_dtype: str = "float32",
     ) -> None:
-        super().__init__(capacity, obs_dim, beta0, beta_steps)
+        super().__init__(capacity, obs_dim, beta0, beta_steps, obs_dtype)
         if not alpha >= 0.0:
             raise ValueError(f"replay alpha must be >= 0, got {alpha!r}")
         if int(resort_every) <= 0:

@@ -140,9 +140,10 @@ class ReplayService:
         from sguide.common.sim import layout_for  # the observation size of the configured world
 
         self.cfg, self.run_dir, self.logger = cfg, run_dir, logger
-        self.obs_dim = layout_for(cfg.sim, cfg.sim.world).dim
+        layout = layout_for(cfg.sim, cfg.sim.world)
+        self.obs_dim = layout.dim
         self.batch_size = cfg.ddpg.batch_size
-        self.table = make_table(cfg.replay, self.obs_dim)
+        self.table = make_table(cfg.replay, self.obs_dim, layout.kind)
         self.first_samples = FirstSampleClock(cfg.replay.capacity)
         warm_table_kernels(cfg.replay, self.obs_dim)
         rs = cfg.replay_service

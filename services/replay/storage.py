@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from sguide.common import tensorfile
 from sguide.common.types import TransitionBatch
 
 # Per-transition fields: name -> (dtype handed out, trailing shape; None stands for the
-# obs dim). All are kept as float32 columns of one row per slot (controller indices are
-# small integers, exact in float32), so a sampled transition is one contiguous row:
-# one cache/TLB miss per sample instead of one per field.
+# obs dim). A slot is one packed record of all of them (`record_dtype`), so a sampled
+# transition is one contiguous row: one cache/TLB miss per sample instead of one per field.
 FIELDS: dict[str, tuple[type, tuple[int | None, ...]]] = {
     "obs": (np.float32, (None,)),
     "action": (np.float32, (2,)),
@@ -23,50 +23,60 @@ FIELDS: dict[str, tuple[type, tuple[int | None, ...]]] = {
     "done": (np.float32, ()),
     "controller": (np.int8, ()),
 }
+OBS_FIELDS = ("obs", "next_obs")
+# The precisions observations may be stored in (replay.obs_dtype). float16 halves a depth
+# world's table (100k transitions of 3 x 60 x 80 frames: 11.5 GB in float32); its step is
+# 2^-11 relative, ~1 mm of a 5 m depth range.
+OBS_DTYPES = {"float32": np.dtype(np.float32), "float16": np.dtype(np.float16)}
 
 
-def _columns(obs_dim: int) -> dict[str, slice]:
-    """Where each field lives in a row."""
-    d = obs_dim
-    return {
-        "obs": slice(0, d),
-        "next_obs": slice(d, 2 * d),
-        "action": slice(2 * d, 2 * d + 2),
-        "reward": slice(2 * d + 2, 2 * d + 3),
-        "done": slice(2 * d + 3, 2 * d + 4),
-        "controller": slice(2 * d + 4, 2 * d + 5),
-    }
+def record_dtype(obs_dim: int, obs_dtype: np.dtype) -> np.dtype:
+    """One slot: every field in its stored dtype, packed."""
+    return np.dtype(
+        [
+            (
+                name,
+                obs_dtype if name in OBS_FIELDS else dtype,
+                tuple(obs_dim if d is None else d for d in shape),
+            )
+            for name, (dtype, shape) in FIELDS.items()
+        ]
+    )
 
 
 class TransitionStore:
-    """Ring buffer of transition rows; the obs dim is given or taken from the first insert."""
+    """Ring buffer of transition records; the obs dim is given or taken from the first
+    insert; observations are stored in `obs_dtype` (float32 or float16)."""
 
-    def __init__(self, capacity: int, obs_dim: int | None = None) -> None:
+    def __init__(
+        self, capacity: int, obs_dim: int | None = None, obs_dtype: str = "float32"
+    ) -> None:
         if int(capacity) <= 0:
             raise ValueError(f"replay capacity must be > 0, got {capacity!r}")
         if obs_dim is not None and int(obs_dim) <= 0:
             raise ValueError(f"replay obs_dim must be > 0, got {obs_dim!r}")
+        if obs_dtype not in OBS_DTYPES:
+            raise ValueError(
+                f"replay obs_dtype must be one of {sorted(OBS_DTYPES)}, got {obs_dtype!r}"
+            )
         self.capacity = int(capacity)
+        self.obs_dtype = OBS_DTYPES[obs_dtype]
         self.obs_dim: int | None = None
         self.size = 0  # filled slots
         self.next_slot = 0  # where the next transition goes (oldest slot once full)
         self.next_key = 0  # key of the next transition inserted
         self.keys = np.full(self.capacity, -1, dtype=np.int64)  # -1: never filled
-        self.rows = np.zeros((self.capacity, 0), dtype=np.float32)
-        self.columns: dict[str, slice] = {}
+        self.rows = np.zeros(self.capacity, dtype=record_dtype(0, self.obs_dtype))
         if obs_dim is not None:
             self._allocate(int(obs_dim))
 
     def _allocate(self, obs_dim: int) -> None:
         self.obs_dim = obs_dim
-        self.columns = _columns(obs_dim)
-        self.rows = np.zeros((self.capacity, 2 * obs_dim + 5), dtype=np.float32)
+        self.rows = np.zeros(self.capacity, dtype=record_dtype(obs_dim, self.obs_dtype))
 
     def field(self, name: str, slots: np.ndarray | slice = slice(None)) -> np.ndarray:
         """One field of the given slots, as its own contiguous array of its dtype."""
-        dtype, shape = FIELDS[name]
-        values = self.rows[slots, self.columns[name]]
-        return np.ascontiguousarray(values if shape else values[:, 0], dtype=dtype)
+        return np.ascontiguousarray(self.rows[name][slots], dtype=FIELDS[name][0])
 
     def check(self, batch: TransitionBatch) -> int:
         """Validate shapes against the table; return the number of transitions."""
@@ -83,7 +93,23 @@ class TransitionStore:
             got = np.shape(getattr(batch, name))
             if got != want:
                 raise ValueError(f"replay insert: {name} has shape {got}, expected {want}")
+        for name in OBS_FIELDS:
+            self._check_fits(np.asarray(getattr(batch, name)), f"replay insert: {name}")
         return n
+
+    def _check_fits(self, values: np.ndarray, where: str) -> None:
+        """Refuse finite values beyond what the stored obs dtype holds (float16: 65504)."""
+        top = float(np.finfo(self.obs_dtype).max)
+        if values.dtype.kind != "f" or np.finfo(values.dtype).max <= top:
+            return
+        step = max(1, tensorfile.CHUNK_BYTES // max(1, values[:1].nbytes))
+        for i in range(0, values.shape[0], step):
+            part = np.abs(values[i : i + step])
+            if np.any(np.isfinite(part) & (part > top)):
+                raise ValueError(
+                    f"{where} holds |values| above {top:g}, which this table's "
+                    f"{self.obs_dtype} observations (replay.obs_dtype) cannot keep"
+                )
 
     def write(self, batch: TransitionBatch) -> np.ndarray:
         """Append `batch` (already checked) FIFO; return the slots written (int64)."""
@@ -97,9 +123,9 @@ class TransitionStore:
         self.next_key += skip
         n -= skip
         slots = (self.next_slot + np.arange(n, dtype=np.int64)) % self.capacity
-        rows = np.empty((n, self.rows.shape[1]), dtype=np.float32)
-        for name, cols in self.columns.items():
-            rows[:, cols] = np.asarray(getattr(batch, name))[skip:].reshape(n, -1)
+        rows = np.empty(n, dtype=self.rows.dtype)
+        for name in FIELDS:
+            rows[name] = np.asarray(getattr(batch, name))[skip:].reshape(rows[name].shape)
         self.rows[slots] = rows
         self.keys[slots] = self.next_key + np.arange(n, dtype=np.int64)
         self.next_key += n
@@ -108,12 +134,13 @@ class TransitionStore:
         return slots
 
     def gather(self, slots: np.ndarray) -> TransitionBatch:
-        rows = self.rows[slots]  # the only random access: one row per transition
-        fields = {}
-        for name, (dtype, shape) in FIELDS.items():
-            values = rows[:, self.columns[name]]
-            fields[name] = np.ascontiguousarray(values if shape else values[:, 0], dtype=dtype)
-        return TransitionBatch(**fields)
+        rows = self.rows[slots]  # the only random access: one record per transition
+        return TransitionBatch(
+            **{
+                name: np.ascontiguousarray(rows[name], dtype=dtype)
+                for name, (dtype, _) in FIELDS.items()
+            }
+        )
 
     def live(self, indices: np.ndarray, keys: np.ndarray) -> np.ndarray:
         """Mask of (index, key) pairs whose slot still holds that transition."""
@@ -130,8 +157,10 @@ class TransitionStore:
     # ------------------------------------------------------------------ checkpoint
 
     def state_dict(self) -> dict[str, np.ndarray]:
+        """The filled slots per field, as views of the table (a checkpoint streams them out;
+        observations in the stored dtype), plus the keys and counters."""
         n = self.size
-        state = {f"store.{name}": self.field(name, slice(0, n)) for name in self.columns}
+        state = {f"store.{name}": self.rows[name][:n] for name in FIELDS}
         state["store.keys"] = self.keys[:n].copy()
         state["store.counters"] = np.array(
             [
@@ -175,6 +204,8 @@ class TransitionStore:
                     raise ValueError(
                         f"replay state: store.{name} has shape {src.shape}, expected {want}"
                     )
+                if name in OBS_FIELDS:
+                    self._check_fits(src, f"replay state: store.{name}")
                 fields[name] = src
         return {
             "obs_dim": obs_dim,
@@ -186,14 +217,19 @@ class TransitionStore:
         }
 
     def apply_state(self, parsed: dict) -> None:
-        """Replace the contents with a `parse_state` result."""
+        """Replace the contents with a `parse_state` result (observations of either
+        precision are converted to this table's)."""
         n = parsed["size"]
         if parsed["fields"]:
             if self.obs_dim is None:
                 self._allocate(parsed["obs_dim"])
-            self.rows[:] = 0
+            self.rows = np.zeros(self.capacity, dtype=self.rows.dtype)
+            step = max(1, tensorfile.CHUNK_BYTES // self.rows.dtype.itemsize)  # bounded temporaries
             for name, values in parsed["fields"].items():
-                self.rows[:n, self.columns[name]] = values.reshape(n, -1)
+                column = self.rows[name]
+                for i in range(0, n, step):
+                    end = min(i + step, n)
+                    column[i:end] = values[i:end].reshape(column[i:end].shape)
         self.keys[:] = -1
         self.keys[:n] = parsed["keys"]
         self.size, self.next_slot, self.next_key = n, parsed["next_slot"], parsed["next_key"]

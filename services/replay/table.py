@@ -63,8 +63,10 @@ class UniformTable(ReplayTable):
 
     kind = "uniform"
 
-    def __init__(self, capacity: int, obs_dim: int | None = None) -> None:
-        super().__init__(capacity, obs_dim, beta0=1.0, beta_steps=1)
+    def __init__(
+        self, capacity: int, obs_dim: int | None = None, *, obs_dtype: str = "float32"
+    ) -> None:
+        super().__init__(capacity, obs_dim, beta0=1.0, beta_steps=1, obs_dtype=obs_dtype)
         self.raw = np.zeros(self.capacity)
         self.max_seen = 1.0
 
@@ -110,8 +112,18 @@ class UniformTable(ReplayTable):
         self.max_seen = parsed["max_seen"]
 
 
-def make_table(cfg: ReplayConfig, obs_dim: int) -> Table:
-    """The table `cfg.kind` names, sized and parameterised from `cfg`."""
+def obs_storage_dtype(cfg: ReplayConfig, sensor: str) -> str:
+    """The precision the table keeps observations in: `replay.obs_dtype`, where "auto" is
+    float16 for depth images and float32 for laser scans."""
+    if cfg.obs_dtype != "auto":
+        return cfg.obs_dtype
+    return "float16" if sensor == "depth" else "float32"
+
+
+def make_table(cfg: ReplayConfig, obs_dim: int, sensor: str = "laser") -> Table:
+    """The table `cfg.kind` names, sized and parameterised from `cfg`, for observations of
+    `obs_dim` from a `sensor` ("laser" or "depth") world."""
+    obs_dtype = obs_storage_dtype(cfg, sensor)
     if cfg.kind == "rank":
         return RankTable(
             cfg.capacity,
@@ -120,6 +132,7 @@ def make_table(cfg: ReplayConfig, obs_dim: int) -> Table:
             beta0=cfg.beta0,
             beta_steps=cfg.beta_steps,
             resort_every=cfg.resort_every,
+            obs_dtype=obs_dtype,
         )
     if cfg.kind == "proportional":
         return ProportionalTable(
@@ -129,7 +142,8 @@ def make_table(cfg: ReplayConfig, obs_dim: int) -> Table:
             beta0=cfg.beta0_proportional,
             beta_steps=cfg.beta_steps,
             eps=cfg.eps,
+            obs_dtype=obs_dtype,
         )
     if cfg.kind == "uniform":
-        return UniformTable(cfg.capacity, obs_dim)
+        return UniformTable(cfg.capacity, obs_dim, obs_dtype=obs_dtype)
     raise ValueError(f"replay.kind = {cfg.kind!r} is not one of rank, proportional, uniform")
