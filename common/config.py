@@ -128,8 +128,9 @@ class SimConfig:
 
     world: str = _f(
         "stage",
-        "Shipped world name (stage, gazebo, corridor, office, cluttered, warehouse), path to a "
-        "world TOML file, or random (generated worlds, a new one every world_every episodes).",
+        "Shipped world name (a file of common/sim/worlds/, listed by `sguide train --help`), "
+        "path to a world TOML file, or random (generated worlds, a new one every world_every "
+        "episodes).",
     )
     motion: str = _f(
         "auto",
