@@ -123,7 +123,8 @@ def run_figures(args: argparse.Namespace, extra: list[str]) -> int:
         write_curves_csv(out / "figures" / f"{fig.name}.csv", fig, panels)
         n = max((len(v) for v in runs.values()), default=0)
         png = out / "figures" / f"{fig.name}.png"
-        draw_figure(png, fig, panels, f"{kind}: {n} seeds x {args.steps} env steps, mean ± std")
+        seeds = f"{n} seed{'' if n == 1 else 's'}"
+        draw_figure(png, fig, panels, f"{kind}: {seeds} x {args.steps} env steps, mean ± std")
         problems += check_png(png)
         summary[fig.name] = final_values(panels) | ({"runs_left_out": missing} if missing else {})
         trained = runs.get(fig.series[0].label)
