@@ -135,7 +135,7 @@ def loads(data: bytes, source: str = "data") -> tuple[dict[str, np.ndarray], dic
     data = bytes(data)
     try:
         arrays = safetensors.numpy.load(data)
-        meta = _metadata(data)
+        meta = _meta_of(_header(data))
     except Exception as e:  # safetensors raises its own error types and ValueErrors
         raise TensorFileError(
             f"{source}: not valid safetensors data ({type(e).__name__}: {e})"
@@ -143,17 +143,31 @@ def loads(data: bytes, source: str = "data") -> tuple[dict[str, np.ndarray], dic
     return arrays, meta
 
 
-def _metadata(data: bytes) -> dict[str, str]:
-    """The `__metadata__` map of a safetensors blob (its JSON header; no code is run)."""
+def _header(data: bytes) -> dict[str, Any]:
+    """The JSON header at the start of safetensors bytes (at least the header's bytes)."""
     if len(data) < 8:
         raise ValueError("shorter than the safetensors header")
     n = int.from_bytes(data[:8], "little")
     if n > len(data) - 8:
         raise ValueError("header length beyond the end of the data")
-    meta = json.loads(data[8 : 8 + n]).get("__metadata__") or {}
+    return json.loads(data[8 : 8 + n])
+
+
+def _meta_of(header: dict[str, Any]) -> dict[str, str]:
+    """The `__metadata__` map of a safetensors header (plain JSON: no code is run)."""
+    meta = header.get("__metadata__") or {}
     if not isinstance(meta, dict) or not all(isinstance(v, str) for v in meta.values()):
         raise ValueError("metadata is not a map of strings")
     return dict(meta)
+
+
+def _file_header(path: Path) -> tuple[int, dict[str, Any]]:
+    """(where the tensor data starts, the JSON header) of a safetensors file, reading only
+    the header."""
+    with path.open("rb") as f:
+        head = f.read(8)
+        n = int.from_bytes(head, "little") if len(head) == 8 else 0
+        return 8 + n, _header(head + f.read(n))
 
 
 def save(path: str | Path, kind: str, arrays: Mapping[str, Any], meta: Mapping[str, str]) -> Path:
@@ -161,8 +175,8 @@ def save(path: str | Path, kind: str, arrays: Mapping[str, Any], meta: Mapping[s
     if kind not in FORMATS:
         raise ValueError(f"unknown tensor file kind {kind!r}; known: {sorted(FORMATS)}")
     stamped = {**meta, FORMAT_KEY: f"{kind}/{FORMATS[kind]}"}
-    for name, value in arrays.items():  # a bad array is refused before the file is touched
-        _as_array(str(name), value)
+    # A bad array raises inside the write: atomic_write removes the temp file, the previous
+    # file stays as it was.
     return atomic_write(Path(path), lambda f: _write(f, arrays, stamped))
 
 
@@ -174,11 +188,10 @@ def load(path: str | Path, kind: str) -> tuple[dict[str, np.ndarray], dict[str, 
     if not path.is_file():
         raise TensorFileError(f"{path}: file not found")
     try:
-        with safetensors.safe_open(str(path), framework="numpy") as checked:  # validates
-            meta = dict(checked.metadata() or {})
-        with path.open("rb") as f:
-            n = int.from_bytes(f.read(8), "little")
-            header = json.loads(f.read(n))
+        with safetensors.safe_open(str(path), framework="numpy"):  # validates the whole layout
+            pass
+        data_start, header = _file_header(path)
+        meta = _meta_of(header)
     except OSError as e:
         raise TensorFileError(f"{path}: cannot read ({e})") from None
     except Exception as e:  # safetensors raises its own error types
@@ -195,7 +208,7 @@ def load(path: str | Path, kind: str) -> tuple[dict[str, np.ndarray], dict[str, 
             raise TensorFileError(
                 f"{path}: tensor {name!r} has dtype {info['dtype']}, not read here"
             )
-        start = 8 + n + int(info["data_offsets"][0])
+        start = data_start + int(info["data_offsets"][0])
         count = math.prod(shape)
         if count * dtype.itemsize >= MAP_BYTES:
             arrays[name] = np.memmap(path, dtype=dtype, mode="c", offset=start, shape=shape)
@@ -210,10 +223,7 @@ def load_meta(path: str | Path, kind: str) -> dict[str, str]:
     if not path.is_file():
         raise TensorFileError(f"{path}: file not found")
     try:
-        with path.open("rb") as f:
-            head = f.read(8)
-            n = int.from_bytes(head, "little") if len(head) == 8 else 0
-            meta = _metadata(head + f.read(n))
+        meta = _meta_of(_file_header(path)[1])
     except (OSError, ValueError) as e:
         raise TensorFileError(f"{path}: not a valid safetensors file ({e})") from None
     _check_kind(path, meta, kind)

@@ -221,9 +221,7 @@ class TransitionStore:
         precision are converted to this table's)."""
         n = parsed["size"]
         if parsed["fields"]:
-            if self.obs_dim is None:
-                self._allocate(parsed["obs_dim"])
-            self.rows = np.zeros(self.capacity, dtype=self.rows.dtype)
+            self._allocate(parsed["obs_dim"])  # a zeroed table (parse_state checked the dim)
             step = max(1, tensorfile.CHUNK_BYTES // self.rows.dtype.itemsize)  # bounded temporaries
             for name, values in parsed["fields"].items():
                 column = self.rows[name]
