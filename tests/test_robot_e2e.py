@@ -65,8 +65,10 @@ class Proc:
         try:
             return self.p.wait(timeout)
         except subprocess.TimeoutExpired:
+            self.p.send_signal(bus.STACKS_SIGNAL)  # where it is stuck, into its log
+            time.sleep(1.0)
             raise AssertionError(
-                f"still running after {timeout} s:\n{self.text()[-3000:]}"
+                f"still running after {timeout} s:\n{self.text()[-6000:]}"
             ) from None
 
     def last_json(self) -> dict:
@@ -512,6 +514,24 @@ def test_depth_policy_drives_robot_sim_gazebo_and_a_laser_robot_is_refused(
     assert (
         "sensor mismatch: the policy needs a depth sensor on camera/depth/image_raw" in wrong.text()
     )
+
+
+def test_sigusr1_prints_every_threads_stack_and_the_process_goes_on(router, procs):
+    """`kill -USR1` on a service: its threads' Python stacks on stderr, and it keeps running
+    (a stuck run tells where it is stuck without being stopped)."""
+    endpoint, _session = router
+    sim = procs("sim", *sim_args(endpoint, "--goals", "0"))
+    wait_until("robot-sim to start", lambda: "robot-sim: world" in sim.text(), 60, details=sim.text)
+    sim.p.send_signal(bus.STACKS_SIGNAL)
+    wait_until("the stacks", lambda: "most recent call first" in sim.text(), 20, details=sim.text)
+    assert 'sim.py", line' in sim.text() and "in main" in sim.text()
+    dumps = sim.text().count("most recent call first")
+    time.sleep(0.5)
+    assert sim.p.poll() is None  # still running
+    sim.p.send_signal(signal.SIGTERM)
+    assert sim.wait(30) == 0
+    assert sim.text().count("most recent call first") == dumps
+    assert sim.last_json()["seconds"] > 0
 
 
 def test_help_of_the_robot_commands():

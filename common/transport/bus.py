@@ -19,6 +19,7 @@ Rules these helpers encode (DESIGN.md §7, eclipse-zenoh 1.10.2):
 
 from __future__ import annotations
 
+import faulthandler
 import json
 import multiprocessing
 import multiprocessing.context
@@ -43,6 +44,8 @@ _POLL_MAX_S = 0.005
 # How long closing an Inbox waits for zenoh to undeclare it (a service's whole stop has 5 s).
 UNDECLARE_WAIT_S = 2.0
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+# `kill -USR1 PID` prints every thread's Python stack to stderr (a stuck service tells where)
+STACKS_SIGNAL = signal.SIGUSR1
 # A client that waits for its router opens in attempts of this length: a router that accepts
 # TCP but refuses the session (wrong or no credentials) makes zenoh retry forever otherwise.
 OPEN_ATTEMPT_MS = 3000
@@ -450,8 +453,10 @@ class AliveWatch:
 
 def install_shutdown(signals: Sequence[int] = STOP_SIGNALS) -> threading.Event:
     """An Event set on SIGTERM / SIGINT; service loops check it, exit and close their
-    sessions. Call from the main thread."""
+    sessions. SIGUSR1 dumps every thread's stack to stderr and goes on (faulthandler: it
+    works even when the main thread is stuck in native code). Call from the main thread."""
     stop = threading.Event()
+    faulthandler.register(STACKS_SIGNAL, all_threads=True, chain=False)
 
     def _handler(signum: int, _frame: Any) -> None:
         stop.set()
