@@ -155,6 +155,15 @@ class SimConfig:
     reach_reward: float = _f(5.0, "R_reach of Eq. 1.")
     crash_reward: float = _f(-5.0, "R_crash of Eq. 1.")
     time_penalty: float = _f(0.01, "C of Eq. 1: constant per-step penalty.")
+    progress_distance: str = _f(
+        "euclidean",
+        "The distance to the goal whose decrease Eq. 1 rewards: euclidean (the straight line, "
+        "the paper's) or geodesic (the shortest path around the obstacles on the world's "
+        "5 cm occupancy grid: a detour through a doorway earns reward, driving into the wall "
+        "in front of the goal does not). The observation's goal vector is the straight line "
+        "either way.",
+        check=one_of("euclidean", "geodesic"),
+    )
     laser_beams: int = _f(40, "Laser beams per scan.", check=at_least(2))
     laser_fov_deg: float = _f(
         240.0, "Laser field of view, degrees, centred on the heading.", check=positive

@@ -43,6 +43,7 @@ class EvalResult:
     mean_return: float
     episodes: int
     mean_steps: float = 0.0
+    events: tuple[str, ...] = ()  # each episode's end: reach, crash or timeout, in goal order
 
     def summary(self) -> dict[str, float | int]:
         return {
@@ -80,6 +81,7 @@ def run_episodes(env, act: ActFn, goals: list, progress: Progress | None = None)
         mean_return=float(np.mean(returns)),
         episodes=n_ep,
         mean_steps=float(np.mean(steps)),
+        events=tuple(events),
     )
 
 
@@ -97,6 +99,7 @@ def pooled(results: list[EvalResult]) -> EvalResult:
         mean_return=mean("mean_return"),
         episodes=n,
         mean_steps=mean("mean_steps"),
+        events=tuple(e for r in results for e in r.events),
     )
 
 

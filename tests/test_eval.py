@@ -155,3 +155,25 @@ def test_empty_world_dir_or_a_bad_world_file_is_a_clear_error(tmp_path):
     (bad / "b.toml").write_bytes(b"\xff\xfe not toml")
     err = _eval_fails("--controller", "pid", "--world", str(bad))
     assert "b.toml" in err
+
+
+def test_each_episodes_event_is_kept_in_goal_order_and_pooled():
+    from sguide.common.config import load_config
+    from sguide.common.evaluate import controller_act, pooled, run_episodes
+    from sguide.common.sim import TurtlebotEnv, sample_goal_set
+
+    cfg = load_config(None, ["sim.world=stage"])
+    env = TurtlebotEnv(config=cfg.sim)
+    try:
+        act = controller_act("pid", env.layout, cfg, 0)
+        goals = sample_goal_set(env.world, 12, 3)
+        a = run_episodes(env, act, goals[:8])
+        b = run_episodes(env, act, goals[8:])
+        again = run_episodes(env, act, goals[:8])
+    finally:
+        env.close()
+    assert len(a.events) == 8 and set(a.events) <= {"reach", "crash", "timeout"}
+    assert a.events.count("reach") / 8 == a.success_rate
+    assert a.events.count("crash") / 8 == a.crash_rate
+    assert again.events == a.events  # the same goals, the same episodes
+    assert pooled([a, b]).events == a.events + b.events

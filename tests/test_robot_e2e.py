@@ -516,6 +516,21 @@ def test_depth_policy_drives_robot_sim_gazebo_and_a_laser_robot_is_refused(
     )
 
 
+def test_a_robot_told_to_reward_the_geodesic_distance_says_it_has_no_map(router, procs):
+    endpoint, _session = router
+    actor = procs("actor", *actor_args(endpoint, "--controller", "pid",
+                                       "--set", "sim.progress_distance=geodesic"))  # fmt: skip
+    wait_until(
+        "the warning",
+        lambda: "a real robot has none" in actor.text() and "listening on" in actor.text(),
+        60,
+        details=actor.text,
+    )
+    assert "sim.progress_distance = geodesic needs the world's map" in actor.text()
+    actor.p.send_signal(signal.SIGINT)
+    assert actor.wait(30) == 0
+
+
 def test_sigusr1_prints_every_threads_stack_and_the_process_goes_on(router, procs):
     """`kill -USR1` on a service: its threads' Python stacks on stderr, and it keeps running
     (a stuck run tells where it is stuck without being stopped)."""

@@ -13,8 +13,11 @@ import pybullet as p
 
 from sguide.common.config import SimConfig, check_sim
 from sguide.common.obs import ObsLayout, goal_in_robot_frame
+from sguide.common.reward import step_reward
+from sguide.common.sim.geodesic import GeodesicField
 from sguide.common.sim.goals import sample_goal, start_yaw
 from sguide.common.sim.motion import KinematicDrive, WheelDrive
+from sguide.common.sim.occupancy import Occupancy, occupancy
 from sguide.common.sim.realism import Realism, realism_on
 from sguide.common.sim.resolve import resolve_world
 from sguide.common.sim.scene import build_scene
@@ -23,6 +26,7 @@ from sguide.common.sim.world import RANDOM_WORLD, World
 from sguide.common.sim.worldgen import draw_training_world
 
 MOTIONS = ("auto", "kinematic", "wheels")
+PROGRESS_DISTANCES = ("euclidean", "geodesic")
 RESET_OPTIONS = ("goal", "yaw", "start")
 WORLD_STREAM = 0x3017  # mixed into a reset's seed for the world draw, apart from goal draws
 
@@ -132,6 +136,7 @@ class TurtlebotEnv(gym.Env):
         self._scan = np.full(lay.beams, np.inf)  # the latest REP-117 scan (laser worlds)
         self.goal: tuple[float, float] = (0.0, 0.0)
         self.distance = 0.0
+        self.to_go_distance = 0.0  # the distance Eq. 1's progress term reads (to_go)
         self.steps = 0
         self.velocity: tuple[float, float] = (0.0, 0.0)
         self.event: str | None = None
@@ -141,6 +146,8 @@ class TurtlebotEnv(gym.Env):
         """Scene, drive and sensor of `self.world` in this env's (empty) physics client."""
         cfg, lay = self.config, self.layout
         self.scene = build_scene(self.client, self.world)
+        self._grid: Occupancy | None = None  # the world's occupancy grid, made when needed
+        self._field: GeodesicField | None = None
         drive_cls = KinematicDrive if self.motion == "kinematic" else WheelDrive
         self._drive = drive_cls(self.scene, cfg)
         self._laser: Laser | None = None
@@ -217,6 +224,11 @@ class TurtlebotEnv(gym.Env):
         sensor = self._obs[: self.layout.sensor_size].reshape(self.layout.stack, -1)
         sensor[:] = self._newest  # every stacked slot starts as the first frame
         self.distance = self._write_state(0.0, 0.0)
+        if self.config.progress_distance == "geodesic":
+            if self._grid is None:
+                self._grid = occupancy(self.world)
+            self._field = GeodesicField(self._grid, goal)
+        self.to_go_distance = self.to_go(self.distance)
         return self._obs.copy(), self._info()
 
     def step(self, action):
@@ -240,18 +252,11 @@ class TurtlebotEnv(gym.Env):
 
         self._older[:] = self._newer  # drop the oldest frame (numpy handles the overlap)
         self._sense()
-        d_prev = self.distance
         d = self.distance = self._write_state(v, w)
+        d_prev, self.to_go_distance = self.to_go_distance, self.to_go(d)
 
-        terminated = True
-        # A collision ends the episode even when it happens within reach of the goal.
-        if collided:
-            reward, self.event = cfg.crash_reward, "crash"
-        elif d < cfg.reach_distance:
-            reward, self.event = cfg.reach_reward, "reach"
-        else:
-            reward = (d_prev - d) * math.cos(w) - cfg.time_penalty
-            terminated = False
+        reward, self.event = step_reward(cfg, collided, d, d_prev - self.to_go_distance, w)
+        terminated = self.event is not None
         truncated = not terminated and self.steps >= cfg.max_steps
         if truncated:
             self.event = "timeout"
@@ -292,6 +297,16 @@ class TurtlebotEnv(gym.Env):
             frame = self._camera.frame(d.x, d.y, d.yaw)
             self._ranges = frame[self._centre_row] * self._row_to_range
             self._newest[:] = frame
+
+    def to_go(self, straight: float) -> float:
+        """The distance to the goal that Eq. 1's progress term reads: `straight` (the
+        straight line, the paper's), or with sim.progress_distance = geodesic the shortest
+        free path (common/sim/geodesic.py). Where the path is unknown for a step (no free
+        cell around the robot) it keeps the last value: that step earns no progress."""
+        if self._field is None:
+            return straight
+        d = self._field.distance(*self.pose[:2])
+        return d if d < math.inf else self.to_go_distance
 
     def _write_state(self, v: float, w: float) -> float:
         """Write (v, w, goal in robot frame) into the observation; return the goal distance."""

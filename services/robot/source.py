@@ -37,6 +37,7 @@ import zenoh
 
 from sguide.common.config import Config
 from sguide.common.obs import ObsLayout
+from sguide.common.reward import step_reward
 from sguide.common.sim import layout_for, resolve_world
 from sguide.common.sim.world import ROBOT_RADIUS
 from sguide.common.transport import keys
@@ -96,6 +97,12 @@ class Ros2Source:
         self._closing = threading.Event()
         self._guard = threading.Thread(target=self._guard_commands, name="cmd-guard", daemon=True)
         self._guard.start()
+        if s.progress_distance != "euclidean":
+            self.log.warning(
+                "sim.progress_distance = %s needs the world's map; a real robot has none, so "
+                "its rewards read the straight-line distance to the goal",
+                s.progress_distance,
+            )
         self.log.info("listening on %s", ", ".join(self.inputs.listened()))
         self.log.info("publishing on %s", self.cmd_pub.key)
 
@@ -202,13 +209,8 @@ class Ros2Source:
         gx, gy, d = goal_local(self.pose(), self.episode_goal)
         obs = self.builder.next(self.inputs.frame, odom.v, odom.w, (gx, gy))
         d_prev, self.distance = self.distance, d
-        event = None
-        if self.nearest() < ROBOT_RADIUS + self.cfg.actor.ros_bump_margin_m:
-            reward, event = cfg.crash_reward, "crash"
-        elif d < cfg.reach_distance:
-            reward, event = cfg.reach_reward, "reach"
-        else:
-            reward = (d_prev - d) * math.cos(w) - cfg.time_penalty
+        bumped = self.nearest() < ROBOT_RADIUS + self.cfg.actor.ros_bump_margin_m
+        reward, event = step_reward(cfg, bumped, d, d_prev - d, w)
         terminated = event is not None
         replaced = not same_goal(
             self.inputs.goal, self.episode_goal

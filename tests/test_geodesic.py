@@ -1,0 +1,114 @@
+"""The geodesic distance to the goal (common/sim/geodesic.py) and the reward that reads it
+(sim.progress_distance = geodesic): real worlds, real pybullet."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sguide.common.config import SimConfig
+from sguide.common.sim import TurtlebotEnv
+from sguide.common.sim.geodesic import GeodesicField
+from sguide.common.sim.occupancy import occupancy
+from sguide.common.sim.world import ROBOT_RADIUS, load_world
+
+C = SimConfig().time_penalty
+
+# A 10 x 6 m room cut by a wall at x = 0 (0.1 m thick) with one doorway, 1 m wide, at
+# y in [-3.0, -2.0] by the south wall. Start and goal face each other across the wall,
+# 2 m apart; the way between them goes 3.5 m south, round the wall's end, and back.
+WALL_WITH_DOOR = """\
+name = "wall_with_door"
+[arena]
+size = [10.0, 6.0]
+[[boxes]]
+center = [0.0, 0.5]
+size = [0.1, 5.0]
+[start]
+pose = [-1.0, 1.5]
+[goals]
+exclude_center = 0.0
+clearance = 0.3
+[sensor]
+kind = "laser"
+"""
+GOAL = (1.0, 1.5)
+START = (-1.0, 1.5)
+# The robot's centre rounds the wall's end (y = -2) a radius away from its two corners.
+WEST_CORNER, EAST_CORNER = (-0.05, -2.0 - ROBOT_RADIUS), (0.05, -2.0 - ROBOT_RADIUS)
+AROUND = math.dist(START, WEST_CORNER) + 0.1 + math.dist(EAST_CORNER, GOAL)
+
+
+@pytest.fixture
+def door_world(tmp_path):
+    path = tmp_path / "wall_with_door.toml"
+    path.write_text(WALL_WITH_DOOR)
+    return load_world(path)
+
+
+def test_in_the_open_the_geodesic_distance_is_the_straight_line(door_world):
+    field = GeodesicField(occupancy(door_world), (-2.0, -1.0))
+    rng = np.random.default_rng(0)
+    for x, y in rng.uniform([-4.3, -2.3], [-0.6, 2.3], size=(200, 2)):
+        straight = math.hypot(x + 2.0, y + 1.0)
+        # 16-connected grid paths: within 3 % (+ a cell) of the Euclidean length.
+        assert straight <= field.distance(x, y) <= 1.03 * straight + 0.05
+
+
+def test_behind_a_wall_it_is_the_path_through_the_door(door_world):
+    field = GeodesicField(occupancy(door_world), GOAL)
+    d = field.distance(*START)
+    # AROUND cuts the corners a little tighter than a circle of the robot's radius would;
+    # the grid path is up to ~3 % longer per leg, and rounds the corner on cell centres.
+    assert 0.99 * AROUND <= d <= 1.05 * AROUND + 0.05
+    assert d > 3 * math.dist(START, GOAL)
+    # Inside the wall (where the robot cannot be) nothing is known.
+    assert field.distance(0.0, 0.0) == math.inf
+    # Through the door, the rest of the way is the straight line again.
+    assert field.distance(0.5, -2.5) == pytest.approx(math.dist((0.5, -2.5), GOAL), rel=0.03)
+
+
+def test_the_free_cells_are_those_the_robots_centre_can_occupy(door_world):
+    grid = occupancy(door_world)
+    field = GeodesicField(grid, GOAL)
+    reached = np.isfinite(field.metres)
+    assert not reached[grid.distance <= ROBOT_RADIUS].any()
+    assert reached[grid.distance > ROBOT_RADIUS + 0.05].all()  # one connected room
+
+
+def test_the_geodesic_reward_pays_the_detour_and_not_the_wall(door_world):
+    def rewards(progress: str, yaw: float, steps: int) -> list[float]:
+        env = TurtlebotEnv(door_world, SimConfig(progress_distance=progress))
+        try:
+            env.reset(options={"goal": GOAL, "yaw": yaw})
+            out = [env.step([0.5, 0.0]) for _ in range(steps)]
+            assert not any(terminated for _, _, terminated, _, _ in out)
+            return [r for _, r, _, _, _ in out]
+        finally:
+            env.close()
+
+    # Straight at the wall between robot and goal (x from -1.0 to -0.6): the straight line
+    # pays 0.1 a step; the geodesic distance hardly changes (the way is 3.5 m south).
+    east_e, east_g = rewards("euclidean", 0.0, 4), rewards("geodesic", 0.0, 4)
+    assert east_e == pytest.approx([0.1 - C] * 4, abs=1e-6)
+    assert sum(east_g) < 0.3 * sum(east_e)
+    # South, towards the door (and away from the goal): punished by the straight line,
+    # paid by the geodesic one at nearly the full 0.1 a step.
+    south_e, south_g = rewards("euclidean", -math.pi / 2, 10), rewards("geodesic", -math.pi / 2, 10)
+    assert sum(south_e) < -0.1
+    assert sum(south_g) > 0.8
+
+
+def test_the_env_reports_which_distance_its_reward_reads(door_world):
+    env = TurtlebotEnv(door_world, SimConfig(progress_distance="geodesic"))
+    try:
+        _, info = env.reset(options={"goal": GOAL, "yaw": 0.0})
+        assert info["distance"] == pytest.approx(2.0)  # the observation's straight line
+        assert env.to_go_distance == pytest.approx(AROUND, rel=0.05)
+        # A new goal builds a new field.
+        env.reset(options={"goal": (-2.0, 1.5), "yaw": 0.0})
+        assert env.to_go_distance == pytest.approx(1.0, rel=0.03)
+    finally:
+        env.close()
