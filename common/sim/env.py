@@ -26,7 +26,6 @@ from sguide.common.sim.world import RANDOM_WORLD, World
 from sguide.common.sim.worldgen import draw_training_world
 
 MOTIONS = ("auto", "kinematic", "wheels")
-PROGRESS_DISTANCES = ("euclidean", "geodesic")
 RESET_OPTIONS = ("goal", "yaw", "start")
 WORLD_STREAM = 0x3017  # mixed into a reset's seed for the world draw, apart from goal draws
 
@@ -228,6 +227,9 @@ class TurtlebotEnv(gym.Env):
             if self._grid is None:
                 self._grid = occupancy(self.world)
             self._field = GeodesicField(self._grid, goal)
+        # to_go falls back on the last value: at a reset that is this episode's straight
+        # line, not the previous episode's distance.
+        self.to_go_distance = self.distance
         self.to_go_distance = self.to_go(self.distance)
         return self._obs.copy(), self._info()
 
