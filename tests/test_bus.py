@@ -304,6 +304,22 @@ def test_shutdown_event_set_by_sigterm() -> None:
         signal.signal(signal.SIGTERM, previous)
 
 
+def test_a_stop_signal_while_the_main_thread_holds_the_events_lock_does_not_deadlock() -> None:
+    """The signal arrives while the main thread is inside `stop.wait()` (holding the
+    Event's lock): a handler that called `stop.set()` there hung the process for good."""
+    code = (
+        "import os, signal, sys, time\n"
+        "from sguide.common.transport import bus\n"
+        "stop = bus.install_shutdown()\n"
+        "with stop._cond:  # the lock Event.wait holds while it wakes up\n"
+        "    os.kill(os.getpid(), signal.SIGINT)\n"
+        "    time.sleep(0.3)  # the Python-level handler runs in here\n"
+        "sys.exit(0 if stop.wait(10) else 3)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
+    assert done.returncode == 0, done.stderr
+
+
 @pytest.mark.slow
 def test_router_command_starts_and_stops_on_sigterm(tmp_path: Path, free_port: int) -> None:
     stack = Stack(tmp_path, free_port)

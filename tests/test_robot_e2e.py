@@ -538,8 +538,14 @@ def test_sigusr1_prints_every_threads_stack_and_the_process_goes_on(router, proc
     sim = procs("sim", *sim_args(endpoint, "--goals", "0"))
     wait_until("robot-sim to start", lambda: "robot-sim: world" in sim.text(), 60, details=sim.text)
     sim.p.send_signal(bus.STACKS_SIGNAL)
-    wait_until("the stacks", lambda: "most recent call first" in sim.text(), 20, details=sim.text)
-    assert 'sim.py", line' in sim.text() and "in main" in sim.text()
+    # faulthandler writes thread by thread: wait for the main thread's stack, not the first
+    wait_until(
+        "the stacks, the main thread's included",
+        lambda: 'sim.py", line' in (t := sim.text()) and "in main" in t,
+        20,
+        details=sim.text,
+    )
+    assert "most recent call first" in sim.text()
     dumps = sim.text().count("most recent call first")
     time.sleep(0.5)
     assert sim.p.poll() is None  # still running
