@@ -7,9 +7,15 @@ import time
 
 
 class Progress:
-    def __init__(self, total: int, label: str, every_s: float = 2.0, stream=None) -> None:
+    """`start_done`: the count already done when this process began (a resumed run), so
+    the rate and the ETA count only this process's work."""
+
+    def __init__(
+        self, total: int, label: str, every_s: float = 2.0, stream=None, start_done: int = 0
+    ) -> None:
         self.total, self.label, self.every_s = total, label, every_s
         self.stream = stream or sys.stderr
+        self.start_done = start_done
         self.start = self._last = time.monotonic()
 
     def update(self, done: int, extra: str = "") -> None:
@@ -17,7 +23,7 @@ class Progress:
         if now - self._last < self.every_s and done < self.total:
             return
         self._last = now
-        rate = done / max(1e-9, now - self.start)
+        rate = (done - self.start_done) / max(1e-9, now - self.start)
         eta = (self.total - done) / rate if rate > 0 else float("inf")
         pct = 100.0 * done / max(1, self.total)
         print(

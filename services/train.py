@@ -339,7 +339,9 @@ class Trainer:
     # -- the run --------------------------------------------------------------------
     def run(self) -> TrainResult:
         t = self.cfg.train
-        progress = None if self.quiet else Progress(t.steps, "train", every_s=5.0)
+        progress = None
+        if not self.quiet:
+            progress = Progress(t.steps, "train", every_s=5.0, start_done=self.actor.env_step)
         recent: list[EpisodeSummary] = []
         pending_checkpoint = pending_eval = False
         while self.actor.env_step < t.steps:
