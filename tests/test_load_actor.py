@@ -67,11 +67,10 @@ def test_eight_load_actors_feed_a_real_replay_with_no_loss(
         return (logs / f"{name}.log").read_text()[-3000:]
 
     replay = start("replay", "replay")
-    actors = [
-        start(f"actor{i}", "actor", "--id", str(i), "--load", str(RATE), "--recording",
-              str(recording), "--steps", str(STEPS))
-        for i in range(ACTORS)
-    ]  # fmt: skip
+    load = ["--load", str(RATE), "--recording", str(recording), "--steps", str(STEPS)]
+    # Actors 0-4 share one process (--count), 5-7 have one each: both kinds, one books.
+    actors = [start("actor0-4", "actor", "--id", "0", "--count", "5", *load)]
+    actors += [start(f"actor{i}", "actor", "--id", str(i), *load) for i in range(5, ACTORS)]
     try:
         wait_until(
             "every load actor to finish its steps",
@@ -79,8 +78,11 @@ def test_eight_load_actors_feed_a_real_replay_with_no_loss(
             timeout=240,
             details=lambda: log("replay"),
         )
-        for i, actor in enumerate(actors):
-            assert actor.returncode == 0, log(f"actor{i}")
+        for name, actor in zip(["actor0-4", "actor5", "actor6", "actor7"], actors):
+            assert actor.returncode == 0, log(name)
+        group_log = (logs / "actor0-4.log").read_text()
+        for i in range(5):  # each member is an actor of its own, with its own log lines
+            assert f"load actor {i}: " in group_log and f"actor {i} acting" in group_log
         replay.terminate()
         assert replay.wait(60) == 0, log("replay")
     finally:
@@ -118,6 +120,10 @@ def test_a_load_actor_refuses_what_is_not_a_replay_checkpoint(recording: Path) -
         "--load", "50", "--recording", str(policy)
     )
     assert "--load and --recording go together" in refused("--load", "50")
+    assert "--count needs --load" in refused("--count", "4")
+    assert "--count must be >= 1, got 0" in refused(
+        "--load", "50", "--recording", str(recording), "--count", "0"
+    )
     assert "--load must be > 0" in refused("--load", "0", "--recording", str(recording))
 
 

@@ -6,6 +6,9 @@ the weight broadcast real traffic. Everything but the stepping is the actor serv
 (services/actor/service.py): the same outbox and ZenohSink, the same pacing by the replay's
 limiter, the same weight source (the weights it holds stamp its chunks, as an actor's do),
 stats, liveliness and books. It runs no policy and sends no switch episodes.
+``--count K`` runs K of them in one process (`LoadActorGroup`, one thread and one
+ActorService each, ids --id .. --id + K - 1): a process per load actor costs ~216 MB and
+a few % of a core before sending anything, which is what 64 of them on 2 cores cannot pay.
 
 The recording is a replay checkpoint (``<run dir>/replay/checkpoint.safetensors``, the
 format of services/replay/checkpoint.py, e.g. of ``sguide train --steps 2000``): its
@@ -19,11 +22,14 @@ an error naming the file and both layouts.
 from __future__ import annotations
 
 import logging
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from sguide.common import tensorfile
 from sguide.common.config import Config, ConfigError
@@ -147,6 +153,13 @@ class RecordedLoop:
         )
 
 
+def load_layout(cfg: Config) -> ObsLayout:
+    """The observation layout of cfg's world and sensor (no pybullet client)."""
+    from sguide.common.sim.env import layout_for
+
+    return layout_for(cfg.sim, cfg.sim.world)
+
+
 class LoadActorService(ActorService):
     """An ActorService whose steps are a recording's transitions, sent at `rate` steps/s."""
 
@@ -158,20 +171,22 @@ class LoadActorService(ActorService):
         run_dir: Path | None,
         steps: int | None,
         rate: float,
-        recording: Path,
+        recording: Path | Recording,
     ) -> None:
-        from sguide.common.sim.env import layout_for  # the layout only: no pybullet client
-
+        """`recording`: the file, or one already read (a LoadActorGroup reads it once)."""
         if not rate > 0:
             raise ConfigError(f"--load must be > 0 env steps/s, got {rate!r}")
-        layout = layout_for(cfg.sim, cfg.sim.world)
-        self.recording = Recording.load(recording, layout)
+        layout = load_layout(cfg)
+        if not isinstance(recording, Recording):
+            recording = Recording.load(recording, layout)
+        self.recording = recording
         self.rate = float(rate)
         super().__init__(cfg, actor_id, logger, run_dir, steps, source=RecordingSource(layout))
         logger.info(
-            "load actor: %d recorded transitions of %s at %g env steps/s",
-            self.recording.size,
-            recording,
+            "load actor %d: %d recorded transitions of %s at %g env steps/s",
+            actor_id,
+            recording.size,
+            recording.path,
             rate,
         )
 
@@ -183,3 +198,75 @@ class LoadActorService(ActorService):
         return RecordedLoop(
             self.recording, self.sink, self.weights, self.rate, self.cfg.actor.chunk, start
         )
+
+
+class LoadActorGroup:
+    """`--count K`: K load actors in one process, ids `first_id` .. `first_id` + K - 1, on
+    one Zenoh session. Each is a whole LoadActorService (its own outbox, books, pacing,
+    weight source, stats and liveliness token: the replay, the learner and `sguide status`
+    see K actors) stepped by its own thread; the recording is read once. One process per
+    load actor costs ~216 MB and a few % of a core before it sends anything, so 64 of them
+    swamp 2 cores; a few groups do not. A member that fails stops the group: the error
+    propagates (exit code 1 or 2), the others close cleanly."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        first_id: int,
+        count: int,
+        logger: Callable[[int], logging.Logger],
+        run_dir: Path | None,
+        steps: int | None,
+        rate: float,
+        recording: Path,
+    ) -> None:
+        """`logger(actor_id)`: each member's logger."""
+        if count < 1:
+            raise ConfigError(f"--count must be >= 1, got {count!r}")
+        if not rate > 0:
+            raise ConfigError(f"--load must be > 0 env steps/s, got {rate!r}")
+        shared = Recording.load(recording, load_layout(cfg))
+        ids = range(first_id, first_id + count)
+        self.members = [
+            LoadActorService(cfg, i, logger(i), run_dir, steps, rate, shared) for i in ids
+        ]
+        self.errors: list[BaseException] = []
+
+    def connect(self, session: zenoh.Session, stop: threading.Event) -> None:
+        """Connect the members one after the other: the first waits for the replay and
+        the weights, the others find them there."""
+        for member in self.members:
+            member.connect(session, stop)
+            if stop.is_set():
+                return
+
+    def _each(self, work: Callable[[LoadActorService], None], stop: threading.Event) -> None:
+        """`work(member)` in a thread per member; the first error stops the others."""
+
+        def guarded(member: LoadActorService) -> None:
+            try:
+                work(member)
+            except BaseException as e:  # re-raised by the caller's thread below
+                self.errors.append(e)
+                stop.set()
+
+        threads = [
+            threading.Thread(target=guarded, args=(m,), name=f"load-{m.actor_id}", daemon=True)
+            for m in self.members
+        ]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+
+    def run(self, stop: threading.Event) -> None:
+        self._each(lambda member: member.run(stop), stop)
+        if self.errors:
+            raise self.errors[0]
+
+    def close(self) -> None:
+        """Close every member at once (each drains its outbox for up to actor.drain_s)."""
+        errors_before = len(self.errors)
+        self._each(lambda member: member.close(), threading.Event())
+        if len(self.errors) > errors_before:
+            raise self.errors[errors_before]

@@ -8,12 +8,13 @@ import circle.
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from pathlib import Path
 
 from sguide.common.config import ConfigError
 from sguide.services import service_common as sc
-from sguide.services.actor.load import LoadActorService
+from sguide.services.actor.load import LoadActorGroup, LoadActorService
 from sguide.services.actor.service import PROG, ActorService, check_config
 
 
@@ -46,6 +47,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --load: a replay checkpoint of a real run (<run dir>/replay/"
         "checkpoint.safetensors) whose transitions it sends",
     )
+    p.add_argument(
+        "--count",
+        type=int,
+        metavar="K",
+        help="with --load: K load actors in this one process, ids --id .. --id + K - 1, each "
+        "with its own outbox, pacing, stats and liveliness (default 1)",
+    )
     return p
 
 
@@ -67,6 +75,21 @@ def main(argv: list[str] | None = None) -> int:
         sc.require(
             (args.load is None) == (args.recording is None), "--load", "and --recording go together"
         )
+        sc.require(args.count is None or args.load is not None, "--count", "needs --load")
+        if args.count is not None:
+            group = sc.construct(
+                lambda: LoadActorGroup(
+                    cfg,
+                    cfg.actor.id,
+                    args.count,
+                    lambda i: logging.getLogger(f"actor.{i}"),
+                    run_dir,
+                    args.steps,
+                    args.load,
+                    args.recording,
+                )
+            )
+            return sc.serve(cfg, group, logger)
         if args.load is not None:
             service = sc.construct(
                 lambda: LoadActorService(

@@ -2,8 +2,9 @@
 
 For each actor count N, on a free loopback port in a temporary run directory: `sguide
 router`, `sguide replay`, `sguide learner` and N load actors (`sguide actor --load RATE
---recording FILE`, services/actor/load.py: a real run's transitions at RATE env steps/s,
-through the actors' own outbox, transport and limiter pacing). Once every actor is alive
+--recording FILE --count K`, services/actor/load.py: a real run's transitions at RATE env
+steps/s, through the actors' own outbox, transport and limiter pacing), K = `--per-process`
+of them in each process. Once every actor is alive
 and the learner updates (and `SETTLE_S` more), over a window of `--seconds`:
 
 - ``ingest_per_s``: transitions/s the replay inserted (its stats' counter, sender times);
@@ -14,9 +15,12 @@ and the learner updates (and `SETTLE_S` more), over a window of `--seconds`:
   actors' p99 delays from the learner's send to arrival (services/actor/transport.py);
 - ``router_cpu``: the router process's CPU seconds per second (1.0 = one core).
 
-Then the actors are stopped first (each delivers its outbox), the learner, the replay
-(its checkpoint) and the router, and the run's books (services/books.py) give
-``chunks_lost`` (sent - stored, must be 0) and ``transitions_lost``.
+Then the actors are stopped first (each delivers its outbox, for up to `DRAIN_S`), the
+learner, the replay (its checkpoint) and the router, and the run's books
+(services/books.py) give ``chunks_lost`` (sent - stored, must be 0) and
+``transitions_lost``; ``chunks_parked`` counts the chunks still in the actors' outbox
+folders after that (not dropped: the next process of the id delivers them first; they are
+also in chunks_lost, which counts what the replay has not stored).
 
 The recording is `--recording FILE` (a replay checkpoint of a real run), or one made first
 by ``sguide train --steps 3000`` in the temporary directory. The learner samples at
@@ -26,7 +30,8 @@ learner, is what grows with N).
 Last line, JSON: a map from actor count to its figures, ``{"8": {"rate", "offered_per_s",
 "ingest_per_s", "ingest_ratio", "chunks_lost", "transitions_lost",
 "insert_to_sample_p50_ms", "insert_to_sample_p99_ms", "weight_p99_ms", "router_cpu",
-"learner_updates_per_s", "samples_per_insert", "seconds", "overrides"}, "16": {...}, ...}``.
+"learner_updates_per_s", "chunks_parked", "per_process", "samples_per_insert", "seconds",
+"overrides"}, "16": {...}, ...}``.
 ``--set actor.throttle=false`` takes the limiter's pacing away: then the data path (actors,
 router, replay) is measured instead of the learner, which the paced ingest follows.
 """
@@ -47,6 +52,7 @@ from sguide.bench.stack import free_port
 
 SETTLE_S = 5.0  # after the learner's first update: every actor's weights and pacing settle
 STOP_S = 60.0  # longest clean stop of one process (an actor delivering its outbox)
+DRAIN_S = 45.0  # an actor's wait for its outbox's acknowledgements on SIGTERM (actor.drain_s)
 
 
 class Processes:
@@ -141,6 +147,7 @@ def measure(
     folder: Path,
     ratio: float,
     overrides: list[str],
+    per_process: int = 16,
 ) -> dict[str, float]:
     """One actor count: start, warm up, measure, stop (always), read the books."""
     from sguide.services.books import run_books
@@ -163,10 +170,13 @@ def measure(
         router = procs.start("router", "router", "--listen", endpoint)
         procs.start("replay", "replay", *common)
         procs.start("learner", "learner", *common)
-        actors = [f"actor{i:02d}" for i in range(n)]
-        for i, name in enumerate(actors):
-            load = ["--load", str(rate), "--recording", str(recording)]
-            procs.start(name, "actor", "--id", str(i), *load, *common)
+        actors = []
+        load = ["--load", str(rate), "--recording", str(recording)]
+        for first in range(0, n, per_process):
+            count = min(per_process, n - first)
+            actors.append(f"actors{first:03d}-{first + count - 1:03d}")
+            procs.start(actors[-1], "actor", "--id", str(first), "--count", str(count),
+                        *load, *common, "--set", f"actor.drain_s={DRAIN_S}")  # fmt: skip
         deadline = time.monotonic() + warmup
         while opened is None and time.monotonic() < deadline:
             opened = connect_watch(endpoint, run_id)
@@ -200,6 +210,7 @@ def measure(
             opened[0].close()
         procs.kill_all()
     books = run_books(run_dir)
+    parked = parked_chunks(run_dir, n, overrides)
     ingest = (replay1["inserted"] - replay0["inserted"]) / (t1 - t0)
     known = [w for w in weight_p99 if w is not None]
     return {
@@ -213,10 +224,22 @@ def measure(
         "insert_to_sample_p99_ms": _round(replay1.get("insert_to_sample_p99_ms")),
         "weight_p99_ms": _round(max(known)) if len(known) == n else None,
         "router_cpu": round(router_cpu, 3),
+        "chunks_parked": parked,
         "learner_updates_per_s": round(
             (learner1[1]["step"] - learner0[1]["step"]) / (learner1[0] - learner0[0]), 1
         ),
     }
+
+
+def parked_chunks(run_dir: Path, n: int, overrides: list[str]) -> int:
+    """Chunks left in the outbox folders of actors 0 .. n-1 (services/actor/outbox.py)."""
+    from sguide.common.config import load_config
+    from sguide.common.rundir import RunDir
+    from sguide.services.actor.load import load_layout
+    from sguide.services.actor.outbox import load_leftovers
+
+    root, dim = RunDir(run_dir).outbox, load_layout(load_config(None, overrides)).dim
+    return sum(len(box.outbox) for i in range(n) for box in load_leftovers(root, i, dim, 1.0))
 
 
 def _round(value: float | None) -> float | None:
@@ -257,6 +280,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="config override for every service, e.g. actor.throttle=false (repeatable)",
     )
     p.add_argument(
+        "--per-process",
+        type=int,
+        default=16,
+        help="load actors per process (sguide actor --count; default 16)",
+    )
+    p.add_argument(
         "--record-steps", type=int, default=3000, help="env steps of that recording (default 3000)"
     )
     return p
@@ -277,7 +306,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         counts = parse_counts(args.actors)
-        for name in ("rate", "seconds", "warmup", "samples_per_insert", "record_steps"):
+        names = ("rate", "seconds", "warmup", "samples_per_insert", "record_steps", "per_process")
+        for name in names:
             if not getattr(args, name) > 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be > 0")
         if args.recording is not None and not args.recording.is_file():
@@ -296,13 +326,20 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"scale: {n} load actors at {args.rate:g} steps/s...", flush=True)
                 folder, spi = Path(tmp) / f"n{n}", args.samples_per_insert
                 r = measure(
-                    n, args.rate, args.seconds, args.warmup, recording, folder, spi, args.set
+                    n, args.rate, args.seconds, args.warmup, recording, folder, spi, args.set,
+                    args.per_process,
+                )  # fmt: skip
+                r.update(
+                    per_process=args.per_process,
+                    samples_per_insert=spi,
+                    seconds=args.seconds,
+                    overrides=args.set,
                 )
-                r.update(samples_per_insert=spi, seconds=args.seconds, overrides=args.set)
                 result[str(n)] = r
                 print(
                     f"  {n} actors: ingest {r['ingest_per_s']:.0f}/s of {r['offered_per_s']:.0f} "
-                    f"offered ({r['ingest_ratio']:.2f}), {r['chunks_lost']} chunks lost, "
+                    f"offered ({r['ingest_ratio']:.2f}), {r['chunks_lost']} chunks lost "
+                    f"({r['chunks_parked']} parked), "
                     f"insert->sample p50/p99 {r['insert_to_sample_p50_ms']}/"
                     f"{r['insert_to_sample_p99_ms']} ms, weights p99 {r['weight_p99_ms']} ms, "
                     f"router {r['router_cpu']:.2f} cores, learner "
