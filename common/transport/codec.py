@@ -168,7 +168,8 @@ def all_finite(flat: np.ndarray) -> bool:
     zeros = _zeros.get(flat.dtype)
     if zeros is None or zeros.shape[0] < flat.shape[0]:
         zeros = _zeros[flat.dtype] = np.zeros(max(flat.shape[0], 1 << 16), flat.dtype)
-    return math.isfinite(np.dot(flat, zeros[: flat.shape[0]]))
+    with np.errstate(invalid="ignore"):  # inf * 0: the NaN is the answer, not a warning
+        return math.isfinite(np.dot(flat, zeros[: flat.shape[0]]))
 
 
 def check_rows(name: str, arr: np.ndarray, n: int) -> None:
