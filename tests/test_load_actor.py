@@ -78,7 +78,7 @@ def test_eight_load_actors_feed_a_real_replay_with_no_loss(
             timeout=240,
             details=lambda: log("replay"),
         )
-        for name, actor in zip(["actor0-4", "actor5", "actor6", "actor7"], actors):
+        for name, actor in zip(["actor0-4", "actor5", "actor6", "actor7"], actors, strict=True):
             assert actor.returncode == 0, log(name)
         group_log = (logs / "actor0-4.log").read_text()
         for i in range(5):  # each member is an actor of its own, with its own log lines
@@ -160,3 +160,33 @@ def test_bench_scale_prints_its_figures(tmp_path: Path, recording: Path) -> None
     assert figures["chunks_lost"] == 0 and figures["transitions_lost"] == 0
     for name in ("insert_to_sample_p99_ms", "weight_p99_ms", "router_cpu"):
         assert figures[name] is not None and figures[name] >= 0, figures
+
+
+def test_a_load_actor_keeps_its_rate_in_bursts_and_does_not_catch_up_after_a_pause(
+    monkeypatch,
+) -> None:
+    from types import SimpleNamespace
+
+    from sguide.services.actor import load
+
+    clock = SimpleNamespace(t=0.0, sleeps=0)
+
+    def sleep(seconds: float) -> None:
+        clock.t += seconds
+        clock.sleeps += 1
+
+    monkeypatch.setattr(load.time, "monotonic", lambda: clock.t)
+    monkeypatch.setattr(load.time, "sleep", sleep)
+    recording = SimpleNamespace(size=10, batch=SimpleNamespace(done=np.zeros(10, bool)))
+    weights = SimpleNamespace(poll=lambda have: None)
+    loop = load.RecordedLoop(recording, sink=None, weights=weights, rate=50, chunk=10**6, start=3)
+    for _ in range(500):
+        loop.step()
+    assert abs(clock.t - 500 / 50) <= load.BURST_S + 0.01  # 50 steps/s
+    assert clock.sleeps <= 500 / (load.BURST_S * 50)  # one wake-up per burst, not per step
+    assert loop.next_row == (3 + 500) % 10 and loop.env_step == 500
+    clock.t += 30.0  # a pause (throttled): it catches up at most one burst
+    t0 = clock.t
+    for _ in range(50):
+        loop.step()
+    assert clock.t - t0 >= 50 / 50 - load.BURST_S - 0.02

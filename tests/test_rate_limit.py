@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from pathlib import Path
 
 import msgpack
@@ -282,8 +283,9 @@ def test_paced_actor_waits_without_blocking_a_stop() -> None:
     class OneMessage:
         received, sent = 0, False
 
-        def poll(self) -> m.LimiterMessage | None:
+        def poll(self, wait_s: float = 0.0) -> m.LimiterMessage | None:
             if self.sent:
+                time.sleep(wait_s)  # nothing more comes
                 return None
             self.sent = True
             return msg

@@ -28,6 +28,7 @@ import signal
 import socket
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -215,40 +216,77 @@ def _to_received(sample: zenoh.Sample) -> Received:
     return Received(str(sample.key_expr), sample.payload.to_bytes())
 
 
-class Inbox:
-    """Samples of a subscriber, queued by zenoh (no Python callback); drain them in your
-    own thread. ``latest_only`` keeps only the newest `capacity` samples (RingChannel);
-    otherwise a full queue blocks the sender (FifoChannel: back-pressure, no loss) -- and
-    with it this session's receive thread, so drain promptly. Close it (``with`` or
-    ``close()``) before closing the session."""
+class _Ring:
+    """A zenoh callback handler keeping the newest `capacity` samples, with a `recv` that
+    blocks until one arrives. zenoh's RingChannel has no recv with a timeout, and polling
+    it costs a wake-up per try: 64 load actors in one process, each polling its weights
+    and limiter keys, spent most of the machine's CPU in the kernel doing that."""
 
-    def __init__(self, source: Any) -> None:
-        self._source = source  # a zenoh Subscriber / AdvancedSubscriber with a channel handler
+    def __init__(self, capacity: int) -> None:
+        self._items: deque[Received] = deque(maxlen=capacity)
+        self._arrived = threading.Condition(threading.Lock())
+
+    def __call__(self, sample: zenoh.Sample) -> None:  # in zenoh's receive thread
+        item = _to_received(sample)
+        with self._arrived:
+            self._items.append(item)
+            self._arrived.notify_all()
+
+    def try_recv(self) -> Received | None:
+        with self._arrived:
+            return self._items.popleft() if self._items else None
+
+    def recv(self, timeout: float) -> Received | None:
+        with self._arrived:
+            if not self._items:
+                self._arrived.wait(timeout)
+            return self._items.popleft() if self._items else None
+
+
+class Inbox:
+    """Samples of a subscriber, queued for you to drain in your own thread. ``latest_only``
+    keeps only the newest `capacity` samples (`_Ring`: `recv` waits without polling);
+    otherwise a full queue blocks the sender (zenoh's FifoChannel: back-pressure, no loss;
+    no Python callback) -- and with it this session's receive thread, so drain promptly.
+    Close it (``with`` or ``close()``) before closing the session."""
+
+    def __init__(self, source: Any, ring: _Ring | None = None) -> None:
+        self._source = source  # a zenoh Subscriber / AdvancedSubscriber
+        self._ring = ring  # its handler if latest_only, else None: a FifoChannel
 
     @classmethod
     def subscribe(
         cls, session: zenoh.Session, key: str, *, capacity: int = 1024, latest_only: bool = False
     ) -> Inbox:
-        return cls(session.declare_subscriber(key, _channel(capacity, latest_only)))
+        if latest_only:
+            ring = _ring(capacity)
+            return cls(session.declare_subscriber(key, ring), ring)
+        fifo = zenoh.handlers.FifoChannel(_checked_capacity(capacity))
+        return cls(session.declare_subscriber(key, fifo))
 
     @classmethod
     def latest(cls, session: zenoh.Session, key: str, *, capacity: int = 4) -> Inbox:
         """Subscribe to a LatestPublisher's key: the cached value arrives at once, also from
         a publisher that starts later; only the newest `capacity` samples are kept."""
+        ring = _ring(capacity)
         sub = ext.declare_advanced_subscriber(
             session,
             key,
-            _channel(capacity, True),
+            ring,
             history=ext.HistoryConfig(detect_late_publishers=True, max_samples=1),
         )
-        return cls(sub)
+        return cls(sub, ring)
 
     def try_recv(self) -> Received | None:
+        if self._ring is not None:
+            return self._ring.try_recv()
         sample = self._source.try_recv()
         return None if sample is None else _to_received(sample)
 
     def recv(self, timeout: float) -> Received | None:
         """The next sample, or None after `timeout` seconds."""
+        if self._ring is not None:
+            return self._ring.recv(timeout)
         return _poll(self.try_recv, timeout)
 
     def drain(self, max_items: int = 1 << 30) -> list[Received]:
@@ -309,14 +347,14 @@ class Inbox:
         self.close()
 
 
-def _channel(capacity: int, latest_only: bool) -> Any:
+def _checked_capacity(capacity: int) -> int:
     if capacity < 1:
         raise ValueError(f"channel capacity must be >= 1, got {capacity}")
-    return (
-        zenoh.handlers.RingChannel(capacity)
-        if latest_only
-        else zenoh.handlers.FifoChannel(capacity)
-    )
+    return capacity
+
+
+def _ring(capacity: int) -> _Ring:
+    return _Ring(_checked_capacity(capacity))
 
 
 def _poll(try_recv: Callable[[], Any], timeout: float) -> Any:

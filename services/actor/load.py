@@ -101,6 +101,9 @@ class RecordingSource:
         pass
 
 
+BURST_S = 0.1  # a load actor's steps come this close together (a chunk is 1 s at 50/s)
+
+
 class RecordedLoop:
     """What the actor service steps in place of an ActorLoop: one recorded transition per
     env step, at most `rate` steps/s, flushed to the sink in chunks of `chunk`."""
@@ -130,11 +133,15 @@ class RecordedLoop:
             self.version = got[0]
 
     def step(self) -> None:
-        """Wait for the step's time (no catching up after a pause), take the next row."""
+        """Wait for the step's time, take the next row. Steps come in bursts of BURST_S:
+        ahead of time it sleeps BURST_S past the due time and catches up after (so one
+        wake-up per burst, not per step: 64 actors in one process sleeping 50 times a
+        second each cost the kernel more than their work); never more after a pause."""
         now = time.monotonic()
         if self._due > now:
-            time.sleep(self._due - now)
-        self._due = max(self._due, now) + self.period
+            time.sleep(self._due - now + BURST_S)
+            now = time.monotonic()
+        self._due = max(self._due, now - BURST_S) + self.period
         row = self.next_row
         self.next_row = (row + 1) % self.recording.size
         self._rows.append(row)

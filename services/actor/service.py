@@ -81,7 +81,10 @@ LOG_FIELDS = (
 )
 # Pause after the last chunk before closing, so zenoh sends what is still queued.
 CLOSE_LINGER_S = 0.5
-THROTTLE_SLEEP_S = 0.005  # one pause while this actor's insert allowance is used up
+THROTTLE_SLEEP_S = 0.005  # one pause while waiting for acknowledgements (deliver, drain)
+# The longest wait for the next limiter message while the insert allowance is used up (the
+# allowance only changes when one arrives; the wait ends as soon as it does).
+LIMITER_WAIT_S = 0.05
 RESTART_SEED_STRIDE = 100_003  # seed offset per earlier process of the same actor id
 WAIT_REPORT_S = 5.0  # a wait without progress this long is logged, with whom it waits for
 
@@ -263,9 +266,10 @@ class ActorService:
             "insert_share": self.pacer.share,
         }
 
-    def take_limiter(self) -> bool:
-        """Take the newest limiter message; True while the limiter is fresh (logs changes)."""
-        msg = self.limiter.poll()
+    def take_limiter(self, wait_s: float = 0.0) -> bool:
+        """Take the newest limiter message (waiting up to `wait_s` for one if none is
+        queued); True while the limiter is fresh (logs changes)."""
+        msg = self.limiter.poll(wait_s)
         now = time.monotonic()
         if msg is not None:
             self.pacer.update(msg, now)
@@ -318,8 +322,8 @@ class ActorService:
         started = report_at = time.monotonic()
         self.throttle_waits += 1
         self.loop.flush()
-        while not stop.wait(THROTTLE_SLEEP_S):
-            self.take_limiter()
+        while not stop.is_set():
+            self.take_limiter(LIMITER_WAIT_S)
             if self.may_step():
                 break
             self.presence.tick(self.stats)

@@ -318,9 +318,12 @@ class ZenohLimiter:
             session, keys.replay_limiter(run_id), capacity=LIMITER_RING, latest_only=True
         )
 
-    def poll(self) -> m.LimiterMessage | None:
-        """The newest message queued since the last poll (None if nothing new and valid)."""
+    def poll(self, wait_s: float = 0.0) -> m.LimiterMessage | None:
+        """The newest message queued since the last poll (None if nothing new and valid);
+        with `wait_s`, waits that long for one when none is queued (without polling)."""
         newest = None
+        if wait_s > 0 and (first := self._inbox.recv(wait_s)) is not None:
+            newest = self.rejects.decode(m.decode_limiter, first.payload, sender=first.key)
         for _key, msg in self._inbox.drain_decoded(m.decode_limiter, self.rejects):
             newest = msg
         if newest is None:
