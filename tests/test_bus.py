@@ -101,6 +101,34 @@ def test_drain_decoded_counts_rejects(bus_config: BusConfig) -> None:
         assert len(got) == 2 and rejects["garbage"] == 1
 
 
+def test_a_latest_only_inbox_keeps_the_newest_and_its_recv_wakes_on_arrival(
+    bus_config: BusConfig,
+) -> None:
+    """The callback ring (bus._Ring): the newest `capacity` samples in order, a recv that
+    returns None when nothing comes and returns a sample put while it waits."""
+    run = bus_config.run_id
+    with bus.open_session(bus_config) as s:
+        inbox = bus.Inbox.subscribe(s, keys.episodes(run), capacity=2, latest_only=True)
+        deadline = time.monotonic() + 10
+        while inbox.recv(0.2) is None and time.monotonic() < deadline:  # routed
+            s.put(keys.episodes(run, 0), b"probe")
+        time.sleep(0.3)
+        inbox.drain()
+        for payload in (b"1", b"2", b"3"):
+            s.put(keys.episodes(run, 0), payload, congestion_control=bus.BLOCK)
+        time.sleep(0.5)  # three small puts on loopback: all in before the drain
+        items = inbox.drain()
+        assert [i.payload for i in items] == [b"2", b"3"]  # the oldest was overwritten
+        assert inbox.recv(0.1) is None
+        later = threading.Timer(0.2, lambda: s.put(keys.episodes(run, 5), b"late"))
+        later.start()
+        item = inbox.recv(10.0)
+        later.join()
+        assert item is not None and item.payload == b"late" and item.key.endswith("/5")
+    with pytest.raises(ValueError, match="capacity must be >= 1"):
+        bus._ring(0)
+
+
 def test_late_joiner_gets_latest_weights(bus_config: BusConfig) -> None:
     run = bus_config.run_id
     with (
