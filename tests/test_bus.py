@@ -126,7 +126,7 @@ def test_a_latest_only_inbox_keeps_the_newest_and_its_recv_wakes_on_arrival(
         later.join()
         assert item is not None and item.payload == b"late" and item.key.endswith("/5")
     with pytest.raises(ValueError, match="capacity must be >= 1"):
-        bus._ring(0)
+        bus._Ring(0)
 
 
 def test_late_joiner_gets_latest_weights(bus_config: BusConfig) -> None:

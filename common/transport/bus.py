@@ -223,7 +223,7 @@ class _Ring:
     and limiter keys, spent most of the machine's CPU in the kernel doing that."""
 
     def __init__(self, capacity: int) -> None:
-        self._items: deque[Received] = deque(maxlen=capacity)
+        self._items: deque[Received] = deque(maxlen=_checked_capacity(capacity))
         self._arrived = threading.Condition(threading.Lock())
 
     def __call__(self, sample: zenoh.Sample) -> None:  # in zenoh's receive thread
@@ -259,7 +259,7 @@ class Inbox:
         cls, session: zenoh.Session, key: str, *, capacity: int = 1024, latest_only: bool = False
     ) -> Inbox:
         if latest_only:
-            ring = _ring(capacity)
+            ring = _Ring(capacity)
             return cls(session.declare_subscriber(key, ring), ring)
         fifo = zenoh.handlers.FifoChannel(_checked_capacity(capacity))
         return cls(session.declare_subscriber(key, fifo))
@@ -268,7 +268,7 @@ class Inbox:
     def latest(cls, session: zenoh.Session, key: str, *, capacity: int = 4) -> Inbox:
         """Subscribe to a LatestPublisher's key: the cached value arrives at once, also from
         a publisher that starts later; only the newest `capacity` samples are kept."""
-        ring = _ring(capacity)
+        ring = _Ring(capacity)
         sub = ext.declare_advanced_subscriber(
             session,
             key,
@@ -351,10 +351,6 @@ def _checked_capacity(capacity: int) -> int:
     if capacity < 1:
         raise ValueError(f"channel capacity must be >= 1, got {capacity}")
     return capacity
-
-
-def _ring(capacity: int) -> _Ring:
-    return _Ring(_checked_capacity(capacity))
 
 
 def _poll(try_recv: Callable[[], Any], timeout: float) -> Any:

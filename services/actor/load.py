@@ -178,14 +178,10 @@ class LoadActorService(ActorService):
         run_dir: Path | None,
         steps: int | None,
         rate: float,
-        recording: Path | Recording,
+        recording: Recording,
     ) -> None:
-        """`recording`: the file, or one already read (a LoadActorGroup reads it once)."""
-        if not rate > 0:
-            raise ConfigError(f"--load must be > 0 env steps/s, got {rate!r}")
+        """Built by a LoadActorGroup, which checks `rate` and reads `recording` once."""
         layout = load_layout(cfg)
-        if not isinstance(recording, Recording):
-            recording = Recording.load(recording, layout)
         self.recording = recording
         self.rate = float(rate)
         super().__init__(cfg, actor_id, logger, run_dir, steps, source=RecordingSource(layout))
@@ -208,8 +204,8 @@ class LoadActorService(ActorService):
 
 
 class LoadActorGroup:
-    """`--count K`: K load actors in one process, ids `first_id` .. `first_id` + K - 1, on
-    one Zenoh session. Each is a whole LoadActorService (its own outbox, books, pacing,
+    """`sguide actor --load` (K = `--count`, default 1): K load actors in one process,
+    ids `first_id` .. `first_id` + K - 1, on one Zenoh session. Each is a whole LoadActorService (its own outbox, books, pacing,
     weight source, stats and liveliness token: the replay, the learner and `sguide status`
     see K actors) stepped by its own thread; the recording is read once. One process per
     load actor costs ~216 MB and a few % of a core before it sends anything, so 64 of them

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from sguide.common.config import ConfigError
 from sguide.services import service_common as sc
-from sguide.services.actor.load import LoadActorGroup, LoadActorService
+from sguide.services.actor.load import LoadActorGroup
 from sguide.services.actor.service import PROG, ActorService, check_config
 
 
@@ -76,12 +76,12 @@ def main(argv: list[str] | None = None) -> int:
             (args.load is None) == (args.recording is None), "--load", "and --recording go together"
         )
         sc.require(args.count is None or args.load is not None, "--count", "needs --load")
-        if args.count is not None:
+        if args.load is not None:  # one or --count load actors, one thread each
             group = sc.construct(
                 lambda: LoadActorGroup(
                     cfg,
                     cfg.actor.id,
-                    args.count,
+                    1 if args.count is None else args.count,
                     lambda i: logging.getLogger(f"actor.{i}"),
                     run_dir,
                     args.steps,
@@ -90,13 +90,6 @@ def main(argv: list[str] | None = None) -> int:
                 )
             )
             return sc.serve(cfg, group, logger)
-        if args.load is not None:
-            service = sc.construct(
-                lambda: LoadActorService(
-                    cfg, cfg.actor.id, logger, run_dir, args.steps, args.load, args.recording
-                )
-            )
-            return sc.serve(cfg, service, logger)
         service = sc.construct(lambda: ActorService(cfg, cfg.actor.id, logger, run_dir, args.steps))
         return sc.serve(cfg, service, logger)
 

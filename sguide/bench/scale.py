@@ -147,7 +147,7 @@ def measure(
     folder: Path,
     ratio: float,
     overrides: list[str],
-    per_process: int = 16,
+    per_process: int,
 ) -> dict[str, float]:
     """One actor count: start, warm up, measure, stop (always), read the books."""
     from sguide.services.books import run_books
