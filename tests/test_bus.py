@@ -11,6 +11,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -101,32 +102,43 @@ def test_drain_decoded_counts_rejects(bus_config: BusConfig) -> None:
         assert len(got) == 2 and rejects["garbage"] == 1
 
 
-def test_a_latest_only_inbox_keeps_the_newest_and_its_recv_wakes_on_arrival(
-    bus_config: BusConfig,
-) -> None:
-    """The callback ring (bus._Ring): the newest `capacity` samples in order, a recv that
-    returns None when nothing comes and returns a sample put while it waits."""
+def test_the_latest_only_ring_keeps_the_newest_and_its_recv_wakes_on_arrival() -> None:
+    """bus._Ring, zenoh's callback (fed here by hand): the newest `capacity` samples in
+    order, a recv that returns None when nothing comes and one put while it waits."""
+
+    def sample(key: str, payload: bytes) -> SimpleNamespace:
+        return SimpleNamespace(key_expr=key, payload=SimpleNamespace(to_bytes=lambda: payload))
+
+    ring = bus._Ring(2)
+    for payload in (b"1", b"2", b"3"):
+        ring(sample("k/0", payload))
+    assert [ring.try_recv().payload, ring.try_recv().payload] == [b"2", b"3"]  # 1 overwritten
+    assert ring.try_recv() is None and ring.recv(0.05) is None
+    later = threading.Timer(0.2, lambda: ring(sample("k/5", b"late")))
+    later.start()
+    item = ring.recv(30.0)
+    later.join()
+    assert item == bus.Received("k/5", b"late")
+    with pytest.raises(ValueError, match="capacity must be >= 1"):
+        bus._Ring(0)
+
+
+def test_a_latest_only_inbox_receives_what_is_put_while_it_waits(bus_config: BusConfig) -> None:
     run = bus_config.run_id
     with bus.open_session(bus_config) as s:
         inbox = bus.Inbox.subscribe(s, keys.episodes(run), capacity=2, latest_only=True)
         deadline = time.monotonic() + 10
         while inbox.recv(0.2) is None and time.monotonic() < deadline:  # routed
             s.put(keys.episodes(run, 0), b"probe")
-        time.sleep(0.3)
-        inbox.drain()
-        for payload in (b"1", b"2", b"3"):
-            s.put(keys.episodes(run, 0), payload, congestion_control=bus.BLOCK)
-        time.sleep(0.5)  # three small puts on loopback: all in before the drain
-        items = inbox.drain()
-        assert [i.payload for i in items] == [b"2", b"3"]  # the oldest was overwritten
-        assert inbox.recv(0.1) is None
         later = threading.Timer(0.2, lambda: s.put(keys.episodes(run, 5), b"late"))
         later.start()
-        item = inbox.recv(10.0)
+        got = []
+        deadline = time.monotonic() + 30
+        while b"late" not in got and time.monotonic() < deadline:
+            item = inbox.recv(10.0)  # late probes may come first
+            got += [] if item is None else [item.payload]
         later.join()
-        assert item is not None and item.payload == b"late" and item.key.endswith("/5")
-    with pytest.raises(ValueError, match="capacity must be >= 1"):
-        bus._Ring(0)
+        assert b"late" in got and set(got) <= {b"probe", b"late"}
 
 
 def test_late_joiner_gets_latest_weights(bus_config: BusConfig) -> None:
