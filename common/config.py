@@ -164,6 +164,16 @@ class SimConfig:
         "either way.",
         check=one_of("euclidean", "geodesic"),
     )
+    goal_observation: str = _f(
+        "straight",
+        "What the observation's goal vector shows: straight (the goal itself, in the robot's "
+        "frame: the paper's) or path (the world's map is known: the vector points at the "
+        "farthest point of a planned path to the goal that the robot can drive to in a "
+        "straight line, and is as long as the shortest path, the carrot a navigation stack's "
+        "global planner gives its local planner; the P-controller then follows the path too). "
+        "Simulation only: a real robot has no map.",
+        check=one_of("straight", "path"),
+    )
     laser_beams: int = _f(40, "Laser beams per scan.", check=at_least(2))
     laser_fov_deg: float = _f(
         240.0, "Laser field of view, degrees, centred on the heading.", check=positive

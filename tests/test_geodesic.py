@@ -112,3 +112,67 @@ def test_the_env_reports_which_distance_its_reward_reads(door_world):
         assert env.to_go_distance == pytest.approx(1.0, rel=0.03)
     finally:
         env.close()
+
+
+# sim.goal_observation = path: the goal vector points along the shortest path.
+
+
+def test_in_the_open_the_waypoint_is_the_goal(door_world):
+    goal = (-2.0, -1.0)
+    field = GeodesicField(occupancy(door_world), goal)
+    rng = np.random.default_rng(1)
+    for x, y in rng.uniform([-4.3, -2.3], [-0.8, 2.3], size=(50, 2)):
+        assert field.waypoint(x, y) == goal  # the straight line is clear: no grid detour
+    assert field.waypoint(0.0, 0.0) is None  # inside the wall nothing is known
+
+
+def test_behind_a_wall_the_waypoint_leads_to_the_door(door_world):
+    field = GeodesicField(occupancy(door_world), GOAL)
+    wx, wy = field.waypoint(*START)
+    assert wx < -0.05 - ROBOT_RADIUS  # still on the start's side of the wall
+    assert wy < -1.5  # far south, towards the door, away from the goal
+    # In the doorway, past the wall's end, the goal is in sight.
+    assert field.waypoint(0.3, -2.5) == GOAL
+
+
+def _goal_vector_and_pid_drive(world, mode: str) -> tuple[np.ndarray, str | None]:
+    from sguide.common.config import ControllerConfig
+    from sguide.common.controllers import pid_action
+
+    env = TurtlebotEnv(world, SimConfig(goal_observation=mode))
+    try:
+        obs, _ = env.reset(options={"goal": GOAL, "yaw": 0.0})  # facing the wall, east
+        first = env.layout.goal_local(obs).copy()
+        event = None
+        for _ in range(env.config.max_steps):
+            action = pid_action(env.layout.goal_local(obs), ControllerConfig(), env.config)
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                event = info["event"]
+                break
+        return first, event
+    finally:
+        env.close()
+
+
+def test_the_path_goal_vector_is_the_paths_length_towards_the_door(door_world):
+    straight, straight_event = _goal_vector_and_pid_drive(door_world, "straight")
+    path, path_event = _goal_vector_and_pid_drive(door_world, "path")
+    assert straight == pytest.approx([2.0, 0.0], abs=1e-4)  # the goal, straight ahead
+    # Facing east, the door is to the right (south): y < 0, and the vector as long as the way.
+    assert path[1] < -2.0 * abs(path[0])
+    assert np.hypot(*path) == pytest.approx(AROUND, rel=0.05)
+    # The P-controller reads the observation's goal vector: pointed at the goal it drives
+    # into the wall; shown the path it goes through the door and arrives.
+    assert straight_event == "crash"
+    assert path_event == "reach"
+
+
+def test_a_robot_has_no_map_for_the_path_goal_vector():
+    from sguide.common.config import Config
+    from sguide.services.robot.source import RobotError, Ros2Source
+
+    cfg = Config()
+    cfg.sim.goal_observation = "path"
+    with pytest.raises(RobotError, match="sim.goal_observation = path needs the world's map"):
+        Ros2Source(cfg, session=None)  # refused before any topic is opened

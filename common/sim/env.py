@@ -136,6 +136,7 @@ class TurtlebotEnv(gym.Env):
         self.goal: tuple[float, float] = (0.0, 0.0)
         self.distance = 0.0
         self.to_go_distance = 0.0  # the distance Eq. 1's progress term reads (to_go)
+        self._shows_path = cfg.goal_observation == "path"
         self.steps = 0
         self.velocity: tuple[float, float] = (0.0, 0.0)
         self.event: str | None = None
@@ -222,11 +223,11 @@ class TurtlebotEnv(gym.Env):
         self._sense()
         sensor = self._obs[: self.layout.sensor_size].reshape(self.layout.stack, -1)
         sensor[:] = self._newest  # every stacked slot starts as the first frame
-        self.distance = self._write_state(0.0, 0.0)
-        if self.config.progress_distance == "geodesic":
+        if self.config.progress_distance == "geodesic" or self._shows_path:
             if self._grid is None:
                 self._grid = occupancy(self.world)
             self._field = GeodesicField(self._grid, goal)
+        self.distance = self._write_state(0.0, 0.0)
         # to_go falls back on the last value: at a reset that is this episode's straight
         # line, not the previous episode's distance.
         self.to_go_distance = self.distance
@@ -305,15 +306,25 @@ class TurtlebotEnv(gym.Env):
         straight line, the paper's), or with sim.progress_distance = geodesic the shortest
         free path (common/sim/geodesic.py). Where the path is unknown for a step (no free
         cell around the robot) it keeps the last value: that step earns no progress."""
-        if self._field is None:
+        if self._field is None or self.config.progress_distance != "geodesic":
             return straight
         d = self._field.distance(*self.pose[:2])
         return d if d < math.inf else self.to_go_distance
 
     def _write_state(self, v: float, w: float) -> float:
-        """Write (v, w, goal in robot frame) into the observation; return the goal distance."""
+        """Write (v, w, goal vector in robot frame) into the observation; return the
+        straight-line goal distance. With sim.goal_observation = path the vector points at
+        the path's waypoint (GeodesicField.waypoint) and is as long as the path (where the path is unknown
+        for a step, no free cell around the robot, it is the straight line)."""
         d = self._drive
         gx, gy, distance = goal_in_robot_frame(d.x, d.y, d.yaw, *self.goal)
+        if self._shows_path and self._field is not None:
+            point = self._field.waypoint(d.x, d.y)
+            if point is not None:
+                px, py, to_point = goal_in_robot_frame(d.x, d.y, d.yaw, *point)
+                if to_point > 1e-6:
+                    length = max(self._field.distance(d.x, d.y), distance)
+                    gx, gy = px * length / to_point, py * length / to_point
         self._state[:] = (v, w, gx, gy)
         return distance
 

@@ -13,6 +13,12 @@ The field is a Dijkstra from the goal's cell over the cells the robot's centre m
 Euclidean length in the open. A position between cell centres reads the smallest of
 (a nearby centre's distance + the straight step to that centre), so the distance changes
 smoothly as the robot moves.
+
+`sim.goal_observation = path` also shows the policy the way: `waypoint(x, y)` follows a
+planned path (a second Dijkstra whose steps cost more near walls, like a planner's
+inflation) downhill from the robot and returns its farthest point that a straight drive
+reaches clear of the walls, the way a navigation stack's global planner hands its local
+planner a carrot on the plan.
 """
 
 from __future__ import annotations
@@ -33,6 +39,12 @@ _STEPS = np.array(
     dtype=np.int64,
 )  # fmt: skip
 _LENGTHS = np.hypot(_STEPS[:, 0], _STEPS[:, 1])
+# The waypoint's path (sim.goal_observation = path) costs more per metre nearer than
+# PATH_INFLATION to an obstacle: up to INFLATION_COST times at the robot's radius.
+PATH_INFLATION = 0.5
+INFLATION_COST = 4.0
+# A straight drive to the waypoint keeps this far (m) beyond the robot's radius off the walls.
+PATH_MARGIN = 0.1
 
 
 @njit(cache=True)
@@ -53,8 +65,11 @@ def _passable(free: np.ndarray, r: int, c: int, dr: int, dc: int) -> bool:
 
 
 @njit(cache=True)
-def _dijkstra(free: np.ndarray, goal_r: int, goal_c: int, steps, lengths) -> np.ndarray:
-    """Path length in cells from (goal_r, goal_c) to every free cell; inf where unreachable."""
+def _dijkstra(
+    free: np.ndarray, weight: np.ndarray, goal_r: int, goal_c: int, steps, lengths
+) -> np.ndarray:
+    """Path cost in cells from (goal_r, goal_c) to every free cell, a step costing its length
+    times the mean `weight` of its two end cells; inf where unreachable."""
     rows, cols = free.shape
     dist = np.full((rows, cols), np.inf)
     dist[goal_r, goal_c] = 0.0
@@ -68,11 +83,67 @@ def _dijkstra(free: np.ndarray, goal_r: int, goal_c: int, steps, lengths) -> np.
             dr, dc = steps[k, 0], steps[k, 1]
             if not _passable(free, r, c, dr, dc):
                 continue
-            nd = d + lengths[k]
+            nd = d + lengths[k] * 0.5 * (weight[r, c] + weight[r + dr, c + dc])
             if nd < dist[r + dr, c + dc]:
                 dist[r + dr, c + dc] = nd
                 heapq.heappush(heap, (nd, (r + dr) * cols + c + dc))
     return dist
+
+
+@njit(cache=True)
+def _downhill(free, weight, dist, row, col, cells, steps, lengths):
+    """The cells of the first `cells` of path length from (row, col) down the cost field
+    `dist` towards the goal (fewer if the goal's cell comes first), each step to the
+    neighbour whose cost plus the step's is smallest: the cheapest path, as Dijkstra built
+    it. Rows and columns, (row, col) first."""
+    rows, cols = [row], [col]
+    walked = 0.0
+    while walked < cells and dist[row, col] > 0.0:
+        here, best, best_k = dist[row, col], math.inf, -1
+        for k in range(steps.shape[0]):
+            dr, dc = steps[k, 0], steps[k, 1]
+            if not _passable(free, row, col, dr, dc) or dist[row + dr, col + dc] >= here:
+                continue
+            step = lengths[k] * 0.5 * (weight[row, col] + weight[row + dr, col + dc])
+            d = dist[row + dr, col + dc] + step  # == here on a cheapest path
+            if d < best:
+                best, best_k = d, k
+        if best_k < 0:  # no neighbour nearer the goal: cannot happen on a Dijkstra field
+            break
+        row += steps[best_k, 0]
+        col += steps[best_k, 1]
+        walked += lengths[best_k]
+        rows.append(row)
+        cols.append(col)
+    return np.array(rows), np.array(cols)
+
+
+@njit(cache=True)
+def _clear_line(clearance, x0, y0, x1, y1, left, bottom, required):
+    """Whether every cell the segment (x0, y0)→(x1, y1) passes (sampled each half cell) is
+    at least `required` from the nearest obstacle."""
+    n = int(math.ceil(math.hypot(x1 - x0, y1 - y0) / (0.5 * CELL))) + 1
+    rows, cols = clearance.shape
+    for i in range(n + 1):
+        t = i / n
+        c = int(round((x0 + t * (x1 - x0) - left) / CELL))
+        r = int(round((y0 + t * (y1 - y0) - bottom) / CELL))
+        c = min(max(c, 0), cols - 1)
+        r = min(max(r, 0), rows - 1)
+        if clearance[r, c] < required:
+            return False
+    return True
+
+
+@njit(cache=True)
+def _farthest_clear(clearance, rows, cols, x, y, left, bottom, required):
+    """The index of the last path cell a straight line from (x, y) reaches at `required`
+    clearance (the path's second cell if none does: the first step along it)."""
+    for i in range(len(rows) - 1, 0, -1):
+        px, py = left + cols[i] * CELL, bottom + rows[i] * CELL
+        if _clear_line(clearance, x, y, px, py, left, bottom, required):
+            return i
+    return min(1, len(rows) - 1)
 
 
 class GeodesicField:
@@ -84,10 +155,29 @@ class GeodesicField:
         free = grid.distance > ROBOT_RADIUS
         g_row, g_col = grid.cell_of(*self.goal)
         free[g_row, g_col] = True  # the goal's own cell, even if the goal is near a wall
-        self.metres = _dijkstra(free, g_row, g_col, _STEPS, _LENGTHS) * CELL
+        self._free = free
+        self._g_cell = (g_row, g_col)
+        self.metres = _dijkstra(free, np.ones(free.shape), g_row, g_col, _STEPS, _LENGTHS) * CELL
+        self._path_cost: np.ndarray | None = None  # made by the first waypoint()
         # From the goal's cell centre to the goal itself.
         cx, cy = grid.xs[g_col], grid.ys[g_row]
         self._goal_offset = math.hypot(cx - self.goal[0], cy - self.goal[1])
+
+    def _entry(self, x: float, y: float) -> tuple[float, int, int]:
+        """The smallest (a cell's distance + the straight step to its centre) over the
+        cells around (x, y), and that cell; inf (and the cell of (x, y)) where none reaches
+        the goal."""
+        g = self.grid
+        row, col = g.cell_of(x, y)
+        best, best_cell = math.inf, (row, col)
+        for r in range(max(row - 1, 0), min(row + 2, len(g.ys))):
+            for c in range(max(col - 1, 0), min(col + 2, len(g.xs))):
+                d = self.metres[r, c]
+                if d < math.inf:
+                    d += math.hypot(x - g.xs[c], y - g.ys[r])
+                    if d < best:
+                        best, best_cell = d, (r, c)
+        return best, *best_cell
 
     def distance(self, x: float, y: float) -> float:
         """Geodesic distance from (x, y) to the goal (the straight line within a cell of the
@@ -95,14 +185,34 @@ class GeodesicField:
         straight = math.hypot(x - self.goal[0], y - self.goal[1])
         if straight <= CELL:
             return straight
-        g = self.grid
-        row, col = g.cell_of(x, y)
-        best = math.inf
-        for r in range(max(row - 1, 0), min(row + 2, len(g.ys))):
-            for c in range(max(col - 1, 0), min(col + 2, len(g.xs))):
-                d = self.metres[r, c]
-                if d < math.inf:
-                    best = min(best, d + math.hypot(x - g.xs[c], y - g.ys[r]))
+        best = self._entry(x, y)[0]
         if best == math.inf:
             return best
         return max(best - self._goal_offset, straight)  # never shorter than the straight line
+
+    def waypoint(self, x: float, y: float) -> tuple[float, float] | None:
+        """Where to head from (x, y): the farthest point of the planned path that a straight
+        drive from (x, y) reaches clear of the walls (by PATH_MARGIN beyond the robot's
+        radius, or by what the robot has now if less). In the open that is the goal; round a
+        corner, the corner's far side. None where no cell around (x, y) reaches the goal."""
+        best, row, col = self._entry(x, y)
+        if best == math.inf:
+            return None
+        g = self.grid
+        if self._path_cost is None:
+            # The planned path keeps off the walls where there is room (a planner's
+            # inflation): the shortest path grazes every corner at the robot's radius.
+            near = np.clip((PATH_INFLATION - g.distance) / (PATH_INFLATION - ROBOT_RADIUS), 0, 1)
+            self._weight = 1.0 + (INFLATION_COST - 1.0) * near
+            self._path_cost = _dijkstra(self._free, self._weight, *self._g_cell, _STEPS, _LENGTHS)
+        if not math.isfinite(self._path_cost[row, col]):
+            return None
+        rows, cols = _downhill(
+            self._free, self._weight, self._path_cost, row, col, math.inf, _STEPS, _LENGTHS
+        )
+        required = min(ROBOT_RADIUS + PATH_MARGIN, float(g.distance[g.cell_of(x, y)]))
+        left, bottom = float(g.xs[0]), float(g.ys[0])
+        if _clear_line(g.distance, x, y, *self.goal, left, bottom, required):
+            return self.goal
+        i = _farthest_clear(g.distance, rows, cols, x, y, left, bottom, required)
+        return float(g.xs[cols[i]]), float(g.ys[rows[i]])

@@ -67,6 +67,13 @@ class Ros2Source:
         stop: threading.Event | None = None,
         logger: logging.Logger | None = None,
     ) -> None:
+        if cfg.sim.goal_observation != "straight":
+            # A policy trained on the path's look-ahead point would be shown the goal itself.
+            raise RobotError(
+                f"sim.goal_observation = {cfg.sim.goal_observation} needs the world's map to "
+                "plan the path; a real robot has none here: use a policy trained with "
+                "sim.goal_observation = straight"
+            )
         self.cfg, self.stop = cfg, stop or threading.Event()
         self.log = logger or logging.getLogger("robot")
         self.layout: ObsLayout = layout_for(cfg.sim, resolve_world(cfg.sim.world))
