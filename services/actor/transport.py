@@ -149,6 +149,32 @@ class ZenohSink:
         self.outbox.close()
 
 
+class _LastDecoded:
+    """The weights payload last decoded in this process, and its message: every actor of a
+    load group (services/actor/load.py) subscribes on its own, so the router's fan-out is
+    real, but 16 of them decoding the same 180 KB under one interpreter lock each broadcast
+    made their decode the tail of the weights' delay (p99 ~130 ms at 64 actors). An equal
+    payload (bytes compared, ~10 us) is the same message; anything else is decoded."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._payload: bytes | None = None
+        self._msg: m.WeightsMessage | None = None
+
+    def decode(self, payload: bytes, rejects: m.Rejects, sender: str) -> m.WeightsMessage | None:
+        with self._lock:
+            if payload == self._payload:
+                return self._msg
+        msg = rejects.decode(m.decode_weights, payload, sender=sender)
+        if msg is not None:
+            with self._lock:
+                self._payload, self._msg = payload, msg
+        return msg
+
+
+_LAST_DECODED = _LastDecoded()
+
+
 class ZenohWeightSource:
     """The newest valid weights from the learner, for `poll` (never blocks)."""
 
@@ -180,7 +206,7 @@ class ZenohWeightSource:
             item = self._inbox.recv(0.05)
             if item is None:
                 continue
-            msg = self.rejects.decode(m.decode_weights, item.payload, sender=item.key)
+            msg = _LAST_DECODED.decode(item.payload, self.rejects, item.key)
             if msg is None:
                 continue
             try:
