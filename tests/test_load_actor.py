@@ -197,24 +197,30 @@ def test_a_process_decodes_each_weights_payload_once_and_checks_every_other() ->
     once (one message object for all), other bytes are decoded, bad bytes are refused and
     counted by each receiver."""
     from sguide.common.transport import messages as m
-    from sguide.services.actor.transport import _LastDecoded
+    from sguide.services.actor.transport import SameBytesDecoder
 
     def payload(version: int, value: float) -> bytes:
         w = {"actor.w": np.full((3, 2), value, dtype=np.float32)}
         return m.encode_weights(m.WeightsMessage(version, version, 1.0, w))
 
-    shared = _LastDecoded()
+    calls = []
+
+    def counting(data: bytes) -> m.WeightsMessage:
+        calls.append(len(data))
+        return m.decode_weights(data)
+
+    shared = SameBytesDecoder(counting)
     first, second = m.Rejects("a"), m.Rejects("b")
     one = payload(1, 0.5)
-    a = shared.decode(one, first, "k")
-    b = shared.decode(bytes(bytearray(one)), second, "k")  # equal bytes, another object
-    assert a is b and a.version == 1
-    c = shared.decode(payload(2, 0.25), second, "k")
-    assert c is not a and c.version == 2
+    a = first.decode(shared, one)
+    b = second.decode(shared, bytes(bytearray(one)))  # equal bytes, another object
+    assert a is b and a.version == 1 and len(calls) == 1
+    c = second.decode(shared, payload(2, 0.25))
+    assert c is not a and c.version == 2 and len(calls) == 2
     assert float(c.weights["actor.w"][0, 0]) == 0.25
     bad = bytearray(one)
     bad[len(bad) // 2] ^= 0xFF  # inside the tensors: the codec's checks catch it
-    assert shared.decode(bytes(bad), first, "k") is None
-    assert shared.decode(bytes(bad), second, "k") is None
-    assert first.total == 1 and second.total == 1
-    assert shared.decode(payload(2, 0.25), first, "k") is c  # the last good one is kept
+    assert first.decode(shared, bytes(bad)) is None
+    assert second.decode(shared, bytes(bad)) is None
+    assert first.total == 1 and second.total == 1 and len(calls) == 4  # decoded each time
+    assert first.decode(shared, payload(2, 0.25)) is c  # the last good one is still there

@@ -34,6 +34,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -149,30 +150,31 @@ class ZenohSink:
         self.outbox.close()
 
 
-class _LastDecoded:
-    """The weights payload last decoded in this process, and its message: every actor of a
-    load group (services/actor/load.py) subscribes on its own, so the router's fan-out is
-    real, but 16 of them decoding the same 180 KB under one interpreter lock each broadcast
-    made their decode the tail of the weights' delay (p99 ~130 ms at 64 actors). An equal
-    payload (bytes compared, ~10 us) is the same message; anything else is decoded."""
+class SameBytesDecoder:
+    """A decoder that keeps the last payload it decoded and its message: the actors of a load
+    group (services/actor/load.py) each subscribe on their own, so the router's fan-out is
+    real, but 16 of them decoding the same weights (180 KB) and limiter messages under one
+    interpreter lock made those decodes the most of the group's Python time and the tail of
+    the weights' delay. An equal payload (bytes compared, ~10 us) is the same message; any
+    other is decoded (under the lock: the others then find it); a bad one raises each time,
+    so each receiver counts its own rejects. One per process and message kind."""
 
-    def __init__(self) -> None:
+    def __init__(self, decoder: Callable[[bytes], Any]) -> None:
+        self._decoder = decoder
         self._lock = threading.Lock()
         self._payload: bytes | None = None
-        self._msg: m.WeightsMessage | None = None
+        self._msg: Any = None
 
-    def decode(self, payload: bytes, rejects: m.Rejects, sender: str) -> m.WeightsMessage | None:
+    def __call__(self, payload: bytes) -> Any:
         with self._lock:
-            if payload == self._payload:
-                return self._msg
-        msg = rejects.decode(m.decode_weights, payload, sender=sender)
-        if msg is not None:
-            with self._lock:
-                self._payload, self._msg = payload, msg
-        return msg
+            if payload != self._payload:
+                self._msg = self._decoder(payload)  # a MessageError leaves the last one
+                self._payload = payload
+            return self._msg
 
 
-_LAST_DECODED = _LastDecoded()
+DECODE_WEIGHTS = SameBytesDecoder(m.decode_weights)
+DECODE_LIMITER = SameBytesDecoder(m.decode_limiter)
 
 
 class ZenohWeightSource:
@@ -206,7 +208,7 @@ class ZenohWeightSource:
             item = self._inbox.recv(0.05)
             if item is None:
                 continue
-            msg = _LAST_DECODED.decode(item.payload, self.rejects, item.key)
+            msg = self.rejects.decode(DECODE_WEIGHTS, item.payload, sender=item.key)
             if msg is None:
                 continue
             try:
@@ -349,8 +351,8 @@ class ZenohLimiter:
         with `wait_s`, waits that long for one when none is queued (without polling)."""
         newest = None
         if wait_s > 0 and (first := self._inbox.recv(wait_s)) is not None:
-            newest = self.rejects.decode(m.decode_limiter, first.payload, sender=first.key)
-        for _key, msg in self._inbox.drain_decoded(m.decode_limiter, self.rejects):
+            newest = self.rejects.decode(DECODE_LIMITER, first.payload, sender=first.key)
+        for _key, msg in self._inbox.drain_decoded(DECODE_LIMITER, self.rejects):
             newest = msg
         if newest is None:
             return None
