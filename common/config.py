@@ -170,8 +170,10 @@ class SimConfig:
         "frame: the paper's) or path (the world's map is known: the vector points at the "
         "farthest point of a planned path to the goal that the robot can drive to in a "
         "straight line, and is as long as the shortest path, the carrot a navigation stack's "
-        "global planner gives its local planner; the P-controller then follows the path too). "
-        "Simulation only: a real robot has no map.",
+        "global planner gives its local planner). The guiding controllers keep the straight "
+        "line (shown the path, the P-controller alone reaches nearly every goal and the "
+        "switch gives it every decision, so DDPG never acts: RESULTS.md). Simulation only: "
+        "a real robot has no map.",
         check=one_of("straight", "path"),
     )
     laser_beams: int = _f(40, "Laser beams per scan.", check=at_least(2))

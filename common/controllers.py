@@ -65,13 +65,18 @@ class Controllers:
         self.layout, self.ctl, self.sim = layout, ctl, sim
         self.angles = layout.beam_angles()
 
-    def pid(self, obs: np.ndarray) -> np.ndarray:
-        return pid_action(self.layout.goal_local(obs), self.ctl, self.sim)
+    def pid(self, obs: np.ndarray, goal_local: np.ndarray | None = None) -> np.ndarray:
+        """Eq. 2 towards `goal_local` (x forward, y left), by default the observation's goal
+        vector."""
+        goal = self.layout.goal_local(obs) if goal_local is None else goal_local
+        return pid_action(goal, self.ctl, self.sim)
 
     def oa(self, obs: np.ndarray, v_policy: float) -> np.ndarray:
         return oa_action(self.layout.latest_ranges(obs), self.angles, v_policy, self.ctl, self.sim)
 
-    def candidates(self, obs: np.ndarray, ddpg_action: np.ndarray) -> np.ndarray:
-        """[3, 2]: DDPG, PID, OA actions (OA takes DDPG's v)."""
+    def candidates(
+        self, obs: np.ndarray, ddpg_action: np.ndarray, goal_local: np.ndarray | None = None
+    ) -> np.ndarray:
+        """[3, 2]: DDPG, PID (towards `goal_local` if given), OA actions (OA takes DDPG's v)."""
         ddpg = clip_action(ddpg_action, self.sim)
-        return np.stack([ddpg, self.pid(obs), self.oa(obs, float(ddpg[0]))])
+        return np.stack([ddpg, self.pid(obs, goal_local), self.oa(obs, float(ddpg[0]))])

@@ -120,7 +120,7 @@ def controller_act(
     rng = np.random.default_rng(seed)
     cruise = cfg.controllers.oa_alone_v
     if name == "pid":
-        return lambda obs, info: ctl.pid(obs)
+        return lambda obs, info: ctl.pid(obs, info.get("guidance_goal"))
     if name == "oa":
         return lambda obs, info: ctl.oa(obs, cruise)
     if name == "random":

@@ -176,3 +176,47 @@ def test_a_robot_has_no_map_for_the_path_goal_vector():
     cfg.sim.goal_observation = "path"
     with pytest.raises(RobotError, match="sim.goal_observation = path needs the world's map"):
         Ros2Source(cfg, session=None)  # refused before any topic is opened
+
+
+def test_the_guiding_controllers_keep_the_straight_line_when_the_policy_sees_the_path(door_world):
+    """sim.goal_observation = path changes what the policy sees, not the guidance: the
+    actor loop's P-controller drives towards the env's straight-line guidance goal."""
+    from sguide.common.config import Config
+    from sguide.common.controllers import clip_action, pid_action
+    from sguide.common.policy import Policy
+    from sguide.services.actor.loop import ActorLoop
+    from sguide.services.learner.learner import Learner
+    from sguide.services.robot.actor import DroppedExperience, NoNewWeights
+
+    cfg = Config()
+    cfg.sim.goal_observation = "path"
+    env = TurtlebotEnv(door_world, cfg.sim)
+    try:
+        obs, info = env.reset(options={"goal": GOAL, "yaw": 0.0})
+        assert info["guidance_goal"] == pytest.approx([2.0, 0.0], abs=1e-6)
+        shown = env.layout.goal_local(obs)
+        assert shown[1] < -2.0 * abs(shown[0])  # the observation points at the door
+
+        seen: list[tuple[int, np.ndarray, dict]] = []
+        before: list[dict] = []
+
+        def observer(kind: str, **kw) -> None:
+            if kind == "episode_start":
+                before.append(kw["info"])
+            elif kind == "step":
+                seen.append((kw["controller"], kw["action"], before[-1]))
+                before.append(kw["info"])
+
+        policy = Policy(env.layout, cfg)
+        policy.load(Learner(env.layout, cfg, seed=0).policy_weights())  # untrained
+        loop = ActorLoop(env, env.layout, cfg, policy, DroppedExperience(), NoNewWeights(),
+                         seed=0, observer=observer)  # fmt: skip
+        for _ in range(300):
+            loop.step()
+        pid_steps = [(a, i) for c, a, i in seen if c == 1]
+        assert len(pid_steps) > 10  # an untrained switch picks PID about a third of the time
+        for action, info_then in pid_steps:
+            toward = pid_action(info_then["guidance_goal"], cfg.controllers, cfg.sim)
+            assert action == pytest.approx(clip_action(toward, cfg.sim), abs=1e-6)
+    finally:
+        env.close()

@@ -137,6 +137,7 @@ class TurtlebotEnv(gym.Env):
         self.distance = 0.0
         self.to_go_distance = 0.0  # the distance Eq. 1's progress term reads (to_go)
         self._shows_path = cfg.goal_observation == "path"
+        self._guidance_goal = np.zeros(2)
         self.steps = 0
         self.velocity: tuple[float, float] = (0.0, 0.0)
         self.event: str | None = None
@@ -318,6 +319,7 @@ class TurtlebotEnv(gym.Env):
         for a step, no free cell around the robot, it is the straight line)."""
         d = self._drive
         gx, gy, distance = goal_in_robot_frame(d.x, d.y, d.yaw, *self.goal)
+        self._guidance_goal = np.array([gx, gy])
         if self._shows_path and self._field is not None:
             point = self._field.waypoint(d.x, d.y)
             if point is not None:
@@ -338,4 +340,7 @@ class TurtlebotEnv(gym.Env):
             **({"scan": self._scan} if self._laser is not None else {}),
             "velocity": self.velocity,
             "steps": self.steps,
+            # Where the observation shows the path (sim.goal_observation), the goal in the
+            # robot's frame for the guiding controllers: the straight line.
+            **({"guidance_goal": self._guidance_goal} if self._shows_path else {}),
         }

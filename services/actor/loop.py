@@ -183,7 +183,9 @@ class ActorLoop:
                 self.poll_weights()
             self._decide(obs)
         ddpg = self.policy.act(obs) + self.noise()
-        candidates = self.controllers.candidates(obs, ddpg)
+        # The env's guidance goal where it gives one (sim.goal_observation = path: the
+        # controllers keep the straight line while the policy is shown the path).
+        candidates = self.controllers.candidates(obs, ddpg, self._info.get("guidance_goal"))
         action = candidates[self._executed]
         next_obs, reward, terminated, truncated, info = self.env.step(action)
         self._chunk.append((obs, action, reward, next_obs, float(terminated), self._executed))
