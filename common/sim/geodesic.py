@@ -91,14 +91,12 @@ def _dijkstra(
 
 
 @njit(cache=True)
-def _downhill(free, weight, dist, row, col, cells, steps, lengths):
-    """The cells of the first `cells` of path length from (row, col) down the cost field
-    `dist` towards the goal (fewer if the goal's cell comes first), each step to the
-    neighbour whose cost plus the step's is smallest: the cheapest path, as Dijkstra built
-    it. Rows and columns, (row, col) first."""
+def _downhill(free, weight, dist, row, col, steps, lengths):
+    """The cells of the path from (row, col) down the cost field `dist` to the goal's cell,
+    each step to the neighbour whose cost plus the step's is smallest: the cheapest path, as
+    Dijkstra built it. Rows and columns, (row, col) first."""
     rows, cols = [row], [col]
-    walked = 0.0
-    while walked < cells and dist[row, col] > 0.0:
+    while dist[row, col] > 0.0:
         here, best, best_k = dist[row, col], math.inf, -1
         for k in range(steps.shape[0]):
             dr, dc = steps[k, 0], steps[k, 1]
@@ -112,7 +110,6 @@ def _downhill(free, weight, dist, row, col, cells, steps, lengths):
             break
         row += steps[best_k, 0]
         col += steps[best_k, 1]
-        walked += lengths[best_k]
         rows.append(row)
         cols.append(col)
     return np.array(rows), np.array(cols)
@@ -207,12 +204,12 @@ class GeodesicField:
             self._path_cost = _dijkstra(self._free, self._weight, *self._g_cell, _STEPS, _LENGTHS)
         if not math.isfinite(self._path_cost[row, col]):
             return None
-        rows, cols = _downhill(
-            self._free, self._weight, self._path_cost, row, col, math.inf, _STEPS, _LENGTHS
-        )
         required = min(ROBOT_RADIUS + PATH_MARGIN, float(g.distance[g.cell_of(x, y)]))
         left, bottom = float(g.xs[0]), float(g.ys[0])
         if _clear_line(g.distance, x, y, *self.goal, left, bottom, required):
-            return self.goal
+            return self.goal  # in sight: no path to walk
+        rows, cols = _downhill(
+            self._free, self._weight, self._path_cost, row, col, _STEPS, _LENGTHS
+        )
         i = _farthest_clear(g.distance, rows, cols, x, y, left, bottom, required)
         return float(g.xs[cols[i]]), float(g.ys[rows[i]])
