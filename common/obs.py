@@ -72,3 +72,17 @@ def goal_in_robot_frame(
     dx, dy = goal_x - x, goal_y - y
     c, s = math.cos(yaw), math.sin(yaw)
     return c * dx + s * dy, -s * dx + c * dy, math.hypot(dx, dy)
+
+
+def path_goal_vector(
+    toward: tuple[float, float], path_length: float, straight: tuple[float, float]
+) -> tuple[float, float]:
+    """The goal vector of sim.goal_observation = path, in the robot frame: pointing at
+    `toward` (the path's farthest point a straight drive reaches) and as long as the path
+    still to go, never shorter than the straight line to the goal (`straight`, the goal in
+    the robot frame, which is also what it falls back to where `toward` is the robot)."""
+    to_point = math.hypot(*toward)
+    if to_point <= 1e-6:
+        return float(straight[0]), float(straight[1])
+    length = max(path_length, math.hypot(*straight))
+    return toward[0] * length / to_point, toward[1] * length / to_point

@@ -168,14 +168,20 @@ def test_the_path_goal_vector_is_the_paths_length_towards_the_door(door_world):
     assert path_event == "reach"
 
 
-def test_a_robot_has_no_map_for_the_path_goal_vector():
-    from sguide.common.config import Config
-    from sguide.services.robot.source import RobotError, Ros2Source
-
-    cfg = Config()
-    cfg.sim.goal_observation = "path"
-    with pytest.raises(RobotError, match="sim.goal_observation = path needs the world's map"):
-        Ros2Source(cfg, session=None)  # refused before any topic is opened
+def test_the_planned_path_runs_from_the_robot_through_the_door_to_the_goal(door_world):
+    """GeodesicField.path: what `sguide robot-sim --plan` publishes as a planner's plan."""
+    field = GeodesicField(occupancy(door_world), GOAL)
+    path = field.path(*START)
+    assert tuple(path[0]) == START and tuple(path[-1]) == GOAL
+    steps = np.hypot(*np.diff(path, axis=0).T)
+    assert steps.max() <= 2.3 * 0.05  # from cell to neighbouring cell (a knight move at most)
+    # Round the wall's end, kept off it (inflation): longer than the shortest way, not by much.
+    assert path[:, 1].min() < -2.0 - ROBOT_RADIUS
+    assert AROUND <= steps.sum() <= 1.25 * AROUND
+    grid = occupancy(door_world)
+    clear = [grid.distance[grid.cell_of(x, y)] for x, y in path[1:-1]]
+    assert min(clear) > ROBOT_RADIUS  # never through the wall
+    assert field.path(0.0, 0.5) is None  # inside the wall: no way from there
 
 
 def test_the_guiding_controllers_keep_the_straight_line_when_the_policy_sees_the_path(door_world):

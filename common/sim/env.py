@@ -12,7 +12,7 @@ import numpy as np
 import pybullet as p
 
 from sguide.common.config import SimConfig, check_sim
-from sguide.common.obs import ObsLayout, goal_in_robot_frame
+from sguide.common.obs import ObsLayout, goal_in_robot_frame, path_goal_vector
 from sguide.common.reward import step_reward
 from sguide.common.sim.geodesic import GeodesicField
 from sguide.common.sim.goals import sample_goal, start_yaw
@@ -323,10 +323,9 @@ class TurtlebotEnv(gym.Env):
         if self._shows_path and self._field is not None:
             point = self._field.waypoint(d.x, d.y)
             if point is not None:
-                px, py, to_point = goal_in_robot_frame(d.x, d.y, d.yaw, *point)
-                if to_point > 1e-6:
-                    length = max(self._field.distance(d.x, d.y), distance)
-                    gx, gy = px * length / to_point, py * length / to_point
+                px, py, _ = goal_in_robot_frame(d.x, d.y, d.yaw, *point)
+                length = self._field.distance(d.x, d.y)
+                gx, gy = path_goal_vector((px, py), length, (gx, gy))
         self._state[:] = (v, w, gx, gy)
         return distance
 

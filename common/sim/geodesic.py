@@ -187,29 +187,49 @@ class GeodesicField:
             return best
         return max(best - self._goal_offset, straight)  # never shorter than the straight line
 
+    def _planned_cost(self) -> np.ndarray:
+        """The planned path's cost field, made on first use."""
+        if self._path_cost is None:
+            # The planned path keeps off the walls where there is room (a planner's
+            # inflation): the shortest path grazes every corner at the robot's radius.
+            g = self.grid
+            near = np.clip((PATH_INFLATION - g.distance) / (PATH_INFLATION - ROBOT_RADIUS), 0, 1)
+            self._weight = 1.0 + (INFLATION_COST - 1.0) * near
+            self._path_cost = _dijkstra(self._free, self._weight, *self._g_cell, _STEPS, _LENGTHS)
+        return self._path_cost
+
+    def _path_cells(self, x: float, y: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """Rows and columns of the planned path from the cell by (x, y) to the goal's."""
+        best, row, col = self._entry(x, y)
+        cost = self._planned_cost()
+        if best == math.inf or not math.isfinite(cost[row, col]):
+            return None
+        return _downhill(self._free, self._weight, cost, row, col, _STEPS, _LENGTHS)
+
+    def path(self, x: float, y: float) -> np.ndarray | None:
+        """The planned path from (x, y) to the goal, (n, 2) metres: (x, y) first, then the
+        cells' centres, then the goal (what a global planner publishes); None where no cell
+        around (x, y) reaches the goal."""
+        cells = self._path_cells(x, y)
+        if cells is None:
+            return None
+        rows, cols = cells
+        g = self.grid
+        return np.vstack([(x, y), np.column_stack([g.xs[cols], g.ys[rows]]), self.goal])
+
     def waypoint(self, x: float, y: float) -> tuple[float, float] | None:
         """Where to head from (x, y): the farthest point of the planned path that a straight
         drive from (x, y) reaches clear of the walls (by PATH_MARGIN beyond the robot's
         radius, or by what the robot has now if less). In the open that is the goal; round a
         corner, the corner's far side. None where no cell around (x, y) reaches the goal."""
         best, row, col = self._entry(x, y)
-        if best == math.inf:
+        if best == math.inf or not math.isfinite(self._planned_cost()[row, col]):
             return None
         g = self.grid
-        if self._path_cost is None:
-            # The planned path keeps off the walls where there is room (a planner's
-            # inflation): the shortest path grazes every corner at the robot's radius.
-            near = np.clip((PATH_INFLATION - g.distance) / (PATH_INFLATION - ROBOT_RADIUS), 0, 1)
-            self._weight = 1.0 + (INFLATION_COST - 1.0) * near
-            self._path_cost = _dijkstra(self._free, self._weight, *self._g_cell, _STEPS, _LENGTHS)
-        if not math.isfinite(self._path_cost[row, col]):
-            return None
         required = min(ROBOT_RADIUS + PATH_MARGIN, float(g.distance[g.cell_of(x, y)]))
         left, bottom = float(g.xs[0]), float(g.ys[0])
         if _clear_line(g.distance, x, y, *self.goal, left, bottom, required):
             return self.goal  # in sight: no path to walk
-        rows, cols = _downhill(
-            self._free, self._weight, self._path_cost, row, col, _STEPS, _LENGTHS
-        )
+        rows, cols = self._path_cells(x, y)
         i = _farthest_clear(g.distance, rows, cols, x, y, left, bottom, required)
         return float(g.xs[cols[i]]), float(g.ys[rows[i]])

@@ -49,7 +49,10 @@ ROS_GOAL_POSE = "goal_pose"
 ROS_CMD_VEL = "cmd_vel"
 ROS_AMCL_POSE = "amcl_pose"
 ROS_DEPTH_IMAGE = "camera/depth/image_raw"
-ROS_TOPICS = (ROS_SCAN, ROS_ODOM, ROS_GOAL_POSE, ROS_CMD_VEL, ROS_AMCL_POSE, ROS_DEPTH_IMAGE)
+ROS_PLAN = "plan"  # nav_msgs/Path: a global planner's path (nav2's planner_server publishes it)
+ROS_TOPICS = (
+    ROS_SCAN, ROS_ODOM, ROS_GOAL_POSE, ROS_CMD_VEL, ROS_AMCL_POSE, ROS_DEPTH_IMAGE, ROS_PLAN
+)  # fmt: skip
 ROS_KEY_FORMATS = ("bridge", "rmw-zenoh")
 RMW_ZENOH_ADMIN = "@ros2_lv"  # rmw_zenoh's liveliness admin space
 

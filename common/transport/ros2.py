@@ -40,7 +40,8 @@ POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 POSE_COV_STAMPED = "geometry_msgs/msg/PoseWithCovarianceStamped"
 TWIST = "geometry_msgs/msg/Twist"
 IMAGE = "sensor_msgs/msg/Image"
-MSG_TYPES = (LASER_SCAN, ODOMETRY, POSE_STAMPED, POSE_COV_STAMPED, TWIST, IMAGE)
+PATH = "nav_msgs/msg/Path"
+MSG_TYPES = (LASER_SCAN, ODOMETRY, POSE_STAMPED, POSE_COV_STAMPED, TWIST, IMAGE, PATH)
 GID_SIZE = 16  # RMW_GID_STORAGE_SIZE in Jazzy
 MAX_PAYLOAD = 16 << 20  # a 16 MB message from the robot is not one of ours
 IMAGE_ENCODINGS = {"32FC1": np.float32, "16UC1": np.uint16}
@@ -101,6 +102,15 @@ class Odom:
 class Velocity:
     v: float
     w: float
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A planned path (nav_msgs/Path, e.g. nav2's ``plan``): its frame and its points."""
+
+    stamp: float
+    frame: str
+    points: np.ndarray  # (n, 2) float64: x, y of each pose in `frame`, start first
 
 
 @dataclass(frozen=True)
@@ -206,6 +216,19 @@ def encode_image(t: float, frame: str, image: np.ndarray, encoding: str) -> byte
         data=np.frombuffer(data.tobytes(), dtype=np.uint8),
     )
     return _serialize(msg, IMAGE)
+
+
+def encode_path(t: float, frame: str, points: np.ndarray) -> bytes:
+    """A nav_msgs/Path through `points` ((n, 2) x, y in `frame`), each pose facing the next."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    steps = np.diff(pts, axis=0)
+    yaws = [math.atan2(dy, dx) for dx, dy in steps] or [0.0]
+    yaws.append(yaws[-1])  # the last pose faces as the step into it
+    poses = [
+        _T[POSE_STAMPED](header=_header(t, frame), pose=_pose(x, y, yaw))
+        for (x, y), yaw in zip(pts, yaws, strict=False)
+    ]
+    return _serialize(_T[PATH](header=_header(t, frame), poses=poses), PATH)
 
 
 # ----------------------------------------------------------------------------- decode
@@ -322,6 +345,24 @@ def decode_image(payload: bytes) -> DepthImage:
     return DepthImage(_time(msg.header.stamp), depth)
 
 
+def decode_path(payload: bytes) -> Plan:
+    """A planned path: at least one pose, finite positions, every pose in the path's frame
+    (a pose with an empty frame_id is taken as in it, as nav2's consumers do)."""
+    msg = _deserialize(payload, PATH)
+    frame = msg.header.frame_id.strip("/")
+    if not msg.poses:
+        raise RosDecodeError("path has no poses")
+    points = np.array([(ps.pose.position.x, ps.pose.position.y) for ps in msg.poses])
+    if not np.isfinite(points).all():
+        bad = int(np.flatnonzero(~np.isfinite(points).all(axis=1))[0])
+        raise RosDecodeError(f"path pose {bad} has a non-finite position: {points[bad].tolist()}")
+    for i, ps in enumerate(msg.poses):
+        own = ps.header.frame_id.strip("/")
+        if own and own != frame:
+            raise RosDecodeError(f"path pose {i} is in frame {own!r}, the path in {frame!r}")
+    return Plan(_time(msg.header.stamp), frame, points)
+
+
 DECODERS = {
     LASER_SCAN: decode_scan,
     ODOMETRY: decode_odometry,
@@ -329,6 +370,7 @@ DECODERS = {
     POSE_COV_STAMPED: decode_pose_cov_stamped,
     TWIST: decode_twist,
     IMAGE: decode_image,
+    PATH: decode_path,
 }
 
 

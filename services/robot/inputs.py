@@ -1,9 +1,10 @@
 """What the robot sends, as the actor's newest view of it: `RobotInputs`.
 
 The subscriptions (services/robot/link.py) of the sensor the policy needs (``scan``, or the
-depth image for depth policies), ``odom``, ``goal_pose`` and ``amcl_pose``; the newest
-sensor frame in the observation's layout (services/robot/observe.py, services/robot/depth.py),
-the localisation and the goal; whether the data is fresh (the watchdog's test); and the
+depth image for depth policies), ``odom``, ``goal_pose``, ``amcl_pose`` and ``plan`` (a global
+planner's path, for policies that see it: services/robot/plan.py); the newest sensor frame in
+the observation's layout (services/robot/observe.py, services/robot/depth.py), the scan's
+returns as points, the localisation, the goal and the plan; whether the data is fresh (the watchdog's test); and the
 start-up report: every few seconds, while the robot waits, what is missing and what arrives,
 and the set-up faults no waiting cures (`RobotError`: a topic of the wrong type, a sensor
 the policy cannot use). The other sensor's topic is watched only to tell that fault apart.
@@ -46,7 +47,21 @@ def refusal(topic: str, msg: object) -> str | None:
         return f"amcl_pose in frame {msg.frame!r}, not map"
     if topic == keys.ROS_GOAL_POSE and msg.frame not in GOAL_FRAMES:
         return f"goal in frame {msg.frame!r}, not one of {GOAL_FRAMES}"
+    if topic == keys.ROS_PLAN and msg.frame not in GOAL_FRAMES:
+        return f"plan in frame {msg.frame!r}, not one of {GOAL_FRAMES}"
     return None
+
+
+def scan_points(scan: r.Scan) -> np.ndarray:
+    """(m, 2) points (x forward, y left, metres) of a scan's returns within its limits;
+    too-close readings (REP-117 ``-inf``) at range_min. The scanner is taken to sit at the
+    robot's centre, facing forward, as the observation takes it."""
+    rng = scan.ranges
+    hit = np.isfinite(rng) & (rng >= scan.range_min) & (rng <= scan.range_max)
+    close = np.isneginf(rng)
+    dist = np.where(close, scan.range_min, rng)[hit | close]
+    bearing = scan.angles()[hit | close]
+    return np.column_stack([dist * np.cos(bearing), dist * np.sin(bearing)])
 
 
 class RobotInputs:
@@ -66,16 +81,19 @@ class RobotInputs:
         self.odom_sub = sub(keys.ROS_ODOM, r.ODOMETRY)
         self.goal_sub = sub(keys.ROS_GOAL_POSE, r.POSE_STAMPED)
         self.amcl_sub = sub(keys.ROS_AMCL_POSE, r.POSE_COV_STAMPED)
+        self.plan_sub = sub(keys.ROS_PLAN, r.PATH)
         self.sensor_sub = self.image_sub if self.depth else self.scan_sub
         self.other_sub = self.scan_sub if self.depth else self.image_sub
         self.local = Localisation()
         self.frame: np.ndarray | None = None  # newest sensor frame (observation layout)
         self.ranges: np.ndarray | None = None  # newest ranges per beam, metres (laser)
+        self.scan_points = np.zeros((0, 2))  # the newest scan's returns, robot frame, metres
         self.scan_beams = 0  # beams of the newest scan as the driver sent it
         self.frame_ok = False  # enough valid sectors (laser); any image is usable
         self.sensor_at = self.odom_at = -math.inf
         self.sensor_interval = 0.1  # measured between frames
         self.goal: r.Pose2D | None = None
+        self.plan: r.Plan | None = None  # the newest plan (for whichever goal it was made)
         self.driving = False  # an episode has started: the set-up is past its start-up checks
         self.started = time.monotonic()
         self._next_report = self.started + REPORT_EVERY_S
@@ -103,6 +121,9 @@ class RobotInputs:
         goal = self.goal_sub.poll()
         if goal is not None:
             self.take_goal(goal)
+        plan = self.plan_sub.poll()
+        if plan is not None:
+            self.plan = plan
         self.other_sub.poll()
         msg = self.sensor_sub.poll()
         if msg is None:
@@ -114,6 +135,7 @@ class RobotInputs:
             self.scan_beams = len(msg.ranges)
             self.frame, self.frame_ok = scan_frame(resampled, self.layout), resampled.enough()
             self.ranges = (self.frame.astype(np.float64) + 0.5) * self.layout.max_range
+            self.scan_points = scan_points(msg)
         if self.sensor_at > -math.inf:
             self.sensor_interval = 0.8 * self.sensor_interval + 0.2 * (now - self.sensor_at)
         self.sensor_at = now
@@ -148,7 +170,7 @@ class RobotInputs:
             out.append(f"no odom on {self.odom_sub.key} for {now - self.odom_at:.1f}s")
         return out
 
-    def report(self, waiting_for_goal: bool) -> None:
+    def report(self, waiting_for_goal: bool, waiting_for_plan: bool = False) -> None:
         """Every few seconds while waiting: what is missing, what arrives; start-up faults."""
         now = time.monotonic()
         if now < self._next_report:
@@ -162,9 +184,14 @@ class RobotInputs:
                 if self.goal is None
                 else f"waiting for a new goal on {self.goal_sub.key} (the last one is done)"
             )
+        elif waiting_for_plan:
+            missing.append(
+                f"no plan to this goal on {self.plan_sub.key} yet (nav_msgs/Path, e.g. nav2's "
+                "planner_server: the policy was trained to follow a planned path)"
+            )
         elapsed = max(1e-9, now - self._counted_at)
         got = []
-        for sub in (self.sensor_sub, self.odom_sub, self.amcl_sub):
+        for sub in (self.sensor_sub, self.odom_sub, self.amcl_sub, self.plan_sub):
             if sub.received:
                 rate = (sub.received - self._counted[sub.key]) / elapsed
                 got.append(f"{sub.key} {rate:.1f} Hz")
@@ -212,6 +239,7 @@ class RobotInputs:
             keys.ROS_ODOM: self.odom_sub,
             keys.ROS_GOAL_POSE: self.goal_sub,
             keys.ROS_AMCL_POSE: self.amcl_sub,
+            keys.ROS_PLAN: self.plan_sub,
         }
 
     def close(self) -> None:

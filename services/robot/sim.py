@@ -14,6 +14,9 @@ training) on the topics a Turtlebot puts on Zenoh, in either key format (service
   training draws them (seeded), the next one after the robot comes within reach of the
   current one, none after the last; ``--goal-frame odom|map``; a goal not reached within
   ``--goal-timeout`` seconds is abandoned and the robot put back at the start;
+- ``--plan``: ``plan`` (nav_msgs/Path, in the goal's frame) once a second while a goal is
+  open: the path from the robot to the goal planned on the world's map, as a global planner
+  (nav2's planner_server) replans it (common/sim/geodesic.py `GeodesicField.path`);
 - ``--amcl``: ``amcl_pose`` (PoseWithCovarianceStamped, ``map``) at 2 Hz, while odometry
   is offset from the map by ``--odom-offset X Y YAW`` (so only a map-aware actor reaches
   map-frame goals);
@@ -39,8 +42,10 @@ import zenoh
 
 from sguide.common.config import SimConfig
 from sguide.common.obs import ObsLayout
+from sguide.common.sim.geodesic import GeodesicField
 from sguide.common.sim.goals import sample_goal, start_yaw
 from sguide.common.sim.motion import KinematicDrive
+from sguide.common.sim.occupancy import occupancy
 from sguide.common.sim.resolve import resolve_world
 from sguide.common.sim.scene import build_scene
 from sguide.common.sim.sensors import DepthCamera, Laser, rep117_scan
@@ -72,6 +77,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=0, help="seed of the goals and the heading")
     ap.add_argument("--yaw", type=float, default=None, help="start heading (default: world's)")
     ap.add_argument("--amcl", action="store_true", help="publish amcl_pose (map frame)")
+    ap.add_argument(
+        "--plan",
+        action="store_true",
+        help="publish a planned path to the current goal on plan once a second (as nav2's "
+        "planner_server would), for policies trained with sim.goal_observation = path",
+    )
     ap.add_argument(
         "--odom-offset",
         type=float,
@@ -132,6 +143,9 @@ class RobotSim:
         self.odom_pub = self.link.publisher(keys.ROS_ODOM, r.ODOMETRY)
         self.goal_pub = self.link.publisher(keys.ROS_GOAL_POSE, r.POSE_STAMPED)
         self.amcl_pub = self.link.publisher(keys.ROS_AMCL_POSE, r.POSE_COV_STAMPED)
+        self.plan_pub = self.link.publisher(keys.ROS_PLAN, r.PATH)
+        self.grid = occupancy(self.world) if args.plan else None
+        self.field: GeodesicField | None = None  # the current goal's (with --plan)
         self.cmd = self.link.subscriber(keys.ROS_CMD_VEL, r.TWIST)
         self.command = (0.0, 0.0)
         self.executed = (0.0, 0.0)
@@ -148,7 +162,8 @@ class RobotSim:
 
     def publishers(self) -> list:
         sensor = self.image_pub if self.depth else self.scan_pub
-        return [sensor, self.odom_pub, self.goal_pub] + ([self.amcl_pub] if self.args.amcl else [])
+        extra = [self.amcl_pub] * self.args.amcl + [self.plan_pub] * self.args.plan
+        return [sensor, self.odom_pub, self.goal_pub, *extra]
 
     # -- frames ------------------------------------------------------------------
     def odom_pose(self) -> tuple[float, float, float]:
@@ -159,11 +174,16 @@ class RobotSim:
         return ox + c * d.x - s * d.y, oy + s * d.x + c * d.y, d.yaw + oyaw
 
     def goal_in_frame(self, goal: tuple[float, float]) -> tuple[float, float]:
+        return tuple(self.in_goal_frame(np.array([goal]))[0])
+
+    def in_goal_frame(self, points: np.ndarray) -> np.ndarray:
+        """(n, 2) map points in the goal's frame (odom: seen from the odom offset)."""
         if self.args.goal_frame == "map":
-            return goal
+            return points
         ox, oy, oyaw = self.args.odom_offset
         c, s = math.cos(oyaw), math.sin(oyaw)
-        return ox + c * goal[0] - s * goal[1], oy + s * goal[0] + c * goal[1]
+        x, y = points[:, 0], points[:, 1]
+        return np.column_stack([ox + c * x - s * y, oy + s * x + c * y])
 
     # -- one tick ------------------------------------------------------------------
     def tick(self) -> None:
@@ -232,6 +252,17 @@ class RobotSim:
             self.goal_due = self.ticks + GOAL_EVERY
             gx, gy = self.goal_in_frame(goal)
             self.goal_pub.put(r.encode_pose_stamped(now, self.args.goal_frame, gx, gy))
+            if self.args.plan:
+                self.publish_plan(now, goal)
+
+    def publish_plan(self, now: float, goal: tuple[float, float]) -> None:
+        """The path from the robot to `goal` on the world's map, in the goal's frame."""
+        if self.field is None or self.field.goal != goal:
+            self.field = GeodesicField(self.grid, goal)
+        path = self.field.path(self.drive.x, self.drive.y)
+        if path is not None:  # None: the robot stands where no free cell reaches the goal
+            frame = self.args.goal_frame
+            self.plan_pub.put(r.encode_path(now, frame, self.in_goal_frame(path)))
 
     def summary(self, seconds: float) -> dict:
         return {
@@ -246,7 +277,7 @@ class RobotSim:
 
     def close(self) -> None:
         self.cmd.close()
-        for pub in (self.odom_pub, self.goal_pub, self.amcl_pub):
+        for pub in (self.odom_pub, self.goal_pub, self.amcl_pub, self.plan_pub):
             pub.close()
         (self.image_pub if self.depth else self.scan_pub).close()
         self.link.close()

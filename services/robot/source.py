@@ -2,7 +2,9 @@
 
 ``reset`` waits, without moving, for fresh scan and odometry and a goal (a new one: a goal
 re-published unchanged is the same goal, so after an episode it waits for the next
-``goal_pose``), saying every few seconds what is still missing and what arrives. ``step``:
+``goal_pose``), and, for a policy trained with sim.goal_observation = path, a plan that ends
+at that goal (``plan``, nav_msgs/Path: a global planner's, e.g. nav2's planner_server),
+saying every few seconds what is still missing and what arrives. ``step``:
 
 1. the command, made safe: clamped to the action bounds; forward speed 0 while a range in
    the front sector is below actor.ros_estop_m (turning allowed); published on ``cmd_vel``;
@@ -12,7 +14,10 @@ re-published unchanged is the same goal, so after an episode it waits for the ne
    fewer than half its sectors valid → a zero Twist at once, and nothing else published
    until both are fresh again;
 3. the observation from the newest scan, (v, ω) from odometry and the goal in the robot
-   frame from the pose now (services/robot/observe.py); Eq. 1's reward from the distance;
+   frame from the pose now (services/robot/observe.py), or with a path policy the vector
+   along the newest plan to this goal (services/robot/plan.py; the guiding controllers keep
+   the straight line, as in the sim); Eq. 1's reward from the distance (with a path policy
+   and sim.progress_distance = geodesic, the way left along the plan);
    reach, bump (a range below robot radius + actor.ros_bump_margin_m: event "crash") and
    time-out (sim.max_steps) end the episode with a zero Twist; so does a new goal (as a
    time-out: the next episode drives to it).
@@ -46,6 +51,7 @@ from sguide.common.transport import ros2 as r
 from sguide.services.robot.inputs import RobotError, RobotInputs
 from sguide.services.robot.link import LinkConfig, RosLink
 from sguide.services.robot.observe import ObservationBuilder, goal_local, same_goal
+from sguide.services.robot.plan import plan_for_goal, plan_goal_vector, to_robot_frame
 
 POLL_S = 0.002
 __all__ = ["RobotError", "Ros2Source", "StopRequested"]
@@ -67,13 +73,6 @@ class Ros2Source:
         stop: threading.Event | None = None,
         logger: logging.Logger | None = None,
     ) -> None:
-        if cfg.sim.goal_observation != "straight":
-            # A policy trained on the path's look-ahead point would be shown the goal itself.
-            raise RobotError(
-                f"sim.goal_observation = {cfg.sim.goal_observation} needs the world's map to "
-                "plan the path; a real robot has none here: use a policy trained with "
-                "sim.goal_observation = straight"
-            )
         self.cfg, self.stop = cfg, stop or threading.Event()
         self.log = logger or logging.getLogger("robot")
         self.layout: ObsLayout = layout_for(cfg.sim, resolve_world(cfg.sim.world))
@@ -88,7 +87,11 @@ class Ros2Source:
         s = cfg.sim
         self.builder = ObservationBuilder(self.layout, (min(0.0, s.v_min), s.v_max), s.w_max)
         self.episode_goal: r.Pose2D | None = None
+        self.follows_plan = s.goal_observation == "path"
+        self.plan: r.Plan | None = None  # the newest plan to the episode's goal
+        self.guidance_goal = np.zeros(2)  # the straight-line goal (robot frame)
         self.distance = 0.0
+        self.to_go = 0.0  # the distance Eq. 1's progress term reads
         self.steps = 0
         self.halted = False  # watchdog: a zero Twist is out, nothing else until fresh again
         self.published = 0
@@ -104,10 +107,11 @@ class Ros2Source:
         self._closing = threading.Event()
         self._guard = threading.Thread(target=self._guard_commands, name="cmd-guard", daemon=True)
         self._guard.start()
-        if s.progress_distance != "euclidean":
+        if s.progress_distance != "euclidean" and not self.follows_plan:
             self.log.warning(
-                "sim.progress_distance = %s needs the world's map; a real robot has none, so "
-                "its rewards read the straight-line distance to the goal",
+                "sim.progress_distance = %s needs the world's map (or a plan, for a policy "
+                "trained with sim.goal_observation = path); here the rewards read the "
+                "straight-line distance to the goal",
                 s.progress_distance,
             )
         self.log.info("listening on %s", ", ".join(self.inputs.listened()))
@@ -184,22 +188,48 @@ class Ros2Source:
         """Wait (not moving) for fresh data and a new goal; the episode's first observation."""
         while True:
             self.inputs.pump()
-            new_goal = self.inputs.goal is not None and not same_goal(
-                self.inputs.goal, self.episode_goal
+            goal = self.inputs.goal
+            new_goal = goal is not None and not same_goal(goal, self.episode_goal)
+            planned = not self.follows_plan or (
+                new_goal and self.inputs.local.odom is not None and self.plan_to(goal) is not None
             )
-            if new_goal and self.inputs.fresh():
+            if new_goal and planned and self.inputs.fresh():
                 break
-            self.inputs.report(waiting_for_goal=not new_goal)
+            self.inputs.report(waiting_for_goal=not new_goal, waiting_for_plan=not planned)
             self.wait(POLL_S)
         self.episode_goal = self.inputs.goal
         self.inputs.driving = True
         self.steps = 0
         self.halted = False
-        gx, gy, self.distance = goal_local(self.pose(), self.episode_goal)
+        goal_vector = self.goal_vector()
         odom = self.inputs.local.odom
-        obs = self.builder.first(self.inputs.frame, odom.v, odom.w, (gx, gy))
+        obs = self.builder.first(self.inputs.frame, odom.v, odom.w, goal_vector)
         self.log.info("episode start: goal %.2f m away", self.distance)
         return obs, self.info(None)
+
+    def plan_to(self, goal: r.Pose2D) -> r.Plan | None:
+        """The newest plan if it ends at `goal` (services/robot/plan.py)."""
+        return plan_for_goal(self.inputs.plan, goal, self.inputs.local.pose)
+
+    def goal_vector(self) -> tuple[float, float]:
+        """The observation's goal vector now; sets the straight-line distance and to_go.
+        With a path policy: along the newest plan to the goal (the last one to it if the
+        planner has sent none since)."""
+        gx, gy, self.distance = goal_local(self.pose(), self.episode_goal)
+        self.guidance_goal = np.array([gx, gy])
+        self.to_go = self.distance
+        if not self.follows_plan:
+            return gx, gy
+        self.plan = self.plan_to(self.episode_goal) or self.plan
+        if self.plan is None:  # cannot happen after reset: it waits for one
+            return gx, gy
+        plan_local = to_robot_frame(self.inputs.local.pose(self.plan.frame), self.plan.points)
+        vector, to_go = plan_goal_vector(
+            plan_local, (gx, gy), self.inputs.scan_points, self.layout.max_range
+        )
+        if self.cfg.sim.progress_distance == "geodesic":
+            self.to_go = to_go
+        return vector
 
     def pose(self) -> tuple[float, float, float]:
         return self.inputs.local.pose(self.episode_goal.frame)
@@ -213,11 +243,11 @@ class Ros2Source:
         cfg = self.cfg.sim
         self.steps += 1
         odom = self.inputs.local.odom
-        gx, gy, d = goal_local(self.pose(), self.episode_goal)
-        obs = self.builder.next(self.inputs.frame, odom.v, odom.w, (gx, gy))
-        d_prev, self.distance = self.distance, d
+        to_go_before = self.to_go
+        obs = self.builder.next(self.inputs.frame, odom.v, odom.w, self.goal_vector())
+        d = self.distance
         bumped = self.nearest() < ROBOT_RADIUS + self.cfg.actor.ros_bump_margin_m
-        reward, event = step_reward(cfg, bumped, d, d_prev - d, w)
+        reward, event = step_reward(cfg, bumped, d, to_go_before - self.to_go, w)
         terminated = event is not None
         replaced = not same_goal(
             self.inputs.goal, self.episode_goal
@@ -268,6 +298,9 @@ class Ros2Source:
             "ranges": self.inputs.ranges if self.inputs.ranges is not None else np.zeros(0),
             "velocity": (self.inputs.local.odom.v, self.inputs.local.odom.w),
             "steps": self.steps,
+            # A path policy's observation shows the plan; the guiding controllers (and
+            # --controller) keep the straight line, as in the sim.
+            **({"guidance_goal": self.guidance_goal} if self.follows_plan else {}),
         }
 
     def stats(self) -> dict[str, float]:
