@@ -522,8 +522,10 @@ def test_a_robot_told_to_reward_the_geodesic_distance_says_it_has_no_map(router,
                                        "--set", "sim.progress_distance=geodesic"))  # fmt: skip
     wait_until(
         "the warning",
-        lambda: "rewards read the straight-line distance" in actor.text()
-        and "listening on" in actor.text(),
+        lambda: (
+            "rewards read the straight-line distance" in actor.text()
+            and "listening on" in actor.text()
+        ),
         60,
         details=actor.text,
     )
