@@ -141,6 +141,34 @@ def test_a_latest_only_inbox_receives_what_is_put_while_it_waits(bus_config: Bus
         assert b"late" in got and set(got) <= {b"probe", b"late"}
 
 
+def test_a_shared_subscription_gives_each_inbox_every_sample(bus_config: BusConfig) -> None:
+    """bus.SharedLatest: one subscription, an inbox per reader, each with its own ring; a
+    closed inbox leaves the others receiving."""
+    run = bus_config.run_id
+    with bus.open_session(bus_config) as s, bus.open_session(bus_config) as sender:
+        shared = bus.SharedLatest(s, keys.replay_limiter(run), capacity=4)
+        a, b = shared.inbox(), shared.inbox()
+        deadline = time.monotonic() + 10
+        while a.recv(0.2) is None and time.monotonic() < deadline:  # routed
+            sender.put(keys.replay_limiter(run), b"probe")
+        time.sleep(0.3)
+        a.drain(), b.drain()
+        for i in range(6):
+            sender.put(keys.replay_limiter(run), b"%d" % i)
+        wait_until("both rings full", lambda: len(a._ring._items) == len(b._ring._items) == 4, 10)
+        got_a, got_b = a.drain(), b.drain()
+        assert [x.payload for x in got_a] == [b"2", b"3", b"4", b"5"]  # the newest 4, in order
+        assert [x.payload for x in got_b] == [b"2", b"3", b"4", b"5"]
+        assert all(x is y for x, y in zip(got_a, got_b, strict=True))  # received once
+        a.close()
+        sender.put(keys.replay_limiter(run), b"after")
+        item = b.recv(10.0)
+        assert item is not None and item.payload == b"after"
+        assert a.try_recv() is None  # it left: nothing more arrives there
+        b.close()
+        shared.close()
+
+
 def test_late_joiner_gets_latest_weights(bus_config: BusConfig) -> None:
     run = bus_config.run_id
     with (

@@ -192,10 +192,10 @@ def test_a_load_actor_keeps_its_rate_in_bursts_and_does_not_catch_up_after_a_pau
     assert clock.t - t0 >= 50 / 50 - load.BURST_S - 0.02
 
 
-def test_a_process_decodes_each_weights_payload_once_and_checks_every_other() -> None:
-    """The actors of a load group each receive every broadcast; the same bytes are decoded
-    once (one message object for all), other bytes are decoded, bad bytes are refused and
-    counted by each receiver."""
+def test_a_process_decodes_each_same_payload_once_and_checks_every_other() -> None:
+    """The actors of a load group each receive every limiter message; the same bytes are
+    decoded once (one message object for all), other bytes are decoded, bad bytes are
+    refused and counted by each receiver."""
     from sguide.common.transport import messages as m
     from sguide.services.actor.transport import SameBytesDecoder
 
@@ -224,3 +224,48 @@ def test_a_process_decodes_each_weights_payload_once_and_checks_every_other() ->
     assert second.decode(shared, bytes(bad)) is None
     assert first.total == 1 and second.total == 1 and len(calls) == 4  # decoded each time
     assert first.decode(shared, payload(2, 0.25)) is c  # the last good one is still there
+
+
+def test_a_load_groups_actors_share_one_weight_feed(zenoh_session) -> None:
+    """One subscription and one decode per broadcast for all the sources on a WeightFeed
+    (real Zenoh): each source gets the same checked message, a bad one is counted by
+    each, and a source that joins later gets the newest at once."""
+    import time
+
+    from sguide.common.transport import keys
+    from sguide.common.transport import messages as m
+    from sguide.services.actor.transport import WeightFeed, ZenohWeightSource
+
+    shapes = {"actor.w": (3, 2)}
+    run = f"feed{uuid.uuid4().hex[:6]}"
+    pub = zenoh_session.declare_publisher(keys.weights(run))
+
+    def send(version: int, shape=(3, 2)) -> None:
+        w = {"actor.w": np.full(shape, version, dtype=np.float32)}
+        pub.put(m.encode_weights(m.WeightsMessage(version, version, time.time(), w)))
+
+    feed = WeightFeed(zenoh_session, run, shapes)
+    a = ZenohWeightSource(zenoh_session, run, shapes, feed=feed)
+    b = ZenohWeightSource(zenoh_session, run, shapes, feed=feed)
+    try:
+        time.sleep(0.5)  # the subscription reaches the router
+        send(1)
+        wait_until("both sources have version 1", lambda: a.version == b.version == 1, 30)
+        (va, wa), (vb, wb) = a.poll(0), b.poll(0)
+        assert va == vb == 1 and wa is wb  # one decoded message for both
+        assert float(wa["actor.w"][0, 0]) == 1.0
+        send(2, shape=(2, 3))  # the wrong shape: refused by the feed, counted by each
+        wait_until("the bad weights counted", lambda: a.rejects.total == b.rejects.total == 1, 30)
+        assert a.version == b.version == 1
+        send(3)
+        wait_until("version 3", lambda: a.version == b.version == 3, 30)
+        late = ZenohWeightSource(zenoh_session, run, shapes, feed=feed)
+        assert late.version == 3 and late.poll(0)[1] is b.poll(1)[1]  # at once, no wait
+        late.close()
+        with pytest.raises(ValueError, match="same weight shapes"):
+            ZenohWeightSource(zenoh_session, run, {"actor.w": (2, 2)}, feed=feed)
+    finally:
+        a.close()
+        b.close()
+        feed.close()
+        pub.undeclare()

@@ -227,7 +227,9 @@ class _Ring:
         self._arrived = threading.Condition(threading.Lock())
 
     def __call__(self, sample: zenoh.Sample) -> None:  # in zenoh's receive thread
-        item = _to_received(sample)
+        self.put(_to_received(sample))
+
+    def put(self, item: Received) -> None:
         with self._arrived:
             self._items.append(item)
             self._arrived.notify_all()
@@ -241,6 +243,51 @@ class _Ring:
             if not self._items:
                 self._arrived.wait(timeout)
             return self._items.popleft() if self._items else None
+
+
+class SharedLatest:
+    """One latest-only subscription for several inboxes in one process (the K actors of a
+    load group: the router then sends the process one copy of each sample, not K, and zenoh
+    calls back into Python once). `inbox()` is an Inbox like ``Inbox.subscribe(...,
+    latest_only=True)``'s, each with its own `capacity` ring; closing it leaves the others.
+    Close the shared subscription after its inboxes."""
+
+    def __init__(self, session: zenoh.Session, key: str, capacity: int) -> None:
+        self.capacity = _checked_capacity(capacity)
+        self._lock = threading.Lock()
+        self._rings: list[_Ring] = []
+        self._sub = session.declare_subscriber(key, self._deliver)
+
+    def _deliver(self, sample: zenoh.Sample) -> None:  # in zenoh's receive thread
+        item = _to_received(sample)
+        with self._lock:
+            rings = list(self._rings)
+        for ring in rings:
+            ring.put(item)
+
+    def inbox(self) -> Inbox:
+        ring = _Ring(self.capacity)
+        with self._lock:
+            self._rings.append(ring)
+        return Inbox(_SharedSource(self, ring), ring)
+
+    def _leave(self, ring: _Ring) -> None:
+        with self._lock:
+            if ring in self._rings:
+                self._rings.remove(ring)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class _SharedSource:
+    """An inbox's share of a SharedLatest: undeclaring it leaves the subscription."""
+
+    def __init__(self, shared: SharedLatest, ring: _Ring) -> None:
+        self._shared, self._ring = shared, ring
+
+    def undeclare(self) -> None:
+        self._shared._leave(self._ring)
 
 
 class Inbox:

@@ -35,8 +35,11 @@ from sguide.common import tensorfile
 from sguide.common.config import Config, ConfigError
 from sguide.common.interfaces import TransitionSink, WeightSource
 from sguide.common.obs import ObsLayout
+from sguide.common.policy import acting_weight_shapes
+from sguide.common.transport.bus import SharedLatest
 from sguide.common.types import TransitionBatch
 from sguide.services.actor.service import ActorService
+from sguide.services.actor.transport import WeightFeed, limiter_feed
 from sguide.services.replay.checkpoint import KIND as REPLAY_CHECKPOINT
 from sguide.services.replay.storage import FIELDS
 
@@ -234,11 +237,21 @@ class LoadActorGroup:
             LoadActorService(cfg, i, logger(i), run_dir, steps, rate, shared) for i in ids
         ]
         self.errors: list[BaseException] = []
+        self.weight_feed: WeightFeed | None = None
+        self.limiter_feed: SharedLatest | None = None
 
     def connect(self, session: zenoh.Session, stop: threading.Event) -> None:
         """Connect the members one after the other: the first waits for the replay and
-        the weights, the others find them there."""
+        the weights, the others find them there. They share one subscription to the
+        weights and one to the limiter: the process receives (and decodes, and checks)
+        each broadcast once, not K times."""
+        first = self.members[0]
+        run = first.cfg.bus.run_id
+        shapes = acting_weight_shapes(first.source.layout, first.cfg)
+        self.weight_feed = WeightFeed(session, run, shapes)
+        self.limiter_feed = limiter_feed(session, run)
         for member in self.members:
+            member.weight_feed, member.limiter_feed = self.weight_feed, self.limiter_feed
             member.connect(session, stop)
             if stop.is_set():
                 return
@@ -271,5 +284,8 @@ class LoadActorGroup:
         """Close every member at once (each drains its outbox for up to actor.drain_s)."""
         errors_before = len(self.errors)
         self._each(lambda member: member.close(), threading.Event())
+        if self.weight_feed is not None:
+            self.weight_feed.close()
+            self.limiter_feed.close()
         if len(self.errors) > errors_before:
             raise self.errors[errors_before]

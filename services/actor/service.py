@@ -53,6 +53,7 @@ import zenoh
 from sguide.common.config import ActorServiceConfig, Config, ConfigError, check_value
 from sguide.common.policy import Policy, acting_weight_shapes
 from sguide.common.rundir import RunDir
+from sguide.common.transport.bus import SharedLatest
 from sguide.common.viz import Viz
 from sguide.services import service_common as sc
 from sguide.services.actor.loop import ActorLoop
@@ -60,6 +61,7 @@ from sguide.services.actor.outbox import load_leftovers
 from sguide.services.actor.sources import ActorSource, make_source
 from sguide.services.actor.transport import (
     Pacer,
+    WeightFeed,
     ZenohLimiter,
     ZenohSink,
     ZenohWeightSource,
@@ -128,6 +130,9 @@ class ActorService:
         self.throttle_waits = 0
         self.viz = self._open_viz(run_dir)
         self.run_dir = run_dir
+        # A load group's shared subscriptions (services/actor/load.py); else its own.
+        self.weight_feed: WeightFeed | None = None
+        self.limiter_feed: SharedLatest | None = None
 
     def _open_viz(self, run_dir: Path | None) -> Viz:
         viz = Viz.open(self.cfg.viz, self.cfg.bus.run_id, "actor", self.actor_id, run_dir)
@@ -159,9 +164,9 @@ class ActorService:
         )
         self.sink.leftovers = leftovers
         self.weights = ZenohWeightSource(
-            session, run, acting_weight_shapes(layout, cfg), self.logger
+            session, run, acting_weight_shapes(layout, cfg), self.logger, self.weight_feed
         )
-        self.limiter = ZenohLimiter(session, run, self.logger)
+        self.limiter = ZenohLimiter(session, run, self.logger, self.limiter_feed)
         self.presence = sc.Presence(
             session,
             run,

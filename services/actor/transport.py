@@ -8,11 +8,12 @@
   BLOCK congestion control (nothing is dropped under load). Each chunk is kept in the
   outbox (services/actor/outbox.py; on disk under the run directory) before it is sent,
   until the replay acknowledges it as durable.
-- `ZenohWeightSource` (a WeightSource): an advanced subscriber with history on
-  ``sg/<run>/weights`` (a late joiner gets the learner's latest weights at once). A
-  background thread decodes and checks each message against the policy's weight names
-  and shapes and keeps the newest in a locked slot; `poll` only reads that slot, so it
-  never blocks and the loop swaps new weights in between steps.
+- `ZenohWeightSource` (a WeightSource), fed by a `WeightFeed`: an advanced subscriber with
+  history on ``sg/<run>/weights`` (a late joiner gets the learner's latest weights at
+  once) whose background thread decodes and checks each message against the policy's
+  weight names and shapes (one feed per actor process, or one for a whole load group);
+  the source keeps the newest in a locked slot; `poll` only reads that slot, so it never
+  blocks and the loop swaps new weights in between steps.
 - `ZenohLimiter` + `Pacer`: the replay's limiter state (``sg/<run>/replay/limiter``, newest
   only) and the decision whether the actor may take its next env step. Each message is a
   snapshot: the insert allowance, the live actors who share it, and per actor the
@@ -152,8 +153,8 @@ class ZenohSink:
 
 class SameBytesDecoder:
     """A decoder that keeps the last payload it decoded and its message: the actors of a load
-    group (services/actor/load.py) each subscribe on their own, so the router's fan-out is
-    real, but 16 of them decoding the same weights (180 KB) and limiter messages under one
+    group (services/actor/load.py) each subscribe to the limiter on their own, and 16 of
+    them decoding the same limiter messages (and, before `WeightFeed`, weights) under one
     interpreter lock made those decodes the most of the group's Python time and the tail of
     the weights' delay. An equal payload (bytes compared, ~10 us) is the same message; any
     other is decoded (under the lock: the others then find it); a bad one raises each time,
@@ -173,12 +174,85 @@ class SameBytesDecoder:
             return self._msg
 
 
-DECODE_WEIGHTS = SameBytesDecoder(m.decode_weights)
 DECODE_LIMITER = SameBytesDecoder(m.decode_limiter)
 
 
+class WeightFeed:
+    """One subscription to a run's weights (``sg/<run>/weights``, an advanced subscriber with
+    history: a late joiner gets the learner's latest at once) and one thread that decodes
+    each message and checks it against the policy's weight names and shapes, for every
+    `ZenohWeightSource` of the process that listens to it. An actor process has its own; a
+    load group (services/actor/load.py) shares one among its K actors, so the router sends
+    the process one copy of each broadcast, not K, and it is decoded and checked once. A bad
+    message is counted by every listener (each actor's `weights_rejected`)."""
+
+    def __init__(
+        self, session: zenoh.Session, run_id: str, shapes: dict[str, tuple[int, ...]]
+    ) -> None:
+        self.shapes = shapes
+        self._lock = threading.Lock()
+        self._listeners: list[ZenohWeightSource] = []
+        self._newest: m.WeightsMessage | None = None  # for listeners that join later
+        # The thread drains it at once; the room is for bursts (the fuzz bench sends them).
+        self._inbox = bus.Inbox.latest(session, keys.weights(run_id), capacity=WEIGHTS_RING)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._receive, name="weights", daemon=True)
+        self._thread.start()
+
+    def listen(self, source: ZenohWeightSource) -> None:
+        with self._lock:
+            self._listeners.append(source)
+            newest = self._newest
+        if newest is not None:
+            source.arrive(newest)
+
+    def unlisten(self, source: ZenohWeightSource) -> None:
+        with self._lock:
+            if source in self._listeners:
+                self._listeners.remove(source)
+
+    def _receive(self) -> None:
+        while not self._stop.is_set():
+            item = self._inbox.recv(0.05)
+            if item is None:
+                continue
+            try:
+                msg = self.checked(item.payload)
+            except m.MessageError as e:  # malformed, or another run's / network's weights
+                with self._lock:
+                    listeners = list(self._listeners)
+                for source in listeners:
+                    source.rejects.reject(e, item.key)
+                continue
+            with self._lock:
+                self._newest = msg
+                listeners = list(self._listeners)
+            for source in listeners:
+                source.arrive(msg)
+
+    def checked(self, payload: bytes) -> m.WeightsMessage:
+        """The decoded message, its weights checked (MessageError if anything is wrong)."""
+        msg = m.decode_weights(payload)
+        # The online weights exactly; the learner's average (ddpg.policy_average), if it
+        # sends one, of the perception and actor among them. Either way: an actor trained
+        # with or without averaging can join any run.
+        online, averaged = split_average(msg.weights)
+        m.check_weights(online, self.shapes)
+        if averaged:
+            m.check_weights(averaged, {k: v for k, v in self.shapes.items() if k in averaged})
+            if set(averaged) != {k for k in online if k.split(".")[0] in AVERAGED_MODULES}:
+                raise m.MessageError("weights", "the averaged tensors are incomplete")
+        return msg
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self._inbox.close()
+
+
 class ZenohWeightSource:
-    """The newest valid weights from the learner, for `poll` (never blocks)."""
+    """The newest valid weights from the learner, for `poll` (never blocks). It listens to
+    `feed` (a load group's shared one) or, without one, to a feed of its own."""
 
     def __init__(
         self,
@@ -186,6 +260,7 @@ class ZenohWeightSource:
         run_id: str,
         shapes: dict[str, tuple[int, ...]],
         logger: logging.Logger | None = None,
+        feed: WeightFeed | None = None,
     ) -> None:
         self.shapes = shapes
         self.rejects = m.Rejects("weights", logger=logger)
@@ -197,37 +272,16 @@ class ZenohWeightSource:
         self._generation = -1
         self._renewed = False  # weights of a newer learner generation not yet polled
         self._weights: Weights = {}
-        # The thread drains it at once; the room is for bursts (the fuzz bench sends them).
-        self._inbox = bus.Inbox.latest(session, keys.weights(run_id), capacity=WEIGHTS_RING)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._receive, name="weights", daemon=True)
-        self._thread.start()
+        if feed is not None and feed.shapes != shapes:
+            raise ValueError("a shared weight feed must check the same weight shapes")
+        self._own_feed = feed is None
+        self._feed = feed if feed is not None else WeightFeed(session, run_id, shapes)
+        self._feed.listen(self)
 
-    def _receive(self) -> None:
-        while not self._stop.is_set():
-            item = self._inbox.recv(0.05)
-            if item is None:
-                continue
-            msg = self.rejects.decode(DECODE_WEIGHTS, item.payload, sender=item.key)
-            if msg is None:
-                continue
-            try:
-                # The online weights exactly; the learner's average (ddpg.policy_average),
-                # if it sends one, of the perception and actor among them. Either way: an
-                # actor trained with or without averaging can join any run.
-                online, averaged = split_average(msg.weights)
-                m.check_weights(online, self.shapes)
-                if averaged:
-                    m.check_weights(
-                        averaged, {k: v for k, v in self.shapes.items() if k in averaged}
-                    )
-                    if set(averaged) != {k for k in online if k.split(".")[0] in AVERAGED_MODULES}:
-                        raise m.MessageError("weights", "the averaged tensors are incomplete")
-            except m.MessageError as e:  # another run's or another network's weights
-                self.rejects.reject(e, item.key)
-                continue
-            if self.take(msg) and self.received > 1:  # the first may be the cached one: old
-                self.delays.add(time.monotonic(), [max(0.0, time.time() - msg.time)])
+    def arrive(self, msg: m.WeightsMessage) -> None:
+        """A checked message from the feed."""
+        if self.take(msg) and self.received > 1:  # the first may be the cached one: old
+            self.delays.add(time.monotonic(), [max(0.0, time.time() - msg.time)])
 
     def take(self, msg: m.WeightsMessage) -> bool:
         """Keep `msg` (checked already) if it is newer: a newer learner generation, or a
@@ -279,9 +333,9 @@ class ZenohWeightSource:
         return None
 
     def close(self) -> None:
-        self._stop.set()
-        self._thread.join(5)
-        self._inbox.close()
+        self._feed.unlisten(self)
+        if self._own_feed:
+            self._feed.close()
 
 
 def _wait(
@@ -334,17 +388,30 @@ class Pacer:
         return not self.fresh(now) or self.uncounted(produced, sent) < self.share
 
 
+def limiter_feed(session: zenoh.Session, run_id: str) -> bus.SharedLatest:
+    """One subscription to the run's limiter for all the ZenohLimiters of a process."""
+    return bus.SharedLatest(session, keys.replay_limiter(run_id), LIMITER_RING)
+
+
 class ZenohLimiter:
     """The newest valid LimiterMessage of the run's replay (`poll` never blocks)."""
 
     def __init__(
-        self, session: zenoh.Session, run_id: str, logger: logging.Logger | None = None
+        self,
+        session: zenoh.Session,
+        run_id: str,
+        logger: logging.Logger | None = None,
+        shared: bus.SharedLatest | None = None,
     ) -> None:
+        """`shared`: a load group's one subscription to the limiter (`limiter_feed`)."""
         self.rejects = m.Rejects("limiter", logger=logger)
         self.received = 0
-        self._inbox = bus.Inbox.subscribe(
-            session, keys.replay_limiter(run_id), capacity=LIMITER_RING, latest_only=True
-        )
+        if shared is not None:
+            self._inbox = shared.inbox()
+        else:
+            self._inbox = bus.Inbox.subscribe(
+                session, keys.replay_limiter(run_id), capacity=LIMITER_RING, latest_only=True
+            )
 
     def poll(self, wait_s: float = 0.0) -> m.LimiterMessage | None:
         """The newest message queued since the last poll (None if nothing new and valid);
