@@ -106,6 +106,24 @@ def test_it_never_heads_beyond_the_scanners_range_and_counts_the_way_from_the_ne
     assert toward == pytest.approx(farthest / np.linalg.norm(farthest), abs=0.01)
 
 
+def test_clear_segments_is_the_distance_from_each_obstacle_to_each_segment():
+    rng = np.random.default_rng(4)
+    ends = rng.uniform(-4, 4, size=(60, 2))
+    obstacles = rng.uniform(-6, 6, size=(30, 2))
+    # Brute force: the closest point of each segment, sampled every millimetre or so.
+    t = np.linspace(0, 1, 8001)
+    nearest = np.array([
+        np.min(np.hypot(*(obstacles[:, None, :] - t[None, :, None] * e).transpose(2, 0, 1)))
+        for e in ends
+    ])  # fmt: skip
+    for required in (0.1, 0.28, 0.6):
+        got = clear_segments(ends, obstacles, required)
+        sure = np.abs(nearest - required) > 1e-3  # away from the boundary
+        assert (got[sure] == (nearest[sure] >= required)).all()
+        assert 0 < got.sum() < len(ends)  # both outcomes occur
+    assert clear_segments(ends, np.zeros((0, 2)), 0.28).all()
+
+
 def test_a_plan_counts_only_for_its_goal_whatever_the_frames():
     plan = r.Plan(0.0, "map", polyline((0.0, 0.0), (2.0, 1.0)))
     here = {"map": (0.0, 0.0, 0.0), "odom": (5.0, 5.0, math.pi / 2)}  # map = odom rotated

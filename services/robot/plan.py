@@ -53,12 +53,19 @@ def plan_for_goal(
 def clear_segments(ends: np.ndarray, obstacles: np.ndarray, required: float) -> np.ndarray:
     """For each (k, 2) end: whether the segment from the origin to it passes every obstacle
     point ((m, 2)) at least `required` away."""
+    length2 = (ends * ends).sum(axis=1)  # (k,)
+    # Only obstacles that can come within `required` of a segment.
+    near = (obstacles * obstacles).sum(axis=1) <= (
+        math.sqrt(length2.max(initial=0.0)) + required
+    ) ** 2
+    obstacles = obstacles[near]
     if len(obstacles) == 0:
         return np.ones(len(ends), dtype=bool)
-    length2 = np.maximum((ends * ends).sum(axis=1), 1e-12)  # (k,)
-    t = np.clip(obstacles @ ends.T / length2, 0.0, 1.0)  # (m, k): nearest point on each
-    gap = obstacles[:, None, :] - t[:, :, None] * ends[None, :, :]
-    return np.sqrt((gap * gap).sum(axis=2)).min(axis=0) >= required
+    dot = obstacles @ ends.T  # (m, k)
+    t = np.clip(dot / np.maximum(length2, 1e-12), 0.0, 1.0)  # the nearest point on each
+    # |P - t E|² = |P|² - 2 t P·E + t² |E|², without an (m, k, 2) array.
+    gap2 = (obstacles * obstacles).sum(axis=1)[:, None] - 2 * t * dot + t * t * length2
+    return gap2.min(axis=0) >= required * required
 
 
 def plan_goal_vector(

@@ -2,7 +2,10 @@
 
 A Zenoh router in this process (127.0.0.1, a free port), `sguide robot-sim` (open world,
 a 360-beam scan at 10 Hz, odom at 25 Hz, goal after goal) and `sguide actor --robot ros2
---controller pid` as processes. Measured:
+--controller pid` as processes; or `--policy FILE`: that policy drives (its network's
+forward pass in the loop), and with `--plan` robot-sim publishes a plan once a second for a
+policy trained with sim.goal_observation = path (the plan's goal vector in the loop too).
+Measured:
 
 - latency inside the actor: a scan taken from the session → the cmd_vel it led to sent
   (p50 / p99, ms; the actor's own figures, in its final JSON line);
@@ -57,9 +60,13 @@ def main(argv: list[str]) -> int:
     )
     ap.add_argument("--seconds", type=float, default=30.0, help="driving time (default 30)")
     ap.add_argument("--world", help="robot-sim's world (default: an open 5 x 5 m room)")
+    ap.add_argument("--policy", type=Path, help="a policy file drives (default: PID)")
+    ap.add_argument("--plan", action="store_true", help="robot-sim publishes plans (path policies)")
     args = ap.parse_args(argv)
     if args.seconds <= 0:
         ap.error("--seconds must be > 0")
+    if args.policy is not None and not args.policy.is_file():
+        ap.error(f"--policy {args.policy}: no such file")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     sguide = str(Path(sys.executable).with_name("sguide"))
     router = zenoh.open(bus.zenoh_config("router", listen=[endpoint]))
@@ -75,9 +82,12 @@ def main(argv: list[str]) -> int:
         scan_in = bus.Inbox.subscribe(router, "scan", capacity=4096)
         cmd_in = bus.Inbox.subscribe(router, "cmd_vel", capacity=4096)
         sim_cmd = [sguide, "robot-sim", "--connect", endpoint, "--world", world]
-        sim_cmd += ["--goals", "100", "--goal-timeout", "30"]
+        sim_cmd += ["--goals", "100", "--goal-timeout", "30", *(["--plan"] if args.plan else [])]
         actor_cmd = [sguide, "actor", "--robot", "ros2", "--connect", endpoint]
-        actor_cmd += ["--controller", "pid", "--world", world]
+        if args.policy is None:
+            actor_cmd += ["--controller", "pid", "--world", world]
+        else:
+            actor_cmd += ["--policy", str(args.policy)]
         for name, cmd in (("sim", sim_cmd), ("actor", actor_cmd)):
             out = (logs / f"{name}.log").open("w")
             procs.append(subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT))
