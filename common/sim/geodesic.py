@@ -156,6 +156,8 @@ class GeodesicField:
         self._g_cell = (g_row, g_col)
         self.metres = _dijkstra(free, np.ones(free.shape), g_row, g_col, _STEPS, _LENGTHS) * CELL
         self._path_cost: np.ndarray | None = None  # made by the first waypoint()
+        self._last_query: tuple[float, float] | None = None
+        self._last_distance = math.inf
         # From the goal's cell centre to the goal itself.
         cx, cy = grid.xs[g_col], grid.ys[g_row]
         self._goal_offset = math.hypot(cx - self.goal[0], cy - self.goal[1])
@@ -178,7 +180,14 @@ class GeodesicField:
 
     def distance(self, x: float, y: float) -> float:
         """Geodesic distance from (x, y) to the goal (the straight line within a cell of the
-        goal); inf where no cell around (x, y) reaches the goal."""
+        goal); inf where no cell around (x, y) reaches the goal. The last answer is kept:
+        an env step with sim.goal_observation = path and geodesic progress asks twice."""
+        if (x, y) == self._last_query:
+            return self._last_distance
+        self._last_query, self._last_distance = (x, y), self._distance(x, y)
+        return self._last_distance
+
+    def _distance(self, x: float, y: float) -> float:
         straight = math.hypot(x - self.goal[0], y - self.goal[1])
         if straight <= CELL:
             return straight
