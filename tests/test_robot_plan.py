@@ -187,3 +187,99 @@ def test_without_a_plan_a_path_policy_waits_and_says_for_what(router, procs):  #
     sim.p.send_signal(signal.SIGTERM)
     assert sim.wait(20) == 0
     assert sim.last_json()["reached"] == 0 and sim.last_json()["commands"] <= 1
+
+
+# ----------------------------------------------------------------------------- the source
+
+
+class PlanningRobot:
+    """The test as a robot with a planner: a 360-beam scan at 10 Hz (a wall 1 m away across
+    ±60° ahead), odom at 25 Hz at `pose`, the goal (3, 0) and a plan round the wall once a
+    second, all in the odom frame."""
+
+    PLAN = polyline((0.0, 0.0), (0.0, 2.0), (3.0, 2.0), (3.0, 0.0))
+
+    def __init__(self, session) -> None:
+        import logging
+        import threading
+
+        from sguide.common.transport import keys
+        from sguide.services.robot.link import LinkConfig, RosLink
+
+        self.link = RosLink(
+            session, LinkConfig("bridge", "", 0, "test_robot"), logging.getLogger("robot")
+        )
+        self.pubs = {
+            topic: self.link.publisher(topic, msgtype)
+            for topic, msgtype in (
+                (keys.ROS_SCAN, r.LASER_SCAN),
+                (keys.ROS_ODOM, r.ODOMETRY),
+                (keys.ROS_GOAL_POSE, r.POSE_STAMPED),
+                (keys.ROS_PLAN, r.PATH),
+            )
+        }
+        self.keys = keys
+        bearings = -math.pi + 2 * math.pi * np.arange(360) / 360
+        self.ranges = np.where(np.abs(bearings) < math.radians(60), 1.0, 5.0)
+        self.pose = (0.0, 0.0, 0.0)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        import time
+
+        k, tick = self.keys, 0
+        while not self._stop.wait(0.04):
+            now, tick = time.time(), tick + 1
+            self.pubs[k.ROS_ODOM].put(r.encode_odometry(now, *self.pose, 0.0, 0.0))
+            if tick % 2 == 0:
+                scan = r.encode_scan(now, "laser", -math.pi, math.pi / 180, 0.1, 5.6, self.ranges)
+                self.pubs[k.ROS_SCAN].put(scan)
+            if tick % 25 == 1:
+                self.pubs[k.ROS_GOAL_POSE].put(r.encode_pose_stamped(now, "odom", 3.0, 0.0))
+                self.pubs[k.ROS_PLAN].put(r.encode_path(now, "odom", self.PLAN))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        for pub in self.pubs.values():
+            pub.close()
+        self.link.close()
+
+
+@pytest.mark.parametrize("progress", ["euclidean", "geodesic"])
+def test_the_source_shows_a_path_policy_the_plan_and_rewards_progress_along_it(
+    router,  # noqa: F811
+    progress,
+):
+    from sguide.common.config import Config
+    from sguide.services.robot.source import Ros2Source
+
+    _endpoint, session = router
+    robot = PlanningRobot(session)
+    cfg = Config()
+    cfg.sim.goal_observation = "path"
+    cfg.sim.progress_distance = progress
+    cfg.actor.ros_watchdog_s = 1.5
+    source = Ros2Source(cfg, session)
+    try:
+        obs, info = source.reset()
+        gx, gy = source.layout.goal_local(obs)
+        # Not the goal straight ahead behind the wall: left, along the plan, as long as it.
+        assert gy > 2 * abs(gx) and math.hypot(gx, gy) == pytest.approx(7.0, abs=0.05)
+        assert info["guidance_goal"] == pytest.approx([3.0, 0.0], abs=1e-6)  # the controllers'
+        # The robot moves 0.2 m along the plan's first leg (away from the goal's straight line).
+        robot.pose = (0.0, 0.2, 0.0)
+        obs, reward, terminated, truncated, info = source.step(np.zeros(2))
+        assert not (terminated or truncated)
+        c = cfg.sim.time_penalty
+        if progress == "geodesic":  # the way left along the plan fell by 0.2 m
+            assert reward == pytest.approx(0.2 - c, abs=0.01)
+        else:  # the straight line to the goal grew a little
+            assert reward == pytest.approx(3.0 - math.hypot(3.0, 0.2) - c, abs=0.01)
+        gx, gy = source.layout.goal_local(obs)
+        assert math.hypot(gx, gy) == pytest.approx(6.8, abs=0.05)
+    finally:
+        source.close()
+        robot.close()
