@@ -1,11 +1,11 @@
 """What the robot sends, as the actor's newest view of it: `RobotInputs`.
 
 The subscriptions (services/robot/link.py) of the sensor the policy needs (``scan``, or the
-depth image for depth policies), ``odom``, ``goal_pose``, ``amcl_pose`` and ``plan`` (a global
-planner's path, for policies that see it: services/robot/plan.py); the newest sensor frame in
-the observation's layout (services/robot/observe.py, services/robot/depth.py), the scan's
-returns as points, the localisation, the goal and the plan; whether the data is fresh (the watchdog's test); and the
-start-up report: every few seconds, while the robot waits, what is missing and what arrives,
+depth image for depth policies), ``odom``, ``goal_pose``, ``amcl_pose`` and ``plan`` (a
+global planner's path, for policies that see it: services/robot/plan.py); the newest sensor
+frame in the observation's layout (services/robot/observe.py, services/robot/depth.py), the
+scan's returns as points, the localisation, the goal and the plan; whether the data is fresh
+(the watchdog's test); and the start-up report: every few seconds, while the robot waits, what is missing and what arrives,
 and the set-up faults no waiting cures (`RobotError`: a topic of the wrong type, a sensor
 the policy cannot use). The other sensor's topic is watched only to tell that fault apart.
 """
