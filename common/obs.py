@@ -74,6 +74,15 @@ def goal_in_robot_frame(
     return c * dx + s * dy, -s * dx + c * dy, math.hypot(dx, dy)
 
 
+def to_robot_frame(pose: tuple[float, float, float], points: np.ndarray) -> np.ndarray:
+    """`goal_in_robot_frame` for many points: (n, 2) points of the pose's frame seen from a
+    robot at `pose` (x forward, y left)."""
+    x, y, yaw = pose
+    c, s = math.cos(yaw), math.sin(yaw)
+    d = np.asarray(points, dtype=np.float64).reshape(-1, 2) - (x, y)
+    return np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
+
+
 def path_goal_vector(
     toward: tuple[float, float], path_length: float, straight: tuple[float, float]
 ) -> tuple[float, float]:

@@ -13,7 +13,7 @@ import sys
 
 import numpy as np
 
-from sguide.common.obs import goal_in_robot_frame
+from sguide.common.obs import goal_in_robot_frame, to_robot_frame
 from sguide.common.policy_file import load_policy_file
 from sguide.common.sim import TurtlebotEnv
 from sguide.common.sim.goals import sample_goal_set
@@ -21,7 +21,7 @@ from sguide.common.sim.resolve import resolve_world
 from sguide.common.sim.sensors import Laser, rep117_scan
 from sguide.common.transport import ros2 as r
 from sguide.services.robot.inputs import scan_points
-from sguide.services.robot.plan import plan_goal_vector, to_robot_frame
+from sguide.services.robot.plan import plan_goal_vector
 from sguide.services.robot.sim import RANGE_MIN, scanner_layout
 
 POLICY = "results/worlds-random/path-s1/policy.safetensors"

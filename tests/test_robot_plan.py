@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from test_robot_e2e import DATA, LENIENT, actor_args, procs, router  # noqa: F401 (fixtures)
 
+from sguide.common.obs import to_robot_frame
 from sguide.common.sim.geodesic import PATH_MARGIN
 from sguide.common.sim.world import ROBOT_RADIUS
 from sguide.common.transport import ros2 as r
@@ -21,7 +22,6 @@ from sguide.services.robot.plan import (
     clear_segments,
     plan_for_goal,
     plan_goal_vector,
-    to_robot_frame,
 )
 
 DOOR = str(DATA / "door.toml")  # tests/test_geodesic.py's wall with a door

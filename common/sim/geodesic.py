@@ -207,22 +207,26 @@ class GeodesicField:
             self._path_cost = _dijkstra(self._free, self._weight, *self._g_cell, _STEPS, _LENGTHS)
         return self._path_cost
 
-    def _path_cells(self, x: float, y: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """Rows and columns of the planned path from the cell by (x, y) to the goal's."""
+    def _path_start(self, x: float, y: float) -> tuple[int, int] | None:
+        """The cell by (x, y) the planned path starts from; None where none reaches the goal."""
         best, row, col = self._entry(x, y)
-        cost = self._planned_cost()
-        if best == math.inf or not math.isfinite(cost[row, col]):
+        if best == math.inf or not math.isfinite(self._planned_cost()[row, col]):
             return None
+        return row, col
+
+    def _path_cells(self, row: int, col: int) -> tuple[np.ndarray, np.ndarray]:
+        """Rows and columns of the planned path from cell (row, col) to the goal's."""
+        cost = self._planned_cost()
         return _downhill(self._free, self._weight, cost, row, col, _STEPS, _LENGTHS)
 
     def path(self, x: float, y: float) -> np.ndarray | None:
         """The planned path from (x, y) to the goal, (n, 2) metres: (x, y) first, then the
         cells' centres, then the goal (what a global planner publishes); None where no cell
         around (x, y) reaches the goal."""
-        cells = self._path_cells(x, y)
-        if cells is None:
+        start = self._path_start(x, y)
+        if start is None:
             return None
-        rows, cols = cells
+        rows, cols = self._path_cells(*start)
         g = self.grid
         return np.vstack([(x, y), np.column_stack([g.xs[cols], g.ys[rows]]), self.goal])
 
@@ -231,14 +235,14 @@ class GeodesicField:
         drive from (x, y) reaches clear of the walls (by PATH_MARGIN beyond the robot's
         radius, or by what the robot has now if less). In the open that is the goal; round a
         corner, the corner's far side. None where no cell around (x, y) reaches the goal."""
-        best, row, col = self._entry(x, y)
-        if best == math.inf or not math.isfinite(self._planned_cost()[row, col]):
+        start = self._path_start(x, y)
+        if start is None:
             return None
         g = self.grid
         required = min(ROBOT_RADIUS + PATH_MARGIN, float(g.distance[g.cell_of(x, y)]))
         left, bottom = float(g.xs[0]), float(g.ys[0])
         if _clear_line(g.distance, x, y, *self.goal, left, bottom, required):
             return self.goal  # in sight: no path to walk
-        rows, cols = self._path_cells(x, y)
+        rows, cols = self._path_cells(*start)
         i = _farthest_clear(g.distance, rows, cols, x, y, left, bottom, required)
         return float(g.xs[cols[i]]), float(g.ys[rows[i]])

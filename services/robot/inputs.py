@@ -4,7 +4,7 @@ The subscriptions (services/robot/link.py) of the sensor the policy needs (``sca
 depth image for depth policies), ``odom``, ``goal_pose``, ``amcl_pose`` and ``plan`` (a
 global planner's path, for policies that see it: services/robot/plan.py); the newest sensor
 frame in the observation's layout (services/robot/observe.py, services/robot/depth.py), the
-scan's returns as points, the localisation, the goal and the plan; whether the data is fresh
+newest scan, the localisation, the goal and the plan; whether the data is fresh
 (the watchdog's test); and the start-up report: every few seconds, while the robot waits, what is missing and what arrives,
 and the set-up faults no waiting cures (`RobotError`: a topic of the wrong type, a sensor
 the policy cannot use). The other sensor's topic is watched only to tell that fault apart.
@@ -52,10 +52,13 @@ def refusal(topic: str, msg: object) -> str | None:
     return None
 
 
-def scan_points(scan: r.Scan) -> np.ndarray:
+def scan_points(scan: r.Scan | None) -> np.ndarray:
     """(m, 2) points (x forward, y left, metres) of a scan's returns within its limits;
-    too-close readings (REP-117 ``-inf``) at range_min. The scanner is taken to sit at the
-    robot's centre, facing forward, as the observation takes it."""
+    too-close readings (REP-117 ``-inf``) at range_min; none without a scan (a depth
+    robot). The scanner is taken to sit at the robot's centre, facing forward, as the
+    observation takes it."""
+    if scan is None:
+        return np.zeros((0, 2))
     rng = scan.ranges
     hit = np.isfinite(rng) & (rng >= scan.range_min) & (rng <= scan.range_max)
     close = np.isneginf(rng)
@@ -87,7 +90,7 @@ class RobotInputs:
         self.local = Localisation()
         self.frame: np.ndarray | None = None  # newest sensor frame (observation layout)
         self.ranges: np.ndarray | None = None  # newest ranges per beam, metres (laser)
-        self.scan_points = np.zeros((0, 2))  # the newest scan's returns, robot frame, metres
+        self.scan: r.Scan | None = None  # the newest scan as the driver sent it (laser)
         self.scan_beams = 0  # beams of the newest scan as the driver sent it
         self.frame_ok = False  # enough valid sectors (laser); any image is usable
         self.sensor_at = self.odom_at = -math.inf
@@ -135,7 +138,7 @@ class RobotInputs:
             self.scan_beams = len(msg.ranges)
             self.frame, self.frame_ok = scan_frame(resampled, self.layout), resampled.enough()
             self.ranges = (self.frame.astype(np.float64) + 0.5) * self.layout.max_range
-            self.scan_points = scan_points(msg)
+            self.scan = msg
         if self.sensor_at > -math.inf:
             self.sensor_interval = 0.8 * self.sensor_interval + 0.2 * (now - self.sensor_at)
         self.sensor_at = now

@@ -22,20 +22,12 @@ from collections.abc import Callable
 
 import numpy as np
 
-from sguide.common.obs import path_goal_vector
+from sguide.common.obs import goal_in_robot_frame, path_goal_vector
 from sguide.common.sim.geodesic import PATH_MARGIN
 from sguide.common.sim.world import ROBOT_RADIUS
 from sguide.common.transport.ros2 import Plan, Pose2D
 
 PLAN_GOAL_TOLERANCE_M = 0.5  # nav2's planner tolerance by default
-
-
-def to_robot_frame(pose: tuple[float, float, float], points: np.ndarray) -> np.ndarray:
-    """(n, 2) points of the pose's frame seen from a robot at `pose` (x forward, y left)."""
-    x, y, yaw = pose
-    c, s = math.cos(yaw), math.sin(yaw)
-    d = np.asarray(points, dtype=np.float64).reshape(-1, 2) - (x, y)
-    return np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
 
 
 def plan_for_goal(
@@ -45,8 +37,8 @@ def plan_for_goal(
     is the robot's pose in a frame (plan and goal may be in different ones)."""
     if plan is None:
         return None
-    end = to_robot_frame(pose_in(plan.frame), plan.points[-1:])[0]
-    target = to_robot_frame(pose_in(goal.frame), np.array([[goal.x, goal.y]]))[0]
+    end = goal_in_robot_frame(*pose_in(plan.frame), *plan.points[-1])[:2]
+    target = goal_in_robot_frame(*pose_in(goal.frame), goal.x, goal.y)[:2]
     return plan if math.dist(end, target) <= PLAN_GOAL_TOLERANCE_M else None
 
 

@@ -41,17 +41,17 @@ import numpy as np
 import zenoh
 
 from sguide.common.config import Config
-from sguide.common.obs import ObsLayout
+from sguide.common.obs import ObsLayout, to_robot_frame
 from sguide.common.reward import step_reward
 from sguide.common.sim import layout_for, resolve_world
 from sguide.common.sim.world import ROBOT_RADIUS
 from sguide.common.transport import keys
 from sguide.common.transport import messages as m
 from sguide.common.transport import ros2 as r
-from sguide.services.robot.inputs import RobotError, RobotInputs
+from sguide.services.robot.inputs import RobotError, RobotInputs, scan_points
 from sguide.services.robot.link import LinkConfig, RosLink
 from sguide.services.robot.observe import ObservationBuilder, goal_local, same_goal
-from sguide.services.robot.plan import plan_for_goal, plan_goal_vector, to_robot_frame
+from sguide.services.robot.plan import plan_for_goal, plan_goal_vector
 
 POLL_S = 0.002
 __all__ = ["RobotError", "Ros2Source", "StopRequested"]
@@ -225,7 +225,7 @@ class Ros2Source:
             return gx, gy
         plan_local = to_robot_frame(self.inputs.local.pose(self.plan.frame), self.plan.points)
         vector, to_go = plan_goal_vector(
-            plan_local, (gx, gy), self.inputs.scan_points, self.layout.max_range
+            plan_local, (gx, gy), scan_points(self.inputs.scan), self.layout.max_range
         )
         if self.cfg.sim.progress_distance == "geodesic":
             self.to_go = to_go
