@@ -284,6 +284,13 @@ class DDPGConfig:
     lr_actor: float = _f(1e-4, "Actor learning rate.")
     lr_critic: float = _f(1e-3, "Critic learning rate.")
     gamma: float = _f(0.99, "Discount factor.", check=in_range(0.0, 1.0, lo_open=True))
+    n_step: int = _f(
+        1,
+        "Rewards summed into each replayed transition: r_t + gamma r_t+1 + ... over n env "
+        "steps, bootstrapped with gamma^n from the observation n steps on (1 = the paper's "
+        "one-step target; an episode's last transitions sum what is left of it).",
+        check=in_range(1, 50),
+    )
     tau: float = _f(0.001, "Soft target update rate.", check=in_range(0.0, 1.0, lo_open=True))
     batch_size: int = _f(32, "Transitions per update.", check=positive)
     ou_theta: float = _f(0.2, "Ornstein-Uhlenbeck exploration noise theta.")
@@ -318,6 +325,12 @@ class DDPGConfig:
         "online actor (0 = deploy the actor itself, as in the paper).",
         check=in_range(0.0, 1.0),
     )
+
+    @property
+    def bootstrap_gamma(self) -> float:
+        """The discount of the critic target's bootstrap: gamma ** n_step."""
+        return self.gamma**self.n_step
+
     impl: str = _f(
         "auto",
         "Learner update: fused (hand-written backward, laser only, CPU only) | plain (autograd) "
@@ -932,6 +945,7 @@ PRESETS: dict[str, list[str]] = {
         "ddpg.actor_every=1",
         "ddpg.policy_average=0.0",
         "ddpg.hidden=100",  # the paper's size on every world (RANDOM_WORLD_DEFAULTS)
+        "ddpg.n_step=1",
         "switch.return_kind=episode",
     ],
     "default": [],

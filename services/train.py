@@ -365,7 +365,7 @@ class Trainer:
                     self.checkpoint()
             if progress:
                 progress.update(step, self._progress_text(recent))
-        self.actor.flush()
+        self.actor.flush(final=True)
         final = self.evaluate()
         self.checkpoint()
         return TrainResult(

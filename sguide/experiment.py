@@ -85,6 +85,8 @@ EXPERIMENTS: dict[str, dict[str, list[str]]] = {
         "actor-every-1": ["--set", "ddpg.actor_every=1"],
         "actor-every-1-ddpg": ["--set", "ddpg.actor_every=1", "--controllers", "ddpg"],
         "paper": ["--preset", "paper"],
+        "n-step-3": ["--set", "ddpg.n_step=3"],  # the default with 3-step critic targets
+        "n-step-3-ddpg": ["--set", "ddpg.n_step=3", "--controllers", "ddpg"],
         "to-go": ["--preset", "paper", "--set", "switch.return_kind=to_go"],
         "to-go+avg": [
             "--preset",

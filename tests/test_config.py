@@ -162,6 +162,7 @@ FIELD_CHECKS = [
     ("ddpg.target_noise", "1.5", r"must be in \[0.0, 1.0\]"),
     ("ddpg.target_noise_clip", "0", r"must be in \(0.0, 1.0\]"),
     ("ddpg.actor_every", "0", "must be > 0"),
+    ("ddpg.n_step", "0", r"must be in \[1, 50\]"),
     ("ddpg.policy_average", "-0.1", r"must be in \[0.0, 1.0\]"),
     ("switch.kind", "gumbel", "must be one of stick-breaking, softmax, uniform, argmax"),
     ("switch.order", "ddpg,pid,pid", "names must be distinct, from ddpg, pid, oa"),

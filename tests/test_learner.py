@@ -549,3 +549,19 @@ def test_td3_critic_step_touches_both_critics_and_not_the_actor(impl):
         assert not torch.equal(before[k], after[k]), k
     for k in ("actor.fc0.weight", "target_critic2.fc0.weight", "switch.fc0.weight"):
         assert torch.equal(before[k], after[k]), k
+
+
+@pytest.mark.parametrize("impl", ["fused", "plain"])
+def test_n_step_bootstraps_with_gamma_to_the_n(impl):
+    """ddpg.n_step = 3 at gamma 0.9 makes the same updates as a one-step learner at gamma
+    0.729 (and not as one at gamma 0.9): the bootstrap discount is gamma ** n_step."""
+    states = {}
+    for name, gamma, n in [("n3", 0.9, 3), ("cubed", 0.9**3, 1), ("n1", 0.9, 1)]:
+        cfg = config({"ddpg.gamma": gamma, "ddpg.n_step": n, "ddpg.impl": impl})
+        learner = Learner(LASER, cfg, 0)
+        rng = np.random.default_rng(5)
+        for _ in range(5):
+            learner.update(make_batch(rng))
+        states[name] = {k: v.clone() for k, v in learner.state_dict().items()}
+    assert max_state_diff(states["n3"], states["cubed"]) < 1e-5
+    assert max_state_diff(states["n3"], states["n1"]) > 1e-4

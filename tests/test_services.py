@@ -75,9 +75,12 @@ RATIO, BUFFER, MIN_SIZE, BROADCAST_EVERY = 0.05, 20.0, 200, 20
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("n_step", [1, 3])
 def test_stack_delivers_every_transition_once_and_holds_the_rate(
-    tmp_path: Path, free_port: int
+    tmp_path: Path, free_port: int, n_step: int
 ) -> None:
+    """With n-step transitions too: an actor stopped mid-episode sends the steps still
+    waiting for their rewards, so every env step is one transition."""
     stack = Stack(tmp_path, free_port)
     sets = small_stack_sets(
         MIN_SIZE,
@@ -85,6 +88,7 @@ def test_stack_delivers_every_transition_once_and_holds_the_rate(
         BUFFER,
         f"learner.broadcast_every={BROADCAST_EVERY}",
         "learner.policy_every=100",
+        f"ddpg.n_step={n_step}",
     )
     try:
         stack.start_router()

@@ -13,6 +13,7 @@ returns credited to them go out as a SwitchEpisode for REINFORCE.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -127,6 +128,9 @@ class ActorLoop:
         self.episodes = 0
         self.poll_every = max(1, cfg.switch.decision_every)
         self._chunk: list[tuple] = []
+        # The episode's last steps that are not transitions yet: each becomes one when
+        # ddpg.n_step rewards after it are known, or when the episode ends.
+        self._window: deque[tuple] = deque()
         self._obs: np.ndarray | None = None
         self._info: dict = {}
         self._ep = _Episode()
@@ -134,6 +138,12 @@ class ActorLoop:
         self._executed = DDPG
         self._held = 0
         self.poll_weights()
+
+    @property
+    def transitions(self) -> int:
+        """Transitions made so far: every env step but those still waiting for their n-step
+        rewards (the actor paces itself by these, so that a wait never waits on them)."""
+        return self.env_step - len(self._window)
 
     # -- weights ---------------------------------------------------------------------
     def poll_weights(self) -> bool:
@@ -188,7 +198,11 @@ class ActorLoop:
         candidates = self.controllers.candidates(obs, ddpg, self._info.get("guidance_goal"))
         action = candidates[self._executed]
         next_obs, reward, terminated, truncated, info = self.env.step(action)
-        self._chunk.append((obs, action, reward, next_obs, float(terminated), self._executed))
+        self._window.append((obs, action, float(reward), self._executed))
+        if terminated or truncated:
+            self._complete_window(next_obs, float(terminated))
+        elif len(self._window) == self.cfg.ddpg.n_step:
+            self._complete_oldest(next_obs, 0.0)
         self._ep.rewards.append(float(reward))
         self._ep.executed_counts[self._executed] += 1
         self._held += 1
@@ -233,7 +247,30 @@ class ActorLoop:
         self._obs = None
         return summary
 
-    def flush(self) -> None:
+    def _complete_oldest(self, next_obs: np.ndarray, done: float) -> None:
+        """The window's oldest step as a transition: its reward is the discounted sum of the
+        window's rewards, its next observation `next_obs` (ddpg.n_step steps on, or the
+        episode's last)."""
+        obs, action, _, controller = self._window[0]
+        ret, discount = 0.0, 1.0
+        for _, _, reward, _ in self._window:
+            ret += discount * reward
+            discount *= self.cfg.ddpg.gamma
+        self._chunk.append((obs, action, ret, next_obs, done, controller))
+        self._window.popleft()
+
+    def _complete_window(self, next_obs: np.ndarray, done: float) -> None:
+        """Every step still in the window as a transition ending at `next_obs`. A window cut
+        short by a time-out is bootstrapped with gamma^n like a whole one (it sums fewer
+        rewards): a slightly pessimistic target for at most n-1 steps of such an episode."""
+        while self._window:
+            self._complete_oldest(next_obs, done)
+
+    def flush(self, final: bool = False) -> None:
+        """Hand the chunk's transitions to the sink. `final` (the actor stops): the steps
+        still waiting for their n-step rewards go too, as if the episode timed out there."""
+        if final and self._window:  # mid-episode: _obs is the window's last next observation
+            self._complete_window(self._obs, 0.0)
         if not self._chunk:
             return
         obs, action, reward, next_obs, done, ctl = zip(*self._chunk, strict=True)

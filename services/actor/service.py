@@ -315,7 +315,9 @@ class ActorService:
         fresh = self.pacer.fresh(time.monotonic())
         if not (self.cfg.actor.throttle and fresh):
             return True
-        return self.pacer.may_step(self.loop.env_step, self.sink.transitions_sent, time.monotonic())
+        return self.pacer.may_step(
+            self.loop.transitions, self.sink.transitions_sent, time.monotonic()
+        )
 
     def pace(self, stop: threading.Event) -> None:
         """Before a step: wait while `may_step` says no. Its partial chunk goes out first, so
@@ -346,7 +348,7 @@ class ActorService:
                 f"the replay to acknowledge {len(outbox)} sent chunk(s) as durable (outbox full; "
                 f"replay epoch {outbox.epoch if outbox.epoch is None else f'{outbox.epoch:x}'})"
             )
-        uncounted = self.pacer.uncounted(self.loop.env_step, self.sink.transitions_sent)
+        uncounted = self.pacer.uncounted(self.loop.transitions, self.sink.transitions_sent)
         return (
             f"the learner: the replay's insert allowance is used up (my uncounted transitions "
             f"{uncounted} >= my share {self.pacer.share:.0f}; replay inserted {lim.inserted}, "
@@ -385,7 +387,7 @@ class ActorService:
                 self.last_return = summary.episode_return
             self.presence.tick(self.stats)
         if not stop.is_set():  # its step budget is done: deliver everything before leaving
-            self.loop.flush()
+            self.loop.flush(final=True)
             self.write_books()
             self.deliver(stop)
 
@@ -482,7 +484,7 @@ class ActorService:
         closes), close the view and the observation source."""
         try:
             if hasattr(self, "loop"):
-                self.loop.flush()
+                self.loop.flush(final=True)
                 self.write_books()
                 left = self.drain(self.cfg.actor.drain_s)
                 if left:

@@ -163,7 +163,7 @@ class FusedEngine(Engine):
             view.copy_(tp.detach())
             tp.data = view
         self.H = cfg.ddpg.hidden
-        self.gamma, self.tau = float(cfg.ddpg.gamma), float(cfg.ddpg.tau)
+        self.gamma, self.tau = float(cfg.ddpg.bootstrap_gamma), float(cfg.ddpg.tau)
         s = cfg.sim
         self.squash = action_squash(s.v_min, s.v_max, s.w_max).to(torch.from_numpy)
         # Critic fc1 reads [h0, action]: its weight's column blocks, and the action's in cin.

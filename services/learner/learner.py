@@ -394,7 +394,7 @@ class PlainEngine(Engine):
             reward,
             next_features,
             done,
-            cfg.gamma,
+            cfg.bootstrap_gamma,
             weights,
             twin=(n.critic2, learner.target_critic2) if n.critic2 is not None else None,
             noise=target_noise,
