@@ -272,8 +272,9 @@ class ControllerConfig:
 @dataclass
 class DDPGConfig:
     """DDPG networks and optimisation (Lillicrap et al.; paper §3.1). The defaults add TD3's
-    twin critics and target smoothing (no policy delay), and deploy a Polyak-averaged actor:
-    measured over 5 seeds in RESULTS.md; `--preset paper` turns them off."""
+    twin critics and target smoothing (no policy delay), 3-step critic targets, and deploy a
+    Polyak-averaged actor: measured over 5 seeds in RESULTS.md; `--preset paper` turns them
+    off."""
 
     hidden: int = _f(
         100,
@@ -285,10 +286,11 @@ class DDPGConfig:
     lr_critic: float = _f(1e-3, "Critic learning rate.")
     gamma: float = _f(0.99, "Discount factor.", check=in_range(0.0, 1.0, lo_open=True))
     n_step: int = _f(
-        1,
+        3,
         "Rewards summed into each replayed transition: r_t + gamma r_t+1 + ... over n env "
-        "steps, bootstrapped with gamma^n from the observation n steps on (1 = the paper's "
-        "one-step target; an episode's last transitions sum what is left of it).",
+        "steps, bootstrapped with gamma^n from the observation n steps on (an episode's last "
+        "transitions sum what is left of it). 3 measured better than the paper's 1 "
+        "(RESULTS.md); --preset paper sets 1.",
         check=in_range(1, 50),
     )
     tau: float = _f(0.001, "Soft target update rate.", check=in_range(0.0, 1.0, lo_open=True))

@@ -79,14 +79,15 @@ EXPERIMENTS: dict[str, dict[str, list[str]]] = {
     },
     # Issue 9: what makes the final DDPG-alone policy good and stable.
     "quality": {
-        "default": [],  # = to-go+td3+avg (RESULTS.md)
+        "default": [],  # = to-go+td3+avg+3-step (RESULTS.md)
         "default-ddpg": ["--controllers", "ddpg"],  # vanilla DDPG under the defaults
         # The default with an actor (and averaged-actor) update every critic update.
         "actor-every-1": ["--set", "ddpg.actor_every=1"],
         "actor-every-1-ddpg": ["--set", "ddpg.actor_every=1", "--controllers", "ddpg"],
         "paper": ["--preset", "paper"],
-        "n-step-3": ["--set", "ddpg.n_step=3"],  # the default with 3-step critic targets
-        "n-step-3-ddpg": ["--set", "ddpg.n_step=3", "--controllers", "ddpg"],
+        # The default before 3-step critic targets (2026-12-21), and its vanilla DDPG.
+        "one-step": ["--set", "ddpg.n_step=1"],
+        "one-step-ddpg": ["--set", "ddpg.n_step=1", "--controllers", "ddpg"],
         "to-go": ["--preset", "paper", "--set", "switch.return_kind=to_go"],
         "to-go+avg": [
             "--preset",
