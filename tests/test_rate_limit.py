@@ -268,7 +268,9 @@ def test_paced_actor_waits_without_blocking_a_stop() -> None:
     )
     svc.logger = logging.getLogger("test")
     flushed = []
-    svc.loop = type("Loop", (), {"env_step": 7, "flush": lambda self: flushed.append(1)})()
+    svc.loop = type(
+        "Loop", (), {"env_step": 7, "transitions": 7, "flush": lambda self: flushed.append(1)}
+    )()
     svc.sink = type(
         "Sink",
         (),

@@ -154,7 +154,13 @@ class RecordedLoop:
             self.poll_weights()
             self.flush()
 
-    def flush(self) -> None:
+    @property
+    def transitions(self) -> int:
+        """Transitions made so far (what the actor paces itself by): one per step."""
+        return self.env_step
+
+    def flush(self, final: bool = False) -> None:
+        """Hand the chunk's rows to the sink (`final` as ActorLoop's: nothing waits here)."""
         if not self._rows:
             return
         rows, self._rows = np.asarray(self._rows), []
