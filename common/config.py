@@ -327,18 +327,17 @@ class DDPGConfig:
         "online actor (0 = deploy the actor itself, as in the paper).",
         check=in_range(0.0, 1.0),
     )
-
-    @property
-    def bootstrap_gamma(self) -> float:
-        """The discount of the critic target's bootstrap: gamma ** n_step."""
-        return self.gamma**self.n_step
-
     impl: str = _f(
         "auto",
         "Learner update: fused (hand-written backward, laser only, CPU only) | plain (autograd) "
         "| auto (fused for laser worlds on the CPU, else plain).",
         check=one_of("auto", "fused", "plain"),
     )
+
+    @property
+    def bootstrap_gamma(self) -> float:
+        """The discount of the critic target's bootstrap: gamma ** n_step."""
+        return self.gamma**self.n_step
 
 
 @dataclass
