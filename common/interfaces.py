@@ -21,6 +21,19 @@ class TransitionSink(Protocol):
     def add_switch_episode(self, episode: SwitchEpisode, version: int) -> None: ...
 
 
+class DroppedExperience:
+    """A TransitionSink that keeps nothing, only counts (a deployed robot, a benchmark
+    that measures the actor and not replay)."""
+
+    transitions = 0
+
+    def add_transitions(self, batch: TransitionBatch, version: int) -> None:
+        self.transitions += len(batch.reward)
+
+    def add_switch_episode(self, episode: SwitchEpisode, version: int) -> None:
+        pass
+
+
 @runtime_checkable
 class WeightSource(Protocol):
     """Where an actor gets policy weights. `poll` never blocks: the newest weights if a

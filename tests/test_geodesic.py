@@ -189,10 +189,11 @@ def test_the_guiding_controllers_keep_the_straight_line_when_the_policy_sees_the
     actor loop's P-controller drives towards the env's straight-line guidance goal."""
     from sguide.common.config import Config
     from sguide.common.controllers import clip_action, pid_action
+    from sguide.common.interfaces import DroppedExperience
     from sguide.common.policy import Policy
     from sguide.services.actor.loop import ActorLoop
     from sguide.services.learner.learner import Learner
-    from sguide.services.robot.actor import DroppedExperience, NoNewWeights
+    from sguide.services.robot.actor import NoNewWeights
 
     cfg = Config()
     cfg.sim.goal_observation = "path"

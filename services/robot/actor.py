@@ -28,9 +28,10 @@ import numpy as np
 import zenoh
 
 from sguide.common.config import Config, ConfigError, load_config
+from sguide.common.interfaces import DroppedExperience
 from sguide.common.policy_file import load_policy_file
 from sguide.common.transport import bus, keys
-from sguide.common.types import OA, PID, SwitchEpisode, TransitionBatch
+from sguide.common.types import OA, PID
 from sguide.services.actor.loop import ActorLoop
 from sguide.services.robot.source import RobotError, Ros2Source, StopRequested
 from sguide.services.service_common import LOG_FORMAT
@@ -64,18 +65,6 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     add_robot_args(p)
     return p
-
-
-class DroppedExperience:
-    """The TransitionSink of a deployment: nothing is learned from it."""
-
-    transitions = 0
-
-    def add_transitions(self, batch: TransitionBatch, version: int) -> None:
-        self.transitions += len(batch.reward)
-
-    def add_switch_episode(self, episode: SwitchEpisode, version: int) -> None:
-        pass
 
 
 class NoNewWeights:

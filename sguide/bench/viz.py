@@ -29,18 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from sguide.common.config import Config, VizConfig
-from sguide.common.interfaces import Weights
-from sguide.common.types import SwitchEpisode, TransitionBatch
-
-
-class _DropSink:
-    """A TransitionSink that keeps nothing (the bench measures the actor, not replay)."""
-
-    def add_transitions(self, batch: TransitionBatch, version: int) -> None:
-        pass
-
-    def add_switch_episode(self, episode: SwitchEpisode, version: int) -> None:
-        pass
+from sguide.common.interfaces import DroppedExperience, Weights
 
 
 class _FixedWeights:
@@ -69,7 +58,7 @@ def _actor_loop(cfg: Config, seed: int, observer=None):
         env.layout,
         cfg,
         Policy(env.layout, cfg),
-        _DropSink(),
+        DroppedExperience(),
         _FixedWeights(weights),
         seed=seed,
         observer=observer,
