@@ -146,6 +146,17 @@ def test_bench_learner_reports_its_device(capsys):
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rc == 0
     assert report["device"] == "cpu" and report["engine"] == "fused" and report["batch"] == 8
+    assert report["hidden"] == 100
+
+
+def test_bench_learner_takes_config_overrides(capsys):
+    argv = ["--device", "cpu", "--updates", "5", "--repeats", "1", "--set", "ddpg.hidden=16"]
+    assert bench_learner.main(argv) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["hidden"] == 16
+    with pytest.raises(SystemExit) as e:
+        bench_learner.main(["--set", "ddpg.hiden=16"])
+    assert e.value.code == 2
+    assert "unknown key ddpg.hiden" in capsys.readouterr().err
 
 
 @without_cuda

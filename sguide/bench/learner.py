@@ -8,14 +8,15 @@ one REINFORCE switch step plus the b(x)/b^c regression on `--decisions` switch d
 (one 200-step episode has 40). Laser observations (dim 124), default config, one torch
 thread. The reference is the plain eager engine (autograd, torch.optim.Adam) on the
 same data in the same run; each figure is the median over `--repeats` alternating runs.
-The last line is one JSON object: updates_per_s, plain_updates_per_s, speedup, batch,
-device ("cpu"), engine ("fused").
+`--set SECTION.KEY=VALUE` changes the config (e.g. ddpg.hidden=256, what `--world random`
+trains). The last line is one JSON object: updates_per_s, plain_updates_per_s, speedup,
+batch, hidden, device ("cpu"), engine ("fused").
 
 `--device cuda` (or auto on a machine with a GPU): the plain engine on the GPU (the fused
 one is CPU-only) against the CPU default, the fused engine on one core, in the same run.
 Each update copies its numpy batch to the GPU and reads its priorities and losses back,
 as the learner service does. JSON: updates_per_s (GPU), cpu_updates_per_s, speedup,
-batch, device (e.g. "cuda:0"), engine ("plain"), gpu (its name).
+batch, hidden, device (e.g. "cuda:0"), engine ("plain"), gpu (its name).
 """
 
 from __future__ import annotations
@@ -121,6 +122,14 @@ def main(argv: list[str]) -> int:
         choices=sorted(PRESETS),
         help="the update of a named configuration (paper: one critic, an actor step every update)",
     )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="config override after --preset, e.g. ddpg.hidden=256 (the --world random size)",
+    )
     args = p.parse_args(argv)
     if (
         args.seconds <= 0
@@ -137,8 +146,11 @@ def main(argv: list[str]) -> int:
     except ConfigError as e:
         p.error(str(e))
 
+    try:
+        cfg = load_config(None, preset_overrides(args.preset) + args.overrides)
+    except ConfigError as e:
+        p.error(str(e))
     torch.set_num_threads(1)
-    cfg = load_config(None, preset_overrides(args.preset))
     cfg.ddpg.batch_size = args.batch
     layout = ObsLayout(kind="laser", stack=cfg.sim.stack, beams=cfg.sim.laser_beams)
     rng = np.random.default_rng(args.seed)
@@ -173,7 +185,7 @@ def main(argv: list[str]) -> int:
                 f" ({cpu_rate:.1f} per CPU-second)"
             )
     if device.type != "cpu":
-        return _report_gpu(device, rates, args.batch)
+        return _report_gpu(device, rates, args.batch, cfg.ddpg.hidden)
     fused, plain = statistics.median(rates["fused"]), statistics.median(rates["plain"])
     cpu_f, cpu_p = statistics.median(cpu_rates["fused"]), statistics.median(cpu_rates["plain"])
     print(
@@ -187,6 +199,7 @@ def main(argv: list[str]) -> int:
                 "plain_updates_per_s": round(plain, 1),
                 "speedup": round(fused / plain, 3),
                 "batch": args.batch,
+                "hidden": cfg.ddpg.hidden,
                 "device": str(device),
                 "engine": "fused",
             }
@@ -195,7 +208,9 @@ def main(argv: list[str]) -> int:
     return 0
 
 
-def _report_gpu(device: torch.device, rates: dict[str, list[float]], batch: int) -> int:
+def _report_gpu(
+    device: torch.device, rates: dict[str, list[float]], batch: int, hidden: int
+) -> int:
     """The GPU run's summary and JSON line (the plain engine there, the fused one on a core)."""
     gpu, cpu = statistics.median(rates["gpu"]), statistics.median(rates["cpu"])
     name = torch.cuda.get_device_name(device)
@@ -207,6 +222,7 @@ def _report_gpu(device: torch.device, rates: dict[str, list[float]], batch: int)
                 "cpu_updates_per_s": round(cpu, 1),
                 "speedup": round(gpu / cpu, 3),
                 "batch": batch,
+                "hidden": hidden,
                 "device": str(device),
                 "engine": "plain",
                 "gpu": name,
