@@ -180,8 +180,13 @@ class SimConfig:
     laser_fov_deg: float = _f(
         240.0, "Laser field of view, degrees, centred on the heading.", check=positive
     )
-    laser_range: float = _f(
-        5.6, "Laser maximum range, m; beams are scaled d/range - 0.5.", check=positive
+    laser_range: float = _f(5.6, "Laser maximum range, m.", check=positive)
+    laser_scale: str = _f(
+        "linear",
+        "How the observation encodes each laser range: linear (d/range - 0.5, the paper's) | "
+        "log (log(d/0.1 m) / log(range/0.1 m) - 0.5: near ranges, where a crash is decided, "
+        "get more of the input; common/obs.py).",
+        check=one_of("linear", "log"),
     )
     stack: int = _f(
         3, "Number of most recent scans or depth frames stacked in the observation.", check=positive

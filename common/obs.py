@@ -1,9 +1,12 @@
 """Layout of the flat observation vector, shared by the env, the controllers and the nets.
 
-Laser worlds:  [scan_{t-k+1} .. scan_t (each `beams`, scaled d/range - 0.5), v, w, gx, gy]
+Laser worlds:  [scan_{t-k+1} .. scan_t (each `beams`, scaled to [-0.5, 0.5]), v, w, gx, gy]
 Depth worlds:  [frame_{t-k+1} .. frame_t (each H*W, row-major, scaled d/range in [0, 1]), v, w, gx, gy]
 Oldest first. (gx, gy) is the goal in the robot frame (x forward, y left), metres.
 Beam i points at angle -fov/2 + i*fov/(beams-1) (right to left, as a ROS LaserScan).
+A laser range d is scaled by `laser_scale` (`laser_frame`): "linear" d/range - 0.5 (the
+paper's); "log" log(d/LOG_NEAR) / log(range/LOG_NEAR) - 0.5, d clipped to [LOG_NEAR, range],
+which spreads the near ranges, where clearance is decided, over more of the input.
 """
 
 from __future__ import annotations
@@ -14,6 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 N_STATE = 4  # v, w, gx, gy
+LASER_SCALES = ("linear", "log")
+LOG_NEAR = 0.1  # m: "log" reads every range below this as this (the base's radius is 0.18)
 
 
 @dataclass(frozen=True)
@@ -25,6 +30,11 @@ class ObsLayout:
     max_range: float = 5.6
     height: int = 60
     width: int = 80
+    laser_scale: str = "linear"  # LASER_SCALES: how a laser frame encodes a range
+
+    def __post_init__(self) -> None:
+        if self.laser_scale not in LASER_SCALES:
+            raise ValueError(f"laser_scale {self.laser_scale!r}: choose {', '.join(LASER_SCALES)}")
 
     @property
     def frame_size(self) -> int:
@@ -48,11 +58,30 @@ class ObsLayout:
         u = np.arange(self.width) + 0.5 - self.width / 2
         return -np.arctan(u / f)
 
+    def laser_frame(self, fractions: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The observation frame of a laser scan given as range / max_range in [0, 1]."""
+        if self.laser_scale == "linear":
+            return np.subtract(fractions, 0.5, out=out)
+        near = LOG_NEAR / self.max_range
+        frame = np.log(np.clip(fractions, near, 1.0) / near) / math.log(1.0 / near) - 0.5
+        if out is None:
+            return frame
+        out[:] = frame
+        return out
+
+    def laser_ranges(self, frame: np.ndarray) -> np.ndarray:
+        """Ranges in metres of laser frame values: the inverse of `laser_frame` (a "log"
+        range below LOG_NEAR reads LOG_NEAR)."""
+        x = np.asarray(frame, dtype=np.float64) + 0.5
+        if self.laser_scale == "linear":
+            return x * self.max_range
+        return LOG_NEAR * (self.max_range / LOG_NEAR) ** x
+
     def latest_ranges(self, obs: np.ndarray) -> np.ndarray:
         """The newest scan in metres (for depth: the centre image row, as ranges)."""
         last = obs[..., self.sensor_size - self.frame_size : self.sensor_size]
         if self.kind == "laser":
-            return (np.asarray(last, dtype=np.float64) + 0.5) * self.max_range
+            return self.laser_ranges(last)
         row = np.asarray(last, dtype=np.float64).reshape(*obs.shape[:-1], self.height, self.width)[
             ..., self.height // 2, :
         ]

@@ -244,6 +244,7 @@ FIELD_CHECKS = [
     ("sim.realism", "sometimes", "must be one of auto, on, off"),
     ("sim.progress_distance", "manhattan", "must be one of euclidean, geodesic"),
     ("sim.goal_observation", "map", "must be one of straight, path"),
+    ("sim.laser_scale", "sqrt", "must be one of linear, log"),
     ("sim.wheel_gain_std", "0.6", re.escape("must be in [0.0, 0.5]")),
     ("sim.wheel_slip_std", "-0.1", re.escape("must be in [0.0, 0.5]")),
     ("sim.world_every", "0", "must be > 0"),

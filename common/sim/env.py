@@ -40,6 +40,7 @@ def layout_for(cfg: SimConfig, world: World | str) -> ObsLayout:
             beams=cfg.laser_beams,
             fov_deg=cfg.laser_fov_deg,
             max_range=cfg.laser_range,
+            laser_scale=cfg.laser_scale,
         )
     return ObsLayout(
         kind="depth",
@@ -295,7 +296,7 @@ class TurtlebotEnv(gym.Env):
                 self._scan = self.realism.scan(self._scan, self._max_range, self.np_random)
                 fractions = scan_fractions(self._scan, self._max_range)
             self._ranges = fractions * self._max_range
-            np.subtract(fractions, 0.5, out=self._newest)  # d/range - 0.5 = fraction - 0.5
+            self.layout.laser_frame(fractions, out=self._newest)
         else:
             d = self._drive
             frame = self._camera.frame(d.x, d.y, d.yaw)

@@ -137,7 +137,7 @@ class RobotInputs:
             resampled = resample_scan(msg, self.layout)
             self.scan_beams = len(msg.ranges)
             self.frame, self.frame_ok = scan_frame(resampled, self.layout), resampled.enough()
-            self.ranges = (self.frame.astype(np.float64) + 0.5) * self.layout.max_range
+            self.ranges = self.layout.laser_ranges(self.frame)
             self.scan = msg
         if self.sensor_at > -math.inf:
             self.sensor_interval = 0.8 * self.sensor_interval + 0.2 * (now - self.sensor_at)

@@ -63,8 +63,8 @@ def resample_scan(scan: Scan, layout: ObsLayout) -> Resampled:
 
 
 def scan_frame(resampled: Resampled, layout: ObsLayout) -> np.ndarray:
-    """The observation frame of a resampled scan: the sim's d/range - 0.5."""
-    return scan_fractions(resampled.ranges, layout.max_range) - 0.5
+    """The observation frame of a resampled scan, scaled as the sim's (ObsLayout.laser_frame)."""
+    return layout.laser_frame(scan_fractions(resampled.ranges, layout.max_range))
 
 
 def _compose(a: tuple[float, float, float], b: tuple[float, float, float]):
