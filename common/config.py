@@ -185,7 +185,8 @@ class SimConfig:
         "linear",
         "How the observation encodes each laser range: linear (d/range - 0.5, the paper's) | "
         "log (log(d/0.1 m) / log(range/0.1 m) - 0.5: near ranges, where a crash is decided, "
-        "get more of the input; common/obs.py).",
+        "get more of the input; common/obs.py). log by default with sim.world = random "
+        "(RANDOM_WORLD_DEFAULTS).",
         check=one_of("linear", "log"),
     )
     stack: int = _f(
@@ -951,6 +952,7 @@ PRESETS: dict[str, list[str]] = {
         "ddpg.actor_every=1",
         "ddpg.policy_average=0.0",
         "ddpg.hidden=100",  # the paper's size on every world (RANDOM_WORLD_DEFAULTS)
+        "sim.laser_scale=linear",  # the paper's d/range - 0.5 on every world
         "ddpg.n_step=1",
         "switch.return_kind=episode",
     ],
@@ -969,9 +971,10 @@ def preset_overrides(name: str | None) -> list[str]:
 
 # Defaults that differ when training on generated worlds (sim.world = random), applied by
 # `load_config` to the keys neither the config file nor an override sets. Varied worlds
-# need a larger network: 256 units gave 0.90 held-out over 3 seeds against 0.86 with 100
-# (RESULTS.md, "Randomised training worlds").
-RANDOM_WORLD_DEFAULTS: dict[str, Any] = {"ddpg.hidden": 256}
+# need a larger network: 256 units gave 0.90 held-out over 3 seeds against 0.86 with 100;
+# and a log-scaled laser: 0.955 held-out over 3 seeds against 0.893, crashes 0-3 % against
+# 6-10 % (RESULTS.md, "Randomised training worlds", "Three more candidates").
+RANDOM_WORLD_DEFAULTS: dict[str, Any] = {"ddpg.hidden": 256, "sim.laser_scale": "log"}
 
 
 def apply_overrides(cfg: Config, overrides: list[str]) -> set[str]:

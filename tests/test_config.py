@@ -345,4 +345,5 @@ def test_random_worlds_get_their_defaults_unless_a_file_or_override_sets_them(tm
     assert from_file.replay.capacity == 5000
     assert from_file.ddpg.hidden == RANDOM_WORLD_DEFAULTS["ddpg.hidden"]
     # The paper's preset keeps the paper's network size on generated worlds too.
-    assert load_config(None, preset_overrides("paper") + ["sim.world=random"]).ddpg.hidden == 100
+    paper = load_config(None, preset_overrides("paper") + ["sim.world=random"])
+    assert paper.ddpg.hidden == 100 and paper.sim.laser_scale == "linear"
