@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sguide.common.obs import LASER_SCALES
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
@@ -187,7 +189,7 @@ class SimConfig:
         "log (log(d/0.1 m) / log(range/0.1 m) - 0.5: near ranges, where a crash is decided, "
         "get more of the input; common/obs.py). log by default with sim.world = random "
         "(RANDOM_WORLD_DEFAULTS).",
-        check=one_of("linear", "log"),
+        check=one_of(*LASER_SCALES),
     )
     stack: int = _f(
         3, "Number of most recent scans or depth frames stacked in the observation.", check=positive
