@@ -184,11 +184,11 @@ class SimConfig:
     )
     laser_range: float = _f(5.6, "Laser maximum range, m.", check=positive)
     laser_scale: str = _f(
-        "linear",
-        "How the observation encodes each laser range: linear (d/range - 0.5, the paper's) | "
-        "log (log(d/0.1 m) / log(range/0.1 m) - 0.5: near ranges, where a crash is decided, "
-        "get more of the input; common/obs.py). log by default with sim.world = random "
-        "(RANDOM_WORLD_DEFAULTS).",
+        "log",
+        "How the observation encodes each laser range: log (log(d/0.1 m) / log(range/0.1 m) "
+        "- 0.5: near ranges, where a crash is decided, get more of the input; common/obs.py) | "
+        "linear (d/range - 0.5, the paper's; --preset paper). A policy file or checkpoint "
+        "written before this field reads as linear (MEANT_BEFORE_THE_FIELD).",
         check=one_of(*LASER_SCALES),
     )
     stack: int = _f(
@@ -973,10 +973,26 @@ def preset_overrides(name: str | None) -> list[str]:
 
 # Defaults that differ when training on generated worlds (sim.world = random), applied by
 # `load_config` to the keys neither the config file nor an override sets. Varied worlds
-# need a larger network: 256 units gave 0.90 held-out over 3 seeds against 0.86 with 100;
-# and a log-scaled laser: 0.955 held-out over 3 seeds against 0.893, crashes 0-3 % against
-# 6-10 % (RESULTS.md, "Randomised training worlds", "Three more candidates").
-RANDOM_WORLD_DEFAULTS: dict[str, Any] = {"ddpg.hidden": 256, "sim.laser_scale": "log"}
+# need a larger network: 256 units gave 0.90 held-out over 3 seeds against 0.86 with 100
+# (RESULTS.md, "Randomised training worlds").
+RANDOM_WORLD_DEFAULTS: dict[str, Any] = {"ddpg.hidden": 256}
+
+# What a config saved before a field existed meant by leaving it out, where that differs
+# from the field's default now: a policy file or checkpoint from before `sim.laser_scale`
+# was trained on the linear scale, the only one there was.
+MEANT_BEFORE_THE_FIELD: dict[str, Any] = {"sim.laser_scale": "linear"}
+
+
+def saved_value(sections: dict[str, Any], name: str) -> Any:
+    """`section.key` of a config saved as JSON sections (`to_dict`): its value, else what
+    leaving it out meant (MEANT_BEFORE_THE_FIELD), else the default now."""
+    section, _, key = name.partition(".")
+    table = sections.get(section) or {}
+    if key in table:
+        return table[key]
+    if name in MEANT_BEFORE_THE_FIELD:
+        return MEANT_BEFORE_THE_FIELD[name]
+    return getattr(getattr(Config(), section), key)
 
 
 def apply_overrides(cfg: Config, overrides: list[str]) -> set[str]:

@@ -13,7 +13,16 @@ from pathlib import Path
 import numpy as np
 
 from sguide.common import tensorfile
-from sguide.common.config import Config, ConfigError, apply_overrides, set_value, to_dict, validate
+from sguide.common.config import (
+    MEANT_BEFORE_THE_FIELD,
+    Config,
+    ConfigError,
+    apply_overrides,
+    saved_value,
+    set_value,
+    to_dict,
+    validate,
+)
 from sguide.common.policy import deployed_weights
 
 CONFIG_KEY = "sguide_config"
@@ -60,6 +69,9 @@ def config_from_metadata(meta: dict[str, str], overrides: list[str], source: str
     for section in ("sim", "controllers", "ddpg", "switch"):
         for key, value in (sections.get(section) or {}).items():
             items.append((section, key, value))
+    for name in MEANT_BEFORE_THE_FIELD:  # a file from before the field: what it meant then
+        section, _, key = name.partition(".")
+        items.append((section, key, saved_value(sections, name)))
     cfg = Config()
     for section, key, value in items:
         try:

@@ -98,7 +98,9 @@ def test_info_and_spaces(stage):
     assert info["event"] is None and info["velocity"] == (0.0, 0.0)
     assert obs.dtype == np.float32 and obs.shape == (124,)
     assert stage.observation_space.contains(obs)
-    assert stage.layout == ObsLayout("laser", stack=3, beams=40, fov_deg=240.0, max_range=5.6)
+    assert stage.layout == ObsLayout(
+        "laser", stack=3, beams=40, fov_deg=240.0, max_range=5.6, laser_scale="log"
+    )
     assert stage.layout == layout_for(SimConfig(), "stage")
     a = stage.action_space
     np.testing.assert_allclose(a.low, [0.05, -math.pi / 3], rtol=1e-6)

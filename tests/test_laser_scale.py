@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from sguide.common.config import Config, ConfigError, load_config, to_dict
+from sguide.common.config import Config, ConfigError, load_config, preset_overrides, to_dict
 from sguide.common.controllers import Controllers
 from sguide.common.obs import LOG_NEAR, ObsLayout
 from sguide.common.policy_file import CONFIG_KEY, config_from_metadata
@@ -86,4 +86,5 @@ def test_bad_scale_is_refused_and_old_policy_files_read_linear():
     )
     del sections["sim"]["laser_scale"]  # a policy file written before the field
     old = config_from_metadata({CONFIG_KEY: json.dumps(sections)}, [], "f")
-    assert old.sim.laser_scale == "linear" == Config().sim.laser_scale
+    assert old.sim.laser_scale == "linear" != Config().sim.laser_scale  # log is the default
+    assert load_config(None, preset_overrides("paper")).sim.laser_scale == "linear"

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
 
+from sguide.common import tensorfile
 from sguide.common.config import (
     SWITCH_KINDS,
     Config,
@@ -413,6 +416,30 @@ def test_checkpoint_file_errors_name_the_file(tmp_path):
     with pytest.raises(CheckpointError, match="other.safetensors.*missing"):
         load_learner(path, learner)
     assert max_state_diff(before, learner.state_dict()) == 0.0
+
+
+def test_a_checkpoint_of_other_observations_is_refused_naming_the_field(tmp_path):
+    # A laser scale changes no tensor's shape: only the saved config tells a resume that
+    # its networks and replay were trained on other inputs.
+    linear = Config()
+    linear.sim.laser_scale = "linear"
+    path = save_learner(tmp_path / "ck.safetensors", Learner(LASER, linear, 1), linear, {})
+    learner = Learner(LASER, Config(), 0)
+    before = learner.state_dict()
+    with pytest.raises(CheckpointError, match=r"sim.laser_scale was 'linear'.*laser_scale=linear"):
+        load_learner(path, learner, Config())
+    assert max_state_diff(before, learner.state_dict()) == 0.0
+    load_learner(path, learner, linear)  # the same observations: restored
+    assert max_state_diff(Learner(LASER, linear, 1).state_dict(), learner.state_dict()) == 0.0
+    # A checkpoint from before the field was saved on the linear scale.
+    arrays, meta = tensorfile.load(path, "learner")
+    sections = json.loads(meta["config"])
+    del sections["sim"]["laser_scale"]
+    old = tmp_path / "old.safetensors"
+    tensorfile.save(old, "learner", arrays, {**meta, "config": json.dumps(sections)})
+    load_learner(old, learner, linear)
+    with pytest.raises(CheckpointError, match="laser_scale"):
+        load_learner(old, learner, Config())
 
 
 # ----------------------------------------------------------------------------- TD3 and averaging

@@ -57,7 +57,7 @@ def test_off_by_default_for_named_worlds_and_on_for_random():
     for obs, info in steps:
         scan = info["scan"]
         clean = np.where(np.isinf(scan), env.layout.max_range, scan)
-        np.testing.assert_allclose(obs[80:120].astype(np.float64) + 0.5, clean / 5.6, atol=1e-6)
+        np.testing.assert_allclose(obs[80:120], env.layout.laser_frame(clean / 5.6), atol=1e-6)
         assert not np.isnan(scan).any()
 
 

@@ -77,9 +77,11 @@ def test_laser_reads_known_distances(world_file, start, yaw):
             hit += expected < 5.6
             assert r == pytest.approx(expected, abs=0.01), (a, r, expected)
         assert 3 <= hit <= 37  # both hits and misses were checked
-        # The scaled scan in the observation is d/5.6 - 0.5; all three stacked copies equal.
+        # The observation's scan is the layout's encoding of d/5.6 (log by default: common/
+        # obs.py, tests/test_laser_scale.py); all three stacked copies equal.
         scans = obs[:120].reshape(3, 40)
-        np.testing.assert_allclose(scans[2], ranges / 5.6 - 0.5, atol=1e-6)
+        np.testing.assert_allclose(scans[2], env.layout.laser_frame(ranges / 5.6), atol=1e-6)
+        np.testing.assert_allclose(env.layout.laser_ranges(scans[2]), ranges, atol=1e-4)
         np.testing.assert_array_equal(scans[0], scans[2])
     finally:
         env.close()
@@ -105,7 +107,7 @@ def test_scan_stack_is_oldest_first(world_file):
         d0 = FACE_X / math.cos(env.layout.beam_angles()[centre])
         for _ in range(2):
             obs, *_ = env.step([0.5, 0.0])  # 0.1 m closer each step
-        scans = (obs[:120].reshape(3, 40) + 0.5) * 5.6
+        scans = env.layout.laser_ranges(obs[:120].reshape(3, 40))
         np.testing.assert_allclose(scans[:, centre], [d0, d0 - 0.1, d0 - 0.2], atol=0.01)
         np.testing.assert_allclose(obs[120:122], [0.5, 0.0])
     finally:

@@ -159,6 +159,6 @@ class LearningLoop:
         cannot be read); True if restored."""
         if not self.run.learner_checkpoint.exists():
             return False
-        meta = load_learner(self.run.learner_checkpoint, self.learner)
+        meta = load_learner(self.run.learner_checkpoint, self.learner, self.cfg)
         self.episodes_seen = int(meta.get("episodes_seen", "0"))
         return True

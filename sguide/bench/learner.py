@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from sguide.common.config import PRESETS, ConfigError, load_config, preset_overrides
-from sguide.common.obs import ObsLayout
+from sguide.common.sim import layout_for
 from sguide.common.types import SampledBatch, SwitchEpisode, TransitionBatch
 from sguide.services.learner.learner import Learner, resolve_device
 
@@ -152,7 +152,7 @@ def main(argv: list[str]) -> int:
         p.error(str(e))
     torch.set_num_threads(1)
     cfg.ddpg.batch_size = args.batch
-    layout = ObsLayout(kind="laser", stack=cfg.sim.stack, beams=cfg.sim.laser_beams)
+    layout = layout_for(cfg.sim, "stage")  # the laser network, as the config shapes it
     rng = np.random.default_rng(args.seed)
     batches = _batches(rng, 64, args.batch, layout.dim)
     episodes = _episodes(rng, 16, args.decisions, layout.dim)
