@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 
 
 class Progress:
@@ -18,11 +19,15 @@ class Progress:
         self.start_done = start_done
         self.start = self._last = time.monotonic()
 
-    def update(self, done: int, extra: str = "") -> None:
+    def update(self, done: int, extra: str | Callable[[], str] = "") -> None:
+        """A line if one is due; `extra` may be a function, then called only for a line
+        (a caller's figures are not worked out on every step for a line every few seconds)."""
         now = time.monotonic()
         if now - self._last < self.every_s and done < self.total:
             return
         self._last = now
+        if callable(extra):
+            extra = extra()
         rate = (done - self.start_done) / max(1e-9, now - self.start)
         eta = (self.total - done) / rate if rate > 0 else float("inf")
         pct = 100.0 * done / max(1, self.total)

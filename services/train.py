@@ -24,6 +24,7 @@ import logging
 import sys
 import time
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -364,7 +365,7 @@ class Trainer:
                     pending_checkpoint = False
                     self.checkpoint()
             if progress:
-                progress.update(step, self._progress_text(recent))
+                progress.update(step, partial(self._progress_text, recent))
         self.actor.flush(final=True)
         final = self.evaluate()
         self.checkpoint()

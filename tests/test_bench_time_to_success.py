@@ -57,6 +57,9 @@ def outcome(folder: Path, contender: str) -> tts.Outcome:
         (["--target=1.5"], "--target"),
         (["--only=train,sac"], "--only"),
         (["--set=ddpg.no_such_field=1"], "no_such_field"),
+        (["--seeds=0-x"], "--seeds"),
+        (["--seeds=1,2,1"], "--seeds"),
+        (["--seeds=3-1"], "--seeds"),
     ],
 )
 def test_bad_options_are_refused_naming_them(args, named, capsys, tmp_path):
@@ -91,6 +94,54 @@ def test_summary_times_lower_bounds_and_speedup():
     summary = tts.summarize(outcomes, s)
     assert summary["speedup_vs_best_sb3"] == 4.0 and summary["speedup_is_lower_bound"] is False
     assert tts.summarize({"td3": outcomes["td3"]}, s)["speedup_vs_best_sb3"] is None
+
+
+@pytest.mark.parametrize(
+    "text, seeds", [("0-4", [0, 1, 2, 3, 4]), ("3,1", [3, 1]), ("0-1,7", [0, 1, 7]), ("5", [5])]
+)
+def test_seeds_are_ranges_and_lists(text, seeds):
+    settings, _, _ = tts.parse([f"--seeds={text}", "--seed=9"])
+    assert [s.seed for s in settings] == seeds  # --seeds replaces --seed
+    assert len({s.tag() for s in settings}) == len(seeds)  # a results folder each
+    (one,), _, _ = tts.parse(["--seed=9"])
+    assert one.seed == 9 and one.tag() == tts.parse(["--seeds=9"])[0][0].tag()
+
+
+def seed_line(seed: int, **times) -> dict:
+    """A seed's `summarize` line from contender -> reached time (None: never, in 500 s)."""
+    s = tts.Settings(budget=100, target=0.9, seed=seed, eval_every=50, eval_episodes=10)
+    outcomes = {}
+    for c, t in times.items():
+        evals = [{"env_step": 50, "success_rate": 0.1 if t is None else 0.95, "wall_s": t or 400}]
+        outcomes[c] = tts.finish(c, s.budget_of(c), evals, 500.0 if t is None else t, s.target)
+    return tts.summarize(outcomes, s)
+
+
+def test_summary_over_seeds_takes_medians_of_times_and_of_paired_speedups():
+    lines = [
+        seed_line(0, train=10.0, up=30.0, td3=40.0, ddpg=None),  # speedup 4 (40/10)
+        seed_line(1, train=20.0, up=None, td3=30.0, ddpg=None),  # 1.5
+        seed_line(2, train=None, up=None, td3=60.0, ddpg=90.0),  # sguide never: worst
+        seed_line(3, train=15.0, up=None, td3=None, ddpg=100.0),  # 100/15 = 6.667
+        seed_line(4, train=12.0, up=None, td3=None, ddpg=None),  # >= 500/12, a lower bound
+    ]
+    assert [line["speedup_vs_best_sb3"] for line in lines] == [4.0, 1.5, None, 6.667, 41.667]
+    summary = tts.summarize_seeds(lines)
+    assert summary["seeds"] == [0, 1, 2, 3, 4] and summary["per_seed"] == lines
+    assert summary["statistic"] == "median" and "seed" not in summary
+    # train: 10, 12, 15, 20 and one never: the median is 15
+    assert summary["sguide_train_s"] == 15.0
+    # up reached on one seed of five, ddpg on two: no median time; each seed's time or whole
+    # wall time bounds it, ddpg's 500, 500, 90, 100, 500 -> at least 500
+    assert summary["sguide_up_s"] is None and summary["sb3_ddpg_s"] is None
+    assert summary["lower_bound"] == {"sguide_up_s": 500.0, "sb3_ddpg_s": 500.0}
+    assert summary["sb3_td3_s"] == 60.0  # 30, 40, 60 and two nevers
+    # speedups 0 (seed 2), 1.5, 4, 6.667, 41.667: the median is seed 0's
+    assert summary["speedup_vs_best_sb3"] == 4.0 and summary["speedup_is_lower_bound"] is True
+    assert {k: summary[k] for k in tts.SETTING_KEYS} == {k: lines[0][k] for k in tts.SETTING_KEYS}
+    # no SB3 on a seed: no speedup to take a median of; sguide failing on most seeds: none
+    assert tts.summarize_seeds([lines[0], seed_line(5, train=9.0)])["speedup_vs_best_sb3"] is None
+    assert tts.summarize_seeds([lines[2], lines[2], lines[0]])["speedup_vs_best_sb3"] is None
 
 
 @needs_sb3
@@ -142,6 +193,21 @@ def test_all_four_reach_a_zero_target_at_their_first_evaluation_and_a_rerun_skip
     again, out = run_bench(args, tmp_path, timeout=120)
     assert again == summary
     assert out.count("measured before") == 4, out
+
+
+@pytest.mark.slow
+def test_several_seeds_run_each_once_and_end_with_their_medians(tmp_path):
+    base = ["--budget=1500", "--eval-every=300", "--only=train", *TINY, f"--out={tmp_path}"]
+    first, _ = run_bench([*base, "--seed=1"], tmp_path)
+    summary, out = run_bench([*base, "--seeds=0-2"], tmp_path)
+    assert out.count("measured before") == 1, out  # seed 1's result is reused, not rerun
+    assert summary["seeds"] == [0, 1, 2] and summary["per_seed"][1] == first
+    for seed, line in zip([0, 1, 2], summary["per_seed"], strict=True):
+        assert line["seed"] == seed and f"seed {seed}: {json.dumps(line)}" in out
+    times = sorted(line["sguide_train_s"] for line in summary["per_seed"])
+    assert summary["sguide_train_s"] == times[1] > 0
+    assert len(list(tmp_path.iterdir())) == 3  # one results folder per seed
+    assert summary["speedup_vs_best_sb3"] is None  # SB3 was left out
 
 
 @pytest.mark.slow

@@ -28,6 +28,12 @@ The last line is one JSON object: {"sguide_train_s", "sguide_up_s", "sb3_td3_s",
 "sb3_ddpg_s", "speedup_vs_best_sb3", "lower_bound", "speedup_is_lower_bound", and the
 settings}. The speedup is the best SB3 time (a lower bound for one that never got there) over
 the best sguide time; null when no sguide contender reached the target or no SB3 one ran.
+
+With --seeds (e.g. 0-4), all of it runs once per seed (each seed's results cached in its own
+folder, as a --seed run writes them), each seed's line is printed as it ends, and the last
+line holds medians over the seeds under the same keys (see `summarize_seeds`), with "seeds"
+and "per_seed" (every seed's own line). One seed's time is noisy: SB3 DDPG took 20k env
+steps to 0.9 on one seed and 185k on the next.
 """
 
 from __future__ import annotations
@@ -36,9 +42,11 @@ import argparse
 import hashlib
 import importlib.util
 import json
+import math
 import os
 import shutil
 import signal
+import statistics
 import subprocess
 import sys
 import time
@@ -58,6 +66,8 @@ CONTENDERS = {
     "ddpg": "sb3_ddpg_s",
 }
 SGUIDE, SB3 = ("train", "up"), ("td3", "ddpg")
+# the settings in the JSON line, beside the times (and "seed", or "seeds" over several)
+SETTING_KEYS = ("target", "budget", "sb3_budget", "eval_every", "eval_episodes")
 SB3_BUDGET_FACTOR = 3
 POLL_S = 0.5  # between looks at a subprocess's eval.csv
 HEARTBEAT_S = 30.0  # between "still running" lines
@@ -399,6 +409,57 @@ def summarize(outcomes: dict[str, Outcome], s: Settings) -> dict:
     }
 
 
+def median_or_none(values: list[float]) -> float | None:
+    """The median, math.inf standing for "never got there"; None where the median is such a
+    value (the contender failed on half the seeds or more)."""
+    m = statistics.median(values)
+    return None if m == math.inf else round(m, 3)
+
+
+def was_run(line: dict, key: str) -> bool:
+    """Whether a seed's `summarize` line has a result for contender `key` (not left out)."""
+    return line[key] is not None or key in line["lower_bound"]
+
+
+def summarize_seeds(per_seed: list[dict]) -> dict:
+    """One line for several seeds' `summarize` lines, under the same keys.
+
+    - A contender's time is the median over the seeds, a seed where it never reached the
+      target counting as slower than any that did; null where the median is such a seed.
+      Then `lower_bound` holds the median of its times and whole wall times: each seed's real
+      time is at least its value there, so the median's is too.
+    - The speedup is the median of the seeds' own speedups (paired: same seed, same goals), a
+      seed where no sguide contender reached the target counting as the worst; null where the
+      median is such a seed or no SB3 contender ran; a lower bound if any seed's is.
+    """
+    times: dict[str, float | None] = {}
+    lower: dict[str, float] = {}
+    for key in CONTENDERS.values():
+        times[key] = None
+        if not all(was_run(line, key) for line in per_seed):
+            continue
+        times[key] = median_or_none([math.inf if s[key] is None else s[key] for s in per_seed])
+        if times[key] is None:
+            bounds = [s[key] if s[key] is not None else s["lower_bound"][key] for s in per_seed]
+            lower[key] = round(statistics.median(bounds), 2)
+    speedup = None
+    if all(any(was_run(s, CONTENDERS[c]) for c in SB3) for s in per_seed):
+        # a seed without a speedup had no sguide time: the worst (0) of the lot
+        m = statistics.median([s["speedup_vs_best_sb3"] or 0.0 for s in per_seed])
+        speedup = round(m, 3) if m > 0 else None
+    first = per_seed[0]
+    return {
+        **times,
+        "speedup_vs_best_sb3": speedup,
+        "lower_bound": lower,
+        "speedup_is_lower_bound": any(s["speedup_is_lower_bound"] for s in per_seed),
+        **{k: first[k] for k in SETTING_KEYS},
+        "statistic": "median",
+        "seeds": [s["seed"] for s in per_seed],
+        "per_seed": per_seed,
+    }
+
+
 # ----------------------------------------------------------------------------- command
 
 
@@ -412,6 +473,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--budget", type=int, default=100_000, help="sguide's env steps (100000)")
     p.add_argument("--target", type=float, default=0.9, help="success rate to reach (0.9)")
     p.add_argument("--seed", type=int, default=0, help="seed of every contender (0)")
+    p.add_argument(
+        "--seeds",
+        metavar="LIST",
+        help="run once per seed and report medians, e.g. 0-4 or 0,1,2 (replaces --seed)",
+    )
     p.add_argument("--only", default=",".join(CONTENDERS), help="subset, e.g. train,td3 (all)")
     p.add_argument("--eval-episodes", type=int, default=100, help="goals per evaluation (100)")
     p.add_argument("--eval-every", type=int, default=5000, help="env steps between evals (5000)")
@@ -437,8 +503,23 @@ def settings_argv(s: Settings) -> list[str]:
     return argv + [f"--set={o}" for o in s.overrides]
 
 
-def parse(argv: list[str]) -> tuple[Settings, list[str], argparse.Namespace]:
-    """Settings and contenders from the command line; ValueError naming a bad option."""
+def parse_seeds(text: str) -> list[int]:
+    """`0-4` or `0,1,2` (or both: `0-2,7`) -> the seeds in that order; ValueError naming it."""
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            first, _, last = part.strip().partition("-")
+            seeds += range(int(first), int(last or first) + 1)
+    except ValueError:
+        raise ValueError(f"--seeds {text!r}: give seeds as 0-4 or 0,1,2") from None
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"--seeds {text!r}: give each seed once, at least one")
+    return seeds
+
+
+def parse(argv: list[str]) -> tuple[list[Settings], list[str], argparse.Namespace]:
+    """Settings (one per seed) and contenders from the command line; ValueError naming a bad
+    option."""
     args = build_parser().parse_args(argv)
     for name in ("budget", "eval_episodes", "eval_every"):
         if getattr(args, name) <= 0:
@@ -451,10 +532,14 @@ def parse(argv: list[str]) -> tuple[Settings, list[str], argparse.Namespace]:
     unknown = [c for c in only if c not in CONTENDERS]
     if unknown or not only:
         raise ValueError(f"--only {args.only!r}: choose from {','.join(CONTENDERS)}")
-    s = Settings(
-        args.budget, args.target, args.seed, args.eval_every, args.eval_episodes, tuple(args.set)
-    )
-    return s, [c for c in CONTENDERS if c in only], args
+    seeds = [args.seed] if args.seeds is None else parse_seeds(args.seeds)
+    settings = [
+        Settings(
+            args.budget, args.target, seed, args.eval_every, args.eval_episodes, tuple(args.set)
+        )
+        for seed in seeds
+    ]
+    return settings, [c for c in CONTENDERS if c in only], args
 
 
 def exit_on_sigterm(signum: int, _frame) -> None:
@@ -463,47 +548,60 @@ def exit_on_sigterm(signum: int, _frame) -> None:
 
 def main(argv: list[str]) -> int:
     try:
-        s, only, args = parse(argv)
-        load_config(None, s.config_overrides())  # a bad --set fails here, before any run
+        settings, only, args = parse(argv)
+        load_config(None, settings[0].config_overrides())  # a bad --set fails before any run
         if any(c in SB3 for c in only) and importlib.util.find_spec("stable_baselines3") is None:
             raise ValueError(SB3_MISSING)
     except (ConfigError, ValueError) as e:
         print(f"{PROG}: {e}", file=sys.stderr)
         return 2
     signal.signal(signal.SIGTERM, exit_on_sigterm)
-    folder = args.out / s.tag()
     if args.sb3_worker is not None:
-        (algo,) = only
+        ((s,), (algo,)) = settings, only
+        folder = args.out / s.tag()
         save_outcome(folder / f"{algo}.json", run_sb3(algo, s, folder / algo, args.sb3_worker))
         return 0
-    print(
-        f"bench time-to-success: target {s.target}, sguide {s.budget} env steps, SB3 "
-        f"{s.budget_of('td3')}, eval every {s.eval_every} on {s.eval_episodes} goals; {folder}",
-        flush=True,
-    )
-    outcomes: dict[str, Outcome] = {}
+    lines = []
     try:
-        for c in only:
-            path = folder / f"{c}.json"
-            if path.exists() and not args.fresh:
-                outcomes[c] = o = load_outcome(path, c)
-                print(f"  {c}: measured before ({path}): {describe(o)}", flush=True)
-                continue
-            run_dir = folder / c
-            shutil.rmtree(run_dir, ignore_errors=True)  # a half-done run starts afresh
-            run_dir.mkdir(parents=True)
-            print(f"  {c}: starting ({s.budget_of(c)} env steps; {run_dir})", flush=True)
-            if c in SGUIDE:
-                save_outcome(path, run_sguide(c, s, run_dir, folder / f"{c}.log"))
-            else:
-                run_sb3_process(c, s, args.out)
-            outcomes[c] = o = load_outcome(path, c)
-            print(f"  {c}: {describe(o)}", flush=True)
+        for s in settings:
+            lines.append(summarize(run_contenders(s, only, args.out, args.fresh), s))
+            if len(settings) > 1:
+                print(f"seed {s.seed}: {json.dumps(lines[-1])}", flush=True)
     except (RuntimeError, ValueError) as e:
         print(f"{PROG}: {e}", file=sys.stderr)
         return 1
-    print(json.dumps(summarize(outcomes, s)))
+    print(json.dumps(lines[0] if len(lines) == 1 else summarize_seeds(lines)))
     return 0
+
+
+def run_contenders(s: Settings, only: list[str], out: Path, fresh: bool) -> dict[str, Outcome]:
+    """Each contender in turn under settings `s`, or its result of an earlier run (unless
+    `fresh`); RuntimeError or ValueError when one fails or a saved result is unreadable."""
+    folder = out / s.tag()
+    print(
+        f"bench time-to-success: target {s.target}, sguide {s.budget} env steps, SB3 "
+        f"{s.budget_of('td3')}, eval every {s.eval_every} on {s.eval_episodes} goals, seed "
+        f"{s.seed}; {folder}",
+        flush=True,
+    )
+    outcomes: dict[str, Outcome] = {}
+    for c in only:
+        path = folder / f"{c}.json"
+        if path.exists() and not fresh:
+            outcomes[c] = o = load_outcome(path, c)
+            print(f"  {c}: measured before ({path}): {describe(o)}", flush=True)
+            continue
+        run_dir = folder / c
+        shutil.rmtree(run_dir, ignore_errors=True)  # a half-done run starts afresh
+        run_dir.mkdir(parents=True)
+        print(f"  {c}: starting ({s.budget_of(c)} env steps; {run_dir})", flush=True)
+        if c in SGUIDE:
+            save_outcome(path, run_sguide(c, s, run_dir, folder / f"{c}.log"))
+        else:
+            run_sb3_process(c, s, out)
+        outcomes[c] = o = load_outcome(path, c)
+        print(f"  {c}: {describe(o)}", flush=True)
+    return outcomes
 
 
 def describe(o: Outcome) -> str:
