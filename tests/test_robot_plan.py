@@ -157,17 +157,27 @@ def sim_args(endpoint: str, *extra: str) -> list[str]:
 def test_a_path_policy_drives_through_the_door_on_the_planners_plan(router, procs):  # noqa: F811
     endpoint, _ = router
     # robot-sim --seed 7 draws the goal (1.18, 2.14): 2.2 m from the start, straight across
-    # the wall; the way round its end is ~8 m. The straight-goal policies time out there.
-    sim = procs("sim", *sim_args(endpoint, "--goals", "1", "--seed", "7", "--plan",
-                                 "--goal-timeout", "80"))  # fmt: skip
+    # the wall; the way round its end is ~8 m. The straight-goal policies time out there
+    # every time. The sim runs in real time, so a stall of this shared machine can make the
+    # policy act on a late scan and crash (seen twice in ~6 full suites, never alone): a
+    # second try from a fresh sim is allowed; a policy that cannot use the plan fails both.
     policy = ["--policy", str(PATH_POLICY), "--set", f"sim.world={DOOR}"]
-    actor = procs("actor", *actor_args(endpoint, *policy, "--episodes", "1", *LENIENT))
-    assert actor.wait(120) == 0, actor.text()[-3000:]
-    result = actor.last_json()
-    sim.p.send_signal(signal.SIGTERM)
-    sim.wait(20)
-    assert result["reached"] == 1, actor.text()[-3000:]
-    assert result["ros_rejected.plan"] == 0
+    tries = []
+    for attempt in (1, 2):
+        sim = procs(f"sim{attempt}", *sim_args(endpoint, "--goals", "1", "--seed", "7", "--plan",
+                                               "--goal-timeout", "80"))  # fmt: skip
+        actor = procs(
+            f"actor{attempt}", *actor_args(endpoint, *policy, "--episodes", "1", *LENIENT)
+        )
+        assert actor.wait(120) == 0, actor.text()[-3000:]
+        result = actor.last_json()
+        sim.p.send_signal(signal.SIGTERM)
+        sim.wait(20)
+        tries.append(actor.text()[-1500:])
+        assert result["ros_rejected.plan"] == 0
+        if result["reached"] == 1:
+            break
+    assert result["reached"] == 1, "\n---\n".join(tries)
     assert sim.last_json()["reached"] == 1 and sim.last_json()["bumps"] == 0
 
 
