@@ -627,3 +627,45 @@ def test_a_wrong_type_is_fatal_before_the_first_episode_only(router):
     finally:
         inputs.close()
         link.close()
+
+
+def test_robot_sim_held_off_the_cpu_waits_instead_of_driving_blind(router, procs):
+    """SIGSTOP the sim for 1 s while it drives at 0.2 m/s: on resume its clock waits, so the
+    robot moves on as a real one would (a few cm in the next 0.3 s of stamps), not the 0.2 m
+    of missed ticks in one burst between two scans; the summary counts the stall."""
+    endpoint, session = router
+    import logging
+
+    sim = procs("sim", *sim_args(endpoint, "--goals", "0", "--yaw", "0"))
+    link = RosLink(session, LinkConfig("bridge", "", 0, "test_actor"), logging.getLogger("t"))
+    cmd = link.publisher(keys.ROS_CMD_VEL, r.TWIST)
+    odom = bus.Inbox.subscribe(session, link.key(keys.ROS_ODOM, r.ODOMETRY, True))
+    poses: list[tuple[float, float]] = []  # (stamp, x)
+
+    def pump() -> None:
+        cmd.put(r.encode_twist(0.2, 0.0))
+        for _key, payload in odom.drain():
+            pose = r.decode_odometry(payload).pose
+            poses.append((pose.stamp, pose.x))
+
+    try:
+        wait_until("the sim driving", lambda: len(poses) > 5 and poses[-1][1] > 0.02, 60,
+                   refresh=pump)  # fmt: skip
+        before = poses[-1]
+        sim.p.send_signal(signal.SIGSTOP)
+        time.sleep(1.0)
+        resumed = time.time()
+        sim.p.send_signal(signal.SIGCONT)
+        wait_until("0.4 s of odometry after the stall", lambda: poses[-1][0] > resumed + 0.4, 30,
+                   refresh=pump)  # fmt: skip
+        after = next((x for stamp, x in poses if stamp >= resumed + 0.3))
+        # Without the wait: >= 0.2 m (the second of missed ticks) + 0.06 m.
+        assert after - before[1] < 0.12, poses[-40:]
+        sim.p.send_signal(signal.SIGTERM)
+        assert sim.wait(20) == 0
+    finally:
+        odom.close()
+        cmd.close()
+        link.close()
+    summary = sim.last_json()
+    assert summary["stalls"] >= 1 and summary["stalled_s"] >= 0.8, summary

@@ -23,7 +23,12 @@ training) on the topics a Turtlebot puts on Zenoh, in either key format (service
 - ``cmd_vel`` (geometry_msgs/Twist) in; the last command drives (clipped to the robot's
   bounds) until a newer one arrives; a bump stops the robot where it touched.
 
-One JSON line at exit: goals reached, bumps, commands received, run time.
+The sim's clock never runs ahead of the wall clock, and when this process is held off the
+CPU (a loaded machine) it waits instead of running the missed ticks back to back: a burst
+of ticks would drive the robot blind on its last command, farther than any real robot
+moves between two scans. Such a stall shows as `stalls` (and `stalled_s`) in the summary.
+
+One JSON line at exit: goals reached, bumps, commands received, stalls, run time.
 """
 
 from __future__ import annotations
@@ -55,6 +60,7 @@ from sguide.services.robot.link import LinkConfig, RosLink
 
 PROG = "sguide robot-sim"
 TICK_S = 0.02  # 50 Hz simulation tick: odom every 2nd, scan every 5th
+STALL_S = TICK_S  # behind the wall clock by more than this: a stall, not caught up
 ODOM_EVERY, SCAN_EVERY, GOAL_EVERY, AMCL_EVERY = 2, 5, 50, 25
 RANGE_MIN = 0.12
 
@@ -154,6 +160,7 @@ class RobotSim:
         self.goal_due = 0  # tick at which the current goal is published next
         self.goal_since = time.time()
         self.abandoned = 0
+        self.stalls, self.stalled_s = 0, 0.0
         log.info(
             "robot-sim: world %s, %s keys, publishing %s; listening on %s; %d goal(s)",
             self.world.name, args.keys,
@@ -264,6 +271,19 @@ class RobotSim:
             frame = self.args.goal_frame
             self.plan_pub.put(r.encode_path(now, frame, self.in_goal_frame(path)))
 
+    def next_tick_after(self, due: float, now: float) -> float:
+        """When the tick after the one that was `due` runs: TICK_S later, or `now` if that is
+        already more than STALL_S past (this process was held off the CPU: the missed ticks
+        are skipped, not run in a burst; counted in `stalls` / `stalled_s`)."""
+        late = now - (due + TICK_S)
+        if late <= STALL_S:
+            return due + TICK_S
+        self.stalls += 1
+        self.stalled_s += late
+        if late > 0.25:
+            self.log.warning("held off the CPU for %.2f s: the sim's clock waited", late)
+        return now
+
     def summary(self, seconds: float) -> dict:
         return {
             "goals": len(self.goals),
@@ -271,6 +291,8 @@ class RobotSim:
             "abandoned": self.abandoned,
             "bumps": self.bumps,
             "commands": self.commands,
+            "stalls": self.stalls,
+            "stalled_s": round(self.stalled_s, 2),
             "seconds": round(seconds, 2),
             "cmd_dropped": self.cmd.dropped,
         }
@@ -309,7 +331,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             while not stop.is_set():
                 sim.tick()
-                next_tick += TICK_S
+                next_tick = sim.next_tick_after(next_tick, time.monotonic())
                 if args.duration and next_tick - started >= args.duration:
                     break
                 stop.wait(max(0.0, next_tick - time.monotonic()))
