@@ -166,6 +166,14 @@ class SimConfig:
         "either way.",
         check=one_of("euclidean", "geodesic"),
     )
+    progress_gamma: float = _f(
+        1.0,
+        "gamma_p of Eq. 1's progress term, to_go_before - gamma_p to_go (common/reward.py): 1 "
+        "is the paper's plain difference; the learner's ddpg.gamma makes it potential-based "
+        "shaping (Ng et al. 1999), under which a detour that comes back costs only its time "
+        "(the plain difference also charges (1 - gamma) x the distance on every step).",
+        check=in_range(0.0, 1.0),
+    )
     goal_observation: str = _f(
         "straight",
         "What the observation's goal vector shows: straight (the goal itself, in the robot's "
@@ -194,6 +202,14 @@ class SimConfig:
     stack: int = _f(
         3, "Number of most recent scans or depth frames stacked in the observation.", check=positive
     )
+    trail: int = _f(
+        0,
+        "Laser worlds: past positions in the observation, after the goal: where the robot was "
+        "trail_every, 2 x trail_every, ... env steps ago, in its frame now (odometry; "
+        "common/obs.py Trail). 0: none, the paper's.",
+        check=in_range(0, 32),
+    )
+    trail_every: int = _f(10, "Env steps between two positions of sim.trail.", check=positive)
     depth_width: int = _f(80, "Depth image width, pixels.", check=positive)
     depth_height: int = _f(60, "Depth image height, pixels.", check=positive)
     depth_fov_deg: float = _f(58.0, "Depth camera horizontal field of view, degrees (Kinect-like).")

@@ -1,8 +1,11 @@
 """Layout of the flat observation vector, shared by the env, the controllers and the nets.
 
-Laser worlds:  [scan_{t-k+1} .. scan_t (each `beams`, scaled to [-0.5, 0.5]), v, w, gx, gy]
+Laser worlds:  [scan_{t-k+1} .. scan_t (each `beams`, scaled to [-0.5, 0.5]), v, w, gx, gy,
+                trail]
 Depth worlds:  [frame_{t-k+1} .. frame_t (each H*W, row-major, scaled d/range in [0, 1]), v, w, gx, gy]
-Oldest first. (gx, gy) is the goal in the robot frame (x forward, y left), metres.
+Oldest first. (gx, gy) is the goal in the robot frame (x forward, y left), metres. `trail`
+(sim.trail, laser only, none by default) is where the robot was `every`, 2 x `every`, ...
+env steps ago, each (x, y) in its frame now, metres (`Trail`): odometry, a short memory.
 Beam i points at angle -fov/2 + i*fov/(beams-1) (right to left, as a ROS LaserScan).
 A laser range d is scaled by `laser_scale` (`laser_frame`): "linear" d/range - 0.5 (the
 paper's); "log" log(d/LOG_NEAR) / log(range/LOG_NEAR) - 0.5, d clipped to [LOG_NEAR, range],
@@ -31,10 +34,13 @@ class ObsLayout:
     height: int = 60
     width: int = 80
     laser_scale: str = "linear"  # LASER_SCALES: how a laser frame encodes a range
+    trail: int = 0  # past positions after the goal (laser only; `Trail`)
 
     def __post_init__(self) -> None:
         if self.laser_scale not in LASER_SCALES:
             raise ValueError(f"laser_scale {self.laser_scale!r}: choose {', '.join(LASER_SCALES)}")
+        if self.trail and self.kind != "laser":
+            raise ValueError(f"trail {self.trail}: a trail is for laser layouts, not {self.kind}")
 
     @property
     def frame_size(self) -> int:
@@ -46,7 +52,7 @@ class ObsLayout:
 
     @property
     def dim(self) -> int:
-        return self.sensor_size + N_STATE
+        return self.sensor_size + N_STATE + 2 * self.trail
 
     def beam_angles(self) -> np.ndarray:
         """Bearing of each range in `latest_ranges`, radians, left positive."""
@@ -92,6 +98,39 @@ class ObsLayout:
 
     def goal_local(self, obs: np.ndarray) -> np.ndarray:
         return obs[..., self.sensor_size + 2 : self.sensor_size + 4]
+
+    def trail_local(self, obs: np.ndarray) -> np.ndarray:
+        """The trail's (x, y) points, newest first: shape (..., trail, 2)."""
+        start = self.sensor_size + N_STATE
+        return obs[..., start : start + 2 * self.trail].reshape(*obs.shape[:-1], self.trail, 2)
+
+
+class Trail:
+    """Where the robot was: `count` positions, `every`, 2 x `every`, ... steps back, seen
+    from its pose now (sim.trail). A memoryless policy that sees its own recent way can tell
+    a loop from progress. At an episode's start every past position is the start."""
+
+    def __init__(self, count: int, every: int) -> None:
+        self.count, self.every = count, every
+        self._xy = np.zeros((count * every + 1, 2))  # a ring of the last positions
+        self._at = 0
+
+    def reset(self, x: float, y: float) -> None:
+        self._xy[:] = (x, y)
+        self._at = 0
+
+    def push(self, x: float, y: float) -> None:
+        self._at = (self._at + 1) % len(self._xy)
+        self._xy[self._at] = (x, y)
+
+    def local(self, pose: tuple[float, float, float], out: np.ndarray | None = None) -> np.ndarray:
+        """The past positions in the frame of `pose`, flat (x0, y0, x1, y1, ...), newest first."""
+        back = (self._at - self.every * np.arange(1, self.count + 1)) % len(self._xy)
+        points = to_robot_frame(pose, self._xy[back]).reshape(-1)
+        if out is None:
+            return points
+        out[:] = points
+        return out
 
 
 def goal_in_robot_frame(

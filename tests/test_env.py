@@ -92,6 +92,35 @@ def test_shaped_reward_is_progress_times_cos_w_minus_c(stage):
         d_prev = d
 
 
+def test_potential_based_progress_telescopes_and_the_paper_s_difference_does_not():
+    """sim.progress_gamma = gamma: driving away from the goal (cos w = 1 on every step) earns
+    a discounted progress of exactly to_go_0 - gamma^T to_go_T, whatever the way; the
+    paper's 1 charges the same drive (1 - gamma) x the distance after every step more."""
+    gamma, goal = 0.99, (-1.0, 0.0)  # 1 m behind the robot
+
+    def drive(progress_gamma: float) -> tuple[list[float], list[float]]:
+        env = TurtlebotEnv("stage", SimConfig(progress_gamma=progress_gamma))
+        try:
+            _, info = env.reset(options={"yaw": 0.0, "goal": goal})
+            distances, rewards = [info["distance"]], []
+            for v in [0.5] * 10 + [0.05] * 2:  # away along +x with w = 0
+                _, r, terminated, _, info = env.step([v, 0.0])
+                assert not terminated
+                rewards.append(r)
+                distances.append(info["distance"])
+            return distances, rewards
+        finally:
+            env.close()
+
+    d, shaped = drive(gamma)
+    d1, plain = drive(1.0)
+    assert d == pytest.approx(d1, abs=1e-12) and d[-1] > d[0] + 0.9
+    discounted = sum(gamma**t * (r + C) for t, r in enumerate(shaped))
+    assert discounted == pytest.approx(d[0] - gamma ** len(shaped) * d[-1], abs=1e-9)
+    for t, (r_shaped, r_plain) in enumerate(zip(shaped, plain, strict=True)):
+        assert r_shaped - r_plain == pytest.approx((1 - gamma) * d[t + 1], abs=1e-12)
+
+
 def test_info_and_spaces(stage):
     obs, info = stage.reset(seed=3)
     assert set(info) >= {"distance", "pose", "goal", "event", "ranges", "velocity"}

@@ -208,22 +208,33 @@ def test_a_narrow_scanner_leaves_its_uncovered_sectors_as_obstacles():
     assert out.valid_sectors == covered.sum()
 
 
-def test_the_sims_own_scan_resampled_is_the_sims_observation():
-    env = TurtlebotEnv(world="stage", config=SimConfig())
+@pytest.mark.parametrize("trail", [0, 3])
+def test_the_sims_own_scan_resampled_is_the_sims_observation(trail):
+    """Step for step, the robot's builder makes the sim's observation out of the sim's own
+    scan, pose and goal, its trail of past positions (sim.trail) included."""
+    env = TurtlebotEnv(world="stage", config=SimConfig(trail=trail, trail_every=2))
     try:
         obs, info = env.reset(seed=3)
         lay = env.layout
+        assert lay.dim == 124 + 2 * trail
         fov = math.radians(lay.fov_deg)
-        s = scan(info["scan"], -fov / 2, fov / (lay.beams - 1), 0.0, lay.max_range)
-        frame = scan_frame(resample_scan(s, lay), lay)
-        newest = obs[lay.sensor_size - lay.frame_size : lay.sensor_size]
-        np.testing.assert_allclose(frame, newest, atol=1e-6)
-        builder = ObservationBuilder(lay, (0.0, 0.5), math.pi / 3)
-        x, y, yaw = info["pose"]
+        builder = ObservationBuilder(lay, (0.0, 0.5), math.pi / 3, trail_every=2)
         goal = r.Pose2D(0.0, "odom", *info["goal"], 0.0)
-        gx, gy, d = goal_local((x, y, yaw), goal)
-        assert d == pytest.approx(info["distance"])
-        np.testing.assert_allclose(builder.first(frame, 0.0, 0.0, (gx, gy)), obs, atol=1e-6)
+        for step in range(8):
+            s = scan(info["scan"], -fov / 2, fov / (lay.beams - 1), 0.0, lay.max_range)
+            frame = scan_frame(resample_scan(s, lay), lay)
+            newest = obs[lay.sensor_size - lay.frame_size : lay.sensor_size]
+            np.testing.assert_allclose(frame, newest, atol=1e-6)
+            pose = tuple(info["pose"])
+            gx, gy, d = goal_local(pose, goal)
+            assert d == pytest.approx(info["distance"])
+            v, w = info["velocity"]
+            build = builder.first if step == 0 else builder.next
+            np.testing.assert_allclose(build(frame, v, w, (gx, gy), pose), obs, atol=1e-5)
+            obs, _, terminated, _, info = env.step([0.3, 0.4])
+            assert not terminated
+        if trail:  # 7 steps of 0.06 m on an arc: the trail is not the start any more
+            assert np.abs(lay.trail_local(obs)).max() > 0.2
     finally:
         env.close()
 
@@ -239,10 +250,11 @@ def test_observation_stacks_frames_oldest_first_and_clips_velocity():
     lay = ObsLayout(kind="laser", stack=3, beams=4)
     b = ObservationBuilder(lay, (0.0, 0.5), 1.0)
     f = [np.full(4, k, dtype=np.float32) for k in (0.1, 0.2, 0.3)]
-    first = b.first(f[0], 0.2, 0.1, (1.0, 2.0))
+    pose = (0.0, 0.0, 0.0)
+    first = b.first(f[0], 0.2, 0.1, (1.0, 2.0), pose)
     assert first[:12].tolist() == pytest.approx([0.1] * 12)
-    b.next(f[1], 0.3, 0.0, (1.0, 2.0))
-    obs = b.next(f[2], 9.0, -5.0, (0.5, -0.5))
+    b.next(f[1], 0.3, 0.0, (1.0, 2.0), pose)
+    obs = b.next(f[2], 9.0, -5.0, (0.5, -0.5), pose)
     assert obs[:12].tolist() == pytest.approx([0.1] * 4 + [0.2] * 4 + [0.3] * 4)
     assert obs[12:].tolist() == pytest.approx([0.5, -1.0, 0.5, -0.5])
 

@@ -12,7 +12,7 @@ import numpy as np
 import pybullet as p
 
 from sguide.common.config import SimConfig, check_sim
-from sguide.common.obs import ObsLayout, goal_in_robot_frame, path_goal_vector
+from sguide.common.obs import N_STATE, ObsLayout, Trail, goal_in_robot_frame, path_goal_vector
 from sguide.common.reward import step_reward
 from sguide.common.sim.geodesic import GeodesicField
 from sguide.common.sim.goals import sample_goal, start_yaw
@@ -41,6 +41,11 @@ def layout_for(cfg: SimConfig, world: World | str) -> ObsLayout:
             fov_deg=cfg.laser_fov_deg,
             max_range=cfg.laser_range,
             laser_scale=cfg.laser_scale,
+            trail=cfg.trail,
+        )
+    if cfg.trail:
+        raise ValueError(
+            f"sim.trail = {cfg.trail}: a trail is for laser worlds; {w.name} has depth"
         )
     return ObsLayout(
         kind="depth",
@@ -122,15 +127,17 @@ class TurtlebotEnv(gym.Env):
         low = np.full(lay.dim, sensor_low, dtype=np.float32)
         high = np.full(lay.dim, sensor_high, dtype=np.float32)
         s = lay.sensor_size
-        low[s:] = [min(0.0, cfg.v_min), -cfg.w_max, -np.inf, -np.inf]
-        high[s:] = [cfg.v_max, cfg.w_max, np.inf, np.inf]
+        low[s:] = [min(0.0, cfg.v_min), -cfg.w_max] + [-np.inf] * (lay.dim - s - 2)
+        high[s:] = [cfg.v_max, cfg.w_max] + [np.inf] * (lay.dim - s - 2)
         self.observation_space = gym.spaces.Box(low=low, high=high, dtype=np.float32)
 
         self._obs = np.zeros(lay.dim, dtype=np.float32)
         s, f = lay.sensor_size, lay.frame_size
         # Views into the observation, so a step writes in place: frames shift by one slot.
         self._older, self._newer = self._obs[: s - f], self._obs[f:s]
-        self._newest, self._state = self._obs[s - f : s], self._obs[s:]
+        self._newest, self._state = self._obs[s - f : s], self._obs[s : s + N_STATE]
+        self._trail_out = self._obs[s + N_STATE :]
+        self._trail = Trail(lay.trail, cfg.trail_every) if lay.trail else None
         self._max_range = lay.max_range
         self._ranges = np.full(lay.frame_size if lay.kind == "laser" else lay.width, lay.max_range)
         self._scan = np.full(lay.beams, np.inf)  # the latest REP-117 scan (laser worlds)
@@ -229,6 +236,8 @@ class TurtlebotEnv(gym.Env):
             if self._grid is None:
                 self._grid = occupancy(self.world)
             self._field = GeodesicField(self._grid, goal)
+        if self._trail is not None:
+            self._trail.reset(start[0], start[1])
         self.distance = self._write_state(0.0, 0.0)
         # to_go falls back on the last value: at a reset that is this episode's straight
         # line, not the previous episode's distance.
@@ -260,7 +269,7 @@ class TurtlebotEnv(gym.Env):
         d = self.distance = self._write_state(v, w)
         d_prev, self.to_go_distance = self.to_go_distance, self.to_go(d)
 
-        reward, self.event = step_reward(cfg, collided, d, d_prev - self.to_go_distance, w)
+        reward, self.event = step_reward(cfg, collided, d, d_prev, self.to_go_distance, w)
         terminated = self.event is not None
         truncated = not terminated and self.steps >= cfg.max_steps
         if truncated:
@@ -328,6 +337,9 @@ class TurtlebotEnv(gym.Env):
                 length = self._field.distance(d.x, d.y)
                 gx, gy = path_goal_vector((px, py), length, (gx, gy))
         self._state[:] = (v, w, gx, gy)
+        if self._trail is not None:
+            self._trail.push(d.x, d.y)
+            self._trail.local((d.x, d.y, d.yaw), out=self._trail_out)
         return distance
 
     def _info(self) -> dict[str, Any]:

@@ -12,7 +12,8 @@
   pose at that time; dead reckoning in between). A goal in ``odom`` is tracked in odom.
 - `ObservationBuilder`: the layout's stacked frames (oldest first; every slot the first
   frame at an episode start, as `TurtlebotEnv.reset` does) + (v, ω) + the goal in the robot
-  frame (`common.obs.goal_in_robot_frame`), recomputed from the pose at every step.
+  frame (`common.obs.goal_in_robot_frame`), recomputed from the pose at every step, + the
+  trail of past poses where the layout has one (`common.obs.Trail`, as the sim keeps it).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sguide.common.obs import ObsLayout, goal_in_robot_frame
+from sguide.common.obs import N_STATE, ObsLayout, Trail, goal_in_robot_frame
 from sguide.common.sim.sensors import scan_fractions
 from sguide.common.transport.ros2 import Odom, Pose2D, Scan
 
@@ -121,36 +122,59 @@ def same_goal(a: Pose2D | None, b: Pose2D | None) -> bool:
 class ObservationBuilder:
     """The layout's observation vector for a real robot, slot for slot as the sim fills it."""
 
-    def __init__(self, layout: ObsLayout, v_bounds: tuple[float, float], w_max: float) -> None:
+    def __init__(
+        self,
+        layout: ObsLayout,
+        v_bounds: tuple[float, float],
+        w_max: float,
+        trail_every: int = 1,
+    ) -> None:
         self.layout = layout
         self.v_bounds, self.w_max = v_bounds, w_max
         self.obs = np.zeros(layout.dim, dtype=np.float32)
+        self.trail = Trail(layout.trail, trail_every) if layout.trail else None
 
-    def _state(self, frame: np.ndarray, v: float, w: float, goal_local: tuple[float, float]):
+    def _state(self, frame, v, w, goal_local, pose) -> np.ndarray:
         lay = self.layout
         s, f = lay.sensor_size, lay.frame_size
         self.obs[s - f : s] = frame
         v = min(max(v, self.v_bounds[0]), self.v_bounds[1])
         w = min(max(w, -self.w_max), self.w_max)
-        self.obs[s:] = (v, w, goal_local[0], goal_local[1])
+        self.obs[s : s + N_STATE] = (v, w, goal_local[0], goal_local[1])
+        if self.trail is not None:
+            self.trail.push(pose[0], pose[1])
+            self.trail.local(pose, out=self.obs[s + N_STATE :])
         return self.obs.copy()
 
     def first(
-        self, frame: np.ndarray, v: float, w: float, goal_local: tuple[float, float]
+        self,
+        frame: np.ndarray,
+        v: float,
+        w: float,
+        goal_local: tuple[float, float],
+        pose: tuple[float, float, float],
     ) -> np.ndarray:
-        """An episode's first observation: every stacked slot holds `frame`."""
+        """An episode's first observation: every stacked slot holds `frame` (and every
+        past position of the trail is `pose`, the robot's in the goal's frame)."""
         lay = self.layout
         self.obs[: lay.sensor_size].reshape(lay.stack, -1)[:] = frame
-        return self._state(frame, v, w, goal_local)
+        if self.trail is not None:
+            self.trail.reset(pose[0], pose[1])
+        return self._state(frame, v, w, goal_local, pose)
 
     def next(
-        self, frame: np.ndarray, v: float, w: float, goal_local: tuple[float, float]
+        self,
+        frame: np.ndarray,
+        v: float,
+        w: float,
+        goal_local: tuple[float, float],
+        pose: tuple[float, float, float],
     ) -> np.ndarray:
         """The next observation: frames shift by one slot, `frame` is the newest."""
         lay = self.layout
         s, f = lay.sensor_size, lay.frame_size
         self.obs[: s - f] = self.obs[f:s]
-        return self._state(frame, v, w, goal_local)
+        return self._state(frame, v, w, goal_local, pose)
 
 
 def goal_local(pose: tuple[float, float, float], goal: Pose2D) -> tuple[float, float, float]:

@@ -85,7 +85,9 @@ class Ros2Source:
         self.inputs = RobotInputs(self.link, self.layout, a.ros_watchdog_s, self.log)
         self.cmd_pub = self.link.publisher(keys.ROS_CMD_VEL, r.TWIST)
         s = cfg.sim
-        self.builder = ObservationBuilder(self.layout, (min(0.0, s.v_min), s.v_max), s.w_max)
+        self.builder = ObservationBuilder(
+            self.layout, (min(0.0, s.v_min), s.v_max), s.w_max, s.trail_every
+        )
         self.episode_goal: r.Pose2D | None = None
         self.follows_plan = s.goal_observation == "path"
         self.plan: r.Plan | None = None  # the newest plan to the episode's goal
@@ -203,7 +205,7 @@ class Ros2Source:
         self.halted = False
         goal_vector = self.goal_vector()
         odom = self.inputs.local.odom
-        obs = self.builder.first(self.inputs.frame, odom.v, odom.w, goal_vector)
+        obs = self.builder.first(self.inputs.frame, odom.v, odom.w, goal_vector, self.pose())
         self.log.info("episode start: goal %.2f m away", self.distance)
         return obs, self.info(None)
 
@@ -244,10 +246,10 @@ class Ros2Source:
         self.steps += 1
         odom = self.inputs.local.odom
         to_go_before = self.to_go
-        obs = self.builder.next(self.inputs.frame, odom.v, odom.w, self.goal_vector())
+        obs = self.builder.next(self.inputs.frame, odom.v, odom.w, self.goal_vector(), self.pose())
         d = self.distance
         bumped = self.nearest() < ROBOT_RADIUS + self.cfg.actor.ros_bump_margin_m
-        reward, event = step_reward(cfg, bumped, d, to_go_before - self.to_go, w)
+        reward, event = step_reward(cfg, bumped, d, to_go_before, self.to_go, w)
         terminated = event is not None
         replaced = not same_goal(
             self.inputs.goal, self.episode_goal
