@@ -121,6 +121,32 @@ def test_potential_based_progress_telescopes_and_the_paper_s_difference_does_not
         assert r_shaped - r_plain == pytest.approx((1 - gamma) * d[t + 1], abs=1e-12)
 
 
+def test_the_trail_is_where_the_robot_was_every_k_steps_in_its_frame_now():
+    env = TurtlebotEnv("stage", SimConfig(trail=3, trail_every=2))
+    try:
+        obs, _ = env.reset(options={"yaw": 0.0, "goal": (1.0, 1.0)})
+        assert obs.shape == (130,) and env.observation_space.contains(obs)
+        np.testing.assert_array_equal(env.layout.trail_local(obs), np.zeros((3, 2)))  # the start
+        for _ in range(5):  # straight ahead along +x, 0.1 m a step
+            obs, *_ = env.step([0.5, 0.0])
+        # 2, 4 and 6 steps back (6 is before the start: the start), behind the robot.
+        np.testing.assert_allclose(env.layout.trail_local(obs), [[-0.2, 0], [-0.4, 0], [-0.5, 0]],
+                                   atol=1e-6)  # fmt: skip
+        for _ in range(3):  # turn left, nearly on the spot (v is clipped to v_min, 0.05 m/s)
+            obs, _, _, _, info = env.step([0.0, math.pi / 3])
+        x, y, yaw = info["pose"]
+        assert yaw > 0.5
+        # 4 steps back the robot was at (0.4, 0): turned left since, it sees that point
+        # behind it and to its left (x forward, y left), and back in the world it is there.
+        back_x, back_y = env.layout.trail_local(obs)[1]
+        c, s_ = math.cos(yaw), math.sin(yaw)
+        assert back_x < -0.05 and back_y > 0.03
+        world = (x + c * back_x - s_ * back_y, y + s_ * back_x + c * back_y)
+        assert world == pytest.approx((0.4, 0.0), abs=1e-5)
+    finally:
+        env.close()
+
+
 def test_info_and_spaces(stage):
     obs, info = stage.reset(seed=3)
     assert set(info) >= {"distance", "pose", "goal", "event", "ranges", "velocity"}
