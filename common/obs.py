@@ -35,6 +35,7 @@ class ObsLayout:
     width: int = 80
     laser_scale: str = "linear"  # LASER_SCALES: how a laser frame encodes a range
     trail: int = 0  # past positions after the goal (laser only; `Trail`)
+    trail_every: int = 10  # env steps between two of them
 
     def __post_init__(self) -> None:
         if self.laser_scale not in LASER_SCALES:
@@ -108,29 +109,30 @@ class ObsLayout:
 class Trail:
     """Where the robot was: `count` positions, `every`, 2 x `every`, ... steps back, seen
     from its pose now (sim.trail). A memoryless policy that sees its own recent way can tell
-    a loop from progress. At an episode's start every past position is the start."""
+    a loop from progress. At an episode's start every past position is the start. The sim
+    (TurtlebotEnv) and the robot (ObservationBuilder) both fill the observation with it."""
 
     def __init__(self, count: int, every: int) -> None:
         self.count, self.every = count, every
         self._xy = np.zeros((count * every + 1, 2))  # a ring of the last positions
         self._at = 0
 
+    @classmethod
+    def of(cls, layout: ObsLayout) -> Trail | None:
+        """The layout's trail, None where it has none."""
+        return cls(layout.trail, layout.trail_every) if layout.trail else None
+
     def reset(self, x: float, y: float) -> None:
         self._xy[:] = (x, y)
         self._at = 0
 
-    def push(self, x: float, y: float) -> None:
+    def step(self, pose: tuple[float, float, float], out: np.ndarray) -> None:
+        """Record `pose` as the newest position and write the past ones into `out`, in the
+        frame of `pose`, flat (x0, y0, x1, y1, ...), newest first."""
         self._at = (self._at + 1) % len(self._xy)
-        self._xy[self._at] = (x, y)
-
-    def local(self, pose: tuple[float, float, float], out: np.ndarray | None = None) -> np.ndarray:
-        """The past positions in the frame of `pose`, flat (x0, y0, x1, y1, ...), newest first."""
+        self._xy[self._at] = pose[:2]
         back = (self._at - self.every * np.arange(1, self.count + 1)) % len(self._xy)
-        points = to_robot_frame(pose, self._xy[back]).reshape(-1)
-        if out is None:
-            return points
-        out[:] = points
-        return out
+        out[:] = to_robot_frame(pose, self._xy[back]).reshape(-1)
 
 
 def goal_in_robot_frame(

@@ -218,7 +218,8 @@ def test_the_sims_own_scan_resampled_is_the_sims_observation(trail):
         lay = env.layout
         assert lay.dim == 124 + 2 * trail
         fov = math.radians(lay.fov_deg)
-        builder = ObservationBuilder(lay, (0.0, 0.5), math.pi / 3, trail_every=2)
+        assert lay.trail_every == 2  # from the config, and so the builder's
+        builder = ObservationBuilder(lay, (0.0, 0.5), math.pi / 3)
         goal = r.Pose2D(0.0, "odom", *info["goal"], 0.0)
         for step in range(8):
             s = scan(info["scan"], -fov / 2, fov / (lay.beams - 1), 0.0, lay.max_range)

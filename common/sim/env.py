@@ -42,6 +42,7 @@ def layout_for(cfg: SimConfig, world: World | str) -> ObsLayout:
             max_range=cfg.laser_range,
             laser_scale=cfg.laser_scale,
             trail=cfg.trail,
+            trail_every=cfg.trail_every,
         )
     if cfg.trail:
         raise ValueError(
@@ -137,7 +138,7 @@ class TurtlebotEnv(gym.Env):
         self._older, self._newer = self._obs[: s - f], self._obs[f:s]
         self._newest, self._state = self._obs[s - f : s], self._obs[s : s + N_STATE]
         self._trail_out = self._obs[s + N_STATE :]
-        self._trail = Trail(lay.trail, cfg.trail_every) if lay.trail else None
+        self._trail = Trail.of(lay)
         self._max_range = lay.max_range
         self._ranges = np.full(lay.frame_size if lay.kind == "laser" else lay.width, lay.max_range)
         self._scan = np.full(lay.beams, np.inf)  # the latest REP-117 scan (laser worlds)
@@ -338,8 +339,7 @@ class TurtlebotEnv(gym.Env):
                 gx, gy = path_goal_vector((px, py), length, (gx, gy))
         self._state[:] = (v, w, gx, gy)
         if self._trail is not None:
-            self._trail.push(d.x, d.y)
-            self._trail.local((d.x, d.y, d.yaw), out=self._trail_out)
+            self._trail.step((d.x, d.y, d.yaw), self._trail_out)
         return distance
 
     def _info(self) -> dict[str, Any]:

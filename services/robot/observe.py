@@ -122,17 +122,11 @@ def same_goal(a: Pose2D | None, b: Pose2D | None) -> bool:
 class ObservationBuilder:
     """The layout's observation vector for a real robot, slot for slot as the sim fills it."""
 
-    def __init__(
-        self,
-        layout: ObsLayout,
-        v_bounds: tuple[float, float],
-        w_max: float,
-        trail_every: int = 1,
-    ) -> None:
+    def __init__(self, layout: ObsLayout, v_bounds: tuple[float, float], w_max: float) -> None:
         self.layout = layout
         self.v_bounds, self.w_max = v_bounds, w_max
         self.obs = np.zeros(layout.dim, dtype=np.float32)
-        self.trail = Trail(layout.trail, trail_every) if layout.trail else None
+        self.trail = Trail.of(layout)
 
     def _state(self, frame, v, w, goal_local, pose) -> np.ndarray:
         lay = self.layout
@@ -142,8 +136,7 @@ class ObservationBuilder:
         w = min(max(w, -self.w_max), self.w_max)
         self.obs[s : s + N_STATE] = (v, w, goal_local[0], goal_local[1])
         if self.trail is not None:
-            self.trail.push(pose[0], pose[1])
-            self.trail.local(pose, out=self.obs[s + N_STATE :])
+            self.trail.step(pose, self.obs[s + N_STATE :])
         return self.obs.copy()
 
     def first(

@@ -85,9 +85,7 @@ class Ros2Source:
         self.inputs = RobotInputs(self.link, self.layout, a.ros_watchdog_s, self.log)
         self.cmd_pub = self.link.publisher(keys.ROS_CMD_VEL, r.TWIST)
         s = cfg.sim
-        self.builder = ObservationBuilder(
-            self.layout, (min(0.0, s.v_min), s.v_max), s.w_max, s.trail_every
-        )
+        self.builder = ObservationBuilder(self.layout, (min(0.0, s.v_min), s.v_max), s.w_max)
         self.episode_goal: r.Pose2D | None = None
         self.follows_plan = s.goal_observation == "path"
         self.plan: r.Plan | None = None  # the newest plan to the episode's goal
