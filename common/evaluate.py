@@ -55,16 +55,27 @@ class EvalResult:
         }
 
 
-def run_episodes(env, act: ActFn, goals: list, progress: Progress | None = None) -> EvalResult:
-    """Run one episode per (goal, yaw) in `goals` with `act(obs, info)` choosing actions."""
+def run_episodes(
+    env,
+    act: ActFn,
+    goals: list,
+    progress: Progress | None = None,
+    on_step: Callable[[int, dict], None] | None = None,
+) -> EvalResult:
+    """Run one episode per (goal, yaw) in `goals` with `act(obs, info)` choosing actions;
+    `on_step(episode, info)` (optional) sees the info of every reset and step."""
     events: list[str] = []
     returns: list[float] = []
     steps: list[int] = []
     for i, (goal, yaw) in enumerate(goals):
         obs, info = env.reset(seed=i, options={"goal": tuple(goal), "yaw": float(yaw)})
+        if on_step:
+            on_step(i, info)
         total, n, done = 0.0, 0, False
         while not done:
             obs, reward, terminated, truncated, info = env.step(act(obs, info))
+            if on_step:
+                on_step(i, info)
             total += float(reward)
             n += 1
             done = terminated or truncated

@@ -13,9 +13,11 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections import defaultdict
 
 import numpy as np
 
+from sguide.common.evaluate import run_episodes
 from sguide.common.policy_file import load_policy_file
 from sguide.common.sim import TurtlebotEnv, sample_goal_set
 
@@ -28,38 +30,41 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=100)
     args = ap.parse_args()
     policy, cfg = load_policy_file(args.policy, [f"sim.world={args.world}"])
+    ways: defaultdict[int, list] = defaultdict(list)  # episode -> (x, y) from its reset on
+    speeds: defaultdict[int, list] = defaultdict(list)  # episode -> forward speed commands
+
+    def act(obs, info):
+        action = policy.act(obs)
+        # The episode's reset has already been recorded: it is the newest key of `ways`.
+        speeds[len(ways) - 1].append(float(action[0]))
+        return action
+
     env = TurtlebotEnv(config=cfg.sim)
     try:
         goals = sample_goal_set(env.world, args.episodes, args.seed)
-        for i, (goal, yaw) in enumerate(goals):
-            obs, info = env.reset(seed=i, options={"goal": tuple(goal), "yaw": float(yaw)})
-            xy, speeds, done = [info["pose"][:2]], [], False
-            while not done:
-                action = policy.act(obs)
-                obs, _, terminated, truncated, info = env.step(action)
-                xy.append(info["pose"][:2])
-                speeds.append(float(action[0]))
-                done = terminated or truncated
-            event = info.get("event") or "timeout"
-            if event == "reach":
-                continue
-            way = np.asarray(xy, dtype=np.float64)
-            goal_xy = np.asarray(goal, dtype=np.float64)
-            last = way[-1] - way[-101] if len(way) > 100 else None
-            print(json.dumps({
-                "episode": i,
-                "event": event,
-                "goal": [round(float(g), 2) for g in goal],
-                "distance_start": round(float(np.linalg.norm(way[0] - goal_xy)), 2),
-                "distance_end": round(float(np.linalg.norm(way[-1] - goal_xy)), 2),
-                "driven_m": round(float(np.linalg.norm(np.diff(way, axis=0), axis=1).sum()), 2),
-                "last_100_steps_m": None if last is None else round(float(np.hypot(*last)), 2),
-                "end": [round(float(c), 2) for c in way[-1]],
-                "mean_v": round(float(np.mean(speeds)), 3),
-                "steps": len(speeds),
-            }))  # fmt: skip
+        result = run_episodes(
+            env, act, goals, on_step=lambda i, info: ways[i].append(info["pose"][:2])
+        )
     finally:
         env.close()
+    for i, ((goal, _yaw), event) in enumerate(zip(goals, result.events, strict=True)):
+        if event == "reach":
+            continue
+        way = np.asarray(ways[i], dtype=np.float64)
+        goal_xy = np.asarray(goal, dtype=np.float64)
+        last = way[-1] - way[-101] if len(way) > 100 else None
+        print(json.dumps({
+            "episode": i,
+            "event": event,
+            "goal": [round(float(g), 2) for g in goal],
+            "distance_start": round(float(np.linalg.norm(way[0] - goal_xy)), 2),
+            "distance_end": round(float(np.linalg.norm(way[-1] - goal_xy)), 2),
+            "driven_m": round(float(np.linalg.norm(np.diff(way, axis=0), axis=1).sum()), 2),
+            "last_100_steps_m": None if last is None else round(float(np.hypot(*last)), 2),
+            "end": [round(float(c), 2) for c in way[-1]],
+            "mean_v": round(float(np.mean(speeds[i])), 3),
+            "steps": len(speeds[i]),
+        }))  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -177,3 +177,25 @@ def test_each_episodes_event_is_kept_in_goal_order_and_pooled():
     assert a.events.count("crash") / 8 == a.crash_rate
     assert again.events == a.events  # the same goals, the same episodes
     assert pooled([a, b]).events == a.events + b.events
+
+
+def test_on_step_sees_every_reset_and_step_of_each_episode():
+    from sguide.common.config import load_config
+    from sguide.common.evaluate import controller_act, run_episodes
+    from sguide.common.sim import TurtlebotEnv, sample_goal_set
+
+    cfg = load_config(None, ["sim.world=stage"])
+    env = TurtlebotEnv(config=cfg.sim)
+    seen: list[tuple[int, int, str | None]] = []  # (episode, info steps, event)
+    try:
+        goals = sample_goal_set(env.world, 4, 3)
+        act = controller_act("pid", env.layout, cfg, 0)
+        result = run_episodes(env, act, goals, on_step=lambda i, info: seen.append(
+            (i, info["steps"], info["event"])))  # fmt: skip
+    finally:
+        env.close()
+    for i, event in enumerate(result.events):
+        mine = [(steps, ev) for ep, steps, ev in seen if ep == i]
+        assert [steps for steps, _ in mine] == list(range(len(mine)))  # the reset, then each step
+        assert mine[-1][1] == event and all(ev is None for _, ev in mine[:-1])
+    assert len(seen) == len(goals) + round(result.mean_steps * len(goals))
