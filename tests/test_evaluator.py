@@ -312,6 +312,44 @@ def test_service_evaluates_due_weights_only_and_goes_on_after_a_restart(
         stack.close()
 
 
+@pytest.mark.slow
+def test_weights_out_before_the_replay_is_heard_are_tagged_with_its_env_step(
+    tmp_path: Path, free_port: int
+) -> None:
+    """An evaluator that gets due weights before the replay's first stats waits for them
+    (a few seconds at most), so its row says where the run was, not env step 0."""
+    cfg = _cfg()
+    layout = layout_for(cfg.sim, cfg.sim.world)
+    stack = ServiceStack(tmp_path, free_port)
+    sets = [
+        *("--set", f"train.eval_episodes={GOALS}", "--set", "evaluator.eval_every=100"),
+        *("--set", "evaluator.stats_every_s=0.25", "--set", "viz.sink=off"),
+    ]
+    try:
+        stack.start_router()
+        weights = bus.LatestPublisher(stack.session, keys.weights(stack.run_id))
+        replay_stats = stack.session.declare_publisher(keys.stats(stack.run_id, "replay", "0"))
+        stack.start_service("evaluator", "evaluator", *sets)
+        stack.wait_for(
+            "the evaluator's stats", lambda: "next_eval_step" in stack.values("evaluator")
+        )
+        publish_weights(weights, 120, steering_weights(cfg, layout))
+        time.sleep(1.5)  # long enough for an evaluation to start on the weights alone
+        replay_stats.put(m.encode(m.StatsMessage("replay", "0", time.time(), {"inserted": 777})))
+        stack.wait_for(
+            "the evaluation of v120", lambda: stack.values("evaluator").get("evaluations") == 1
+        )
+        assert [(r["learner_step"], r["env_step"]) for r in eval_rows(stack.run_dir)] == [
+            ("120", "777")
+        ]
+        assert stack.stop("evaluator") == 0
+        replay_stats.undeclare()
+        weights.close()
+        assert stack.stop("router") == 0
+    finally:
+        stack.close()
+
+
 def test_the_service_refuses_a_bad_eval_csv_naming_it(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -55,6 +55,9 @@ LOG_FIELDS = (
     "eval_s",
 )
 IDLE_WAIT_S = 0.05  # between looks for new weights
+# Evaluations wait (at most this long after the start) for the replay's first stats, so the
+# first row is not tagged env step 0 by an evaluator that joined after the weights were out.
+FIRST_REPLAY_STATS_WAIT_S = 10.0
 
 
 def next_due(learner_step: int | None, every: int) -> int:
@@ -79,6 +82,7 @@ class EvaluatorService:
         self.shapes = acting_weight_shapes(self.evaluator.layout, cfg)
         self.next_eval_step = next_due(self.evaluator.last_learner_step, cfg.evaluator.eval_every)
         self.env_step = 0  # the replay's inserted transitions, newest heard
+        self.heard_replay = False
         self.evaluations = 0
         self.evaluating = False
         self.eval_s = 0.0
@@ -105,6 +109,7 @@ class EvaluatorService:
         for _key, msg in self.replay_stats.drain_decoded(m.decode_stats, self.rejects):
             if "inserted" in msg.values:
                 self.env_step = int(msg.values["inserted"])
+                self.heard_replay = True
 
     def evaluate(self, version: int, weights: dict, stop: threading.Event) -> None:
         """Evaluate `weights` (of learner step `version`) and publish the result; returns
@@ -197,11 +202,13 @@ class EvaluatorService:
             keys.weights(self.cfg.bus.run_id),
             self.next_eval_step,
         )
+        wait_for_replay_until = time.monotonic() + FIRST_REPLAY_STATS_WAIT_S
         while not stop.is_set():
             self.take_replay_stats()
-            newest = self.weights.poll(self.next_eval_step - 1)  # only versions now due
-            if newest is not None:
-                self.evaluate(*newest, stop)
+            if self.heard_replay or time.monotonic() >= wait_for_replay_until:
+                newest = self.weights.poll(self.next_eval_step - 1)  # only versions now due
+                if newest is not None:
+                    self.evaluate(*newest, stop)
             self.presence.tick(self.stats)
             stop.wait(IDLE_WAIT_S)
 
