@@ -157,6 +157,14 @@ class SimConfig:
     reach_reward: float = _f(5.0, "R_reach of Eq. 1.")
     crash_reward: float = _f(-5.0, "R_crash of Eq. 1.")
     time_penalty: float = _f(0.01, "C of Eq. 1: constant per-step penalty.")
+    train_crash_margin: float = _f(
+        0.0,
+        "Train as if the robot were this much wider, m: in the actors' envs a step that ends "
+        "within this distance of an obstacle is a crash (R_crash, episode over), so the policy "
+        "learns to keep that clearance. Evaluation (sguide eval, the stack's evaluator) and "
+        "the real robot still count only contact.",
+        check=in_range(0.0, 1.0, hi_open=True),
+    )
     progress_distance: str = _f(
         "euclidean",
         "The distance to the goal whose decrease Eq. 1 rewards: euclidean (the straight line, "

@@ -100,7 +100,7 @@ class Trainer:
     """Holds the wired roles of one in-process run; `run()` trains to cfg.train.steps."""
 
     def __init__(self, cfg: Config, quiet: bool = False) -> None:
-        from sguide.common.sim import TurtlebotEnv
+        from sguide.common.sim import training_env
 
         self.cfg, self.quiet = cfg, quiet
         t = cfg.train
@@ -109,7 +109,7 @@ class Trainer:
         self.run_dir = RunDir(self.out)
         torch.set_num_threads(t.threads)
         torch.manual_seed(t.seed)
-        self.env = TurtlebotEnv(config=cfg.sim)
+        self.env = training_env(cfg.sim)  # the actor's; the evaluator builds its own
         self.layout = self.env.unwrapped.layout
         self.learner = Learner(self.layout, cfg, t.seed)
         self.table = make_table(cfg.replay, self.layout.dim, self.layout.kind)

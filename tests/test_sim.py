@@ -9,7 +9,7 @@ import pybullet as p
 import pytest
 
 from sguide.common.config import SimConfig
-from sguide.common.sim import TurtlebotEnv
+from sguide.common.sim import TurtlebotEnv, training_env
 from sguide.common.sim.scene import BASE_RADIUS
 
 # A 20 x 20 m arena (walls 10 m away: beyond the 5.6 m laser) with one bar whose near face
@@ -267,6 +267,39 @@ def test_kinematic_collision_threshold_is_the_base_radius(world_file):
             env.reset(options={"start": (FACE_X - 0.1, 0.0), "goal": GOAL_FAR})
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("motion", ["kinematic", "wheels"])
+def test_a_crash_margin_ends_the_episode_that_far_from_the_face(world_file, motion):
+    # The actors' env (training_env, sim.train_crash_margin) crashes 8 cm short of the face;
+    # the plain env of the same config (what evaluations build) drives on to contact.
+    cfg = SimConfig(world=world_file("laser"), motion=motion, train_crash_margin=0.08)
+    gap = 0.2  # between the base's edge and the face at the start
+    edges = {}
+    for name, env in (("training", training_env(cfg)), ("plain", TurtlebotEnv(config=cfg))):
+        try:
+            env.reset(
+                options={"start": (FACE_X - BASE_RADIUS - gap, 0.0), "yaw": 0.0, "goal": GOAL_FAR}
+            )
+            for _ in range(40):
+                _, r, terminated, _, info = env.step([0.1, 0.0])  # 2 cm a step
+                if terminated:
+                    break
+            assert info["event"] == "crash" and r == -5.0, name
+            edges[name] = FACE_X - (info["pose"][0] + BASE_RADIUS)  # gap left at the crash
+        finally:
+            env.close()
+    assert edges["training"] == pytest.approx(0.08, abs=0.025)
+    assert edges["plain"] == pytest.approx(0.0, abs=0.025)
+
+
+def test_a_crash_margin_out_of_range_is_refused(world_file):
+    with pytest.raises(ValueError, match="crash_margin"):
+        TurtlebotEnv(world=world_file("laser"), crash_margin=-0.1)
+    from sguide.common.config import ConfigError, load_config
+
+    with pytest.raises(ConfigError, match="train_crash_margin"):
+        load_config(None, ["sim.train_crash_margin=1.5"])
 
 
 def test_envs_in_one_process_do_not_interfere(world_file):

@@ -38,7 +38,9 @@ depth), `pose` (x, y, yaw), `goal`, `distance`, `velocity`, `steps`, `client` (p
   latency, wheel tracking error and slip; config.realism "auto" = on only for "random".
 - Collision: kinematic mode, any overlap of the base cylinder with a wall or box at the
   end of the step (getClosestPoints); wheels mode, any contact of any robot link with them
-  during the physics substeps. The floor never counts.
+  during the physics substeps. The floor never counts. With `crash_margin` m (0 by default;
+  `training_env(cfg)`: an actor's env, sim.train_crash_margin) a step that ends with the base
+  that near an obstacle is a crash too.
 - Same seed and actions give the same trajectory in both modes (wheels-mode resets drop
   pybullet's contact caches).
 - close() disconnects its own p.DIRECT client; several envs coexist in one process.
@@ -55,7 +57,7 @@ from __future__ import annotations
 
 from gymnasium.envs.registration import register, registry
 
-from sguide.common.sim.env import TurtlebotEnv, layout_for, motion_for
+from sguide.common.sim.env import TurtlebotEnv, layout_for, motion_for, training_env
 from sguide.common.sim.goals import sample_goal, sample_goal_set, start_yaw
 from sguide.common.sim.resolve import resolve_world
 from sguide.common.sim.world import (
@@ -88,4 +90,5 @@ __all__ = [
     "sample_goal_set",
     "shipped_worlds",
     "start_yaw",
+    "training_env",
 ]

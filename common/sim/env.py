@@ -91,11 +91,16 @@ class TurtlebotEnv(gym.Env):
         world: str | Path | World | None = None,
         config: SimConfig | None = None,
         render_mode: str | None = None,
+        crash_margin: float = 0.0,
     ) -> None:
         if render_mode is not None:
             raise ValueError(f"render_mode {render_mode!r} not supported (use common.viz)")
         cfg = dataclasses.replace(config) if config is not None else SimConfig()
         check_sim(cfg, "TurtlebotEnv")
+        if not (math.isfinite(crash_margin) and 0.0 <= crash_margin < 1.0):
+            raise ValueError(f"crash_margin must be in [0, 1) m, got {crash_margin!r}")
+        # A step that ends this near an obstacle is a crash (training_env: sim.train_crash_margin).
+        self.crash_margin = float(crash_margin)
         self.config = cfg
         self.world: World = resolve_world(world if world is not None else cfg.world)
         if world is not None:  # keep config.world saying which world this env runs
@@ -159,7 +164,7 @@ class TurtlebotEnv(gym.Env):
         self._grid: Occupancy | None = None  # the world's occupancy grid, made when needed
         self._field: GeodesicField | None = None
         drive_cls = KinematicDrive if self.motion == "kinematic" else WheelDrive
-        self._drive = drive_cls(self.scene, cfg)
+        self._drive = drive_cls(self.scene, cfg, self.crash_margin)
         self._laser: Laser | None = None
         if lay.kind == "laser":
             self._laser = Laser(self.client, self.scene.robot, lay, cfg.laser_height)
@@ -356,3 +361,9 @@ class TurtlebotEnv(gym.Env):
             # robot's frame for the guiding controllers: the straight line.
             **({"guidance_goal": self._guidance_goal} if self._shows_path else {}),
         }
+
+
+def training_env(cfg: SimConfig) -> TurtlebotEnv:
+    """The env an actor learns in: `cfg`'s, with sim.train_crash_margin as its crash margin
+    (evaluations build a plain TurtlebotEnv, which counts only contact)."""
+    return TurtlebotEnv(config=cfg, crash_margin=cfg.train_crash_margin)

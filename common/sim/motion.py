@@ -47,9 +47,10 @@ def body_velocity(left: float, right: float) -> tuple[float, float]:
 class KinematicDrive:
     """Exact unicycle motion; pose kept in Python, pushed to pybullet once per step."""
 
-    def __init__(self, scene: Scene, cfg: SimConfig) -> None:
+    def __init__(self, scene: Scene, cfg: SimConfig, crash_margin: float = 0.0) -> None:
         self.scene = scene
         self.dt = cfg.control_dt
+        self.crash_margin = crash_margin
         self.x = self.y = self.yaw = 0.0
 
     def reset(self, x: float, y: float, yaw: float) -> bool:
@@ -67,7 +68,7 @@ class KinematicDrive:
             self._arc(held[0], held[1], delay)
             self._arc(v, w, self.dt - delay)
         self._place()
-        return self.in_collision()
+        return self.in_collision(self.crash_margin)
 
     def _arc(self, v: float, w: float, dt: float) -> None:
         """Integrate the unicycle in closed form for `dt` seconds."""
@@ -93,24 +94,27 @@ class KinematicDrive:
             physicsClientId=self.scene.client,
         )
 
-    def in_collision(self) -> bool:
-        # The base cylinder alone: wheels and casters lie within its footprint, below it, so
-        # any box rising above the 15 mm ground clearance touches the base first.
-        points = p.getClosestPoints(
-            self.scene.robot,
-            self.scene.obstacles,
-            0.0,
-            linkIndexA=-1,
-            physicsClientId=self.scene.client,
-        )
-        return any(pt[8] <= 0.0 for pt in points)
+    def in_collision(self, margin: float = 0.0) -> bool:
+        """True when the base is within `margin` m of an obstacle (0: overlapping it)."""
+        return base_within(self.scene, margin)
+
+
+def base_within(scene: Scene, margin: float) -> bool:
+    """True when the robot's base cylinder is within `margin` m of an obstacle (0: touching).
+    The base alone: wheels and casters lie within its footprint, below it, so any box rising
+    above the 15 mm ground clearance comes near the base first."""
+    points = p.getClosestPoints(
+        scene.robot, scene.obstacles, margin, linkIndexA=-1, physicsClientId=scene.client
+    )
+    return any(pt[8] <= margin for pt in points)
 
 
 class WheelDrive:
     """Differential drive through wheel motors and contact friction (pybullet physics)."""
 
-    def __init__(self, scene: Scene, cfg: SimConfig) -> None:
+    def __init__(self, scene: Scene, cfg: SimConfig, crash_margin: float = 0.0) -> None:
         self.scene = scene
+        self.crash_margin = crash_margin
         client = scene.client
         substeps = cfg.control_dt * cfg.physics_hz
         if abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
@@ -190,6 +194,8 @@ class WheelDrive:
             if contacts and any(pt[8] <= 0.0 for pt in contacts):
                 collided = True
                 break
+        if not collided and self.crash_margin > 0.0:
+            collided = base_within(s, self.crash_margin)  # at the end pose, like kinematic
         (self.x, self.y, _), q = p.getBasePositionAndOrientation(s.robot, physicsClientId=s.client)
         self.yaw = math.atan2(2 * (q[3] * q[2] + q[0] * q[1]), 1 - 2 * (q[1] * q[1] + q[2] * q[2]))
         return collided

@@ -39,9 +39,9 @@ class SimSource:
     """The pybullet Turtlebot 2 of `cfg.sim` (its world, sensor, reward and episode rules)."""
 
     def __init__(self, cfg: Config) -> None:
-        from sguide.common.sim import TurtlebotEnv  # pybullet: only where the sim is used
+        from sguide.common.sim import training_env  # pybullet: only where the sim is used
 
-        self.env = TurtlebotEnv(config=cfg.sim)
+        self.env = training_env(cfg.sim)
         self.layout: ObsLayout = self.env.layout
         self.world = self.env.world
 
