@@ -162,7 +162,8 @@ class SimConfig:
         "Train as if the robot were this much wider, m: in the actors' envs a step that ends "
         "within this distance of an obstacle is a crash (R_crash, episode over), so the policy "
         "learns to keep that clearance. Evaluation (sguide eval, the stack's evaluator) and "
-        "the real robot still count only contact.",
+        "the real robot still count only contact. 0.05 by default with sim.world = random "
+        "(RANDOM_WORLD_DEFAULTS).",
         check=in_range(0.0, 1.0, hi_open=True),
     )
     progress_distance: str = _f(
@@ -316,7 +317,11 @@ class DDPGConfig:
     )
     lr_actor: float = _f(1e-4, "Actor learning rate.")
     lr_critic: float = _f(1e-3, "Critic learning rate.")
-    gamma: float = _f(0.99, "Discount factor.", check=in_range(0.0, 1.0, lo_open=True))
+    gamma: float = _f(
+        0.99,
+        "Discount factor (0.995 by default with sim.world = random: see RANDOM_WORLD_DEFAULTS).",
+        check=in_range(0.0, 1.0, lo_open=True),
+    )
     n_step: int = _f(
         3,
         "Rewards summed into each replayed transition: r_t + gamma r_t+1 + ... over n env "
@@ -977,7 +982,10 @@ PRESETS: dict[str, list[str]] = {
         "ddpg.target_noise=0.0",
         "ddpg.actor_every=1",
         "ddpg.policy_average=0.0",
-        "ddpg.hidden=100",  # the paper's size on every world (RANDOM_WORLD_DEFAULTS)
+        # The paper's size, discount and crash rule on every world (RANDOM_WORLD_DEFAULTS).
+        "ddpg.hidden=100",
+        "ddpg.gamma=0.99",
+        "sim.train_crash_margin=0.0",
         "sim.laser_scale=linear",  # the paper's d/range - 0.5 on every world
         "ddpg.n_step=1",
         "switch.return_kind=episode",
@@ -998,8 +1006,15 @@ def preset_overrides(name: str | None) -> list[str]:
 # Defaults that differ when training on generated worlds (sim.world = random), applied by
 # `load_config` to the keys neither the config file nor an override sets. Varied worlds
 # need a larger network: 256 units gave 0.90 held-out over 3 seeds against 0.86 with 100
-# (RESULTS.md, "Randomised training worlds").
-RANDOM_WORLD_DEFAULTS: dict[str, Any] = {"ddpg.hidden": 256}
+# (RESULTS.md, "Randomised training worlds"). Goals rooms away take 30-40 s of driving:
+# a discount of 0.995 looks twice as far as 0.99, and a 5 cm clearance margin in training
+# wins back what the longer horizon cost in crashes at corners (RESULTS.md, "A longer
+# horizon with a clearance margin").
+RANDOM_WORLD_DEFAULTS: dict[str, Any] = {
+    "ddpg.hidden": 256,
+    "ddpg.gamma": 0.995,
+    "sim.train_crash_margin": 0.05,
+}
 
 # What a config saved before a field existed meant by leaving it out, where that differs
 # from the field's default now: a policy file or checkpoint from before `sim.laser_scale`

@@ -245,6 +245,7 @@ FIELD_CHECKS = [
     ("sim.progress_distance", "manhattan", "must be one of euclidean, geodesic"),
     ("sim.goal_observation", "map", "must be one of straight, path"),
     ("sim.progress_gamma", "1.5", re.escape("must be in [0.0, 1.0]")),
+    ("sim.train_crash_margin", "-0.05", re.escape("must be in [0.0, 1.0)")),
     ("sim.trail", "-1", re.escape("must be in [0, 32]")),
     ("sim.trail_every", "0", "must be > 0"),
     ("sim.laser_scale", "sqrt", "must be one of linear, log"),
@@ -350,3 +351,4 @@ def test_random_worlds_get_their_defaults_unless_a_file_or_override_sets_them(tm
     # The paper's preset keeps the paper's network size on generated worlds too.
     paper = load_config(None, preset_overrides("paper") + ["sim.world=random"])
     assert paper.ddpg.hidden == 100 and paper.sim.laser_scale == "linear"
+    assert paper.ddpg.gamma == 0.99 and paper.sim.train_crash_margin == 0.0

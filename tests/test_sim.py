@@ -293,6 +293,18 @@ def test_a_crash_margin_ends_the_episode_that_far_from_the_face(world_file, moti
     assert edges["plain"] == pytest.approx(0.0, abs=0.025)
 
 
+def test_actors_train_with_the_margin_of_their_config():
+    from sguide.common.config import load_config
+    from sguide.services.actor.sources import SimSource
+
+    for overrides, margin in (([], 0.0), (["sim.world=random"], 0.05)):  # RANDOM_WORLD_DEFAULTS
+        source = SimSource(load_config(None, overrides))
+        try:
+            assert source.env.crash_margin == margin
+        finally:
+            source.close()
+
+
 def test_a_crash_margin_out_of_range_is_refused(world_file):
     with pytest.raises(ValueError, match="crash_margin"):
         TurtlebotEnv(world=world_file("laser"), crash_margin=-0.1)
