@@ -10,6 +10,9 @@ physics step; a collision is any overlap of the robot with the obstacle body at 
 `WheelDrive` (like Gazebo): velocity-controlled wheel joints with friction, the command
 ramped within the base's acceleration limits, `control_dt·physics_hz` physics substeps; a
 collision is any contact between the robot and the obstacle body during the step.
+
+Either takes a `crash_margin` (m; an actor's env, sim.train_crash_margin): a step that ends
+with the base within it of an obstacle is a collision too.
 """
 
 from __future__ import annotations
