@@ -234,6 +234,19 @@ def test_the_service_refuses_a_bad_config(
 # ----------------------------------------------------------------------------- the service
 
 
+# The evaluator services of the tests below: a small goal set, due every 100 learner steps.
+EVALUATOR_SETS = [
+    *("--set", f"train.eval_episodes={GOALS}", "--set", "evaluator.eval_every=100"),
+    *("--set", "evaluator.stats_every_s=0.25", "--set", "viz.sink=off"),
+]
+
+
+def start_evaluator(stack: ServiceStack) -> None:
+    """Start `sguide evaluator` alone (EVALUATOR_SETS) and wait for its first stats."""
+    stack.start_service("evaluator", "evaluator", *EVALUATOR_SETS)
+    stack.wait_for("the evaluator's stats", lambda: "next_eval_step" in stack.values("evaluator"))
+
+
 def publish_weights(pub: bus.LatestPublisher, version: int, weights: dict) -> None:
     pub.put(m.encode(m.WeightsMessage(version, version, time.time(), weights)))
 
@@ -246,17 +259,10 @@ def test_service_evaluates_due_weights_only_and_goes_on_after_a_restart(
     cfg = _cfg()
     layout = layout_for(cfg.sim, cfg.sim.world)
     stack = ServiceStack(tmp_path, free_port)
-    sets = [
-        *("--set", f"train.eval_episodes={GOALS}", "--set", "evaluator.eval_every=100"),
-        *("--set", "evaluator.stats_every_s=0.25", "--set", "viz.sink=off"),
-    ]
     try:
         stack.start_router()
         weights = bus.LatestPublisher(stack.session, keys.weights(stack.run_id))
-        stack.start_service("evaluator", "evaluator", *sets)
-        stack.wait_for(
-            "the evaluator's stats", lambda: "next_eval_step" in stack.values("evaluator")
-        )
+        start_evaluator(stack)
         publish_weights(weights, 50, steering_weights(cfg, layout))  # not due yet
         stack.wait_for(
             "weights v50 to arrive",
@@ -285,7 +291,7 @@ def test_service_evaluates_due_weights_only_and_goes_on_after_a_restart(
 
         # Restarted: the last row and the best come back from the run directory.
         stack.latest.pop(("evaluator", "0"))
-        stack.start_service("evaluator2", "evaluator", *sets)
+        stack.start_service("evaluator2", "evaluator", *EVALUATOR_SETS)
         stack.wait_for(
             "the new evaluator's stats",
             lambda: (
@@ -321,18 +327,11 @@ def test_weights_out_before_the_replay_is_heard_are_tagged_with_its_env_step(
     cfg = _cfg()
     layout = layout_for(cfg.sim, cfg.sim.world)
     stack = ServiceStack(tmp_path, free_port)
-    sets = [
-        *("--set", f"train.eval_episodes={GOALS}", "--set", "evaluator.eval_every=100"),
-        *("--set", "evaluator.stats_every_s=0.25", "--set", "viz.sink=off"),
-    ]
     try:
         stack.start_router()
         weights = bus.LatestPublisher(stack.session, keys.weights(stack.run_id))
         replay_stats = stack.session.declare_publisher(keys.stats(stack.run_id, "replay", "0"))
-        stack.start_service("evaluator", "evaluator", *sets)
-        stack.wait_for(
-            "the evaluator's stats", lambda: "next_eval_step" in stack.values("evaluator")
-        )
+        start_evaluator(stack)
         publish_weights(weights, 120, steering_weights(cfg, layout))
         time.sleep(1.5)  # long enough for an evaluation to start on the weights alone
         replay_stats.put(m.encode(m.StatsMessage("replay", "0", time.time(), {"inserted": 777})))

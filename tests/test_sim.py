@@ -307,7 +307,9 @@ def test_actors_train_with_the_margin_of_their_config():
 
 def test_a_crash_margin_out_of_range_is_refused(world_file):
     with pytest.raises(ValueError, match="crash_margin"):
-        TurtlebotEnv(world=world_file("laser"), crash_margin=-0.1)
+        TurtlebotEnv(
+            world=world_file("laser"), config=SimConfig(train_crash_margin=-0.1), training=True
+        )
     from sguide.common.config import ConfigError, load_config
 
     with pytest.raises(ConfigError, match="train_crash_margin"):

@@ -38,9 +38,9 @@ depth), `pose` (x, y, yaw), `goal`, `distance`, `velocity`, `steps`, `client` (p
   latency, wheel tracking error and slip; config.realism "auto" = on only for "random".
 - Collision: kinematic mode, any overlap of the base cylinder with a wall or box at the
   end of the step (getClosestPoints); wheels mode, any contact of any robot link with them
-  during the physics substeps. The floor never counts. With `crash_margin` m (0 by default;
-  `training_env(cfg)`: an actor's env, sim.train_crash_margin) a step that ends with the base
-  that near an obstacle is a crash too.
+  during the physics substeps. The floor never counts. In an actor's env (`training=True`,
+  `training_env(cfg)`) a step that ends with the base within sim.train_crash_margin m of an
+  obstacle is a crash too.
 - Same seed and actions give the same trajectory in both modes (wheels-mode resets drop
   pybullet's contact caches).
 - close() disconnects its own p.DIRECT client; several envs coexist in one process.

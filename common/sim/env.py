@@ -91,16 +91,14 @@ class TurtlebotEnv(gym.Env):
         world: str | Path | World | None = None,
         config: SimConfig | None = None,
         render_mode: str | None = None,
-        crash_margin: float = 0.0,
+        training: bool = False,
     ) -> None:
         if render_mode is not None:
             raise ValueError(f"render_mode {render_mode!r} not supported (use common.viz)")
         cfg = dataclasses.replace(config) if config is not None else SimConfig()
         check_sim(cfg, "TurtlebotEnv")
-        if not (math.isfinite(crash_margin) and 0.0 <= crash_margin < 1.0):
-            raise ValueError(f"crash_margin must be in [0, 1) m, got {crash_margin!r}")
-        # A step that ends this near an obstacle is a crash (training_env: sim.train_crash_margin).
-        self.crash_margin = float(crash_margin)
+        # An actor's env (training): a step ending within the margin of an obstacle is a crash.
+        self.crash_margin = cfg.train_crash_margin if training else 0.0
         self.config = cfg
         self.world: World = resolve_world(world if world is not None else cfg.world)
         if world is not None:  # keep config.world saying which world this env runs
@@ -366,4 +364,4 @@ class TurtlebotEnv(gym.Env):
 def training_env(cfg: SimConfig) -> TurtlebotEnv:
     """The env an actor learns in: `cfg`'s, with sim.train_crash_margin as its crash margin
     (evaluations build a plain TurtlebotEnv, which counts only contact)."""
-    return TurtlebotEnv(config=cfg, crash_margin=cfg.train_crash_margin)
+    return TurtlebotEnv(config=cfg, training=True)

@@ -60,7 +60,7 @@ class KinematicDrive:
         """Place the robot; True when it overlaps an obstacle there."""
         self.x, self.y, self.yaw = float(x), float(y), float(yaw)
         self._place()
-        return self.in_collision()
+        return base_within(self.scene, 0.0)
 
     def step(self, v: float, w: float, held: Held | None = None) -> bool:
         """Follow (v, w) for dt (after `held`, if given); True on collision at the new pose."""
@@ -71,7 +71,7 @@ class KinematicDrive:
             self._arc(held[0], held[1], delay)
             self._arc(v, w, self.dt - delay)
         self._place()
-        return self.in_collision(self.crash_margin)
+        return base_within(self.scene, self.crash_margin)
 
     def _arc(self, v: float, w: float, dt: float) -> None:
         """Integrate the unicycle in closed form for `dt` seconds."""
@@ -96,10 +96,6 @@ class KinematicDrive:
             [0.0, 0.0, math.sin(half), math.cos(half)],
             physicsClientId=self.scene.client,
         )
-
-    def in_collision(self, margin: float = 0.0) -> bool:
-        """True when the base is within `margin` m of an obstacle (0: overlapping it)."""
-        return base_within(self.scene, margin)
 
 
 def base_within(scene: Scene, margin: float) -> bool:
