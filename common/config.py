@@ -200,6 +200,15 @@ class SimConfig:
         240.0, "Laser field of view, degrees, centred on the heading.", check=positive
     )
     laser_range: float = _f(5.6, "Laser maximum range, m.", check=positive)
+    laser_rays: int = _f(
+        6,
+        "Rays cast per laser beam, spread over the beam's sector; the beam reads the nearest "
+        "return, as the robot path reduces a real scan's samples (common/obs.py "
+        "beam_sectors). 1: one ray at the beam's angle (the paper's; --preset paper), which "
+        "misses a post narrower than the beam spacing. A policy file or checkpoint written "
+        "before this field reads as 1.",
+        check=in_range(1, 64),
+    )
     laser_scale: str = _f(
         "log",
         "How the observation encodes each laser range: log (log(d/0.1 m) / log(range/0.1 m) "
@@ -987,6 +996,7 @@ PRESETS: dict[str, list[str]] = {
         "ddpg.gamma=0.99",
         "sim.train_crash_margin=0.0",
         "sim.laser_scale=linear",  # the paper's d/range - 0.5 on every world
+        "sim.laser_rays=1",  # one ray per beam, as the paper's subsampled scan
         "ddpg.n_step=1",
         "switch.return_kind=episode",
     ],
@@ -1018,8 +1028,9 @@ RANDOM_WORLD_DEFAULTS: dict[str, Any] = {
 
 # What a config saved before a field existed meant by leaving it out, where that differs
 # from the field's default now: a policy file or checkpoint from before `sim.laser_scale`
-# was trained on the linear scale, the only one there was.
-MEANT_BEFORE_THE_FIELD: dict[str, Any] = {"sim.laser_scale": "linear"}
+# was trained on the linear scale, the only one there was; one from before
+# `sim.laser_rays` on one ray per beam.
+MEANT_BEFORE_THE_FIELD: dict[str, Any] = {"sim.laser_scale": "linear", "sim.laser_rays": 1}
 
 
 def saved_value(sections: dict[str, Any], name: str) -> Any:

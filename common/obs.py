@@ -65,6 +65,25 @@ class ObsLayout:
         u = np.arange(self.width) + 0.5 - self.width / 2
         return -np.arctan(u / f)
 
+    def beam_sectors(self, bearings: np.ndarray) -> np.ndarray:
+        """The laser beam whose sector holds each bearing (radians, wrapped to (-pi, pi]), or
+        -1 outside every sector. Beam i owns the bearings nearer to its angle than to any
+        other beam's: [angle_i - spacing/2, angle_i + spacing/2). A beam's range is the
+        nearest return in its sector: the sim's rays per beam (sim.laser_rays) and a real
+        scan's samples (services/robot/observe.py) are both reduced by this one rule."""
+        half = math.radians(self.fov_deg) / 2
+        spacing = 2 * half / (self.beams - 1)
+        wrapped = np.angle(np.exp(1j * np.asarray(bearings, dtype=np.float64)))
+        sector = np.floor((wrapped + half) / spacing + 0.5).astype(np.int64)
+        return np.where((sector >= 0) & (sector < self.beams), sector, -1)
+
+    def sector_ray_angles(self, rays: int) -> np.ndarray:
+        """`rays` bearings per beam, evenly spread over its sector (`beam_sectors`), beam by
+        beam: shape (beams * rays,); with rays = 1 the beam angles themselves."""
+        spacing = math.radians(self.fov_deg) / (self.beams - 1)
+        offsets = ((np.arange(rays) + 0.5) / rays - 0.5) * spacing
+        return (self.beam_angles()[:, None] + offsets[None, :]).reshape(-1)
+
     def laser_frame(self, fractions: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """The observation frame of a laser scan given as range / max_range in [0, 1]."""
         if self.laser_scale == "linear":

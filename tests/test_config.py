@@ -249,6 +249,7 @@ FIELD_CHECKS = [
     ("sim.trail", "-1", re.escape("must be in [0, 32]")),
     ("sim.trail_every", "0", "must be > 0"),
     ("sim.laser_scale", "sqrt", "must be one of linear, log"),
+    ("sim.laser_rays", "0", r"must be in \[1, 64\]"),
     ("sim.wheel_gain_std", "0.6", re.escape("must be in [0.0, 0.5]")),
     ("sim.wheel_slip_std", "-0.1", re.escape("must be in [0.0, 0.5]")),
     ("sim.world_every", "0", "must be > 0"),

@@ -69,13 +69,15 @@ def test_laser_reads_known_distances(world_file, start, yaw):
     try:
         obs, info = env.reset(options={"start": start, "yaw": yaw, "goal": GOAL_FAR})
         ranges = info["ranges"]
-        angles = env.layout.beam_angles()
+        rays = env.config.laser_rays
+        assert rays > 1  # the default: several rays per beam, the nearest kept
+        sectors = env.layout.sector_ray_angles(rays).reshape(40, rays)
         assert ranges.shape == (40,)
         hit = 0
-        for a, r in zip(angles, ranges, strict=True):
-            expected = min(_ray_to_box(start[0], start[1], yaw + a), 5.6)
+        for bearings, r in zip(sectors, ranges, strict=True):
+            expected = min(min(_ray_to_box(start[0], start[1], yaw + a) for a in bearings), 5.6)
             hit += expected < 5.6
-            assert r == pytest.approx(expected, abs=0.01), (a, r, expected)
+            assert r == pytest.approx(expected, abs=0.01), (bearings, r, expected)
         assert 3 <= hit <= 37  # both hits and misses were checked
         # The observation's scan is the layout's encoding of d/5.6 (log by default: common/
         # obs.py, tests/test_laser_scale.py); all three stacked copies equal.
@@ -92,7 +94,11 @@ def test_laser_sees_hits_and_misses(world_file):
     try:
         _, info = env.reset(options={"yaw": 0.0, "goal": GOAL_FAR})
         ranges = info["ranges"]
-        hits = np.abs(env.layout.beam_angles()) < math.atan(1.0 / FACE_X) - 0.01
+        # A beam sees the bar when any part of its sector does (the sector's edge nearest
+        # ahead inside the bar's angular half-width).
+        spacing = math.radians(240.0) / 39
+        nearest_edge = np.abs(env.layout.beam_angles()) - spacing / 2
+        hits = nearest_edge < math.atan(1.0 / FACE_X) - 0.01
         assert hits.sum() >= 6
         assert np.all(ranges[hits] < 2.1) and np.all(ranges[~hits] == pytest.approx(5.6))
     finally:
@@ -334,3 +340,44 @@ def test_envs_in_one_process_do_not_interfere(world_file):
         a.close()
         b.close()
     assert p.getConnectionInfo(physicsClientId=a.client)["isConnected"] == 0
+
+
+POST = """\
+name = "one_post"
+[arena]
+size = [20.0, 20.0]
+[[boxes]]
+center = [3.0, 0.0]
+size = [0.1, 0.1]
+[start]
+pose = [0.0, 0.0]
+[goals]
+exclude_center = 0.0
+clearance = 0.25
+[sensor]
+kind = "laser"
+"""
+
+
+def test_sector_laser_sees_a_post_between_two_beams(tmp_path):
+    """A 10 cm post 3 m dead ahead sits between beams 19 and 20 (at -3.08 and +3.08 degrees:
+    40 beams over 240 degrees have none at 0). One ray per beam misses it; with several rays
+    per sector the two beams whose sectors hold it read its near face, as the robot path's
+    nearest-return-per-sector rule reads a real scan."""
+    path = tmp_path / "post.toml"
+    path.write_text(POST)
+    readings = {}
+    for rays in (1, 6):
+        env = _env(str(path), laser_rays=rays)
+        try:
+            _, info = env.reset(options={"yaw": 0.0, "goal": GOAL_FAR})
+            readings[rays] = info["ranges"].copy()
+        finally:
+            env.close()
+    np.testing.assert_allclose(readings[1], 5.6)  # invisible to one ray per beam
+    seen = readings[6]
+    # The rays nearest ahead are at +-0.51 degrees (half of 6.15 / 6): the face at 2.95 m.
+    near = 2.95 / math.cos(math.radians(240 / 39 / 12))
+    assert seen[19] == pytest.approx(near, abs=0.01) and seen[20] == pytest.approx(near, abs=0.01)
+    others = np.delete(seen, [19, 20])
+    np.testing.assert_allclose(others, 5.6)

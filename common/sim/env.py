@@ -165,7 +165,9 @@ class TurtlebotEnv(gym.Env):
         self._drive = drive_cls(self.scene, cfg, self.crash_margin)
         self._laser: Laser | None = None
         if lay.kind == "laser":
-            self._laser = Laser(self.client, self.scene.robot, lay, cfg.laser_height)
+            self._laser = Laser(
+                self.client, self.scene.robot, lay, cfg.laser_height, cfg.laser_rays
+            )
         else:
             self._camera = DepthCamera(self.client, lay, cfg.camera_height, cfg.camera_near)
 

@@ -24,30 +24,41 @@ _HIT_FRACTION = itemgetter(2)
 class Laser:
     """A planar scanner at `height` above the floor, centred on the robot base.
 
-    The rays are given in the base's own frame (pybullet's `parentObjectUniqueId`), so a
-    scan needs no per-step geometry in Python. The scanner sits above the base's top, so
-    no ray starts inside the robot and none can hit it.
+    Each beam is the nearest return of `rays` rays spread over its sector
+    (`ObsLayout.beam_sectors`), as the robot path reduces a real scan's samples, so an
+    obstacle narrower than the beam spacing is seen as a real scanner sees it. One
+    rayTestBatch per scan, the rays given in the base's own frame (pybullet's
+    `parentObjectUniqueId`), so a scan needs no per-step geometry in Python. The scanner
+    sits above the base's top, so no ray starts inside the robot and none can hit it.
     """
 
-    def __init__(self, client: int, robot: int, layout: ObsLayout, height: float) -> None:
+    def __init__(
+        self, client: int, robot: int, layout: ObsLayout, height: float, rays: int = 1
+    ) -> None:
+        if rays < 1:
+            raise ValueError(f"rays per beam = {rays}: must be >= 1")
         self.client, self.robot = client, robot
-        self.beams = layout.beams
+        self.beams, self.rays = layout.beams, rays
         self.max_range = layout.max_range
-        angles = layout.beam_angles()
+        angles = layout.sector_ray_angles(rays)
+        # Every ray lies in its own beam's sector: the rule the robot path reduces by.
+        expected = np.repeat(np.arange(self.beams), rays)
+        assert np.array_equal(layout.beam_sectors(angles), expected), "rays outside sectors"
         z = height - BASE_Z  # the base frame's origin is its centre of mass
-        self.ray_from = np.zeros((self.beams, 3))
+        self.ray_from = np.zeros((len(angles), 3))
         self.ray_from[:, 2] = z
         self.ray_to = np.stack(
             [
                 self.max_range * np.cos(angles),
                 self.max_range * np.sin(angles),
-                np.full(self.beams, z),
+                np.full(len(angles), z),
             ],
             axis=1,
         )
 
     def fractions(self) -> np.ndarray:
-        """Hit fraction of each beam in [0, 1] (1 = nothing within range); range = f·max_range."""
+        """Hit fraction of each beam in [0, 1] (1 = nothing within range); range = f·max_range:
+        the nearest of its rays."""
         hits = p.rayTestBatch(
             self.ray_from,
             self.ray_to,
@@ -56,7 +67,10 @@ class Laser:
             numThreads=1,
             physicsClientId=self.client,
         )
-        return np.fromiter(map(_HIT_FRACTION, hits), np.float64, self.beams)
+        each = np.fromiter(map(_HIT_FRACTION, hits), np.float64, len(hits))
+        if self.rays == 1:
+            return each
+        return each.reshape(self.beams, self.rays).min(axis=1)
 
 
 class DepthCamera:

@@ -35,7 +35,13 @@ def save_learner(path: Path, learner: Learner, cfg: Config, meta: Mapping[str, s
 # Fields a resumed run must share with its checkpoint: they give the observations in its
 # networks (and its replay) their meaning, yet a change in them leaves every tensor's shape
 # as it was, so loading alone would not notice.
-OBSERVATION_FIELDS = ("sim.laser_scale", "sim.laser_range", "sim.laser_fov_deg", "sim.depth_range")
+OBSERVATION_FIELDS = (
+    "sim.laser_scale",
+    "sim.laser_rays",
+    "sim.laser_range",
+    "sim.laser_fov_deg",
+    "sim.depth_range",
+)
 
 
 def load_learner(path: Path, learner: Learner, cfg: Config | None = None) -> dict[str, str]:

@@ -2,7 +2,8 @@
 
 - `resample_scan`: any LaserScan (beam count, angle_min/increment, range_min/max) to the
   layout's beams over its field of view: each model beam owns the sector of bearings nearest
-  to it and takes the nearest obstacle in it (not a single sample). REP-117: ``+inf`` (no
+  to it and takes the nearest obstacle in it (not a single sample; `ObsLayout.beam_sectors`,
+  the rule the sim's laser follows too). REP-117: ``+inf`` (no
   return) is max range, ``-inf`` (too close) is 0, ``NaN`` and finite readings outside
   [range_min, range_max] are invalid and ignored; a sector with no valid reading (or none at
   all: a narrower scanner) is an obstacle at range_min. The result goes through the sim's own
@@ -44,11 +45,8 @@ class Resampled:
 def resample_scan(scan: Scan, layout: ObsLayout) -> Resampled:
     """`scan` on the layout's beams (see the module docstring)."""
     n = layout.beams
-    half = math.radians(layout.fov_deg) / 2
-    spacing = 2 * half / (n - 1)
-    bearings = np.angle(np.exp(1j * scan.angles()))  # wrapped to (-pi, pi]
-    sector = np.rint((bearings + half) / spacing).astype(np.int64)
-    inside = (sector >= 0) & (sector < n)
+    sector = layout.beam_sectors(scan.angles())
+    inside = sector >= 0
     r = scan.ranges
     too_close = np.isneginf(r)
     no_return = np.isposinf(r)

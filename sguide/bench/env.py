@@ -70,7 +70,9 @@ def _floor_stage(env: TurtlebotEnv, trace: list) -> float:
     client = p.connect(p.DIRECT)
     try:
         scene = build_scene(client, env.world)
-        laser = Laser(client, scene.robot, env.layout, env.config.laser_height)
+        laser = Laser(
+            client, scene.robot, env.layout, env.config.laser_height, env.config.laser_rays
+        )
         robot, obstacles = scene.robot, scene.obstacles
         ray_from, ray_to = laser.ray_from, laser.ray_to
         poses = [([x, y, BASE_Z], _quat(yaw)) for _, (x, y, yaw), _ in trace[1:]]
