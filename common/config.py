@@ -44,6 +44,11 @@ class ConfigError(ValueError):
 Check = Callable[[Any], "str | None"]
 CONTROLLER_NAMES = ("ddpg", "pid", "oa")
 SWITCH_KINDS = ("stick-breaking", "softmax", "uniform", "argmax")
+# The kinds of generated world (common/sim/worldgen.py): the four room-like ones, and fields
+# of small clutter alone or in rooms and aisles.
+CLASSIC_WORLD_KINDS = ("boxes", "rooms", "corridor", "aisles")
+FIELD_WORLD_KINDS = ("field", "field-rooms", "field-aisles")
+WORLD_KINDS = CLASSIC_WORLD_KINDS + FIELD_WORLD_KINDS
 
 
 def positive(value: Any) -> str | None:
@@ -98,6 +103,13 @@ def controller_names(value: Any) -> str | None:
     bad = [n for n in value if n not in CONTROLLER_NAMES]
     if bad or len(set(value)) != len(value):
         return f"names must be distinct, from {', '.join(CONTROLLER_NAMES)}"
+    return None
+
+
+def world_kinds(value: Any) -> str | None:
+    bad = [k for k in value if k not in WORLD_KINDS]
+    if not value or bad or len(set(value)) != len(value):
+        return f"must be one or more distinct of {', '.join(WORLD_KINDS)}"
     return None
 
 
@@ -247,6 +259,15 @@ class SimConfig:
         5,
         "world = random: episodes on one generated world before the actor's env draws the next.",
         check=positive,
+    )
+    world_kinds: list = _f(
+        list(WORLD_KINDS),
+        "world = random: the kinds of generated world drawn (each world's kind uniform among "
+        "them; common/sim/worldgen.py): boxes, rooms, corridor, aisles, and field (many small "
+        "obstacles, mostly crossed from one side to the other), field-rooms, field-aisles "
+        "(rooms or aisles cluttered with them). The evaluator's validation worlds are drawn "
+        "from the same kinds.",
+        check=world_kinds,
     )
     realism: str = _f(
         "auto",

@@ -250,6 +250,12 @@ FIELD_CHECKS = [
     ("sim.trail_every", "0", "must be > 0"),
     ("sim.laser_scale", "sqrt", "must be one of linear, log"),
     ("sim.laser_rays", "0", r"must be in \[1, 64\]"),
+    (
+        "sim.world_kinds",
+        "field,maze",
+        re.escape("must be one or more distinct of boxes, rooms, corridor, aisles, field,")
+        + " field-rooms, field-aisles",
+    ),
     ("sim.wheel_gain_std", "0.6", re.escape("must be in [0.0, 0.5]")),
     ("sim.wheel_slip_std", "-0.1", re.escape("must be in [0.0, 0.5]")),
     ("sim.world_every", "0", "must be > 0"),

@@ -269,7 +269,18 @@ def test_office_rooms_connect_only_through_its_doorways():
 def test_held_out_set_is_the_documented_command_output_and_outside_the_training_space(tmp_path):
     shipped = world_files(WORLDS_DIR / "heldout")
     assert len(shipped) == 20
-    r = _cli("generate", "--held-out", "--count", "20", "--seed", "0", "--out", str(tmp_path / "h"))
+    classic = ["--kinds", "boxes,rooms,corridor,aisles"]
+    r = _cli(
+        "generate",
+        "--held-out",
+        "--count",
+        "20",
+        "--seed",
+        "0",
+        *classic,
+        "--out",
+        str(tmp_path / "h"),
+    )
     assert r.returncode == 0, r.stderr
     regenerated = world_files(tmp_path / "h")
     assert [f.name for f in regenerated] == [f.name for f in shipped]
@@ -378,3 +389,116 @@ def test_train_with_world_random_runs_and_records_it(tmp_path):
     from sguide.common.config import RANDOM_WORLD_DEFAULTS
 
     assert cfg.ddpg.hidden == RANDOM_WORLD_DEFAULTS["ddpg.hidden"]  # the CLI applied them
+
+
+# ----------------------------------------------------------------------------- field kinds
+
+
+@pytest.mark.parametrize("kind", ["field", "field-rooms", "field-aisles"])
+def test_field_worlds_are_seeded_and_every_goal_is_reachable_through_their_passage(kind):
+    params = GenParams(kinds=(kind,))
+    for seed in range(8):
+        g = generate_world(seed, params)
+        assert g == generate_world(seed, params)  # same seed, same world
+        w = g.world
+        assert g.kind == kind and w.sensor == "laser"
+        # The way through is drawn per world, from 2 robot diameters up.
+        assert 4 * ROBOT_RADIUS <= params.field_passage_min <= g.passage
+        assert g.passage <= params.field_passage_max
+        need = g.passage / 2
+        assert w.clearance >= need  # a goal is a place the robot fits through the field
+        grid = occupancy(w)
+        reached = flood_fill(grid.distance >= need, grid.cell_of(*w.start))
+        rng = np.random.default_rng(seed)
+        for _ in range(30):
+            gx, gy = sample_goal(w, rng)
+            assert w.is_goal_allowed(gx, gy) and reached[grid.cell_of(gx, gy)], (seed, gx, gy)
+        # The clutter: small obstacles of 0.1-0.4 m sides, at any yaw.
+        clutter = [b for b in w.boxes if max(b.size) <= params.field_obstacle_max + 1e-3]
+        assert len(clutter) >= 5
+        assert all(min(b.size) >= params.field_obstacle_min - 1e-3 for b in clutter)
+        assert len({round(b.yaw, 2) for b in clutter}) > len(clutter) // 2
+
+
+def test_field_crossing_puts_the_goals_beyond_the_field_and_density_follows_its_range():
+    crossings = 0
+    for seed in range(12):
+        g = generate_world(seed, GenParams(kinds=("field",)))
+        assert g.field is not None
+        x0, y0, x1, y1 = g.field
+        w = g.world
+        area = w.goal_area
+        # The start lies outside the field, on one side of it.
+        sx, sy = w.start
+        assert not (x0 <= sx <= x1 and y0 <= sy <= y1)
+        if area is not None and (area[0] >= x1 or area[1] >= y1 or area[2] <= x0 or area[3] <= y0):
+            crossings += 1  # every goal beyond the field: crossing it is the task
+        assert 0.6 * 0.3 * 0.8 <= g.field_density <= 2.5 + 0.05
+    assert crossings >= 5
+    dense = GenParams(kinds=("field",), field_density_min=2.0, field_density_max=2.0)
+    sparse = GenParams(kinds=("field",), field_density_min=0.3, field_density_max=0.3)
+    for seed in range(4):
+        d, s = generate_world(seed, dense), generate_world(seed, sparse)
+        assert d.field_density > 3 * s.field_density
+        assert s.field_density <= 0.3 + 0.05
+
+
+@pytest.mark.parametrize(
+    "change, name",
+    [
+        ({"field_density_min": 0.0}, "field_density_min"),
+        ({"field_density_max": 9.0}, "field_density_max"),
+        ({"field_obstacle_min": 0.01}, "field_obstacle_min"),
+        ({"field_obstacle_max": 3.0}, "field_obstacle_max"),
+        ({"field_passage_min": 0.4}, "field_passage_min"),
+        ({"field_passage_max": 0.5}, "field_passage_max"),
+        ({"field_spacing": -0.1}, "field_spacing"),
+    ],
+)
+def test_field_parameters_out_of_range_are_refused_by_name(change, name):
+    with pytest.raises(WorldGenError, match=rf"^{name} = "):
+        generate_world(0, replace(GenParams(kinds=("field",)), **change))
+
+
+def test_a_field_with_no_way_wide_enough_is_refused_never_sampled():
+    # A 4 m arena cannot keep a 2 m way through a dense field and goals 1 m from everything.
+    params = GenParams(
+        kinds=("field",),
+        arena_min=3.0,
+        arena_max=3.0,
+        box_max=1.0,
+        exclude_center=0.0,
+        field_passage_min=2.0,
+        field_passage_max=2.0,
+        field_density_min=3.0,
+        field_density_max=3.0,
+    )
+    with pytest.raises(WorldGenError, match=r"seed 3: no valid world"):
+        generate_world(3, params)
+
+
+def test_goal_area_limits_goals_and_reads_back_from_the_file(tmp_path):
+    g = generate_world(2, GenParams(kinds=("field",)))
+    path = tmp_path / "f.toml"
+    path.write_text(world_to_toml(g.world))
+    back = load_world(path)
+    assert replace(back, source=g.world.source) == g.world
+    w = replace(_room(), goal_area=(1.0, -2.0, 3.0, 2.0))
+    rng = np.random.default_rng(0)
+    goals = [sample_goal(w, rng) for _ in range(50)]
+    assert all(1.0 <= x <= 3.0 - w.clearance for x, _ in goals)
+    assert not w.is_goal_allowed(-2.0, 0.0) and w.is_goal_allowed(2.0, 0.0)
+
+
+def test_held_out_field_set_is_the_documented_command_output(tmp_path):
+    shipped = world_files(WORLDS_DIR / "heldout-field")
+    assert len(shipped) == 60
+    args = ["--held-out", "--kind", "field", "--count", "60", "--seed", "1"]
+    r = _cli("generate", *args, "--out", str(tmp_path / "f"))
+    assert r.returncode == 0, r.stderr
+    regenerated = world_files(tmp_path / "f")
+    assert [f.name for f in regenerated] == [f.name for f in shipped]
+    assert all(a.read_text() == b.read_text() for a, b in zip(regenerated, shipped, strict=True))
+    for f in shipped:
+        assert "kind field" in f.read_text().splitlines()[0]
+        assert int(f.stem.removeprefix("gen-")) >= HELD_OUT_SEEDS[0]

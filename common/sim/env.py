@@ -23,7 +23,7 @@ from sguide.common.sim.resolve import resolve_world
 from sguide.common.sim.scene import build_scene
 from sguide.common.sim.sensors import DepthCamera, Laser, rep117_scan, scan_fractions
 from sguide.common.sim.world import RANDOM_WORLD, World
-from sguide.common.sim.worldgen import draw_training_world
+from sguide.common.sim.worldgen import draw_training_world, params_for
 
 MOTIONS = ("auto", "kinematic", "wheels")
 RESET_OPTIONS = ("goal", "yaw", "start")
@@ -205,7 +205,8 @@ class TurtlebotEnv(gym.Env):
         # A reset given a goal keeps the world: the goal belongs to it (fixed evaluation sets).
         if self.random_worlds and "goal" not in options:
             if self._episodes_on_world >= self.config.world_every:
-                self.set_world(draw_training_world(self._world_rng).world)
+                kinds = params_for(self.config.world_kinds)
+                self.set_world(draw_training_world(self._world_rng, kinds).world)
                 self._episodes_on_world = 0
             self._episodes_on_world += 1
         w = self.world

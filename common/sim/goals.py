@@ -1,5 +1,6 @@
-"""Episode starts and goals (DESIGN.md §3): goals uniform in the arena, outside the exclusion
-square and at least `clearance` from every box and wall, by rejection sampling."""
+"""Episode starts and goals: goals uniform in the arena (or its goal area, where the world
+file gives one), outside the exclusion square and at least `clearance` from every box and
+wall, by rejection sampling."""
 
 from __future__ import annotations
 
@@ -15,13 +16,17 @@ MAX_GOAL_TRIES = 10_000
 
 def sample_goal(world: World, rng: np.random.Generator) -> tuple[float, float]:
     """One goal (x, y) drawn uniformly from the allowed region of `world`."""
-    hx, hy = world.half_extents
     c = world.clearance
     if c * 2 >= min(world.arena_size):
         raise WorldError(f"{world.source}: goals.clearance: {c:g} m leaves no room in the arena")
+    x0, y0, x1, y1 = world.goal_bounds()
+    if x0 >= x1 or y0 >= y1:
+        raise WorldError(
+            f"{world.source}: goals.area: no room inside the arena at clearance {c:g} m"
+        )
     for _ in range(MAX_GOAL_TRIES):
-        x = float(rng.uniform(-hx + c, hx - c))
-        y = float(rng.uniform(-hy + c, hy - c))
+        x = float(rng.uniform(x0, x1))
+        y = float(rng.uniform(y0, y1))
         if world.is_goal_allowed(x, y):
             return x, y
     raise WorldError(

@@ -10,9 +10,11 @@ this check passes, and the tests hold the shipped worlds to it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from sguide.common.sim.world import ROBOT_RADIUS, World
 
@@ -40,50 +42,116 @@ class Occupancy:
         return row, col
 
 
+# Boxes whose footprint fits in a disc of this radius are measured only in a window of the
+# grid around them (a field of many small obstacles would otherwise cost boxes x cells).
+SMALL_BOX = 1.0
+WINDOW = 1.0  # metres beyond a small box's disc that its window covers
+
+
 def occupancy(world: World) -> Occupancy:
-    """The distance grid of `world` (vectorised form of World.obstacle_distance)."""
+    """The distance grid of `world` (compiled form of World.obstacle_distance), exact.
+
+    A small box is measured only in the window of cells within WINDOW of its disc; a cell
+    left at WINDOW or more from everything measured then may still be nearer to a small box
+    outside its window, so those cells are measured against every small box as well."""
     hx, hy = world.half_extents
     xs = np.arange(-hx + CELL / 2, hx, CELL)
     ys = np.arange(-hy + CELL / 2, hy, CELL)
-    x, y = np.meshgrid(xs, ys)
-    distance = np.minimum(hx - np.abs(x), hy - np.abs(y))
-    for box in world.boxes:
-        c, s = np.cos(box.yaw), np.sin(box.yaw)
-        dx, dy = x - box.center[0], y - box.center[1]
-        ox = np.maximum(np.abs(c * dx + s * dy) - box.size[0] / 2, 0.0)
-        oy = np.maximum(np.abs(-s * dx + c * dy) - box.size[1] / 2, 0.0)
-        np.minimum(distance, np.hypot(ox, oy), out=distance)
-    return Occupancy(xs=xs, ys=ys, distance=distance)
+    # Each box as its centre, cos and sin of its yaw, and half extents.
+    boxes = np.array(
+        [
+            (*b.center, math.cos(b.yaw), math.sin(b.yaw), b.size[0] / 2, b.size[1] / 2)
+            for b in world.boxes
+        ],
+        dtype=np.float64,
+    ).reshape(-1, 6)
+    return Occupancy(xs=xs, ys=ys, distance=_distance_grid(xs, ys, hx, hy, boxes))
+
+
+@njit(cache=True)
+def _box_distance(box: np.ndarray, x: float, y: float) -> float:
+    c, s = box[2], box[3]
+    dx, dy = x - box[0], y - box[1]
+    ox = max(abs(c * dx + s * dy) - box[4], 0.0)
+    oy = max(abs(-s * dx + c * dy) - box[5], 0.0)
+    return math.hypot(ox, oy)
+
+
+@njit(cache=True)
+def _distance_grid(
+    xs: np.ndarray, ys: np.ndarray, hx: float, hy: float, boxes: np.ndarray
+) -> np.ndarray:
+    rows, cols = len(ys), len(xs)
+    out = np.empty((rows, cols))
+    for r in range(rows):
+        for c in range(cols):
+            out[r, c] = min(hx - abs(xs[c]), hy - abs(ys[r]))
+    small = np.zeros(len(boxes), dtype=np.bool_)
+    for b in range(len(boxes)):
+        box = boxes[b]
+        radius = math.hypot(box[4], box[5])
+        r0, r1, c0, c1 = 0, rows, 0, cols
+        if radius <= SMALL_BOX:
+            small[b] = True
+            reach = radius + WINDOW
+            c0, c1 = np.searchsorted(xs, box[0] - reach), np.searchsorted(xs, box[0] + reach)
+            r0, r1 = np.searchsorted(ys, box[1] - reach), np.searchsorted(ys, box[1] + reach)
+        for r in range(r0, r1):
+            for c in range(c0, c1):
+                d = _box_distance(box, xs[c], ys[r])
+                if d < out[r, c]:
+                    out[r, c] = d
+    for r in range(rows):
+        for c in range(cols):
+            if out[r, c] >= WINDOW:
+                for b in range(len(boxes)):
+                    if small[b]:
+                        d = _box_distance(boxes[b], xs[c], ys[r])
+                        if d < out[r, c]:
+                            out[r, c] = d
+    return out
 
 
 def flood_fill(free: np.ndarray, seed: tuple[int, int]) -> np.ndarray:
     """The cells of `free` (bool [rows, columns]) 4-connected to `seed`; empty if it is not free."""
-    reached = np.zeros_like(free)
-    if not free[seed]:
-        return reached
-    reached[seed] = True
-    count = 1
-    while True:
-        # Several dilation steps between the (costlier) convergence checks.
-        for _ in range(8):
-            grown = reached.copy()
-            grown[1:] |= reached[:-1]
-            grown[:-1] |= reached[1:]
-            grown[:, 1:] |= reached[:, :-1]
-            grown[:, :-1] |= reached[:, 1:]
-            reached = grown & free
-        new_count = int(reached.sum())
-        if new_count == count:
-            return reached
-        count = new_count
+    reached = np.zeros(free.shape, dtype=np.bool_)
+    _fill(np.ascontiguousarray(free, dtype=np.bool_), int(seed[0]), int(seed[1]), reached)
+    return reached
+
+
+@njit(cache=True)
+def _fill(free: np.ndarray, row: int, col: int, reached: np.ndarray) -> None:
+    # A breadth-first fill with an explicit queue: a generated field world is checked several
+    # times as clutter is carved, so the fill must be cheap (numba; cache=True keeps the
+    # compiled code, as services/replay/kernels.py does).
+    if not free[row, col]:
+        return
+    rows, cols = free.shape
+    queue = np.empty(rows * cols, dtype=np.int64)
+    queue[0] = row * cols + col
+    reached[row, col] = True
+    head, tail = 0, 1
+    while head < tail:
+        cell = queue[head]
+        head += 1
+        r, c = cell // cols, cell % cols
+        for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            nr, nc = r + dr, c + dc
+            if 0 <= nr < rows and 0 <= nc < cols and free[nr, nc] and not reached[nr, nc]:
+                reached[nr, nc] = True
+                queue[tail] = nr * cols + nc
+                tail += 1
 
 
 def goal_cells(world: World, grid: Occupancy) -> np.ndarray:
     """Cells whose centre satisfies the world's goal rule (World.is_goal_allowed)."""
     x, y = np.meshgrid(grid.xs, grid.ys)
     e = world.exclude_center
-    outside = ~((np.abs(x) < e) & (np.abs(y) < e))
-    return outside & (grid.distance >= world.clearance)
+    allowed = ~((np.abs(x) < e) & (np.abs(y) < e)) & (grid.distance >= world.clearance)
+    if world.goal_area is not None:
+        x0, y0, x1, y1 = world.goal_area
+        allowed &= (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
+    return allowed
 
 
 def world_problems(world: World, clearance: float, min_goal_area: float = 0.0) -> list[str]:

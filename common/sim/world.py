@@ -17,6 +17,7 @@ yaw = 0.0                  # optional: heading random when absent
 [goals]
 exclude_center = 2.0       # no goals with |x| < 2 and |y| < 2
 clearance = 0.25           # metres from any box or wall
+area = [-4.0, -4.0, 4.0, 4.0]  # optional: goals only in [x_min, y_min, x_max, y_max]
 [sensor]
 kind = "laser"             # laser | depth
 ```
@@ -90,6 +91,7 @@ class World:
     sensor: str  # "laser" | "depth"
     wall_thickness: float = 0.1
     wall_height: float = 0.5
+    goal_area: tuple[float, float, float, float] | None = None  # x_min, y_min, x_max, y_max
 
     @property
     def half_extents(self) -> tuple[float, float]:
@@ -107,11 +109,27 @@ class World:
             d = min(d, box.distance(x, y))
         return d
 
+    def goal_bounds(self) -> tuple[float, float, float, float]:
+        """The rectangle goals are drawn from: the arena less the clearance, cut to the goal
+        area where the world has one (x_min, y_min, x_max, y_max)."""
+        hx, hy = self.half_extents
+        c = self.clearance
+        box = (-hx + c, -hy + c, hx - c, hy - c)
+        if self.goal_area is None:
+            return box
+        a = self.goal_area
+        return max(box[0], a[0]), max(box[1], a[1]), min(box[2], a[2]), min(box[3], a[3])
+
     def is_goal_allowed(self, x: float, y: float) -> bool:
-        """The goal rule of §3: outside the exclusion square and `clearance` from everything."""
+        """The goal rule: outside the exclusion square, inside the goal area if there is one,
+        and `clearance` from everything."""
         e = self.exclude_center
         if abs(x) < e and abs(y) < e:
             return False
+        if self.goal_area is not None:
+            x0, y0, x1, y1 = self.goal_area
+            if not (x0 <= x <= x1 and y0 <= y <= y1):
+                return False
         return self.obstacle_distance(x, y) >= self.clearance
 
 
@@ -121,7 +139,7 @@ _TOP_KEYS = {"name", "arena", "boxes", "start", "goals", "sensor"}
 _TABLE_KEYS = {
     "arena": {"size", "wall_thickness", "wall_height"},
     "start": {"pose", "yaw"},
-    "goals": {"exclude_center", "clearance"},
+    "goals": {"exclude_center", "clearance", "area"},
     "sensor": {"kind"},
 }
 _BOX_KEYS = {"center", "size", "yaw", "height"}
@@ -201,6 +219,30 @@ class _Reader:
             out.append(float(item))
         return out[0], out[1]
 
+    def area(
+        self, table: dict, key: str, where: str, hx: float, hy: float
+    ) -> tuple[float, float, float, float]:
+        """[x_min, y_min, x_max, y_max]: finite, ordered, overlapping the arena."""
+        name = f"{where}.{key}"
+        value = table[key]
+        if not isinstance(value, list) or len(value) != 4:
+            raise self.fail(name, f"expected [x_min, y_min, x_max, y_max], got {value!r}")
+        for i, item in enumerate(value):
+            if (
+                isinstance(item, bool)
+                or not isinstance(item, (int, float))
+                or not math.isfinite(item)
+            ):
+                raise self.fail(name, f"element {i} must be a finite number, got {item!r}")
+        x0, y0, x1, y1 = (float(v) for v in value)
+        if not (x0 < x1 and y0 < y1):
+            raise self.fail(name, f"needs x_min < x_max and y_min < y_max, got {value!r}")
+        if x1 <= -hx or x0 >= hx or y1 <= -hy or y0 >= hy:
+            raise self.fail(
+                name, f"{value!r} lies outside the arena (|x| <= {hx:g}, |y| <= {hy:g})"
+            )
+        return x0, y0, x1, y1
+
 
 def parse_world(data: dict[str, Any], source: str) -> World:
     """Validate the decoded TOML of a world file and build a World."""
@@ -252,6 +294,7 @@ def parse_world(data: dict[str, Any], source: str) -> World:
     r.check_keys(goals, _TABLE_KEYS["goals"], "goals")
     exclude_center = r.number(goals, "exclude_center", "goals", None, 0.0)
     clearance = r.number(goals, "clearance", "goals", None, 0.0)
+    goal_area = r.area(goals, "area", "goals", hx, hy) if "area" in goals else None
 
     sensor = r.table(data, "sensor")
     r.check_keys(sensor, _TABLE_KEYS["sensor"], "sensor")
@@ -273,6 +316,7 @@ def parse_world(data: dict[str, Any], source: str) -> World:
         sensor=kind,
         wall_thickness=wall_thickness,
         wall_height=wall_height,
+        goal_area=goal_area,
     )
     if world.wall_distance(*pose) < ROBOT_RADIUS:
         raise r.fail(
@@ -343,6 +387,8 @@ def world_to_toml(world: World, header: str = "") -> str:
         lines += [f"yaw = {_toml_number(world.start_yaw)}"]
     lines += ["", "[goals]", f"exclude_center = {_toml_number(world.exclude_center)}"]
     lines += [f"clearance = {_toml_number(world.clearance)}"]
+    if world.goal_area is not None:
+        lines += [f"area = [{', '.join(_toml_number(v) for v in world.goal_area)}]"]
     lines += ["", "[sensor]", f"kind = {_toml_string(world.sensor)}", ""]
     return "\n".join(lines)
 

@@ -1,21 +1,32 @@
 """Seeded procedural worlds for training on varied rooms (`--world random`).
 
-`generate_world(seed)` draws one laser world of one of four kinds, all in the world-file
-format (world.py), start at the origin:
+`generate_world(seed)` draws one laser world of one of these kinds, all in the world-file
+format (world.py):
 
 - "boxes": an arena cluttered with boxes of random size and yaw;
 - "rooms": interior walls split the arena into 2–6 rooms; every wall between two rooms has
   a doorway, so all rooms connect; some furniture;
 - "corridor": a long narrow arena with pillars on alternate sides;
-- "aisles": rows of shelves (long boxes) with aisles between them and cross-aisles.
+- "aisles": rows of shelves (long boxes) with aisles between them and cross-aisles;
+- "field": a field of many small obstacles (posts and boxes of 0.1–0.4 m at any yaw, from
+  sparse to dense) across the arena; mostly the start on one side and the goals beyond the
+  field on the other (crossing it is the task), otherwise goals anywhere, inside it too;
+- "field-rooms", "field-aisles": rooms or aisles with such a field of clutter in them.
+
+The first four start at the origin; field worlds start near one end of the arena. A field
+keeps a way through it at least `field_passage_min`–`field_passage_max` wide (drawn per
+world; 2 robot diameters up by default): the obstacles keep off a random lane from the start
+to the far side, and other gaps may be narrower than the robot. Pockets of goals that the
+clutter cuts off are opened by removing the obstacle nearest to them.
 
 A candidate is kept only if `occupancy.world_problems` finds nothing: the start clear, the
 goal region at least `min_goal_area`, and every goal reachable from the start through gaps
-of at least 2 × robot radius + clearance. Otherwise the generator draws again from the same
-seeded stream (deterministic); after `MAX_TRIES` it raises WorldGenError.
+of at least 2 × robot radius + clearance (for field kinds: the world's drawn passage).
+Otherwise the generator draws again from the same seeded stream (deterministic); after
+`MAX_TRIES` it raises WorldGenError.
 
 Seed spaces: training (`--world random`, env.py) draws world seeds from `TRAIN_SEEDS`; the
-held-out test set (`sguide worlds generate --held-out`, common/sim/worlds/heldout/) comes
+held-out test sets (`sguide worlds generate --held-out`, common/sim/worlds/heldout*/) come
 from `HELD_OUT_SEEDS`. The two ranges are disjoint, so training never draws a test world.
 """
 
@@ -27,13 +38,24 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from sguide.common.sim.occupancy import CELL, passage_radius, world_problems
+from sguide.common.config import CLASSIC_WORLD_KINDS, FIELD_WORLD_KINDS, WORLD_KINDS
+from sguide.common.sim.occupancy import (
+    CELL,
+    flood_fill,
+    goal_cells,
+    occupancy,
+    passage_radius,
+    world_problems,
+)
 from sguide.common.sim.world import ROBOT_RADIUS, Box, World
 
 TRAIN_SEEDS = (0, 2**31)  # [low, high) of world seeds `--world random` trains on
 HELD_OUT_SEEDS = (2**31, 2**32)  # the held-out test set's world seeds; training never draws these
-KINDS = ("boxes", "rooms", "corridor", "aisles")
+CLASSIC_KINDS, FIELD_KINDS, KINDS = CLASSIC_WORLD_KINDS, FIELD_WORLD_KINDS, WORLD_KINDS
 MAX_TRIES = 200
+FIELD_CROSSING = 0.7  # share of "field" worlds whose goals lie beyond the field
+MAX_CARVES = 12  # passes of removing clutter that cuts goals off, before a redraw
+CARVE_PER_PASS = 4  # cut-off places opened per pass
 WALL = 0.1  # interior wall thickness, m
 ROOM_MIN = 2.0  # narrowest room, m
 
@@ -58,6 +80,13 @@ class GenParams:
     goal_clearance: float = 0.3  # goals.clearance of every generated world
     exclude_center: float = 1.0  # goals.exclude_center of every generated world
     min_goal_area: float = 2.0  # m² of allowed goal positions a world must offer
+    field_density_min: float = 0.3  # field obstacles per m² drawn in [min, max] per world
+    field_density_max: float = 2.5
+    field_obstacle_min: float = 0.1  # field obstacle side lengths drawn in [min, max]
+    field_obstacle_max: float = 0.4
+    field_passage_min: float = 4 * ROBOT_RADIUS  # a field's way through: 2 robot diameters up
+    field_passage_max: float = 1.2
+    field_spacing: float = 0.1  # the least gap between two field obstacles' discs, m
 
     def check(self) -> None:
         """Raise WorldGenError naming the first parameter out of range."""
@@ -103,6 +132,24 @@ class GenParams:
             raise fail(
                 "min_goal_area", f"must be in [0, arena_min² / 4 = {self.arena_min**2 / 4:g}] m²"
             )
+        if not 0.05 <= self.field_density_min <= 3.0:
+            raise fail("field_density_min", "must be in [0.05, 3] obstacles per m²")
+        if not self.field_density_min <= self.field_density_max <= 3.0:
+            raise fail("field_density_max", "must be in [field_density_min, 3] obstacles per m²")
+        if not 0.05 <= self.field_obstacle_min <= self.field_obstacle_max:
+            raise fail("field_obstacle_min", "must be in [0.05, field_obstacle_max] m")
+        if self.field_obstacle_max > 1.0:
+            raise fail("field_obstacle_max", "must be <= 1.0 m (larger obstacles are boxes)")
+        if self.field_passage_min < smallest_door:
+            raise fail(
+                "field_passage_min",
+                f"must be >= 2 x robot radius ({ROBOT_RADIUS}) + clearance ({self.clearance:g}) "
+                f"+ 2 grid cells ({CELL:g}) = {smallest_door:.3f} m",
+            )
+        if not self.field_passage_min <= self.field_passage_max <= 2.0:
+            raise fail("field_passage_max", "must be in [field_passage_min, 2] m")
+        if not 0.0 <= self.field_spacing <= 1.0:
+            raise fail("field_spacing", "must be in [0, 1] m")
 
 
 @dataclass(frozen=True)
@@ -122,19 +169,33 @@ class Generated:
     seed: int
     kind: str
     doorways: tuple[Doorway, ...] = ()
+    passage: float = 0.0  # the narrowest gap its goals are reachable through, m
+    field: tuple[float, float, float, float] | None = None  # the cluttered rectangle
+    field_density: float = 0.0  # field obstacles per m² there, as placed (carving included)
 
 
 class _Draft:
-    """A world under construction: arena half extents, boxes, doorways, free discs."""
+    """A world under construction: arena half extents, boxes, doorways, free discs; for a
+    field, its start, goal area, and the way kept through it."""
 
     def __init__(self, rng: np.random.Generator, p: GenParams, hx: float, hy: float) -> None:
         self.rng, self.p, self.hx, self.hy = rng, p, hx, hy
         self.boxes: list[Box] = []
         self.doorways: list[Doorway] = []
+        self.start = (0.0, 0.0)
+        self.goal_area: tuple[float, float, float, float] | None = None
+        self.exclude_center = p.exclude_center
+        self.passage = 2 * passage_radius(p.clearance)  # what the validity check asks for
+        self.removable = 0  # boxes from this index on are field clutter (carve may drop them)
+        self.field_rect: tuple[float, float, float, float] | None = None
         # Discs no box may enter: around the start, so the robot can turn there.
         self.keep_free: list[tuple[float, float, float]] = [
             (0.0, 0.0, passage_radius(p.clearance) + 0.3)
         ]
+
+    def move_start(self, x: float, y: float) -> None:
+        self.start = (x, y)
+        self.keep_free[0] = (x, y, self.keep_free[0][2])
 
     def wall(self, axis: str, at: float, lo: float, hi: float) -> None:
         """A wall along `axis` at the other coordinate `at`, from `lo` to `hi`."""
@@ -180,24 +241,109 @@ class _Draft:
                     self.boxes.append(box)
                     break
 
+    def field(
+        self,
+        rect: tuple[float, float, float, float],
+        density_scale: float = 1.0,
+        lane_to: tuple[float, float] | None = None,
+    ) -> None:
+        """Clutter `rect` (x0, y0, x1, y1) with small posts and boxes of any yaw, at a density
+        drawn from the field range (× `density_scale`), off the free discs and the boxes
+        already placed. With `lane_to`, no obstacle comes within half this world's passage
+        (+ a cell) of a random lane from the start to that point: the way kept through."""
+        p, rng = self.p, self.rng
+        self.passage = float(rng.uniform(p.field_passage_min, p.field_passage_max))
+        x0, y0, x1, y1 = rect
+        self.field_rect = rect
+        density = float(rng.uniform(p.field_density_min, p.field_density_max)) * density_scale
+        count = int(round(density * (x1 - x0) * (y1 - y0)))
+        lane = self._lane(lane_to, rect) if lane_to is not None else None
+        lane_keep = self.passage / 2 + CELL
+        fixed = list(self.boxes)
+        self.removable = len(self.boxes)
+        centres = np.zeros((count, 2))
+        radii = np.zeros(count)
+        placed = 0
+        for _ in range(count):
+            for _ in range(30):
+                if rng.random() < 0.5:  # a post: square, thin
+                    side = float(rng.uniform(p.field_obstacle_min, min(0.2, p.field_obstacle_max)))
+                    size = (side, side)
+                else:
+                    size = (
+                        float(rng.uniform(p.field_obstacle_min, p.field_obstacle_max)),
+                        float(rng.uniform(p.field_obstacle_min, p.field_obstacle_max)),
+                    )
+                box = Box(
+                    center=(float(rng.uniform(x0, x1)), float(rng.uniform(y0, y1))),
+                    size=size,
+                    yaw=float(rng.uniform(0.0, math.pi)),
+                )
+                r = math.hypot(*size) / 2
+                cx, cy = box.center
+                if not all(abs(x) <= self.hx and abs(y) <= self.hy for x, y in box.corners()):
+                    continue
+                gaps = np.hypot(*(centres[:placed] - box.center).T) - radii[:placed] - r
+                if placed and gaps.min() < p.field_spacing:
+                    continue
+                if any(b.distance(cx, cy) - r < p.field_spacing for b in fixed):
+                    continue
+                if any(box.distance(x, y) < k for x, y, k in self.keep_free):
+                    continue
+                if lane is not None and _polyline_distance(lane, cx, cy) - r < lane_keep:
+                    continue
+                self.boxes.append(box)
+                centres[placed], radii[placed] = box.center, r
+                placed += 1
+                break
+
+    def _lane(self, to: tuple[float, float], rect: tuple[float, float, float, float]) -> np.ndarray:
+        """A random walk in y from the start across the field's x extent to `to`."""
+        x0, y0, x1, y1 = rect
+        half = self.passage / 2 + CELL + 0.1
+        lo, hi = max(y0, -self.hy) + half, min(y1, self.hy) - half
+        points = [self.start]
+        y = float(np.clip(self.start[1], lo, hi))
+        for x in np.arange(x0, x1, 0.8):
+            y = float(np.clip(y + self.rng.normal(0.0, 0.7), lo, hi))
+            points.append((float(x), y))
+        points.append(to)
+        return np.array(points)
+
     def world(self, name: str) -> World:
         """The draft as a World, lengths rounded to millimetres (tidy files; checked after)."""
         p = self.p
         boxes = tuple(
             Box(center=_mm(b.center), size=_mm(b.size), yaw=round(b.yaw, 4)) for b in self.boxes
         )
+        area = None
+        if self.goal_area is not None:
+            area = tuple(round(v, 3) for v in self.goal_area)
         return World(
             name=name,
             source=f"<generated {name}>",
             # Rounded up, with 2 mm to spare, so rounded boxes stay inside the walls.
             arena_size=(_mm_up(2 * self.hx), _mm_up(2 * self.hy)),
             boxes=boxes,
-            start=(0.0, 0.0),
+            start=_mm(self.start),
             start_yaw=None,
-            exclude_center=p.exclude_center,
-            clearance=p.goal_clearance,
+            exclude_center=self.exclude_center,
+            # A goal must be a place the robot fits through this world's narrowest way (a
+            # cell to spare: the check reads cell centres).
+            clearance=max(p.goal_clearance, round(self.passage / 2 + CELL, 3)),
             sensor="laser",
+            goal_area=area,
         )
+
+
+def _polyline_distance(points: np.ndarray, x: float, y: float) -> float:
+    """Distance from (x, y) to the polyline through `points`."""
+    a, b = points[:-1], points[1:]
+    ab = b - a
+    length2 = np.maximum((ab**2).sum(1), 1e-12)
+    t = np.clip(((x - a[:, 0]) * ab[:, 0] + (y - a[:, 1]) * ab[:, 1]) / length2, 0, 1)
+    px, py = a[:, 0] + t * ab[:, 0], a[:, 1] + t * ab[:, 1]
+    return float(np.hypot(px - x, py - y).min())
 
 
 def _mm(pair: tuple[float, float]) -> tuple[float, float]:
@@ -236,7 +382,7 @@ def _splits(rng: np.random.Generator, half: float, keep_out: float) -> list[floa
     return []
 
 
-def _rooms(rng: np.random.Generator, p: GenParams) -> _Draft:
+def _rooms(rng: np.random.Generator, p: GenParams, furniture: bool = True) -> _Draft:
     draft = _Draft(rng, p, *_arena(rng, p))
     keep_out = draft.keep_free[0][2] + WALL
     xs = _splits(rng, draft.hx, keep_out)
@@ -254,7 +400,8 @@ def _rooms(rng: np.random.Generator, p: GenParams) -> _Draft:
         edges = [-draft.hx, *xs, draft.hx]
         for lo, hi in zip(edges, edges[1:], strict=False):
             draft.wall_with_door("x", y, lo, hi)
-    draft.scatter(int(rng.integers(0, p.max_boxes // 2 + 1)))
+    if furniture:
+        draft.scatter(int(rng.integers(0, p.max_boxes // 2 + 1)))
     return draft
 
 
@@ -314,6 +461,50 @@ def _maybe_turned(rng: np.random.Generator, draft: _Draft) -> _Draft:
             Box(center=(b.center[1], b.center[0]), size=(b.size[1], b.size[0]), yaw=-b.yaw)
             for b in draft.boxes
         ]
+        draft.move_start(draft.start[1], draft.start[0])
+        if draft.goal_area is not None:
+            x0, y0, x1, y1 = draft.goal_area
+            draft.goal_area = (y0, x0, y1, x1)
+        if draft.field_rect is not None:
+            x0, y0, x1, y1 = draft.field_rect
+            draft.field_rect = (y0, x0, y1, x1)
+    return draft
+
+
+def _field(rng: np.random.Generator, p: GenParams) -> _Draft:
+    """Start near the west wall; the field across the arena; goals beyond it (crossing) or
+    anywhere east of the start, inside the field too."""
+    hx = (float(rng.uniform(p.arena_min, p.arena_max)) + 2.0) / 2  # room to cross in
+    hy = max(float(rng.uniform(p.arena_min, p.arena_max)) - 1.0, 3.0) / 2
+    draft = _Draft(rng, p, hx, hy)
+    draft.exclude_center = 0.0
+    sx = -hx + float(rng.uniform(0.6, 1.0))
+    draft.move_start(sx, float(rng.uniform(-hy + 0.8, hy - 0.8)))
+    x0 = sx + float(rng.uniform(0.8, 1.3))
+    crossing = rng.random() < FIELD_CROSSING
+    if crossing:
+        x1 = hx - float(rng.uniform(1.2, 2.0))
+        draft.goal_area = (x1 + 0.3, -hy, hx, hy)
+    else:  # goals inside the field: sparser, so fewer goals are cut off in pockets
+        x1 = hx - float(rng.uniform(0.2, 0.8))
+        draft.goal_area = (x0 - 0.5, -hy, hx, hy)
+    lane_to = (hx - 0.6, float(rng.uniform(-hy + 0.8, hy - 0.8)))
+    draft.field((x0, -hy, x1, hy), density_scale=1.0 if crossing else 0.6, lane_to=lane_to)
+    return _maybe_turned(rng, draft)
+
+
+def _field_rooms(rng: np.random.Generator, p: GenParams) -> _Draft:
+    """Rooms joined by doorways, clutter in them (at a lower density: rooms are small)."""
+    draft = _rooms(rng, p, furniture=False)
+    draft.field((-draft.hx, -draft.hy, draft.hx, draft.hy), density_scale=0.6)
+    return draft
+
+
+def _field_aisles(rng: np.random.Generator, p: GenParams) -> _Draft:
+    """Shelf rows, clutter in the aisles between them."""
+    draft = _aisles(rng, p)
+    # Aisles are 1-2 m wide: a little clutter already narrows most of them.
+    draft.field((-draft.hx, -draft.hy, draft.hx, draft.hy), density_scale=0.3)
     return draft
 
 
@@ -322,7 +513,45 @@ _LAYOUTS: dict[str, Callable[[np.random.Generator, GenParams], _Draft]] = {
     "rooms": _rooms,
     "corridor": _corridor,
     "aisles": _aisles,
+    "field": _field,
+    "field-rooms": _field_rooms,
+    "field-aisles": _field_aisles,
 }
+
+
+def _carve(draft: _Draft, name: str) -> World:
+    """The draft's world with field obstacles removed, nearest first, where they cut goals
+    off from the start through gaps of the draft's passage (at most MAX_CARVES)."""
+    need = draft.passage / 2
+    world = draft.world(name)
+    for _ in range(MAX_CARVES):
+        grid = occupancy(world)
+        reached = flood_fill(grid.distance >= need, grid.cell_of(*world.start))
+        if not reached.any():
+            return world
+        rows, cols = np.nonzero(goal_cells(world, grid) & ~reached)
+        if not len(rows):
+            return world
+        # Cut-off goal cells, nearest the start first, each at least a metre from those
+        # taken before (up to CARVE_PER_PASS); drop the clutter nearest to each.
+        xs, ys = grid.xs[cols], grid.ys[rows]
+        order = np.argsort(np.hypot(xs - world.start[0], ys - world.start[1]), kind="stable")
+        picked: list[tuple[float, float]] = []
+        for i in order:
+            if all(math.hypot(xs[i] - x, ys[i] - y) >= 1.0 for x, y in picked):
+                picked.append((float(xs[i]), float(ys[i])))
+                if len(picked) == CARVE_PER_PASS:
+                    break
+        drop = set()
+        for x, y in picked:
+            clutter = [j for j in range(draft.removable, len(draft.boxes)) if j not in drop]
+            if clutter:
+                drop.add(min(clutter, key=lambda j: world.boxes[j].distance(x, y)))
+        if not drop:
+            return world
+        draft.boxes = [b for j, b in enumerate(draft.boxes) if j not in drop]
+        world = draft.world(name)
+    return world
 
 
 def generate_world(seed: int, params: GenParams | None = None) -> Generated:
@@ -337,10 +566,23 @@ def generate_world(seed: int, params: GenParams | None = None) -> Generated:
     for _ in range(MAX_TRIES):
         kind = p.kinds[int(rng.integers(len(p.kinds)))]
         draft = _LAYOUTS[kind](rng, p)
-        world = draft.world(name)
-        last = world_problems(world, p.clearance, p.min_goal_area)
+        world = _carve(draft, name) if kind in FIELD_KINDS else draft.world(name)
+        clearance = draft.passage - 2 * ROBOT_RADIUS
+        last = world_problems(world, clearance, p.min_goal_area)
         if not last:
-            return Generated(world=world, seed=int(seed), kind=kind, doorways=tuple(draft.doorways))
+            field, density = draft.field_rect, 0.0
+            if field is not None:
+                area = (field[2] - field[0]) * (field[3] - field[1])
+                density = (len(world.boxes) - draft.removable) / area
+            return Generated(
+                world=world,
+                seed=int(seed),
+                kind=kind,
+                doorways=tuple(draft.doorways),
+                passage=draft.passage,
+                field=field,
+                field_density=density,
+            )
     raise WorldGenError(
         f"seed {seed}: no valid world in {MAX_TRIES} draws with these parameters "
         f"(last problem: {last[0]}); widen the arena or lower max_boxes / min_goal_area"
@@ -362,3 +604,8 @@ def world_seeds(seed: int, count: int, held_out: bool = False) -> list[int]:
 def draw_training_world(rng: np.random.Generator, params: GenParams | None = None) -> Generated:
     """A world from the training seed space, its seed drawn from `rng` (`--world random`)."""
     return generate_world(int(rng.integers(*TRAIN_SEEDS)), params)
+
+
+def params_for(kinds: list[str] | tuple[str, ...]) -> GenParams:
+    """The generator's defaults drawing only `kinds` (sim.world_kinds)."""
+    return GenParams(kinds=tuple(kinds))

@@ -43,8 +43,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="write N generated world files",
         description=(
             "Write COUNT seeded world files (kinds: boxes, rooms with doorways, corridor with "
-            "pillars, warehouse aisles) into DIR. Each is kept only if the start and every "
-            "goal are reachable through gaps >= 2 x robot radius + clearance (a flood fill). "
+            "pillars, warehouse aisles; field: many small posts and boxes, from sparse to "
+            "dense, mostly crossed from one side to the other; field-rooms, field-aisles: "
+            "rooms or aisles cluttered with them) into DIR. Each is kept only if the start "
+            "and every goal are reachable through gaps >= 2 x robot radius + clearance (for "
+            "field kinds: the world's way through, drawn in [field-passage-min, "
+            "field-passage-max]; a flood fill). "
             f"World seeds are drawn by --seed from the training space {TRAIN_SEEDS} or, with "
             f"--held-out, from the held-out space {HELD_OUT_SEEDS} that --world random never "
             "draws. Same arguments, same files."
@@ -57,7 +61,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--held-out", action="store_true", help="draw from the held-out seed space (test sets)"
     )
     g.add_argument(
-        "--kinds", default=",".join(d.kinds), help=f"comma list of {', '.join(KINDS)} (default all)"
+        "--kinds",
+        "--kind",
+        default=",".join(d.kinds),
+        help=f"comma list of {', '.join(KINDS)} (default all)",
     )
     for f in fields(GenParams):
         if f.name == "kinds":

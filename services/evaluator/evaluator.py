@@ -82,7 +82,7 @@ class PolicyEvaluator:
     def __init__(self, cfg: Config, run_dir: Path, viz: Viz) -> None:
         from sguide.common.sim import TurtlebotEnv, sample_goal_set
         from sguide.common.sim.world import RANDOM_WORLD
-        from sguide.common.sim.worldgen import generate_world, world_seeds
+        from sguide.common.sim.worldgen import generate_world, params_for, world_seeds
 
         self.cfg, self.viz = cfg, viz
         self.run_dir = Path(run_dir)
@@ -99,7 +99,8 @@ class PolicyEvaluator:
         worlds = [self.env.unwrapped.world]
         if cfg.sim.world == RANDOM_WORLD:
             seeds = world_seeds(cfg.train.eval_seed, EVAL_WORLDS)
-            worlds = [generate_world(s).world for s in seeds]
+            kinds = params_for(cfg.sim.world_kinds)
+            worlds = [generate_world(s, kinds).world for s in seeds]
         per_world = -(-cfg.train.eval_episodes // len(worlds))
         self.sets = [
             (w, sample_goal_set(w, per_world, cfg.train.eval_seed + i))
