@@ -40,9 +40,16 @@ def save_policy_file(
 
 
 def read_policy_file(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    path = Path(path)
+    """A policy file's weights and metadata; `path` may also name a shipped policy
+    (common/policies: e.g. "generalist"), checked against its model card."""
+    from sguide.common.policies import resolve_policy, shipped_names
+
+    path = resolve_policy(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: policy file not found")
+        shipped = ", ".join(shipped_names()) or "none"
+        raise FileNotFoundError(
+            f"{path}: policy file not found (a shipped policy's name also works: {shipped})"
+        )
     try:
         weights, meta = tensorfile.loads(path.read_bytes(), str(path))
     except tensorfile.TensorFileError as e:

@@ -40,6 +40,10 @@ PACKAGE_DIRS: dict[str, str] = SETUPTOOLS["package-dir"]  # import name -> folde
 # Files the code reads at run time, by the contract (folder in the checkout, glob).
 PACKAGE_DATA = [
     ("common/sim/worlds", "*.toml"),
+    ("common/sim/worlds/heldout", "*.toml"),
+    ("common/sim/worlds/heldout-field", "*.toml"),
+    ("common/policies", "*.safetensors"),
+    ("common/policies", "*.md"),
     ("deploy", "supervisord.conf.template"),
     ("deploy/systemd", "*"),
     ("deploy/zenoh", "*.toml"),

@@ -1,7 +1,8 @@
 """`sguide bench env`: simulator env steps per second beside its pybullet floor.
 
-Two cases, one core each (pybullet DIRECT is single-threaded; rays use numThreads=1):
-- stage: laser world, kinematic motion;
+Three cases, one core each (pybullet DIRECT is single-threaded; rays use numThreads=1):
+- stage: laser world, kinematic motion, the default sector laser (sim.laser_rays per beam);
+- stage_one_ray: the same with one ray per beam (the paper's laser), the sector laser's cost;
 - gazebo: depth world, wheels motion.
 The env runs random (uniform, pre-drawn) actions, resets included as they happen. The floor
 replays the very same pybullet calls, in a separate client of the same world, with no env
@@ -172,8 +173,10 @@ def _floor_gazebo(env: TurtlebotEnv, trace: list) -> float:
         p.disconnect(physicsClientId=client)
 
 
-def bench_case(name: str, world: str, floor, steps: int, repeats: int, seed: int) -> dict:
-    env = TurtlebotEnv(world=world, config=SimConfig())
+def bench_case(
+    name: str, world: str, floor, steps: int, repeats: int, seed: int, config: SimConfig
+) -> dict:
+    env = TurtlebotEnv(world=world, config=config)
     try:
         actions = _actions(env, steps, seed)
         trace: list = []
@@ -204,7 +207,9 @@ def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(
         prog="sguide bench env",
         description=__doc__.split("\n\n")[0],
-        epilog='Last line: {"stage": {steps_per_s, floor_steps_per_s, ratio_to_floor}, "gazebo": {...}}',
+        epilog='Last line: {"stage": {steps_per_s, floor_steps_per_s, ratio_to_floor}, '
+        '"stage_one_ray": {...}, "sector_laser": {rays_per_beam, cost_vs_one_ray, '
+        'ratio_to_one_ray_floor}, "gazebo": {...}}',
     )
     parser.add_argument(
         "--steps", type=int, default=5000, help="env steps per repeat, stage world (default 5000)"
@@ -223,10 +228,27 @@ def main(argv: list[str]) -> int:
     gazebo_steps = args.gazebo_steps if args.gazebo_steps is not None else max(1, args.steps // 5)
     if args.steps < 1 or gazebo_steps < 1 or args.repeats < 1:
         parser.error("--steps, --gazebo-steps and --repeats must be >= 1")
+    default, one_ray = SimConfig(), SimConfig(laser_rays=1)
+    stage = bench_case("stage", "stage", _floor_stage, args.steps, args.repeats, args.seed, default)
+    # The same world with one ray per beam (the paper's laser): what the sector laser costs.
+    single = bench_case(
+        "stage, one ray per beam", "stage", _floor_stage, args.steps, args.repeats, args.seed, one_ray
+    )
+    sector = {
+        "rays_per_beam": default.laser_rays,
+        "cost_vs_one_ray": round(single["steps_per_s"] / stage["steps_per_s"], 3),
+        "ratio_to_one_ray_floor": round(single["floor_steps_per_s"] / stage["steps_per_s"], 3),
+    }
+    print(
+        f"sector laser ({default.laser_rays} rays per beam): {sector['cost_vs_one_ray']:.2f}x the "
+        f"one-ray env's step time, {sector['ratio_to_one_ray_floor']:.2f}x the one-ray floor"
+    )
     result = {
-        "stage": bench_case("stage", "stage", _floor_stage, args.steps, args.repeats, args.seed),
+        "stage": stage,
+        "stage_one_ray": single,
+        "sector_laser": sector,
         "gazebo": bench_case(
-            "gazebo", "gazebo", _floor_gazebo, gazebo_steps, args.repeats, args.seed
+            "gazebo", "gazebo", _floor_gazebo, gazebo_steps, args.repeats, args.seed, default
         ),
     }
     print(json.dumps(result))
