@@ -27,6 +27,7 @@ ROOT = Path(__file__).resolve().parent.parent
 RUNS, RESULTS = ROOT / "runs" / "clutter", ROOT / "results" / "clutter"
 SGUIDE = [sys.executable, "-m", "sguide.cli"]
 GOAL_SEED = 777
+EPISODES_OUT = False  # sguide eval --episodes-out (per-episode lines), once eval has it
 STEPS = 300_000
 
 # Evaluation sets: name -> (--world, episodes per world).
@@ -48,6 +49,8 @@ VARIANTS: dict[str, list[str]] = {
     "old": ["--set", "sim.world_kinds=boxes,rooms,corridor,aisles", "--set", "sim.laser_rays=1"],
     "rays1": ["--set", "sim.laser_rays=1"],
     "classic": ["--set", "sim.world_kinds=boxes,rooms,corridor,aisles"],
+    "margin10": ["--set", "sim.train_crash_margin=0.10"],
+    "steps600k": ["steps=600000"],
 }
 
 
@@ -63,6 +66,34 @@ def flags_of(variant: str) -> tuple[list[str], int]:
 
 def log(msg: str) -> None:
     print(time.strftime("%H:%M:%S"), msg, flush=True)
+
+
+def evaluate(out: Path, who: list[str], name: str) -> None:
+    """Every SUITE set not yet in `out`: `sguide eval <who>` into out/<set>.json."""
+    for set_name, (world, episodes) in SUITE.items():
+        target = out / f"{set_name}.json"
+        if target.is_file():
+            continue
+        cmd = [*SGUIDE, "eval", *who, "--world", world]
+        cmd += ["--episodes", str(episodes), "--seed", str(GOAL_SEED)]
+        cmd += ["--episodes-out", str(out / f"{set_name}.jsonl")] if EPISODES_OUT else []
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
+        if r.returncode != 0 or not lines:
+            log(f"{name}: eval {set_name} failed: {r.stderr[-500:]}")
+            continue
+        result = json.loads(lines[-1])
+        tmp = target.with_suffix(".tmp")
+        tmp.write_text(json.dumps(result, indent=1))
+        tmp.replace(target)
+        rates = f"success {result['success_rate']:.3f} crash {result['crash_rate']:.3f}"
+        log(f"{name}: {set_name} {rates}")
+
+
+def run_baseline(controller: str) -> None:
+    out = RESULTS / "baselines" / controller
+    out.mkdir(parents=True, exist_ok=True)
+    evaluate(out, ["--controller", controller], controller)
 
 
 def run_one(variant: str, seed: int) -> None:
@@ -86,24 +117,7 @@ def run_one(variant: str, seed: int) -> None:
     shutil.copy2(run / "policy.safetensors", out / "policy.safetensors")
     if (run / "eval.csv").is_file():
         shutil.copy2(run / "eval.csv", out / "eval.csv")
-    for set_name, (world, episodes) in SUITE.items():
-        target = out / f"{set_name}.json"
-        if target.is_file():
-            continue
-        cmd = [*SGUIDE, "eval", "--policy", str(out / "policy.safetensors"), "--world", world]
-        cmd += ["--episodes", str(episodes), "--seed", str(GOAL_SEED)]
-        r = subprocess.run(cmd, capture_output=True, text=True)
-        lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
-        if r.returncode != 0 or not lines:
-            log(f"{name}: eval {set_name} failed: {r.stderr[-500:]}")
-            continue
-        result = json.loads(lines[-1])
-        tmp = target.with_suffix(".tmp")
-        tmp.write_text(json.dumps(result, indent=1))
-        tmp.replace(target)
-        log(
-            f"{name}: {set_name} success {result['success_rate']:.3f} crash {result['crash_rate']:.3f}"
-        )
+    evaluate(out, ["--policy", str(out / "policy.safetensors")], name)
 
 
 def table(variants: list[str], seeds: list[int]) -> str:
@@ -137,8 +151,8 @@ def table(variants: list[str], seeds: list[int]) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("action", choices=["run", "table"])
-    ap.add_argument("--variants", required=True)
+    ap.add_argument("action", choices=["run", "table", "baselines"])
+    ap.add_argument("--variants", default="default")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--jobs", type=int, default=2)
     args = ap.parse_args()
@@ -149,6 +163,10 @@ def main() -> None:
     seeds = [int(s) for s in args.seeds.split(",")]
     if args.action == "table":
         print(table(variants, seeds))
+        return
+    if args.action == "baselines":
+        with ThreadPoolExecutor(args.jobs) as pool:
+            list(pool.map(run_baseline, ["movebase", "oracle"]))
         return
     jobs = [(v, s) for s in seeds for v in variants]
     with ThreadPoolExecutor(args.jobs) as pool:

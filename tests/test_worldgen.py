@@ -413,11 +413,14 @@ def test_field_worlds_are_seeded_and_every_goal_is_reachable_through_their_passa
         for _ in range(30):
             gx, gy = sample_goal(w, rng)
             assert w.is_goal_allowed(gx, gy) and reached[grid.cell_of(gx, gy)], (seed, gx, gy)
-        # The clutter: small obstacles of 0.1-0.4 m sides, at any yaw.
+        # The clutter: small obstacles of 0.1-0.4 m sides, or 3-7 cm legs of chairs and
+        # tables, at any yaw.
         clutter = [b for b in w.boxes if max(b.size) <= params.field_obstacle_max + 1e-3]
-        assert len(clutter) >= 5
-        assert all(min(b.size) >= params.field_obstacle_min - 1e-3 for b in clutter)
-        assert len({round(b.yaw, 2) for b in clutter}) > len(clutter) // 2
+        assert len(clutter) >= (5 if kind == "field" else 2)  # aisles: a little clutter
+        for b in clutter:
+            leg = 0.03 - 1e-3 <= b.size[0] == b.size[1] <= 0.07 + 1e-3
+            assert leg or min(b.size) >= params.field_obstacle_min - 1e-3, b
+        assert len({round(b.yaw, 2) for b in clutter}) > len(clutter) // 8
 
 
 def test_field_crossing_puts_the_goals_beyond_the_field_and_density_follows_its_range():
@@ -435,8 +438,9 @@ def test_field_crossing_puts_the_goals_beyond_the_field_and_density_follows_its_
             crossings += 1  # every goal beyond the field: crossing it is the task
         assert 0.6 * 0.3 * 0.8 <= g.field_density <= 2.5 + 0.05
     assert crossings >= 5
-    dense = GenParams(kinds=("field",), field_density_min=2.0, field_density_max=2.0)
-    sparse = GenParams(kinds=("field",), field_density_min=0.3, field_density_max=0.3)
+    clutter = GenParams(kinds=("field",), field_forest=0.0)
+    dense = replace(clutter, field_density_min=2.0, field_density_max=2.0)
+    sparse = replace(clutter, field_density_min=0.3, field_density_max=0.3)
     for seed in range(4):
         d, s = generate_world(seed, dense), generate_world(seed, sparse)
         assert d.field_density > 3 * s.field_density
@@ -453,6 +457,8 @@ def test_field_crossing_puts_the_goals_beyond_the_field_and_density_follows_its_
         ({"field_passage_min": 0.4}, "field_passage_min"),
         ({"field_passage_max": 0.5}, "field_passage_max"),
         ({"field_spacing": -0.1}, "field_spacing"),
+        ({"field_furniture": 1.5}, "field_furniture"),
+        ({"field_forest": -0.5}, "field_forest"),
     ],
 )
 def test_field_parameters_out_of_range_are_refused_by_name(change, name):

@@ -30,7 +30,9 @@ class ShippedPolicyError(ValueError):
 
 def shipped_names() -> list[str]:
     """The names of the shipped policies (a card and a file each)."""
-    return sorted(p.stem for p in POLICIES_DIR.glob("*.md") if p.with_suffix(".safetensors").is_file())
+    return sorted(
+        p.stem for p in POLICIES_DIR.glob("*.md") if p.with_suffix(".safetensors").is_file()
+    )
 
 
 def card_path(name: str) -> Path:

@@ -8,9 +8,11 @@ format (world.py):
   a doorway, so all rooms connect; some furniture;
 - "corridor": a long narrow arena with pillars on alternate sides;
 - "aisles": rows of shelves (long boxes) with aisles between them and cross-aisles;
-- "field": a field of many small obstacles (posts and boxes of 0.1–0.4 m at any yaw, from
-  sparse to dense) across the arena; mostly the start on one side and the goals beyond the
-  field on the other (crossing it is the task), otherwise goals anywhere, inside it too;
+- "field": a field of many small obstacles (posts and boxes of 0.1–0.4 m at any yaw, some
+  chairs and tables as four thin legs; from sparse to dense; a forest with every gap wide
+  enough, or clutter with one way kept through it) across the arena; mostly the start on one
+  side and the goals beyond the field on the other (crossing it is the task), otherwise
+  goals anywhere, inside it too;
 - "field-rooms", "field-aisles": rooms or aisles with such a field of clutter in them.
 
 The first four start at the origin; field worlds start near one end of the arena. A field
@@ -86,7 +88,9 @@ class GenParams:
     field_obstacle_max: float = 0.4
     field_passage_min: float = 4 * ROBOT_RADIUS  # a field's way through: 2 robot diameters up
     field_passage_max: float = 1.2
-    field_spacing: float = 0.1  # the least gap between two field obstacles' discs, m
+    field_spacing: float = 0.1  # the least gap between two clutter pieces' discs, m
+    field_furniture: float = 0.2  # share of field pieces that are chairs or tables (4 legs)
+    field_forest: float = 0.5  # share of fields whose every gap is at least the passage
 
     def check(self) -> None:
         """Raise WorldGenError naming the first parameter out of range."""
@@ -150,6 +154,10 @@ class GenParams:
             raise fail("field_passage_max", "must be in [field_passage_min, 2] m")
         if not 0.0 <= self.field_spacing <= 1.0:
             raise fail("field_spacing", "must be in [0, 1] m")
+        if not 0.0 <= self.field_furniture <= 1.0:
+            raise fail("field_furniture", "must be in [0, 1]")
+        if not 0.0 <= self.field_forest <= 1.0:
+            raise fail("field_forest", "must be in [0, 1]")
 
 
 @dataclass(frozen=True)
@@ -171,7 +179,7 @@ class Generated:
     doorways: tuple[Doorway, ...] = ()
     passage: float = 0.0  # the narrowest gap its goals are reachable through, m
     field: tuple[float, float, float, float] | None = None  # the cluttered rectangle
-    field_density: float = 0.0  # field obstacles per m² there, as placed (carving included)
+    field_density: float = 0.0  # clutter pieces per m² there, as placed (before carving)
 
 
 class _Draft:
@@ -188,6 +196,7 @@ class _Draft:
         self.passage = 2 * passage_radius(p.clearance)  # what the validity check asks for
         self.removable = 0  # boxes from this index on are field clutter (carve may drop them)
         self.field_rect: tuple[float, float, float, float] | None = None
+        self.pieces = 0  # clutter pieces placed (a chair or a table is one piece of 4 legs)
         # Discs no box may enter: around the start, so the robot can turn there.
         self.keep_free: list[tuple[float, float, float]] = [
             (0.0, 0.0, passage_radius(p.clearance) + 0.3)
@@ -247,17 +256,22 @@ class _Draft:
         density_scale: float = 1.0,
         lane_to: tuple[float, float] | None = None,
     ) -> None:
-        """Clutter `rect` (x0, y0, x1, y1) with small posts and boxes of any yaw, at a density
-        drawn from the field range (× `density_scale`), off the free discs and the boxes
-        already placed. With `lane_to`, no obstacle comes within half this world's passage
-        (+ a cell) of a random lane from the start to that point: the way kept through."""
+        """Clutter `rect` (x0, y0, x1, y1) with pieces at a density drawn from the field range
+        (× `density_scale`), off the free discs and the boxes already placed. A piece is a post
+        or a box of any yaw, or (a `field_furniture` share) a chair or a table: four thin legs.
+        A `field_forest` share of fields are a forest, every two pieces at least this world's
+        passage apart; the others are clutter, pieces `field_spacing` apart, and with `lane_to` none within
+        half the passage (+ a cell) of a random lane from the start to that point: the way
+        kept through."""
         p, rng = self.p, self.rng
         self.passage = float(rng.uniform(p.field_passage_min, p.field_passage_max))
         x0, y0, x1, y1 = rect
         self.field_rect = rect
         density = float(rng.uniform(p.field_density_min, p.field_density_max)) * density_scale
         count = int(round(density * (x1 - x0) * (y1 - y0)))
-        lane = self._lane(lane_to, rect) if lane_to is not None else None
+        forest = rng.random() < p.field_forest
+        spacing = self.passage + CELL if forest else p.field_spacing
+        lane = self._lane(lane_to, rect) if lane_to is not None and not forest else None
         lane_keep = self.passage / 2 + CELL
         fixed = list(self.boxes)
         self.removable = len(self.boxes)
@@ -266,36 +280,59 @@ class _Draft:
         placed = 0
         for _ in range(count):
             for _ in range(30):
-                if rng.random() < 0.5:  # a post: square, thin
-                    side = float(rng.uniform(p.field_obstacle_min, min(0.2, p.field_obstacle_max)))
-                    size = (side, side)
-                else:
-                    size = (
-                        float(rng.uniform(p.field_obstacle_min, p.field_obstacle_max)),
-                        float(rng.uniform(p.field_obstacle_min, p.field_obstacle_max)),
-                    )
-                box = Box(
-                    center=(float(rng.uniform(x0, x1)), float(rng.uniform(y0, y1))),
-                    size=size,
-                    yaw=float(rng.uniform(0.0, math.pi)),
-                )
-                r = math.hypot(*size) / 2
-                cx, cy = box.center
-                if not all(abs(x) <= self.hx and abs(y) <= self.hy for x, y in box.corners()):
+                centre = (float(rng.uniform(x0, x1)), float(rng.uniform(y0, y1)))
+                piece, r = self._piece(centre)
+                cx, cy = centre
+                corners = [c for b in piece for c in b.corners()]
+                if not all(abs(x) <= self.hx and abs(y) <= self.hy for x, y in corners):
                     continue
-                gaps = np.hypot(*(centres[:placed] - box.center).T) - radii[:placed] - r
-                if placed and gaps.min() < p.field_spacing:
+                gaps = np.hypot(*(centres[:placed] - centre).T) - radii[:placed] - r
+                if placed and gaps.min() < spacing:
                     continue
-                if any(b.distance(cx, cy) - r < p.field_spacing for b in fixed):
+                if any(b.distance(cx, cy) - r < spacing for b in fixed):
                     continue
-                if any(box.distance(x, y) < k for x, y, k in self.keep_free):
+                if any(math.hypot(cx - x, cy - y) - r < k for x, y, k in self.keep_free):
                     continue
                 if lane is not None and _polyline_distance(lane, cx, cy) - r < lane_keep:
                     continue
-                self.boxes.append(box)
-                centres[placed], radii[placed] = box.center, r
+                self.boxes.extend(piece)
+                centres[placed], radii[placed] = centre, r
                 placed += 1
                 break
+        self.pieces = placed
+
+    def _piece(self, centre: tuple[float, float]) -> tuple[list[Box], float]:
+        """One piece of clutter at `centre` and the radius of the disc that holds it."""
+        p, rng = self.p, self.rng
+        yaw = float(rng.uniform(0.0, math.pi))
+        kind = rng.random()
+        if kind < p.field_furniture:
+            if kind < p.field_furniture / 2:  # a chair: legs a seat's width apart
+                a = b = float(rng.uniform(0.38, 0.46))
+                leg = float(rng.uniform(0.03, 0.05))
+            else:  # a table, without its top: the robot may pass between its legs
+                a, b = float(rng.uniform(0.6, 1.4)), float(rng.uniform(0.5, 0.8))
+                leg = float(rng.uniform(0.04, 0.07))
+            c, s = math.cos(yaw), math.sin(yaw)
+            legs = [
+                Box(
+                    center=(centre[0] + c * px - s * py, centre[1] + s * px + c * py),
+                    size=(leg, leg),
+                    yaw=yaw,
+                )
+                for px in (-(a - leg) / 2, (a - leg) / 2)
+                for py in (-(b - leg) / 2, (b - leg) / 2)
+            ]
+            return legs, math.hypot(a, b) / 2
+        if kind < p.field_furniture + (1 - p.field_furniture) / 2:  # a post: square, thin
+            side = float(rng.uniform(p.field_obstacle_min, min(0.2, p.field_obstacle_max)))
+            size = (side, side)
+        else:
+            size = (
+                float(rng.uniform(p.field_obstacle_min, p.field_obstacle_max)),
+                float(rng.uniform(p.field_obstacle_min, p.field_obstacle_max)),
+            )
+        return [Box(center=centre, size=size, yaw=yaw)], math.hypot(*size) / 2
 
     def _lane(self, to: tuple[float, float], rect: tuple[float, float, float, float]) -> np.ndarray:
         """A random walk in y from the start across the field's x extent to `to`."""
@@ -573,7 +610,7 @@ def generate_world(seed: int, params: GenParams | None = None) -> Generated:
             field, density = draft.field_rect, 0.0
             if field is not None:
                 area = (field[2] - field[0]) * (field[3] - field[1])
-                density = (len(world.boxes) - draft.removable) / area
+                density = draft.pieces / area
             return Generated(
                 world=world,
                 seed=int(seed),

@@ -232,7 +232,13 @@ def main(argv: list[str]) -> int:
     stage = bench_case("stage", "stage", _floor_stage, args.steps, args.repeats, args.seed, default)
     # The same world with one ray per beam (the paper's laser): what the sector laser costs.
     single = bench_case(
-        "stage, one ray per beam", "stage", _floor_stage, args.steps, args.repeats, args.seed, one_ray
+        "stage, one ray per beam",
+        "stage",
+        _floor_stage,
+        args.steps,
+        args.repeats,
+        args.seed,
+        one_ray,
     )
     sector = {
         "rays_per_beam": default.laser_rays,
