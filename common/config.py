@@ -178,6 +178,14 @@ class SimConfig:
         "(RANDOM_WORLD_DEFAULTS).",
         check=in_range(0.0, 1.0, hi_open=True),
     )
+    train_margin_per_speed: float = _f(
+        0.0,
+        "Train with a crash margin that grows with speed: sim.train_crash_margin plus this many "
+        "seconds x the step's forward speed command, m (the way covered in that time), so the "
+        "policy learns to slow down where it passes close to obstacles. 0: a fixed margin. "
+        "Evaluation and the real robot count only contact.",
+        check=in_range(0.0, 2.0),
+    )
     progress_distance: str = _f(
         "euclidean",
         "The distance to the goal whose decrease Eq. 1 rewards: euclidean (the straight line, "
@@ -1016,6 +1024,7 @@ PRESETS: dict[str, list[str]] = {
         "ddpg.hidden=100",
         "ddpg.gamma=0.99",
         "sim.train_crash_margin=0.0",
+        "sim.train_margin_per_speed=0.0",
         "sim.laser_scale=linear",  # the paper's d/range - 0.5 on every world
         "sim.laser_rays=1",  # one ray per beam, as the paper's subsampled scan
         "ddpg.n_step=1",

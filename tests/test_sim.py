@@ -299,6 +299,29 @@ def test_a_crash_margin_ends_the_episode_that_far_from_the_face(world_file, moti
     assert edges["plain"] == pytest.approx(0.0, abs=0.025)
 
 
+@pytest.mark.parametrize("motion", ["kinematic", "wheels"])
+def test_a_margin_per_speed_keeps_a_fast_robot_farther_from_the_face(world_file, motion):
+    # 0.3 s x the forward speed: 15 cm at 0.5 m/s, 3 cm at 0.1 m/s (plus no fixed margin).
+    cfg = SimConfig(world=world_file("laser"), motion=motion, train_margin_per_speed=0.3)
+    gaps = {}
+    for v in (0.5, 0.1):
+        env = training_env(cfg)
+        try:
+            env.reset(
+                options={"start": (FACE_X - BASE_RADIUS - 0.6, 0.0), "yaw": 0.0, "goal": GOAL_FAR}
+            )
+            for _ in range(100):
+                *_, terminated, _, info = env.step([v, 0.0])
+                if terminated:
+                    break
+            assert info["event"] == "crash", v
+            gaps[v] = FACE_X - (info["pose"][0] + BASE_RADIUS)
+        finally:
+            env.close()
+    assert 0.15 - 0.1 - 0.03 <= gaps[0.5] <= 0.15 + 0.03  # one 10 cm step of granularity
+    assert gaps[0.1] == pytest.approx(0.03, abs=0.025)
+
+
 def test_actors_train_with_the_margin_of_their_config():
     from sguide.common.config import load_config
     from sguide.services.actor.sources import SimSource
@@ -306,7 +329,7 @@ def test_actors_train_with_the_margin_of_their_config():
     for overrides, margin in (([], 0.0), (["sim.world=random"], 0.05)):  # RANDOM_WORLD_DEFAULTS
         source = SimSource(load_config(None, overrides))
         try:
-            assert source.env.crash_margin == margin
+            assert source.env.crash_margin.base == margin
         finally:
             source.close()
 

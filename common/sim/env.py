@@ -16,7 +16,7 @@ from sguide.common.obs import N_STATE, ObsLayout, Trail, goal_in_robot_frame, pa
 from sguide.common.reward import step_reward
 from sguide.common.sim.geodesic import GeodesicField
 from sguide.common.sim.goals import sample_goal, start_yaw
-from sguide.common.sim.motion import KinematicDrive, WheelDrive
+from sguide.common.sim.motion import CrashMargin, KinematicDrive, WheelDrive
 from sguide.common.sim.occupancy import Occupancy, occupancy
 from sguide.common.sim.realism import Realism, realism_on
 from sguide.common.sim.resolve import resolve_world
@@ -98,7 +98,9 @@ class TurtlebotEnv(gym.Env):
         cfg = dataclasses.replace(config) if config is not None else SimConfig()
         check_sim(cfg, "TurtlebotEnv")
         # An actor's env (training): a step ending within the margin of an obstacle is a crash.
-        self.crash_margin = cfg.train_crash_margin if training else 0.0
+        self.crash_margin = CrashMargin()
+        if training:
+            self.crash_margin = CrashMargin(cfg.train_crash_margin, cfg.train_margin_per_speed)
         self.config = cfg
         self.world: World = resolve_world(world if world is not None else cfg.world)
         if world is not None:  # keep config.world saying which world this env runs
@@ -365,6 +367,7 @@ class TurtlebotEnv(gym.Env):
 
 
 def training_env(cfg: SimConfig) -> TurtlebotEnv:
-    """The env an actor learns in: `cfg`'s, with sim.train_crash_margin as its crash margin
-    (evaluations build a plain TurtlebotEnv, which counts only contact)."""
+    """The env an actor learns in: `cfg`'s, with sim.train_crash_margin (and
+    train_margin_per_speed) as its crash margin (evaluations build a plain TurtlebotEnv,
+    which counts only contact)."""
     return TurtlebotEnv(config=cfg, training=True)

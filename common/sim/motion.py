@@ -11,13 +11,15 @@ physics step; a collision is any overlap of the robot with the obstacle body at 
 ramped within the base's acceleration limits, `control_dt·physics_hz` physics substeps; a
 collision is any contact between the robot and the obstacle body during the step.
 
-Either takes a `crash_margin` (m; an actor's env, sim.train_crash_margin): a step that ends
-with the base within it of an obstacle is a collision too.
+Either takes a `CrashMargin` (an actor's env: sim.train_crash_margin m, plus
+sim.train_margin_per_speed s x the step's forward speed command): a step that ends with the
+base within it of an obstacle is a collision too.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import pybullet as p
 
@@ -32,6 +34,21 @@ from sguide.common.sim.scene import (
 )
 
 WHEEL_MAX_TORQUE = 1.5  # N·m per wheel motor: ample for the acceleration limits
+
+
+@dataclass(frozen=True)
+class CrashMargin:
+    """How near an obstacle a step may end before it counts as a crash (training only):
+    `base` metres, plus `per_speed` seconds x the step's forward speed command (the way the
+    robot covers in that time: a faster robot must keep more room)."""
+
+    base: float = 0.0
+    per_speed: float = 0.0
+
+    def at(self, v: float) -> float:
+        return self.base + self.per_speed * max(v, 0.0)
+
+
 # Command latency: the previous (v, w) keeps driving for this many seconds of the step.
 Held = tuple[float, float, float]
 
@@ -50,7 +67,9 @@ def body_velocity(left: float, right: float) -> tuple[float, float]:
 class KinematicDrive:
     """Exact unicycle motion; pose kept in Python, pushed to pybullet once per step."""
 
-    def __init__(self, scene: Scene, cfg: SimConfig, crash_margin: float = 0.0) -> None:
+    def __init__(
+        self, scene: Scene, cfg: SimConfig, crash_margin: CrashMargin = CrashMargin()
+    ) -> None:
         self.scene = scene
         self.dt = cfg.control_dt
         self.crash_margin = crash_margin
@@ -71,7 +90,7 @@ class KinematicDrive:
             self._arc(held[0], held[1], delay)
             self._arc(v, w, self.dt - delay)
         self._place()
-        return base_within(self.scene, self.crash_margin)
+        return base_within(self.scene, self.crash_margin.at(v))
 
     def _arc(self, v: float, w: float, dt: float) -> None:
         """Integrate the unicycle in closed form for `dt` seconds."""
@@ -111,7 +130,9 @@ def base_within(scene: Scene, margin: float) -> bool:
 class WheelDrive:
     """Differential drive through wheel motors and contact friction (pybullet physics)."""
 
-    def __init__(self, scene: Scene, cfg: SimConfig, crash_margin: float = 0.0) -> None:
+    def __init__(
+        self, scene: Scene, cfg: SimConfig, crash_margin: CrashMargin = CrashMargin()
+    ) -> None:
         self.scene = scene
         self.crash_margin = crash_margin
         client = scene.client
@@ -193,8 +214,9 @@ class WheelDrive:
             if contacts and any(pt[8] <= 0.0 for pt in contacts):
                 collided = True
                 break
-        if not collided and self.crash_margin > 0.0:
-            collided = base_within(s, self.crash_margin)  # at the end pose, like kinematic
+        margin = self.crash_margin.at(target[0])
+        if not collided and margin > 0.0:
+            collided = base_within(s, margin)  # at the end pose, like kinematic
         (self.x, self.y, _), q = p.getBasePositionAndOrientation(s.robot, physicsClientId=s.client)
         self.yaw = math.atan2(2 * (q[3] * q[2] + q[0] * q[1]), 1 - 2 * (q[1] * q[1] + q[2] * q[2]))
         return collided
