@@ -88,12 +88,15 @@ class ObsLayout:
         """The observation frame of a laser scan given as range / max_range in [0, 1]."""
         if self.laser_scale == "linear":
             return np.subtract(fractions, 0.5, out=out)
+        # log(f / near) / log(1 / near) - 0.5, f clipped to [near, 1]: in place, with ufuncs
+        # (the env encodes every scan; np.clip's wrapper alone costs more than the maths).
         near = LOG_NEAR / self.max_range
-        frame = np.log(np.clip(fractions, near, 1.0) / near) / math.log(1.0 / near) - 0.5
-        if out is None:
-            return frame
-        out[:] = frame
-        return out
+        frame = np.maximum(fractions, near, out=out)
+        np.minimum(frame, 1.0, out=frame)
+        np.log(frame, out=frame)
+        frame *= 1.0 / math.log(1.0 / near)
+        frame += -math.log(near) / math.log(1.0 / near) - 0.5
+        return frame
 
     def laser_ranges(self, frame: np.ndarray) -> np.ndarray:
         """Ranges in metres of laser frame values: the inverse of `laser_frame` (a "log"

@@ -31,8 +31,10 @@ EPISODES_OUT = False  # sguide eval --episodes-out (per-episode lines), once eva
 STEPS = 300_000
 
 # Evaluation sets: name -> (--world, episodes per world).
+SCALED = ROOT / "runs" / "worlds" / "field-x0.8"  # scripts/scale_worlds.py, made when missing
 SUITE = {
     "field": ("heldout-field", 5),
+    "field-x0.8": (str(SCALED), 5),
     "heldout": ("heldout", 10),
     "stage": ("stage", 100),
     "corridor": ("corridor", 100),
@@ -50,6 +52,9 @@ VARIANTS: dict[str, list[str]] = {
     "rays1": ["--set", "sim.laser_rays=1"],
     "classic": ["--set", "sim.world_kinds=boxes,rooms,corridor,aisles"],
     "margin10": ["--set", "sim.train_crash_margin=0.10"],
+    # A crash margin that grows with speed: 5 cm + 0.2 s x v (15 cm at full speed).
+    "speed": ["--set", "sim.train_margin_per_speed=0.2"],
+    "speed600k": ["--set", "sim.train_margin_per_speed=0.2", "steps=600000"],
     "steps600k": ["steps=600000"],
 }
 
@@ -70,6 +75,10 @@ def log(msg: str) -> None:
 
 def evaluate(out: Path, who: list[str], name: str) -> None:
     """Every SUITE set not yet in `out`: `sguide eval <who>` into out/<set>.json."""
+    if not SCALED.is_dir():
+        field = ROOT / "common" / "sim" / "worlds" / "heldout-field"
+        script = ROOT / "scripts" / "scale_worlds.py"
+        subprocess.run([sys.executable, str(script), str(field), "0.8", str(SCALED)], check=True)
     for set_name, (world, episodes) in SUITE.items():
         target = out / f"{set_name}.json"
         if target.is_file():

@@ -33,7 +33,7 @@ def main() -> int:
     cfg.sim.world = world
     env = TurtlebotEnv(resolve_world(world), cfg.sim)
     lay = scanner_layout(360, 360.0, cfg.sim.laser_range)  # robot-sim's scanner
-    laser = Laser(env.client, env.scene.robot, lay, cfg.sim.laser_height)
+    laser = Laser(env.world, lay, cfg.sim.laser_height)
     half = math.radians(lay.fov_deg) / 2
     increment = 2 * half / (lay.beams - 1)
     angles, ratios = [], []
@@ -41,7 +41,7 @@ def main() -> int:
         obs, _ = env.reset(options={"goal": goal, "yaw": yaw})
         for _ in range(cfg.sim.max_steps):
             x, y, heading = env.pose
-            ranges = rep117_scan(laser.fractions(), lay.max_range)
+            ranges = rep117_scan(laser.fractions(env.pose), lay.max_range)
             ranges = np.where(ranges < RANGE_MIN, -np.inf, ranges)
             scan = r.Scan(0.0, -half, increment, RANGE_MIN, lay.max_range, ranges)
             plan = env._field.path(x, y)

@@ -7,7 +7,6 @@ import warnings
 
 import gymnasium as gym
 import numpy as np
-import pybullet as p
 import pytest
 from gymnasium.utils.env_checker import check_env
 
@@ -15,7 +14,7 @@ import sguide.common.sim  # noqa: F401  (registers the env ids)
 from sguide.common.config import SimConfig
 from sguide.common.obs import ObsLayout
 from sguide.common.sim import TurtlebotEnv, layout_for, resolve_world, sample_goal_set
-from sguide.common.sim.scene import BASE_RADIUS
+from sguide.common.sim.scene import BASE_RADIUS, closest_points
 
 C = SimConfig().time_penalty
 
@@ -250,10 +249,8 @@ def test_start_is_collision_free(name):
         for seed in range(5):
             _, info = env.reset(seed=seed)
             assert info["pose"][:2] == env.world.start
-            points = p.getClosestPoints(
-                env.scene.robot, env.scene.obstacles, 0.05, physicsClientId=env.client
-            )
-            assert points == () or min(pt[8] for pt in points) > 0
+            points = closest_points(env.scene, 0.05)
+            assert points == [] or min(pt[8] for pt in points) > 0
     finally:
         env.close()
 

@@ -404,3 +404,72 @@ def test_sector_laser_sees_a_post_between_two_beams(tmp_path):
     assert seen[19] == pytest.approx(near, abs=0.01) and seen[20] == pytest.approx(near, abs=0.01)
     others = np.delete(seen, [19, 20])
     np.testing.assert_allclose(others, 5.6)
+
+
+def test_every_box_of_a_dense_world_blocks_the_robot_and_the_laser(tmp_path):
+    """pybullet keeps at most 127 links per multibody and drops the rest silently: a field
+    of 300 boxes must still be 300 obstacles, to the collision check and to the laser."""
+    from sguide.common.sim.world import Box, World
+
+    boxes = tuple(Box(center=(-9.0 + 0.6 * (i % 30), -9.0 + 0.6 * (i // 30)), size=(0.1, 0.1))
+                  for i in range(300))  # fmt: skip
+    world = World("many", "<test>", (20.0, 20.0), boxes, (0.3, 9.5), None, 0.0, 0.25, "laser")
+    env = TurtlebotEnv(world=world, config=SimConfig(realism="off"))
+    try:
+        last = boxes[-1].center  # the 300th box, far beyond the 127th link
+        with pytest.raises(ValueError, match="collides"):
+            env.reset(options={"start": (last[0] + 0.2, last[1]), "goal": GOAL_FAR})
+        _, info = env.reset(options={"start": (last[0] + 0.5, last[1]), "yaw": math.pi})
+        ahead = info["ranges"][19:21]  # the two beams either side of straight back at it
+        np.testing.assert_allclose(ahead, 0.45, atol=0.01)
+    finally:
+        env.close()
+
+
+def test_the_laser_casts_what_pybullet_sees_in_the_same_scene():
+    """The scan plane's geometry (common/sim/raycast.py) against pybullet's own ray test
+    in the scene built from the same world, over random poses in generated rooms and fields:
+    each ray agrees to 2 mm, but for one that grazes a box corner (pybullet rounds corners
+    by its collision margin, ~1 cm), which the test finds and names."""
+    from sguide.common.sim.occupancy import occupancy
+    from sguide.common.sim.raycast import cast, world_segments
+    from sguide.common.sim.scene import build_scene
+    from sguide.common.sim.worldgen import GenParams, generate_world
+
+    agree = grazes = 0
+    for seed, kind in ((0, "field"), (1, "rooms"), (2, "field-rooms"), (3, "boxes")):
+        w = generate_world(seed, GenParams(kinds=(kind,))).world
+        env = TurtlebotEnv(world=w, config=SimConfig(realism="off"))
+        client = p.connect(p.DIRECT)
+        try:
+            build_scene(client, w)  # the same world, a client of its own
+            rays = env.layout.sector_ray_angles(env.config.laser_rays)
+            z = env.config.laser_height
+            seg = world_segments(w, z)
+            corners = np.array([c for b in w.boxes for c in b.corners()])
+            grid = occupancy(w)
+            free = np.argwhere(grid.distance > 0.25)
+            rng = np.random.default_rng(seed)
+            ours = np.empty(len(rays))
+            for _ in range(15):
+                r, c = free[rng.integers(len(free))]
+                x, y, yaw = grid.xs[c], grid.ys[r], rng.uniform(-math.pi, math.pi)
+                ends = np.stack([x + 5.6 * np.cos(yaw + rays), y + 5.6 * np.sin(yaw + rays)], 1)
+                starts = np.tile([x, y, z], (len(rays), 1))
+                hits = p.rayTestBatch(
+                    starts, np.column_stack([ends, np.full(len(rays), z)]),
+                    physicsClientId=client,
+                )  # fmt: skip
+                theirs = np.array([h[2] for h in hits])
+                cast(seg, x, y, yaw + rays[0], rays[1] - rays[0], 5.6, ours)
+                for k in np.nonzero(np.abs(theirs - ours) * 5.6 > 0.002)[0]:
+                    # A graze: one of the two hit points lies within 2 cm of a box corner.
+                    t = min(theirs[k], ours[k]) * 5.6
+                    point = (x + t * math.cos(yaw + rays[k]), y + t * math.sin(yaw + rays[k]))
+                    assert np.hypot(*(corners - point).T).min() < 0.02, (kind, k)
+                    grazes += 1
+                agree += int(np.sum(np.abs(theirs - ours) * 5.6 <= 0.002))
+        finally:
+            p.disconnect(client)
+            env.close()
+    assert agree > 240 * 15 * 4 * 0.99 and grazes < agree / 100

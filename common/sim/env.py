@@ -167,9 +167,7 @@ class TurtlebotEnv(gym.Env):
         self._drive = drive_cls(self.scene, cfg, self.crash_margin)
         self._laser: Laser | None = None
         if lay.kind == "laser":
-            self._laser = Laser(
-                self.client, self.scene.robot, lay, cfg.laser_height, cfg.laser_rays
-            )
+            self._laser = Laser(self.world, lay, cfg.laser_height, cfg.laser_rays)
         else:
             self._camera = DepthCamera(self.client, lay, cfg.camera_height, cfg.camera_near)
 
@@ -308,7 +306,7 @@ class TurtlebotEnv(gym.Env):
     def _sense(self) -> None:
         """Write the newest frame into the observation's last slot; update the metric ranges."""
         if self._laser is not None:
-            fractions = self._laser.fractions()
+            fractions = self._laser.fractions(self.pose)
             self._scan = rep117_scan(fractions, self._max_range)
             if self.realism is not None:
                 self._scan = self.realism.scan(self._scan, self._max_range, self.np_random)

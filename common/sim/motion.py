@@ -31,6 +31,8 @@ from sguide.common.sim.scene import (
     WHEEL_RADIUS,
     WHEEL_SEPARATION,
     Scene,
+    closest_points,
+    contact_points,
 )
 
 WHEEL_MAX_TORQUE = 1.5  # N·m per wheel motor: ample for the acceleration limits
@@ -121,10 +123,7 @@ def base_within(scene: Scene, margin: float) -> bool:
     """True when the robot's base cylinder is within `margin` m of an obstacle (0: touching).
     The base alone: wheels and casters lie within its footprint, below it, so any box rising
     above the 15 mm ground clearance comes near the base first."""
-    points = p.getClosestPoints(
-        scene.robot, scene.obstacles, margin, linkIndexA=-1, physicsClientId=scene.client
-    )
-    return any(pt[8] <= margin for pt in points)
+    return any(pt[8] <= margin for pt in closest_points(scene, margin, robot_link=-1))
 
 
 class WheelDrive:
@@ -181,8 +180,7 @@ class WheelDrive:
         self.v_now = self.w_now = 0.0
         self._set_wheels()
         self.x, self.y, self.yaw = float(x), float(y), float(yaw)
-        points = p.getClosestPoints(s.robot, s.obstacles, 0.0, physicsClientId=s.client)
-        return any(pt[8] <= 0.0 for pt in points)
+        return any(pt[8] <= 0.0 for pt in closest_points(s, 0.0))
 
     def _set_wheels(self) -> None:
         left, right = wheel_speeds(self.v_now, self.w_now)
@@ -209,7 +207,7 @@ class WheelDrive:
             self.w_now += min(max(w - self.w_now, -self.dw_max), self.dw_max)
             self._set_wheels()
             p.stepSimulation(physicsClientId=s.client)
-            contacts = p.getContactPoints(s.robot, s.obstacles, physicsClientId=s.client)
+            contacts = contact_points(s)
             # The manifold also keeps near-misses (positive distance): only touching counts.
             if contacts and any(pt[8] <= 0.0 for pt in contacts):
                 collided = True

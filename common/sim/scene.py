@@ -3,7 +3,9 @@
 The robot is loaded from the URDF the project writes from primitives (common/sim/urdf.py): a
 cylinder base (r 0.176 m, h 0.11 m, 2.4 kg), two driven wheels (r 0.035 m, 0.23 m apart) on
 continuous joints about the base's y axis, and two frictionless caster spheres, front and back.
-All walls and boxes are one static body, so one query checks every obstacle.
+The walls and boxes are static bodies of up to MAX_LINKS links each (pybullet keeps no more
+links per multibody and drops the rest without a word: a dense field of clutter needs
+several); `closest_points` and `contact_points` query all of them.
 """
 
 from __future__ import annotations
@@ -40,16 +42,40 @@ class Scene:
 
     client: int
     floor: int
-    obstacles: int  # walls and boxes, one static multibody (link i: walls 0-3, then boxes)
+    obstacles: tuple[int, ...]  # static multibodies: walls 0-3 first, then boxes, in order
     robot: int
+
+
+MAX_LINKS = 120  # links per obstacle body: pybullet keeps at most 127 and drops the rest
+
+
+def closest_points(scene: Scene, distance: float, robot_link: int | None = None) -> list:
+    """pybullet's closest points between the robot (or one of its links) and every obstacle
+    body within `distance` m."""
+    link = {} if robot_link is None else {"linkIndexA": robot_link}
+    points: list = []
+    for body in scene.obstacles:
+        points += p.getClosestPoints(
+            scene.robot, body, distance, physicsClientId=scene.client, **link
+        )
+    return points
+
+
+def contact_points(scene: Scene) -> list:
+    """pybullet's contact points between the robot and every obstacle body (last step)."""
+    points: list = []
+    for body in scene.obstacles:
+        points += p.getContactPoints(scene.robot, body, physicsClientId=scene.client)
+    return points
 
 
 def _quat_z(yaw: float) -> list[float]:
     return [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
 
 
-def build_obstacles(client: int, world: World) -> int:
-    """One static body: the four walls (outside the arena border) and every box, each a link.
+def build_obstacles(client: int, world: World) -> tuple[int, ...]:
+    """Static bodies of up to MAX_LINKS links: the four walls (outside the arena border),
+    then every box, each a link.
 
     Links, not a compound shape: pybullet's shape arrays silently keep only 16 children.
     """
@@ -82,24 +108,30 @@ def build_obstacles(client: int, world: World) -> int:
         p.createVisualShape(p.GEOM_BOX, halfExtents=h, rgbaColor=c, physicsClientId=client)
         for h, c in zip(half_extents, colours, strict=True)
     ]
-    n = len(collisions)
-    return p.createMultiBody(
-        baseMass=0,
-        baseCollisionShapeIndex=-1,
-        baseVisualShapeIndex=-1,
-        basePosition=[0, 0, 0],
-        linkMasses=[0] * n,
-        linkCollisionShapeIndices=collisions,
-        linkVisualShapeIndices=visuals,
-        linkPositions=positions,
-        linkOrientations=orientations,
-        linkInertialFramePositions=[[0, 0, 0]] * n,
-        linkInertialFrameOrientations=[[0, 0, 0, 1]] * n,
-        linkParentIndices=[0] * n,
-        linkJointTypes=[p.JOINT_FIXED] * n,
-        linkJointAxis=[[0, 0, 1]] * n,
-        physicsClientId=client,
-    )
+    bodies = []
+    for at in range(0, len(collisions), MAX_LINKS):
+        part = slice(at, at + MAX_LINKS)
+        n = len(collisions[part])
+        bodies.append(
+            p.createMultiBody(
+                baseMass=0,
+                baseCollisionShapeIndex=-1,
+                baseVisualShapeIndex=-1,
+                basePosition=[0, 0, 0],
+                linkMasses=[0] * n,
+                linkCollisionShapeIndices=collisions[part],
+                linkVisualShapeIndices=visuals[part],
+                linkPositions=positions[part],
+                linkOrientations=orientations[part],
+                linkInertialFramePositions=[[0, 0, 0]] * n,
+                linkInertialFrameOrientations=[[0, 0, 0, 1]] * n,
+                linkParentIndices=[0] * n,
+                linkJointTypes=[p.JOINT_FIXED] * n,
+                linkJointAxis=[[0, 0, 1]] * n,
+                physicsClientId=client,
+            )
+        )
+    return tuple(bodies)
 
 
 def build_floor(client: int, world: World) -> int:

@@ -1,4 +1,5 @@
-"""The laser scanner (one rayTestBatch per scan) and the depth camera (tiny renderer).
+"""The laser scanner (rays cast in the scan plane, raycast.py) and the depth camera (tiny
+renderer).
 
 Both follow common/obs.py: laser beam i at −fov/2 + i·fov/(n−1), right to left; depth
 images row-major, top row first, left column first, linear z-depth scaled d/range in [0, 1].
@@ -10,15 +11,13 @@ invalid) becomes policy input through `scan_fractions`, the same way for the sim
 from __future__ import annotations
 
 import math
-from operator import itemgetter
 
 import numpy as np
 import pybullet as p
 
 from sguide.common.obs import ObsLayout
-from sguide.common.sim.scene import BASE_Z
-
-_HIT_FRACTION = itemgetter(2)
+from sguide.common.sim.raycast import cast, world_segments
+from sguide.common.sim.world import World
 
 
 class Laser:
@@ -26,51 +25,34 @@ class Laser:
 
     Each beam is the nearest return of `rays` rays spread over its sector
     (`ObsLayout.beam_sectors`), as the robot path reduces a real scan's samples, so an
-    obstacle narrower than the beam spacing is seen as a real scanner sees it. One
-    rayTestBatch per scan, the rays given in the base's own frame (pybullet's
-    `parentObjectUniqueId`), so a scan needs no per-step geometry in Python. The scanner
-    sits above the base's top, so no ray starts inside the robot and none can hit it.
+    obstacle narrower than the beam spacing is seen as a real scanner sees it. The rays are
+    cast in the scan plane against the world's boxes and walls (common/sim/raycast.py), the
+    points pybullet's ray test finds in the same scene, at a fraction of its cost; the
+    scanner sits above the base's top, so no ray can hit the robot itself.
     """
 
-    def __init__(
-        self, client: int, robot: int, layout: ObsLayout, height: float, rays: int = 1
-    ) -> None:
+    def __init__(self, world: World, layout: ObsLayout, height: float, rays: int = 1) -> None:
         if rays < 1:
             raise ValueError(f"rays per beam = {rays}: must be >= 1")
-        self.client, self.robot = client, robot
         self.beams, self.rays = layout.beams, rays
         self.max_range = layout.max_range
         angles = layout.sector_ray_angles(rays)
         # Every ray lies in its own beam's sector: the rule the robot path reduces by.
         expected = np.repeat(np.arange(self.beams), rays)
         assert np.array_equal(layout.beam_sectors(angles), expected), "rays outside sectors"
-        z = height - BASE_Z  # the base frame's origin is its centre of mass
-        self.ray_from = np.zeros((len(angles), 3))
-        self.ray_from[:, 2] = z
-        self.ray_to = np.stack(
-            [
-                self.max_range * np.cos(angles),
-                self.max_range * np.sin(angles),
-                np.full(len(angles), z),
-            ],
-            axis=1,
-        )
+        self.first = float(angles[0])
+        self.step = float(angles[1] - angles[0]) if len(angles) > 1 else 1.0
+        self.segments = world_segments(world, height)
+        self._hits = np.empty(len(angles))
 
-    def fractions(self) -> np.ndarray:
+    def fractions(self, pose: tuple[float, float, float]) -> np.ndarray:
         """Hit fraction of each beam in [0, 1] (1 = nothing within range); range = f·max_range:
-        the nearest of its rays."""
-        hits = p.rayTestBatch(
-            self.ray_from,
-            self.ray_to,
-            parentObjectUniqueId=self.robot,
-            parentLinkIndex=-1,
-            numThreads=1,
-            physicsClientId=self.client,
-        )
-        each = np.fromiter(map(_HIT_FRACTION, hits), np.float64, len(hits))
+        the nearest of its rays, from the base at `pose` (x, y, yaw)."""
+        x, y, yaw = pose
+        cast(self.segments, x, y, yaw + self.first, self.step, self.max_range, self._hits)
         if self.rays == 1:
-            return each
-        return each.reshape(self.beams, self.rays).min(axis=1)
+            return self._hits.copy()
+        return self._hits.reshape(self.beams, self.rays).min(axis=1)
 
 
 class DepthCamera:

@@ -144,7 +144,7 @@ class RobotSim:
             self.image_pub = self.link.publisher(keys.ROS_DEPTH_IMAGE, r.IMAGE)
         else:
             self.scanner = scanner_layout(args.beams, args.fov_deg, cfg.laser_range)
-            self.laser = Laser(self.client, self.scene.robot, self.scanner, cfg.laser_height)
+            self.laser = Laser(self.world, self.scanner, cfg.laser_height)
             self.scan_pub = self.link.publisher(keys.ROS_SCAN, r.LASER_SCAN)
         self.odom_pub = self.link.publisher(keys.ROS_ODOM, r.ODOMETRY)
         self.goal_pub = self.link.publisher(keys.ROS_GOAL_POSE, r.POSE_STAMPED)
@@ -228,7 +228,8 @@ class RobotSim:
             self.image_pub.put(r.encode_image(now, "camera", metres, self.args.depth_encoding))
             return
         lay = self.scanner
-        ranges = rep117_scan(self.laser.fractions(), lay.max_range)
+        d = self.drive
+        ranges = rep117_scan(self.laser.fractions((d.x, d.y, d.yaw)), lay.max_range)
         ranges = np.where(ranges < RANGE_MIN, -np.inf, ranges)  # too close for the scanner
         half = math.radians(lay.fov_deg) / 2
         increment = 2 * half / (lay.beams - 1)

@@ -67,28 +67,23 @@ def _quat(yaw: float) -> list[float]:
 
 
 def _floor_stage(env: TurtlebotEnv, trace: list) -> float:
-    """The kinematic laser step's pybullet calls alone, replayed over the recorded poses."""
+    """The kinematic laser step's calls alone, replayed over the recorded poses: the base
+    reset and collision query (pybullet) and the scan (common/sim/raycast.py)."""
     client = p.connect(p.DIRECT)
     try:
         scene = build_scene(client, env.world)
-        laser = Laser(
-            client, scene.robot, env.layout, env.config.laser_height, env.config.laser_rays
-        )
+        cfg = env.config
+        laser = Laser(env.world, env.layout, cfg.laser_height, cfg.laser_rays)
         robot, obstacles = scene.robot, scene.obstacles
-        ray_from, ray_to = laser.ray_from, laser.ray_to
-        poses = [([x, y, BASE_Z], _quat(yaw)) for _, (x, y, yaw), _ in trace[1:]]
+        poses = [(x, y, yaw) for _, (x, y, yaw), _ in trace[1:]]
         start = time.perf_counter()
-        for position, orientation in poses:
-            p.resetBasePositionAndOrientation(robot, position, orientation, physicsClientId=client)
-            p.getClosestPoints(robot, obstacles, 0.0, linkIndexA=-1, physicsClientId=client)
-            p.rayTestBatch(
-                ray_from,
-                ray_to,
-                parentObjectUniqueId=robot,
-                parentLinkIndex=-1,
-                numThreads=1,
-                physicsClientId=client,
+        for x, y, yaw in poses:
+            p.resetBasePositionAndOrientation(
+                robot, [x, y, BASE_Z], _quat(yaw), physicsClientId=client
             )
+            for body in obstacles:
+                p.getClosestPoints(robot, body, 0.0, linkIndexA=-1, physicsClientId=client)
+            laser.fractions((x, y, yaw))
         return time.perf_counter() - start
     finally:
         p.disconnect(physicsClientId=client)
@@ -135,7 +130,8 @@ def _floor_gazebo(env: TurtlebotEnv, trace: list) -> float:
                         physicsClientId=client,
                     )
                     p.stepSimulation(physicsClientId=client)
-                    p.getContactPoints(robot, obstacles, physicsClientId=client)
+                    for body in obstacles:
+                        p.getContactPoints(robot, body, physicsClientId=client)
                 p.getBasePositionAndOrientation(robot, physicsClientId=client)
             else:
                 p.resetBasePositionAndOrientation(
@@ -156,7 +152,8 @@ def _floor_gazebo(env: TurtlebotEnv, trace: list) -> float:
                     forces=forces,
                     physicsClientId=client,
                 )
-                p.getClosestPoints(robot, obstacles, 0.0, physicsClientId=client)
+                for body in obstacles:
+                    p.getClosestPoints(robot, body, 0.0, physicsClientId=client)
             view = p.computeViewMatrix(eye, target, [0, 0, 1], physicsClientId=client)
             p.getCameraImage(
                 w,
