@@ -1,38 +1,79 @@
-"""`sguide eval`: a controller (PID, OA, random, the MoveBase and Oracle planners) or a trained
-DDPG policy alone.
+"""Evaluating a controller (PID, OA, random, the MoveBase and Oracle planners) or a trained
+DDPG policy alone (no noise, switch off): `run_episodes` over fixed episodes, `EvalResult`
+(the rates, and how the successful episodes drove), `pooled` over several worlds. The
+command `sguide eval` is common/eval_cli.py.
 
-The DDPG policy is evaluated alone: no noise, switch off. Episodes use a fixed goal set
-drawn from `--seed`, so two evaluations with the same seed see the same goals and
-headings. The last line printed is one JSON object:
-{"success_rate", "crash_rate", "timeout_rate", "mean_return", "episodes"}.
-
-`--world DIR` (a folder of world files, or a shipped set such as `heldout`) evaluates every
-world in it, `--episodes` each on its own goal set of `--seed`: a table per world, and the
-JSON line holds the total over all of them plus "per_world" (file stem -> that world's keys).
+How the successes drove (`EvalResult.drive`, null where none succeeded): the mean time to
+goal (steps × sim.control_dt), the mean path length (the way between consecutive poses
+from the reset on), the smallest clearance of all of them and the mean of each one's
+smallest. Clearance is the base's edge's distance to the nearest box or wall (centre
+distance − ROBOT_RADIUS) over every pose from the reset on.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from sguide.common.config import Config, ConfigError, load_config
+from sguide.common.config import Config
 from sguide.common.controllers import Controllers, clip_action
 from sguide.common.planners import PLANNERS
 from sguide.common.progress import Progress
+from sguide.common.sim.world import ROBOT_RADIUS
 
 if TYPE_CHECKING:
     from sguide.common.sim.world import World
 
 ActFn = Callable[[np.ndarray, dict], np.ndarray]
 CONTROLLER_NAMES = ("pid", "oa", "random", *PLANNERS)
+# One --episodes-out line: the world (file stem or name) and the episode's index in its
+# goal set or goals file, then the Episode's figures.
+EPISODE_KEYS = (
+    "world", "index", "goal", "start", "yaw", "event", "steps", "time_s", "path_m",
+    "min_clearance_m", "return",
+)  # fmt: skip
+
+
+def clearance(world: World, x: float, y: float) -> float:
+    """How far the base's edge is from the nearest box or wall (m; negative: overlapping)."""
+    return world.obstacle_distance(x, y) - ROBOT_RADIUS
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One episode's end and the way it drove: `path_m` sums the distances between
+    consecutive poses, `min_clearance_m` is the smallest `clearance` over every pose from
+    the reset on, `time_s` = steps × sim.control_dt."""
+
+    goal: tuple[float, float]
+    start: tuple[float, float]
+    yaw: float
+    event: str  # reach, crash or timeout
+    steps: int
+    time_s: float
+    path_m: float
+    min_clearance_m: float
+    total_return: float
+
+    def line(self, world: str, index: int) -> dict:
+        """Its --episodes-out line (EPISODE_KEYS)."""
+        return {
+            "world": world,
+            "index": index,
+            "goal": list(self.goal),
+            "start": list(self.start),
+            "yaw": self.yaw,
+            "event": self.event,
+            "steps": self.steps,
+            "time_s": self.time_s,
+            "path_m": self.path_m,
+            "min_clearance_m": self.min_clearance_m,
+            "return": self.total_return,
+        }
 
 
 @dataclass
@@ -44,8 +85,10 @@ class EvalResult:
     episodes: int
     mean_steps: float = 0.0
     events: tuple[str, ...] = ()  # each episode's end: reach, crash or timeout, in goal order
+    records: tuple[Episode, ...] = ()  # each episode, in goal order
 
     def summary(self) -> dict[str, float | int]:
+        """The rates (what the evaluator's eval.csv and the training summaries keep)."""
         return {
             "success_rate": self.success_rate,
             "crash_rate": self.crash_rate,
@@ -54,6 +97,29 @@ class EvalResult:
             "episodes": self.episodes,
         }
 
+    def drive(self) -> dict[str, float | None]:
+        """How the successful episodes drove (None where none succeeded): mean time to goal
+        (s), mean path length (m), the smallest clearance of all (m) and the mean of each
+        one's smallest (m). Over the episodes themselves, so pooled results weigh each
+        world by its successes."""
+        reached = [e for e in self.records if e.event == "reach"]
+        if not reached:
+            return dict.fromkeys(DRIVE_KEYS)
+        mins = [e.min_clearance_m for e in reached]
+        return {
+            "time_to_goal_s": float(np.mean([e.time_s for e in reached])),
+            "path_length_m": float(np.mean([e.path_m for e in reached])),
+            "min_clearance_m": float(min(mins)),
+            "mean_min_clearance_m": float(np.mean(mins)),
+        }
+
+    def report(self) -> dict[str, float | int | None]:
+        """Every figure `sguide eval` prints: the rates, then how the successes drove."""
+        return self.summary() | self.drive()
+
+
+DRIVE_KEYS = ("time_to_goal_s", "path_length_m", "min_clearance_m", "mean_min_clearance_m")
+
 
 def run_episodes(
     env,
@@ -61,14 +127,23 @@ def run_episodes(
     goals: list,
     progress: Progress | None = None,
     on_step: Callable[[int, dict], None] | None = None,
+    starts: list | None = None,
 ) -> EvalResult:
-    """Run one episode per (goal, yaw) in `goals` with `act(obs, info)` choosing actions;
+    """Run one episode per (goal, yaw) in `goals` with `act(obs, info)` choosing actions,
+    each from `starts[i]` (x, y) if given, else from the world's start;
     `on_step(episode, info)` (optional) sees the info of every reset and step."""
-    events: list[str] = []
-    returns: list[float] = []
-    steps: list[int] = []
+    if starts is not None and len(starts) != len(goals):
+        raise ValueError(f"run_episodes: {len(starts)} starts for {len(goals)} goals")
+    dt = env.unwrapped.config.control_dt
+    records: list[Episode] = []
     for i, (goal, yaw) in enumerate(goals):
-        obs, info = env.reset(seed=i, options={"goal": tuple(goal), "yaw": float(yaw)})
+        options = {"goal": tuple(goal), "yaw": float(yaw)}
+        if starts is not None:
+            options["start"] = tuple(starts[i])
+        obs, info = env.reset(seed=i, options=options)
+        world = env.unwrapped.world  # a reset given a goal keeps the world all episode
+        start = last = info["pose"][:2]
+        path, nearest = 0.0, clearance(world, *start)
         if on_step:
             on_step(i, info)
         total, n, done = 0.0, 0, False
@@ -76,42 +151,45 @@ def run_episodes(
             obs, reward, terminated, truncated, info = env.step(act(obs, info))
             if on_step:
                 on_step(i, info)
+            x, y = info["pose"][:2]
+            path += math.hypot(x - last[0], y - last[1])
+            nearest = min(nearest, clearance(world, x, y))
+            last = (x, y)
             total += float(reward)
             n += 1
             done = terminated or truncated
-        events.append(info.get("event") or "timeout")
-        returns.append(total)
-        steps.append(n)
+        event = info.get("event") or "timeout"
+        records.append(Episode(
+            goal=(float(goal[0]), float(goal[1])), start=(float(start[0]), float(start[1])),
+            yaw=float(yaw), event=event, steps=n, time_s=n * dt, path_m=path,
+            min_clearance_m=nearest, total_return=total,
+        ))  # fmt: skip
         if progress:
-            progress.update(i + 1, f"success {events.count('reach') / len(events):.2f}")
-    n_ep = len(goals)
+            reached = sum(e.event == "reach" for e in records)
+            progress.update(i + 1, f"success {reached / len(records):.2f}")
+    return from_episodes(records)
+
+
+def from_episodes(records: list[Episode]) -> EvalResult:
+    """The rates and means of these episodes."""
+    n = len(records)
+    events = tuple(e.event for e in records)
     return EvalResult(
-        success_rate=events.count("reach") / n_ep,
-        crash_rate=events.count("crash") / n_ep,
-        timeout_rate=events.count("timeout") / n_ep,
-        mean_return=float(np.mean(returns)),
-        episodes=n_ep,
-        mean_steps=float(np.mean(steps)),
-        events=tuple(events),
+        success_rate=events.count("reach") / n,
+        crash_rate=events.count("crash") / n,
+        timeout_rate=events.count("timeout") / n,
+        mean_return=float(np.mean([e.total_return for e in records])),
+        episodes=n,
+        mean_steps=float(np.mean([e.steps for e in records])),
+        events=events,
+        records=tuple(records),
     )
 
 
 def pooled(results: list[EvalResult]) -> EvalResult:
-    """The rates and means over all episodes of several evaluations."""
-    n = sum(r.episodes for r in results)
-
-    def mean(attr: str) -> float:
-        return sum(getattr(r, attr) * r.episodes for r in results) / n
-
-    return EvalResult(
-        success_rate=mean("success_rate"),
-        crash_rate=mean("crash_rate"),
-        timeout_rate=mean("timeout_rate"),
-        mean_return=mean("mean_return"),
-        episodes=n,
-        mean_steps=mean("mean_steps"),
-        events=tuple(e for r in results for e in r.events),
-    )
+    """The rates and means over all episodes of several evaluations (the drive figures over
+    all their successes: weighted by successes, the smallest clearance of all)."""
+    return from_episodes([e for r in results for e in r.records])
 
 
 def controller_act(
@@ -147,6 +225,11 @@ def policy_act(policy) -> ActFn:
 
 
 def format_table(result: EvalResult, title: str) -> str:
+    drive = result.drive()
+
+    def figure(key: str, digits: int) -> str:
+        return "-" if drive[key] is None else f"{drive[key]:.{digits}f}"
+
     rows = [
         ("episodes", f"{result.episodes}"),
         ("success rate", f"{result.success_rate:.3f}"),
@@ -154,99 +237,13 @@ def format_table(result: EvalResult, title: str) -> str:
         ("time-out rate", f"{result.timeout_rate:.3f}"),
         ("mean return", f"{result.mean_return:.3f}"),
         ("mean steps", f"{result.mean_steps:.1f}"),
+        ("successes:", ""),
+        ("  time to goal (s)", figure("time_to_goal_s", 2)),
+        ("  path length (m)", figure("path_length_m", 2)),
+        ("  min clearance (m)", figure("min_clearance_m", 3)),
+        ("  mean min clearance (m)", figure("mean_min_clearance_m", 3)),
     ]
     width = max(len(r[0]) for r in rows)
     lines = [title, "-" * (width + 12)]
-    lines += [f"{k:<{width}}  {v:>9}" for k, v in rows]
+    lines += [f"{k:<{width}}  {v:>9}".rstrip() for k, v in rows]
     return "\n".join(lines)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    from sguide.common.sim.world import shipped_worlds
-
-    p = argparse.ArgumentParser(
-        prog="sguide eval",
-        description="Evaluate a heuristic controller or a trained DDPG policy (alone, no noise, "
-        "switch off) on a fixed seeded goal set. Last line: JSON summary.",
-    )
-    who = p.add_mutually_exclusive_group(required=True)
-    who.add_argument(
-        "--controller",
-        choices=CONTROLLER_NAMES,
-        help="a heuristic controller or a planner baseline alone (movebase: no map; oracle: "
-        "the world's true map)",
-    )
-    who.add_argument(
-        "--policy", type=Path, help="a DDPG policy file (policy.safetensors from sguide train)"
-    )
-    p.add_argument(
-        "--world",
-        default=None,
-        help=f"shipped world name ({', '.join(shipped_worlds())}), a world TOML file, or a "
-        "folder of them / a shipped set (heldout): every world in it",
-    )
-    p.add_argument(
-        "--episodes", type=int, default=100, help="episodes, one per goal of the set (default 100)"
-    )
-    p.add_argument("--seed", type=int, default=12345, help="seed of the goal set (default 12345)")
-    p.add_argument("--config", type=Path, help="run config TOML")
-    p.add_argument(
-        "--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="config override"
-    )
-    return p
-
-
-def main(argv: list[str]) -> int:
-    from sguide.common.sim import TurtlebotEnv, sample_goal_set
-    from sguide.common.sim.world import WorldError, load_world, world_files, world_folder
-
-    args = build_parser().parse_args(argv)
-    if args.episodes <= 0:
-        print("sguide eval: --episodes must be positive", file=sys.stderr)
-        return 2
-    folder = world_folder(args.world) if args.world else None
-    try:
-        # A folder's worlds are all read (and checked) before any episode runs.
-        worlds = [load_world(f) for f in world_files(folder)] if folder else []
-        world_override = [f"sim.world={worlds[0].source if worlds else args.world}"]
-        overrides = list(args.set) + (world_override if args.world else [])
-        if args.policy is not None:
-            from sguide.common.policy_file import load_policy_file
-
-            policy, cfg = load_policy_file(args.policy, overrides)
-        else:
-            cfg = load_config(args.config, overrides)
-        env = TurtlebotEnv(config=cfg.sim)
-        for w in worlds:  # every world must fit the env's (and policy's) observation layout
-            env.set_world(w)
-    except (ConfigError, WorldError, ValueError, FileNotFoundError) as e:
-        print(f"sguide eval: {e}", file=sys.stderr)
-        return 2
-    layout = env.unwrapped.layout
-    if args.policy is not None:
-        act, title = policy_act(policy), f"DDPG policy {args.policy} alone"
-    else:
-        act, title = (
-            controller_act(args.controller, layout, cfg, args.seed, lambda: env.unwrapped.world),
-            f"{args.controller.upper()} alone",
-        )
-    per_world: dict[str, EvalResult] = {}
-    try:
-        for w in worlds or [env.unwrapped.world]:
-            if worlds:
-                env.set_world(w)
-            goals = sample_goal_set(w, args.episodes, args.seed)
-            label = f"eval {w.name}" if worlds else "eval"
-            result = run_episodes(env, act, goals, Progress(args.episodes, label))
-            print(format_table(result, f"{title} in world {w.name}"))
-            per_world[Path(w.source).stem if worlds else w.name] = result
-    finally:
-        env.close()
-    if not worlds:
-        print(json.dumps(result.summary()))
-        return 0
-    total = pooled(list(per_world.values()))
-    print(format_table(total, f"{title}, all {len(worlds)} worlds of {folder}"))
-    summary = total.summary() | {"per_world": {k: r.summary() for k, r in per_world.items()}}
-    print(json.dumps(summary))
-    return 0

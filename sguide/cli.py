@@ -22,7 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "the pybullet Turtlebot behind ROS 2 topics on Zenoh (tests, demos)",
     ),
     "train": ("sguide.services.train", "train with all roles in one process"),
-    "eval": ("sguide.common.evaluate", "evaluate a controller or a trained DDPG policy"),
+    "eval": ("sguide.common.eval_cli", "evaluate a controller or a trained DDPG policy"),
     "worlds": ("sguide.common.sim.worlds_cli", "generate seeded world files, or check world files"),
     "experiment": ("sguide.experiment", "run a named experiment (several seeds/variants)"),
     "bench": ("sguide.bench.cli", "run a benchmark: env, learner, replay, transport, system, viz"),
