@@ -75,6 +75,24 @@ class Episode:
             "return": self.total_return,
         }
 
+    @classmethod
+    def from_line(cls, line: dict) -> tuple[str, int, Episode]:
+        """(world, index, episode) of an --episodes-out line; KeyError, TypeError or
+        ValueError if it is not one."""
+        goal, start = line["goal"], line["start"]
+        episode = cls(
+            goal=(float(goal[0]), float(goal[1])),
+            start=(float(start[0]), float(start[1])),
+            yaw=float(line["yaw"]),
+            event=str(line["event"]),
+            steps=int(line["steps"]),
+            time_s=float(line["time_s"]),
+            path_m=float(line["path_m"]),
+            min_clearance_m=float(line["min_clearance_m"]),
+            total_return=float(line["return"]),
+        )
+        return str(line["world"]), int(line["index"]), episode
+
 
 @dataclass
 class EvalResult:

@@ -1,14 +1,9 @@
 """Goals files: fixed episodes (world, start pose and heading, goal) for `sguide eval --goals`.
 
-A goals file is TOML, one `[[episodes]]` table per episode, run in file order
-(`FORMAT_EXAMPLE`, which `sguide eval --help` shows):
-
-    world = "stage"       # optional: the world of every episode that names none
-    [[episodes]]
-    world = "office"      # a shipped name, or a world file's path relative to this file
-    start = [0.0, 0.0]    # x, y (m) of the robot's centre
-    yaw = 1.5708          # heading at the start, radians (0: along +x)
-    goal = [3.0, -2.0]    # x, y (m)
+A goals file is TOML, one `[[episodes]]` table per episode, run in file order; each names
+its world (a shipped name, or a world file's path relative to the goals file), the start
+(x, y), the heading `yaw` and the goal (x, y). `FORMAT_EXAMPLE` below shows it (README and
+`sguide eval --help` show the same).
 
 Every key of an episode is required (`world` may come from the top of the file instead);
 no other key is allowed. A start must leave the robot's footprint free (at least
@@ -130,10 +125,12 @@ def start_problem(world: World, start: tuple[float, float]) -> str | None:
     if world.wall_distance(*start) < ROBOT_RADIUS:
         return f"start {_fmt(start)} is within the robot radius ({ROBOT_RADIUS} m) of a wall"
     for k, box in enumerate(world.boxes):
+        if box.distance(*start) <= 0:
+            return f"start {_fmt(start)} is inside obstacle boxes[{k}]"
         if box.distance(*start) < ROBOT_RADIUS:
             return (
-                f"start {_fmt(start)} is inside or within the robot radius ({ROBOT_RADIUS} m) "
-                f"of obstacle boxes[{k}]"
+                f"start {_fmt(start)} is within the robot radius ({ROBOT_RADIUS} m) of "
+                f"obstacle boxes[{k}]"
             )
     return None
 

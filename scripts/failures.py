@@ -47,23 +47,23 @@ def main() -> None:
         )
     finally:
         env.close()
-    for i, ((goal, _yaw), event) in enumerate(zip(goals, result.events, strict=True)):
-        if event == "reach":
+    for i, ((goal, _yaw), episode) in enumerate(zip(goals, result.records, strict=True)):
+        if episode.event == "reach":
             continue
         way = np.asarray(ways[i], dtype=np.float64)
         goal_xy = np.asarray(goal, dtype=np.float64)
         last = way[-1] - way[-101] if len(way) > 100 else None
         print(json.dumps({
             "episode": i,
-            "event": event,
+            "event": episode.event,
             "goal": [round(float(g), 2) for g in goal],
             "distance_start": round(float(np.linalg.norm(way[0] - goal_xy)), 2),
             "distance_end": round(float(np.linalg.norm(way[-1] - goal_xy)), 2),
-            "driven_m": round(float(np.linalg.norm(np.diff(way, axis=0), axis=1).sum()), 2),
+            "driven_m": round(episode.path_m, 2),
             "last_100_steps_m": None if last is None else round(float(np.hypot(*last)), 2),
             "end": [round(float(c), 2) for c in way[-1]],
             "mean_v": round(float(np.mean(speeds[i])), 3),
-            "steps": len(speeds[i]),
+            "steps": episode.steps,
         }))  # fmt: skip
 
 

@@ -13,6 +13,8 @@ import pytest
 pytestmark = pytest.mark.slow
 
 OPEN = str(Path(__file__).parent / "data" / "open.toml")
+RATES = {"success_rate", "crash_rate", "timeout_rate", "mean_return", "episodes"}
+DRIVE = {"time_to_goal_s", "path_length_m", "min_clearance_m", "mean_min_clearance_m"}
 
 
 def _eval(*args: str) -> tuple[dict, subprocess.CompletedProcess]:
@@ -34,7 +36,7 @@ def test_each_heuristic_alone_reaches_some_goals_crashes_on_others_and_scores_be
     result, r = _eval(
         "--controller", controller, "--world", "stage", "--episodes", "60", "--seed", "3"
     )
-    assert set(result) == {"success_rate", "crash_rate", "timeout_rate", "mean_return", "episodes"}
+    assert set(result) == RATES | DRIVE
     assert result["episodes"] == 60
     assert 0.0 < result["success_rate"] < 0.5
     assert result["crash_rate"] > 0.0
@@ -78,6 +80,22 @@ def test_policy_file_from_train_is_evaluated_alone(tmp_path):
     )
     result, r = _eval("--policy", str(out / "policy.safetensors"), "--episodes", "5", "--seed", "1")
     assert result["episodes"] == 5 and "open" in r.stdout  # the world comes from the policy file
+    assert set(result) == RATES | DRIVE
+
+    # A goals file's fixed episodes, in the policy's world given by an absolute path.
+    from sguide.common.goals_file import FixedEpisode, write_goals_file
+
+    goals = write_goals_file(
+        tmp_path / "goals.toml",
+        [FixedEpisode(OPEN, (0.0, 0.0), 0.0, (1.5, 0.5)), FixedEpisode(OPEN, (1, 1), 3, (-1, -1))],
+    )
+    episodes = tmp_path / "episodes.jsonl"
+    fixed, r = _eval("--policy", str(out / "policy.safetensors"), "--goals", str(goals),
+                     "--episodes-out", str(episodes))  # fmt: skip
+    assert fixed["episodes"] == 2 and "per_world" not in fixed and "DDPG policy" in r.stdout
+    lines = [json.loads(line) for line in episodes.read_text().splitlines()]
+    assert [(x["world"], x["index"], x["start"], x["yaw"]) for x in lines] == [
+        ("open", 0, [0.0, 0.0], 0.0), ("open", 1, [1.0, 1.0], 3.0)]  # fmt: skip
 
 
 def test_missing_or_bad_policy_file_is_a_clear_error(tmp_path):
@@ -126,7 +144,7 @@ def test_world_dir_reports_each_world_and_the_total(tmp_path):
         (tmp_path / f"{g.world.name}.toml").write_text(world_to_toml(g.world))
     args = ("--controller", "pid", "--episodes", "4", "--seed", "2")
     total, r = _eval(*args, "--world", str(tmp_path))
-    keys = {"success_rate", "crash_rate", "timeout_rate", "mean_return", "episodes"}
+    keys = RATES | DRIVE
     assert set(total) == keys | {"per_world"}
     assert set(total["per_world"]) == {"gen-3", "gen-4"}
     assert total["episodes"] == 8
