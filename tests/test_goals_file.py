@@ -208,7 +208,7 @@ def _eval(*args: str) -> subprocess.CompletedProcess:
 @pytest.mark.slow
 def test_eval_runs_a_goals_files_episodes_in_each_world_and_in_total(wall_dir):
     from sguide.common.config import load_config
-    from sguide.common.evaluate import controller_act, run_episodes
+    from sguide.common.evaluate import EPISODE_KEYS, controller_act, run_episodes
     from sguide.common.sim import TurtlebotEnv
 
     wall = [((-1.0, 0.0), 0.0, (1.05, 0.0)), ((-0.5, 1.6), 0.3, (1.05, 1.6)),
@@ -228,6 +228,7 @@ def test_eval_runs_a_goals_files_episodes_in_each_world_and_in_total(wall_dir):
     assert total["per_world"]["wall"]["episodes"] == 3 and total["episodes"] == 5
 
     lines = [json.loads(line) for line in out.read_text().splitlines()]
+    assert all(tuple(x) == EPISODE_KEYS for x in lines)
     assert [(x["world"], x["index"]) for x in lines] == [
         ("wall", 0), ("wall", 2), ("wall", 3), ("stage", 1), ("stage", 4)]  # fmt: skip
     for x in lines:  # each line is its file entry's episode, driven from its start
