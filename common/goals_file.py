@@ -28,7 +28,6 @@ from sguide.common.atomic import atomic_write_bytes
 from sguide.common.config import read_toml
 from sguide.common.sim.world import (
     RANDOM_WORLD,
-    ROBOT_RADIUS,
     WORLDS_DIR,
     World,
     WorldError,
@@ -114,25 +113,6 @@ def _number(value: Any, key: str) -> float:
 
 def _fmt(xy: tuple[float, float]) -> str:
     return f"({xy[0]:g}, {xy[1]:g})"
-
-
-def start_problem(world: World, start: tuple[float, float]) -> str | None:
-    """Why the robot cannot start at `start` in `world` (None: it can): outside the arena, or
-    its footprint (ROBOT_RADIUS) overlapping a wall or box."""
-    hx, hy = world.half_extents
-    if world.wall_distance(*start) < 0:
-        return f"start {_fmt(start)} is outside the arena (|x| <= {hx:g}, |y| <= {hy:g})"
-    if world.wall_distance(*start) < ROBOT_RADIUS:
-        return f"start {_fmt(start)} is within the robot radius ({ROBOT_RADIUS} m) of a wall"
-    for k, box in enumerate(world.boxes):
-        if box.distance(*start) <= 0:
-            return f"start {_fmt(start)} is inside obstacle boxes[{k}]"
-        if box.distance(*start) < ROBOT_RADIUS:
-            return (
-                f"start {_fmt(start)} is within the robot radius ({ROBOT_RADIUS} m) of "
-                f"obstacle boxes[{k}]"
-            )
-    return None
 
 
 def goal_problem(world: World, goal: tuple[float, float]) -> str | None:
@@ -243,7 +223,7 @@ def _read_episode(entry: Any, default_world: str | None, worlds: _Worlds) -> Fix
     start, yaw = _pair(entry["start"], "start"), _number(entry["yaw"], "yaw")
     goal = _pair(entry["goal"], "goal")
     world = worlds.get(text)
-    problem = start_problem(world, start) or goal_problem(world, goal)
+    problem = world.start_problem(*start) or goal_problem(world, goal)
     if problem:
         raise _Bad(problem)
     return FixedEpisode(text, start, yaw, goal)

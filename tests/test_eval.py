@@ -32,10 +32,13 @@ def _eval(*args: str) -> tuple[dict, subprocess.CompletedProcess]:
 def test_each_heuristic_alone_reaches_some_goals_crashes_on_others_and_scores_below_zero(
     controller,
 ):
-    """The paper: PID and OA alone each score below 0 total reward on average."""
+    """The paper: PID and OA alone each score below 0 total reward on average, with the
+    paper's laser (one ray per beam, as --preset paper; the default sector laser sees the
+    bars' corners between the beams, and OA alone then crashes less: below)."""
     result, r = _eval(
-        "--controller", controller, "--world", "stage", "--episodes", "60", "--seed", "3"
-    )
+        "--controller", controller, "--world", "stage", "--episodes", "60", "--seed", "3",
+        "--set", "sim.laser_rays=1",
+    )  # fmt: skip
     assert set(result) == RATES | DRIVE
     assert result["episodes"] == 60
     assert 0.0 < result["success_rate"] < 0.5
@@ -46,6 +49,15 @@ def test_each_heuristic_alone_reaches_some_goals_crashes_on_others_and_scores_be
     assert result["mean_return"] < 0.0
     assert "success rate" in r.stdout  # the table before the JSON line
     assert "eval:" in r.stderr  # progress
+
+
+def test_oa_alone_crashes_less_with_the_sector_laser():
+    one_ray, _ = _eval(
+        "--controller", "oa", "--world", "stage", "--episodes", "60", "--seed", "3",
+        "--set", "sim.laser_rays=1",
+    )  # fmt: skip
+    sector, _ = _eval("--controller", "oa", "--world", "stage", "--episodes", "60", "--seed", "3")
+    assert sector["crash_rate"] < one_ray["crash_rate"]
 
 
 def test_same_seed_same_goals_same_result():

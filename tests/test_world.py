@@ -149,7 +149,7 @@ MALFORMED = [
     (_replace("yaw = 0.3", "mass = 1.0"), "boxes[0].mass", "unknown key"),
     (_replace("center = [2.0, 0.0]", "center = [2.9, 0.0]"), "boxes[0]", "outside the arena"),
     (_replace("pose = [0.0, 0.0]", "pose = [2.0, 0.1]"), "start.pose", "obstacle boxes[0]"),
-    (_replace("pose = [0.0, 0.0]", "pose = [2.95, 0.0]"), "start.pose", "walls"),
+    (_replace("pose = [0.0, 0.0]", "pose = [2.95, 0.0]"), "start.pose", "of a wall"),
     (_replace("pose = [0.0, 0.0]", "pose = [0.0, 0.0]\nyaw = [1]"), "start.yaw", "number"),
     (_replace("[start]\npose = [0.0, 0.0]\n", ""), "start", "missing"),
     (_replace("exclude_center = 1.0\n", ""), "goals.exclude_center", "missing"),

@@ -109,6 +109,24 @@ class World:
             d = min(d, box.distance(x, y))
         return d
 
+    def start_problem(self, x: float, y: float) -> str | None:
+        """Why the robot cannot start at (x, y) (None: it can): outside the arena, or its
+        footprint (ROBOT_RADIUS) overlapping a wall or a box."""
+        hx, hy = self.half_extents
+        where = f"start ({x:g}, {y:g})"
+        if self.wall_distance(x, y) < 0:
+            return f"{where} is outside the arena (|x| <= {hx:g}, |y| <= {hy:g})"
+        if self.wall_distance(x, y) < ROBOT_RADIUS:
+            return f"{where} is within the robot radius ({ROBOT_RADIUS} m) of a wall"
+        for k, box in enumerate(self.boxes):
+            if box.distance(x, y) <= 0:
+                return f"{where} is inside obstacle boxes[{k}]"
+            if box.distance(x, y) < ROBOT_RADIUS:
+                return (
+                    f"{where} is within the robot radius ({ROBOT_RADIUS} m) of obstacle boxes[{k}]"
+                )
+        return None
+
     def goal_bounds(self) -> tuple[float, float, float, float]:
         """The rectangle goals are drawn from: the arena less the clearance, cut to the goal
         area where the world has one (x_min, y_min, x_max, y_max)."""
@@ -318,18 +336,9 @@ def parse_world(data: dict[str, Any], source: str) -> World:
         wall_height=wall_height,
         goal_area=goal_area,
     )
-    if world.wall_distance(*pose) < ROBOT_RADIUS:
-        raise r.fail(
-            "start.pose",
-            f"start {pose} leaves no room for the robot (radius {ROBOT_RADIUS} m) inside the walls",
-        )
-    for i, box in enumerate(world.boxes):
-        if box.distance(*pose) < ROBOT_RADIUS:
-            raise r.fail(
-                "start.pose",
-                f"start {pose} is inside or within the robot radius "
-                f"({ROBOT_RADIUS} m) of obstacle boxes[{i}]",
-            )
+    problem = world.start_problem(*pose)
+    if problem is not None:
+        raise r.fail("start.pose", problem)
     return world
 
 
