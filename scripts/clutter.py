@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parent.parent
 RUNS, RESULTS = ROOT / "runs" / "clutter", ROOT / "results" / "clutter"
 SGUIDE = [sys.executable, "-m", "sguide.cli"]
 GOAL_SEED = 777
-EPISODES_OUT = False  # sguide eval --episodes-out (per-episode lines), once eval has it
+EPISODES_OUT = True  # sguide eval --episodes-out: per-episode lines beside each set
 STEPS = 300_000
 
 # Evaluation sets: name -> (--world, episodes per world).

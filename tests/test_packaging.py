@@ -275,6 +275,20 @@ def test_installed_wheel_trains_with_the_stack_and_evaluates_outside_the_checkou
     assert 0.0 <= summary["success_rate"] <= 1.0
 
 
+@pytest.mark.slow
+def test_installed_wheel_runs_the_shipped_generalist_by_name(installed: Installed) -> None:
+    probe = "from sguide.common.policies import resolve_policy; print(resolve_policy('generalist'))"
+    done = installed.run(installed.python, "-c", probe)
+    assert done.returncode == 0, done.stderr
+    assert Path(done.stdout.strip()).is_relative_to(installed.site_packages)
+    done = installed.sguide(
+        "eval", "--policy", "generalist", "--world", "heldout-field", "--episodes", "1"
+    )
+    assert done.returncode == 0, done.stderr
+    summary = json.loads(done.stdout.strip().splitlines()[-1])
+    assert summary["episodes"] == 60 and len(summary["per_world"]) == 60
+
+
 # ----------------------------------------------------------------------------- deploy/
 
 
