@@ -55,6 +55,16 @@ VARIANTS: dict[str, list[str]] = {
     # A crash margin that grows with speed: 5 cm + 0.2 s x v (15 cm at full speed).
     "speed": ["--set", "sim.train_margin_per_speed=0.2"],
     "speed600k": ["--set", "sim.train_margin_per_speed=0.2", "steps=600000"],
+    "speed01": ["--set", "sim.train_margin_per_speed=0.1"],
+    "speed-trail": ["--set", "sim.train_margin_per_speed=0.2", "--set", "sim.trail=6"],
+    "speed-stack5": ["--set", "sim.train_margin_per_speed=0.2", "--set", "sim.stack=5"],
+    "m10-speed01": [
+        "--set",
+        "sim.train_crash_margin=0.10",
+        "--set",
+        "sim.train_margin_per_speed=0.1",
+    ],  # fmt: skip
+    "speed-c02": ["--set", "sim.train_margin_per_speed=0.2", "--set", "sim.time_penalty=0.02"],
     "steps600k": ["steps=600000"],
 }
 

@@ -90,3 +90,14 @@ def cast(
                     fraction = t / max_range
                     if fraction < out[k]:
                         out[k] = fraction
+
+
+@njit(cache=True)
+def nearest_per_beam(hits: np.ndarray, rays: int, out: np.ndarray) -> None:
+    """out[b] = the smallest of hits[b * rays : (b + 1) * rays]: each beam's nearest ray."""
+    for b in range(len(out)):
+        best = hits[b * rays]
+        for j in range(1, rays):
+            if hits[b * rays + j] < best:
+                best = hits[b * rays + j]
+        out[b] = best

@@ -16,7 +16,7 @@ import numpy as np
 import pybullet as p
 
 from sguide.common.obs import ObsLayout
-from sguide.common.sim.raycast import cast, world_segments
+from sguide.common.sim.raycast import cast, nearest_per_beam, world_segments
 from sguide.common.sim.world import World
 
 
@@ -50,9 +50,9 @@ class Laser:
         the nearest of its rays, from the base at `pose` (x, y, yaw)."""
         x, y, yaw = pose
         cast(self.segments, x, y, yaw + self.first, self.step, self.max_range, self._hits)
-        if self.rays == 1:
-            return self._hits.copy()
-        return self._hits.reshape(self.beams, self.rays).min(axis=1)
+        beams = np.empty(self.beams)
+        nearest_per_beam(self._hits, self.rays, beams)
+        return beams
 
 
 class DepthCamera:
