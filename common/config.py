@@ -182,7 +182,8 @@ class SimConfig:
         0.0,
         "Train with a crash margin that grows with speed: sim.train_crash_margin plus this many "
         "seconds x the step's forward speed command, m (the way covered in that time), so the "
-        "policy learns to slow down where it passes close to obstacles. 0: a fixed margin. "
+        "policy learns to slow down where it passes close to obstacles. 0: a fixed margin (0.2 "
+        "by default with sim.world = random: see RANDOM_WORLD_DEFAULTS). "
         "Evaluation and the real robot count only contact.",
         check=in_range(0.0, 2.0),
     )
@@ -1049,11 +1050,14 @@ def preset_overrides(name: str | None) -> list[str]:
 # (RESULTS.md, "Randomised training worlds"). Goals rooms away take 30-40 s of driving:
 # a discount of 0.995 looks twice as far as 0.99, and a 5 cm clearance margin in training
 # wins back what the longer horizon cost in crashes at corners (RESULTS.md, "A longer
-# horizon with a clearance margin").
+# horizon with a clearance margin"). In fields of small obstacles the crashes left were
+# side-swipes at full speed: a margin that grows by 0.2 s x the forward speed halved them
+# without making the robot timid in open rooms (RESULTS.md, "Clutter").
 RANDOM_WORLD_DEFAULTS: dict[str, Any] = {
     "ddpg.hidden": 256,
     "ddpg.gamma": 0.995,
     "sim.train_crash_margin": 0.05,
+    "sim.train_margin_per_speed": 0.2,
 }
 
 # What a config saved before a field existed meant by leaving it out, where that differs
