@@ -292,10 +292,13 @@ def test_a_saving_process_goes_on_in_numbered_files_and_loses_nothing(tmp_path: 
     assert len(files) >= 3, f"expected the recording to go on in several files, got {files}"
     assert [f.name for f in files[:3]] == ["actor-0.rrd", "actor-0.1.rrd", "actor-0.2.rrd"]
     assert all(f.is_file() and f.stat().st_size > 0 for f in files)
+    import rerun as rr
+
     for f in files:  # each file on its own: the legend, the world and the styles are there
         rows = read_rrd(f)
         assert "legend" in rows and "world/static/arena" in rows, f.name
         assert recording_ids(f) == ["sguide-t1"]
+        assert rr.chunk.RrdReader(f).blueprints(), f"{f.name} opens without its layout"
     rows = read_rrd(files)
     got = trajectories(rows, 0)
     assert sorted(got) == list(range(12)), "every episode once, across the files"
@@ -305,6 +308,36 @@ def test_a_saving_process_goes_on_in_numbered_files_and_loses_nothing(tmp_path: 
     assert scalar_series(rows["learner/critic_loss"], "update")[1].tolist() == [
         float(ep) for ep in range(12)
     ]
+
+
+def anonymous_rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) / 1024 for line in f if line.startswith("RssAnon:"))
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads /proc (Linux)")
+def test_each_new_file_keeps_nothing_in_memory(tmp_path: Path) -> None:
+    """A process goes on in new files for days (viz.file_mb): each must cost nothing once
+    it is done. rerun-sdk keeps ~1.35 MB of every blueprint stream it opens, and its
+    `set_sinks(default_blueprint=...)` opened one per file: 40 new files grew the process by
+    ~54 MB (issue 34's soak: the actors' creep). One blueprint stream serves them all now."""
+    viz = open_save(tmp_path, file_mb=0.001, max_hz=1000.0)
+    viz.log_world(WORLD)
+
+    def new_files(k: int) -> None:
+        for _ in range(k):
+            before = len(viz.files)
+            while len(viz.files) == before:
+                viz.scalars({"learner/critic_loss": 1.0}, len(viz.files), timeline="update")
+                viz.flush()
+
+    new_files(5)  # the first new files allocate what every next one reuses
+    start = anonymous_rss_mb()
+    new_files(40)
+    grown = anonymous_rss_mb() - start
+    viz.close()
+    assert len(viz.files) == 46
+    assert grown < 15.0, f"40 new files kept {grown:.1f} MB"
 
 
 def test_file_mb_zero_keeps_one_file(tmp_path: Path) -> None:

@@ -94,6 +94,7 @@ from sguide.common.viz.scalars import KEY, ScalarBuffer, ScalarLogging
 from sguide.common.viz.sinks import (
     APPLICATION_ID,
     DEFAULT_URL,
+    FileBlueprints,
     VizSinkWarning,
     attach_connect,
     attach_save,
@@ -188,6 +189,7 @@ class Viz(ScalarLogging):
         self._run_id = run_id
         self._world: Any = None  # the world logged, logged again at the top of each new file
         self._next_file_retry = 0.0  # after a failed new file, when to try again
+        self._blueprints: FileBlueprints | None = None  # made at the first new file
         self._period = 1.0 / cfg.max_hz
         self._trajectory_period = max(self._period, 1.0 / cfg.trajectory_hz)
         self._actors: dict[Any, _Actor] = {}  # by the id callers pass (and by its name)
@@ -266,7 +268,8 @@ class Viz(ScalarLogging):
         """sink=save: go on in the next numbered file once this one reaches viz.file_mb.
         The same RecordingStream gets a new FileSink, which ends the old file (its footer is
         written and the SDK frees the index it kept for it); a new stream per file would not
-        do: rerun-sdk 0.46 keeps ~1.5 MB of every stream it opened (BENCHMARKS.md, soak)."""
+        do: rerun-sdk 0.46 keeps ~1.5 MB of every stream it opened (BENCHMARKS.md, soak), and
+        so the blueprint of each file comes from one blueprint stream (`FileBlueprints`)."""
         # Called at most at the max_hz rate (and per scalars call): one stat() each time.
         if self.path is None or not self.cfg.file_mb or now < self._next_file_retry:
             return
@@ -281,7 +284,9 @@ class Viz(ScalarLogging):
         path = rrd_path(self.path.parent, service, instance)
         try:
             self._rec.flush(timeout_sec=2.0)
-            self._rec.set_sinks(rr.FileSink(str(path)), default_blueprint=default_blueprint())
+            if self._blueprints is None:
+                self._blueprints = FileBlueprints(APPLICATION_ID, default_blueprint())
+            self._blueprints.attach_file(self._rec, path)
         except Exception as e:  # a full disk, say: keep writing where it was
             warn_fallback(f"viz.file_mb: a new file {path}", e, f"going on in {self.path}")
             self._next_file_retry = now + 60.0

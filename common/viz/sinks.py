@@ -8,6 +8,11 @@ Facts about rerun-sdk 0.41 this module is built around (checked on this machine)
 - `rr.spawn` starts a viewer whose server binds every interface; `spawn` here starts
   `python -m rerun_cli --bind 127.0.0.1` itself and then connects to it.
 - A file sink (`save`) never blocks on a reader, and what it flushed survives a SIGKILL.
+- `set_sinks(..., default_blueprint=...)` (rerun-sdk 0.46, 0.47) builds the blueprint in a
+  new blueprint stream at every call and keeps ~1.35 MB of each stream it ever opened: a
+  process that goes on in a new file every few minutes (viz.file_mb) grew by that much at
+  each file, without end (BENCHMARKS.md, issue 34). `FileBlueprints` keeps one blueprint
+  stream per process and logs the blueprint into it again for each file instead.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import sys
 import time
 import warnings
 from pathlib import Path
+from typing import Any
 from urllib.parse import urlsplit
 
 import rerun as rr
@@ -83,6 +89,50 @@ def attach_save(rec: rr.RecordingStream, path: Path, blueprint: object) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     rec.save(path, default_blueprint=blueprint)
     return path
+
+
+class FileBlueprints:
+    """The default blueprint for each next file a recording goes on in, from one blueprint
+    stream (made at the first file, kept for the process's life): each file still opens
+    with the layout, and nothing is kept per file. This calls what rerun-sdk's own
+    `set_sinks` does, on its stream; where those calls are missing (another rerun-sdk),
+    `attach_file` falls back to the public `set_sinks` (and its ~1.35 MB per file)."""
+
+    def __init__(self, application_id: str, blueprint: Any) -> None:
+        self.application_id, self.blueprint = application_id, blueprint
+        self._stream: Any = None
+
+    def _storage(self) -> Any:
+        """The blueprint, logged again into the one stream, as a fresh in-memory recording."""
+        import rerun_bindings
+        from rerun.recording_stream import RecordingStream
+
+        if self._stream is None:
+            self._stream = RecordingStream._from_native(
+                rerun_bindings.new_blueprint(
+                    application_id=self.application_id,
+                    make_default=False,
+                    make_thread_default=False,
+                    default_enabled=True,
+                )
+            )
+        memory = self._stream.memory_recording()  # the sink the next blueprint goes to
+        self._stream.set_time("blueprint", sequence=0)
+        self.blueprint.to_blueprint()._log_to_stream(self._stream)
+        return memory.storage
+
+    def attach_file(self, rec: rr.RecordingStream, path: Path) -> None:
+        """Send `rec` on to the file `path` (ending the one before), with the blueprint."""
+        try:
+            import rerun_bindings
+
+            storage = self._storage()
+        except (ImportError, AttributeError, TypeError):  # not this rerun-sdk's internals
+            rec.set_sinks(rr.FileSink(str(path)), default_blueprint=self.blueprint)
+            return
+        rerun_bindings.set_sinks(
+            [rr.FileSink(str(path))], default_blueprint=storage, recording=rec.to_native()
+        )
 
 
 def attach_connect(rec: rr.RecordingStream, url: str, blueprint: object) -> None:
