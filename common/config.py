@@ -335,8 +335,9 @@ class DDPGConfig:
         3,
         "Rewards summed into each replayed transition: r_t + gamma r_t+1 + ... over n env "
         "steps, bootstrapped with gamma^n from the observation n steps on (an episode's last "
-        "transitions sum what is left of it). 3 measured better than the paper's 1 "
-        "(RESULTS.md); --preset paper sets 1.",
+        "transitions sum what is left of it, m < n rewards: bootstrapped with gamma^m after "
+        "a time-out, not at all after a reach or crash; each transition carries its "
+        "discount). 3 measured better than the paper's 1 (RESULTS.md); --preset paper sets 1.",
         check=in_range(1, 50),
     )
     tau: float = _f(0.001, "Soft target update rate.", check=in_range(0.0, 1.0, lo_open=True))
@@ -382,7 +383,8 @@ class DDPGConfig:
 
     @property
     def bootstrap_gamma(self) -> float:
-        """The discount of the critic target's bootstrap: gamma ** n_step."""
+        """gamma ** n_step: the bootstrap discount of a whole n-step window, and what a
+        transition stored before transitions carried their own discount meant."""
         return self.gamma**self.n_step
 
 
@@ -752,6 +754,21 @@ class EvaluatorConfig:
 
 
 @dataclass
+class UpConfig:
+    """`sguide up`: how it keeps the stack it runs alive."""
+
+    stuck_s: float = _f(
+        120.0,
+        "A service whose main loop has not moved for this many seconds (its heartbeats say "
+        "so, or they stopped: a deadlock, a blocked call, SIGSTOP) is restarted through "
+        "supervisord (SIGKILL, then supervisord starts it again; nothing is lost: outboxes, "
+        "chunk log, checkpoints), logged and counted in the closing books. Above the longest "
+        "a healthy loop may pause (a replay checkpoint of a large table). 0: never.",
+        check=non_negative,
+    )
+
+
+@dataclass
 class VizConfig:
     """Rerun logging shared by all services."""
 
@@ -821,6 +838,7 @@ class Config:
     learner: LearnerServiceConfig = field(default_factory=LearnerServiceConfig)
     actor: ActorServiceConfig = field(default_factory=ActorServiceConfig)
     evaluator: EvaluatorConfig = field(default_factory=EvaluatorConfig)
+    up: UpConfig = field(default_factory=UpConfig)
     viz: VizConfig = field(default_factory=VizConfig)
 
 

@@ -1,8 +1,11 @@
 """The DDPG policy file: safetensors weights plus the config needed to rebuild the policy.
 
 `DIR/policy.safetensors` holds the actor (and switch) weights as float32 tensors and, in
-the safetensors metadata, the run's config as JSON (read with json, never eval'd), so
-`sguide eval --policy FILE` rebuilds the same observation layout and network.
+the safetensors metadata, the run's config as JSON (read with json, never eval'd) and its
+experience fingerprint (common/experience.py), so `sguide eval --policy FILE` rebuilds the
+same observation layout and network. Overrides that would change what the policy reads
+(an experience field: the sensor, its encoding, the action bounds, ...) are refused, naming
+the fields; the way out is to leave them as the file has them.
 """
 
 from __future__ import annotations
@@ -23,16 +26,18 @@ from sguide.common.config import (
     to_dict,
     validate,
 )
+from sguide.common.experience import Experience, check_same
 from sguide.common.policy import deployed_weights
 
 CONFIG_KEY = "sguide_config"
+FINGERPRINT_KEY = "fingerprint"
 
 
 def save_policy_file(
     path: Path, weights: dict[str, np.ndarray], cfg: Config, extra: dict | None = None
 ) -> None:
     """A policy file holds the deployed policy: the learner's average where it keeps one."""
-    meta = {CONFIG_KEY: json.dumps(to_dict(cfg))}
+    meta = {CONFIG_KEY: json.dumps(to_dict(cfg)), FINGERPRINT_KEY: Experience.of(cfg).fingerprint}
     for k, v in (extra or {}).items():
         meta[k] = str(v)
     tensors = {k: np.asarray(v, dtype=np.float32) for k, v in deployed_weights(weights).items()}
@@ -79,7 +84,12 @@ def config_from_metadata(meta: dict[str, str], overrides: list[str], source: str
         except ConfigError:
             continue  # a field this version no longer has
     apply_overrides(cfg, overrides)
-    return validate(cfg, source)
+    cfg = validate(cfg, source)
+    try:
+        check_same(Experience.saved(sections), Experience.of(cfg), "the policy was trained")
+    except ValueError as e:
+        raise ConfigError(f"{source}: {e} (or leave out the --set that changes them)") from None
+    return cfg
 
 
 def load_policy_file(path: Path, overrides: list[str] | None = None):

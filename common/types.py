@@ -23,6 +23,9 @@ class TransitionBatch(NamedTuple):
     reward: np.ndarray  # [N] float32
     next_obs: np.ndarray  # [N, D] float32
     done: np.ndarray  # [N] float32: 1 on reach/crash (terminal); 0 on time-out and mid-episode
+    # [N] float32: the discount of the transition's bootstrap, gamma^m for the m rewards its
+    # reward sums (m = n_step, fewer where the episode was cut short), 0 where it ended
+    discount: np.ndarray
     controller: np.ndarray  # [N] int8: which controller the switch chose (CONTROLLERS index)
 
     # A property, not __len__: namedtuple's _replace and _make check len() against the
@@ -36,6 +39,13 @@ class TransitionBatch(NamedTuple):
     def concat(batches: list[TransitionBatch]) -> TransitionBatch:
         """One batch of all the transitions of `batches`, in order, field by field."""
         return TransitionBatch(*(np.concatenate(parts) for parts in zip(*batches, strict=True)))
+
+
+def discount_before_the_field(done: np.ndarray, bootstrap_gamma: float) -> np.ndarray:
+    """The discount of a transition stored before transitions carried their own (chunk logs,
+    outboxes, replay checkpoints of earlier versions): gamma^n, 0 where terminal, as the
+    learner then bootstrapped every transition."""
+    return (np.float32(bootstrap_gamma) * (1 - np.asarray(done, np.float32))).astype(np.float32)
 
 
 class SampledBatch(NamedTuple):

@@ -11,6 +11,11 @@ chunk, so stored can exceed sent by it; a loss is never hidden nor invented.
 ``duplicates_stored`` is counted in the table itself: rows whose (obs, action, next_obs)
 bytes repeat — a simulator never repeats a transition exactly, a resent chunk stored twice
 would.
+
+``restarts`` and ``stuck_restarts``: every `sguide up` of the run writes
+``<run dir>/books/up-<pid>.json`` with the service processes it saw supervisord start again
+(whatever ended the one before: a crash, a kill, a restart for being stuck) and those it
+restarted itself because their loop had not moved for ``up.stuck_s``; the books sum them.
 """
 
 from __future__ import annotations
@@ -32,6 +37,8 @@ FIELDS = (
     "transitions_lost",
     "duplicates_stored",
     "learner_step",
+    "restarts",
+    "stuck_restarts",
 )
 
 
@@ -51,6 +58,22 @@ def write_actor_books(
     }
     path = books_dir(run_dir) / f"actor-{actor}-{incarnation}.json"
     atomic_write_bytes(path, json.dumps(data).encode(), fsync=False)  # rewritten per chunk
+
+
+def write_up_books(run_dir: Path, up_pid: int, restarts: int, stuck_restarts: int) -> None:
+    """One `sguide up` process's restart counts (atomic; rewritten as they change)."""
+    data = {"restarts": restarts, "stuck_restarts": stuck_restarts}
+    path = books_dir(run_dir) / f"up-{up_pid}.json"
+    atomic_write_bytes(path, json.dumps(data).encode(), fsync=False)
+
+
+def _restarts(run_dir: Path) -> tuple[int, int]:
+    """(restarts, stuck restarts) of every `sguide up` of the run."""
+    restarts = stuck = 0
+    for p in sorted(books_dir(run_dir).glob("up-*.json")):
+        d = json.loads(p.read_text())
+        restarts, stuck = restarts + int(d["restarts"]), stuck + int(d["stuck_restarts"])
+    return restarts, stuck
 
 
 def _sent(run_dir: Path) -> dict[int, tuple[int, int]]:
@@ -93,6 +116,7 @@ def run_books(run_dir: Path) -> dict[str, int]:
     if run.learner_checkpoint.exists():
         learner_step = int(tensorfile.load_meta(run.learner_checkpoint, "learner")["step"])
     lost = sum(max(0, t - stored.get(a, (0, 0))[1]) for a, (_c, t) in sent.items())
+    restarts, stuck_restarts = _restarts(run.root)
     return {
         "env_steps": env_steps,
         "chunks_sent": sum(c for c, _ in sent.values()),
@@ -100,4 +124,6 @@ def run_books(run_dir: Path) -> dict[str, int]:
         "transitions_lost": lost,
         "duplicates_stored": duplicates,
         "learner_step": learner_step,
+        "restarts": restarts,
+        "stuck_restarts": stuck_restarts,
     }

@@ -3,7 +3,8 @@
 Services on one machine connect to it as clients; across machines, routers mesh by
 listing each other in ``connect`` (see deploy/zenoh/). Multicast scouting is off unless
 configured: every link is an explicit endpoint. Runs until SIGINT / SIGTERM, then closes
-the session and exits 0.
+the session and exits 0. Under systemd (``Type=notify``) it says when it is ready and pings
+the watchdog from its main loop (services/sdnotify.py).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import zenoh
 
 from sguide.common.config import ConfigError, load_config
 from sguide.common.transport.bus import install_shutdown, load_zenoh_file, zenoh_config
+from sguide.services import sdnotify
 
 
 def _host_port(endpoint: str) -> tuple[str, str, int] | None:
@@ -151,8 +153,11 @@ def main(argv: list[str] | None = None) -> int:
         if connect:
             print(f"sguide router: meshing with {', '.join(connect)}", flush=True)
         print("sguide router: ready", flush=True)
+        notifier = sdnotify.notifier()
+        notifier.ready()  # systemd (Type=notify); its watchdog pings come from this loop
         while not stop.wait(0.5):
-            pass
+            notifier.ping()
+        notifier.stopping()
     finally:
         session.close()
     print("sguide router: stopped", flush=True)

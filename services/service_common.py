@@ -12,9 +12,17 @@
 - `Presence`: one service instance on the bus: its liveliness token
   ``sg/<run>/alive/<service>/<id>``, its stats ``sg/<run>/stats/<service>/<id>`` (a
   StatsMessage about once a second, DROP congestion: stats may be lost, never block; each
-  also carries ``uptime_s``, so a restarted instance is told apart) with a heartbeat beside them, an answer to ``sg/<run>/status/<service>`` queries (the latest
+  also carries ``uptime_s``, so a restarted instance is told apart, and the service's
+  experience fingerprint; the first, every ANNOUNCE_EVERY-th and every status reply also
+  the experience's values), an answer to ``sg/<run>/status/<service>`` queries (the latest
   stats), and the same figures as a status line on stdout every few seconds, so
-  supervisord's logs show progress.
+  supervisord's logs show progress. Its `tick`, called from the service's main loop, marks
+  that the loop moved (and pings systemd's watchdog: services/sdnotify.py); a heartbeat on
+  ``sg/<run>/heartbeat/<service>/<id>``, sent every stats interval by one thread per
+  process, says how long ago that was: a loop that hangs shows as a growing loop age, a
+  stopped process as heartbeats that stop (`sguide status`, `sguide up`).
+- `ExperienceGate` and `Announcements`: refusing what another experience made
+  (common/experience.py), and naming the fields it differs in.
 - `serve`: the life of a built service (`Service`: connect, run, close) on the bus, the
   same for every service: SIGTERM / SIGINT handler, session, connect, run until stopped,
   close the service, then the session; exit code 0, without the interpreter's teardown.
@@ -42,8 +50,10 @@ import numpy as np
 import zenoh
 
 from sguide.common.config import Config, ConfigError, describe_config, load_config
+from sguide.common.experience import Experience, differences
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
+from sguide.services import sdnotify
 
 LOG_FORMAT = "%(asctime)s %(name)s: %(message)s"
 
@@ -239,24 +249,30 @@ def status_line(values: dict[str, float], fields: Iterable[str]) -> str:
     return ", ".join(parts)
 
 
+ANNOUNCE_EVERY = 10  # stats messages between two that carry the experience's values
+HEARTBEAT_TICK_S = 0.05  # how often the heartbeat thread looks for a heartbeat due
+
+
 @dataclass
 class PresenceConfig:
-    service: str
+    service: str  # one of messages.SERVICES
     instance: str
-    stats_every_s: float
+    stats_every_s: float  # also the heartbeat interval
     log_every_s: float
     log_fields: tuple[str, ...]
+    experience: Experience | None = None  # what the service makes and reads (its config's)
 
 
 class Presence:
-    """A service instance on the bus: liveliness token, stats + heartbeat, status replies,
+    """A service instance on the bus: liveliness token, stats, heartbeats, status replies,
     stdout status lines. Call `tick` from the service's own loop (it is cheap when nothing
-    is due); `close` before the session closes."""
+    is due): it marks that the loop moved. `close` before the session closes."""
 
     def __init__(
         self, session: zenoh.Session, run_id: str, pc: PresenceConfig, logger: logging.Logger
     ) -> None:
         self.pc, self.run_id, self.logger = pc, run_id, logger
+        self.fingerprint = pc.experience.fingerprint if pc.experience is not None else ""
         self._token = bus.declare_token(session, keys.alive(run_id, pc.service, pc.instance))
         self._stats = bus.declare_publisher(
             session, keys.stats(run_id, pc.service, pc.instance), block=False
@@ -265,36 +281,52 @@ class Presence:
             session, keys.heartbeat(run_id, pc.service, pc.instance), block=False
         )
         self._status = bus.QueryInbox(session, keys.status(run_id, pc.service))
-        self._beat = 0
+        self._published = 0  # stats messages sent
         self.last: dict[str, float] = {}
         now = self._started = time.monotonic()
         self._next_stats = now
         self._next_log = now + pc.log_every_s
+        self.moved = now  # when the service's loop last called `tick`
+        self._beat_lock = threading.Lock()  # the heartbeat thread against `close`
+        self._beats = 0
+        self._next_beat = now
+        self._closed = False
+        self._notifier = sdnotify.notifier()
+        HEARTBEATS.join(self)
 
-    def _message(self) -> bytes:
-        return m.encode(m.StatsMessage(self.pc.service, self.pc.instance, time.time(), self.last))
+    def _message(self, announce: bool) -> bytes:
+        experience = self.pc.experience
+        return m.encode(
+            m.StatsMessage(
+                self.pc.service,
+                self.pc.instance,
+                time.time(),
+                self.last,
+                fingerprint=self.fingerprint,
+                experience=experience.values if announce and experience is not None else {},
+            )
+        )
 
     def publish(self, values: dict[str, float]) -> None:
-        """Send `values` (non-finite ones are left out) and ``uptime_s`` now, with a heartbeat."""
+        """Send `values` (non-finite ones are left out) and ``uptime_s`` now."""
         self.last = {k: float(v) for k, v in values.items() if math.isfinite(float(v))}
         self.last["uptime_s"] = time.monotonic() - self._started
-        self._stats.put(self._message())
-        self._heartbeat.put(
-            m.encode(m.Heartbeat(self.pc.service, self.pc.instance, self._beat, time.time()))
-        )
-        self._beat += 1
+        self._stats.put(self._message(self._published % ANNOUNCE_EVERY == 0))
+        self._published += 1
 
     def log(self, prefix: str = "") -> None:
         self.logger.info("%s%s", prefix, status_line(self.last, self.pc.log_fields))
 
     def tick(self, values: Callable[[], dict[str, float]]) -> None:
-        """Answer status queries; publish stats (and log a status line) when due."""
+        """The loop moved: answer status queries; publish stats (and log a status line) when
+        due; ping systemd's watchdog when due."""
+        now = self.moved = time.monotonic()
+        self._notifier.ping(now)
         while (q := self._status.recv(0)) is not None:
             try:
-                q.reply(q.key_expr, self._message())
+                q.reply(q.key_expr, self._message(announce=True))
             finally:
                 q.drop()
-        now = time.monotonic()
         if now < self._next_stats:
             return
         self._next_stats = now + self.pc.stats_every_s
@@ -303,11 +335,133 @@ class Presence:
             self._next_log = now + self.pc.log_every_s
             self.log()
 
+    def heartbeat(self, now: float) -> None:
+        """Send a heartbeat if one is due (the heartbeat thread calls it)."""
+        with self._beat_lock:
+            if self._closed or now < self._next_beat:
+                return
+            self._next_beat = now + self.pc.stats_every_s
+            beat = m.Heartbeat(
+                self.pc.service,
+                self.pc.instance,
+                self._beats,
+                time.time(),
+                loop_age_s=max(0.0, now - self.moved),
+                every_s=self.pc.stats_every_s,
+                pid=os.getpid(),
+                fingerprint=self.fingerprint,
+                running=HEARTBEATS.loop_running.is_set(),
+            )
+            self._heartbeat.put(m.encode(beat))
+            self._beats += 1
+
     def close(self) -> None:
+        HEARTBEATS.leave(self)
+        with self._beat_lock:
+            self._closed = True
         self._status.close()
         self._stats.undeclare()
         self._heartbeat.undeclare()
         self._token.undeclare()
+
+
+class Heartbeats:
+    """One thread per process sends the heartbeats of every open Presence in it (a load
+    actor group holds many): a thread of its own, so heartbeats go on while a service's loop
+    hangs, and stop only with the process."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._members: list[Presence] = []
+        self._thread: threading.Thread | None = None
+        # Set while the process's service runs its main loop (`serve`: after connecting,
+        # until it closes); heartbeats say so, and only then is a still loop a stuck one.
+        self.loop_running = threading.Event()
+
+    def join(self, presence: Presence) -> None:
+        with self._lock:
+            self._members.append(presence)
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="heartbeats", daemon=True)
+                self._thread.start()
+
+    def leave(self, presence: Presence) -> None:
+        with self._lock:
+            if presence in self._members:
+                self._members.remove(presence)
+
+    def _run(self) -> None:
+        while True:
+            with self._lock:
+                members = list(self._members)
+            now = time.monotonic()
+            for presence in members:
+                try:
+                    presence.heartbeat(now)
+                except (zenoh.ZError, m.MessageError) as e:  # a closing session: not fatal
+                    presence.logger.debug("heartbeat not sent: %s", e)
+            time.sleep(HEARTBEAT_TICK_S)
+
+
+HEARTBEATS = Heartbeats()
+
+
+class Announcements:
+    """The experience values other services announce in their stats (`Presence`), by
+    fingerprint: what a refusing service needs to name the fields that differ. `update`
+    from the service's loop (cheap when nothing came); `close` before the session."""
+
+    def __init__(self, session: zenoh.Session, run_id: str, service: str | None = None) -> None:
+        key = keys.stats(run_id, service) if service is not None else keys.stats(run_id)
+        self._inbox = bus.Inbox.subscribe(session, key, capacity=64, latest_only=True)
+        self.rejects = m.Rejects("announcements")
+        self._values: dict[str, dict[str, str]] = {}
+
+    def update(self) -> None:
+        for _key, msg in self._inbox.drain_decoded(m.decode_stats, self.rejects):
+            if msg.fingerprint and msg.experience:
+                self._values[msg.fingerprint] = msg.experience
+
+    def values(self, fingerprint: str) -> dict[str, str] | None:
+        """The values announced with `fingerprint`; None if none was heard (yet)."""
+        return self._values.get(fingerprint)
+
+    def close(self) -> None:
+        self._inbox.close()
+
+
+class ExperienceGate:
+    """Admits what this service's experience made, refuses the rest: a message whose
+    fingerprint differs from `mine` (one without a fingerprint is from before the field, and
+    admitted). Each refusal is counted; one log line per sender and fingerprint names the
+    fields that differ (once the sender's values are known: with the message, or announced
+    in its stats; until then the line names the fingerprints, and a second one follows
+    when they are heard)."""
+
+    def __init__(self, mine: Experience, what: str, logger: logging.Logger) -> None:
+        self.mine, self.what, self.logger = mine, what, logger
+        self.refused = 0
+        self._told: dict[tuple[str, str], bool] = {}  # (sender, fingerprint): fields named
+
+    def admit(self, fingerprint: str, sender: str, theirs: dict[str, str] | None = None) -> bool:
+        if not fingerprint or fingerprint == self.mine.fingerprint:
+            return True
+        self.refused += 1
+        told = self._told.get((sender, fingerprint))
+        if told is None or (not told and theirs):
+            self._told[(sender, fingerprint)] = bool(theirs)
+            self.logger.warning("%s", self.refusal(fingerprint, sender, theirs))
+        return False
+
+    def refusal(self, fingerprint: str, sender: str, theirs: dict[str, str] | None) -> str:
+        """The log line of a refusal."""
+        head = (
+            f"refused {self.what} from {sender}: made with other experience (fingerprint "
+            f"{fingerprint}, mine {self.mine.fingerprint})"
+        )
+        if not theirs:
+            return f"{head}; which fields differ is logged once it announces them"
+        return f"{head}; fields that differ: {'; '.join(differences(self.mine.values, theirs))}"
 
 
 T = TypeVar("T")
@@ -350,11 +504,16 @@ def serve(cfg: Config, service: Service, logger: logging.Logger) -> int:
         logger.info("stopped before connecting")
         service.close()
         return 0
+    notifier = sdnotify.notifier()
     try:
         try:
             service.connect(session, stop)
+            notifier.ready()  # systemd (Type=notify): started; the watchdog counts from here
+            HEARTBEATS.loop_running.set()
             service.run(stop)
         finally:
+            HEARTBEATS.loop_running.clear()
+            notifier.stopping()
             service.close()
     finally:
         session.close()

@@ -9,6 +9,14 @@ success (episodes the actors drove with the switch and heuristics, the learner's
 rate) and the *policy* success (the DDPG policy alone on fixed goals, the evaluator's last
 evaluation). ``--json`` prints one JSON object instead.
 
+Every service also sends a heartbeat (``sg/<run>/heartbeat/**``, from a thread of its own):
+status shows each one's heartbeat age, how long its main loop has not moved, and its
+experience fingerprint (common/experience.py), and flags a service silent for more than
+SILENT_INTERVALS heartbeat intervals (stopped, or gone without a word), one alive but
+stuck (its loop still for as long), and one of other experience than the learner's (the
+replay's without a learner; the most common without both). A heartbeat that fails its
+checks (an unknown role, a key that names another sender) is dropped, counted and logged.
+
 An actor's weight lag is the learner's latest announced weight version minus the version
 the actor acts with, never negative (`weight_lags`): stats arrive about once a second from
 each service independently, so an actor's report can be newer than the learner's, and
@@ -39,12 +47,21 @@ from sguide.common.transport.bus import (
     open_bus_session,
     query,
 )
-from sguide.common.transport.messages import Rejects, StatsMessage, decode_stats
+from sguide.common.transport.messages import (
+    Heartbeat,
+    Rejects,
+    StatsMessage,
+    decode_heartbeat,
+    decode_stats,
+)
 from sguide.services.service_common import add_credentials_arg
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 # Stats older than this no longer count toward the live figures (services publish at ~1 Hz).
 STALE_S = 5.0
+# A heartbeat this many of its intervals old (or a loop still for as long) is flagged.
+SILENT_INTERVALS = 3
+DEFAULT_HEARTBEAT_S = 1.0  # what a live service that sent none yet is judged by
 
 
 @dataclass
@@ -53,6 +70,32 @@ class Seen:
 
     message: StatsMessage
     received: float
+
+
+@dataclass
+class Beat:
+    """The newest heartbeat of one service instance and when it arrived (monotonic)."""
+
+    message: Heartbeat
+    received: float
+
+    def age(self, now: float) -> float:
+        return now - self.received
+
+    def loop_age(self, now: float) -> float:
+        """How long the sender's loop has not moved: what it said, plus the time since."""
+        return self.message.loop_age_s + self.age(now)
+
+    def state(self, now: float) -> str:
+        """ok | silent (no heartbeat for SILENT_INTERVALS intervals) | stuck (heartbeats
+        come, the running loop has not moved for as long) | starting (its loop does not run
+        yet, or no longer: not judged)."""
+        limit = SILENT_INTERVALS * self.message.every_s
+        if self.age(now) > limit:
+            return "silent"
+        if not self.message.running:
+            return "starting"
+        return "stuck" if self.loop_age(now) > limit else "ok"
 
 
 def _num(values: dict[str, float], name: str) -> float | None:
@@ -96,15 +139,28 @@ class StackWatch:
             keys.stats(run_id), zenoh.handlers.RingChannel(512)
         )
         self._inbox = Inbox(self._stats_sub)
+        self._beats_sub = session.declare_subscriber(
+            keys.heartbeat(run_id), zenoh.handlers.RingChannel(512)
+        )
+        self._beats = Inbox(self._beats_sub)
         self._alive = AliveWatch(session, keys.alive(run_id))
         self.rejects = Rejects("status")
         self.seen: dict[tuple[str, str], Seen] = {}
+        self.beats: dict[tuple[str, str], Beat] = {}
         self.alive: set[tuple[str, str]] = set()
+        self.started = time.monotonic()
 
     def update(self) -> None:
         now = time.monotonic()
         for _key, msg in self._inbox.drain_decoded(decode_stats, self.rejects):
             self.seen[(msg.service, msg.id)] = Seen(msg, now)
+        for key, beat in self._beats.drain_decoded(decode_heartbeat, self.rejects):
+            if keys.service_and_id(key) != (beat.service, beat.id):
+                self.rejects.add(
+                    "key", key, f"a heartbeat of {beat.service}/{beat.id} on another's key"
+                )
+                continue
+            self.beats[(beat.service, beat.id)] = Beat(beat, now)
         self.alive = {keys.service_and_id(k) for k in self._alive.update()}
 
     def ask(self, timeout: float = 1.0) -> None:
@@ -124,8 +180,66 @@ class StackWatch:
         return bool(self.alive or self.seen)
 
     def complete(self) -> bool:
-        """Every live service instance has sent stats at least once."""
-        return bool(self.alive) and all(k in self.seen for k in self.alive)
+        """Every live service instance has sent stats and a heartbeat at least once."""
+        return bool(self.alive) and all(k in self.seen and k in self.beats for k in self.alive)
+
+    def liveness(self, now: float | None = None) -> dict[str, dict[str, Any]]:
+        """Per ``service/id`` (live or heard from): heartbeat age, loop age, pid,
+        fingerprint, state (ok | silent | stuck | other-experience) and, for a state other
+        than ok, why."""
+        now = time.monotonic() if now is None else now
+        reference = self.reference_fingerprint()
+        out = {}
+        for svc, i in sorted(
+            set(self.alive) | set(self.beats), key=lambda k: (k[0], _id_order(k[1]))
+        ):
+            beat = self.beats.get((svc, i))
+            entry: dict[str, Any] = {"alive": (svc, i) in self.alive}
+            if beat is None:
+                watched = now - self.started
+                silent = watched > SILENT_INTERVALS * DEFAULT_HEARTBEAT_S
+                entry.update(
+                    heartbeat_age_s=None,
+                    loop_age_s=None,
+                    pid=None,
+                    fingerprint=None,
+                    state="silent" if silent else "ok",
+                )
+                if silent:
+                    entry["why"] = f"no heartbeat in {watched:.0f} s"
+                out[f"{svc}/{i}"] = entry
+                continue
+            msg, state = beat.message, beat.state(now)
+            entry.update(
+                heartbeat_age_s=round(beat.age(now), 2),
+                loop_age_s=round(beat.loop_age(now), 2),
+                every_s=msg.every_s,
+                pid=msg.pid or None,
+                fingerprint=msg.fingerprint or None,
+            )
+            if state == "silent":
+                entry["why"] = f"no heartbeat for {beat.age(now):.0f} s"
+            elif state == "stuck":
+                entry["why"] = f"its loop has not moved for {beat.loop_age(now):.0f} s"
+            elif msg.fingerprint and reference and msg.fingerprint != reference:
+                state = "other-experience"
+                entry["why"] = f"fingerprint {msg.fingerprint}, the run's {reference}"
+            entry["state"] = state
+            out[f"{svc}/{i}"] = entry
+        return out
+
+    def reference_fingerprint(self) -> str | None:
+        """The run's experience: the learner's fingerprint, else the replay's, else the most
+        common one heard; None if none."""
+        by_service: dict[str, list[str]] = {}
+        for (svc, _i), beat in self.beats.items():
+            if beat.message.fingerprint:
+                by_service.setdefault(svc, []).append(beat.message.fingerprint)
+        for svc in ("learner", "replay"):
+            if by_service.get(svc):
+                return by_service[svc][0]
+        every = [fp for fps in by_service.values() for fp in fps]
+        return max(set(every), key=every.count) if every else None
 
     def fresh(self, service: str, now: float | None = None) -> dict[str, Seen]:
         """Instances of `service` whose stats are recent, by id."""
@@ -214,6 +328,11 @@ class StackWatch:
             "critic_loss": _num(lv, "critic_loss"),
             "actor_loss": _num(lv, "actor_loss"),
             "actors": actors,
+            "fingerprint": self.reference_fingerprint(),
+            "services": (services := self.liveness(now)),
+            "flagged": {
+                k: v["state"] for k, v in services.items() if v["state"] not in ("ok", "starting")
+            },
             "stats": {
                 f"{svc}/{i}": {**s.message.values, "age_s": round(now - s.received, 2)}
                 for (svc, i), s in sorted(self.seen.items())
@@ -222,6 +341,7 @@ class StackWatch:
 
     def close(self) -> None:
         self._stats_sub.undeclare()
+        self._beats_sub.undeclare()
         self._alive.close()
 
 
@@ -268,6 +388,7 @@ def one_line(s: dict[str, Any]) -> str:
         + (f" lag {lag:.1f}" if lag is not None else "")
         + f" | guided success {_fmt(s['guided_success'], '.2f')}"
         + f" | policy success {_fmt(s['policy_success'], '.2f')}"
+        + "".join(f" | {name} {state.upper()}" for name, state in s.get("flagged", {}).items())
     )
 
 
@@ -299,6 +420,16 @@ def report(s: dict[str, Any], connect: list[str]) -> str:
             f"{_fmt(a['steps_per_s'], '.1f')} steps/s, episodes {_fmt(a['episodes'])}, "
             f"weights v{_fmt(a['weight_version'])} (lag {_fmt(a['weight_lag'])}), "
             f"guided success {_fmt(a['guided_success'], '.2f')}"
+        )
+    lines.append(f"  experience {s['fingerprint'] or '-'} (fingerprint of the run's config)")
+    for name, v in s["services"].items():
+        flag = {"ok": "", "starting": "  (starting or stopping)"}.get(
+            v["state"], f"  {v['state'].upper()}: {v.get('why', '')}"
+        )
+        lines.append(
+            f"  {name:<12} heartbeat {_fmt(v['heartbeat_age_s'], '.1f')} s ago, loop "
+            f"{_fmt(v['loop_age_s'], '.1f')} s ago, pid {_fmt(v['pid'])}, experience "
+            f"{v['fingerprint'] or '-'}{flag}"
         )
     return "\n".join(lines)
 

@@ -41,6 +41,7 @@ from sguide.common.config import (
     preset_overrides,
 )
 from sguide.common.evaluate import EvalResult
+from sguide.common.experience import Experience
 from sguide.common.policy import Policy
 from sguide.common.progress import Progress
 from sguide.common.rundir import RunDir
@@ -239,6 +240,7 @@ class Trainer:
             sampled=float(self.learner.step),
             rng=rng_state(self.sample_rng),
             replay_config=asdict(self.cfg.replay),
+            experience=Experience.of(self.cfg),
         )
         replay_path = self.run_dir.replay_checkpoint
         if not write_or_keep(
@@ -256,6 +258,7 @@ class Trainer:
             "guidance": json.dumps(a.guidance.state()),
             "update_debt": repr(self.update_debt),
             "wall_s": repr(self.wall()),
+            "fingerprint": Experience.of(self.cfg).fingerprint,
         }
         trainer_path = self.run_dir.trainer_checkpoint
         return write_or_keep(
@@ -279,7 +282,7 @@ class Trainer:
         try:
             self.loop.restore()
             books = (
-                load_replay(run.replay_checkpoint, self.table)
+                load_replay(run.replay_checkpoint, self.table, self.cfg)
                 if run.replay_checkpoint.exists()
                 else ReplayBooks()
             )

@@ -10,6 +10,14 @@ evaluation; the best policy so far is runs/<run-id>/policy_best.safetensors). Ct
 SIGTERM stops supervisord (which stops the services, actors first), checks that no
 process of the stack is left, and exits 0.
 
+supervisord restarts a service that exits; one whose process lives while its loop is stuck
+(a deadlock, a blocked call, SIGSTOP) it cannot see. `StuckGuard` can: every service's
+heartbeat (services/service_common.py) says how long its loop has not moved, and when that
+(or the silence since its last heartbeat) passes ``up.stuck_s``, the guard SIGKILLs the
+process through supervisord, which starts it again (nothing is lost: outboxes, chunk log,
+checkpoints). Each restart is logged; every restart seen (and those of stuck services
+apart) goes into the closing books (services/books.py).
+
 `Stack` is the same thing as a library (``sguide bench system`` and the tests use it).
 """
 
@@ -39,7 +47,7 @@ from sguide.common.config import PRESETS, ConfigError, load_config, preset_overr
 from sguide.common.rundir import RunDir
 from sguide.common.transport import keys
 from sguide.common.transport.bus import install_shutdown
-from sguide.services.books import run_books
+from sguide.services.books import run_books, write_up_books
 from sguide.services.replay.checkpoint import ReplayCheckpointError, env_steps_done
 from sguide.services.secure import ACTOR_ROLE, ROUTER_FILE, role_file, write_secrets
 
@@ -338,6 +346,80 @@ class Stack:
 # ----------------------------------------------------------------------------- foreground
 
 
+SERVICE_GROUPS = ("replay", "learner", "evaluator", "actor")  # programs that send heartbeats
+GUARD_EVERY_S = 1.0  # how often `sguide up` looks at supervisord and the heartbeats
+
+
+def program_name(p: dict[str, Any]) -> str:
+    """The name supervisord's XML-RPC takes for a process of getAllProcessInfo: ``replay``,
+    or ``actor:actor_00`` for one of a group."""
+    return p["name"] if p["group"] == p["name"] else f"{p['group']}:{p['name']}"
+
+
+@dataclass
+class Restarts:
+    """What one `sguide up` counted: service processes it saw supervisord start again, and
+    those it restarted itself as stuck; written to the run's books as they change."""
+
+    run_dir: Path
+    restarts: int = 0
+    stuck_restarts: int = 0
+
+    def write(self) -> None:
+        write_up_books(self.run_dir, os.getpid(), self.restarts, self.stuck_restarts)
+
+
+class StuckGuard:
+    """Restarts, through supervisord, a service process whose main loop has not moved for
+    `stuck_s` seconds (`Beat.loop_age`: what its last heartbeat said, plus the time since, so
+    a stopped process that sends none counts too). A process is matched to its heartbeats
+    by pid and role; one that has sent none yet, or whose heartbeats say its loop does not
+    run yet (starting: waiting for its peers, importing torch), is left alone, unless its
+    heartbeats themselves stop for `stuck_s`."""
+
+    def __init__(self, stack: Stack, stuck_s: float, books: Restarts) -> None:
+        self.stack, self.stuck_s, self.books = stack, stuck_s, books
+        self.killed: set[int] = set()
+
+    def check(self, procs: list[dict[str, Any]], watch: Any, now: float) -> list[str]:
+        """Restart what is stuck now; the lines saying so."""
+        if self.stuck_s <= 0 or watch is None:
+            return []
+        beats = {b.message.pid: (svc, b) for (svc, _i), b in watch.beats.items() if b.message.pid}
+        lines = []
+        for p in procs:
+            pid = int(p["pid"])
+            if (
+                p["statename"] != "RUNNING"
+                or p["group"] not in SERVICE_GROUPS
+                or pid in self.killed
+            ):
+                continue
+            service, beat = beats.get(pid, (None, None))
+            if beat is None or service != p["group"]:  # none yet, or another machine's pid
+                continue
+            if beat.message.running is False and beat.age(now) <= self.stuck_s:
+                continue  # starting or closing (loading, waiting for its peers): not judged
+            still = beat.loop_age(now)
+            if still <= self.stuck_s:
+                continue
+            name = program_name(p)
+            try:
+                rpc(self.stack.socket).supervisor.signalProcess(name, "KILL")
+            except (OSError, xmlrpc.client.Error) as e:
+                lines.append(f"{name} (pid {pid}) is stuck, but supervisord did not kill it: {e}")
+                continue
+            self.killed.add(pid)
+            self.books.stuck_restarts += 1
+            self.books.write()
+            lines.append(
+                f"{name} (pid {pid}) stuck: its loop has not moved for {still:.0f} s (last "
+                f"heartbeat {beat.age(now):.0f} s ago; up.stuck_s {self.stuck_s:g}): killed, "
+                f"supervisord starts it again"
+            )
+        return lines
+
+
 def connect_watch(
     endpoint: str, run_id: str, timeout: float = 1.0, credentials: str = ""
 ) -> tuple[Any, Any] | None:
@@ -355,9 +437,13 @@ def connect_watch(
 
 
 def _process_events(
-    procs: list[dict[str, Any]], last: dict[str, tuple[str, int]], log_dir: Path
+    procs: list[dict[str, Any]],
+    last: dict[str, tuple[str, int]],
+    log_dir: Path,
+    books: Restarts | None = None,
 ) -> list[str]:
-    """Lines about restarts and failures since the previous look at supervisord."""
+    """Lines about restarts and failures since the previous look at supervisord; each
+    restart of a service is counted in `books`."""
     lines = []
     for p in procs:
         name, state, pid = p["name"], p["statename"], int(p["pid"])
@@ -368,6 +454,9 @@ def _process_events(
         log = os.path.relpath(log_dir / f"{name}.log")
         if before[1] and pid and pid != before[1]:
             lines.append(f"{name} restarted by supervisord (pid {before[1]} -> {pid})")
+            if books is not None and p["group"] != "viewer-proxy":
+                books.restarts += 1
+                books.write()
         elif state == before[0]:
             continue
         elif state == "EXITED" and p["exitstatus"] == 0:
@@ -381,9 +470,10 @@ def _process_events(
     return lines
 
 
-def watch_until_stopped(stack: Stack, stop: Any, every: float) -> int:
+def watch_until_stopped(stack: Stack, stop: Any, every: float, stuck_s: float = 0.0) -> int:
     """Print a progress line every `every` s until `stop` is set (0), the step budget is
-    done (0) or supervisord dies (1). Leaves stopping the stack to the caller."""
+    done (0) or supervisord dies (1); every GUARD_EVERY_S report restarts and restart what
+    has been stuck for `stuck_s` (0: never). Leaves stopping the stack to the caller."""
     from sguide.services.status import one_line
 
     opts = stack.opts
@@ -408,9 +498,11 @@ def watch_until_stopped(stack: Stack, stop: Any, every: float) -> int:
             flush=True,
         )
     start = time.monotonic()
-    next_line = start + every
+    next_line, next_guard = start + every, start
     opened = None
     states: dict[str, tuple[str, int]] = {}
+    books = Restarts(stack.run_dir)
+    guard = StuckGuard(stack, stuck_s, books)
     try:
         while not stop.wait(0.25):
             if not stack.running():
@@ -426,12 +518,17 @@ def watch_until_stopped(stack: Stack, stop: Any, every: float) -> int:
             else:
                 opened[1].update()
             now = time.monotonic()
+            if now >= next_guard:
+                next_guard = now + GUARD_EVERY_S
+                procs = stack.processes()
+                watch = opened[1] if opened is not None else None
+                for line in _process_events(procs, states, stack.log_dir, books):
+                    print(f"sguide up: {line}", flush=True)
+                for line in guard.check(procs, watch, now):
+                    print(f"sguide up: {line}", file=sys.stderr, flush=True)
             if now < next_line:
                 continue
             next_line = now + every
-            procs = stack.processes()
-            for line in _process_events(procs, states, stack.log_dir):
-                print(f"sguide up: {line}", flush=True)
             refused = [
                 p["name"] for p in procs if p["statename"] == "EXITED" and p["exitstatus"] == 2
             ]
@@ -542,6 +639,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--every", type=float, default=5.0, help="seconds between progress lines (default 5)"
     )
+    p.epilog += (
+        "\nA service whose main loop has not moved for up.stuck_s seconds (default 120; "
+        "--set up.stuck_s=S, 0: never) is restarted through supervisord; the closing books "
+        "count restarts and stuck_restarts."
+    )
     return p
 
 
@@ -568,7 +670,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.every > 0:
             raise StackError(f"--every must be > 0, got {args.every}")
         # a bad file or override fails here, not in every service
-        load_config(args.config, preset_overrides(args.preset) + list(args.set))
+        cfg = load_config(args.config, preset_overrides(args.preset) + list(args.set))
         stack = Stack(options_from_args(args))
         opts = stack.opts
         if opts.steps is not None and opts.steps_done >= opts.steps:
@@ -583,7 +685,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     rc = 1
     try:
-        rc = watch_until_stopped(stack, stop, args.every)
+        rc = watch_until_stopped(stack, stop, args.every, cfg.up.stuck_s)
     finally:
         print("sguide up: stopping (actors, evaluator, learner, replay, router)...", flush=True)
         leftovers = stack.stop()

@@ -72,12 +72,18 @@ def make_batch(
 ) -> TransitionBatch:
     """`n` transitions with random values (`rng`: a generator or a seed)."""
     rng = np.random.default_rng(rng)
+    obs = rng.standard_normal((n, obs_dim), dtype=np.float32)
+    action = rng.standard_normal((n, 2), dtype=np.float32)
+    reward = rng.standard_normal(n, dtype=np.float32)
+    next_obs = rng.standard_normal((n, obs_dim), dtype=np.float32)
+    done = (rng.random(n) < 0.3).astype(np.float32)
     return TransitionBatch(
-        obs=rng.standard_normal((n, obs_dim), dtype=np.float32),
-        action=rng.standard_normal((n, 2), dtype=np.float32),
-        reward=rng.standard_normal(n, dtype=np.float32),
-        next_obs=rng.standard_normal((n, obs_dim), dtype=np.float32),
-        done=(rng.random(n) < 0.3).astype(np.float32),
+        obs=obs,
+        action=action,
+        reward=reward,
+        next_obs=next_obs,
+        done=done,
+        discount=(rng.uniform(0.9, 1.0, n) * (1 - done)).astype(np.float32),
         controller=rng.integers(0, 3, n).astype(np.int8),
     )
 

@@ -88,7 +88,7 @@ def chunk_payload(actor: int, incarnation: int, seq: int, obs_dim: int = 4) -> b
     """An encoded chunk of 2 transitions, its observations marked with `seq`."""
     obs = np.full((2, obs_dim), seq, np.float32)
     z = np.zeros(2, np.float32)
-    batch = m.TransitionBatch(obs, np.zeros((2, 2), np.float32), z, obs, z, np.zeros(2, np.int8))
+    batch = m.TransitionBatch(obs, np.zeros((2, 2), np.float32), z, obs, z, z, np.zeros(2, np.int8))
     return m.encode(m.TransitionChunk(actor, seq, 2 * seq, 0, batch, incarnation=incarnation))
 
 
@@ -287,15 +287,38 @@ def test_replay_router_actor_and_learner_killed_in_turn_the_run_completes(tmp_pa
 
 
 @pytest.mark.slow
+def test_a_stopped_replay_is_found_stuck_and_restarted_and_nothing_is_lost(tmp_path: Path) -> None:
+    """SIGSTOP: the process lives, its loop does not move, supervisord sees nothing wrong.
+    `sguide up` finds it by its heartbeats within up.stuck_s (+ 5 s: the goal) and restarts
+    it through supervisord; the run completes with every transition stored once, and the
+    books count the restart."""
+    stuck_s = 10.0
+    run, rc = run_with_kills(tmp_path, 6000, [(3.0, "stop:replay")], stuck_s=stuck_s)
+    assert rc == 0, run.text()[-4000:]
+    assert "every actor finished its share" in run.text(), run.text()[-3000:]
+    (took,) = run.stop_restart_s
+    assert took is not None and took <= stuck_s + 5, (took, run.text()[-3000:])
+    assert re.search(r"replay \(pid \d+\) stuck: its loop has not moved", run.text())
+    books = run.books()
+    assert books["stuck_restarts"] == 1 and books["restarts"] >= 1
+    assert books["transitions_lost"] == 0 and books["duplicates_stored"] == 0
+    assert books["chunks_stored"] == books["chunks_sent"] > 0
+
+
+@pytest.mark.slow
 def test_bench_faults_prints_its_books(tmp_path: Path) -> None:
+    # Seed 3: the learner stopped, the router killed, an actor stopped.
     done = subprocess.run(
-        [sys.executable, "-m", "sguide.cli", "bench", "faults", "--rounds", "3", "--seed", "1",
-         "--no-reference", "--steps", "6000"],
+        [sys.executable, "-m", "sguide.cli", "bench", "faults", "--rounds", "3", "--seed", "3",
+         "--no-reference", "--steps", "6000", "--stuck-s", "10"],
         capture_output=True, text=True, timeout=600, cwd=tmp_path,
     )  # fmt: skip
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     result = json.loads(done.stdout.strip().splitlines()[-1])
-    assert result["rounds"] == 3 and sum(result["kills"].values()) == 3
+    assert result["rounds"] == 3 and sum(result["kills"].values()) == 1
+    assert result["stops"] == {"replay": 0, "learner": 1, "actor": 1}
+    assert len(result["stop_restart_s"]) == 2 and result["stop_restart_s_max"] <= 10 + 5
+    assert result["stuck_restarts"] == 2 and result["restarts"] == 3, done.stdout[-3000:]
     assert result["completed"] is True
     assert result["transitions_lost"] == 0 and result["duplicates_stored"] == 0
 

@@ -31,12 +31,21 @@ LASER = ObsLayout("laser", 3)
 
 
 def make_batch(rng: np.random.Generator, b: int = 32, dim: int = LASER.dim) -> SampledBatch:
+    """Random transitions; each discount is its own: 0.99^m for m in 1..3 rewards summed (a
+    window cut short by a time-out sums fewer), 0 where done."""
+    obs = rng.uniform(-0.5, 0.5, (b, dim)).astype(np.float32)
+    action = np.stack([rng.uniform(0.05, 0.5, b), rng.uniform(-1, 1, b)], 1).astype(np.float32)
+    reward = rng.normal(0, 1, b).astype(np.float32)
+    next_obs = rng.uniform(-0.5, 0.5, (b, dim)).astype(np.float32)
+    done = (rng.random(b) < 0.2).astype(np.float32)
+    summed = rng.integers(1, 4, b)
     t = TransitionBatch(
-        obs=rng.uniform(-0.5, 0.5, (b, dim)).astype(np.float32),
-        action=np.stack([rng.uniform(0.05, 0.5, b), rng.uniform(-1, 1, b)], 1).astype(np.float32),
-        reward=rng.normal(0, 1, b).astype(np.float32),
-        next_obs=rng.uniform(-0.5, 0.5, (b, dim)).astype(np.float32),
-        done=(rng.random(b) < 0.2).astype(np.float32),
+        obs=obs,
+        action=action,
+        reward=reward,
+        next_obs=next_obs,
+        done=done,
+        discount=(0.99**summed * (1 - done)).astype(np.float32),
         controller=rng.integers(0, 3, b).astype(np.int8),
     )
     return SampledBatch(t, np.arange(b), np.arange(b), rng.uniform(0.2, 1.0, b).astype(np.float32))
@@ -173,7 +182,7 @@ def test_priorities_are_abs_td_at_the_executed_action_plus_eps():
     n = learner.nets
     expected = losses.ddpg_critic_loss(
         n.critic, learner.target_critic, learner.target_actor, torch.from_numpy(t.obs), torch.from_numpy(t.action),
-        torch.from_numpy(t.reward), torch.from_numpy(t.next_obs), torch.from_numpy(t.done), cfg.ddpg.gamma,
+        torch.from_numpy(t.reward), torch.from_numpy(t.next_obs), torch.from_numpy(t.discount),
     )  # fmt: skip
     priorities, metrics = learner.update(batch)
     assert priorities.shape == (32,) and priorities.dtype == np.float32
@@ -426,7 +435,10 @@ def test_a_checkpoint_of_other_observations_is_refused_naming_the_field(tmp_path
     path = save_learner(tmp_path / "ck.safetensors", Learner(LASER, linear, 1), linear, {})
     learner = Learner(LASER, Config(), 0)
     before = learner.state_dict()
-    with pytest.raises(CheckpointError, match=r"sim.laser_scale was 'linear'.*laser_scale=linear"):
+    with pytest.raises(
+        CheckpointError,
+        match=r'sim.laser_scale was "linear", now "log".*--set sim.laser_scale=linear',
+    ):
         load_learner(path, learner, Config())
     assert max_state_diff(before, learner.state_dict()) == 0.0
     load_learner(path, learner, linear)  # the same observations: restored
@@ -456,18 +468,18 @@ def test_twin_critic_target_is_the_smaller_target_value():
         learner.target_critic.out.weight.mul_(300.0)
     t = make_batch(rng).transitions
     x, a, r = _t(t.obs), _t(t.action), _t(t.reward)
-    x2, d = _t(t.next_obs), _t(t.done)
+    x2, d = _t(t.next_obs), _t(t.discount)
     c = losses.ddpg_critic_loss(
-        n.critic, learner.target_critic, learner.target_actor, x, a, r, x2, d, 0.99,
+        n.critic, learner.target_critic, learner.target_actor, x, a, r, x2, d,
         twin=(n.critic2, learner.target_critic2),
     )  # fmt: skip
     with torch.no_grad():
         a2 = learner.target_actor(x2)
         q1, q2 = learner.target_critic(x2, a2), learner.target_critic2(x2, a2)
     assert (q1 < q2).any() and (q2 < q1).any()
-    torch.testing.assert_close(c.target, r + 0.99 * (1 - d) * torch.minimum(q1, q2))
+    torch.testing.assert_close(c.target, r + d * torch.minimum(q1, q2))
     single = losses.ddpg_critic_loss(
-        n.critic, learner.target_critic, learner.target_actor, x, a, r, x2, d, 0.99
+        n.critic, learner.target_critic, learner.target_actor, x, a, r, x2, d
     )
     assert c.loss > single.loss or not torch.equal(c.target, single.target)
 
@@ -579,16 +591,21 @@ def test_td3_critic_step_touches_both_critics_and_not_the_actor(impl):
 
 
 @pytest.mark.parametrize("impl", ["fused", "plain"])
-def test_n_step_bootstraps_with_gamma_to_the_n(impl):
-    """ddpg.n_step = 3 at gamma 0.9 makes the same updates as a one-step learner at gamma
-    0.729 (and not as one at gamma 0.9): the bootstrap discount is gamma ** n_step."""
+def test_each_transition_bootstraps_with_its_own_discount(impl):
+    """The target's discount is the transition's (gamma^m for the m rewards it sums, 0 where
+    terminal), not one gamma^n of the learner's config: learners of n_step 3 and 1 make the
+    same updates on the same batches; the same batches with other discounts (a window cut
+    short by a time-out has a larger one) make others."""
     states = {}
-    for name, gamma, n in [("n3", 0.9, 3), ("cubed", 0.9**3, 1), ("n1", 0.9, 1)]:
-        cfg = config({"ddpg.gamma": gamma, "ddpg.n_step": n, "ddpg.impl": impl})
-        learner = Learner(LASER, cfg, 0)
+    for name, n, shorter in [("n3", 3, False), ("n1", 1, False), ("cut", 3, True)]:
+        learner = Learner(LASER, config({"ddpg.n_step": n, "ddpg.impl": impl}), 0)
         rng = np.random.default_rng(5)
         for _ in range(5):
-            learner.update(make_batch(rng))
+            batch = make_batch(rng)
+            if shorter:  # every live transition summed one reward fewer
+                t = batch.transitions
+                batch = batch._replace(transitions=t._replace(discount=t.discount / 0.99))
+            learner.update(batch)
         states[name] = {k: v.clone() for k, v in learner.state_dict().items()}
-    assert max_state_diff(states["n3"], states["cubed"]) < 1e-5
-    assert max_state_diff(states["n3"], states["n1"]) > 1e-4
+    assert max_state_diff(states["n3"], states["n1"]) == 0.0
+    assert max_state_diff(states["n3"], states["cut"]) > 1e-6  # n3 and n1: exactly equal

@@ -108,9 +108,22 @@ def refused(*args: str) -> str:
     return err
 
 
-def test_a_recording_of_another_observation_layout_is_refused(recording: Path) -> None:
+def test_a_recording_of_another_observation_layout_is_refused(
+    recording: Path, tmp_path: Path
+) -> None:
+    # Its experience names the field; one from before the experience was recorded (its
+    # metadata stripped) is still refused by the observations' width.
     err = refused("--load", "50", "--recording", str(recording), "--set", "sim.laser_beams=20")
-    assert f"--recording {recording}: its observations have 124 values" in err, err
+    assert f"--recording {recording}: its transitions were made with other experience" in err
+    assert (
+        "sim.laser_beams was 40, now 20; to use it as it was made: --set sim.laser_beams=40" in err
+    )
+    arrays, meta = tensorfile.load(recording, "replay")
+    old = tmp_path / "old.safetensors"
+    del meta["experience"], meta["fingerprint"]
+    tensorfile.save(old, "replay", arrays, meta)
+    err = refused("--load", "50", "--recording", str(old), "--set", "sim.laser_beams=20")
+    assert f"--recording {old}: its observations have 124 values" in err, err
     assert "(laser, 3 x 20 beams + 4 state values) has 64" in err, err
 
 

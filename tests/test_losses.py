@@ -32,10 +32,12 @@ def tiny_nets():
 
 
 def test_td_target_by_hand():
+    """Each transition bootstraps with its own discount: a whole window's, one a time-out
+    cut short (fewer rewards, a larger discount), a terminal one (none)."""
     y = losses.td_target(
-        torch.tensor([1.0, 2.0]), torch.tensor([0.0, 1.0]), torch.tensor([3.0, 4.0]), gamma=0.5
+        torch.tensor([1.0, 1.0, 2.0]), torch.tensor([0.125, 0.5, 0.0]), torch.tensor([3.0] * 3)
     )
-    assert y.tolist() == [2.5, 2.0]  # 1 + 0.5*3; terminal: 2
+    assert y.tolist() == [1.375, 2.5, 2.0]  # 1 + 0.5^3*3; 1 + 0.5*3; terminal: 2
 
 
 def test_critic_loss_by_hand_with_importance_weights():
@@ -62,8 +64,7 @@ def test_ddpg_critic_loss_by_hand_uses_the_executed_action():
         executed,
         torch.tensor([1.0]),
         x_next,
-        torch.tensor([0.0]),
-        gamma=0.9,
+        torch.tensor([0.9]),
     )
     # Q(x, a) = relu(1 + 0.5 + 0.5) = 2; y = 1 + 0.9 * Q(2, mu(2) = (1, 0)) = 1 + 0.9 * 3 = 3.7
     assert out.q.item() == pytest.approx(2.0)
@@ -79,8 +80,7 @@ def test_ddpg_critic_loss_by_hand_uses_the_executed_action():
         torch.tensor([[0.0, -0.5]]),
         torch.tensor([1.0]),
         x_next,
-        torch.tensor([0.0]),
-        gamma=0.9,
+        torch.tensor([0.9]),
     )
     assert other.q.item() == pytest.approx(0.5)
 
@@ -89,7 +89,7 @@ def test_terminal_transition_does_not_bootstrap():
     actor, critic = tiny_nets()
     out = losses.ddpg_critic_loss(
         critic, critic, actor, torch.tensor([[1.0]]), torch.tensor([[0.5, 0.5]]), torch.tensor([-5.0]),
-        torch.tensor([[2.0]]), torch.tensor([1.0]), gamma=0.9,
+        torch.tensor([[2.0]]), torch.tensor([0.0]),
     )  # fmt: skip
     assert out.target.item() == pytest.approx(-5.0)
 
@@ -111,7 +111,7 @@ def test_critic_loss_leaves_actor_gradients_zero():
     target_actor, target_critic = tiny_nets()
     out = losses.ddpg_critic_loss(
         critic, target_critic, target_actor, torch.tensor([[1.0]]), torch.tensor([[0.5, 0.5]]),
-        torch.tensor([1.0]), torch.tensor([[2.0]]), torch.tensor([0.0]), gamma=0.9,
+        torch.tensor([1.0]), torch.tensor([[2.0]]), torch.tensor([0.9]),
     )  # fmt: skip
     out.loss.backward()
     for m in (actor, target_actor, target_critic):

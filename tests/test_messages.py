@@ -19,6 +19,7 @@ from sguide.common.transport import messages as m
 from sguide.common.types import SampledBatch, SwitchEpisode, TransitionBatch
 
 D = 124
+FINGERPRINT = "0123456789ab"
 
 
 def make_chunk(n: int = 5, d: int = D, priorities: bool = True) -> m.TransitionChunk:
@@ -89,7 +90,15 @@ def all_messages() -> list[m.Message]:
         m.SampleReply(status="not_ready", table_size=10),
         make_weights(),
         m.StatsMessage(service="actor", id="3", time=1.5, values={"fps": 120.0, "episodes": 4}),
+        m.StatsMessage("actor", "3", 1.5, {"fps": 1.0}, FINGERPRINT, {"ddpg.n_step": "3"}),
         m.Heartbeat(service="replay", id="0", seq=11, time=2.5),
+        m.Heartbeat(
+            "learner", "0", 4, 2.5, loop_age_s=7.5, every_s=0.5, pid=77, fingerprint=FINGERPRINT
+        ),
+        replace(make_chunk(), fingerprint=FINGERPRINT),
+        replace(make_episode(), fingerprint=FINGERPRINT),
+        replace(make_sample_reply(), fingerprint=FINGERPRINT),
+        replace(make_weights(), fingerprint=FINGERPRINT, experience={"sim.stack": "3"}),
         m.SampleReply(status="rate_limited", table_size=10),
         m.LimiterMessage(
             seq=3,
@@ -181,8 +190,11 @@ def test_transition_chunk_round_trip_property(n: int, d: int, data: st.DataObjec
     act = data.draw(hnp.arrays(np.float32, (n, 2), elements=floats))
     rew = data.draw(hnp.arrays(np.float32, n, elements=floats))
     done = data.draw(hnp.arrays(np.float32, n, elements=st.sampled_from([0.0, 1.0])))
+    unit = st.floats(0.0, 1.0, width=32)
+    discount = data.draw(hnp.arrays(np.float32, n, elements=unit)) * (1 - done)
     ctrl = data.draw(hnp.arrays(np.int8, n, elements=st.integers(0, 2)))
-    msg = m.TransitionChunk(0, 1, 2, 3, TransitionBatch(obs, act, rew, nxt, done, ctrl))
+    batch = TransitionBatch(obs, act, rew, nxt, done, discount, ctrl)
+    msg = m.TransitionChunk(0, 1, 2, 3, batch)
     assert_same(msg, m.decode_transition_chunk(m.encode(msg), obs_dim=d))
 
 
@@ -568,3 +580,117 @@ def test_encoders_refuse_batching_the_decoders_would_reject() -> None:
         m.encode(m.SampleReply("ok", 10, uneven))
     with pytest.raises(m.MessageError, match="status 'ok'"):
         m.encode(m.SampleReply("rate_limited", 10, [make_sampled_batch(4)]))
+
+
+# ----------------------------------------------------------------------------- discounts, experience
+
+
+def wire(msg: m.Message) -> dict:
+    """A message as the map on the wire, to tamper with."""
+    return msgpack.unpackb(m.encode(msg), raw=False)
+
+
+def test_a_chunk_from_before_per_transition_discounts_reads_as_gamma_to_the_n() -> None:
+    chunk = make_chunk(n=8)
+    old = wire(chunk)
+    del old["discount"]
+    got = m.decode_transition_chunk(msgpack.packb(old), old_discount=0.9**3)
+    expected = np.where(chunk.batch.done == 1, 0.0, 0.9**3).astype(np.float32)
+    np.testing.assert_array_equal(got.batch.discount, expected)
+    assert (got.batch.done == 1).any() and (got.batch.done == 0).any()
+    # Without a discount to read it with it is refused: never a silent default.
+    with pytest.raises(m.MessageError, match="'discount' is missing") as e:
+        m.decode_transition_chunk(msgpack.packb(old))
+    assert e.value.reason == "missing_field"
+    # One that has them keeps its own.
+    assert_same(m.decode_transition_chunk(m.encode(chunk), old_discount=0.5).batch, chunk.batch)
+
+
+@pytest.mark.parametrize(
+    "bad, reason",
+    [(1.5, "range"), (-0.1, "range"), (float("nan"), "not_finite"), (float("inf"), "not_finite")],
+)
+def test_a_discount_outside_zero_one_or_nan_is_rejected(bad: float, reason: str) -> None:
+    chunk = make_chunk(n=4)
+    discount = np.array([0.9, bad, 0.9, 0.9], np.float32) * (1 - chunk.batch.done)
+    discount[1] = bad
+    obj = wire(chunk)
+    obj["discount"] = m.pack_array(discount, "<f4")
+    obj["done"] = m.pack_array(np.zeros(4, np.float32), "<f4")
+    rejects = m.Rejects("test")
+    assert rejects.decode(m.decode_any, msgpack.packb(obj), sender="sg/r/transitions/3") is None
+    assert rejects[reason] == 1
+    with pytest.raises(m.MessageError, match="discount"):
+        m.decode_transition_chunk(msgpack.packb(obj))
+
+
+def test_a_terminal_transition_with_a_discount_is_rejected() -> None:
+    chunk = make_chunk(n=4)
+    obj = wire(chunk)
+    obj["done"] = m.pack_array(np.array([0, 1, 0, 0], np.float32), "<f4")
+    obj["discount"] = m.pack_array(np.full(4, 0.9, np.float32), "<f4")
+    with pytest.raises(m.MessageError, match="not 0 where 'done' is 1") as e:
+        m.decode_transition_chunk(msgpack.packb(obj))
+    assert e.value.reason == "range"
+
+
+@pytest.mark.parametrize("bad", ["0123456789a", "0123456789abc", "0123456789AB", "xyz", 12, ""])
+def test_a_fingerprint_of_the_wrong_length_or_digits_is_rejected(bad: object) -> None:
+    rejects = m.Rejects("test")
+    for msg in (make_chunk(), make_episode(), make_weights(), make_sample_reply()):
+        obj = wire(msg) | {"fingerprint": bad}
+        with pytest.raises(m.MessageError, match="'fingerprint'") as e:
+            m.decode_any(msgpack.packb(obj))
+        assert e.value.reason == "range"
+        assert rejects.decode(m.decode_any, msgpack.packb(obj), sender="sg/r/x/1") is None
+    beat = wire(m.Heartbeat("replay", "0", 1, 2.0)) | {"fingerprint": bad}
+    assert rejects.decode(m.decode_heartbeat, msgpack.packb(beat), sender="sg/r/hb") is None
+    assert rejects["range"] == 5
+    with pytest.raises(m.MessageError, match="'fingerprint'"):
+        m.encode(replace(make_chunk(), fingerprint="short"))  # a sender learns first
+
+
+def test_messages_from_before_the_fingerprint_decode_without_one() -> None:
+    for msg, decode in (
+        (make_chunk(), m.decode_transition_chunk),
+        (make_episode(), m.decode_episode),
+        (make_weights(), m.decode_weights),
+    ):
+        obj = wire(replace(msg, fingerprint=FINGERPRINT))
+        assert decode(msgpack.packb(obj)).fingerprint == FINGERPRINT
+        del obj["fingerprint"]
+        assert decode(msgpack.packb(obj)).fingerprint == ""
+
+
+def test_a_heartbeat_from_an_unknown_role_is_rejected_and_logged_with_its_key(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    obj = wire(m.Heartbeat("replay", "0", 1, 2.0)) | {"service": "intruder"}
+    rejects = m.Rejects("status")
+    with caplog.at_level(logging.WARNING, logger="sguide.messages"):
+        got = rejects.decode(m.decode_heartbeat, msgpack.packb(obj), sender="sg/r/heartbeat/x/0")
+    assert got is None and rejects["range"] == 1
+    assert "sg/r/heartbeat/x/0" in caplog.text and "intruder" in caplog.text
+    with pytest.raises(m.MessageError, match="'service'"):
+        m.encode(m.Heartbeat("intruder", "0", 1, 2.0))
+
+
+def test_a_heartbeat_from_before_the_loop_age_reads_as_a_moving_loop() -> None:
+    obj = wire(m.Heartbeat("actor", "2", 5, 3.0, loop_age_s=4.0, every_s=2.0, pid=9))
+    for name in ("loop_age_s", "every_s", "pid"):
+        del obj[name]
+    got = m.decode_heartbeat(msgpack.packb(obj))
+    assert (got.loop_age_s, got.every_s, got.pid) == (0.0, 1.0, 0)
+    for field, bad in (("loop_age_s", -1.0), ("every_s", 0.0), ("loop_age_s", float("nan"))):
+        with pytest.raises(m.MessageError, match=field):
+            m.decode_heartbeat(msgpack.packb(obj | {field: bad}))
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [{"a": 1}, {"a": None}, "not a map", {"k" * 200: "v"}, {f"k{i}": "v" for i in range(600)}],
+)
+def test_experience_values_must_be_a_small_map_of_strings(bad: object) -> None:
+    obj = wire(make_weights()) | {"experience": bad}
+    with pytest.raises(m.MessageError, match="'experience'"):
+        m.decode_weights(msgpack.packb(obj))

@@ -1,5 +1,5 @@
 """n-step transitions (ddpg.n_step): the actor loop's windows against its one-step ones,
-on the same real pybullet trajectory."""
+on the same real pybullet trajectory, and the discount each carries."""
 
 from __future__ import annotations
 
@@ -72,6 +72,7 @@ def test_n_step_transitions_sum_the_next_n_rewards_and_bootstrap_n_steps_on(n):
     assert many.size == steps - min(n - 1, steps - 1 - ends[-1])
     assert loop.transitions == many.size  # what the actor paces itself by
     end_of = np.searchsorted(ends, np.arange(steps))  # each step's episode, by its end index
+    cut = np.zeros(many.size, bool)
     for i in range(many.size):
         last = min(i + n - 1, ends[end_of[i]] if end_of[i] < len(ends) else steps)
         window = np.arange(i, last + 1)
@@ -82,7 +83,13 @@ def test_n_step_transitions_sum_the_next_n_rewards_and_bootstrap_n_steps_on(n):
         assert many.reward[i] == pytest.approx(expected, rel=1e-5, abs=1e-6)
         np.testing.assert_array_equal(many.next_obs[i], one.next_obs[last])
         assert many.done[i] == one.done[last]  # terminal only where the window reaches it
+        # Its own bootstrap: gamma to the rewards it sums (fewer than n where a time-out cut
+        # the window: exact, not gamma^n), none past a terminal state.
+        discount = 0.0 if many.done[i] else GAMMA ** len(window)
+        assert many.discount[i] == pytest.approx(discount, rel=1e-6)
+        cut[i] = len(window) < n and not many.done[i]
     assert any(many.done) and not all(many.done)
+    assert cut.any()  # time-outs cut windows short: their discounts are gamma^1 .. gamma^(n-1)
 
 
 def test_a_final_flush_hands_over_the_steps_still_waiting():
@@ -96,3 +103,4 @@ def test_a_final_flush_hands_over_the_steps_still_waiting():
     assert rest.reward[-1] == pytest.approx(one.reward[-1], abs=1e-6)
     np.testing.assert_array_equal(rest.next_obs[-1], one.next_obs[-1])
     assert rest.done[-1] == 0.0
+    assert rest.discount[-1] == pytest.approx(GAMMA)  # bootstrapped one step on

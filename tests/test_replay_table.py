@@ -28,6 +28,7 @@ def batch(n: int, first_id: int = 0) -> TransitionBatch:
         reward=ids,
         next_obs=obs + 0.5,
         done=(ids % 2).astype(np.float32),
+        discount=(0.5 + ids / (2 * ids.max(initial=1.0)) * (1 - ids % 2)).astype(np.float32),
         controller=(ids % 3).astype(np.int8),
     )
 
@@ -367,7 +368,9 @@ def test_malformed_calls_name_the_problem():
     with pytest.raises(ValueError, match="next_obs"):
         b = batch(4)
         table.insert(
-            TransitionBatch(b.obs, b.action, b.reward, b.next_obs[:, :2], b.done, b.controller)
+            TransitionBatch(
+                b.obs, b.action, b.reward, b.next_obs[:, :2], b.done, b.discount, b.controller
+            )
         )
     with pytest.raises(ValueError, match="shape"):
         table.insert(batch(4), np.ones(3))
@@ -444,6 +447,7 @@ def depth_like(n: int, dim: int, seed: int) -> TransitionBatch:
         reward=ids * 0.001 - 0.0123,  # rewards keep float32 whatever the obs precision
         next_obs=np.roll(obs, 1, axis=0),
         done=(ids % 2).astype(np.float32),
+        discount=(0.97 * (1 - ids % 2)).astype(np.float32),
         controller=(ids % 3).astype(np.int8),
     )
 
@@ -467,7 +471,7 @@ def test_depth_worlds_store_observations_in_float16_and_hand_out_float32():
     np.testing.assert_allclose(got16.obs, b.obs, rtol=2**-11, atol=0)
     np.testing.assert_allclose(got16.next_obs, b.next_obs, rtol=2**-11, atol=0)
     assert not np.array_equal(got16.obs, b.obs)
-    for name in ("action", "reward", "done", "controller"):  # only observations lose precision
+    for name in ("action", "reward", "done", "discount", "controller"):  # only observations
         np.testing.assert_array_equal(getattr(got16, name), getattr(b, name))
     forced = make_table(ReplayConfig(capacity=64, obs_dtype="float32"), dim, "depth")
     assert forced.store.rows.dtype["obs"].base == np.float32

@@ -203,7 +203,7 @@ def test_a_replay_checkpoint_is_written_without_a_copy_of_the_table(
 ) -> None:
     """Saving holds one slice at a time: a depth run's table is GBs, three copies of it
     (the state, the bytes, the file buffer) would not fit in memory."""
-    from sguide.common.config import ReplayConfig
+    from sguide.common.config import Config, ReplayConfig
     from sguide.common.types import TransitionBatch
     from sguide.services.replay.checkpoint import ReplayBooks, load_replay, save_replay
     from sguide.services.replay.table import make_table
@@ -213,7 +213,9 @@ def test_a_replay_checkpoint_is_written_without_a_copy_of_the_table(
     table = make_table(cfg, dim, "depth")
     obs = np.random.default_rng(1).uniform(0, 1, (n, dim)).astype(np.float32)
     z = np.zeros(n, np.float32)
-    table.insert(TransitionBatch(obs, np.zeros((n, 2), np.float32), z, obs, z, z.astype(np.int8)))
+    table.insert(
+        TransitionBatch(obs, np.zeros((n, 2), np.float32), z, obs, z, z, z.astype(np.int8))
+    )
     del obs
     stored = table.store.rows.nbytes
     monkeypatch.setattr(tensorfile, "CHUNK_BYTES", 1 << 20)
@@ -227,7 +229,7 @@ def test_a_replay_checkpoint_is_written_without_a_copy_of_the_table(
     restored = make_table(cfg, dim, "depth")
     tracemalloc.start()
     try:
-        load_replay(tmp_path / "checkpoint.safetensors", restored)
+        load_replay(tmp_path / "checkpoint.safetensors", restored, Config())
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()

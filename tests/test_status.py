@@ -142,6 +142,7 @@ def test_snapshot_reports_no_negative_lag_when_the_learner_stats_are_stale() -> 
     watch = StackWatch.__new__(StackWatch)  # the summary only: no session
     now = time.monotonic()
     watch.run_id = "lag"
+    watch.beats, watch.started = {}, now
     watch.alive = {("learner", "0"), ("actor", "0"), ("actor", "1")}
     watch.seen = {
         ("learner", "0"): Seen(
@@ -164,6 +165,7 @@ def test_guided_and_policy_success_come_from_the_learner_and_the_evaluator() -> 
     watch = StackWatch.__new__(StackWatch)  # the summary only: no session
     now = time.monotonic()
     watch.run_id = "both"
+    watch.beats, watch.started = {}, now
     watch.alive = {("learner", "0"), ("evaluator", "0"), ("actor", "0")}
     watch.seen = {
         ("learner", "0"): Seen(StatsMessage("learner", "0", 1.0, {"success_rate": 0.9}), now),

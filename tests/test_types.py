@@ -13,6 +13,7 @@ def make_batch(n: int, dim: int = 4, start: float = 0.0) -> TransitionBatch:
         reward=start + np.arange(n, dtype=np.float32),
         next_obs=obs + 1,
         done=np.zeros(n, np.float32),
+        discount=np.full(n, 0.97, np.float32),
         controller=np.arange(n, dtype=np.int8) % 3,
     )
 
@@ -23,14 +24,14 @@ def test_replace_swaps_one_field_and_keeps_the_rest():
     r = b._replace(reward=reward)
     assert isinstance(r, TransitionBatch)
     assert r.reward is reward and r.size == 32
-    for name in ("obs", "action", "next_obs", "done", "controller"):
+    for name in ("obs", "action", "next_obs", "done", "discount", "controller"):
         assert getattr(r, name) is getattr(b, name)
     assert b.reward[0] == 0  # the original is untouched
 
 
 def test_make_and_len_are_namedtuple_ones():
     b = make_batch(7)
-    assert len(b) == len(TransitionBatch._fields) == 6
+    assert len(b) == len(TransitionBatch._fields) == 7
     assert TransitionBatch._make(list(b)).size == 7
 
 

@@ -12,9 +12,9 @@ bridged by zenoh-bridge-ros2dds under their ROS names (DESIGN.md §4, §7).
 | ``sg/<run>/replay/limiter``            | put (DROP)  | replay (every ~50 ms)        | actors (newest only: pacing, durable acks) | LimiterMessage      |
 | ``sg/<run>/weights``                   | put, cached | learner (latest value kept)  | actors, evaluator (late joiners get it at once) | WeightsMessage |
 | ``sg/<run>/eval``                      | put, cached | evaluator (latest value kept) | anyone (tests; status reads the evaluator's stats) | EvalMessage |
-| ``sg/<run>/stats/<service>/<id>``      | put (DROP)  | every service                | ``sguide status``, viz, tests; evaluator (replay's: env steps) | StatsMessage |
+| ``sg/<run>/stats/<service>/<id>``      | put (DROP)  | every service                | ``sguide status``, viz, tests; evaluator (replay's: env steps); replay, learner (the experience others announce) | StatsMessage |
 | ``sg/<run>/alive/<service>/<id>``      | liveliness  | every service (token)        | ``sguide status``, learner, tests | (token, no payload)          |
-| ``sg/<run>/heartbeat/<service>/<id>``  | put (DROP)  | every service                | ``sguide status``                 | Heartbeat                    |
+| ``sg/<run>/heartbeat/<service>/<id>``  | put (DROP)  | every service (its own thread) | ``sguide status``, ``sguide up`` (stuck services) | Heartbeat              |
 | ``sg/<run>/status/<service>``          | queryable   | that service (replies)       | ``sguide status``                 | StatsMessage (reply)         |
 | ``[<ns>/]scan``                        | ROS 2 topic | robot (bridge)               | robot-side actor                  | sensor_msgs/LaserScan, CDR   |
 | ``[<ns>/]odom``                        | ROS 2 topic | robot (bridge)               | robot-side actor                  | nav_msgs/Odometry, CDR       |

@@ -22,6 +22,14 @@ A message without the field is from before it and holds one (it decodes as 1).
 Transition chunks and switch episodes carry their ``source`` (one of ``SOURCES``: a sim
 actor's or a real robot's experience); one without it is from before the field was added
 (all sim: chunk logs and outboxes on disk keep such messages) and decodes as ``"sim"``.
+Transitions carry their own ``discount`` (gamma^m for the m rewards summed, 0 where the
+episode ended; in [0, 1]); a chunk without it is from before the field and decodes with
+the reader's gamma^n (`decode_transition_chunk`'s ``old_discount``). Chunks, episodes,
+sample replies, weights, stats and heartbeats carry the sender's experience
+``fingerprint`` (common/experience.py: FINGERPRINT_LEN hex digits; absent: from before the
+field); weights and some stats also its ``experience`` values, so a receiver that refuses
+another fingerprint can name the fields. Heartbeats come from a known role (``SERVICES``)
+and say how long the sender's main loop has not moved (``loop_age_s``).
 """
 
 from __future__ import annotations
@@ -35,6 +43,8 @@ from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 import numpy as np
+
+from sguide.common.experience import fingerprint_problem
 
 # The wire layer; names re-exported here are part of this module's public API.
 from sguide.common.transport.codec import (  # noqa: F401
@@ -62,10 +72,16 @@ from sguide.common.transport.codec import (  # noqa: F401
     weights_to_bytes,
 )
 from sguide.common.transport.keys import KeyExprError, check_chunk
-from sguide.common.types import SampledBatch, SwitchEpisode, TransitionBatch
+from sguide.common.types import (
+    SampledBatch,
+    SwitchEpisode,
+    TransitionBatch,
+    discount_before_the_field,
+)
 
 EVENTS = ("reach", "crash", "timeout")
 SOURCES = ("sim", "robot")  # where an actor's experience came from
+SERVICES = ("replay", "learner", "evaluator", "actor")  # the roles that send heartbeats
 # not_ready: the table is below replay.min_size; rate_limited: the learner is ahead of the
 # data by the limiter's error buffer. Both mean "ask again shortly".
 SAMPLE_STATUSES = ("ok", "not_ready", "rate_limited")
@@ -94,6 +110,7 @@ class TransitionChunk:
     priorities: np.ndarray | None = None  # [N] float32 >= 0, the actor's estimate
     incarnation: int = 0  # random per actor process: a new one means the actor restarted
     source: str = "sim"  # one of SOURCES
+    fingerprint: str = ""  # the sender's experience (common/experience.py); "": from before it
 
 
 @dataclass
@@ -103,6 +120,7 @@ class EpisodeMessage:
     version: int
     episode: SwitchEpisode
     source: str = "sim"  # one of SOURCES
+    fingerprint: str = ""  # the sender's experience; "": from before the field
 
 
 @dataclass
@@ -128,6 +146,7 @@ class SampleReply:
     table_size: int
     # 1..MAX_SAMPLE_BATCHES batches of the request's batch_size iff status == "ok", else none
     batches: list[SampledBatch] = field(default_factory=list)
+    fingerprint: str = ""  # the replay's experience; "": from before the field
 
 
 @dataclass
@@ -139,6 +158,10 @@ class WeightsMessage:
     # Counts the learner's starts: weights of a newer generation replace any of an older
     # one whatever their versions (a restarted learner resumes from an earlier step).
     generation: int = 0
+    fingerprint: str = ""  # the learner's experience; "": from before the field
+    # The learner's experience values (common/experience.py, name -> JSON text), so that an
+    # actor refusing them can say which fields differ; {}: not sent.
+    experience: dict[str, str] = field(default_factory=dict)
 
 
 @dataclass
@@ -147,14 +170,28 @@ class StatsMessage:
     id: str
     time: float
     values: dict[str, float]
+    fingerprint: str = ""  # the service's experience; "": none (or from before the field)
+    # The service's experience values (name -> JSON text), announced in its first stats and
+    # every few after (service_common.Presence); {} in the others.
+    experience: dict[str, str] = field(default_factory=dict)
 
 
 @dataclass
 class Heartbeat:
-    service: str
+    """A service's sign of life, sent from a thread of its own (service_common.Presence):
+    it keeps coming while the service's main loop is stuck, and says for how long."""
+
+    service: str  # one of SERVICES
     id: str
     seq: int
     time: float
+    loop_age_s: float = 0.0  # seconds since the service's main loop last moved
+    every_s: float = 1.0  # seconds between heartbeats: silent for 3 of them is gone
+    pid: int = 0  # the sender's process id (`sguide up` matches it to supervisord's)
+    fingerprint: str = ""  # the service's experience; "": none (or from before the field)
+    # Its main loop runs; False while it starts (waits for its peers, loads its parts) or
+    # closes (final checkpoints): then a still loop is not a stuck one.
+    running: bool = True
 
 
 @dataclass
@@ -223,6 +260,7 @@ _TRANSITION_FIELDS = (
     ("reward", "<f4", 1),
     ("next_obs", "<f4", 2),
     ("done", "<f4", 1),
+    ("discount", "<f4", 1),
     ("controller", "|i1", 1),
 )
 
@@ -232,9 +270,22 @@ def _pack_transitions(b: TransitionBatch) -> dict[str, Any]:
 
 
 def _unpack_transitions(
-    obj: dict, limits: Limits, obs_dim: int | None, copy: bool = True
+    obj: dict,
+    limits: Limits,
+    obs_dim: int | None,
+    copy: bool = True,
+    old_discount: float | None = None,
 ) -> TransitionBatch:
-    a = {name: array_field(obj, name, dt, nd, limits, copy) for name, dt, nd in _TRANSITION_FIELDS}
+    """The transitions of a message, validated. A message without ``discount`` is from
+    before transitions carried their own: `old_discount` (the reader's gamma^n) is what it
+    meant (`types.discount_before_the_field`); without one it is refused."""
+    a = {
+        name: array_field(obj, name, dt, nd, limits, copy)
+        for name, dt, nd in _TRANSITION_FIELDS
+        if name != "discount" or name in obj or old_discount is None
+    }
+    if "discount" not in a:
+        a["discount"] = discount_before_the_field(a["done"], old_discount)
     n = a["obs"].shape[0]
     if n < 1:
         raise MessageError("shape", "a batch of transitions must not be empty")
@@ -248,8 +299,65 @@ def _unpack_transitions(
     if a["action"].shape[1] != 2:
         raise MessageError("shape", f"action dim {a['action'].shape[1]}, expected 2")
     check_flags("done", a["done"])
+    check_discounts(a["discount"], a["done"])
     check_indices_below("controller", a["controller"], N_CONTROLLERS)
     return TransitionBatch(**a)
+
+
+def check_discounts(discount: np.ndarray, done: np.ndarray) -> None:
+    """Each transition's discount is in [0, 1] (finite: checked with the array), and 0 where
+    the episode ended (`done`): nothing is bootstrapped past a terminal state."""
+    if discount.size and not (discount.min() >= 0.0 and discount.max() <= 1.0):
+        raise MessageError("range", "array 'discount' holds values outside [0, 1]")
+    if np.count_nonzero(discount[done == 1]):
+        raise MessageError("range", "array 'discount' is not 0 where 'done' is 1")
+
+
+def _fingerprint(text: str) -> dict[str, str]:
+    """The message field of a sender's fingerprint ("": none, the field is left out)."""
+    if not text:
+        return {}
+    problem = fingerprint_problem(text)
+    if problem:
+        raise MessageError("range", f"field 'fingerprint' {problem}")
+    return {"fingerprint": text}
+
+
+def _fingerprint_field(obj: dict) -> str:
+    """The message's fingerprint; absent: a message from before the field ("")."""
+    if "fingerprint" not in obj:
+        return ""
+    problem = fingerprint_problem(obj["fingerprint"])
+    if problem:
+        raise MessageError("range", f"field 'fingerprint' {problem}")
+    return obj["fingerprint"]
+
+
+def _experience(values: dict[str, str], limits: Limits) -> dict[str, Any]:
+    """The message field of a sender's experience values ({}: left out)."""
+    if not values:
+        return {}
+    return {"experience": _checked_experience(dict(values), limits)}
+
+
+def _experience_field(obj: dict, limits: Limits) -> dict[str, str]:
+    """The message's experience values (field name -> JSON text); absent: {}."""
+    return _checked_experience(obj.get("experience", {}), limits)
+
+
+def _checked_experience(values: Any, limits: Limits) -> dict[str, str]:
+    if not isinstance(values, dict):
+        raise MessageError("type", "field 'experience' must be a map")
+    if len(values) > limits.max_entries:
+        raise MessageError(
+            "limit", f"field 'experience' has more than {limits.max_entries} entries"
+        )
+    for k, v in values.items():
+        if not isinstance(k, str) or not isinstance(v, str):
+            raise MessageError("type", "field 'experience' must map strings to strings")
+        if len(k) > limits.max_text or len(v) > limits.max_text:
+            raise MessageError("limit", f"field 'experience' entry {k[:40]!r} is too long")
+    return values
 
 
 def encode_transition_chunk(m: TransitionChunk, limits: Limits = DEFAULT_LIMITS) -> bytes:
@@ -260,6 +368,7 @@ def encode_transition_chunk(m: TransitionChunk, limits: Limits = DEFAULT_LIMITS)
         "version": int(m.version),
         "incarnation": int(m.incarnation),
         "source": _checked_source(m.source),
+        **_fingerprint(m.fingerprint),
         **_pack_transitions(m.batch),
     }
     if m.priorities is not None:
@@ -268,9 +377,13 @@ def encode_transition_chunk(m: TransitionChunk, limits: Limits = DEFAULT_LIMITS)
 
 
 def _transition_chunk(
-    obj: dict, limits: Limits, obs_dim: int | None = None, copy: bool = True
+    obj: dict,
+    limits: Limits,
+    obs_dim: int | None = None,
+    copy: bool = True,
+    old_discount: float | None = None,
 ) -> TransitionChunk:
-    batch = _unpack_transitions(obj, limits, obs_dim, copy)
+    batch = _unpack_transitions(obj, limits, obs_dim, copy, old_discount)
     prio = None
     if obj.get("priorities") is not None:
         prio = array_field(obj, "priorities", "<f4", 1, limits, copy)
@@ -285,6 +398,7 @@ def _transition_chunk(
         priorities=prio,
         incarnation=int_field(obj, "incarnation"),
         source=_source_field(obj, limits),
+        fingerprint=_fingerprint_field(obj),
     )
 
 
@@ -302,13 +416,19 @@ def _source_field(obj: dict, limits: Limits) -> str:
 
 
 def decode_transition_chunk(
-    payload: bytes, obs_dim: int | None = None, limits: Limits = DEFAULT_LIMITS
+    payload: bytes,
+    obs_dim: int | None = None,
+    limits: Limits = DEFAULT_LIMITS,
+    old_discount: float | None = None,
 ) -> TransitionChunk:
     """Decode and validate a chunk. Its arrays are READ-ONLY views of the payload's bytes
-    (no copy: the replay copies them into its table anyway); ``.copy()`` one to modify it."""
+    (no copy: the replay copies them into its table anyway); ``.copy()`` one to modify it.
+    A chunk from before per-transition discounts (chunk logs, outboxes) decodes with
+    `old_discount` (the reader's ddpg.bootstrap_gamma, 0 where terminal); without one it is
+    refused (``missing_field``)."""
     obj = unpack(payload, limits, _DECODERS)
     expect_kind(obj, "transitions")
-    return _transition_chunk(obj, limits, obs_dim, copy=False)
+    return _transition_chunk(obj, limits, obs_dim, copy=False, old_discount=old_discount)
 
 
 # ----------------------------------------------------------------------------- episodes
@@ -328,6 +448,7 @@ def encode_episode(m: EpisodeMessage, limits: Limits = DEFAULT_LIMITS) -> bytes:
             "episode_return": float(e.episode_return),
             "event": str(e.event),
             "source": _checked_source(m.source),
+            **_fingerprint(m.fingerprint),
         },
         limits,
     )
@@ -358,6 +479,7 @@ def _episode(obj: dict, limits: Limits, obs_dim: int | None = None) -> EpisodeMe
         version=int_field(obj, "version"),
         episode=episode,
         source=_source_field(obj, limits),
+        fingerprint=_fingerprint_field(obj),
     )
 
 
@@ -503,7 +625,11 @@ def encode_sample_reply(m: SampleReply, limits: Limits = DEFAULT_LIMITS) -> byte
         raise MessageError("range", f"status {m.status!r} not one of {SAMPLE_STATUSES}")
     if bool(m.batches) != (m.status == "ok"):
         raise MessageError("range", "batches go with status 'ok' only, and it needs one")
-    fields: dict[str, Any] = {"status": m.status, "table_size": int(m.table_size)}
+    fields: dict[str, Any] = {
+        "status": m.status,
+        "table_size": int(m.table_size),
+        **_fingerprint(m.fingerprint),
+    }
     if m.batches:
         sizes = {b.transitions.size for b in m.batches}
         if len(sizes) != 1:
@@ -523,8 +649,9 @@ def encode_sample_reply(m: SampleReply, limits: Limits = DEFAULT_LIMITS) -> byte
 def _sample_reply(obj: dict, limits: Limits, obs_dim: int | None = None) -> SampleReply:
     status = text_field(obj, "status", limits, SAMPLE_STATUSES)
     size = int_field(obj, "table_size")
+    fingerprint = _fingerprint_field(obj)
     if status != "ok":
-        return SampleReply(status=status, table_size=size)
+        return SampleReply(status=status, table_size=size, fingerprint=fingerprint)
     t = _unpack_transitions(obj, limits, obs_dim)
     idx = array_field(obj, "indices", "<i8", 1, limits)
     keys = array_field(obj, "keys", "<i8", 1, limits)
@@ -542,7 +669,7 @@ def _sample_reply(obj: dict, limits: Limits, obs_dim: int | None = None) -> Samp
         strict=True,
     )
     batches = [SampledBatch(TransitionBatch(*tb), i, k, wb) for tb, i, k, wb in parts]
-    return SampleReply(status, size, batches)
+    return SampleReply(status, size, batches, fingerprint)
 
 
 def decode_sample_reply(
@@ -565,6 +692,8 @@ def encode_weights(m: WeightsMessage, limits: Limits = DEFAULT_LIMITS) -> bytes:
             "time": float(m.time),
             "generation": int(m.generation),
             "tensors": weights_to_bytes(m.weights),
+            **_fingerprint(m.fingerprint),
+            **_experience(m.experience, limits),
         },
         limits,
     )
@@ -580,6 +709,8 @@ def _weights(obj: dict, limits: Limits) -> WeightsMessage:
         time=float_field(obj, "time"),
         weights=weights_from_bytes(data, limits),
         generation=int_field(obj, "generation"),
+        fingerprint=_fingerprint_field(obj),
+        experience=_experience_field(obj, limits),
     )
 
 
@@ -599,7 +730,14 @@ def encode_stats(m: StatsMessage, limits: Limits = DEFAULT_LIMITS) -> bytes:
         raise MessageError("not_finite", f"stats values {bad} are not finite")
     return pack(
         "stats",
-        {"service": m.service, "id": str(m.id), "time": float(m.time), "values": values},
+        {
+            "service": m.service,
+            "id": str(m.id),
+            "time": float(m.time),
+            "values": values,
+            **_fingerprint(m.fingerprint),
+            **_experience(m.experience, limits),
+        },
         limits,
     )
 
@@ -620,6 +758,8 @@ def _stats(obj: dict, limits: Limits) -> StatsMessage:
         id=chunk_field(obj, "id", limits),
         time=float_field(obj, "time"),
         values=clean,
+        fingerprint=_fingerprint_field(obj),
+        experience=_experience_field(obj, limits),
     )
 
 
@@ -630,20 +770,58 @@ def decode_stats(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> StatsMessag
 
 
 def encode_heartbeat(m: Heartbeat, limits: Limits = DEFAULT_LIMITS) -> bytes:
+    _check_heartbeat(m)
     return pack(
         "heartbeat",
-        {"service": m.service, "id": str(m.id), "seq": int(m.seq), "time": float(m.time)},
+        {
+            "service": m.service,
+            "id": str(m.id),
+            "seq": int(m.seq),
+            "time": float(m.time),
+            "loop_age_s": float(m.loop_age_s),
+            "every_s": float(m.every_s),
+            "pid": int(m.pid),
+            "running": bool(m.running),
+            **_fingerprint(m.fingerprint),
+        },
         limits,
     )
 
 
+def _bool_field(obj: dict, name: str) -> bool:
+    v = get_field(obj, name)
+    if not isinstance(v, bool):
+        raise MessageError("type", f"field {name!r} must be true or false, got {type(v).__name__}")
+    return v
+
+
+def _check_heartbeat(m: Heartbeat) -> None:
+    if m.service not in SERVICES:
+        raise MessageError("range", f"field 'service' = {m.service!r} is not one of {SERVICES}")
+    for name in ("time", "loop_age_s", "every_s"):
+        if not math.isfinite(getattr(m, name)):
+            raise MessageError("not_finite", f"field {name!r} = {getattr(m, name)} is not finite")
+    if m.loop_age_s < 0:
+        raise MessageError("range", f"field 'loop_age_s' = {m.loop_age_s} must be >= 0")
+    if m.every_s <= 0:
+        raise MessageError("range", f"field 'every_s' = {m.every_s} must be > 0")
+
+
 def _heartbeat(obj: dict, limits: Limits) -> Heartbeat:
-    return Heartbeat(
-        service=chunk_field(obj, "service", limits),
+    # A heartbeat from before loop_age_s was sent from the loop itself: the loop had just moved.
+    msg = Heartbeat(
+        service=text_field(obj, "service", limits, SERVICES),
         id=chunk_field(obj, "id", limits),
         seq=int_field(obj, "seq"),
         time=float_field(obj, "time"),
+        loop_age_s=float_field(obj, "loop_age_s") if "loop_age_s" in obj else 0.0,
+        every_s=float_field(obj, "every_s") if "every_s" in obj else 1.0,
+        pid=int_field(obj, "pid") if "pid" in obj else 0,
+        fingerprint=_fingerprint_field(obj),
+        running=_bool_field(obj, "running") if "running" in obj else True,
     )
+    _check_heartbeat(msg)
+    return msg
 
 
 def decode_heartbeat(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> Heartbeat:

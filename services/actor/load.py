@@ -15,8 +15,9 @@ format of services/replay/checkpoint.py, e.g. of ``sguide train --steps 2000``):
 transitions in the order they were inserted. Each load actor starts at its own seeded
 offset and wraps around at the end (a long load run repeats transitions: the books'
 ``duplicates_stored`` then counts those). A file that is not a replay checkpoint, is empty,
-or holds observations of another layout than this actor's config (sim.*) is refused with
-an error naming the file and both layouts.
+holds observations of another layout than this actor's config (sim.*), or transitions of
+other experience (common/experience.py: its chunks would carry this actor's fingerprint)
+is refused with an error naming the file and what differs.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ from sguide.common.transport.bus import SharedLatest
 from sguide.common.types import TransitionBatch
 from sguide.services.actor.service import ActorService
 from sguide.services.actor.transport import WeightFeed, limiter_feed
-from sguide.services.replay.checkpoint import KIND as REPLAY_CHECKPOINT
+from sguide.services.replay.checkpoint import read_transitions
 from sguide.services.replay.storage import FIELDS
 
 
@@ -56,18 +57,21 @@ class Recording:
         return self.batch.size
 
     @classmethod
-    def load(cls, path: Path, layout: ObsLayout) -> Recording:
+    def load(cls, path: Path, cfg: Config) -> Recording:
         """Read `path`; ConfigError if it is not a replay checkpoint with transitions of
-        `layout`."""
+        cfg's layout and experience."""
+        layout = load_layout(cfg)
         try:
-            arrays, _meta = tensorfile.load(Path(path), REPLAY_CHECKPOINT)
+            arrays, _meta = read_transitions(Path(path), cfg)
             fields = {name: arrays[f"table/store.{name}"] for name in FIELDS}
             order = np.argsort(arrays["table/store.keys"], kind="stable")  # insertion order
-        except (tensorfile.TensorFileError, OSError, KeyError, ValueError) as e:
+        except (tensorfile.TensorFileError, OSError, KeyError) as e:
             raise ConfigError(
                 f"--recording {path}: not a replay checkpoint (<run dir>/replay/"
                 f"checkpoint.safetensors of a run): {type(e).__name__}: {e}"
             ) from None
+        except ValueError as e:  # transitions of other experience
+            raise ConfigError(f"--recording {path}: {e}") from None
         batch = TransitionBatch(
             **{name: np.asarray(fields[name], dtype=FIELDS[name][0])[order] for name in FIELDS}
         )
@@ -237,7 +241,7 @@ class LoadActorGroup:
             raise ConfigError(f"--count must be >= 1, got {count!r}")
         if not rate > 0:
             raise ConfigError(f"--load must be > 0 env steps/s, got {rate!r}")
-        shared = Recording.load(recording, load_layout(cfg))
+        shared = Recording.load(recording, cfg)
         ids = range(first_id, first_id + count)
         self.members = [
             LoadActorService(cfg, i, logger(i), run_dir, steps, rate, shared) for i in ids
@@ -254,7 +258,7 @@ class LoadActorGroup:
         first = self.members[0]
         run = first.cfg.bus.run_id
         shapes = acting_weight_shapes(first.source.layout, first.cfg)
-        self.weight_feed = WeightFeed(session, run, shapes)
+        self.weight_feed = WeightFeed(session, run, shapes, first.experience)
         self.limiter_feed = limiter_feed(session, run)
         for member in self.members:
             member.weight_feed, member.limiter_feed = self.weight_feed, self.limiter_feed

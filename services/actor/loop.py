@@ -249,20 +249,21 @@ class ActorLoop:
 
     def _complete_oldest(self, next_obs: np.ndarray, done: float) -> None:
         """The window's oldest step as a transition: its reward is the discounted sum of the
-        window's rewards, its next observation `next_obs` (ddpg.n_step steps on, or the
-        episode's last)."""
+        window's m rewards, its next observation `next_obs` (ddpg.n_step steps on, or the
+        episode's last), its discount gamma^m (the bootstrap from `next_obs`), 0 if done."""
         obs, action, _, controller = self._window[0]
         ret, discount = 0.0, 1.0
         for _, _, reward, _ in self._window:
             ret += discount * reward
             discount *= self.cfg.ddpg.gamma
-        self._chunk.append((obs, action, ret, next_obs, done, controller))
+        discount = 0.0 if done else discount
+        self._chunk.append((obs, action, ret, next_obs, done, discount, controller))
         self._window.popleft()
 
     def _complete_window(self, next_obs: np.ndarray, done: float) -> None:
         """Every step still in the window as a transition ending at `next_obs`. A window cut
-        short by a time-out is bootstrapped with gamma^n like a whole one (it sums fewer
-        rewards): a slightly pessimistic target for at most n-1 steps of such an episode."""
+        short by a time-out sums fewer than n rewards and is bootstrapped with gamma to that
+        many: the target of a time-out is exact."""
         while self._window:
             self._complete_oldest(next_obs, done)
 
@@ -273,13 +274,14 @@ class ActorLoop:
             self._complete_window(self._obs, 0.0)
         if not self._chunk:
             return
-        obs, action, reward, next_obs, done, ctl = zip(*self._chunk, strict=True)
+        obs, action, reward, next_obs, done, discount, ctl = zip(*self._chunk, strict=True)
         batch = TransitionBatch(
             obs=np.asarray(obs, dtype=np.float32),
             action=np.asarray(action, dtype=np.float32),
             reward=np.asarray(reward, dtype=np.float32),
             next_obs=np.asarray(next_obs, dtype=np.float32),
             done=np.asarray(done, dtype=np.float32),
+            discount=np.asarray(discount, dtype=np.float32),
             controller=np.asarray(ctl, dtype=np.int8),
         )
         self._chunk = []

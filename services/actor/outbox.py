@@ -195,11 +195,13 @@ def load_leftovers(
     obs_dim: int,
     resend_after_s: float,
     logger: logging.Logger | None = None,
+    old_discount: float | None = None,
 ) -> list[Leftover]:
     """The outboxes earlier processes of `actor_id` left under `root`, oldest first (by the
     folder's last change), each chunk due to be sent at once. Records that are not a valid
     chunk of that process (a disk error) are skipped and logged: the replay would refuse
-    them, and they would never be acknowledged. Empty folders are deleted."""
+    them, and they would never be acknowledged. Empty folders are deleted. `old_discount`
+    (gamma^n) reads chunks of a version from before per-transition discounts."""
     found = []
     if Path(root).is_dir():
         for folder in Path(root).iterdir():
@@ -213,7 +215,9 @@ def load_leftovers(
         for _g, path in log_files(folder):
             for record in read_records(path):
                 try:
-                    chunk = m.decode_transition_chunk(record, obs_dim=obs_dim)
+                    chunk = m.decode_transition_chunk(
+                        record, obs_dim=obs_dim, old_discount=old_discount
+                    )
                 except m.MessageError:
                     bad += 1
                     continue

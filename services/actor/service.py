@@ -51,6 +51,7 @@ from pathlib import Path
 import zenoh
 
 from sguide.common.config import ActorServiceConfig, Config, ConfigError, check_value
+from sguide.common.experience import Experience
 from sguide.common.policy import Policy, acting_weight_shapes
 from sguide.common.rundir import RunDir
 from sguide.common.transport.bus import SharedLatest
@@ -130,6 +131,7 @@ class ActorService:
         self.throttle_waits = 0
         self.viz = self._open_viz(run_dir)
         self.run_dir = run_dir
+        self.experience = Experience.of(cfg)
         # A load group's shared subscriptions (services/actor/load.py); else its own.
         self.weight_feed: WeightFeed | None = None
         self.limiter_feed: SharedLatest | None = None
@@ -150,7 +152,12 @@ class ActorService:
         leftovers = []  # read before the sink makes this process's own outbox folder
         if outbox_root is not None:
             leftovers = load_leftovers(
-                outbox_root, self.actor_id, layout.dim, cfg.actor.resend_after_s, self.logger
+                outbox_root,
+                self.actor_id,
+                layout.dim,
+                cfg.actor.resend_after_s,
+                self.logger,
+                old_discount=cfg.ddpg.bootstrap_gamma,
             )
         self.sink = ZenohSink(
             session,
@@ -161,10 +168,16 @@ class ActorService:
             outbox_root,
             on_sent=self.write_books,
             source=self.experience_source,
+            fingerprint=self.experience.fingerprint,
         )
         self.sink.leftovers = leftovers
         self.weights = ZenohWeightSource(
-            session, run, acting_weight_shapes(layout, cfg), self.logger, self.weight_feed
+            session,
+            run,
+            acting_weight_shapes(layout, cfg),
+            self.logger,
+            self.weight_feed,
+            self.experience,
         )
         self.limiter = ZenohLimiter(session, run, self.logger, self.limiter_feed)
         self.presence = sc.Presence(
@@ -176,6 +189,7 @@ class ActorService:
                 cfg.actor.stats_every_s,
                 cfg.actor.log_every_s,
                 LOG_FIELDS,
+                self.experience,
             ),
             self.logger,
         )

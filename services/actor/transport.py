@@ -13,7 +13,9 @@
   once) whose background thread decodes and checks each message against the policy's
   weight names and shapes (one feed per actor process, or one for a whole load group);
   the source keeps the newest in a locked slot; `poll` only reads that slot, so it never
-  blocks and the loop swaps new weights in between steps.
+  blocks and the loop swaps new weights in between steps. Weights of other experience
+  (their fingerprint differs from this process's config's, common/experience.py) are
+  refused like malformed ones (``weights_rejected``), the log naming the fields that differ.
 - `ZenohLimiter` + `Pacer`: the replay's limiter state (``sg/<run>/replay/limiter``, newest
   only) and the decision whether the actor may take its next env step. Each message is a
   snapshot: the insert allowance, the live actors who share it, and per actor the
@@ -39,6 +41,7 @@ from typing import Any
 
 import zenoh
 
+from sguide.common.experience import Experience, differences
 from sguide.common.interfaces import Weights
 from sguide.common.policy import AVERAGED_MODULES, split_average
 from sguide.common.transport import bus, keys
@@ -65,12 +68,14 @@ class ZenohSink:
         outbox_root: Path | None = None,
         on_sent: Callable[[], None] | None = None,
         source: str = "sim",
+        fingerprint: str = "",
     ) -> None:
         """`outbox_root` (RunDir.outbox): keep the outbox on disk there too (None: in memory
         only). `on_sent` is called after a chunk is counted as sent, before it is published.
-        `source` (messages.SOURCES) tags every chunk and episode: a sim's or a robot's."""
+        `source` (messages.SOURCES) tags every chunk and episode: a sim's or a robot's;
+        `fingerprint` stamps them with the actor's experience (common/experience.py)."""
         self.actor_id = int(actor_id)
-        self.source = source
+        self.source, self.fingerprint = source, fingerprint
         self._chunks = bus.declare_publisher(session, keys.transitions(run_id, self.actor_id))
         self._episodes = bus.declare_publisher(session, keys.episodes(run_id, self.actor_id))
         self.incarnation = int.from_bytes(os.urandom(7), "little")  # this process's chunks
@@ -109,6 +114,7 @@ class ZenohSink:
             batch=batch,
             incarnation=self.incarnation,
             source=self.source,
+            fingerprint=self.fingerprint,
         )
         payload = m.encode(chunk)
         # Kept (on disk) and counted before it goes out: a kill after this loses nothing.
@@ -141,6 +147,7 @@ class ZenohSink:
             version=max(0, int(version)),
             episode=episode,
             source=self.source,
+            fingerprint=self.fingerprint,
         )
         self._episodes.put(m.encode(msg))
         self.episodes_sent += 1
@@ -184,12 +191,17 @@ class WeightFeed:
     `ZenohWeightSource` of the process that listens to it. An actor process has its own; a
     load group (services/actor/load.py) shares one among its K actors, so the router sends
     the process one copy of each broadcast, not K, and it is decoded and checked once. A bad
-    message is counted by every listener (each actor's `weights_rejected`)."""
+    message is counted by every listener (each actor's `weights_rejected`), and so are weights
+    of other experience than `experience` (None: any)."""
 
     def __init__(
-        self, session: zenoh.Session, run_id: str, shapes: dict[str, tuple[int, ...]]
+        self,
+        session: zenoh.Session,
+        run_id: str,
+        shapes: dict[str, tuple[int, ...]],
+        experience: Experience | None = None,
     ) -> None:
-        self.shapes = shapes
+        self.shapes, self.experience = shapes, experience
         self._lock = threading.Lock()
         self._listeners: list[ZenohWeightSource] = []
         self._newest: m.WeightsMessage | None = None  # for listeners that join later
@@ -233,6 +245,15 @@ class WeightFeed:
     def checked(self, payload: bytes) -> m.WeightsMessage:
         """The decoded message, its weights checked (MessageError if anything is wrong)."""
         msg = m.decode_weights(payload)
+        mine = self.experience
+        if msg.fingerprint and mine is not None and msg.fingerprint != mine.fingerprint:
+            named = "; ".join(differences(mine.values, msg.experience)) or "not sent"
+            raise m.MessageError(
+                "experience",
+                f"weights v{msg.version} made with other experience (fingerprint "
+                f"{msg.fingerprint}, mine {mine.fingerprint}): refused; fields that differ: "
+                f"{named}",
+            )
         # The online weights exactly; the learner's average (ddpg.policy_average), if it
         # sends one, of the perception and actor among them. Either way: an actor trained
         # with or without averaging can join any run.
@@ -261,7 +282,10 @@ class ZenohWeightSource:
         shapes: dict[str, tuple[int, ...]],
         logger: logging.Logger | None = None,
         feed: WeightFeed | None = None,
+        experience: Experience | None = None,
     ) -> None:
+        """Weights of `shapes` and of `experience` (None: any) from `feed`, or from a feed
+        of its own."""
         self.shapes = shapes
         self.rejects = m.Rejects("weights", logger=logger)
         self.received = 0  # messages that brought a newer version
@@ -272,10 +296,10 @@ class ZenohWeightSource:
         self._generation = -1
         self._renewed = False  # weights of a newer learner generation not yet polled
         self._weights: Weights = {}
-        if feed is not None and feed.shapes != shapes:
+        if feed is not None and (feed.shapes != shapes or feed.experience != experience):
             raise ValueError("a shared weight feed must check the same weight shapes")
         self._own_feed = feed is None
-        self._feed = feed if feed is not None else WeightFeed(session, run_id, shapes)
+        self._feed = feed if feed is not None else WeightFeed(session, run_id, shapes, experience)
         self._feed.listen(self)
 
     def arrive(self, msg: m.WeightsMessage) -> None:

@@ -36,6 +36,7 @@ from pathlib import Path
 import zenoh
 
 from sguide.common.config import Config
+from sguide.common.experience import Experience
 from sguide.common.policy import acting_weight_shapes
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
@@ -92,7 +93,10 @@ class EvaluatorService:
         """Declare the weight source, the replay-stats subscriber, the result publisher and
         the stats on `session`."""
         run, ec = self.cfg.bus.run_id, self.cfg.evaluator
-        self.weights = ZenohWeightSource(session, run, self.shapes, self.logger)
+        experience = Experience.of(self.cfg)
+        self.weights = ZenohWeightSource(
+            session, run, self.shapes, self.logger, experience=experience
+        )
         self.replay_stats = bus.Inbox.subscribe(
             session, keys.stats(run, "replay", "0"), capacity=4, latest_only=True
         )
@@ -100,7 +104,9 @@ class EvaluatorService:
         self.presence = sc.Presence(
             session,
             run,
-            sc.PresenceConfig("evaluator", "0", ec.stats_every_s, ec.log_every_s, LOG_FIELDS),
+            sc.PresenceConfig(
+                "evaluator", "0", ec.stats_every_s, ec.log_every_s, LOG_FIELDS, experience
+            ),
             self.logger,
         )
 

@@ -45,13 +45,15 @@ class Engine:
         action,
         reward,
         next_obs,
-        done,
+        discount,
         weights,
         target_noise: torch.Tensor | None = None,
         update_actor: bool = True,
     ) -> tuple[torch.Tensor, dict[str, float]]:
-        """One critic step (TD3's twin critics when the nets have critic2; `target_noise`
-        [B, 2] added to the target action, then clamped to the action bounds) and, when
+        """One critic step on y = reward + discount Q'(next_obs, mu'(next_obs)), `discount`
+        each transition's own (gamma^m, 0 where terminal); TD3's twin critics when the nets
+        have critic2; `target_noise` [B, 2] added to the target action, then clamped to the
+        action bounds. Then, when
         `update_actor`, one actor step and the soft target update. Returns (td [B], metrics)."""
         raise NotImplementedError
 

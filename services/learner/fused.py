@@ -163,7 +163,7 @@ class FusedEngine(Engine):
             view.copy_(tp.detach())
             tp.data = view
         self.H = cfg.ddpg.hidden
-        self.gamma, self.tau = float(cfg.ddpg.bootstrap_gamma), float(cfg.ddpg.tau)
+        self.tau = float(cfg.ddpg.tau)
         s = cfg.sim
         self.squash = action_squash(s.v_min, s.v_max, s.w_max).to(torch.from_numpy)
         # Critic fc1 reads [h0, action]: its weight's column blocks, and the action's in cin.
@@ -199,7 +199,7 @@ class FusedEngine(Engine):
             H, A = self.H, ACTION_DIM
             shapes = {
                 "h0": (b, H), "h1": (b, H), "z": (b, A), "t": (b, A), "cin": (b, self.action_cols.stop),
-                "c0": (b, H), "c1": (b, H), "q": (b, 1), "y": (b, 1), "disc": (b, 1), "td": (b, 1),
+                "c0": (b, H), "c1": (b, H), "q": (b, 1), "y": (b, 1), "td": (b, 1),
                 "wtd": (b, 1), "gq": (b, 1), "g0": (b, H), "g1": (b, H), "ga": (b, A), "gz": (b, A),
             }  # fmt: skip
             if self._crit2 is not None:  # the second critic's activations and gradients
@@ -256,14 +256,15 @@ class FusedEngine(Engine):
         return td, loss
 
     def ddpg_update(
-        self, obs, action, reward, next_obs, done, weights, target_noise=None, update_actor=True
+        self, obs, action, reward, next_obs, discount, weights, target_noise=None, update_actor=True
     ):
         b, H = obs.shape[0], self.H
         bufs = self._bufs(b)
         c, gc, twin = self._crit, self._gcrit, self._crit2 is not None
         acols = self.action_cols
         with torch.no_grad():
-            # y = r + gamma (1 - done) Q'(x', mu'(x')) (TD3: noisy mu', the smaller Q')
+            # y = r + d Q'(x', mu'(x')), d the transition's discount (TD3: noisy mu', the
+            # smaller Q')
             self._actor_forward(self.target_actor_head, next_obs, bufs)
             if target_noise is not None:
                 bufs["cin"][:, acols].copy_(
@@ -275,8 +276,7 @@ class FusedEngine(Engine):
             if twin:
                 q_next2 = self._critic_forward(self._tcrit2, next_obs, bufs, "2")
                 torch.min(q_next, q_next2, out=q_next)
-            torch.mul(done.view(b, 1), -self.gamma, out=bufs["disc"]).add_(self.gamma)
-            y = torch.addcmul(reward.view(b, 1), bufs["disc"], q_next, out=bufs["y"])
+            y = torch.addcmul(reward.view(b, 1), discount.view(b, 1), q_next, out=bufs["y"])
             # Critic step at the executed action: loss = mean w (y - Q)^2.
             bufs["cin"][:, acols].copy_(action)
             q = self._critic_forward(c, obs, bufs)

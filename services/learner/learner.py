@@ -225,7 +225,7 @@ class Learner:
         _check_shape("obs", t.obs, (b, d))
         _check_shape("next_obs", t.next_obs, (b, d))
         _check_shape("action", t.action, (b, 2))
-        for name in ("reward", "done"):
+        for name in ("reward", "discount"):
             _check_shape(name, getattr(t, name), (b,))
         _check_shape("weights", batch.weights, (b,))
         update_actor = self.step % self.cfg.ddpg.actor_every == 0
@@ -234,7 +234,7 @@ class Learner:
             self._tensor(t.action),
             self._tensor(t.reward),
             self._tensor(t.next_obs),
-            self._tensor(t.done),
+            self._tensor(t.discount),
             self._tensor(batch.weights),
             target_noise=self._target_noise(b),
             update_actor=update_actor,
@@ -378,7 +378,7 @@ class PlainEngine(Engine):
         self.actor_loss = 0.0
 
     def ddpg_update(
-        self, obs, action, reward, next_obs, done, weights, target_noise=None, update_actor=True
+        self, obs, action, reward, next_obs, discount, weights, target_noise=None, update_actor=True
     ):
         learner = self.learner
         n, cfg = learner.nets, learner.cfg.ddpg
@@ -393,8 +393,7 @@ class PlainEngine(Engine):
             action,
             reward,
             next_features,
-            done,
-            cfg.bootstrap_gamma,
+            discount,
             weights,
             twin=(n.critic2, learner.target_critic2) if n.critic2 is not None else None,
             noise=target_noise,

@@ -3,7 +3,8 @@
 Each returns a NamedTuple of named terms: the scalar to minimise plus the detached
 quantities callers log or need (the per-sample TD error for replay priorities).
 
-DDPG (paper §2.3): the critic regresses Q(x_t, a_t) on y = r + gamma (1 - done) Q'(x', mu'(x')),
+DDPG (paper §2.3): the critic regresses Q(x_t, a_t) on y = r + d Q'(x', mu'(x')), d the
+transition's own discount (gamma^m for the m rewards r sums, 0 where the episode ended),
 where a_t is the action the switch *executed* (the batch's action, not mu(x_t)); the
 actor ascends Q(x, mu(x)). REINFORCE (Eq. 7-9): the switch ascends
 sum_t log pi(s_t | x_t) (R - b^c - b(x_t)), and b^c, b(x) minimise E[(R - b^c - b(x))^2].
@@ -32,12 +33,11 @@ class ActorLoss(NamedTuple):
     q: torch.Tensor  # [B] Q(x, mu(x)), detached
 
 
-def td_target(
-    reward: torch.Tensor, done: torch.Tensor, next_q: torch.Tensor, gamma: float
-) -> torch.Tensor:
-    """y = r + gamma (1 - done) Q'(x', mu'(x')), detached. `done` is 1 only for terminal
-    states (reach, crash); a time-out bootstraps like any other step."""
-    return (reward + gamma * (1.0 - done) * next_q).detach()
+def td_target(reward: torch.Tensor, discount: torch.Tensor, next_q: torch.Tensor) -> torch.Tensor:
+    """y = r + d Q'(x', mu'(x')), detached. `discount` d is each transition's own: gamma^m
+    for the m rewards r sums (m = n_step, fewer where a time-out cut the window: a time-out
+    bootstraps like any other step), 0 for terminal states (reach, crash)."""
+    return (reward + discount * next_q).detach()
 
 
 def critic_loss(
@@ -79,8 +79,7 @@ def ddpg_critic_loss(
     action: torch.Tensor,
     reward: torch.Tensor,
     next_features: torch.Tensor,
-    done: torch.Tensor,
-    gamma: float,
+    discount: torch.Tensor,
     weights: torch.Tensor | None = None,
     twin: tuple[nn.Module, nn.Module] | None = None,
     noise: torch.Tensor | None = None,
@@ -95,7 +94,7 @@ def ddpg_critic_loss(
         next_q = target_critic(next_features, next_action)
         if twin is not None:
             next_q = torch.min(next_q, twin[1](next_features, next_action))
-    y = td_target(reward, done, next_q, gamma)
+    y = td_target(reward, discount, next_q)
     first = critic_loss(critic(features, action), y, weights)
     if twin is None:
         return first

@@ -7,7 +7,11 @@
   limiter allows), queued for the updates one by one. A ``not_ready`` or ``rate_limited``
   reply (the replay's sample-to-insert limiter) makes it pause learner.backoff_s before
   asking again (doubling while refused); no reply (no replay yet) is retried. Both
-  refusals are counted (``refused``, ``rate_limited``, ``not_ready``).
+  refusals are counted (``refused``, ``rate_limited``, ``not_ready``). A reply from a
+  replay of other experience (its fingerprint differs from this learner's config's,
+  common/experience.py) is refused, as is a switch episode from an actor of other
+  experience (``refused_experience``; one log line per sender names the fields, from what
+  it announces in its stats).
 - The updates' new priorities go back on ``sg/<run>/replay/priorities`` (BLOCK), those of
   learner.priority_batches updates in one message (`ZenohPriorities`). What is held back
   is sent before every checkpoint (a restart resumes from it: nothing of the updates up to
@@ -18,7 +22,9 @@
   the table.
 - Weights: `learner.policy_weights()` as safetensors in a WeightsMessage, version = the
   learner step, on ``sg/<run>/weights`` through the latest-value publisher (late joiners
-  get the newest at once): at start and every learner.broadcast_every updates.
+  get the newest at once): at start and every learner.broadcast_every updates; with the
+  learner's experience fingerprint and values (an actor of other experience refuses them
+  and names the fields).
 - Weight lag: for every episode seen, the version last broadcast minus the version the
   actor stamped on it; ``weight_lag_mean`` over the recent episodes.
 - Checkpoints (learner.state_dict() + counters, atomic safetensors) in
@@ -58,6 +64,7 @@ import zenoh
 
 from sguide.common.atomic import RepeatedWrite, atomic_write_bytes
 from sguide.common.config import Config, ConfigError
+from sguide.common.experience import Experience
 from sguide.common.rundir import RunDir
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
@@ -86,17 +93,21 @@ LOG_FIELDS = (
 
 
 def take_replies(
-    replies: list[bus.Reply], rejects: m.Rejects, obs_dim: int
+    replies: list[bus.Reply],
+    rejects: m.Rejects,
+    obs_dim: int,
+    admit: Callable[[m.SampleReply, str], bool] = lambda _reply, _sender: True,
 ) -> tuple[list[SampledBatch], list[str]]:
     """The batches among the replay's `replies`, and the statuses of the refusals
-    (``not_ready`` / ``rate_limited``); a bad reply is counted in `rejects` and dropped."""
+    (``not_ready`` / ``rate_limited``); a bad reply is counted in `rejects` and dropped, and
+    so is one `admit` refuses (a replay of other experience)."""
     batches, refusals = [], []
     for r in replies:
         if not r.ok:
             rejects.add("reply_err", "replay", r.payload[:80].decode(errors="replace"))
             continue
         reply = rejects.decode(m.decode_sample_reply, r.payload, sender=r.key, obs_dim=obs_dim)
-        if reply is None:
+        if reply is None or not admit(reply, r.key):
             continue
         if not reply.batches:
             refusals.append(reply.status)
@@ -117,8 +128,10 @@ class Prefetcher:
         obs_dim: int,
         step: Callable[[], int],
         rejects: m.Rejects,
+        admit: Callable[[m.SampleReply, str], bool] = lambda _reply, _sender: True,
     ) -> None:
         lc = cfg.learner
+        self.admit = admit
         self.session, self.key, self.obs_dim = session, keys.replay_sample(run_id), obs_dim
         self.batch_size, self.depth = cfg.ddpg.batch_size, lc.prefetch
         self.per_request = m.parts_that_fit(
@@ -168,7 +181,7 @@ class Prefetcher:
         if not replies:
             self.unanswered += 1
             return False
-        batches, refusals = take_replies(replies, self.rejects, self.obs_dim)
+        batches, refusals = take_replies(replies, self.rejects, self.obs_dim, self.admit)
         for status in refusals:
             self.refused += 1
             self.refusals[status] = self.refusals.get(status, 0) + 1
@@ -192,10 +205,16 @@ class ZenohWeights:
     publisher (late joiners get the newest at once); nothing is sent while `held`."""
 
     def __init__(
-        self, session: zenoh.Session, run_id: str, generation: int, held: bool = False
+        self,
+        session: zenoh.Session,
+        run_id: str,
+        generation: int,
+        held: bool = False,
+        experience: Experience | None = None,
     ) -> None:
         self.publisher = bus.LatestPublisher(session, keys.weights(run_id))
         self.generation, self.held = generation, held
+        self.experience = experience
 
     def publish(self, version: int, weights: dict[str, np.ndarray]) -> None:
         if self.held:
@@ -206,6 +225,8 @@ class ZenohWeights:
             time=time.time(),
             weights=weights,
             generation=self.generation,
+            fingerprint=self.experience.fingerprint if self.experience else "",
+            experience=self.experience.values if self.experience else {},
         )
         self.publisher.put(m.encode(msg))
 
@@ -282,6 +303,9 @@ class LearnerService:
         self.layout = layout_for(cfg.sim, cfg.sim.world)
         self.learner = Learner(self.layout, cfg, cfg.train.seed)
         self.rejects = m.Rejects("rejects", logger=logger)
+        self.experience = Experience.of(cfg)
+        self.episode_gate = sc.ExperienceGate(self.experience, "switch episode(s)", logger)
+        self.replay_gate = sc.ExperienceGate(self.experience, "sampled batches", logger)
         self.recent: deque[tuple[float, bool, int]] = deque(
             maxlen=cfg.learner.recent_episodes
         )  # return, reach, lag
@@ -300,8 +324,13 @@ class LearnerService:
         """Declare the subscribers, publishers and the prefetcher on `session`."""
         run, lc = self.cfg.bus.run_id, self.cfg.learner
         self.episodes = bus.Inbox.subscribe(session, keys.episodes(run), capacity=1024)
+        self.announced = sc.Announcements(session, run)  # the actors' and the replay's
         self.weights = ZenohWeights(
-            session, run, self.generation, held=not self.generation_recorded
+            session,
+            run,
+            self.generation,
+            held=not self.generation_recorded,
+            experience=self.experience,
         )
         self.priorities = ZenohPriorities(
             session,
@@ -324,12 +353,26 @@ class LearnerService:
         self.presence = sc.Presence(
             session,
             run,
-            sc.PresenceConfig("learner", "0", lc.stats_every_s, lc.log_every_s, LOG_FIELDS),
+            sc.PresenceConfig(
+                "learner", "0", lc.stats_every_s, lc.log_every_s, LOG_FIELDS, self.experience
+            ),
             self.logger,
         )
         self.prefetch = Prefetcher(
-            session, run, self.cfg, self.layout.dim, lambda: self.learner.step, self.rejects
+            session,
+            run,
+            self.cfg,
+            self.layout.dim,
+            lambda: self.learner.step,
+            self.rejects,
+            self.admit_reply,
         )
+
+    def admit_reply(self, reply: m.SampleReply, sender: str) -> bool:
+        """Whether a sample reply comes from a replay of this learner's experience (the
+        prefetch thread asks)."""
+        theirs = self.announced.values(reply.fingerprint)
+        return self.replay_gate.admit(reply.fingerprint, f"the replay ({sender})", theirs)
 
     def restore(self) -> None:
         if not self.resume:
@@ -388,9 +431,18 @@ class LearnerService:
         return True
 
     def take_episodes(self) -> None:
-        received = self.episodes.drain_decoded(
-            m.decode_episode, self.rejects, max_items=256, obs_dim=self.layout.dim
-        )
+        self.announced.update()
+        received = [
+            (key, msg)
+            for key, msg in self.episodes.drain_decoded(
+                m.decode_episode, self.rejects, max_items=256, obs_dim=self.layout.dim
+            )
+            if self.episode_gate.admit(
+                msg.fingerprint,
+                f"actor {msg.actor} ({key})",
+                self.announced.values(msg.fingerprint),
+            )
+        ]
         for _, msg in received:
             ep = msg.episode
             self.recent.append(
@@ -423,6 +475,7 @@ class LearnerService:
             "not_ready": self.prefetch.refusals.get("not_ready", 0),
             "prefetched": self.prefetch.ready.qsize(),
             "rejected": self.rejects.total,
+            "refused_experience": self.episode_gate.refused + self.replay_gate.refused,
             "priority_messages": self.priorities.sent,
             "checkpoints": loop.checkpoints,
         }
@@ -471,6 +524,7 @@ class LearnerService:
             self.logger.info("checkpoint written to %s", self.run_dir.learner_checkpoint)
         finally:
             self.presence.close()
+            self.announced.close()
             self.episodes.close()
             self.weights.close()
             self.priorities.close()

@@ -6,6 +6,12 @@
   never fatal. Per actor, chunk sequence numbers are tracked (`SeqTracker`): gaps (chunks
   never seen) and duplicates (not inserted twice) are counted and published. A chunk with
   seq 0 from an actor already seen means that actor restarted: its tracking starts over.
+  A chunk made with other experience (its fingerprint differs from this replay's config's,
+  common/experience.py) is refused before anything of it is counted or stored
+  (``refused_experience``; one log line per actor and fingerprint names the fields that
+  differ, from the values the actor announces in its stats). A chunk from before
+  per-transition discounts (chunk logs, outboxes of an earlier version) reads with this
+  config's gamma^n, 0 where terminal.
   Inserted transitions are also counted per the chunk's source (sim or robot: stats
   ``source.<source>.transitions``, kept in the checkpoint).
 - Sample requests arrive on the queryable ``sg/<run>/replay/sample`` (one SampleRequest →
@@ -56,6 +62,7 @@ import zenoh
 
 from sguide.common.atomic import write_or_keep
 from sguide.common.config import Config, ConfigError, ReplayConfig
+from sguide.common.experience import Experience
 from sguide.common.rundir import RunDir
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
@@ -125,7 +132,9 @@ def warm_table_kernels(cfg: ReplayConfig, obs_dim: int) -> None:
     n, obs = 8, np.zeros((8, obs_dim), np.float32)
     zeros = np.zeros(n, np.float32)
     table.insert(
-        TransitionBatch(obs, np.zeros((n, 2), np.float32), zeros, obs, zeros, np.zeros(n, np.int8))
+        TransitionBatch(
+            obs, np.zeros((n, 2), np.float32), zeros, obs, zeros, zeros, np.zeros(n, np.int8)
+        )
     )
     drawn = table.sample(4, np.random.default_rng(0))
     table.update_priorities(drawn.indices, drawn.keys, np.full(4, 2.0))
@@ -152,6 +161,9 @@ class ReplayService:
         self.counters = Counters()
         self.rng = np.random.default_rng(cfg.train.seed + 1)
         self.rejects = m.Rejects("rejects", logger=logger)
+        self.experience = Experience.of(cfg)
+        self.gate = sc.ExperienceGate(self.experience, "chunk(s)", logger)
+        self.announced: sc.Announcements | None = None  # the actors' experience (connect)
         self.path = RunDir(run_dir).replay_checkpoint
         # Random per process: actors that see a new epoch send their unacknowledged chunks again.
         self.epoch = int.from_bytes(os.urandom(7), "little")
@@ -177,10 +189,13 @@ class ReplayService:
             session, keys.replay_limiter(run), block=False, express=True
         )
         self.actors_alive = bus.AliveWatch(session, keys.alive(run, "actor"))
+        self.announced = sc.Announcements(session, run, "actor")
         self.presence = sc.Presence(
             session,
             run,
-            sc.PresenceConfig("replay", "0", rs.stats_every_s, rs.log_every_s, LOG_FIELDS),
+            sc.PresenceConfig(
+                "replay", "0", rs.stats_every_s, rs.log_every_s, LOG_FIELDS, self.experience
+            ),
             self.logger,
         )
 
@@ -193,7 +208,11 @@ class ReplayService:
         a new one goes into the log. True if it was inserted."""
         sender = key or "chunk log"
         chunk = self.rejects.decode(
-            m.decode_transition_chunk, payload, sender=sender, obs_dim=self.obs_dim
+            m.decode_transition_chunk,
+            payload,
+            sender=sender,
+            obs_dim=self.obs_dim,
+            old_discount=self.cfg.ddpg.bootstrap_gamma,
         )
         if chunk is None:
             return False
@@ -201,6 +220,9 @@ class ReplayService:
             self.rejects.add(
                 "actor", key, f"chunk of actor {chunk.actor} on the key of another actor"
             )
+            return False
+        theirs = self.announced.values(chunk.fingerprint) if self.announced else None
+        if not self.gate.admit(chunk.fingerprint, f"actor {chunk.actor} ({sender})", theirs):
             return False
         if not self.seqs.accept(chunk.actor, chunk.seq, chunk.incarnation):
             return False
@@ -269,6 +291,7 @@ class ReplayService:
             else:
                 batches = [self.sample(req.batch_size, updates) for _ in range(n)]
                 reply = m.SampleReply(status="ok", table_size=len(self.table), batches=batches)
+            reply.fingerprint = self.experience.fingerprint
             q.reply(q.key_expr, m.encode(reply))
         finally:
             q.drop()
@@ -309,6 +332,7 @@ class ReplayService:
             "insert_per_s": self.insert_rate(lim.inserted),
             "sample_per_s": self.sample_rate(c.sampled_transitions),
             "rejected": self.rejects.total,
+            "refused_experience": self.gate.refused,
             "rate_limited": c.rate_limited,
             "not_ready": c.not_ready,
             "sample_requests": c.sample_requests,
@@ -361,6 +385,7 @@ class ReplayService:
             rng=self.rng.bit_generator.state,
             counters={**asdict(self.counters), "checkpoints": self.counters.checkpoints + 1},
             replay_config=asdict(self.cfg.replay),
+            experience=self.experience,
         )
         what = f"the replay checkpoint {self.path}"
         if not write_or_keep(lambda: save_replay(self.path, self.table, books), what, self.logger):
@@ -373,7 +398,7 @@ class ReplayService:
 
     def restore(self) -> None:
         try:
-            books = load_replay(self.path, self.table)
+            books = load_replay(self.path, self.table, self.cfg)
             self.seqs.load_state(books.seqs)
             if books.rng is not None:
                 self.rng.bit_generator.state = books.rng
@@ -412,6 +437,7 @@ class ReplayService:
         )
         while not stop.is_set():
             busy = False
+            self.announced.update()  # before the chunks: a first chunk finds its announcement
             for item in self.chunks.drain(64):
                 self.take_chunk(item)
                 busy = True
@@ -448,6 +474,7 @@ class ReplayService:
             self.priorities.close()
             self.limiter_pub.undeclare()
             self.actors_alive.close()
+            self.announced.close()
             self.presence.close()
             if self.checkpoint():
                 self.logger.info("checkpoint written to %s", self.path)

@@ -21,6 +21,7 @@ FIELDS: dict[str, tuple[type, tuple[int | None, ...]]] = {
     "reward": (np.float32, ()),
     "next_obs": (np.float32, (None,)),
     "done": (np.float32, ()),
+    "discount": (np.float32, ()),
     "controller": (np.int8, ()),
 }
 OBS_FIELDS = ("obs", "next_obs")

@@ -1,16 +1,23 @@
-"""`sguide bench faults --rounds N [--seed S]`: the real stack under SIGKILLs, then its books.
+"""`sguide bench faults --rounds N [--seed S]`: the real stack under SIGKILLs and SIGSTOPs,
+then its books.
 
 Starts `sguide up` (real supervisord, real Zenoh on 127.0.0.1, a free port, two actors) and,
-for N rounds, SIGKILLs one of router, replay, learner or an actor — which, and when (1–4 s
-after the previous one is running again), drawn from a seeded generator — then lets the
-run finish its step budget and reads its books (`services/books.py`: what the actors sent
-against what the replay stored; duplicate rows in the table) and the learner's logs (updates
-each restart lost). The reference is the same budget without faults in the same run
-(`--reference`, on by default): its wall time, and the ratio of the two.
+for N rounds, either SIGKILLs one of router, replay, learner or an actor, or SIGSTOPs the
+replay, the learner or an actor (a hang: the process lives, its loop does not move) and
+waits for `sguide up` to find it stuck (``up.stuck_s``, `--stuck-s`) and restart it through
+supervisord — which fault, and when (1–4 s after the previous victim is running again),
+drawn from a seeded generator. Then it lets the run finish its step budget and reads its
+books (`services/books.py`: what the actors sent against what the replay stored; duplicate
+rows in the table; the restarts `sguide up` saw and made) and the learner's logs (updates
+each restart lost). A stopped service not restarted within `--stuck-s` + STOP_GRACE_S is
+sent SIGCONT and the run counts as failed. The reference is the same budget without faults
+in the same run (`--reference`, on by default): its wall time, and the ratio of the two.
 
-Last line, JSON: {"rounds", "kills": {"router", "replay", "learner", "actor"}, "chunks_sent",
-"chunks_stored", "transitions_lost", "duplicates_stored", "learner_updates_lost",
-"completed", "wall_s", "reference_wall_s", "wall_ratio"}.
+Last line, JSON: {"rounds", "kills": {"router", "replay", "learner", "actor"}, "stops":
+{"replay", "learner", "actor"}, "stuck_s", "stop_restart_s" (each SIGSTOP to its new
+process running, s; null: not restarted), "stop_restart_s_max", "chunks_sent",
+"chunks_stored", "transitions_lost", "duplicates_stored", "restarts", "stuck_restarts",
+"learner_updates_lost", "completed", "wall_s", "reference_wall_s", "wall_ratio"}.
 """
 
 from __future__ import annotations
@@ -30,9 +37,12 @@ from pathlib import Path
 import numpy as np
 
 from sguide.bench.stack import free_port
-from sguide.services.up import rpc, socket_path
+from sguide.services.up import connect_watch, program_name, rpc, socket_path
 
 PROGRAMS = ("router", "replay", "learner", "actor")
+HANGING = ("replay", "learner", "actor")  # what a round may SIGSTOP (the router has no loop)
+STUCK_S = 10.0  # up.stuck_s of the faulted stack (`--stuck-s`)
+STOP_GRACE_S = 30.0  # beyond stuck_s: a stopped service not restarted by then is a failure
 SMALL = [
     "--set", "replay.min_size=300",
     "--set", "viz.sink=off",
@@ -50,14 +60,24 @@ LOST = re.compile(r"(\d+) update\(s\) made after that checkpoint are lost")
 class UpRun:
     """One `sguide up` in `folder`, its output in up.log; every wait bounded."""
 
-    def __init__(self, folder: Path, steps: int, actors: int, run_id: str = "faults") -> None:
-        self.folder, self.run_id = folder, run_id
+    def __init__(
+        self,
+        folder: Path,
+        steps: int,
+        actors: int,
+        run_id: str = "faults",
+        stuck_s: float = STUCK_S,
+    ) -> None:
+        self.folder, self.run_id, self.stuck_s = folder, run_id, stuck_s
         self.log = folder / "up.log"
         self.conf = folder / "runs" / run_id / "supervisord.conf"
+        self.stop_restart_s: list[float | None] = []  # per SIGSTOP: until its new process
+        self.port = free_port()
+        self._watch: tuple | None = None  # (session, StackWatch) for the services' heartbeats
         cmd = [
             sys.executable, "-m", "sguide.cli", "up", "--run-id", run_id,
-            "--actors", str(actors), "--port", str(free_port()), "--steps", str(steps),
-            "--every", "1", *SMALL,
+            "--actors", str(actors), "--port", str(self.port), "--steps", str(steps),
+            "--every", "1", *SMALL, "--set", f"up.stuck_s={stuck_s:g}",
         ]  # fmt: skip
         self.out = self.log.open("w")
         self.started = time.monotonic()
@@ -85,21 +105,57 @@ class UpRun:
             infos = rpc(socket_path(self.conf.parent)).supervisor.getAllProcessInfo()
         except (OSError, xmlrpc.client.Error):
             return {}
-        return {
-            (p["name"] if p["group"] == p["name"] else f"{p['group']}:{p['name']}"): (
-                p["statename"],
-                int(p["pid"]),
-            )
-            for p in infos
-        }
+        return {program_name(p): (p["statename"], int(p["pid"])) for p in infos}
 
-    def kill(self, name: str) -> int:
-        """SIGKILL program `name` if it is running; its pid if it was, else 0."""
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> int:
+        """Send `sig` to program `name` if it is running; its pid if it was, else 0."""
         state, pid = self.programs().get(name, ("", 0))
         if state != "RUNNING" or pid <= 0:
             return 0
-        os.kill(pid, signal.SIGKILL)
+        os.kill(pid, sig)
         return pid
+
+    def loop_runs(self, name: str, timeout: float = 120) -> bool:
+        """Wait until program `name`'s heartbeats say its main loop runs (a service still
+        starting, e.g. restarted by the round before, is not yet mid-run); False if it does
+        not within `timeout` s."""
+        deadline = time.monotonic() + timeout
+        while self.running() and time.monotonic() < deadline:
+            if self._watch is None:
+                self._watch = connect_watch(f"tcp/127.0.0.1:{self.port}", self.run_id)
+            else:
+                self._watch[1].update()
+                state, pid = self.programs().get(name, ("", 0))
+                beats = [b for b in self._watch[1].beats.values() if b.message.pid == pid]
+                now = time.monotonic()
+                if state == "RUNNING" and any(b.message.running and b.age(now) < 2 for b in beats):
+                    return True
+            time.sleep(0.2)
+        return False
+
+    def hang(self, name: str) -> float | None:
+        """SIGSTOP program `name` mid-run (once its loop runs) and wait until supervisord
+        runs it again in a new process (`sguide up` found it stuck); the seconds from the
+        SIGSTOP, or None: it was not running, or not restarted within stuck_s + STOP_GRACE_S
+        (then it is sent SIGCONT)."""
+        if not self.loop_runs(name):
+            return None
+        stopped_at = time.monotonic()
+        pid = self.kill(name, signal.SIGSTOP)
+        if not pid:
+            return None
+        self.wait_running(name, pid, timeout=self.stuck_s + STOP_GRACE_S)
+        state, now_pid = self.programs().get(name, ("", 0))
+        if state == "RUNNING" and now_pid != pid:
+            took = time.monotonic() - stopped_at
+            self.stop_restart_s.append(round(took, 1))
+            return took
+        self.stop_restart_s.append(None)
+        try:
+            os.kill(pid, signal.SIGCONT)
+        except OSError:
+            pass
+        return None
 
     def outage(self, name: str, seconds: float) -> bool:
         """Stop program `name` (SIGTERM), wait `seconds`, start it again (returns once it
@@ -130,6 +186,13 @@ class UpRun:
             return self.proc.wait(120)
         finally:
             self.out.close()
+            self.close_watch()
+
+    def close_watch(self) -> None:
+        if self._watch is not None:
+            self._watch[1].close()
+            self._watch[0].close()
+            self._watch = None
 
     def books(self) -> dict:
         for line in reversed(self.text().strip().splitlines()):
@@ -139,18 +202,33 @@ class UpRun:
 
 
 def run_with_kills(
-    folder: Path, steps: int, kills: list[tuple[float, str]], actors: int = 2
+    folder: Path,
+    steps: int,
+    kills: list[tuple[float, str]],
+    actors: int = 2,
+    stuck_s: float = STUCK_S,
 ) -> tuple[UpRun, int]:
     """Run `sguide up` and SIGKILL each (delay, program) in turn, each delay counted from
     when the previous victim was running again ("outage:<program>": stopped for OUTAGE_S
-    instead, then started); returns the run and its exit code."""
-    run = UpRun(folder, steps, actors)
+    instead, then started; "stop:<program>": SIGSTOPped until `sguide up` restarts it);
+    returns the run and its exit code."""
+    run = UpRun(folder, steps, actors, stuck_s=stuck_s)
     try:
         run.wait_for_replay()
         for delay, name in kills:
             time.sleep(delay)
             if not run.running():
                 break
+            if name.startswith("stop:"):
+                took = run.hang(name.removeprefix("stop:"))
+                at = time.monotonic() - run.started
+                print(
+                    f"{name}: restarted by sguide up after {took:.1f}s (at {at:.1f}s)"
+                    if took is not None
+                    else f"{name}: NOT restarted within {stuck_s + STOP_GRACE_S:g}s (at {at:.1f}s)",
+                    flush=True,
+                )
+                continue
             if name.startswith("outage:"):
                 if run.outage(name.removeprefix("outage:"), OUTAGE_S):
                     over = time.monotonic() - run.started
@@ -163,6 +241,7 @@ def run_with_kills(
                 print(f"{name} running again at {time.monotonic() - run.started:.1f}s", flush=True)
         rc = run.finish(timeout=600)
     except BaseException:
+        run.close_watch()
         if run.running():
             run.proc.send_signal(signal.SIGTERM)
             run.proc.wait(120)
@@ -175,21 +254,35 @@ def updates_lost(run_dir: Path) -> int:
     return sum(int(n) for n in LOST.findall(log.read_text())) if log.exists() else 0
 
 
-def plan(rounds: int, seed: int, actors: int) -> list[tuple[float, str]]:
+def plan(rounds: int, seed: int, actors: int, hangs: bool = True) -> list[tuple[float, str]]:
+    """`rounds` seeded (delay, fault): a SIGKILL of one of PROGRAMS, or with `hangs` also a
+    SIGSTOP ("stop:<program>") of one of HANGING, each fault equally likely."""
+    faults = [*PROGRAMS, *(f"stop:{p}" for p in HANGING if hangs)]
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(rounds):
-        what = PROGRAMS[int(rng.integers(len(PROGRAMS)))]
-        name = f"actor:actor_{int(rng.integers(actors)):02d}" if what == "actor" else what
-        out.append((float(rng.uniform(1.0, 4.0)), name))
+        fault = faults[int(rng.integers(len(faults)))]
+        if fault.endswith("actor"):
+            fault = fault.replace("actor", f"actor:actor_{int(rng.integers(actors)):02d}")
+        out.append((float(rng.uniform(1.0, 4.0)), fault))
     return out
+
+
+def fault_counts(kills: list[tuple[float, str]]) -> tuple[dict[str, int], dict[str, int]]:
+    """(SIGKILLs per program, SIGSTOPs per program) of a plan."""
+    stops = [n.removeprefix("stop:") for _, n in kills if n.startswith("stop:")]
+    killed = [n for _, n in kills if not n.startswith("stop:")]
+    kill_counts = {k: sum(1 for n in killed if n.split(":")[0] == k) for k in PROGRAMS}
+    stop_counts = {k: sum(1 for n in stops if n.split(":")[0] == k) for k in HANGING}
+    return kill_counts, stop_counts
 
 
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(
         prog="sguide bench faults",
         description="SIGKILL router, replay, learner and actors of a real stack at seeded random "
-        "times, then check the run's books (zero lost, zero duplicated, completed).",
+        "times, and SIGSTOP replay, learner and actors (for sguide up to find them stuck and "
+        "restart them), then check the run's books (zero lost, zero duplicated, completed).",
     )
     p.add_argument("--rounds", type=int, default=20, help="kills (default 20)")
     p.add_argument("--seed", type=int, default=0, help="seed of which and when (default 0)")
@@ -198,39 +291,68 @@ def main(argv: list[str]) -> int:
         "--steps", type=int, help="env-step budget (default 1500 per round, at least 6000)"
     )
     p.add_argument(
+        "--hangs",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also SIGSTOP services (default yes; --no-hangs: SIGKILLs only)",
+    )
+    p.add_argument(
+        "--stuck-s",
+        type=float,
+        default=STUCK_S,
+        help=f"up.stuck_s of the stack: how long a stopped service waits to be restarted "
+        f"(default {STUCK_S:g})",
+    )
+    p.add_argument(
         "--reference",
         action=argparse.BooleanOptionalAction,
         default=True,
         help="also run the same budget without faults, for the wall-time ratio (default yes)",
     )
     args = p.parse_args(argv)
-    if args.rounds < 0 or args.actors < 1:
-        print("sguide bench faults: --rounds must be >= 0 and --actors >= 1", file=sys.stderr)
+    if args.rounds < 0 or args.actors < 1 or not args.stuck_s > 0:
+        print(
+            "sguide bench faults: --rounds must be >= 0, --actors >= 1 and --stuck-s > 0",
+            file=sys.stderr,
+        )
         return 2
     steps = args.steps or max(6000, 1500 * args.rounds)
-    kills = plan(args.rounds, args.seed, args.actors)
-    counts = {k: sum(1 for _, n in kills if n.split(":")[0] == k) for k in PROGRAMS}
-    print(f"faults: {args.rounds} kills over {steps} env steps: {counts}", flush=True)
+    kills = plan(args.rounds, args.seed, args.actors, args.hangs)
+    counts, stops = fault_counts(kills)
+    print(
+        f"faults: {args.rounds} rounds over {steps} env steps: SIGKILL {counts}, SIGSTOP "
+        f"{stops} (up.stuck_s {args.stuck_s:g})",
+        flush=True,
+    )
     reference_s = None
     with tempfile.TemporaryDirectory(prefix="sguide-faults-") as tmp:
         for name in ("ref", "faults"):
             Path(tmp, name).mkdir()
         if args.reference:
-            ref, rc = run_with_kills(Path(tmp) / "ref", steps, [], args.actors)
+            ref, rc = run_with_kills(Path(tmp) / "ref", steps, [], args.actors, args.stuck_s)
             reference_s = time.monotonic() - ref.started
             print(f"reference (no faults): {reference_s:.1f}s, exit {rc}", flush=True)
-        run, rc = run_with_kills(Path(tmp) / "faults", steps, kills, args.actors)
+        run, rc = run_with_kills(Path(tmp) / "faults", steps, kills, args.actors, args.stuck_s)
         wall = time.monotonic() - run.started
         books = run.books()
-        completed = rc == 0 and "every actor finished its share" in run.text()
+        hangs_caught = None not in run.stop_restart_s
+        completed = rc == 0 and "every actor finished its share" in run.text() and hangs_caught
         lost_updates = updates_lost(Path(tmp) / "faults" / "runs" / run.run_id)
     result = {
         "rounds": args.rounds,
         "kills": counts,
+        "stops": stops,
+        "stuck_s": args.stuck_s,
+        "stop_restart_s": run.stop_restart_s,
+        "stop_restart_s_max": max(run.stop_restart_s)
+        if run.stop_restart_s and hangs_caught
+        else None,
         "chunks_sent": books.get("chunks_sent"),
         "chunks_stored": books.get("chunks_stored"),
         "transitions_lost": books.get("transitions_lost"),
         "duplicates_stored": books.get("duplicates_stored"),
+        "restarts": books.get("restarts"),
+        "stuck_restarts": books.get("stuck_restarts"),
         "learner_updates_lost": lost_updates,
         "completed": completed,
         "wall_s": round(wall, 1),
@@ -240,6 +362,7 @@ def main(argv: list[str]) -> int:
     print(
         f"books: sent {result['chunks_sent']} chunks, stored {result['chunks_stored']}, "
         f"lost {result['transitions_lost']} transitions, duplicates {result['duplicates_stored']}, "
+        f"restarts {result['restarts']} ({result['stuck_restarts']} of stuck services), "
         f"learner updates lost to restarts {lost_updates}; completed {completed}",
         flush=True,
     )

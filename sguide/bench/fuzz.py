@@ -129,6 +129,7 @@ def targets(run_id: str, obs_dim: int) -> list[Target]:
         rng.standard_normal(n).astype(f32),
         rng.standard_normal((n, obs_dim)).astype(f32),
         np.zeros(n, f32),
+        np.full(n, 0.97, f32),
         rng.integers(0, 3, n).astype(np.int8),
     )
     chunk = m.TransitionChunk(FUZZ_ACTOR, 0, 0, 0, batch, np.ones(n, f32), incarnation=1)

@@ -38,6 +38,7 @@ from sguide.services.learner.learner import Learner, resolve_device
 def _batches(rng: np.random.Generator, n: int, b: int, dim: int) -> list[SampledBatch]:
     out = []
     for _ in range(n):
+        done = (rng.random(b) < 0.05).astype(np.float32)
         t = TransitionBatch(
             obs=rng.uniform(-0.5, 0.5, (b, dim)).astype(np.float32),
             action=np.stack([rng.uniform(0.05, 0.5, b), rng.uniform(-1.0, 1.0, b)], 1).astype(
@@ -45,7 +46,8 @@ def _batches(rng: np.random.Generator, n: int, b: int, dim: int) -> list[Sampled
             ),
             reward=rng.normal(0.0, 0.1, b).astype(np.float32),
             next_obs=rng.uniform(-0.5, 0.5, (b, dim)).astype(np.float32),
-            done=(rng.random(b) < 0.05).astype(np.float32),
+            done=done,
+            discount=np.float32(0.99**3) * (1 - done),
             controller=rng.integers(0, 3, b).astype(np.int8),
         )
         out.append(

@@ -37,13 +37,15 @@ def _chunks(capacity: int, obs_dim: int, rng: np.random.Generator):
     for start in range(0, capacity, FILL_CHUNK):
         n = min(FILL_CHUNK, capacity - start)
         obs = rng.standard_normal((n, obs_dim), dtype=np.float32)
+        done = (rng.random(n) < 0.01).astype(np.float32)
         yield (
             TransitionBatch(
                 obs=obs,
                 action=rng.uniform(-1, 1, (n, 2)).astype(np.float32),
                 reward=rng.standard_normal(n, dtype=np.float32),
                 next_obs=obs + np.float32(0.01),
-                done=(rng.random(n) < 0.01).astype(np.float32),
+                done=done,
+                discount=np.float32(0.99**3) * (1 - done),
                 controller=rng.integers(0, 3, n).astype(np.int8),
             ),
             rng.random(n),
@@ -77,6 +79,7 @@ def _cpprb(capacity: int, obs_dim: int, batch: int, rng: np.random.Generator) ->
             "rew": {},
             "next_obs": {"shape": obs_dim},
             "done": {},
+            "discount": {},
             "controller": {"dtype": np.int8},
         },
         alpha=0.6,
@@ -88,6 +91,7 @@ def _cpprb(capacity: int, obs_dim: int, batch: int, rng: np.random.Generator) ->
             rew=c.reward,
             next_obs=c.next_obs,
             done=c.done,
+            discount=c.discount,
             controller=c.controller,
             priorities=priorities,
         )

@@ -66,6 +66,7 @@ def _chunk_batch(seed: int) -> TransitionBatch:
         reward=rng.normal(0, 0.1, n).astype(np.float32),
         next_obs=rng.uniform(-0.5, 0.5, (n, OBS_DIM)).astype(np.float32),
         done=np.zeros(n, np.float32),
+        discount=np.full(n, 0.99**3, np.float32),
         controller=rng.integers(0, 3, n).astype(np.int8),
     )
 
@@ -108,13 +109,14 @@ class _Ring:
         self.action = np.zeros((capacity, 2), np.float32)
         self.reward = np.zeros(capacity, np.float32)
         self.done = np.zeros(capacity, np.float32)
+        self.discount = np.zeros(capacity, np.float32)
         self.controller = np.zeros(capacity, np.int8)
         self.capacity, self.head = capacity, 0
 
     def insert(self, b: TransitionBatch) -> None:
         n, start = b.size, self.head
         first = min(n, self.capacity - start)  # slices, not fancy indexing: wrap in two parts
-        for name in ("obs", "next_obs", "action", "reward", "done", "controller"):
+        for name in ("obs", "next_obs", "action", "reward", "done", "discount", "controller"):
             dst, src = getattr(self, name), getattr(b, name)
             dst[start : start + first] = src[:first]
             if first < n:
