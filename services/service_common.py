@@ -26,6 +26,9 @@
 - `serve`: the life of a built service (`Service`: connect, run, close) on the bus, the
   same for every service: SIGTERM / SIGINT handler, session, connect, run until stopped,
   close the service, then the session; exit code 0, without the interpreter's teardown.
+  Between connect and close its heartbeats say its loop runs (before and after, a still
+  loop is a starting or closing one, not a stuck one), and under systemd it notifies
+  READY=1 after connecting and STOPPING=1 before closing (services/sdnotify.py).
 - `run_guarded`: a service's main; until `serve` takes over, SIGTERM / SIGINT end the
   process at once with exit code 0 (nothing is on the bus or unsaved yet).
 """

@@ -348,6 +348,9 @@ class Stack:
 
 SERVICE_GROUPS = ("replay", "learner", "evaluator", "actor")  # programs that send heartbeats
 GUARD_EVERY_S = 1.0  # how often `sguide up` looks at supervisord and the heartbeats
+# No heartbeat from any service for this long: it is `sguide up`'s own link that is down (the
+# router restarting), not every service at once; silence is not judged until they come back.
+BLIND_S = 5.0
 
 
 def program_name(p: dict[str, Any]) -> str:
@@ -375,15 +378,24 @@ class StuckGuard:
     a stopped process that sends none counts too). A process is matched to its heartbeats
     by pid and role; one that has sent none yet, or whose heartbeats say its loop does not
     run yet (starting: waiting for its peers, importing torch), is left alone, unless its
-    heartbeats themselves stop for `stuck_s`."""
+    heartbeats themselves stop for `stuck_s`. While no service at all is heard (BLIND_S:
+    the router is restarting, and with it this watch's link) nothing is judged."""
 
     def __init__(self, stack: Stack, stuck_s: float, books: Restarts) -> None:
         self.stack, self.stuck_s, self.books = stack, stuck_s, books
         self.killed: set[int] = set()
+        self.judge_from = 0.0  # monotonic time from which silence counts (after a blind spell)
 
     def check(self, procs: list[dict[str, Any]], watch: Any, now: float) -> list[str]:
         """Restart what is stuck now; the lines saying so."""
-        if self.stuck_s <= 0 or watch is None:
+        if self.stuck_s <= 0 or watch is None or not watch.beats:
+            return []
+        if now - max(b.received for b in watch.beats.values()) > BLIND_S:
+            # Nothing heard from anyone: the watch's own link is down. Once it is back, every
+            # service gets BLIND_S to be heard again before its silence counts.
+            self.judge_from = now + BLIND_S
+            return []
+        if now < self.judge_from:
             return []
         beats = {b.message.pid: (svc, b) for (svc, _i), b in watch.beats.items() if b.message.pid}
         lines = []

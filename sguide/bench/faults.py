@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from sguide.bench.stack import free_port
+from sguide.common.config import UpConfig
 from sguide.services.up import connect_watch, program_name, rpc, socket_path
 
 PROGRAMS = ("router", "replay", "learner", "actor")
@@ -66,9 +67,12 @@ class UpRun:
         steps: int,
         actors: int,
         run_id: str = "faults",
-        stuck_s: float = STUCK_S,
+        stuck_s: float | None = None,
     ) -> None:
-        self.folder, self.run_id, self.stuck_s = folder, run_id, stuck_s
+        """`stuck_s`: the stack's up.stuck_s (None: the config's default)."""
+        self.folder, self.run_id = folder, run_id
+        self.stuck_s = stuck_s if stuck_s is not None else UpConfig().stuck_s
+        stuck = ["--set", f"up.stuck_s={stuck_s:g}"] if stuck_s is not None else []
         self.log = folder / "up.log"
         self.conf = folder / "runs" / run_id / "supervisord.conf"
         self.stop_restart_s: list[float | None] = []  # per SIGSTOP: until its new process
@@ -77,7 +81,7 @@ class UpRun:
         cmd = [
             sys.executable, "-m", "sguide.cli", "up", "--run-id", run_id,
             "--actors", str(actors), "--port", str(self.port), "--steps", str(steps),
-            "--every", "1", *SMALL, "--set", f"up.stuck_s={stuck_s:g}",
+            "--every", "1", *SMALL, *stuck,
         ]  # fmt: skip
         self.out = self.log.open("w")
         self.started = time.monotonic()
@@ -206,12 +210,13 @@ def run_with_kills(
     steps: int,
     kills: list[tuple[float, str]],
     actors: int = 2,
-    stuck_s: float = STUCK_S,
+    stuck_s: float | None = None,
 ) -> tuple[UpRun, int]:
     """Run `sguide up` and SIGKILL each (delay, program) in turn, each delay counted from
     when the previous victim was running again ("outage:<program>": stopped for OUTAGE_S
     instead, then started; "stop:<program>": SIGSTOPped until `sguide up` restarts it);
-    returns the run and its exit code."""
+    returns the run and its exit code. `stuck_s`: the stack's up.stuck_s (None: the
+    config's default)."""
     run = UpRun(folder, steps, actors, stuck_s=stuck_s)
     try:
         run.wait_for_replay()
@@ -225,7 +230,7 @@ def run_with_kills(
                 print(
                     f"{name}: restarted by sguide up after {took:.1f}s (at {at:.1f}s)"
                     if took is not None
-                    else f"{name}: NOT restarted within {stuck_s + STOP_GRACE_S:g}s (at {at:.1f}s)",
+                    else f"{name}: NOT restarted within {run.stuck_s + STOP_GRACE_S:g}s (at {at:.1f}s)",
                     flush=True,
                 )
                 continue
