@@ -113,6 +113,19 @@ def device_name(value: Any) -> str | None:
     return "must be auto, cpu, cuda or cuda:N"
 
 
+def laser_mount_problem(value: Any) -> str | None:
+    """actor.ros_laser_mount: empty, or what common/mount.py `LaserMount.parse` takes."""
+    from sguide.common.mount import LaserMount  # numpy only; the config module stays light
+
+    if not isinstance(value, str):
+        return 'must be a string "x y yaw [roll]"'
+    try:
+        LaserMount.parse(value) if value.strip() else None
+    except ValueError as e:
+        return f'must be "x y yaw [roll]" ({e})'
+    return None
+
+
 def _f(default: Any, help: str, check: Check | None = None) -> Any:
     """A config field: its default, its help text, and the check of its value."""
     metadata = {"help": help, "check": check}
@@ -663,17 +676,46 @@ class ActorServiceConfig:
         0.3, "No scan or no odometry for this long: the robot is stopped.", check=positive
     )
     ros_estop_m: float = _f(
-        0.3,
-        "Emergency stop: a range in the front sector below this, metres -> forward speed 0 "
-        "(turning allowed).",
+        0.05,
+        "Emergency stop (the robot-side actor): the gap, metres, kept free ahead of the base's "
+        "front edge along its path (a corridor as wide as the base, from the scan in the base "
+        "frame). Forward speed is capped at (free way - this) / (2 control periods), so the "
+        "base can stop before the gap closes; below sim.v_min it is 0 and the robot turns in "
+        "place toward the open side (turning never moves a round base closer) until the way "
+        "ahead is free: nearness never stalls the robot and never ends an episode.",
         check=non_negative,
     )
-    ros_estop_fov_deg: float = _f(
-        60.0, "Width of the e-stop's front sector, degrees.", check=positive
+    ros_contact_margin_m: float = _f(
+        0.0,
+        "Contact (ends an episode as a crash, the robot stops): a scan return within the "
+        "base's radius + this, metres, from its centre (0: touching, the sim's crash rule). "
+        "Not used when actor.ros_bumper_topic is set: the bumper tells contact then.",
+        check=in_range(0.0, 0.2),
+    )
+    ros_bumper_topic: str = _f(
+        "",
+        "The base's bumper events (kobuki_ros_interfaces/BumperEvent), e.g. events/bumper "
+        "(a Kobuki's kobuki_node; sguide robot-sim publishes it): a press is a contact. Empty: "
+        "contact from the scan (actor.ros_contact_margin_m).",
+    )
+    ros_laser_mount: str = _f(
+        "",
+        'The laser\'s pose on the base, "x y yaw [roll]" (metres, radians; roll 0 upright, '
+        "pi upside down): overrides tf_static. Empty: from tf_static (base_link or "
+        "base_footprint -> the scan's frame_id), the identity (one warning) where it has none.",
+        check=laser_mount_problem,
+    )
+    ros_frames_wait_s: float = _f(
+        2.0,
+        "At start, seconds to wait for tf_static's transform of the scan's frame (and a depth "
+        "camera's camera_info) before taking the laser at the centre (the camera at the "
+        "policy's field of view), with a warning.",
+        check=non_negative,
     )
     ros_bump_margin_m: float = _f(
         0.05,
-        "A range below robot radius + this margin, metres, is a bump (ends a live episode).",
+        "--live only (training on the robot): a range below robot radius + this margin, "
+        "metres, is a bump that ends the episode as a crash (the training signal).",
         check=non_negative,
     )
     weights_wait_s: float = _f(

@@ -15,6 +15,7 @@ from operator import itemgetter
 import numpy as np
 import pybullet as p
 
+from sguide.common.mount import LaserMount
 from sguide.common.obs import ObsLayout
 from sguide.common.sim.scene import BASE_Z
 
@@ -22,7 +23,8 @@ _HIT_FRACTION = itemgetter(2)
 
 
 class Laser:
-    """A planar scanner at `height` above the floor, centred on the robot base.
+    """A planar scanner at `height` above the floor, centred on the robot base (or where
+    `mount` puts it: `sguide robot-sim --laser-mount`, common/mount.py).
 
     Each beam is the nearest return of `rays` rays spread over its sector
     (`ObsLayout.beam_sectors`), as the robot path reduces a real scan's samples, so an
@@ -33,7 +35,13 @@ class Laser:
     """
 
     def __init__(
-        self, client: int, robot: int, layout: ObsLayout, height: float, rays: int = 1
+        self,
+        client: int,
+        robot: int,
+        layout: ObsLayout,
+        height: float,
+        rays: int = 1,
+        mount: LaserMount | None = None,
     ) -> None:
         if rays < 1:
             raise ValueError(f"rays per beam = {rays}: must be >= 1")
@@ -45,12 +53,14 @@ class Laser:
         expected = np.repeat(np.arange(self.beams), rays)
         assert np.array_equal(layout.beam_sectors(angles), expected), "rays outside sectors"
         z = height - BASE_Z  # the base frame's origin is its centre of mass
+        mount = mount or LaserMount()
+        directions = mount.ray_angles(angles)  # in the base frame
         self.ray_from = np.zeros((len(angles), 3))
-        self.ray_from[:, 2] = z
+        self.ray_from[:] = (mount.x, mount.y, z)
         self.ray_to = np.stack(
             [
-                self.max_range * np.cos(angles),
-                self.max_range * np.sin(angles),
+                mount.x + self.max_range * np.cos(directions),
+                mount.y + self.max_range * np.sin(directions),
                 np.full(len(angles), z),
             ],
             axis=1,

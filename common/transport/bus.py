@@ -324,6 +324,37 @@ class Inbox:
         )
         return cls(sub, ring)
 
+    @classmethod
+    def history(cls, session: zenoh.Session, key: str, *, capacity: int = 32) -> Inbox:
+        """Subscribe to a TRANSIENT_LOCAL ROS topic's key (services/robot/link.py): what the
+        AdvancedPublishers with a cache on `key` hold arrives at once, also from one that
+        starts later; only the newest `capacity` samples are kept."""
+        ring = _Ring(capacity)
+        sub = ext.declare_advanced_subscriber(
+            session, key, ring, history=ext.HistoryConfig(detect_late_publishers=True)
+        )
+        return cls(sub, ring)
+
+    def query_into(self, session: zenoh.Session, selector: str, timeout: float = 5.0) -> None:
+        """Query `selector` (an older publisher's cache queryable) now: its replies arrive
+        in this (latest-only) inbox as samples do. Rare, so a callback is fine here."""
+        ring = self._ring
+        if ring is None:
+            raise ValueError("query_into needs a latest-only inbox")
+
+        def take(reply: zenoh.Reply) -> None:  # in zenoh's receive thread
+            if reply.ok is not None:
+                ring(reply.ok)
+
+        session.get(
+            selector,
+            take,
+            timeout=timeout,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            accept_replies=zenoh.ReplyKeyExpr.ANY,  # a cache replies on the topic's own key
+        )
+
     def try_recv(self) -> Received | None:
         if self._ring is not None:
             return self._ring.try_recv()

@@ -22,12 +22,22 @@ bridged by zenoh-bridge-ros2dds under their ROS names (DESIGN.md §4, §7).
 | ``[<ns>/]cmd_vel``                     | ROS 2 topic | robot-side actor             | robot (bridge)                    | geometry_msgs/Twist, CDR     |
 | ``[<ns>/]amcl_pose``                   | ROS 2 topic | robot (AMCL, optional)       | robot-side actor                  | geometry_msgs/PoseWithCovarianceStamped |
 | ``[<ns>/]camera/depth/image_raw``      | ROS 2 topic | robot (depth camera)         | robot-side actor (depth policies) | sensor_msgs/Image, CDR       |
+| ``[<ns>/]camera/depth/camera_info``    | ROS 2 topic | robot (depth camera)         | robot-side actor (depth policies) | sensor_msgs/CameraInfo, CDR  |
+| ``[<ns>/]tf_static``                   | ROS 2 topic, TRANSIENT_LOCAL | robot (robot_state_publisher) | robot-side actor (the laser's mount) | tf2_msgs/TFMessage |
+| ``[<ns>/]events/bumper``               | ROS 2 topic | robot (Kobuki base; actor.ros_bumper_topic) | robot-side actor       | kobuki_ros_interfaces/BumperEvent |
 
 The ROS 2 topics have two key formats (``--keys``): ``bridge`` (above: zenoh-bridge-ros2dds) and
 ``rmw-zenoh`` (ROS 2's native Zenoh middleware): ``<domain>/<name>/<dds type>/<RIHS01 hash>``
 (`rmw_zenoh_topic`), plus a liveliness token per publisher / subscriber under ``@ros2_lv/``
 (`rmw_zenoh_liveliness`), as ros2/rmw_zenoh's docs/design.md and
-rmw_zenoh_cpp/src/detail/liveliness_utils.cpp lay them out.
+rmw_zenoh_cpp/src/detail/liveliness_utils.cpp lay them out; the QoS chunk of a token is
+`rmw_zenoh_qos`'s.
+
+``tf_static`` is TRANSIENT_LOCAL: the robot's publisher keeps its messages for subscribers
+that join later. zenoh-bridge-ros2dds (since 1.5.1) and rmw_zenoh serve them from a zenoh-ext
+AdvancedPublisher cache, which an AdvancedSubscriber with history reaches; older bridges
+from a PublicationCache queryable on ``<key>/@ros2_pub_cache/<zid>``, older rmw_zenoh from
+one on ``<zid>/<key>`` (`ros_cache_queries`).
 
 ``<run>``, ``<actor>``, ``<service>`` and ``<id>`` are single key chunks: letters, digits,
 ``_``, ``-`` and ``.`` only (no ``*``, ``$``, ``#``, ``?``, ``/``, spaces...). Passing
@@ -50,9 +60,16 @@ ROS_CMD_VEL = "cmd_vel"
 ROS_AMCL_POSE = "amcl_pose"
 ROS_DEPTH_IMAGE = "camera/depth/image_raw"
 ROS_PLAN = "plan"  # nav_msgs/Path: a global planner's path (nav2's planner_server publishes it)
+ROS_CAMERA_INFO = "camera/depth/camera_info"  # the depth camera's intrinsics
+ROS_TF_STATIC = "tf_static"  # the laser's (and camera's) mount on the base, TRANSIENT_LOCAL
+ROS_BUMPER = "events/bumper"  # the Kobuki base's bumper events (kobuki_node's topic)
 ROS_TOPICS = (
-    ROS_SCAN, ROS_ODOM, ROS_GOAL_POSE, ROS_CMD_VEL, ROS_AMCL_POSE, ROS_DEPTH_IMAGE, ROS_PLAN
+    ROS_SCAN, ROS_ODOM, ROS_GOAL_POSE, ROS_CMD_VEL, ROS_AMCL_POSE, ROS_DEPTH_IMAGE, ROS_PLAN,
+    ROS_CAMERA_INFO, ROS_TF_STATIC, ROS_BUMPER,
 )  # fmt: skip
+# Bridges before 1.5.1 answer late joiners of a TRANSIENT_LOCAL topic from a PublicationCache
+# queryable under this chunk (eclipse-zenoh/zenoh-plugin-ros2dds, lib.rs KE_PREFIX_PUB_CACHE).
+BRIDGE_PUB_CACHE = "@ros2_pub_cache"
 ROS_KEY_FORMATS = ("bridge", "rmw-zenoh")
 RMW_ZENOH_ADMIN = "@ros2_lv"  # rmw_zenoh's liveliness admin space
 
@@ -225,3 +242,36 @@ def rmw_zenoh_liveliness(
         name, dds_type, type_hash, qos = topic
         parts += [_mangle(ros_name(name, namespace)), dds_type, type_hash, qos]
     return "/".join(parts)
+
+
+def rmw_zenoh_qos(reliable: bool, transient_local: bool, depth: int) -> str:
+    """The QoS chunk of an rmw_zenoh liveliness token: ``<reliability>:<durability>:
+    <history>,<depth>:<deadline s>,<ns>:<lifespan s>,<ns>:<liveliness>,<lease s>,<ns>``,
+    six ``:``-separated parts, as ros2/rmw_zenoh's rmw_zenoh_cpp/src/detail/
+    liveliness_utils.cpp writes it (`qos_to_keyexpr`) and parses it (`keyexpr_to_qos`:
+    fewer than six parts, or a part with too few ``,`` fields, and the whole token is
+    refused as "invalid qos keyexpr"). An empty field is rmw_zenoh's default
+    (rmw_zenoh_cpp/src/detail/qos.cpp); the reliability (1 reliable, 2 best effort),
+    durability (1 transient local, 2 volatile) and history (1 keep last) are written out,
+    because qos.cpp's default durability changed (transient local, then volatile) and an
+    explicit value reads the same under either. Deadline, lifespan and lease: infinite, the
+    default in every version (empty fields)."""
+    if isinstance(depth, bool) or not isinstance(depth, int) or depth < 1:
+        raise KeyExprError(f"QoS history depth must be a positive integer, got {depth!r}")
+    reliability = 1 if reliable else 2
+    durability = 1 if transient_local else 2
+    return f"{reliability}:{durability}:1,{depth}:,:,:,,"
+
+
+def ros_cache_queries(key: str, key_format: str) -> list[str]:
+    """Selectors that reach the PublicationCache of an older publisher of a TRANSIENT_LOCAL
+    topic whose subscriber key is `key` (module docstring): zenoh-bridge-ros2dds before
+    1.5.1, ``<key>/@ros2_pub_cache/*`` (route_publisher.rs declares the cache's queryable
+    on ``<key>/@ros2_pub_cache/<zid>``, route_subscriber.rs queries ``.../*``); rmw_zenoh
+    before its AdvancedPublisher, ``*/<key>`` (rmw_publisher_data.cpp: queryable prefix =
+    the session's zid; rmw_subscription_data.cpp queries ``*/<topic key>``)."""
+    if key_format not in ROS_KEY_FORMATS:
+        raise KeyExprError(f"key format {key_format!r} is not one of {ROS_KEY_FORMATS}")
+    if key_format == "bridge":
+        return [f"{key}/{BRIDGE_PUB_CACHE}/*"]
+    return [f"*/{key}"]

@@ -1,9 +1,12 @@
 """ROS 2 messages on Zenoh: CDR (de)serialisation of the robot's message types, validated.
 
 The `rosbags` package (pure Python, no ROS install) holds the ROS 2 message definitions and
-their CDR codec; payloads carry the 4-byte encapsulation header ``00 01 00 00`` (DESIGN.md §7).
+their CDR codec; payloads carry the 4-byte encapsulation header ``00 01 00 00``.
 Types are those of ROS 2 Jazzy (`rosbags.typesys.Stores.ROS2_JAZZY`); their RIHS01 hashes
-name the types in rmw_zenoh's keys (common/transport/keys.py `rmw_zenoh_topic`).
+name the types in rmw_zenoh's keys (common/transport/keys.py `rmw_zenoh_topic`). The Kobuki
+base's kobuki_ros_interfaces/msg/BumperEvent is not among them: it is registered here from
+its message definition (`BUMPER_EVENT_MSG`). tests/test_ros2_interop.py checks the codec
+and the hashes against the real ROS 2 Jazzy packages (rclpy) where they are installed.
 
 Every payload from the network is decoded by `decode` into a plain, checked record (the
 numbers the actor uses, finite where they must be) or a `RosDecodeError` naming the
@@ -28,7 +31,7 @@ import numpy as np
 import xxhash
 import zenoh
 from rosbags.serde import SerdeError
-from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from zenoh import ext
 
 STORE = get_typestore(Stores.ROS2_JAZZY)
@@ -41,7 +44,25 @@ POSE_COV_STAMPED = "geometry_msgs/msg/PoseWithCovarianceStamped"
 TWIST = "geometry_msgs/msg/Twist"
 IMAGE = "sensor_msgs/msg/Image"
 PATH = "nav_msgs/msg/Path"
-MSG_TYPES = (LASER_SCAN, ODOMETRY, POSE_STAMPED, POSE_COV_STAMPED, TWIST, IMAGE, PATH)
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+BUMPER_EVENT = "kobuki_ros_interfaces/msg/BumperEvent"
+# kobuki_ros_interfaces/msg/BumperEvent.msg (kobuki-base/kobuki_ros_interfaces), field for field
+BUMPER_EVENT_MSG = """uint8 LEFT   = 0
+uint8 CENTER = 1
+uint8 RIGHT  = 2
+
+uint8 RELEASED = 0
+uint8 PRESSED  = 1
+
+uint8 bumper
+uint8 state
+"""
+STORE.register(get_types_from_msg(BUMPER_EVENT_MSG, BUMPER_EVENT))
+MSG_TYPES = (
+    LASER_SCAN, ODOMETRY, POSE_STAMPED, POSE_COV_STAMPED, TWIST, IMAGE, PATH, CAMERA_INFO,
+    TF_MESSAGE, BUMPER_EVENT,
+)  # fmt: skip
 GID_SIZE = 16  # RMW_GID_STORAGE_SIZE in Jazzy
 MAX_PAYLOAD = 16 << 20  # a 16 MB message from the robot is not one of ours
 IMAGE_ENCODINGS = {"32FC1": np.float32, "16UC1": np.uint16}
@@ -75,6 +96,7 @@ class Scan:
     range_min: float
     range_max: float
     ranges: np.ndarray  # float64, inf / -inf / nan as the driver sent them
+    frame: str = ""  # header.frame_id, no leading slash: the laser's frame (tf_static)
 
     def angles(self) -> np.ndarray:
         return self.angle_min + self.angle_increment * np.arange(len(self.ranges))
@@ -117,6 +139,49 @@ class Plan:
 class DepthImage:
     stamp: float
     depth_m: np.ndarray  # (height, width) float64 metres; 0 / nan where there is no return
+    frame: str = ""
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """A CameraInfo as the actor uses it: the image size and the pinhole of K (pixels; ROS's
+    convention: integer coordinates at pixel centres, so a centred camera has cx = (w-1)/2)."""
+
+    stamp: float
+    frame: str
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+
+@dataclass(frozen=True)
+class Transform:
+    """One transform of a TFMessage: `child` in `parent`, translation (m) and unit quaternion."""
+
+    parent: str
+    child: str
+    translation: tuple[float, float, float]
+    rotation: tuple[float, float, float, float]  # x, y, z, w
+
+
+@dataclass(frozen=True)
+class Transforms:
+    """A decoded TFMessage: its valid transforms and, for each refused one, its child frame
+    and why (naming the frame): one bad transform does not cost the others."""
+
+    valid: tuple[Transform, ...]
+    refused: tuple[tuple[str, str], ...]  # (child frame, problem)
+
+
+@dataclass(frozen=True)
+class Bumper:
+    """A Kobuki bumper event: which bumper (0 left, 1 centre, 2 right) and whether pressed."""
+
+    bumper: int
+    pressed: bool
 
 
 # ----------------------------------------------------------------------------- encode
@@ -218,6 +283,53 @@ def encode_image(t: float, frame: str, image: np.ndarray, encoding: str) -> byte
     return _serialize(msg, IMAGE)
 
 
+def encode_camera_info(
+    t: float, frame: str, width: int, height: int, fx: float, fy: float, cx: float, cy: float
+) -> bytes:
+    """A pinhole CameraInfo (plumb_bob, no distortion: a rectified depth image)."""
+    msg = _T[CAMERA_INFO](
+        header=_header(t, frame),
+        height=int(height),
+        width=int(width),
+        distortion_model="plumb_bob",
+        d=np.zeros(5, dtype=np.float64),
+        k=np.array([fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0], dtype=np.float64),
+        r=np.eye(3).reshape(-1),
+        p=np.array([fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0], dtype=np.float64),
+        binning_x=0,
+        binning_y=0,
+        roi=_T["sensor_msgs/msg/RegionOfInterest"](
+            x_offset=0, y_offset=0, height=0, width=0, do_rectify=False
+        ),
+    )
+    return _serialize(msg, CAMERA_INFO)
+
+
+def encode_transforms(t: float, transforms: list[Transform]) -> bytes:
+    """A tf2_msgs/TFMessage of `transforms` (as robot_state_publisher sends on tf_static)."""
+    items = [
+        _T["geometry_msgs/msg/TransformStamped"](
+            header=_header(t, tf.parent),
+            child_frame_id=tf.child,
+            transform=_T["geometry_msgs/msg/Transform"](
+                translation=_vec(*tf.translation),
+                rotation=_T["geometry_msgs/msg/Quaternion"](
+                    x=float(tf.rotation[0]),
+                    y=float(tf.rotation[1]),
+                    z=float(tf.rotation[2]),
+                    w=float(tf.rotation[3]),
+                ),
+            ),
+        )
+        for tf in transforms
+    ]
+    return _serialize(_T[TF_MESSAGE](transforms=items), TF_MESSAGE)
+
+
+def encode_bumper(bumper: int, pressed: bool) -> bytes:
+    return _serialize(_T[BUMPER_EVENT](bumper=int(bumper), state=int(bool(pressed))), BUMPER_EVENT)
+
+
 def encode_path(t: float, frame: str, points: np.ndarray) -> bytes:
     """A nav_msgs/Path through `points` ((n, 2) x, y in `frame`), each pose facing the next."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
@@ -300,6 +412,7 @@ def decode_scan(payload: bytes) -> Scan:
         msg.range_min,
         msg.range_max,
         ranges,
+        msg.header.frame_id.strip("/"),
     )
 
 
@@ -342,7 +455,75 @@ def decode_image(payload: bytes) -> DepthImage:
     depth = pixels.astype(np.float64)
     if msg.encoding == "16UC1":
         depth /= 1000.0
-    return DepthImage(_time(msg.header.stamp), depth)
+    return DepthImage(_time(msg.header.stamp), depth, msg.header.frame_id.strip("/"))
+
+
+UNIT_QUATERNION_TOLERANCE = 1e-3  # |q| within this of 1 (float32 round trips stay inside)
+
+
+def decode_camera_info(payload: bytes) -> CameraIntrinsics:
+    """The camera's image size and pinhole; a zero or non-finite focal length, a principal
+    point that is not finite or an empty image size is refused naming the frame."""
+    msg = _deserialize(payload, CAMERA_INFO)
+    frame = msg.header.frame_id.strip("/")
+    k = np.asarray(msg.k, dtype=np.float64)
+    fx, fy, cx, cy = float(k[0]), float(k[4]), float(k[2]), float(k[5])
+    if not all(math.isfinite(v) for v in (fx, fy, cx, cy)) or fx <= 0 or fy <= 0:
+        raise RosDecodeError(
+            f"camera_info of frame {frame!r}: focal length fx {fx}, fy {fy} and principal "
+            f"point ({cx}, {cy}) must be finite, the focal lengths > 0"
+        )
+    if msg.width == 0 or msg.height == 0:
+        raise RosDecodeError(f"camera_info of frame {frame!r}: image {msg.width}x{msg.height}")
+    return CameraIntrinsics(
+        _time(msg.header.stamp), frame, int(msg.width), int(msg.height), fx, fy, cx, cy
+    )
+
+
+def transform_problem(tf: Transform) -> str | None:
+    """Why a transform is unusable (a NaN, a quaternion that is not a unit one, a frame
+    that is its own parent), naming its frames; None if it is usable."""
+    name = f"{tf.parent!r} -> {tf.child!r}"
+    if not tf.child or not tf.parent:
+        return f"transform {name}: an empty frame id"
+    if tf.child == tf.parent:
+        return f"transform {name}: a frame is its own parent"
+    if not all(math.isfinite(v) for v in (*tf.translation, *tf.rotation)):
+        return f"transform {name}: non-finite values {tf.translation} {tf.rotation}"
+    norm = math.sqrt(sum(v * v for v in tf.rotation))
+    if abs(norm - 1.0) > UNIT_QUATERNION_TOLERANCE:
+        return f"transform {name}: rotation {tf.rotation} is not a unit quaternion (|q| {norm:.4g})"
+    return None
+
+
+def decode_transforms(payload: bytes) -> Transforms:
+    """A TFMessage: each transform checked by `transform_problem`; the bad ones named in
+    `refused`, the rest kept. A message with no transform at all is refused."""
+    msg = _deserialize(payload, TF_MESSAGE)
+    if not msg.transforms:
+        raise RosDecodeError("TFMessage has no transforms")
+    valid, refused = [], []
+    for ts in msg.transforms:
+        t, q = ts.transform.translation, ts.transform.rotation
+        tf = Transform(
+            ts.header.frame_id.strip("/"),
+            ts.child_frame_id.strip("/"),
+            (t.x, t.y, t.z),
+            (q.x, q.y, q.z, q.w),
+        )
+        problem = transform_problem(tf)
+        if problem is None:
+            valid.append(tf)
+        else:
+            refused.append((tf.child, problem))
+    return Transforms(tuple(valid), tuple(refused))
+
+
+def decode_bumper(payload: bytes) -> Bumper:
+    msg = _deserialize(payload, BUMPER_EVENT)
+    if msg.bumper > 2 or msg.state > 1:
+        raise RosDecodeError(f"bumper event bumper {msg.bumper}, state {msg.state}: not Kobuki's")
+    return Bumper(int(msg.bumper), msg.state == 1)
 
 
 def decode_path(payload: bytes) -> Plan:
@@ -371,6 +552,9 @@ DECODERS = {
     TWIST: decode_twist,
     IMAGE: decode_image,
     PATH: decode_path,
+    CAMERA_INFO: decode_camera_info,
+    TF_MESSAGE: decode_transforms,
+    BUMPER_EVENT: decode_bumper,
 }
 
 

@@ -11,6 +11,16 @@
   any hash of the type (a wildcard: another distribution's hash of the same message) and
   listen on every type of the name, so a topic of the wrong type is told apart by its key.
   The entity gid is rmw_zenoh's: XXH3-128 of the entity's liveliness key (`r.entity_gid`).
+  Each token's QoS chunk is the one the robot's own nodes use on that topic (`TOPIC_QOS`,
+  written by keys.rmw_zenoh_qos in the grammar rmw_zenoh's parser accepts).
+
+TRANSIENT_LOCAL topics (``tf_static``): published through a zenoh-ext AdvancedPublisher
+with a cache and publisher detection, as zenoh-bridge-ros2dds (1.5.1 on,
+zenoh-plugin-ros2dds/src/route_publisher.rs) and rmw_zenoh (rmw_publisher_data.cpp) do;
+received through an AdvancedSubscriber with history and late-publisher detection (the
+bridge's route_subscriber.rs), plus one query of the older PublicationCache queryables
+(keys.ros_cache_queries) at subscription and on `requery`, so a late joiner gets what an
+older bridge or rmw_zenoh cached.
 
 Receiving never raises: a payload that does not decode (common.transport.ros2.decode),
 arrives on a key of another type or fails the receiver's own check is dropped, counted by
@@ -24,21 +34,30 @@ import itertools
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import zenoh
+from zenoh import ext
 
 from sguide.common.transport import bus, keys
 from sguide.common.transport import ros2 as r
 from sguide.common.transport.messages import Rejects
 
 NODE_ID = 0
-# rmw_zenoh's QoS text (liveliness_utils.cpp qos_to_keyexpr: fields equal to its default,
-# reliable / volatile / keep-last 42, left empty): sensors best effort keep-last 5, commands
-# and goals reliable keep-last 10.
-QOS_SENSOR = "2::,5:,:,,"
-QOS_DEFAULT = "::,10:,:,,"
-SENSOR_TOPICS = (keys.ROS_SCAN, keys.ROS_ODOM, keys.ROS_DEPTH_IMAGE)
+# (reliable, transient local, history depth) of each topic as the robot's own nodes declare
+# it: sensors rclcpp's SensorDataQoS (best effort, volatile, keep last 5); tf_static tf2's
+# StaticListenerQoS / StaticBroadcasterQoS (reliable, transient local, keep last 100);
+# commands, goals and the rest rclcpp's default (reliable, volatile, keep last 10).
+SENSOR_QOS = (False, False, 5)
+DEFAULT_QOS = (True, False, 10)
+TOPIC_QOS = {
+    keys.ROS_SCAN: SENSOR_QOS,
+    keys.ROS_ODOM: SENSOR_QOS,
+    keys.ROS_DEPTH_IMAGE: SENSOR_QOS,
+    keys.ROS_CAMERA_INFO: SENSOR_QOS,
+    keys.ROS_TF_STATIC: (True, True, 100),
+}
+TRANSIENT_LOCAL_TOPICS = tuple(t for t, q in TOPIC_QOS.items() if q[1])
 # Samples a subscription keeps, newest only. The actor drains them every few ms (a poll
 # takes the newest valid one), so the size costs nothing in steady state; it bounds a burst
 # of bad messages that are each seen and counted rather than overwritten unseen. `sguide
@@ -96,7 +115,7 @@ class RosLink:
     def _token(self, kind: str, topic: str, msgtype: str) -> bytes:
         """Declare the entity's liveliness token (rmw-zenoh); its gid."""
         c = self.cfg
-        qos = QOS_SENSOR if topic in SENSOR_TOPICS else QOS_DEFAULT
+        qos = keys.rmw_zenoh_qos(*TOPIC_QOS.get(topic, DEFAULT_QOS))
         token = keys.rmw_zenoh_liveliness(
             c.domain_id,
             self.zid,
@@ -111,9 +130,19 @@ class RosLink:
         return r.entity_gid(token)
 
     def publisher(self, topic: str, msgtype: str) -> RosPublisher:
+        """A publisher of `topic`; a TRANSIENT_LOCAL topic's keeps its last messages for
+        late joiners (module docstring)."""
         gid = self._token("MP", topic, msgtype) if self.rmw else b""
         key = self.key(topic, msgtype)
-        pub = bus.declare_publisher(self.session, key, block=False, express=True)
+        if topic in TRANSIENT_LOCAL_TOPICS:
+            pub = ext.declare_advanced_publisher(
+                self.session,
+                key,
+                cache=ext.CacheConfig(TOPIC_QOS[topic][2]),
+                publisher_detection=True,
+            )
+        else:
+            pub = bus.declare_publisher(self.session, key, block=False, express=True)
         return RosPublisher(key, pub, gid)
 
     def subscriber(
@@ -127,9 +156,17 @@ class RosLink:
         if self.rmw:
             self._token("MS", topic, msgtype)
         key = self.key(topic, msgtype, any_type=True)
-        inbox = bus.Inbox.subscribe(self.session, key, capacity=capacity, latest_only=True)
+        if topic in TRANSIENT_LOCAL_TOPICS:
+            inbox = bus.Inbox.history(self.session, key, capacity=capacity)
+        else:
+            inbox = bus.Inbox.subscribe(self.session, key, capacity=capacity, latest_only=True)
         expected = r.dds_type_name(msgtype) if self.rmw else None
-        return RosSubscriber(key, msgtype, inbox, self.rejects, expected, check)
+        sub = RosSubscriber(key, msgtype, inbox, self.rejects, expected, check)
+        if topic in TRANSIENT_LOCAL_TOPICS:
+            sub.cache_queries = keys.ros_cache_queries(key, self.cfg.key_format)
+            sub.session = self.session
+            sub.requery()
+        return sub
 
     def close(self) -> None:
         for token in self._tokens:
@@ -185,6 +222,8 @@ class RosSubscriber:
     dropped: int = 0
     wrong_type: str = ""  # the last wrong message type seen (for a clear error)
     last_error: str = ""
+    cache_queries: list[str] = field(default_factory=list)  # TRANSIENT_LOCAL: older caches
+    session: zenoh.Session | None = None
 
     def _decode(self, key: str, payload: bytes) -> object | None:
         if self.dds_type is not None:
@@ -206,13 +245,25 @@ class RosSubscriber:
         return None
 
     def poll(self) -> object | None:
-        newest = None
+        """The newest valid message since the last poll (None: none)."""
+        every = self.poll_all()
+        return every[-1] if every else None
+
+    def poll_all(self) -> list:
+        """Every valid message since the last poll, oldest first (tf_static: each matters)."""
+        taken = []
         for key, payload in self.inbox.drain():
             msg = self._decode(key, payload)
             if msg is not None:
                 self.received += 1
-                newest = msg
-        return newest
+                taken.append(msg)
+        return taken
+
+    def requery(self) -> None:
+        """Ask the older PublicationCache queryables again (a TRANSIENT_LOCAL topic whose
+        publisher came later); their replies arrive with the subscription's samples."""
+        for selector in self.cache_queries:
+            self.inbox.query_into(self.session, selector)
 
     def close(self) -> None:
         self.inbox.close()
