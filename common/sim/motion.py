@@ -102,10 +102,16 @@ def base_within(scene: Scene, margin: float) -> bool:
     """True when the robot's base cylinder is within `margin` m of an obstacle (0: touching).
     The base alone: wheels and casters lie within its footprint, below it, so any box rising
     above the 15 mm ground clearance comes near the base first."""
+    return base_clearance(scene, margin) <= margin
+
+
+def base_clearance(scene: Scene, up_to: float) -> float:
+    """The gap between the robot's base cylinder and the nearest obstacle, m (<= 0: in
+    contact), or inf when none is within `up_to`."""
     points = p.getClosestPoints(
-        scene.robot, scene.obstacles, margin, linkIndexA=-1, physicsClientId=scene.client
+        scene.robot, scene.obstacles, up_to, linkIndexA=-1, physicsClientId=scene.client
     )
-    return any(pt[8] <= margin for pt in points)
+    return min((pt[8] for pt in points), default=math.inf)
 
 
 class WheelDrive:

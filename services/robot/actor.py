@@ -9,8 +9,8 @@ With ``--policy`` the DDPG policy drives alone (no noise, the switch off); with
 ``--controller`` that heuristic alone (OA at controllers.oa_alone_v). Nothing is sent to a
 replay: the experience is dropped (``--live`` in services/robot/live.py sends it).
 
-A zero Twist goes out on goal reached, time-out, bump, SIGTERM / SIGINT, any exception and
-exit. A router it cannot reach, a policy file that does not load, a topic of the wrong
+A zero Twist goes out on goal reached, time-out, contact, SIGTERM / SIGINT, any exception
+and exit. A router it cannot reach, a policy file that does not load, a topic of the wrong
 message type or a sensor the policy cannot use: one error line, exit code 1 (2 for bad
 options), a zero Twist first if anything was ever published. Ends with one JSON line.
 """
@@ -154,14 +154,13 @@ def drive(
     """Run the actor loop on the robot until stopped (or `episodes` ended)."""
     sink = DroppedExperience()
     loop = ActorLoop(source, source.layout, cfg, policy, sink, NoNewWeights(), seed=cfg.train.seed)
-    reached = ended = 0
+    ended = 0
     while episodes is None or ended < episodes:
         summary = loop.step()
         if summary is not None:
             ended += 1
-            reached += summary.event == "reach"
             log.info("episode %d: %s, return %.2f", ended, summary.event, summary.episode_return)
-    return {"episodes": ended, "reached": reached}
+    return source.episode_counts()
 
 
 def fail(source: Ros2Source | None, problem: str) -> int:
@@ -190,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
     result: dict = {"episodes": 0, "reached": 0}
     code = 0
     try:
-        source = Ros2Source(cfg, session, stop, log)
+        source = Ros2Source(cfg, session, stop, log, live=args.live)
         if args.live:
             from sguide.services.robot.live import serve_live  # the actor service: torch
 
@@ -208,6 +207,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if source is not None:
             source.stop_robot()  # on every way out
+            result.update(source.episode_counts())  # however it stopped
             result.update(source.stats())
             threading.Event().wait(0.1)  # let the last zero Twist leave before closing
             source.close()

@@ -1,13 +1,18 @@
 """What the robot sends, as the actor's newest view of it: `RobotInputs`.
 
 The subscriptions (services/robot/link.py) of the sensor the policy needs (``scan``, or the
-depth image for depth policies), ``odom``, ``goal_pose``, ``amcl_pose`` and ``plan`` (a
-global planner's path, for policies that see it: services/robot/plan.py); the newest sensor
-frame in the observation's layout (services/robot/observe.py, services/robot/depth.py), the
-newest scan, the localisation, the goal and the plan; whether the data is fresh
-(the watchdog's test); and the start-up report: every few seconds, while the robot waits, what is missing and what arrives,
-and the set-up faults no waiting cures (`RobotError`: a topic of the wrong type, a sensor
-the policy cannot use). The other sensor's topic is watched only to tell that fault apart.
+depth image for depth policies, with its ``camera/depth/camera_info``), ``tf_static`` (the
+laser's mount: services/robot/frames.py), ``odom``, ``goal_pose``, ``amcl_pose``, ``plan``
+(a global planner's path, for policies that see it: services/robot/plan.py) and the bumper
+(actor.ros_bumper_topic, if set); the newest sensor frame in the observation's layout
+(services/robot/observe.py, services/robot/depth.py), the newest scan and its returns in
+the base frame, the localisation, the goal and the plan; whether the data is fresh and
+usable (the watchdog's test: a scan without a usable mount, or a depth image without
+usable intrinsics, keeps the robot stopped); and the start-up report: every few seconds,
+while the robot waits, what is missing and what arrives, and the set-up faults no waiting
+cures (`RobotError`: a topic of the wrong type, a sensor the policy cannot use, a camera
+narrower than the policy's). The other sensor's topic is watched only to tell that fault
+apart.
 """
 
 from __future__ import annotations
@@ -18,12 +23,15 @@ import time
 
 import numpy as np
 
+from sguide.common.mount import LaserMount
 from sguide.common.obs import ObsLayout
 from sguide.common.transport import keys
 from sguide.common.transport import ros2 as r
-from sguide.services.robot.depth import depth_frame
+from sguide.services.robot.depth import CameraTooNarrow, CameraView, depth_frame, image_problem
+from sguide.services.robot.frames import MountResolver
 from sguide.services.robot.link import RosLink, RosSubscriber
 from sguide.services.robot.observe import (
+    CENTRED,
     GOAL_FRAMES,
     Localisation,
     resample_scan,
@@ -52,39 +60,62 @@ def refusal(topic: str, msg: object) -> str | None:
     return None
 
 
-def scan_points(scan: r.Scan | None) -> np.ndarray:
-    """(m, 2) points (x forward, y left, metres) of a scan's returns within its limits;
-    too-close readings (REP-117 ``-inf``) at range_min; none without a scan (a depth
-    robot). The scanner is taken to sit at the robot's centre, facing forward, as the
-    observation takes it."""
+def scan_points(scan: r.Scan | None, mount: LaserMount = CENTRED) -> np.ndarray:
+    """(m, 2) points in the base frame (x forward, y left, metres) of a scan's returns
+    within its limits, the laser on `mount`; too-close readings (REP-117 ``-inf``) at
+    range_min; none without a scan (a depth robot)."""
     if scan is None:
         return np.zeros((0, 2))
     rng = scan.ranges
     hit = np.isfinite(rng) & (rng >= scan.range_min) & (rng <= scan.range_max)
     close = np.isneginf(rng)
     dist = np.where(close, scan.range_min, rng)[hit | close]
-    bearing = scan.angles()[hit | close]
-    return np.column_stack([dist * np.cos(bearing), dist * np.sin(bearing)])
+    return mount.points(scan.angles()[hit | close], dist)
+
+
+def intrinsics_key(c: r.CameraIntrinsics) -> tuple:
+    """A camera's intrinsics without the stamp (the same camera in every camera_info)."""
+    return (c.frame, c.width, c.height, c.fx, c.fy, c.cx, c.cy)
 
 
 class RobotInputs:
     """The robot's topics, taken by `pump`; the newest frame, pose and goal."""
 
     def __init__(
-        self, link: RosLink, layout: ObsLayout, watchdog_s: float, log: logging.Logger
+        self,
+        link: RosLink,
+        layout: ObsLayout,
+        watchdog_s: float,
+        log: logging.Logger,
+        mount: LaserMount | None = None,
+        frames_wait_s: float = 2.0,
+        bumper_topic: str = "",
     ) -> None:
         self.layout, self.watchdog_s, self.log = layout, watchdog_s, log
         self.depth = layout.kind == "depth"
+        self.frames_wait_s = frames_wait_s
+        # The laser's mount: `mount` (actor.ros_laser_mount) or tf_static's (frames.py).
+        self.mounts = MountResolver(mount, frames_wait_s, log)
 
         def sub(topic: str, msgtype: str) -> RosSubscriber:
             return link.subscriber(topic, msgtype, check=lambda msg: refusal(topic, msg))
 
-        self.scan_sub = sub(keys.ROS_SCAN, r.LASER_SCAN)
-        self.image_sub = sub(keys.ROS_DEPTH_IMAGE, r.IMAGE)
+        self.scan_sub = link.subscriber(keys.ROS_SCAN, r.LASER_SCAN, check=self._scan_refusal)
+        self.image_sub = link.subscriber(keys.ROS_DEPTH_IMAGE, r.IMAGE, check=self._image_refusal)
         self.odom_sub = sub(keys.ROS_ODOM, r.ODOMETRY)
         self.goal_sub = sub(keys.ROS_GOAL_POSE, r.POSE_STAMPED)
         self.amcl_sub = sub(keys.ROS_AMCL_POSE, r.POSE_COV_STAMPED)
         self.plan_sub = sub(keys.ROS_PLAN, r.PATH)
+        self.camera_sub = sub(keys.ROS_CAMERA_INFO, r.CAMERA_INFO)
+        self.tf_sub = sub(keys.ROS_TF_STATIC, r.TF_MESSAGE)
+        self.bumper_topic = bumper_topic
+        self.bumper_sub = sub(bumper_topic, r.BUMPER_EVENT) if bumper_topic else None
+        self.view: CameraView | None = None  # the depth camera's, from camera_info
+        self.points = np.zeros((0, 2))  # the newest scan's returns, base frame (laser)
+        self.bumper_pressed = False  # any bumper pressed now
+        self.bumper_presses = 0  # press events so far
+        self._pressed: set[int] = set()  # the bumpers pressed now (0 left, 1 centre, 2 right)
+        self._warned_no_camera_info = False
         self.sensor_sub = self.image_sub if self.depth else self.scan_sub
         self.other_sub = self.scan_sub if self.depth else self.image_sub
         self.local = Localisation()
@@ -96,6 +127,7 @@ class RobotInputs:
         self.sensor_at = self.odom_at = -math.inf
         self.sensor_interval = 0.1  # measured between frames
         self.goal: r.Pose2D | None = None
+        self.goal_messages = 0  # valid goal_pose messages taken (polls with one or more)
         self.plan: r.Plan | None = None  # the newest plan (for whichever goal it was made)
         self.driving = False  # an episode has started: the set-up is past its start-up checks
         self.started = time.monotonic()
@@ -105,7 +137,77 @@ class RobotInputs:
 
     def listened(self) -> list[str]:
         subs = [self.sensor_sub, self.odom_sub, self.goal_sub, self.amcl_sub]
+        subs += [self.camera_sub] if self.depth else [self.tf_sub]
+        subs += [self.bumper_sub] if self.bumper_sub is not None else []
         return [f"{s.key} ({s.msgtype.rsplit('/', 1)[-1]})" for s in subs]
+
+    def _scan_refusal(self, scan: r.Scan) -> str | None:
+        """A scan is refused when its frame is not the first scan's (frames.py)."""
+        return self.mounts.scan_refusal(scan.frame)
+
+    def _image_refusal(self, image: r.DepthImage) -> str | None:
+        return image_problem(image, self.view)
+
+    @property
+    def mount(self) -> LaserMount | None:
+        """The laser's mount in use; None while there is no usable one (the robot waits)."""
+        return self.mounts.mount
+
+    def take_transforms(self) -> None:
+        """tf_static: every message (several publishers each send their own); each bad
+        transform in one is dropped, counted and logged naming its frame."""
+        for msg in self.tf_sub.poll_all():
+            for problem in self.mounts.take(msg):
+                self.tf_sub.reject(self.tf_sub.key, problem)
+        if self.mounts.mount is None:
+            self.mounts.update()  # the wait for a transform may be over
+
+    def take_camera_info(self) -> None:
+        """The depth camera's intrinsics: its view of the policy's field of view; a camera
+        narrower than the policy's is a set-up fault (RobotError)."""
+        info = self.camera_sub.poll()
+        if info is None:
+            return
+        if self.view is not None and intrinsics_key(info) == intrinsics_key(self.view.camera):
+            return  # the same camera (camera_info comes with every image)
+        try:
+            view = CameraView.of(info, self.layout)
+        except CameraTooNarrow as e:
+            raise RobotError(str(e)) from None
+        self.log.info(view.describe(self.layout))
+        self.view = view
+
+    def camera_problem(self) -> str | None:
+        """Why a depth image cannot be used yet: no camera_info within the wait (then the
+        policy's field of view is taken, with a warning), or only bad ones (wait for a good
+        one)."""
+        if not self.depth or self.view is not None:
+            return None
+        if self.camera_sub.dropped:
+            return f"no usable camera_info on {self.camera_sub.key}: {self.camera_sub.last_error}"
+        if time.monotonic() - self.started < self.frames_wait_s:
+            return f"waiting for camera_info on {self.camera_sub.key}"
+        if not self._warned_no_camera_info:
+            self._warned_no_camera_info = True
+            self.log.warning(
+                "no camera_info on %s (waited %g s): the depth image is taken to have the "
+                "policy's field of view (%g° wide)",
+                self.camera_sub.key,
+                self.frames_wait_s,
+                self.layout.fov_deg,
+            )
+        return None
+
+    def take_bumper(self) -> None:
+        if self.bumper_sub is None:
+            return
+        for event in self.bumper_sub.poll_all():
+            if event.pressed and event.bumper not in self._pressed:
+                self.bumper_presses += 1
+                self._pressed.add(event.bumper)
+            elif not event.pressed:
+                self._pressed.discard(event.bumper)
+        self.bumper_pressed = bool(self._pressed)
 
     # -- receiving ------------------------------------------------------------------
     def pump(self) -> bool:
@@ -123,22 +225,36 @@ class RobotInputs:
                 self.log.info("amcl_pose arrived: localising in the map frame from now on")
         goal = self.goal_sub.poll()
         if goal is not None:
+            self.goal_messages += 1
             self.take_goal(goal)
         plan = self.plan_sub.poll()
         if plan is not None:
             self.plan = plan
+        self.take_bumper()
+        if self.depth:
+            self.take_camera_info()
+        else:
+            self.take_transforms()
         self.other_sub.poll()
         msg = self.sensor_sub.poll()
         if msg is None:
             return False
         if self.depth:
-            self.frame, self.frame_ok = depth_frame(msg, self.layout), True
+            usable = self.camera_problem() is None
+            if usable:
+                self.frame = depth_frame(msg, self.layout, self.view)
+            self.frame_ok = usable and self.frame is not None
         else:
-            resampled = resample_scan(msg, self.layout)
             self.scan_beams = len(msg.ranges)
-            self.frame, self.frame_ok = scan_frame(resampled, self.layout), resampled.enough()
-            self.ranges = self.layout.laser_ranges(self.frame)
             self.scan = msg
+            mount = self.mounts.mount
+            if mount is None:  # no usable mount yet: the robot stays stopped
+                self.frame_ok = False
+            else:
+                resampled = resample_scan(msg, self.layout, mount)
+                self.frame, self.frame_ok = scan_frame(resampled, self.layout), resampled.enough()
+                self.ranges = self.layout.laser_ranges(self.frame)
+                self.points = scan_points(msg, mount)
         if self.sensor_at > -math.inf:
             self.sensor_interval = 0.8 * self.sensor_interval + 0.2 * (now - self.sensor_at)
         self.sensor_at = now
@@ -165,8 +281,17 @@ class RobotInputs:
             out.append(f"no {sensor} on {self.sensor_sub.key} yet")
         elif now - self.sensor_at > limit:
             out.append(f"no {sensor} on {self.sensor_sub.key} for {now - self.sensor_at:.1f}s")
+        elif self.depth and self.camera_problem():
+            out.append(self.camera_problem())
+        elif not self.depth and self.mounts.mount is None:
+            out.append(f"no usable laser mount: {self.mounts.problem}")
         elif not self.frame_ok:
             out.append(f"the scan on {self.sensor_sub.key} has fewer than half its sectors valid")
+        if self.mounts.changed_to:
+            out.append(
+                f"the scan's frame changed mid-run from {self.mounts.frame!r} to "
+                f"{self.mounts.changed_to!r}: scans in it are refused"
+            )
         if not self.odom_sub.received:
             out.append(f"no odom on {self.odom_sub.key} yet")
         elif now - self.odom_at > limit:
@@ -180,6 +305,8 @@ class RobotInputs:
             return
         self._next_report = now + REPORT_EVERY_S
         self.check_setup(now)
+        if not self.depth and self.mounts.mount is None:
+            self.tf_sub.requery()  # an older bridge's cache, whose publisher came late
         missing = self.missing()
         if waiting_for_goal:
             missing.append(
@@ -243,6 +370,9 @@ class RobotInputs:
             keys.ROS_GOAL_POSE: self.goal_sub,
             keys.ROS_AMCL_POSE: self.amcl_sub,
             keys.ROS_PLAN: self.plan_sub,
+            keys.ROS_CAMERA_INFO: self.camera_sub,
+            keys.ROS_TF_STATIC: self.tf_sub,
+            **({self.bumper_topic: self.bumper_sub} if self.bumper_sub is not None else {}),
         }
 
     def close(self) -> None:

@@ -1,13 +1,19 @@
 """A real robot's data turned into the policy's observation, exactly as the sim builds it.
 
-- `resample_scan`: any LaserScan (beam count, angle_min/increment, range_min/max) to the
+- `resample_scan`: any LaserScan (beam count, angle_min/increment, range_min/max), from a
+  laser mounted anywhere on the base (common/mount.py `LaserMount`: each reading becomes a
+  point in the base frame, then a bearing and a range from the base's centre), to the
   layout's beams over its field of view: each model beam owns the sector of bearings nearest
   to it and takes the nearest obstacle in it (not a single sample; `ObsLayout.beam_sectors`,
-  the rule the sim's laser follows too). REP-117: ``+inf`` (no
-  return) is max range, ``-inf`` (too close) is 0, ``NaN`` and finite readings outside
-  [range_min, range_max] are invalid and ignored; a sector with no valid reading (or none at
-  all: a narrower scanner) is an obstacle at range_min. The result goes through the sim's own
-  `scan_fractions` (common/sim/sensors.py), so robot and sim scans become the same input.
+  the rule the sim's laser follows too). REP-117: ``+inf`` (no return) is max range along its
+  ray, ``-inf`` (too close) an obstacle at the laser itself, ``NaN`` and finite readings
+  outside [range_min, range_max] are invalid and ignored; a sector with no valid reading (or
+  none at all: a narrower scanner) is an obstacle at range_min. A sector that a valid
+  reading's ray crosses but no reading lands in (the offset hides it: seen from the centre,
+  the laser's readings bunch up elsewhere) is what the sim makes of an invalid beam: NaN,
+  interpolated from its neighbours. The result goes through the sim's own `scan_fractions`
+  (common/sim/sensors.py: ranges beyond max range read as max range, as the sim's laser
+  reads them), so robot and sim scans become the same input.
 - `Localisation`: the robot's pose from odometry, corrected into the ``map`` frame by the
   newest ``amcl_pose`` when there is one (map ← odom from the AMCL pose and the odometry
   pose at that time; dead reckoning in between). A goal in ``odom`` is tracked in odom.
@@ -24,12 +30,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sguide.common.mount import LaserMount
 from sguide.common.obs import N_STATE, ObsLayout, Trail, goal_in_robot_frame
 from sguide.common.sim.sensors import scan_fractions
 from sguide.common.transport.ros2 import Odom, Pose2D, Scan
 
 GOAL_FRAMES = ("odom", "map")
 SAME_GOAL_M = 1e-3  # re-published goals closer than this are the same goal
+CENTRED = LaserMount()  # at the base's centre, facing forward, upright: the sim's laser
 
 
 @dataclass(frozen=True)
@@ -42,23 +50,35 @@ class Resampled:
         return 2 * self.valid_sectors >= len(self.ranges)
 
 
-def resample_scan(scan: Scan, layout: ObsLayout) -> Resampled:
-    """`scan` on the layout's beams (see the module docstring)."""
+def resample_scan(scan: Scan, layout: ObsLayout, mount: LaserMount = CENTRED) -> Resampled:
+    """`scan`, taken by a laser on `mount`, on the layout's beams (the module docstring)."""
     n = layout.beams
-    sector = layout.beam_sectors(scan.angles())
-    inside = sector >= 0
     r = scan.ranges
     too_close = np.isneginf(r)
     no_return = np.isposinf(r)
     in_limits = np.isfinite(r) & (r >= scan.range_min) & (r <= scan.range_max)
-    valid = inside & (in_limits | too_close | no_return)
-    value = np.where(too_close, 0.0, np.where(no_return, np.inf, r))
+    readable = in_limits | too_close | no_return
+    bearing, distance = mount.rebase(
+        scan.angles(), np.where(too_close, 0.0, np.where(in_limits, r, np.inf))
+    )
+    sector = layout.beam_sectors(bearing)
+    valid = (sector >= 0) & readable
     nearest = np.full(n, np.inf)
-    np.minimum.at(nearest, sector[valid], value[valid])
+    np.minimum.at(nearest, sector[valid], distance[valid])
     counted = np.zeros(n, dtype=bool)
     counted[sector[valid]] = True
+    if not mount.identity:  # a centred laser's readings lie on their rays: none is hidden
+        crossed = layout.beam_sectors(mount.ray_angles(scan.angles())[readable])
+        hidden = np.zeros(n, dtype=bool)
+        hidden[crossed[crossed >= 0]] = True
+        hidden &= ~counted
+        nearest[hidden] = np.nan  # the sim's invalid beam: interpolated by scan_fractions
+        counted |= hidden
+        valid_sectors = int(counted.sum() - hidden.sum())
+    else:
+        valid_sectors = int(counted.sum())
     nearest[~counted] = scan.range_min  # a whole sector invalid: an obstacle at range_min
-    return Resampled(nearest, int(counted.sum()))
+    return Resampled(nearest, valid_sectors)
 
 
 def scan_frame(resampled: Resampled, layout: ObsLayout) -> np.ndarray:

@@ -1,13 +1,21 @@
 """`Ros2Source`: a real Turtlebot as the actor loop's observation source, with its safety rules.
 
-``reset`` waits, without moving, for fresh scan and odometry and a goal (a new one: a goal
-re-published unchanged is the same goal, so after an episode it waits for the next
-``goal_pose``), and, for a policy trained with sim.goal_observation = path, a plan that ends
-at that goal (``plan``, nav_msgs/Path: a global planner's, e.g. nav2's planner_server),
-saying every few seconds what is still missing and what arrives. ``step``:
+``reset`` waits, without moving, for fresh scan and odometry (and a usable laser mount:
+services/robot/frames.py) and a goal: a new one, or, once an episode has ended, the next
+``goal_pose`` message whatever it holds (RViz clicked twice on the same spot after a person
+put the robot back); a goal re-published unchanged during an episode is the same goal. For
+a policy trained with sim.goal_observation = path it also waits for a plan that ends at that
+goal (``plan``, nav_msgs/Path: a global planner's, e.g. nav2's planner_server), saying
+every few seconds what is still missing and what arrives. ``step``:
 
-1. the command, made safe: clamped to the action bounds; forward speed 0 while a range in
-   the front sector is below actor.ros_estop_m (turning allowed); published on ``cmd_vel``;
+1. the command, made safe (`safe_command`): clamped to the action bounds; then the e-stop,
+   from the scan's returns in the base frame (the front of the *robot*, wherever the laser
+   sits): the forward speed is capped at (the way free ahead of the base's front edge -
+   actor.ros_estop_m) / (2 control periods), so the base can stop before the gap closes;
+   where that cap is below sim.v_min the robot turns in place instead (at least half of
+   sim.w_max, the policy's way if it turns that hard, else toward the more open side, kept
+   until the way ahead is free again): a round base turning in place comes no nearer to
+   anything, so nearness never stalls the robot. Published on ``cmd_vel``;
 2. one control period (sim.control_dt) of listening, ended by the first scan after most of
    the period (the control tick locks to the scanner: a scan becomes a command in
    milliseconds). Watchdog: no scan or no odometry for actor.ros_watchdog_s, or a scan with
@@ -18,9 +26,13 @@ saying every few seconds what is still missing and what arrives. ``step``:
    along the newest plan to this goal (services/robot/plan.py; the guiding controllers keep
    the straight line, as in the sim); Eq. 1's reward from the distance (with a path policy
    and sim.progress_distance = geodesic, the way left along the plan);
-   reach, bump (a range below robot radius + actor.ros_bump_margin_m: event "crash") and
-   time-out (sim.max_steps) end the episode with a zero Twist; so does a new goal (as a
-   time-out: the next episode drives to it).
+   reach, contact (event "crash") and time-out (sim.max_steps) end the episode with a
+   zero Twist; so does a new goal (as a time-out: the next episode drives to it). Contact
+   is a real one: a bumper press (actor.ros_bumper_topic, a Kobuki's ``events/bumper``),
+   or without a bumper a return within the base's radius + actor.ros_contact_margin_m (0:
+   touching, the sim's own crash rule). Nearness alone ends nothing -- except with
+   ``--live`` (training on the robot), where a range below the radius +
+   actor.ros_bump_margin_m is the crash the reward needs.
 
 What arrives, and the start-up report, is services/robot/inputs.py. Every fault of the data
 is dropped and counted (services/robot/link.py), never fatal, except at start-up: a topic
@@ -48,12 +60,15 @@ from sguide.common.sim.world import ROBOT_RADIUS
 from sguide.common.transport import keys
 from sguide.common.transport import messages as m
 from sguide.common.transport import ros2 as r
-from sguide.services.robot.inputs import RobotError, RobotInputs, scan_points
+from sguide.services.robot.frames import parse_configured
+from sguide.services.robot.inputs import RobotError, RobotInputs
 from sguide.services.robot.link import LinkConfig, RosLink
 from sguide.services.robot.observe import ObservationBuilder, goal_local, same_goal
 from sguide.services.robot.plan import plan_for_goal, plan_goal_vector
 
 POLL_S = 0.002
+ESTOP_SIDE_M = 0.02  # the e-stop's corridor: the base's width and this much on each side
+ESCAPE_TURN = 0.5  # blocked ahead: turn in place at least this fraction of sim.w_max
 __all__ = ["RobotError", "Ros2Source", "StopRequested"]
 
 
@@ -72,8 +87,9 @@ class Ros2Source:
         session: zenoh.Session,
         stop: threading.Event | None = None,
         logger: logging.Logger | None = None,
+        live: bool = False,
     ) -> None:
-        self.cfg, self.stop = cfg, stop or threading.Event()
+        self.cfg, self.stop, self.live = cfg, stop or threading.Event(), live
         self.log = logger or logging.getLogger("robot")
         self.layout: ObsLayout = layout_for(cfg.sim, resolve_world(cfg.sim.world))
         a = cfg.actor
@@ -82,7 +98,15 @@ class Ros2Source:
             LinkConfig(a.ros_keys, a.ros_namespace, a.ros_domain_id, "sguide_actor"),
             self.log,
         )
-        self.inputs = RobotInputs(self.link, self.layout, a.ros_watchdog_s, self.log)
+        self.inputs = RobotInputs(
+            self.link,
+            self.layout,
+            a.ros_watchdog_s,
+            self.log,
+            mount=parse_configured(a.ros_laser_mount),
+            frames_wait_s=a.ros_frames_wait_s,
+            bumper_topic=a.ros_bumper_topic,
+        )
         self.cmd_pub = self.link.publisher(keys.ROS_CMD_VEL, r.TWIST)
         s = cfg.sim
         self.builder = ObservationBuilder(self.layout, (min(0.0, s.v_min), s.v_max), s.w_max)
@@ -96,7 +120,12 @@ class Ros2Source:
         self.halted = False  # watchdog: a zero Twist is out, nothing else until fresh again
         self.published = 0
         self.zero_twists = 0
-        self.estops = 0
+        self.estops = 0  # steps the e-stop turned the robot in place (blocked ahead)
+        self.capped = 0  # steps it capped the forward speed
+        self.stalled_steps = 0  # steps of an episode with a zero command (the watchdog's)
+        self.ended = {"reach": 0, "crash": 0, "timeout": 0}  # episodes by how they ended
+        self._escape = 0.0  # the e-stop's turn while blocked (+1 left, -1 right; 0 free)
+        self._goal_messages_at_end = -1  # goal messages seen when the last episode ended
         self.latencies: list[float] = []  # sensor frame received -> cmd_vel sent, seconds
         self.while_waiting: Callable[[], None] | None = None  # e.g. a service's stats tick
         # The loop can stall between steps (a learner's weights loading, a full outbox, a
@@ -116,6 +145,28 @@ class Ros2Source:
             )
         self.log.info("listening on %s", ", ".join(self.inputs.listened()))
         self.log.info("publishing on %s", self.cmd_pub.key)
+        self.log.info("safety: %s", self.describe_safety())
+        if self.layout.kind == "laser" and self.inputs.mount is None:
+            self.log.info(
+                "laser mount: from tf_static (base_link or base_footprint -> the scan's "
+                "frame), or the centre after %g s without one",
+                a.ros_frames_wait_s,
+            )
+
+    def describe_safety(self) -> str:
+        """The safety rules in force, in words (printed at start)."""
+        a, s = self.cfg.actor, self.cfg.sim
+        if self.live:
+            end = f"a range within {ROBOT_RADIUS:.3f} + {a.ros_bump_margin_m:g} m (--live)"
+        elif a.ros_bumper_topic:
+            end = f"a press on {self.inputs.bumper_sub.key}"
+        else:
+            end = f"a return within {ROBOT_RADIUS:.3f} + {a.ros_contact_margin_m:g} m"
+        return (
+            f"e-stop keeps {a.ros_estop_m:g} m free ahead of the base (forward speed capped at "
+            f"the free way / {2 * s.control_dt:g} s, turning in place when blocked); contact "
+            f"ends an episode: {end}; watchdog {a.ros_watchdog_s:g} s"
+        )
 
     def wait(self, seconds: float) -> None:
         if self.stop.wait(seconds):
@@ -151,7 +202,7 @@ class Ros2Source:
         self.send(0.0, 0.0)
 
     def safe_command(self, action: np.ndarray) -> tuple[float, float]:
-        """Clamped to the action bounds; forward speed 0 inside the e-stop distance."""
+        """Clamped to the action bounds, then the e-stop (module docstring, step 1)."""
         s, a = self.cfg.sim, self.cfg.actor
         v, w = float(action[0]), float(action[1])
         if not (math.isfinite(v) and math.isfinite(w)):
@@ -159,17 +210,41 @@ class Ros2Source:
             return 0.0, 0.0
         v = min(max(v, s.v_min), s.v_max)
         w = min(max(w, -s.w_max), s.w_max)
-        if self.front_range() < a.ros_estop_m:
+        cap = max(0.0, self.free_ahead() - a.ros_estop_m) / (2 * s.control_dt)
+        if cap < s.v_min:  # blocked ahead: turn in place, never stand still
             self.estops += 1
-            v = 0.0
+            turn = ESCAPE_TURN * s.w_max
+            if not self._escape:
+                self._escape = math.copysign(1.0, w) if abs(w) >= turn else self.open_side()
+            return 0.0, self._escape * max(abs(w), turn)
+        self._escape = 0.0
+        if v > cap:
+            self.capped += 1
+            v = cap
         return v, w
 
-    def front_range(self) -> float:
-        if self.inputs.ranges is None:  # depth: the centre row of the newest frame
-            return math.inf if self.inputs.frame is None else float(self.front_depth())
-        half = math.radians(self.cfg.actor.ros_estop_fov_deg) / 2
-        front = np.abs(self.layout.beam_angles()) <= half
-        return float(self.inputs.ranges[front].min()) if front.any() else math.inf
+    def free_ahead(self) -> float:
+        """The way free ahead of the base's front edge, m: the nearest return in a corridor
+        as wide as the base (+ ESTOP_SIDE_M a side), base frame; a depth robot: the nearest
+        depth of the image's centre row less the radius (the camera sits at the centre)."""
+        if self.layout.kind == "depth":
+            return math.inf if self.inputs.frame is None else self.front_depth() - ROBOT_RADIUS
+        p = self.inputs.points
+        half = ROBOT_RADIUS + ESTOP_SIDE_M
+        ahead = p[(p[:, 0] > 0) & (np.abs(p[:, 1]) < half)]
+        if len(ahead) == 0:
+            return math.inf
+        return float((ahead[:, 0] - np.sqrt(half * half - ahead[:, 1] ** 2)).min())
+
+    def open_side(self) -> float:
+        """+1 (left) or -1 (right): the side whose nearest return ahead of the base's rear is
+        farther."""
+        p = self.inputs.points
+        p = p[p[:, 0] > -ROBOT_RADIUS]
+        dist = np.hypot(p[:, 0], p[:, 1])
+        left = dist[p[:, 1] > 0].min(initial=math.inf)
+        right = dist[p[:, 1] <= 0].min(initial=math.inf)
+        return 1.0 if left >= right else -1.0
 
     def front_depth(self) -> float:
         lay = self.layout
@@ -177,9 +252,22 @@ class Ros2Source:
         return float(row.min() * lay.max_range)
 
     def nearest(self) -> float:
-        if self.inputs.ranges is not None:
-            return float(self.inputs.ranges.min())
-        return self.front_depth()
+        """The nearest return from the base's centre, m (base frame; depth: the nearest
+        depth of the centre row)."""
+        if self.layout.kind == "depth":
+            return self.front_depth()
+        p = self.inputs.points
+        return float(np.hypot(p[:, 0], p[:, 1]).min(initial=math.inf))
+
+    def contact(self) -> bool:
+        """A real contact (module docstring): the bumper, or a return within the radius +
+        actor.ros_contact_margin_m; with --live, a range within the bump margin."""
+        a = self.cfg.actor
+        if self.live:
+            return self.nearest() < ROBOT_RADIUS + a.ros_bump_margin_m
+        if self.inputs.bumper_sub is not None:
+            return self.inputs.bumper_pressed
+        return self.nearest() < ROBOT_RADIUS + a.ros_contact_margin_m
 
     # -- the loop's reset / step -------------------------------------------------------
     def reset(
@@ -189,7 +277,10 @@ class Ros2Source:
         while True:
             self.inputs.pump()
             goal = self.inputs.goal
-            new_goal = goal is not None and not same_goal(goal, self.episode_goal)
+            new_goal = goal is not None and (
+                not same_goal(goal, self.episode_goal)
+                or self.inputs.goal_messages > self._goal_messages_at_end
+            )
             planned = not self.follows_plan or (
                 new_goal and self.inputs.local.odom is not None and self.plan_to(goal) is not None
             )
@@ -198,9 +289,11 @@ class Ros2Source:
             self.inputs.report(waiting_for_goal=not new_goal, waiting_for_plan=not planned)
             self.wait(POLL_S)
         self.episode_goal = self.inputs.goal
+        self._goal_messages_at_end = math.inf  # during the episode a repeat is the same goal
         self.inputs.driving = True
         self.steps = 0
         self.halted = False
+        self._escape = 0.0
         goal_vector = self.goal_vector()
         odom = self.inputs.local.odom
         obs = self.builder.first(self.inputs.frame, odom.v, odom.w, goal_vector, self.pose())
@@ -225,7 +318,7 @@ class Ros2Source:
             return gx, gy
         plan_local = to_robot_frame(self.inputs.local.pose(self.plan.frame), self.plan.points)
         vector, to_go = plan_goal_vector(
-            plan_local, (gx, gy), scan_points(self.inputs.scan), self.layout.max_range
+            plan_local, (gx, gy), self.inputs.points, self.layout.max_range
         )
         if self.cfg.sim.progress_distance == "geodesic":
             self.to_go = to_go
@@ -236,6 +329,7 @@ class Ros2Source:
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         v, w = self.safe_command(action)
+        self.stalled_steps += v == 0.0 and w == 0.0
         self.send(v, w)
         if self.steps:  # the observation came from a frame `listen_one_period` just took
             self.latencies.append(time.monotonic() - self.inputs.sensor_at)
@@ -246,8 +340,7 @@ class Ros2Source:
         to_go_before = self.to_go
         obs = self.builder.next(self.inputs.frame, odom.v, odom.w, self.goal_vector(), self.pose())
         d = self.distance
-        bumped = self.nearest() < ROBOT_RADIUS + self.cfg.actor.ros_bump_margin_m
-        reward, event = step_reward(cfg, bumped, d, to_go_before, self.to_go, w)
+        reward, event = step_reward(cfg, self.contact(), d, to_go_before, self.to_go, w)
         terminated = event is not None
         replaced = not same_goal(
             self.inputs.goal, self.episode_goal
@@ -257,8 +350,15 @@ class Ros2Source:
             event = "timeout"
         if terminated or truncated:
             self.stop_robot()
+            self.ended[event] += 1
+            self._goal_messages_at_end = self.inputs.goal_messages
             self.log.info(
-                "episode end: %s after %d steps (%.2f m from the goal)", event, self.steps, d
+                "episode end: %s after %d steps (%.2f m from the goal, nearest return %.3f m "
+                "from the base's centre)",
+                event,
+                self.steps,
+                d,
+                self.nearest(),
             )
         return obs, float(reward), terminated, truncated, self.info(event)
 
@@ -303,12 +403,22 @@ class Ros2Source:
             **({"guidance_goal": self.guidance_goal} if self.follows_plan else {}),
         }
 
+    def episode_counts(self) -> dict[str, int]:
+        """Episodes ended so far and how (the closing line's; counted as they end, so a run
+        stopped by a signal still counts them)."""
+        return {"episodes": sum(self.ended.values()), "reached": self.ended["reach"]}
+
     def stats(self) -> dict[str, float]:
         lat = np.asarray(self.latencies[-1000:]) if self.latencies else np.zeros(1)
         return {
+            "contacts": self.ended["crash"],
+            "timeouts": self.ended["timeout"],
             "commands": self.published,
             "zero_twists": self.zero_twists,
             "estops": self.estops,
+            "speed_capped": self.capped,
+            "stalled_steps": self.stalled_steps,
+            "bumper_presses": self.inputs.bumper_presses,
             "dropped": sum(s.dropped for s in self.inputs.subs()),
             **{m.ros_rejected_stat(t): s.dropped for t, s in self.inputs.by_topic().items()},
             "latency_p50_ms": float(np.percentile(lat, 50) * 1e3),
