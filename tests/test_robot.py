@@ -142,13 +142,15 @@ def test_bridge_and_rmw_zenoh_keys():
     twist = r.dds_type_name(r.TWIST)
     assert keys.rmw_zenoh_topic(0, "cmd_vel", "", twist, h) == f"0/cmd_vel/{twist}/{h}"
     assert keys.rmw_zenoh_topic(7, "cmd_vel", "bot1", twist, None) == f"7/bot1/cmd_vel/{twist}/*"
+    qos = keys.rmw_zenoh_qos(reliable=True, transient_local=False, depth=10)
+    assert qos == "1:2:1,10:,:,:,,"  # six ':' parts (tests/rmw_zenoh_grammar.py)
+    assert keys.rmw_zenoh_qos(False, True, 5) == "2:1:1,5:,:,:,,"
     token = keys.rmw_zenoh_liveliness(
-        0, "abc123", 0, 4, "MP", "bot1", "sguide_actor", ("cmd_vel", twist, h, "::,10:,:,,")
+        0, "abc123", 0, 4, "MP", "bot1", "sguide_actor", ("cmd_vel", twist, h, qos)
     )
-    assert (
-        token
-        == f"@ros2_lv/0/abc123/0/4/MP/%/%bot1/sguide_actor/%bot1%cmd_vel/{twist}/{h}/::,10:,:,,"
-    )
+    assert token == f"@ros2_lv/0/abc123/0/4/MP/%/%bot1/sguide_actor/%bot1%cmd_vel/{twist}/{h}/{qos}"
+    with pytest.raises(keys.KeyExprError, match="depth"):
+        keys.rmw_zenoh_qos(True, False, 0)
     node = keys.rmw_zenoh_liveliness(0, "abc123", 0, 0, "NN", "", "sguide_actor")
     assert node == "@ros2_lv/0/abc123/0/0/NN/%/%/sguide_actor"
     with pytest.raises(keys.KeyExprError, match="domain id"):

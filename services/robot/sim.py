@@ -161,6 +161,9 @@ def build_parser() -> argparse.ArgumentParser:
         "from the world's start (module docstring)",
     )
     ap.add_argument("--record", default=None, metavar="FILE", help="one JSON line per goal")
+    ap.add_argument(
+        "--exit-when-done", action="store_true", help="exit once the last goal has ended"
+    )
     return ap
 
 
@@ -505,6 +508,8 @@ def main(argv: list[str] | None = None) -> int:
                 sim.tick()
                 next_tick = sim.next_tick_after(next_tick, time.monotonic())
                 if args.duration and next_tick - started >= args.duration:
+                    break
+                if args.exit_when_done and sim.goal_index >= len(sim.goals):
                     break
                 stop.wait(max(0.0, next_tick - time.monotonic()))
         finally:
