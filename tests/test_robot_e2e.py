@@ -260,16 +260,17 @@ def test_watchdog_estop_bad_input_and_sigterm(router, procs, robot_in_test):
     actor = procs("actor", *actor_args(endpoint, "--controller", "pid", "--world", OPEN))
     wait_until("the actor driving", lambda: moving(robot.commands), 60, details=actor.text)
 
-    # Emergency stop: an obstacle 0.27 m ahead (inside the e-stop distance, 0.3 m, outside a
-    # bump, 0.226 m) -> no forward speed, turning still allowed.
+    # Emergency stop: an obstacle 0.21 m ahead of the centre, 3 cm from the base's front
+    # (inside the e-stop's 5 cm gap, not touching) -> no forward speed, and the robot turns
+    # in place (the PID heads straight for the goal: the e-stop picks the turn).
     ranges = np.full(360, 3.0)
-    ranges[175:186] = 0.27
+    ranges[175:186] = 0.21
     robot.ranges = ranges
     time.sleep(0.5)
     t0 = time.monotonic()
     time.sleep(1.0)
     cmds = robot.commands_since(t0)
-    assert cmds and all(v == 0.0 for _, v, _ in cmds), cmds
+    assert cmds and all(v == 0.0 and abs(w) >= 0.5 * math.pi / 3 - 1e-6 for _, v, w in cmds), cmds
     robot.ranges = np.full(360, 3.0)
     wait_until("driving again", lambda: moving(robot.commands_since(time.monotonic() - 0.3)), 10)
 
@@ -478,14 +479,18 @@ def depth_policy_file(path: Path) -> Path:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("encoding", ["32FC1", "16UC1"])
+@pytest.mark.parametrize(
+    ("encoding", "camera"),
+    [("32FC1", ["--camera-fov-deg", "70", "--camera-size", "160x120"]), ("16UC1", [])],
+    ids=["32FC1-wider-camera", "16UC1"],
+)
 def test_depth_policy_drives_robot_sim_gazebo_and_a_laser_robot_is_refused(
-    router, procs, tmp_path, encoding
+    router, procs, tmp_path, encoding, camera
 ):
     endpoint, session = router
     policy = str(depth_policy_file(tmp_path / "depth.safetensors"))
     sim = procs("sim", "robot-sim", "--connect", endpoint, "--world", "gazebo",
-                "--depth-encoding", encoding, "--goals", "1", "--seed", "2")  # fmt: skip
+                "--depth-encoding", encoding, "--goals", "1", "--seed", "2", *camera)  # fmt: skip
     cmds = bus.Inbox.subscribe(session, keys.ROS_CMD_VEL, capacity=4096)
     try:
         actor = procs("actor", *actor_args(endpoint, "--policy", policy, *LENIENT))
@@ -499,6 +504,9 @@ def test_depth_policy_drives_robot_sim_gazebo_and_a_laser_robot_is_refused(
         )
         assert "listening on camera/depth/image_raw (Image)" in actor.text()
         assert "episode start" in actor.text()  # a goal, fresh images and odometry: driving
+        # The camera's intrinsics from camera_info: a wider camera is cropped to the policy's.
+        seen_as = "sees 70.0° x 55.4°" if camera else "sees 58.0° x 45.1°"
+        assert f"depth camera {'160x120' if camera else '80x60'} {seen_as}" in actor.text()
         assert all(0.05 <= v.v <= 0.5 and abs(v.w) <= math.pi / 3 for v in seen if v.v > 0)
         actor.p.send_signal(signal.SIGINT)
         assert actor.wait(30) == 0
@@ -514,6 +522,47 @@ def test_depth_policy_drives_robot_sim_gazebo_and_a_laser_robot_is_refused(
     assert (
         "sensor mismatch: the policy needs a depth sensor on camera/depth/image_raw" in wrong.text()
     )
+
+
+def test_a_depth_camera_narrower_than_the_policys_is_refused_naming_both(router, procs, tmp_path):
+    endpoint, _session = router
+    policy = str(depth_policy_file(tmp_path / "depth.safetensors"))
+    procs("sim", "robot-sim", "--connect", endpoint, "--world", "gazebo", "--goals", "1",
+          "--camera-fov-deg", "50", "--camera-size", "320x240")  # fmt: skip
+    actor = procs("actor", *actor_args(endpoint, "--policy", policy))
+    assert actor.wait(60) == 1, actor.text()[-3000:]
+    assert "sees 50.0° x 38.6°, narrower than the policy's 58.0° x 45.1°" in actor.text()
+
+
+# Made by the project's own training in the stage world (100k env steps, seed 0, the
+# defaults; its evaluation: 1.00 of 100 goals, no crash):
+#   sguide train --steps 100000 --out DIR --set viz.sink=off   # then DIR/policy_best.safetensors
+STAGE_POLICY = DATA / "robot_stage_policy.safetensors"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not STAGE_POLICY.is_file(), reason="the shipped stage policy is missing")
+@pytest.mark.parametrize(
+    ("mount", "seed"),
+    [("0.1,0.0,3.14159", "3"), ("0.1,-0.03,3.14159,3.14159", "4")],
+    ids=["turned-round-10cm-ahead", "upside-down"],
+)
+def test_a_stage_policy_drives_a_mounted_robot_end_to_end(router, procs, mount, seed):
+    """robot-sim's laser turned round 10 cm ahead of the centre (or hanging upside down),
+    its tf_static saying so: the stage policy reaches at least 4 of 5 goals (each from the
+    start, as its evaluation), touching nothing."""
+    endpoint, _ = router
+    sim = procs("sim", "robot-sim", "--connect", endpoint, "--world", "stage", "--goals", "5",
+                "--seed", seed, "--eval-goals", "--goal-timeout", "42", "--exit-when-done",
+                f"--laser-mount={mount}")  # fmt: skip
+    actor = procs("actor", *actor_args(endpoint, "--policy", str(STAGE_POLICY), *LENIENT))
+    assert sim.wait(300) == 0, actor.text()[-3000:]
+    summary = sim.last_json()
+    actor.p.send_signal(signal.SIGTERM)
+    assert actor.wait(30) == 0
+    assert "laser mount from tf_static (base_link -> laser): x +0.100 m" in actor.text()
+    assert summary["reached"] >= 4 and summary["bumps"] == 0, (summary, actor.text()[-3000:])
+    assert summary["standstills"] == 0 and actor.last_json()["contacts"] == 0
 
 
 def test_a_robot_told_to_reward_the_geodesic_distance_says_it_has_no_map(router, procs):

@@ -439,8 +439,9 @@ def test_nearness_caps_speed_then_turns_in_place_and_ends_nothing(router, clutte
 
 
 def test_a_bumper_press_ends_the_episode_and_the_same_goal_again_starts_the_next(
-    router, clutter_robot
-):  # noqa: F811
+    router,  # noqa: F811
+    clutter_robot,
+):
     robot = clutter_robot
     source = source_for(router[1], ros_bumper_topic=keys.ROS_BUMPER)
     try:
