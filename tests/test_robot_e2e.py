@@ -670,8 +670,9 @@ def test_a_wrong_type_is_fatal_before_the_first_episode_only(router):
                    refresh=inputs.pump)  # fmt: skip
         inputs.check_setup(time.monotonic())  # no error: driving
         counts = {t: s.dropped for t, s in inputs.by_topic().items()}
+        # every topic it subscribes to (the bumper only when actor.ros_bumper_topic names it)
         assert counts == {t: 2 * (t == keys.ROS_DEPTH_IMAGE) for t in keys.ROS_TOPICS
-                          if t != keys.ROS_CMD_VEL}  # fmt: skip
+                          if t not in (keys.ROS_CMD_VEL, keys.ROS_BUMPER)}  # fmt: skip
         assert ros_rejected_stat(keys.ROS_DEPTH_IMAGE) == "ros_rejected.camera_depth_image_raw"
     finally:
         inputs.close()

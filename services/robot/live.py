@@ -4,7 +4,8 @@ The robot is one more actor of training run R: the actor service (services/actor
 the same code as a sim actor: weights from the learner, transitions and switch episodes to the
 replay and the learner, stats and liveliness under ``sg/R/…/actor/I``) with a `Ros2Source`
 as its observation source. The switch is on (guided exploration on the real robot), the
-reward is Eq. 1 from odometry, and an episode ends on reach, time-out or bump; then the robot
+reward is Eq. 1 from odometry, and an episode ends on reach, time-out or bump (a range
+within the radius + actor.ros_bump_margin_m, from the scan in the base frame); then the robot
 stops and waits for the next ``goal_pose`` (a person resets it). Until the learner's weights
 arrive it acts with the policy file's. The replay does not pace it (actor.throttle off: a
 robot cannot wait in the middle of a drive); a stall of its loop stops the robot

@@ -4,8 +4,10 @@ A Zenoh router in this process (127.0.0.1, a free port), `sguide robot-sim` (ope
 a 360-beam scan at 10 Hz, odom at 25 Hz, goal after goal) and `sguide actor --robot ros2
 --controller pid` as processes; or `--policy FILE`: that policy drives (its network's
 forward pass in the loop), and with `--plan` robot-sim publishes a plan once a second for a
-policy trained with sim.goal_observation = path (the plan's goal vector in the loop too).
-Measured:
+policy trained with sim.goal_observation = path (the plan's goal vector in the loop too);
+``--laser-mount X,Y,YAW[,ROLL]``: robot-sim's laser sits there and says so on tf_static, so
+the actor turns every scan into the base frame (services/robot/frames.py, common/mount.py)
+before it resamples it. Measured:
 
 - latency inside the actor: a scan taken from the session → the cmd_vel it led to sent
   (p50 / p99, ms; the actor's own figures, in its final JSON line);
@@ -55,6 +57,7 @@ def main(argv: list[str]) -> int:
         prog="sguide bench robot",
         description=__doc__.split("\n\n")[0],
         epilog='Last line: {"latency_p50_ms", "latency_p99_ms", "wire_p50_ms", "wire_p99_ms", '
+        '"laser_mount", '
         '"command_rate_hz", "commands", "seconds", "goal_p99_ms", "goal_rate_hz", '
         '"p99_to_goal", "rate_to_goal"}',
     )
@@ -62,6 +65,12 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--world", help="robot-sim's world (default: an open 5 x 5 m room)")
     ap.add_argument("--policy", type=Path, help="a policy file drives (default: PID)")
     ap.add_argument("--plan", action="store_true", help="robot-sim publishes plans (path policies)")
+    ap.add_argument(
+        "--laser-mount",
+        default="0,0,0",
+        metavar="X,Y,YAW[,ROLL]",
+        help="robot-sim's laser mount (m, m, rad[, pi: upside down]), on its tf_static",
+    )
     args = ap.parse_args(argv)
     if args.seconds <= 0:
         ap.error("--seconds must be > 0")
@@ -83,6 +92,7 @@ def main(argv: list[str]) -> int:
         cmd_in = bus.Inbox.subscribe(router, "cmd_vel", capacity=4096)
         sim_cmd = [sguide, "robot-sim", "--connect", endpoint, "--world", world]
         sim_cmd += ["--goals", "100", "--goal-timeout", "30", *(["--plan"] if args.plan else [])]
+        sim_cmd += [f"--laser-mount={args.laser_mount}"]
         actor_cmd = [sguide, "actor", "--robot", "ros2", "--connect", endpoint]
         if args.policy is None:
             actor_cmd += ["--controller", "pid", "--world", world]
@@ -136,6 +146,7 @@ def main(argv: list[str]) -> int:
         "command_rate_hz": round(rate, 3),
         "commands": len(cmds),
         "seconds": round(seconds, 1),
+        "laser_mount": args.laser_mount,
         "goal_p99_ms": GOAL_P99_MS,
         "goal_rate_hz": GOAL_RATE_HZ,
         "p99_to_goal": round(actor["latency_p99_ms"] / GOAL_P99_MS, 3),
