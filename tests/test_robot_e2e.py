@@ -563,6 +563,8 @@ def test_a_stage_policy_drives_a_mounted_robot_end_to_end(router, procs, mount, 
     assert "laser mount from tf_static (base_link -> laser): x +0.100 m" in actor.text()
     assert summary["reached"] >= 4 and summary["bumps"] == 0, (summary, actor.text()[-3000:])
     assert summary["standstills"] == 0 and actor.last_json()["contacts"] == 0
+    # stopped by SIGTERM while it waited for a next goal: its closing line counts the episodes
+    assert actor.last_json()["episodes"] >= 4 and actor.last_json()["reached"] >= 4
 
 
 def test_a_robot_told_to_reward_the_geodesic_distance_says_it_has_no_map(router, procs):
