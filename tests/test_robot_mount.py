@@ -504,3 +504,93 @@ def test_bad_transforms_keep_the_robot_stopped_a_frame_change_stops_it(router, c
         assert cmds and cmds[-1][1:] == (0.0, 0.0), cmds[-3:]
     finally:
         source.close()
+
+
+# ----------------------------------------------------------------------------- late joiners
+
+
+@pytest.mark.parametrize("key_format", ["bridge", "rmw-zenoh"])
+def test_tf_static_published_before_the_actor_subscribes_reaches_it(router, key_format):  # noqa: F811
+    """A TRANSIENT_LOCAL topic: robot-sim's AdvancedPublisher cache (what zenoh-bridge-ros2dds
+    1.5.1 on and rmw_zenoh keep), and an older bridge's PublicationCache queryable on
+    <key>/@ros2_pub_cache/<zid> (here a queryable answering as it did): both reach a
+    subscriber that comes later, under the namespace."""
+    _endpoint, session = router
+    robot = RosLink(session, LinkConfig(key_format, "bot1", 0, "robot"), LOG)
+    actor = RosLink(session, LinkConfig(key_format, "bot1", 0, "actor"), LOG)
+    pub = robot.publisher(keys.ROS_TF_STATIC, r.TF_MESSAGE)
+    pub.put(r.encode_transforms(1.0, [tf("base_link", "laser", (0.1, 0, 0.2), q_yaw(math.pi))]))
+    time.sleep(0.3)
+    sub = actor.subscriber(keys.ROS_TF_STATIC, r.TF_MESSAGE)
+    got: list = []
+    try:
+        wait_until(
+            "the cached tf_static", lambda: got, 20, refresh=lambda: got.extend(sub.poll_all())
+        )
+        assert got[0].valid[0].child == "laser"
+    finally:
+        sub.close()
+        pub.close()
+    if key_format == "bridge":  # an older bridge: a PublicationCache queryable
+        old = session.declare_queryable(
+            f"bot1/tf_static/{keys.BRIDGE_PUB_CACHE}/abc", zenoh.handlers.FifoChannel(8)
+        )
+        sub = actor.subscriber(keys.ROS_TF_STATIC, r.TF_MESSAGE)
+        try:
+            query = None
+
+            def answered() -> bool:
+                nonlocal query
+                query = query or old.try_recv()
+                return query is not None
+
+            wait_until("the subscriber's query", answered, 20)
+            payload = r.encode_transforms(1.0, [tf("base_footprint", "laser", (0.2, 0, 0))])
+            query.reply("bot1/tf_static", payload)
+            query.drop()
+            got = []
+            wait_until("the old cache's reply", lambda: got, 20,
+                       refresh=lambda: got.extend(sub.poll_all()))  # fmt: skip
+            assert got[0].valid[0].parent == "base_footprint"
+        finally:
+            sub.close()
+            old.undeclare()
+    robot.close()
+    actor.close()
+
+
+def test_a_camera_info_with_zero_focal_length_keeps_the_depth_robot_stopped(router):  # noqa: F811
+    from sguide.services.robot.inputs import RobotInputs
+
+    _endpoint, session = router
+    depth = ObsLayout("depth", 1, fov_deg=58.0, max_range=5.0, height=60, width=80)
+    link = RosLink(session, LinkConfig("bridge", "", 0, "actor"), LOG)
+    inputs = RobotInputs(link, depth, 1.5, LOG, frames_wait_s=0.0)
+    robot = RosLink(session, LinkConfig("bridge", "", 0, "robot"), LOG)
+    info_pub = robot.publisher(keys.ROS_CAMERA_INFO, r.CAMERA_INFO)
+    image_pub = robot.publisher(keys.ROS_DEPTH_IMAGE, r.IMAGE)
+    image = r.encode_image(0.0, "camera", np.full((60, 80), 2.0, dtype=np.float32), "32FC1")
+    f = 40 / math.tan(math.radians(29))
+    try:
+
+        def send(fx: float) -> None:
+            info_pub.put(r.encode_camera_info(0.0, "camera_depth", 80, 60, fx, fx, 39.5, 29.5))
+            image_pub.put(image)
+            inputs.pump()
+
+        wait_until("the bad camera_info counted", lambda: inputs.camera_sub.dropped > 0, 20,
+                   refresh=lambda: send(0.0))  # fmt: skip
+        send(0.0)
+        assert not inputs.frame_ok and inputs.view is None
+        assert (
+            "'camera_depth'" in inputs.camera_problem()
+            and "focal length" in inputs.camera_problem()
+        )
+        wait_until("a good one", lambda: inputs.frame_ok, 20, refresh=lambda: send(f))
+        assert inputs.view is not None and inputs.camera_problem() is None
+    finally:
+        info_pub.close()
+        image_pub.close()
+        robot.close()
+        inputs.close()
+        link.close()
