@@ -123,7 +123,13 @@ def base_within(scene: Scene, margin: float) -> bool:
     """True when the robot's base cylinder is within `margin` m of an obstacle (0: touching).
     The base alone: wheels and casters lie within its footprint, below it, so any box rising
     above the 15 mm ground clearance comes near the base first."""
-    return any(pt[8] <= margin for pt in closest_points(scene, margin, robot_link=-1))
+    return base_clearance(scene, margin) <= margin
+
+
+def base_clearance(scene: Scene, up_to: float) -> float:
+    """The gap between the robot's base cylinder and the nearest obstacle, m (<= 0: in
+    contact), or inf when none is within `up_to`."""
+    return min((pt[8] for pt in closest_points(scene, up_to, robot_link=-1)), default=math.inf)
 
 
 class WheelDrive:

@@ -15,13 +15,15 @@ import math
 import numpy as np
 import pybullet as p
 
+from sguide.common.mount import LaserMount
 from sguide.common.obs import ObsLayout
 from sguide.common.sim.raycast import cast, nearest_per_beam, world_segments
 from sguide.common.sim.world import World
 
 
 class Laser:
-    """A planar scanner at `height` above the floor, centred on the robot base.
+    """A planar scanner at `height` above the floor, centred on the robot base (or where
+    `mount` puts it: `sguide robot-sim --laser-mount`, common/mount.py).
 
     Each beam is the nearest return of `rays` rays spread over its sector
     (`ObsLayout.beam_sectors`), as the robot path reduces a real scan's samples, so an
@@ -31,7 +33,14 @@ class Laser:
     scanner sits above the base's top, so no ray can hit the robot itself.
     """
 
-    def __init__(self, world: World, layout: ObsLayout, height: float, rays: int = 1) -> None:
+    def __init__(
+        self,
+        world: World,
+        layout: ObsLayout,
+        height: float,
+        rays: int = 1,
+        mount: LaserMount | None = None,
+    ) -> None:
         if rays < 1:
             raise ValueError(f"rays per beam = {rays}: must be >= 1")
         self.beams, self.rays = layout.beams, rays
@@ -40,8 +49,12 @@ class Laser:
         # Every ray lies in its own beam's sector: the rule the robot path reduces by.
         expected = np.repeat(np.arange(self.beams), rays)
         assert np.array_equal(layout.beam_sectors(angles), expected), "rays outside sectors"
-        self.first = float(angles[0])
-        self.step = float(angles[1] - angles[0]) if len(angles) > 1 else 1.0
+        self.mount = mount or LaserMount()
+        directions = self.mount.ray_angles(angles)  # in the base frame, evenly spaced
+        # An upside-down laser sweeps the other way: cast from its last ray, read reversed.
+        self.reversed = len(directions) > 1 and directions[1] < directions[0]
+        self.first = float(directions[-1] if self.reversed else directions[0])
+        self.step = float(abs(directions[1] - directions[0])) if len(directions) > 1 else 1.0
         self.segments = world_segments(world, height)
         self._hits = np.empty(len(angles))
 
@@ -49,9 +62,12 @@ class Laser:
         """Hit fraction of each beam in [0, 1] (1 = nothing within range); range = f·max_range:
         the nearest of its rays, from the base at `pose` (x, y, yaw)."""
         x, y, yaw = pose
-        cast(self.segments, x, y, yaw + self.first, self.step, self.max_range, self._hits)
+        c, s = math.cos(yaw), math.sin(yaw)
+        ox, oy = x + c * self.mount.x - s * self.mount.y, y + s * self.mount.x + c * self.mount.y
+        cast(self.segments, ox, oy, yaw + self.first, self.step, self.max_range, self._hits)
+        hits = self._hits[::-1] if self.reversed else self._hits
         beams = np.empty(self.beams)
-        nearest_per_beam(self._hits, self.rays, beams)
+        nearest_per_beam(np.ascontiguousarray(hits), self.rays, beams)
         return beams
 
 
