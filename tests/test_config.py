@@ -249,6 +249,7 @@ FIELD_CHECKS = [
     ("sim.progress_gamma", "1.5", re.escape("must be in [0.0, 1.0]")),
     ("sim.train_crash_margin", "-0.05", re.escape("must be in [0.0, 1.0)")),
     ("sim.train_margin_per_speed", "3", re.escape("must be in [0.0, 2.0]")),
+    ("up.stuck_s", "-1", "must be >= 0"),
     ("sim.trail", "-1", re.escape("must be in [0, 32]")),
     ("sim.trail_every", "0", "must be > 0"),
     ("sim.laser_scale", "sqrt", "must be one of linear, log"),
