@@ -37,6 +37,8 @@ SGUIDE = str(Path(__file__).resolve().parents[1] / ".venv" / "bin" / "sguide")
 # Loaded CI machines hold a process off the CPU for a while: the end-to-end drives use a
 # lenient watchdog; the watchdog test uses the default 0.3 s.
 LENIENT = ["--set", "actor.ros_watchdog_s=1.5"]
+# Where POLICY's experience differs from today's defaults (its fingerprint's fields).
+POLICY_EXPERIENCE = ["--set", "sim.laser_rays=1", "--set", "sim.laser_scale=linear"]
 
 
 @pytest.fixture
@@ -416,7 +418,9 @@ def test_live_robot_joins_a_training_run(tmp_path, procs):
     `sguide status` counts them per source), its switch episodes the learner, its stats say
     robot."""
     stack = Stack(tmp_path, free_port())
-    sets = small_stack_sets(50, 1.0, 100.0)
+    # The stack's experience is the policy file's (made before the sector laser and the log
+    # scale): the robot's chunks and the learner's weights are refused otherwise.
+    sets = small_stack_sets(50, 1.0, 100.0) + POLICY_EXPERIENCE
     try:
         stack.start_router()
         stack.start_service("replay", "replay", *sets)

@@ -148,12 +148,16 @@ class UpRun:
         pid = self.kill(name, signal.SIGSTOP)
         if not pid:
             return None
-        self.wait_running(name, pid, timeout=self.stuck_s + STOP_GRACE_S)
-        state, now_pid = self.programs().get(name, ("", 0))
-        if state == "RUNNING" and now_pid != pid:
-            took = time.monotonic() - stopped_at
-            self.stop_restart_s.append(round(took, 1))
-            return took
+        # Not wait_running: right after sguide up's SIGKILL supervisord shows the program
+        # EXITED for a moment before it starts it again; only a new process counts here.
+        deadline = stopped_at + self.stuck_s + STOP_GRACE_S
+        while self.running() and time.monotonic() < deadline:
+            state, now_pid = self.programs().get(name, ("", 0))
+            if state == "RUNNING" and now_pid not in (0, pid):
+                took = time.monotonic() - stopped_at
+                self.stop_restart_s.append(round(took, 1))
+                return took
+            time.sleep(0.1)
         self.stop_restart_s.append(None)
         try:
             os.kill(pid, signal.SIGCONT)
