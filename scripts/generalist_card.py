@@ -1,7 +1,7 @@
 """Package a trained policy as a shipped policy of sguide, with its model card.
 
     python scripts/generalist_card.py RUN_DIR RESULTS_DIR --command "sguide train ..." \\
-        --train-wall-s 2400 --notes NOTES.md [--name generalist]
+        --train-wall-s 2400 --notes NOTES.md [--name generalist] [--commit SHA]
 
 Copies RUN_DIR/policy.safetensors to common/policies/<name>.safetensors and writes the model
 card common/policies/<name>.md: the prose of NOTES.md (what it is for, how it fails), its
@@ -81,14 +81,18 @@ def main() -> None:
     ap.add_argument("--train-wall-s", type=float, required=True)
     ap.add_argument("--notes", type=Path, required=True)
     ap.add_argument("--name", default="generalist")
+    ap.add_argument("--commit", help="the commit the run trained at (default: HEAD now)")
     args = ap.parse_args()
     target = POLICIES_DIR / f"{args.name}.safetensors"
     shutil.copyfile(args.run / "policy.safetensors", target)
     _, cfg = load_policy_file(target)
     lay = layout_for(cfg.sim, resolve_world(cfg.sim.world))
-    commit = subprocess.run(
-        ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-    ).stdout.strip()
+    commit = (
+        args.commit
+        or subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+        ).stdout.strip()
+    )
     lines = [
         f"name = {toml_value(args.name)}",
         f"file = {toml_value(target.name)}",

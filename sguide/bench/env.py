@@ -1,12 +1,12 @@
 """`sguide bench env`: simulator env steps per second beside its pybullet floor.
 
-Three cases, one core each (pybullet DIRECT is single-threaded; rays use numThreads=1):
+Three cases, one core each (pybullet DIRECT and the compiled raycaster are single-threaded):
 - stage: laser world, kinematic motion, the default sector laser (sim.laser_rays per beam);
 - stage_one_ray: the same with one ray per beam (the paper's laser), the sector laser's cost;
 - gazebo: depth world, wheels motion.
 The env runs random (uniform, pre-drawn) actions, resets included as they happen. The floor
 replays the very same pybullet calls, in a separate client of the same world, with no env
-logic around them: per step the base reset + closest-points query + ray batch (stage), or the
+logic around them: per step the base reset + closest-points query + the scan's rays (stage), or the
 substeps of motor command + physics step + contact query, the pose read and the camera render
 (gazebo); the reset calls wherever the env reset. Poses and wheel targets are precomputed from
 an untimed identical run, so only the calls are timed. ratio_to_floor = floor ÷ env steps/s.
