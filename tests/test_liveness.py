@@ -223,9 +223,15 @@ def test_heartbeats_go_on_while_the_loop_is_stuck_and_say_for_how_long(
             b = watch.beats[("learner", "0")].message
             assert b.pid == os.getpid() and b.fingerprint == experience.fingerprint
             assert b.running and b.every_s == 0.2
-            wait_until("the still loop flagged", lambda: state() == "stuck", 30, watch.update)
-            seq = watch.beats[("learner", "0")].message.seq
-            assert seq >= 3  # heartbeats kept coming
+
+            # Stuck, not silent: heartbeats keep coming while the loop stands still (on a
+            # loaded machine "stuck" may show before the third one arrives: wait for both).
+            def stuck_and_beating() -> bool:
+                b = watch.beats.get(("learner", "0"))
+                return state() == "stuck" and b is not None and b.message.seq >= 3
+
+            wait_until("the still loop flagged as it beats", stuck_and_beating, 30, watch.update)
+            assert watch.beats[("learner", "0")].message.loop_age_s > 0.2  # the beat says so
             presence.tick(dict)
             wait_until("ok again after a tick", lambda: state() == "ok", 30, watch.update)
             # Bad heartbeats: an unknown role; a role on another's key.
