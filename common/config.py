@@ -235,12 +235,13 @@ class SimConfig:
     )
     laser_range: float = _f(5.6, "Laser maximum range, m.", check=positive)
     laser_rays: int = _f(
-        6,
+        1,
         "Rays cast per laser beam, spread over the beam's sector; the beam reads the nearest "
         "return, as the robot path reduces a real scan's samples (common/obs.py "
-        "beam_sectors). 1: one ray at the beam's angle (the paper's; --preset paper), which "
-        "misses a post narrower than the beam spacing. A policy file or checkpoint written "
-        "before this field reads as 1.",
+        "beam_sectors). 1: one ray at the beam's angle (the paper's), which misses a post "
+        "narrower than the beam spacing; 6 by default with sim.world = random, where posts "
+        "and legs are what clutter is made of (RANDOM_WORLD_DEFAULTS). A policy file or "
+        "checkpoint written before this field reads as 1.",
         check=in_range(1, 64),
     )
     laser_scale: str = _f(
@@ -1112,18 +1113,22 @@ def preset_overrides(name: str | None) -> list[str]:
 # wins back what the longer horizon cost in crashes at corners (RESULTS.md, "A longer
 # horizon with a clearance margin"). In fields of small obstacles the crashes left were
 # side-swipes at full speed: a margin that grows by 0.2 s x the forward speed halved them
-# without making the robot timid in open rooms (RESULTS.md, "Clutter").
+# without making the robot timid in open rooms (RESULTS.md, "Clutter"). Six rays per beam
+# see the posts and legs between the beams, as a real scan's nearest-per-sector does; on the
+# named worlds one ray stays the default: on stage six rays left 1 of 8 seeds standing still
+# for good (RESULTS.md, "Stage with the sector laser").
 RANDOM_WORLD_DEFAULTS: dict[str, Any] = {
     "ddpg.hidden": 256,
     "ddpg.gamma": 0.995,
     "sim.train_crash_margin": 0.05,
     "sim.train_margin_per_speed": 0.2,
+    "sim.laser_rays": 6,
 }
 
 # What a config saved before a field existed meant by leaving it out, where that differs
-# from the field's default now: a policy file or checkpoint from before `sim.laser_scale`
-# was trained on the linear scale, the only one there was; one from before
-# `sim.laser_rays` on one ray per beam.
+# from the field's default now (on its world: RANDOM_WORLD_DEFAULTS included): a policy
+# file or checkpoint from before `sim.laser_scale` was trained on the linear scale, the only
+# one there was; one from before `sim.laser_rays` on one ray per beam.
 MEANT_BEFORE_THE_FIELD: dict[str, Any] = {"sim.laser_scale": "linear", "sim.laser_rays": 1}
 
 

@@ -33,8 +33,8 @@ def test_each_heuristic_alone_reaches_some_goals_crashes_on_others_and_scores_be
     controller,
 ):
     """The paper: PID and OA alone each score below 0 total reward on average, with the
-    paper's laser (one ray per beam, as --preset paper; the default sector laser sees the
-    bars' corners between the beams, and OA alone then crashes less: below)."""
+    paper's laser (one ray per beam, the default on named worlds; the sector laser of random
+    worlds sees the bars' corners between the beams, and OA alone then crashes less: below)."""
     result, r = _eval(
         "--controller", controller, "--world", "stage", "--episodes", "60", "--seed", "3",
         "--set", "sim.laser_rays=1",
@@ -56,7 +56,10 @@ def test_oa_alone_crashes_less_with_the_sector_laser():
         "--controller", "oa", "--world", "stage", "--episodes", "60", "--seed", "3",
         "--set", "sim.laser_rays=1",
     )  # fmt: skip
-    sector, _ = _eval("--controller", "oa", "--world", "stage", "--episodes", "60", "--seed", "3")
+    sector, _ = _eval(
+        "--controller", "oa", "--world", "stage", "--episodes", "60", "--seed", "3",
+        "--set", "sim.laser_rays=6",
+    )  # fmt: skip
     assert sector["crash_rate"] < one_ray["crash_rate"]
 
 

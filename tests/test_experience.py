@@ -15,6 +15,7 @@ from sguide.common.config import (
     _field,
     apply_overrides,
     check_value,
+    load_config,
     to_dict,
 )
 from sguide.common.experience import (
@@ -121,13 +122,13 @@ def test_a_saved_config_reads_as_it_meant() -> None:
     cfg = Config()
     cfg.ddpg.n_step = 1
     assert Experience.saved(json.loads(json.dumps(to_dict(cfg)))) == Experience.of(cfg)
-    # A file from before sim.laser_scale was trained on the linear scale (and one ray).
-    sections = to_dict(Config())
+    # A file from before sim.laser_scale was trained on the linear scale (and one ray), even
+    # on random worlds, where six rays are the default now.
+    now = load_config(None, ["sim.world=random"])
+    sections = to_dict(now)
     del sections["sim"]["laser_scale"], sections["sim"]["laser_rays"]
     old = Experience.saved(sections)
-    assert set(
-        d.split(" ")[0] for d in differences(Experience.of(Config()).values, old.values)
-    ) == {
+    assert set(d.split(" ")[0] for d in differences(Experience.of(now).values, old.values)) == {
         "sim.laser_scale",
         "sim.laser_rays",
     }

@@ -65,12 +65,12 @@ def _ray_to_box(x0: float, y0: float, heading: float) -> float:
     "start, yaw", [((0.0, 0.0), 0.0), ((0.0, -3.0), math.pi / 2), ((4.0, 0.5), math.pi - 0.2)]
 )
 def test_laser_reads_known_distances(world_file, start, yaw):
-    env = _env(world_file("laser"))
+    env = _env(world_file("laser"), laser_rays=6)
     try:
         obs, info = env.reset(options={"start": start, "yaw": yaw, "goal": GOAL_FAR})
         ranges = info["ranges"]
         rays = env.config.laser_rays
-        assert rays > 1  # the default: several rays per beam, the nearest kept
+        assert rays > 1  # random worlds' sector laser: several rays per beam, the nearest kept
         sectors = env.layout.sector_ray_angles(rays).reshape(40, rays)
         assert ranges.shape == (40,)
         hit = 0
@@ -439,7 +439,7 @@ def test_the_laser_casts_what_pybullet_sees_in_the_same_scene():
     agree = grazes = 0
     for seed, kind in ((0, "field"), (1, "rooms"), (2, "field-rooms"), (3, "boxes")):
         w = generate_world(seed, GenParams(kinds=(kind,))).world
-        env = TurtlebotEnv(world=w, config=SimConfig(realism="off"))
+        env = TurtlebotEnv(world=w, config=SimConfig(realism="off", laser_rays=6))
         client = p.connect(p.DIRECT)
         try:
             build_scene(client, w)  # the same world, a client of its own

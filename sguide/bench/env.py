@@ -1,7 +1,8 @@
 """`sguide bench env`: simulator env steps per second beside its pybullet floor.
 
 Three cases, one core each (pybullet DIRECT and the compiled raycaster are single-threaded):
-- stage: laser world, kinematic motion, the default sector laser (sim.laser_rays per beam);
+- stage: laser world, kinematic motion, the sector laser of random worlds (their default
+  sim.laser_rays per beam: RANDOM_WORLD_DEFAULTS);
 - stage_one_ray: the same with one ray per beam (the paper's laser), the sector laser's cost;
 - gazebo: depth world, wheels motion.
 The env runs random (uniform, pre-drawn) actions, resets included as they happen. The floor
@@ -23,7 +24,7 @@ import time
 import numpy as np
 import pybullet as p
 
-from sguide.common.config import SimConfig
+from sguide.common.config import RANDOM_WORLD_DEFAULTS, SimConfig
 from sguide.common.sim import TurtlebotEnv
 from sguide.common.sim.motion import WHEEL_MAX_TORQUE
 from sguide.common.sim.scene import (
@@ -225,7 +226,8 @@ def main(argv: list[str]) -> int:
     gazebo_steps = args.gazebo_steps if args.gazebo_steps is not None else max(1, args.steps // 5)
     if args.steps < 1 or gazebo_steps < 1 or args.repeats < 1:
         parser.error("--steps, --gazebo-steps and --repeats must be >= 1")
-    default, one_ray = SimConfig(), SimConfig(laser_rays=1)
+    default = SimConfig(laser_rays=RANDOM_WORLD_DEFAULTS["sim.laser_rays"])
+    one_ray = SimConfig(laser_rays=1)
     stage = bench_case("stage", "stage", _floor_stage, args.steps, args.repeats, args.seed, default)
     # The same world with one ray per beam (the paper's laser): what the sector laser costs.
     single = bench_case(
