@@ -1,4 +1,4 @@
-"""The network architecture, in one place, without torch (DESIGN.md §3).
+"""The network architecture, in one place, without torch.
 
 Read by the torch networks (common/nets.py), the actor's numpy inference
 (common/policy.py) and the learner's fused engine (services/learner/fused.py), so the

@@ -1,6 +1,6 @@
 """Configuration: one dataclass per service plus shared run settings.
 
-Every constant of the method (DESIGN.md §3) is a field here, never a literal in code.
+Every constant of the method is a field here, never a literal in code.
 A run is configured by an optional TOML file (``--config run.toml``) whose tables are
 named after the dataclasses' section names below, then by CLI overrides
 (``--set section.field=value``, or the sub-command's own flags).

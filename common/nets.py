@@ -1,4 +1,4 @@
-"""Actor, critic, switch, baseline and perception networks (torch), DESIGN.md §3.
+"""Actor, critic, switch, baseline and perception networks (torch).
 
 All heads read *features* of the flat observation (common/obs.py), produced by a
 perception front:

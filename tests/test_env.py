@@ -191,7 +191,7 @@ def test_layout_and_motion_follow_the_config():
 
 
 def _stage_bar_distance(x: float, y: float) -> float:
-    """Independent geometry: distance to the four stage bars and the walls of DESIGN.md §3."""
+    """Independent geometry: distance to the four stage bars and the walls of the stage world."""
     bars = [
         (-0.5, 0.5, 1.0, 1.5),
         (-0.5, 0.5, -1.5, -1.0),

@@ -310,7 +310,7 @@ def test_bench_faults_prints_its_books(tmp_path: Path) -> None:
     # Seed 3: the learner stopped, the router killed, an actor stopped.
     done = subprocess.run(
         [sys.executable, "-m", "sguide.cli", "bench", "faults", "--rounds", "3", "--seed", "3",
-         "--no-reference", "--steps", "6000", "--stuck-s", "10"],
+         "--no-reference", "--stuck-s", "10"],  # the default budget: enough for each round
         capture_output=True, text=True, timeout=600, cwd=tmp_path,
     )  # fmt: skip
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
@@ -319,7 +319,7 @@ def test_bench_faults_prints_its_books(tmp_path: Path) -> None:
     assert result["stops"] == {"replay": 0, "learner": 1, "actor": 1}
     assert len(result["stop_restart_s"]) == 2 and result["stop_restart_s_max"] <= 10 + 5
     assert result["stuck_restarts"] == 2 and result["restarts"] == 3, done.stdout[-3000:]
-    assert result["completed"] is True
+    assert result["rounds_done"] == 3 and result["completed"] is True
     assert result["transitions_lost"] == 0 and result["duplicates_stored"] == 0
 
 

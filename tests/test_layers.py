@@ -1,4 +1,4 @@
-"""The package's layers, read from its import graph (DESIGN.md §2).
+"""The package's layers, read from its import graph (README, "How it fits together").
 
 Every .py under common/, services/ and sguide/ is parsed with `ast`; every import in it
 counts (module level, inside functions, under `if TYPE_CHECKING:`), relative forms

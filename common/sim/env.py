@@ -1,4 +1,4 @@
-"""The Gymnasium navigation env: a Turtlebot 2 in a world file, reward of Eq. 1 (DESIGN.md §3)."""
+"""The Gymnasium navigation env: a Turtlebot 2 in a world file, reward of Eq. 1 (the paper)."""
 
 from __future__ import annotations
 

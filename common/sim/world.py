@@ -1,4 +1,4 @@
-"""World files: TOML descriptions of a walled arena with box obstacles (DESIGN.md §4).
+"""World files: TOML descriptions of a walled arena with box obstacles (README, "Worlds").
 
 ```toml
 name = "stage"

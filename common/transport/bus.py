@@ -1,6 +1,6 @@
 """Opening a Zenoh session from config, and the publish / subscribe / query helpers.
 
-Rules these helpers encode (DESIGN.md §7, eclipse-zenoh 1.10.2):
+Rules these helpers encode (eclipse-zenoh 1.10.2):
 - Always close sessions: ``with open_session(cfg) as s:`` (a callback subscriber or
   queryable left open at interpreter exit hangs the process).
 - No Python callbacks on hot paths: subscribers and queryables use a zenoh FifoChannel /

@@ -3,7 +3,7 @@
 `world_geometry(obj)` accepts this module's `WorldGeometry`, any object with `.arena_size`
 and `.boxes` (items with `.center`, `.size`, `.yaw`), or a world TOML table as parsed by
 tomllib (`{"arena": {"size": [w, h]}, "boxes": [{"center": .., "size": .., "yaw": ..}]}`,
-DESIGN.md §4). Anything else is a ValueError naming what is missing.
+README, "Worlds"). Anything else is a ValueError naming what is missing.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ OBSTACLE_COLOR = (90, 90, 90)
 GOAL_COLOR = (230, 180, 0)
 # Opaque light red: translucent lines render darker in the web viewer and read as crash red.
 LASER_COLOR = (255, 170, 170)
-ROBOT_RADIUS = 0.176  # Turtlebot 2 (DESIGN.md §3)
+ROBOT_RADIUS = 0.176  # Turtlebot 2
 GOAL_RADIUS = 0.3  # the default reach distance: a goal is drawn as this circle's outline
 GOAL_LINE_RADIUS = 0.015  # ... thin, and under the trajectories (Ellipses2D draw before lines)
 END_RADIUS = 0.12  # an episode's end marker

@@ -1,4 +1,4 @@
-"""Replay tables (DESIGN.md §3; Schaul et al. 2015, "Prioritized Experience Replay").
+"""Replay tables (Schaul et al. 2015, "Prioritized Experience Replay").
 
 Three tables behind the `common.interfaces.Table` protocol, chosen by `make_table`:
 

@@ -17,7 +17,8 @@ Last line, JSON: {"rounds", "kills": {"router", "replay", "learner", "actor"}, "
 {"replay", "learner", "actor"}, "stuck_s", "stop_restart_s" (each SIGSTOP to its new
 process running, s; null: not restarted), "stop_restart_s_max", "chunks_sent",
 "chunks_stored", "transitions_lost", "duplicates_stored", "restarts", "stuck_restarts",
-"learner_updates_lost", "completed", "wall_s", "reference_wall_s", "wall_ratio"}.
+"learner_updates_lost", "rounds_done", "completed", "wall_s", "reference_wall_s",
+"wall_ratio"}. "completed" needs every round done before the run reached its budget.
 """
 
 from __future__ import annotations
@@ -43,6 +44,10 @@ from sguide.services.up import connect_watch, program_name, rpc, socket_path
 PROGRAMS = ("router", "replay", "learner", "actor")
 HANGING = ("replay", "learner", "actor")  # what a round may SIGSTOP (the router has no loop)
 STUCK_S = 10.0  # up.stuck_s of the faulted stack (`--stuck-s`)
+# Env steps of budget per round: a SIGKILL round takes seconds, a SIGSTOP round waits
+# up.stuck_s and the restart (~17 s at stuck_s 10), at this stack's few hundred steps/s.
+STEPS_PER_KILL_ROUND = 1500
+STEPS_PER_STOP_ROUND = 12000
 STOP_GRACE_S = 30.0  # beyond stuck_s: a stopped service not restarted by then is a failure
 SMALL = [
     "--set", "replay.min_size=300",
@@ -75,6 +80,7 @@ class UpRun:
         stuck = ["--set", f"up.stuck_s={stuck_s:g}"] if stuck_s is not None else []
         self.log = folder / "up.log"
         self.conf = folder / "runs" / run_id / "supervisord.conf"
+        self.rounds_done = 0  # faults made before the run ended
         self.stop_restart_s: list[float | None] = []  # per SIGSTOP: until its new process
         self.port = free_port()
         self._watch: tuple | None = None  # (session, StackWatch) for the services' heartbeats
@@ -228,6 +234,7 @@ def run_with_kills(
             time.sleep(delay)
             if not run.running():
                 break
+            run.rounds_done += 1
             if name.startswith("stop:"):
                 took = run.hang(name.removeprefix("stop:"))
                 at = time.monotonic() - run.started
@@ -297,7 +304,10 @@ def main(argv: list[str]) -> int:
     p.add_argument("--seed", type=int, default=0, help="seed of which and when (default 0)")
     p.add_argument("--actors", type=int, default=2, help="actors (default 2)")
     p.add_argument(
-        "--steps", type=int, help="env-step budget (default 1500 per round, at least 6000)"
+        "--steps",
+        type=int,
+        help=f"env-step budget (default {STEPS_PER_KILL_ROUND} per SIGKILL round and "
+        f"{STEPS_PER_STOP_ROUND} per SIGSTOP round, at least 6000)",
     )
     p.add_argument(
         "--hangs",
@@ -325,9 +335,11 @@ def main(argv: list[str]) -> int:
             file=sys.stderr,
         )
         return 2
-    steps = args.steps or max(6000, 1500 * args.rounds)
     kills = plan(args.rounds, args.seed, args.actors, args.hangs)
     counts, stops = fault_counts(kills)
+    n_stops = sum(stops.values())
+    budget = STEPS_PER_KILL_ROUND * (args.rounds - n_stops) + STEPS_PER_STOP_ROUND * n_stops
+    steps = args.steps or max(6000, budget)
     print(
         f"faults: {args.rounds} rounds over {steps} env steps: SIGKILL {counts}, SIGSTOP "
         f"{stops} (up.stuck_s {args.stuck_s:g})",
@@ -345,7 +357,19 @@ def main(argv: list[str]) -> int:
         wall = time.monotonic() - run.started
         books = run.books()
         hangs_caught = None not in run.stop_restart_s
-        completed = rc == 0 and "every actor finished its share" in run.text() and hangs_caught
+        all_rounds = run.rounds_done == len(kills)
+        completed = (
+            rc == 0
+            and "every actor finished its share" in run.text()
+            and hangs_caught
+            and all_rounds
+        )
+        if not all_rounds:
+            print(
+                f"the run reached its {steps} env steps after {run.rounds_done} of {len(kills)} "
+                "rounds: give it more --steps",
+                flush=True,
+            )
         lost_updates = updates_lost(Path(tmp) / "faults" / "runs" / run.run_id)
     result = {
         "rounds": args.rounds,
@@ -363,6 +387,7 @@ def main(argv: list[str]) -> int:
         "restarts": books.get("restarts"),
         "stuck_restarts": books.get("stuck_restarts"),
         "learner_updates_lost": lost_updates,
+        "rounds_done": run.rounds_done,
         "completed": completed,
         "wall_s": round(wall, 1),
         "reference_wall_s": None if reference_s is None else round(reference_s, 1),
