@@ -154,16 +154,12 @@ class UpRun:
         pid = self.kill(name, signal.SIGSTOP)
         if not pid:
             return None
-        # Not wait_running: right after sguide up's SIGKILL supervisord shows the program
-        # EXITED for a moment before it starts it again; only a new process counts here.
-        deadline = stopped_at + self.stuck_s + STOP_GRACE_S
-        while self.running() and time.monotonic() < deadline:
-            state, now_pid = self.programs().get(name, ("", 0))
-            if state == "RUNNING" and now_pid not in (0, pid):
-                took = time.monotonic() - stopped_at
-                self.stop_restart_s.append(round(took, 1))
-                return took
-            time.sleep(0.1)
+        # Right after sguide up's SIGKILL supervisord shows the program EXITED for a moment
+        # before it starts it again: only a new process ends this wait.
+        if self.wait_running(name, pid, self.stuck_s + STOP_GRACE_S, exited_ends=False):
+            took = time.monotonic() - stopped_at
+            self.stop_restart_s.append(round(took, 1))
+            return took
         self.stop_restart_s.append(None)
         try:
             os.kill(pid, signal.SIGCONT)
@@ -182,15 +178,21 @@ class UpRun:
         supervisor.startProcess(name)
         return True
 
-    def wait_running(self, name: str, killed_pid: int, timeout: float = 60) -> None:
-        """Until supervisord runs `name` again in a new process (or it exited for good):
-        right after the kill it still reports the dead one as RUNNING."""
+    def wait_running(
+        self, name: str, killed_pid: int, timeout: float = 60, exited_ends: bool = True
+    ) -> bool:
+        """Until supervisord runs `name` again in a new process (or, with `exited_ends`, it
+        exited for good): right after the kill it still reports the dead one as RUNNING.
+        True once a new process runs."""
         deadline = time.monotonic() + timeout
         while self.running() and time.monotonic() < deadline:
             state, pid = self.programs().get(name, ("", 0))
-            if (state == "RUNNING" and pid != killed_pid) or state == "EXITED":
-                return
+            if state == "RUNNING" and pid not in (0, killed_pid):
+                return True
+            if exited_ends and state == "EXITED":
+                return False
             time.sleep(0.1)
+        return False
 
     def finish(self, timeout: float) -> int:
         try:
