@@ -16,18 +16,78 @@ import contextlib
 import dataclasses
 import io
 import os
+import posixpath
+import re
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
+
+from mkdocs.structure.files import File, Files
 
 CONFIG_MARK = "<!-- generated: config -->"
 CLI_MARK = "<!-- generated: cli -->"
+MESSAGES_MARK = "<!-- generated: messages -->"
+
+
+# Files outside docs/ that are pages of the site too (they stay where tests, scripts and
+# GitHub readers find them): repository path -> page.
+MIRRORED = {
+    "RESULTS.md": "results.md",
+    "BENCHMARKS.md": "benchmarks.md",
+    "EXPERIMENTS.md": "experiments.md",
+    "deploy/README.md": "deploy.md",
+}
+_LINK = re.compile(r"(!?\[[^\]]*\]\()([^)\s]+)(\))")
+
+
+def on_files(files: Files, config: Any) -> Files:
+    root = Path(config["config_file_path"]).parent
+    for source, page in MIRRORED.items():
+        files.append(File.generated(config, page, content=(root / source).read_text()))
+    return files
+
+
+def repository_path(page_uri: str) -> str:
+    """Where a page's text lives in the repository."""
+    for source, page in MIRRORED.items():
+        if page == page_uri:
+            return source
+    return f"docs/{page_uri}"
+
+
+def site_links(markdown: str, page_uri: str) -> str:
+    """Links written for the repository (relative to the file's place in it) made links of the
+    site: to a page under docs/, or to a mirrored file's page. Anything else is left as it
+    is, so that a strict build names it."""
+    here = posixpath.dirname(repository_path(page_uri))
+
+    def fix(m: re.Match[str]) -> str:
+        target = m.group(2)
+        if re.match(r"[a-z]+:", target) or target.startswith("#"):
+            return m.group(0)
+        path, hash_, anchor = target.partition("#")
+        where = posixpath.normpath(posixpath.join(here, path))
+        if where in MIRRORED:
+            site = MIRRORED[where]
+        elif where.startswith("docs/"):
+            site = where.removeprefix("docs/")
+        else:
+            return m.group(0)
+        rel = posixpath.relpath(site, posixpath.dirname(page_uri) or ".")
+        return f"{m.group(1)}{rel}{hash_}{anchor}{m.group(3)}"
+
+    return _LINK.sub(fix, markdown)
 
 
 def on_page_markdown(markdown: str, page: Any, config: Any, files: Any) -> str:
-    if CONFIG_MARK in markdown:
-        markdown = markdown.replace(CONFIG_MARK, config_reference())
-    if CLI_MARK in markdown:
-        markdown = markdown.replace(CLI_MARK, cli_reference())
+    markdown = site_links(markdown, page.file.src_uri)
+    for mark, make in (
+        (CONFIG_MARK, config_reference),
+        (CLI_MARK, cli_reference),
+        (MESSAGES_MARK, messages_reference),
+    ):
+        if mark in markdown:
+            markdown = markdown.replace(mark, make())
     return markdown
 
 
@@ -70,6 +130,33 @@ def config_reference() -> str:
         out.append("")
         for key, why in whys:
             out += [f"### `{name}.{key}` {{ #{name}-{key}-why }}", "", why.strip(), ""]
+    return "\n".join(out)
+
+
+# ----------------------------------------------------------------------------- messages
+
+
+def messages_reference() -> str:
+    """Every message dataclass of the transport's messages module: its fields and types."""
+    import inspect
+
+    from sguide.common.transport import messages
+
+    out = ["| message | fields | what |", "|---|---|---|"]
+    for name, cls in vars(messages).items():
+        home = getattr(cls, "__module__", "")
+        if not (inspect.isclass(cls) and dataclasses.is_dataclass(cls)):
+            continue
+        if not home.startswith(messages.__name__):
+            continue
+        fields = ", ".join(
+            f"`{f.name}`: {_cell(getattr(f.type, '__name__', f.type))}"
+            for f in dataclasses.fields(cls)
+        )
+        doc = _cell((cls.__doc__ or "").strip().split("\n\n")[0])
+        if doc.startswith(f"{name}("):  # dataclass's own signature line: no docstring
+            doc = ""
+        out.append(f"| `{name}` | {fields} | {doc} |")
     return "\n".join(out)
 
 
@@ -123,13 +210,14 @@ def _flags(action: argparse.Action) -> str:
     if action.option_strings:
         flags = ", ".join(action.option_strings)
         if action.nargs != 0:
-            flags += " " + (action.metavar or action.dest.upper())
+            metavar = action.metavar or action.dest.upper()
+            flags += " " + (" ".join(metavar) if isinstance(metavar, tuple) else metavar)
         return flags
     return str(action.metavar or action.dest)
 
 
-def _what(action: argparse.Action) -> str:
-    text = (action.help or "") % {"default": action.default, "prog": ""}
+def _what(parser: argparse.ArgumentParser, action: argparse.Action) -> str:
+    text = parser._get_formatter()._expand_help(action) if action.help else ""
     if action.choices and not isinstance(action, argparse._SubParsersAction):
         text += f" (one of: {', '.join(map(str, action.choices))})"
     quiet = (None, False, argparse.SUPPRESS, [])
@@ -138,8 +226,13 @@ def _what(action: argparse.Action) -> str:
     return _cell(text)
 
 
-def parser_reference(words: list[str], parser: argparse.ArgumentParser) -> list[str]:
-    out = [f"### `sguide {' '.join(words)}`", ""]
+def parser_reference(
+    words: list[str], parser: argparse.ArgumentParser, summary: str = ""
+) -> list[str]:
+    level = "#" * (len(words) + 1)
+    out = [f"{level} `sguide {' '.join(words)}`", ""]
+    if summary:
+        out += [f"*{_cell(summary)}*", ""]
     if parser.description:
         out += [_cell(parser.description), ""]
     usage = parser.format_usage().removeprefix("usage: ").strip()
@@ -147,7 +240,7 @@ def parser_reference(words: list[str], parser: argparse.ArgumentParser) -> list[
     rows = [a for a in parser._actions if a.help != argparse.SUPPRESS and a.dest != "help"]
     if rows:
         out += ["| argument | what it does |", "|---|---|"]
-        out += [f"| `{_cell(_flags(a))}` | {_what(a)} |" for a in rows]
+        out += [f"| `{_cell(_flags(a))}` | {_what(parser, a)} |" for a in rows]
         out.append("")
     if parser.epilog:
         out += ['??? note "More (the command\'s epilog)"', "", "    ```text"]
@@ -164,18 +257,18 @@ def cli_reference() -> str:
     os.environ.setdefault("COLUMNS", "100")  # argparse's usage lines wrap at this width
     out = ["## `sguide`", "", "```text", cli.usage(), "```", ""]
     for name, (_, summary) in cli.COMMANDS.items():
-        out += [f"## `sguide {name}`", "", _cell(summary), ""]
         parser, printed = command_parser([name])
         if parser is not None:
-            out += parser_reference([name], parser)
+            out += parser_reference([name], parser, summary)
             continue
+        out += [f"## `sguide {name}`", "", f"*{_cell(summary)}*", ""]
         out += ["```text", printed.strip(), "```", ""]
         for sub in _dispatched_names(name):
             sub_parser, sub_printed = command_parser([name, sub])
             if sub_parser is not None:
                 out += parser_reference([name, sub], sub_parser)
             else:
-                out += [f"### `sguide {name} {sub}`", "", "```text", sub_printed.strip(), "```"]
+                out += [f"### `sguide {name} {sub}`", "", "```text", sub_printed.strip(), "```", ""]
     return "\n".join(out)
 
 
