@@ -2,7 +2,7 @@
 
 A goals file is TOML, one `[[episodes]]` table per episode, run in file order; each names
 its world (a shipped name, or a world file's path relative to the goals file), the start
-(x, y), the heading `yaw` and the goal (x, y). `FORMAT_EXAMPLE` below shows it (README and
+(x, y), the heading `yaw` and the goal (x, y). `FORMAT_EXAMPLE` below shows it (docs/training.md and
 `sguide eval --help` show the same).
 
 Every key of an episode is required (`world` may come from the top of the file instead);

@@ -8,8 +8,8 @@ over a Zenoh router on 127.0.0.1, the robot's bumper on ``events/bumper``. A rob
 counts as reached when robot-sim saw the base within the reach distance before its time
 (sim.max_steps control periods, + 2 s for the start). Contact is robot-sim's: the base
 touching an obstacle (its ``bumps``); a standstill: the base not moving for 3 s with a goal
-open (robot-sim's STANDSTILL_S). One JSON line per world, then the total (README "On a real
-Turtlebot", RESULTS.md "The robot path in clutter"):
+open (robot-sim's STANDSTILL_S). One JSON line per world, then the total (docs/robot.md, "Without a
+robot"; the results log docs/lab/results.md, "The robot path in clutter"):
 
     python scripts/robot_vs_eval.py --policy results/worlds-random/h256/policy.safetensors \\
         [--worlds heldout,cluttered,office,warehouse,corridor] [--episodes 5] [--seed 12345] \\

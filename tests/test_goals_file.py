@@ -40,8 +40,8 @@ def _goals(folder: Path, text: str, name: str = "goals.toml") -> Path:
 
 
 def test_the_documented_example_reads_as_it_says(tmp_path):
-    readme = (Path(__file__).parent.parent / "README.md").read_text()
-    assert f"```toml\n{FORMAT_EXAMPLE}```" in readme  # README shows the same example
+    docs = (Path(__file__).parent.parent / "docs" / "training.md").read_text()
+    assert f"```toml\n{FORMAT_EXAMPLE}```" in docs  # the docs show the same example
     goals = read_goals_file(_goals(tmp_path, FORMAT_EXAMPLE))
     assert goals.episodes == (
         FixedEpisode("office", (0.0, 0.0), 1.5708, (3.0, -2.0)),

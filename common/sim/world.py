@@ -1,4 +1,4 @@
-"""World files: TOML descriptions of a walled arena with box obstacles (README, "Worlds").
+"""World files: TOML descriptions of a walled arena with box obstacles (docs/worlds.md).
 
 ```toml
 name = "stage"

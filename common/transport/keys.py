@@ -1,7 +1,7 @@
 """Every Zenoh key expression of a run, who publishes on it and who subscribes.
 
 All service traffic lives under ``sg/<run-id>/``; the robot side's ROS 2 topics are
-bridged by zenoh-bridge-ros2dds under their ROS names (README, "On a real Turtlebot").
+bridged by zenoh-bridge-ros2dds under their ROS names (docs/robot.md).
 
 | key expression                         | kind        | publisher / replier          | subscribers / queriers            | message (transport/messages.py) |
 |----------------------------------------|-------------|------------------------------|-----------------------------------|------------------------------|

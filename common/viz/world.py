@@ -3,7 +3,7 @@
 `world_geometry(obj)` accepts this module's `WorldGeometry`, any object with `.arena_size`
 and `.boxes` (items with `.center`, `.size`, `.yaw`), or a world TOML table as parsed by
 tomllib (`{"arena": {"size": [w, h]}, "boxes": [{"center": .., "size": .., "yaw": ..}]}`,
-README, "Worlds"). Anything else is a ValueError naming what is missing.
+docs/worlds.md). Anything else is a ValueError naming what is missing.
 """
 
 from __future__ import annotations

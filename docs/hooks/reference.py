@@ -27,6 +27,7 @@ from mkdocs.structure.files import File, Files
 CONFIG_MARK = "<!-- generated: config -->"
 CLI_MARK = "<!-- generated: cli -->"
 MESSAGES_MARK = "<!-- generated: messages -->"
+KEYS_MARK = "<!-- generated: keys -->"
 
 
 # Files outside docs/ that are pages of the site too (they stay where tests, scripts and
@@ -85,6 +86,7 @@ def on_page_markdown(markdown: str, page: Any, config: Any, files: Any) -> str:
         (CONFIG_MARK, config_reference),
         (CLI_MARK, cli_reference),
         (MESSAGES_MARK, messages_reference),
+        (KEYS_MARK, keys_reference),
     ):
         if mark in markdown:
             markdown = markdown.replace(mark, make())
@@ -133,7 +135,18 @@ def config_reference() -> str:
     return "\n".join(out)
 
 
-# ----------------------------------------------------------------------------- messages
+# ----------------------------------------------------------------------------- keys and messages
+
+
+def keys_reference() -> str:
+    """The key table of the transport's keys module, as its docstring holds it."""
+    from sguide.common.transport import keys
+
+    rows = [line.strip() for line in (keys.__doc__ or "").splitlines()]
+    table = [row.replace("``", "`") for row in rows if row.startswith("|")]
+    if len(table) < 3:
+        raise ValueError("sguide.common.transport.keys: its docstring has no key table")
+    return "\n".join(table)
 
 
 def messages_reference() -> str:
