@@ -200,3 +200,29 @@ def test_a_strict_build_with_a_dangling_link_fails_naming_the_page(tmp_path: Pat
     )
     assert done.returncode != 0, done.stdout + done.stderr
     assert "worlds.md" in done.stderr and "no-such-page.md" in done.stderr, done.stderr
+
+
+def test_every_results_folder_has_a_manifest_and_is_cited_by_the_docs() -> None:
+    from sguide.common.config import read_toml
+
+    folders = sorted(p for p in (REPO / "results").iterdir() if p.is_dir())
+    assert folders, "results/ holds the experiments the docs' tables rest on"
+    problems = []
+    for folder in folders:
+        where = folder.relative_to(REPO)
+        path = folder / "manifest.toml"
+        if not path.exists():
+            problems.append(f"{where}: no manifest.toml")
+            continue
+        manifest = read_toml(path, ValueError, str(where / "manifest.toml"))
+        for key in ("command", "commit", "date", "cited_by"):
+            if not manifest.get(key):
+                problems.append(f"{where}/manifest.toml: no {key}")
+        if not re.fullmatch(r"[0-9a-f]{40}", str(manifest.get("commit", ""))):
+            problems.append(f"{where}/manifest.toml: commit is not a full hash")
+        if not re.fullmatch(r"\d{4}-\d\d-\d\d", str(manifest.get("date", ""))):
+            problems.append(f"{where}/manifest.toml: date is not YYYY-MM-DD")
+        for doc in manifest.get("cited_by", []):
+            if f"results/{folder.name}/" not in (REPO / doc).read_text():
+                problems.append(f"{where}: {doc} does not cite it")
+    assert not problems, problems
