@@ -1,4 +1,5 @@
-"""Layout of the flat observation vector, shared by the env, the controllers and the nets.
+"""Layout of the flat observation vector, shared by the env, the controllers and the nets
+(docs/architecture.md, "The observation layout").
 
 Laser worlds:  [scan_{t-k+1} .. scan_t (each `beams`, scaled to [-0.5, 0.5]), v, w, gx, gy,
                 trail]

@@ -1,4 +1,5 @@
 """The run directory, ``runs/<run-id>/``: one layout whichever way a run was started.
+(docs/architecture.md, "The run directory").
 
 `sguide train --out runs/X` (all roles in one process) and `sguide up --run-id X` (the
 stack) read and write the same files, so either continues a run the other began:

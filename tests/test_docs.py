@@ -112,6 +112,9 @@ def test_every_relative_link_of_the_documents_is_a_file_in_the_repository() -> N
             file = (path.parent / target.split("#")[0]).resolve()
             if not file.is_relative_to(REPO) or not file.exists():
                 bad.append(f"{path.relative_to(REPO)}: {target}")
+        for outside in ("DESIGN.md", "/work/"):  # the team's spec; a machine's own folders
+            if outside in path.read_text():
+                bad.append(f"{path.relative_to(REPO)}: cites {outside}")
     assert not bad, bad
 
 

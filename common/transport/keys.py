@@ -1,5 +1,8 @@
 """Every Zenoh key expression of a run, who publishes on it and who subscribes.
 
+The table below is the one docs/architecture.md ("Zenoh keys") shows: the docs build reads it
+from here.
+
 All service traffic lives under ``sg/<run-id>/``; the robot side's ROS 2 topics are
 bridged by zenoh-bridge-ros2dds under their ROS names (docs/robot.md).
 
