@@ -3,7 +3,12 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup train test lint
+# The suite runs on TEST_WORKERS pytest-xdist workers: its tests mostly wait (for services,
+# processes, a browser), so more workers than cores pays; `make test TEST_WORKERS=0` runs it
+# in one process.
+TEST_WORKERS ?= 4
+
+.PHONY: setup train test test-fast lint
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml scripts/setup-venv.sh
@@ -16,7 +21,12 @@ train: $(STAMP)
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	$(VENV)/bin/python -m pytest
+	$(VENV)/bin/python -m pytest -n $(TEST_WORKERS) --dist load
+
+# The quick loop: everything but the tests marked slow (the stacks, trainings, browsers).
+test-fast: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/python -m pytest -m "not slow" -n $(TEST_WORKERS) --dist load
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

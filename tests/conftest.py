@@ -83,3 +83,9 @@ def zenoh_session(bus_config) -> Iterator[object]:
 
     with open_session(bus_config) as session:
         yield session
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Slow tests first (in their file order), so that under `pytest -n` (make test) the
+    long ones start early and the many quick ones fill the workers' tails."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

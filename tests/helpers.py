@@ -1,6 +1,6 @@
 """What several test modules use, in one place (conftest.py makes fixtures of some).
 
-- `free_port()`: a TCP port on 127.0.0.1, free a moment ago.
+- `free_port()`: a TCP port on 127.0.0.1, free a moment ago (the product's own, re-exported).
 - `wait_until(what, condition, timeout)`: poll until `condition()` is true; fail naming
   `what` after `timeout` s. Every wait in the tests is bounded by a deadline on a
   condition, never a sleep that assumes a speed.
@@ -10,13 +10,14 @@
   stats; `small_stack_sets` gives the options of a small, quick stack.
 - `cpu_burner(seconds)`: one busy process per core, each ending by itself after
   `seconds` (killed earlier when the block ends): behaviour under load.
+- `end_process(proc, sig, timeout)`: a test's clean-up of a child process it started:
+  whatever still runs gets `sig`, then SIGKILL after `timeout` s, and is reaped.
 """
 
 from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -28,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from sguide.common.config import BusConfig
+from sguide.common.net import free_port  # noqa: F401  (re-exported: the tests' one copy)
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
 from sguide.common.types import TransitionBatch
@@ -36,12 +38,6 @@ REPO = Path(__file__).resolve().parents[1]
 OBS_DIM = 124  # the stage world's laser observation
 # Generous: a loaded 2-core CI machine may take many seconds to import torch per process.
 START_TIMEOUT = 120.0
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_until(
@@ -97,6 +93,28 @@ def make_chunk(
     )
 
 
+# ----------------------------------------------------------------------------- processes
+
+
+def end_process(
+    proc: subprocess.Popen, sig: int = signal.SIGKILL, timeout: float = 10.0
+) -> int | None:
+    """Clean-up: if `proc` still runs, send it `sig` (SIGTERM: let it stop in order), wait
+    at most `timeout` s, then SIGKILL it and reap it. Returns its exit code (None only if
+    even SIGKILL did not end it within 10 s, which then is the test's failure to report)."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                return None
+    return proc.returncode
+
+
 # ----------------------------------------------------------------------------- load
 
 
@@ -121,13 +139,9 @@ def cpu_burner(seconds: float, processes: int | None = None) -> Iterator[None]:
         yield
     finally:
         for p in procs:
-            p.kill()
-            p.wait(10)
+            end_process(p)
             if p.stdout is not None:
                 p.stdout.close()
-
-
-# ----------------------------------------------------------------------------- processes
 
 
 class Stack:
@@ -186,8 +200,7 @@ class Stack:
         try:
             return proc.wait(timeout)
         except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
+            end_process(proc)
             raise AssertionError(
                 f"{name} did not stop within {timeout}s after signal {sig}\n{self.log(name)}"
             ) from None
@@ -202,9 +215,7 @@ class Stack:
     def close(self) -> None:
         """Kill whatever is left (services first, the router last), close the session."""
         for _name, proc in sorted(self.procs.items(), key=lambda kv: kv[0] == "router"):
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(10)
+            end_process(proc)
         if self.stats_inbox is not None:
             self.stats_inbox.close()
         if self.session is not None:

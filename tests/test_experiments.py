@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import end_process
 from PIL import Image, PngImagePlugin  # matplotlib's dependency (the test extra has both)
 
 from sguide.common import tensorfile
@@ -319,8 +320,7 @@ def test_sigterm_stops_the_runner_and_its_runs(tmp_path):
         runner.send_signal(signal.SIGTERM)
         _, err = runner.communicate(timeout=30)
     finally:
-        if runner.poll() is None:
-            runner.kill()
+        end_process(runner)
     assert runner.returncode == 130 and "the same command continues it" in err
     # The runs held the folder's lock too (inherited): it is free, so none of them lives.
     os.close(lock_folder(out))

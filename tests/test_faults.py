@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import START_TIMEOUT, Stack, make_chunk, wait_until
+from helpers import START_TIMEOUT, Stack, end_process, make_chunk, wait_until
 
 from sguide.bench.faults import run_with_kills
 from sguide.common import tensorfile
@@ -307,17 +307,20 @@ def test_a_stopped_replay_is_found_stuck_and_restarted_and_nothing_is_lost(tmp_p
 
 @pytest.mark.slow
 def test_bench_faults_prints_its_books(tmp_path: Path) -> None:
-    # Seed 3: the learner stopped, the router killed, an actor stopped.
+    # Seed 3: the learner stopped, the router killed, an actor stopped. up.stuck_s 20, not
+    # the bench's 10: beside the other tests of `make test -n 4` on 2 cores a healthy loop
+    # may stall for 10 s (the restarts then counted are not the ones this test is about).
+    stuck_s = 20
     done = subprocess.run(
         [sys.executable, "-m", "sguide.cli", "bench", "faults", "--rounds", "3", "--seed", "3",
-         "--no-reference", "--stuck-s", "10"],  # the default budget: enough for each round
-        capture_output=True, text=True, timeout=600, cwd=tmp_path,
+         "--no-reference", "--stuck-s", str(stuck_s)],  # the default budget: enough for each round
+        capture_output=True, text=True, timeout=900, cwd=tmp_path,
     )  # fmt: skip
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     result = json.loads(done.stdout.strip().splitlines()[-1])
     assert result["rounds"] == 3 and sum(result["kills"].values()) == 1
     assert result["stops"] == {"replay": 0, "learner": 1, "actor": 1}
-    assert len(result["stop_restart_s"]) == 2 and result["stop_restart_s_max"] <= 10 + 5
+    assert len(result["stop_restart_s"]) == 2 and result["stop_restart_s_max"] <= stuck_s + 5
     assert result["stuck_restarts"] == 2 and result["restarts"] == 3, done.stdout[-3000:]
     assert result["rounds_done"] == 3 and result["completed"] is True
     assert result["transitions_lost"] == 0 and result["duplicates_stored"] == 0
@@ -602,9 +605,7 @@ def test_sguide_train_on_a_disk_that_fills_up_finishes_and_resumes(tmp_path: Pat
                 ballast = fill_up(disk)
                 stdout, _ = proc.communicate(timeout=900)
             finally:
-                if proc.poll() is None:
-                    proc.kill()
-                    proc.wait()
+                end_process(proc)
         err = log_path.read_text()
         assert proc.returncode == 0, err[-3000:]
         assert json.loads(stdout.splitlines()[-1])["env_steps"] == 3000

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import REPO, wait_until
+from helpers import REPO, end_process, wait_until
 
 from sguide.common import tensorfile
 from sguide.common.rundir import RunDir
@@ -87,9 +87,7 @@ def test_eight_load_actors_feed_a_real_replay_with_no_loss(
         assert replay.wait(60) == 0, log("replay")
     finally:
         for p in [*actors, replay]:
-            if p.poll() is None:
-                p.kill()
-                p.wait(10)
+            end_process(p)
     books = run_books(run_dir)
     assert books["env_steps"] == ACTORS * STEPS, books
     assert books["transitions_lost"] == 0, books

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from helpers import kill_stack
+from helpers import end_process, kill_stack
 
 from sguide.common.config import read_toml
 from sguide.common.viz.read import read_rrd
@@ -251,8 +251,7 @@ def test_installed_wheel_trains_with_the_stack_and_evaluates_outside_the_checkou
         out, _ = proc.communicate(timeout=60)
         pytest.fail(f"sguide up did not finish within 240 s:\n{out}\n{log_tails(run_dir)}")
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        end_process(proc)
         kill_stack(str(socket_path(run_dir)))
     assert proc.returncode == 0, f"{out}\n{log_tails(run_dir)}"
     assert "every actor finished its share of 2000 env steps" in out, out

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from helpers import Stack, free_port, small_stack_sets, wait_until
+from helpers import Stack, end_process, free_port, small_stack_sets, wait_until
 
 from sguide.common.transport import bus, keys
 from sguide.common.transport import ros2 as r
@@ -79,9 +79,7 @@ class Proc:
         return json.loads(lines[-1])
 
     def close(self) -> None:
-        if self.p.poll() is None:
-            self.p.kill()
-            self.p.wait(10)
+        end_process(self.p)
         self._file.close()
 
 
@@ -296,9 +294,14 @@ def test_watchdog_estop_bad_input_and_sigterm(router, procs, robot_in_test):
     session.put("odom", r.encode_twist(0.1, 0.1))
     session.put("goal_pose", r.encode_pose_stamped(0.0, "odom", math.nan, 1.0))
     raw.undeclare()
-    wait_until("the drops logged", lambda: "dropped a message from goal_pose" in actor.text(), 10)
-    assert "dropped a message from scan" in actor.text()
-    assert "dropped a message from odom" in actor.text()
+    # Each key has its own subscriber thread: the three drops may be logged in any order.
+    drops = [f"dropped a message from {key}" for key in ("scan", "odom", "goal_pose")]
+    wait_until(
+        "the three drops logged",
+        lambda: all(d in actor.text() for d in drops),
+        30,
+        details=lambda: actor.text()[-3000:],
+    )
     wait_until("still driving", lambda: moving(robot.commands_since(time.monotonic() - 0.3)), 10)
 
     # SIGTERM: a zero Twist is the last command; exit code 0.
@@ -346,9 +349,7 @@ def test_an_exception_while_driving_stops_the_robot_and_exits_1(router, robot_in
         try:
             code = p.wait(90)
         finally:
-            if p.poll() is None:
-                p.kill()
-                p.wait(10)
+            end_process(p)
     text = log.read_text()
     assert code == 1, text[-3000:]
     assert "RuntimeError: the policy failed on purpose" in text
@@ -357,6 +358,7 @@ def test_an_exception_while_driving_stops_the_robot_and_exits_1(router, robot_in
     assert robot.commands[-1][1:] == (0.0, 0.0), robot.commands[-5:]
 
 
+@pytest.mark.slow
 def test_clear_errors_router_policy_file_wrong_type_and_sensor(router, procs, tmp_path):
     endpoint, session = router
     nobody = f"tcp/127.0.0.1:{free_port()}"

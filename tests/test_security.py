@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from helpers import free_port, kill_stack, wait_until
+from helpers import end_process, free_port, kill_stack, wait_until
 
 from sguide import deploy
 from sguide.common.config import BusConfig
@@ -113,6 +113,7 @@ def test_secrets_are_private_zenoh_configs_with_one_user_per_role(tmp_path: Path
     assert private(again.credentials("learner"))
 
 
+@pytest.mark.slow
 def test_no_or_wrong_credentials_are_refused_naming_the_file(
     secure_router: SecureRouter, tmp_path: Path
 ) -> None:
@@ -374,12 +375,7 @@ def test_secure_up_trains_with_private_secrets(tmp_path: Path) -> None:
         if opened is not None:
             opened[1].close()
             opened[0].close()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        end_process(proc, signal.SIGTERM, 60)
         kill_stack(mark)
 
 

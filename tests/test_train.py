@@ -143,6 +143,7 @@ def test_killed_run_resumes_where_it_stopped(tmp_path):
     assert strip(got_rows) == strip(ref_rows)
 
 
+@pytest.mark.slow
 def test_bad_option_is_a_clear_error(tmp_path):
     r = subprocess.run(
         [

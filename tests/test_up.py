@@ -20,7 +20,7 @@ import uuid
 from pathlib import Path
 
 import pytest
-from helpers import free_port, kill_stack, wait_until
+from helpers import end_process, free_port, kill_stack, wait_until
 
 from sguide.services.up import (
     TEMPLATE,
@@ -265,7 +265,12 @@ def test_killed_actor_is_restarted_and_rejoins_then_sigterm_stops_everything(
         assert progress, out.text()
         # Two success figures, labelled apart (policy: "-" until the first evaluation).
         assert all(
-            re.search(r"\| guided success (-|\d\.\d\d) \| policy success (-|\d\.\d\d)$", line)
+            # ... and, on a loaded machine, a service's liveness after them ("| actor/1 STUCK").
+            re.search(
+                r"\| guided success (-|\d\.\d\d) \| policy success (-|\d\.\d\d)"
+                r"( \| \w+/\w+ [A-Z-]+)*$",
+                line,
+            )
             for line in progress
         ), progress
 
@@ -287,10 +292,5 @@ def test_killed_actor_is_restarted_and_rejoins_then_sigterm_stops_everything(
         if opened is not None:
             opened[1].close()
             opened[0].close()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        end_process(proc, signal.SIGTERM, 60)
         kill_stack(mark)

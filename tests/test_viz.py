@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import end_process
 
 from sguide.common.config import VizConfig
 from sguide.common.types import DDPG, OA, PID
@@ -276,6 +277,7 @@ def test_the_map_keeps_the_last_episodes_and_the_recording_keeps_all(tmp_path: P
     ]
 
 
+@pytest.mark.slow
 def test_a_saving_process_goes_on_in_numbered_files_and_loses_nothing(tmp_path: Path) -> None:
     """viz.file_mb: once a file is that big the rows go on in the next numbered file (rerun
     keeps about a file's size in memory until it ends); every file opens on its own (legend,
@@ -381,8 +383,7 @@ def test_file_of_a_killed_writer_is_readable(tmp_path: Path) -> None:
         proc.send_signal(signal.SIGKILL)
         assert proc.wait(timeout=30) == -signal.SIGKILL
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        end_process(proc)
     with pytest.warns(Warning, match="no footer"):  # the writer never finished the file
         rows = read_rrd(tmp_path / "viz" / "actor-0.rrd")
     assert "world/static/arena" in rows
@@ -458,8 +459,7 @@ def test_a_viewer_that_goes_away_does_not_stop_the_service(tmp_path: Path, free_
         assert json.loads(done.stdout.strip().splitlines()[-1]) == {"sink": "connect"}
         assert not list(tmp_path.rglob("*.rrd")), "a reachable viewer gets the data, no file"
     finally:
-        server.kill()
-        server.wait(timeout=30)
+        end_process(server, timeout=30)
 
 
 def test_off_is_a_no_op(tmp_path: Path) -> None:

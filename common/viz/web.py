@@ -26,7 +26,6 @@ import math
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import tempfile
 import time
@@ -40,6 +39,7 @@ import rerun as rr
 import rerun_cli
 from PIL import Image
 
+from sguide.common.net import free_port
 from sguide.common.viz.blueprint import COLUMN_SHARES, MAP_LEGEND_SHARES
 from sguide.common.viz.sinks import APPLICATION_ID, is_listening
 from sguide.common.viz.world import LEGEND
@@ -100,12 +100,6 @@ def check_recordings(paths: Iterable[str | Path]) -> list[Path]:
 def chromium_path() -> str | None:
     """The system Chromium, or None."""
     return shutil.which("chromium") or shutil.which("chromium-browser")
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class WebViewer:

@@ -37,8 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sguide.bench.stack import free_port
 from sguide.common.config import UpConfig
+from sguide.common.net import free_port
 from sguide.services.up import connect_watch, program_name, rpc, socket_path
 
 PROGRAMS = ("router", "replay", "learner", "actor")

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from sguide.bench.stack import free_port
+from sguide.common.net import free_port
 from sguide.common.transport import bus
 
 GOAL_P99_MS = 20.0

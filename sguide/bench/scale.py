@@ -48,7 +48,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from sguide.bench.stack import free_port
+from sguide.common.net import free_port
 
 SETTLE_S = 5.0  # after the learner's first update: every actor's weights and pacing settle
 STOP_S = 60.0  # longest clean stop of one process (an actor delivering its outbox)

@@ -1,9 +1,8 @@
-"""What the benchmarks that run the real stack share: a free port, and a stack started,
+"""What the benchmarks that run the real stack share: a stack started,
 watched until it is warm, and stopped again whatever happens."""
 
 from __future__ import annotations
 
-import socket
 import sys
 import tempfile
 import time
@@ -13,12 +12,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from sguide.common.net import free_port
 
 
 @contextmanager

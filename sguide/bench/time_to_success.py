@@ -157,7 +157,7 @@ def sguide_command(contender: str, s: Settings, run_dir: Path) -> list[str]:
             f"--set=train.eval_every={s.eval_every}",
             *sets,
         ]
-    from sguide.bench.stack import free_port
+    from sguide.common.net import free_port
 
     return [
         *base,

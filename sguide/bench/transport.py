@@ -30,8 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from sguide.bench.stack import free_port
 from sguide.common.config import BusConfig
+from sguide.common.net import free_port
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
 from sguide.common.types import TransitionBatch
