@@ -36,6 +36,8 @@ from sguide.common.config import (
     PRESETS,
     Config,
     ConfigError,
+    SwitchConfig,
+    choices_of,
     describe_config,
     load_config,
     preset_overrides,
@@ -429,7 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="run directory (default runs/train)")
     p.add_argument(
         "--switch",
-        choices=("stick-breaking", "softmax", "uniform", "argmax"),
+        choices=choices_of(SwitchConfig, "kind"),
         help="switch construction",
     )
     p.add_argument("--order", help="stick-breaking order, e.g. ddpg,oa,pid (StickBreaking2)")
@@ -441,7 +443,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-control-variates", action="store_true", help="REINFORCE without b^c and b(x)"
     )
     p.add_argument(
-        "--turn-off", choices=("usage", "fixed", "never"), help="guidance turn-off schedule"
+        "--turn-off",
+        choices=choices_of(SwitchConfig, "turn_off"),
+        help="guidance turn-off schedule",
     )
     p.add_argument(
         "--resume",

@@ -25,7 +25,6 @@ from sguide.common.sim.sensors import DepthCamera, Laser, rep117_scan, scan_frac
 from sguide.common.sim.world import RANDOM_WORLD, World
 from sguide.common.sim.worldgen import draw_training_world, params_for
 
-MOTIONS = ("auto", "kinematic", "wheels")
 RESET_OPTIONS = ("goal", "yaw", "start")
 WORLD_STREAM = 0x3017  # mixed into a reset's seed for the world draw, apart from goal draws
 
@@ -59,9 +58,8 @@ def layout_for(cfg: SimConfig, world: World | str) -> ObsLayout:
 
 
 def motion_for(cfg: SimConfig, world: World) -> str:
-    """`cfg.motion`, with "auto" resolved: kinematic for laser worlds, wheels for depth."""
-    if cfg.motion not in MOTIONS:
-        raise ValueError(f"sim.motion = {cfg.motion!r} is not one of {', '.join(MOTIONS)}")
+    """`cfg.motion` (checked by `check_sim`), with "auto" resolved: kinematic for laser
+    worlds, wheels for depth."""
     if cfg.motion != "auto":
         return cfg.motion
     return "kinematic" if world.sensor == "laser" else "wheels"

@@ -23,9 +23,8 @@ from sguide.common.sim.motion import body_velocity, wheel_speeds
 
 
 def realism_on(cfg: SimConfig, random_worlds: bool) -> bool:
-    """`cfg.realism` resolved: "auto" is on exactly for generated (`random`) worlds."""
-    if cfg.realism not in ("auto", "on", "off"):
-        raise ValueError(f"sim.realism = {cfg.realism!r} is not one of auto, on, off")
+    """`cfg.realism` (checked by `check_sim`) resolved: "auto" is on exactly for generated
+    (`random`) worlds."""
     return cfg.realism == "on" or (cfg.realism == "auto" and random_worlds)
 
 

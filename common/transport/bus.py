@@ -37,7 +37,7 @@ from typing import Any, NamedTuple
 import zenoh
 from zenoh import ext
 
-from sguide.common.config import BusConfig
+from sguide.common.config import BusConfig, choices_of
 
 BLOCK = zenoh.CongestionControl.BLOCK
 DROP = zenoh.CongestionControl.DROP
@@ -66,8 +66,9 @@ def zenoh_config(
     """A zenoh.Config with explicit endpoints (listen is set even when empty, so a peer
     never binds all interfaces by default) and timestamping on, set over `base` (e.g. a
     credentials file: its auth, TLS and access control stay) or over the defaults."""
-    if mode not in ("client", "peer", "router"):
-        raise ValueError(f"zenoh mode {mode!r} is not one of client, peer, router")
+    modes = choices_of(BusConfig, "mode")
+    if mode not in modes:
+        raise ValueError(f"zenoh mode {mode!r} is not one of {', '.join(modes)}")
     if mode == "client" and not connect:
         raise ValueError("zenoh client mode needs at least one connect endpoint")
     for endpoint in [*connect, *listen]:

@@ -24,7 +24,7 @@ from sguide.common.controllers import Controllers
 from sguide.common.interfaces import TransitionSink, WeightSource
 from sguide.common.obs import ObsLayout
 from sguide.common.switch import choose
-from sguide.common.types import DDPG, SwitchEpisode, TransitionBatch
+from sguide.common.types import CONTROLLERS, DDPG, SwitchEpisode, TransitionBatch
 from sguide.services.actor.guidance import GuidanceSchedule, OrnsteinUhlenbeck
 
 
@@ -122,7 +122,7 @@ class ActorLoop:
             self.rng,
         )
         self.guidance = GuidanceSchedule(cfg.switch)
-        self.active = np.array([name in cfg.switch.controllers for name in ("ddpg", "pid", "oa")])
+        self.active = np.array([name in cfg.switch.controllers for name in CONTROLLERS])
         self.version = -1
         self.env_step = 0
         self.episodes = 0

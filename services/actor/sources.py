@@ -19,7 +19,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from sguide.common.config import Config
+from sguide.common.config import ActorServiceConfig, Config, choices_of
 from sguide.common.obs import ObsLayout
 from sguide.services.actor.loop import ObservationSource
 
@@ -67,4 +67,5 @@ def make_source(cfg: Config, session: Any = None) -> ActorSource:
         from sguide.services.robot.source import Ros2Source  # rosbags: the robot side only
 
         return Ros2Source(cfg, session)
-    raise ValueError(f"actor.source = {cfg.actor.source!r} is not one of sim, ros2")
+    known = ", ".join(choices_of(ActorServiceConfig, "source"))
+    raise ValueError(f"actor.source = {cfg.actor.source!r} is not one of {known}")

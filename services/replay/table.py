@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sguide.common.config import ReplayConfig
+from sguide.common.config import ReplayConfig, choices_of
 from sguide.common.interfaces import Table
 from sguide.services.replay.base import ReplayTable, check_priorities, strata
 from sguide.services.replay.proportional import ProportionalTable
@@ -146,4 +146,5 @@ def make_table(cfg: ReplayConfig, obs_dim: int, sensor: str = "laser") -> Table:
         )
     if cfg.kind == "uniform":
         return UniformTable(cfg.capacity, obs_dim, obs_dtype=obs_dtype)
-    raise ValueError(f"replay.kind = {cfg.kind!r} is not one of rank, proportional, uniform")
+    known = ", ".join(choices_of(ReplayConfig, "kind"))
+    raise ValueError(f"replay.kind = {cfg.kind!r} is not one of {known}")
