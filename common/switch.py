@@ -81,7 +81,7 @@ class SwitchSpec:
 
 
 def switch_spec(cfg: SwitchConfig) -> SwitchSpec:
-    """The spec for a SwitchConfig that common/config.py validated: `order` filtered to
+    """The spec for a SwitchConfig that common/config validated: `order` filtered to
     `controllers`."""
     order = tuple(CONTROLLER_INDEX[n] for n in cfg.order if n in cfg.controllers)
     return SwitchSpec(kind=cfg.kind, order=order)
