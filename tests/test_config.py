@@ -129,7 +129,7 @@ def test_a_missing_binary_or_broken_config_file_is_a_config_error_naming_it(tmp_
 
 
 # ----------------------------------------------------------------------------- field checks
-# Every single-value check lives in its field's metadata (common/config.py). One bad value
+# Every single-value check lives in its field's metadata (common/config/). One bad value
 # per checked field, with what the message must say: moved here from validate, the
 # services' check_config, Learner.__init__, Viz and switch_spec.
 FIELD_CHECKS = [

@@ -158,7 +158,7 @@ def test_choose_rejects_bad_probabilities():
 
 
 def test_spec_errors_name_the_problem():
-    # Bad switch configs are refused by common/config.py (tests/test_config.py); the spec
+    # Bad switch configs are refused by common/config (tests/test_config.py); the spec
     # itself refuses decisions and logits that do not fit it, and a kind it cannot build.
     with pytest.raises(ValueError, match="not in play"):
         spec(controllers=("ddpg", "pid")).position(np.array([0, 2]))
