@@ -1,7 +1,7 @@
 """Loading a run's config and checking it: the `Config` of every section, the TOML file,
-`section.key=value` overrides and presets, each value coerced to its field's type and
-checked by the field's check, then the checks that relate fields; and what a config saved
-before a field existed meant by leaving it out.
+`section.key=value` overrides (a preset is a list of them), each value coerced to its
+field's type and checked by the field's check, then the checks that relate fields; and
+what a config saved before a field existed meant by leaving it out.
 
 A run is configured by an optional TOML file (``--config run.toml``) whose tables are
 named after `Config`'s sections, then by CLI overrides (``--set section.field=value``, or
