@@ -171,7 +171,39 @@ class SimConfig:
         check=positive,
     )
     max_steps: int = _f(
-        200, "Episode time-out in env steps (not terminal for bootstrapping).", check=positive
+        200,
+        "Episode time-out in env steps (not terminal for bootstrapping unless "
+        "sim.timeout_terminal).",
+        check=positive,
+    )
+    timeout_terminal: bool = _f(
+        False,
+        "Store a time-out's last transitions as terminal (done, no bootstrap), as the "
+        "authors' code does (DDPG_stochastic.py:147,216 with StageWorld.py:247-253). False: "
+        "a time-out is bootstrapped (it is not the end of the task).",
+    )
+    crash: str = _f(
+        "contact",
+        "What a crash is: contact (a step that ends touching an obstacle: the paper's "
+        "'collides') | stall (the authors' code, StageWorld.py:225-246: a move that would "
+        "touch is not made, the robot stands with speed 0; sim.stall_steps such steps in a "
+        "row with a laser range below sim.stall_range are a crash). Kinematic motion only.",
+        check=one_of("contact", "stall"),
+    )
+    stall_steps: int = _f(
+        2, "sim.crash = stall: stalled steps in a row that make a crash.", check=positive
+    )
+    stall_range: float = _f(
+        0.4,
+        "sim.crash = stall: a stall counts only while the nearest laser range is below this, m.",
+        check=positive,
+    )
+    start_heading: str = _f(
+        "world",
+        "Training episodes' start heading: world (the world file's yaw, else uniform: the "
+        "paper's 'random heading') | zero (always 0, as the authors' Stage world resets "
+        "to: worlds/Obstacles.world:70). Evaluation goal sets keep their own headings.",
+        check=one_of("world", "zero"),
     )
     v_min: float = _f(0.05, "Minimum linear velocity command, m/s.", check=non_negative)
     v_max: float = _f(0.5, "Maximum linear velocity command, m/s.", check=positive)
@@ -234,6 +266,20 @@ class SimConfig:
         240.0, "Laser field of view, degrees, centred on the heading.", check=positive
     )
     laser_range: float = _f(5.6, "Laser maximum range, m.", check=positive)
+    laser_spacing: str = _f(
+        "even",
+        "How the laser's beams spread over sim.laser_fov_deg: even | authors_gap (the "
+        "authors' StageWorld.py:135-153 subsampling of a sim.laser_raw_samples-sample scan: "
+        "half the beams from each end inward, every raw_samples/beams samples, leaving a "
+        "wider gap around dead ahead; an even number of beams).",
+        check=one_of("even", "authors_gap"),
+    )
+    laser_raw_samples: int = _f(
+        660,
+        "sim.laser_spacing = authors_gap: samples of the scan it subsamples (their "
+        "worlds/Obstacles.world:12), spread evenly over the field of view.",
+        check=at_least(2),
+    )
     laser_rays: int = _f(
         1,
         "Rays cast per laser beam, spread over the beam's sector; the beam reads the nearest "
@@ -353,6 +399,28 @@ class ControllerConfig:
         0.4,
         "OA proposes only ω (its v is DDPG's); alone (sguide eval --controller oa) it drives at this v, m/s.",
     )
+    oa_speed: str = _f(
+        "policy",
+        "OA's forward speed in training: policy (DDPG's current v, with its noise: the paper's "
+        "'a^v is provided by the DDPG controller') | last_executed (the v executed on the "
+        "step before, 0 at an episode's start, as the authors' code: DDPG_stochastic.py:174 "
+        "passes the last executed action to StageWorld.py:418).",
+        check=one_of("policy", "last_executed"),
+    )
+    oa_omega: str = _f(
+        "eq3",
+        "OA's ω: eq3 (ω_max·|d_o − β|/β, the paper's Eq. 3) | authors_code (the authors' "
+        "StageWorld.py:414-428: ω_max·(β − d/β) with d the nearest range less "
+        "controllers.oa_range_offset, clipped to ω_max: an operator-precedence slip that "
+        "turns at 0.2·ω_max just inside β and at full ω_max below ~0.43 m).",
+        check=one_of("eq3", "authors_code"),
+    )
+    oa_range_offset: float = _f(
+        0.19,
+        "controllers.oa_omega = authors_code: metres subtracted from every range before OA "
+        "reads it (StageWorld.py:414).",
+        check=non_negative,
+    )
 
 
 @dataclass
@@ -386,8 +454,32 @@ class DDPGConfig:
     )
     tau: float = _f(0.001, "Soft target update rate.", check=in_range(0.0, 1.0, lo_open=True))
     batch_size: int = _f(32, "Transitions per update.", check=positive)
-    ou_theta: float = _f(0.2, "Ornstein-Uhlenbeck exploration noise theta.")
-    ou_sigma: float = _f(0.1, "Ornstein-Uhlenbeck exploration noise sigma.")
+    ou_theta: float = _f(
+        0.2, "Ornstein-Uhlenbeck exploration noise theta (per env step: x -= theta x)."
+    )
+    ou_sigma: float = _f(
+        0.1, "Ornstein-Uhlenbeck exploration noise sigma (per env step, in ddpg.ou_scale units)."
+    )
+    ou_scale: str = _f(
+        "half_range",
+        "Units of the OU noise: half_range (x times each action's half-range) | absolute "
+        "(m/s and rad/s as they are: the authors' noise.py with DDPG_stochastic.py:24-26, "
+        "theta·Δ = 0.02, sigma·√Δ = 0.0316).",
+        check=one_of("half_range", "absolute"),
+    )
+    ou_reset: str = _f(
+        "episode",
+        "When the OU noise returns to 0: episode (every reset) | never (the authors' code: "
+        "DDPG_stochastic.py:99 sets it once).",
+        check=one_of("episode", "never"),
+    )
+    noise_on: str = _f(
+        "ddpg",
+        "Which action carries the OU noise: ddpg (DDPG's, before the switch picks; OA's v "
+        "then is DDPG's noisy v) | executed (whichever controller's action is executed, "
+        "PID's and OA's too: the authors' DDPG_stochastic.py:177-180).",
+        check=one_of("ddpg", "executed"),
+    )
     critic_weight_decay: float = _f(0.0, "L2 weight decay of the critic.")
     twin_critic: bool = _f(
         True,
@@ -455,6 +547,25 @@ class SwitchConfig:
         5, "Env steps between switch decisions (5 = 1 Hz at 5 Hz control).", check=positive
     )
     hidden: int = _f(100, "Hidden units of the switch and baseline networks.", check=positive)
+    arch: str = _f(
+        "mlp",
+        "The switch network: mlp (its own two-hidden-layer MLP on the features, "
+        "switch.hidden units) | critic_head (the authors' critic.py:249-268: dueling heads of "
+        "ddpg.hidden/2 units each on the critic's first hidden layer, whose weights REINFORCE "
+        "trains too, with the switch's own Adam; ddpg.impl plain).",
+        check=one_of("mlp", "critic_head"),
+    )
+    baseline_activation: str = _f(
+        "relu",
+        "Hidden activation of b(x): relu | sigmoid (the authors' critic.py:22-32; ddpg.impl "
+        "plain).",
+        check=one_of("relu", "sigmoid"),
+    )
+    baseline_hidden: int = _f(
+        0,
+        "Hidden units of each of b(x)'s two layers (0: switch.hidden; the authors' 500).",
+        check=non_negative,
+    )
     lr: float = _f(1e-3, "Switch learning rate.")
     lr_baseline: float = _f(1e-3, "Learning rate of b(x) and the centring constant b^c.")
     control_variates: bool = _f(True, "Use b^c and b(x) (Eq. 9); False is the no-CV variant.")
@@ -471,8 +582,8 @@ class SwitchConfig:
     episodes_per_update: int = _f(1, "Switch episodes per REINFORCE update.", check=positive)
     return_kind: str = _f(
         "to_go",
-        "to_go (default: decision k is credited with the discounted return from its step on; the same expected gradient as Eq. 8, less variance) | episode (Eq. 8 as written: every decision gets the episode's discounted return).",
-        check=one_of("to_go", "episode"),
+        "to_go (default: decision k is credited with the discounted return from its step on; the same expected gradient as Eq. 8, less variance) | episode (Eq. 8 as written: every decision gets the episode's discounted return) | reverse_discounted (the authors' code, DDPG_stochastic.py:142-143,223: every decision gets sum_t gamma^(T-t) r_t, the last rewards counting fully, the first least).",
+        check=one_of("to_go", "episode", "reverse_discounted"),
     )
     turn_off: str = _f(
         "usage",
@@ -485,6 +596,13 @@ class SwitchConfig:
         10000, "Env steps over which heuristic execution probability falls to 0."
     )
     turn_off_step: int = _f(60000, "Env step at which the fixed schedule starts turning off.")
+    turn_off_draw: str = _f(
+        "decision",
+        "While guidance is being turned off, how often the draw 'execute the heuristic?' is "
+        "made: decision (once per switch decision, held with it) | step (every env step, "
+        "the authors' DDPG_stochastic.py:160-165).",
+        check=one_of("decision", "step"),
+    )
 
 
 @dataclass
@@ -518,6 +636,12 @@ class ReplayConfig:
         check=at_least(1),
     )
     eps: float = _f(1e-6, "Proportional table: added to |TD| so nothing has zero priority.")
+    priority_clip: float = _f(
+        0.0,
+        "Proportional table: |TD| + eps is clipped to at most this before the exponent "
+        "(the authors' PrioritizedBuffer.py:108-110 clips at 1). 0: no clip.",
+        check=non_negative,
+    )
     min_size: int = _f(1000, "Transitions stored before learning starts.", check=non_negative)
     obs_dtype: str = _f(
         "auto",
@@ -1026,11 +1150,37 @@ def _check_sim_pairs(s: SimConfig, source: str) -> None:
         raise ConfigError(
             f"{source}: sim.v_min must be <= sim.v_max ({s.v_max!r}), got {s.v_min!r}"
         )
+    if s.crash == "stall" and (s.train_crash_margin > 0 or s.train_margin_per_speed > 0):
+        raise ConfigError(
+            f"{source}: sim.crash = stall stops the robot at contact; it takes no training "
+            f"margin (sim.train_crash_margin = {s.train_crash_margin!r}, "
+            f"sim.train_margin_per_speed = {s.train_margin_per_speed!r} must be 0)"
+        )
+    if s.laser_spacing == "authors_gap" and (
+        s.laser_beams % 2 or s.laser_raw_samples < s.laser_beams or s.laser_rays != 1
+    ):
+        raise ConfigError(
+            f"{source}: sim.laser_spacing = authors_gap takes an even sim.laser_beams of at "
+            f"most sim.laser_raw_samples ({s.laser_raw_samples!r}) and sim.laser_rays = 1, "
+            f"got {s.laser_beams!r} beams and {s.laser_rays!r} rays"
+        )
     if not s.camera_near < s.depth_range:
         raise ConfigError(
             f"{source}: sim.camera_near must be < sim.depth_range ({s.depth_range!r}), "
             f"got {s.camera_near!r}"
         )
+
+
+def plain_engine_only(cfg: Config) -> list[str]:
+    """The settings of `cfg` that only the plain (autograd) learner update computes."""
+    out = []
+    if cfg.switch.arch != "mlp":
+        out.append(f"switch.arch = {cfg.switch.arch}")
+    if cfg.switch.baseline_activation != "relu":
+        out.append(f"switch.baseline_activation = {cfg.switch.baseline_activation}")
+    if cfg.switch.baseline_hidden not in (0, cfg.switch.hidden):
+        out.append(f"switch.baseline_hidden = {cfg.switch.baseline_hidden}")
+    return out
 
 
 def check_across_fields(cfg: Config, source: str = "config") -> None:
@@ -1042,6 +1192,12 @@ def check_across_fields(cfg: Config, source: str = "config") -> None:
         raise ConfigError(
             f"{source}: switch.order = {list(sw.order)!r} lacks controllers in play "
             f"(switch.controllers): {missing}"
+        )
+    plain_only = plain_engine_only(cfg)
+    if plain_only and cfg.ddpg.impl == "fused":
+        raise ConfigError(
+            f"{source}: {', '.join(plain_only)} has no fused update; ddpg.impl must be plain "
+            "or auto, got 'fused'"
         )
     if cfg.replay.capacity < cfg.ddpg.batch_size:
         raise ConfigError(
@@ -1073,25 +1229,62 @@ def read_toml(path: str | Path, error: type[ValueError], what: str) -> dict[str,
         raise error(f"{p}: not a text file: {e}") from None
 
 
-# Named configurations, as the overrides they apply (after a config file, before --set). `paper`: the paper's method exactly (plain DDPG critic and actor, Eq. 8's
-# episode return), where the defaults differ from it because measurements said so
-# (RESULTS.md).
+# Named configurations, as the overrides they apply in order (after a config file, before
+# --set). `paper`: the paper's method exactly (plain DDPG critic and actor, Eq. 8's episode
+# return), where the defaults differ from it because measurements said so (RESULTS.md).
+# `authors`: the paper preset, then what the authors' published code
+# (github.com/xie9187/Stochastic-Guidance) runs where it differs from the text; each line
+# cites their file (EXPERIMENTS.md, "The paper, its code and this project").
+_PAPER_PRESET = [
+    "ddpg.twin_critic=false",
+    "ddpg.target_noise=0.0",
+    "ddpg.actor_every=1",
+    "ddpg.policy_average=0.0",
+    # The paper's size, discount and crash rule on every world (RANDOM_WORLD_DEFAULTS).
+    "ddpg.hidden=100",
+    "ddpg.gamma=0.99",
+    "sim.train_crash_margin=0.0",
+    "sim.train_margin_per_speed=0.0",
+    "sim.laser_scale=linear",  # the paper's d/range - 0.5 on every world
+    "sim.laser_rays=1",  # one ray per beam, as the paper's subsampled scan
+    "ddpg.n_step=1",
+    "switch.return_kind=episode",
+]
+_AUTHORS_CODE = [
+    "switch.return_kind=reverse_discounted",  # DDPG_stochastic.py:142-143, 223
+    "controllers.oa_speed=last_executed",  # DDPG_stochastic.py:174, StageWorld.py:418
+    "controllers.oa_omega=authors_code",  # StageWorld.py:414-428
+    "controllers.oa_range_offset=0.19",  # StageWorld.py:414
+    "ddpg.ou_scale=absolute",  # noise.py:23-33, DDPG_stochastic.py:24-26
+    "ddpg.ou_theta=0.02",  # OU_A 0.2 x DELTA 0.1
+    "ddpg.ou_sigma=0.0316227766",  # SIGMA 0.1 x sqrt(DELTA 0.1)
+    "ddpg.ou_reset=never",  # DDPG_stochastic.py:99
+    "ddpg.noise_on=executed",  # DDPG_stochastic.py:177-180
+    "switch.turn_off=fixed",  # DDPG_stochastic.py:46-47, 160-165: a ramp 70k -> 80k
+    "switch.turn_off_step=70000",
+    "switch.turn_off_span=10000",
+    "switch.turn_off_draw=step",
+    "replay.kind=proportional",  # PrioritizedBuffer.py:75-116
+    "replay.alpha_proportional=0.6",
+    "replay.beta0_proportional=0.4",
+    "replay.beta_steps=600",  # beta += 0.001 per sample() call: 1 after 600 batches
+    "replay.eps=0.01",
+    "replay.priority_clip=1.0",
+    "sim.max_steps=201",  # StageWorld.py:239,247: time-out once t > 200
+    "sim.timeout_terminal=true",  # DDPG_stochastic.py:147, 216
+    "sim.crash=stall",  # StageWorld.py:225-246
+    "sim.stall_steps=2",
+    "sim.stall_range=0.4",
+    "sim.start_heading=zero",  # worlds/Obstacles.world:70
+    "sim.laser_spacing=authors_gap",  # StageWorld.py:135-153
+    "sim.laser_raw_samples=660",  # worlds/Obstacles.world:12
+    "switch.arch=critic_head",  # critic.py:249-268, 162-169
+    "switch.baseline_activation=sigmoid",  # critic.py:22-32
+    "switch.baseline_hidden=500",
+]
 PRESETS: dict[str, list[str]] = {
-    "paper": [
-        "ddpg.twin_critic=false",
-        "ddpg.target_noise=0.0",
-        "ddpg.actor_every=1",
-        "ddpg.policy_average=0.0",
-        # The paper's size, discount and crash rule on every world (RANDOM_WORLD_DEFAULTS).
-        "ddpg.hidden=100",
-        "ddpg.gamma=0.99",
-        "sim.train_crash_margin=0.0",
-        "sim.train_margin_per_speed=0.0",
-        "sim.laser_scale=linear",  # the paper's d/range - 0.5 on every world
-        "sim.laser_rays=1",  # one ray per beam, as the paper's subsampled scan
-        "ddpg.n_step=1",
-        "switch.return_kind=episode",
-    ],
+    "paper": list(_PAPER_PRESET),
+    "authors": _PAPER_PRESET + _AUTHORS_CODE,
     "default": [],
 }
 
@@ -1103,6 +1296,37 @@ def preset_overrides(name: str | None) -> list[str]:
     if name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
     return list(PRESETS[name])
+
+
+def _assignments(overrides: list[str]) -> dict[str, str]:
+    """`section.key` -> the value text of each well-formed override (the last one wins)."""
+    out = {}
+    for item in overrides:
+        lhs, sep, value = item.partition("=")
+        if sep and "." in lhs:
+            out[lhs.strip()] = value.strip()
+    return out
+
+
+def preset_conflicts(name: str | None, later: list[str]) -> list[str]:
+    """One warning per field that preset `name` fixes and a later override (a sub-command
+    flag or --set) sets to another value: allowed, and said, naming both values."""
+    fixed = _assignments(preset_overrides(name))
+    warnings = []
+    for key, value in _assignments(later).items():
+        if key in fixed and fixed[key] != value:
+            warnings.append(
+                f"warning: --preset {name} sets {key}={fixed[key]}; overridden to {key}={value}"
+            )
+    return warnings
+
+
+def describe_presets() -> str:
+    """Each preset and the overrides it applies, in order, for --help epilogs."""
+    lines = ["Presets (--preset NAME: these overrides, in this order, after --config):"]
+    for name, overrides in PRESETS.items():
+        lines.append(f"  {name}: " + (" ".join(overrides) if overrides else "(none)"))
+    return "\n".join(lines)
 
 
 # Defaults that differ when training on generated worlds (sim.world = random), applied by
