@@ -5,7 +5,10 @@ offset drives v, its lateral offset drives ω.
 
 OA (Eq. 3): over the central `beam_fraction` of the beams, d_o is the nearest range; when
 d_o < β the robot turns away from the side the obstacle is on with
-|ω| = ω_max·|d_o − β|/β, else ω = 0. OA proposes only ω: its v is the DDPG policy's v.
+|ω| = ω_max·|d_o − β|/β, else ω = 0. OA proposes only ω: its v is the DDPG policy's v
+(controllers.oa_speed = last_executed: the v executed on the step before, as the authors'
+code). controllers.oa_omega = authors_code is their StageWorld.py:414-428 instead:
+ω = ±ω_max·(β − d/β), d = d_o − oa_range_offset, clipped to ±ω_max.
 """
 
 from __future__ import annotations
@@ -43,11 +46,18 @@ def oa_omega(
     i = int(np.argmin(central))
     d_o = float(central[i])
     beta = ctl.oa_beta
+    if ctl.oa_omega == "authors_code":
+        d_o -= ctl.oa_range_offset
     if not d_o < beta:
         return 0.0
-    magnitude = sim.w_max * abs(d_o - beta) / beta
+    if ctl.oa_omega == "authors_code":
+        # Their `threshold - np.amin(mid_scan) / threshold`: β − d/β, not (β − d)/β.
+        magnitude = min(sim.w_max, max(-sim.w_max, sim.w_max * (beta - d_o / beta)))
+    else:
+        magnitude = sim.w_max * abs(d_o - beta) / beta
     # Obstacle on the left (positive bearing) → turn right (negative ω), and vice versa.
-    # Dead ahead counts as left, so the choice is deterministic.
+    # Dead ahead counts as left, so the choice is deterministic (their code's too: the
+    # left half of the central beams turns right).
     return -magnitude if angles[lo + i] >= 0.0 else magnitude
 
 
@@ -75,8 +85,14 @@ class Controllers:
         return oa_action(self.layout.latest_ranges(obs), self.angles, v_policy, self.ctl, self.sim)
 
     def candidates(
-        self, obs: np.ndarray, ddpg_action: np.ndarray, goal_local: np.ndarray | None = None
+        self,
+        obs: np.ndarray,
+        ddpg_action: np.ndarray,
+        goal_local: np.ndarray | None = None,
+        oa_v: float | None = None,
     ) -> np.ndarray:
-        """[3, 2]: DDPG, PID (towards `goal_local` if given), OA actions (OA takes DDPG's v)."""
+        """[3, 2]: DDPG, PID (towards `goal_local` if given), OA actions (OA drives at
+        `oa_v` if given, else at DDPG's v)."""
         ddpg = clip_action(ddpg_action, self.sim)
-        return np.stack([ddpg, self.pid(obs, goal_local), self.oa(obs, float(ddpg[0]))])
+        v = float(ddpg[0]) if oa_v is None else oa_v
+        return np.stack([ddpg, self.pid(obs, goal_local), self.oa(obs, v)])

@@ -37,7 +37,9 @@ from sguide.common.config import (
     Config,
     ConfigError,
     describe_config,
+    describe_presets,
     load_config,
+    preset_conflicts,
     preset_overrides,
 )
 from sguide.common.evaluate import EvalResult
@@ -407,7 +409,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="sguide train",
         description="Train DDPG with stochastic guidance, all roles in one process. Writes metrics.csv, "
         "eval.csv, checkpoint.safetensors and policy.safetensors under --out; --resume continues a run.",
-        epilog="Config sections and fields (use --set SECTION.KEY=VALUE):\n" + describe_config(),
+        epilog=describe_presets()
+        + "\n\nConfig sections and fields (use --set SECTION.KEY=VALUE):\n"
+        + describe_config(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
@@ -417,7 +421,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--preset",
         choices=sorted(PRESETS),
         help="named configuration, applied after --config and before --set: paper = the paper's "
-        "method exactly (the defaults differ from it where RESULTS.md measured better)",
+        "method exactly (the defaults differ from it where RESULTS.md measured better); "
+        "authors = the paper preset plus what the authors' published code runs where it "
+        "differs from the text (EXPERIMENTS.md); what each sets is listed below. A flag or "
+        "--set that changes a field the preset sets wins, with a warning",
     )
     p.add_argument(
         "--world",
@@ -472,7 +479,11 @@ def config_from_args(args: argparse.Namespace) -> Config:
             overrides.append(f"{key}={value}")
     if args.no_control_variates:
         overrides.append("switch.control_variates=false")
-    return load_config(args.config, preset_overrides(args.preset) + overrides + list(args.set))
+    later = overrides + list(args.set)
+    cfg = load_config(args.config, preset_overrides(args.preset) + later)
+    for warning in preset_conflicts(args.preset, later):
+        print(f"sguide train: {warning}", file=sys.stderr)
+    return cfg
 
 
 def main(argv: list[str]) -> int:

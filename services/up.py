@@ -43,7 +43,14 @@ from pathlib import Path
 from typing import Any
 
 from sguide import deploy
-from sguide.common.config import PRESETS, ConfigError, load_config, preset_overrides
+from sguide.common.config import (
+    PRESETS,
+    ConfigError,
+    describe_presets,
+    load_config,
+    preset_conflicts,
+    preset_overrides,
+)
 from sguide.common.rundir import RunDir
 from sguide.common.transport import keys
 from sguide.common.transport.bus import install_shutdown
@@ -605,7 +612,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--preset",
         choices=sorted(PRESETS),
         help="named configuration for every service, after --config and before --set "
-        "(paper = the paper's method exactly)",
+        "(paper = the paper's method exactly; authors = the authors' published code; "
+        "listed below)",
     )
     p.add_argument(
         "--set",
@@ -652,9 +660,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--every", type=float, default=5.0, help="seconds between progress lines (default 5)"
     )
     p.epilog += (
-        "\nA service whose main loop has not moved for up.stuck_s seconds (default 120; "
-        "--set up.stuck_s=S, 0: never) is restarted through supervisord; the closing books "
-        "count restarts and stuck_restarts."
+        "\n"
+        + describe_presets()
+        + (
+            "\nA service whose main loop has not moved for up.stuck_s seconds (default 120; "
+            "--set up.stuck_s=S, 0: never) is restarted through supervisord; the closing books "
+            "count restarts and stuck_restarts."
+        )
     )
     return p
 
@@ -683,6 +695,8 @@ def main(argv: list[str] | None = None) -> int:
             raise StackError(f"--every must be > 0, got {args.every}")
         # a bad file or override fails here, not in every service
         cfg = load_config(args.config, preset_overrides(args.preset) + list(args.set))
+        for warning in preset_conflicts(args.preset, list(args.set)):
+            print(f"sguide up: {warning}", file=sys.stderr)
         stack = Stack(options_from_args(args))
         opts = stack.opts
         if opts.steps is not None and opts.steps_done >= opts.steps:

@@ -28,7 +28,13 @@ from pathlib import Path
 
 import numpy as np
 
-from sguide.figure_runs import QUICK_EPISODES, QUICK_SEEDS, QUICK_STEPS, run_figures
+from sguide.figure_runs import (
+    CONFIGURATION,
+    QUICK_EPISODES,
+    QUICK_SEEDS,
+    QUICK_STEPS,
+    run_figures,
+)
 from sguide.figures import (
     EVAL_COLUMNS,
     FIGURE_NAMES,
@@ -261,6 +267,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="folder (default runs/experiments/NAME; figures: runs/experiments/paper, "
         "--quick: paper-quick)",
     )
+    p.add_argument(
+        "--preset",
+        choices=sorted(CONFIGURATION),
+        default="paper",
+        help="figures: the configuration every run trains under (default paper; authors = "
+        "the authors' published code, `sguide train --help` lists what it sets), in its own "
+        "folder runs/experiments/PRESET",
+    )
     p.add_argument("--variants", help="comma-separated subset of the experiment's variants")
     p.add_argument(
         "--quick",
@@ -301,6 +315,11 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     figure = args.name in FIGURE_NAMES
     if args.quick and not figure:
         raise ExperimentError(f"--quick is for the figures ({', '.join(FIGURE_NAMES)})")
+    if args.preset != "paper" and not figure:
+        raise ExperimentError(
+            f"--preset is for the figures ({', '.join(FIGURE_NAMES)}); a named experiment "
+            "takes `-- --preset NAME`"
+        )
     if args.variants and figure:
         raise ExperimentError(
             "--variants is for the named experiments; a figure draws all its series"

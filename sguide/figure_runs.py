@@ -1,7 +1,7 @@
 """The figure experiments' runs: `sguide experiment fig3a|...|depth|all [--quick]`.
 
 Every figure's trained runs live in one shared folder (runs/experiments/paper, or
-paper-quick), one directory per TRAINED run and seed, so a run two figures draw is trained
+paper-quick; with --preset authors runs/experiments/authors, authors-quick), one directory per TRAINED run and seed, so a run two figures draw is trained
 once; the baselines are evaluated once per world under baselines/<world>/<controller>/.
 Each figure's CSV, PNG and a summary.json go under figures/. A run that is not finished, or
 whose files are corrupt, is left out of the curves and named.
@@ -19,7 +19,6 @@ from sguide.common.rundir import RunDir
 from sguide.figures import (
     EVAL_COLUMNS,
     FIGURE_TRAIN_FLAGS,
-    PAPER,
     TRAINED,
     Figure,
     eval_every_of,
@@ -51,6 +50,13 @@ QUICK_FLAGS = [
 
 
 FIGURES_EXPERIMENT = "paper-figures"  # the manifest's name of the figures' shared folder
+# What the figures' PNGs say they show, per preset (sguide experiment --preset).
+CONFIGURATION = {"paper": "paper configuration", "authors": "authors' code (--preset authors)"}
+
+
+def figures_experiment(preset: str) -> str:
+    """The manifest's experiment name of `preset`'s shared folder: one preset per folder."""
+    return FIGURES_EXPERIMENT if preset == "paper" else f"{preset}-figures"
 
 
 def run_figures(args: argparse.Namespace, extra: list[str]) -> int:
@@ -60,7 +66,8 @@ def run_figures(args: argparse.Namespace, extra: list[str]) -> int:
 
     pyplot()  # no matplotlib: said now, not after hours of training
     figs = figures_named(args.name)
-    out = args.out or Path("runs/experiments") / ("paper-quick" if args.quick else "paper")
+    preset = args.preset
+    out = args.out or Path("runs/experiments") / (f"{preset}-quick" if args.quick else preset)
     train_flags = FIGURE_TRAIN_FLAGS + (QUICK_FLAGS if args.quick else []) + extra
     eval_every = eval_every_of(train_flags, TrainConfig().eval_every)
 
@@ -74,7 +81,7 @@ def run_figures(args: argparse.Namespace, extra: list[str]) -> int:
             if s.run is not None:
                 seeds[s.run] = max(seeds.get(s.run, 0), n)
     jobs: list[Job | BaselineJob] = [
-        Job(run, k, out / run / f"seed{k}", [*PAPER, *TRAINED[run], *train_flags])
+        Job(run, k, out / run / f"seed{k}", ["--preset", preset, *TRAINED[run], *train_flags])
         for run, n in seeds.items()
         for k in range(n)
     ]
@@ -92,14 +99,14 @@ def run_figures(args: argparse.Namespace, extra: list[str]) -> int:
         if s.controller is not None
     }
     jobs += list(baselines.values())
-    claim_folder(out, FIGURES_EXPERIMENT, args.steps, [*TRAINED, "baselines", "figures"])
+    claim_folder(out, figures_experiment(preset), args.steps, [*TRAINED, "baselines", "figures"])
     lock = lock_folder(out)
     set_aside_corrupt(jobs, args.steps)
     failed = [] if args.summarise_only else run_jobs(jobs, args, lock)
     if failed:
         print(f"sguide experiment: {len(failed)} runs failed: {failed}", file=sys.stderr)
     (out / "figures").mkdir(exist_ok=True)
-    kind = "SMOKE RUN (--quick), not evidence" if args.quick else "paper configuration"
+    kind = "SMOKE RUN (--quick), not evidence" if args.quick else CONFIGURATION[preset]
     summary, problems = {}, []
     for fig in figs:
         runs, missing = {}, []

@@ -1,6 +1,7 @@
 """The paper's figures 3a-5b and the depth world: which runs each one draws, and their curves.
 
-Every trained run is `sguide train --preset paper` plus its own flags (TRAINED); runs are
+Every trained run is `sguide train --preset paper` (`sguide experiment --preset authors`:
+`--preset authors`) plus its own flags (TRAINED); runs are
 shared between figures (SGuidance appears in six of them), so `sguide experiment all` trains
 each one once. The heuristic and planner baselines are not trained: `sguide eval --controller`
 measures them once per world and they are drawn as flat lines, as in the paper.
@@ -21,9 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-PAPER = ["--preset", "paper"]
-
-# The trained runs the figures draw: every one is `--preset paper` + these flags.
+# The trained runs the figures draw: every one is `--preset paper` (or the preset
+# `sguide experiment --preset` names) + these flags.
 TRAINED: dict[str, list[str]] = {
     "sguidance": [],
     "ddpg": ["--controllers", "ddpg"],

@@ -172,7 +172,19 @@ FIELD_CHECKS = [
     ("switch.centring", "median", "must be one of learned, moving-average"),
     ("switch.centring_decay", "1.0", r"must be in \[0.0, 1.0\)"),
     ("switch.episodes_per_update", "0", "must be > 0"),
-    ("switch.return_kind", "sum", "must be one of to_go, episode"),
+    ("switch.return_kind", "sum", "must be one of to_go, episode, reverse_discounted"),
+    ("switch.turn_off_draw", "hourly", "must be one of decision, step"),
+    ("controllers.oa_speed", "fast", "must be one of policy, last_executed"),
+    ("controllers.oa_omega", "eq4", "must be one of eq3, authors_code"),
+    ("controllers.oa_range_offset", "-0.1", "must be >= 0"),
+    ("ddpg.ou_scale", "metres", "must be one of half_range, absolute"),
+    ("ddpg.ou_reset", "daily", "must be one of episode, never"),
+    ("ddpg.noise_on", "pid", "must be one of ddpg, executed"),
+    ("replay.priority_clip", "-1", "must be >= 0"),
+    ("sim.crash", "bump", "must be one of contact, stall"),
+    ("sim.stall_steps", "0", "must be > 0"),
+    ("sim.stall_range", "0", "must be > 0"),
+    ("sim.start_heading", "north", "must be one of world, zero"),
     ("switch.turn_off", "sometimes", "must be one of usage, fixed, never"),
     ("replay.kind", "fifo", "must be one of rank, proportional, uniform"),
     ("replay.capacity", "0", "must be > 0"),
@@ -307,6 +319,10 @@ CROSS_FIELD_CHECKS = [
     (["sim.depth_range=0.04"], r"sim\.camera_near must be < sim\.depth_range"),
     (["switch.order=ddpg,pid"], r"switch\.order = \['ddpg', 'pid'\] lacks .*\['oa'\]"),
     (["replay.capacity=16"], r"replay\.capacity must be at least ddpg\.batch_size \(32\)"),
+    (
+        ["sim.crash=stall", "sim.train_crash_margin=0.05"],
+        r"sim\.crash = stall stops the robot at contact; it takes no training margin",
+    ),
 ]
 
 

@@ -113,6 +113,11 @@ class TurtlebotEnv(gym.Env):
         self._last_command = (0.0, 0.0)  # what the base followed last step (latency)
         self.layout: ObsLayout = layout_for(cfg, self.world)
         self.motion = motion_for(cfg, self.world)
+        if cfg.crash == "stall" and self.motion != "kinematic":
+            raise ValueError(
+                f"sim.crash = stall needs kinematic motion (Stage's), not {self.motion!r}"
+            )
+        self._stalled_steps = 0  # sim.crash = stall: refused moves in a row near an obstacle
         self.client = p.connect(p.DIRECT)
         self._closed = False
         self._build()
@@ -225,7 +230,9 @@ class TurtlebotEnv(gym.Env):
                     f"reset option 'yaw': expected a finite number, got {options['yaw']!r}"
                 )
         else:
-            yaw = start_yaw(w, self.np_random)
+            yaw = start_yaw(w, self.np_random)  # drawn either way: the same stream after it
+            if self.config.start_heading == "zero":
+                yaw = 0.0
         if self._drive.reset(start[0], start[1], yaw):
             raise ValueError(f"reset: the robot at start {start} collides with an obstacle")
         if self.realism is not None:  # drawn after goal and heading: sample_goal_set's order
@@ -233,6 +240,7 @@ class TurtlebotEnv(gym.Env):
         self._last_command = (0.0, 0.0)
         self.goal = goal
         self.steps = 0
+        self._stalled_steps = 0
         self.velocity = (0.0, 0.0)
         self.event = None
         self._needs_reset = False
@@ -268,11 +276,19 @@ class TurtlebotEnv(gym.Env):
             held = (*self._last_command, self.realism.latency_s)
             collided = self._drive.step(*followed, held=held)
             self._last_command = followed
+        stalled = cfg.crash == "stall" and self._drive.stalled
+        if stalled:  # the base stood still: its odometry reads 0
+            v = w = 0.0
         self.steps += 1
         self.velocity = (v, w)
 
         self._older[:] = self._newer  # drop the oldest frame (numpy handles the overlap)
         self._sense()
+        if cfg.crash == "stall":
+            # StageWorld.py:225-246: stalled (speed 0) beside an obstacle, steps in a row.
+            near = float(np.min(self._ranges)) < cfg.stall_range
+            self._stalled_steps = self._stalled_steps + 1 if stalled and near else 0
+            collided = self._stalled_steps >= cfg.stall_steps
         d = self.distance = self._write_state(v, w)
         d_prev, self.to_go_distance = self.to_go_distance, self.to_go(d)
 

@@ -6,6 +6,8 @@ previous command drives the base for the first `seconds` of the step.
 `KinematicDrive` (like ROS Stage): the command is followed exactly; the unicycle is
 integrated in closed form (an arc) over the step and the base pose is reset there. No
 physics step; a collision is any overlap of the robot with the obstacle body at the end pose.
+With sim.crash = stall (the authors' Stage) a step that would end overlapping is not made:
+the base stays where it was and `stalled` says so; the env decides when that is a crash.
 
 `WheelDrive` (like Gazebo): velocity-controlled wheel joints with friction, the command
 ramped within the base's acceleration limits, `control_dt·physics_hz` physics substeps; a
@@ -75,6 +77,8 @@ class KinematicDrive:
         self.scene = scene
         self.dt = cfg.control_dt
         self.crash_margin = crash_margin
+        self.stall_at_contact = cfg.crash == "stall"
+        self.stalled = False  # the last step was refused: the base would have touched
         self.x = self.y = self.yaw = 0.0
 
     def reset(self, x: float, y: float, yaw: float) -> bool:
@@ -84,7 +88,9 @@ class KinematicDrive:
         return base_within(self.scene, 0.0)
 
     def step(self, v: float, w: float, held: Held | None = None) -> bool:
-        """Follow (v, w) for dt (after `held`, if given); True on collision at the new pose."""
+        """Follow (v, w) for dt (after `held`, if given); True on collision at the new pose.
+        Stalling (sim.crash = stall): a move that would touch is undone, and False."""
+        before = (self.x, self.y, self.yaw)
         if held is None:
             self._arc(v, w, self.dt)
         else:
@@ -92,7 +98,13 @@ class KinematicDrive:
             self._arc(held[0], held[1], delay)
             self._arc(v, w, self.dt - delay)
         self._place()
-        return base_within(self.scene, self.crash_margin.at(v))
+        collided = base_within(self.scene, self.crash_margin.at(v))
+        self.stalled = self.stall_at_contact and collided
+        if self.stalled:
+            self.x, self.y, self.yaw = before
+            self._place()
+            return False
+        return collided
 
     def _arc(self, v: float, w: float, dt: float) -> None:
         """Integrate the unicycle in closed form for `dt` seconds."""

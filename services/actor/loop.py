@@ -6,8 +6,10 @@ pybullet env or a real robot behind the same Gymnasium-style `reset`/`step`.
 
 Every `decision_every` env steps (1 Hz) the switch samples a controller from π^s(·|x_t);
 the choice is held in between. DDPG's action carries Ornstein–Uhlenbeck noise; OA takes
-DDPG's v. The executed action, and which controller produced it, go into the transition
-(the critic and actor learn from what was executed). Each episode's decisions and the
+DDPG's v (ddpg.noise_on = executed: the executed action carries the noise, whichever
+controller proposed it; controllers.oa_speed = last_executed: OA takes the v executed on
+the step before, as the authors' code does). The executed action, and which controller
+produced it, go into the transition (the critic and actor learn from what was executed). Each episode's decisions and the
 returns credited to them go out as a SwitchEpisode for REINFORCE.
 """
 
@@ -20,7 +22,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from sguide.common.config import Config
-from sguide.common.controllers import Controllers
+from sguide.common.controllers import Controllers, clip_action
 from sguide.common.interfaces import TransitionSink, WeightSource
 from sguide.common.obs import ObsLayout
 from sguide.common.switch import choose
@@ -82,8 +84,15 @@ def credited_returns(
 
     `episode` (the paper's Eq. 8): every decision gets the episode's discounted return
     Σ_t γ^t r_t. `to_go`: decision k gets Σ_{t ≥ t_k} γ^{t−t_k} r_t (same expectation of the
-    gradient, less variance).
+    gradient, less variance). `reverse_discounted` (the authors' code, DDPG_stochastic.py:
+    142-143 with 223): every decision gets Σ_t γ^{T−1−t} r_t, the reach or crash reward at
+    the end counting fully and the first step's least.
     """
+    if kind == "reverse_discounted":
+        total = 0.0
+        for r in rewards:
+            total = total * gamma + float(r)
+        return np.full(len(decision_steps), total, dtype=np.float32)
     discounted = np.zeros(len(rewards) + 1)
     for t in range(len(rewards) - 1, -1, -1):
         discounted[t] = rewards[t] + gamma * discounted[t + 1]
@@ -115,12 +124,16 @@ class ActorLoop:
         self.seed = seed
         sim = cfg.sim
         self.controllers = Controllers(layout, cfg.controllers, sim)
+        half_range = np.array([sim.v_max - sim.v_min, 2 * sim.w_max]) / 2
         self.noise = OrnsteinUhlenbeck(
             cfg.ddpg.ou_theta,
             cfg.ddpg.ou_sigma,
-            np.array([sim.v_max - sim.v_min, 2 * sim.w_max]) / 2,
+            half_range if cfg.ddpg.ou_scale == "half_range" else np.ones(2),
             self.rng,
         )
+        self.noise_on_ddpg = cfg.ddpg.noise_on == "ddpg"
+        self.oa_last_executed = cfg.controllers.oa_speed == "last_executed"
+        self.draw_every_step = cfg.switch.turn_off_draw == "step"
         self.guidance = GuidanceSchedule(cfg.switch)
         self.active = np.array([name in cfg.switch.controllers for name in ("ddpg", "pid", "oa")])
         self.version = -1
@@ -137,6 +150,7 @@ class ActorLoop:
         self._decision = DDPG
         self._executed = DDPG
         self._held = 0
+        self._last_action = np.zeros(2, dtype=np.float32)  # executed on the step before
         self.poll_weights()
 
     @property
@@ -161,7 +175,9 @@ class ActorLoop:
         self._obs, self._info = self.env.reset(seed=episode_seed)
         self._ep = _Episode()
         self._held = 0
-        self.noise.reset()
+        self._last_action = np.zeros(2, dtype=np.float32)  # at rest at an episode's start
+        if self.cfg.ddpg.ou_reset == "episode":
+            self.noise.reset()
         if self.observer:
             self.observer(
                 "episode_start", actor=self.actor_id, episode=self.episodes, info=self._info
@@ -171,13 +187,17 @@ class ActorLoop:
         probs = self.policy.switch_probs(obs) * self.active
         probs = probs / probs.sum()
         self._decision = choose(probs, self.cfg.switch.kind, self.rng)
-        executed = self._decision
-        if executed != DDPG and self.rng.random() >= self.guidance.exec_probability(self.env_step):
-            executed = DDPG  # guidance being turned off: heuristic choice not executed
-        self._executed = executed
+        if not self.draw_every_step:
+            self._executed = self._executable(self._decision)
         self._ep.decision_obs.append(obs)
         self._ep.decisions.append(self._decision)
         self._ep.decision_steps.append(len(self._ep.rewards))
+
+    def _executable(self, decision: int) -> int:
+        """`decision`, or DDPG where guidance is being turned off and the draw says so."""
+        if decision != DDPG and self.rng.random() >= self.guidance.exec_probability(self.env_step):
+            return DDPG  # guidance being turned off: heuristic choice not executed
+        return decision
 
     def step(self) -> EpisodeSummary | None:
         """One env step; returns a summary when an episode ended on this step."""
@@ -192,15 +212,27 @@ class ActorLoop:
             if self.env_step % self.poll_every == 0:
                 self.poll_weights()
             self._decide(obs)
-        ddpg = self.policy.act(obs) + self.noise()
+        if self.draw_every_step:
+            self._executed = self._executable(self._decision)
+        noise = self.noise()
+        ddpg = self.policy.act(obs) + noise if self.noise_on_ddpg else self.policy.act(obs)
         # The env's guidance goal where it gives one (sim.goal_observation = path: the
         # controllers keep the straight line while the policy is shown the path).
-        candidates = self.controllers.candidates(obs, ddpg, self._info.get("guidance_goal"))
+        candidates = self.controllers.candidates(
+            obs,
+            ddpg,
+            self._info.get("guidance_goal"),
+            float(self._last_action[0]) if self.oa_last_executed else None,
+        )
         action = candidates[self._executed]
+        if not self.noise_on_ddpg:
+            action = clip_action(action + noise, self.cfg.sim)
+        self._last_action = action
         next_obs, reward, terminated, truncated, info = self.env.step(action)
         self._window.append((obs, action, float(reward), self._executed))
         if terminated or truncated:
-            self._complete_window(next_obs, float(terminated))
+            done = terminated or (truncated and self.cfg.sim.timeout_terminal)
+            self._complete_window(next_obs, float(done))
         elif len(self._window) == self.cfg.ddpg.n_step:
             self._complete_oldest(next_obs, 0.0)
         self._ep.rewards.append(float(reward))

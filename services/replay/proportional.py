@@ -1,5 +1,7 @@
 """Proportional prioritized replay (Schaul et al. 2015, §3.3): P(i) ∝ (p_i + ε)^α,
-sampled from a sum tree; a max tree beside it gives the current maximum priority."""
+sampled from a sum tree; a max tree beside it gives the current maximum priority. With a
+`priority_clip` c > 0, P(i) ∝ min(p_i + ε, c)^α: the authors' PrioritizedBuffer.py:108-110
+(c = 1)."""
 
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ class ProportionalTable(ReplayTable):
         beta0: float = 0.4,
         beta_steps: int = 100_000,
         eps: float = 1e-6,
+        priority_clip: float = 0.0,
         obs_dtype: str = "float32",
     ) -> None:
         super().__init__(capacity, obs_dim, beta0, beta_steps, obs_dtype)
@@ -30,16 +33,26 @@ class ProportionalTable(ReplayTable):
             raise ValueError(f"replay alpha must be >= 0, got {alpha!r}")
         if not eps >= 0.0:
             raise ValueError(f"replay eps must be >= 0, got {eps!r}")
+        if not priority_clip >= 0.0:
+            raise ValueError(f"replay priority_clip must be >= 0, got {priority_clip!r}")
         self.alpha = float(alpha)
         self.eps = float(eps)
+        self.priority_clip = float(priority_clip)
         self.leaf0 = 1 << max(
             0, (self.capacity - 1).bit_length()
         )  # leaves: [leaf0, leaf0 + capacity)
         self.tree_sum = np.zeros(2 * self.leaf0)  # of (p + eps)^alpha
         self.tree_max = np.zeros(2 * self.leaf0)  # of the raw p
 
+    def _mass(self, priorities: np.ndarray) -> np.ndarray:
+        """The sampling mass of raw priorities: (p + ε)^α, clipped first where asked."""
+        shifted = priorities + self.eps
+        if self.priority_clip > 0.0:
+            shifted = np.minimum(shifted, self.priority_clip)
+        return shifted**self.alpha
+
     def _set(self, slots: np.ndarray, priorities: np.ndarray) -> None:
-        mass = (priorities + self.eps) ** self.alpha
+        mass = self._mass(priorities)
         kernels.tree_set(self.tree_sum, self.tree_max, self.leaf0, slots, mass, priorities)
 
     def _get(self, slots: np.ndarray) -> np.ndarray:
@@ -74,7 +87,7 @@ class ProportionalTable(ReplayTable):
         n = p.shape[0]
         self.tree_sum[:] = 0
         self.tree_max[:] = 0
-        self.tree_sum[self.leaf0 : self.leaf0 + n] = (p + self.eps) ** self.alpha
+        self.tree_sum[self.leaf0 : self.leaf0 + n] = self._mass(p)
         self.tree_max[self.leaf0 : self.leaf0 + n] = p
         # Rebuild level by level; each node is the sum of its children as after updates,
         # so the restored tree is bit-identical to the saved one.

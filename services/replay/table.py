@@ -142,6 +142,7 @@ def make_table(cfg: ReplayConfig, obs_dim: int, sensor: str = "laser") -> Table:
             beta0=cfg.beta0_proportional,
             beta_steps=cfg.beta_steps,
             eps=cfg.eps,
+            priority_clip=cfg.priority_clip,
             obs_dtype=obs_dtype,
         )
     if cfg.kind == "uniform":
