@@ -92,6 +92,32 @@ def mlp_shapes(prefix: str, in_dim: int, hidden: int, out_dim: int) -> dict[str,
     return shapes
 
 
+# switch.arch = critic_head (the authors' critic.py:249-268): the critic's first layer as
+# the switch's trunk (its own name here: the switch's optimiser keeps its own moments of it),
+# then an advantage and a value head of critic_hidden // 2 units each; logits = value +
+# advantage - mean(advantage).
+CRITIC_HEAD_LAYERS = ("trunk", "adv0", "adv_out", "value0", "value_out")
+
+
+def critic_head_shapes(
+    prefix: str, in_dim: int, critic_hidden: int, n_logits: int
+) -> dict[str, tuple[int, ...]]:
+    """Weights of the critic-head switch by state-dict name, e.g. `switch.trunk.weight`."""
+    half = max(1, critic_hidden // 2)
+    sizes = [
+        (critic_hidden, in_dim),
+        (half, critic_hidden),
+        (n_logits, half),
+        (half, critic_hidden),
+        (1, half),
+    ]
+    shapes: dict[str, tuple[int, ...]] = {}
+    for layer, (n_out, n_in) in zip(CRITIC_HEAD_LAYERS, sizes, strict=True):
+        shapes[f"{prefix}.{layer}.weight"] = (n_out, n_in)
+        shapes[f"{prefix}.{layer}.bias"] = (n_out,)
+    return shapes
+
+
 A = TypeVar("A")  # numpy arrays or torch tensors
 
 

@@ -121,13 +121,38 @@ class MLPHead(nn.Module):
 
 
 class Baseline(MLPHead):
-    """Input-dependent control variate b(x) -> [B]."""
+    """Input-dependent control variate b(x) -> [B]; its hidden layers ReLU, or sigmoid
+    (switch.baseline_activation, the authors' critic.py:22-32)."""
 
-    def __init__(self, in_dim: int, hidden: int):
+    def __init__(self, in_dim: int, hidden: int, activation: str = "relu"):
         super().__init__(in_dim, hidden, 1)
+        self.act = torch.sigmoid if activation == "sigmoid" else torch.relu
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return super().forward(features).squeeze(1)
+        h = self.act(self.fc1(self.act(self.fc0(features))))
+        return self.out(h).squeeze(1)
+
+
+class CriticHeadSwitch(nn.Module):
+    """switch.arch = critic_head, the authors' critic.py:249-268: the switch logits from the
+    critic's first hidden layer (`trunk` IS critic.fc0, so REINFORCE trains it as the TD
+    loss does) through a dueling pair of heads: value + advantage - mean(advantage)."""
+
+    def __init__(self, trunk: nn.Linear, n_logits: int):
+        super().__init__()
+        self.trunk = trunk
+        hidden = trunk.out_features
+        half = max(1, hidden // 2)
+        self.adv0 = nn.Linear(hidden, half)
+        self.adv_out = nn.Linear(half, n_logits)
+        self.value0 = nn.Linear(hidden, half)
+        self.value_out = nn.Linear(half, 1)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        h = torch.relu(self.trunk(features))
+        adv = self.adv_out(torch.relu(self.adv0(h)))
+        value = self.value_out(torch.relu(self.value0(h)))
+        return value + adv - adv.mean(dim=1, keepdim=True)
 
 
 @dataclass
@@ -138,7 +163,7 @@ class Nets:
     perception: nn.Module
     actor: Actor
     critic: Critic
-    switch: MLPHead | None
+    switch: MLPHead | CriticHeadSwitch | None
     baseline: Baseline | None
     spec: SwitchSpec
     critic2: Critic | None = None  # TD3's second critic (ddpg.twin_critic)
@@ -192,12 +217,17 @@ def build_nets(layout: ObsLayout, cfg: Config, generator: torch.Generator) -> Ne
     ddpg_init_(actor, actor.out, final_scale, generator)
     ddpg_init_(critic, critic.out, final_scale, generator)
     switch = baseline = None
-    if spec.trainable:
-        switch = MLPHead(feat, cfg.switch.hidden, spec.n_logits)
+    sw = cfg.switch
+    if spec.trainable and sw.arch == "critic_head":
+        switch = CriticHeadSwitch(critic.fc0, spec.n_logits)
+        for head, final in ((switch.adv0, switch.adv_out), (switch.value0, switch.value_out)):
+            ddpg_init_(nn.Sequential(head, final), final, final_scale, generator)
+    elif spec.trainable:
+        switch = MLPHead(feat, sw.hidden, spec.n_logits)
         ddpg_init_(switch, switch.out, final_scale, generator)
-        if cfg.switch.control_variates:
-            baseline = Baseline(feat, cfg.switch.hidden)
-            ddpg_init_(baseline, baseline.out, final_scale, generator)
+    if spec.trainable and sw.control_variates:
+        baseline = Baseline(feat, sw.baseline_hidden or sw.hidden, sw.baseline_activation)
+        ddpg_init_(baseline, baseline.out, final_scale, generator)
     critic2 = None
     if cfg.ddpg.twin_critic:  # drawn last, so the other nets are as without it
         critic2 = Critic(feat, cfg.ddpg.hidden)

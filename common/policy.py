@@ -16,6 +16,7 @@ from sguide.common.arch import (
     CONV_STRIDE,
     action_squash,
     conv_out,
+    critic_head_shapes,
     feature_dim,
     mlp_shapes,
     perception_shapes,
@@ -51,7 +52,9 @@ def acting_weight_shapes(layout: ObsLayout, cfg: Config) -> dict[str, tuple[int,
     shapes = perception_shapes(layout)
     shapes.update(mlp_shapes("actor", feat, cfg.ddpg.hidden, ACTION_DIM))
     spec = switch_spec(cfg.switch)
-    if spec.trainable:
+    if spec.trainable and cfg.switch.arch == "critic_head":
+        shapes.update(critic_head_shapes("switch", feat, cfg.ddpg.hidden, spec.n_logits))
+    elif spec.trainable:
         shapes.update(mlp_shapes("switch", feat, cfg.switch.hidden, spec.n_logits))
     return shapes
 
@@ -94,6 +97,7 @@ class Policy:
         evaluator), not the online one (exploring actors)."""
         self.layout = layout
         self.spec = switch_spec(cfg.switch)
+        self.critic_head = cfg.switch.arch == "critic_head"
         self.shapes = acting_weight_shapes(layout, cfg)
         self.deployed = deployed
         self.squash = action_squash(cfg.sim.v_min, cfg.sim.v_max, cfg.sim.w_max)
@@ -199,6 +203,20 @@ class Policy:
         h = _relu(h @ w[f"{prefix}.fc1.weight.T"] + w[f"{prefix}.fc1.bias"])
         return h @ w[f"{prefix}.out.weight.T"] + w[f"{prefix}.out.bias"]
 
+    def _switch_logits(self, f: np.ndarray) -> np.ndarray:
+        """The switch network's logits [N, n_logits] (common/nets.py's, in numpy)."""
+        if not self.critic_head:
+            return self._mlp("switch", f)
+        w = self._weights()
+
+        def layer(x: np.ndarray, name: str) -> np.ndarray:
+            return x @ w[f"switch.{name}.weight.T"] + w[f"switch.{name}.bias"]
+
+        h = _relu(layer(f, "trunk"))
+        adv = layer(_relu(layer(h, "adv0")), "adv_out")
+        value = layer(_relu(layer(h, "value0")), "value_out")
+        return value + adv - adv.mean(axis=1, keepdims=True)
+
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic DDPG action (v, w): shape (2,) for one observation, (N, 2) for N."""
         x = self._check_obs(obs)
@@ -215,6 +233,6 @@ class Policy:
             p = np.broadcast_to(self._fixed_probs, (1 if single else x.shape[0], 3)).copy()
         else:
             p = probs_numpy(
-                self._mlp("switch", self.features(x.reshape(1, -1) if single else x)), self.spec
+                self._switch_logits(self.features(x.reshape(1, -1) if single else x)), self.spec
             )
         return p[0] if single else p

@@ -6,9 +6,11 @@ warning, the defaults and the paper preset left as they were."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -424,6 +426,9 @@ def test_the_defaults_and_the_paper_preset_leave_every_new_option_off():
         "ddpg.noise_on": "ddpg",
         "switch.turn_off_draw": "decision",
         "replay.priority_clip": 0.0,
+        "switch.arch": "mlp",
+        "switch.baseline_activation": "relu",
+        "switch.baseline_hidden": 0,
     }
     for overrides in ([], preset_overrides("paper")):
         sections = to_dict(load_config(None, overrides))
@@ -441,3 +446,83 @@ def test_the_figures_take_the_preset_and_a_named_experiment_refuses_it():
     assert parse(["fig3a"])[0].preset == "paper"
     with pytest.raises(ExperimentError, match="--preset is for the figures"):
         parse(["compare", "--preset", "authors"])
+
+
+def test_the_defaults_and_the_paper_preset_are_what_they_were_before_it():
+    # tests/data/configs-before-authors-preset.json: to_dict of the default and paper
+    # configs written by the code before --preset authors (main at 4471139). Every field
+    # there keeps its value; fields added since are checked above to be off.
+    before = json.loads(
+        (Path(__file__).parent / "data/configs-before-authors-preset.json").read_text()
+    )
+    for name in ("default", "paper"):
+        now = to_dict(load_config(None, preset_overrides(name)))
+        changed = [
+            f"{s}.{k}: {v!r} -> {now[s].get(k)!r}"
+            for s, table in before[name].items()
+            for k, v in table.items()
+            if now[s].get(k, "<gone>") != v
+        ]
+        assert changed == [], name
+
+
+# ----------------------------------------------------------------------------- critic head
+
+
+def _authors_learner(seed: int = 0):
+    cfg = load_config(None, preset_overrides("authors"))
+    env = TurtlebotEnv(resolve_world("stage"), cfg.sim)
+    layout = env.layout
+    env.close()
+    return cfg, layout, Learner(layout, cfg, seed=seed)
+
+
+def test_the_critic_head_switch_s_gradients_reach_the_critic_s_first_layer():
+    import torch
+
+    cfg, layout, learner = _authors_learner()
+    assert learner.impl == "plain"  # auto: the fused update has no critic-head switch
+    n = learner.nets
+    assert n.switch.trunk is n.critic.fc0  # one layer, trained by both losses
+    before = n.critic.fc0.weight.detach().clone()
+    heads = {k: v.detach().clone() for k, v in n.switch.named_parameters() if "trunk" not in k}
+    # A real episode's decisions and returns, from a short run under the preset.
+    cfg_run = load_config(None, preset_overrides("authors") + ["sim.max_steps=30"])
+    sink, _, _, _ = run_loop(cfg_run, 40)
+    assert sink.episodes
+    learner.update_switch(sink.episodes[:1])
+    moved = (n.critic.fc0.weight.detach() - before).abs()
+    assert moved.max() > 0  # REINFORCE (with b^c, b(x)) stepped the critic's layer
+    assert all(
+        not torch.equal(p.detach(), heads[k])
+        for k, p in n.switch.named_parameters()
+        if "trunk" not in k
+    )
+    # Its own Adam: the switch group's moments of the trunk are not the critic group's.
+    state = learner.state_dict()
+    assert state["optim.switch.trunk.weight.exp_avg"].abs().max() > 0
+    assert state["optim.critic.fc0.weight.exp_avg"].abs().max() == 0  # no TD step yet
+    torch.testing.assert_close(state["switch.trunk.weight"], state["critic.fc0.weight"])
+    # The baseline is theirs: two sigmoid layers of 500.
+    assert n.baseline.fc0.out_features == 500 and n.baseline.act is torch.sigmoid
+
+
+def test_the_actors_numpy_switch_is_the_learner_s_critic_head_switch():
+    import torch
+
+    from sguide.common.switch import log_probs
+
+    cfg, layout, learner = _authors_learner(seed=4)
+    policy = Policy(layout, cfg)
+    weights = learner.policy_weights()
+    assert "switch.trunk.weight" in weights and "switch.fc0.weight" not in weights
+    policy.load(weights)
+    obs = np.random.default_rng(0).uniform(-0.5, 0.5, (6, layout.dim)).astype(np.float32)
+    with torch.no_grad():
+        lp = log_probs(learner.nets.switch(torch.from_numpy(obs)), learner.spec)
+    np.testing.assert_allclose(policy.switch_probs(obs), lp.exp().numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_the_critic_head_switch_refuses_the_fused_update():
+    with pytest.raises(ConfigError, match="switch.arch = critic_head.* has no fused update"):
+        load_config(None, preset_overrides("authors") + ["ddpg.impl=fused"])

@@ -174,6 +174,9 @@ FIELD_CHECKS = [
     ("switch.episodes_per_update", "0", "must be > 0"),
     ("switch.return_kind", "sum", "must be one of to_go, episode, reverse_discounted"),
     ("switch.turn_off_draw", "hourly", "must be one of decision, step"),
+    ("switch.arch", "lstm", "must be one of mlp, critic_head"),
+    ("switch.baseline_activation", "tanh", "must be one of relu, sigmoid"),
+    ("switch.baseline_hidden", "-1", "must be >= 0"),
     ("controllers.oa_speed", "fast", "must be one of policy, last_executed"),
     ("controllers.oa_omega", "eq4", "must be one of eq3, authors_code"),
     ("controllers.oa_range_offset", "-0.1", "must be >= 0"),
@@ -322,6 +325,10 @@ CROSS_FIELD_CHECKS = [
     (
         ["sim.crash=stall", "sim.train_crash_margin=0.05"],
         r"sim\.crash = stall stops the robot at contact; it takes no training margin",
+    ),
+    (
+        ["switch.baseline_activation=sigmoid", "ddpg.impl=fused"],
+        r"switch\.baseline_activation = sigmoid has no fused update; ddpg\.impl must be",
     ),
 ]
 

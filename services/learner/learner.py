@@ -33,6 +33,7 @@ from sguide.common.config import (
     DDPGConfig,
     LearnerServiceConfig,
     check_value,
+    plain_engine_only,
     validate,
 )
 from sguide.common.nets import Nets, policy_weights, seeded_nets, weight_array
@@ -101,8 +102,13 @@ class Learner:
         on_cpu = self.device.type == "cpu"
         impl = impl or cfg.ddpg.impl
         check_value(DDPGConfig, "ddpg", "impl", impl, "Learner(impl=...)")
+        plain_only = plain_engine_only(cfg)
         if impl == "auto":
-            impl = "fused" if layout.kind == "laser" and on_cpu else "plain"
+            impl = "fused" if layout.kind == "laser" and on_cpu and not plain_only else "plain"
+        if impl == "fused" and plain_only:
+            raise ConfigError(
+                f"ddpg.impl = fused has no update for {', '.join(plain_only)}; use plain or auto"
+            )
         if impl == "fused" and layout.kind != "laser":
             raise ConfigError("ddpg.impl = fused supports laser worlds only; use plain or auto")
         if impl == "fused" and not on_cpu:
