@@ -39,7 +39,7 @@ from sguide.services.replay.table import make_table
 from sguide.services.robot.actor import NoNewWeights
 
 W = math.pi / 3
-SGUIDE = [sys.executable, "-c", "import sys; from sguide.cli import main; sys.exit(main())"]
+SGUIDE = [sys.executable, "-m", "sguide.cli"]
 
 
 class Collected:
