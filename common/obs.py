@@ -21,6 +21,22 @@ import numpy as np
 
 N_STATE = 4  # v, w, gx, gy
 LASER_SCALES = ("linear", "log")
+BEAM_SPACINGS = ("even", "authors_gap")  # sim.laser_spacing
+
+
+def authors_gap_angles(beams: int, fov_deg: float, samples: int) -> np.ndarray:
+    """The bearings (radians, right to left) of the authors' subsampled scan
+    (StageWorld.py:135-153): from a `samples`-sample scan over `fov_deg`, beams/2 samples
+    from the right end inward every samples/beams, then beams/2 from the left end inward,
+    indices truncated as their int() does; the gap between the halves is around 0."""
+    step = samples / beams
+    right = [int(k * step) for k in range(beams // 2)]
+    left = [int(samples - 1.0 - k * step) for k in range(beams // 2)]
+    index = np.array(right + left[::-1], dtype=np.float64)
+    fov = math.radians(fov_deg)
+    return -fov / 2 + index * fov / (samples - 1)
+
+
 LOG_NEAR = 0.1  # m: "log" reads every range below this as this (the base's radius is 0.18)
 
 
@@ -36,12 +52,23 @@ class ObsLayout:
     laser_scale: str = "linear"  # LASER_SCALES: how a laser frame encodes a range
     trail: int = 0  # past positions after the goal (laser only; `Trail`)
     trail_every: int = 10  # env steps between two of them
+    beam_spacing: str = "even"  # laser: "even" | "authors_gap" (sim.laser_spacing)
+    raw_samples: int = 660  # authors_gap: the samples of the scan it subsamples
 
     def __post_init__(self) -> None:
         if self.laser_scale not in LASER_SCALES:
             raise ValueError(f"laser_scale {self.laser_scale!r}: choose {', '.join(LASER_SCALES)}")
         if self.trail and self.kind != "laser":
             raise ValueError(f"trail {self.trail}: a trail is for laser layouts, not {self.kind}")
+        if self.beam_spacing not in BEAM_SPACINGS:
+            raise ValueError(
+                f"beam_spacing {self.beam_spacing!r}: choose {', '.join(BEAM_SPACINGS)}"
+            )
+        if self.beam_spacing == "authors_gap" and (self.beams % 2 or self.raw_samples < self.beams):
+            raise ValueError(
+                f"beam_spacing authors_gap takes an even number of beams of at most "
+                f"raw_samples ({self.raw_samples}), got {self.beams}"
+            )
 
     @property
     def frame_size(self) -> int:
@@ -58,6 +85,8 @@ class ObsLayout:
     def beam_angles(self) -> np.ndarray:
         """Bearing of each range in `latest_ranges`, radians, left positive."""
         half = math.radians(self.fov_deg) / 2
+        if self.kind == "laser" and self.beam_spacing == "authors_gap":
+            return authors_gap_angles(self.beams, self.fov_deg, self.raw_samples)
         if self.kind == "laser":
             return np.linspace(-half, half, self.beams, dtype=np.float64)
         # Depth: image columns run left to right, i.e. from +half to -half.
@@ -74,8 +103,18 @@ class ObsLayout:
         half = math.radians(self.fov_deg) / 2
         spacing = 2 * half / (self.beams - 1)
         wrapped = np.angle(np.exp(1j * np.asarray(bearings, dtype=np.float64)))
-        sector = np.floor((wrapped + half) / spacing + 0.5).astype(np.int64)
+        if self.beam_spacing == "even":
+            sector = np.floor((wrapped + half) / spacing + 0.5).astype(np.int64)
+        else:  # uneven beams: the sector edges halfway between neighbours
+            sector = np.searchsorted(self._sector_edges(), wrapped, side="right") - 1
         return np.where((sector >= 0) & (sector < self.beams), sector, -1)
+
+    def _sector_edges(self) -> np.ndarray:
+        """The beams' sector edges (beams + 1, radians): halfway between neighbouring beams,
+        the outer ones half a neighbour's spacing beyond the first and the last beam."""
+        a = self.beam_angles()
+        inner = (a[:-1] + a[1:]) / 2
+        return np.concatenate([[a[0] - (a[1] - a[0]) / 2], inner, [a[-1] + (a[-1] - a[-2]) / 2]])
 
     def sector_ray_angles(self, rays: int) -> np.ndarray:
         """`rays` bearings per beam, evenly spread over its sector (`beam_sectors`), beam by

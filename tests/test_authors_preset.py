@@ -429,6 +429,7 @@ def test_the_defaults_and_the_paper_preset_leave_every_new_option_off():
         "switch.arch": "mlp",
         "switch.baseline_activation": "relu",
         "switch.baseline_hidden": 0,
+        "sim.laser_spacing": "even",
     }
     for overrides in ([], preset_overrides("paper")):
         sections = to_dict(load_config(None, overrides))
@@ -526,3 +527,40 @@ def test_the_actors_numpy_switch_is_the_learner_s_critic_head_switch():
 def test_the_critic_head_switch_refuses_the_fused_update():
     with pytest.raises(ConfigError, match="switch.arch = critic_head.* has no fused update"):
         load_config(None, preset_overrides("authors") + ["ddpg.impl=fused"])
+
+
+# ----------------------------------------------------------------------------- laser
+
+
+def test_their_laser_subsampling_leaves_a_gap_dead_ahead(tmp_path):
+    from sguide.common.obs import authors_gap_angles
+
+    deg = np.degrees(authors_gap_angles(40, 240.0, 660))
+    # StageWorld.py:144-152: samples 0, 16, 33, ..., 313 and 345, ..., 642, 659 of 660.
+    right = [int(k * 16.5) for k in range(20)]
+    left = sorted(int(659 - k * 16.5) for k in range(20))
+    assert right[-1] == 313 and left[0] == 345
+    np.testing.assert_allclose(deg, -120 + np.array(right + left) * 240 / 659)
+    assert deg[20] - deg[19] == pytest.approx(32 * 240 / 659)  # 11.7 degrees, not 6.2
+    # A post 0.14 m wide, 1 m dead ahead: even beams (at +-3.1 degrees) see it, theirs not.
+    world = tmp_path / "post.toml"
+    world.write_text(
+        'name = "post"\n[arena]\nsize = [8.0, 8.0]\n'
+        "[[boxes]]\ncenter = [1.07, 0.0]\nsize = [0.14, 0.14]\n"
+        "[start]\npose = [0.0, 0.0]\nyaw = 0.0\n[goals]\nexclude_center = 2.0\n"
+        'clearance = 0.25\n[sensor]\nkind = "laser"\n'
+    )
+    seen = {}
+    for spacing in ("even", "authors_gap"):
+        env = TurtlebotEnv(str(world), SimConfig(laser_spacing=spacing))
+        _, info = env.reset(seed=0)
+        seen[spacing] = float(np.min(info["ranges"][18:22]))
+        if spacing == "authors_gap":
+            lay = env.layout
+            np.testing.assert_array_equal(lay.beam_sectors(lay.beam_angles()), np.arange(40))
+            assert lay.beam_sectors(np.array([0.0]))[0] == 20
+        env.close()
+    assert seen["even"] == pytest.approx(1.0, abs=0.02)
+    assert seen["authors_gap"] > 3.0
+    with pytest.raises(ConfigError, match="authors_gap takes an even sim.laser_beams"):
+        load_config(None, ["sim.laser_spacing=authors_gap", "sim.laser_beams=41"])

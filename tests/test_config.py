@@ -188,6 +188,8 @@ FIELD_CHECKS = [
     ("sim.stall_steps", "0", "must be > 0"),
     ("sim.stall_range", "0", "must be > 0"),
     ("sim.start_heading", "north", "must be one of world, zero"),
+    ("sim.laser_spacing", "random", "must be one of even, authors_gap"),
+    ("sim.laser_raw_samples", "1", "must be >= 2"),
     ("switch.turn_off", "sometimes", "must be one of usage, fixed, never"),
     ("replay.kind", "fifo", "must be one of rank, proportional, uniform"),
     ("replay.capacity", "0", "must be > 0"),

@@ -43,6 +43,8 @@ def layout_for(cfg: SimConfig, world: World | str) -> ObsLayout:
             laser_scale=cfg.laser_scale,
             trail=cfg.trail,
             trail_every=cfg.trail_every,
+            beam_spacing=cfg.laser_spacing,
+            raw_samples=cfg.laser_raw_samples,
         )
     if cfg.trail:
         raise ValueError(

@@ -50,6 +50,15 @@ class Laser:
         expected = np.repeat(np.arange(self.beams), rays)
         assert np.array_equal(layout.beam_sectors(angles), expected), "rays outside sectors"
         self.mount = mount or LaserMount()
+        # sim.laser_spacing = authors_gap: cast the whole even scan it subsamples, keep
+        # the samples their code keeps (beam i = raw sample pick[i]).
+        self.pick: np.ndarray | None = None
+        if layout.beam_spacing != "even":
+            if rays != 1:
+                raise ValueError(f"laser spacing {layout.beam_spacing} takes 1 ray per beam")
+            n = layout.raw_samples
+            angles = np.linspace(-np.radians(layout.fov_deg) / 2, np.radians(layout.fov_deg) / 2, n)
+            self.pick = np.searchsorted(angles, layout.beam_angles() - 1e-9)
         directions = self.mount.ray_angles(angles)  # in the base frame, evenly spaced
         # An upside-down laser sweeps the other way: cast from its last ray, read reversed.
         self.reversed = len(directions) > 1 and directions[1] < directions[0]
@@ -66,6 +75,8 @@ class Laser:
         ox, oy = x + c * self.mount.x - s * self.mount.y, y + s * self.mount.x + c * self.mount.y
         cast(self.segments, ox, oy, yaw + self.first, self.step, self.max_range, self._hits)
         hits = self._hits[::-1] if self.reversed else self._hits
+        if self.pick is not None:
+            return hits[self.pick].copy()
         beams = np.empty(self.beams)
         nearest_per_beam(np.ascontiguousarray(hits), self.rays, beams)
         return beams
