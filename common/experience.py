@@ -40,6 +40,10 @@ EXPERIENCE_FIELDS: tuple[str, ...] = (
     "sim.train_margin_per_speed",
     "sim.progress_distance",
     "sim.progress_gamma",
+    "sim.timeout_terminal",
+    "sim.crash",
+    "sim.stall_steps",
+    "sim.stall_range",
     # the discount of each transition's bootstrap: gamma^m over the m <= n rewards it sums
     "ddpg.gamma",
     "ddpg.n_step",
@@ -54,6 +58,8 @@ EXPERIENCE_FIELDS: tuple[str, ...] = (
     "sim.laser_range",
     "sim.laser_rays",
     "sim.laser_scale",
+    "sim.laser_spacing",
+    "sim.laser_raw_samples",
     "sim.laser_height",
     "sim.depth_width",
     "sim.depth_height",
@@ -68,6 +74,9 @@ EXPERIENCE_FIELDS: tuple[str, ...] = (
     # the networks the weights fill: their shapes, and how the switch's outputs are read
     "ddpg.hidden",
     "switch.hidden",
+    "switch.arch",
+    "switch.baseline_activation",
+    "switch.baseline_hidden",
     "switch.kind",
     "switch.order",
 )

@@ -33,6 +33,7 @@ from sguide.common.config.load import (
     choices_of,
     describe_config,
     load_config,
+    plain_engine_only,
     read_toml,
     saved_value,
     set_value,
@@ -51,7 +52,13 @@ from sguide.common.config.method import (
     SwitchConfig,
     TrainConfig,
 )
-from sguide.common.config.presets import PRESETS, RANDOM_WORLD_DEFAULTS, preset_overrides
+from sguide.common.config.presets import (
+    PRESETS,
+    RANDOM_WORLD_DEFAULTS,
+    describe_presets,
+    preset_conflicts,
+    preset_overrides,
+)
 from sguide.common.config.services import (
     ActorServiceConfig,
     BusConfig,
@@ -97,6 +104,9 @@ __all__ = [
     "describe_config",
     "load_config",
     "preset_overrides",
+    "preset_conflicts",
+    "describe_presets",
+    "plain_engine_only",
     "read_toml",
     "saved_value",
     "set_value",

@@ -181,11 +181,37 @@ def _check_sim_pairs(s: SimConfig, source: str) -> None:
         raise ConfigError(
             f"{source}: sim.v_min must be <= sim.v_max ({s.v_max!r}), got {s.v_min!r}"
         )
+    if s.crash == "stall" and (s.train_crash_margin > 0 or s.train_margin_per_speed > 0):
+        raise ConfigError(
+            f"{source}: sim.crash = stall stops the robot at contact; it takes no training "
+            f"margin (sim.train_crash_margin = {s.train_crash_margin!r}, "
+            f"sim.train_margin_per_speed = {s.train_margin_per_speed!r} must be 0)"
+        )
+    if s.laser_spacing == "authors_gap" and (
+        s.laser_beams % 2 or s.laser_raw_samples < s.laser_beams or s.laser_rays != 1
+    ):
+        raise ConfigError(
+            f"{source}: sim.laser_spacing = authors_gap takes an even sim.laser_beams of at "
+            f"most sim.laser_raw_samples ({s.laser_raw_samples!r}) and sim.laser_rays = 1, "
+            f"got {s.laser_beams!r} beams and {s.laser_rays!r} rays"
+        )
     if not s.camera_near < s.depth_range:
         raise ConfigError(
             f"{source}: sim.camera_near must be < sim.depth_range ({s.depth_range!r}), "
             f"got {s.camera_near!r}"
         )
+
+
+def plain_engine_only(cfg: Config) -> list[str]:
+    """The settings of `cfg` that only the plain (autograd) learner update computes."""
+    out = []
+    if cfg.switch.arch != "mlp":
+        out.append(f"switch.arch = {cfg.switch.arch}")
+    if cfg.switch.baseline_activation != "relu":
+        out.append(f"switch.baseline_activation = {cfg.switch.baseline_activation}")
+    if cfg.switch.baseline_hidden not in (0, cfg.switch.hidden):
+        out.append(f"switch.baseline_hidden = {cfg.switch.baseline_hidden}")
+    return out
 
 
 def check_across_fields(cfg: Config, source: str = "config") -> None:
@@ -197,6 +223,12 @@ def check_across_fields(cfg: Config, source: str = "config") -> None:
         raise ConfigError(
             f"{source}: switch.order = {list(sw.order)!r} lacks controllers in play "
             f"(switch.controllers): {missing}"
+        )
+    plain_only = plain_engine_only(cfg)
+    if plain_only and cfg.ddpg.impl == "fused":
+        raise ConfigError(
+            f"{source}: {', '.join(plain_only)} has no fused update; ddpg.impl must be plain "
+            "or auto, got 'fused'"
         )
     if cfg.replay.capacity < cfg.ddpg.batch_size:
         raise ConfigError(

@@ -75,7 +75,39 @@ class SimConfig:
         check=positive,
     )
     max_steps: int = _f(
-        200, "Episode time-out in env steps (not terminal for bootstrapping).", check=positive
+        200,
+        "Episode time-out in env steps (not terminal for bootstrapping unless "
+        "sim.timeout_terminal).",
+        check=positive,
+    )
+    timeout_terminal: bool = _f(
+        False,
+        "Store a time-out's last transitions as terminal (done, no bootstrap), as the "
+        "authors' code does (DDPG_stochastic.py:147,216 with StageWorld.py:247-253). False: "
+        "a time-out is bootstrapped (it is not the end of the task).",
+    )
+    crash: str = _f(
+        "contact",
+        "What a crash is: contact (a step that ends touching an obstacle: the paper's "
+        "'collides') | stall (the authors' code, StageWorld.py:225-246: a move that would "
+        "touch is not made, the robot stands with speed 0; sim.stall_steps such steps in a "
+        "row with a laser range below sim.stall_range are a crash). Kinematic motion only.",
+        check=one_of("contact", "stall"),
+    )
+    stall_steps: int = _f(
+        2, "sim.crash = stall: stalled steps in a row that make a crash.", check=positive
+    )
+    stall_range: float = _f(
+        0.4,
+        "sim.crash = stall: a stall counts only while the nearest laser range is below this, m.",
+        check=positive,
+    )
+    start_heading: str = _f(
+        "world",
+        "Training episodes' start heading: world (the world file's yaw, else uniform: the "
+        "paper's 'random heading') | zero (always 0, as the authors' Stage world resets "
+        "to: worlds/Obstacles.world:70). Evaluation goal sets keep their own headings.",
+        check=one_of("world", "zero"),
     )
     v_min: float = _f(0.05, "Minimum linear velocity command, m/s.", check=non_negative)
     v_max: float = _f(0.5, "Maximum linear velocity command, m/s.", check=positive)
@@ -145,6 +177,20 @@ class SimConfig:
         240.0, "Laser field of view, degrees, centred on the heading.", check=positive
     )
     laser_range: float = _f(5.6, "Laser maximum range, m.", check=positive)
+    laser_spacing: str = _f(
+        "even",
+        "How the laser's beams spread over sim.laser_fov_deg: even | authors_gap (the "
+        "authors' StageWorld.py:135-153 subsampling of a sim.laser_raw_samples-sample scan: "
+        "half the beams from each end inward, every raw_samples/beams samples, leaving a "
+        "wider gap around dead ahead; an even number of beams).",
+        check=one_of("even", "authors_gap"),
+    )
+    laser_raw_samples: int = _f(
+        660,
+        "sim.laser_spacing = authors_gap: samples of the scan it subsamples (their "
+        "worlds/Obstacles.world:12), spread evenly over the field of view.",
+        check=at_least(2),
+    )
     laser_rays: int = _f(
         1,
         "Rays cast per laser beam, spread over the beam's sector; the beam reads the nearest "
@@ -268,6 +314,28 @@ class ControllerConfig:
         0.4,
         "OA proposes only ω (its v is DDPG's); alone (sguide eval --controller oa) it drives at this v, m/s.",
     )
+    oa_speed: str = _f(
+        "policy",
+        "OA's forward speed in training: policy (DDPG's current v, with its noise: the paper's "
+        "'a^v is provided by the DDPG controller') | last_executed (the v executed on the "
+        "step before, 0 at an episode's start, as the authors' code: DDPG_stochastic.py:174 "
+        "passes the last executed action to StageWorld.py:418).",
+        check=one_of("policy", "last_executed"),
+    )
+    oa_omega: str = _f(
+        "eq3",
+        "OA's ω: eq3 (ω_max·|d_o − β|/β, the paper's Eq. 3) | authors_code (the authors' "
+        "StageWorld.py:414-428: ω_max·(β − d/β) with d the nearest range less "
+        "controllers.oa_range_offset, clipped to ω_max: an operator-precedence slip that "
+        "turns at 0.2·ω_max just inside β and at full ω_max below ~0.43 m).",
+        check=one_of("eq3", "authors_code"),
+    )
+    oa_range_offset: float = _f(
+        0.19,
+        "controllers.oa_omega = authors_code: metres subtracted from every range before OA "
+        "reads it (StageWorld.py:414).",
+        check=non_negative,
+    )
 
 
 @dataclass
@@ -306,8 +374,32 @@ class DDPGConfig:
     )
     tau: float = _f(0.001, "Soft target update rate.", check=in_range(0.0, 1.0, lo_open=True))
     batch_size: int = _f(32, "Transitions per update.", check=positive)
-    ou_theta: float = _f(0.2, "Ornstein-Uhlenbeck exploration noise theta.")
-    ou_sigma: float = _f(0.1, "Ornstein-Uhlenbeck exploration noise sigma.")
+    ou_theta: float = _f(
+        0.2, "Ornstein-Uhlenbeck exploration noise theta (per env step: x -= theta x)."
+    )
+    ou_sigma: float = _f(
+        0.1, "Ornstein-Uhlenbeck exploration noise sigma (per env step, in ddpg.ou_scale units)."
+    )
+    ou_scale: str = _f(
+        "half_range",
+        "Units of the OU noise: half_range (x times each action's half-range) | absolute "
+        "(m/s and rad/s as they are: the authors' noise.py with DDPG_stochastic.py:24-26, "
+        "theta·Δ = 0.02, sigma·√Δ = 0.0316).",
+        check=one_of("half_range", "absolute"),
+    )
+    ou_reset: str = _f(
+        "episode",
+        "When the OU noise returns to 0: episode (every reset) | never (the authors' code: "
+        "DDPG_stochastic.py:99 sets it once).",
+        check=one_of("episode", "never"),
+    )
+    noise_on: str = _f(
+        "ddpg",
+        "Which action carries the OU noise: ddpg (DDPG's, before the switch picks; OA's v "
+        "then is DDPG's noisy v) | executed (whichever controller's action is executed, "
+        "PID's and OA's too: the authors' DDPG_stochastic.py:177-180).",
+        check=one_of("ddpg", "executed"),
+    )
     critic_weight_decay: float = _f(0.0, "L2 weight decay of the critic.")
     twin_critic: bool = _f(
         True,
@@ -375,6 +467,25 @@ class SwitchConfig:
         5, "Env steps between switch decisions (5 = 1 Hz at 5 Hz control).", check=positive
     )
     hidden: int = _f(100, "Hidden units of the switch and baseline networks.", check=positive)
+    arch: str = _f(
+        "mlp",
+        "The switch network: mlp (its own two-hidden-layer MLP on the features, "
+        "switch.hidden units) | critic_head (the authors' critic.py:249-268: dueling heads of "
+        "ddpg.hidden/2 units each on the critic's first hidden layer, whose weights REINFORCE "
+        "trains too, with the switch's own Adam; ddpg.impl plain).",
+        check=one_of("mlp", "critic_head"),
+    )
+    baseline_activation: str = _f(
+        "relu",
+        "Hidden activation of b(x): relu | sigmoid (the authors' critic.py:22-32; ddpg.impl "
+        "plain).",
+        check=one_of("relu", "sigmoid"),
+    )
+    baseline_hidden: int = _f(
+        0,
+        "Hidden units of each of b(x)'s two layers (0: switch.hidden; the authors' 500).",
+        check=non_negative,
+    )
     lr: float = _f(1e-3, "Switch learning rate.")
     lr_baseline: float = _f(1e-3, "Learning rate of b(x) and the centring constant b^c.")
     control_variates: bool = _f(True, "Use b^c and b(x) (Eq. 9); False is the no-CV variant.")
@@ -392,8 +503,10 @@ class SwitchConfig:
     return_kind: str = _f(
         "to_go",
         "to_go (decision k is credited with the discounted return from its step on) | episode "
-        "(Eq. 8 as written: every decision gets the episode's discounted return).",
-        check=one_of("to_go", "episode"),
+        "(Eq. 8 as written: every decision gets the episode's discounted return) | "
+        "reverse_discounted (the authors' code, DDPG_stochastic.py:142-143,223: every decision "
+        "gets sum_t gamma^(T-t) r_t, the last rewards counting fully, the first least).",
+        check=one_of("to_go", "episode", "reverse_discounted"),
         why="to_go has the same expected gradient as Eq. 8, with less variance.",
     )
     turn_off: str = _f(
@@ -407,6 +520,13 @@ class SwitchConfig:
         10000, "Env steps over which heuristic execution probability falls to 0."
     )
     turn_off_step: int = _f(60000, "Env step at which the fixed schedule starts turning off.")
+    turn_off_draw: str = _f(
+        "decision",
+        "While guidance is being turned off, how often the draw 'execute the heuristic?' is "
+        "made: decision (once per switch decision, held with it) | step (every env step, "
+        "the authors' DDPG_stochastic.py:160-165).",
+        check=one_of("decision", "step"),
+    )
 
 
 @dataclass
@@ -440,6 +560,12 @@ class ReplayConfig:
         check=at_least(1),
     )
     eps: float = _f(1e-6, "Proportional table: added to |TD| so nothing has zero priority.")
+    priority_clip: float = _f(
+        0.0,
+        "Proportional table: |TD| + eps is clipped to at most this before the exponent "
+        "(the authors' PrioritizedBuffer.py:108-110 clips at 1). 0: no clip.",
+        check=non_negative,
+    )
     min_size: int = _f(1000, "Transitions stored before learning starts.", check=non_negative)
     obs_dtype: str = _f(
         "auto",
