@@ -1,7 +1,7 @@
 """Evaluating a controller (PID, OA, random, the MoveBase and Oracle planners) or a trained
 DDPG policy alone (no noise, switch off): `run_episodes` over fixed episodes, `EvalResult`
 (the rates, and how the successful episodes drove), `pooled` over several worlds. The
-command `sguide eval` is common/eval_cli.py.
+command `sguide eval` is sguide/eval_cli.py.
 
 How the successes drove (`EvalResult.drive`, null where none succeeded): the mean time to
 goal (steps × sim.control_dt), the mean path length (the way between consecutive poses

@@ -1,12 +1,18 @@
 """Role interfaces (cf. Acme acme/core.py). Zenoh is one implementation behind them;
-in-process implementations make `sguide train` and the tests run in one process."""
+in-process implementations make `sguide train` and the tests run in one process.
+
+The observation sources are here too, below the roles: the actor steps an `ActorSource`
+whoever provides it (the sim, a robot: services/sources.py, which also picks one; a
+recording, services/load_actor.py).
+"""
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from sguide.common.obs import ObsLayout
 from sguide.common.types import SampledBatch, SwitchEpisode, TransitionBatch
 
 Weights = dict[str, np.ndarray]
@@ -71,3 +77,24 @@ class PrioritySink(Protocol):
     def update_priorities(
         self, indices: np.ndarray, keys: np.ndarray, priorities: np.ndarray
     ) -> int | None: ...
+
+
+class ObservationSource(Protocol):
+    """The sim or a real robot: Gymnasium's reset/step with the env's info keys."""
+
+    def reset(
+        self, *, seed: int | None = None, options: dict | None = None
+    ) -> tuple[np.ndarray, dict]: ...
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]: ...
+
+
+@runtime_checkable
+class ActorSource(ObservationSource, Protocol):
+    """Observations and actions of one robot, simulated or real: the loop's
+    ObservationSource (reset / step) plus what the actor service needs around it."""
+
+    layout: ObsLayout
+    world: Any  # the common.sim World, for the view; None for a real robot
+
+    def close(self) -> None: ...

@@ -16,7 +16,8 @@ import sys
 import zenoh
 
 from sguide.common.config import ConfigError, load_config
-from sguide.common.transport.bus import install_shutdown, load_zenoh_file, zenoh_config
+from sguide.common.processes import install_shutdown
+from sguide.common.transport.bus import load_zenoh_file, zenoh_config
 from sguide.services import sdnotify
 
 

@@ -52,6 +52,7 @@ from typing import Any, NoReturn, Protocol, TypeVar
 import numpy as np
 import zenoh
 
+from sguide.common import processes
 from sguide.common.config import Config, ConfigError, describe_config, load_config
 from sguide.common.experience import Experience, differences
 from sguide.common.transport import bus, keys
@@ -137,16 +138,6 @@ def require(condition: bool, where: str, problem: str) -> None:
         raise ConfigError(f"{where} {problem}")
 
 
-def positive(section: str, obj: object, names: Iterable[str], allow_zero: bool = False) -> None:
-    """Each named field of a config section must be > 0 (or >= 0)."""
-    for name in names:
-        value = getattr(obj, name)
-        ok = value >= 0 if allow_zero else value > 0
-        require(
-            ok, f"{section}.{name}", f"must be {'>= 0' if allow_zero else '> 0'}, got {value!r}"
-        )
-
-
 def setup_logging(name: str) -> logging.Logger:
     """Log lines (status lines, dropped messages) to stdout, timestamped."""
     logging.basicConfig(level=logging.INFO, format=LOG_FORMAT, stream=sys.stdout, force=True)
@@ -196,7 +187,7 @@ def leave_on_stop() -> dict[int, Any]:
     def _leave(_signum: int, _frame: Any) -> None:
         exit_now(0)
 
-    return {s: signal.signal(s, _leave) for s in bus.STOP_SIGNALS}
+    return {s: signal.signal(s, _leave) for s in processes.STOP_SIGNALS}
 
 
 class RateMeter:
@@ -239,6 +230,24 @@ class RecentDelays:
             return {}
         p50, p99 = np.percentile([d for _t, d in seen], [50, 99]) * 1000
         return {f"{name}_p50_ms": float(p50), f"{name}_p99_ms": float(p99)}
+
+
+def wait_until(
+    done: Callable[[], bool],
+    timeout: float,
+    stop: threading.Event | None = None,
+    idle: Callable[[], None] | None = None,
+) -> bool:
+    """Wait up to `timeout` s, calling `idle` now and then, until `done()` (True) or a stop
+    (False)."""
+    deadline = time.monotonic() + timeout
+    while not done():
+        if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
+            return False
+        if idle is not None:
+            idle()
+        time.sleep(0.02)
+    return True
 
 
 def status_line(values: dict[str, float], fields: Iterable[str]) -> str:
@@ -501,7 +510,7 @@ def serve(cfg: Config, service: Service, logger: logging.Logger) -> int:
     service, then the session, even when one of them raised (then the error propagates).
     Returns 0 after a clean stop; the `sguide` command then ends a service process at once
     (`exit_now`), skipping the interpreter's teardown."""
-    stop = bus.install_shutdown()
+    stop = processes.install_shutdown()
     session = open_session_or_stop(cfg, stop, logger)
     if session is None:
         logger.info("stopped before connecting")

@@ -15,15 +15,15 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "router": ("sguide.services.router", "run a Zenoh router"),
     "replay": ("sguide.services.replay.service", "run the prioritized replay service"),
     "learner": ("sguide.services.learner.service", "run the learner service"),
-    "actor": ("sguide.services.actor.main", "run one actor (sim or robot)"),
+    "actor": ("sguide.services.actors", "run one actor (sim or robot)"),
     "evaluator": ("sguide.services.evaluator.service", "run the DDPG-alone evaluator service"),
     "robot-sim": (
         "sguide.services.robot.sim",
         "the pybullet Turtlebot behind ROS 2 topics on Zenoh (tests, demos)",
     ),
     "train": ("sguide.services.train", "train with all roles in one process"),
-    "eval": ("sguide.common.eval_cli", "evaluate a controller or a trained DDPG policy"),
-    "worlds": ("sguide.common.sim.worlds_cli", "generate seeded world files, or check world files"),
+    "eval": ("sguide.eval_cli", "evaluate a controller or a trained DDPG policy"),
+    "worlds": ("sguide.worlds_cli", "generate seeded world files, or check world files"),
     "experiment": ("sguide.experiment", "run a named experiment (several seeds/variants)"),
     "bench": ("sguide.bench.cli", "run a benchmark: env, learner, replay, transport, system, viz"),
 }

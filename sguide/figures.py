@@ -123,11 +123,6 @@ FIGURES: dict[str, Figure] = {
 FIGURE_NAMES = (*FIGURES, "all")
 
 
-def world_of_run(run: str) -> str:
-    flags = TRAINED[run]
-    return flags[flags.index("--world") + 1] if "--world" in flags else "stage"
-
-
 def figures_named(name: str) -> list[Figure]:
     return list(FIGURES.values()) if name == "all" else [FIGURES[name]]
 

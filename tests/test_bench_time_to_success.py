@@ -15,7 +15,8 @@ from helpers import kill_stack
 
 from sguide.bench import time_to_success as tts
 from sguide.common.config import load_config
-from sguide.services.up import socket_path, stack_pids
+from sguide.services.stack import stack_pids
+from sguide.services.supervisor_conf import socket_path
 
 HAVE_SB3 = importlib.util.find_spec("stable_baselines3") is not None
 needs_sb3 = pytest.mark.skipif(

@@ -18,6 +18,7 @@ import pytest
 import zenoh
 from helpers import REPO, Stack, make_chunk, wait_until
 
+from sguide.common import processes
 from sguide.common.config import BusConfig
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
@@ -353,7 +354,7 @@ def test_spawned_process_publishes(zenoh_router) -> None:
     cfg = zenoh_router.bus_config()
     with bus.open_session(cfg) as s:
         inbox = bus.Inbox.subscribe(s, keys.transitions(cfg.run_id))
-        child = bus.spawn_process(publish_one_chunk, zenoh_router.endpoint, cfg.run_id, 5)
+        child = processes.spawn_process(publish_one_chunk, zenoh_router.endpoint, cfg.run_id, 5)
         try:
             got = recv_decoded(inbox, m.decode_transition_chunk, m.Rejects(), timeout=30)
         finally:
@@ -365,7 +366,7 @@ def test_spawned_process_publishes(zenoh_router) -> None:
 def test_shutdown_event_set_by_sigterm() -> None:
     previous = signal.getsignal(signal.SIGTERM)
     try:
-        stop = bus.install_shutdown((signal.SIGTERM,))
+        stop = processes.install_shutdown((signal.SIGTERM,))
         os.kill(os.getpid(), signal.SIGTERM)
         assert stop.wait(5)
     finally:
@@ -377,8 +378,8 @@ def test_a_stop_signal_while_the_main_thread_holds_the_events_lock_does_not_dead
     Event's lock): a handler that called `stop.set()` there hung the process for good."""
     code = (
         "import os, signal, sys, time\n"
-        "from sguide.common.transport import bus\n"
-        "stop = bus.install_shutdown()\n"
+        "from sguide.common import processes\n"
+        "stop = processes.install_shutdown()\n"
         "with stop._cond:  # the lock Event.wait holds while it wakes up\n"
         "    os.kill(os.getpid(), signal.SIGINT)\n"
         "    time.sleep(0.3)  # the Python-level handler runs in here\n"

@@ -26,11 +26,11 @@ from sguide.common.rundir import RunDir
 from sguide.common.sim import layout_for
 from sguide.common.transport import messages as m
 from sguide.common.types import TransitionBatch
-from sguide.services.actor.load import Recording
 from sguide.services.actor.outbox import load_leftovers, outbox_folder
+from sguide.services.chunklog import ChunkLog
 from sguide.services.learner.learner import Learner
+from sguide.services.load_actor import Recording
 from sguide.services.replay.checkpoint import ReplayBooks, load_replay, save_replay
-from sguide.services.replay.chunklog import ChunkLog
 from sguide.services.replay.service import ReplayService
 from sguide.services.replay.table import make_table
 

@@ -26,8 +26,10 @@ from sguide.common.viz.read import read_rrd, scalar_series
 from sguide.services.evaluator import EVAL_FIELDS, EvaluationStopped, PolicyEvaluator
 from sguide.services.evaluator.service import main as evaluator_main
 from sguide.services.evaluator.service import next_due
+from sguide.services.stack import Stack, stack_pids
+from sguide.services.stack_watch import connect_watch
 from sguide.services.status import one_line, report
-from sguide.services.up import Stack, StackOptions, connect_watch, stack_pids
+from sguide.services.supervisor_conf import StackOptions
 
 GOALS = 20  # on the default stage goal set of seed 12345: zero weights 0/20, steering 2/20
 

@@ -34,7 +34,7 @@ from sguide.common.transport import messages as m
 from sguide.common.transport.bus import open_session
 from sguide.services.actor import outbox as outbox_mod
 from sguide.services.actor.outbox import Outbox, OutboxFiles, load_leftovers, outbox_folder
-from sguide.services.replay.chunklog import ChunkLog, log_files, read_records
+from sguide.services.chunklog import ChunkLog, log_files, read_records
 from sguide.services.replay.limiter import SeqTracker
 
 
@@ -173,7 +173,7 @@ def test_weights_of_a_restarted_learner_replace_newer_versions() -> None:
     """A restarted learner (new generation) resumes at an earlier step: its weights win."""
     import threading
 
-    from sguide.services.actor.transport import ZenohWeightSource
+    from sguide.services.weights import ZenohWeightSource
 
     src = ZenohWeightSource.__new__(ZenohWeightSource)  # the acceptance rule only: no bus
     src._lock, src._version, src._generation, src._renewed = threading.Lock(), -1, -1, False

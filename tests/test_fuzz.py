@@ -8,13 +8,12 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from sguide.bench.fuzz import (
+from sguide.bench.fuzz import ROBOT_ACTOR, run_fuzz
+from sguide.bench.fuzz_targets import (
     KEY_NAMES,
-    ROBOT_ACTOR,
     ROS_KEY_NAMES,
     ROS_TOPICS,
     ros_targets,
-    run_fuzz,
     targets,
 )
 from sguide.bench.mutate import CdrMutator, Mutator

@@ -193,7 +193,7 @@ def test_the_guiding_controllers_keep_the_straight_line_when_the_policy_sees_the
     from sguide.common.policy import Policy
     from sguide.services.actor.loop import ActorLoop
     from sguide.services.learner.learner import Learner
-    from sguide.services.robot.actor import NoNewWeights
+    from sguide.services.robot_actor import NoNewWeights
 
     cfg = Config()
     cfg.sim.goal_observation = "path"

@@ -4,7 +4,11 @@ Every .py under common/, services/ and sguide/ is parsed with `ast`; every impor
 counts (module level, inside functions, under `if TYPE_CHECKING:`), relative forms
 resolved. Layers, lowest first: sguide.common < sguide.services < sguide.bench and
 sguide.cli. A module may import its own layer or lower ones, and the module graph has
-no circle.
+no circle. Within services/, the roles (the packages actor, learner, replay, evaluator,
+robot) never import each other: what two roles share sits below them (services/*.py,
+common/), and what wires roles together sits beside them (services/actors.py,
+services/train.py, ...). Command-line code (argparse) lives in sguide/ and services/, never
+in common/.
 """
 
 from __future__ import annotations
@@ -22,6 +26,9 @@ FORBIDDEN = {
     "sguide.common": ("sguide.services", "sguide.bench", "sguide.cli"),
     "sguide.services": ("sguide.bench", "sguide.cli"),
 }
+ROLES = tuple(
+    f"sguide.services.{role}" for role in ("actor", "learner", "replay", "evaluator", "robot")
+)
 
 
 def module_files() -> dict[str, Path]:
@@ -92,6 +99,42 @@ def upward_imports(graph: dict[str, set[str]]) -> list[str]:
     return bad
 
 
+def role_of(module: str) -> str | None:
+    """The role package `module` belongs to (None: not a role's)."""
+    return next((r for r in ROLES if module == r or module.startswith(r + ".")), None)
+
+
+def cross_role_imports(graph: dict[str, set[str]]) -> list[str]:
+    """Imports from one role's package into another's."""
+    bad = []
+    for module, targets in graph.items():
+        mine = role_of(module)
+        if mine is not None:
+            bad += [f"{module} -> {t}" for t in sorted(targets) if role_of(t) not in (None, mine)]
+    return bad
+
+
+def command_line_modules(files: dict[str, Path]) -> list[str]:
+    """Modules of sguide.common that import argparse (command-line code)."""
+    return sorted(
+        module
+        for module, path in files.items()
+        if (module == "sguide.common" or module.startswith("sguide.common."))
+        and "argparse" in _imported_names(path.read_text())
+    )
+
+
+def _imported_names(source: str) -> set[str]:
+    """Top-level names of every module that `source` imports (absolute imports)."""
+    names = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            names.update(alias.name.split(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names.add(node.module.split(".")[0])
+    return names
+
+
 def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
     """One circle of the graph as [m0, m1, ..., m0], or None (depth-first search)."""
     state: dict[str, int] = {}  # 1: on the current path, 2: done
@@ -133,6 +176,25 @@ def test_the_graph_covers_the_whole_package():
 def test_no_layer_imports_one_above_it():
     bad = upward_imports(import_graph())
     assert not bad, "upward imports (lower layer -> higher):\n" + "\n".join(bad)
+
+
+def test_no_role_imports_another():
+    bad = cross_role_imports(import_graph())
+    assert not bad, "imports between roles (put what they share below them):\n" + "\n".join(bad)
+
+
+def test_command_line_code_is_not_in_common():
+    bad = command_line_modules(module_files())
+    assert not bad, "argparse under common/ (command-line code belongs in sguide/): " + str(bad)
+
+
+def test_the_graph_covers_sguide_and_its_commands():
+    """sguide/ is read too, each sub-command's module among it (sguide.cli's COMMANDS)."""
+    from sguide.cli import COMMANDS
+
+    graph = import_graph()
+    assert {"sguide.bench.cli", "sguide.experiment"} <= set(graph)
+    assert {module for module, _ in COMMANDS.values()} <= set(graph)
 
 
 def test_no_circle_between_modules():
@@ -185,6 +247,36 @@ def test_the_reader_flags_an_upward_import(tmp_path):
     )
     assert upward_imports(graph) == ["sguide.common.x -> sguide.cli"]
     assert find_cycle(graph) is None
+
+
+def test_the_reader_flags_an_import_between_roles(tmp_path):
+    files = {
+        "sguide/__init__.py": "",
+        "sguide/services/__init__.py": "",
+        "sguide/services/shared.py": "",
+        "sguide/services/wiring.py": "from sguide.services.robot import source\n",
+        "sguide/services/robot/__init__.py": "",
+        "sguide/services/robot/source.py": "from sguide.services import shared\n",
+        "sguide/services/actor/__init__.py": "",
+        "sguide/services/actor/loop.py": "def f():\n    from ..robot.source import X\n",
+        "sguide/services/actor/service.py": "from . import loop\nfrom .. import shared\n",
+    }
+    graph = _write(tmp_path, files)
+    # Within a role, down to services/ and from a wiring module beside the roles: allowed.
+    assert cross_role_imports(graph) == [
+        "sguide.services.actor.loop -> sguide.services.robot.source"
+    ]
+    files["sguide/services/actor/loop.py"] = "from sguide.services import shared\n"
+    assert cross_role_imports(_write(tmp_path, files)) == []
+
+
+def test_the_checker_flags_argparse_in_common(tmp_path):
+    module = tmp_path / "cli.py"
+    module.write_text("def main():\n    from argparse import ArgumentParser\n")
+    quiet = tmp_path / "quiet.py"
+    quiet.write_text("import sguide.common.argparse_like\n")
+    files = {"sguide.common.sim.cli": module, "sguide.common.quiet": quiet, "sguide.x": module}
+    assert command_line_modules(files) == ["sguide.common.sim.cli"]
 
 
 @pytest.mark.parametrize("edges", [{"a": {"b"}, "b": {"c"}, "c": set()}, {"a": set()}])

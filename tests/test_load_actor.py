@@ -1,4 +1,4 @@
-"""Load actors (`sguide actor --load RATE --recording FILE`, services/actor/load.py): the
+"""Load actors (`sguide actor --load RATE --recording FILE`, services/load_actor.py): the
 transitions of a real run's replay checkpoint sent through the actor's own outbox,
 transport and limiter pacing, into a real replay on a real router (127.0.0.1, free port)."""
 
@@ -180,7 +180,7 @@ def test_a_load_actor_keeps_its_rate_in_bursts_and_does_not_catch_up_after_a_pau
 ) -> None:
     from types import SimpleNamespace
 
-    from sguide.services.actor import load
+    from sguide.services import load_actor as load
 
     clock = SimpleNamespace(t=0.0, sleeps=0)
 
@@ -247,7 +247,7 @@ def test_a_load_groups_actors_share_one_weight_feed(zenoh_session) -> None:
 
     from sguide.common.transport import keys
     from sguide.common.transport import messages as m
-    from sguide.services.actor.transport import WeightFeed, ZenohWeightSource
+    from sguide.services.weights import WeightFeed, ZenohWeightSource
 
     shapes = {"actor.w": (3, 2)}
     run = f"feed{uuid.uuid4().hex[:6]}"

@@ -13,7 +13,7 @@ from sguide.common.sim.resolve import resolve_world
 from sguide.common.types import TransitionBatch
 from sguide.services.actor.loop import ActorLoop
 from sguide.services.learner.learner import Learner
-from sguide.services.robot.actor import NoNewWeights
+from sguide.services.robot_actor import NoNewWeights
 
 GAMMA = 0.9  # far from 1, so that a wrong power of it shows
 

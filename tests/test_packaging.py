@@ -30,7 +30,7 @@ from helpers import kill_stack
 
 from sguide.common.config import read_toml
 from sguide.common.viz.read import read_rrd
-from sguide.services.up import socket_path
+from sguide.services.supervisor_conf import socket_path
 
 REPO = Path(__file__).resolve().parents[1]
 PYPROJECT = read_toml(REPO / "pyproject.toml", ValueError, "pyproject.toml")

@@ -20,6 +20,7 @@ import pytest
 import zenoh
 from helpers import Stack, free_port, small_stack_sets, wait_until
 
+from sguide.common import processes
 from sguide.common.transport import bus, keys
 from sguide.common.transport import ros2 as r
 from sguide.services.robot.link import LinkConfig, RosLink
@@ -67,7 +68,7 @@ class Proc:
         try:
             return self.p.wait(timeout)
         except subprocess.TimeoutExpired:
-            self.p.send_signal(bus.STACKS_SIGNAL)  # where it is stuck, into its log
+            self.p.send_signal(processes.STACKS_SIGNAL)  # where it is stuck, into its log
             time.sleep(1.0)
             raise AssertionError(
                 f"still running after {timeout} s:\n{self.text()[-6000:]}"
@@ -313,7 +314,7 @@ def test_watchdog_estop_bad_input_and_sigterm(router, procs, robot_in_test):
 # bug in a policy or a library); the CLI, the source, Zenoh and CDR are the product's own.
 FAILING_POLICY_ACTOR = """
 import sys
-from sguide.services.robot import actor
+from sguide.services import robot_actor as actor
 
 class FailingPolicy:
     def __init__(self, policy):
@@ -595,7 +596,7 @@ def test_sigusr1_prints_every_threads_stack_and_the_process_goes_on(router, proc
     endpoint, _session = router
     sim = procs("sim", *sim_args(endpoint, "--goals", "0"))
     wait_until("robot-sim to start", lambda: "robot-sim: world" in sim.text(), 60, details=sim.text)
-    sim.p.send_signal(bus.STACKS_SIGNAL)
+    sim.p.send_signal(processes.STACKS_SIGNAL)
     # faulthandler writes thread by thread: wait for the main thread's stack, not the first
     wait_until(
         "the stacks, the main thread's included",

@@ -26,7 +26,8 @@ from sguide import deploy
 from sguide.common.config import BusConfig
 from sguide.common.transport import bus, keys
 from sguide.services.secure import Secrets, access_control, write_secrets
-from sguide.services.up import connect_watch, socket_path
+from sguide.services.stack_watch import connect_watch
+from sguide.services.supervisor_conf import socket_path
 
 SHIPPED_SECURE_ROUTER = deploy.ROOT / "zenoh" / "router-secure.json5"
 

@@ -324,7 +324,7 @@ def test_a_margin_per_speed_keeps_a_fast_robot_farther_from_the_face(world_file,
 
 def test_actors_train_with_the_margin_of_their_config():
     from sguide.common.config import load_config
-    from sguide.services.actor.sources import SimSource
+    from sguide.services.sources import SimSource
 
     for overrides, margin in (([], 0.0), (["sim.world=random"], 0.05)):  # RANDOM_WORLD_DEFAULTS
         source = SimSource(load_config(None, overrides))

@@ -15,8 +15,10 @@ import pytest
 from helpers import free_port
 
 from sguide.common.transport.messages import StatsMessage
+from sguide.services.stack import Stack, stack_pids
+from sguide.services.stack_watch import connect_watch
 from sguide.services.status import Seen, StackWatch, one_line, report, weight_lags
-from sguide.services.up import Stack, StackOptions, connect_watch, stack_pids
+from sguide.services.supervisor_conf import StackOptions
 
 
 def status(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:

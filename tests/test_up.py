@@ -22,13 +22,13 @@ from pathlib import Path
 import pytest
 from helpers import free_port, kill_stack, wait_until
 
-from sguide.services.up import (
+from sguide.services.stack import stack_pids
+from sguide.services.stack_watch import connect_watch
+from sguide.services.supervisor_conf import (
     TEMPLATE,
     StackOptions,
-    connect_watch,
     render_config,
     socket_path,
-    stack_pids,
     template_values,
 )
 

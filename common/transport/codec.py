@@ -1,4 +1,5 @@
-"""The wire format under common/messages.py: framing, array encoding and field validators.
+"""The wire format under common/transport/messages.py: framing, array encoding and the
+generic field validators (numbers, text, maps, arrays, equal parts, weights).
 
 A message is a msgpack map ``{"v": SCHEMA_VERSION, "kind": KIND, ...fields}``. Arrays are
 maps ``{"dtype": "<f4", "shape": [N, D], "data": <raw little-endian bytes>}`` with the dtype
@@ -204,6 +205,63 @@ def check_non_negative(name: str, arr: np.ndarray) -> None:
 
 
 _packers = threading.local()
+
+
+def bool_field(obj: dict, name: str) -> bool:
+    """A true/false field."""
+    v = get_field(obj, name)
+    if not isinstance(v, bool):
+        raise MessageError("type", f"field {name!r} must be true or false, got {type(v).__name__}")
+    return v
+
+
+def counts_field(obj: dict, name: str, limits: Limits) -> dict[str, int]:
+    """A map of key chunks (ids) to non-negative integers."""
+    values = get_field(obj, name)
+    if not isinstance(values, dict):
+        raise MessageError("type", f"field {name!r} must be a map")
+    if len(values) > limits.max_entries:
+        raise MessageError(
+            "limit", f"field {name!r} has {len(values)} entries, more than {limits.max_entries}"
+        )
+    out = {}
+    for k in values:
+        if not isinstance(k, str):
+            raise MessageError("type", f"field {name!r}: key {k!r} must be a string")
+        try:
+            check_chunk(k, f"field {name!r} key")
+        except KeyExprError as e:
+            raise MessageError("range", str(e)) from None
+        out[k] = int_field(values, k)
+    return out
+
+
+def text_map_field(values: Any, name: str, limits: Limits) -> dict[str, str]:
+    """`values` (field `name`): a map of strings to strings, within the limits."""
+    if not isinstance(values, dict):
+        raise MessageError("type", f"field {name!r} must be a map")
+    if len(values) > limits.max_entries:
+        raise MessageError("limit", f"field {name!r} has more than {limits.max_entries} entries")
+    for k, v in values.items():
+        if not isinstance(k, str) or not isinstance(v, str):
+            raise MessageError("type", f"field {name!r} must map strings to strings")
+        if len(k) > limits.max_text or len(v) > limits.max_text:
+            raise MessageError("limit", f"field {name!r} entry {k[:40]!r} is too long")
+    return values
+
+
+def parts_field(obj: dict, name: str, most: int) -> int:
+    """How many equal parts a message's arrays hold (field `name`, 1..`most`); absent: a
+    message from before the field, which holds one."""
+    return int_field(obj, name, 1, most) if name in obj else 1
+
+
+def check_parts(name: str, parts: int, rows: int, most: int) -> None:
+    """`rows` must split into `parts` equal parts, 1 <= parts <= `most`."""
+    if isinstance(parts, bool) or not isinstance(parts, int) or not 1 <= parts <= most:
+        raise MessageError("range", f"field {name!r} = {parts!r} is outside [1, {most}]")
+    if rows % parts:
+        raise MessageError("shape", f"{rows} rows do not split into {name!r} = {parts} equal parts")
 
 
 def pack(kind: str, fields: dict[str, Any], limits: Limits) -> bytes:

@@ -105,11 +105,6 @@ def prefix(run_id: str) -> str:
     return f"{PREFIX}/{check_chunk(run_id, 'run id')}"
 
 
-def everything(run_id: str) -> str:
-    """``sg/<run>/**``."""
-    return f"{prefix(run_id)}/**"
-
-
 def transitions(run_id: str, actor: str | int | None = None) -> str:
     """Transition chunks of one actor (``None``: of all actors)."""
     return f"{prefix(run_id)}/transitions/{_opt(actor, 'actor id')}"

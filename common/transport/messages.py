@@ -10,8 +10,8 @@ transitions in every array, one obs dim, action dim 2), finiteness of floats, va
 ``reason`` is a short code (``garbage``, ``too_large``, ``schema_version``, ``kind``,
 ``missing_field``, ``type``, ``dtype``, ``shape``, ``not_finite``, ``range``, ``limit``,
 ``weights``) and whose message names the field (the framing, array encoding and field
-validators live in common/wire.py). Services drop, count and log such
-messages with ``Rejects``; a bad message is never fatal. Decoded arrays are fresh,
+validators live in common/transport/codec.py). Services drop, count and log such
+messages with ``Rejects`` (common/transport/rejects.py); a bad message is never fatal. Decoded arrays are fresh,
 writable copies, except those of ``decode_transition_chunk``: read-only views of the
 payload (the hot ingest path; the replay copies them into its table; ``decode_any``
 still copies). Unknown extra fields are ignored (forward compatibility within a version).
@@ -34,13 +34,10 @@ and say how long the sender's main loop has not moved (``loop_age_s``).
 
 from __future__ import annotations
 
-import logging
 import math
-import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 
@@ -54,24 +51,29 @@ from sguide.common.transport.codec import (  # noqa: F401
     Limits,
     MessageError,
     array_field,
+    bool_field,
     check_flags,
     check_indices_below,
     check_non_negative,
+    check_parts,
     check_rows,
     check_weights,
     chunk_field,
+    counts_field,
     expect_kind,
     float_field,
     get_field,
     int_field,
     pack,
     pack_array,
+    parts_field,
     text_field,
+    text_map_field,
     unpack,
     weights_from_bytes,
     weights_to_bytes,
 )
-from sguide.common.transport.keys import KeyExprError, check_chunk
+from sguide.common.transport.rejects import Rejects  # noqa: F401
 from sguide.common.types import (
     SampledBatch,
     SwitchEpisode,
@@ -337,27 +339,12 @@ def _experience(values: dict[str, str], limits: Limits) -> dict[str, Any]:
     """The message field of a sender's experience values ({}: left out)."""
     if not values:
         return {}
-    return {"experience": _checked_experience(dict(values), limits)}
+    return {"experience": text_map_field(dict(values), "experience", limits)}
 
 
 def _experience_field(obj: dict, limits: Limits) -> dict[str, str]:
     """The message's experience values (field name -> JSON text); absent: {}."""
-    return _checked_experience(obj.get("experience", {}), limits)
-
-
-def _checked_experience(values: Any, limits: Limits) -> dict[str, str]:
-    if not isinstance(values, dict):
-        raise MessageError("type", "field 'experience' must be a map")
-    if len(values) > limits.max_entries:
-        raise MessageError(
-            "limit", f"field 'experience' has more than {limits.max_entries} entries"
-        )
-    for k, v in values.items():
-        if not isinstance(k, str) or not isinstance(v, str):
-            raise MessageError("type", "field 'experience' must map strings to strings")
-        if len(k) > limits.max_text or len(v) > limits.max_text:
-            raise MessageError("limit", f"field 'experience' entry {k[:40]!r} is too long")
-    return values
+    return text_map_field(obj.get("experience", {}), "experience", limits)
 
 
 def encode_transition_chunk(m: TransitionChunk, limits: Limits = DEFAULT_LIMITS) -> bytes:
@@ -495,7 +482,7 @@ def decode_episode(
 
 
 def encode_priority_update(m: PriorityUpdate, limits: Limits = DEFAULT_LIMITS) -> bytes:
-    _check_parts("updates", m.updates, len(m.indices), limits.max_n)
+    check_parts("updates", m.updates, len(m.indices), limits.max_n)
     return pack(
         "priorities",
         {
@@ -517,8 +504,8 @@ def _priority_update(obj: dict, limits: Limits) -> PriorityUpdate:
     check_rows("priorities", prio, idx.shape[0])
     for name, arr in (("indices", idx), ("keys", keys), ("priorities", prio)):
         check_non_negative(name, arr)
-    updates = _parts_field(obj, "updates", limits.max_n)
-    _check_parts("updates", updates, idx.shape[0], limits.max_n)
+    updates = parts_field(obj, "updates", limits.max_n)
+    check_parts("updates", updates, idx.shape[0], limits.max_n)
     return PriorityUpdate(
         indices=idx, keys=keys, priorities=prio, step=int_field(obj, "step"), updates=updates
     )
@@ -553,20 +540,6 @@ def parts_that_fit(
     for the framing), at least 1 (one part is what a sender of one would send)."""
     rows = min(limits.max_n, limits.max_bytes // 2 // row_bytes)
     return max(1, min(wanted, rows // part_rows))
-
-
-def _parts_field(obj: dict, name: str, most: int) -> int:
-    """How many equal parts a message's arrays hold (field `name`, 1..`most`); absent: a
-    message from before the field, which holds one."""
-    return int_field(obj, name, 1, most) if name in obj else 1
-
-
-def _check_parts(name: str, parts: int, rows: int, most: int) -> None:
-    """`rows` must split into `parts` equal parts, 1 <= parts <= `most`."""
-    if isinstance(parts, bool) or not isinstance(parts, int) or not 1 <= parts <= most:
-        raise MessageError("range", f"field {name!r} = {parts!r} is outside [1, {most}]")
-    if rows % parts:
-        raise MessageError("shape", f"{rows} rows do not split into {name!r} = {parts} equal parts")
 
 
 def decode_priority_update(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> PriorityUpdate:
@@ -609,7 +582,7 @@ def _check_reply_room(batches: int, batch_size: int, limits: Limits) -> None:
 
 def _sample_request(obj: dict, limits: Limits) -> SampleRequest:
     batch_size = int_field(obj, "batch_size", 1, limits.max_n)
-    batches = _parts_field(obj, "batches", MAX_SAMPLE_BATCHES)  # type and range checked
+    batches = parts_field(obj, "batches", MAX_SAMPLE_BATCHES)  # type and range checked
     _check_reply_room(batches, batch_size, limits)
     return SampleRequest(batch_size=batch_size, step=int_field(obj, "step"), batches=batches)
 
@@ -634,7 +607,7 @@ def encode_sample_reply(m: SampleReply, limits: Limits = DEFAULT_LIMITS) -> byte
         sizes = {b.transitions.size for b in m.batches}
         if len(sizes) != 1:
             raise MessageError("shape", f"the batches of a reply differ in size: {sorted(sizes)}")
-        _check_parts("batches", len(m.batches), sizes.pop() * len(m.batches), MAX_SAMPLE_BATCHES)
+        check_parts("batches", len(m.batches), sizes.pop() * len(m.batches), MAX_SAMPLE_BATCHES)
         # One set of arrays for all the batches: one decode per field, not per batch.
         fields.update(
             _pack_transitions(TransitionBatch.concat([b.transitions for b in m.batches])),
@@ -659,8 +632,8 @@ def _sample_reply(obj: dict, limits: Limits, obs_dim: int | None = None) -> Samp
     for name, arr in (("indices", idx), ("keys", keys), ("weights", w)):
         check_rows(name, arr, t.size)
         check_non_negative(name, arr)
-    n = _parts_field(obj, "batches", MAX_SAMPLE_BATCHES)
-    _check_parts("batches", n, t.size, MAX_SAMPLE_BATCHES)
+    n = parts_field(obj, "batches", MAX_SAMPLE_BATCHES)
+    check_parts("batches", n, t.size, MAX_SAMPLE_BATCHES)
     parts = zip(
         zip(*(np.split(a, n) for a in t), strict=True),
         np.split(idx, n),
@@ -788,13 +761,6 @@ def encode_heartbeat(m: Heartbeat, limits: Limits = DEFAULT_LIMITS) -> bytes:
     )
 
 
-def _bool_field(obj: dict, name: str) -> bool:
-    v = get_field(obj, name)
-    if not isinstance(v, bool):
-        raise MessageError("type", f"field {name!r} must be true or false, got {type(v).__name__}")
-    return v
-
-
 def _check_heartbeat(m: Heartbeat) -> None:
     if m.service not in SERVICES:
         raise MessageError("range", f"field 'service' = {m.service!r} is not one of {SERVICES}")
@@ -818,7 +784,7 @@ def _heartbeat(obj: dict, limits: Limits) -> Heartbeat:
         every_s=float_field(obj, "every_s") if "every_s" in obj else 1.0,
         pid=int_field(obj, "pid") if "pid" in obj else 0,
         fingerprint=_fingerprint_field(obj),
-        running=_bool_field(obj, "running") if "running" in obj else True,
+        running=bool_field(obj, "running") if "running" in obj else True,
     )
     _check_heartbeat(msg)
     return msg
@@ -886,33 +852,12 @@ def _limiter(obj: dict, limits: Limits) -> LimiterMessage:
         min_size=int_field(obj, "min_size"),
         actors=int_field(obj, "actors", 1, MAX_ACTORS),
         allowance=float_field(obj, "allowance"),
-        counted=_counts(obj, "counted", limits),
+        counted=counts_field(obj, "counted", limits),
         epoch=int_field(obj, "epoch"),
-        durable=_counts(obj, "durable", limits),
+        durable=counts_field(obj, "durable", limits),
     )
     _check_limiter(msg)
     return msg
-
-
-def _counts(obj: dict, name: str, limits: Limits) -> dict[str, int]:
-    """A map of key chunks (ids) to non-negative integers."""
-    values = get_field(obj, name)
-    if not isinstance(values, dict):
-        raise MessageError("type", f"field {name!r} must be a map")
-    if len(values) > limits.max_entries:
-        raise MessageError(
-            "limit", f"field {name!r} has {len(values)} entries, more than {limits.max_entries}"
-        )
-    out = {}
-    for k in values:
-        if not isinstance(k, str):
-            raise MessageError("type", f"field {name!r}: key {k!r} must be a string")
-        try:
-            check_chunk(k, f"field {name!r} key")
-        except KeyExprError as e:
-            raise MessageError("range", str(e)) from None
-        out[k] = int_field(values, k)
-    return out
 
 
 def decode_limiter(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> LimiterMessage:
@@ -1023,68 +968,3 @@ def decode_any(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> Message:
     """Decode and validate a message of any kind."""
     obj = unpack(payload, limits, _DECODERS)
     return _DECODERS[obj["kind"]](obj, limits)
-
-
-# ----------------------------------------------------------------------------- rejects
-
-T = TypeVar("T")
-
-
-class Rejects:
-    """Counts dropped messages by reason and logs them, at most once per `log_every_s`
-    per reason (with the number suppressed since). Thread-safe; never raises."""
-
-    def __init__(
-        self,
-        name: str = "messages",
-        log_every_s: float = 10.0,
-        logger: logging.Logger | None = None,
-    ) -> None:
-        self.name = name
-        self.log_every_s = log_every_s
-        self.logger = logger or logging.getLogger("sguide.messages")
-        self._counts: dict[str, int] = {}
-        self._last_log: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
-        self._lock = threading.Lock()
-
-    def add(self, reason: str, sender: str = "?", detail: str = "") -> None:
-        now = time.monotonic()
-        with self._lock:
-            self._counts[reason] = self._counts.get(reason, 0) + 1
-            last = self._last_log.get(reason)
-            if last is not None and now - last < self.log_every_s:
-                self._suppressed[reason] = self._suppressed.get(reason, 0) + 1
-                return
-            self._last_log[reason] = now
-            more = self._suppressed.pop(reason, 0)
-        tail = f" (+{more} more since last report)" if more else ""
-        self.logger.warning(
-            "%s: dropped a message from %s: %s%s", self.name, sender, detail or reason, tail
-        )
-
-    def reject(self, error: MessageError, sender: str = "?") -> None:
-        self.add(error.reason, sender, str(error))
-
-    def decode(
-        self, decoder: Callable[..., T], payload: Any, sender: str = "?", **kwargs: Any
-    ) -> T | None:
-        """``decoder(payload, **kwargs)``, or None after counting and logging a MessageError."""
-        try:
-            return decoder(payload, **kwargs)
-        except MessageError as e:
-            self.reject(e, sender)
-            return None
-
-    def __getitem__(self, reason: str) -> int:
-        with self._lock:
-            return self._counts.get(reason, 0)
-
-    @property
-    def total(self) -> int:
-        with self._lock:
-            return sum(self._counts.values())
-
-    def counts(self) -> dict[str, int]:
-        with self._lock:
-            return dict(self._counts)

@@ -21,21 +21,11 @@ import numpy as np
 
 from sguide.common.config import Config
 from sguide.common.controllers import Controllers
-from sguide.common.interfaces import TransitionSink, WeightSource
+from sguide.common.interfaces import ObservationSource, TransitionSink, WeightSource
 from sguide.common.obs import ObsLayout
 from sguide.common.switch import choose
 from sguide.common.types import DDPG, SwitchEpisode, TransitionBatch
 from sguide.services.actor.guidance import GuidanceSchedule, OrnsteinUhlenbeck
-
-
-class ObservationSource(Protocol):
-    """The sim or a real robot: Gymnasium's reset/step with the env's info keys."""
-
-    def reset(
-        self, *, seed: int | None = None, options: dict | None = None
-    ) -> tuple[np.ndarray, dict]: ...
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]: ...
 
 
 class ActorPolicy(Protocol):

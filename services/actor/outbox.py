@@ -16,7 +16,7 @@ outbox pauses the actor (`full`): nothing is ever dropped.
 
 On disk too (`OutboxFiles`), so that a SIGKILLed actor loses nothing it sent: each chunk is
 appended to ``<run dir>/outbox/actor-<id>-<incarnation>/log-<g>.bin`` (the replay chunk
-log's files and framing, services/replay/chunklog.py) *before* it is published, written
+log's files and framing, services/chunklog.py) *before* it is published, written
 through to the OS at once (a killed process loses nothing written) and fsynced every
 `SYNC_S` (what a machine crash may lose). A new file is started every `ROTATE_CHUNKS`
 chunks; a file is deleted once all its chunks are acknowledged, the folder when the actor
@@ -39,7 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sguide.common.transport import messages as m
-from sguide.services.replay.chunklog import ChunkLog, log_files, read_records
+from sguide.services.chunklog import ChunkLog, log_files, read_records
 
 LOG = logging.getLogger(__name__)
 ROTATE_CHUNKS = 64  # chunks per outbox file: acknowledged files are deleted whole

@@ -1,8 +1,8 @@
 """`sguide actor --id I`: one actor process: the ActorLoop with a source, over Zenoh.
 
-The loop (services/actor/loop.py) steps its observation source (services/actor/sources.py:
-the sim now, a ROS 2 robot next) and hands experience to a `ZenohSink` and takes weights
-from a `ZenohWeightSource` (services/actor/transport.py). At start it waits at most
+The loop (services/actor/loop.py) steps its observation source (common/interfaces.py
+`ActorSource`: the sim or a ROS 2 robot, services/sources.py; or a recording) and hands experience to a `ZenohSink` and takes weights
+from a `ZenohWeightSource` (services/weights.py). At start it waits at most
 actor.replay_wait_s for the replay to subscribe to its transitions (so the first chunks
 are not sent to nobody); if none does but the router mesh has replays of other runs (their
 liveliness keys name the run), its --run-id is wrong: it exits 2 naming them. It never waits on the learner: at start it waits at most
@@ -29,7 +29,7 @@ delivers what its predecessors left there (`deliver_leftovers`), then acts. With
 budget done it waits (at most actor.deliver_s) until the replay has acknowledged every
 chunk, also when no replay has started yet (`deliver`).
 
-``--load RATE --recording FILE`` makes it a load actor (services/actor/load.py): a real
+``--load RATE --recording FILE`` makes it a load actor (services/load_actor.py): a real
 run's recorded transitions at RATE env steps/s instead of the sim, through all of the above.
 
 Stats on ``sg/<run>/stats/actor/<id>`` about once a second, a liveliness token on
@@ -52,6 +52,7 @@ import zenoh
 
 from sguide.common.config import ActorServiceConfig, Config, ConfigError, check_value
 from sguide.common.experience import Experience
+from sguide.common.interfaces import ActorSource
 from sguide.common.policy import Policy, acting_weight_shapes
 from sguide.common.rundir import RunDir
 from sguide.common.transport.bus import SharedLatest
@@ -59,16 +60,9 @@ from sguide.common.viz import Viz
 from sguide.services import service_common as sc
 from sguide.services.actor.loop import ActorLoop
 from sguide.services.actor.outbox import load_leftovers
-from sguide.services.actor.sources import ActorSource, make_source
-from sguide.services.actor.transport import (
-    Pacer,
-    WeightFeed,
-    ZenohLimiter,
-    ZenohSink,
-    ZenohWeightSource,
-    other_runs,
-)
+from sguide.services.actor.transport import Pacer, ZenohLimiter, ZenohSink, other_runs
 from sguide.services.books import books_dir, write_actor_books
+from sguide.services.weights import WeightFeed, ZenohWeightSource
 
 PROG = "sguide actor"
 LOG_FIELDS = (
@@ -115,13 +109,14 @@ class ActorService:
         logger: logging.Logger,
         run_dir: Path | None = None,
         steps: int | None = None,
-        source: ActorSource | None = None,
+        *,
+        source: ActorSource,
     ) -> None:
-        """Open the observation source (`source`, else cfg.actor.source's) and the view
-        (before connecting: a bad world is reported at once). `run` ends after `steps` env
-        steps (None: when stopped)."""
+        """Step `source` (opened by the caller: services/sources.py `make_source`) and open
+        the view (before connecting: a bad world is reported at once). `run` ends after
+        `steps` env steps (None: when stopped)."""
         self.cfg, self.actor_id, self.logger, self.steps = cfg, actor_id, logger, steps
-        self.source = source if source is not None else make_source(cfg)
+        self.source = source
         self.recent: deque[bool] = deque(maxlen=cfg.actor.recent_episodes)
         self.last_return = 0.0
         self.step_rate = sc.RateMeter()
@@ -132,7 +127,7 @@ class ActorService:
         self.viz = self._open_viz(run_dir)
         self.run_dir = run_dir
         self.experience = Experience.of(cfg)
-        # A load group's shared subscriptions (services/actor/load.py); else its own.
+        # A load group's shared subscriptions (services/load_actor.py); else its own.
         self.weight_feed: WeightFeed | None = None
         self.limiter_feed: SharedLatest | None = None
 
@@ -235,7 +230,7 @@ class ActorService:
         return initial_weights(self.source, self.cfg)
 
     def make_loop(self) -> ActorLoop:
-        """What `run` steps (services/actor/load.py steps a recording instead)."""
+        """What `run` steps (services/load_actor.py steps a recording instead)."""
         return ActorLoop(
             self.source,
             self.source.layout,

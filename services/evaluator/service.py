@@ -1,6 +1,6 @@
 """`sguide evaluator`: DDPG-alone evaluation of the learner's weights, beside the stack.
 
-- Weights come from the learner's cached ``sg/<run>/weights`` (services/actor/transport.py
+- Weights come from the learner's cached ``sg/<run>/weights`` (services/weights.py
   `ZenohWeightSource`: decoded and checked against the policy's names and shapes in a
   thread of its own; a bad message is dropped and counted). The learner never waits for
   the evaluator: it is one more subscriber of a value the learner publishes anyway.
@@ -42,8 +42,8 @@ from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
 from sguide.common.viz import Viz
 from sguide.services import service_common as sc
-from sguide.services.actor.transport import ZenohWeightSource
 from sguide.services.evaluator.evaluator import EvaluationStopped, PolicyEvaluator
+from sguide.services.weights import ZenohWeightSource
 
 PROG = "sguide evaluator"
 LOG_FIELDS = (

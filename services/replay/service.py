@@ -69,13 +69,13 @@ from sguide.common.transport import messages as m
 from sguide.common.types import SampledBatch, TransitionBatch
 from sguide.common.viz import Viz
 from sguide.services import service_common as sc
+from sguide.services.chunklog import ChunkLog, log_files, read_records
 from sguide.services.replay.checkpoint import (
     ReplayBooks,
     ReplayCheckpointError,
     load_replay,
     save_replay,
 )
-from sguide.services.replay.chunklog import ChunkLog, log_files, read_records
 from sguide.services.replay.latency import FirstSampleClock
 from sguide.services.replay.limiter import RateLimiter, SeqTracker
 from sguide.services.replay.table import make_table

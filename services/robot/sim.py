@@ -64,6 +64,7 @@ import numpy as np
 import pybullet as p
 import zenoh
 
+from sguide.common import processes
 from sguide.common.config import SimConfig
 from sguide.common.mount import LaserMount
 from sguide.common.obs import ObsLayout
@@ -484,7 +485,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     log = logging.getLogger("robot-sim")
-    stop = bus.install_shutdown()
+    stop = processes.install_shutdown()
     mode = "client" if args.connect else "peer"
     try:
         conf = bus.zenoh_config(

@@ -39,7 +39,9 @@ import numpy as np
 
 from sguide.bench.stack import free_port
 from sguide.common.config import UpConfig
-from sguide.services.up import connect_watch, program_name, rpc, socket_path
+from sguide.services.stack import rpc
+from sguide.services.stack_watch import connect_watch, program_name
+from sguide.services.supervisor_conf import socket_path
 
 PROGRAMS = ("router", "replay", "learner", "actor")
 HANGING = ("replay", "learner", "actor")  # what a round may SIGSTOP (the router has no loop)

@@ -2,7 +2,7 @@
 
 For each actor count N, on a free loopback port in a temporary run directory: `sguide
 router`, `sguide replay`, `sguide learner` and N load actors (`sguide actor --load RATE
---recording FILE --count K`, services/actor/load.py: a real run's transitions at RATE env
+--recording FILE --count K`, services/load_actor.py: a real run's transitions at RATE env
 steps/s, through the actors' own outbox, transport and limiter pacing), K = `--per-process`
 of them in each process. Once every actor is alive
 and the learner updates (and `SETTLE_S` more), over a window of `--seconds`:
@@ -151,7 +151,7 @@ def measure(
 ) -> dict[str, float]:
     """One actor count: start, warm up, measure, stop (always), read the books."""
     from sguide.services.books import run_books
-    from sguide.services.up import connect_watch
+    from sguide.services.stack_watch import connect_watch
 
     folder.mkdir()
     endpoint, run_id, run_dir = f"tcp/127.0.0.1:{free_port()}", f"scale{n}", folder / "run"
@@ -235,8 +235,8 @@ def parked_chunks(run_dir: Path, n: int, overrides: list[str]) -> int:
     """Chunks left in the outbox folders of actors 0 .. n-1 (services/actor/outbox.py)."""
     from sguide.common.config import load_config
     from sguide.common.rundir import RunDir
-    from sguide.services.actor.load import load_layout
     from sguide.services.actor.outbox import load_leftovers
+    from sguide.services.load_actor import load_layout
 
     root, dim = RunDir(run_dir).outbox, load_layout(load_config(None, overrides)).dim
     return sum(len(box.outbox) for i in range(n) for box in load_leftovers(root, i, dim, 1.0))

@@ -33,7 +33,9 @@ def warm_stack(
     """`sguide up` of `actors` actors (a new run id under a temp dir, a free port), watched
     until `ready(watch, snapshot)` or `warmup` s (RuntimeError naming the logs); yields
     (stack, run id, session, watch) and stops the stack on the way out."""
-    from sguide.services.up import Stack, StackOptions, connect_watch
+    from sguide.services.stack import Stack
+    from sguide.services.stack_watch import connect_watch
+    from sguide.services.supervisor_conf import StackOptions
 
     run_id = f"{prefix}-{uuid.uuid4().hex[:8]}"
     with tempfile.TemporaryDirectory(prefix=f"sguide-{prefix}-") as tmp:

@@ -244,7 +244,8 @@ def stop_process(proc: subprocess.Popen, stack_dir: Path | None) -> None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
     if stack_dir is not None:
-        from sguide.services.up import socket_path, stack_pids
+        from sguide.services.stack import stack_pids
+        from sguide.services.supervisor_conf import socket_path
 
         for pid in stack_pids(str(socket_path(stack_dir))):
             print(f"  warning: killing process {pid} the stack left behind", file=sys.stderr)

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from sguide.bench.stack import free_port
+from sguide.common import processes
 from sguide.common.config import BusConfig
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
@@ -178,7 +179,7 @@ def run_ingest(
     by mode and the median over rounds of codec / raw (each codec round against the raw
     round just before it): less swayed than the totals by one round that other programs'
     load slowed or sped up."""
-    ctx = bus.spawn_context()
+    ctx = processes.spawn_context()
     run = f"bench-{uuid.uuid4().hex[:6]}"
     mode, window, ack = ctx.Value("i", 0), ctx.Value("i", 0), ctx.Value("i", 0)
     ready, stop, results = ctx.Event(), ctx.Event(), ctx.Queue()
@@ -280,7 +281,7 @@ def _weights_subscriber(endpoint: str, run: str, index: int, broadcasts: int, re
 def run_weights(
     endpoint: str, subscribers: int, broadcasts: int, interval: float
 ) -> tuple[list[float], int]:
-    ctx = bus.spawn_context()
+    ctx = processes.spawn_context()
     run = f"bench-{uuid.uuid4().hex[:6]}"
     results = ctx.Queue()
     procs = [
@@ -344,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(
             "--seconds, --rounds, --publishers, --subscribers and --broadcasts must be positive"
         )
-    ctx = bus.spawn_context()
+    ctx = processes.spawn_context()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     stop_router = ctx.Event()
     router = ctx.Process(target=_router, args=(endpoint, stop_router))

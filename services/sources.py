@@ -1,38 +1,32 @@
-"""Where an actor's observations come from: the interface, the sim, and a robot.
+"""The observation sources an actor can step, and `make_source`, which picks one.
 
-An `ActorSource` is what `services.actor.loop.ActorLoop` steps: Gymnasium's ``reset`` /
-``step`` with the env's ``info`` keys (distance, pose, goal, event), plus the observation
-``layout`` (common/obs.py) the policy and controllers read, and ``close``. The same loop
-and the same Zenoh transport serve every source, so the learner cannot tell a simulated
-actor from a real one.
+An `ActorSource` (common/interfaces.py) is what `services.actor.loop.ActorLoop` steps:
+Gymnasium's ``reset`` / ``step`` with the env's ``info`` keys (distance, pose, goal, event),
+plus the observation ``layout`` (common/obs.py) the policy and controllers read, and
+``close``. The same loop and the same Zenoh transport serve every source, so the learner
+cannot tell a simulated actor from a real one.
 
-- `SimSource`: the pybullet Turtlebot 2 (`common.sim.TurtlebotEnv(config=cfg.sim)`).
-- `Ros2Source` (services/robot/source.py): a real Turtlebot through ROS 2 topics on
-  Zenoh, bridged by zenoh-bridge-ros2dds or native rmw_zenoh (``[<ns>/]scan``, ``odom``,
+- `SimSource`: the pybullet Turtlebot 2 (`common.sim.training_env(cfg.sim)`).
+- `Ros2Source` (services/robot/source.py): a real Turtlebot through ROS 2 topics on Zenoh,
+  bridged by zenoh-bridge-ros2dds or native rmw_zenoh (``[<ns>/]scan``, ``odom``,
   ``goal_pose``, ``amcl_pose`` in; ``cmd_vel`` out; common/transport/keys.py): observations
   built as the sim builds them, the robot's safety rules around every command.
+- A load actor's `RecordingSource` (services/load_actor.py) stands in for the sim.
+
+Here, below the roles, so that the actor (services/actor/) and the robot (services/robot/)
+never import each other: `sguide actor` (services/actors.py) and the robot's command
+(services/robot_actor.py) both take their source from `make_source`.
 """
 
 from __future__ import annotations
 
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 import numpy as np
 
 from sguide.common.config import Config
+from sguide.common.interfaces import ActorSource
 from sguide.common.obs import ObsLayout
-from sguide.services.actor.loop import ObservationSource
-
-
-@runtime_checkable
-class ActorSource(ObservationSource, Protocol):
-    """Observations and actions of one robot, simulated or real: the loop's
-    ObservationSource (reset / step) plus what the actor service needs around it."""
-
-    layout: ObsLayout
-    world: Any  # the common.sim World, for the view; None for a real robot
-
-    def close(self) -> None: ...
 
 
 class SimSource:
@@ -57,8 +51,9 @@ class SimSource:
         self.env.close()
 
 
-def make_source(cfg: Config, session: Any = None) -> ActorSource:
-    """The source `cfg.actor.source` names (ros2 sources speak over `session`)."""
+def make_source(cfg: Config, session: Any = None, **robot: Any) -> ActorSource:
+    """The source `cfg.actor.source` names (a ros2 source speaks over `session`; `robot`:
+    the rest of `Ros2Source`'s arguments: stop, logger, live)."""
     if cfg.actor.source == "sim":
         return SimSource(cfg)
     if cfg.actor.source == "ros2":
@@ -66,5 +61,5 @@ def make_source(cfg: Config, session: Any = None) -> ActorSource:
             raise ValueError("actor.source = ros2 needs a Zenoh session to reach the robot")
         from sguide.services.robot.source import Ros2Source  # rosbags: the robot side only
 
-        return Ros2Source(cfg, session)
+        return Ros2Source(cfg, session, **robot)
     raise ValueError(f"actor.source = {cfg.actor.source!r} is not one of sim, ros2")

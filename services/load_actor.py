@@ -40,9 +40,10 @@ from sguide.common.policy import acting_weight_shapes
 from sguide.common.transport.bus import SharedLatest
 from sguide.common.types import TransitionBatch
 from sguide.services.actor.service import ActorService
-from sguide.services.actor.transport import WeightFeed, limiter_feed
+from sguide.services.actor.transport import limiter_feed
 from sguide.services.replay.checkpoint import read_transitions
 from sguide.services.replay.storage import FIELDS
+from sguide.services.weights import WeightFeed
 
 
 @dataclass

@@ -1,8 +1,10 @@
-"""`sguide actor`: the command line of an actor — a sim actor (services/actor/service.py),
-a load actor (services/actor/load.py) or a robot (services/robot/actor.py).
+"""`sguide actor`: which actor runs, and the observation source it steps.
 
-Apart from the service modules so that each of them can build on ActorService without an
-import circle.
+The one place that wires the roles' parts into an actor (the roles never import each
+other): a sim actor (services/actor/service.py with `SimSource`), a load actor
+(services/load_actor.py: a replay recording as the source) or a robot
+(services/robot_actor.py: `Ros2Source`, services/robot/source.py); services/sources.py
+`make_source` opens the source that actor.source names.
 """
 
 from __future__ import annotations
@@ -14,8 +16,9 @@ from pathlib import Path
 
 from sguide.common.config import ConfigError
 from sguide.services import service_common as sc
-from sguide.services.actor.load import LoadActorGroup
 from sguide.services.actor.service import PROG, ActorService, check_config
+from sguide.services.load_actor import LoadActorGroup
+from sguide.services.sources import make_source
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         metavar="RATE",
         help="a load actor: send the transitions of --recording at RATE env steps/s instead of "
-        "stepping the sim (services/actor/load.py)",
+        "stepping the sim (services/load_actor.py)",
     )
     p.add_argument(
         "--recording",
@@ -58,8 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    if "--robot" in (sys.argv[1:] if argv is None else argv):  # a robot: services/robot/actor.py
-        from sguide.services.robot.actor import main as robot_main
+    if "--robot" in (sys.argv[1:] if argv is None else argv):  # a robot: services/robot_actor.py
+        from sguide.services.robot_actor import main as robot_main
 
         return robot_main(argv)
     args = build_parser().parse_args(argv)
@@ -90,7 +93,11 @@ def main(argv: list[str] | None = None) -> int:
                 )
             )
             return sc.serve(cfg, group, logger)
-        service = sc.construct(lambda: ActorService(cfg, cfg.actor.id, logger, run_dir, args.steps))
+        service = sc.construct(
+            lambda: ActorService(
+                cfg, cfg.actor.id, logger, run_dir, args.steps, source=make_source(cfg)
+            )
+        )
         return sc.serve(cfg, service, logger)
 
     return sc.run_guarded(PROG, body)

@@ -7,7 +7,7 @@
 The one actor loop (services/actor/loop.py) steps a `Ros2Source` (services/robot/source.py).
 With ``--policy`` the DDPG policy drives alone (no noise, the switch off); with
 ``--controller`` that heuristic alone (OA at controllers.oa_alone_v). Nothing is sent to a
-replay: the experience is dropped (``--live`` in services/robot/live.py sends it).
+replay: the experience is dropped (``--live`` in services/robot_live.py sends it).
 
 A zero Twist goes out on goal reached, time-out, contact, SIGTERM / SIGINT, any exception
 and exit. A router it cannot reach, a policy file that does not load, a topic of the wrong
@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from sguide.common import processes
 from sguide.common.config import Config, ConfigError, load_config
 from sguide.common.interfaces import DroppedExperience
 from sguide.common.policy_file import load_policy_file
@@ -35,6 +36,7 @@ from sguide.common.types import OA, PID
 from sguide.services.actor.loop import ActorLoop
 from sguide.services.robot.source import RobotError, Ros2Source, StopRequested
 from sguide.services.service_common import LOG_FORMAT
+from sguide.services.sources import make_source
 
 PROG = "sguide actor --robot ros2"
 CONNECT_TIMEOUT_MS = 5000
@@ -179,7 +181,7 @@ def run(args: argparse.Namespace) -> int:
     except (ConfigError, ValueError) as e:
         print(f"{PROG}: {e}", file=sys.stderr, flush=True)
         return 2
-    stop = bus.install_shutdown()
+    stop = processes.install_shutdown()
     try:
         session = open_robot_session(cfg)
     except RobotError as e:
@@ -189,9 +191,9 @@ def run(args: argparse.Namespace) -> int:
     result: dict = {"episodes": 0, "reached": 0}
     code = 0
     try:
-        source = Ros2Source(cfg, session, stop, log, live=args.live)
+        source = make_source(cfg, session, stop=stop, logger=log, live=args.live)
         if args.live:
-            from sguide.services.robot.live import serve_live  # the actor service: torch
+            from sguide.services.robot_live import serve_live  # the actor service: torch
 
             run_dir = args.run_dir or Path("runs") / cfg.bus.run_id
             result = serve_live(cfg, session, stop, log, source, args.policy, run_dir)
