@@ -16,8 +16,12 @@ train: $(STAMP)
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/vulture
 	$(VENV)/bin/python -m pytest
 
+# vulture: dead code, configured in pyproject.toml [tool.vulture] (allow-list:
+# scripts/vulture_allowlist.py)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/vulture

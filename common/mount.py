@@ -24,7 +24,6 @@ from dataclasses import dataclass
 import numpy as np
 
 TILT_LIMIT_DEG = 5.0  # a scan plane more than this out of the floor's is not the policy's
-UPRIGHT, UPSIDE_DOWN = 0.0, math.pi
 
 
 @dataclass(frozen=True)

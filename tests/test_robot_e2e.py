@@ -297,9 +297,13 @@ def test_watchdog_estop_bad_input_and_sigterm(router, procs, robot_in_test):
     session.put("odom", r.encode_twist(0.1, 0.1))
     session.put("goal_pose", r.encode_pose_stamped(0.0, "odom", math.nan, 1.0))
     raw.undeclare()
-    wait_until("the drops logged", lambda: "dropped a message from goal_pose" in actor.text(), 10)
-    assert "dropped a message from scan" in actor.text()
-    assert "dropped a message from odom" in actor.text()
+    # Each is its own topic's subscription, drained on the actor's next look (any order).
+    for topic in ("goal_pose", "scan", "odom"):
+        wait_until(
+            f"the drop on {topic} logged",
+            lambda topic=topic: f"dropped a message from {topic}" in actor.text(),
+            10,
+        )
     wait_until("still driving", lambda: moving(robot.commands_since(time.monotonic() - 0.3)), 10)
 
     # SIGTERM: a zero Twist is the last command; exit code 0.

@@ -77,7 +77,6 @@ class MoveBase:
         self.world: World | None = None
         self.tracker: PathTracker | None = None
         self.since_plan = 0
-        self.replans = 0  # plans made in the current episode
 
     def set_world(self, world: World) -> None:
         """Build the grid of `world`, and for the oracle its true clearances."""
@@ -99,7 +98,6 @@ class MoveBase:
             waypoints if waypoints is not None else np.stack([position, goal])
         )
         self.since_plan = 0
-        self.replans += 1
 
     def needs_plan(self, position: np.ndarray, goal: np.ndarray) -> bool:
         s = self.settings
@@ -118,7 +116,6 @@ class MoveBase:
                 self.set_world(world)
             self.seen = SeenMap(self.grid, self.settings.inflation)
             self.tracker = None
-            self.replans = 0
         pose = tuple(float(c) for c in info["pose"])
         position = np.array(pose[:2])
         goal = np.asarray(info["goal"], dtype=float)

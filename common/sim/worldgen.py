@@ -40,7 +40,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from sguide.common.config import CLASSIC_WORLD_KINDS, FIELD_WORLD_KINDS, WORLD_KINDS
+from sguide.common.config import FIELD_WORLD_KINDS, WORLD_KINDS
 from sguide.common.sim.occupancy import (
     CELL,
     flood_fill,
@@ -53,7 +53,7 @@ from sguide.common.sim.world import ROBOT_RADIUS, Box, World
 
 TRAIN_SEEDS = (0, 2**31)  # [low, high) of world seeds `--world random` trains on
 HELD_OUT_SEEDS = (2**31, 2**32)  # the held-out test set's world seeds; training never draws these
-CLASSIC_KINDS, FIELD_KINDS, KINDS = CLASSIC_WORLD_KINDS, FIELD_WORLD_KINDS, WORLD_KINDS
+FIELD_KINDS, KINDS = FIELD_WORLD_KINDS, WORLD_KINDS
 MAX_TRIES = 200
 FIELD_CROSSING = 0.7  # share of "field" worlds whose goals lie beyond the field
 MAX_CARVES = 12  # passes of removing clutter that cuts goals off, before a redraw
