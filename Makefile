@@ -21,6 +21,7 @@ train: $(STAMP)
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/vulture
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
 	$(VENV)/bin/python -m pytest -n $(TEST_WORKERS) --dist load
 
@@ -29,6 +30,9 @@ test-fast: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/python -m pytest -m "not slow" -n $(TEST_WORKERS) --dist load
 
+# vulture: dead code, configured in pyproject.toml [tool.vulture] (allow-list:
+# scripts/vulture_allowlist.py)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/vulture

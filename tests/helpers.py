@@ -289,7 +289,7 @@ def small_stack_sets(min_size: int, ratio: float, buffer: float, *extra: str) ->
 def kill_stack(mark: str) -> None:
     """SIGKILL whatever a `sguide up` stack (marked SG_STACK=`mark`) left running, with
     each process's group (children such as a viewer's binary)."""
-    from sguide.services.up import stack_pids
+    from sguide.services.stack import stack_pids
 
     for pid in stack_pids(mark):
         try:

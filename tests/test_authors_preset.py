@@ -36,7 +36,7 @@ from sguide.services.actor.guidance import OrnsteinUhlenbeck
 from sguide.services.actor.loop import ActorLoop, credited_returns
 from sguide.services.learner.learner import Learner
 from sguide.services.replay.table import make_table
-from sguide.services.robot.actor import NoNewWeights
+from sguide.services.robot_actor import NoNewWeights
 
 W = math.pi / 3
 SGUIDE = [sys.executable, "-m", "sguide.cli"]
