@@ -85,7 +85,28 @@ def zenoh_session(bus_config) -> Iterator[object]:
         yield session
 
 
+# The modules whose slow tests run longest (minutes each, measured by `--durations`): they
+# start first, so that no worker is left with one of them at the end.
+LONGEST_FIRST = (
+    "test_faults.py",
+    "test_viewer_browser.py",
+    "test_soak.py",
+    "test_robot_e2e.py",
+    "test_two_machines.py",
+    "test_train.py",
+    "test_rundir.py",
+)
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Slow tests first (in their file order), so that under `pytest -n` (make test) the
-    long ones start early and the many quick ones fill the workers' tails."""
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+    """Slow tests first, the longest modules' before the others (each in file order), so
+    that under `pytest -n` (make test, which hands out one test at a time) the long ones
+    start early and the many quick ones fill the workers' tails."""
+
+    def order(item: pytest.Item) -> tuple[bool, int]:
+        slow = item.get_closest_marker("slow") is not None
+        name = item.path.name
+        rank = LONGEST_FIRST.index(name) if name in LONGEST_FIRST else len(LONGEST_FIRST)
+        return (not slow, rank if slow else 0)
+
+    items.sort(key=order)
