@@ -86,7 +86,7 @@ def zenoh_session(bus_config) -> Iterator[object]:
 
 
 # The modules whose slow tests run longest (minutes each, measured by `--durations`): they
-# start first, so that no worker is left with one of them at the end.
+# start first in their lane, so that no lane is left with one of them at the end.
 LONGEST_FIRST = (
     "test_faults.py",
     "test_viewer_browser.py",
@@ -96,12 +96,16 @@ LONGEST_FIRST = (
     "test_train.py",
     "test_rundir.py",
 )
+# Under `make test` (pytest-xdist, --dist loadgroup) the slow tests run in this many lanes,
+# each lane's tests one after another on one worker, while the other workers take the quick
+# tests one by one: more stacks at once on 2 cores only slow each other down (a healthy loop
+# then stalls for seconds, and stuck guards and deadlines fire).
+SLOW_LANES = 2
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Slow tests first, the longest modules' before the others (each in file order), so
-    that under `pytest -n` (make test, which hands out one test at a time) the long ones
-    start early and the many quick ones fill the workers' tails."""
+    """Slow tests first, the longest modules' before the others (each in file order), dealt
+    in turn into SLOW_LANES xdist groups; the quick ones after them."""
 
     def order(item: pytest.Item) -> tuple[bool, int]:
         slow = item.get_closest_marker("slow") is not None
@@ -110,3 +114,6 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
         return (not slow, rank if slow else 0)
 
     items.sort(key=order)
+    slow = [item for item in items if item.get_closest_marker("slow") is not None]
+    for i, item in enumerate(slow):
+        item.add_marker(pytest.mark.xdist_group(f"slow-lane-{i % SLOW_LANES}"))
