@@ -85,35 +85,10 @@ def zenoh_session(bus_config) -> Iterator[object]:
         yield session
 
 
-# The modules whose slow tests run longest (minutes each, measured by `--durations`): they
-# start first in their lane, so that no lane is left with one of them at the end.
-LONGEST_FIRST = (
-    "test_faults.py",
-    "test_viewer_browser.py",
-    "test_soak.py",
-    "test_robot_e2e.py",
-    "test_two_machines.py",
-    "test_train.py",
-    "test_rundir.py",
-)
-# Under `make test` (pytest-xdist, --dist loadgroup) the slow tests run in this many lanes,
-# each lane's tests one after another on one worker, while the other workers take the quick
-# tests one by one: more stacks at once on 2 cores only slow each other down (a healthy loop
-# then stalls for seconds, and stuck guards and deadlines fire).
-SLOW_LANES = 2
-
-
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Slow tests first, the longest modules' before the others (each in file order), dealt
-    in turn into SLOW_LANES xdist groups; the quick ones after them."""
-
-    def order(item: pytest.Item) -> tuple[bool, int]:
-        slow = item.get_closest_marker("slow") is not None
-        name = item.path.name
-        rank = LONGEST_FIRST.index(name) if name in LONGEST_FIRST else len(LONGEST_FIRST)
-        return (not slow, rank if slow else 0)
-
-    items.sort(key=order)
-    slow = [item for item in items if item.get_closest_marker("slow") is not None]
-    for i, item in enumerate(slow):
-        item.add_marker(pytest.mark.xdist_group(f"slow-lane-{i % SLOW_LANES}"))
+    """Slow tests first (in their file order). Under `make test` (pytest-xdist, --dist load)
+    the first worker's opening share is then the slow tests, one after another, while the
+    other workers take the quick ones: clean-clone runs with the slow tests spread over all
+    four workers (four stacks at once on 2 cores) were no faster and failed timing-bound
+    tests (false stuck restarts, kills landing before their precondition)."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

@@ -414,6 +414,7 @@ def test_an_outbox_on_a_full_disk_goes_on_in_memory(
         assert len(box) == 6
 
 
+@pytest.mark.slow
 def test_a_full_disk_fails_replay_checkpoints_but_not_the_replay(
     tmp_path: Path, free_port: int
 ) -> None:

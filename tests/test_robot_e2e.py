@@ -255,6 +255,7 @@ def test_amcl_pose_takes_over_from_odometry(router, procs):
     assert sim.last_json()["reached"] == 1
 
 
+@pytest.mark.slow
 def test_watchdog_estop_bad_input_and_sigterm(router, procs, robot_in_test):
     endpoint, session = router
     robot = robot_in_test
@@ -337,6 +338,7 @@ sys.exit(actor.main(sys.argv[1:]))
 
 
 @pytest.mark.skipif(not POLICY.is_file(), reason="the shipped policy file is missing")
+@pytest.mark.slow
 def test_an_exception_while_driving_stops_the_robot_and_exits_1(router, robot_in_test, tmp_path):
     endpoint, _ = router
     robot = robot_in_test

@@ -182,6 +182,7 @@ def test_a_path_policy_drives_through_the_door_on_the_planners_plan(router, proc
 
 
 @pytest.mark.skipif(not PATH_POLICY.is_file(), reason="the shipped path policy file is missing")
+@pytest.mark.slow
 def test_without_a_plan_a_path_policy_waits_and_says_for_what(router, procs):  # noqa: F811
     endpoint, _ = router
     sim = procs("sim", *sim_args(endpoint, "--goals", "1", "--seed", "7"))  # no --plan
