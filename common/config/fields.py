@@ -18,6 +18,16 @@ from dataclasses import field
 from typing import Any
 
 
+def split_override(item: str) -> tuple[str, str, str] | None:
+    """An override `section.key=value` as (section, key, value text as written), or None
+    when it is not of that form (the one reading of the format: --set, presets)."""
+    lhs, sep, value = item.partition("=")
+    section, dot, key = lhs.strip().partition(".")
+    if not sep or not dot:
+        return None
+    return section, key, value
+
+
 class ConfigError(ValueError):
     """A bad configuration value: the message names the source, the key and the problem."""
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sguide.common.config.fields import ConfigError
+from sguide.common.config.fields import ConfigError, split_override
 from sguide.common.config.method import (
     ControllerConfig,
     DDPGConfig,
@@ -285,10 +285,10 @@ def apply_overrides(cfg: Config, overrides: list[str]) -> set[str]:
     `section.key` names set."""
     keys = set()
     for item in overrides:
-        lhs, sep, value = item.partition("=")
-        section, dot, key = lhs.strip().partition(".")
-        if not sep or not dot:
+        parsed = split_override(item)
+        if parsed is None:
             raise ConfigError(f"override {item!r}: expected section.key=value")
+        section, key, value = parsed
         set_value(cfg, section, key, value, "override")
         keys.add(f"{section}.{key}")
     return keys

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sguide.common.config.fields import ConfigError
+from sguide.common.config.fields import ConfigError, split_override
 
 # Named configurations, as the overrides they apply in order (after a config file, before
 # --set). `paper`: the paper's method exactly (plain DDPG critic and actor, Eq. 8's episode
@@ -83,9 +83,10 @@ def _assignments(overrides: list[str]) -> dict[str, str]:
     """`section.key` -> the value text of each well-formed override (the last one wins)."""
     out = {}
     for item in overrides:
-        lhs, sep, value = item.partition("=")
-        if sep and "." in lhs:
-            out[lhs.strip()] = value.strip()
+        parsed = split_override(item)
+        if parsed is not None:
+            section, key, value = parsed
+            out[f"{section}.{key}"] = value.strip()
     return out
 
 
