@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from sguide.common.config import ConfigError, load_config
+from sguide.common.config.presets import PRESETS, preset_conflicts, preset_overrides
 from sguide.common.evaluate import (
     CONTROLLER_NAMES,
     EPISODE_KEYS,
@@ -113,6 +114,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--config", type=Path, help="run config TOML")
     p.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        help="with --controller: the named configuration `sguide train --preset` uses (its "
+        "world, crash rule, time-out and controller forms), applied after --config and before "
+        "--set; a policy file carries its own training's configuration",
+    )
+    p.add_argument(
         "--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="config override"
     )
     return p
@@ -138,6 +146,8 @@ def _argument_problem(args: argparse.Namespace) -> str | None:
         return "--episodes does not apply with --goals (the file gives the episodes)"
     if args.episodes is not None and args.episodes <= 0:
         return "--episodes must be positive"
+    if args.preset is not None and args.policy is not None:
+        return "--preset is for --controller (a policy file carries its training's configuration)"
     out = args.episodes_out
     if out is not None and (out.is_dir() or not out.parent.is_dir()):
         return f"--episodes-out {out}: not a file in an existing folder"
@@ -197,7 +207,10 @@ def main(argv: list[str]) -> int:
         else:
             worlds = [load_world(f) for f in world_files(folder)] if folder else []
         where = worlds[0].source if worlds else args.world
-        overrides = list(args.set) + ([f"sim.world={where}"] if where else [])
+        later = list(args.set) + ([f"sim.world={where}"] if where else [])
+        for warning in preset_conflicts(args.preset, later):
+            print(f"sguide eval: {warning}", file=sys.stderr)
+        overrides = preset_overrides(args.preset) + later
         if args.policy is not None:
             from sguide.common.policy_file import load_policy_file
 

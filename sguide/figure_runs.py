@@ -25,6 +25,7 @@ from sguide.figures import (
     figure_curves,
     figures_named,
     final_values,
+    marked_for,
     read_rows,
     write_curves_csv,
 )
@@ -65,8 +66,8 @@ def run_figures(args: argparse.Namespace, extra: list[str]) -> int:
     from sguide.plots import check_png, draw_figure, pyplot
 
     pyplot()  # no matplotlib: said now, not after hours of training
-    figs = figures_named(args.name)
     preset = args.preset
+    figs = [marked_for(fig, preset) for fig in figures_named(args.name)]
     out = args.out or Path("runs/experiments") / (f"{preset}-quick" if args.quick else preset)
     train_flags = FIGURE_TRAIN_FLAGS + (QUICK_FLAGS if args.quick else []) + extra
     eval_every = eval_every_of(train_flags, TrainConfig().eval_every)
@@ -93,6 +94,7 @@ def run_figures(args: argparse.Namespace, extra: list[str]) -> int:
             fig.world,
             episodes,
             out / "baselines" / fig.world / s.controller,
+            preset=preset,
         )
         for fig in figs
         for s in fig.series

@@ -17,7 +17,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -121,6 +121,28 @@ FIGURES: dict[str, Figure] = {
     )
 }
 FIGURE_NAMES = (*FIGURES, "all")
+
+# The series the authors' published code has no switch for (EXPERIMENTS.md, "The paper, its
+# code and this project"): under --preset authors they follow the paper's text, and their
+# legend label says so.
+BEYOND_AUTHORS_CODE = frozenset(
+    {"argmax", "softmax", "stick-breaking2", "ddpg+pid", "ddpg+oa", "movebase", "oracle"}
+)
+BEYOND_MARK = " (beyond their code)"
+
+
+def marked_for(fig: Figure, preset: str) -> Figure:
+    """`fig` with BEYOND_MARK on the labels of its series that `preset`'s code lacks (only
+    the authors preset is a code base; the paper preset follows the text throughout)."""
+    if preset != "authors":
+        return fig
+    series = tuple(
+        replace(s, label=s.label + BEYOND_MARK)
+        if (s.run or s.controller) in BEYOND_AUTHORS_CODE
+        else s
+        for s in fig.series
+    )
+    return replace(fig, series=series)
 
 
 def figures_named(name: str) -> list[Figure]:

@@ -100,7 +100,8 @@ class Job:
 @dataclass
 class BaselineJob:
     """A heuristic or planner baseline, evaluated (not trained) on the training's evaluation
-    goals (`train.eval_seed`) in `world`, into `d`/eval.json."""
+    goals (`train.eval_seed`) in `world`, into `d`/eval.json, under the trained runs' preset
+    (their crash rule, time-out and controller forms; None: the defaults)."""
 
     variant: str
     controller: str
@@ -108,6 +109,7 @@ class BaselineJob:
     episodes: int
     d: Path
     seed: int = 0
+    preset: str | None = None
 
     def next_command(self, args: argparse.Namespace) -> list[str] | None:
         if (self.d / BASELINE).is_file():
@@ -115,6 +117,7 @@ class BaselineJob:
         return [
             *CLI, "eval", "--controller", self.controller, "--world", self.world,
             "--episodes", str(self.episodes), "--seed", str(TrainConfig().eval_seed),
+            *(["--preset", self.preset] if self.preset else []),
         ]  # fmt: skip
 
     def log_name(self, cmd: list[str]) -> str:

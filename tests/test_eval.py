@@ -232,3 +232,36 @@ def test_on_step_sees_every_reset_and_step_of_each_episode():
         assert [steps for steps, _ in mine] == list(range(len(mine)))  # the reset, then each step
         assert mine[-1][1] == event and all(ev is None for _, ev in mine[:-1])
     assert len(seen) == len(goals) + round(result.mean_steps * len(goals))
+
+
+def _episodes(tmp_path: Path, name: str, *args: str) -> tuple[list[dict], str]:
+    out = tmp_path / f"{name}.jsonl"
+    _, r = _eval(*args, "--episodes-out", str(out))
+    return [json.loads(line) for line in out.read_text().splitlines()], r.stderr
+
+
+def test_preset_sets_the_controllers_episode_rules_and_a_later_set_wins_with_a_warning(tmp_path):
+    """--preset authors: OA's time-outs come at their 201 actions (the default: 200); a --set of
+    a field the preset fixes wins and is named with both values."""
+    oa = ("--controller", "oa", "--world", "stage", "--episodes", "6", "--seed", "3")
+    authors, _ = _episodes(tmp_path, "authors", *oa, "--preset", "authors")
+    default, _ = _episodes(tmp_path, "default", *oa)
+    assert {e["steps"] for e in authors if e["event"] == "timeout"} == {201}
+    assert {e["steps"] for e in default if e["event"] == "timeout"} == {200}
+    short, stderr = _episodes(
+        tmp_path, "short", *oa, "--preset", "authors", "--set", "sim.max_steps=40"
+    )
+    assert "sim.max_steps=201; overridden to sim.max_steps=40" in stderr
+    assert max(e["steps"] for e in short) <= 40
+
+
+def test_preset_with_a_policy_file_is_refused(tmp_path):
+    r = subprocess.run(
+        [sys.executable, "-m", "sguide.cli", "eval", "--policy", str(tmp_path / "p.safetensors")]
+        + ["--preset", "authors"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2
+    assert "--preset is for --controller" in r.stderr

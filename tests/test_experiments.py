@@ -29,10 +29,11 @@ from sguide.figures import (
     binned,
     check_finished_run,
     eval_every_of,
+    marked_for,
     over_seeds,
 )
 from sguide.plots import SERIES_KEY, check_png, draw_figure
-from sguide.runner import ExperimentError, claim_folder, lock_folder
+from sguide.runner import BaselineJob, ExperimentError, claim_folder, lock_folder
 
 # ------------------------------------------------------------------------- bad input
 
@@ -159,6 +160,29 @@ def test_the_check_finds_a_blank_or_small_png(tmp_path):
     Image.new("RGB", (200, 100), "white").save(png, pnginfo=info)
     problems = " ".join(check_png(png))
     assert "smaller than" in problems and "blank" in problems and "not drawn" in problems
+
+
+def test_under_the_authors_preset_what_their_code_lacks_says_so(tmp_path):
+    authors = marked_for(FIGURES["fig4b"], "authors")
+    assert [s.label for s in authors.series] == [
+        "StickBreaking1",
+        "StickBreaking2 (beyond their code)",
+        "Softmax (beyond their code)",
+    ]
+    fig3a = [s.label for s in marked_for(FIGURES["fig3a"], "authors").series]
+    assert fig3a[:4] == ["SGuidance", "DDPG (vanilla)", "PID", "OA"]  # all in their code
+    assert fig3a[4:] == ["MoveBase (beyond their code)", "Oracle (beyond their code)"]
+    assert marked_for(FIGURES["fig4b"], "paper") == FIGURES["fig4b"]
+
+
+def test_baselines_are_evaluated_under_the_runs_preset(tmp_path):
+    """The flat lines follow the trained runs' crash rule, time-out and controller forms."""
+    job = BaselineJob("oa", "oa", "stage", 100, tmp_path, preset="authors")
+    cmd = job.next_command(None)
+    assert (
+        cmd[cmd.index("--preset") + 1] == "authors" and cmd[cmd.index("--controller") + 1] == "oa"
+    )
+    assert "--preset" not in BaselineJob("oa", "oa", "stage", 100, tmp_path).next_command(None)
 
 
 # ------------------------------------------------------- a real quick run, killed and resumed
