@@ -358,7 +358,7 @@ class Presence:
                 self.pc.instance,
                 self._beats,
                 time.time(),
-                loop_age_s=max(0.0, now - self.moved),
+                loop_age_s=max(0.0, now - max(self.moved, HEARTBEATS.loop_started)),
                 every_s=self.pc.stats_every_s,
                 pid=os.getpid(),
                 fingerprint=self.fingerprint,
@@ -389,6 +389,19 @@ class Heartbeats:
         # Set while the process's service runs its main loop (`serve`: after connecting,
         # until it closes); heartbeats say so, and only then is a still loop a stuck one.
         self.loop_running = threading.Event()
+        # When the main loop began (monotonic): a loop's age counts from it at the earliest,
+        # so the time `connect` spent after its last tick (building an env, a policy: seconds
+        # on a loaded machine) is not taken for a still loop.
+        self.loop_started = 0.0
+
+    def start_loop(self) -> None:
+        """The process's service enters its main loop."""
+        self.loop_started = time.monotonic()
+        self.loop_running.set()
+
+    def stop_loop(self) -> None:
+        """The process's service has left its main loop."""
+        self.loop_running.clear()
 
     def join(self, presence: Presence) -> None:
         with self._lock:
@@ -521,10 +534,10 @@ def serve(cfg: Config, service: Service, logger: logging.Logger) -> int:
         try:
             service.connect(session, stop)
             notifier.ready()  # systemd (Type=notify): started; the watchdog counts from here
-            HEARTBEATS.loop_running.set()
+            HEARTBEATS.start_loop()
             service.run(stop)
         finally:
-            HEARTBEATS.loop_running.clear()
+            HEARTBEATS.stop_loop()
             notifier.stopping()
             service.close()
     finally:

@@ -248,3 +248,46 @@ def test_heartbeats_go_on_while_the_loop_is_stuck_and_say_for_how_long(
         finally:
             watch.close()
             presence.close()
+
+
+def test_a_loop_age_counts_from_the_loop_start_not_from_the_last_tick_while_connecting(
+    zenoh_router,
+) -> None:
+    """`connect` ticks while it waits for its peers, then builds what the loop needs (an env,
+    a policy: seconds on a loaded machine) without ticking. A loop that has just started is
+    not a still one: its age counts from the start (`HEARTBEATS.start_loop`), so the stuck
+    guard does not restart a service that is only slow to begin."""
+    cfg = zenoh_router.bus_config()
+    experience = Experience.of(Config())
+    with bus.open_session(cfg) as service, bus.open_session(cfg) as watcher:
+        pc = sc.PresenceConfig("learner", "0", 0.2, 60.0, (), experience)
+        presence = sc.Presence(service, cfg.run_id, pc, logging.getLogger("test"))
+        watch = StackWatch(watcher, cfg.run_id)
+        try:
+            presence.tick(dict)
+            presence.moved -= 60.0  # its last tick, while connecting, a minute ago
+            sc.HEARTBEATS.start_loop()
+            try:
+
+                def running_beat() -> m.Heartbeat | None:
+                    b = watch.beats.get(("learner", "0"))
+                    return b.message if b is not None and b.message.running else None
+
+                wait_until("a heartbeat of the running loop", running_beat, 30, watch.update)
+                assert running_beat().loop_age_s < 30.0  # from the start, not 60 s
+            finally:
+                sc.HEARTBEATS.stop_loop()
+            # Once the loop runs, a still loop ages from its last tick or the start, whichever
+            # is later: it still shows as stuck when it stops moving.
+            wait_until(
+                "the still loop flagged",
+                lambda: (
+                    (b := watch.beats.get(("learner", "0"))) is not None
+                    and b.message.loop_age_s > 0.5
+                ),
+                30,
+                watch.update,
+            )
+        finally:
+            watch.close()
+            presence.close()
