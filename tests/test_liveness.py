@@ -8,6 +8,7 @@ heartbeat thread, unix datagram sockets); a loop that "hangs" is a test that sto
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -199,13 +200,10 @@ def running_loop() -> Iterator[None]:
         sc.HEARTBEATS.loop_running.clear()
 
 
-def test_heartbeats_go_on_while_the_loop_is_stuck_and_say_for_how_long(
-    zenoh_router, running_loop: None, caplog: pytest.LogCaptureFixture
-) -> None:
-    """A real Presence on a real session: its heartbeat thread keeps sending while the loop
-    (this test) does not tick; the watch sees the loop age grow past 3 intervals (stuck),
-    then ok again at the next tick. A heartbeat from an unknown role, or on another's key,
-    is dropped, counted and logged with its key."""
+@contextlib.contextmanager
+def learner_and_watch(zenoh_router) -> Iterator[tuple]:
+    """A real learner Presence (heartbeats every 0.2 s) on one session and a StackWatch on
+    another: (bus config, experience, the watch's session, presence, watch)."""
     cfg = zenoh_router.bus_config()
     experience = Experience.of(Config())
     with bus.open_session(cfg) as service, bus.open_session(cfg) as watcher:
@@ -213,41 +211,52 @@ def test_heartbeats_go_on_while_the_loop_is_stuck_and_say_for_how_long(
         presence = sc.Presence(service, cfg.run_id, pc, logging.getLogger("test"))
         watch = StackWatch(watcher, cfg.run_id)
         try:
-            presence.tick(dict)
-
-            def state() -> str | None:
-                b = watch.beats.get(("learner", "0"))
-                return b.state(time.monotonic()) if b else None
-
-            wait_until("a first heartbeat", lambda: state() == "ok", 30, watch.update)
-            b = watch.beats[("learner", "0")].message
-            assert b.pid == os.getpid() and b.fingerprint == experience.fingerprint
-            assert b.running and b.every_s == 0.2
-
-            # Stuck, not silent: heartbeats keep coming while the loop stands still (on a
-            # loaded machine "stuck" may show before the third one arrives: wait for both).
-            def stuck_and_beating() -> bool:
-                b = watch.beats.get(("learner", "0"))
-                return state() == "stuck" and b is not None and b.message.seq >= 3
-
-            wait_until("the still loop flagged as it beats", stuck_and_beating, 30, watch.update)
-            assert watch.beats[("learner", "0")].message.loop_age_s > 0.2  # the beat says so
-            presence.tick(dict)
-            wait_until("ok again after a tick", lambda: state() == "ok", 30, watch.update)
-            # Bad heartbeats: an unknown role; a role on another's key.
-            pub = bus.declare_publisher(watcher, keys.heartbeat(cfg.run_id, "intruder", "0"))
-            obj = {"v": 1, "kind": "heartbeat", "service": "intruder", "id": "0", "seq": 1}
-            with caplog.at_level(logging.WARNING, logger="sguide.messages"):
-                pub.put(msgpack.packb({**obj, "time": 1.0}))
-                other = bus.declare_publisher(watcher, keys.heartbeat(cfg.run_id, "actor", "9"))
-                other.put(m.encode(m.Heartbeat("replay", "0", 1, 1.0)))
-                wait_until("both rejected", lambda: watch.rejects.total >= 2, 30, watch.update)
-            assert watch.rejects["range"] >= 1 and watch.rejects["key"] >= 1
-            assert f"sg/{cfg.run_id}/heartbeat/intruder/0" in caplog.text
-            assert ("replay", "0") not in watch.beats
+            yield cfg, experience, watcher, presence, watch
         finally:
             watch.close()
             presence.close()
+
+
+def test_heartbeats_go_on_while_the_loop_is_stuck_and_say_for_how_long(
+    zenoh_router, running_loop: None, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A real Presence on a real session: its heartbeat thread keeps sending while the loop
+    (this test) does not tick; the watch sees the loop age grow past 3 intervals (stuck),
+    then ok again at the next tick. A heartbeat from an unknown role, or on another's key,
+    is dropped, counted and logged with its key."""
+    with learner_and_watch(zenoh_router) as (cfg, experience, watcher, presence, watch):
+        presence.tick(dict)
+
+        def state() -> str | None:
+            b = watch.beats.get(("learner", "0"))
+            return b.state(time.monotonic()) if b else None
+
+        wait_until("a first heartbeat", lambda: state() == "ok", 30, watch.update)
+        b = watch.beats[("learner", "0")].message
+        assert b.pid == os.getpid() and b.fingerprint == experience.fingerprint
+        assert b.running and b.every_s == 0.2
+
+        # Stuck, not silent: heartbeats keep coming while the loop stands still (on a
+        # loaded machine "stuck" may show before the third one arrives: wait for both).
+        def stuck_and_beating() -> bool:
+            b = watch.beats.get(("learner", "0"))
+            return state() == "stuck" and b is not None and b.message.seq >= 3
+
+        wait_until("the still loop flagged as it beats", stuck_and_beating, 30, watch.update)
+        assert watch.beats[("learner", "0")].message.loop_age_s > 0.2  # the beat says so
+        presence.tick(dict)
+        wait_until("ok again after a tick", lambda: state() == "ok", 30, watch.update)
+        # Bad heartbeats: an unknown role; a role on another's key.
+        pub = bus.declare_publisher(watcher, keys.heartbeat(cfg.run_id, "intruder", "0"))
+        obj = {"v": 1, "kind": "heartbeat", "service": "intruder", "id": "0", "seq": 1}
+        with caplog.at_level(logging.WARNING, logger="sguide.messages"):
+            pub.put(msgpack.packb({**obj, "time": 1.0}))
+            other = bus.declare_publisher(watcher, keys.heartbeat(cfg.run_id, "actor", "9"))
+            other.put(m.encode(m.Heartbeat("replay", "0", 1, 1.0)))
+            wait_until("both rejected", lambda: watch.rejects.total >= 2, 30, watch.update)
+        assert watch.rejects["range"] >= 1 and watch.rejects["key"] >= 1
+        assert f"sg/{cfg.run_id}/heartbeat/intruder/0" in caplog.text
+        assert ("replay", "0") not in watch.beats
 
 
 def test_a_loop_age_counts_from_the_loop_start_not_from_the_last_tick_while_connecting(
@@ -257,37 +266,25 @@ def test_a_loop_age_counts_from_the_loop_start_not_from_the_last_tick_while_conn
     a policy: seconds on a loaded machine) without ticking. A loop that has just started is
     not a still one: its age counts from the start (`HEARTBEATS.start_loop`), so the stuck
     guard does not restart a service that is only slow to begin."""
-    cfg = zenoh_router.bus_config()
-    experience = Experience.of(Config())
-    with bus.open_session(cfg) as service, bus.open_session(cfg) as watcher:
-        pc = sc.PresenceConfig("learner", "0", 0.2, 60.0, (), experience)
-        presence = sc.Presence(service, cfg.run_id, pc, logging.getLogger("test"))
-        watch = StackWatch(watcher, cfg.run_id)
+    with learner_and_watch(zenoh_router) as (cfg, experience, watcher, presence, watch):
+        presence.tick(dict)
+        presence.moved -= 60.0  # its last tick, while connecting, a minute ago
+        sc.HEARTBEATS.start_loop()
         try:
-            presence.tick(dict)
-            presence.moved -= 60.0  # its last tick, while connecting, a minute ago
-            sc.HEARTBEATS.start_loop()
-            try:
 
-                def running_beat() -> m.Heartbeat | None:
-                    b = watch.beats.get(("learner", "0"))
-                    return b.message if b is not None and b.message.running else None
+            def running_beat() -> m.Heartbeat | None:
+                b = watch.beats.get(("learner", "0"))
+                return b.message if b is not None and b.message.running else None
 
-                wait_until("a heartbeat of the running loop", running_beat, 30, watch.update)
-                assert running_beat().loop_age_s < 30.0  # from the start, not 60 s
-            finally:
-                sc.HEARTBEATS.stop_loop()
-            # Once the loop runs, a still loop ages from its last tick or the start, whichever
-            # is later: it still shows as stuck when it stops moving.
+            wait_until("a heartbeat of the running loop", running_beat, 30, watch.update)
+            assert running_beat().loop_age_s < 30.0  # from the start, not 60 s
+            # The running loop that does not tick ages from its start: a still loop still
+            # shows as one.
             wait_until(
                 "the still loop flagged",
-                lambda: (
-                    (b := watch.beats.get(("learner", "0"))) is not None
-                    and b.message.loop_age_s > 0.5
-                ),
+                lambda: (b := running_beat()) is not None and b.loop_age_s > 0.5,
                 30,
                 watch.update,
             )
         finally:
-            watch.close()
-            presence.close()
+            sc.HEARTBEATS.stop_loop()
