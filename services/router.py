@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import socket
 import sys
+import time
 
 import zenoh
 
@@ -108,8 +109,29 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class MeshReport:
+    """Prints which routers this one is linked with whenever that changes, so that a mesh
+    that broke (a link down, the other machine's router stopped) and came back shows in
+    the router's own log, with the time."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self.linked: set[str] = set()
+
+    def check(self) -> None:
+        now = {str(z) for z in self.session.info.routers_zid()}
+        stamp = time.strftime("%Y-%m-%d %H:%M:%S")
+        for zid in sorted(now - self.linked):
+            print(f"sguide router: {stamp} linked with router {zid}", flush=True)
+        for zid in sorted(self.linked - now):
+            print(f"sguide router: {stamp} lost router {zid}", flush=True)
+        self.linked = now
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    # Zenoh's own errors (a refused handshake, a routing fault) on stderr; RUST_LOG overrides.
+    zenoh.init_log_from_env_or("error")
     stop = install_shutdown()  # first: a stop while it starts still ends it with exit code 0
     try:
         cfg = load_config(args.config, args.set).router
@@ -156,8 +178,10 @@ def main(argv: list[str] | None = None) -> int:
         print("sguide router: ready", flush=True)
         notifier = sdnotify.notifier()
         notifier.ready()  # systemd (Type=notify); its watchdog pings come from this loop
+        mesh = MeshReport(session)
         while not stop.wait(0.5):
             notifier.ping()
+            mesh.check()
         notifier.stopping()
     finally:
         session.close()

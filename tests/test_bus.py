@@ -403,6 +403,14 @@ def test_router_command_starts_and_stops_on_sigterm(tmp_path: Path, free_port: i
         # A client can use it.
         with bus.open_session(BusConfig(connect=[stack.endpoint], connect_timeout_ms=5000)) as s:
             assert len(s.info.routers_zid()) == 1
+        # Another router meshing with it, then gone: the router's log says both, naming it.
+        other = zenoh.open(bus.zenoh_config("router", connect=[stack.endpoint]))
+        zid = str(other.zid())
+        wait_until(
+            "the link in the log", lambda: f"linked with router {zid}" in stack.log("router"), 15
+        )
+        other.close()
+        wait_until("the loss in the log", lambda: f"lost router {zid}" in stack.log("router"), 15)
         assert stack.stop("router", timeout=20) == 0, stack.log("router")
         assert "stopped" in stack.log("router")
     finally:

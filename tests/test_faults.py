@@ -76,12 +76,42 @@ def test_outbox_resends_a_chunk_left_unacknowledged_too_long() -> None:
     for seq in range(3):
         box.add(seq, bytes([seq]), now=0.0)
     box.add(3, bytes([3]), now=1.0)
-    assert box.take(limiter(9, {"0": 40}, {"0-5": 1}), now=0.5) == []  # acks for seq 0
-    assert box.take(limiter(9, {"0": 40}, {"0-5": 1}), now=1.5) == []  # not overdue yet
-    assert box.take(limiter(9, {"0": 40}, {"0-5": 1}), now=2.1) == [bytes([1]), bytes([2])]
-    assert box.take(limiter(9, {"0": 40}, {"0-5": 1}), now=2.5) == []  # just sent again
-    assert box.take(limiter(9, {"0": 40}, {"0-5": 1}), now=3.1) == [bytes([3])]
-    assert box.take(limiter(9, {"0": 40}, {"0-5": 4}), now=3.2) == [] and len(box) == 0
+    stuck = limiter(9, {"0": 40}, {"0-5": 1})  # the durable point waits at seq 1
+
+    def heard(until: float) -> list[bytes]:
+        """Limiter messages every 0.5 s until `until`: what the outbox sent again."""
+        again = []
+        for now in np.arange(box.heard_at + 0.5, until + 1e-9, 0.5):
+            again += [(float(now), p) for p in box.take(stuck, now=float(now))]
+        return again
+
+    assert box.take(stuck, now=0.5) == []  # acks for seq 0
+    # Seqs 1 and 2 are overdue at 2.0, but the durable point has been still only since 0.5.
+    assert heard(2.0) == []
+    assert heard(2.5) == [(2.5, bytes([1])), (2.5, bytes([2]))]
+    # A round that brought nothing: the next waits twice as long, and takes seq 3 too.
+    assert heard(6.0) == []
+    assert heard(6.5) == [(6.5, bytes([n])) for n in (1, 2, 3)]
+    assert heard(14.0) == [] and heard(14.5) == [(14.5, bytes([n])) for n in (1, 2, 3)]
+    assert box.take(limiter(9, {"0": 40}, {"0-5": 4}), now=14.6) == [] and len(box) == 0
+
+
+def test_outbox_does_not_resend_what_is_still_arriving() -> None:
+    """After an outage on a slow link, chunks can take longer than resend_after_s to be
+    acknowledged while the durable point moves: sending them again would queue copies ahead
+    of them (a resend storm). Silence from the replay is not a stall either."""
+    box = Outbox(actor_id=1, incarnation=2, capacity=100, resend_after_s=2.0)
+    for seq in range(20):
+        box.add(seq, bytes([seq]), now=0.0)
+    assert box.take(limiter(4, {}, {}), now=0.1) == []  # first contact: nothing acked yet
+    # Cut off from 0.1 to 12.0 (no limiter messages), then the backlog arrives slowly.
+    for k, now in enumerate(np.arange(12.0, 22.0, 0.5)):
+        assert box.take(limiter(4, {}, {"1-2": k}), now=float(now)) == [], now
+    assert list(box.chunks) == list(range(19, 20))
+    # The last chunk is stuck (the durable point still at 19 from 21.5): sent again at 23.5.
+    assert box.take(limiter(4, {}, {"1-2": 19}), now=23.0) == []
+    assert box.take(limiter(4, {}, {"1-2": 19}), now=23.5) == [bytes([19])]
+    assert box.resent == 1
 
 
 def chunk_payload(actor: int, incarnation: int, seq: int, obs_dim: int = 4) -> bytes:
@@ -410,8 +440,10 @@ def test_an_outbox_on_a_full_disk_goes_on_in_memory(
         assert "going on in memory only" in caplog.text and "No space left" in caplog.text
         assert box.files is None and not folder.exists()  # no stale leftovers for a next process
         assert len(box) == 10  # nothing dropped
-        assert box.take(limiter(1, {}, {"0-3": 4}), now=5.0) == payloads[4:]
-        assert len(box) == 6
+        assert box.take(limiter(1, {}, {"0-3": 4}), now=5.0) == [] and len(box) == 6
+        # Still in memory: sent again once the replay's durable point stays put for 2 s.
+        assert box.take(limiter(1, {}, {"0-3": 4}), now=6.5) == []
+        assert box.take(limiter(1, {}, {"0-3": 4}), now=7.0) == payloads[4:]
 
 
 @pytest.mark.slow

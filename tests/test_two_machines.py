@@ -270,10 +270,12 @@ def test_two_machines_train_across_a_link_that_slows_and_fails(tmp_path: Path) -
                 return bool(snap) and cond(snap)
 
             def logs() -> str:
-                names = [*a.procs, *b.procs]
+                # The services' logs, then the routers' (the last lines are what CI shows).
+                names = sorted([*a.procs, *b.procs], key=lambda n: n.startswith("router"))
                 machine = {n: a if n in a.procs else b for n in names}
-                return f"last status {snap}\n" + "\n".join(
-                    f"===== {n}\n{machine[n].log(n)}" for n in names
+                brief = {k: v for k, v in snap.items() if k not in ("stats", "services")}
+                return f"last status {brief}\n" + "\n".join(
+                    f"===== {n}\n{machine[n].log(n)[-2000:]}" for n in names
                 )
 
             wait_until(what, reached, timeout, details=logs, poll_s=0.5)

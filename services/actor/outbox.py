@@ -7,9 +7,16 @@ actor sends what is still in the outbox again
 
 - when the replay's ``epoch`` changes (the replay restarted and restored its log, which
   may lack the newest chunks), and
-- when a chunk is still unacknowledged `resend_after_s` after it was sent (acks come
-  within a log sync, a fraction of a second: a router restart dropped it in flight, and
-  the replay's durable point waits at the gap it left).
+- when a chunk is still unacknowledged `resend_after_s` after it was sent *and* the
+  replay's durable point for this process has not moved for that long while the actor
+  heard from the replay (acks come within a log sync, a fraction of a second: a router
+  restart dropped it in flight, and the durable point waits at the gap it left). A
+  durable point that moves means the chunks behind it are arriving: on a slow link after
+  an outage they can take longer than `resend_after_s`, and sending them all again then
+  would only queue copies ahead of them on the same link (a resend storm that never
+  drains). Silence from the replay restarts that clock, and each round of resends with no
+  progress after it doubles the wait (at most `MAX_BACKOFF` times), so a link that is
+  slower than the rule assumes still carries each chunk a bounded number of times.
 
 The replay drops repeats by (actor, incarnation, seq), so a chunk is stored once. A full
 outbox pauses the actor (`full`): nothing is ever dropped.
@@ -44,6 +51,7 @@ from sguide.services.chunklog import ChunkLog, log_files, read_records
 LOG = logging.getLogger(__name__)
 ROTATE_CHUNKS = 64  # chunks per outbox file: acknowledged files are deleted whole
 SYNC_S = 0.2  # seconds between fsyncs of the outbox file (as the replay's log_sync_s)
+MAX_BACKOFF = 16  # resend rounds with no progress wait at most this many resend_after_s
 _FOLDER = re.compile(r"actor-(\d+)-(\d+)")
 
 
@@ -124,6 +132,10 @@ class Outbox:
         self.chunks: OrderedDict[int, Sent] = OrderedDict()
         self.epoch: int | None = None  # of the replay that sent the newest limiter message
         self.resent = 0  # chunks sent again, in all
+        self.durable: int | None = None  # the replay's durable point for this process, last heard
+        self.heard_at: float | None = None  # when the last limiter message came
+        self.still_since = 0.0  # since when the durable point has not moved (while heard)
+        self.backoff = 1  # resend_after_s multiples to wait: doubled by a fruitless round
 
     def __len__(self) -> int:
         return len(self.chunks)
@@ -148,8 +160,21 @@ class Outbox:
         self._on_disk(lambda files: files.tick(now))
         restarted = self.epoch is not None and msg.epoch != self.epoch
         self.epoch = msg.epoch
+        silent = self.heard_at is None or now - self.heard_at > self.resend_after_s
+        moved = durable is not None and durable != self.durable
+        self.heard_at, self.durable = now, durable
+        if restarted or silent or moved or not self.chunks:
+            self.still_since, self.backoff = now, 1
+        stalled = now - self.still_since >= self.resend_after_s * self.backoff
         due = now - self.resend_after_s
-        again = [s for s in self.chunks.values() if restarted or s.at <= due]
+        # Never sent by this process (an earlier one's leftovers): at once, whatever the clock.
+        again = [
+            s
+            for s in self.chunks.values()
+            if restarted or s.at == -float("inf") or (stalled and s.at <= due)
+        ]
+        if stalled and any(s.at > -float("inf") for s in again) and not restarted:
+            self.still_since, self.backoff = now, min(2 * self.backoff, MAX_BACKOFF)
         for s in again:
             s.at = now
         self.resent += len(again)
