@@ -278,10 +278,14 @@ class ActorServiceConfig:
     )
     resend_after_s: float = _f(
         2.0,
-        "Send a chunk again when the replay has not acknowledged it this long after it was sent.",
+        "Send a chunk again when the replay has not acknowledged it this long after it was sent "
+        "and its durable point has not moved for this long (times 2 per fruitless round, at "
+        "most 16) while the actor heard from it.",
         check=positive,
-        why="Acks come within a log sync: a chunk unacknowledged this long was lost in flight "
-        "(a router outage).",
+        why="Acks come within a log sync: a chunk unacknowledged this long, with the replay's "
+        "durable point standing still, was lost in flight (a router outage). A point that moves "
+        "means the chunks behind it are still arriving: sending them again then would only "
+        "queue copies ahead of them on a slow link.",
     )
     deliver_s: float = _f(
         600.0,
