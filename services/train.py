@@ -41,8 +41,7 @@ from sguide.common.config import (
     describe_config,
     describe_presets,
     load_config,
-    preset_conflicts,
-    preset_overrides,
+    with_preset,
 )
 from sguide.common.evaluate import EvalResult
 from sguide.common.experience import Experience
@@ -484,10 +483,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
     if args.no_control_variates:
         overrides.append("switch.control_variates=false")
     later = overrides + list(args.set)
-    cfg = load_config(args.config, preset_overrides(args.preset) + later)
-    for warning in preset_conflicts(args.preset, later):
-        print(f"sguide train: {warning}", file=sys.stderr)
-    return cfg
+    return load_config(args.config, with_preset(args.preset, later, "sguide train"))
 
 
 def main(argv: list[str]) -> int:

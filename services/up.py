@@ -37,8 +37,8 @@ from sguide.common.config import (
     ConfigError,
     describe_presets,
     load_config,
-    preset_conflicts,
     preset_overrides,
+    with_preset,
 )
 from sguide.common.processes import install_shutdown
 from sguide.common.rundir import RunDir
@@ -159,9 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.every > 0:
             raise StackError(f"--every must be > 0, got {args.every}")
         # a bad file or override fails here, not in every service
-        cfg = load_config(args.config, preset_overrides(args.preset) + list(args.set))
-        for warning in preset_conflicts(args.preset, list(args.set)):
-            print(f"sguide up: {warning}", file=sys.stderr)
+        cfg = load_config(args.config, with_preset(args.preset, list(args.set), "sguide up"))
         stack = Stack(options_from_args(args))
         opts = stack.opts
         if opts.steps is not None and opts.steps_done >= opts.steps:

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from sguide.common.config import ConfigError, load_config
-from sguide.common.config.presets import PRESETS, preset_conflicts, preset_overrides
+from sguide.common.config.presets import PRESETS, with_preset
 from sguide.common.evaluate import (
     CONTROLLER_NAMES,
     EPISODE_KEYS,
@@ -208,9 +208,7 @@ def main(argv: list[str]) -> int:
             worlds = [load_world(f) for f in world_files(folder)] if folder else []
         where = worlds[0].source if worlds else args.world
         later = list(args.set) + ([f"sim.world={where}"] if where else [])
-        for warning in preset_conflicts(args.preset, later):
-            print(f"sguide eval: {warning}", file=sys.stderr)
-        overrides = preset_overrides(args.preset) + later
+        overrides = with_preset(args.preset, later, "sguide eval")
         if args.policy is not None:
             from sguide.common.policy_file import load_policy_file
 

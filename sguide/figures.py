@@ -129,20 +129,25 @@ BEYOND_AUTHORS_CODE = frozenset(
     {"argmax", "softmax", "stick-breaking2", "ddpg+pid", "ddpg+oa", "movebase", "oracle"}
 )
 BEYOND_MARK = " (beyond their code)"
+# Series whose label names the paper's rule where the authors' code runs another one.
+AUTHORS_LABELS = {
+    # Their code has no usage rule: a fixed ramp (common/config/presets.py, switch.turn_off).
+    ("fig5b", "sguidance"): "turned off by a ramp, 70k-80k steps",
+}
 
 
 def marked_for(fig: Figure, preset: str) -> Figure:
-    """`fig` with BEYOND_MARK on the labels of its series that `preset`'s code lacks (only
-    the authors preset is a code base; the paper preset follows the text throughout)."""
+    """`fig` with BEYOND_MARK on the labels of its series that `preset`'s code lacks and
+    AUTHORS_LABELS' names where their code runs another rule (only the authors preset is a
+    code base; the paper preset follows the text throughout)."""
     if preset != "authors":
         return fig
-    series = tuple(
-        replace(s, label=s.label + BEYOND_MARK)
-        if (s.run or s.controller) in BEYOND_AUTHORS_CODE
-        else s
-        for s in fig.series
-    )
-    return replace(fig, series=series)
+
+    def label(s: Series) -> str:
+        name = AUTHORS_LABELS.get((fig.name, s.run or s.controller), s.label)
+        return name + BEYOND_MARK if (s.run or s.controller) in BEYOND_AUTHORS_CODE else name
+
+    return replace(fig, series=tuple(replace(s, label=label(s)) for s in fig.series))
 
 
 def figures_named(name: str) -> list[Figure]:

@@ -173,6 +173,10 @@ def test_under_the_authors_preset_what_their_code_lacks_says_so(tmp_path):
     assert fig3a[:4] == ["SGuidance", "DDPG (vanilla)", "PID", "OA"]  # all in their code
     assert fig3a[4:] == ["MoveBase (beyond their code)", "Oracle (beyond their code)"]
     assert marked_for(FIGURES["fig4b"], "paper") == FIGURES["fig4b"]
+    # Their code turns the heuristics off by a fixed ramp, not at 15 % usage.
+    fig5b = [s.label for s in marked_for(FIGURES["fig5b"], "authors").series]
+    assert fig5b == ["turned off by a ramp, 70k-80k steps", "never turned off"]
+    assert FIGURES["fig5b"].series[0].label == "turn-off at 15 % usage"
 
 
 def test_baselines_are_evaluated_under_the_runs_preset(tmp_path):

@@ -58,6 +58,7 @@ from sguide.common.config.presets import (
     describe_presets,
     preset_conflicts,
     preset_overrides,
+    with_preset,
 )
 from sguide.common.config.services import (
     ActorServiceConfig,
@@ -105,6 +106,7 @@ __all__ = [
     "load_config",
     "preset_overrides",
     "preset_conflicts",
+    "with_preset",
     "describe_presets",
     "plain_engine_only",
     "read_toml",

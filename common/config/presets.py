@@ -6,6 +6,7 @@ Both are lists of `section.key` settings over the fields' defaults; `load_config
 
 from __future__ import annotations
 
+import sys
 from typing import Any
 
 from sguide.common.config.fields import ConfigError, split_override
@@ -101,6 +102,14 @@ def preset_conflicts(name: str | None, later: list[str]) -> list[str]:
                 f"warning: --preset {name} sets {key}={fixed[key]}; overridden to {key}={value}"
             )
     return warnings
+
+
+def with_preset(name: str | None, later: list[str], command: str) -> list[str]:
+    """The overrides preset `name` applies, then `later` (sub-command flags, --set), in
+    that order; each preset_conflicts warning printed on stderr as `command: warning`."""
+    for warning in preset_conflicts(name, later):
+        print(f"{command}: {warning}", file=sys.stderr)
+    return preset_overrides(name) + list(later)
 
 
 def describe_presets() -> str:
