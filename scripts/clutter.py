@@ -132,7 +132,9 @@ def run_one(variant: str, seed: int) -> None:
             log(f"{name}: train failed ({r.returncode}); see {run / 'train.log'}")
             return
         (run / "done.json").write_text(json.dumps({"steps": steps, "flags": flags}))
-        (out / "command.txt").write_text(" ".join(["sguide", *cmd[3:]]) + "\n")
+        # Paths relative to the checkout: the command reads the same on any machine.
+        said = [str(Path(a).relative_to(ROOT)) if a.startswith(str(ROOT)) else a for a in cmd[3:]]
+        (out / "command.txt").write_text(" ".join(["sguide", *said]) + "\n")
     shutil.copy2(run / "policy.safetensors", out / "policy.safetensors")
     if (run / "eval.csv").is_file():
         shutil.copy2(run / "eval.csv", out / "eval.csv")
