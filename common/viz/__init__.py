@@ -84,12 +84,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import rerun as rr
 
 from sguide.common.config import VizConfig, check_section
 from sguide.common.types import CONTROLLERS
 from sguide.common.viz.arrow import arrows, ellipse_centers, line_strips, points
 from sguide.common.viz.blueprint import default_blueprint
+from sguide.common.viz.lazy import rr
 from sguide.common.viz.scalars import KEY, ScalarBuffer, ScalarLogging
 from sguide.common.viz.sinks import (
     APPLICATION_ID,

@@ -15,9 +15,7 @@ clock every service shares, so the curves of all processes line up.
 
 from __future__ import annotations
 
-import rerun as rr
-import rerun.blueprint as rrb
-
+from sguide.common.viz.lazy import rr, rrb
 from sguide.common.viz.world import LEGEND, LEGEND_SPACING
 
 LOSS_KEYS = ("critic_loss", "actor_loss", "switch_loss", "baseline_loss")
@@ -30,18 +28,20 @@ STATS_TABS = ("Losses", "Learner", "Replay", "Depth")
 COLUMN_SHARES = (3.0, 2.0)
 MAP_LEGEND_SHARES = (14.0, 1.0)
 
-_SHARE = rrb.ScalarAxis(range=(0.0, 1.0))  # shares and rates: always the whole 0..1
-# Every plot spans the whole run: a viewer following live data would otherwise scroll a
-# window of the last minute or so past.
-_WHOLE_RUN = rrb.TimeAxis(
-    view_range=rr.TimeRange(
-        start=rr.TimeRangeBoundary.infinite(), end=rr.TimeRangeBoundary.infinite()
-    )
-)
+
+def _share() -> rrb.ScalarAxis:
+    return rrb.ScalarAxis(range=(0.0, 1.0))  # shares and rates: always the whole 0..1
 
 
 def _plot(**kwargs: object) -> rrb.TimeSeriesView:
-    return rrb.TimeSeriesView(axis_x=_WHOLE_RUN, **kwargs)
+    # Every plot spans the whole run: a viewer following live data would otherwise scroll a
+    # window of the last minute or so past.
+    whole_run = rrb.TimeAxis(
+        view_range=rr.TimeRange(
+            start=rr.TimeRangeBoundary.infinite(), end=rr.TimeRangeBoundary.infinite()
+        )
+    )
+    return rrb.TimeSeriesView(axis_x=whole_run, **kwargs)
 
 
 def _plots(name: str, keys: tuple[str, ...], prefix: str) -> rrb.Grid:
@@ -80,7 +80,7 @@ def default_blueprint(
             ),
             rrb.Vertical(
                 rrb.Tabs(
-                    _plot(name="Switch usage", origin="/curves/usage", axis_y=_SHARE),
+                    _plot(name="Switch usage", origin="/curves/usage", axis_y=_share()),
                     _plot(
                         name="Episode return",
                         origin="/curves",
@@ -90,13 +90,13 @@ def default_blueprint(
                         name="Success",
                         origin="/curves",
                         contents=["+ /curves/success_rate/**", "+ /curves/eval/success_rate"],
-                        axis_y=_SHARE,
+                        axis_y=_share(),
                     ),
                     _plot(
                         name="Evaluation",
                         origin="/curves/eval",
                         contents=[f"+ /curves/eval/{k}" for k in EVAL_RATE_KEYS],
-                        axis_y=_SHARE,
+                        axis_y=_share(),
                     ),
                     active_tab=CURVES_TABS.index(curves_tab),
                 ),

@@ -16,9 +16,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import rerun as rr
 
 from sguide.common.types import CONTROLLERS
+from sguide.common.viz.lazy import rr
 from sguide.common.viz.world import CONTROLLER_COLORS, usage_shares
 
 KEY = re.compile(r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$")

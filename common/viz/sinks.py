@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
-import rerun as rr
+from sguide.common.viz.lazy import rr
 
 APPLICATION_ID = "sguide"
 DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import rerun as rr
 
 from sguide.common.types import DDPG, OA, PID
+from sguide.common.viz.lazy import rr
 
 # Three fixed, distinct colours, indexed by controller (common.types: DDPG, PID, OA = 0, 1, 2):
 # DDPG blue, PID orange, OA purple. Event colours below are kept distinct from these.
