@@ -421,8 +421,15 @@ def test_nearness_caps_speed_then_turns_in_place_and_ends_nothing(router, clutte
         free = 0.30 - (ROBOT_RADIUS + 0.02)  # the wall to the corridor's front edge
         assert 0.0 < v < 0.5 and v == pytest.approx((free - 0.05) / 0.4, abs=0.03)
         robot.ranges = box_ahead(0.21)
-        time.sleep(0.3)
-        source.step(full)  # the command of this step came from the scan before the change
+        # Step until the source holds a scan of the nearer wall (a loaded machine may take
+        # more than a step to deliver it): every command after that comes from it.
+        blocked = 0.21 - (ROBOT_RADIUS + 0.02) + 0.01
+        deadline = time.monotonic() + 10
+        while source.free_ahead() > blocked and time.monotonic() < deadline:
+            source.step(full)
+        assert source.free_ahead() <= blocked, source.free_ahead()
+        source.step(full)  # the last loop step's command came from the scan before it
+        time.sleep(0.2)  # that command has landed
         t0 = time.monotonic()
         for _ in range(10):
             _obs, _rew, terminated, truncated, _info = source.step(full)
