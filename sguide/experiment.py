@@ -39,6 +39,7 @@ from sguide.figures import (
     EVAL_COLUMNS,
     FIGURE_NAMES,
     FIGURES,
+    TRAINED,
     RunDataError,
     eval_period,
     read_rows,
@@ -54,34 +55,25 @@ from sguide.runner import (
     set_aside_corrupt,
 )
 
+
+def _trained(*variants: str) -> dict[str, list[str]]:
+    """The flags of variants a figure also trains (TRAINED: one list per variant), copied."""
+    return {v: list(TRAINED[v]) for v in variants}
+
+
 EXPERIMENTS: dict[str, dict[str, list[str]]] = {
     # SGuidance (PID + OA, stick-breaking, control variates) against vanilla DDPG.
-    "compare": {
-        "sguidance": [],
-        "ddpg": ["--controllers", "ddpg"],
-    },
-    "controllers": {
-        "sguidance": [],
-        "ddpg+pid": ["--controllers", "ddpg,pid"],
-        "ddpg+oa": ["--controllers", "ddpg,oa"],
-        "ddpg": ["--controllers", "ddpg"],
-    },
+    "compare": _trained("sguidance", "ddpg"),
+    "controllers": _trained("sguidance", "ddpg+pid", "ddpg+oa", "ddpg"),
     "switch": {
-        "stick-breaking1": [],
-        "stick-breaking2": ["--order", "ddpg,oa,pid"],
-        "softmax": ["--switch", "softmax"],
-        "uniform": ["--switch", "uniform"],
-        "argmax": ["--switch", "argmax"],
+        "stick-breaking1": list(TRAINED["sguidance"]),
+        **_trained("stick-breaking2", "softmax", "uniform", "argmax"),
     },
-    "variance": {
-        "sguidance": [],
-        "no-cv": ["--no-control-variates"],
-        "ddpg": ["--controllers", "ddpg"],
-    },
+    "variance": _trained("sguidance", "no-cv", "ddpg"),
     "turn-off": {
-        "usage": [],
+        "usage": list(TRAINED["sguidance"]),
         "fixed-50k": ["--turn-off", "fixed", "--set", "switch.turn_off_step=50000"],
-        "never": ["--turn-off", "never"],
+        "never": list(TRAINED["never"]),
     },
     # Issue 9: what makes the final DDPG-alone policy good and stable.
     "quality": {
