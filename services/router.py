@@ -120,6 +120,8 @@ class MeshReport:
 
     def check(self) -> None:
         now = {str(z) for z in self.session.info.routers_zid()}
+        if now == self.linked:
+            return
         stamp = time.strftime("%Y-%m-%d %H:%M:%S")
         for zid in sorted(now - self.linked):
             print(f"sguide router: {stamp} linked with router {zid}", flush=True)

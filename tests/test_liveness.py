@@ -193,11 +193,11 @@ def test_status_flags_services_by_their_heartbeats() -> None:
 @pytest.fixture
 def running_loop() -> Iterator[None]:
     """This process's service loop runs (as `serve` says after connecting)."""
-    sc.HEARTBEATS.loop_running.set()
+    sc.HEARTBEATS.start_loop()
     try:
         yield
     finally:
-        sc.HEARTBEATS.loop_running.clear()
+        sc.HEARTBEATS.stop_loop()
 
 
 @contextlib.contextmanager

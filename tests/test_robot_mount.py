@@ -429,14 +429,19 @@ def test_nearness_caps_speed_then_turns_in_place_and_ends_nothing(router, clutte
             source.step(full)
         assert source.free_ahead() <= blocked, source.free_ahead()
         source.step(full)  # the last loop step's command came from the scan before it
-        time.sleep(0.2)  # that command has landed
+
+        def turning(c: tuple[float, float, float]) -> bool:
+            return c[1] == 0.0 and abs(c[2]) >= 0.5 * math.pi / 3 - 1e-6
+
+        # Commands land in order: once this step's (a turn) has, the one before it has too.
+        wait_until("the turn command", lambda: robot.commands and turning(robot.commands[-1]), 10)
         t0 = time.monotonic()
         for _ in range(10):
             _obs, _rew, terminated, truncated, _info = source.step(full)
             assert not (terminated or truncated)  # nearness ends nothing
         time.sleep(0.2)
         cmds = robot.since(t0)
-        assert cmds and all(v == 0.0 and abs(w) >= 0.5 * math.pi / 3 - 1e-6 for _, v, w in cmds)
+        assert cmds and all(turning(c) for c in cmds)
         assert len({math.copysign(1, w) for _, _, w in cmds}) == 1  # one way, kept
         assert source.stats()["stalled_steps"] == 0 and source.estops >= 10
     finally:

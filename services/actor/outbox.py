@@ -53,6 +53,7 @@ ROTATE_CHUNKS = 64  # chunks per outbox file: acknowledged files are deleted who
 SYNC_S = 0.2  # seconds between fsyncs of the outbox file (as the replay's log_sync_s)
 MAX_BACKOFF = 16  # resend rounds with no progress wait at most this many resend_after_s
 _FOLDER = re.compile(r"actor-(\d+)-(\d+)")
+NEVER_SENT = -float("inf")  # Sent.at of a chunk this process has not sent (a leftover)
 
 
 @dataclass
@@ -171,9 +172,9 @@ class Outbox:
         again = [
             s
             for s in self.chunks.values()
-            if restarted or s.at == -float("inf") or (stalled and s.at <= due)
+            if restarted or s.at == NEVER_SENT or (stalled and s.at <= due)
         ]
-        if stalled and any(s.at > -float("inf") for s in again) and not restarted:
+        if stalled and any(s.at != NEVER_SENT for s in again):  # (a restart reset the clock)
             self.still_since, self.backoff = now, min(2 * self.backoff, MAX_BACKOFF)
         for s in again:
             s.at = now
@@ -249,7 +250,7 @@ def load_leftovers(
                 if chunk.actor != actor_id or chunk.incarnation != incarnation:
                     bad += 1
                     continue
-                box.chunks[chunk.seq] = Sent(record, -float("inf"))
+                box.chunks[chunk.seq] = Sent(record, NEVER_SENT)
         if bad and logger is not None:
             logger.warning("%s: skipped %d record(s) that are not valid chunks", folder, bad)
         box.chunks = OrderedDict(sorted(box.chunks.items()))
