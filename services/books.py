@@ -12,6 +12,12 @@ chunk, so stored can exceed sent by it; a loss is never hidden nor invented.
 bytes repeat — a simulator never repeats a transition exactly, a resent chunk stored twice
 would.
 
+``chunks_pending`` / ``transitions_pending``: what is in an actor process's outbox folder on
+disk (``<run dir>/outbox/``) and not stored by the replay — an actor stopped before the
+replay acknowledged its last chunks (its drain at exit timed out, e.g. over a slow link).
+That is not lost: the next process of the actor id delivers it before its own chunks. So
+``transitions_lost`` = sent - stored - pending, per actor id.
+
 ``restarts`` and ``stuck_restarts``: every `sguide up` of the run writes
 ``<run dir>/books/up-<pid>.json`` with the service processes it saw supervisord start again
 (whatever ended the one before: a crash, a kill, a restart for being stuck) and those it
@@ -29,12 +35,16 @@ import numpy as np
 from sguide.common import tensorfile
 from sguide.common.atomic import atomic_write_bytes
 from sguide.common.rundir import RunDir
+from sguide.common.transport import messages as m
+from sguide.services.chunklog import log_files, outbox_folders, read_records
 
 FIELDS = (
     "env_steps",
     "chunks_sent",
     "chunks_stored",
     "transitions_lost",
+    "chunks_pending",
+    "transitions_pending",
     "duplicates_stored",
     "learner_step",
     "restarts",
@@ -86,6 +96,35 @@ def _sent(run_dir: Path) -> dict[int, tuple[int, int]]:
     return out
 
 
+def _is_stored(seqs: dict | None, incarnation: int, seq: int) -> bool:
+    """Whether the replay's sequence state of an actor id (ActorSeqs as a dict) holds chunk
+    `seq` of process `incarnation`; not known for another process of the id: False."""
+    if seqs is None or int(seqs["incarnation"]) != incarnation:
+        return False
+    return seq < int(seqs["next_seq"]) and seq not in set(seqs["missing"])
+
+
+def _pending(run: RunDir, seqs: dict[str, dict]) -> dict[int, tuple[int, int]]:
+    """Per actor id: (chunks, transitions) in its processes' outbox folders that the replay
+    has not stored (a folder keeps acknowledged chunks until its file is full: skipped).
+    A record that is not a valid chunk of its folder's process is skipped: the actor's next
+    process skips it too (services/actor/outbox.py, load_leftovers)."""
+    out: dict[int, tuple[int, int]] = {}
+    for actor, incarnation, folder in outbox_folders(run.outbox):
+        for _g, path in log_files(folder):
+            for record in read_records(path):
+                try:  # any discount: only the counts are read
+                    chunk = m.decode_transition_chunk(record, old_discount=1.0)
+                except m.MessageError:
+                    continue
+                if chunk.actor != actor or chunk.incarnation != incarnation:
+                    continue
+                if not _is_stored(seqs.get(str(actor)), incarnation, chunk.seq):
+                    c, t = out.get(actor, (0, 0))
+                    out[actor] = (c + 1, t + chunk.batch.size)
+    return out
+
+
 def duplicate_rows(arrays: dict[str, np.ndarray]) -> int:
     """Rows of the table whose transition bytes repeat an earlier row's."""
     parts = [arrays[f"table/store.{k}"] for k in ("obs", "action", "next_obs")]
@@ -105,23 +144,31 @@ def run_books(run_dir: Path) -> dict[str, int]:
     run = RunDir(Path(run_dir))
     sent = _sent(run.root)
     stored: dict[int, tuple[int, int]] = {}
+    seqs: dict[str, dict] = {}
     env_steps = duplicates = 0
     if run.replay_checkpoint.exists():
         arrays, meta = tensorfile.load(run.replay_checkpoint, "replay")
         env_steps = int(json.loads(meta["limiter"])["inserted"])
-        for a, s in json.loads(meta["seqs"]).items():
+        seqs = json.loads(meta["seqs"])
+        for a, s in seqs.items():
             stored[int(a)] = (int(s["chunks"]), int(s["transitions"]))
         duplicates = duplicate_rows(arrays)
+    pending = _pending(run, seqs)
     learner_step = 0
     if run.learner_checkpoint.exists():
         learner_step = int(tensorfile.load_meta(run.learner_checkpoint, "learner")["step"])
-    lost = sum(max(0, t - stored.get(a, (0, 0))[1]) for a, (_c, t) in sent.items())
+    lost = sum(
+        max(0, t - stored.get(a, (0, 0))[1] - pending.get(a, (0, 0))[1])
+        for a, (_c, t) in sent.items()
+    )
     restarts, stuck_restarts = _restarts(run.root)
     return {
         "env_steps": env_steps,
         "chunks_sent": sum(c for c, _ in sent.values()),
         "chunks_stored": sum(c for c, _ in stored.values()),
         "transitions_lost": lost,
+        "chunks_pending": sum(c for c, _ in pending.values()),
+        "transitions_pending": sum(t for _, t in pending.values()),
         "duplicates_stored": duplicates,
         "learner_step": learner_step,
         "restarts": restarts,

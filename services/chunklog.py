@@ -13,7 +13,8 @@ After a crash, the replay restores its checkpoint and re-inserts the chunks of e
 file from that generation on; a torn last record (killed mid-write) is ignored.
 
 The actor's outbox (services/actor/outbox.py) keeps its sent, unacknowledged chunks in the
-same files and framing, one folder per actor process.
+same files and framing, one folder per actor process
+(``<run dir>/outbox/actor-<id>-<incarnation>/``: `outbox_folder`, `outbox_folders`).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 _NAME = re.compile(r"log-(\d+)\.bin")
+_OUTBOX = re.compile(r"actor-(\d+)-(\d+)")
 _LEN = 8
 MAX_RECORD = 1 << 31  # far above any chunk the message limits allow
 
@@ -38,6 +40,23 @@ def log_files(folder: Path, from_generation: int = 0) -> list[tuple[int, Path]]:
         if m and int(m.group(1)) >= from_generation:
             found.append((int(m.group(1)), p))
     return sorted(found)
+
+
+def outbox_folder(root: Path, actor_id: int, incarnation: int) -> Path:
+    """The folder of one actor process's outbox under `root` (RunDir.outbox)."""
+    return Path(root) / f"actor-{actor_id}-{incarnation}"
+
+
+def outbox_folders(root: Path) -> list[tuple[int, int, Path]]:
+    """(actor id, incarnation, folder) of every actor process's outbox under `root`."""
+    if not Path(root).is_dir():
+        return []
+    found = []
+    for folder in sorted(Path(root).iterdir()):
+        match = _OUTBOX.fullmatch(folder.name)
+        if match and folder.is_dir():
+            found.append((int(match.group(1)), int(match.group(2)), folder))
+    return found
 
 
 def read_records(path: Path) -> Iterator[bytes]:

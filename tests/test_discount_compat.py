@@ -26,8 +26,8 @@ from sguide.common.rundir import RunDir
 from sguide.common.sim import layout_for
 from sguide.common.transport import messages as m
 from sguide.common.types import TransitionBatch
-from sguide.services.actor.outbox import load_leftovers, outbox_folder
-from sguide.services.chunklog import ChunkLog
+from sguide.services.actor.outbox import load_leftovers
+from sguide.services.chunklog import ChunkLog, outbox_folder
 from sguide.services.learner.learner import Learner
 from sguide.services.load_actor import Recording
 from sguide.services.replay.checkpoint import ReplayBooks, load_replay, save_replay

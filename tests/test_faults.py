@@ -33,8 +33,8 @@ from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
 from sguide.common.transport.bus import open_session
 from sguide.services.actor import outbox as outbox_mod
-from sguide.services.actor.outbox import Outbox, OutboxFiles, load_leftovers, outbox_folder
-from sguide.services.chunklog import ChunkLog, log_files, read_records
+from sguide.services.actor.outbox import Outbox, OutboxFiles, load_leftovers
+from sguide.services.chunklog import ChunkLog, log_files, outbox_folder, read_records
 from sguide.services.replay.limiter import SeqTracker
 
 

@@ -335,12 +335,24 @@ def test_two_machines_train_across_a_link_that_slows_and_fails(tmp_path: Path) -
             timeout=180,
         )
         # Stop in order (the actor drains its outbox, the replay checkpoints): the books.
+        # What the actor's drain at exit could not deliver in actor.drain_s over this link
+        # stays in its outbox folder; its next process delivers that first (here one with
+        # no steps of its own), so in the end the replay holds every chunk sent.
         assert b.stop("actor") == 0, b.log("actor")
+        b.start("actor-again", "actor", "--id", "0", "--steps", "0", *common)
+        try:
+            assert b.procs["actor-again"].wait(180) == 0, b.log("actor-again")
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"not delivered in 180 s:\n{b.log('actor-again')}") from None
         assert a.stop("replay") == 0, a.log("replay")
         assert a.stop("learner") == 0, a.log("learner")
-    books = run_books(run_dir)
-    assert books["transitions_lost"] == 0 and books["duplicates_stored"] == 0, books
-    assert books["chunks_stored"] == books["chunks_sent"] > 0, books
+        books = run_books(run_dir)
+        details = f"{books}\n" + "\n".join(
+            f"===== {n}\n{b.log(n)[-2000:]}" for n in ("actor", "actor-again")
+        )
+    assert books["transitions_lost"] == 0 and books["duplicates_stored"] == 0, details
+    assert books["chunks_stored"] == books["chunks_sent"] > 0, details
+    assert books["chunks_pending"] == 0, details
 
 
 # ----------------------------------------------------------------------------- bad input

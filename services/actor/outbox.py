@@ -38,7 +38,6 @@ Pure logic and files, no bus: the sink (transport.py) does the sending.
 from __future__ import annotations
 
 import logging
-import re
 import shutil
 from collections import OrderedDict
 from collections.abc import Callable
@@ -46,13 +45,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sguide.common.transport import messages as m
-from sguide.services.chunklog import ChunkLog, log_files, read_records
+from sguide.services.chunklog import (
+    ChunkLog,
+    log_files,
+    outbox_folders,
+    read_records,
+)
 
 LOG = logging.getLogger(__name__)
 ROTATE_CHUNKS = 64  # chunks per outbox file: acknowledged files are deleted whole
 SYNC_S = 0.2  # seconds between fsyncs of the outbox file (as the replay's log_sync_s)
 MAX_BACKOFF = 16  # resend rounds with no progress wait at most this many resend_after_s
-_FOLDER = re.compile(r"actor-(\d+)-(\d+)")
 NEVER_SENT = -float("inf")  # Sent.at of a chunk this process has not sent (a leftover)
 
 
@@ -60,11 +63,6 @@ NEVER_SENT = -float("inf")  # Sent.at of a chunk this process has not sent (a le
 class Sent:
     payload: bytes  # the encoded TransitionChunk, sent again as it was
     at: float  # monotonic time it was last sent
-
-
-def outbox_folder(root: Path, actor_id: int, incarnation: int) -> Path:
-    """The folder of one actor process's outbox under `root` (RunDir.outbox)."""
-    return Path(root) / f"actor-{actor_id}-{incarnation}"
 
 
 class OutboxFiles:
@@ -228,12 +226,11 @@ def load_leftovers(
     chunk of that process (a disk error) are skipped and logged: the replay would refuse
     them, and they would never be acknowledged. Empty folders are deleted. `old_discount`
     (gamma^n) reads chunks of a version from before per-transition discounts."""
-    found = []
-    if Path(root).is_dir():
-        for folder in Path(root).iterdir():
-            match = _FOLDER.fullmatch(folder.name)
-            if match and int(match.group(1)) == actor_id and folder.is_dir():
-                found.append((folder.stat().st_mtime, int(match.group(2)), folder))
+    found = [
+        (folder.stat().st_mtime, incarnation, folder)
+        for actor, incarnation, folder in outbox_folders(root)
+        if actor == actor_id
+    ]
     out = []
     for _mtime, incarnation, folder in sorted(found):
         box = Outbox(actor_id, incarnation, capacity=1 << 62, resend_after_s=resend_after_s)

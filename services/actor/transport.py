@@ -38,7 +38,8 @@ import zenoh
 from sguide.common.transport import bus, keys
 from sguide.common.transport import messages as m
 from sguide.common.types import SwitchEpisode, TransitionBatch
-from sguide.services.actor.outbox import Leftover, Outbox, OutboxFiles, outbox_folder
+from sguide.services.actor.outbox import Leftover, Outbox, OutboxFiles
+from sguide.services.chunklog import outbox_folder
 from sguide.services.service_common import wait_until
 
 LIMITER_RING = 64  # newest limiter messages queued for the actor's next poll

@@ -17,10 +17,9 @@ and the learner updates (and `SETTLE_S` more), over a window of `--seconds`:
 
 Then the actors are stopped first (each delivers its outbox, for up to `DRAIN_S`), the
 learner, the replay (its checkpoint) and the router, and the run's books
-(services/books.py) give ``chunks_lost`` (sent - stored, must be 0) and
-``transitions_lost``; ``chunks_parked`` counts the chunks still in the actors' outbox
-folders after that (not dropped: the next process of the id delivers them first; they are
-also in chunks_lost, which counts what the replay has not stored).
+(services/books.py) give ``chunks_lost`` and ``transitions_lost`` (sent - stored - parked,
+must be 0); ``chunks_parked`` counts the chunks still in the actors' outbox folders after
+that and not stored (not lost: the next process of the id delivers them first).
 
 The recording is `--recording FILE` (a replay checkpoint of a real run), or one made first
 by ``sguide train --steps 3000`` in the temporary directory. The learner samples at
@@ -210,7 +209,6 @@ def measure(
             opened[0].close()
         procs.kill_all()
     books = run_books(run_dir)
-    parked = parked_chunks(run_dir, n, overrides)
     ingest = (replay1["inserted"] - replay0["inserted"]) / (t1 - t0)
     known = [w for w in weight_p99 if w is not None]
     return {
@@ -218,28 +216,17 @@ def measure(
         "offered_per_s": n * rate,
         "ingest_per_s": round(ingest, 1),
         "ingest_ratio": round(ingest / (n * rate), 3),
-        "chunks_lost": books["chunks_sent"] - books["chunks_stored"],
+        "chunks_lost": books["chunks_sent"] - books["chunks_stored"] - books["chunks_pending"],
         "transitions_lost": books["transitions_lost"],
         "insert_to_sample_p50_ms": _round(replay1.get("insert_to_sample_p50_ms")),
         "insert_to_sample_p99_ms": _round(replay1.get("insert_to_sample_p99_ms")),
         "weight_p99_ms": _round(max(known)) if len(known) == n else None,
         "router_cpu": round(router_cpu, 3),
-        "chunks_parked": parked,
+        "chunks_parked": books["chunks_pending"],
         "learner_updates_per_s": round(
             (learner1[1]["step"] - learner0[1]["step"]) / (learner1[0] - learner0[0]), 1
         ),
     }
-
-
-def parked_chunks(run_dir: Path, n: int, overrides: list[str]) -> int:
-    """Chunks left in the outbox folders of actors 0 .. n-1 (services/actor/outbox.py)."""
-    from sguide.common.config import load_config
-    from sguide.common.rundir import RunDir
-    from sguide.services.actor.outbox import load_leftovers
-    from sguide.services.load_actor import load_layout
-
-    root, dim = RunDir(run_dir).outbox, load_layout(load_config(None, overrides)).dim
-    return sum(len(box.outbox) for i in range(n) for box in load_leftovers(root, i, dim, 1.0))
 
 
 def _round(value: float | None) -> float | None:
