@@ -9,6 +9,7 @@ common/types.py (0 ddpg, 1 pid, 2 oa), zero for the ones not in play.
   (default ddpg, pid, oa; the paper's StickBreaking2 is ddpg, oa, pid).
 - softmax: K logits.
 - uniform: fixed 1/K, no logits.
+- fixed: the configured shares (switch.shares), no logits: an experiment's control.
 - argmax: the stick-breaking probabilities, but the actor executes the most likely
   controller; it is trained exactly like stick-breaking.
 
@@ -39,6 +40,7 @@ class SwitchSpec:
 
     kind: str
     order: tuple[int, ...]  # CONTROLLERS indices in play, in construction order
+    shares: tuple[float, ...] = ()  # kind fixed: the probability of each, in `order`
 
     @property
     def n_controllers(self) -> int:
@@ -48,7 +50,7 @@ class SwitchSpec:
     def n_logits(self) -> int:
         """Outputs of the switch network; 0 means there is nothing to learn."""
         k = len(self.order)
-        if k == 1 or self.kind == "uniform":
+        if k == 1 or self.kind in ("uniform", "fixed"):
             return 0
         if self.kind == "softmax":
             return k
@@ -84,7 +86,11 @@ def switch_spec(cfg: SwitchConfig) -> SwitchSpec:
     """The spec for a SwitchConfig that common/config validated: `order` filtered to
     `controllers`."""
     order = tuple(CONTROLLER_INDEX[n] for n in cfg.order if n in cfg.controllers)
-    return SwitchSpec(kind=cfg.kind, order=order)
+    shares = ()
+    if cfg.kind == "fixed":
+        given = dict(zip(cfg.controllers, map(float, cfg.shares), strict=True))
+        shares = tuple(given[CONTROLLERS[i]] for i in order)
+    return SwitchSpec(kind=cfg.kind, order=order, shares=shares)
 
 
 def _check_logits(n: int, spec: SwitchSpec) -> None:
@@ -119,6 +125,8 @@ def log_probs(logits: torch.Tensor, spec: SwitchSpec) -> torch.Tensor:
         inner = logits.new_zeros(*batch, 1)
     elif spec.kind == "uniform":
         inner = logits.new_full((*batch, k), -float(np.log(k)))
+    elif spec.kind == "fixed":
+        inner = logits.new_tensor(np.log(spec.shares)).expand(*batch, k)
     elif spec.kind == "softmax":
         inner = F.log_softmax(logits, dim=-1)
     else:
@@ -155,6 +163,8 @@ def probs_numpy(logits: np.ndarray, spec: SwitchSpec) -> np.ndarray:
         inner = np.ones((*batch, 1))
     elif spec.kind == "uniform":
         inner = np.full((*batch, k), 1.0 / k)
+    elif spec.kind == "fixed":
+        inner = np.broadcast_to(np.asarray(spec.shares, dtype=np.float64), (*batch, k))
     elif spec.kind == "softmax":
         z = np.exp(x - x.max(axis=-1, keepdims=True))
         inner = z / z.sum(axis=-1, keepdims=True)

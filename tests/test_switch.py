@@ -10,7 +10,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sguide.common.config import SwitchConfig
+from sguide.common.config import ConfigError, SwitchConfig, load_config
 from sguide.common.switch import SwitchSpec, choose, log_probs, probs, probs_numpy, switch_spec
 from sguide.common.types import DDPG, OA, PID
 
@@ -99,6 +99,40 @@ def test_two_controller_stick_breaking_is_a_sigmoid():
     p = probs(torch.tensor([[0.8]], dtype=torch.float64), s)[0]
     assert p[DDPG].item() == pytest.approx(sig(0.8))
     assert p[OA].item() == pytest.approx(1 - sig(0.8))
+
+
+def test_a_fixed_switch_gives_each_controller_its_share_whatever_the_order():
+    cfg = SwitchConfig(
+        kind="fixed",
+        order=["ddpg", "oa", "pid"],
+        controllers=["ddpg", "pid", "oa"],
+        shares=[0.75, 0.2, 0.05],  # in the controllers' order: ddpg, pid, oa
+    )
+    s = switch_spec(cfg)
+    assert s.n_logits == 0 and not s.trainable
+    p = probs(torch.zeros(4, 0, dtype=torch.float64), s)
+    assert p.shape == (4, 3) and p[2].tolist() == pytest.approx([0.75, 0.2, 0.05])
+    np.testing.assert_allclose(probs_numpy(np.zeros(0), s), p[0].numpy(), atol=1e-12)
+    two = SwitchConfig(kind="fixed", controllers=["ddpg", "oa"], shares=[0.9, 0.1])
+    assert probs_numpy(np.zeros(0), switch_spec(two)).tolist() == pytest.approx([0.9, 0, 0.1])
+    rng = np.random.default_rng(0)
+    drawn = [choose(probs_numpy(np.zeros(0), s), "fixed", rng) for _ in range(4000)]
+    assert np.bincount(drawn, minlength=3) / 4000 == pytest.approx([0.75, 0.2, 0.05], abs=0.03)
+
+
+@pytest.mark.parametrize(
+    "sets,problem",
+    [
+        (["switch.shares=0.5,0.5"], r"each of switch\.controllers .* summing to 1"),
+        (["switch.shares=0.5,0.3,0.1"], r"summing to 1.*got \['0\.5', '0\.3', '0\.1'\]"),
+        (["switch.shares=0.5,0.6,-0.1"], r"switch\.shares.*in \(0, 1\]"),
+        (["switch.shares=a,b,c"], r"switch\.shares.*in \(0, 1\]"),
+    ],
+)
+def test_fixed_shares_that_do_not_fit_are_refused_naming_the_field(sets, problem):
+    with pytest.raises(ConfigError, match=problem):
+        load_config(None, ["switch.kind=fixed", *sets])
+    assert load_config(None, ["switch.kind=fixed", "switch.shares=0.8,0.1,0.1"]).switch.shares
 
 
 @settings(max_examples=60, deadline=None)

@@ -224,6 +224,13 @@ def check_across_fields(cfg: Config, source: str = "config") -> None:
             f"{source}: switch.order = {list(sw.order)!r} lacks controllers in play "
             f"(switch.controllers): {missing}"
         )
+    if sw.kind == "fixed" and (
+        len(sw.shares) != len(sw.controllers) or abs(sum(map(float, sw.shares)) - 1.0) > 1e-6
+    ):
+        raise ConfigError(
+            f"{source}: switch.shares must give each of switch.controllers {list(sw.controllers)!r} "
+            f"a probability, summing to 1, for switch.kind fixed; got {list(sw.shares)!r}"
+        )
     plain_only = plain_engine_only(cfg)
     if plain_only and cfg.ddpg.impl == "fused":
         raise ConfigError(

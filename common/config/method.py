@@ -24,7 +24,7 @@ from sguide.common.config.fields import config_field as _f
 from sguide.common.obs import LASER_SCALES
 from sguide.common.types import CONTROLLERS
 
-SWITCH_KINDS = ("stick-breaking", "softmax", "uniform", "argmax")
+SWITCH_KINDS = ("stick-breaking", "softmax", "uniform", "argmax", "fixed")
 # The kinds of generated world (common/sim/worldgen.py): the four room-like ones, and fields
 # of small clutter alone or in rooms and aisles.
 CLASSIC_WORLD_KINDS = ("boxes", "rooms", "corridor", "aisles")
@@ -41,6 +41,16 @@ def controller_names(value: Any) -> str | None:
 
 def controllers_in_play(value: Any) -> str | None:
     return controller_names(value) or (None if "ddpg" in value else "must include ddpg")
+
+
+def shares(value: Any) -> str | None:
+    for v in value:
+        try:
+            if not 0.0 < float(v) <= 1.0:
+                return "must be numbers in (0, 1]"
+        except (TypeError, ValueError):
+            return "must be numbers in (0, 1]"
+    return None
 
 
 def world_kinds(value: Any) -> str | None:
@@ -450,8 +460,16 @@ class SwitchConfig:
 
     kind: str = _f(
         "stick-breaking",
-        "stick-breaking | softmax | uniform | argmax.",
+        "stick-breaking | softmax | uniform | argmax | fixed (switch.shares, nothing learned).",
         check=one_of(*SWITCH_KINDS),
+    )
+    shares: list = _f(
+        [],
+        "Switch kind fixed: each controller's probability, in switch.controllers' order "
+        "(summing to 1), e.g. 0.75,0.125,0.125.",
+        check=shares,
+        why="An experiment's control: a controller's share of the decisions held where a "
+        "learned switch would move it.",
     )
     order: list = _f(
         ["ddpg", "pid", "oa"],
