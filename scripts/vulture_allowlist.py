@@ -8,6 +8,8 @@ delete it. Keep this list short.
 pytestmark
 running_loop
 pytest_collection_modifyitems
+pytest_runtest_protocol
+nextitem
 
 # context managers: the parameters of __exit__ are the protocol's
 exc

@@ -112,6 +112,19 @@ EXPERIMENTS: dict[str, dict[str, list[str]]] = {
         "to-go": [],
         "episode": ["--set", "switch.return_kind=episode"],
     },
+    # Why PID+OA < PID (Fig. 3b): DDPG's share of the decisions held at 0.75 for both, so
+    # that the learned switch cannot give OA the decisions DDPG would otherwise drive.
+    "shares": {
+        "pid+oa-fixed": ["--switch", "fixed", "--set", "switch.shares=0.75,0.125,0.125"],
+        "pid-fixed": [
+            "--switch",
+            "fixed",
+            "--controllers",
+            "ddpg,pid",
+            "--set",
+            "switch.shares=0.75,0.25",
+        ],
+    },
 }
 
 

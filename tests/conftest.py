@@ -14,6 +14,10 @@ helpers, free_port and the rest, are in helpers.py).
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import resource
+import time
 import uuid
 from collections.abc import Callable, Iterator
 
@@ -92,3 +96,29 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     four workers (four stacks at once on 2 cores) were no faster and failed timing-bound
     tests (false stuck restarts, kills landing before their precondition)."""
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
+# `SGUIDE_TEST_CPU=FILE make test`: each test's wall and CPU seconds (its process and the
+# children it reaped) appended to FILE as JSON lines; `scripts/test_cpu.py FILE` sums them.
+_CPU_FILE = os.environ.get("SGUIDE_TEST_CPU")
+
+
+def _cpu_s() -> float:
+    own, kids = (
+        resource.getrusage(resource.RUSAGE_SELF),
+        resource.getrusage(resource.RUSAGE_CHILDREN),
+    )
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
+    if not _CPU_FILE:
+        return (yield)
+    wall, cpu = time.monotonic(), _cpu_s()
+    try:
+        return (yield)
+    finally:
+        row = {"test": item.nodeid, "wall_s": time.monotonic() - wall, "cpu_s": _cpu_s() - cpu}
+        with open(_CPU_FILE, "a") as f:
+            f.write(json.dumps(row) + "\n")

@@ -1,0 +1,27 @@
+"""Sum a `SGUIDE_TEST_CPU=FILE make test` record: total wall and CPU seconds, and the tests
+that took the most CPU (their own process and the children they reaped).
+
+    python scripts/test_cpu.py FILE [--top 25]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("file", type=Path)
+    p.add_argument("--top", type=int, default=25)
+    args = p.parse_args()
+    rows = [json.loads(line) for line in args.file.read_text().splitlines() if line.strip()]
+    cpu, wall = sum(r["cpu_s"] for r in rows), sum(r["wall_s"] for r in rows)
+    print(f"{len(rows)} tests: {cpu:.0f} CPU-s, {wall:.0f} s of test wall time summed")
+    for r in sorted(rows, key=lambda r: -r["cpu_s"])[: args.top]:
+        print(f"{r['cpu_s']:8.1f} CPU-s {r['wall_s']:8.1f} s  {r['test']}")
+
+
+if __name__ == "__main__":
+    main()
