@@ -225,10 +225,12 @@ def test_weights_of_a_restarted_learner_replace_newer_versions() -> None:
 # ----------------------------------------------------------------------------- the stack
 
 
-def books_after_kills(tmp_path: Path, steps: int, kills: list[tuple[float, str]]) -> dict:
-    """`sguide up --actors 2 --steps STEPS` with the kills of `sguide bench faults`; the run
-    must complete its budget; returns its books line."""
-    run, rc = run_with_kills(tmp_path, steps, kills)
+def books_after_kills(
+    tmp_path: Path, steps: int, kills: list[tuple[float, str]], sets: tuple[str, ...] = ()
+) -> dict:
+    """`sguide up --actors 2 --steps STEPS` with the kills of `sguide bench faults` (and the
+    stack overrides `sets`); the run must complete its budget; returns its books line."""
+    run, rc = run_with_kills(tmp_path, steps, kills, sets=sets)
     assert rc == 0, run.text()[-4000:]
     assert "every actor finished its share" in run.text(), run.text()[-3000:]
     return run.books()
@@ -306,8 +308,12 @@ def test_an_actor_done_before_the_replay_starts_waits_for_it_and_loses_nothing(
 @pytest.mark.slow
 def test_replay_router_actor_and_learner_killed_in_turn_the_run_completes(tmp_path: Path) -> None:
     # The issue's sequence: replay, router, actor 1, learner, ten seconds apart, 40k steps.
+    # One learner update per 4 env steps: the actors, not the learner, set the pace, so the
+    # 40k steps take ~1.5 min beside the other tests, not 4-8 (the kills are over by ~60 s).
     kills = [(5.0, "replay"), (10.0, "router"), (10.0, "actor:actor_01"), (10.0, "learner")]
-    books = books_after_kills(tmp_path, 40000, kills)
+    books = books_after_kills(
+        tmp_path, 40000, kills, sets=("replay_service.samples_per_insert=0.25",)
+    )
     assert books["env_steps"] >= 40000
     assert books["transitions_lost"] == 0 and books["duplicates_stored"] == 0
     run_dir = tmp_path / "runs" / "faults"

@@ -75,8 +75,10 @@ class UpRun:
         actors: int,
         run_id: str = "faults",
         stuck_s: float | None = None,
+        sets: tuple[str, ...] = (),
     ) -> None:
-        """`stuck_s`: the stack's up.stuck_s (None: the config's default)."""
+        """`stuck_s`: the stack's up.stuck_s (None: the config's default); `sets`: more
+        `section.key=value` overrides of the stack, after SMALL's."""
         self.folder, self.run_id = folder, run_id
         self.stuck_s = stuck_s if stuck_s is not None else UpConfig().stuck_s
         stuck = ["--set", f"up.stuck_s={stuck_s:g}"] if stuck_s is not None else []
@@ -89,7 +91,7 @@ class UpRun:
         cmd = [
             sys.executable, "-m", "sguide.cli", "up", "--run-id", run_id,
             "--actors", str(actors), "--port", str(self.port), "--steps", str(steps),
-            "--every", "1", *SMALL, *stuck,
+            "--every", "1", *SMALL, *stuck, *(a for kv in sets for a in ("--set", kv)),
         ]  # fmt: skip
         self.out = self.log.open("w")
         self.started = time.monotonic()
@@ -225,13 +227,14 @@ def run_with_kills(
     kills: list[tuple[float, str]],
     actors: int = 2,
     stuck_s: float | None = None,
+    sets: tuple[str, ...] = (),
 ) -> tuple[UpRun, int]:
     """Run `sguide up` and SIGKILL each (delay, program) in turn, each delay counted from
     when the previous victim was running again ("outage:<program>": stopped for OUTAGE_S
     instead, then started; "stop:<program>": SIGSTOPped until `sguide up` restarts it);
     returns the run and its exit code. `stuck_s`: the stack's up.stuck_s (None: the
-    config's default)."""
-    run = UpRun(folder, steps, actors, stuck_s=stuck_s)
+    config's default); `sets`: more overrides of the stack (UpRun)."""
+    run = UpRun(folder, steps, actors, stuck_s=stuck_s, sets=sets)
     try:
         run.wait_for_replay()
         for delay, name in kills:
