@@ -356,10 +356,11 @@ def test_fused_engine_refuses_a_switch_kind_it_has_no_gradient_for():
     learner.spec = SwitchSpec(kind="sparsemax", order=learner.spec.order)
     with pytest.raises(ValueError, match="no switch gradient for switch.kind = 'sparsemax'"):
         FusedEngine(learner)
-    # Every kind the config accepts trains, or has nothing to train (uniform).
+    # Every kind the config accepts trains, or has nothing to train (uniform, fixed).
     for kind in SWITCH_KINDS:
         cfg = Config()
         cfg.switch.kind = kind
+        cfg.switch.shares = [0.5, 0.25, 0.25] if kind == "fixed" else []
         assert Learner(LASER, cfg, 0, impl="fused").impl == "fused"
 
 
