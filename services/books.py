@@ -96,12 +96,13 @@ def _sent(run_dir: Path) -> dict[int, tuple[int, int]]:
     return out
 
 
-def _is_stored(seqs: dict | None, incarnation: int, seq: int) -> bool:
-    """Whether the replay's sequence state of an actor id (ActorSeqs as a dict) holds chunk
-    `seq` of process `incarnation`; not known for another process of the id: False."""
+def _stored_seqs(seqs: dict | None, incarnation: int) -> tuple[int, set[int]]:
+    """(next seq, missing seqs) of process `incarnation` in the replay's sequence state of an
+    actor id (ActorSeqs as a dict): chunk seq is stored iff seq < next and not missing. For
+    another process of the id nothing is known stored: (0, set())."""
     if seqs is None or int(seqs["incarnation"]) != incarnation:
-        return False
-    return seq < int(seqs["next_seq"]) and seq not in set(seqs["missing"])
+        return 0, set()
+    return int(seqs["next_seq"]), set(seqs["missing"])
 
 
 def _pending(run: RunDir, seqs: dict[str, dict]) -> dict[int, tuple[int, int]]:
@@ -111,6 +112,7 @@ def _pending(run: RunDir, seqs: dict[str, dict]) -> dict[int, tuple[int, int]]:
     process skips it too (services/actor/outbox.py, load_leftovers)."""
     out: dict[int, tuple[int, int]] = {}
     for actor, incarnation, folder in outbox_folders(run.outbox):
+        next_seq, missing = _stored_seqs(seqs.get(str(actor)), incarnation)
         for _g, path in log_files(folder):
             for record in read_records(path):
                 try:  # any discount: only the counts are read
@@ -119,7 +121,7 @@ def _pending(run: RunDir, seqs: dict[str, dict]) -> dict[int, tuple[int, int]]:
                     continue
                 if chunk.actor != actor or chunk.incarnation != incarnation:
                     continue
-                if not _is_stored(seqs.get(str(actor)), incarnation, chunk.seq):
+                if chunk.seq >= next_seq or chunk.seq in missing:
                     c, t = out.get(actor, (0, 0))
                     out[actor] = (c + 1, t + chunk.batch.size)
     return out
