@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 N_STATE = 4  # v, w, gx, gy
 LASER_SCALES = ("linear", "log")
@@ -125,18 +126,22 @@ class ObsLayout:
         return (self.beam_angles()[:, None] + offsets[None, :]).reshape(-1)
 
     def laser_frame(self, fractions: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """The observation frame of a laser scan given as range / max_range in [0, 1]."""
+        """The observation frame of a laser scan given as range / max_range in [0, 1]
+        (`out`, if given, C-contiguous: written in place and returned)."""
+        f = np.ascontiguousarray(fractions, dtype=np.float64)
         if self.laser_scale == "linear":
-            return np.subtract(fractions, 0.5, out=out)
-        # log(f / near) / log(1 / near) - 0.5, f clipped to [near, 1]: in place, with ufuncs
-        # (the env encodes every scan; np.clip's wrapper alone costs more than the maths).
-        near = LOG_NEAR / self.max_range
-        frame = np.maximum(fractions, near, out=out)
-        np.minimum(frame, 1.0, out=frame)
-        np.log(frame, out=frame)
-        frame *= 1.0 / math.log(1.0 / near)
-        frame += -math.log(near) / math.log(1.0 / near) - 0.5
-        return frame
+            return np.subtract(f, 0.5, out=out)
+        if out is None:
+            out = np.empty_like(f)
+        elif not out.flags.c_contiguous or out.shape != f.shape:
+            raise ValueError(f"laser_frame: out must be C-contiguous of shape {f.shape}")
+        # Compiled: the env encodes every scan, and numpy's per-call cost (five ufuncs on
+        # 40 values) was most of the encoding's time.
+        if f.ndim == 1:
+            _log_frame(f, LOG_NEAR / self.max_range, out)
+        else:
+            _log_frame(f.reshape(-1), LOG_NEAR / self.max_range, out.reshape(-1))
+        return out
 
     def laser_ranges(self, frame: np.ndarray) -> np.ndarray:
         """Ranges in metres of laser frame values: the inverse of `laser_frame` (a "log"
@@ -227,3 +232,13 @@ def path_goal_vector(
         return float(straight[0]), float(straight[1])
     length = max(path_length, math.hypot(*straight))
     return toward[0] * length / to_point, toward[1] * length / to_point
+
+
+@njit(cache=True)
+def _log_frame(fractions: np.ndarray, near: float, out: np.ndarray) -> None:
+    """out[i] = log(f / near) / log(1 / near) - 0.5, f = fractions[i] clipped to [near, 1]:
+    `ObsLayout.laser_frame`'s "log" scale."""
+    scale = 1.0 / math.log(1.0 / near)
+    for i in range(fractions.size):
+        f = min(max(fractions[i], near), 1.0)
+        out[i] = math.log(f / near) * scale - 0.5

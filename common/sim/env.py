@@ -21,7 +21,7 @@ from sguide.common.sim.occupancy import Occupancy, occupancy
 from sguide.common.sim.realism import Realism, realism_on
 from sguide.common.sim.resolve import resolve_world
 from sguide.common.sim.scene import build_scene
-from sguide.common.sim.sensors import DepthCamera, Laser, rep117_scan, scan_fractions
+from sguide.common.sim.sensors import DepthCamera, Laser, scan_and_ranges, scan_fractions
 from sguide.common.sim.world import RANDOM_WORLD, World
 from sguide.common.sim.worldgen import draw_training_world, params_for
 
@@ -117,6 +117,7 @@ class TurtlebotEnv(gym.Env):
             raise ValueError(
                 f"sim.crash = stall needs kinematic motion (Stage's), not {self.motion!r}"
             )
+        self._stalls = cfg.crash == "stall"
         self._stalled_steps = 0  # sim.crash = stall: refused moves in a row near an obstacle
         self.client = p.connect(p.DIRECT)
         self._closed = False
@@ -276,7 +277,7 @@ class TurtlebotEnv(gym.Env):
             held = (*self._last_command, self.realism.latency_s)
             collided = self._drive.step(*followed, held=held)
             self._last_command = followed
-        stalled = cfg.crash == "stall" and self._drive.stalled
+        stalled = self._stalls and self._drive.stalled
         if stalled:  # the base stood still: its odometry reads 0
             v = w = 0.0
         self.steps += 1
@@ -284,7 +285,7 @@ class TurtlebotEnv(gym.Env):
 
         self._older[:] = self._newer  # drop the oldest frame (numpy handles the overlap)
         self._sense()
-        if cfg.crash == "stall":
+        if self._stalls:
             # StageWorld.py:225-246: stalled (speed 0) beside an obstacle, steps in a row.
             near = float(np.min(self._ranges)) < cfg.stall_range
             self._stalled_steps = self._stalled_steps + 1 if stalled and near else 0
@@ -323,11 +324,11 @@ class TurtlebotEnv(gym.Env):
         """Write the newest frame into the observation's last slot; update the metric ranges."""
         if self._laser is not None:
             fractions = self._laser.fractions(self.pose)
-            self._scan = rep117_scan(fractions, self._max_range)
+            self._scan, self._ranges = scan_and_ranges(fractions, self._max_range)
             if self.realism is not None:
                 self._scan = self.realism.scan(self._scan, self._max_range, self.np_random)
                 fractions = scan_fractions(self._scan, self._max_range)
-            self._ranges = fractions * self._max_range
+                self._ranges = fractions * self._max_range
             self.layout.laser_frame(fractions, out=self._newest)
         else:
             d = self._drive
@@ -352,32 +353,37 @@ class TurtlebotEnv(gym.Env):
         for a step, no free cell around the robot, it is the straight line)."""
         d = self._drive
         gx, gy, distance = goal_in_robot_frame(d.x, d.y, d.yaw, *self.goal)
-        self._guidance_goal = np.array([gx, gy])
-        if self._shows_path and self._field is not None:
-            point = self._field.waypoint(d.x, d.y)
-            if point is not None:
-                px, py, _ = goal_in_robot_frame(d.x, d.y, d.yaw, *point)
-                length = self._field.distance(d.x, d.y)
-                gx, gy = path_goal_vector((px, py), length, (gx, gy))
-        self._state[:] = (v, w, gx, gy)
+        if self._shows_path:
+            self._guidance_goal = np.array([gx, gy])
+            if self._field is not None:
+                point = self._field.waypoint(d.x, d.y)
+                if point is not None:
+                    px, py, _ = goal_in_robot_frame(d.x, d.y, d.yaw, *point)
+                    length = self._field.distance(d.x, d.y)
+                    gx, gy = path_goal_vector((px, py), length, (gx, gy))
+        state = self._state  # element by element: cheaper than a slice from a tuple
+        state[0], state[1], state[2], state[3] = v, w, gx, gy
         if self._trail is not None:
             self._trail.step((d.x, d.y, d.yaw), self._trail_out)
         return distance
 
     def _info(self) -> dict[str, Any]:
-        return {
+        info = {
             "distance": self.distance,
             "pose": self.pose,
             "goal": self.goal,
             "event": self.event,
             "ranges": self._ranges,
-            **({"scan": self._scan} if self._laser is not None else {}),
             "velocity": self.velocity,
             "steps": self.steps,
-            # Where the observation shows the path (sim.goal_observation), the goal in the
-            # robot's frame for the guiding controllers: the straight line.
-            **({"guidance_goal": self._guidance_goal} if self._shows_path else {}),
         }
+        if self._laser is not None:
+            info["scan"] = self._scan
+        if self._shows_path:
+            # The observation shows the path (sim.goal_observation): the goal in the robot's
+            # frame for the guiding controllers, the straight line.
+            info["guidance_goal"] = self._guidance_goal
+        return info
 
 
 def training_env(cfg: SimConfig) -> TurtlebotEnv:

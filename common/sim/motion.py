@@ -90,7 +90,7 @@ class KinematicDrive:
     def step(self, v: float, w: float, held: Held | None = None) -> bool:
         """Follow (v, w) for dt (after `held`, if given); True on collision at the new pose.
         Stalling (sim.crash = stall): a move that would touch is undone, and False."""
-        before = (self.x, self.y, self.yaw)
+        before = self.x, self.y, self.yaw
         if held is None:
             self._arc(v, w, self.dt)
         else:
@@ -141,7 +141,8 @@ def base_within(scene: Scene, margin: float) -> bool:
 def base_clearance(scene: Scene, up_to: float) -> float:
     """The gap between the robot's base cylinder and the nearest obstacle, m (<= 0: in
     contact), or inf when none is within `up_to`."""
-    return min((pt[8] for pt in closest_points(scene, up_to, robot_link=-1)), default=math.inf)
+    points = closest_points(scene, up_to, robot_link=-1)
+    return min(pt[8] for pt in points) if points else math.inf
 
 
 class WheelDrive:

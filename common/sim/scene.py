@@ -52,12 +52,15 @@ MAX_LINKS = 120  # links per obstacle body: pybullet keeps at most 127 and drops
 def closest_points(scene: Scene, distance: float, robot_link: int | None = None) -> list:
     """pybullet's closest points between the robot (or one of its links) and every obstacle
     body within `distance` m."""
-    link = {} if robot_link is None else {"linkIndexA": robot_link}
+    robot, client = scene.robot, scene.client
     points: list = []
     for body in scene.obstacles:
-        points += p.getClosestPoints(
-            scene.robot, body, distance, physicsClientId=scene.client, **link
-        )
+        if robot_link is None:
+            found = p.getClosestPoints(robot, body, distance, physicsClientId=client)
+        else:
+            found = p.getClosestPoints(robot, body, distance, robot_link, physicsClientId=client)
+        if found:
+            points += found
     return points
 
 

@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 import pybullet as p
+from numba import njit
 
 from sguide.common.mount import LaserMount
 from sguide.common.obs import ObsLayout
@@ -129,7 +130,28 @@ class DepthCamera:
 
 def rep117_scan(fractions: np.ndarray, max_range: float) -> np.ndarray:
     """Ranges in metres as a driver reports them: `inf` where a beam hit nothing in range."""
-    return np.where(fractions >= 1.0, np.inf, fractions * max_range)
+    return scan_and_ranges(fractions, max_range)[0]
+
+
+def scan_and_ranges(fractions: np.ndarray, max_range: float) -> tuple[np.ndarray, np.ndarray]:
+    """(the REP-117 scan, `rep117_scan`; the ranges in metres, fraction x max_range, with no
+    `inf`) of hit fractions, in one compiled pass: the env needs both at every step."""
+    f = np.ascontiguousarray(fractions, dtype=np.float64)
+    scan, ranges = np.empty_like(f), np.empty_like(f)
+    if f.ndim == 1:
+        _scan_and_ranges(f, max_range, scan, ranges)
+    else:
+        _scan_and_ranges(f.reshape(-1), max_range, scan.reshape(-1), ranges.reshape(-1))
+    return scan, ranges
+
+
+@njit(cache=True)
+def _scan_and_ranges(
+    fractions: np.ndarray, max_range: float, scan: np.ndarray, ranges: np.ndarray
+) -> None:
+    for i in range(fractions.size):
+        ranges[i] = fractions[i] * max_range
+        scan[i] = math.inf if fractions[i] >= 1.0 else ranges[i]
 
 
 def scan_fractions(scan: np.ndarray, max_range: float) -> np.ndarray:

@@ -10,7 +10,9 @@ replays the very same pybullet calls, in a separate client of the same world, wi
 logic around them: per step the base reset + closest-points query + the scan's rays (stage), or the
 substeps of motor command + physics step + contact query, the pose read and the camera render
 (gazebo); the reset calls wherever the env reset. Poses and wheel targets are precomputed from
-an untimed identical run, so only the calls are timed. ratio_to_floor = floor ÷ env steps/s.
+an untimed identical run, so only the calls are timed. ratio_to_floor = floor ÷ env steps/s,
+the median over the repeats of each back-to-back pair's ratio (a shared machine's load
+changes between repeats more than within one).
 """
 
 from __future__ import annotations
@@ -187,17 +189,19 @@ def bench_case(
     finally:
         env.close()
     env_sps, floor_sps = statistics.median(env_rates), statistics.median(floor_rates)
+    # The ratio of each repeat's pair (run back to back, so under the same load), median.
+    ratio = statistics.median(f / e for f, e in zip(floor_rates, env_rates, strict=True))
     print(
         f"{name}: {env.motion} motion, {env.layout.kind} sensor, obs dim {env.layout.dim}, "
         f"{steps} steps with {resets} resets, {repeats} repeats"
     )
     print(f"  env   {env_sps:9.0f} steps/s  (runs: {', '.join(f'{r:.0f}' for r in env_rates)})")
     print(f"  floor {floor_sps:9.0f} steps/s  (runs: {', '.join(f'{r:.0f}' for r in floor_rates)})")
-    print(f"  env costs {floor_sps / env_sps:.2f}x its pybullet floor")
+    print(f"  env costs {ratio:.2f}x its pybullet floor (median of the repeats' ratios)")
     return {
         "steps_per_s": round(env_sps, 1),
         "floor_steps_per_s": round(floor_sps, 1),
-        "ratio_to_floor": round(floor_sps / env_sps, 3),
+        "ratio_to_floor": round(ratio, 3),
     }
 
 
