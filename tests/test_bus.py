@@ -156,7 +156,14 @@ def test_a_shared_subscription_gives_each_inbox_every_sample(bus_config: BusConf
         a.drain(), b.drain()
         for i in range(6):
             sender.put(keys.replay_limiter(run), b"%d" % i)
-        wait_until("both rings full", lambda: len(a._ring._items) == len(b._ring._items) == 4, 10)
+
+        # The last sample in both rings, not merely four samples: on a loaded machine the
+        # first four arrive before the last two.
+        def last_in(inbox: bus.Inbox) -> bool:
+            items = list(inbox._ring._items)
+            return len(items) == 4 and items[-1].payload == b"5"
+
+        wait_until("the last sample in both full rings", lambda: last_in(a) and last_in(b), 10)
         got_a, got_b = a.drain(), b.drain()
         assert [x.payload for x in got_a] == [b"2", b"3", b"4", b"5"]  # the newest 4, in order
         assert [x.payload for x in got_b] == [b"2", b"3", b"4", b"5"]

@@ -238,7 +238,11 @@ def books_after_kills(
 
 @pytest.mark.slow
 def test_a_replay_killed_before_its_first_checkpoint_loses_nothing(tmp_path: Path) -> None:
-    books = books_after_kills(tmp_path, 8000, [(4.0, "replay")])
+    # One learner update per 4 env steps (as the kill sequence below): less learner work for
+    # the same budget; the kill at 4 s stays well before the first checkpoint at 30 s.
+    books = books_after_kills(
+        tmp_path, 8000, [(4.0, "replay")], sets=("replay_service.samples_per_insert=0.25",)
+    )
     assert books["env_steps"] >= 8000
     assert books["transitions_lost"] == 0 and books["duplicates_stored"] == 0
     assert books["chunks_stored"] == books["chunks_sent"] > 0
@@ -346,10 +350,14 @@ def test_bench_faults_prints_its_books(tmp_path: Path) -> None:
     # Seed 3: the learner stopped, the router killed, an actor stopped. up.stuck_s 20, not
     # the bench's 10: beside the other tests of `make test -n 4` on 2 cores a healthy loop
     # may stall for 10 s (the restarts then counted are not the ones this test is about).
+    # One learner update per 4 env steps: the actors, not the learner, set the pace (the
+    # claims here are about faults, not learning), so the run needs a larger budget than the
+    # default's to outlast the rounds: ~60 s of rounds, 25,500 steps took ~80 s here.
     stuck_s = 20
     done = subprocess.run(
         [sys.executable, "-m", "sguide.cli", "bench", "faults", "--rounds", "3", "--seed", "3",
-         "--no-reference", "--stuck-s", str(stuck_s)],  # the default budget: enough for each round
+         "--no-reference", "--stuck-s", str(stuck_s), "--steps", "40000",
+         "--set", "replay_service.samples_per_insert=0.25"],
         capture_output=True, text=True, timeout=900, cwd=tmp_path,
     )  # fmt: skip
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]

@@ -335,6 +335,15 @@ def main(argv: list[str]) -> int:
         default=True,
         help="also run the same budget without faults, for the wall-time ratio (default yes)",
     )
+    p.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="a config override of both stacks (repeatable), e.g. "
+        "replay_service.samples_per_insert=0.25: the learner updates less per env step",
+    )
     args = p.parse_args(argv)
     if args.rounds < 0 or args.actors < 1 or not args.stuck_s > 0:
         print(
@@ -357,10 +366,14 @@ def main(argv: list[str]) -> int:
         for name in ("ref", "faults"):
             Path(tmp, name).mkdir()
         if args.reference:
-            ref, rc = run_with_kills(Path(tmp) / "ref", steps, [], args.actors, args.stuck_s)
+            ref, rc = run_with_kills(
+                Path(tmp) / "ref", steps, [], args.actors, args.stuck_s, tuple(args.sets)
+            )
             reference_s = time.monotonic() - ref.started
             print(f"reference (no faults): {reference_s:.1f}s, exit {rc}", flush=True)
-        run, rc = run_with_kills(Path(tmp) / "faults", steps, kills, args.actors, args.stuck_s)
+        run, rc = run_with_kills(
+            Path(tmp) / "faults", steps, kills, args.actors, args.stuck_s, tuple(args.sets)
+        )
         wall = time.monotonic() - run.started
         books = run.books()
         hangs_caught = None not in run.stop_restart_s
