@@ -4,9 +4,10 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
 # The suite runs on TEST_WORKERS pytest-xdist workers: its tests mostly wait (for services,
-# processes, a browser), so more workers than cores pays. Slow tests are collected first
-# (tests/conftest.py), so they mostly run one after another on one worker while the others
-# take the quick ones. `make test TEST_WORKERS=0` runs the suite in one process.
+# processes, a browser), so more workers than cores pays. The slow tests form two groups of
+# about equal length (tests/conftest.py, from tests/durations.json); `--dist loadgroup` runs
+# each group on one worker while the others take the quick ones. `make test TEST_WORKERS=0`
+# runs the suite in one process.
 TEST_WORKERS ?= 4
 
 .PHONY: setup train test test-fast lint
@@ -24,12 +25,12 @@ test: $(STAMP)
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/vulture
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
-	$(VENV)/bin/python -m pytest -n $(TEST_WORKERS) --dist load
+	$(VENV)/bin/python -m pytest -n $(TEST_WORKERS) --dist loadgroup
 
 # The quick loop: everything but the tests marked slow (the stacks, trainings, browsers).
 test-fast: $(STAMP)
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/python -m pytest -m "not slow" -n $(TEST_WORKERS) --dist load
+	$(VENV)/bin/python -m pytest -m "not slow" -n $(TEST_WORKERS) --dist loadgroup
 
 # vulture: dead code, configured in pyproject.toml [tool.vulture] (allow-list:
 # scripts/vulture_allowlist.py)

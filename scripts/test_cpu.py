@@ -1,7 +1,10 @@
 """Sum a `SGUIDE_TEST_CPU=FILE make test` record: total wall and CPU seconds, and the tests
 that took the most CPU (their own process and the children they reaped).
 
-    python scripts/test_cpu.py FILE [--top 25]
+    python scripts/test_cpu.py FILE [--top 25] [--durations tests/durations.json]
+
+`--durations`: write each slow test's wall seconds (rounded) where tests/conftest.py reads
+them to spread the slow tests evenly over their workers.
 """
 
 from __future__ import annotations
@@ -15,12 +18,18 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("file", type=Path)
     p.add_argument("--top", type=int, default=25)
+    p.add_argument("--durations", type=Path, help="write {test: wall seconds} here (JSON)")
     args = p.parse_args()
     rows = [json.loads(line) for line in args.file.read_text().splitlines() if line.strip()]
     cpu, wall = sum(r["cpu_s"] for r in rows), sum(r["wall_s"] for r in rows)
     print(f"{len(rows)} tests: {cpu:.0f} CPU-s, {wall:.0f} s of test wall time summed")
     for r in sorted(rows, key=lambda r: -r["cpu_s"])[: args.top]:
         print(f"{r['cpu_s']:8.1f} CPU-s {r['wall_s']:8.1f} s  {r['test']}")
+    if args.durations:
+        # Only the tests worth balancing: a second or more. Sorted, so a new record diffs.
+        walls = {r["test"]: round(r["wall_s"], 1) for r in rows if r["wall_s"] >= 1.0}
+        args.durations.write_text(json.dumps(dict(sorted(walls.items())), indent=0) + "\n")
+        print(f"wrote {len(walls)} tests' wall seconds to {args.durations}")
 
 
 if __name__ == "__main__":

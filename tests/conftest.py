@@ -16,10 +16,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import resource
 import time
 import uuid
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
 import torch
@@ -89,13 +91,42 @@ def zenoh_session(bus_config) -> Iterator[object]:
         yield session
 
 
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Slow tests first (in their file order). Under `make test` (pytest-xdist, --dist load)
-    the first worker's opening share is then the slow tests, one after another, while the
-    other workers take the quick ones: clean-clone runs with the slow tests spread over all
-    four workers (four stacks at once on 2 cores) were no faster and failed timing-bound
-    tests (false stuck restarts, kills landing before their precondition)."""
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+# tests/durations.json: each slow test's wall seconds in a recorded `make test`
+# (`python scripts/test_cpu.py FILE --durations tests/durations.json`). A slow test missing
+# from it counts DEFAULT_SLOW_S.
+DURATIONS = Path(__file__).with_name("durations.json")
+DEFAULT_SLOW_S = 20.0
+SLOW_GROUPS = 2  # workers that take the slow tests, one after another on each
+_GROUP = re.compile(r"@slow-\d+$")  # the suffix pytest-xdist adds to a grouped test's id
+
+
+def test_id(item: pytest.Item) -> str:
+    """The test's node id without the group suffix that `--dist loadgroup` adds."""
+    return _GROUP.sub("", item.nodeid)
+
+
+@pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the xdist_group markers
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Slow tests first, longest first, each given to one of SLOW_GROUPS groups (longest
+    first to the least loaded, by tests/durations.json). Under `make test` (pytest-xdist,
+    `--dist loadgroup`) a group runs on one worker, its tests one after another, while the
+    other workers take the quick tests: two real stacks at most at once on two cores.
+    Spreading the slow tests over all four workers (four stacks at once) was no faster and
+    made timing-bound tests fail (false stuck restarts, kills landing before their
+    precondition); leaving them to xdist's first chunks put 71 of them on one worker."""
+    walls = json.loads(DURATIONS.read_text()) if DURATIONS.is_file() else {}
+
+    def wall(item: pytest.Item) -> float:
+        return float(walls.get(test_id(item), DEFAULT_SLOW_S))
+
+    slow = {id(item) for item in items if item.get_closest_marker("slow") is not None}
+    items.sort(key=lambda item: (id(item) not in slow, -wall(item) if id(item) in slow else 0))
+    loads = [0.0] * SLOW_GROUPS
+    for item in items:
+        if id(item) in slow:
+            group = loads.index(min(loads))
+            loads[group] += wall(item)
+            item.add_marker(pytest.mark.xdist_group(f"slow-{group}"))
 
 
 # `SGUIDE_TEST_CPU=FILE make test`: each test's wall and CPU seconds (its process and the
@@ -119,6 +150,6 @@ def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> 
     try:
         return (yield)
     finally:
-        row = {"test": item.nodeid, "wall_s": time.monotonic() - wall, "cpu_s": _cpu_s() - cpu}
+        row = {"test": test_id(item), "wall_s": time.monotonic() - wall, "cpu_s": _cpu_s() - cpu}
         with open(_CPU_FILE, "a") as f:
             f.write(json.dumps(row) + "\n")
