@@ -36,7 +36,7 @@ from sguide.common import tensorfile
 from sguide.common.atomic import atomic_write_bytes
 from sguide.common.rundir import RunDir
 from sguide.common.transport import messages as m
-from sguide.services.chunklog import log_files, outbox_folders, read_records
+from sguide.services.chunklog import ActorSeqs, log_files, outbox_folders, read_records
 
 FIELDS = (
     "env_steps",
@@ -96,15 +96,6 @@ def _sent(run_dir: Path) -> dict[int, tuple[int, int]]:
     return out
 
 
-def _stored_seqs(seqs: dict | None, incarnation: int) -> tuple[int, set[int]]:
-    """(next seq, missing seqs) of process `incarnation` in the replay's sequence state of an
-    actor id (ActorSeqs as a dict): chunk seq is stored iff seq < next and not missing. For
-    another process of the id nothing is known stored: (0, set())."""
-    if seqs is None or int(seqs["incarnation"]) != incarnation:
-        return 0, set()
-    return int(seqs["next_seq"]), set(seqs["missing"])
-
-
 def _pending(run: RunDir, seqs: dict[str, dict]) -> dict[int, tuple[int, int]]:
     """Per actor id: (chunks, transitions) in its processes' outbox folders that the replay
     has not stored (a folder keeps acknowledged chunks until its file is full: skipped).
@@ -112,7 +103,8 @@ def _pending(run: RunDir, seqs: dict[str, dict]) -> dict[int, tuple[int, int]]:
     process skips it too (services/actor/outbox.py, load_leftovers)."""
     out: dict[int, tuple[int, int]] = {}
     for actor, incarnation, folder in outbox_folders(run.outbox):
-        next_seq, missing = _stored_seqs(seqs.get(str(actor)), incarnation)
+        known = seqs.get(str(actor))
+        stored = ActorSeqs(**known) if known is not None else ActorSeqs(incarnation=-1)
         for _g, path in log_files(folder):
             for record in read_records(path):
                 try:  # any discount: only the counts are read
@@ -121,7 +113,7 @@ def _pending(run: RunDir, seqs: dict[str, dict]) -> dict[int, tuple[int, int]]:
                     continue
                 if chunk.actor != actor or chunk.incarnation != incarnation:
                     continue
-                if chunk.seq >= next_seq or chunk.seq in missing:
+                if not stored.holds(chunk.seq, incarnation):
                     c, t = out.get(actor, (0, 0))
                     out[actor] = (c + 1, t + chunk.batch.size)
     return out

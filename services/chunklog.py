@@ -15,13 +15,18 @@ file from that generation on; a torn last record (killed mid-write) is ignored.
 The actor's outbox (services/actor/outbox.py) keeps its sent, unacknowledged chunks in the
 same files and framing, one folder per actor process
 (``<run dir>/outbox/actor-<id>-<incarnation>/``: `outbox_folder`, `outbox_folders`).
+
+`ActorSeqs` is what the replay knows of one actor's chunk sequence (checkpointed as a dict):
+the replay's SeqTracker keeps it, and the books read it back to tell what is stored.
 """
 
 from __future__ import annotations
 
+import bisect
 import os
 import re
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 
 _NAME = re.compile(r"log-(\d+)\.bin")
@@ -142,3 +147,33 @@ class ChunkLog:
             self.sync()
             self._file.close()
             self._file = None
+
+
+@dataclass
+class ActorSeqs:
+    """What the replay knows of one actor's chunk sequence."""
+
+    next_seq: int = 0  # one past the highest chunk seq seen
+    missing: list[int] = field(default_factory=list)  # seqs below next_seq never seen (sorted)
+    chunks: int = 0  # chunks inserted
+    transitions: int = 0  # transitions inserted
+    duplicates: int = 0  # chunks seen again (not inserted)
+    lost: int = 0  # gaps forgotten (MAX_MISSING or a restart of the actor)
+    restarts: int = 0
+    through: int = (
+        0  # transitions of the actor's current run through its newest chunk (first + len)
+    )
+    incarnation: int = 0  # of the actor process these seqs belong to
+    durable: int = 0  # chunks below this seq are in the log or a checkpoint (acknowledged)
+
+    @property
+    def gaps(self) -> int:
+        return len(self.missing) + self.lost
+
+    def holds(self, seq: int, incarnation: int) -> bool:
+        """True when chunk `seq` of actor process `incarnation` is in: below next_seq and
+        not a gap. The replay's duplicate rule and the books' stored rule, one place."""
+        if incarnation != self.incarnation or seq >= self.next_seq:
+            return False
+        i = bisect.bisect_left(self.missing, seq)
+        return i == len(self.missing) or self.missing[i] != seq

@@ -8,11 +8,10 @@ new and counts gaps, duplicates and restarts. Both are plain state, checkpointed
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
-
-import numpy as np
+from dataclasses import asdict
 
 from sguide.common.transport import messages as m
+from sguide.services.chunklog import ActorSeqs
 
 MAX_MISSING = 10_000  # per actor: gaps remembered (a late chunk may still fill them)
 
@@ -72,28 +71,6 @@ class RateLimiter:
         )
 
 
-@dataclass
-class ActorSeqs:
-    """What the replay knows of one actor's chunk sequence."""
-
-    next_seq: int = 0  # one past the highest chunk seq seen
-    missing: list[int] = field(default_factory=list)  # seqs below next_seq never seen (sorted)
-    chunks: int = 0  # chunks inserted
-    transitions: int = 0  # transitions inserted
-    duplicates: int = 0  # chunks seen again (not inserted)
-    lost: int = 0  # gaps forgotten (MAX_MISSING or a restart of the actor)
-    restarts: int = 0
-    through: int = (
-        0  # transitions of the actor's current run through its newest chunk (first + len)
-    )
-    incarnation: int = 0  # of the actor process these seqs belong to
-    durable: int = 0  # chunks below this seq are in the log or a checkpoint (acknowledged)
-
-    @property
-    def gaps(self) -> int:
-        return len(self.missing) + self.lost
-
-
 class SeqTracker:
     """Per-actor chunk sequence numbers: decides whether a chunk is new, counts gaps and
     duplicates."""
@@ -116,6 +93,9 @@ class SeqTracker:
             s.missing, s.next_seq, s.through, s.durable = [], 0, 0, 0
             s.incarnation = incarnation
             s.restarts += 1
+        if s.holds(seq, incarnation):
+            s.duplicates += 1
+            return False
         if seq >= s.next_seq:
             s.missing.extend(range(s.next_seq, seq))
             if len(s.missing) > MAX_MISSING:
@@ -123,12 +103,8 @@ class SeqTracker:
                 del s.missing[: len(s.missing) - MAX_MISSING]
             s.next_seq = seq + 1
             return True
-        i = int(np.searchsorted(s.missing, seq))
-        if i < len(s.missing) and s.missing[i] == seq:  # a late chunk fills its gap
-            del s.missing[i]
-            return True
-        s.duplicates += 1
-        return False
+        s.missing.remove(seq)  # a late chunk fills its gap (holds() found it there)
+        return True
 
     def inserted(self, actor: int, n: int, through: int) -> None:
         """A chunk of `n` transitions of `actor` went in; `through` = its first + n."""
