@@ -4,9 +4,10 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
 # The suite runs on TEST_WORKERS pytest-xdist workers: its tests mostly wait (for services,
-# processes, a browser), so more workers than cores pays. The slow tests form two groups of
-# about equal length (tests/conftest.py, from tests/durations.json); `--dist loadgroup` runs
-# each group on one worker while the others take the quick ones. `make test TEST_WORKERS=0`
+# processes, a browser), so more workers than cores pays. The slow tests form three groups
+# (tests/conftest.py, from tests/durations.json: those that wait, and two of those that
+# compute); `--dist loadgroup` runs each group on one worker while the fourth takes the
+# quick ones. `make test TEST_WORKERS=0`
 # runs the suite in one process.
 TEST_WORKERS ?= 4
 

@@ -91,42 +91,55 @@ def zenoh_session(bus_config) -> Iterator[object]:
         yield session
 
 
-# tests/durations.json: each slow test's wall seconds in a recorded `make test`
-# (`python scripts/test_cpu.py FILE --durations tests/durations.json`). A slow test missing
-# from it counts DEFAULT_SLOW_S.
+# tests/durations.json: {test: [wall seconds, CPU seconds]} of a recorded `make test`
+# (`python scripts/test_cpu.py FILE --durations tests/durations.json`: tests of a second or
+# more). A slow test missing from it counts MISSING_S of each: redo the record when slow
+# tests are added or change much.
 DURATIONS = Path(__file__).with_name("durations.json")
-DEFAULT_SLOW_S = 20.0
-SLOW_GROUPS = 2  # workers that take the slow tests, one after another on each
-_GROUP = re.compile(r"@slow-\d+$")  # the suffix pytest-xdist adds to a grouped test's id
+MISSING_S = 1.0
+BUSY_GROUPS = 2  # workers that take the slow modules that compute (real stacks, training)
+WAITING = 0.4  # CPU / wall below this: a slow module that mostly waits (real-time robot runs)
+_GROUP = re.compile(r"@slow-\w+$")  # the suffix older pytest-xdist adds to a grouped test's id
 
 
 def test_id(item: pytest.Item) -> str:
-    """The test's node id without the group suffix that `--dist loadgroup` adds."""
+    """The test's node id without the group suffix that `--dist loadgroup` may add."""
     return _GROUP.sub("", item.nodeid)
 
 
 @pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the xdist_group markers
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Slow tests first, longest first, each given to one of SLOW_GROUPS groups (longest
-    first to the least loaded, by tests/durations.json). Under `make test` (pytest-xdist,
-    `--dist loadgroup`) a group runs on one worker, its tests one after another, while the
-    other workers take the quick tests: two real stacks at most at once on two cores.
-    Spreading the slow tests over all four workers (four stacks at once) was no faster and
-    made timing-bound tests fail (false stuck restarts, kills landing before their
-    precondition); leaving them to xdist's first chunks put 71 of them on one worker."""
-    walls = json.loads(DURATIONS.read_text()) if DURATIONS.is_file() else {}
-
-    def wall(item: pytest.Item) -> float:
-        return float(walls.get(test_id(item), DEFAULT_SLOW_S))
-
-    slow = {id(item) for item in items if item.get_closest_marker("slow") is not None}
-    items.sort(key=lambda item: (id(item) not in slow, -wall(item) if id(item) in slow else 0))
-    loads = [0.0] * SLOW_GROUPS
+    """Slow tests first, in groups by tests/durations.json: those that mostly wait in one
+    group, those that compute in BUSY_GROUPS groups, a module's tests of each kind together
+    (its module-scoped fixtures are made once a group), the longest first to the least
+    loaded. Under `make test`
+    (pytest-xdist, `--dist loadgroup`) a group runs on one worker, its tests one after
+    another, while the others take the quick tests: at most two real stacks compute at once
+    on two cores. Spreading the slow tests over all four workers (four stacks at once) was
+    no faster and made timing-bound tests fail (false stuck restarts, kills landing before
+    their precondition); leaving them to xdist's first chunks put 71 of the 119 on one
+    worker."""
+    record = json.loads(DURATIONS.read_text()) if DURATIONS.is_file() else {}
+    units: dict[tuple[str, bool], float] = {}  # (module, waits): wall seconds summed
+    unit_of: dict[int, tuple[str, bool]] = {}
     for item in items:
-        if id(item) in slow:
-            group = loads.index(min(loads))
-            loads[group] += wall(item)
-            item.add_marker(pytest.mark.xdist_group(f"slow-{group}"))
+        if item.get_closest_marker("slow"):
+            wall, cpu = record.get(test_id(item), (MISSING_S, MISSING_S))
+            unit = (item.nodeid.split("::")[0], cpu < WAITING * wall)
+            units[unit] = units.get(unit, 0.0) + wall
+            unit_of[id(item)] = unit
+    groups, loads = {}, [0.0] * BUSY_GROUPS
+    for unit, wall in sorted(units.items(), key=lambda kv: (-kv[1], kv[0])):
+        if unit[1]:
+            groups[unit] = "slow-waiting"
+        else:
+            busy = loads.index(min(loads))
+            loads[busy] += wall
+            groups[unit] = f"slow-{busy}"
+    slow = [item for item in items if id(item) in unit_of]
+    for item in slow:
+        item.add_marker(pytest.mark.xdist_group(groups[unit_of[id(item)]]))
+    items[:] = slow + [item for item in items if id(item) not in unit_of]
 
 
 # `SGUIDE_TEST_CPU=FILE make test`: each test's wall and CPU seconds (its process and the
