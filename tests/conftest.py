@@ -109,10 +109,9 @@ def test_id(item: pytest.Item) -> str:
 
 @pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the xdist_group markers
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Slow tests first, in groups by tests/durations.json: those that mostly wait in one
-    group, those that compute in BUSY_GROUPS groups, a module's tests of each kind together
-    (its module-scoped fixtures are made once a group), the longest first to the least
-    loaded. Under `make test`
+    """Slow tests first, in groups of whole modules (a module-scoped fixture is made once)
+    by tests/durations.json: the modules that mostly wait in one group, those that compute
+    in BUSY_GROUPS groups, the longest first to the least loaded. Under `make test`
     (pytest-xdist, `--dist loadgroup`) a group runs on one worker, its tests one after
     another, while the others take the quick tests: at most two real stacks compute at once
     on two cores. Spreading the slow tests over all four workers (four stacks at once) was
@@ -120,26 +119,24 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     their precondition); leaving them to xdist's first chunks put 71 of the 119 on one
     worker."""
     record = json.loads(DURATIONS.read_text()) if DURATIONS.is_file() else {}
-    units: dict[tuple[str, bool], float] = {}  # (module, waits): wall seconds summed
-    unit_of: dict[int, tuple[str, bool]] = {}
-    for item in items:
-        if item.get_closest_marker("slow"):
-            wall, cpu = record.get(test_id(item), (MISSING_S, MISSING_S))
-            unit = (item.nodeid.split("::")[0], cpu < WAITING * wall)
-            units[unit] = units.get(unit, 0.0) + wall
-            unit_of[id(item)] = unit
+    slow = [item for item in items if item.get_closest_marker("slow")]
+    modules: dict[str, list[float]] = {}  # a slow test's module: [wall, CPU] summed
+    for item in slow:
+        wall, cpu = record.get(test_id(item), (MISSING_S, MISSING_S))
+        totals = modules.setdefault(item.nodeid.split("::")[0], [0.0, 0.0])
+        totals[0] += wall
+        totals[1] += cpu
     groups, loads = {}, [0.0] * BUSY_GROUPS
-    for unit, wall in sorted(units.items(), key=lambda kv: (-kv[1], kv[0])):
-        if unit[1]:
-            groups[unit] = "slow-waiting"
+    for module, (wall, cpu) in sorted(modules.items(), key=lambda kv: (-kv[1][0], kv[0])):
+        if cpu < WAITING * wall:
+            groups[module] = "slow-waiting"
         else:
             busy = loads.index(min(loads))
             loads[busy] += wall
-            groups[unit] = f"slow-{busy}"
-    slow = [item for item in items if id(item) in unit_of]
+            groups[module] = f"slow-{busy}"
     for item in slow:
-        item.add_marker(pytest.mark.xdist_group(groups[unit_of[id(item)]]))
-    items[:] = slow + [item for item in items if id(item) not in unit_of]
+        item.add_marker(pytest.mark.xdist_group(groups[item.nodeid.split("::")[0]]))
+    items[:] = slow + [item for item in items if not item.get_closest_marker("slow")]
 
 
 # `SGUIDE_TEST_CPU=FILE make test`: each test's wall and CPU seconds (its process and the
