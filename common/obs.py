@@ -240,5 +240,9 @@ def _log_frame(fractions: np.ndarray, near: float, out: np.ndarray) -> None:
     `ObsLayout.laser_frame`'s "log" scale."""
     scale = 1.0 / math.log(1.0 / near)
     for i in range(fractions.size):
-        f = min(max(fractions[i], near), 1.0)
+        f = fractions[i]
+        if math.isnan(f):  # stays NaN, as numpy's maximum keeps it, for the checks downstream
+            out[i] = math.nan
+            continue
+        f = min(max(f, near), 1.0)
         out[i] = math.log(f / near) * scale - 0.5

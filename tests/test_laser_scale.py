@@ -26,6 +26,24 @@ def test_frame_and_ranges_are_inverse(scale):
     np.testing.assert_allclose(lay.laser_ranges(frame), ranges, rtol=1e-9)
 
 
+def test_the_compiled_log_frame_is_the_formula_in_place_and_keeps_nan():
+    """laser_frame's kernel against the formula in numpy: any shape, written into a float32
+    `out` (the env's observation slot) in place, NaN kept NaN (clipping would read it as an
+    obstacle at LOG_NEAR)."""
+    lay = ObsLayout("laser", 1, laser_scale="log")
+    near = LOG_NEAR / lay.max_range
+    fractions = np.random.default_rng(0).uniform(-0.1, 1.2, size=(3, 40))
+    expected = np.log(np.clip(fractions, near, 1.0) / near) / np.log(1.0 / near) - 0.5
+    np.testing.assert_allclose(lay.laser_frame(fractions), expected, rtol=1e-12)
+    out = np.zeros(40, dtype=np.float32)
+    assert lay.laser_frame(fractions[0], out=out) is out
+    np.testing.assert_allclose(out, expected[0], rtol=1e-6)
+    frame = lay.laser_frame(np.array([0.5, np.nan, 1.0]))
+    assert np.isnan(frame[1]) and np.isfinite(frame[[0, 2]]).all()
+    with pytest.raises(ValueError, match="C-contiguous of shape"):
+        lay.laser_frame(fractions[0], out=np.zeros(80, dtype=np.float32)[::2])
+
+
 def test_log_spreads_the_near_ranges():
     lin, log = ObsLayout("laser", 1), ObsLayout("laser", 1, laser_scale="log")
     near = np.array([0.18, 0.30]) / 5.6  # touching an obstacle against a hand's breadth off
