@@ -7,8 +7,7 @@ STAMP := $(VENV)/.installed
 # processes, a browser), so more workers than cores pays. The slow tests form three groups
 # (tests/conftest.py, from tests/durations.json: those that wait, and two of those that
 # compute); `--dist loadgroup` runs each group on one worker while the fourth takes the
-# quick ones. `make test TEST_WORKERS=0`
-# runs the suite in one process.
+# quick ones. `make test TEST_WORKERS=0` runs the suite in one process.
 TEST_WORKERS ?= 4
 
 .PHONY: setup train test test-fast lint

@@ -26,7 +26,7 @@ def main() -> None:
     for r in sorted(rows, key=lambda r: -r["cpu_s"])[: args.top]:
         print(f"{r['cpu_s']:8.1f} CPU-s {r['wall_s']:8.1f} s  {r['test']}")
     if args.durations:
-        # Only the tests worth balancing: a second or more. Sorted, so a new record diffs.
+        # Only the tests worth balancing: a second or more (conftest counts a missing one 1 s).
         times = {
             r["test"]: [round(r["wall_s"], 1), round(r["cpu_s"], 1)]
             for r in rows

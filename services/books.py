@@ -103,8 +103,8 @@ def _pending(run: RunDir, seqs: dict[str, dict]) -> dict[int, tuple[int, int]]:
     process skips it too (services/actor/outbox.py, load_leftovers)."""
     out: dict[int, tuple[int, int]] = {}
     for actor, incarnation, folder in outbox_folders(run.outbox):
-        known = seqs.get(str(actor))
-        stored = ActorSeqs(**known) if known is not None else ActorSeqs(incarnation=-1)
+        known = seqs.get(str(actor))  # none yet: an empty ActorSeqs holds nothing
+        stored = ActorSeqs(**known) if known is not None else ActorSeqs()
         for _g, path in log_files(folder):
             for record in read_records(path):
                 try:  # any discount: only the counts are read
