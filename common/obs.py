@@ -21,9 +21,10 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+# The choice lists live with their config fields (importing the config stays light).
+from sguide.common.config.method import BEAM_SPACINGS, LASER_SCALES
+
 N_STATE = 4  # v, w, gx, gy
-LASER_SCALES = ("linear", "log")
-BEAM_SPACINGS = ("even", "authors_gap")  # sim.laser_spacing
 
 
 def authors_gap_angles(beams: int, fov_deg: float, samples: int) -> np.ndarray:

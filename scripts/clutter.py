@@ -58,6 +58,15 @@ VARIANTS: dict[str, list[str]] = {
     "speed01": ["--set", "sim.train_margin_per_speed=0.1"],
     "speed-trail": ["--set", "sim.train_margin_per_speed=0.2", "--set", "sim.trail=6"],
     "speed-stack5": ["--set", "sim.train_margin_per_speed=0.2", "--set", "sim.stack=5"],
+    # Finer beams, the same rays: 60 sectors of 4 degrees, 4 rays each (240 rays, as 40 x 6).
+    "speed-beams60": [
+        "--set",
+        "sim.train_margin_per_speed=0.2",
+        "--set",
+        "sim.laser_beams=60",
+        "--set",
+        "sim.laser_rays=4",
+    ],  # fmt: skip
     "m10-speed01": [
         "--set",
         "sim.train_crash_margin=0.10",

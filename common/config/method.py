@@ -21,9 +21,10 @@ from sguide.common.config.fields import (
     positive,
 )
 from sguide.common.config.fields import config_field as _f
-from sguide.common.obs import LASER_SCALES
 from sguide.common.types import CONTROLLERS
 
+LASER_SCALES = ("linear", "log")  # sim.laser_scale (common/obs.py ObsLayout.laser_frame)
+BEAM_SPACINGS = ("even", "authors_gap")  # sim.laser_spacing (common/obs.py ObsLayout.beam_angles)
 SWITCH_KINDS = ("stick-breaking", "softmax", "uniform", "argmax", "fixed")
 # The kinds of generated world (common/sim/worldgen.py): the four room-like ones, and fields
 # of small clutter alone or in rooms and aisles.
@@ -193,7 +194,7 @@ class SimConfig:
         "authors' StageWorld.py:135-153 subsampling of a sim.laser_raw_samples-sample scan: "
         "half the beams from each end inward, every raw_samples/beams samples, leaving a "
         "wider gap around dead ahead; an even number of beams).",
-        check=one_of("even", "authors_gap"),
+        check=one_of(*BEAM_SPACINGS),
     )
     laser_raw_samples: int = _f(
         660,

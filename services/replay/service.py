@@ -83,6 +83,12 @@ from sguide.services.replay.table import make_table
 PROG = "sguide replay"
 RATE_LIMITED = "rate_limited"  # the reply to a request beyond the limiter's budget
 MAX_ACTOR_STATS = 100  # actors with their own per-actor stats entries
+# How long the loop waits for a query when nothing came: briefly while work is coming (a
+# learner's next request is a millisecond away), longer once idle a while (polled every 2 ms,
+# an idle replay took 8 % of a core; a query or chunk then waits at most IDLE_WAIT_S more).
+QUICK_WAIT_S = 0.002
+IDLE_WAIT_S = 0.02
+IDLE_AFTER_S = 0.1
 LOG_FIELDS = (
     "size",
     "inserted",
@@ -435,6 +441,7 @@ class ReplayService:
             self.limiter.ratio,
             self.limiter.error_buffer,
         )
+        last_busy = time.monotonic()
         while not stop.is_set():
             busy = False
             self.announced.update()  # before the chunks: a first chunk finds its announcement
@@ -444,12 +451,15 @@ class ReplayService:
             for item in self.priorities.drain(256):
                 self.take_priorities(item)
                 busy = True
+            idle = time.monotonic() - last_busy >= IDLE_AFTER_S
             for _ in range(64):
-                q = self.queries.recv(0 if busy else 0.002)
+                q = self.queries.recv(0 if busy else IDLE_WAIT_S if idle else QUICK_WAIT_S)
                 if q is None:
                     break
                 self.answer(q)
                 busy = True
+            if busy:
+                last_busy = time.monotonic()
             if time.monotonic() >= next_sync:
                 if self.log.sync():  # what arrived is durable now: tell the actors
                     self.seqs.mark_durable()
