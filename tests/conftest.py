@@ -97,7 +97,7 @@ def zenoh_session(bus_config) -> Iterator[object]:
 # tests are added or change much.
 DURATIONS = Path(__file__).with_name("durations.json")
 MISSING_S = 1.0
-BUSY_GROUPS = 2  # workers that take the slow modules that compute (real stacks, training)
+BUSY_GROUPS = 2  # groups that take the slow modules that compute (real stacks, training)
 WAITING = 0.4  # CPU / wall below this: a slow module that mostly waits (real-time robot runs)
 _GROUP = re.compile(r"@slow-\w+$")  # the suffix older pytest-xdist adds to a grouped test's id
 
@@ -109,34 +109,44 @@ def test_id(item: pytest.Item) -> str:
 
 @pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the xdist_group markers
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Slow tests first, in groups of whole modules (a module-scoped fixture is made once)
-    by tests/durations.json: the modules that mostly wait in one group, those that compute
-    in BUSY_GROUPS groups, the longest first to the least loaded. Under `make test`
-    (pytest-xdist, `--dist loadgroup`) a group runs on one worker, its tests one after
-    another, while the others take the quick tests: at most two real stacks compute at once
-    on two cores. Spreading the slow tests over all four workers (four stacks at once) was
-    no faster and made timing-bound tests fail (false stuck restarts, kills landing before
-    their precondition); leaving them to xdist's first chunks put 71 of the 119 on one
-    worker."""
+    """Slow tests first, in groups of whole modules (a module-scoped fixture is made once),
+    by the wall time of each in tests/durations.json. The modules that compute (real
+    stacks, training) go in BUSY_GROUPS groups, the longest first to the shortest group;
+    then those that mostly wait (real-time robot runs) go, the same way, to the shortest of
+    those groups and one more. Under `make test` (pytest-xdist, `--dist loadgroup`) a group
+    runs on one worker, its tests one after another, while the fourth worker takes the quick
+    tests: at most two real stacks compute at once on two cores, and the waiting modules
+    fill the groups up to about the same length. Spreading the computing tests over all
+    workers (four stacks at once) was no faster and made timing-bound tests fail (false
+    stuck restarts, kills landing before their precondition); leaving them to xdist's first
+    chunks put 71 of the 119 on one worker; the waiting modules all in their own group made
+    it the suite's longest path (525 s of 544), and in two groups of their own (5 workers)
+    the computing tests, beside more of the others, took more CPU and the suite longer."""
     record = json.loads(DURATIONS.read_text()) if DURATIONS.is_file() else {}
     slow = [item for item in items if item.get_closest_marker("slow")]
     modules: dict[str, list[float]] = {}  # a slow test's module: [wall, CPU] summed
     for item in slow:
         wall, cpu = record.get(test_id(item), (MISSING_S, MISSING_S))
-        totals = modules.setdefault(item.nodeid.split("::")[0], [0.0, 0.0])
+        totals = modules.setdefault(module_of(item), [0.0, 0.0])
         totals[0] += wall
         totals[1] += cpu
-    groups, loads = {}, [0.0] * BUSY_GROUPS
-    for module, (wall, cpu) in sorted(modules.items(), key=lambda kv: (-kv[1][0], kv[0])):
-        if cpu < WAITING * wall:
-            groups[module] = "slow-waiting"
-        else:
-            busy = loads.index(min(loads))
-            loads[busy] += wall
-            groups[module] = f"slow-{busy}"
+    loads = [0.0] * (BUSY_GROUPS + 1)  # the last group: waiting modules only
+    groups = {}
+    waiting = {m for m, (wall, cpu) in modules.items() if cpu < WAITING * wall}
+    for mostly_waits in (False, True):  # the computing modules first, then the waiting ones
+        open_groups = range(len(loads) if mostly_waits else BUSY_GROUPS)
+        chosen = [(m, t) for m, t in modules.items() if (m in waiting) == mostly_waits]
+        for module, (wall, _) in sorted(chosen, key=lambda kv: (-kv[1][0], kv[0])):
+            shortest = min(open_groups, key=lambda g: loads[g])
+            loads[shortest] += wall
+            groups[module] = f"slow-{shortest}"
     for item in slow:
-        item.add_marker(pytest.mark.xdist_group(groups[item.nodeid.split("::")[0]]))
+        item.add_marker(pytest.mark.xdist_group(groups[module_of(item)]))
     items[:] = slow + [item for item in items if not item.get_closest_marker("slow")]
+
+
+def module_of(item: pytest.Item) -> str:
+    return item.nodeid.split("::")[0]
 
 
 # `SGUIDE_TEST_CPU=FILE make test`: each test's wall and CPU seconds (its process and the
