@@ -4,11 +4,11 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
 # The suite runs on TEST_WORKERS pytest-xdist workers: its tests mostly wait (for services,
-# processes, a browser), so more workers than cores pays. The slow tests form three groups
+# processes, a browser), so more workers than cores pays. The slow tests form four groups
 # of about equal length (tests/conftest.py, from tests/durations.json: two take the modules
-# that compute, and all three those that wait); `--dist loadgroup` runs each group on one
-# worker while the fourth takes the quick ones. `make test TEST_WORKERS=0` runs the suite
-# in one process.
+# that compute, and all four those that wait); `--dist loadgroup` runs each group on one
+# worker, and the quick tests go to whichever worker is free. `make test TEST_WORKERS=0`
+# runs the suite in one process.
 TEST_WORKERS ?= 4
 
 .PHONY: setup train test test-fast lint

@@ -98,6 +98,7 @@ def zenoh_session(bus_config) -> Iterator[object]:
 DURATIONS = Path(__file__).with_name("durations.json")
 MISSING_S = 1.0
 BUSY_GROUPS = 2  # groups that take the slow modules that compute (real stacks, training)
+GROUPS = 4  # slow groups in all, one per worker of `make test`; the others wait
 WAITING = 0.4  # CPU / wall below this: a slow module that mostly waits (real-time robot runs)
 _GROUP = re.compile(r"@slow-\w+$")  # the suffix older pytest-xdist adds to a grouped test's id
 
@@ -109,19 +110,19 @@ def test_id(item: pytest.Item) -> str:
 
 @pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the xdist_group markers
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Slow tests first, in groups of whole modules (a module-scoped fixture is made once),
-    by the wall time of each in tests/durations.json. The modules that compute (real
+    """Slow tests first, in GROUPS groups of whole modules (a module-scoped fixture is made
+    once), by the wall time of each in tests/durations.json. The modules that compute (real
     stacks, training) go in BUSY_GROUPS groups, the longest first to the shortest group;
     then those that mostly wait (real-time robot runs) go, the same way, to the shortest of
-    those groups and one more. Under `make test` (pytest-xdist, `--dist loadgroup`) a group
-    runs on one worker, its tests one after another, while the fourth worker takes the quick
-    tests: at most two real stacks compute at once on two cores, and the waiting modules
-    fill the groups up to about the same length. Spreading the computing tests over all
-    workers (four stacks at once) was no faster and made timing-bound tests fail (false
-    stuck restarts, kills landing before their precondition); leaving them to xdist's first
-    chunks put 71 of the 119 on one worker; the waiting modules all in their own group made
-    it the suite's longest path (525 s of 544), and in two groups of their own (5 workers)
-    the computing tests, beside more of the others, took more CPU and the suite longer."""
+    all the groups. Under `make test` (pytest-xdist, `--dist loadgroup`, a worker per group)
+    a group runs on one worker, its tests one after another, and the quick tests go to
+    whichever worker is free: at most two real stacks compute at once on two cores, and the
+    groups come out about as long. Spreading the computing tests over all workers (four
+    stacks at once) was no faster and made timing-bound tests fail (false stuck restarts,
+    kills landing before their precondition); leaving them to xdist's first chunks put 71
+    of the 119 on one worker; the waiting modules all in one group of their own made it the
+    suite's longest path (525 s of 544); five workers made the computing tests, beside more
+    of the others, take more CPU and the suite longer."""
     record = json.loads(DURATIONS.read_text()) if DURATIONS.is_file() else {}
     slow = [item for item in items if item.get_closest_marker("slow")]
     modules: dict[str, list[float]] = {}  # a slow test's module: [wall, CPU] summed
@@ -130,7 +131,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         totals = modules.setdefault(module_of(item), [0.0, 0.0])
         totals[0] += wall
         totals[1] += cpu
-    loads = [0.0] * (BUSY_GROUPS + 1)  # the last group: waiting modules only
+    loads = [0.0] * GROUPS  # the groups past BUSY_GROUPS: waiting modules only
     groups = {}
     waiting = {m for m, (wall, cpu) in modules.items() if cpu < WAITING * wall}
     for mostly_waits in (False, True):  # the computing modules first, then the waiting ones

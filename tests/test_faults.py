@@ -239,11 +239,13 @@ def books_after_kills(
 @pytest.mark.slow
 def test_a_replay_killed_before_its_first_checkpoint_loses_nothing(tmp_path: Path) -> None:
     # One learner update per 4 env steps (as the kill sequence below): less learner work for
-    # the same budget; the kill at 4 s stays well before the first checkpoint at 30 s.
+    # the same budget; the kill at 4 s stays well before the first checkpoint at 30 s. At that
+    # ratio two actors on a quiet machine did 8,000 steps in ~5 s, before the kill came: the
+    # budget is one the actors cannot finish before it.
     books = books_after_kills(
-        tmp_path, 8000, [(4.0, "replay")], sets=("replay_service.samples_per_insert=0.25",)
+        tmp_path, 20000, [(4.0, "replay")], sets=("replay_service.samples_per_insert=0.25",)
     )
-    assert books["env_steps"] >= 8000
+    assert books["env_steps"] >= 20000
     assert books["transitions_lost"] == 0 and books["duplicates_stored"] == 0
     assert books["chunks_stored"] == books["chunks_sent"] > 0
     assert books["learner_step"] > 0
